@@ -1,0 +1,1 @@
+"""MAVLink layer and camera-stream wire format shared by visavoid and sim."""

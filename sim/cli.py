@@ -1,0 +1,33 @@
+"""``visavoid-sim``: one console script, one subcommand per job.
+
+Each subcommand lives in its own module with a ``main(argv) -> int``; this file
+only dispatches, so the import cost of one job is not paid by another.
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+COMMANDS = {
+    "serve": ("sim.serve", "run JSBSim and the PX4-style autopilot shim for a scenario"),
+    "render": ("sim.render_cli", "write camera frames of a scenario at given times"),
+    "fly": ("sim.fly", "fly a scenario end to end with the companion; write logs + report"),
+    "bench": ("sim.bench", "benchmarks of the simulator's parts"),
+}
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Dispatch ``visavoid-sim COMMAND ...``; returns the process exit code."""
+    argv = sys.argv[1:] if argv is None else argv
+    if not argv or argv[0] in ("-h", "--help") or argv[0] not in COMMANDS:
+        print("usage: visavoid-sim COMMAND [args]\n\ncommands:")
+        for name, (_, helptext) in COMMANDS.items():
+            print(f"  {name:8s} {helptext}")
+        return 0 if argv and argv[0] in ("-h", "--help") else 2
+    module = importlib.import_module(COMMANDS[argv[0]][0])
+    return int(module.main(argv[1:]) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

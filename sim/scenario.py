@@ -1,0 +1,399 @@
+"""Scenario files: one TOML schema shared by ``serve``, ``render`` and ``fly``.
+
+A scenario names the vehicle model, the home point, the start state, the
+camera, the obstacles (for the renderer only: the shim never tells a client
+about them), simulation settings and pass criteria. Lengths and speeds take a
+unit suffix: ``_m`` / ``_ft`` and ``_m_s`` / ``_ft_s``; everything is converted
+to SI here, once. Unknown keys, missing keys, both units given, and bad values
+raise :class:`ScenarioError` naming the file and the key, before anything flies.
+
+Names: ``paper`` (or any stem in ``sim/scenarios``) or a path to a ``.toml``.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+FT_TO_M = 0.3048
+SCENARIO_DIR = Path(__file__).parent / "scenarios"
+DATA_DIR = Path(__file__).parent / "data"
+
+
+class ScenarioError(ValueError):
+    """A scenario file that cannot be flown; the message names file and key."""
+
+
+@dataclass(frozen=True)
+class Obstacle:
+    """A sphere in F_L. position_ned_m: (3,), radius_m > 0, color_bgr: 0-255."""
+
+    name: str
+    position_ned_m: np.ndarray
+    radius_m: float
+    color_bgr: tuple[int, int, int] = (30, 30, 220)
+
+
+@dataclass(frozen=True)
+class HomePoint:
+    """Geodetic origin of F_L: latitude/longitude in deg (geodetic), altitude in m MSL."""
+
+    lat_deg: float
+    lon_deg: float
+    alt_m: float
+
+
+@dataclass(frozen=True)
+class StartState:
+    """Initial state in F_L (NED, SI); attitude (roll, pitch, yaw) in rad."""
+
+    position_ned_m: np.ndarray
+    velocity_ned_m_s: np.ndarray
+    attitude_rad: np.ndarray
+    airborne: bool
+
+
+@dataclass(frozen=True)
+class CameraSpec:
+    """Camera as the simulator renders it.
+
+    calibration: path to an OpenCV FileStorage calibration (YAML/JSON) with
+    image_width, image_height, camera_matrix, distortion_coefficients.
+    mount_rpy_deg: camera mount as roll/pitch/yaw of F_C relative to body FRD
+    (zero = looking along body x); R_BC = euler(mount) maps F_C vectors to body.
+    """
+
+    calibration: Path
+    mount_rpy_deg: tuple[float, float, float]
+    rate_hz: float
+    noise_px: float
+    blur_px: float
+    jpeg_quality: int
+
+
+@dataclass(frozen=True)
+class SimSettings:
+    """physics_hz: physics rate; lockstep: wait for the companion after each frame;
+    latency_s: modelled processing latency before a setpoint takes effect (sim time);
+    lockstep_timeout_s: wall-clock wait before a lockstep stall is logged;
+    duration_s: simulated time after which a flight is ended."""
+
+    physics_hz: float
+    lockstep: bool
+    latency_s: float
+    lockstep_timeout_s: float
+    duration_s: float
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A whole scenario, SI throughout. ``source`` is the file it came from."""
+
+    name: str
+    description: str
+    source: Path
+    seed: int
+    vehicle_model: str  # "jsbsim" | "point_mass"
+    mav_type: str  # "helicopter" | "quadrotor"
+    home: HomePoint
+    start: StartState
+    camera: CameraSpec
+    obstacles: tuple[Obstacle, ...]
+    distractors: tuple[Obstacle, ...]
+    sim: SimSettings
+    mission: Path | None
+    pass_criteria: dict[str, float] = field(default_factory=dict)
+
+
+VEHICLE_MODELS = ("jsbsim", "point_mass")
+MAV_TYPES = ("helicopter", "quadrotor")
+COLORS_BGR = {
+    "red": (30, 30, 220),
+    "green": (40, 180, 40),
+    "blue": (200, 80, 30),
+    "yellow": (30, 210, 230),
+    "white": (235, 235, 235),
+}
+# Pass criteria a scenario may name. Lengths take _m or _ft like every other key.
+PASS_KEYS = {
+    "min_separation": "length",
+    "waypoint_miss": "length",
+    "final_position_error": "length",
+    "estimation_error_at_closest": "length",
+    "max_association_errors": "count",
+    "min_realtime_factor": "number",
+}
+
+
+class _Table:
+    """A TOML table that remembers where it is and which keys were read."""
+
+    def __init__(self, data: dict[str, Any], where: str, source: Path):
+        if not isinstance(data, dict):
+            raise ScenarioError(f"{source}: [{where}] must be a table")
+        self.data, self.where, self.source = data, where, source
+        self.used: set[str] = set()
+
+    def err(self, key: str, msg: str) -> ScenarioError:
+        path = f"{self.where}.{key}" if self.where else key
+        return ScenarioError(f"{self.source}: key '{path}': {msg}")
+
+    def has(self, key: str) -> bool:
+        return key in self.data
+
+    def raw(self, key: str, default: Any = ...) -> Any:
+        if key not in self.data:
+            if default is ...:
+                raise self.err(key, "missing")
+            return default
+        self.used.add(key)
+        return self.data[key]
+
+    def number(
+        self, key: str, default: Any = ..., *, positive: bool = False, nonneg: bool = False
+    ) -> float:
+        v = self.raw(key, default)
+        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+            raise self.err(key, f"must be a finite number, got {v!r}")
+        if positive and v <= 0:
+            raise self.err(key, f"must be > 0, got {v!r}")
+        if nonneg and v < 0:
+            raise self.err(key, f"must be >= 0, got {v!r}")
+        return float(v)
+
+    def boolean(self, key: str, default: Any = ...) -> bool:
+        v = self.raw(key, default)
+        if not isinstance(v, bool):
+            raise self.err(key, f"must be true or false, got {v!r}")
+        return v
+
+    def string(self, key: str, default: Any = ..., choices: tuple[str, ...] = ()) -> str:
+        v = self.raw(key, default)
+        if not isinstance(v, str):
+            raise self.err(key, f"must be a string, got {v!r}")
+        if choices and v not in choices:
+            raise self.err(key, f"must be one of {list(choices)}, got {v!r}")
+        return v
+
+    def vector(self, key: str, default: Any = ..., n: int = 3) -> np.ndarray:
+        v = self.raw(key, default)
+        ok = (
+            isinstance(v, list)
+            and len(v) == n
+            and all(
+                isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
+                for x in v
+            )
+        )
+        if not ok:
+            raise self.err(key, f"must be a list of {n} finite numbers, got {v!r}")
+        return np.array(v, dtype=float)
+
+    def _unit(self, base: str, units: dict[str, float], default: Any, kind: str):
+        present = [s for s in units if f"{base}_{s}" in self.data]
+        if len(present) > 1:
+            raise self.err(base, f"give one of {[f'{base}_{s}' for s in units]}, not both")
+        if not present:
+            if default is ...:
+                raise self.err(
+                    f"{base}_{next(iter(units))}",
+                    f"missing (or {' / '.join(f'{base}_{s}' for s in units)})",
+                )
+            return None, default
+        s = present[0]
+        return f"{base}_{s}", units[s]
+
+    def length(self, base: str, default: Any = ..., *, positive: bool = False) -> float:
+        key, f = self._unit(base, {"m": 1.0, "ft": FT_TO_M}, default, "length")
+        if key is None:
+            return f
+        return self.number(key, positive=positive) * f
+
+    def length_vec(self, base: str, default: Any = ...) -> np.ndarray:
+        key, f = self._unit(base, {"m": 1.0, "ft": FT_TO_M}, default, "length")
+        if key is None:
+            return np.array(f, dtype=float)
+        return self.vector(key) * f
+
+    def speed_vec(self, base: str, default: Any = ...) -> np.ndarray:
+        key, f = self._unit(base, {"m_s": 1.0, "ft_s": FT_TO_M}, default, "speed")
+        if key is None:
+            return np.array(f, dtype=float)
+        return self.vector(key) * f
+
+    def sub(self, key: str, required: bool = True) -> _Table:
+        if key not in self.data and not required:
+            return _Table({}, key if not self.where else f"{self.where}.{key}", self.source)
+        v = self.raw(key)
+        return _Table(v, key if not self.where else f"{self.where}.{key}", self.source)
+
+    def finish(self) -> None:
+        extra = sorted(set(self.data) - self.used)
+        if extra:
+            raise self.err(
+                extra[0],
+                "unknown key"
+                + (f" (also unknown: {', '.join(extra[1:])})" if len(extra) > 1 else ""),
+            )
+
+
+def resolve_scenario_path(name_or_path: str | Path) -> Path:
+    """A built-in scenario name (``paper``) or a path -> an existing file path."""
+    p = Path(name_or_path)
+    if p.suffix == ".toml" or p.exists():
+        if not p.is_file():
+            raise ScenarioError(f"scenario file not found: {p}")
+        return p
+    builtin = SCENARIO_DIR / f"{name_or_path}.toml"
+    if builtin.is_file():
+        return builtin
+    names = sorted(q.stem for q in SCENARIO_DIR.glob("*.toml"))
+    raise ScenarioError(f"unknown scenario {str(name_or_path)!r}; built-in: {names}")
+
+
+def _relpath(t: _Table, key: str, base: Path, default: Any = ...) -> Path | None:
+    s = t.raw(key, default)
+    if s is None:
+        return None
+    if not isinstance(s, str):
+        raise t.err(key, f"must be a path string, got {s!r}")
+    p = Path(s)
+    if not p.is_absolute():
+        p = base / p
+    if not p.is_file():
+        raise t.err(key, f"file not found: {p}")
+    return p.resolve()
+
+
+def _obstacle(t: _Table, i: int, default_name: str) -> Obstacle:
+    color = t.raw("color", "red")
+    if isinstance(color, str):
+        if color not in COLORS_BGR:
+            raise t.err("color", f"must be one of {sorted(COLORS_BGR)} or [b, g, r]")
+        bgr = COLORS_BGR[color]
+    else:
+        ok = (
+            isinstance(color, list)
+            and len(color) == 3
+            and all(isinstance(c, int) and 0 <= c <= 255 for c in color)
+        )
+        if not ok:
+            raise t.err("color", f"must be a colour name or [b, g, r] in 0..255, got {color!r}")
+        bgr = tuple(color)
+    ob = Obstacle(
+        name=t.string("name", f"{default_name}{i + 1}"),
+        position_ned_m=t.length_vec("position"),
+        radius_m=t.length("radius", positive=True),
+        color_bgr=bgr,  # type: ignore[arg-type]
+    )
+    t.finish()
+    return ob
+
+
+def load_scenario(name_or_path: str | Path) -> Scenario:
+    """Read and validate a scenario; see the module docstring for the schema."""
+    path = resolve_scenario_path(name_or_path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise ScenarioError(f"{path}: not valid TOML: {e}") from None
+    base = path.parent
+    top = _Table(data, "", path)
+
+    veh = top.sub("vehicle")
+    vehicle_model = veh.string("model", "jsbsim", VEHICLE_MODELS)
+    mav_type = veh.string("mav_type", "helicopter", MAV_TYPES)
+    veh.finish()
+
+    h = top.sub("home")
+    home = HomePoint(h.number("lat_deg"), h.number("lon_deg"), h.number("alt_m"))
+    if not -90 <= home.lat_deg <= 90:
+        raise h.err("lat_deg", f"must be within [-90, 90], got {home.lat_deg}")
+    if not -180 <= home.lon_deg <= 180:
+        raise h.err("lon_deg", f"must be within [-180, 180], got {home.lon_deg}")
+    h.finish()
+
+    s = top.sub("start")
+    start = StartState(
+        position_ned_m=s.length_vec("position"),
+        velocity_ned_m_s=s.speed_vec("velocity", (0.0, 0.0, 0.0)),
+        attitude_rad=np.radians(s.vector("attitude_deg", [0.0, 0.0, 0.0])),
+        airborne=s.boolean("airborne", True),
+    )
+    s.finish()
+
+    c = top.sub("camera", required=False)
+    cam = CameraSpec(
+        calibration=_relpath(
+            c, "calibration", base, str(DATA_DIR / "cameras" / "default_640x480.yaml")
+        ),  # type: ignore[arg-type]
+        mount_rpy_deg=tuple(c.vector("mount_rpy_deg", [0.0, 0.0, 0.0])),  # type: ignore[arg-type]
+        rate_hz=c.number("rate_hz", 30.0, positive=True),
+        noise_px=c.number("noise_px", 1.0, nonneg=True),
+        blur_px=c.number("blur_px", 0.0, nonneg=True),
+        jpeg_quality=int(c.number("jpeg_quality", 90, positive=True)),
+    )
+    if cam.jpeg_quality > 100:
+        raise c.err("jpeg_quality", "must be within 1..100")
+    c.finish()
+
+    obs_raw = top.raw("obstacles", [])
+    if not isinstance(obs_raw, list):
+        raise top.err("obstacles", "must be an array of tables [[obstacles]]")
+    obstacles = tuple(
+        _obstacle(_Table(o, f"obstacles[{i}]", path), i, "obstacle") for i, o in enumerate(obs_raw)
+    )
+    dis_raw = top.raw("distractors", [])
+    if not isinstance(dis_raw, list):
+        raise top.err("distractors", "must be an array of tables [[distractors]]")
+    distractors = tuple(
+        _obstacle(_Table(o, f"distractors[{i}]", path), i, "distractor")
+        for i, o in enumerate(dis_raw)
+    )
+
+    sm = top.sub("sim", required=False)
+    sim = SimSettings(
+        physics_hz=sm.number("physics_hz", 120.0, positive=True),
+        lockstep=sm.boolean("lockstep", True),
+        latency_s=sm.number("latency_s", 0.0, nonneg=True),
+        lockstep_timeout_s=sm.number("lockstep_timeout_s", 2.0, positive=True),
+        duration_s=sm.number("duration_s", 60.0, positive=True),
+    )
+    sm.finish()
+
+    mission = _relpath(top, "mission", base, None)
+
+    pc = top.sub("pass", required=False)
+    criteria: dict[str, float] = {}
+    for k, kind in PASS_KEYS.items():
+        if kind == "length":
+            v = pc.length(k, None)
+        else:
+            v = pc.number(k, None) if pc.has(k) else None
+        if v is not None:
+            criteria[k if kind != "length" else f"{k}_m"] = float(v)
+    pc.finish()
+
+    sc = Scenario(
+        name=top.string("name", path.stem),
+        description=top.string("description", ""),
+        source=path.resolve(),
+        seed=int(top.number("seed", 0, nonneg=True)),
+        vehicle_model=vehicle_model,
+        mav_type=mav_type,
+        home=home,
+        start=start,
+        camera=cam,
+        obstacles=obstacles,
+        distractors=distractors,
+        sim=sim,
+        mission=mission,
+        pass_criteria=criteria,
+    )
+    top.finish()
+    return sc

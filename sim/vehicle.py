@@ -1,0 +1,183 @@
+"""The seam between the simulator and its vehicle models.
+
+Every vehicle model (the JSBSim rotorcraft, the point mass) sits behind
+:class:`Vehicle`. The autopilot shim and the flight runner talk only to this
+interface, so a scenario can pick its model without anything else changing.
+
+Frames and units (DESIGN.md): F_L is NED with its origin at the scenario's home
+point; body is FRD; everything here is SI. Quaternions are [w, x, y, z] and
+``q_LB`` rotates body-frame vectors into F_L (so ``R_LB = quat_to_R(q_LB)``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+
+def _vec3(x: object, name: str) -> np.ndarray:
+    a = np.asarray(x, dtype=float).reshape(-1)
+    if a.shape != (3,):
+        raise ValueError(f"{name} must have 3 components, got shape {a.shape}")
+    return a
+
+
+@dataclass(frozen=True)
+class VehicleTruth:
+    """True vehicle state at one instant.
+
+    time_s: simulated time since boot (the one clock), s.
+    position_ned_m, velocity_ned_m_s, accel_ned_m_s2: (3,) in F_L (NED), SI.
+        accel is the kinematic acceleration d(velocity)/dt, gravity not included.
+    q_LB: (4,) [w, x, y, z], body FRD -> F_L.
+    rates_frd_rad_s: (3,) body angular rates p, q, r in FRD, rad/s.
+    on_ground: True when resting on its skids/ground contact.
+    """
+
+    time_s: float
+    position_ned_m: np.ndarray
+    velocity_ned_m_s: np.ndarray
+    accel_ned_m_s2: np.ndarray
+    q_LB: np.ndarray
+    rates_frd_rad_s: np.ndarray
+    on_ground: bool = False
+
+    @property
+    def R_LB(self) -> np.ndarray:
+        """(3, 3) rotation body FRD -> F_L."""
+        return quat_to_R(self.q_LB)
+
+    @property
+    def euler_rad(self) -> tuple[float, float, float]:
+        """(roll, pitch, yaw) in rad, ZYX convention."""
+        return quat_to_euler(self.q_LB)
+
+
+NAN3 = (math.nan, math.nan, math.nan)
+
+
+@dataclass(frozen=True)
+class Setpoint:
+    """A PX4-style trajectory setpoint in F_L (NED), SI; NaN marks an unused part.
+
+    Accepted combinations (as PX4's offboard mode): position; velocity;
+    acceleration; position+velocity; velocity+acceleration (feed-forward);
+    position+velocity+acceleration. Each of position/velocity/acceleration is
+    either all finite or all NaN. yaw_rad and yaw_rate_rad_s: NaN = unused.
+    """
+
+    position_ned_m: tuple[float, float, float] = NAN3
+    velocity_ned_m_s: tuple[float, float, float] = NAN3
+    accel_ned_m_s2: tuple[float, float, float] = NAN3
+    yaw_rad: float = math.nan
+    yaw_rate_rad_s: float = math.nan
+
+    def uses(self) -> tuple[bool, bool, bool]:
+        """(position used, velocity used, acceleration used)."""
+        return (
+            not math.isnan(self.position_ned_m[0]),
+            not math.isnan(self.velocity_ned_m_s[0]),
+            not math.isnan(self.accel_ned_m_s2[0]),
+        )
+
+
+class SetpointError(ValueError):
+    """A setpoint that must not be flown (NaN mix, inf, out of range, bad combination)."""
+
+
+class Vehicle(Protocol):
+    """A simulated vehicle with its inner flight controller.
+
+    One job: take a setpoint (or hold), advance physics, report truth.
+    """
+
+    physics_hz: float
+
+    def set_setpoint(self, sp: Setpoint) -> None:
+        """Fly ``sp`` from the next step on. Raises SetpointError and keeps the
+        previous setpoint if ``sp`` is invalid."""
+
+    def hold(self) -> None:
+        """Position hold at the current position (failsafe / loiter)."""
+
+    def step(self) -> VehicleTruth:
+        """Advance one physics step (1/physics_hz s) and return the new truth."""
+
+    def truth(self) -> VehicleTruth:
+        """Current truth without advancing."""
+
+
+# ---- small rotation helpers (quaternions [w, x, y, z]) ---------------------
+
+
+def quat_to_R(q: np.ndarray) -> np.ndarray:
+    """(4,) unit quaternion [w,x,y,z] -> (3,3) rotation matrix (same sense)."""
+    w, x, y, z = (float(v) for v in q)
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def euler_to_quat(roll_rad: float, pitch_rad: float, yaw_rad: float) -> np.ndarray:
+    """ZYX Euler angles (rad) -> (4,) quaternion [w,x,y,z], body -> NED."""
+    cr, sr = math.cos(roll_rad / 2), math.sin(roll_rad / 2)
+    cp, sp = math.cos(pitch_rad / 2), math.sin(pitch_rad / 2)
+    cy, sy = math.cos(yaw_rad / 2), math.sin(yaw_rad / 2)
+    return np.array(
+        [
+            cr * cp * cy + sr * sp * sy,
+            sr * cp * cy - cr * sp * sy,
+            cr * sp * cy + sr * cp * sy,
+            cr * cp * sy - sr * sp * cy,
+        ]
+    )
+
+
+def quat_to_euler(q: np.ndarray) -> tuple[float, float, float]:
+    """(4,) quaternion [w,x,y,z] body -> NED -> (roll, pitch, yaw) rad, ZYX."""
+    w, x, y, z = (float(v) for v in q)
+    roll = math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+    pitch = math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x))))
+    yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    return roll, pitch, yaw
+
+
+def R_to_quat(R: np.ndarray) -> np.ndarray:
+    """(3,3) rotation matrix -> (4,) quaternion [w,x,y,z] with w >= 0."""
+    R = np.asarray(R, dtype=float)
+    tr = R[0, 0] + R[1, 1] + R[2, 2]
+    if tr > 0:
+        s = math.sqrt(tr + 1.0) * 2
+        q = [0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s]
+    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
+        s = math.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2]) * 2
+        q = [(R[2, 1] - R[1, 2]) / s, 0.25 * s, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s]
+    elif R[1, 1] > R[2, 2]:
+        s = math.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2]) * 2
+        q = [(R[0, 2] - R[2, 0]) / s, (R[0, 1] + R[1, 0]) / s, 0.25 * s, (R[1, 2] + R[2, 1]) / s]
+    else:
+        s = math.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1]) * 2
+        q = [(R[1, 0] - R[0, 1]) / s, (R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s]
+    qa = np.array(q)
+    qa /= np.linalg.norm(qa)
+    return qa if qa[0] >= 0 else -qa
+
+
+__all__ = [
+    "NAN3",
+    "R_to_quat",
+    "Setpoint",
+    "SetpointError",
+    "Vehicle",
+    "VehicleTruth",
+    "euler_to_quat",
+    "quat_to_R",
+    "quat_to_euler",
+]

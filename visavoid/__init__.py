@@ -1,0 +1,1 @@
+"""visavoid: vision-based obstacle avoidance for UAVs (avoidance core and companion)."""
