@@ -109,6 +109,15 @@ class Vehicle(Protocol):
     def truth(self) -> VehicleTruth:
         """Current truth without advancing."""
 
+    def set_armed(self, armed: bool) -> None:
+        """Rotor/motors on (True) or off (False). Disarmed on the ground: no thrust."""
+
+    def takeoff(self, altitude_m: float) -> None:
+        """Climb vertically to ``altitude_m`` above home (positive up) and hold there."""
+
+    def land(self) -> None:
+        """Descend vertically at the current north/east position until on the ground."""
+
 
 # ---- small rotation helpers (quaternions [w, x, y, z]) ---------------------
 
