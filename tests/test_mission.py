@@ -1,0 +1,85 @@
+"""Mission files: SI conversion once, errors that name the file and the key."""
+
+import numpy as np
+import pytest
+
+from visavoid.mission import FT_TO_M, MissionError, check_avoid_legs, load_mission
+
+PAPER = "sim/scenarios/missions/paper.toml"
+
+
+def test_paper_mission_in_si():
+    m = load_mission(PAPER)
+    np.testing.assert_allclose(m.waypoints[0].position_ned_m, np.array([1800, 0, -400]) * FT_TO_M)
+    np.testing.assert_allclose(m.waypoints[1].position_ned_m, np.array([2000, 0, -400]) * FT_TO_M)
+    assert m.waypoints[0].avoid and not m.waypoints[1].avoid
+    assert m.cruise_speed_m_s == pytest.approx(50 * FT_TO_M)
+    assert m.avoidance.d_m == pytest.approx(100 * FT_TO_M)
+    assert m.avoidance.r0_for_track(0) == pytest.approx(300 * FT_TO_M)
+    assert m.avoidance.r0_for_track(1) == pytest.approx(800 * FT_TO_M)
+    assert m.avoidance.r0_for_track(5) == pytest.approx(800 * FT_TO_M)  # last repeats
+    assert m.calibration.is_file()
+
+
+BASE = """
+calibration = "{cal}"
+cruise_speed_m_s = 10.0
+[[waypoints]]
+position_m = [100.0, 0.0, -50.0]
+[avoidance]
+d_m = 20.0
+r0_m = [100.0]
+sigma_r_m = 10.0
+"""
+
+
+def _write(tmp_path, text, cal=None):
+    if cal is None:
+        cal = tmp_path / "cal.yaml"
+        cal.write_text("%YAML 1.2\n---\n")
+    p = tmp_path / "m.toml"
+    p.write_text(text.replace("{cal}", str(cal)))
+    return p
+
+
+def test_minimal_mission_defaults(tmp_path):
+    m = load_mission(_write(tmp_path, BASE))
+    assert m.waypoints[0].avoid is True
+    assert m.avoidance.assignment == "one_to_one"
+    assert m.avoidance.ztest_threshold == 3.0
+    assert m.arm is False and m.hold_at_end is True
+
+
+@pytest.mark.parametrize(
+    ("edit", "names"),
+    [
+        (("cruise_speed_m_s = 10.0", "cruise_speed_m_s = 10.0\nbogus = 1"), "'bogus'"),
+        (("d_m = 20.0", "d_m = 20.0\nd_ft = 3.0"), "avoidance.d"),
+        (("d_m = 20.0", "d_yd = 20.0"), "avoidance.d_yd"),
+        (("d_m = 20.0", ""), "avoidance.d_m"),
+        (("cruise_speed_m_s = 10.0", "cruise_speed_m_s = -1.0"), "cruise_speed_m_s"),
+        (("position_m = [100.0, 0.0, -50.0]", "position_m = [1.0, 2.0]"), "waypoints[0]"),
+        (("r0_m = [100.0]", "r0_m = [0.0]"), "avoidance.r0"),
+        (("sigma_r_m = 10.0", 'sigma_r_m = 10.0\nassignment = "nearest"'), "assignment"),
+        (("[avoidance]", "[avoidance]\nd_mm = 3"), "avoidance.d_mm"),
+    ],
+)
+def test_bad_keys_are_named(tmp_path, edit, names):
+    text = BASE.replace(*edit)
+    assert text != BASE
+    with pytest.raises(MissionError, match=names.replace("[", r"\[").replace("]", r"\]")):
+        load_mission(_write(tmp_path, text))
+
+
+def test_missing_calibration_and_missing_file(tmp_path):
+    with pytest.raises(MissionError, match=r"calibration.*not found"):
+        load_mission(_write(tmp_path, BASE, cal=tmp_path / "nope.yaml"))
+    with pytest.raises(MissionError, match="not found"):
+        load_mission(tmp_path / "absent.toml")
+
+
+def test_avoid_leg_must_head_north(tmp_path):
+    m = load_mission(_write(tmp_path, BASE))
+    check_avoid_legs(m, np.array([0.0, 0.0, -50.0]))
+    with pytest.raises(MissionError, match=r"waypoints\[0\]"):
+        check_avoid_legs(m, np.array([150.0, 0.0, -50.0]))

@@ -1,0 +1,157 @@
+"""The companion log: plain CSV tables, one row per record, flushed per record.
+
+A log directory holds:
+
+- ``frames.csv``: one row per processed camera frame: frame sequence, capture
+  time on the vehicle clock (s), own-ship state used (F_L NED, m, m/s, m/s²,
+  roll/pitch/yaw rad), number of measurements and tracks, the most critical
+  track (-1 none), aiming point (F_L, m; NaN when none), time-to-go (s, vehicle
+  clock; NaN when none), guidance acceleration command and the velocity
+  reference sent (F_L, m/s², m/s), mission phase and leg, and the per-frame
+  latency from frame received to setpoint sent (ms, wall clock: diagnostics only).
+- ``measurements.csv``: one row per pixel measurement: frame, time, index in
+  the frame, u/v/σ (px), the track it went to (-1 none) and whether it started
+  that track.
+- ``tracks.csv``: one row per track per frame: estimated relative position
+  (obstacle − vehicle, F_L, m), estimated obstacle position (F_L, m), the
+  estimate's standard deviations (m), whether it was updated this frame and its
+  critical flag.
+- ``ztest.csv``: one row per measurement × track pair: the z-test value (13).
+- ``events.csv``: vehicle time, wall time, kind, text (mode changes, phases,
+  link loss, errors).
+
+Every file starts with a header row; ``numpy.genfromtxt(path, delimiter=",",
+names=True)`` (or pandas ``read_csv``) reads it, and a killed process leaves
+every row written before the kill intact (each row is flushed as written).
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import time
+from pathlib import Path
+
+FRAME_COLUMNS = (
+    "seq",
+    "t_s",
+    "pos_n_m",
+    "pos_e_m",
+    "pos_d_m",
+    "vel_n_m_s",
+    "vel_e_m_s",
+    "vel_d_m_s",
+    "acc_n_m_s2",
+    "acc_e_m_s2",
+    "acc_d_m_s2",
+    "roll_rad",
+    "pitch_rad",
+    "yaw_rad",
+    "n_meas",
+    "n_tracks",
+    "critical_track",
+    "aim_n_m",
+    "aim_e_m",
+    "aim_d_m",
+    "t_go_s",
+    "t_f_s",
+    "acmd_n_m_s2",
+    "acmd_e_m_s2",
+    "acmd_d_m_s2",
+    "vref_n_m_s",
+    "vref_e_m_s",
+    "vref_d_m_s",
+    "phase",
+    "leg",
+    "latency_ms",
+)
+MEAS_COLUMNS = ("seq", "t_s", "meas", "u_px", "v_px", "sigma_px", "track", "new_track")
+TRACK_COLUMNS = (
+    "seq",
+    "t_s",
+    "track",
+    "rel_n_m",
+    "rel_e_m",
+    "rel_d_m",
+    "obs_n_m",
+    "obs_e_m",
+    "obs_d_m",
+    "sigma_n_m",
+    "sigma_e_m",
+    "sigma_d_m",
+    "updated",
+    "critical",
+)
+ZTEST_COLUMNS = ("seq", "t_s", "meas", "track", "ztest")
+EVENT_COLUMNS = ("t_s", "wall_s", "kind", "text")
+
+# Mission phases as logged (integers so frames.csv stays numeric).
+PHASES = {"wait": 0, "engage": 1, "avoid": 2, "stop": 3, "hold": 4, "done": 5}
+
+
+def _fmt(x: object) -> object:
+    if isinstance(x, float):
+        return "nan" if math.isnan(x) else repr(x)
+    return x
+
+
+class _Table:
+    def __init__(self, path: Path, columns: tuple[str, ...]):
+        self.columns = columns
+        self.f = open(path, "w", newline="")  # closed in close()
+        self.w = csv.writer(self.f)
+        self.w.writerow(columns)
+        self.f.flush()
+
+    def row(self, values: dict[str, object]) -> None:
+        self.w.writerow([_fmt(values.get(c, math.nan)) for c in self.columns])
+        self.f.flush()
+
+    def close(self) -> None:
+        if not self.f.closed:
+            self.f.close()
+
+
+class CompanionLog:
+    """Writes the companion log tables into ``directory`` (created if needed)."""
+
+    def __init__(self, directory: str | Path):
+        self.dir = Path(directory)
+        self.dir.mkdir(parents=True, exist_ok=True)
+        self.frames = _Table(self.dir / "frames.csv", FRAME_COLUMNS)
+        self.measurements = _Table(self.dir / "measurements.csv", MEAS_COLUMNS)
+        self.tracks = _Table(self.dir / "tracks.csv", TRACK_COLUMNS)
+        self.ztest = _Table(self.dir / "ztest.csv", ZTEST_COLUMNS)
+        self.events = _Table(self.dir / "events.csv", EVENT_COLUMNS)
+
+    def event(self, t_s: float, kind: str, text: str = "") -> None:
+        """Log an event at vehicle time ``t_s`` (s; NaN if unknown)."""
+        self.events.row({"t_s": t_s, "wall_s": time.time(), "kind": kind, "text": text})
+
+    def close(self) -> None:
+        """Close every table."""
+        for t in (self.frames, self.measurements, self.tracks, self.ztest, self.events):
+            t.close()
+
+
+def read_table(path: str | Path):
+    """Read one log table -> numpy structured array (one row per record; may be empty).
+
+    Text columns (events' kind/text) come back as strings.
+    """
+    import numpy as np
+
+    path = Path(path)
+    with open(path) as f:
+        header = f.readline().strip().split(",")
+        rows = list(csv.reader(f))
+    text_cols = {"kind", "text"}
+    dtype = [(c, "U200" if c in text_cols else "f8") for c in header]
+    out = np.zeros(len(rows), dtype=dtype)
+    for i, r in enumerate(rows):
+        if len(r) != len(header):
+            out = out[:i]  # a row cut by a kill: keep everything before it
+            break
+        for c, v in zip(header, r, strict=True):
+            out[c][i] = v if c in text_cols else float(v)
+    return out

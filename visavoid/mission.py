@@ -1,0 +1,286 @@
+"""Companion mission files (TOML): waypoints, cruise speed, avoidance parameters.
+
+Everything is converted to SI here, once. Lengths take ``_m`` or ``_ft``,
+speeds ``_m_s`` or ``_ft_s``, accelerations ``_m_s2`` or ``_ft_s2``; giving both
+units, an unknown key, a missing key or a bad value raises :class:`MissionError`
+whose message names the file and the key, before anything flies.
+
+Schema (see ``sim/scenarios/missions/paper.toml`` for the paper's mission)::
+
+    name = "paper"
+    calibration = "../../data/cameras/default_640x480.yaml"  # relative to this file
+    camera_mount_rpy_deg = [0, 0, 0]  # F_C relative to body FRD (roll, pitch, yaw)
+    arm = false                       # arm the vehicle if it is disarmed
+    cruise_speed_ft_s = 50.0          # along north on avoiding legs (a_x = 0)
+    hold_at_end = true                # hand back to the autopilot's Hold at the end
+
+    [[waypoints]]                     # flown in order, positions in F_L (NED)
+    position_ft = [1800.0, 0.0, -400.0]
+    avoid = true                      # avoidance guidance (PN / MEG) on this leg
+    [[waypoints]]
+    position_ft = [2000.0, 0.0, -400.0]
+    avoid = false                     # basic guidance: decelerate and stop
+
+    [avoidance]
+    d_ft = 100.0                      # minimum separation
+    margin_ft = 0.0                   # added to d by the avoider
+    time_to_go_threshold_s = 4.0      # T of eq. (22)
+    ztest_threshold = 3.0
+    r0_ft = [300.0, 800.0]            # range guess per new track, creation order;
+                                      # the last one repeats
+    sigma_r_ft = 50.0                 # initial range sigma
+    sigma_px = 2.0                    # measurement noise, pixels
+    sigma_process_m = 0.03            # process noise sigma_X, m per sqrt(s)
+    accel_limit_m_s2 = 4.0            # guidance command bound
+    assignment = "one_to_one"         # or "greedy" (the paper's rule 14)
+
+An avoiding leg is flown at the cruise speed along +north (the paper's a_x = 0
+geometry), so its waypoint must lie north of where the leg starts.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+FT_TO_M = 0.3048
+LENGTH_UNITS = {"m": 1.0, "ft": FT_TO_M}
+SPEED_UNITS = {"m_s": 1.0, "ft_s": FT_TO_M}
+ACCEL_UNITS = {"m_s2": 1.0, "ft_s2": FT_TO_M}
+ASSIGNMENTS = ("one_to_one", "greedy")
+
+
+class MissionError(ValueError):
+    """A mission file that cannot be flown; the message names the file and the key."""
+
+
+@dataclass(frozen=True)
+class Waypoint:
+    """One mission waypoint. position_ned_m: (3,) in F_L; avoid: avoidance leg."""
+
+    position_ned_m: np.ndarray
+    avoid: bool
+
+
+@dataclass(frozen=True)
+class AvoidanceParams:
+    """Avoidance parameters, SI. r0_m: range guesses per new track (creation order;
+    the last repeats). sigma_process_m: process noise σ_X in m/√s."""
+
+    d_m: float
+    margin_m: float
+    time_to_go_threshold_s: float
+    ztest_threshold: float
+    r0_m: tuple[float, ...]
+    sigma_r_m: float
+    sigma_px: float
+    sigma_process_m: float
+    accel_limit_m_s2: float
+    assignment: str
+
+    def r0_for_track(self, index: int) -> float:
+        """Range guess (m) for the ``index``-th track created (0-based)."""
+        return self.r0_m[min(index, len(self.r0_m) - 1)]
+
+
+@dataclass(frozen=True)
+class Mission:
+    """A whole mission, SI. ``source`` is the file it came from."""
+
+    name: str
+    source: Path
+    calibration: Path
+    camera_mount_rpy_deg: tuple[float, float, float]
+    arm: bool
+    cruise_speed_m_s: float
+    hold_at_end: bool
+    waypoints: tuple[Waypoint, ...]
+    avoidance: AvoidanceParams
+
+
+class _T:
+    """A TOML table that knows its place, reads typed values and rejects unknown keys."""
+
+    def __init__(self, data: Any, where: str, source: Path):
+        if not isinstance(data, dict):
+            raise MissionError(f"{source}: [{where}] must be a table")
+        self.data, self.where, self.source, self.used = data, where, source, set()
+
+    def err(self, key: str, msg: str) -> MissionError:
+        return MissionError(
+            f"{self.source}: key '{f'{self.where}.{key}' if self.where else key}': {msg}"
+        )
+
+    def raw(self, key: str, default: Any = ...) -> Any:
+        if key not in self.data:
+            if default is ...:
+                raise self.err(key, "missing")
+            return default
+        self.used.add(key)
+        return self.data[key]
+
+    def number(self, key: str, default: Any = ..., positive: bool = False) -> float:
+        v = self.raw(key, default)
+        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+            raise self.err(key, f"must be a finite number, got {v!r}")
+        if positive and v <= 0:
+            raise self.err(key, f"must be > 0, got {v!r}")
+        if not positive and v < 0:
+            raise self.err(key, f"must be >= 0, got {v!r}")
+        return float(v)
+
+    def boolean(self, key: str, default: Any = ...) -> bool:
+        v = self.raw(key, default)
+        if not isinstance(v, bool):
+            raise self.err(key, f"must be true or false, got {v!r}")
+        return v
+
+    def string(self, key: str, default: Any = ...) -> str:
+        v = self.raw(key, default)
+        if not isinstance(v, str):
+            raise self.err(key, f"must be a string, got {v!r}")
+        return v
+
+    def numbers(self, key: str, n: int | None, default: Any = ...) -> list[float]:
+        v = self.raw(key, default)
+        ok = (
+            isinstance(v, list)
+            and (len(v) == n if n else len(v) > 0)
+            and all(
+                isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
+                for x in v
+            )
+        )
+        if not ok:
+            what = f"a list of {n}" if n else "a non-empty list of"
+            raise self.err(key, f"must be {what} finite numbers, got {v!r}")
+        return [float(x) for x in v]
+
+    def unit_key(self, base: str, units: dict[str, float], required: bool) -> tuple[str, float]:
+        present = [f"{base}_{s}" for s in units if f"{base}_{s}" in self.data]
+        bad = [
+            k
+            for k in self.data
+            if k.startswith(base + "_") and k not in {f"{base}_{s}" for s in units}
+        ]
+        if bad and not present:
+            raise self.err(bad[0], f"bad unit; use one of {[f'{base}_{s}' for s in units]}")
+        if len(present) > 1:
+            raise self.err(base, f"give one of {present}, not both")
+        if not present:
+            if required:
+                raise self.err(
+                    f"{base}_{next(iter(units))}",
+                    "missing (or " + " / ".join(f"{base}_{s}" for s in units) + ")",
+                )
+            return "", 0.0
+        key = present[0]
+        return key, units[key[len(base) + 1 :]]
+
+    def quantity(
+        self, base: str, units: dict[str, float], default: float | None = None, positive=False
+    ) -> float:
+        key, f = self.unit_key(base, units, default is None)
+        if not key:
+            return float(default)  # type: ignore[arg-type]
+        return self.number(key, positive=positive) * f
+
+    def quantity_list(self, base: str, units: dict[str, float], n: int | None) -> np.ndarray:
+        key, f = self.unit_key(base, units, True)
+        return np.array(self.numbers(key, n), dtype=float) * f
+
+    def finish(self) -> None:
+        extra = sorted(set(self.data) - self.used)
+        if extra:
+            also = f" (also unknown: {', '.join(extra[1:])})" if len(extra) > 1 else ""
+            raise self.err(extra[0], "unknown key" + also)
+
+
+def load_mission(path: str | Path) -> Mission:
+    """Read and validate a mission file (schema in the module docstring) -> Mission (SI)."""
+    path = Path(path)
+    if not path.is_file():
+        raise MissionError(f"mission file not found: {path}")
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise MissionError(f"{path}: not valid TOML: {e}") from None
+    top = _T(data, "", path)
+
+    cal_s = top.string("calibration")
+    cal = Path(cal_s)
+    if not cal.is_absolute():
+        cal = path.parent / cal
+    if not cal.is_file():
+        raise top.err("calibration", f"file not found: {cal}")
+    mount = top.numbers("camera_mount_rpy_deg", 3, [0.0, 0.0, 0.0])
+
+    wps_raw = top.raw("waypoints")
+    if not isinstance(wps_raw, list) or not wps_raw:
+        raise top.err("waypoints", "must be a non-empty array of tables [[waypoints]]")
+    waypoints = []
+    for i, w in enumerate(wps_raw):
+        t = _T(w, f"waypoints[{i}]", path)
+        waypoints.append(
+            Waypoint(
+                position_ned_m=t.quantity_list("position", LENGTH_UNITS, 3),
+                avoid=t.boolean("avoid", True),
+            )
+        )
+        t.finish()
+
+    a = _T(top.raw("avoidance", {}), "avoidance", path)
+    assignment = a.string("assignment", "one_to_one")
+    if assignment not in ASSIGNMENTS:
+        raise a.err("assignment", f"must be one of {list(ASSIGNMENTS)}, got {assignment!r}")
+    r0 = a.quantity_list("r0", LENGTH_UNITS, None)
+    if np.any(r0 <= 0):
+        raise a.err("r0", f"range guesses must be > 0, got {r0.tolist()}")
+    avoid = AvoidanceParams(
+        d_m=a.quantity("d", LENGTH_UNITS, positive=True),
+        margin_m=a.quantity("margin", LENGTH_UNITS, 0.0),
+        time_to_go_threshold_s=a.number("time_to_go_threshold_s", 4.0, positive=True),
+        ztest_threshold=a.number("ztest_threshold", 3.0, positive=True),
+        r0_m=tuple(float(x) for x in r0),
+        sigma_r_m=a.quantity("sigma_r", LENGTH_UNITS, positive=True),
+        sigma_px=a.number("sigma_px", 2.0, positive=True),
+        sigma_process_m=a.quantity("sigma_process", LENGTH_UNITS, 0.03),
+        accel_limit_m_s2=a.quantity("accel_limit", ACCEL_UNITS, 4.0, positive=True),
+        assignment=assignment,
+    )
+    a.finish()
+
+    m = Mission(
+        name=top.string("name", path.stem),
+        source=path.resolve(),
+        calibration=cal.resolve(),
+        camera_mount_rpy_deg=(mount[0], mount[1], mount[2]),
+        arm=top.boolean("arm", False),
+        cruise_speed_m_s=top.quantity("cruise_speed", SPEED_UNITS, positive=True),
+        hold_at_end=top.boolean("hold_at_end", True),
+        waypoints=tuple(waypoints),
+        avoidance=avoid,
+    )
+    top.finish()
+    return m
+
+
+def check_avoid_legs(mission: Mission, start_ned_m: np.ndarray) -> None:
+    """Raise MissionError if an avoiding leg does not head north from where it starts.
+
+    start_ned_m: (3,) vehicle position in F_L when the mission begins.
+    """
+    prev = np.asarray(start_ned_m, dtype=float)
+    for i, w in enumerate(mission.waypoints):
+        if w.avoid and w.position_ned_m[0] <= prev[0]:
+            raise MissionError(
+                f"{mission.source}: key 'waypoints[{i}].position': an avoiding leg is flown "
+                f"along +north; waypoint north {w.position_ned_m[0]:.1f} m is not north of "
+                f"the leg start {prev[0]:.1f} m"
+            )
+        prev = w.position_ned_m
