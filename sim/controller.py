@@ -1,0 +1,370 @@
+"""The autopilot shim's inner loops, shaped like PX4's multicopter cascade.
+
+Two layers, shared by both vehicle models:
+
+* :class:`Cascade` - setpoint validation, the flight modes the shim needs
+  (``setpoint`` / ``hold`` / ``takeoff`` / ``land`` / ``idle``) and the PX4
+  outer loops: position P -> velocity (+ feed-forward), velocity PI -> acceleration
+  (+ feed-forward), with velocity, acceleration and tilt limits. Output: an
+  acceleration command in F_L (NED, m/s^2, gravity excluded) and a yaw target.
+  Like PX4, each axis is used only where its reference is finite: an
+  acceleration-only setpoint has no velocity loop (so drag is not removed),
+  a velocity + acceleration setpoint closes the velocity loop around the
+  feed-forward.
+* :class:`AttitudeController` (JSBSim rotorcraft only) - acceleration command ->
+  thrust vector -> attitude (PX4's ``bodyzToAttitude``) -> body-rate command
+  -> rate loop -> normalised rotor controls (collective, cyclics, pedal).
+
+All 3-vectors here are plain float tuples: at this size ``math`` beats numpy
+by an order of magnitude, and the controller runs every physics step.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from sim.vehicle import Setpoint, SetpointError
+
+G_M_S2 = 9.80665  # standard gravity, m/s^2
+
+Vec3 = tuple[float, float, float]
+NAN = math.nan
+
+
+@dataclass(frozen=True)
+class SetpointRanges:
+    """The range in which a setpoint component is meaningful at all.
+
+    Setpoints outside these ranges are rejected (SetpointError, previous kept);
+    inside them, what the vehicle cannot fly is clipped by :class:`ControlLimits`.
+    position_m: |component| of position in F_L; velocity_m_s / accel_m_s2:
+    |component|; yaw_rad: |yaw|; yaw_rate_rad_s: |yaw rate|.
+    """
+
+    position_m: float = 100_000.0
+    velocity_m_s: float = 100.0
+    accel_m_s2: float = 100.0
+    yaw_rad: float = 2.0 * math.pi
+    yaw_rate_rad_s: float = 10.0
+
+
+@dataclass(frozen=True)
+class ControlLimits:
+    """Limits and gains of the outer loops; names follow PX4's parameters.
+
+    tilt_max_rad (MPC_TILTMAX_AIR, 45 deg): largest thrust-vector tilt.
+    vel_xy_max_m_s (MPC_XY_VEL_MAX 12, raised to 20 m/s: the GTMax cruises at 50 ft/s),
+    vel_up_max_m_s / vel_down_max_m_s
+    (MPC_Z_VEL_MAX_UP / _DN; raised to 4 / 3 m/s for the GTMax-class vehicle so a
+    3 ft/s^2 vertical manoeuvre of 3 s is not clipped).
+    acc_xy_max_m_s2, acc_up_max_m_s2, acc_down_max_m_s2: acceleration command limits.
+    pos_xy_p, pos_z_p (MPC_XY_P 0.95, MPC_Z_P 1.0), 1/s.
+    vel_xy_p, vel_xy_i, vel_z_p, vel_z_i (MPC_XY_VEL_P_ACC 1.8, _I_ACC 0.4,
+    MPC_Z_VEL_P_ACC 4.0, _I_ACC 2.0), 1/s and 1/s^2.
+    vel_i_max_m_s2: integrator clamp per axis.
+    takeoff_speed_m_s (MPC_TKO_SPEED 1.5, raised to 2.5), land_speed_m_s
+    (MPC_LAND_SPEED 0.7), land_fast_speed_m_s above land_alt1_m (MPC_LAND_ALT1 10).
+    yaw_rate_max_rad_s (MPC_YAWRAUTO_MAX 45 deg/s), yaw_p (MC_YAW_P 2.8).
+    accel_ref_tau_s: time constant of the acceleration reference model (not in
+    PX4; the paper's GTMax controller has one). With velocity + acceleration
+    feed-forward the velocity error is taken against the velocity the vehicle
+    would have if its acceleration followed the feed-forward through this lag:
+    a_model = lag(a_ff), v_ref = v_sp - tau * a_model (for v_sp = integral of
+    a_ff this is exactly integral of a_model), so the velocity loop does not
+    fight the vehicle's own expected lag and the step does not overshoot. When
+    a_ff returns to zero the correction vanishes. 0 disables it (plain PX4).
+    """
+
+    tilt_max_rad: float = math.radians(45.0)
+    vel_xy_max_m_s: float = 20.0
+    vel_up_max_m_s: float = 4.0
+    vel_down_max_m_s: float = 3.0
+    acc_xy_max_m_s2: float = 12.0
+    acc_up_max_m_s2: float = 5.0
+    acc_down_max_m_s2: float = 5.0
+    pos_xy_p: float = 0.95
+    pos_z_p: float = 1.0
+    vel_xy_p: float = 1.8
+    vel_xy_i: float = 0.4
+    vel_z_p: float = 4.0
+    vel_z_i: float = 2.0
+    vel_i_max_m_s2: float = 3.0
+    takeoff_speed_m_s: float = 2.5
+    land_speed_m_s: float = 0.7
+    land_fast_speed_m_s: float = 2.0
+    land_alt1_m: float = 10.0
+    yaw_rate_max_rad_s: float = math.radians(45.0)
+    yaw_p: float = 2.8
+    accel_ref_tau_s: float = 0.2
+
+
+def _check_group(v: tuple[float, float, float], name: str, bound: float) -> bool:
+    try:
+        vals = tuple(float(x) for x in v)
+    except (TypeError, ValueError):
+        raise SetpointError(f"setpoint {name}: not three numbers: {v!r}") from None
+    if len(vals) != 3:
+        raise SetpointError(f"setpoint {name}: needs 3 components, got {len(vals)}")
+    nans = [math.isnan(x) for x in vals]
+    if all(nans):
+        return False
+    if any(nans):
+        raise SetpointError(f"setpoint {name}: mixes NaN and numbers: {vals}")
+    for x in vals:
+        if math.isinf(x):
+            raise SetpointError(f"setpoint {name}: infinite component: {vals}")
+        if abs(x) > bound:
+            raise SetpointError(f"setpoint {name}: component {x} outside +-{bound}")
+    return True
+
+
+ACCEPTED = {
+    (True, False, False): "position",
+    (False, True, False): "velocity",
+    (False, False, True): "acceleration",
+    (True, True, False): "position+velocity",
+    (False, True, True): "velocity+acceleration",
+    (True, True, True): "position+velocity+acceleration",
+}
+
+
+def validate_setpoint(sp: Setpoint, ranges: SetpointRanges = SetpointRanges()) -> str:
+    """Check ``sp`` against PX4's accepted combinations and ``ranges``.
+
+    Returns the combination's name (e.g. ``"velocity+acceleration"``); raises
+    SetpointError naming the offending field otherwise. Pure: changes nothing.
+    """
+    if not isinstance(sp, Setpoint):
+        raise SetpointError(f"not a Setpoint: {type(sp).__name__}")
+    used = (
+        _check_group(sp.position_ned_m, "position_ned_m", ranges.position_m),
+        _check_group(sp.velocity_ned_m_s, "velocity_ned_m_s", ranges.velocity_m_s),
+        _check_group(sp.accel_ned_m_s2, "accel_ned_m_s2", ranges.accel_m_s2),
+    )
+    combo = ACCEPTED.get(used)
+    if combo is None:
+        raise SetpointError(
+            "setpoint combination not accepted (PX4 offboard): "
+            f"position={used[0]} velocity={used[1]} acceleration={used[2]}"
+        )
+    for name, x, bound in (
+        ("yaw_rad", sp.yaw_rad, ranges.yaw_rad),
+        ("yaw_rate_rad_s", sp.yaw_rate_rad_s, ranges.yaw_rate_rad_s),
+    ):
+        try:
+            x = float(x)
+        except (TypeError, ValueError):
+            raise SetpointError(f"setpoint {name}: not a number: {x!r}") from None
+        if math.isinf(x) or (not math.isnan(x) and abs(x) > bound):
+            raise SetpointError(f"setpoint {name}: {x} outside +-{bound}")
+    return combo
+
+
+def wrap_pi(a: float) -> float:
+    """Angle (rad) wrapped into [-pi, pi)."""
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def limit_tilt(acc: Vec3, tilt_max_rad: float) -> Vec3:
+    """Limit the thrust vector's tilt, keeping the vertical part (PX4 priority).
+
+    acc: (3,) acceleration command in F_L (NED, m/s^2, gravity excluded). The
+    specific thrust is t = acc - g_down; its horizontal part is scaled down so that
+    atan(|t_xy| / -t_z) <= tilt_max_rad. Returns the limited acceleration.
+    """
+    ax, ay, az = acc
+    up = G_M_S2 - az  # upward specific thrust needed, m/s^2
+    if up < 0.1 * G_M_S2:  # never ask for less than 10 % of hover thrust upwards
+        up = 0.1 * G_M_S2
+        az = G_M_S2 - up
+    h = math.hypot(ax, ay)
+    hmax = up * math.tan(tilt_max_rad)
+    if h > hmax:
+        s = hmax / h
+        ax, ay = ax * s, ay * s
+    return (ax, ay, az)
+
+
+class Cascade:
+    """PX4-shaped outer loops plus the shim's flight modes (one per vehicle).
+
+    Modes: ``idle`` (no thrust demanded; on the ground or disarmed),
+    ``setpoint`` (fly the last accepted :class:`Setpoint`), ``hold`` (position
+    hold at the point where it was entered), ``takeoff`` (climb vertically at
+    takeoff speed to the target, then hold), ``land`` (descend at the current
+    north/east position until on the ground, then ``idle``).
+    """
+
+    def __init__(
+        self,
+        limits: ControlLimits = ControlLimits(),
+        ranges: SetpointRanges = SetpointRanges(),
+    ):
+        self.limits = limits
+        self.ranges = ranges
+        self.mode = "idle"
+        self.setpoint: Setpoint | None = None
+        self.combination = ""
+        # internal per-axis reference (NaN = axis not used)
+        self._pos: Vec3 = (NAN, NAN, NAN)
+        self._vel: Vec3 = (NAN, NAN, NAN)
+        self._acc: Vec3 = (NAN, NAN, NAN)
+        self._yaw = NAN
+        self._yaw_rate = NAN
+        self._vz_limit_up = limits.vel_up_max_m_s
+        self._integ = [0.0, 0.0, 0.0]
+        self.yaw_target_rad = 0.0
+        self._last_p: Vec3 = (0.0, 0.0, 0.0)
+        self._a_model = [0.0, 0.0, 0.0]
+
+    # -- commands ---------------------------------------------------------------
+    def set_setpoint(self, sp: Setpoint) -> None:
+        """Validate and adopt ``sp`` (mode ``setpoint``); on error nothing changes."""
+        combo = validate_setpoint(sp, self.ranges)
+        self.setpoint = sp
+        self.combination = combo
+        self.mode = "setpoint"
+        self._pos = tuple(float(x) for x in sp.position_ned_m)  # type: ignore[assignment]
+        self._vel = tuple(float(x) for x in sp.velocity_ned_m_s)  # type: ignore[assignment]
+        self._acc = tuple(float(x) for x in sp.accel_ned_m_s2)  # type: ignore[assignment]
+        self._yaw = float(sp.yaw_rad)
+        self._yaw_rate = float(sp.yaw_rate_rad_s)
+        self._vz_limit_up = self.limits.vel_up_max_m_s
+
+    def hold(self, p: Vec3) -> None:
+        """Position hold at ``p`` (F_L, m) with the current yaw."""
+        self.mode = "hold"
+        self._pos = (p[0], p[1], p[2])
+        self._vel = (NAN, NAN, NAN)
+        self._acc = (NAN, NAN, NAN)
+        self._yaw = self.yaw_target_rad
+        self._yaw_rate = NAN
+        self._vz_limit_up = self.limits.vel_up_max_m_s
+
+    def takeoff(self, p: Vec3, altitude_m: float) -> None:
+        """Climb from ``p`` to ``altitude_m`` above home (positive up), then hold."""
+        if not math.isfinite(altitude_m) or not 0.5 <= altitude_m <= 5000.0:
+            raise SetpointError(f"takeoff altitude_m {altitude_m!r} outside [0.5, 5000]")
+        self.mode = "takeoff"
+        self._pos = (p[0], p[1], -altitude_m)
+        self._vel = (NAN, NAN, NAN)
+        self._acc = (NAN, NAN, NAN)
+        self._yaw = self.yaw_target_rad
+        self._yaw_rate = NAN
+        self._vz_limit_up = self.limits.takeoff_speed_m_s
+        self._integ = [0.0, 0.0, 0.0]
+
+    def land(self, p: Vec3) -> None:
+        """Descend vertically at north/east of ``p`` until on the ground."""
+        self.mode = "land"
+        self._pos = (p[0], p[1], NAN)
+        self._vel = (NAN, NAN, self.limits.land_fast_speed_m_s)
+        self._acc = (NAN, NAN, NAN)
+        self._yaw = self.yaw_target_rad
+        self._yaw_rate = NAN
+
+    def idle(self) -> None:
+        """No thrust demand (disarmed, or landed)."""
+        self.mode = "idle"
+        self._integ = [0.0, 0.0, 0.0]
+
+    # -- the loops ---------------------------------------------------------------
+    def update(self, p: Vec3, v: Vec3, yaw_rad: float, dt: float) -> Vec3:
+        """One control step: state in F_L (m, m/s), yaw (rad), dt (s).
+
+        Returns the acceleration command (NED, m/s^2, gravity excluded) after the
+        velocity, acceleration and tilt limits; updates ``yaw_target_rad`` and
+        ``yaw_rate_ff_rad_s``.
+        """
+        lim = self.limits
+        self._last_p = p
+        if self.mode == "idle":
+            self.yaw_target_rad = yaw_rad
+            self.yaw_rate_ff_rad_s = 0.0
+            return (0.0, 0.0, 0.0)
+        if self.mode == "land":
+            agl = -p[2]
+            vd = lim.land_fast_speed_m_s if agl > lim.land_alt1_m else lim.land_speed_m_s
+            self._vel = (NAN, NAN, vd)
+        if self.mode == "takeoff":
+            if abs(self._pos[2] - p[2]) < 0.3 and abs(v[2]) < 0.3:
+                target = self._pos
+                self.hold(target)
+
+        pos, vel, acc = self._pos, self._vel, self._acc
+        # position P -> velocity (per axis, PX4 addIfNotNan)
+        vs = [NAN, NAN, NAN]
+        kp = (lim.pos_xy_p, lim.pos_xy_p, lim.pos_z_p)
+        for i in range(3):
+            vff = vel[i]
+            if not math.isnan(pos[i]):
+                vs[i] = (0.0 if math.isnan(vff) else vff) + kp[i] * (pos[i] - p[i])
+            else:
+                vs[i] = vff
+        # velocity limits (horizontal norm, vertical up/down)
+        if not math.isnan(vs[0]) and not math.isnan(vs[1]):
+            h = math.hypot(vs[0], vs[1])
+            if h > lim.vel_xy_max_m_s:
+                s = lim.vel_xy_max_m_s / h
+                vs[0] *= s
+                vs[1] *= s
+        if not math.isnan(vs[2]):
+            vs[2] = min(max(vs[2], -self._vz_limit_up), lim.vel_down_max_m_s)
+        # acceleration reference model (see ControlLimits.accel_ref_tau_s)
+        tau_m = lim.accel_ref_tau_s
+        am = self._a_model
+        for i in range(3):
+            aff = acc[i]
+            if math.isnan(aff):
+                am[i] = 0.0
+                continue
+            if tau_m > 0.0:
+                am[i] += (aff - am[i]) * (dt / (tau_m + dt))
+                if not math.isnan(vs[i]):
+                    vs[i] -= tau_m * am[i]
+            else:
+                am[i] = aff
+        self.velocity_target_m_s = (vs[0], vs[1], vs[2])
+        # velocity PI -> acceleration (+ feed-forward)
+        kv = (lim.vel_xy_p, lim.vel_xy_p, lim.vel_z_p)
+        ki = (lim.vel_xy_i, lim.vel_xy_i, lim.vel_z_i)
+        a = [0.0, 0.0, 0.0]
+        imax = lim.vel_i_max_m_s2
+        for i in range(3):
+            aff = acc[i]
+            ai = 0.0 if math.isnan(aff) else aff
+            if not math.isnan(vs[i]):
+                e = vs[i] - v[i]
+                it = self._integ[i] + ki[i] * e * dt
+                self._integ[i] = min(max(it, -imax), imax)
+                ai += kv[i] * e + self._integ[i]
+            a[i] = ai
+        # acceleration limits then tilt
+        h = math.hypot(a[0], a[1])
+        if h > lim.acc_xy_max_m_s2:
+            s = lim.acc_xy_max_m_s2 / h
+            a[0] *= s
+            a[1] *= s
+        a[2] = min(max(a[2], -lim.acc_up_max_m_s2), lim.acc_down_max_m_s2)
+        out = limit_tilt((a[0], a[1], a[2]), lim.tilt_max_rad)
+        # yaw
+        if not math.isnan(self._yaw):
+            err = wrap_pi(self._yaw - yaw_rad)
+            rate = lim.yaw_p * err
+            if not math.isnan(self._yaw_rate):
+                rate += self._yaw_rate
+            rate = min(max(rate, -lim.yaw_rate_max_rad_s), lim.yaw_rate_max_rad_s)
+            self.yaw_target_rad = self._yaw
+            self.yaw_rate_ff_rad_s = rate
+        elif not math.isnan(self._yaw_rate):
+            rate = min(max(self._yaw_rate, -lim.yaw_rate_max_rad_s), lim.yaw_rate_max_rad_s)
+            self.yaw_target_rad = wrap_pi(yaw_rad + rate * dt)
+            self.yaw_rate_ff_rad_s = rate
+        else:
+            self.yaw_target_rad = yaw_rad if self.mode == "idle" else self.yaw_target_rad
+            self.yaw_rate_ff_rad_s = lim.yaw_p * wrap_pi(self.yaw_target_rad - yaw_rad)
+        return out
+
+    velocity_target_m_s: Vec3 = (NAN, NAN, NAN)
+    yaw_rate_ff_rad_s: float = 0.0

@@ -1,0 +1,47 @@
+"""Vehicle factory: the scenario picks the model, this builds it.
+
+``make_vehicle(scenario)`` returns a :class:`sim.vehicle.Vehicle`:
+
+* ``vehicle_model = "point_mass"`` -> :class:`sim.point_mass.PointMassVehicle`
+* ``vehicle_model = "jsbsim"`` -> :class:`sim.jsbsim_vehicle.JSBSimVehicle`
+  (the GTMax-class rotorcraft in ``aircraft/gtmax``, with the PX4-like cascade)
+
+Initial state: ``scenario.start`` in F_L (origin ``scenario.home``); heading is
+the start attitude's yaw. An airborne start (``start.airborne = true``) begins
+trimmed at the start velocity, armed, flying that velocity as a velocity
+setpoint with the start heading held, so a vehicle nobody commands yet keeps
+flying straight and level. A ground start rests on the ground plane
+(down = 0, home altitude) below the start's north/east, disarmed and idle.
+Physics rate: ``scenario.sim.physics_hz``.
+"""
+
+from __future__ import annotations
+
+from sim.scenario import Scenario
+from sim.vehicle import Vehicle
+
+
+def make_vehicle(scenario: Scenario) -> Vehicle:
+    """Build the vehicle named by ``scenario.vehicle_model`` at ``scenario.start``."""
+    st = scenario.start
+    p = tuple(float(x) for x in st.position_ned_m)
+    v = tuple(float(x) for x in st.velocity_ned_m_s)
+    yaw = float(st.attitude_rad[2])
+    if scenario.vehicle_model == "point_mass":
+        from sim.point_mass import PointMassVehicle
+
+        return PointMassVehicle(p, v, yaw, airborne=st.airborne, physics_hz=scenario.sim.physics_hz)  # type: ignore[arg-type]
+    if scenario.vehicle_model == "jsbsim":
+        from sim.jsbsim_vehicle import JSBSimVehicle
+
+        return JSBSimVehicle(
+            home=scenario.home,
+            position_ned_m=p,  # type: ignore[arg-type]
+            velocity_ned_m_s=v,  # type: ignore[arg-type]
+            yaw_rad=yaw,
+            airborne=st.airborne,
+            physics_hz=scenario.sim.physics_hz,
+        )
+    raise ValueError(
+        f"scenario {scenario.name!r}: unknown vehicle_model {scenario.vehicle_model!r}"
+    )
