@@ -1,0 +1,153 @@
+"""The simulated camera in the loop: what the serve loop calls once per frame.
+
+API (small on purpose)::
+
+    cam = SimCamera(scenario, rng)                 # rng: seeded numpy Generator (sensor noise)
+    frame = cam.render(truth)                      # truth: sim.vehicle.VehicleTruth
+    frame.image_bgr, frame.time_usec, frame.truth  # truth: one SphereTruth per obstacle, then
+                                                   # per distractor (kind tells them apart)
+    sender = FrameSender(("127.0.0.1", 5600))
+    sender.send(seq, frame.time_usec, frame.image_bgr, scenario.camera.jpeg_quality)
+    sender.close()
+
+The camera sits at the vehicle's centre of mass (no lever arm), mounted with
+``R_BC = euler(mount_rpy_deg)`` (F_C -> body FRD), so ``R_CL = (R_LB @ R_BC).T``. The capture
+time is the truth's ``time_s`` on the vehicle clock, in whole microseconds. The schedule
+(``scenario.camera.rate_hz``) belongs to the caller.
+"""
+
+from __future__ import annotations
+
+import math
+import socket
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from mavlink_bridge.framestream import DEFAULT_MAX_DATAGRAM, Encoding, pack_frame
+from sim.render import Calibration, Renderer, Sphere, SphereTruth
+from sim.scenario import CameraSpec, Scenario
+from sim.vehicle import VehicleTruth, euler_to_quat, quat_to_R
+
+DEFAULT_FRAME_ADDR = ("127.0.0.1", 5600)
+USEC_PER_S = 1_000_000
+
+
+def mount_R_BC(cam: CameraSpec) -> np.ndarray:
+    """(3, 3) R_BC (camera frame -> body FRD) from the scenario's mount roll/pitch/yaw, deg."""
+    r, p, y = (math.radians(a) for a in cam.mount_rpy_deg)
+    return quat_to_R(euler_to_quat(r, p, y))
+
+
+@dataclass(frozen=True)
+class RenderedFrame:
+    """One camera frame. image_bgr: (H, W, 3) uint8. time_usec: capture time on the vehicle
+    clock, us. truth: per sphere (obstacles in scenario order, then distractors) what the
+    renderer drew, with the true distorted pixel projection of its centre."""
+
+    image_bgr: np.ndarray
+    time_usec: int
+    truth: tuple[SphereTruth, ...]
+
+    def obstacle_truth(self) -> tuple[SphereTruth, ...]:
+        """Only the obstacles (kind == "obstacle")."""
+        return tuple(t for t in self.truth if t.kind == "obstacle")
+
+
+class SimCamera:
+    """Renders the scenario's obstacles and distractors as the vehicle's camera sees them."""
+
+    def __init__(self, scenario: Scenario, rng: np.random.Generator) -> None:
+        cam = scenario.camera
+        self.calibration = Calibration.from_file(cam.calibration)
+        self.R_BC = mount_R_BC(cam)
+        self.spec = cam
+        self.renderer = Renderer(
+            self.calibration, noise_px=cam.noise_px, blur_px=cam.blur_px, rng=rng
+        )
+        self.spheres = tuple(
+            Sphere(o.name, np.asarray(o.position_ned_m, float), o.radius_m, o.color_bgr, "obstacle")
+            for o in scenario.obstacles
+        ) + tuple(
+            Sphere(
+                o.name, np.asarray(o.position_ned_m, float), o.radius_m, o.color_bgr, "distractor"
+            )
+            for o in scenario.distractors
+        )
+
+    def R_CL(self, truth: VehicleTruth) -> np.ndarray:
+        """(3, 3) rotation F_L -> F_C at this truth."""
+        return (truth.R_LB @ self.R_BC).T
+
+    def render(self, truth: VehicleTruth) -> RenderedFrame:
+        """Render the frame captured at ``truth.time_s`` from ``truth``'s pose."""
+        img, spheres = self.renderer.render(self.R_CL(truth), truth.position_ned_m, self.spheres)
+        return RenderedFrame(img, round(truth.time_s * USEC_PER_S), tuple(spheres))
+
+
+class FrameSender:
+    """Sends frames as JPEG over UDP in the ``mavlink_bridge.framestream`` format.
+
+    addr: (host, port) of the companion's frame receiver. Sending never blocks the vehicle
+    side: a datagram the OS cannot take right now is dropped and counted in ``send_errors``.
+    """
+
+    def __init__(
+        self,
+        addr: tuple[str, int] = DEFAULT_FRAME_ADDR,
+        max_datagram: int = DEFAULT_MAX_DATAGRAM,
+    ) -> None:
+        self.addr = addr
+        self.max_datagram = max_datagram
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.setblocking(False)
+        try:
+            self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4 * 1024 * 1024)
+        except OSError:
+            pass
+        self.frames_sent = 0
+        self.send_errors = 0
+
+    def encode(self, image_bgr: np.ndarray, jpeg_quality: int) -> bytes:
+        """JPEG-encode a (H, W, 3) uint8 BGR image at quality 1..100."""
+        if not 1 <= int(jpeg_quality) <= 100:
+            raise ValueError(f"jpeg_quality must be 1..100, got {jpeg_quality}")
+        ok, buf = cv2.imencode(".jpg", image_bgr, [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
+        if not ok:
+            raise ValueError("JPEG encoding failed")
+        return buf.tobytes()
+
+    def datagrams(
+        self, seq: int, time_usec: int, image_bgr: np.ndarray, jpeg_quality: int
+    ) -> list[bytes]:
+        """The datagrams ``send`` would send (for tests and fault injection)."""
+        h, w = image_bgr.shape[:2]
+        payload = self.encode(image_bgr, jpeg_quality)
+        return pack_frame(seq, time_usec, w, h, Encoding.JPEG, payload, self.max_datagram)
+
+    def send(self, seq: int, time_usec: int, image_bgr: np.ndarray, jpeg_quality: int) -> int:
+        """Encode and send one frame; seq: uint32 frame counter, time_usec: capture time on
+        the vehicle clock. Returns the bytes sent (0 if the OS refused a datagram)."""
+        sent = 0
+        for d in self.datagrams(seq, time_usec, image_bgr, jpeg_quality):
+            try:
+                sent += self.sock.sendto(d, self.addr)
+            except OSError:
+                self.send_errors += 1
+                return 0
+        self.frames_sent += 1
+        return sent
+
+    def close(self) -> None:
+        """Close the socket."""
+        self.sock.close()
+
+    def __enter__(self) -> FrameSender:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+__all__ = ["DEFAULT_FRAME_ADDR", "FrameSender", "RenderedFrame", "SimCamera", "mount_R_BC"]

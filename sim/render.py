@@ -1,0 +1,454 @@
+"""Sphere renderer: a pinhole camera with OpenCV-model distortion, implemented here on its own.
+
+The simulator does not share optics code with ``visavoid``: it reads the same OpenCV
+FileStorage calibration file and follows the same camera-frame convention (DESIGN.md), so a
+convention error on either side shows as a failing test instead of cancelling out.
+
+Camera frame F_C (the paper's): x along the optical axis, y right, z down. The OpenCV frame
+(z forward) appears only in :func:`distort` / :func:`undistort_pixels`, as
+``x_cv = y_c / x_c``, ``y_cv = z_c / x_c``. Pixel coordinates follow OpenCV: the centre of
+pixel (row i, column j) is (u, v) = (j, i).
+
+How a frame is made (all per-pixel work is on precomputed rays):
+
+* once per calibration: the unit ray of every pixel centre (inverse distortion by fixed-point
+  iteration, checked by re-distorting), the local pixels-per-radian scale, and a coarse ray
+  grid (every 8 px) used to find each sphere's bounding box;
+* sky/ground: a pixel is ground when its ray points below the horizontal plane of F_L
+  (horizon at infinity, flat earth): one 3-term dot product per pixel;
+* each sphere: pixels whose ray lies within the sphere's angular radius of its centre
+  direction, which is its exact perspective silhouette (an ellipse off axis, bent by
+  distortion), anti-aliased over one pixel, Lambert-shaded, painted far to near; only the
+  pixels in the sphere's bounding box are touched. A camera inside a sphere sees only it;
+* optional Gaussian blur (sigma ``blur_px``) and additive Gaussian sensor noise
+  (``noise_px``: standard deviation in 8-bit grey levels per channel), drawn from the seeded
+  Generator as a small bank of noise fields at construction and picked/shifted per frame.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+SKY_BGR = (228, 190, 150)
+GROUND_BGR = (70, 110, 100)
+#: Direction of the light in F_L (NED): from above, a little from the south-west.
+LIGHT_DIR_NED = np.array([-0.3, -0.2, -0.93])
+AMBIENT = 0.6
+COARSE_STEP_PX = 8
+NOISE_BANK = 4
+NOISE_MARGIN_PX = 32
+
+
+class CalibrationError(ValueError):
+    """A calibration file that cannot be used; the message names the file and the field."""
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """Intrinsics from an OpenCV calibration file.
+
+    camera_matrix: (3, 3) K; dist: (8,) OpenCV (k1, k2, p1, p2, k3, k4, k5, k6), zeros where
+    the file gives fewer; thin-prism (s1..s4) terms are supported, tilt (tau) is not.
+    """
+
+    width_px: int
+    height_px: int
+    camera_matrix: np.ndarray
+    dist: np.ndarray
+    source: Path | None = None
+
+    @staticmethod
+    def from_file(path: str | Path) -> Calibration:
+        """Read ``image_width``, ``image_height``, ``camera_matrix``, ``distortion_coefficients``
+        from an OpenCV FileStorage YAML/JSON file."""
+        path = Path(path)
+        if not path.is_file():
+            raise CalibrationError(f"calibration file not found: {path}")
+        fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+        if not fs.isOpened():
+            raise CalibrationError(f"{path}: not an OpenCV FileStorage file")
+        try:
+
+            def num(key: str) -> int:
+                n = fs.getNode(key)
+                if n.empty() or not (n.isReal() or n.isInt()):
+                    raise CalibrationError(f"{path}: '{key}' missing or not a number")
+                return int(n.real())
+
+            w, h = num("image_width"), num("image_height")
+            K = fs.getNode("camera_matrix").mat()
+            d = fs.getNode("distortion_coefficients").mat()
+        finally:
+            fs.release()
+        if K is None or K.shape != (3, 3):
+            raise CalibrationError(f"{path}: 'camera_matrix' must be a 3x3 matrix")
+        if d is None or d.size not in (4, 5, 8, 12, 14):
+            raise CalibrationError(
+                f"{path}: 'distortion_coefficients' must have 4, 5, 8, 12 or 14 entries"
+            )
+        d = d.reshape(-1).astype(float)
+        if d.size == 14 and np.any(d[12:] != 0):
+            raise CalibrationError(f"{path}: tilted-sensor (tau) distortion is not supported")
+        dist = np.zeros(12)
+        dist[: min(d.size, 12)] = d[:12]
+        K = K.astype(float)
+        if not (K[0, 0] > 0 and K[1, 1] > 0 and w > 0 and h > 0):
+            raise CalibrationError(f"{path}: focal lengths and image size must be positive")
+        return Calibration(w, h, K, dist, path)
+
+
+def distort(xn: np.ndarray, yn: np.ndarray, K: np.ndarray, dist: np.ndarray):
+    """OpenCV's distortion model, forward: undistorted normalised (x_cv, y_cv) -> pixels (u, v).
+
+    xn = y_c / x_c, yn = z_c / x_c (any equal shapes); dist: (12,) k1 k2 p1 p2 k3 k4 k5 k6
+    s1 s2 s3 s4. Returns (u, v) arrays of the same shape, px.
+    """
+    k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4 = dist
+    r2 = xn * xn + yn * yn
+    r4 = r2 * r2
+    r6 = r4 * r2
+    radial = (1 + k1 * r2 + k2 * r4 + k3 * r6) / (1 + k4 * r2 + k5 * r4 + k6 * r6)
+    xd = xn * radial + 2 * p1 * xn * yn + p2 * (r2 + 2 * xn * xn) + s1 * r2 + s2 * r4
+    yd = yn * radial + p1 * (r2 + 2 * yn * yn) + 2 * p2 * xn * yn + s3 * r2 + s4 * r4
+    u = K[0, 0] * xd + K[0, 1] * yd + K[0, 2]
+    v = K[1, 1] * yd + K[1, 2]
+    return u, v
+
+
+def undistort_pixels(u: np.ndarray, v: np.ndarray, K: np.ndarray, dist: np.ndarray, iters=40):
+    """Inverse of :func:`distort` by fixed-point iteration -> (xn, yn, residual_px).
+
+    residual_px is how far ``distort(xn, yn)`` lands from (u, v); large values mark pixels
+    where the model cannot be inverted (outside its valid region).
+    """
+    k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4 = dist
+    yd = (v - K[1, 2]) / K[1, 1]
+    xd = (u - K[0, 2] - K[0, 1] * yd) / K[0, 0]
+    x, y = xd.copy(), yd.copy()
+    for _ in range(iters):
+        r2 = x * x + y * y
+        r4 = r2 * r2
+        r6 = r4 * r2
+        icdist = (1 + k4 * r2 + k5 * r4 + k6 * r6) / (1 + k1 * r2 + k2 * r4 + k3 * r6)
+        dx = 2 * p1 * x * y + p2 * (r2 + 2 * x * x) + s1 * r2 + s2 * r4
+        dy = p1 * (r2 + 2 * y * y) + 2 * p2 * x * y + s3 * r2 + s4 * r4
+        x = (xd - dx) * icdist
+        y = (yd - dy) * icdist
+    uu, vv = distort(x, y, K, dist)
+    return x, y, np.hypot(uu - u, vv - v)
+
+
+def project_camera_points(p_C: np.ndarray, cal: Calibration) -> np.ndarray:
+    """Project points in F_C (N, 3) (x forward, y right, z down) -> pixels (N, 2), distorted.
+
+    Points with x_c <= 0 (at or behind the camera) give NaN.
+    """
+    p = np.atleast_2d(np.asarray(p_C, dtype=float))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        front = p[:, 0] > 0
+        xn = np.where(front, p[:, 1] / p[:, 0], np.nan)
+        yn = np.where(front, p[:, 2] / p[:, 0], np.nan)
+    u, v = distort(xn, yn, cal.camera_matrix, cal.dist)
+    return np.stack([u, v], axis=1)
+
+
+@dataclass(frozen=True)
+class SphereTruth:
+    """What the renderer knows about one sphere in one frame.
+
+    u_px, v_px: the distorted pixel projection of the sphere centre (NaN if x_c <= 0).
+    p_C_m: (3,) centre in F_C, m. range_m: distance camera -> centre. angular_radius_rad:
+    asin(radius / range) (pi/2 when the camera is inside). in_front: x_c > 0. centre_in_image:
+    the centre projection lies inside the image. drawn: some pixel shows it (before occlusion).
+    edge_cut: its silhouette reaches the image border. occluded: a nearer sphere overlaps it
+    in angle. camera_inside: the camera is inside it. coverage_px: summed pixel coverage
+    drawn (before occlusion by nearer spheres). bbox: (x0, y0, x1, y1) pixel box touched, or
+    None. kind: "obstacle" or "distractor".
+    """
+
+    name: str
+    kind: str
+    u_px: float
+    v_px: float
+    p_C_m: np.ndarray
+    range_m: float
+    angular_radius_rad: float
+    in_front: bool
+    centre_in_image: bool
+    drawn: bool
+    edge_cut: bool
+    occluded: bool
+    camera_inside: bool
+    coverage_px: float
+    bbox: tuple[int, int, int, int] | None
+
+
+@dataclass(frozen=True)
+class Sphere:
+    """A sphere to draw: centre in F_L (NED) m, radius m, colour BGR 0..255, kind label."""
+
+    name: str
+    position_ned_m: np.ndarray
+    radius_m: float
+    color_bgr: tuple[int, int, int]
+    kind: str = "obstacle"
+
+
+class Renderer:
+    """Renders spheres over a sky/ground background for one calibration.
+
+    ``noise_px``: sensor noise std in grey levels; ``blur_px``: Gaussian blur sigma in px;
+    ``rng``: the seeded Generator for the noise (required if noise_px > 0).
+    """
+
+    def __init__(
+        self,
+        cal: Calibration,
+        noise_px: float = 0.0,
+        blur_px: float = 0.0,
+        rng: np.random.Generator | None = None,
+        sky_bgr: tuple[int, int, int] = SKY_BGR,
+        ground_bgr: tuple[int, int, int] = GROUND_BGR,
+    ) -> None:
+        if noise_px < 0 or blur_px < 0:
+            raise ValueError("noise_px and blur_px must be >= 0")
+        if noise_px > 0 and rng is None:
+            raise ValueError("noise_px > 0 needs a seeded numpy Generator (rng)")
+        self.cal = cal
+        self.noise_px = float(noise_px)
+        self.blur_px = float(blur_px)
+        self.rng = rng
+        W, H = cal.width_px, cal.height_px
+        uu, vv = np.meshgrid(np.arange(W, dtype=float), np.arange(H, dtype=float))
+        xn, yn, res = undistort_pixels(uu, vv, cal.camera_matrix, cal.dist)
+        #: pixels where the distortion model could not be inverted are drawn black.
+        self.valid = res < 1e-3
+        xn = np.where(self.valid, xn, 0.0)
+        yn = np.where(self.valid, yn, 0.0)
+        rays = np.stack([np.ones_like(xn), xn, yn], axis=-1)
+        rays /= np.linalg.norm(rays, axis=-1, keepdims=True)
+        self.rays = rays.astype(np.float32)  # (H, W, 3) unit rays in F_C
+        self._rays_flat = self.rays.reshape(-1, 3)
+        # local scale in px per rad: sqrt of the pixel area over the ray's solid angle
+        dxu = np.gradient(rays, axis=1)
+        dyv = np.gradient(rays, axis=0)
+        sa = np.linalg.norm(np.cross(dxu, dyv), axis=-1)
+        self.px_per_rad = (1.0 / np.sqrt(np.maximum(sa, 1e-12))).astype(np.float32)
+        # coarse grid for bounding boxes (includes the last row/column)
+        gu = np.unique(np.r_[np.arange(0, W, COARSE_STEP_PX), W - 1])
+        gv = np.unique(np.r_[np.arange(0, H, COARSE_STEP_PX), H - 1])
+        self._gu, self._gv = gu, gv
+        g = self.rays[np.ix_(gv, gu)]  # (nv, nu, 3)
+        self._grid = g.reshape(-1, 3).astype(float)
+        # largest angle from any pixel to its nearest coarse-grid corner, bounded by the cell
+        # diagonal angle (plus one pixel for the anti-aliasing ramp)
+        diag = np.arccos(np.clip(np.sum(g[1:, 1:] * g[:-1, :-1], axis=-1), -1, 1)).max()
+        diag2 = np.arccos(np.clip(np.sum(g[1:, :-1] * g[:-1, 1:], axis=-1), -1, 1)).max()
+        self._grid_margin = float(max(diag, diag2)) + 2.0 / float(self.px_per_rad.min())
+        self._sky = np.empty((H, W, 3), np.uint8)
+        self._sky[:] = np.array(sky_bgr, np.uint8)
+        self._ground = np.empty((H, W, 3), np.uint8)
+        self._ground[:] = np.array(ground_bgr, np.uint8)
+        self._noise: list[tuple[np.ndarray, np.ndarray]] = []
+        if self.noise_px > 0:
+            assert rng is not None
+            for _ in range(NOISE_BANK):
+                n = rng.normal(0.0, self.noise_px, (H + NOISE_MARGIN_PX, W + NOISE_MARGIN_PX, 3))
+                n = np.rint(n)
+                self._noise.append(
+                    (np.clip(n, 0, 255).astype(np.uint8), np.clip(-n, 0, 255).astype(np.uint8))
+                )
+
+    # -- background -------------------------------------------------------------------------
+
+    def background(self, R_CL: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """Sky above, ground below the horizon implied by the attitude R_CL (F_L -> F_C).
+
+        Returns (H, W, 3) uint8 BGR (written into ``out`` if given)."""
+        down_C = np.asarray(R_CL, float)[:, 2]  # F_L 'down' expressed in F_C
+        m = np.array([down_C], np.float32)  # (1, 3)
+        d = cv2.transform(self.rays, m)  # (H, W): ray . down
+        ground = cv2.compare(d, 0.0, cv2.CMP_GT)
+        img = out if out is not None else np.empty_like(self._sky)
+        np.copyto(img, self._sky)
+        cv2.copyTo(self._ground, ground, img)
+        return img
+
+    # -- one sphere -------------------------------------------------------------------------
+
+    def _bbox(self, c_hat: np.ndarray, alpha: float) -> tuple[int, int, int, int] | None:
+        cosmin = math.cos(min(math.pi, alpha + self._grid_margin))
+        hit = self._grid @ c_hat >= cosmin
+        if not hit.any():
+            return None
+        iv, iu = np.nonzero(hit.reshape(len(self._gv), len(self._gu)))
+        W, H = self.cal.width_px, self.cal.height_px
+        s = COARSE_STEP_PX
+        x0 = max(0, int(self._gu[iu.min()]) - s)
+        x1 = min(W, int(self._gu[iu.max()]) + s + 1)
+        y0 = max(0, int(self._gv[iv.min()]) - s)
+        y1 = min(H, int(self._gv[iv.max()]) + s + 1)
+        return x0, y0, x1, y1
+
+    def _draw_sphere(
+        self,
+        img: np.ndarray,
+        c: np.ndarray,
+        radius_m: float,
+        color_bgr: tuple[int, int, int],
+        light_C: np.ndarray,
+        box: tuple[int, int, int, int],
+    ) -> float:
+        """Blend one sphere (centre c in F_C, m) into img within box; returns coverage sum."""
+        x0, y0, x1, y1 = box
+        rays = self.rays[y0:y1, x0:x1].astype(np.float64)
+        dist = float(np.linalg.norm(c))
+        ch = c / dist
+        alpha = math.asin(min(1.0, radius_m / dist))
+        cos_t = rays @ ch
+        sin_t = np.linalg.norm(np.cross(rays, ch), axis=-1)  # no cancellation at small angles
+        theta = np.arctan2(sin_t, cos_t)  # angle between pixel ray and centre direction
+        cov = np.clip((alpha - theta) * self.px_per_rad[y0:y1, x0:x1] + 0.5, 0.0, 1.0)
+        cov = cov * self.valid[y0:y1, x0:x1]
+        total = float(cov.sum())
+        if total <= 0:
+            return 0.0
+        # Lambert shading at the hit point (the limb for edge pixels)
+        perp = dist * sin_t
+        t = dist * cos_t - np.sqrt(np.maximum(radius_m * radius_m - perp * perp, 0.0))
+        n = (rays * t[..., None] - c) / radius_m
+        lam = np.clip(n @ light_C, 0.0, 1.0)
+        shade = AMBIENT + (1.0 - AMBIENT) * lam
+        col = shade[..., None] * np.asarray(color_bgr, float)
+        roi = img[y0:y1, x0:x1].astype(np.float64)
+        a = cov[..., None]
+        img[y0:y1, x0:x1] = np.clip(roi + a * (col - roi) + 0.5, 0, 255).astype(np.uint8)
+        return total
+
+    # -- whole frame ------------------------------------------------------------------------
+
+    def render(
+        self, R_CL: np.ndarray, p_cam_ned_m: np.ndarray, spheres: list[Sphere] | tuple
+    ) -> tuple[np.ndarray, list[SphereTruth]]:
+        """Render one frame.
+
+        R_CL: (3, 3) rotation F_L -> F_C; p_cam_ned_m: (3,) camera position in F_L (NED), m;
+        spheres: what to draw. Returns (image (H, W, 3) uint8 BGR, one SphereTruth per sphere
+        in the order given).
+        """
+        R_CL = np.asarray(R_CL, float)
+        p_cam = np.asarray(p_cam_ned_m, float).reshape(3)
+        W, H = self.cal.width_px, self.cal.height_px
+        light_C = R_CL @ (LIGHT_DIR_NED / np.linalg.norm(LIGHT_DIR_NED))
+        geo = []
+        for s in spheres:
+            c = R_CL @ (np.asarray(s.position_ned_m, float) - p_cam)
+            dist = float(np.linalg.norm(c))
+            geo.append((c, dist, dist <= s.radius_m))
+        inside = [i for i, g in enumerate(geo) if g[2]]
+        img = self.background(R_CL)
+        drawn: dict[int, tuple[float, tuple[int, int, int, int] | None]] = {}
+        if inside:
+            # The camera is inside a sphere: it sees the inside of the nearest such shell.
+            i = min(inside, key=lambda k: geo[k][1] - spheres[k].radius_m)
+            img[:] = (np.asarray(spheres[i].color_bgr, float) * AMBIENT * 0.8).astype(np.uint8)
+            drawn[i] = (float(W * H), (0, 0, W, H))
+        else:
+            order = sorted(range(len(spheres)), key=lambda k: -geo[k][1])  # far to near
+            for i in order:
+                c, dist, _ = geo[i]
+                alpha = math.asin(spheres[i].radius_m / dist)
+                box = self._bbox(c / dist, alpha)
+                if box is None or box[2] <= box[0] or box[3] <= box[1]:
+                    drawn[i] = (0.0, None)
+                    continue
+                cov = self._draw_sphere(
+                    img, c, spheres[i].radius_m, spheres[i].color_bgr, light_C, box
+                )
+                drawn[i] = (cov, box if cov > 0 else None)
+        if self.blur_px > 0:
+            cv2.GaussianBlur(img, (0, 0), self.blur_px, dst=img)
+        if self._noise:
+            assert self.rng is not None
+            k = int(self.rng.integers(len(self._noise)))
+            oy, ox = (int(v) for v in self.rng.integers(0, NOISE_MARGIN_PX, 2))
+            pos, neg = self._noise[k]
+            cv2.add(img, pos[oy : oy + H, ox : ox + W], dst=img)
+            cv2.subtract(img, neg[oy : oy + H, ox : ox + W], dst=img)
+        truths = []
+        for i, s in enumerate(spheres):
+            c, dist, ins = geo[i]
+            alpha = math.pi / 2 if ins else math.asin(s.radius_m / dist)
+            uv = project_camera_points(c[None, :], self.cal)[0]
+            in_img = bool(c[0] > 0 and -0.5 <= uv[0] < W - 0.5 and -0.5 <= uv[1] < H - 0.5)
+            cov, box = drawn.get(i, (0.0, None))
+            edge = box is not None and (
+                ins or box[0] == 0 or box[1] == 0 or box[2] == W or box[3] == H
+            )
+            if edge and not ins and box is not None:
+                edge = self._touches_border(c, s.radius_m, box)
+            occl = False
+            for j, (cj, dj, _) in enumerate(geo):
+                if j == i or dj >= dist or ins:
+                    continue
+                aj = math.pi / 2 if geo[j][2] else math.asin(spheres[j].radius_m / dj)
+                ang = math.acos(max(-1.0, min(1.0, float(c @ cj) / (dist * dj))))
+                if ang < alpha + aj:
+                    occl = True
+            truths.append(
+                SphereTruth(
+                    name=s.name,
+                    kind=s.kind,
+                    u_px=float(uv[0]),
+                    v_px=float(uv[1]),
+                    p_C_m=c,
+                    range_m=dist,
+                    angular_radius_rad=alpha,
+                    in_front=bool(c[0] > 0),
+                    centre_in_image=in_img,
+                    drawn=cov > 0,
+                    edge_cut=bool(edge),
+                    occluded=occl or (bool(inside) and i not in drawn),
+                    camera_inside=bool(ins),
+                    coverage_px=cov,
+                    bbox=box,
+                )
+            )
+        return img, truths
+
+    def _touches_border(self, c: np.ndarray, radius_m: float, box) -> bool:
+        """True if any border pixel of the image inside ``box`` is (partly) covered."""
+        W, H = self.cal.width_px, self.cal.height_px
+        x0, y0, x1, y1 = box
+        dist = float(np.linalg.norm(c))
+        cosa = math.cos(math.asin(radius_m / dist) + 1.0 / float(self.px_per_rad.min()))
+        ch = c / dist
+        strips = []
+        if x0 == 0:
+            strips.append(self.rays[y0:y1, 0])
+        if x1 == W:
+            strips.append(self.rays[y0:y1, W - 1])
+        if y0 == 0:
+            strips.append(self.rays[0, x0:x1])
+        if y1 == H:
+            strips.append(self.rays[H - 1, x0:x1])
+        return any(bool(np.any(s @ ch >= cosa)) for s in strips)
+
+
+__all__ = [
+    "GROUND_BGR",
+    "SKY_BGR",
+    "Calibration",
+    "CalibrationError",
+    "Renderer",
+    "Sphere",
+    "SphereTruth",
+    "distort",
+    "project_camera_points",
+    "undistort_pixels",
+]
