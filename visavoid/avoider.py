@@ -1,0 +1,374 @@
+"""The avoidance core in one object: ``Avoider.step`` per camera frame.
+
+    avoider = Avoider(AvoiderConfig(), CameraModel.from_file("cam.yaml"))
+    out = avoider.step(own, [PixelMeasurement(u, v), ...], waypoint_ned_m)
+    out.accel_cmd_ned_m_s2   # (3,) m/s² in F_L, north component 0 (paper's a_x = 0)
+
+Per call: validate everything (bad input raises :class:`InputError` naming the field and
+leaves the avoider unchanged) -> undistort pixels -> EKF predict with the previous
+own-ship velocity/acceleration -> z-test + assignment -> updates and new tracks ->
+collision criteria per track -> guidance (MEG through the most critical obstacle's
+aiming point, else PN to the waypoint) -> lateral acceleration limit.
+
+Time is the vehicle clock ``own.time_s`` (s). Camera attitude R_CL = (R_LB @ R_BC)ᵀ.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from visavoid.camera import CameraModel
+from visavoid.criteria import MIN_SPEED_M_S, Criticality, assess
+from visavoid.guidance import escape_accel, limit_lateral, meg_accel, pn_accel
+from visavoid.tracker import ASSIGNMENTS, Tracker
+from visavoid.types import InputError, OwnShipState, PixelMeasurement, as_vec3
+
+FT_TO_M = 0.3048
+G_M_S2 = 9.80665
+#: The paper's range guesses, in track-creation order: 300 ft and 800 ft.
+PAPER_R0_GUESS_M = (300.0 * FT_TO_M, 800.0 * FT_TO_M)
+
+
+@dataclass(frozen=True)
+class AvoiderConfig:
+    """Parameters of the avoidance core (SI).
+
+    d_m: minimum separation d (paper: 100 ft). margin_m: safety margin added to d for
+    the cone and aiming point. Default 10 ft (3.048 m): the paper's bound on the
+    estimation error at closest approach, so that an estimate that far off still
+    keeps the true separation at d; with margin 0 the flight passes at about d, a few
+    feet either side. T_s: time-to-go urgency threshold T (22). ztest_threshold: gate
+    on (13). r0_guess_m: range (depth) guess for initialisation (28), scalar or a
+    sequence used in track-creation order (last value reused). sigma_r_m: σ of that
+    guess. sigma_px: detector noise 1σ per axis (px) when a measurement does not carry
+    its own (default 3 px: the detector class of error, DESIGN errata 3). sigma_X:
+    process noise, Q = σ_X²·dt·I (m²). accel_limit_m_s2: bound on the lateral (east,
+    down) command norm (default 0.5 g). assignment: "one_to_one" or "greedy" (paper
+    (14)). t_handover_s: an aiming point (or the waypoint) less than this many
+    seconds ahead counts as reached: the obstacle stops being critical (the vehicle
+    is at its tangent point) and PN takes over; near the waypoint the command is held
+    at zero (coast). max_tracks: track-table size.
+    """
+
+    d_m: float = 100.0 * FT_TO_M
+    margin_m: float = 10.0 * FT_TO_M
+    T_s: float = 4.0
+    ztest_threshold: float = 3.0
+    r0_guess_m: float | tuple[float, ...] = 100.0
+    sigma_r_m: float = 50.0 * FT_TO_M
+    sigma_px: float = 3.0
+    sigma_X: float = 0.1
+    accel_limit_m_s2: float = 0.5 * G_M_S2
+    assignment: str = "one_to_one"
+    t_handover_s: float = 0.2
+    max_tracks: int = 32
+
+    def __post_init__(self) -> None:
+        def pos(name: str, allow_zero: bool = False) -> None:
+            v = getattr(self, name)
+            try:
+                v = float(v)
+            except (TypeError, ValueError):
+                raise InputError(f"AvoiderConfig.{name}: not a number ({v!r})") from None
+            if not math.isfinite(v) or v < 0.0 or (v == 0.0 and not allow_zero):
+                rel = ">= 0" if allow_zero else "> 0"
+                raise InputError(f"AvoiderConfig.{name}: must be finite and {rel}, got {v}")
+
+        for name in ("d_m", "T_s", "ztest_threshold", "sigma_r_m", "sigma_px", "accel_limit_m_s2"):
+            pos(name)
+        for name in ("margin_m", "sigma_X", "t_handover_s"):
+            pos(name, allow_zero=True)
+        r0 = self.r0_guess_m
+        seq = (r0,) if np.isscalar(r0) else tuple(r0)  # type: ignore[arg-type]
+        if not seq:
+            raise InputError("AvoiderConfig.r0_guess_m: empty sequence")
+        for k, v in enumerate(seq):
+            try:
+                fv = float(v)
+            except (TypeError, ValueError):
+                raise InputError(f"AvoiderConfig.r0_guess_m[{k}]: not a number ({v!r})") from None
+            if not math.isfinite(fv) or fv <= 0.0:
+                raise InputError(
+                    f"AvoiderConfig.r0_guess_m[{k}]: range guess must be > 0, got {fv}"
+                )
+        if self.assignment not in ASSIGNMENTS:
+            raise InputError(
+                f"AvoiderConfig.assignment: must be one of {ASSIGNMENTS}, got {self.assignment!r}"
+            )
+        if int(self.max_tracks) < 1:
+            raise InputError(f"AvoiderConfig.max_tracks: must be >= 1, got {self.max_tracks}")
+
+    @property
+    def d_eff_m(self) -> float:
+        """The radius the criteria use: d + margin (m)."""
+        return self.d_m + self.margin_m
+
+    @classmethod
+    def paper(cls, **overrides: object) -> AvoiderConfig:
+        """The paper's parameters (Sec. VI.B) in SI: d 100 ft, T 4 s, r0 300/800 ft, σ_r 50 ft."""
+        kw: dict[str, object] = dict(r0_guess_m=PAPER_R0_GUESS_M)
+        kw.update(overrides)
+        return cls(**kw)  # type: ignore[arg-type]
+
+
+@dataclass(frozen=True)
+class TrackInfo:
+    """One track after a step.
+
+    track_id; position_rel_ned_m (3,): estimated X_obs - X_v in F_L (m);
+    covariance_ned_m2 (3,3); obstacle_position_ned_m (3,): own position + estimate;
+    n_updates; updated (took a measurement this step); born (started this step);
+    critical: (19) and (22) hold; in_cone: (19) alone; cone_kind: "regular" | "parallel"
+    | "inside" | "no_speed"; t_go_s: seconds to its aiming point (eq. 21 minus t_k;
+    inf when undefined); aiming_point_ned_m (3,) absolute in F_L.
+    """
+
+    track_id: int
+    position_rel_ned_m: np.ndarray
+    covariance_ned_m2: np.ndarray
+    obstacle_position_ned_m: np.ndarray
+    n_updates: int
+    updated: bool
+    born: bool
+    critical: bool
+    in_cone: bool
+    cone_kind: str
+    t_go_s: float
+    aiming_point_ned_m: np.ndarray
+
+
+@dataclass(frozen=True)
+class AvoiderStep:
+    """The result of one :meth:`Avoider.step`.
+
+    accel_cmd_ned_m_s2 (3,): commanded acceleration in F_L (m/s²), north component 0.
+    mode: "meg" (through an aiming point, then the waypoint), "pn_aim" (aiming point at
+    or beyond the waypoint: PN to it), "escape" (inside a safety sphere), "pn" (nothing
+    critical: PN (25) to the waypoint), "coast" (no command possible: waypoint reached
+    or passed, or no north speed; zero).
+    critical_track_id: the most critical track (smallest time-to-go) or None;
+    aiming_point_ned_m (3,) and t_go_s (s, relative to now) of that track, else None.
+    t_f_s: absolute terminal time used (vehicle clock, s; inf if undefined).
+    saturated: the acceleration limit was hit; accel_unlimited_ned_m_s2 (3,) before it.
+    tracks: per-track :class:`TrackInfo`. ztest (n_meas, n_cols): z-test values of this
+    frame's measurements against the predicted tracks whose ids are ztest_track_ids
+    (inf: track not measurable). measurement_track_ids: per measurement, the track it
+    updated or started (None: unused). born_track_ids: tracks started this step.
+    """
+
+    time_s: float
+    accel_cmd_ned_m_s2: np.ndarray
+    mode: str
+    critical_track_id: int | None
+    aiming_point_ned_m: np.ndarray | None
+    t_go_s: float | None
+    t_f_s: float
+    saturated: bool
+    accel_unlimited_ned_m_s2: np.ndarray
+    tracks: tuple[TrackInfo, ...]
+    ztest: np.ndarray
+    ztest_track_ids: tuple[int, ...]
+    measurement_track_ids: tuple[int | None, ...]
+    born_track_ids: tuple[int, ...] = field(default=())
+
+    def track(self, track_id: int) -> TrackInfo:
+        """The :class:`TrackInfo` of ``track_id`` (KeyError if absent)."""
+        for t in self.tracks:
+            if t.track_id == track_id:
+                return t
+        raise KeyError(track_id)
+
+
+class Avoider:
+    """Tracker + collision criteria + guidance, driven once per camera frame.
+
+    config: :class:`AvoiderConfig`; camera: :class:`CameraModel` (its ``R_BC`` mounts it).
+    """
+
+    def __init__(self, config: AvoiderConfig, camera: CameraModel) -> None:
+        if not isinstance(config, AvoiderConfig):
+            raise InputError(f"config: expected AvoiderConfig, got {type(config).__name__}")
+        if not isinstance(camera, CameraModel):
+            raise InputError(f"camera: expected CameraModel, got {type(camera).__name__}")
+        self.config = config
+        self.camera = camera
+        self.tracker = Tracker(
+            camera,
+            ztest_threshold=config.ztest_threshold,
+            sigma_X=config.sigma_X,
+            sigma_r_m=config.sigma_r_m,
+            r0_guess_m=config.r0_guess_m,
+            assignment=config.assignment,
+            max_tracks=config.max_tracks,
+        )
+        self._prev: OwnShipState | None = None
+
+    # ---------------------------------------------------------------- validation
+    def _check_measurements(
+        self, measurements: Sequence[PixelMeasurement]
+    ) -> tuple[np.ndarray, np.ndarray]:
+        cam = self.camera
+        n = len(measurements)
+        uv = np.empty((n, 2))
+        sig = np.empty(n)
+        for i, m in enumerate(measurements):
+            try:
+                u, v = float(m.u_px), float(m.v_px)
+                s = self.config.sigma_px if m.sigma_px is None else float(m.sigma_px)
+            except (AttributeError, TypeError, ValueError):
+                raise InputError(
+                    f"measurements[{i}]: expected PixelMeasurement with numeric "
+                    f"u_px, v_px, sigma_px, got {m!r}"
+                ) from None
+            if not math.isfinite(u):
+                raise InputError(f"measurements[{i}].u_px: non-finite value {u}")
+            if not math.isfinite(v):
+                raise InputError(f"measurements[{i}].v_px: non-finite value {v}")
+            if not (math.isfinite(s) and s > 0.0):
+                raise InputError(f"measurements[{i}].sigma_px: must be finite and > 0, got {s}")
+            if not cam.pixel_in_image(u, v):
+                raise InputError(
+                    f"measurements[{i}]: pixel ({u:.2f}, {v:.2f}) outside the "
+                    f"{cam.width_px}x{cam.height_px} image"
+                )
+            uv[i] = u, v
+            sig[i] = s
+        return uv, sig
+
+    # ---------------------------------------------------------------------- step
+    def step(
+        self,
+        own: OwnShipState,
+        measurements: Sequence[PixelMeasurement],
+        waypoint_ned_m: np.ndarray,
+        t_f_s: float | None = None,
+    ) -> AvoiderStep:
+        """Process one camera frame and return the guidance command and diagnostics.
+
+        own: own-ship state at the frame's capture time (vehicle clock, F_L, body->L).
+        measurements: raw (distorted) pixel detections of that frame, any order.
+        waypoint_ned_m (3,): the waypoint in F_L (m). t_f_s: absolute time (vehicle clock)
+        at which the waypoint is reached; None = eq. (24), t_k + (X_wp - X_v)/U.
+        Raises :class:`InputError` (naming the field) on non-finite or malformed input,
+        a pixel outside the image or time running backwards; the avoider is then unchanged.
+        """
+        cfg = self.config
+        if not isinstance(own, OwnShipState):
+            raise InputError(f"own: expected OwnShipState, got {type(own).__name__}")
+        t_k = own.time_s
+        prev = self._prev
+        if prev is not None and t_k < prev.time_s:
+            raise InputError(f"own.time_s: time went backwards ({t_k} < previous {prev.time_s})")
+        wp = as_vec3(waypoint_ned_m, "waypoint_ned_m")
+        if t_f_s is not None:
+            t_f_s = float(t_f_s)
+            if not math.isfinite(t_f_s):
+                raise InputError(f"t_f_s: non-finite value {t_f_s}")
+        uv, sig = self._check_measurements(measurements)
+        R_CL = (own.R_LB @ self.camera.R_BC).T
+        z = self.camera.undistort_px(uv) if len(uv) else uv
+        if not np.isfinite(z).all():
+            raise InputError("measurements: undistortion produced non-finite coordinates")
+
+        # ---- tracker (predict with the previous frame's V, a: eq. 10)
+        if prev is None:
+            dt, V_prev, a_prev = 0.0, own.velocity_ned_m_s, own.accel_ned_m_s2
+        else:
+            dt, V_prev, a_prev = t_k - prev.time_s, prev.velocity_ned_m_s, prev.accel_ned_m_s2
+        assoc = self.tracker.step(t_k, dt, V_prev, a_prev, z, sig, R_CL)
+        self._prev = own
+
+        # ---- collision criteria
+        pos, vel = own.position_ned_m, own.velocity_ned_m_s
+        U = float(vel[0])
+        if t_f_s is None:
+            t_f_rel = (float(wp[0]) - float(pos[0])) / U if U > MIN_SPEED_M_S else math.inf
+        else:
+            t_f_rel = t_f_s - t_k
+        d_eff = cfg.d_eff_m
+        crits: list[Criticality] = []
+        best: int | None = None
+        best_key = (math.inf, math.inf)
+        for k, tr in enumerate(self.tracker.tracks):
+            c = assess(tr.x, pos, vel, d_eff, cfg.T_s, t_f_rel, cfg.t_handover_s)
+            crits.append(c)
+            if c.critical:
+                key = (c.t_go_rel_s, float(tr.x @ tr.x))
+                if key < best_key:
+                    best, best_key = k, key
+
+        # ---- guidance
+        th = cfg.t_handover_s
+        if best is not None:
+            c = crits[best]
+            tr = self.tracker.tracks[best]
+            if c.cone.kind == "inside":
+                mode = "escape"
+                a_raw = escape_accel(tr.x, cfg.accel_limit_m_s2)
+            else:
+                t1 = c.t_go_rel_s
+                t2 = t_f_rel - t1
+                if t2 > th:
+                    mode = "meg"
+                    a_raw = meg_accel(pos, vel, c.aiming_point_ned_m, wp, t1, t2)
+                else:
+                    mode = "pn_aim"
+                    a_raw = pn_accel(pos, vel, c.aiming_point_ned_m, t1)
+        elif th < t_f_rel < math.inf:
+            mode = "pn"
+            a_raw = pn_accel(pos, vel, wp, t_f_rel)
+        else:
+            mode = "coast"
+            a_raw = np.zeros(3)
+        if not np.isfinite(a_raw).all():  # cannot happen with validated input; never emit NaN
+            mode, a_raw = "coast", np.zeros(3)
+        a_cmd, saturated = limit_lateral(a_raw, cfg.accel_limit_m_s2)
+
+        # ---- diagnostics
+        updated = set(assoc.updated_ids)
+        born = set(assoc.born_ids)
+        infos = []
+        for tr, c in zip(self.tracker.tracks, crits, strict=True):
+            infos.append(
+                TrackInfo(
+                    track_id=tr.track_id,
+                    position_rel_ned_m=tr.x,
+                    covariance_ned_m2=tr.P,
+                    obstacle_position_ned_m=pos + tr.x,
+                    n_updates=tr.n_updates,
+                    updated=tr.track_id in updated,
+                    born=tr.track_id in born,
+                    critical=c.critical,
+                    in_cone=c.cone.in_cone,
+                    cone_kind=c.cone.kind,
+                    t_go_s=c.t_go_rel_s,
+                    aiming_point_ned_m=c.aiming_point_ned_m,
+                )
+            )
+        crit_id = None if best is None else self.tracker.tracks[best].track_id
+        return AvoiderStep(
+            time_s=t_k,
+            accel_cmd_ned_m_s2=a_cmd,
+            mode=mode,
+            critical_track_id=crit_id,
+            aiming_point_ned_m=None if best is None else crits[best].aiming_point_ned_m,
+            t_go_s=None if best is None else crits[best].t_go_rel_s,
+            t_f_s=t_k + t_f_rel,
+            saturated=saturated,
+            accel_unlimited_ned_m_s2=a_raw,
+            tracks=tuple(infos),
+            ztest=assoc.ztest,
+            ztest_track_ids=assoc.ztest_track_ids,
+            measurement_track_ids=assoc.measurement_track_ids,
+            born_track_ids=assoc.born_ids,
+        )
+
+    def reset(self) -> None:
+        """Forget all tracks and the previous own-ship state."""
+        self.tracker.tracks.clear()
+        self.tracker.n_created = 0
+        self._prev = None

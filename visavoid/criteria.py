@@ -1,0 +1,162 @@
+"""Collision criteria (paper Sec. IV): 3-D collision cone, aiming point, time-to-go, gate.
+
+All vectors in F_L (NED, m, m/s); X = X_obs - X_v is the obstacle's relative position,
+V the vehicle velocity, d the safety radius (m).
+
+The cone is computed in the plane of X and V with an orthonormal basis
+(x̂ = X/|X|, ŵ ⟂ x̂ towards V). With r = |X|, s = sqrt(r² - d²):
+u1,2 = -(d/r)·x̂ ± (s/r)·ŵ, p_i = X + d·u_i, and V = a·p1 + b·p2 with
+a,b = ½(r·v_x/s² ± r·v_w/(s·d)); this is algebraically the paper's (16)-(18)
+(tests check it against the printed formulas) but stays finite when X ∥ V.
+
+Degenerate cases (DESIGN errata 4), defined as:
+* X ∥ V (obstacle dead ahead, c → ∞ in (16)): the plane is the one through X and the
+  horizontal direction ŵ = unit(down × V) (to the right of the velocity); then a = b
+  and (20) picks p1, i.e. pass the obstacle on the right. If V is vertical, ŵ = east.
+* r ≤ d (already inside the safety sphere): always critical, urgency first (time-to-go
+  0), aiming point = the nearest exit point X_v + (r - d)·x̂ on the sphere; the
+  guidance escapes at full lateral acceleration away from the obstacle (see
+  :mod:`visavoid.guidance`).
+* |V| ≈ 0: no cone (not critical unless inside).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+_DOWN = np.array([0.0, 0.0, 1.0])
+_EAST = np.array([0.0, 1.0, 0.0])
+PARALLEL_TOL = 1e-9  # |V ⟂ X| / |V| below which X ∥ V is treated as the degenerate case
+MIN_SPEED_M_S = 1e-6
+
+
+@dataclass(frozen=True)
+class Cone:
+    """The collision cone of one obstacle.
+
+    kind: "regular" | "parallel" (X ∥ V) | "inside" (|X| <= d) | "no_speed" (|V| ≈ 0).
+    u1, u2 (3,): unit vectors obstacle -> tangent points; p1, p2 (3,): tangent points
+    relative to the vehicle (m) (for "inside": both the nearest exit point);
+    a, b: eq. (18) coefficients (NaN-free; 0 for "inside"/"no_speed");
+    in_cone: eq. (19) a > 0 and b > 0 (True for "inside"); aim_rel (3,): eq. (20)'s
+    choice, relative to the vehicle (m).
+    """
+
+    kind: str
+    u1: np.ndarray
+    u2: np.ndarray
+    p1: np.ndarray
+    p2: np.ndarray
+    a: float
+    b: float
+    in_cone: bool
+    aim_rel: np.ndarray
+
+
+def _right_of(V: np.ndarray) -> np.ndarray:
+    w = np.cross(_DOWN, V)
+    n = math.sqrt(float(w @ w))
+    return w / n if n > 1e-12 * math.sqrt(float(V @ V)) else _EAST.copy()
+
+
+def collision_cone(X: np.ndarray, V: np.ndarray, d: float) -> Cone:
+    """Eqs. (15)-(20) for relative position X (3,) m, vehicle velocity V (3,) m/s, radius d m."""
+    r2 = float(X @ X)
+    r = math.sqrt(r2)
+    speed = math.sqrt(float(V @ V))
+    if r <= d:
+        xh = X / r if r > 0.0 else _right_of(V) if speed > MIN_SPEED_M_S else _EAST.copy()
+        exit_rel = (r - d) * xh
+        u = -xh
+        return Cone("inside", u, u, exit_rel, exit_rel, 0.0, 0.0, True, exit_rel)
+    xh = X / r
+    s = math.sqrt(r2 - d * d)
+    vx = float(V @ xh)
+    w = V - vx * xh
+    vw = math.sqrt(float(w @ w))
+    kind = "regular"
+    if speed <= MIN_SPEED_M_S:
+        kind = "no_speed"
+        wh = _right_of(xh)
+        vw = 0.0
+    elif vw <= PARALLEL_TOL * speed:
+        kind = "parallel"
+        wh = _right_of(V)
+        wh = wh - float(wh @ xh) * xh  # V ∥ X, so this is already ⟂; keep it exact
+        wh /= math.sqrt(float(wh @ wh))
+        vw = 0.0
+    else:
+        wh = w / vw
+    u1 = -(d / r) * xh + (s / r) * wh
+    u2 = -(d / r) * xh - (s / r) * wh
+    p1 = X + d * u1
+    p2 = X + d * u2
+    if kind == "no_speed":
+        return Cone(kind, u1, u2, p1, p2, 0.0, 0.0, False, p1)
+    a = 0.5 * (r * vx / (s * s) + r * vw / (s * d))
+    b = 0.5 * (r * vx / (s * s) - r * vw / (s * d))
+    in_cone = a > 0.0 and b > 0.0
+    if kind == "parallel":
+        in_cone = vx > 0.0  # a = b: inside the cone exactly when flying towards it
+    aim = p1 if b <= a else p2
+    return Cone(kind, u1, u2, p1, p2, a, b, in_cone, aim)
+
+
+@dataclass(frozen=True)
+class Criticality:
+    """Collision criteria of one obstacle at time t_k.
+
+    cone: the :class:`Cone`; aiming_point_ned_m (3,): X_v + aim_rel (absolute, F_L);
+    t_go_rel_s: eq. (21) minus t_k, i.e. seconds to the aiming point's north coordinate
+    (inf if the vehicle has no north speed; 0 when inside the sphere); critical: (19)
+    and (22) both hold (always True when inside).
+    """
+
+    cone: Cone
+    aiming_point_ned_m: np.ndarray
+    t_go_rel_s: float
+    critical: bool
+
+
+def assess(
+    X_rel: np.ndarray,
+    position_ned_m: np.ndarray,
+    velocity_ned_m_s: np.ndarray,
+    d_m: float,
+    T_s: float,
+    t_f_rel_s: float,
+    t_min_s: float = 0.0,
+) -> Criticality:
+    """Cone (19) AND gate (22) for one obstacle.
+
+    X_rel (3,) estimated relative position (m); vehicle position/velocity (3,) in F_L;
+    d_m: safety radius incl. margin; T_s: urgency threshold T; t_f_rel_s: t_f - t_k;
+    t_min_s: hand-over time — an aiming point closer than this in time is treated as
+    reached (the vehicle is at the tangent point; guidance hands back to PN).
+    Gate (22) as implemented: t_min < t_go - t_k < T and t_go < t_f (the printed
+    "0 < t_go" mixes absolute and relative time; relative is meant).
+    """
+    cone = collision_cone(X_rel, velocity_ned_m_s, d_m)
+    aim = position_ned_m + cone.aim_rel
+    if cone.kind == "inside":
+        return Criticality(cone, aim, 0.0, True)
+    U = float(velocity_ned_m_s[0])
+    t_go_rel = float(cone.aim_rel[0]) / U if U > MIN_SPEED_M_S else math.inf
+    critical = bool(cone.in_cone and t_min_s < t_go_rel < T_s and t_go_rel < t_f_rel_s)
+    return Criticality(cone, aim, t_go_rel, critical)
+
+
+def ray_enters_sphere(X: np.ndarray, V: np.ndarray, d: float) -> bool:
+    """Brute-force oracle: does the ray X_v + t·V, t > 0, come closer than d to the obstacle?
+
+    Closest approach at t* = X·V/|V|²; enters iff t* > 0 and |X - t*V| < d (vehicle outside).
+    """
+    vv = float(V @ V)
+    t = float(X @ V) / vv
+    if t <= 0.0:
+        return False
+    m = X - t * V
+    return float(m @ m) < d * d

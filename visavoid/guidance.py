@@ -1,0 +1,110 @@
+"""Guidance (paper Sec. V): PN to the waypoint (25), exact minimum-effort guidance through
+an aiming point (DESIGN errata 1), lateral acceleration limit (errata 5).
+
+Vectors in F_L (NED, m, m/s, m/s²). As in the paper a_x = 0: the north speed is held and
+only the east (y) and down (z) accelerations are commanded; times are relative to t_k.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+
+def pn_accel(
+    position_ned_m: np.ndarray,
+    velocity_ned_m_s: np.ndarray,
+    target_ned_m: np.ndarray,
+    t_go_s: float,
+) -> np.ndarray:
+    """Eq. (25): a = 3·(Δ/t² - v/t) on the y, z axes, with Δ = target - position, t = t_go_s > 0.
+
+    The minimiser of ½∫|a|² dt that reaches target's y, z at t_go with a_x = 0. Returns (3,).
+    """
+    t = float(t_go_s)
+    out = np.zeros(3)
+    out[1:] = 3.0 * ((target_ned_m[1:] - position_ned_m[1:]) / (t * t) - velocity_ned_m_s[1:] / t)
+    return out
+
+
+def meg_accel(
+    position_ned_m: np.ndarray,
+    velocity_ned_m_s: np.ndarray,
+    aiming_point_ned_m: np.ndarray,
+    waypoint_ned_m: np.ndarray,
+    t1_s: float,
+    t2_s: float,
+) -> np.ndarray:
+    """Exact minimum-effort guidance (DESIGN errata 1): the minimiser of (23) subject to
+    passing the aiming point's y, z after t1 = t_go - t_k (26) and the waypoint's y, z a
+    further t2 = t_f - t_go later (3). Per axis, y1 = aim - pos, y2 = wp - pos, v0 = vel:
+
+        a = 6/(3·t1 + 4·t2) · [ (t1+t2)(t1+2·t2)/(t1²·t2)·y1 - y2/t2 - 2(t1+t2)/t1·v0 ]
+
+    t1, t2 > 0 (s). Returns (3,) with a_x = 0. Tends to PN towards the aiming point as t2 → ∞.
+    """
+    t1, t2 = float(t1_s), float(t2_s)
+    y1 = aiming_point_ned_m[1:] - position_ned_m[1:]
+    y2 = waypoint_ned_m[1:] - position_ned_m[1:]
+    v0 = velocity_ned_m_s[1:]
+    k = 6.0 / (3.0 * t1 + 4.0 * t2)
+    out = np.zeros(3)
+    out[1:] = k * (
+        (t1 + t2) * (t1 + 2.0 * t2) / (t1 * t1 * t2) * y1 - y2 / t2 - 2.0 * (t1 + t2) / t1 * v0
+    )
+    return out
+
+
+def meg_accel_printed_eq27(
+    position_ned_m: np.ndarray,
+    velocity_ned_m_s: np.ndarray,
+    aiming_point_ned_m: np.ndarray,
+    waypoint_ned_m: np.ndarray,
+    t1_s: float,
+    t2_s: float,
+) -> np.ndarray:
+    """Eq. (27) exactly as printed in the paper (PN (25) to the waypoint plus a correction).
+
+    Kept only so a test can show it is NOT the minimiser (DESIGN errata 1); never flown.
+    """
+    t1, t2 = float(t1_s), float(t2_s)
+    a_star = pn_accel(position_ned_m, velocity_ned_m_s, waypoint_ned_m, t1 + t2)
+    out = np.zeros(3)
+    out[1:] = (3.0 / (3.0 * t1 + 4.0 * t2)) * (
+        3.0 / t1 * (aiming_point_ned_m[1:] - position_ned_m[1:])
+        - 2.0 / t2 * (waypoint_ned_m[1:] - aiming_point_ned_m[1:])
+        - velocity_ned_m_s[1:]
+    )
+    return a_star + out
+
+
+def limit_lateral(accel_ned_m_s2: np.ndarray, limit_m_s2: float) -> tuple[np.ndarray, bool]:
+    """Scale the (y, z) part of a (3,) command so its norm is <= limit_m_s2, keeping its
+    direction (errata 5). Returns (command, saturated)."""
+    ay, az = float(accel_ned_m_s2[1]), float(accel_ned_m_s2[2])
+    n = math.hypot(ay, az)
+    if n <= limit_m_s2:
+        return accel_ned_m_s2, False
+    out = np.zeros(3)
+    out[0] = accel_ned_m_s2[0]
+    out[1] = ay * limit_m_s2 / n
+    out[2] = az * limit_m_s2 / n
+    return out, True
+
+
+def escape_accel(rel_obstacle_ned_m: np.ndarray, limit_m_s2: float) -> np.ndarray:
+    """Inside the safety sphere (errata 4): full lateral acceleration away from the obstacle.
+
+    rel_obstacle_ned_m (3,) = X_obs - X_v. Direction = -(y, z) of it; if the obstacle is
+    exactly ahead (zero lateral part), escape east (to the right of northward flight).
+    """
+    ly, lz = -float(rel_obstacle_ned_m[1]), -float(rel_obstacle_ned_m[2])
+    n = math.hypot(ly, lz)
+    out = np.zeros(3)
+    if n < 1e-9:
+        out[1] = limit_m_s2
+    else:
+        out[1] = limit_m_s2 * ly / n
+        out[2] = limit_m_s2 * lz / n
+    return out

@@ -1,0 +1,316 @@
+"""EKF tracks of stationary obstacles from one camera (paper Sec. III) + z-test association.
+
+State of a track: the obstacle's position relative to the vehicle, X = X_obs - X_v, in
+F_L (NED, m), with covariance P (m²). Measurements are undistorted ideal pixels
+(see :mod:`visavoid.camera`), noise R = σ_px²·I.
+
+Why not filterpy's ``ExtendedKalmanFilter``: the z-test (13) needs the innovation
+covariance of every measurement x track pair *before* any update, a track update
+must be all-or-nothing (bad input or an estimate pushed behind the camera leaves the
+track unchanged), and the per-frame budget (≤ 200 µs for the whole avoider with two
+tracks) does not leave room for filterpy's per-call overhead. The equations are the
+same; they are written out below with 3x3 numpy math, the update in Joseph form.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from visavoid.camera import MIN_DEPTH_M, CameraModel
+from visavoid.types import InputError
+
+ASSIGNMENTS = ("one_to_one", "greedy")
+_GATED_COST = 1.0e9  # cost of a pair that fails the gate (one_to_one assignment)
+_I3 = np.eye(3)
+
+
+# --------------------------------------------------------------------------- EKF steps
+def ekf_predict(
+    x: np.ndarray,
+    P: np.ndarray,
+    dt_s: float,
+    V_ned_m_s: np.ndarray,
+    a_ned_m_s2: np.ndarray,
+    sigma_X: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Eqs. (10)-(11): x (3,) m, P (3,3) m² -> predicted (x, P) after dt_s with the own-ship
+    velocity V (3,) m/s and acceleration a (3,) m/s² in F_L; Φ = I, Q = σ_X²·dt·I."""
+    xp = x - V_ned_m_s * dt_s - (0.5 * dt_s * dt_s) * a_ned_m_s2
+    Pp = P + (sigma_X * sigma_X * dt_s) * _I3
+    return xp, Pp
+
+
+def ekf_init(
+    z_px: np.ndarray,
+    sigma_px: float,
+    r0_m: float,
+    sigma_r_m: float,
+    camera: CameraModel,
+    R_CL: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Eq. (28) with DESIGN errata 2: first ideal-pixel measurement z (2,) -> (x (3,), P (3,3)).
+
+    r0 is the guessed depth along the optical axis (m), X0_C = r0·[1, n1, n2] with n the
+    normalised coordinates. P0 is the covariance of that map,
+    P0_C = J·diag(σ_r², σ_n1², σ_n2²)·Jᵀ, J = [[1,0,0],[n1,r0,0],[n2,0,r0]], σ_n = σ_px/f,
+    rotated to F_L: P0 = R_LC P0_C R_LCᵀ.
+    """
+    n1 = (z_px[0] - camera.cx) / camera.fx
+    n2 = (z_px[1] - camera.cy) / camera.fy
+    R_LC = R_CL.T
+    x = R_LC @ np.array([r0_m, r0_m * n1, r0_m * n2])
+    J = np.array([[1.0, 0.0, 0.0], [n1, r0_m, 0.0], [n2, 0.0, r0_m]])
+    s = np.array([sigma_r_m**2, (sigma_px / camera.fx) ** 2, (sigma_px / camera.fy) ** 2])
+    P_C = (J * s) @ J.T
+    P = R_LC @ P_C @ R_LC.T
+    return x, 0.5 * (P + P.T)
+
+
+def innovation(
+    x: np.ndarray, P: np.ndarray, camera: CameraModel, R_CL: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """Predicted measurement z_hat (2,) px, H (2,3) and H P Hᵀ (2,2) px², or None if the
+    estimate is not in front of the camera (then it cannot be measured)."""
+    Xc0 = R_CL[0] @ x
+    if not Xc0 > MIN_DEPTH_M:
+        return None
+    z, H, _ = camera.h_and_H(x, R_CL)
+    return z, H, H @ P @ H.T
+
+
+def ztest_value(r: np.ndarray, HPHt: np.ndarray, sigma_px: float) -> float:
+    """Eq. (13): rᵀ (H P Hᵀ + σ²I)⁻¹ r for a residual r (2,) px; explicit 2x2 inverse."""
+    s2 = sigma_px * sigma_px
+    a = HPHt[0, 0] + s2
+    b = HPHt[0, 1]
+    c = HPHt[1, 0]
+    d = HPHt[1, 1] + s2
+    det = a * d - b * c
+    if not det > 0.0:
+        return math.inf
+    r0, r1 = float(r[0]), float(r[1])
+    return (d * r0 * r0 - (b + c) * r0 * r1 + a * r1 * r1) / det
+
+
+def ekf_update(
+    x: np.ndarray,
+    P: np.ndarray,
+    z_px: np.ndarray,
+    sigma_px: float,
+    camera: CameraModel,
+    R_CL: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """Eqs. (6)-(8) with P in Joseph form. Returns the updated (x, P), or None if the update
+    is unusable (estimate behind the camera before or after, non-finite, or P not SPD),
+    in which case the caller keeps the prediction."""
+    pre = innovation(x, P, camera, R_CL)
+    if pre is None:
+        return None
+    z_hat, H, HPHt = pre
+    S = HPHt + (sigma_px * sigma_px) * np.eye(2)
+    PHt = P @ H.T
+    try:
+        K = np.linalg.solve(S, PHt.T).T  # S symmetric: K = P Hᵀ S⁻¹
+    except np.linalg.LinAlgError:
+        return None
+    xn = x + K @ (z_px - z_hat)
+    IKH = _I3 - K @ H
+    Pn = IKH @ P @ IKH.T + (sigma_px * sigma_px) * (K @ K.T)
+    Pn = 0.5 * (Pn + Pn.T)
+    if not (np.isfinite(xn).all() and np.isfinite(Pn).all()):
+        return None
+    if not (Pn[0, 0] > 0.0 and Pn[1, 1] > 0.0 and Pn[2, 2] > 0.0):
+        return None
+    if not R_CL[0] @ xn > MIN_DEPTH_M:  # the update put the obstacle behind the camera
+        return None
+    return xn, Pn
+
+
+# --------------------------------------------------------------------------- tracks
+@dataclass
+class Track:
+    """One obstacle track (mutable, owned by :class:`Tracker`).
+
+    track_id: unique int, in creation order. x: (3,) relative position in F_L (m);
+    P: (3,3) covariance (m²). created_s / last_update_s: vehicle clock (s).
+    n_updates: measurement updates so far (the initialising one counts). r0_m: its range guess.
+    """
+
+    track_id: int
+    x: np.ndarray
+    P: np.ndarray
+    created_s: float
+    last_update_s: float
+    n_updates: int
+    r0_m: float
+
+
+@dataclass(frozen=True)
+class AssociationResult:
+    """What one frame did. ztest: (n_meas, n_tracks) z-test values against the predicted
+    tracks (inf where a track cannot be measured); ztest_track_ids: the columns' ids;
+    measurement_track_ids: per measurement, the track it updated or started (None if
+    none: refused birth or an unusable update); born_ids: tracks started this frame;
+    updated_ids: tracks that took a measurement update this frame."""
+
+    ztest: np.ndarray
+    ztest_track_ids: tuple[int, ...]
+    measurement_track_ids: tuple[int | None, ...]
+    born_ids: tuple[int, ...]
+    updated_ids: tuple[int, ...]
+
+
+class Tracker:
+    """The set of EKF tracks plus z-test association (paper Sec. III.C).
+
+    Parameters (SI): ztest_threshold (gate on eq. 13), sigma_X (process noise, m/√s),
+    sigma_r_m (range σ at initialisation), r0_guess_m (one value, or a sequence used in
+    track-creation order; beyond its end the last value is reused), assignment
+    "one_to_one" (gated linear_sum_assignment on the z-test matrix) or "greedy" (the
+    paper's rule (14): each measurement to its least-z-test track, even if another
+    measurement already went there), max_tracks (a birth beyond it evicts the track
+    updated longest ago).
+    """
+
+    def __init__(
+        self,
+        camera: CameraModel,
+        *,
+        ztest_threshold: float,
+        sigma_X: float,
+        sigma_r_m: float,
+        r0_guess_m: float | Sequence[float],
+        assignment: str = "one_to_one",
+        max_tracks: int = 32,
+    ) -> None:
+        if assignment not in ASSIGNMENTS:
+            raise InputError(f"assignment: must be one of {ASSIGNMENTS}, got {assignment!r}")
+        self.camera = camera
+        self.ztest_threshold = float(ztest_threshold)
+        self.sigma_X = float(sigma_X)
+        self.sigma_r_m = float(sigma_r_m)
+        r0 = (r0_guess_m,) if np.isscalar(r0_guess_m) else tuple(r0_guess_m)  # type: ignore[arg-type]
+        self.r0_guess_m = tuple(float(v) for v in r0)
+        self.assignment = assignment
+        self.max_tracks = int(max_tracks)
+        self.tracks: list[Track] = []
+        self.n_created = 0
+
+    def r0_for_next(self) -> float:
+        """The range guess the next new track will get (m)."""
+        return self.r0_guess_m[min(self.n_created, len(self.r0_guess_m) - 1)]
+
+    def step(
+        self,
+        time_s: float,
+        dt_s: float,
+        V_ned_m_s: np.ndarray,
+        a_ned_m_s2: np.ndarray,
+        z_px: np.ndarray,
+        sigma_px: np.ndarray,
+        R_CL: np.ndarray,
+    ) -> AssociationResult:
+        """Predict every track by dt_s (eqs. 10-11) with the previous own-ship V, a; then
+        associate the (N,2) ideal-pixel measurements (σ (N,) px) taken with camera attitude
+        R_CL, update matched tracks (6-8), start tracks from unmatched ones (28).
+
+        Inputs must already be validated (the avoider does it). All new states are
+        computed on copies and committed at the end, so an exception leaves the tracker
+        unchanged.
+        """
+        n_meas = z_px.shape[0]
+        col_ids = tuple(tr.track_id for tr in self.tracks)
+        # ---- prediction (10-11)
+        pred: list[tuple[np.ndarray, np.ndarray]] = []
+        for tr in self.tracks:
+            if dt_s > 0.0:
+                pred.append(ekf_predict(tr.x, tr.P, dt_s, V_ned_m_s, a_ned_m_s2, self.sigma_X))
+            else:
+                pred.append((tr.x, tr.P))
+        n_tr = len(pred)
+        # ---- z-test matrix (12-13)
+        zt = np.full((n_meas, n_tr), math.inf)
+        if n_meas and n_tr:
+            for j, (x, P) in enumerate(pred):
+                inn = innovation(x, P, self.camera, R_CL)
+                if inn is None:
+                    continue
+                z_hat, _, HPHt = inn
+                for i in range(n_meas):
+                    zt[i, j] = ztest_value(z_px[i] - z_hat, HPHt, float(sigma_px[i]))
+        # ---- assignment
+        thr = self.ztest_threshold
+        pairs: list[tuple[int, int]] = []  # (measurement, track column), in update order
+        if n_meas and n_tr:
+            if self.assignment == "one_to_one":
+                cost = np.where(zt <= thr, zt, _GATED_COST)
+                rows, cols = linear_sum_assignment(cost)
+                pairs = [
+                    (int(i), int(j)) for i, j in zip(rows, cols, strict=True) if zt[i, j] <= thr
+                ]
+                pairs.sort()
+            else:  # greedy, eq. (14)
+                for i in range(n_meas):
+                    j = int(np.argmin(zt[i]))
+                    if zt[i, j] <= thr:
+                        pairs.append((i, j))
+        # ---- updates (6-8); greedy may update one track several times, sequentially
+        new_state = list(pred)
+        meas_track: list[int | None] = [None] * n_meas
+        matched = [False] * n_meas
+        updated: list[int] = []
+        for i, j in pairs:
+            matched[i] = True
+            x, P = new_state[j]
+            res = ekf_update(x, P, z_px[i], float(sigma_px[i]), self.camera, R_CL)
+            if res is None:
+                continue
+            new_state[j] = res
+            meas_track[i] = self.tracks[j].track_id
+            if self.tracks[j].track_id not in updated:
+                updated.append(self.tracks[j].track_id)
+        # ---- births (28) from unmatched measurements
+        births: list[tuple[int, np.ndarray, np.ndarray, float]] = []
+        n_created = self.n_created
+        for i in range(n_meas):
+            if matched[i]:
+                continue
+            r0 = self.r0_guess_m[min(n_created, len(self.r0_guess_m) - 1)]
+            x, P = ekf_init(z_px[i], float(sigma_px[i]), r0, self.sigma_r_m, self.camera, R_CL)
+            if not (np.isfinite(x).all() and np.isfinite(P).all()):
+                continue
+            births.append((i, x, P, r0))
+            n_created += 1
+        # ---- commit
+        counts = {tid: 0 for tid in updated}
+        for i, _ in pairs:
+            tid = meas_track[i]
+            if tid is not None:
+                counts[tid] += 1
+        for tr, (x, P) in zip(self.tracks, new_state, strict=True):
+            tr.x, tr.P = x, P
+            if tr.track_id in counts:
+                tr.n_updates += counts[tr.track_id]
+                tr.last_update_s = time_s
+        born_ids = []
+        for i, x, P, r0 in births:
+            tid = self.n_created
+            self.n_created += 1
+            if len(self.tracks) >= self.max_tracks:
+                oldest = min(range(len(self.tracks)), key=lambda k: self.tracks[k].last_update_s)
+                del self.tracks[oldest]
+            self.tracks.append(Track(tid, x, P, time_s, time_s, 1, r0))
+            meas_track[i] = tid
+            born_ids.append(tid)
+        return AssociationResult(
+            ztest=zt,
+            ztest_track_ids=col_ids,
+            measurement_track_ids=tuple(meas_track),
+            born_ids=tuple(born_ids),
+            updated_ids=tuple(updated),
+        )

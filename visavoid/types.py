@@ -1,0 +1,96 @@
+"""State and measurement types shared by the avoidance core and its callers.
+
+Frames (see ../shared/DESIGN.md): F_L is local NED (m, m/s, m/s²); body is FRD;
+``R_LB`` maps body vectors into F_L. Time is the vehicle clock in seconds.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+#: Default pixel noise of a detector measurement, 1σ per axis (px).
+DEFAULT_SIGMA_PX = 3.0
+
+
+class InputError(ValueError):
+    """Bad input to the avoidance core; the message names the field that was wrong."""
+
+
+def as_vec3(value: object, name: str) -> np.ndarray:
+    """Return ``value`` as a finite float (3,) array, or raise :class:`InputError` naming it."""
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"{name}: not a numeric 3-vector ({exc})") from None
+    if arr.shape != (3,):
+        raise InputError(f"{name}: expected shape (3,), got {arr.shape}")
+    if not np.isfinite(arr).all():
+        raise InputError(f"{name}: non-finite value {arr.tolist()}")
+    return arr
+
+
+def as_rotation(value: object, name: str, tol: float = 1e-6) -> np.ndarray:
+    """Return ``value`` as a finite proper rotation (3,3) array, or raise :class:`InputError`."""
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"{name}: not a numeric 3x3 matrix ({exc})") from None
+    if arr.shape != (3, 3):
+        raise InputError(f"{name}: expected shape (3, 3), got {arr.shape}")
+    if not np.isfinite(arr).all():
+        raise InputError(f"{name}: non-finite entries")
+    err = float(np.abs(arr @ arr.T - np.eye(3)).max())
+    if err > tol or np.linalg.det(arr) < 0.0:
+        raise InputError(f"{name}: not a proper rotation matrix (|R Rᵀ - I| = {err:.2e})")
+    return arr
+
+
+@dataclass(frozen=True)
+class OwnShipState:
+    """Own-ship navigation state at one instant (from the own-ship navigation filter).
+
+    time_s: vehicle clock (s). position_ned_m, velocity_ned_m_s, accel_ned_m_s2: (3,)
+    in F_L (NED). R_LB: (3,3) rotation, body FRD -> F_L.
+    Construction validates shapes and finiteness and raises :class:`InputError`
+    naming the field; the arrays are stored as read-only float copies.
+    """
+
+    time_s: float
+    position_ned_m: np.ndarray
+    velocity_ned_m_s: np.ndarray
+    accel_ned_m_s2: np.ndarray
+    R_LB: np.ndarray
+
+    def __post_init__(self) -> None:
+        try:
+            t = float(self.time_s)
+        except (TypeError, ValueError):
+            raise InputError(f"OwnShipState.time_s: not a number ({self.time_s!r})") from None
+        if not math.isfinite(t):
+            raise InputError(f"OwnShipState.time_s: non-finite value {t}")
+        object.__setattr__(self, "time_s", t)
+        for name in ("position_ned_m", "velocity_ned_m_s", "accel_ned_m_s2"):
+            arr = as_vec3(getattr(self, name), f"OwnShipState.{name}").copy()
+            arr.flags.writeable = False
+            object.__setattr__(self, name, arr)
+        R = as_rotation(self.R_LB, "OwnShipState.R_LB").copy()
+        R.flags.writeable = False
+        object.__setattr__(self, "R_LB", R)
+
+
+@dataclass(frozen=True)
+class PixelMeasurement:
+    """One detected obstacle centre in one camera frame.
+
+    u_px, v_px: raw (distorted) image coordinates as the detector gives them
+    (u to the right, v down, origin at the centre of the top-left pixel).
+    sigma_px: 1σ detection noise per axis (px) for this measurement, or None to use
+    the avoider's configured ``AvoiderConfig.sigma_px``. The tracker's R = σ²·I (px²).
+    """
+
+    u_px: float
+    v_px: float
+    sigma_px: float | None = None
