@@ -1,0 +1,496 @@
+"""Red-sphere detector (OpenCV): pixels in, sphere-centre pixels with a noise estimate out.
+
+Pipeline per image (BGR uint8):
+
+1. Segmentation in HSV: red sits at both ends of OpenCV's hue circle (0..180), so the mask is
+   ``hue <= hue_lo or hue >= hue_hi`` with saturation and value floors. Sky, ground and the
+   non-red distractors fail the hue or saturation test.
+2. Morphology: a 3x3 closing fills pinholes made by sensor noise and specular shading. (No
+   opening: it would erase the smallest spheres, 3 px across, that we must keep.)
+3. Connected components (8-connected) with statistics; blobs smaller than ``min_area_px`` or
+   larger than ``max_area_frac`` of the image (e.g. the camera inside a sphere) are rejected.
+4. Sub-pixel weights: each pixel near the blob gets a coverage weight c in [0, 1] by
+   unmixing its colour p as ``p - B = a·S - c·B`` (B: background colour from a ring around
+   the blob, S: sphere colour from its interior, a = c·shade): shading scales S but not its
+   direction, so anti-aliased edge pixels count by their true coverage even on the dark limb.
+5. Centre of the sphere's *projection*, not of its silhouette. A sphere is a circular cap
+   on the unit sphere of ray directions; off the optical axis its image is an ellipse whose
+   centroid lies *outwards* of the projected centre. With a camera model we map every pixel
+   to its unit ray and solid angle (once per camera), take the solid-angle- and coverage-
+   weighted mean ray, which points exactly at the sphere centre, and project it back through
+   the distortion. Without a camera model the coverage-weighted pixel centroid is reported
+   (``method="pixel_centroid"``), biased outwards off axis.
+6. Shape test: a single unclipped sphere is a round cap in ray space (pixel moments without
+   a camera). Elongated or non-convex blobs are treated as touching/overlapping spheres: the
+   blob is split at its distance-transform peaks, and each part's centre is fitted to the part
+   of its boundary that is not shared with the other part (``merged=True``); a blob that
+   cannot be split is dropped and counted in ``stats.rejected_shape``.
+7. Spheres cut by the image border (``edge_cut=True``): the centroid would be pulled inwards,
+   so the centre is fitted (cap fit in ray space, circle fit without a camera) to the blob's
+   boundary pixels that are not on the image border; if fewer than ``min_fit_points`` such
+   points remain the blob is dropped (``stats.rejected_edge``).
+
+Noise estimate ``sigma_px`` (1-sigma per axis, px): propagated from the image noise (robust
+spread of each colour channel in the background ring) through the weights of the edge
+pixels, plus a floor for discretisation and shading, and for fitted centres the
+boundary-fit covariance.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import cv2
+import numpy as np
+
+
+class CameraLike(Protocol):
+    """What the detector needs from ``visavoid.camera.CameraModel``."""
+
+    width_px: int
+    height_px: int
+
+    def undistort(self, uv_px: np.ndarray) -> np.ndarray:
+        """Raw pixels (N, 2) -> normalised (N, 2) = (y_c/x_c, z_c/x_c)."""
+        ...
+
+    def project(self, X_C: np.ndarray) -> np.ndarray:
+        """Points (N, 3) in F_C -> raw distorted pixels (N, 2)."""
+        ...
+
+
+@dataclass(frozen=True)
+class Detection:
+    """One detected sphere in one image (pixel coordinates: centre of pixel (row i, col j) is
+    (u, v) = (j, i)).
+
+    u_px, v_px: estimated raw (distorted) pixel position of the projection of the sphere's
+    centre. sigma_px: 1-sigma noise of u_px and v_px each, px. area_px: pixels in the blob
+    mask. bbox: (x, y, w, h) of the blob, px. centroid_u_px, centroid_v_px: the plain
+    coverage-weighted silhouette centroid (for comparison; biased outwards off axis).
+    diameter_px: equivalent diameter 2·sqrt(area/pi). angular_radius_rad: the sphere's
+    angular radius from its solid angle (NaN without a camera model or if fitted).
+    edge_cut: cut by the image border. merged: came from a blob of touching spheres.
+    method: "ray_centroid", "cap_fit", "pixel_centroid" or "circle_fit".
+    """
+
+    u_px: float
+    v_px: float
+    sigma_px: float
+    area_px: int
+    bbox: tuple[int, int, int, int]
+    centroid_u_px: float
+    centroid_v_px: float
+    diameter_px: float
+    angular_radius_rad: float
+    edge_cut: bool
+    merged: bool
+    method: str
+
+    def to_json(self) -> dict:
+        """A JSON-ready dict (floats rounded to 1e-4 px)."""
+
+        def r(x: float):
+            return None if not math.isfinite(x) else round(float(x), 4)
+
+        return {
+            "u_px": r(self.u_px),
+            "v_px": r(self.v_px),
+            "sigma_px": r(self.sigma_px),
+            "area_px": int(self.area_px),
+            "bbox": [int(b) for b in self.bbox],
+            "centroid_u_px": r(self.centroid_u_px),
+            "centroid_v_px": r(self.centroid_v_px),
+            "diameter_px": r(self.diameter_px),
+            "angular_radius_rad": r(self.angular_radius_rad),
+            "edge_cut": self.edge_cut,
+            "merged": self.merged,
+            "method": self.method,
+        }
+
+
+@dataclass(frozen=True)
+class DetectorConfig:
+    """Thresholds. Hue in OpenCV units (0..180); saturation/value 0..255."""
+
+    hue_lo: int = 10
+    hue_hi: int = 165
+    sat_min: int = 90
+    val_min: int = 50
+    min_area_px: int = 4
+    max_area_frac: float = 0.5
+    #: ray-space (or pixel-moment) elongation above which a blob is not one sphere
+    max_elongation: float = 1.25
+    max_elongation_small: float = 1.8
+    small_area_px: int = 40
+    min_solidity: float = 0.88
+    min_fit_points: int = 8
+    #: floor of sigma_px, px: discretisation, shading and background-model error
+    sigma_floor_px: float = 0.12
+    sigma_floor_frac: float = 0.001  # times diameter_px
+
+
+@dataclass
+class DetectorStats:
+    """Counts over the detector's life."""
+
+    images: int = 0
+    detections: int = 0
+    rejected_small: int = 0
+    rejected_large: int = 0
+    rejected_shape: int = 0
+    rejected_edge: int = 0
+    merged_split: int = 0
+    extra: dict = field(default_factory=dict)
+
+
+_K3 = cv2.getStructuringElement(cv2.MORPH_RECT, (3, 3))
+_K3X = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
+
+
+class RedSphereDetector:
+    """Detects red spheres. ``camera``: optional CameraModel (same image size as the frames)
+    for the projection-centre estimate; without it centroids are reported."""
+
+    def __init__(self, camera: CameraLike | None = None, config: DetectorConfig | None = None):
+        self.camera = camera
+        self.cfg = config or DetectorConfig()
+        self.stats = DetectorStats()
+        self._rays: np.ndarray | None = None  # (H, W, 3) unit rays, F_C
+        self._omega: np.ndarray | None = None  # (H, W) solid angle per pixel, sr
+        self._fpx = 1.0
+        if camera is not None:
+            self._prepare(camera)
+
+    def _prepare(self, cam: CameraLike) -> None:
+        W, H = int(cam.width_px), int(cam.height_px)
+        uu, vv = np.meshgrid(np.arange(W, dtype=float), np.arange(H, dtype=float))
+        xy = cam.undistort(np.stack([uu.ravel(), vv.ravel()], axis=1)).reshape(H, W, 2)
+        rays = np.concatenate([np.ones((H, W, 1)), xy], axis=-1)
+        rays /= np.linalg.norm(rays, axis=-1, keepdims=True)
+        du = np.gradient(rays, axis=1)
+        dv = np.gradient(rays, axis=0)
+        self._omega = np.linalg.norm(np.cross(du, dv), axis=-1)
+        self._rays = rays
+        self._fpx = 1.0 / math.sqrt(float(np.median(self._omega)))
+
+    # ------------------------------------------------------------------------------------
+
+    def mask(self, image_bgr: np.ndarray) -> np.ndarray:
+        """(H, W) uint8 0/255 red mask after morphology."""
+        hsv = cv2.cvtColor(image_bgr, cv2.COLOR_BGR2HSV)
+        c = self.cfg
+        m1 = cv2.inRange(hsv, (0, c.sat_min, c.val_min), (c.hue_lo, 255, 255))
+        m2 = cv2.inRange(hsv, (c.hue_hi, c.sat_min, c.val_min), (180, 255, 255))
+        m = cv2.bitwise_or(m1, m2)
+        return cv2.morphologyEx(m, cv2.MORPH_CLOSE, _K3)
+
+    def detect(self, image_bgr: np.ndarray) -> list[Detection]:
+        """Detect red spheres in one (H, W, 3) uint8 BGR image -> detections (any order)."""
+        img = np.asarray(image_bgr)
+        if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
+            raise ValueError(
+                f"detect: need an (H, W, 3) uint8 BGR image, got {img.shape} {img.dtype}"
+            )
+        H, W = img.shape[:2]
+        if self.camera is not None and (W, H) != (self.camera.width_px, self.camera.height_px):
+            raise ValueError(
+                f"detect: image is {W}x{H} but the camera model is "
+                f"{self.camera.width_px}x{self.camera.height_px}"
+            )
+        self.stats.images += 1
+        m = self.mask(img)
+        n, labels, st, _ = cv2.connectedComponentsWithStats(m, connectivity=8)
+        out: list[Detection] = []
+        for k in range(1, n):
+            x, y, w, h, area = (int(v) for v in st[k])
+            if area < self.cfg.min_area_px:
+                self.stats.rejected_small += 1
+                continue
+            if area > self.cfg.max_area_frac * W * H:
+                self.stats.rejected_large += 1
+                continue
+            out.extend(self._blob(img, labels, k, (x, y, w, h), area))
+        self.stats.detections += len(out)
+        return out
+
+    # ------------------------------------------------------------------------------------
+
+    def _blob(self, img, labels, k, bbox, area) -> list[Detection]:
+        H, W = img.shape[:2]
+        x, y, w, h = bbox
+        pad = 3
+        x0, y0 = max(0, x - pad), max(0, y - pad)
+        x1, y1 = min(W, x + w + pad), min(H, y + h + pad)
+        lab = labels[y0:y1, x0:x1]
+        blob = (lab == k).astype(np.uint8)
+        other = (lab != k) & (lab != 0)
+        roi = img[y0:y1, x0:x1].astype(np.float32)
+        d1 = cv2.dilate(blob, _K3)
+        d3 = cv2.dilate(d1, _K3, iterations=2)
+        ring = (d3 > 0) & (d1 == 0) & ~other
+        inner = cv2.erode(blob, _K3X)
+        # Per-pixel coverage c from p - B = a·S - c·B (a = c·shade): shading scales the
+        # sphere colour S but not its direction, so c is unaffected by it. B: ring median,
+        # S: interior median (brightest blob pixel for tiny blobs).
+        if ring.any():
+            bg = np.median(roi[ring], axis=0)
+        else:
+            bg = np.median(roi.reshape(-1, 3), axis=0)
+        if inner.sum() >= 3:
+            sc = np.median(roi[inner > 0], axis=0)
+        else:
+            pts = roi[blob > 0]
+            sc = pts[int(np.argmax(pts[:, 2] - 0.5 * (pts[:, 0] + pts[:, 1])))]
+        A = np.stack([sc, -bg], axis=1).astype(np.float64)  # (3, 2)
+        M = np.linalg.pinv(A)[1]  # row giving c
+        wgt = np.clip((roi - bg) @ M.astype(np.float32), 0.0, 1.0)
+        wgt[(d1 == 0) | other] = 0.0
+        wgt[inner > 0] = 1.0
+        # image noise: robust per-channel spread in the ring, propagated to c
+        if ring.sum() >= 8:
+            rr = roi[ring]
+            sig_ch = 1.4826 * np.median(np.abs(rr - np.median(rr, axis=0)), axis=0)
+        else:
+            sig_ch = np.zeros(3)
+        sig_w = float(np.sqrt(((M * sig_ch) ** 2).sum()))
+        vv, uu = np.mgrid[y0:y1, x0:x1]
+        wsum = float(wgt.sum())
+        cu = float((wgt * uu).sum() / wsum)
+        cv_ = float((wgt * vv).sum() / wsum)
+        edge_band = (wgt > 0) & (inner == 0)
+        var_n = float(
+            (((uu - cu) ** 2 + (vv - cv_) ** 2)[edge_band]).sum() * 0.5 * sig_w**2 / wsum**2
+        )
+        diam = 2.0 * math.sqrt(area / math.pi)
+        floor = self.cfg.sigma_floor_px + self.cfg.sigma_floor_frac * diam
+        sigma = math.sqrt(var_n + floor**2)
+        edge_cut = x == 0 or y == 0 or x + w == W or y + h == H
+        common = dict(area_px=area, bbox=bbox, diameter_px=diam)
+
+        if edge_cut:
+            d = self._fit_boundary(blob, (x0, y0), (W, H), None)
+            if d is None:
+                self.stats.rejected_edge += 1
+                return []
+            u, v, s_fit, method = d
+            return [
+                Detection(
+                    u,
+                    v,
+                    math.hypot(sigma, s_fit),
+                    centroid_u_px=cu,
+                    centroid_v_px=cv_,
+                    angular_radius_rad=math.nan,
+                    edge_cut=True,
+                    merged=False,
+                    method=method,
+                    **common,
+                )
+            ]
+
+        elong, solid = self._shape(blob, wgt, uu, vv, (x0, y0))
+        small = area < self.cfg.small_area_px
+        lim = self.cfg.max_elongation_small if small else self.cfg.max_elongation
+        if elong > lim or (not small and solid < self.cfg.min_solidity):
+            parts = self._split(blob, (x0, y0), (W, H))
+            if not parts:
+                self.stats.rejected_shape += 1
+                return []
+            self.stats.merged_split += 1
+            return [
+                Detection(
+                    u,
+                    v,
+                    math.hypot(sigma, s_fit),
+                    area_px=a,
+                    bbox=bb,
+                    diameter_px=dm,
+                    centroid_u_px=cu_p,
+                    centroid_v_px=cv_p,
+                    angular_radius_rad=math.nan,
+                    edge_cut=False,
+                    merged=True,
+                    method=method,
+                )
+                for (u, v, s_fit, method, a, bb, dm, cu_p, cv_p) in parts
+            ]
+
+        if self._rays is None:
+            return [
+                Detection(
+                    cu,
+                    cv_,
+                    sigma,
+                    centroid_u_px=cu,
+                    centroid_v_px=cv_,
+                    angular_radius_rad=math.nan,
+                    edge_cut=False,
+                    merged=False,
+                    method="pixel_centroid",
+                    **common,
+                )
+            ]
+        rays = self._rays[y0:y1, x0:x1]
+        wo = wgt * self._omega[y0:y1, x0:x1]
+        mvec = (rays * wo[..., None]).reshape(-1, 3).sum(axis=0)
+        c_hat = mvec / np.linalg.norm(mvec)
+        uv = self.camera.project(c_hat[None, :])[0]  # type: ignore[union-attr]
+        omega = float(wo.sum())
+        alpha = math.acos(max(-1.0, 1.0 - omega / (2.0 * math.pi)))
+        return [
+            Detection(
+                float(uv[0]),
+                float(uv[1]),
+                sigma,
+                centroid_u_px=cu,
+                centroid_v_px=cv_,
+                angular_radius_rad=alpha,
+                edge_cut=False,
+                merged=False,
+                method="ray_centroid",
+                **common,
+            )
+        ]
+
+    def _shape(self, blob, wgt, uu, vv, org) -> tuple[float, float]:
+        """(elongation, solidity) of a blob: elongation in ray space with a camera, else of
+        the pixel second moments corrected for the expected off-axis stretch."""
+        sel = wgt > 0
+        if self._rays is not None:
+            x0, y0 = org
+            hh, ww = blob.shape
+            r = self._rays[y0 : y0 + hh, x0 : x0 + ww][sel]
+            wv = wgt[sel] * self._omega[y0 : y0 + hh, x0 : x0 + ww][sel]
+            c = (r * wv[:, None]).sum(axis=0)
+            c /= np.linalg.norm(c)
+            a = np.cross(c, [0.0, 0.0, 1.0] if abs(c[2]) < 0.9 else [0.0, 1.0, 0.0])
+            a /= np.linalg.norm(a)
+            b = np.cross(c, a)
+            p = np.stack([r @ a, r @ b], axis=1)
+        else:
+            p = np.stack([uu[sel], vv[sel]], axis=1).astype(float)
+            wv = wgt[sel]
+        mu = (p * wv[:, None]).sum(axis=0) / wv.sum()
+        q = p - mu
+        cov = (q * wv[:, None]).T @ q / wv.sum()
+        ev = np.linalg.eigvalsh(cov)
+        elong = math.sqrt(ev[1] / max(ev[0], 1e-18))
+        cnts, _ = cv2.findContours(blob, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+        hull = cv2.convexHull(np.vstack(cnts))
+        ha = cv2.contourArea(hull)
+        solid = float(blob.sum()) / max(ha + 0.5 * cv2.arcLength(hull, True) + 1.0, 1.0)
+        return elong, solid
+
+    def _boundary_points(self, part: np.ndarray, exclude: np.ndarray, org, size) -> np.ndarray:
+        """Pixel coords (N, 2) of part's boundary pixels that touch the background, not the
+        image border and not ``exclude`` (another part of the same blob)."""
+        W, H = size
+        x0, y0 = org
+        padded = cv2.copyMakeBorder(part, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)
+        er = cv2.erode(padded, _K3X)[1:-1, 1:-1]
+        bnd = (part > 0) & (er == 0)
+        if exclude is not None:
+            near = cv2.dilate(exclude.astype(np.uint8), _K3, iterations=2) > 0
+            bnd &= ~near
+        ys, xs = np.nonzero(bnd)
+        xs = xs + x0
+        ys = ys + y0
+        keep = (xs > 0) & (ys > 0) & (xs < W - 1) & (ys < H - 1)
+        return np.stack([xs[keep], ys[keep]], axis=1).astype(float)
+
+    def _fit_boundary(self, part, org, size, exclude):
+        """Fit the sphere's outline to the free boundary -> (u, v, sigma_fit_px, method) or None."""
+        pts = self._boundary_points(part, exclude, org, size)
+        if len(pts) < self.cfg.min_fit_points:
+            return None
+        ext = pts.max(axis=0) - pts.min(axis=0)
+        if max(ext) < 3:
+            return None
+        if self._rays is not None:
+            P = self._rays[pts[:, 1].astype(int), pts[:, 0].astype(int)]
+            n, *_ = np.linalg.lstsq(P, np.ones(len(P)), rcond=None)
+            res = P @ n - 1.0
+            dof = max(len(P) - 3, 1)
+            s2 = max(float(res @ res) / dof, (0.3 / self._fpx) ** 2 * float(n @ n))
+            cov = s2 * np.linalg.inv(P.T @ P)
+            nn = float(np.linalg.norm(n))
+            if nn <= 1.0 or not np.isfinite(nn):
+                return None
+            c_hat = n / nn
+            # centre-direction covariance: components of cov perpendicular to c_hat / |n|
+            Pp = np.eye(3) - np.outer(c_hat, c_hat)
+            cperp = Pp @ cov @ Pp / nn**2
+            sig = self._fpx * math.sqrt(max(float(np.trace(cperp)) / 2.0, 0.0))
+            if c_hat[0] <= 1e-3:
+                return None
+            uv = self.camera.project(c_hat[None, :])[0]  # type: ignore[union-attr]
+            return float(uv[0]), float(uv[1]), sig, "cap_fit"
+        # Kasa circle fit in pixels: u^2 + v^2 + D u + E v + F = 0
+        A = np.column_stack([pts, np.ones(len(pts))])
+        b = -(pts**2).sum(axis=1)
+        sol, *_ = np.linalg.lstsq(A, b, rcond=None)
+        uc, vc = -sol[0] / 2, -sol[1] / 2
+        r2 = uc * uc + vc * vc - sol[2]
+        if r2 <= 0:
+            return None
+        res = np.hypot(pts[:, 0] - uc, pts[:, 1] - vc) - math.sqrt(r2)
+        s2 = max(float(res @ res) / max(len(pts) - 3, 1), 0.3**2)
+        cov = s2 * np.linalg.inv(A.T @ A) * 4.0  # d(uc) = -dD/2 but residual in r units ~ 2r
+        sig = math.sqrt(max((cov[0, 0] + cov[1, 1]) / 8.0, 0.0)) * math.sqrt(r2)
+        return float(uc), float(vc), sig, "circle_fit"
+
+    def _split(self, blob, org, size):
+        """Split a blob of touching spheres at its distance-transform peaks; fit each part to
+        its own free boundary. Returns a list of per-part tuples, or [] if not splittable."""
+        dt = cv2.distanceTransform(blob, cv2.DIST_L2, 5)
+        dmax = float(dt.max())
+        if dmax < 2.0:
+            return []
+        mx = cv2.dilate(dt, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5)))
+        pk = ((dt >= mx - 1e-4) & (dt >= 0.5 * dmax) & (dt >= 2.0)).astype(np.uint8)
+        n, lab = cv2.connectedComponents(pk, connectivity=8)
+        peaks = []
+        for i in range(1, n):
+            ys, xs = np.nonzero(lab == i)
+            j = int(np.argmax(dt[ys, xs]))
+            peaks.append((float(xs[j]), float(ys[j]), float(dt[ys[j], xs[j]])))
+        # merge peaks lying inside another peak's inscribed circle
+        peaks.sort(key=lambda p: -p[2])
+        kept: list[tuple[float, float, float]] = []
+        for p in peaks:
+            if all(math.hypot(p[0] - q[0], p[1] - q[1]) > max(q[2], 2.0) for q in kept):
+                kept.append(p)
+        if len(kept) < 2:
+            return []
+        ys, xs = np.nonzero(blob)
+        score = np.stack([np.hypot(xs - p[0], ys - p[1]) - p[2] for p in kept], axis=1)
+        owner = np.argmin(score, axis=1)
+        out = []
+        x0, y0 = org
+        for i in range(len(kept)):
+            part = np.zeros_like(blob)
+            part[ys[owner == i], xs[owner == i]] = 1
+            rest = (blob > 0) & (part == 0)
+            d = self._fit_boundary(part, org, size, rest)
+            if d is None:
+                continue
+            a = int(part.sum())
+            py, px = np.nonzero(part)
+            bb = (int(px.min() + x0), int(py.min() + y0), int(np.ptp(px) + 1), int(np.ptp(py) + 1))
+            out.append(
+                (
+                    *d,
+                    a,
+                    bb,
+                    2.0 * math.sqrt(a / math.pi),
+                    float(px.mean() + x0),
+                    float(py.mean() + y0),
+                )
+            )
+        return out
+
+
+__all__ = ["CameraLike", "Detection", "DetectorConfig", "DetectorStats", "RedSphereDetector"]

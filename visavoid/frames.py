@@ -1,0 +1,211 @@
+"""Frame sources: where the companion's images come from, behind one small interface.
+
+* :class:`SimStreamSource` receives the simulator's JPEG-over-UDP stream
+  (``mavlink_bridge.framestream``); each frame carries its capture time on the vehicle clock.
+* :class:`VideoCaptureSource` wraps ``cv2.VideoCapture`` for a real camera (device index),
+  a video file or a URL. Timestamps: for files, the media position (CAP_PROP_POS_MSEC) plus
+  ``time_offset_usec``; for devices and streams, the ``clock_usec`` callable at the moment the
+  frame was grabbed (pass a vehicle-clock estimate, e.g. from TIMESYNC, to put real frames on
+  the vehicle clock; the default is the local monotonic clock).
+
+Both implement :class:`FrameSource`: ``read(timeout_s)`` returns the next :class:`Frame` or
+None when nothing arrived within the timeout, so the companion is never blocked forever.
+"""
+
+from __future__ import annotations
+
+import math
+import socket
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Protocol
+
+import cv2
+import numpy as np
+
+from mavlink_bridge.framestream import Encoding, Reassembler, StreamStats
+
+DEFAULT_FRAME_PORT = 5600
+_RECV_BYTES = 65536
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One image. image_bgr: (H, W, 3) uint8. time_usec: capture time, us (vehicle clock for
+    the sim stream; see the module docstring for VideoCapture). seq: frame counter (sender's
+    for the stream, 0-based read count for VideoCapture). source: a short description."""
+
+    image_bgr: np.ndarray
+    time_usec: int
+    seq: int
+    source: str
+
+
+class FrameSource(Protocol):
+    """Anything that yields timestamped frames."""
+
+    def read(self, timeout_s: float) -> Frame | None:
+        """Next frame, or None if none arrived within ``timeout_s`` (s, >= 0) or the source
+        has ended. Never blocks longer than about ``timeout_s``."""
+        ...
+
+    def close(self) -> None:
+        """Release the device/socket."""
+        ...
+
+
+class SimStreamSource:
+    """Receives the simulator's frame stream on UDP ``bind`` = (host, port); port 0 lets the
+    OS choose (see :attr:`address`). Bad datagrams are dropped and counted in :attr:`stats`
+    (a :class:`~mavlink_bridge.framestream.StreamStats`); frames come out in sequence order,
+    the newest complete frame winning over older incomplete ones."""
+
+    def __init__(
+        self,
+        bind: tuple[str, int] = ("127.0.0.1", DEFAULT_FRAME_PORT),
+        partial_timeout_s: float = 1.0,
+        rcvbuf_bytes: int = 4 * 1024 * 1024,
+    ) -> None:
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf_bytes)
+        except OSError:
+            pass
+        try:
+            self.sock.bind(bind)
+        except OSError as e:
+            self.sock.close()
+            raise OSError(f"frame stream: cannot bind UDP {bind[0]}:{bind[1]}: {e}") from None
+        self._reasm = Reassembler(partial_timeout_s=partial_timeout_s)
+        self.size_mismatch = 0
+
+    @property
+    def address(self) -> tuple[str, int]:
+        """The bound (host, port)."""
+        return self.sock.getsockname()
+
+    @property
+    def stats(self) -> StreamStats:
+        """Drop/delivery counters (decode failures are in ``decode_errors``)."""
+        return self._reasm.stats
+
+    def read(self, timeout_s: float) -> Frame | None:
+        """Next complete, decodable frame, or None after ``timeout_s`` seconds."""
+        if not timeout_s >= 0 or not math.isfinite(timeout_s):
+            raise ValueError(f"timeout_s must be a finite number >= 0, got {timeout_s}")
+        deadline = time.monotonic() + timeout_s
+        while True:
+            remaining = deadline - time.monotonic()
+            try:
+                if remaining <= 0:
+                    self.sock.setblocking(False)
+                else:
+                    self.sock.settimeout(remaining)
+                data = self.sock.recv(_RECV_BYTES)
+            except (BlockingIOError, TimeoutError, InterruptedError):
+                return None
+            except OSError:  # e.g. ICMP errors surfacing on some platforms: keep going
+                if time.monotonic() >= deadline:
+                    return None
+                continue
+            ef = self._reasm.feed(data)
+            if ef is None:
+                continue
+            img = self._decode(ef.payload, ef.encoding)
+            if img is None or img.shape[1] != ef.width_px or img.shape[0] != ef.height_px:
+                self.stats.decode_errors += 1
+                continue
+            return Frame(img, ef.time_usec, ef.seq, "sim-stream")
+
+    @staticmethod
+    def _decode(payload: bytes, encoding: int) -> np.ndarray | None:
+        if encoding not in (Encoding.JPEG, Encoding.PNG):
+            return None
+        buf = np.frombuffer(payload, np.uint8)
+        try:
+            img = cv2.imdecode(buf, cv2.IMREAD_COLOR)
+        except cv2.error:
+            return None
+        return img
+
+    def close(self) -> None:
+        """Close the socket."""
+        self.sock.close()
+
+    def __enter__(self) -> SimStreamSource:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def _monotonic_usec() -> int:
+    return time.monotonic_ns() // 1000
+
+
+class VideoCaptureSource:
+    """Frames from ``cv2.VideoCapture(source)``: an int device index, a file path or a URL.
+
+    Files are timestamped by their media position; live sources by ``clock_usec()`` at grab
+    time. A live source that delivers nothing is retried until ``timeout_s`` passes; a file
+    that has ended returns None (and :attr:`ended` becomes True).
+    """
+
+    def __init__(
+        self,
+        source: int | str,
+        clock_usec: Callable[[], int] = _monotonic_usec,
+        time_offset_usec: int = 0,
+    ) -> None:
+        self.source = source
+        self.cap = cv2.VideoCapture(source)
+        if not self.cap.isOpened():
+            self.cap.release()
+            raise OSError(f"VideoCapture: cannot open {source!r}")
+        self.is_file = isinstance(source, str) and "://" not in source
+        self.clock_usec = clock_usec
+        self.time_offset_usec = int(time_offset_usec)
+        self.ended = False
+        self._n = 0
+
+    def read(self, timeout_s: float) -> Frame | None:
+        """Next frame or None (end of file, or nothing from a live source within timeout_s).
+
+        Note: OpenCV's own read may block for a device's frame period; the timeout bounds
+        the retries, not a single OpenCV call."""
+        if self.ended:
+            return None
+        deadline = time.monotonic() + max(0.0, float(timeout_s))
+        while True:
+            ok = self.cap.grab()
+            if ok:
+                t = self.clock_usec()
+                ok, img = self.cap.retrieve()
+                if ok and img is not None:
+                    if self.is_file:
+                        t = round(self.cap.get(cv2.CAP_PROP_POS_MSEC) * 1000.0)
+                    if img.ndim == 2:
+                        img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+                    f = Frame(img, int(t) + self.time_offset_usec, self._n, str(self.source))
+                    self._n += 1
+                    return f
+            if self.is_file:
+                self.ended = True
+                return None
+            if time.monotonic() >= deadline:
+                return None
+            time.sleep(0.002)
+
+    def close(self) -> None:
+        """Release the capture."""
+        self.cap.release()
+
+    def __enter__(self) -> VideoCaptureSource:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+__all__ = ["DEFAULT_FRAME_PORT", "Frame", "FrameSource", "SimStreamSource", "VideoCaptureSource"]
