@@ -282,12 +282,13 @@ class HighresImu:
 
 @dataclass(frozen=True)
 class Odometry:
-    """ODOMETRY (frame LOCAL_NED, child BODY_FRD): pose in F_L, velocity in F_L."""
+    """ODOMETRY (frame LOCAL_NED, child BODY_FRD): pose in F_L; velocity in the child
+    frame (body FRD) as the MAVLink spec defines it."""
 
     time_usec: int
     position_ned_m: Vec3
     q_LB: tuple[float, float, float, float]
-    velocity_ned_m_s: Vec3
+    velocity_frd_m_s: Vec3
     rates_frd_rad_s: Vec3
 
 

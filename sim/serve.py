@@ -1,0 +1,485 @@
+"""``visavoid-sim serve SCENARIO [--realtime | --lockstep]``: the vehicle as a SITL.
+
+Starts the scenario's vehicle (JSBSim or point mass) and the PX4-style autopilot shim
+(:mod:`sim.shim`) and serves MAVLink 2 on UDP like PX4 SITL:
+
+* offboard link (companion, MAVSDK): binds 14580, sends to 127.0.0.1:14540;
+* GCS link (QGC, MAVProxy): binds 18570, sends to 127.0.0.1:14550;
+
+each replying to the source of the first valid packet it receives. Camera frames
+(the renderer, :mod:`sim.camera_sim`) go as JPEG over UDP to 127.0.0.1:5600 at
+``scenario.camera.rate_hz`` of sim time. All ports are options, so tests and
+parallel runs can stay off the defaults.
+
+Time (DESIGN.md "Lockstep and real time"): one sim clock; every MAVLink stamp and
+every frame's capture time is on it.
+
+* ``--realtime``: the sim paces itself to the wall clock; nothing waits.
+* ``--lockstep``: the sim stays at t = 0 (sending heartbeats once a second) until
+  the first MAVLink packet arrives on the offboard link (``--start-timeout-s``;
+  after it the sim starts anyway, logged). After each camera frame captured at t it
+  does not advance until a SET_POSITION_TARGET_LOCAL_NED with time_boot_ms >= t has
+  arrived, or ``lockstep_timeout_s`` of wall time has passed (a logged, counted
+  lockstep stall). Between frames it runs as fast as it can.
+
+A setpoint takes effect ``latency_s`` of sim time after its stamp (scenario
+``sim.latency_s``, ``--latency-s`` overrides). Ctrl-C / SIGTERM stop cleanly.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import select
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from mavlink_bridge import px4
+from mavlink_bridge.link import MavUdp, SigningConfig, load_signing_key, parse_host_port
+from sim.scenario import Scenario, ScenarioError, load_scenario
+from sim.shim import LOSS_ACTIONS, AutopilotShim, ShimConfig
+from sim.vehicle import Vehicle, VehicleTruth
+
+US_PER_S = 1_000_000
+US_PER_MS = 1000
+START_HEARTBEAT_PERIOD_S = 1.0
+
+
+class FrameSink(Protocol):
+    """Called by the serve loop at each camera frame time (sim clock)."""
+
+    def on_frame(self, seq: int, time_usec: int, truth: VehicleTruth) -> None:
+        """Render/send frame ``seq`` captured at ``time_usec`` (vehicle clock, µs)."""
+
+    def close(self) -> None:
+        """Release resources."""
+
+
+class CameraFrameSink:
+    """The real camera: :class:`sim.camera_sim.SimCamera` + ``FrameSender`` to ``addr``."""
+
+    def __init__(self, scenario: Scenario, addr: tuple[str, int], rng: np.random.Generator):
+        from sim.camera_sim import FrameSender, SimCamera
+
+        self.cam = SimCamera(scenario, rng)
+        self.sender = FrameSender(addr)
+        self.quality = scenario.camera.jpeg_quality
+        self.errors = 0
+
+    def on_frame(self, seq: int, time_usec: int, truth: VehicleTruth) -> None:
+        """Render the frame for ``truth`` and send it; send errors are counted."""
+        frame = self.cam.render(truth)
+        try:
+            self.sender.send(seq, frame.time_usec, frame.image_bgr, self.quality)
+        except OSError:
+            self.errors += 1
+
+    def close(self) -> None:
+        """Close the sender's socket."""
+        self.sender.close()
+
+
+@dataclass(frozen=True)
+class ServeOptions:
+    """How to serve. Ports 0 = OS-assigned; gcs_bind_port None = no GCS link.
+
+    latency_s / lockstep_timeout_s: None = the scenario's value.
+    duration_s: stop after this much sim time (None: run until stopped).
+    speed: real-time factor for --realtime pacing (1 = wall clock).
+    """
+
+    lockstep: bool
+    bind_host: str = "127.0.0.1"
+    offboard_bind_port: int = 14580
+    offboard_remote: tuple[str, int] = ("127.0.0.1", 14540)
+    gcs_bind_port: int | None = 18570
+    gcs_remote: tuple[str, int] = ("127.0.0.1", 14550)
+    latency_s: float | None = None
+    lockstep_timeout_s: float | None = None
+    start_timeout_s: float = 60.0
+    duration_s: float | None = None
+    com_of_loss_t_s: float = 1.0
+    loss_action: str = "hold"
+    signing_key: bytes | None = None
+    speed: float = 1.0
+
+
+@dataclass
+class ServeStats:
+    """What a run did: steps, sim and wall time, frames, lockstep stalls and waits."""
+
+    steps: int = 0
+    sim_time_s: float = 0.0
+    wall_s: float = 0.0
+    frames: int = 0
+    lockstep_stalls: int = 0
+    lockstep_wait_s: float = 0.0
+    started: bool = False
+    start_wait_s: float = 0.0
+
+
+class Server:
+    """Vehicle + shim + links + frame schedule; :meth:`run` is the loop.
+
+    vehicle: built with ``sim.vehicles.make_vehicle(scenario)`` when None.
+    frame_sink: None = no camera.
+    """
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        options: ServeOptions,
+        *,
+        vehicle: Vehicle | None = None,
+        frame_sink: FrameSink | None = None,
+        log: Callable[[str], None] | None = None,
+    ):
+        self.scenario = scenario
+        self.opt = options
+        self.log = log or (lambda s: print(s, file=sys.stderr, flush=True))
+        if vehicle is None:
+            from sim.vehicles import make_vehicle
+
+            vehicle = make_vehicle(scenario)
+        self.vehicle = vehicle
+        self.frame_sink = frame_sink
+        signing = SigningConfig(options.signing_key) if options.signing_key else None
+        self.offboard = MavUdp(
+            f"udpin:{options.bind_host}:{options.offboard_bind_port}",
+            source_system=1,
+            source_component=px4.MAV_COMP_ID_AUTOPILOT1,
+            initial_peer=options.offboard_remote,
+            lock_peer=True,
+            signing=signing,
+        )
+        links = {"offboard": self.offboard}
+        self.gcs: MavUdp | None = None
+        if options.gcs_bind_port is not None:
+            self.gcs = MavUdp(
+                f"udpin:{options.bind_host}:{options.gcs_bind_port}",
+                source_system=1,
+                source_component=px4.MAV_COMP_ID_AUTOPILOT1,
+                initial_peer=options.gcs_remote,
+                lock_peer=True,
+                signing=signing,
+            )
+            links["gcs"] = self.gcs
+        self.links = links
+        latency = scenario.sim.latency_s if options.latency_s is None else options.latency_s
+        self.lockstep_timeout_s = (
+            scenario.sim.lockstep_timeout_s
+            if options.lockstep_timeout_s is None
+            else options.lockstep_timeout_s
+        )
+        cfg = ShimConfig(
+            home=scenario.home,
+            mav_type=px4.MAV_TYPES[scenario.mav_type],
+            com_of_loss_t_s=options.com_of_loss_t_s,
+            loss_action=options.loss_action,
+            latency_s=latency,
+        )
+        self.shim = AutopilotShim(
+            self.vehicle, cfg, links, airborne_start=scenario.start.airborne, log=self.log
+        )
+        self.stats = ServeStats()
+        self.frame_period_s = 1.0 / scenario.camera.rate_hz
+        self.dt = 1.0 / self.vehicle.physics_hz
+        self._stop = threading.Event()
+        self.step_hook: Callable[[VehicleTruth], None] | None = None
+
+    # ---- addresses ----------------------------------------------------------------
+    def describe(self) -> str:
+        """Where to connect, one line per link."""
+        ob = self.offboard.local_address
+        rem = self.opt.offboard_remote
+        mode = "lockstep" if self.opt.lockstep else "real time"
+        lines = [
+            f"visavoid-sim serve: scenario {self.scenario.name!r} "
+            f"({self.scenario.vehicle_model}, {self.scenario.mav_type}), {mode}, "
+            f"physics {self.vehicle.physics_hz:g} Hz, start mode {self.shim.mode.name}",
+            f"  offboard link: bound {ob[0]}:{ob[1]}, sending to {rem[0]}:{rem[1]} "
+            f"(companion: udpin:0.0.0.0:{rem[1]}; MAVSDK: udpin://0.0.0.0:{rem[1]})",
+        ]
+        if self.gcs is not None:
+            g, gr = self.gcs.local_address, self.opt.gcs_remote
+            lines.append(
+                f"  GCS link: bound {g[0]}:{g[1]}, sending to {gr[0]}:{gr[1]} "
+                f"(MAVProxy: --master=udpin:0.0.0.0:{gr[1]})"
+            )
+        if self.frame_sink is not None:
+            lines.append(f"  camera: frames at {self.scenario.camera.rate_hz:g} Hz (sim time)")
+        else:
+            lines.append("  camera: off")
+        return "\n".join(lines)
+
+    def stop(self) -> None:
+        """Ask the loop to end (thread- and signal-safe)."""
+        self._stop.set()
+
+    # ---- I/O ------------------------------------------------------------------------
+    def _fds(self) -> list[MavUdp]:
+        return list(self.links.values())
+
+    def service(self) -> int:
+        """Handle every pending message on every link; returns how many."""
+        n = 0
+        for name, link in self.links.items():
+            for m in link.poll():
+                self.shim.handle(name, m)
+                n += 1
+        return n
+
+    def _wait_io(self, timeout_s: float) -> None:
+        if timeout_s > 0:
+            try:
+                select.select(self._fds(), [], [], timeout_s)
+            except (InterruptedError, ValueError, OSError):
+                pass
+        self.service()
+
+    # ---- the loop -------------------------------------------------------------------
+    def _wait_start(self) -> None:
+        t0 = time.monotonic()
+        next_hb = t0
+        while not self._stop.is_set():
+            now = time.monotonic()
+            if self.offboard.stats.messages_in > 0:
+                self.stats.started = True
+                break
+            if now - t0 > self.opt.start_timeout_s:
+                self.log(
+                    f"lockstep: no MAVLink packet on the offboard link after "
+                    f"{self.opt.start_timeout_s:g} s; starting anyway"
+                )
+                break
+            if now >= next_hb:
+                for link in self.links.values():
+                    link.send(self.shim.heartbeat())
+                next_hb = now + START_HEARTBEAT_PERIOD_S
+            self._wait_io(min(0.05, max(0.0, next_hb - time.monotonic())))
+        self.stats.start_wait_s = time.monotonic() - t0
+
+    def _lockstep_wait(self, frame_usec: int) -> None:
+        need_ms = frame_usec // US_PER_MS
+        t0 = time.monotonic()
+        deadline = t0 + self.lockstep_timeout_s
+        self.service()
+        while self.shim.last_sp_stamp_ms < need_ms and not self._stop.is_set():
+            left = deadline - time.monotonic()
+            if left <= 0:
+                self.stats.lockstep_stalls += 1
+                self.log(
+                    f"lockstep stall #{self.stats.lockstep_stalls}: no setpoint with "
+                    f"time_boot_ms >= {need_ms} within {self.lockstep_timeout_s:g} s "
+                    f"(newest {self.shim.last_sp_stamp_ms})"
+                )
+                break
+            self._wait_io(min(left, 0.05))
+        self.stats.lockstep_wait_s += time.monotonic() - t0
+
+    def run(self) -> ServeStats:
+        """Serve until stopped (or duration_s of sim time); returns the stats."""
+        wall_start = time.monotonic()
+        truth = self.vehicle.truth()
+        t_start = truth.time_s
+        self.shim.after_step(truth)  # t = 0 streams (heartbeat first)
+        if self.opt.lockstep:
+            self._wait_start()
+        else:
+            self.stats.started = True
+        next_frame_s = t_start
+        seq = 0
+        wall0 = time.monotonic()
+        speed = self.opt.speed
+        eps = 1e-6
+        try:
+            while not self._stop.is_set():
+                self.service()
+                if self.frame_sink is not None or self.opt.lockstep:
+                    if truth.time_s + eps >= next_frame_s:
+                        usec = round(truth.time_s * US_PER_S)
+                        if self.frame_sink is not None:
+                            self.frame_sink.on_frame(seq, usec, truth)
+                        self.stats.frames += 1
+                        seq += 1
+                        next_frame_s = t_start + seq * self.frame_period_s
+                        if self.opt.lockstep:
+                            self._lockstep_wait(usec)
+                            if self._stop.is_set():
+                                break
+                self.shim.before_step()
+                truth = self.vehicle.step()
+                self.shim.after_step(truth)
+                if self.step_hook is not None:
+                    self.step_hook(truth)
+                self.stats.steps += 1
+                self.stats.sim_time_s = truth.time_s - t_start
+                if self.opt.duration_s is not None and self.stats.sim_time_s >= (
+                    self.opt.duration_s - eps
+                ):
+                    break
+                if not self.opt.lockstep:
+                    target = wall0 + self.stats.sim_time_s / speed
+                    while not self._stop.is_set():
+                        left = target - time.monotonic()
+                        if left <= 0:
+                            break
+                        self._wait_io(left)
+        finally:
+            self.stats.wall_s = time.monotonic() - wall_start
+        return self.stats
+
+    def close(self) -> None:
+        """Close links and the frame sink."""
+        for link in self.links.values():
+            link.close()
+        if self.frame_sink is not None:
+            self.frame_sink.close()
+
+    def summary(self) -> str:
+        """One-paragraph account of the run (counters of shim, links, lockstep)."""
+        c, s = self.shim.counters, self.stats
+        rtf = s.sim_time_s / s.wall_s if s.wall_s > 0 else math.nan
+        link_txt = "; ".join(
+            f"{n}: in {lk.stats.messages_in} msgs/{lk.stats.datagrams_in} datagrams, "
+            f"bad {lk.stats.bad_data}, unsigned rejected {lk.stats.unsigned_rejected}, "
+            f"bad signature {lk.stats.bad_signature}, out {lk.stats.messages_out}"
+            for n, lk in self.links.items()
+        )
+        return (
+            f"serve done: sim {s.sim_time_s:.2f} s in {s.wall_s:.2f} s wall "
+            f"(x{rtf:.2f}), {s.steps} steps, {s.frames} frames, "
+            f"{s.lockstep_stalls} lockstep stalls; setpoints accepted {c.setpoints_accepted}, "
+            f"rejected {c.setpoints_rejected}, wrong target {c.setpoints_wrong_target}; "
+            f"commands {c.commands}; offboard losses {c.offboard_losses}; {link_txt}"
+        )
+
+
+def _host_port(s: str) -> tuple[str, int]:
+    try:
+        return parse_host_port(s)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
+def _port(s: str) -> int:
+    if not s.isdigit() or not 0 <= int(s) <= 65535:
+        raise argparse.ArgumentTypeError(f"port must be 0..65535, got {s!r}")
+    return int(s)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``serve`` command line."""
+    ap = argparse.ArgumentParser(
+        prog="visavoid-sim serve",
+        description="Run a scenario's vehicle and the PX4-style autopilot shim (MAVLink 2/UDP).",
+    )
+    ap.add_argument("scenario", help="built-in name (e.g. paper) or a .toml path")
+    g = ap.add_mutually_exclusive_group()
+    g.add_argument("--realtime", action="store_true", help="pace to the wall clock")
+    g.add_argument("--lockstep", action="store_true", help="wait for the companion per frame")
+    ap.add_argument("--bind-host", default="127.0.0.1", help="address the links bind to")
+    ap.add_argument("--offboard-port", type=_port, default=14580, help="offboard bind port")
+    ap.add_argument(
+        "--offboard-to",
+        type=_host_port,
+        default=("127.0.0.1", 14540),
+        help="where the offboard link sends until a client speaks (HOST:PORT)",
+    )
+    ap.add_argument("--gcs-port", type=_port, default=18570, help="GCS bind port")
+    ap.add_argument("--gcs-to", type=_host_port, default=("127.0.0.1", 14550), help="GCS target")
+    ap.add_argument("--no-gcs", action="store_true", help="no GCS link")
+    ap.add_argument(
+        "--camera-to", type=_host_port, default=("127.0.0.1", 5600), help="frame stream target"
+    )
+    ap.add_argument("--no-camera", action="store_true", help="do not render or send frames")
+    ap.add_argument("--latency-s", type=float, help="setpoint latency, sim s (default: scenario)")
+    ap.add_argument("--lockstep-timeout-s", type=float, help="wall s per frame before a stall")
+    ap.add_argument("--start-timeout-s", type=float, default=60.0, help="lockstep start wait")
+    ap.add_argument("--duration-s", type=float, help="stop after this sim time (default: never)")
+    ap.add_argument("--com-of-loss-t", type=float, default=1.0, help="offboard loss timeout, s")
+    ap.add_argument("--loss-action", choices=sorted(LOSS_ACTIONS), default="hold")
+    ap.add_argument("--signing-key", help="file with a MAVLink 2 signing key (64 hex digits)")
+    ap.add_argument("--vehicle-model", choices=("jsbsim", "point_mass"), help="override model")
+    ap.add_argument("--speed", type=float, default=1.0, help="real-time factor (--realtime)")
+    return ap
+
+
+def options_from_args(args: argparse.Namespace, scenario: Scenario) -> ServeOptions:
+    """argparse result -> ServeOptions (lockstep default: the scenario's sim.lockstep)."""
+    lockstep = scenario.sim.lockstep if not (args.realtime or args.lockstep) else args.lockstep
+    for name in ("latency_s", "lockstep_timeout_s", "duration_s"):
+        v = getattr(args, name)
+        if v is not None and not (math.isfinite(v) and v >= 0):
+            raise ValueError(f"--{name.replace('_', '-')} must be a finite number >= 0, got {v}")
+    for name in ("com_of_loss_t", "start_timeout_s", "speed"):
+        v = getattr(args, name)
+        if not (math.isfinite(v) and v > 0):
+            raise ValueError(f"--{name.replace('_', '-')} must be > 0, got {v}")
+    return ServeOptions(
+        lockstep=lockstep,
+        bind_host=args.bind_host,
+        offboard_bind_port=args.offboard_port,
+        offboard_remote=args.offboard_to,
+        gcs_bind_port=None if args.no_gcs else args.gcs_port,
+        gcs_remote=args.gcs_to,
+        latency_s=args.latency_s,
+        lockstep_timeout_s=args.lockstep_timeout_s,
+        start_timeout_s=args.start_timeout_s,
+        duration_s=args.duration_s,
+        com_of_loss_t_s=args.com_of_loss_t,
+        loss_action=args.loss_action,
+        signing_key=load_signing_key(args.signing_key) if args.signing_key else None,
+        speed=args.speed,
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``visavoid-sim serve``; returns the exit code (0 after a clean stop)."""
+    args = build_parser().parse_args(argv)
+    try:
+        scenario = load_scenario(args.scenario)
+        if args.vehicle_model:
+            scenario = dataclasses.replace(scenario, vehicle_model=args.vehicle_model)
+        opts = options_from_args(args, scenario)
+    except (ScenarioError, ValueError) as e:
+        print(f"visavoid-sim serve: {e}", file=sys.stderr)
+        return 2
+    sink = None
+    if not args.no_camera:
+        sink = CameraFrameSink(scenario, args.camera_to, np.random.default_rng(scenario.seed))
+    try:
+        server = Server(scenario, opts, frame_sink=sink)
+    except OSError as e:
+        print(f"visavoid-sim serve: cannot bind: {e}", file=sys.stderr)
+        if sink is not None:
+            sink.close()
+        return 1
+    print(server.describe(), flush=True)
+    if sink is not None:
+        print(f"  camera frames to {args.camera_to[0]}:{args.camera_to[1]}", flush=True)
+
+    def on_signal(signum, _frame):
+        server.stop()
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        server.run()
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+        server.close()
+    print(server.summary(), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,758 @@
+"""PX4-style autopilot shim: the vehicle side of MAVLink, on the sim clock.
+
+What it does, following PX4 (DESIGN.md "MAVLink interface"):
+
+* HEARTBEAT 1 Hz from sysid/compid 1/1: autopilot PX4 (12), type from the scenario,
+  base_mode/custom_mode of the current mode, system_status STANDBY / ACTIVE /
+  CRITICAL (failsafe).
+* Modes: POSCTL and AUTO.LOITER (both: position hold), OFFBOARD, AUTO.TAKEOFF,
+  AUTO.LAND. Manual-input modes (MANUAL, STABILIZED, ACRO, ALTCTL) and AUTO.MISSION /
+  AUTO.RTL / AUTO.READY are refused with TEMPORARILY_REJECTED and a STATUSTEXT (no
+  RC, no mission), as PX4 refuses them without RC/mission.
+* Start mode (decision): a ground start is disarmed in AUTO.LOITER; an airborne
+  start is armed in POSCTL — a pilot cruising in position mode: the vehicle keeps
+  its start velocity until a client switches mode (Hold stops it; OFFBOARD flies
+  setpoints).
+* Arming (COMPONENT_ARM_DISARM): arming is accepted (already armed: accepted, no
+  change); disarming in the air is TEMPORARILY_REJECTED unless forced (21196).
+* OFFBOARD: entry needs the newest valid SET_POSITION_TARGET_LOCAL_NED to be younger
+  than COM_OF_LOSS_T (sim time), else TEMPORARILY_REJECTED. In OFFBOARD, a stream gap
+  longer than COM_OF_LOSS_T switches to the loss action (default Hold = AUTO.LOITER;
+  ``posctl`` and ``land`` selectable), flags failsafe (system_status CRITICAL until
+  the next accepted mode change) and says so in a STATUSTEXT.
+* Setpoints: validated by :func:`mavlink_bridge.messages.decode_setpoint`. Rejected
+  ones (NaN/inf/absurd fields, FORCE, unsupported frame, bad type_mask) are never
+  flown, are not proof of life, and raise a (rate-limited) STATUSTEXT; ones for
+  another system/component are silently ignored (counted), as PX4 does. BODY_NED
+  setpoints are rotated by the current heading (position = offset from the current
+  position) into F_L.
+* Latency: a setpoint takes effect at sim time ``min(stamp, now) + latency_s`` (never
+  before it arrived): ``stamp`` is its time_boot_ms on the vehicle clock; stamps from
+  a client on another clock (later than now) are taken as "now".
+* Commands answered with COMMAND_ACK: ARM_DISARM, DO_SET_MODE (and the SET_MODE
+  message), NAV_TAKEOFF, NAV_LAND, REQUEST_MESSAGE (512), SET_MESSAGE_INTERVAL (511),
+  REQUEST_AUTOPILOT_CAPABILITIES (520), GET_HOME_POSITION (410); anything else
+  UNSUPPORTED. COMMAND_INT is handled as COMMAND_LONG. Commands for another system are ignored.
+* TIMESYNC: requests answered with tc1 = sim time since boot (ns); the shim also
+  sends its own requests at 10 Hz as PX4 does.
+* Streams per link at PX4's onboard rates (sim time); SET_MESSAGE_INTERVAL changes
+  them per link.
+
+The shim does no I/O scheduling of its own: the serve loop calls
+:meth:`AutopilotShim.handle` for each received message, :meth:`before_step` and
+:meth:`after_step` around each physics step.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink2
+
+from mavlink_bridge import px4
+from mavlink_bridge.link import timesync_reply
+from mavlink_bridge.messages import PositionTarget, SetpointRejected, decode_setpoint
+from sim.scenario import HomePoint
+from sim.vehicle import NAN3, Setpoint, SetpointError, Vehicle, VehicleTruth
+
+G_M_S2 = 9.80665
+EARTH_RADIUS_M = 6_378_137.0
+NS_PER_S = 1_000_000_000
+US_PER_S = 1_000_000
+MS_PER_S = 1000
+SEA_LEVEL_PA = 101_325.0
+HPA_PER_PA = 0.01
+
+# PX4's onboard-link stream rates, Hz (DESIGN.md).
+ONBOARD_RATES_HZ: dict[str, float] = {
+    "HEARTBEAT": 1.0,
+    "TIMESYNC": 10.0,
+    "LOCAL_POSITION_NED": 30.0,
+    "ATTITUDE": 100.0,
+    "ATTITUDE_QUATERNION": 50.0,
+    "ODOMETRY": 30.0,
+    "HIGHRES_IMU": 50.0,
+    "GLOBAL_POSITION_INT": 50.0,
+    "SYS_STATUS": 5.0,
+    "EXTENDED_SYS_STATE": 5.0,
+    "HOME_POSITION": 0.5,
+    "SYSTEM_TIME": 1.0,
+    "POSITION_TARGET_LOCAL_NED": 10.0,
+}
+# A GCS link (PX4 "normal" mode) streams less.
+GCS_RATES_HZ: dict[str, float] = {
+    "HEARTBEAT": 1.0,
+    "SYS_STATUS": 1.0,
+    "EXTENDED_SYS_STATE": 1.0,
+    "ATTITUDE": 15.0,
+    "GLOBAL_POSITION_INT": 5.0,
+    "LOCAL_POSITION_NED": 1.0,
+    "HOME_POSITION": 0.5,
+    "SYSTEM_TIME": 1.0,
+}
+MSG_IDS = {
+    name: getattr(mavlink2, f"MAVLINK_MSG_ID_{name}")
+    for name in [*ONBOARD_RATES_HZ, "AUTOPILOT_VERSION"]
+}
+MSG_NAMES = {v: k for k, v in MSG_IDS.items()}
+
+# SYS_STATUS: everything a real PX4 SITL reports present/enabled/healthy, plus
+# PREARM_CHECK (MAVSDK's is_armable) and GPS (MAVSDK's position health).
+_S = mavlink2
+SENSORS_OK = (
+    _S.MAV_SYS_STATUS_SENSOR_3D_GYRO
+    | _S.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+    | _S.MAV_SYS_STATUS_SENSOR_3D_MAG
+    | _S.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+    | _S.MAV_SYS_STATUS_SENSOR_GPS
+    | _S.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
+    | _S.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
+    | _S.MAV_SYS_STATUS_SENSOR_YAW_POSITION
+    | _S.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL
+    | _S.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
+    | _S.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+    | _S.MAV_SYS_STATUS_AHRS
+    | _S.MAV_SYS_STATUS_PREARM_CHECK
+)
+CAPABILITIES = (
+    _S.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+    | _S.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+    | _S.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+)
+FLIGHT_SW_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 255  # "PX4 v1.15.0 official"
+LOSS_ACTIONS = {"hold": px4.AUTO_LOITER, "posctl": px4.POSCTL, "land": px4.AUTO_LAND}
+HOLD_MODES = (px4.AUTO_LOITER, px4.POSCTL)
+REFUSED_MODES = (
+    px4.MANUAL,
+    px4.STABILIZED,
+    px4.ACRO,
+    px4.ALTCTL,
+    px4.AUTO_MISSION,
+    px4.AUTO_RTL,
+    px4.AUTO_READY,
+)
+STATUSTEXT_MIN_INTERVAL_S = 0.1  # wall clock; a UI throttle, not estimation
+TAKEOFF_REACHED_M = 0.5
+
+
+class MessageSink(Protocol):
+    """Where the shim's messages go: one link (``MavUdp`` satisfies this)."""
+
+    def send(self, msg) -> bool:
+        """Send one pymavlink message; False if it could not be sent."""
+
+
+@dataclass(frozen=True)
+class ShimConfig:
+    """The shim's parameters (PX4 names in brackets).
+
+    com_of_loss_t_s [COM_OF_LOSS_T]: offboard stream timeout, s (sim time).
+    loss_action [COM_OBL_RC_ACT]: "hold" (AUTO.LOITER), "posctl" or "land".
+    latency_s: modelled processing latency before a setpoint takes effect, s.
+    takeoff_alt_m [MIS_TAKEOFF_ALT]: takeoff altitude above home when not given, m.
+    """
+
+    home: HomePoint
+    mav_type: int = px4.MAV_TYPE_HELICOPTER
+    system_id: int = 1
+    component_id: int = px4.MAV_COMP_ID_AUTOPILOT1
+    com_of_loss_t_s: float = 1.0
+    loss_action: str = "hold"
+    latency_s: float = 0.0
+    takeoff_alt_m: float = 2.5
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.com_of_loss_t_s) and self.com_of_loss_t_s > 0):
+            raise ValueError(f"com_of_loss_t_s must be > 0, got {self.com_of_loss_t_s}")
+        if self.loss_action not in LOSS_ACTIONS:
+            raise ValueError(
+                f"loss_action must be one of {sorted(LOSS_ACTIONS)}, got {self.loss_action!r}"
+            )
+        if not (math.isfinite(self.latency_s) and self.latency_s >= 0):
+            raise ValueError(f"latency_s must be >= 0, got {self.latency_s}")
+
+
+@dataclass
+class ShimCounters:
+    """What the shim did with its input (for tests, logs and the serve summary)."""
+
+    messages: int = 0
+    setpoints_accepted: int = 0
+    setpoints_rejected: int = 0
+    setpoints_wrong_target: int = 0
+    setpoints_vehicle_rejected: int = 0
+    setpoints_applied: int = 0
+    commands: int = 0
+    commands_wrong_target: int = 0
+    timesync_answered: int = 0
+    statustext_sent: int = 0
+    statustext_suppressed: int = 0
+    offboard_losses: int = 0
+    reject_reasons: dict[str, int] = field(default_factory=dict)
+
+
+@dataclass
+class _Stream:
+    period_s: float
+    next_s: float = 0.0
+
+
+class _LinkState:
+    def __init__(self, sink: MessageSink, rates_hz: dict[str, float]):
+        self.sink = sink
+        self.default_rates = dict(rates_hz)
+        self.streams = {k: _Stream(1.0 / v) for k, v in rates_hz.items() if v > 0}
+
+
+def _heading(q: np.ndarray) -> float:
+    w, x, y, z = (float(v) for v in q)
+    return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
+class AutopilotShim:
+    """The PX4-style vehicle side for one vehicle; see the module doc.
+
+    vehicle: the :class:`sim.vehicle.Vehicle` flown. links: name -> MessageSink (the
+    serve loop uses "offboard" and "gcs"). airborne_start: scenario start state.
+    log: where notable events are written (one line each).
+    """
+
+    def __init__(
+        self,
+        vehicle: Vehicle,
+        config: ShimConfig,
+        links: dict[str, MessageSink],
+        *,
+        airborne_start: bool,
+        link_rates: dict[str, dict[str, float]] | None = None,
+        log: Callable[[str], None] | None = None,
+    ):
+        self.vehicle = vehicle
+        self.cfg = config
+        self.log = log or (lambda s: None)
+        rates = link_rates or {}
+        self.links = {
+            name: _LinkState(
+                sink, rates.get(name, GCS_RATES_HZ if name == "gcs" else ONBOARD_RATES_HZ)
+            )
+            for name, sink in links.items()
+        }
+        self.counters = ShimCounters()
+        self.armed = bool(airborne_start)
+        self.mode: px4.Px4Mode = px4.POSCTL if airborne_start else px4.AUTO_LOITER
+        self.failsafe = False
+        self._truth: VehicleTruth = vehicle.truth()
+        self.now_s = self._truth.time_s
+        self.last_sp_rx_s = -math.inf  # sim time of the newest valid setpoint
+        self.last_sp_stamp_ms = -1  # its time_boot_ms (lockstep reads this)
+        self.latest_sp: Setpoint | None = None
+        self._pending: list[tuple[float, Setpoint]] = []
+        self.flown_sp: Setpoint | None = None
+        self._last_statustext_wall = -math.inf
+        self._wall_unix_at_boot_s = time.time() - self.now_s
+        if not airborne_start:
+            vehicle.set_armed(False)
+
+    # ---- time -----------------------------------------------------------------
+    @property
+    def time_boot_ms(self) -> int:
+        """Sim time since boot, ms (the one clock)."""
+        return int(self.now_s * MS_PER_S)
+
+    @property
+    def time_usec(self) -> int:
+        """Sim time since boot, µs."""
+        return round(self.now_s * US_PER_S)
+
+    # ---- outgoing helpers -----------------------------------------------------
+    def _send(self, link: str, msg) -> None:
+        st = self.links.get(link)
+        if st is not None:
+            st.sink.send(msg)
+
+    def _broadcast(self, msg) -> None:
+        for st in self.links.values():
+            st.sink.send(msg)
+
+    def statustext(self, severity: int, text: str, throttle: bool = False) -> None:
+        """Send STATUSTEXT to every link (``throttle``: at most one per 0.1 s wall)."""
+        now = time.monotonic()
+        if throttle and now - self._last_statustext_wall < STATUSTEXT_MIN_INTERVAL_S:
+            self.counters.statustext_suppressed += 1
+            return
+        self._last_statustext_wall = now
+        self.counters.statustext_sent += 1
+        self.log(f"STATUSTEXT[{severity}] {text}")
+        self._broadcast(mavlink2.MAVLink_statustext_message(severity, text[:50].encode()))
+
+    def _ack(self, link: str, command: int, result: int, src=None) -> None:
+        ts, tc = (src.get_srcSystem(), src.get_srcComponent()) if src is not None else (0, 0)
+        self._send(link, mavlink2.MAVLink_command_ack_message(command, result, 0, 0, ts, tc))
+
+    # ---- state machine -----------------------------------------------------------
+    def offboard_signal_fresh(self) -> bool:
+        """The newest valid setpoint is younger than COM_OF_LOSS_T (sim time)."""
+        return self.now_s - self.last_sp_rx_s <= self.cfg.com_of_loss_t_s
+
+    def _enter(self, mode: px4.Px4Mode) -> None:
+        if mode == self.mode:
+            return
+        self.log(f"t={self.now_s:.3f}s mode {self.mode.name} -> {mode.name}")
+        self.mode = mode
+        if mode in HOLD_MODES:
+            self.vehicle.hold()
+            self.flown_sp = None
+        elif mode == px4.AUTO_LAND:
+            self.vehicle.land()
+            self.flown_sp = None
+        elif mode == px4.OFFBOARD:
+            due = [sp for t, sp in self._pending if t <= self.now_s]
+            sp = due[-1] if due else (None if self._pending else self.latest_sp)
+            if sp is not None:
+                self._apply(sp)
+
+    def _apply(self, sp: Setpoint) -> None:
+        try:
+            self.vehicle.set_setpoint(sp)
+        except SetpointError as e:
+            self.counters.setpoints_vehicle_rejected += 1
+            self.statustext(px4.MAV_SEVERITY_WARNING, f"Setpoint rejected: {e}", throttle=True)
+            return
+        self.flown_sp = sp
+        self.counters.setpoints_applied += 1
+
+    def request_mode(self, mode: px4.Px4Mode) -> int:
+        """Try to switch to ``mode``; returns the MAV_RESULT as PX4 would."""
+        if mode in REFUSED_MODES:
+            self.statustext(px4.MAV_SEVERITY_CRITICAL, f"Switching to {mode.name} is not possible")
+            return px4.MAV_RESULT_TEMPORARILY_REJECTED
+        if mode == px4.OFFBOARD and not self.offboard_signal_fresh():
+            self.statustext(px4.MAV_SEVERITY_CRITICAL, "Switching to Offboard is not possible")
+            return px4.MAV_RESULT_TEMPORARILY_REJECTED
+        if mode == px4.AUTO_TAKEOFF:
+            return self.takeoff(math.nan)
+        if mode == px4.AUTO_LAND and self._truth.on_ground:
+            return px4.MAV_RESULT_TEMPORARILY_REJECTED
+        self.failsafe = False
+        self._enter(mode)
+        return px4.MAV_RESULT_ACCEPTED
+
+    def arm(self, arm: bool, force: bool) -> int:
+        """Arm/disarm; returns the MAV_RESULT."""
+        if arm:
+            if not self.armed:
+                self.armed = True
+                self.vehicle.set_armed(True)
+                self.log(f"t={self.now_s:.3f}s armed")
+            return px4.MAV_RESULT_ACCEPTED
+        if not self.armed:
+            return px4.MAV_RESULT_ACCEPTED
+        if not self._truth.on_ground and not force:
+            self.statustext(px4.MAV_SEVERITY_CRITICAL, "Disarming denied: not landed")
+            return px4.MAV_RESULT_TEMPORARILY_REJECTED
+        self.armed = False
+        self.vehicle.set_armed(False)
+        self.log(f"t={self.now_s:.3f}s disarmed")
+        return px4.MAV_RESULT_ACCEPTED
+
+    def takeoff(self, altitude_amsl_m: float) -> int:
+        """AUTO.TAKEOFF to ``altitude_amsl_m`` (NaN: MIS_TAKEOFF_ALT above home)."""
+        if not self.armed:
+            self.statustext(px4.MAV_SEVERITY_CRITICAL, "Takeoff denied: disarmed")
+            return px4.MAV_RESULT_TEMPORARILY_REJECTED
+        rel = (
+            self.cfg.takeoff_alt_m
+            if not math.isfinite(altitude_amsl_m)
+            else altitude_amsl_m - self.cfg.home.alt_m
+        )
+        if not 0.5 <= rel <= 1000.0:
+            return px4.MAV_RESULT_DENIED
+        self._takeoff_alt_m = rel
+        self.vehicle.takeoff(rel)
+        self.failsafe = False
+        self.flown_sp = None
+        self.log(f"t={self.now_s:.3f}s mode {self.mode.name} -> AUTO.TAKEOFF ({rel:.1f} m)")
+        self.mode = px4.AUTO_TAKEOFF
+        return px4.MAV_RESULT_ACCEPTED
+
+    # ---- incoming ---------------------------------------------------------------
+    def handle(self, link: str, msg) -> None:
+        """Act on one received message from ``link`` (never raises on content)."""
+        self.counters.messages += 1
+        t = msg.get_type()
+        if t == "SET_POSITION_TARGET_LOCAL_NED":
+            self._on_setpoint(msg)
+        elif t in ("COMMAND_LONG", "COMMAND_INT"):
+            self._on_command(link, msg)
+        elif t == "SET_MODE":
+            if msg.target_system in (0, self.cfg.system_id):
+                main, sub = px4.decode_custom_mode(msg.custom_mode)
+                try:
+                    self.request_mode(px4.mode_from_pair(main, sub))
+                except px4.ModeError:
+                    pass
+        elif t == "TIMESYNC":
+            reply = timesync_reply(msg, self.now_ns())
+            if reply is not None:
+                self.counters.timesync_answered += 1
+                self._send(link, reply)
+
+    def now_ns(self) -> int:
+        """Sim time since boot, ns."""
+        return round(self.now_s * NS_PER_S)
+
+    def _reject(self, reason: str) -> None:
+        self.counters.setpoints_rejected += 1
+        key = reason.split(":")[0].split(" ")[0]
+        self.counters.reject_reasons[key] = self.counters.reject_reasons.get(key, 0) + 1
+        self.statustext(px4.MAV_SEVERITY_WARNING, f"Offboard setpoint ignored: {reason}", True)
+
+    def _on_setpoint(self, msg) -> None:
+        if msg.target_system not in (0, self.cfg.system_id) or msg.target_component not in (
+            0,
+            self.cfg.component_id,
+        ):
+            self.counters.setpoints_wrong_target += 1
+            return
+        try:
+            pt = decode_setpoint(msg, self.cfg.system_id, self.cfg.component_id)
+        except SetpointRejected as e:
+            self._reject(e.reason)
+            return
+        sp = self._to_local(pt)
+        self.counters.setpoints_accepted += 1
+        self.last_sp_rx_s = self.now_s
+        self.last_sp_stamp_ms = max(self.last_sp_stamp_ms, pt.time_boot_ms)
+        self.latest_sp = sp
+        stamp_s = min(pt.time_boot_ms / MS_PER_S, self.now_s)
+        t_eff = max(self.now_s, stamp_s + self.cfg.latency_s)
+        self._pending.append((t_eff, sp))
+        if len(self._pending) > 1000:  # a flood cannot grow memory without bound
+            del self._pending[:-1000]
+
+    def _to_local(self, pt: PositionTarget) -> Setpoint:
+        pos, vel, acc, yaw = pt.position_m, pt.velocity_m_s, pt.accel_m_s2, pt.yaw_rad
+        if pt.frame == px4.MAV_FRAME_BODY_NED:
+            psi = _heading(self._truth.q_LB)
+            c, s = math.cos(psi), math.sin(psi)
+
+            def rot(v):
+                return (c * v[0] - s * v[1], s * v[0] + c * v[1], v[2])
+
+            p0 = self._truth.position_ned_m
+            pos = None if pos is None else tuple(p0[i] + rot(pos)[i] for i in range(3))
+            vel = None if vel is None else rot(vel)
+            acc = None if acc is None else rot(acc)
+            if yaw is not None:
+                yaw = math.remainder(yaw + psi, 2 * math.pi)
+        return Setpoint(
+            position_ned_m=NAN3 if pos is None else tuple(pos),  # type: ignore[arg-type]
+            velocity_ned_m_s=NAN3 if vel is None else tuple(vel),  # type: ignore[arg-type]
+            accel_ned_m_s2=NAN3 if acc is None else tuple(acc),  # type: ignore[arg-type]
+            yaw_rad=math.nan if yaw is None else yaw,
+            yaw_rate_rad_s=math.nan if pt.yaw_rate_rad_s is None else pt.yaw_rate_rad_s,
+        )
+
+    def _on_command(self, link: str, msg) -> None:
+        if msg.target_system not in (0, self.cfg.system_id) or msg.target_component not in (
+            0,
+            self.cfg.component_id,
+        ):
+            self.counters.commands_wrong_target += 1
+            return
+        self.counters.commands += 1
+        cmd = int(msg.command)
+        p = [float(msg.param1), float(msg.param2), float(msg.param3), float(msg.param4)]
+        if msg.get_type() == "COMMAND_INT":
+            p += [float(msg.x), float(msg.y), float(msg.z)]
+        else:
+            p += [float(msg.param5), float(msg.param6), float(msg.param7)]
+        result = self._command(link, cmd, p)
+        if result is not None:
+            self._ack(link, cmd, result, msg)
+
+    def _command(self, link: str, cmd: int, p: list[float]) -> int | None:
+        if cmd == px4.MAV_CMD_COMPONENT_ARM_DISARM:
+            if p[0] not in (0.0, 1.0):
+                return px4.MAV_RESULT_DENIED
+            return self.arm(p[0] == 1.0, force=round(p[1]) == px4.ARM_FORCE_MAGIC)
+        if cmd == px4.MAV_CMD_DO_SET_MODE:
+            if not all(math.isfinite(x) for x in p[:3]):
+                return px4.MAV_RESULT_DENIED
+            if not int(p[0]) & px4.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+                return px4.MAV_RESULT_UNSUPPORTED
+            try:
+                mode = px4.mode_from_pair(int(p[1]), int(p[2]))
+            except (px4.ModeError, ValueError):
+                return px4.MAV_RESULT_DENIED
+            return self.request_mode(mode)
+        if cmd == px4.MAV_CMD_NAV_TAKEOFF:
+            return self.takeoff(p[6])
+        if cmd == px4.MAV_CMD_NAV_LAND:
+            return self.request_mode(px4.AUTO_LAND)
+        if cmd == px4.MAV_CMD_REQUEST_MESSAGE:
+            return self._request_message(link, p[0])
+        if cmd == px4.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
+            self._send(link, self._autopilot_version())
+            return px4.MAV_RESULT_ACCEPTED
+        if cmd == px4.MAV_CMD_GET_HOME_POSITION:
+            self._send(link, self._build("HOME_POSITION"))
+            return px4.MAV_RESULT_ACCEPTED
+        if cmd == px4.MAV_CMD_SET_MESSAGE_INTERVAL:
+            return self._set_interval(link, p[0], p[1])
+        return px4.MAV_RESULT_UNSUPPORTED
+
+    def _request_message(self, link: str, msg_id_f: float) -> int:
+        if not math.isfinite(msg_id_f):
+            return px4.MAV_RESULT_DENIED
+        name = MSG_NAMES.get(int(msg_id_f))
+        if name == "AUTOPILOT_VERSION":
+            self._send(link, self._autopilot_version())
+        elif name is not None and name != "TIMESYNC":
+            self._send(link, self._build(name))
+        else:
+            return px4.MAV_RESULT_DENIED
+        return px4.MAV_RESULT_ACCEPTED
+
+    def _set_interval(self, link: str, msg_id_f: float, interval_us: float) -> int:
+        st = self.links.get(link)
+        if st is None or not (math.isfinite(msg_id_f) and math.isfinite(interval_us)):
+            return px4.MAV_RESULT_DENIED
+        name = MSG_NAMES.get(int(msg_id_f))
+        if name is None or name == "AUTOPILOT_VERSION":
+            return px4.MAV_RESULT_DENIED
+        if interval_us == -1:
+            st.streams.pop(name, None)
+        elif interval_us == 0:
+            hz = st.default_rates.get(name, ONBOARD_RATES_HZ[name])
+            st.streams[name] = _Stream(1.0 / hz, self.now_s)
+        elif interval_us > 0:
+            period = max(interval_us / US_PER_S, 1.0 / 1000.0)
+            st.streams[name] = _Stream(period, self.now_s)
+        else:
+            return px4.MAV_RESULT_DENIED
+        return px4.MAV_RESULT_ACCEPTED
+
+    # ---- the physics step ----------------------------------------------------------
+    def before_step(self) -> None:
+        """Apply setpoints whose effect time has come (OFFBOARD only)."""
+        if not self._pending:
+            return
+        due = [sp for t, sp in self._pending if t <= self.now_s + 1e-9]
+        if not due:
+            return
+        self._pending = [(t, sp) for t, sp in self._pending if t > self.now_s + 1e-9]
+        if self.mode == px4.OFFBOARD:
+            self._apply(due[-1])
+
+    def after_step(self, truth: VehicleTruth) -> None:
+        """After a physics step: mode logic (offboard loss, takeoff/land done), streams."""
+        self._truth = truth
+        self.now_s = truth.time_s
+        if self.mode == px4.OFFBOARD and not self.offboard_signal_fresh():
+            action = LOSS_ACTIONS[self.cfg.loss_action]
+            self.counters.offboard_losses += 1
+            self.statustext(
+                px4.MAV_SEVERITY_CRITICAL,
+                f"Offboard signal lost: failsafe {action.name}",
+            )
+            self._enter(action)
+            self.failsafe = True
+        elif self.mode == px4.AUTO_TAKEOFF:
+            if abs(-truth.position_ned_m[2] - self._takeoff_alt_m) < TAKEOFF_REACHED_M:
+                self._enter(px4.AUTO_LOITER)
+        elif self.mode == px4.AUTO_LAND and truth.on_ground and self.armed:
+            self.armed = False
+            self.vehicle.set_armed(False)
+            self.log(f"t={self.now_s:.3f}s landed, disarmed")
+        self.send_streams()
+
+    def send_streams(self) -> None:
+        """Send every stream message that is due at the current sim time."""
+        now = self.now_s
+        for name, st in self.links.items():
+            for msg_name, s in st.streams.items():
+                if now + 1e-9 < s.next_s:
+                    continue
+                s.next_s += s.period_s
+                if s.next_s < now - s.period_s:  # after a pause: no burst to catch up
+                    s.next_s = now + s.period_s
+                self._send(name, self._build(msg_name))
+
+    def heartbeat(self) -> mavlink2.MAVLink_heartbeat_message:
+        """The HEARTBEAT for the current state."""
+        if self.failsafe:
+            status = px4.MAV_STATE_CRITICAL
+        else:
+            status = px4.MAV_STATE_ACTIVE if self.armed else px4.MAV_STATE_STANDBY
+        return mavlink2.MAVLink_heartbeat_message(
+            self.cfg.mav_type,
+            px4.MAV_AUTOPILOT_PX4,
+            px4.base_mode_for(self.mode, self.armed),
+            self.mode.custom_mode,
+            status,
+            3,
+        )
+
+    # ---- message builders --------------------------------------------------------------
+    def _build(self, name: str):
+        tr = self._truth
+        tb = self.time_boot_ms
+        p, v, a = tr.position_ned_m, tr.velocity_ned_m_s, tr.accel_ned_m_s2
+        q = tr.q_LB
+        w = tr.rates_frd_rad_s
+        if name == "HEARTBEAT":
+            return self.heartbeat()
+        if name == "TIMESYNC":
+            return mavlink2.MAVLink_timesync_message(0, self.now_ns())
+        if name == "LOCAL_POSITION_NED":
+            return mavlink2.MAVLink_local_position_ned_message(tb, *map(float, p), *map(float, v))
+        if name == "ATTITUDE":
+            r, pi, y = tr.euler_rad
+            return mavlink2.MAVLink_attitude_message(tb, r, pi, y, *map(float, w))
+        if name == "ATTITUDE_QUATERNION":
+            return mavlink2.MAVLink_attitude_quaternion_message(
+                tb, *map(float, q), *map(float, w), [0.0, 0.0, 0.0, 0.0]
+            )
+        if name == "ODOMETRY":
+            v_b = tr.R_LB.T @ np.asarray(v, dtype=float)
+            nan21 = [math.nan] + [0.0] * 20
+            return mavlink2.MAVLink_odometry_message(
+                self.time_usec,
+                px4.MAV_FRAME_LOCAL_NED,
+                px4.MAV_FRAME_BODY_FRD,
+                *map(float, p),
+                [float(x) for x in q],
+                *map(float, v_b),
+                *map(float, w),
+                nan21,
+                nan21,
+                0,
+                mavlink2.MAV_ESTIMATOR_TYPE_NAIVE,
+                100,
+            )
+        if name == "HIGHRES_IMU":
+            f_b = tr.R_LB.T @ (np.asarray(a, dtype=float) - np.array([0.0, 0.0, G_M_S2]))
+            alt = self.cfg.home.alt_m - float(p[2])
+            return mavlink2.MAVLink_highres_imu_message(
+                self.time_usec,
+                *map(float, f_b),
+                *map(float, w),
+                0.2,
+                0.0,
+                0.4,
+                _isa_pressure_pa(alt) * HPA_PER_PA,
+                0.0,
+                alt,
+                15.0,
+                0x1E3F,  # acc, gyro, abs_pressure, pressure_alt, temperature
+                0,
+            )
+        if name == "GLOBAL_POSITION_INT":
+            lat, lon = self.ned_to_geodetic(p)
+            hdg = math.degrees(tr.euler_rad[2]) % 360.0
+            return mavlink2.MAVLink_global_position_int_message(
+                tb,
+                round(lat * 1e7),
+                round(lon * 1e7),
+                round((self.cfg.home.alt_m - float(p[2])) * 1000),
+                round(-float(p[2]) * 1000),
+                *(int(np.clip(round(float(x) * 100), -32768, 32767)) for x in v),
+                round(hdg * 100) % 36000,
+            )
+        if name == "SYS_STATUS":
+            return mavlink2.MAVLink_sys_status_message(
+                SENSORS_OK, SENSORS_OK, SENSORS_OK, 300, 16200, -1, 100, 0, 0, 0, 0, 0, 0
+            )
+        if name == "EXTENDED_SYS_STATE":
+            if tr.on_ground:
+                landed = px4.MAV_LANDED_STATE_ON_GROUND
+            elif self.mode == px4.AUTO_TAKEOFF:
+                landed = px4.MAV_LANDED_STATE_TAKEOFF
+            elif self.mode == px4.AUTO_LAND:
+                landed = px4.MAV_LANDED_STATE_LANDING
+            else:
+                landed = px4.MAV_LANDED_STATE_IN_AIR
+            return mavlink2.MAVLink_extended_sys_state_message(px4.MAV_VTOL_STATE_UNDEFINED, landed)
+        if name == "HOME_POSITION":
+            h = self.cfg.home
+            return mavlink2.MAVLink_home_position_message(
+                round(h.lat_deg * 1e7),
+                round(h.lon_deg * 1e7),
+                round(h.alt_m * 1000),
+                0.0,
+                0.0,
+                0.0,
+                [1.0, 0.0, 0.0, 0.0],
+                0.0,
+                0.0,
+                0.0,
+                self.time_usec,
+            )
+        if name == "SYSTEM_TIME":
+            unix_us = int((self._wall_unix_at_boot_s + self.now_s) * US_PER_S)
+            return mavlink2.MAVLink_system_time_message(unix_us, tb)
+        if name == "POSITION_TARGET_LOCAL_NED":
+            sp = self.flown_sp
+            if sp is None:
+                mask = 0xFFF & ~0  # nothing flown from offboard
+                return mavlink2.MAVLink_position_target_local_ned_message(
+                    tb, px4.MAV_FRAME_LOCAL_NED, mask, *([math.nan] * 11)
+                )
+            pos, vel, acc = sp.position_ned_m, sp.velocity_ned_m_s, sp.accel_ned_m_s2
+            mask = 0
+            if math.isnan(pos[0]):
+                mask |= 7
+            if math.isnan(vel[0]):
+                mask |= 56
+            if math.isnan(acc[0]):
+                mask |= 448
+            if math.isnan(sp.yaw_rad):
+                mask |= 1024
+            if math.isnan(sp.yaw_rate_rad_s):
+                mask |= 2048
+            return mavlink2.MAVLink_position_target_local_ned_message(
+                tb,
+                px4.MAV_FRAME_LOCAL_NED,
+                mask,
+                *pos,
+                *vel,
+                *acc,
+                sp.yaw_rad,
+                sp.yaw_rate_rad_s,
+            )
+        raise KeyError(name)
+
+    def _autopilot_version(self):
+        return mavlink2.MAVLink_autopilot_version_message(
+            CAPABILITIES,
+            FLIGHT_SW_VERSION,
+            0,
+            0,
+            0,
+            [0] * 8,
+            [0] * 8,
+            [0] * 8,
+            0,
+            0,
+            self.cfg.system_id,
+        )
+
+    def ned_to_geodetic(self, p_ned_m) -> tuple[float, float]:
+        """Local NED position (m) -> (lat, lon) deg, flat earth about home."""
+        h = self.cfg.home
+        lat = h.lat_deg + math.degrees(float(p_ned_m[0]) / EARTH_RADIUS_M)
+        lon = h.lon_deg + math.degrees(
+            float(p_ned_m[1]) / (EARTH_RADIUS_M * math.cos(math.radians(h.lat_deg)))
+        )
+        return lat, lon
+
+
+def _isa_pressure_pa(alt_m: float) -> float:
+    """ISA static pressure (Pa) at geopotential altitude alt_m (troposphere)."""
+    return SEA_LEVEL_PA * max(0.0, 1.0 - 2.25577e-5 * alt_m) ** 5.25588
