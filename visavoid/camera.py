@@ -303,20 +303,18 @@ class CameraModel:
         H = diag(fx, fy) · (1/x_c)·[-h_n, I] · R_CL with h_n = (y_c/x_c, z_c/x_c) (eq. 9).
         Raises :class:`InputError` if x_c <= MIN_DEPTH_M (behind or at the camera).
         """
-        Xc = R_CL @ X_L
-        xc = float(Xc[0])
+        R0, R1, R2 = R_CL[0], R_CL[1], R_CL[2]
+        xc = float(R0 @ X_L)
         if not xc > MIN_DEPTH_M:
             raise InputError(
                 f"h: relative position is not in front of the camera (x_c = {xc:.3g} m)"
             )
         inv = 1.0 / xc
-        n1 = Xc[1] * inv
-        n2 = Xc[2] * inv
+        n1 = float(R1 @ X_L) * inv
+        n2 = float(R2 @ X_L) * inv
         z = np.array([self.cx + self.fx * n1, self.cy + self.fy * n2])
         # rows: fx/x_c·(R_CL[1] - n1·R_CL[0]), fy/x_c·(R_CL[2] - n2·R_CL[0])
-        H = np.empty((2, 3))
-        H[0] = (self.fx * inv) * (R_CL[1] - n1 * R_CL[0])
-        H[1] = (self.fy * inv) * (R_CL[2] - n2 * R_CL[0])
+        H = np.array([(self.fx * inv) * (R1 - n1 * R0), (self.fy * inv) * (R2 - n2 * R0)])
         return z, H, xc
 
     def __repr__(self) -> str:

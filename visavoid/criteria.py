@@ -64,43 +64,51 @@ def _right_of(V: np.ndarray) -> np.ndarray:
 
 def collision_cone(X: np.ndarray, V: np.ndarray, d: float) -> Cone:
     """Eqs. (15)-(20) for relative position X (3,) m, vehicle velocity V (3,) m/s, radius d m."""
-    r2 = float(X @ X)
+    # scalar float math: this runs for every track every frame
+    X0, X1, X2 = float(X[0]), float(X[1]), float(X[2])
+    V0, V1, V2 = float(V[0]), float(V[1]), float(V[2])
+    r2 = X0 * X0 + X1 * X1 + X2 * X2
     r = math.sqrt(r2)
-    speed = math.sqrt(float(V @ V))
+    speed = math.sqrt(V0 * V0 + V1 * V1 + V2 * V2)
     if r <= d:
-        xh = X / r if r > 0.0 else _right_of(V) if speed > MIN_SPEED_M_S else _EAST.copy()
+        if r > 0.0:
+            xh = np.array([X0 / r, X1 / r, X2 / r])
+        else:
+            xh = _right_of(np.array([V0, V1, V2])) if speed > MIN_SPEED_M_S else _EAST.copy()
         exit_rel = (r - d) * xh
         u = -xh
         return Cone("inside", u, u, exit_rel, exit_rel, 0.0, 0.0, True, exit_rel)
-    xh = X / r
+    x0, x1, x2 = X0 / r, X1 / r, X2 / r
     s = math.sqrt(r2 - d * d)
-    vx = float(V @ xh)
-    w = V - vx * xh
-    vw = math.sqrt(float(w @ w))
+    vx = V0 * x0 + V1 * x1 + V2 * x2
+    w0, w1, w2 = V0 - vx * x0, V1 - vx * x1, V2 - vx * x2
+    vw = math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
     kind = "regular"
-    if speed <= MIN_SPEED_M_S:
-        kind = "no_speed"
-        wh = _right_of(xh)
-        vw = 0.0
-    elif vw <= PARALLEL_TOL * speed:
-        kind = "parallel"
-        wh = _right_of(V)
-        wh = wh - float(wh @ xh) * xh  # V ∥ X, so this is already ⟂; keep it exact
+    if speed <= MIN_SPEED_M_S or vw <= PARALLEL_TOL * speed:
+        xh = np.array([x0, x1, x2])
+        if speed <= MIN_SPEED_M_S:
+            kind = "no_speed"
+            wh = _right_of(xh)
+        else:
+            kind = "parallel"
+            wh = _right_of(np.array([V0, V1, V2]))
+        wh = wh - float(wh @ xh) * xh  # make it exactly ⟂ x̂
         wh /= math.sqrt(float(wh @ wh))
+        h0, h1, h2 = float(wh[0]), float(wh[1]), float(wh[2])
         vw = 0.0
     else:
-        wh = w / vw
-    u1 = -(d / r) * xh + (s / r) * wh
-    u2 = -(d / r) * xh - (s / r) * wh
-    p1 = X + d * u1
-    p2 = X + d * u2
+        h0, h1, h2 = w0 / vw, w1 / vw, w2 / vw
+    cx, cw = -d / r, s / r
+    u1 = np.array([cx * x0 + cw * h0, cx * x1 + cw * h1, cx * x2 + cw * h2])
+    u2 = np.array([cx * x0 - cw * h0, cx * x1 - cw * h1, cx * x2 - cw * h2])
+    Xv = np.array([X0, X1, X2])
+    p1 = Xv + d * u1
+    p2 = Xv + d * u2
     if kind == "no_speed":
         return Cone(kind, u1, u2, p1, p2, 0.0, 0.0, False, p1)
     a = 0.5 * (r * vx / (s * s) + r * vw / (s * d))
     b = 0.5 * (r * vx / (s * s) - r * vw / (s * d))
-    in_cone = a > 0.0 and b > 0.0
-    if kind == "parallel":
-        in_cone = vx > 0.0  # a = b: inside the cone exactly when flying towards it
+    in_cone = a > 0.0 and b > 0.0  # eq. (19); for "parallel" a = b, so: flying towards it
     aim = p1 if b <= a else p2
     return Cone(kind, u1, u2, p1, p2, a, b, in_cone, aim)
 

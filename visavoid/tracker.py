@@ -104,25 +104,32 @@ def ekf_update(
     sigma_px: float,
     camera: CameraModel,
     R_CL: np.ndarray,
+    pre: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray] | None:
     """Eqs. (6)-(8) with P in Joseph form. Returns the updated (x, P), or None if the update
     is unusable (estimate behind the camera before or after, non-finite, or P not SPD),
-    in which case the caller keeps the prediction."""
-    pre = innovation(x, P, camera, R_CL)
+    in which case the caller keeps the prediction. ``pre``: :func:`innovation` of (x, P)
+    if already computed (the z-test did)."""
     if pre is None:
-        return None
+        pre = innovation(x, P, camera, R_CL)
+        if pre is None:
+            return None
     z_hat, H, HPHt = pre
-    S = HPHt + (sigma_px * sigma_px) * np.eye(2)
-    PHt = P @ H.T
-    try:
-        K = np.linalg.solve(S, PHt.T).T  # S symmetric: K = P Hᵀ S⁻¹
-    except np.linalg.LinAlgError:
+    s2 = sigma_px * sigma_px
+    a = HPHt[0, 0] + s2
+    b = HPHt[0, 1]
+    c = HPHt[1, 0]
+    d = HPHt[1, 1] + s2
+    det = a * d - b * c
+    if not det > 0.0:
         return None
-    xn = x + K @ (z_px - z_hat)
+    S_inv = np.array([[d, -b], [-c, a]]) / det
+    K = (P @ H.T) @ S_inv  # eq. (8)
+    xn = x + K @ (z_px - z_hat)  # eq. (6)
     IKH = _I3 - K @ H
-    Pn = IKH @ P @ IKH.T + (sigma_px * sigma_px) * (K @ K.T)
+    Pn = IKH @ P @ IKH.T + s2 * (K @ K.T)  # Joseph form of eq. (7)
     Pn = 0.5 * (Pn + Pn.T)
-    if not (np.isfinite(xn).all() and np.isfinite(Pn).all()):
+    if not math.isfinite(float(xn.sum()) + float(Pn.sum())):
         return None
     if not (Pn[0, 0] > 0.0 and Pn[1, 1] > 0.0 and Pn[2, 2] > 0.0):
         return None
@@ -235,9 +242,11 @@ class Tracker:
         n_tr = len(pred)
         # ---- z-test matrix (12-13)
         zt = np.full((n_meas, n_tr), math.inf)
+        innovations: list[tuple[np.ndarray, np.ndarray, np.ndarray] | None] = [None] * n_tr
         if n_meas and n_tr:
             for j, (x, P) in enumerate(pred):
                 inn = innovation(x, P, self.camera, R_CL)
+                innovations[j] = inn
                 if inn is None:
                     continue
                 z_hat, _, HPHt = inn
@@ -264,10 +273,13 @@ class Tracker:
         meas_track: list[int | None] = [None] * n_meas
         matched = [False] * n_meas
         updated: list[int] = []
+        fresh = [True] * n_tr  # the stored innovation is still that of new_state[j]
         for i, j in pairs:
             matched[i] = True
             x, P = new_state[j]
-            res = ekf_update(x, P, z_px[i], float(sigma_px[i]), self.camera, R_CL)
+            pre = innovations[j] if fresh[j] else None
+            res = ekf_update(x, P, z_px[i], float(sigma_px[i]), self.camera, R_CL, pre)
+            fresh[j] = False
             if res is None:
                 continue
             new_state[j] = res

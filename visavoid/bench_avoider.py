@@ -1,0 +1,79 @@
+"""``visavoid bench avoider``: µs per ``Avoider.step`` with 0, 2 and 10 tracks.
+
+Each case flies a straight pass at 15 m/s past n obstacles spread over the field of
+view (n tracks, each measured every frame, 1 px seeded noise), and times every step
+after a warm-up with ``time.perf_counter_ns``. Prints median and p99 per case.
+Run it on an otherwise idle core for figures worth quoting.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+import numpy as np
+
+from visavoid.avoider import Avoider, AvoiderConfig
+from visavoid.camera import CameraModel
+from visavoid.types import OwnShipState, PixelMeasurement
+
+
+def run_case(n_tracks: int, n_steps: int, seed: int = 0) -> np.ndarray:
+    """Time n_steps avoider steps with n_tracks obstacles in view; returns µs per step."""
+    rng = np.random.default_rng(seed)
+    cam = CameraModel.from_hfov(640, 480, 60.0)
+    av = Avoider(AvoiderConfig(r0_guess_m=3000.0, sigma_r_m=300.0), cam)
+    az = np.linspace(-20.0, 20.0, n_tracks) if n_tracks > 1 else np.zeros(n_tracks)
+    el = np.linspace(-12.0, 12.0, n_tracks)[::-1] if n_tracks > 1 else np.zeros(n_tracks)
+    rng_m = 3000.0  # far enough that the pass keeps every obstacle in view
+    obs = np.array(
+        [
+            rng_m * np.array([1.0, np.tan(np.radians(a)), np.tan(np.radians(e))])
+            for a, e in zip(az, el, strict=True)
+        ]
+    ).reshape(-1, 3)
+    vel = np.array([15.0, 0.0, 0.0])
+    acc = np.zeros(3)
+    R = np.eye(3)
+    wp = np.array([1000.0, 0.0, 0.0])
+    dt = 1.0 / 30.0
+    warm = 20
+    out = np.empty(n_steps)
+    for k in range(n_steps + warm):
+        t = k * dt
+        pos = vel * t
+        meas = []
+        if n_tracks:
+            uv = cam.project(obs - pos) + rng.normal(0.0, 1.0, (n_tracks, 2))
+            meas = [PixelMeasurement(float(u), float(v)) for u, v in uv]
+        own = OwnShipState(t, pos, vel, acc, R)
+        t0 = time.perf_counter_ns()
+        av.step(own, meas, wp)
+        t1 = time.perf_counter_ns()
+        if k >= warm:
+            out[k - warm] = (t1 - t0) / 1000.0
+    if n_tracks and len(av.tracker.tracks) != n_tracks:
+        print(f"  note: {len(av.tracker.tracks)} tracks for {n_tracks} obstacles", file=sys.stderr)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Print median and p99 µs per Avoider.step for 0, 2, 10 tracks."""
+    ap = argparse.ArgumentParser(prog="visavoid bench avoider", description=__doc__.split("\n")[0])
+    ap.add_argument("--steps", type=int, default=2000, help="timed steps per case (default 2000)")
+    args = ap.parse_args(sys.argv[1:] if argv is None else argv)
+    print(
+        "Avoider.step, µs per call (one frame: predict, z-test, assign, update, criteria, guidance)"
+    )
+    for n in (0, 2, 10):
+        us = run_case(n, args.steps)
+        print(
+            f"  {n:2d} tracks: median {np.median(us):7.1f} µs   p99 {np.percentile(us, 99):7.1f} µs"
+            f"   ({args.steps} steps)"
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

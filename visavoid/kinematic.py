@@ -1,0 +1,395 @@
+"""``visavoid paper-kinematic``: the paper's flight as a closed loop in one process.
+
+Point mass (eqs. 1-2, integrated exactly for a command held over each frame), an ideal
+pinhole camera (640x480, 60° horizontal FOV, looking along body x, body level and facing
+north), detections = true projections of the obstacle centres + seeded Gaussian pixel
+noise (1 px), the paper's scenario (DESIGN.md): start (200, 0, -400) ft at (50, 0, 0) ft/s,
+obstacles at (600, 50, -420) and (1200, 0, -400) ft, d = 100 ft, T = 4 s, z-test 3,
+r0 = 300/800 ft, σ_r = 50 ft; fly to the waypoint (1800, 0, -400) ft with the avoider,
+then on to (2000, 0, -400) ft with a simple stop-at-point law and stop.
+
+Writes DIR/metrics.json and PNG plots; exit code 0 iff the paper's criteria hold:
+min separation >= 100 ft from both obstacles, waypoint miss < 1 ft, estimation error
+< 10 ft for each obstacle at its closest approach.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from visavoid.avoider import FT_TO_M, Avoider, AvoiderConfig, AvoiderStep
+from visavoid.camera import CameraModel
+from visavoid.types import OwnShipState, PixelMeasurement
+
+START_FT = (200.0, 0.0, -400.0)
+START_VEL_FT_S = (50.0, 0.0, 0.0)
+WAYPOINT_FT = (1800.0, 0.0, -400.0)
+TERMINAL_FT = (2000.0, 0.0, -400.0)
+OBSTACLES_FT = ((600.0, 50.0, -420.0), (1200.0, 0.0, -400.0))
+OBSTACLE_RADIUS_FT = 20.0
+# pass criteria (paper / issue 2)
+MIN_SEPARATION_FT = 100.0
+WAYPOINT_MISS_FT = 1.0
+ESTIMATION_ERROR_FT = 10.0
+
+FRAME_RATE_HZ = 30.0
+SUBSTEPS = 10  # separation is sampled this many times per frame (exact parabola)
+STOP_OMEGA_RAD_S = 0.5  # basic stop-at-point law: a = ω²e - 2ωv (critically damped)
+STOP_TIMEOUT_S = 60.0
+
+
+def ft(v: object) -> np.ndarray:
+    """Feet -> metres, as a float array (the one place this module converts units in)."""
+    return np.asarray(v, dtype=float) * FT_TO_M
+
+
+@dataclass
+class FlightLog:
+    """What one kinematic flight recorded (SI, F_L). Arrays per frame unless noted."""
+
+    t_s: list[float] = field(default_factory=list)
+    pos_m: list[np.ndarray] = field(default_factory=list)
+    vel_m_s: list[np.ndarray] = field(default_factory=list)
+    accel_cmd_m_s2: list[np.ndarray] = field(default_factory=list)
+    mode: list[str] = field(default_factory=list)
+    critical_id: list[int | None] = field(default_factory=list)
+    # per track id: (t, estimated obstacle position (3,), σ diag (3,))
+    estimates: dict[int, list[tuple[float, np.ndarray, np.ndarray]]] = field(default_factory=dict)
+    # per obstacle index: the track ids its measurements went to, in order
+    assoc: dict[int, list[int | None]] = field(default_factory=dict)
+    # fine-sampled true distance to each obstacle centre: (t, d0, d1, ...)
+    dist: list[tuple[float, ...]] = field(default_factory=list)
+    n_measurements: int = 0
+    steps: list[AvoiderStep] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class FlightResult:
+    """Outcome of :func:`fly_paper`. metrics: the JSON-ready figures; passed: paper criteria."""
+
+    metrics: dict
+    passed: bool
+    log: FlightLog
+
+
+def _obstacle_main_track(ids: list[int | None]) -> int | None:
+    vals = [i for i in ids if i is not None]
+    if not vals:
+        return None
+    u, c = np.unique(vals, return_counts=True)
+    return int(u[np.argmax(c)])
+
+
+def fly_paper(
+    *,
+    seed: int = 1,
+    margin_m: float | None = None,
+    noise_px: float = 1.0,
+    config: AvoiderConfig | None = None,
+    frame_rate_hz: float = FRAME_RATE_HZ,
+    keep_steps: bool = False,
+) -> FlightResult:
+    """Fly the paper's scenario once. seed seeds the pixel noise (numpy Generator);
+    margin_m overrides the config's safety margin (None: the config's default);
+    config: avoider parameters (default :meth:`AvoiderConfig.paper`)."""
+    rng = np.random.default_rng(seed)
+    cfg = config if config is not None else AvoiderConfig.paper()
+    if margin_m is not None:
+        cfg = AvoiderConfig(**{**cfg.__dict__, "margin_m": float(margin_m)})
+    camera = CameraModel.from_hfov(640, 480, 60.0)
+    avoider = Avoider(cfg, camera)
+    R_LB = np.eye(3)  # level, facing north: the helicopter holds heading
+    R_CL = (R_LB @ camera.R_BC).T
+    obstacles = [ft(o) for o in OBSTACLES_FT]
+    wp, terminal = ft(WAYPOINT_FT), ft(TERMINAL_FT)
+    pos, vel = ft(START_FT), ft(START_VEL_FT_S)
+    accel = np.zeros(3)
+    dt = 1.0 / frame_rate_hz
+    log = FlightLog(assoc={k: [] for k in range(len(obstacles))})
+    t = 0.0
+    wp_miss_m: float | None = None
+    wp_time_s: float | None = None
+    phase = "avoid"
+    t_stop_start = None
+    while True:
+        # ---- camera frame at t
+        meas: list[PixelMeasurement] = []
+        meas_obs: list[int] = []
+        if phase == "avoid":
+            X_C = np.array([R_CL @ (o - pos) for o in obstacles])
+            vis = camera.in_view(X_C)
+            if vis.any():
+                uv = camera.project(X_C[vis]) + rng.normal(0.0, noise_px, (int(vis.sum()), 2))
+                for k, (u, v) in zip(np.flatnonzero(vis), uv, strict=True):
+                    if camera.pixel_in_image(u, v):
+                        meas.append(PixelMeasurement(float(u), float(v), None))
+                        meas_obs.append(int(k))
+            own = OwnShipState(t, pos, vel, accel, R_LB)
+            out = avoider.step(own, meas, wp)
+            log.n_measurements += len(meas)
+            for k, tid in zip(meas_obs, out.measurement_track_ids, strict=True):
+                log.assoc[k].append(tid)
+            for tr in out.tracks:
+                log.estimates.setdefault(tr.track_id, []).append(
+                    (t, tr.obstacle_position_ned_m.copy(), np.sqrt(np.diag(tr.covariance_ned_m2)))
+                )
+            if keep_steps:
+                log.steps.append(out)
+            a_new = out.accel_cmd_ned_m_s2.copy()
+            log.mode.append(out.mode)
+            log.critical_id.append(out.critical_track_id)
+        else:
+            e = terminal - pos
+            a_new = STOP_OMEGA_RAD_S**2 * e - 2.0 * STOP_OMEGA_RAD_S * vel
+            n = float(np.linalg.norm(a_new))
+            if n > cfg.accel_limit_m_s2:
+                a_new *= cfg.accel_limit_m_s2 / n
+            log.mode.append("stop")
+            log.critical_id.append(None)
+        log.t_s.append(t)
+        log.pos_m.append(pos.copy())
+        log.vel_m_s.append(vel.copy())
+        log.accel_cmd_m_s2.append(a_new.copy())
+        accel = a_new
+        # ---- integrate eqs. (1-2) over the frame, exactly, sampling the separation
+        h = dt / SUBSTEPS
+        for _ in range(SUBSTEPS):
+            p_next = pos + vel * h + 0.5 * accel * h * h
+            if phase == "avoid" and pos[0] < wp[0] <= p_next[0]:
+                # interpolate the crossing of X_wp (eq. 3) within the substep
+                lo, hi = 0.0, h
+                for _ in range(50):
+                    mid = 0.5 * (lo + hi)
+                    if (pos + vel * mid + 0.5 * accel * mid * mid)[0] < wp[0]:
+                        lo = mid
+                    else:
+                        hi = mid
+                pc = pos + vel * hi + 0.5 * accel * hi * hi
+                wp_miss_m = float(np.hypot(pc[1] - wp[1], pc[2] - wp[2]))
+                wp_time_s = t + hi
+            vel = vel + accel * h
+            pos = p_next
+            t += h
+            log.dist.append((t, *[float(np.linalg.norm(o - pos)) for o in obstacles]))
+        t = round(t * frame_rate_hz) / frame_rate_hz
+        if phase == "avoid" and wp_miss_m is not None:
+            phase = "stop"
+            t_stop_start = t
+        if phase == "stop":
+            assert t_stop_start is not None
+            done = np.linalg.norm(terminal - pos) < 0.05 and np.linalg.norm(vel) < 0.05
+            if done or t - t_stop_start > STOP_TIMEOUT_S:
+                break
+        if t > 200.0:  # never reached the waypoint: stop the run, it fails
+            break
+    return FlightResult(*_metrics(log, obstacles, cfg, wp_miss_m, wp_time_s, terminal, pos, seed))
+
+
+def _metrics(log, obstacles, cfg, wp_miss_m, wp_time_s, terminal, pos, seed):
+    dist = np.array(log.dist)
+    per_obs = []
+    ok = wp_miss_m is not None and wp_miss_m < WAYPOINT_MISS_FT * FT_TO_M
+    for k, o in enumerate(obstacles):
+        i = int(np.argmin(dist[:, 1 + k]))
+        t_ca, d_min = float(dist[i, 0]), float(dist[i, 1 + k])
+        tid = _obstacle_main_track(log.assoc[k])
+        est_err = None
+        if tid is not None:
+            hist = log.estimates[tid]
+            times = np.array([h[0] for h in hist])
+            j = int(np.argmin(np.abs(times - t_ca)))
+            est_err = float(np.linalg.norm(hist[j][1] - o))
+        n_meas = len(log.assoc[k])
+        wrong = sum(1 for x in log.assoc[k] if x != tid)
+        per_obs.append(
+            {
+                "name": f"obstacle{k + 1}",
+                "position_m": o.tolist(),
+                "position_ft": (o / FT_TO_M).tolist(),
+                "min_separation_m": d_min,
+                "min_separation_ft": d_min / FT_TO_M,
+                "time_of_closest_approach_s": t_ca,
+                "track_id": tid,
+                "estimation_error_at_closest_m": est_err,
+                "estimation_error_at_closest_ft": None if est_err is None else est_err / FT_TO_M,
+                "n_measurements": n_meas,
+                "measurements_not_on_its_track": wrong,
+            }
+        )
+        ok = ok and d_min >= MIN_SEPARATION_FT * FT_TO_M
+        ok = ok and est_err is not None and est_err < ESTIMATION_ERROR_FT * FT_TO_M
+    final_err = float(np.linalg.norm(terminal - pos))
+    metrics = {
+        "scenario": "paper (kinematic point mass, ideal pinhole 640x480, 60 deg HFOV)",
+        "seed": seed,
+        "margin_m": cfg.margin_m,
+        "margin_ft": cfg.margin_m / FT_TO_M,
+        "d_m": cfg.d_m,
+        "d_ft": cfg.d_m / FT_TO_M,
+        "obstacles": per_obs,
+        "waypoint_miss_m": wp_miss_m,
+        "waypoint_miss_ft": None if wp_miss_m is None else wp_miss_m / FT_TO_M,
+        "waypoint_time_s": wp_time_s,
+        "final_position_error_m": final_err,
+        "final_position_error_ft": final_err / FT_TO_M,
+        "n_tracks": len(log.estimates),
+        "n_frames": sum(1 for m in log.mode if m != "stop"),
+        "n_measurements": log.n_measurements,
+        "max_accel_cmd_m_s2": float(np.max(np.linalg.norm(np.array(log.accel_cmd_m_s2), axis=1))),
+        "criteria": {
+            "min_separation_ft": MIN_SEPARATION_FT,
+            "waypoint_miss_ft": WAYPOINT_MISS_FT,
+            "estimation_error_at_closest_ft": ESTIMATION_ERROR_FT,
+        },
+        "passed": bool(ok),
+    }
+    return metrics, bool(ok), log
+
+
+def plot(result: FlightResult, out_dir: Path, d_ft: float) -> list[Path]:
+    """Write trajectory.png, distance.png, estimation_error.png, acceleration.png to out_dir."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    log = result.log
+    obstacles = [ft(o) for o in OBSTACLES_FT]
+    P = np.array(log.pos_m) / FT_TO_M
+    t = np.array(log.t_s)
+    files = []
+
+    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(8, 7), sharex=True)
+    ax1.plot(P[:, 0], P[:, 1], "b-", label="vehicle")
+    ax2.plot(P[:, 0], -P[:, 2], "b-")
+    for k, o in enumerate(obstacles):
+        of = o / FT_TO_M
+        for ax, c in ((ax1, of[1]), (ax2, -of[2])):
+            ax.add_patch(plt.Circle((of[0], c), d_ft, color="r", fill=False, ls="--"))
+            ax.add_patch(plt.Circle((of[0], c), OBSTACLE_RADIUS_FT, color="r", alpha=0.5))
+        for tid, hist in log.estimates.items():
+            if tid == result.metrics["obstacles"][k]["track_id"]:
+                E = np.array([h[1] for h in hist]) / FT_TO_M
+                ax1.plot(E[:, 0], E[:, 1], "m.", ms=1)
+                ax2.plot(E[:, 0], -E[:, 2], "m.", ms=1)
+    for ax in (ax1, ax2):
+        ax.set_aspect("equal")
+        ax.grid(True)
+    ax1.plot([WAYPOINT_FT[0], TERMINAL_FT[0]], [WAYPOINT_FT[1], TERMINAL_FT[1]], "gs")
+    ax1.set_ylabel("east (ft)")
+    ax2.set_ylabel("altitude (ft)")
+    ax2.set_xlabel("north (ft)")
+    ax1.set_title("Vehicle trajectory (d circles dashed, estimates magenta)")
+    files.append(out_dir / "trajectory.png")
+    fig.savefig(files[-1], dpi=110)
+    plt.close(fig)
+
+    D = np.array(log.dist)
+    fig, ax = plt.subplots(figsize=(8, 4))
+    for k in range(len(obstacles)):
+        ax.plot(D[:, 0], D[:, 1 + k] / FT_TO_M, label=f"obstacle{k + 1}")
+    ax.axhline(d_ft, color="r", ls="--", label=f"d = {d_ft:.0f} ft")
+    ax.set_ylim(0, 500)
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("distance (ft)")
+    ax.legend()
+    ax.grid(True)
+    ax.set_title("Distance from obstacles")
+    files.append(out_dir / "distance.png")
+    fig.savefig(files[-1], dpi=110)
+    plt.close(fig)
+
+    fig, axes = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
+    for k, o in enumerate(obstacles):
+        tid = result.metrics["obstacles"][k]["track_id"]
+        if tid is None:
+            continue
+        hist = log.estimates[tid]
+        th = np.array([h[0] for h in hist])
+        E = (np.array([h[1] for h in hist]) - o) / FT_TO_M
+        S = np.array([h[2] for h in hist]) / FT_TO_M
+        for a, ax in enumerate(axes):
+            (line,) = ax.plot(th, E[:, a], label=f"obstacle{k + 1} (track {tid})")
+            ax.plot(th, 3 * S[:, a], ":", color=line.get_color())
+            ax.plot(th, -3 * S[:, a], ":", color=line.get_color())
+    for a, ax in enumerate(axes):
+        ax.set_ylabel(f"e_{'XYZ'[a]} (ft)")
+        ax.set_ylim(-250, 250)
+        ax.grid(True)
+    axes[0].legend()
+    axes[0].set_title("Position estimation errors (dotted: ±3σ)")
+    axes[-1].set_xlabel("t (s)")
+    files.append(out_dir / "estimation_error.png")
+    fig.savefig(files[-1], dpi=110)
+    plt.close(fig)
+
+    A = np.array(log.accel_cmd_m_s2) / FT_TO_M
+    fig, ax = plt.subplots(figsize=(8, 4))
+    ax.plot(t, A[:, 1], label="a_y (east)")
+    ax.plot(t, A[:, 2], label="a_z (down)")
+    crit = np.array([c is not None for c in log.critical_id])
+    ax.fill_between(t, -40, 40, where=crit, color="orange", alpha=0.2, label="critical")
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("accel command (ft/s²)")
+    ax.legend()
+    ax.grid(True)
+    files.append(out_dir / "acceleration.png")
+    fig.savefig(files[-1], dpi=110)
+    plt.close(fig)
+    return files
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``visavoid paper-kinematic --out DIR [--seed N] [--margin-ft X]``; 0 iff criteria hold."""
+    ap = argparse.ArgumentParser(
+        prog="visavoid paper-kinematic", description=__doc__.split("\n")[0]
+    )
+    ap.add_argument("--out", required=True, type=Path, help="run directory to write")
+    ap.add_argument("--seed", type=int, default=1, help="pixel-noise seed (default 1)")
+    ap.add_argument(
+        "--margin-ft", type=float, default=None, help="safety margin added to d (default: 10 ft)"
+    )
+    args = ap.parse_args(sys.argv[1:] if argv is None else argv)
+    if args.margin_ft is not None and not (math.isfinite(args.margin_ft) and args.margin_ft >= 0):
+        ap.error(f"--margin-ft must be >= 0, got {args.margin_ft}")
+    margin_m = None if args.margin_ft is None else args.margin_ft * FT_TO_M
+    res = fly_paper(seed=args.seed, margin_m=margin_m)
+    out: Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "metrics.json").write_text(json.dumps(res.metrics, indent=2) + "\n")
+    files = plot(res, out, res.metrics["d_ft"])
+    m = res.metrics
+    print(
+        f"paper-kinematic: seed {m['seed']}, margin {m['margin_ft']:.1f} ft, {m['n_tracks']} tracks"
+    )
+    for o in m["obstacles"]:
+        e = o["estimation_error_at_closest_ft"]
+        print(
+            f"  {o['name']}: min separation {o['min_separation_ft']:.1f} ft "
+            f"({o['min_separation_m']:.2f} m), estimation error at closest approach "
+            f"{'n/a' if e is None else f'{e:.1f} ft'}"
+        )
+    wm = m["waypoint_miss_ft"]
+    print(
+        f"  waypoint miss {'not reached' if wm is None else f'{wm:.3f} ft'}; "
+        f"final position error {m['final_position_error_ft']:.2f} ft"
+    )
+    print(
+        f"  {'PASS' if res.passed else 'FAIL'} (>= {MIN_SEPARATION_FT:.0f} ft, miss < "
+        f"{WAYPOINT_MISS_FT:.0f} ft, estimation < {ESTIMATION_ERROR_FT:.0f} ft)"
+    )
+    print(f"  wrote {out / 'metrics.json'}")
+    for f in files:
+        print(f"  wrote {f}")
+    return 0 if res.passed else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
