@@ -7,8 +7,9 @@ A log directory holds:
   roll/pitch/yaw rad), number of measurements and tracks, the most critical
   track (-1 none), aiming point (F_L, m; NaN when none), time-to-go (s, vehicle
   clock; NaN when none), guidance acceleration command and the velocity
-  reference sent (F_L, m/s², m/s), mission phase and leg, and the per-frame
-  latency from frame received to setpoint sent (ms, wall clock: diagnostics only).
+  reference sent (F_L, m/s², m/s), mission phase (PHASES), guidance mode
+  (GUIDANCE_MODES) and leg, and the per-frame latency from frame received to
+  setpoint sent (ms, wall clock: diagnostics only).
 - ``measurements.csv``: one row per pixel measurement: frame, time, index in
   the frame, u/v/σ (px), the track it went to (-1 none) and whether it started
   that track.
@@ -62,6 +63,7 @@ FRAME_COLUMNS = (
     "vref_e_m_s",
     "vref_d_m_s",
     "phase",
+    "guidance",
     "leg",
     "latency_ms",
 )
@@ -87,11 +89,15 @@ EVENT_COLUMNS = ("t_s", "wall_s", "kind", "text")
 
 # Mission phases as logged (integers so frames.csv stays numeric).
 PHASES = {"wait": 0, "engage": 1, "avoid": 2, "stop": 3, "hold": 4, "done": 5}
+# The avoider's guidance mode per frame (AvoiderStep.mode); -1 when it did not run.
+GUIDANCE_MODES = {"pn": 0, "meg": 1, "pn_aim": 2, "escape": 3, "coast": 4}
 
 
 def _fmt(x: object) -> object:
-    if isinstance(x, float):
-        return "nan" if math.isnan(x) else repr(x)
+    if isinstance(x, float):  # includes numpy floats: write plain decimal
+        return "nan" if math.isnan(x) else repr(float(x))
+    if isinstance(x, bool):
+        return int(x)
     return x
 
 

@@ -1,0 +1,300 @@
+"""``visavoid-sim fly SCENARIO --out DIR [--seed N] [--realtime]``: one flight end to end.
+
+Starts two processes that talk only over real UDP on 127.0.0.1, as a vehicle and
+its companion computer would:
+
+1. the simulator, ``python -m sim.fly_serve`` (= ``visavoid-sim serve`` plus
+   recording of the truth, the camera truth and the MAVLink .tlog), lockstep by
+   default with the scenario's modelled processing latency (``sim.latency_s``);
+2. the companion, ``python -m visavoid.cli run`` with the scenario's mission.
+
+Ports are OS-assigned free ports, so flights can run side by side and never
+touch PX4's 14540/14550/14580. The flight ends when the companion has handed
+the vehicle back (mission done) or the scenario's ``sim.duration_s`` is flown;
+both processes are then stopped (SIGTERM, a clean stop). Into DIR go
+``metrics.json`` (``sim/metrics.py``; units under its ``units`` key),
+``truth.csv``, ``camera_truth.csv``, ``flight.tlog``, the companion log
+``companion/*.csv``, both processes' output (``serve.out``, ``companion.out``),
+the figures ``figures/*.png`` and ``report.html``.
+
+The run-in (decision): the paper's vehicle flies to X0 at V0 and only then
+switches avoidance on. A scenario here starts airborne, trimmed at X0 with V0
+(the shim keeps that velocity in POSCTL); the companion's avoidance runs from
+its first frame and it switches the vehicle to OFFBOARD two frames (67 ms) in,
+so "avoidance on at X0" holds to within a few centimetres.
+
+Before anything flies the scenario is loaded and the mission and calibration
+are checked by the companion itself (``visavoid run --check``): a wrong key, a
+missing file or a bad unit is reported naming it, and the exit code is 2.
+Exit 0 iff every pass criterion of the scenario holds (and the mission completed).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from sim.scenario import ScenarioError, load_scenario
+
+EXIT_PASS, EXIT_FAIL, EXIT_USAGE = 0, 1, 2
+STARTUP_TIMEOUT_S = 30.0
+
+
+def free_udp_port() -> int:
+    """An OS-assigned free UDP port on 127.0.0.1."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _versions() -> dict:
+    from importlib import metadata
+
+    out = {"python": sys.version.split()[0]}
+    for pkg in ("visavoid", "numpy", "opencv-python-headless", "pymavlink", "jsbsim"):
+        try:
+            out[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            out[pkg] = None
+    return out
+
+
+def _clean(x):
+    """NaN/inf -> None so metrics.json is strict JSON."""
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
+    if isinstance(x, dict):
+        return {k: _clean(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_clean(v) for v in x]
+    return x
+
+
+def _stop(proc: subprocess.Popen, timeout_s: float = 10.0) -> int:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)
+    return int(proc.returncode)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``fly`` command line."""
+    ap = argparse.ArgumentParser(prog="visavoid-sim fly", description=__doc__.split("\n\n")[0])
+    ap.add_argument("scenario", help="built-in name (e.g. paper) or a .toml path")
+    ap.add_argument("--out", required=True, help="run directory (created)")
+    ap.add_argument("--seed", type=int, help="override the scenario's seed")
+    ap.add_argument("--realtime", action="store_true", help="pace to the wall clock")
+    ap.add_argument("--vehicle-model", choices=("jsbsim", "point_mass"), help="override model")
+    ap.add_argument("--mission", help="companion mission file (default: the scenario's)")
+    ap.add_argument("--no-report", action="store_true", help="metrics only, no figures")
+    ap.add_argument(
+        "--kill-companion-at-s",
+        type=float,
+        help="(test) SIGKILL the companion after this much simulated time",
+    )
+    ap.add_argument("--timeout-s", type=float, default=900.0, help="wall-clock limit")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``visavoid-sim fly``; returns 0 iff the scenario's pass criteria hold."""
+    args = build_parser().parse_args(argv)
+    try:
+        scenario = load_scenario(args.scenario)
+    except ScenarioError as e:
+        print(f"visavoid-sim fly: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    if args.vehicle_model:
+        scenario = dataclasses.replace(scenario, vehicle_model=args.vehicle_model)
+    seed = scenario.seed if args.seed is None else int(args.seed)
+    mission = Path(args.mission) if args.mission else scenario.mission
+    if mission is None:
+        print(f"visavoid-sim fly: {scenario.source}: key 'mission': missing", file=sys.stderr)
+        return EXIT_USAGE
+    if not mission.is_file():
+        print(f"visavoid-sim fly: mission file not found: {mission}", file=sys.stderr)
+        return EXIT_USAGE
+    py = sys.executable
+    chk = subprocess.run(
+        [py, "-m", "visavoid.cli", "run", "--check", "--mission", str(mission)],
+        capture_output=True,
+        text=True,
+    )
+    if chk.returncode != 0:
+        sys.stderr.write(chk.stderr or chk.stdout)
+        return EXIT_USAGE
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    comp_dir = out / "companion"
+    p_sim, p_comp, p_cam = free_udp_port(), free_udp_port(), free_udp_port()
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    comp_cmd = [
+        py, "-m", "visavoid.cli", "run",
+        "--mavlink", f"udpin:127.0.0.1:{p_comp}",
+        "--camera", f"sim:127.0.0.1:{p_cam}",
+        "--mission", str(mission),
+        "--log", str(comp_dir),
+    ]  # fmt: skip
+    sim_cmd = [
+        py, "-m", "sim.fly_serve", str(scenario.source),
+        "--realtime" if args.realtime else "--lockstep",
+        "--offboard-port", str(p_sim), "--offboard-to", f"127.0.0.1:{p_comp}",
+        "--no-gcs", "--camera-to", f"127.0.0.1:{p_cam}",
+        "--duration-s", str(scenario.sim.duration_s),
+        "--vehicle-model", scenario.vehicle_model,
+        "--seed", str(seed), "--record", str(out),
+    ]  # fmt: skip
+    comp_out = open(out / "companion.out", "w")
+    sim_out = open(out / "serve.out", "w")
+    t_wall0 = time.monotonic()
+    comp = subprocess.Popen(comp_cmd, stdout=comp_out, stderr=subprocess.STDOUT, env=env)
+    # the companion binds its MAVLink and camera ports before the simulator sends
+    deadline = time.monotonic() + STARTUP_TIMEOUT_S
+    while time.monotonic() < deadline and comp.poll() is None:
+        if "visavoid run: mission" in (out / "companion.out").read_text():
+            break
+        time.sleep(0.05)
+    sim = subprocess.Popen(sim_cmd, stdout=sim_out, stderr=subprocess.STDOUT, env=env)
+    print(f"visavoid-sim fly: {scenario.name} (seed {seed}) -> {out}", flush=True)
+    killed = False
+    try:
+        while time.monotonic() - t_wall0 < args.timeout_s:
+            if comp.poll() is not None or sim.poll() is not None:
+                break
+            if args.kill_companion_at_s is not None and not killed:
+                t_now = _last_truth_time(out / "truth.csv")
+                if t_now >= args.kill_companion_at_s:
+                    comp.kill()
+                    killed = True
+                    # let the vehicle fly on without its companion: the offboard-loss rule
+                    _run_on(sim, out / "truth.csv", t_now + 3.0, deadline_s=60.0)
+                    break
+            time.sleep(0.02)
+    finally:
+        comp_rc = _stop(comp)
+        sim_rc = _stop(sim)
+        comp_out.close()
+        sim_out.close()
+    wall = time.monotonic() - t_wall0
+
+    from sim.metrics import METRIC_UNITS, compute_metrics, read_csv
+
+    truth = read_csv(out / "truth.csv")
+    cam_truth = read_csv(out / "camera_truth.csv") if (out / "camera_truth.csv").exists() else {}
+    if not truth or len(truth.get("t_s", ())) < 2:
+        print("visavoid-sim fly: the simulator recorded no flight; see serve.out", file=sys.stderr)
+        return EXIT_FAIL
+    try:
+        stats = json.loads((out / "serve_stats.json").read_text())
+        flight_wall = float(stats["wall_s"]) - float(stats["start_wait_s"])
+        stalls = int(stats["lockstep_stalls"])
+    except (OSError, ValueError, KeyError):
+        stats, flight_wall, stalls = {}, wall, -1
+    m = compute_metrics(scenario, truth, cam_truth, comp_dir, mission, flight_wall)
+    m["mission_completed"] = comp_rc == 0 and not killed
+    if not killed:
+        m["criteria"]["mission_completed"] = {
+            "limit": True,
+            "value": m["mission_completed"],
+            "ok": m["mission_completed"],
+        }
+    m["passed"] = all(c["ok"] for c in m["criteria"].values())
+    m.update(
+        seed=seed,
+        scenario=scenario.name,
+        vehicle_model=scenario.vehicle_model,
+        lockstep=not args.realtime,
+        latency_s=scenario.sim.latency_s,
+        lockstep_stalls=stalls,
+        companion_exit_code=comp_rc,
+        serve_exit_code=sim_rc,
+        companion_killed=killed,
+        final_mode=str(truth["mode"][-1]) if "mode" in truth else None,
+        versions=_versions(),
+        units=METRIC_UNITS,
+    )
+    m["ztest_threshold"] = _mission_ztest(mission)
+    (out / "metrics.json").write_text(json.dumps(_clean(m), indent=1))
+    if not args.no_report:
+        from sim.report import write_report
+
+        page = write_report(out, scenario, truth, cam_truth, m, mission)
+        print(f"visavoid-sim fly: report {page}", flush=True)
+    _summary(m, out)
+    return EXIT_PASS if m["passed"] else EXIT_FAIL
+
+
+def _mission_ztest(mission: Path) -> float:
+    import tomllib
+
+    try:
+        return float(
+            tomllib.loads(mission.read_text()).get("avoidance", {}).get("ztest_threshold", 3.0)
+        )
+    except (OSError, ValueError):
+        return 3.0
+
+
+def _last_truth_time(path: Path) -> float:
+    try:
+        with open(path, "rb") as f:
+            f.seek(0, os.SEEK_END)
+            n = f.tell()
+            f.seek(max(0, n - 4096))
+            lines = f.read().decode(errors="replace").strip().splitlines()
+        for line in reversed(lines):
+            try:
+                return float(line.split(",")[0])
+            except ValueError:
+                continue
+    except OSError:
+        pass
+    return -math.inf
+
+
+def _run_on(sim: subprocess.Popen, truth_path: Path, until_s: float, deadline_s: float) -> None:
+    t0 = time.monotonic()
+    while sim.poll() is None and time.monotonic() - t0 < deadline_s:
+        if _last_truth_time(truth_path) >= until_s:
+            return
+        time.sleep(0.05)
+
+
+def _summary(m: dict, out: Path) -> None:
+    ft = 1 / 0.3048
+    seps = ", ".join(f"{x:.1f} m ({x * ft:.0f} ft)" for x in m["min_separation_m"])
+    est = ", ".join(
+        "—" if x is None or not math.isfinite(x) else f"{x:.2f} m ({x * ft:.1f} ft)"
+        for x in m["estimation_error_at_closest_m"]
+    )
+    print(
+        f"  min separation: {seps}\n"
+        f"  waypoint miss: {m['waypoint_miss_m']:.2f} m; final error: "
+        f"{m['final_position_error_m']:.2f} m\n"
+        f"  estimation error at closest: {est}\n"
+        f"  association errors: {m['association_errors']}; real-time factor: "
+        f"{m['realtime_factor']:.1f}; companion latency median "
+        f"{m['companion_latency_ms']['median']:.2f} ms\n"
+        f"  {'PASSED' if m['passed'] else 'FAILED'} "
+        f"({', '.join(k for k, c in m['criteria'].items() if not c['ok']) or 'all criteria'})"
+        f"; metrics {out / 'metrics.json'}",
+        flush=True,
+    )
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,192 @@
+"""The simulator process of ``visavoid-sim fly``: ``serve`` plus recording.
+
+    python -m sim.fly_serve SCENARIO --record DIR [--seed N] [every serve option]
+
+Runs exactly :class:`sim.serve.Server` (the same vehicle, shim, links, camera
+and lockstep as ``visavoid-sim serve``) and records, into DIR:
+
+- ``truth.csv``: vehicle truth after every physics step (time s on the vehicle
+  clock; position/velocity/acceleration in F_L NED, SI; roll/pitch/yaw rad;
+  the shim's mode name);
+- ``camera_truth.csv``: per camera frame and obstacle (scenario order), what the
+  renderer drew: the true distorted pixel projection of the centre, its image
+  radius (px), whether it was drawn, occluded or cut by the border;
+- ``flight.tlog``: every MAVLink packet of the offboard link in both directions,
+  each prefixed by its wall-clock time in µs (big-endian uint64), the format
+  MAVProxy and pymavlink's ``mavlogdump.py`` read;
+- ``serve_stats.json``: the run's counters (sim and wall time, frames, stalls).
+
+Every row is flushed as written, so a killed run leaves readable logs.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import signal
+import struct
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from sim.scenario import ScenarioError, load_scenario
+from sim.serve import CameraFrameSink, Server, build_parser, options_from_args
+from sim.vehicle import VehicleTruth
+
+TRUTH_COLUMNS = (
+    "t_s", "pos_n_m", "pos_e_m", "pos_d_m", "vel_n_m_s", "vel_e_m_s", "vel_d_m_s",
+    "acc_n_m_s2", "acc_e_m_s2", "acc_d_m_s2", "roll_rad", "pitch_rad", "yaw_rad", "mode",
+)  # fmt: skip
+CAMERA_COLUMNS = (
+    "seq", "t_s", "obstacle", "name", "u_px", "v_px", "radius_px", "range_m", "drawn",
+    "occluded", "edge_cut", "in_front",
+)  # fmt: skip
+
+
+class _Csv:
+    def __init__(self, path: Path, columns: tuple[str, ...]):
+        self.f = open(path, "w", newline="")  # closed in close()
+        self.w = csv.writer(self.f)
+        self.w.writerow(columns)
+        self.f.flush()
+
+    def row(self, values) -> None:
+        self.w.writerow(values)
+        self.f.flush()
+
+    def close(self) -> None:
+        if not self.f.closed:
+            self.f.close()
+
+
+class Tlog:
+    """A MAVLink telemetry log: [uint64 big-endian µs][raw packet] per packet."""
+
+    def __init__(self, path: Path):
+        self.f = open(path, "wb")  # closed in close()
+
+    def write(self, data: bytes) -> None:
+        """Append one packet (or a datagram of packets) stamped with the wall clock."""
+        if self.f.closed:
+            return
+        self.f.write(struct.pack(">Q", int(time.time() * 1e6)) + bytes(data))
+        self.f.flush()
+
+    def close(self) -> None:
+        """Close the file."""
+        if not self.f.closed:
+            self.f.close()
+
+
+def record_link(link, tlog: Tlog) -> None:
+    """Make ``link`` (a MavUdp) copy every packet it sends and receives to ``tlog``."""
+    send, parse = link.send, link.parse_datagram
+
+    def send_rec(msg) -> bool:
+        ok = send(msg)
+        if ok:
+            tlog.write(link._sink.buf)
+        return ok
+
+    def parse_rec(data: bytes, addr=None):
+        msgs = parse(data, addr)
+        if msgs:
+            tlog.write(data)
+        return msgs
+
+    link.send = send_rec
+    link.parse_datagram = parse_rec
+
+
+class RecordingCameraSink(CameraFrameSink):
+    """The serve camera, also writing what each frame shows to ``camera_truth.csv``."""
+
+    def __init__(self, scenario, addr, rng, table: _Csv):
+        super().__init__(scenario, addr, rng)
+        self.table = table
+        self.fx = float(self.cam.calibration.camera_matrix[0, 0])
+
+    def on_frame(self, seq: int, time_usec: int, truth: VehicleTruth) -> None:
+        """Render, send and record frame ``seq``."""
+        frame = self.cam.render(truth)
+        try:
+            self.sender.send(seq, frame.time_usec, frame.image_bgr, self.quality)
+        except OSError:
+            self.errors += 1
+        t = frame.time_usec / 1e6
+        for j, st in enumerate(frame.obstacle_truth()):
+            r_px = math.tan(min(st.angular_radius_rad, 1.5)) * self.fx
+            self.table.row(
+                (seq, repr(t), j, st.name, repr(float(st.u_px)), repr(float(st.v_px)),
+                 repr(r_px), repr(float(st.range_m)), int(st.drawn), int(st.occluded),
+                 int(st.edge_cut), int(st.in_front))
+            )  # fmt: skip
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point; returns 0 after a clean stop, 2 on bad input."""
+    ap = build_parser()
+    ap.prog = "python -m sim.fly_serve"
+    ap.add_argument("--record", required=True, help="directory for the truth logs and tlog")
+    ap.add_argument("--seed", type=int, help="override the scenario's seed")
+    args = ap.parse_args(argv)
+    try:
+        scenario = load_scenario(args.scenario)
+        if args.vehicle_model:
+            scenario = dataclasses.replace(scenario, vehicle_model=args.vehicle_model)
+        if args.seed is not None:
+            scenario = dataclasses.replace(scenario, seed=int(args.seed))
+        opts = options_from_args(args, scenario)
+    except (ScenarioError, ValueError) as e:
+        print(f"fly_serve: {e}", file=sys.stderr)
+        return 2
+    out = Path(args.record)
+    out.mkdir(parents=True, exist_ok=True)
+    truth_t = _Csv(out / "truth.csv", TRUTH_COLUMNS)
+    cam_t = _Csv(out / "camera_truth.csv", CAMERA_COLUMNS)
+    tlog = Tlog(out / "flight.tlog")
+    rng = np.random.default_rng(scenario.seed)
+    sink = None if args.no_camera else RecordingCameraSink(scenario, args.camera_to, rng, cam_t)
+    try:
+        server = Server(scenario, opts, frame_sink=sink)
+    except OSError as e:
+        print(f"fly_serve: cannot bind: {e}", file=sys.stderr)
+        return 1
+    record_link(server.offboard, tlog)
+
+    def on_step(tr: VehicleTruth) -> None:
+        r, p, y = tr.euler_rad
+        truth_t.row(
+            (repr(tr.time_s), *(repr(float(x)) for x in tr.position_ned_m),
+             *(repr(float(x)) for x in tr.velocity_ned_m_s),
+             *(repr(float(x)) for x in tr.accel_ned_m_s2), repr(r), repr(p), repr(y),
+             server.shim.mode.name)
+        )  # fmt: skip
+
+    on_step(server.vehicle.truth())
+    server.step_hook = on_step
+    print(server.describe(), flush=True)
+
+    def on_signal(signum, _frame):
+        server.stop()
+
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, on_signal)
+    try:
+        stats = server.run()
+    finally:
+        server.close()
+        truth_t.close()
+        cam_t.close()
+        tlog.close()
+    (out / "serve_stats.json").write_text(json.dumps(dataclasses.asdict(stats), indent=1))
+    print(server.summary(), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,306 @@
+"""Flight metrics: join the simulator's truth with the companion's log.
+
+Inputs (a run directory, see ``sim/fly.py``):
+
+- the truth log (vehicle truth per physics sample: time s, position/velocity/
+  acceleration F_L NED SI) and the camera truth (per frame and obstacle: the
+  true pixel projection of its centre and whether it was drawn);
+- the companion log tables (``companion/frames.csv``, ``measurements.csv``,
+  ``tracks.csv``): which measurement went to which track and each track's
+  estimate. The simulator never imports ``visavoid``: the CSV columns are the
+  contract (``visavoid/complog.py`` documents them).
+
+The metrics (``METRIC_UNITS`` names each key's unit; lengths are SI with the
+paper's feet beside them under ``*_ft``):
+
+- ``min_separation_m``: per obstacle (scenario order), the least distance from
+  the vehicle to the obstacle's centre over the flight (the paper's ‖X‖ ≥ d).
+- ``waypoint_miss_m``: distance from each avoiding waypoint where the vehicle
+  crosses its north coordinate (the paper's (3)); the largest if several.
+- ``final_position_error_m``: distance from the final waypoint at the end.
+- ``estimation_error_at_closest_m``: per obstacle, ‖estimated − true relative
+  position‖ of the track that belongs to it, at the last companion frame at or
+  before the closest approach; NaN if no track ever belonged to it.
+- ``association_errors``: measurements given to a track that belongs to a
+  different obstacle. Each measurement is matched to the obstacle whose true
+  projection is nearest (within the sphere's image radius + ``GATE_PX``); a
+  track belongs to the obstacle most of its measurements came from.
+  ``false_measurements`` counts measurements near no obstacle,
+  ``duplicate_tracks`` extra tracks for one obstacle (reported, not a pass rule).
+- ``realtime_factor``: simulated seconds flown over wall-clock seconds.
+- ``companion_latency_ms``: median and p99 of frame received -> setpoint sent.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import tomllib
+from pathlib import Path
+
+import numpy as np
+
+from sim.scenario import FT_TO_M, Scenario
+
+GATE_PX = 4.0
+
+METRIC_UNITS = {
+    "passed": "bool: every pass criterion of the scenario holds",
+    "criteria": "per criterion: {limit, value, ok}, SI units as the key says",
+    "min_separation_m": "m, per obstacle in scenario order (centre distance)",
+    "waypoint_miss_m": "m, at the crossing of the avoiding waypoint's north coordinate",
+    "final_position_error_m": "m, distance from the final waypoint at the end of the flight",
+    "estimation_error_at_closest_m": "m, per obstacle, |estimate - truth| of its track",
+    "association_errors": "count of measurements assigned to another obstacle's track",
+    "false_measurements": "count of measurements near no obstacle's true projection",
+    "duplicate_tracks": "count of tracks beyond one per obstacle",
+    "measurements": "count of pixel measurements the companion used",
+    "realtime_factor": "simulated s / wall-clock s",
+    "companion_latency_ms": "ms, {median, p99}: frame received -> setpoint sent",
+    "closest_approach_time_s": "s, vehicle clock, per obstacle",
+    "sim_duration_s": "s, simulated time flown",
+    "wall_time_s": "s, wall clock of the flight",
+    "seed": "int, the scenario's random seed used",
+    "versions": "package versions",
+    "*_ft": "the same length in feet (the paper's units)",
+}
+
+
+def read_csv(path: Path) -> dict[str, np.ndarray]:
+    """A CSV with a header row -> {column: array}; numeric columns as float, the rest
+    as str. A last row cut short by a killed writer is dropped."""
+    with open(path, newline="") as f:
+        r = csv.reader(f)
+        try:
+            header = next(r)
+        except StopIteration:
+            return {}
+        rows = [row for row in r if len(row) == len(header)]
+    out: dict[str, np.ndarray] = {}
+    for j, c in enumerate(header):
+        col = [row[j] for row in rows]
+        try:
+            out[c] = np.array([float(x) for x in col], dtype=float)
+        except ValueError:
+            out[c] = np.array(col, dtype=str)
+    return out
+
+
+def mission_waypoints(path: Path) -> list[tuple[np.ndarray, bool]]:
+    """The waypoints of a companion mission file: [(position_ned_m (3,), avoid)]. The
+    mission's own loader lives in ``visavoid``; this reads only the two keys it needs."""
+    data = tomllib.loads(Path(path).read_text())
+    out = []
+    for w in data.get("waypoints", []):
+        if "position_m" in w:
+            p = np.array(w["position_m"], float)
+        else:
+            p = np.array(w["position_ft"], float) * FT_TO_M
+        out.append((p, bool(w.get("avoid", True))))
+    return out
+
+
+def _vec(t: dict[str, np.ndarray], prefix: str, suffix: str) -> np.ndarray:
+    return np.stack([t[f"{prefix}_{a}_{suffix}"] for a in ("n", "e", "d")], axis=1)
+
+
+def _interp_rows(t: np.ndarray, X: np.ndarray, tq: np.ndarray) -> np.ndarray:
+    return np.stack([np.interp(tq, t, X[:, k]) for k in range(X.shape[1])], axis=1)
+
+
+def _crossing(t: np.ndarray, P: np.ndarray, north_m: float) -> tuple[float, np.ndarray] | None:
+    idx = np.nonzero((P[:-1, 0] < north_m) & (P[1:, 0] >= north_m))[0]
+    if not len(idx):
+        return None
+    i = int(idx[0])
+    s = (north_m - P[i, 0]) / (P[i + 1, 0] - P[i, 0])
+    return float(t[i] + s * (t[i + 1] - t[i])), P[i] + s * (P[i + 1] - P[i])
+
+
+def associate(
+    meas: dict[str, np.ndarray],
+    cam_truth: dict[str, np.ndarray],
+    n_obstacles: int,
+) -> dict:
+    """Join measurements with the renderer's truth.
+
+    meas: measurements.csv columns (seq, u_px, v_px, track). cam_truth: camera truth
+    columns (seq, obstacle, u_px, v_px, radius_px, drawn). Returns {"meas_obstacle":
+    (n,) int (-1 none), "track_obstacle": {track: obstacle}, "association_errors",
+    "false_measurements", "duplicate_tracks"}.
+    """
+    n = len(meas.get("seq", ()))
+    meas_obs = np.full(n, -1, dtype=int)
+    by_seq: dict[int, list[int]] = {}
+    if n and len(cam_truth.get("seq", ())):
+        for k, s in enumerate(cam_truth["seq"].astype(int)):
+            by_seq.setdefault(int(s), []).append(k)
+        for i in range(n):
+            best, best_d = -1, math.inf
+            for k in by_seq.get(int(meas["seq"][i]), []):
+                if not cam_truth["drawn"][k]:
+                    continue
+                du = meas["u_px"][i] - cam_truth["u_px"][k]
+                dv = meas["v_px"][i] - cam_truth["v_px"][k]
+                d = math.hypot(du, dv)
+                if d <= cam_truth["radius_px"][k] + GATE_PX and d < best_d:
+                    best, best_d = int(cam_truth["obstacle"][k]), d
+            meas_obs[i] = best
+    tracks = meas["track"].astype(int) if n else np.zeros(0, int)
+    track_obs: dict[int, int] = {}
+    for tid in sorted(set(tracks.tolist()) - {-1}):
+        obs = meas_obs[(tracks == tid) & (meas_obs >= 0)]
+        if len(obs):
+            track_obs[tid] = int(np.bincount(obs, minlength=n_obstacles).argmax())
+    errors = 0
+    for i in range(n):
+        tid = int(tracks[i])
+        if tid >= 0 and meas_obs[i] >= 0 and track_obs.get(tid, meas_obs[i]) != meas_obs[i]:
+            errors += 1
+    per_obs = np.bincount(np.array(list(track_obs.values()), int), minlength=n_obstacles)
+    return {
+        "meas_obstacle": meas_obs,
+        "track_obstacle": track_obs,
+        "association_errors": int(errors),
+        "false_measurements": int(np.sum(meas_obs < 0)),
+        "duplicate_tracks": int(np.sum(np.clip(per_obs - 1, 0, None))),
+    }
+
+
+def compute_metrics(
+    scenario: Scenario,
+    truth: dict[str, np.ndarray],
+    cam_truth: dict[str, np.ndarray],
+    comp_dir: Path,
+    mission_path: Path | None,
+    wall_time_s: float,
+) -> dict:
+    """All metrics of one flight (see the module docstring) -> a JSON-ready dict."""
+    t = truth["t_s"]
+    P = _vec(truth, "pos", "m")
+    obstacles = scenario.obstacles
+    n_obs = len(obstacles)
+    frames = read_csv(comp_dir / "frames.csv") if (comp_dir / "frames.csv").exists() else {}
+    meas = (
+        read_csv(comp_dir / "measurements.csv") if (comp_dir / "measurements.csv").exists() else {}
+    )
+    tracks = read_csv(comp_dir / "tracks.csv") if (comp_dir / "tracks.csv").exists() else {}
+
+    min_sep, t_closest = [], []
+    for ob in obstacles:
+        d = np.linalg.norm(P - ob.position_ned_m, axis=1)
+        k = int(np.argmin(d))
+        min_sep.append(float(d[k]))
+        t_closest.append(float(t[k]))
+
+    wps = mission_waypoints(mission_path) if mission_path else []
+    misses = []
+    for p, avoid in wps:
+        if avoid:
+            c = _crossing(t, P, float(p[0]))
+            misses.append(math.inf if c is None else float(np.linalg.norm(c[1] - p)))
+    waypoint_miss = max(misses) if misses else math.nan
+    final_err = float(np.linalg.norm(P[-1] - wps[-1][0])) if wps else math.nan
+
+    assoc = (
+        associate(meas, cam_truth, n_obs)
+        if meas
+        else {
+            "track_obstacle": {},
+            "association_errors": 0,
+            "false_measurements": 0,
+            "duplicate_tracks": 0,
+        }
+    )
+    est_err = []
+    for j, ob in enumerate(obstacles):
+        tids = [tid for tid, o in assoc["track_obstacle"].items() if o == j]
+        best = math.nan
+        if tids and tracks:
+            sel = np.isin(tracks["track"].astype(int), tids) & (tracks["t_s"] <= t_closest[j])
+            if np.any(sel):
+                k = np.nonzero(sel)[0][-1]
+                tk = tracks["t_s"][k]
+                rel_est = np.array([tracks[f"rel_{a}_m"][k] for a in "ned"])
+                p_true = _interp_rows(t, P, np.array([tk]))[0]
+                best = float(np.linalg.norm(rel_est - (ob.position_ned_m - p_true)))
+        est_err.append(best)
+
+    lat = frames.get("latency_ms", np.zeros(0)) if frames else np.zeros(0)
+    lat = lat[np.isfinite(lat)]
+    sim_dur = float(t[-1] - t[0]) if len(t) > 1 else 0.0
+    m = {
+        "min_separation_m": min_sep,
+        "closest_approach_time_s": t_closest,
+        "waypoint_miss_m": waypoint_miss,
+        "final_position_error_m": final_err,
+        "estimation_error_at_closest_m": est_err,
+        "association_errors": assoc["association_errors"],
+        "false_measurements": assoc["false_measurements"],
+        "duplicate_tracks": assoc["duplicate_tracks"],
+        "track_obstacle": {str(k): obstacles[v].name for k, v in assoc["track_obstacle"].items()},
+        "measurements": len(meas.get("seq", ())) if meas else 0,
+        "realtime_factor": sim_dur / wall_time_s if wall_time_s > 0 else math.nan,
+        "sim_duration_s": sim_dur,
+        "wall_time_s": wall_time_s,
+        "companion_latency_ms": {
+            "median": float(np.median(lat)) if len(lat) else math.nan,
+            "p99": float(np.percentile(lat, 99)) if len(lat) else math.nan,
+        },
+    }
+    m["criteria"] = judge(scenario, m)
+    m["passed"] = bool(m["criteria"]) and all(c["ok"] for c in m["criteria"].values())
+    add_feet(m)
+    return m
+
+
+def judge(scenario: Scenario, m: dict) -> dict:
+    """The scenario's pass criteria against the metrics -> {name: {limit, value, ok}}."""
+    pc = scenario.pass_criteria
+    out: dict[str, dict] = {}
+
+    def put(name, limit, value, ok):
+        out[name] = {"limit": limit, "value": value, "ok": bool(ok)}
+
+    if "min_separation_m" in pc:
+        v = min(m["min_separation_m"]) if m["min_separation_m"] else math.inf
+        put("min_separation_m", pc["min_separation_m"], v, v >= pc["min_separation_m"])
+    if "waypoint_miss_m" in pc:
+        v = m["waypoint_miss_m"]
+        put("waypoint_miss_m", pc["waypoint_miss_m"], v, v <= pc["waypoint_miss_m"])
+    if "final_position_error_m" in pc:
+        v = m["final_position_error_m"]
+        put(
+            "final_position_error_m",
+            pc["final_position_error_m"],
+            v,
+            v <= pc["final_position_error_m"],
+        )
+    if "estimation_error_at_closest_m" in pc:
+        errs = m["estimation_error_at_closest_m"]
+        v = max(errs) if errs and not any(math.isnan(e) for e in errs) else math.inf
+        lim = pc["estimation_error_at_closest_m"]
+        put("estimation_error_at_closest_m", lim, v, v < lim)
+    if "max_association_errors" in pc:
+        v = m["association_errors"]
+        put(
+            "max_association_errors",
+            pc["max_association_errors"],
+            v,
+            v <= pc["max_association_errors"],
+        )
+    if "min_realtime_factor" in pc:
+        v = m["realtime_factor"]
+        put("min_realtime_factor", pc["min_realtime_factor"], v, v >= pc["min_realtime_factor"])
+    return out
+
+
+def add_feet(m: dict) -> None:
+    """Add ``*_ft`` twins of every ``*_m`` length (lists and scalars) in place."""
+    for k in list(m):
+        if k.endswith("_m") and k != "criteria":
+            v = m[k]
+            if isinstance(v, list):
+                m[k[:-2] + "_ft"] = [x / FT_TO_M for x in v]
+            elif isinstance(v, float | int):
+                m[k[:-2] + "_ft"] = v / FT_TO_M

@@ -1,0 +1,841 @@
+"""``visavoid run``: the companion-computer process.
+
+    visavoid run --mavlink udpin:0.0.0.0:14540 --camera sim:0.0.0.0:5600 \\
+                 --calibration CAL.yaml --mission MISSION.toml [--log DIR]
+
+It connects to a PX4-style autopilot over MAVLink (waits for heartbeat and
+position, time-syncs), keeps a short own-ship history, and for every camera
+frame: interpolates the own-ship state at the frame's capture time, detects
+the obstacles in the image, runs the :class:`~visavoid.avoider.Avoider`, and
+sends one SET_POSITION_TARGET_LOCAL_NED (velocity + acceleration feed-forward)
+stamped ``time_boot_ms`` = the frame's capture time on the vehicle clock.
+Between frames the newest setpoint is repeated at ``KEEPALIVE_HZ`` (with its
+original stamp), the proof of life PX4's offboard mode needs.
+
+Mission lifecycle: stream setpoints, arm if the mission asks, switch to
+OFFBOARD (retried, also after TEMPORARILY_REJECTED), fly each waypoint in
+turn — avoiding legs with the avoider's guidance at the cruise speed along
+north (a_x = 0 as in the paper), the last leg decelerating to a stop at its
+waypoint — then hand back to the autopilot's Hold (AUTO.LOITER) and exit 0.
+The companion knows of obstacles only what its camera shows.
+
+Guidance to setpoint: the avoider's acceleration a (F_L) is integrated into a
+velocity reference v_ref (north fixed at the cruise speed; kept within
+``VREF_MAX_DEV_M_S`` of the measured velocity so it cannot wind up), and both
+are sent: the autopilot's velocity loop removes drag and disturbances, the
+feed-forward gives the response (DESIGN.md).
+
+Own-ship acceleration for the EKF prediction: differenced velocity from
+LOCAL_POSITION_NED (see :mod:`visavoid.ownship`).
+
+Determinism (lockstep regression flights): nothing that shapes a setpoint
+depends on wall-clock time. Mode commands are issued on frame events, before
+that frame's setpoint, so the simulator meets them at the same simulated
+instant every run; the own-ship state is taken from samples stamped strictly
+before the frame (``OwnShipHistory.at(strict=True)``). Wall clock is used only
+for link-loss detection, heartbeats, keep-alive repeats and latency figures.
+
+Link loss (no MAVLink message for ``LINK_TIMEOUT_S``): stop commanding, forget
+the own-ship history, wait for the vehicle again and re-engage. If the
+vehicle leaves OFFBOARD while the link is up (pilot or failsafe), the
+companion respects it: it stops commanding and exits with code 3. SIGINT or
+SIGTERM: request Hold, stop, close the log, exit 0.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import select
+import signal
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink2
+
+from mavlink_bridge import px4
+from mavlink_bridge.link import (
+    ConnectionStringError,
+    MavUdp,
+    TimesyncEstimator,
+    heartbeat_msg,
+    timesync_reply,
+)
+from mavlink_bridge.messages import (
+    AttitudeQuaternion,
+    CommandAck,
+    Heartbeat,
+    LocalPositionNed,
+    PositionTarget,
+    StatusText,
+    decode_state,
+    encode_setpoint,
+)
+from visavoid.complog import GUIDANCE_MODES, PHASES, CompanionLog
+from visavoid.mission import Mission, MissionError, check_avoid_legs, load_mission
+from visavoid.ownship import OwnShipHistory, StaleOwnShipError
+from visavoid.types import InputError
+
+KEEPALIVE_HZ = 20.0
+HEARTBEAT_HZ = 1.0
+TIMESYNC_HZ = 1.0
+LINK_TIMEOUT_S = 3.0
+VREF_MAX_DEV_M_S = 3.0
+#: frames of setpoint stream before the first OFFBOARD request, and between retries
+OFFBOARD_AFTER_FRAMES = 2
+OFFBOARD_RETRY_FRAMES = 15
+#: end of mission: at the final point within this distance and speed, or after
+#: STOP_SETTLE_MAX_S past the end of the deceleration profile
+ARRIVE_TOL_M = 0.5
+ARRIVE_SPEED_M_S = 0.3
+STOP_SETTLE_MAX_S = 15.0
+MS_PER_S = 1000.0
+US_PER_S = 1e6
+NS_PER_S = 1e9
+EXIT_OK, EXIT_USAGE, EXIT_ERROR, EXIT_PILOT = 0, 2, 1, 3
+
+
+def euler_to_R(roll_rad: float, pitch_rad: float, yaw_rad: float) -> np.ndarray:
+    """ZYX Euler angles (rad) -> (3,3) R = Rz(yaw)·Ry(pitch)·Rx(roll)."""
+    cr, sr = math.cos(roll_rad), math.sin(roll_rad)
+    cp, sp = math.cos(pitch_rad), math.sin(pitch_rad)
+    cy, sy = math.cos(yaw_rad), math.sin(yaw_rad)
+    Rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1.0]])
+    Ry = np.array([[cp, 0, sp], [0, 1.0, 0], [-sp, 0, cp]])
+    Rx = np.array([[1.0, 0, 0], [0, cr, -sr], [0, sr, cr]])
+    return Rz @ Ry @ Rx
+
+
+def R_to_euler(R: np.ndarray) -> tuple[float, float, float]:
+    """(3,3) rotation body -> F_L -> (roll, pitch, yaw) rad, ZYX."""
+    pitch = -math.asin(max(-1.0, min(1.0, float(R[2, 0]))))
+    roll = math.atan2(float(R[2, 1]), float(R[2, 2]))
+    yaw = math.atan2(float(R[1, 0]), float(R[0, 0]))
+    return roll, pitch, yaw
+
+
+@dataclass
+class Frame:
+    """A camera frame as the companion uses it: seq, capture time on the vehicle clock
+    (s), BGR image (H, W, 3) uint8, and the wall time (perf_counter s) it was received."""
+
+    seq: int
+    time_s: float
+    image_bgr: np.ndarray
+    received_perf_s: float
+
+
+@dataclass(frozen=True)
+class _Det:
+    u_px: float
+    v_px: float
+    sigma_px: float
+
+
+@dataclass(frozen=True)
+class StopProfile:
+    """Constant-deceleration stop along a straight line from start to the final point.
+
+    start_ned_m, end_ned_m: (3,) F_L; t0_s: vehicle time it begins; speed0_m_s: initial
+    speed along the line; decel_m_s2 = speed0²/(2·length).
+    """
+
+    start_ned_m: np.ndarray
+    end_ned_m: np.ndarray
+    t0_s: float
+    speed0_m_s: float
+
+    @property
+    def length_m(self) -> float:
+        """Distance start -> end (m)."""
+        return float(np.linalg.norm(self.end_ned_m - self.start_ned_m))
+
+    @property
+    def decel_m_s2(self) -> float:
+        """Constant deceleration (m/s²)."""
+        return self.speed0_m_s**2 / (2.0 * max(self.length_m, 1e-3))
+
+    @property
+    def duration_s(self) -> float:
+        """Time from start to standstill (s)."""
+        return self.speed0_m_s / max(self.decel_m_s2, 1e-6)
+
+    def at(self, t_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Reference (position m, velocity m/s, acceleration m/s²) in F_L at vehicle time t."""
+        L = self.length_m
+        if L < 1e-3:
+            return self.end_ned_m.copy(), np.zeros(3), np.zeros(3)
+        u = (self.end_ned_m - self.start_ned_m) / L
+        tau = min(max(t_s - self.t0_s, 0.0), self.duration_s)
+        a = self.decel_m_s2
+        s = self.speed0_m_s * tau - 0.5 * a * tau * tau
+        v = self.speed0_m_s - a * tau
+        acc = -a if tau < self.duration_s else 0.0
+        return self.start_ned_m + u * s, u * v, u * acc
+
+
+def make_avoider(mission: Mission, camera):
+    """The mission's avoidance parameters -> an :class:`~visavoid.avoider.Avoider`."""
+    from visavoid.avoider import Avoider, AvoiderConfig
+
+    p = mission.avoidance
+    cfg = AvoiderConfig(
+        d_m=p.d_m,
+        margin_m=p.margin_m,
+        T_s=p.time_to_go_threshold_s,
+        ztest_threshold=p.ztest_threshold,
+        r0_guess_m=tuple(p.r0_m),
+        sigma_r_m=p.sigma_r_m,
+        sigma_px=p.sigma_px,
+        sigma_X=p.sigma_process_m,
+        accel_limit_m_s2=p.accel_limit_m_s2,
+        assignment=p.assignment,
+    )
+    return Avoider(cfg, camera)
+
+
+class StreamAdapter:
+    """Wraps a :mod:`visavoid.frames` source as ``fileno()`` + non-blocking ``poll()``.
+
+    Sources with a socket (the sim stream) are polled with ``read(0)`` when select says
+    readable; others (VideoCapture) are read with a short timeout each loop.
+    ``to_vehicle_s``: capture time_usec -> vehicle-clock seconds.
+    """
+
+    def __init__(self, source, to_vehicle_s=None):
+        self.src = source
+        sock = getattr(source, "sock", None)
+        self._fd = sock.fileno() if sock is not None else None
+        self.to_vehicle_s = to_vehicle_s or (lambda t_usec: t_usec / US_PER_S)
+
+    def fileno(self) -> int | None:
+        """Socket descriptor for select, or None."""
+        return self._fd
+
+    def poll(self) -> list[Frame]:
+        """Every frame available now (blocking at most ~10 ms for sources without a socket)."""
+        out = []
+        timeout = 0.0 if self._fd is not None else 0.01
+        for _ in range(64):
+            f = self.src.read(timeout)
+            if f is None:
+                break
+            out.append(Frame(int(f.seq), self.to_vehicle_s(f.time_usec), f.image_bgr, 0.0))
+            timeout = 0.0
+            if self._fd is None:
+                break
+        return out
+
+    def close(self) -> None:
+        """Close the underlying source."""
+        self.src.close()
+
+
+def open_source(spec: str, clock_usec=None):
+    """--camera SPEC -> a visavoid.frames source. ``sim:HOST:PORT`` is the simulator's
+    stream; an integer is a device index; anything else a file or URL for VideoCapture.
+    clock_usec: for live VideoCapture sources, the vehicle-clock estimate in us."""
+    from visavoid import frames
+
+    if spec.startswith("sim:"):
+        host, _, port = spec[4:].rpartition(":")
+        if not host or not port.isdigit():
+            raise ValueError(f"expected sim:HOST:PORT, got {spec!r}")
+        return frames.SimStreamSource((host, int(port)))
+    if spec.isdigit():
+        return frames.VideoCaptureSource(
+            int(spec), **({"clock_usec": clock_usec} if clock_usec else {})
+        )
+    if "://" not in spec and not Path(spec).is_file():
+        raise ValueError(f"camera source not found: {spec}")
+    return frames.VideoCaptureSource(spec, **({"clock_usec": clock_usec} if clock_usec else {}))
+
+
+class Companion:
+    """The companion's loop; see the module docstring.
+
+    link: a MavUdp to the autopilot. source: a frame source with ``fileno()`` and
+    ``poll() -> list[Frame]`` (non-blocking). camera: CameraModel. detect: image -> list
+    of detections with u_px, v_px, sigma_px. log: CompanionLog or None.
+    """
+
+    def __init__(self, mission: Mission, link: MavUdp, source, camera, detect, avoider, log):
+        self.m = mission
+        self.link = link
+        self.source = source
+        self.camera = camera
+        self.detect = detect
+        self.avoider = avoider
+        self.log = log
+        self.history = OwnShipHistory()
+        self.timesync = TimesyncEstimator()
+        self.stop_requested = False
+        # vehicle state
+        self.hb: Heartbeat | None = None
+        self.last_rx_wall = -math.inf
+        self.link_up = False
+        self.vehicle_time_s = -math.inf
+        self.was_offboard = False
+        # mission state
+        self.leg = 0
+        self.phase = "wait"
+        self.stop_profile: StopProfile | None = None
+        self.v_ref: np.ndarray | None = None
+        self.prev_frame_t: float | None = None
+        self.frames_streamed = 0
+        self.frames_since_request = 10**9
+        self.offboard_pending = False
+        self.arm_sent = False
+        self.hold_sent_frame: int | None = None
+        self.last_sp: PositionTarget | None = None
+        self.last_sp_wall = -math.inf
+        self.last_frame_wall = -math.inf
+        self.streaming = False
+        self.exit_code: int | None = None
+        self.latencies_ms: list[float] = []
+        self.waypoint_events: list[tuple[int, float, np.ndarray]] = []
+        self.frames_processed = 0
+        self.frames_skipped = 0
+        self.dropped_measurements = 0
+        self.start_ned_m: np.ndarray | None = None
+
+    # ------------------------------------------------------------------ helpers
+    def _event(self, kind: str, text: str = "") -> None:
+        if self.log is not None:
+            self.log.event(
+                self.vehicle_time_s if math.isfinite(self.vehicle_time_s) else math.nan, kind, text
+            )
+
+    def _send_command(self, command: int, *params: float) -> None:
+        p = [float(x) for x in params] + [0.0] * (7 - len(params))
+        self.link.send(mavlink2.MAVLink_command_long_message(1, 1, command, 0, *p))
+
+    def _set_mode(self, mode: px4.Px4Mode) -> None:
+        self._send_command(
+            px4.MAV_CMD_DO_SET_MODE,
+            px4.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+            mode.main_mode,
+            mode.sub_mode,
+        )
+        self._event("command", f"set mode {mode.name}")
+
+    @property
+    def mode(self) -> px4.Px4Mode | None:
+        """The autopilot's current mode (from its heartbeat) or None."""
+        return self.hb.mode if self.hb is not None else None
+
+    @property
+    def armed(self) -> bool:
+        """Autopilot armed (from its heartbeat)."""
+        return bool(self.hb is not None and self.hb.armed)
+
+    # ------------------------------------------------------------------ MAVLink in
+    def handle_messages(self, msgs: list) -> None:
+        """Feed received MAVLink messages into the state (own-ship history, mode, acks)."""
+        now = time.monotonic()
+        for msg in msgs:
+            self.last_rx_wall = now
+            if msg.get_type() == "TIMESYNC":
+                reply = timesync_reply(msg, time.monotonic_ns())
+                if reply is not None:
+                    self.link.send(reply)
+                else:
+                    self.timesync.on_message(msg, time.monotonic_ns())
+                continue
+            if msg.get_srcSystem() != 1:
+                continue
+            st = decode_state(msg)
+            if isinstance(st, Heartbeat):
+                if st.component != px4.MAV_COMP_ID_AUTOPILOT1:
+                    continue
+                old = self.mode
+                self.hb = st
+                if st.mode != old:
+                    self._event("mode", st.mode.name if st.mode else str(st.custom_mode))
+                    self._on_mode_change(old, st.mode)
+            elif isinstance(st, LocalPositionNed):
+                t = st.time_boot_ms / MS_PER_S
+                self.history.add_position(t, st.position_ned_m, st.velocity_ned_m_s)
+                self.vehicle_time_s = max(self.vehicle_time_s, t)
+            elif isinstance(st, AttitudeQuaternion):
+                t = st.time_boot_ms / MS_PER_S
+                self.history.add_attitude(t, st.q_LB, st.rates_frd_rad_s)
+                self.vehicle_time_s = max(self.vehicle_time_s, t)
+            elif isinstance(st, CommandAck):
+                self._on_ack(st)
+            elif isinstance(st, StatusText):
+                self._event("statustext", st.text)
+
+    def _on_mode_change(self, old, new) -> None:
+        if new == px4.OFFBOARD:
+            self.was_offboard = True
+            self.offboard_pending = False
+            if self.phase == "wait":
+                self.phase = "avoid" if self.m.waypoints[self.leg].avoid else "stop"
+        elif self.was_offboard and self.phase in ("avoid", "stop") and self.link_up:
+            # the pilot or a failsafe took the vehicle: respect it
+            self._event("handover", f"vehicle left OFFBOARD for {new.name if new else new}")
+            self.streaming = False
+            self.exit_code = EXIT_PILOT
+        elif self.phase == "hold" and new == px4.AUTO_LOITER:
+            self.phase = "done"
+            self.exit_code = EXIT_OK
+
+    def _on_ack(self, ack: CommandAck) -> None:
+        self._event("ack", f"command {ack.command} result {ack.result}")
+        if ack.command == px4.MAV_CMD_DO_SET_MODE and ack.result != px4.MAV_RESULT_ACCEPTED:
+            self.offboard_pending = False  # retry on a later frame
+
+    def check_link(self) -> None:
+        """Link-loss tracking (wall clock): lost -> stop commanding, forget own-ship."""
+        now = time.monotonic()
+        up = now - self.last_rx_wall < LINK_TIMEOUT_S and self.hb is not None
+        if up and not self.link_up:
+            self.link_up = True
+            self._event("link", "up")
+        elif not up and self.link_up:
+            self.link_up = False
+            self.streaming = False
+            self.was_offboard = False
+            self.offboard_pending = False
+            self.history.clear()
+            self.hb = None
+            self.v_ref = None
+            if self.phase in ("avoid", "stop"):
+                self.phase = "wait"
+            self._event("link", "lost: stopped commanding; waiting for the vehicle")
+
+    # ------------------------------------------------------------------ frames
+    def process_frame(self, fr: Frame) -> None:
+        """One camera frame -> avoider step -> one setpoint (see module docstring)."""
+        t = fr.time_s
+        self.frames_processed += 1
+        if not self.link_up or self.phase == "done":
+            return
+        if self.start_ned_m is None and self.history.ready():
+            try:
+                self.start_ned_m = self.history.at(t).position_ned_m.copy()
+                check_avoid_legs(self.m, self.start_ned_m)
+            except StaleOwnShipError:
+                self.start_ned_m = None
+        wp = self.m.waypoints[self.leg]
+        dt = 0.0 if self.prev_frame_t is None else max(0.0, t - self.prev_frame_t)
+        self.prev_frame_t = t
+        try:
+            own = self.history.at(t, strict=True)
+        except StaleOwnShipError:
+            own = None
+        row: dict[str, object] = {"seq": fr.seq, "t_s": t, "leg": self.leg}
+        meas, step = [], None
+        pos = vel = acc = None
+        if self.phase in ("wait", "avoid") and wp.avoid:
+            if self.v_ref is None:
+                self.v_ref = np.array([self.m.cruise_speed_m_s, 0.0, 0.0])
+            a_cmd = np.zeros(3)
+            if own is not None:
+                meas = self._measurements(fr.image_bgr)
+                try:
+                    step = self.avoider.step(own, meas, wp.position_ned_m)
+                except InputError as e:  # never fly on bad input; keep the last reference
+                    self._event("avoider_error", str(e))
+                    step, meas = None, []
+            if step is not None:
+                a_cmd = np.asarray(step.accel_cmd_ned_m_s2, dtype=float).copy()
+                a_cmd[0] = 0.0
+                self.v_ref = self.v_ref + a_cmd * dt
+                self.v_ref[0] = self.m.cruise_speed_m_s
+                dev = self.v_ref - own.velocity_ned_m_s
+                self.v_ref = own.velocity_ned_m_s + np.clip(
+                    dev, -VREF_MAX_DEV_M_S, VREF_MAX_DEV_M_S
+                )
+                self.v_ref[0] = self.m.cruise_speed_m_s
+            vel, acc = self.v_ref.copy(), a_cmd
+            if own is not None and own.position_ned_m[0] >= wp.position_ned_m[0]:
+                self._waypoint_reached(fr, own)
+        elif self.phase in ("wait", "stop", "hold"):
+            if self.stop_profile is None:
+                if own is None:
+                    return
+                self._begin_stop(own, t)
+            pos, vel, acc = self.stop_profile.at(t)  # type: ignore[union-attr]
+            if own is not None and self.phase == "stop":
+                self._check_arrival(fr, own, t)
+        sp = PositionTarget(
+            time_boot_ms=math.ceil(t * MS_PER_S - 1e-6),
+            position_m=None if pos is None else tuple(pos),
+            velocity_m_s=None if vel is None else tuple(vel),
+            accel_m_s2=None if acc is None else tuple(acc),
+            target_system=1,
+            target_component=1,
+        )
+        # mode commands go out before this frame's setpoint (deterministic in lockstep)
+        self._lifecycle_commands(fr)
+        self._send_setpoint(sp)
+        latency_ms = (time.perf_counter() - fr.received_perf_s) * MS_PER_S
+        self.latencies_ms.append(latency_ms)
+        row.update(latency_ms=latency_ms, phase=PHASES[self.phase], n_meas=len(meas))
+        if self.log is not None:
+            self._log_frame(row, own, step, meas, vel, acc)
+
+    def _measurements(self, image_bgr: np.ndarray) -> list:
+        from visavoid.types import PixelMeasurement
+
+        out = []
+        cam = self.camera
+        try:
+            dets = self.detect(image_bgr)
+        except Exception as e:  # a detector fault must not stop the flight
+            self._event("detector_error", f"{type(e).__name__}: {e}")
+            return out
+        for d in dets:
+            u, v = float(d.u_px), float(d.v_px)
+            # a centre fitted to a sphere cut by the border may fall outside the image:
+            # the measurement model cannot use it (the track is only predicted)
+            if not (math.isfinite(u) and math.isfinite(v) and cam.pixel_in_image(u, v)):
+                self.dropped_measurements += 1
+                continue
+            out.append(PixelMeasurement(u, v, getattr(d, "sigma_px", None)))
+        return out
+
+    def _waypoint_reached(self, fr: Frame, own) -> None:
+        wp = self.m.waypoints[self.leg]
+        miss = own.position_ned_m - wp.position_ned_m
+        self.waypoint_events.append((self.leg, fr.time_s, own.position_ned_m.copy()))
+        self._event(
+            "waypoint",
+            f"leg {self.leg} reached at north {own.position_ned_m[0]:.2f} m, "
+            f"cross-track miss {float(np.hypot(miss[1], miss[2])):.2f} m",
+        )
+        self.leg += 1
+        if self.leg >= len(self.m.waypoints):
+            self.leg = len(self.m.waypoints) - 1
+            self._begin_stop(own, fr.time_s, at_current=True)
+        elif not self.m.waypoints[self.leg].avoid:
+            self._begin_stop(own, fr.time_s)
+        else:
+            self.phase = "avoid"
+
+    def _begin_stop(self, own, t: float, at_current: bool = False) -> None:
+        end = own.position_ned_m.copy() if at_current else self.m.waypoints[self.leg].position_ned_m
+        d = end - own.position_ned_m
+        L = float(np.linalg.norm(d))
+        speed = float(own.velocity_ned_m_s @ d / L) if L > 1e-3 else 0.0
+        self.stop_profile = StopProfile(own.position_ned_m.copy(), end.copy(), t, max(speed, 0.0))
+        self.phase = "stop"
+        self._event("phase", f"stop at {end.round(2).tolist()} in {L:.1f} m")
+
+    def _check_arrival(self, fr: Frame, own, t: float) -> None:
+        prof = self.stop_profile
+        assert prof is not None
+        err = float(np.linalg.norm(own.position_ned_m - prof.end_ned_m))
+        speed = float(np.linalg.norm(own.velocity_ned_m_s))
+        settled = err < ARRIVE_TOL_M and speed < ARRIVE_SPEED_M_S
+        timeout = t > prof.t0_s + prof.duration_s + STOP_SETTLE_MAX_S
+        if t >= prof.t0_s + prof.duration_s and (settled or timeout):
+            self._event("arrived", f"final error {err:.2f} m, speed {speed:.2f} m/s")
+            if self.m.hold_at_end:
+                self.phase = "hold"
+            else:
+                self.phase = "done"
+                self.exit_code = EXIT_OK
+
+    def _lifecycle_commands(self, fr: Frame) -> None:
+        self.frames_since_request += 1
+        if self.phase == "hold":
+            if self.hold_sent_frame is None or self.frames_since_request >= OFFBOARD_RETRY_FRAMES:
+                self._set_mode(px4.AUTO_LOITER)
+                self.hold_sent_frame = fr.seq
+                self.frames_since_request = 0
+            return
+        if self.phase not in ("wait", "avoid", "stop") or self.mode == px4.OFFBOARD:
+            return
+        if self.was_offboard:
+            return
+        if self.m.arm and not self.armed and not self.arm_sent and self.frames_streamed >= 1:
+            self._send_command(px4.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+            self.arm_sent = True
+            self._event("command", "arm")
+            return
+        ready = self.frames_streamed >= OFFBOARD_AFTER_FRAMES
+        if ready and (
+            not self.offboard_pending or self.frames_since_request >= OFFBOARD_RETRY_FRAMES
+        ):
+            if self.m.arm and not self.armed:
+                return
+            self._set_mode(px4.OFFBOARD)
+            self.offboard_pending = True
+            self.frames_since_request = 0
+
+    def _send_setpoint(self, sp: PositionTarget) -> None:
+        if self.phase == "done" or self.exit_code == EXIT_PILOT:
+            return
+        msg = encode_setpoint(sp)
+        self.link.send(msg)
+        self.last_sp = sp
+        self.last_sp_wall = time.monotonic()
+        self.last_frame_wall = self.last_sp_wall
+        self.streaming = True
+        self.frames_streamed += 1
+
+    def keepalive(self) -> None:
+        """Repeat the newest setpoint (same stamp) if frames are still coming."""
+        now = time.monotonic()
+        if (
+            self.streaming
+            and self.last_sp is not None
+            and self.link_up
+            and now - self.last_sp_wall >= 1.0 / KEEPALIVE_HZ
+            and now - self.last_frame_wall < 0.5
+        ):
+            self.link.send(encode_setpoint(self.last_sp))
+            self.last_sp_wall = now
+
+    # ------------------------------------------------------------------ logging
+    def _log_frame(self, row, own, step, meas, vel, acc) -> None:
+        log = self.log
+        if own is not None:
+            r, p, y = R_to_euler(own.R_LB)
+            for k, v in zip(("n", "e", "d"), own.position_ned_m, strict=True):
+                row[f"pos_{k}_m"] = float(v)
+            for k, v in zip(("n", "e", "d"), own.velocity_ned_m_s, strict=True):
+                row[f"vel_{k}_m_s"] = float(v)
+            for k, v in zip(("n", "e", "d"), own.accel_ned_m_s2, strict=True):
+                row[f"acc_{k}_m_s2"] = float(v)
+            row.update(roll_rad=r, pitch_rad=p, yaw_rad=y)
+        if vel is not None:
+            for k, v in zip(("n", "e", "d"), vel, strict=True):
+                row[f"vref_{k}_m_s"] = float(v)
+        if acc is not None:
+            for k, v in zip(("n", "e", "d"), acc, strict=True):
+                row[f"acmd_{k}_m_s2"] = float(v)
+        if step is not None:
+            log_step(log, row, own, step, meas)
+        log.frames.row(row)
+
+    # ------------------------------------------------------------------ loop
+    def run(self, max_wall_s: float | None = None) -> int:
+        """Run until the mission ends, the pilot takes over or a stop is requested."""
+        t_start = time.monotonic()
+        next_hb = next_ts = 0.0
+        fds = [self.link.fileno()]
+        src_fd = self.source.fileno()
+        if src_fd is not None:
+            fds.append(src_fd)
+        self._event("start", f"mission {self.m.name}")
+        while self.exit_code is None and not self.stop_requested:
+            now = time.monotonic()
+            if max_wall_s is not None and now - t_start > max_wall_s:
+                self._event("timeout", "max wall time")
+                self.exit_code = EXIT_ERROR
+                break
+            if now >= next_hb:
+                self.link.send(
+                    heartbeat_msg(
+                        px4.MAV_TYPE_ONBOARD_CONTROLLER,
+                        px4.MAV_AUTOPILOT_INVALID,
+                        0,
+                        0,
+                        px4.MAV_STATE_ACTIVE,
+                    )
+                )
+                next_hb = now + 1.0 / HEARTBEAT_HZ
+            if now >= next_ts and self.link.peer is not None:
+                self.link.send(self.timesync.request(time.monotonic_ns()))
+                next_ts = now + 1.0 / TIMESYNC_HZ
+            self.keepalive()
+            wait = min(next_hb, next_ts, self.last_sp_wall + 1.0 / KEEPALIVE_HZ) - time.monotonic()
+            try:
+                ready, _, _ = select.select(fds, [], [], min(max(wait, 0.0), 0.05))
+            except InterruptedError:
+                continue
+            self.handle_messages(self.link.poll())
+            self.check_link()
+            if src_fd is None or src_fd in ready:
+                received = time.perf_counter()
+                frames = self.source.poll()
+                if frames:
+                    # read everything the vehicle sent before these frames
+                    self.handle_messages(self.link.poll())
+                    self.check_link()
+                    self.frames_skipped += len(frames) - 1
+                    fr = frames[-1]
+                    fr.received_perf_s = received
+                    self.process_frame(fr)
+        if self.stop_requested and self.link_up and self.was_offboard and self.phase != "done":
+            self._set_mode(px4.AUTO_LOITER)
+            self._event("stop", "signal: requested Hold and stopped commanding")
+        self._event("exit", f"code {self.exit_code if self.exit_code is not None else 0}")
+        return self.exit_code if self.exit_code is not None else EXIT_OK
+
+
+def log_step(log: CompanionLog, row: dict, own, step, meas) -> None:
+    """Write an AvoiderStep's diagnostics (tracks, z-tests, assignments) to the log."""
+    seq, t = row["seq"], row["t_s"]
+    row["n_tracks"] = len(step.tracks)
+    row["critical_track"] = -1 if step.critical_track_id is None else int(step.critical_track_id)
+    if step.aiming_point_ned_m is not None:
+        aim = step.aiming_point_ned_m
+        row.update(aim_n_m=float(aim[0]), aim_e_m=float(aim[1]), aim_d_m=float(aim[2]))
+    row["t_go_s"] = math.nan if step.t_go_s is None else float(step.t_go_s)
+    row["t_f_s"] = float(step.t_f_s) if math.isfinite(step.t_f_s) else math.nan
+    row["guidance"] = GUIDANCE_MODES.get(step.mode, -1)
+    born = set(step.born_track_ids)
+    for i, m in enumerate(meas):
+        tid = step.measurement_track_ids[i] if i < len(step.measurement_track_ids) else None
+        log.measurements.row(
+            {
+                "seq": seq,
+                "t_s": t,
+                "meas": i,
+                "u_px": m.u_px,
+                "v_px": m.v_px,
+                "sigma_px": math.nan if m.sigma_px is None else m.sigma_px,
+                "track": -1 if tid is None else int(tid),
+                "new_track": int(tid is not None and tid in born),
+            }
+        )
+    z = np.asarray(step.ztest, dtype=float)
+    if z.ndim == 2 and z.size:
+        for i in range(z.shape[0]):
+            for j, tid in enumerate(step.ztest_track_ids):
+                log.ztest.row(
+                    {"seq": seq, "t_s": t, "meas": i, "track": int(tid), "ztest": float(z[i, j])}
+                )
+    for tr in step.tracks:
+        rel = np.asarray(tr.position_rel_ned_m, dtype=float)
+        sig = np.sqrt(np.clip(np.diag(np.asarray(tr.covariance_ned_m2, dtype=float)), 0, None))
+        obs = np.asarray(tr.obstacle_position_ned_m, dtype=float)
+        log.tracks.row(
+            {
+                "seq": seq,
+                "t_s": t,
+                "track": int(tr.track_id),
+                "rel_n_m": rel[0],
+                "rel_e_m": rel[1],
+                "rel_d_m": rel[2],
+                "obs_n_m": obs[0],
+                "obs_e_m": obs[1],
+                "obs_d_m": obs[2],
+                "sigma_n_m": sig[0],
+                "sigma_e_m": sig[1],
+                "sigma_d_m": sig[2],
+                "updated": int(tr.updated),
+                "critical": int(tr.critical),
+            }
+        )
+
+
+# ---------------------------------------------------------------------- CLI
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``visavoid run`` argument parser."""
+    ap = argparse.ArgumentParser(prog="visavoid run", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--mavlink", default="udpin:0.0.0.0:14540", help="MAVLink connection")
+    ap.add_argument(
+        "--camera",
+        default="sim:0.0.0.0:5600",
+        help="frame source: sim:HOST:PORT (the simulator's stream), a device index, "
+        "a video file or URL (OpenCV VideoCapture)",
+    )
+    ap.add_argument("--calibration", help="camera calibration file (default: the mission's)")
+    ap.add_argument("--mission", required=True, help="mission TOML file")
+    ap.add_argument("--log", help="directory for the companion log")
+    ap.add_argument("--max-wall-s", type=float, default=None, help="give up after this long")
+    ap.add_argument(
+        "--check", action="store_true", help="only validate the mission and calibration, then exit"
+    )
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``visavoid run`` entry point; returns the exit code."""
+    args = build_parser().parse_args(argv)
+    try:
+        mission = load_mission(args.mission)
+    except MissionError as e:
+        print(f"visavoid run: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    from visavoid.camera import CameraModel
+
+    cal = Path(args.calibration) if args.calibration else mission.calibration
+    if not cal.is_file():
+        print(f"visavoid run: --calibration: file not found: {cal}", file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        camera = CameraModel.from_file(
+            cal, R_BC=euler_to_R(*np.radians(mission.camera_mount_rpy_deg))
+        )
+    except ValueError as e:
+        print(f"visavoid run: --calibration: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    if args.check:
+        print(f"visavoid run: mission {mission.source} and calibration {cal} are valid")
+        return EXIT_OK
+    comp_ref: list[Companion] = []
+
+    def vehicle_clock_usec() -> int:
+        # live cameras are stamped on our monotonic clock; TIMESYNC maps it to the vehicle's
+        now_ns = time.monotonic_ns()
+        ts = comp_ref[0].timesync if comp_ref else None
+        if ts is None or ts.offset_ns is None:
+            return now_ns // 1000
+        return int(ts.remote_ns(now_ns)) // 1000
+
+    try:
+        source = StreamAdapter(open_source(args.camera, vehicle_clock_usec))
+    except (ValueError, OSError) as e:
+        print(f"visavoid run: --camera: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        link = MavUdp(
+            args.mavlink,
+            source_system=1,
+            source_component=px4.MAV_COMP_ID_ONBOARD_COMPUTER,
+        )
+    except (ConnectionStringError, OSError) as e:
+        print(f"visavoid run: --mavlink: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    from visavoid.detector import RedSphereDetector
+
+    detector = RedSphereDetector(camera)
+    floor = mission.avoidance.sigma_px
+
+    def detect(image_bgr):
+        # the detector's own noise estimate, floored by the mission's sigma_px: it
+        # models shading/JPEG/motion errors the detector cannot see in one image
+        out = []
+        for d in detector.detect(image_bgr):
+            out.append(_Det(d.u_px, d.v_px, max(float(d.sigma_px), floor)))
+        return out
+
+    log = CompanionLog(args.log) if args.log else None
+    comp = Companion(mission, link, source, camera, detect, make_avoider(mission, camera), log)
+    comp_ref.append(comp)
+
+    def _stop(signum, _frame):
+        comp.stop_requested = True
+
+    signal.signal(signal.SIGINT, _stop)
+    signal.signal(signal.SIGTERM, _stop)
+    print(
+        f"visavoid run: mission {mission.name}, MAVLink {args.mavlink}, camera {args.camera}",
+        flush=True,
+    )
+    try:
+        code = comp.run(args.max_wall_s)
+    finally:
+        if log is not None:
+            log.close()
+        link.close()
+        source.close()
+    lat = np.array(comp.latencies_ms) if comp.latencies_ms else np.array([math.nan])
+    print(
+        f"visavoid run: exit {code}; {comp.frames_processed} frames, "
+        f"latency median {np.median(lat):.2f} ms p99 {np.percentile(lat, 99):.2f} ms",
+        flush=True,
+    )
+    return code
