@@ -71,13 +71,21 @@ def ekf_init(
     return x, 0.5 * (P + P.T)
 
 
+#: cos(75°): estimates further off the optical axis are not measurable (see innovation)
+MIN_COS_OFF_AXIS = 0.2588
+
+
 def innovation(
     x: np.ndarray, P: np.ndarray, camera: CameraModel, R_CL: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
     """Predicted measurement z_hat (2,) px, H (2,3) and H P Hᵀ (2,2) px², or None if the
     estimate is not in front of the camera (then it cannot be measured)."""
     Xc0 = R_CL[0] @ x
-    if not Xc0 > MIN_DEPTH_M:
+    # Not measurable far off the optical axis either: as x_c -> 0, h and H blow up and
+    # H P Hᵀ grows without bound, so the z-test would accept any measurement for an
+    # obstacle that is passing abeam (seen in the paper flight: obstacle 1 at 89° took
+    # obstacle 2's measurement). No camera here sees beyond 75° off axis.
+    if not Xc0 > max(MIN_DEPTH_M, MIN_COS_OFF_AXIS * float(np.sqrt(x @ x))):
         return None
     z, H, _ = camera.h_and_H(x, R_CL)
     return z, H, H @ P @ H.T
