@@ -463,10 +463,11 @@ def heartbeat_msg(
 
 def timesync_reply(msg, now_ns: int):
     """Responder role: for a TIMESYNC request (tc1 == 0) the answer with tc1 = our time
-    (ns) and ts1 echoed; None for anything else."""
+    (ns) and ts1 echoed; None for anything else. At boot (now_ns = 0) tc1 is 1 ns, since
+    tc1 = 0 would read as another request."""
     if msg.get_type() != "TIMESYNC" or msg.tc1 != 0:
         return None
-    return mavlink2.MAVLink_timesync_message(int(now_ns), int(msg.ts1))
+    return mavlink2.MAVLink_timesync_message(max(1, int(now_ns)), int(msg.ts1))
 
 
 @dataclass

@@ -4,7 +4,8 @@ What it does, following PX4 (DESIGN.md "MAVLink interface"):
 
 * HEARTBEAT 1 Hz from sysid/compid 1/1: autopilot PX4 (12), type from the scenario,
   base_mode/custom_mode of the current mode, system_status STANDBY / ACTIVE /
-  CRITICAL (failsafe).
+  CRITICAL (failsafe); plus one at once on every mode or arming change (so a
+  client sees a failsafe without waiting for the next 1 Hz tick).
 * Modes: POSCTL and AUTO.LOITER (both: position hold), OFFBOARD, AUTO.TAKEOFF,
   AUTO.LAND. Manual-input modes (MANUAL, STABILIZED, ACRO, ALTCTL) and AUTO.MISSION /
   AUTO.RTL / AUTO.READY are refused with TEMPORARILY_REJECTED and a STATUSTEXT (no
@@ -47,6 +48,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Protocol
@@ -246,6 +248,7 @@ class AutopilotShim:
         self.armed = bool(airborne_start)
         self.mode: px4.Px4Mode = px4.POSCTL if airborne_start else px4.AUTO_LOITER
         self.failsafe = False
+        self.mode_log: list[tuple[float, px4.Px4Mode]] = []  # (sim time, mode entered)
         self._truth: VehicleTruth = vehicle.truth()
         self.now_s = self._truth.time_s
         self.last_sp_rx_s = -math.inf  # sim time of the newest valid setpoint
@@ -253,7 +256,8 @@ class AutopilotShim:
         self.latest_sp: Setpoint | None = None
         self._pending: list[tuple[float, Setpoint]] = []
         self.flown_sp: Setpoint | None = None
-        self._last_statustext_wall = -math.inf
+        self._last_text_wall: dict[str, float] = {}
+        self._recent_texts: deque[float] = deque()
         self._wall_unix_at_boot_s = time.time() - self.now_s
         if not airborne_start:
             vehicle.set_armed(False)
@@ -280,15 +284,28 @@ class AutopilotShim:
             st.sink.send(msg)
 
     def statustext(self, severity: int, text: str, throttle: bool = False) -> None:
-        """Send STATUSTEXT to every link (``throttle``: at most one per 0.1 s wall)."""
+        """Send STATUSTEXT to every link. ``throttle``: the same text at most once per
+        0.1 s of wall time and no more than 20 throttled texts a second (a flood of bad
+        input must not become a flood of STATUSTEXT)."""
         now = time.monotonic()
-        if throttle and now - self._last_statustext_wall < STATUSTEXT_MIN_INTERVAL_S:
-            self.counters.statustext_suppressed += 1
-            return
-        self._last_statustext_wall = now
+        if throttle:
+            self._expire_texts()
+            last = self._last_text_wall.get(text, -math.inf)
+            if now - last < STATUSTEXT_MIN_INTERVAL_S or len(self._recent_texts) >= 20:
+                self.counters.statustext_suppressed += 1
+                return
+            self._last_text_wall[text] = now
+            if len(self._last_text_wall) > 256:
+                self._last_text_wall.clear()
+            self._recent_texts.append(now)
         self.counters.statustext_sent += 1
         self.log(f"STATUSTEXT[{severity}] {text}")
         self._broadcast(mavlink2.MAVLink_statustext_message(severity, text[:50].encode()))
+
+    def _expire_texts(self) -> None:
+        now = time.monotonic()
+        while self._recent_texts and now - self._recent_texts[0] > 1.0:
+            self._recent_texts.popleft()
 
     def _ack(self, link: str, command: int, result: int, src=None) -> None:
         ts, tc = (src.get_srcSystem(), src.get_srcComponent()) if src is not None else (0, 0)
@@ -304,6 +321,8 @@ class AutopilotShim:
             return
         self.log(f"t={self.now_s:.3f}s mode {self.mode.name} -> {mode.name}")
         self.mode = mode
+        self.mode_log.append((self.now_s, mode))
+        self._broadcast(self.heartbeat())  # announce the change now, not at the next 1 Hz tick
         if mode in HOLD_MODES:
             self.vehicle.hold()
             self.flown_sp = None
@@ -349,6 +368,7 @@ class AutopilotShim:
                 self.armed = True
                 self.vehicle.set_armed(True)
                 self.log(f"t={self.now_s:.3f}s armed")
+                self._broadcast(self.heartbeat())
             return px4.MAV_RESULT_ACCEPTED
         if not self.armed:
             return px4.MAV_RESULT_ACCEPTED
@@ -358,6 +378,7 @@ class AutopilotShim:
         self.armed = False
         self.vehicle.set_armed(False)
         self.log(f"t={self.now_s:.3f}s disarmed")
+        self._broadcast(self.heartbeat())
         return px4.MAV_RESULT_ACCEPTED
 
     def takeoff(self, altitude_amsl_m: float) -> int:
@@ -378,6 +399,8 @@ class AutopilotShim:
         self.flown_sp = None
         self.log(f"t={self.now_s:.3f}s mode {self.mode.name} -> AUTO.TAKEOFF ({rel:.1f} m)")
         self.mode = px4.AUTO_TAKEOFF
+        self.mode_log.append((self.now_s, self.mode))
+        self._broadcast(self.heartbeat())
         return px4.MAV_RESULT_ACCEPTED
 
     # ---- incoming ---------------------------------------------------------------
@@ -561,8 +584,8 @@ class AutopilotShim:
                 px4.MAV_SEVERITY_CRITICAL,
                 f"Offboard signal lost: failsafe {action.name}",
             )
-            self._enter(action)
             self.failsafe = True
+            self._enter(action)
         elif self.mode == px4.AUTO_TAKEOFF:
             if abs(-truth.position_ned_m[2] - self._takeoff_alt_m) < TAKEOFF_REACHED_M:
                 self._enter(px4.AUTO_LOITER)

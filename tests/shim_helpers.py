@@ -1,0 +1,163 @@
+"""Helpers for the shim/serve/MAVLink tests: scenario files, a served vehicle in a
+thread, and a pymavlink client on loopback. Everything binds OS-assigned ports on
+127.0.0.1 and stops itself."""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import defaultdict
+from pathlib import Path
+
+from mavlink_bridge.link import CommandClient, MavUdp, SigningConfig
+from mavlink_bridge.messages import decode_state
+from sim.scenario import load_scenario
+from sim.serve import ServeOptions, Server
+
+
+def write_scenario(
+    tmp_path: Path,
+    *,
+    model: str = "point_mass",
+    airborne: bool = True,
+    position_m=(0.0, 0.0, -50.0),
+    velocity_m_s=(0.0, 0.0, 0.0),
+    lockstep: bool = False,
+    latency_s: float = 0.0,
+    lockstep_timeout_s: float = 2.0,
+    camera_rate_hz: float = 30.0,
+    name: str = "shimtest",
+) -> Path:
+    """A minimal scenario TOML in tmp_path; returns its path."""
+    p = tmp_path / f"{name}.toml"
+    p.write_text(
+        f"""name = "{name}"
+[vehicle]
+model = "{model}"
+mav_type = "helicopter"
+[home]
+lat_deg = 32.3589
+lon_deg = -84.9485
+alt_m = 100.0
+[start]
+position_m = [{position_m[0]}, {position_m[1]}, {position_m[2]}]
+velocity_m_s = [{velocity_m_s[0]}, {velocity_m_s[1]}, {velocity_m_s[2]}]
+airborne = {"true" if airborne else "false"}
+[camera]
+rate_hz = {camera_rate_hz}
+[sim]
+physics_hz = 120.0
+lockstep = {"true" if lockstep else "false"}
+latency_s = {latency_s}
+lockstep_timeout_s = {lockstep_timeout_s}
+"""
+    )
+    return p
+
+
+class Client:
+    """A companion-side pymavlink client (udpin on an OS-assigned loopback port) that
+    records everything it receives: ``log`` of (wall time, message), ``last`` by type."""
+
+    def __init__(self, signing: SigningConfig | None = None, system: int = 1, comp: int = 191):
+        self.link = MavUdp(
+            "udpin:127.0.0.1:0", source_system=system, source_component=comp, signing=signing
+        )
+        self.log: list[tuple[float, object]] = []
+        self.last: dict[str, object] = {}
+        self.counts: dict[str, int] = defaultdict(int)
+        self.cmd = CommandClient(self.link, on_other=self.record, timeout_s=0.5, retries=3)
+
+    @property
+    def address(self) -> tuple[str, int]:
+        """(host, port) the client listens on."""
+        return self.link.local_address
+
+    def record(self, m) -> None:
+        """Store one received message."""
+        t = m.get_type()
+        self.log.append((time.monotonic(), m))
+        self.last[t] = m
+        self.counts[t] += 1
+
+    def pump(self, duration_s: float) -> None:
+        """Receive and record for duration_s of wall time."""
+        end = time.monotonic() + duration_s
+        while (left := end - time.monotonic()) > 0:
+            for m in self.link.recv(min(left, 0.05)):
+                self.record(m)
+
+    def wait_for(self, pred, timeout_s: float):
+        """Receive until pred(msg) is true for a new message; returns it or None."""
+        end = time.monotonic() + timeout_s
+        while (left := end - time.monotonic()) > 0:
+            for m in self.link.recv(min(left, 0.05)):
+                self.record(m)
+                if pred(m):
+                    return m
+        return None
+
+    def state(self, msg_type: str):
+        """Typed state of the newest message of msg_type (or None)."""
+        m = self.last.get(msg_type)
+        return None if m is None else decode_state(m)
+
+    def close(self) -> None:
+        """Close the socket."""
+        self.link.close()
+
+
+class ServedVehicle:
+    """A ``Server`` on OS-assigned loopback ports, run in a thread, its offboard link
+    aimed at ``client``. Use as a context manager; records truth at every step."""
+
+    def __init__(
+        self,
+        scenario_path: Path,
+        client: Client | None,
+        *,
+        lockstep: bool = False,
+        frame_sink=None,
+        with_camera_schedule: bool = False,
+        **opts,
+    ):
+        sc = load_scenario(scenario_path)
+        remote = client.address if client is not None else ("127.0.0.1", 9)
+        self.options = ServeOptions(
+            lockstep=lockstep,
+            offboard_bind_port=0,
+            offboard_remote=remote,
+            gcs_bind_port=opts.pop("gcs_bind_port", None),
+            gcs_remote=opts.pop("gcs_remote", ("127.0.0.1", 9)),
+            **opts,
+        )
+        self.lines: list[str] = []
+        self.server = Server(sc, self.options, frame_sink=frame_sink, log=self.lines.append)
+        self.truths: list = []
+        self.server.step_hook = self.truths.append
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.error: BaseException | None = None
+
+    def _run(self) -> None:
+        try:
+            self.server.run()
+        except BaseException as e:  # surfaced by the test through .error
+            self.error = e
+
+    def __enter__(self) -> ServedVehicle:
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.server.stop()
+        self.thread.join(10.0)
+        self.server.close()
+
+    @property
+    def shim(self):
+        """The running AutopilotShim."""
+        return self.server.shim
+
+    def truth_at(self, t_s: float):
+        """The recorded truth closest to sim time t_s."""
+        return min(self.truths, key=lambda tr: abs(tr.time_s - t_s))

@@ -1,0 +1,265 @@
+"""The PX4-style shim over real UDP on 127.0.0.1, as a pymavlink client sees it."""
+
+from __future__ import annotations
+
+import math
+import time
+
+import pytest
+from pymavlink.dialects.v20 import common as mavlink2
+
+from mavlink_bridge import px4
+from mavlink_bridge.messages import PositionTarget, encode_setpoint
+from tests.shim_helpers import Client, ServedVehicle, write_scenario
+
+VEL_SP = PositionTarget(0, velocity_m_s=(2.0, 0.0, 0.0), accel_m_s2=(0.0, 0.0, 0.0))
+
+
+@pytest.fixture
+def client():
+    c = Client()
+    yield c
+    c.close()
+
+
+def _hb(client: Client, timeout_s: float = 3.0):
+    m = client.wait_for(lambda m: m.get_type() == "HEARTBEAT", timeout_s)
+    assert m is not None, "no HEARTBEAT from the shim"
+    return m
+
+
+def _stream(client: Client, sp: PositionTarget, duration_s: float, hz: float = 20.0) -> float:
+    """Send ``sp`` at ``hz`` for duration_s; returns the wall time of the last send."""
+    end = time.monotonic() + duration_s
+    t_sent = time.monotonic()
+    while time.monotonic() < end:
+        client.link.send(encode_setpoint(sp))
+        t_sent = time.monotonic()
+        client.pump(1.0 / hz)
+    return t_sent
+
+
+def _enter_offboard(client: Client, sp: PositionTarget = VEL_SP) -> None:
+    _stream(client, sp, 0.3)
+    ack = client.cmd.start_offboard()
+    assert ack.result == px4.MAV_RESULT_ACCEPTED
+
+
+def test_heartbeat_identity_arming_and_ground_start(tmp_path, client):
+    path = write_scenario(tmp_path, airborne=False, position_m=(0.0, 0.0, 0.0))
+    with ServedVehicle(path, client):
+        hb = _hb(client)
+        assert hb.get_srcSystem() == 1 and hb.get_srcComponent() == 1
+        assert hb.autopilot == px4.MAV_AUTOPILOT_PX4 == 12
+        assert hb.type == px4.MAV_TYPE_HELICOPTER
+        # ground start: disarmed in Hold (AUTO.LOITER): custom | auto | guided | stabilize
+        assert hb.custom_mode == (4 << 16) | (3 << 24)
+        assert hb.base_mode == 1 | 4 | 8 | 16
+        assert hb.system_status == px4.MAV_STATE_STANDBY
+        ack = client.cmd.arm()
+        assert ack.result == px4.MAV_RESULT_ACCEPTED
+        hb = client.wait_for(
+            lambda m: m.get_type() == "HEARTBEAT" and m.base_mode & px4.MAV_MODE_FLAG_SAFETY_ARMED,
+            2.0,
+        )
+        assert hb is not None and hb.system_status == px4.MAV_STATE_ACTIVE
+        # disarming on the ground is fine; an unknown command is UNSUPPORTED
+        assert client.cmd.disarm().result == px4.MAV_RESULT_ACCEPTED
+        assert client.cmd.command_long(31000, 1).result == px4.MAV_RESULT_UNSUPPORTED
+        # modes PX4 cannot enter without RC / mission are refused
+        assert client.cmd.set_mode(px4.ALTCTL).result == px4.MAV_RESULT_TEMPORARILY_REJECTED
+        assert client.cmd.set_mode(px4.AUTO_MISSION).result == (px4.MAV_RESULT_TEMPORARILY_REJECTED)
+
+
+def test_offboard_needs_stream_then_accepted_and_loss_goes_to_hold(tmp_path, client):
+    path = write_scenario(tmp_path, velocity_m_s=(3.0, 0.0, 0.0))
+    with ServedVehicle(path, client) as sv:
+        hb = _hb(client)
+        assert hb.custom_mode == px4.POSCTL.custom_mode  # airborne start: armed, POSCTL
+        assert hb.base_mode & px4.MAV_MODE_FLAG_SAFETY_ARMED
+        assert hb.system_status == px4.MAV_STATE_ACTIVE
+        assert client.cmd.arm().result == px4.MAV_RESULT_ACCEPTED  # already armed
+        ack = client.cmd.start_offboard()
+        assert ack.result == px4.MAV_RESULT_TEMPORARILY_REJECTED
+        client.pump(0.1)
+        texts = [m.text for _, m in client.log if m.get_type() == "STATUSTEXT"]
+        assert any("Offboard" in t for t in texts), texts
+        _enter_offboard(client)
+        hb = client.wait_for(
+            lambda m: m.get_type() == "HEARTBEAT" and m.custom_mode == px4.OFFBOARD.custom_mode,
+            2.0,
+        )
+        assert hb is not None
+        assert hb.base_mode == 1 | 128 | 4 | 8 | 16
+        # fly the stream for a while, then stop it
+        t_last = _stream(client, VEL_SP, 1.0)
+        hb = client.wait_for(
+            lambda m: m.get_type() == "HEARTBEAT" and m.custom_mode == px4.AUTO_LOITER.custom_mode,
+            3.0,
+        )
+        t_hold = time.monotonic()
+        assert hb is not None, "no switch to Hold after the stream stopped"
+        assert hb.system_status == px4.MAV_STATE_CRITICAL  # failsafe shown
+        assert 0.9 <= t_hold - t_last <= 1.0 + 0.2, t_hold - t_last
+        t_mode = sv.shim.mode_log[-1][0]
+        assert sv.shim.mode_log[-1][1] == px4.AUTO_LOITER
+        assert 1.0 <= t_mode - sv.shim.last_sp_rx_s <= 1.0 + 0.2  # on the sim clock too
+        # re-entering offboard clears the failsafe
+        _enter_offboard(client)
+        hb = client.wait_for(
+            lambda m: m.get_type() == "HEARTBEAT" and m.custom_mode == px4.OFFBOARD.custom_mode,
+            2.0,
+        )
+        assert hb is not None and hb.system_status == px4.MAV_STATE_ACTIVE
+
+
+def _raw_sp(client: Client, **kw):
+    f = dict(
+        time_boot_ms=0,
+        target_system=1,
+        target_component=1,
+        coordinate_frame=1,
+        type_mask=0b110111000111,  # velocity only
+        x=0.0,
+        y=0.0,
+        z=0.0,
+        vx=-4.0,
+        vy=3.0,
+        vz=0.0,
+        afx=0.0,
+        afy=0.0,
+        afz=0.0,
+        yaw=0.0,
+        yaw_rate=0.0,
+    )
+    f.update(kw)
+    return mavlink2.MAVLink_set_position_target_local_ned_message(**f)
+
+
+BAD_SETPOINTS = {
+    "force": dict(type_mask=0b110000111111 | 512, afx=1.0),
+    "frame_local_offset": dict(coordinate_frame=px4.MAV_FRAME_LOCAL_OFFSET_NED),
+    "frame_body_frd": dict(coordinate_frame=px4.MAV_FRAME_BODY_FRD),
+    "frame_global": dict(coordinate_frame=0),
+    "all_ignored": dict(type_mask=0b110111111111),
+    "mixed_axes": dict(type_mask=0b110111001111),
+    "nan_velocity": dict(vx=math.nan),
+    "inf_velocity": dict(vy=math.inf),
+    "absurd_velocity": dict(vx=1e6),
+}
+WRONG_TARGETS = {
+    "other_system": dict(target_system=2),
+    "other_component": dict(target_component=5),
+}
+
+
+def test_force_frames_targets_rejected_and_not_proof_of_life(tmp_path, client):
+    path = write_scenario(tmp_path)
+    with ServedVehicle(path, client) as sv:
+        _hb(client)
+        _enter_offboard(client)
+        _stream(client, VEL_SP, 0.3)
+        c0 = sv.shim.counters
+        rej0, wt0 = c0.setpoints_rejected, c0.setpoints_wrong_target
+        for kw in BAD_SETPOINTS.values():
+            client.link.send(_raw_sp(client, **kw))
+            client.link.send(encode_setpoint(VEL_SP))  # keep the valid stream alive
+            client.pump(0.06)
+        for kw in WRONG_TARGETS.values():
+            client.link.send(_raw_sp(client, **kw))
+        client.pump(0.2)
+        c = sv.shim.counters
+        assert c.setpoints_rejected - rej0 == len(BAD_SETPOINTS)
+        assert c.setpoints_wrong_target - wt0 == len(WRONG_TARGETS)
+        texts = [m.text for _, m in client.log if m.get_type() == "STATUSTEXT"]
+        ignored = [t for t in texts if "ignored" in t]
+        assert len(ignored) >= len(BAD_SETPOINTS)
+        assert any("FORCE" in t for t in ignored) and any("frame" in t for t in ignored)
+        # nothing flown from them: still the valid velocity setpoint
+        assert sv.shim.flown_sp.velocity_ned_m_s == (2.0, 0.0, 0.0)
+        tgt = client.wait_for(lambda m: m.get_type() == "POSITION_TARGET_LOCAL_NED", 1.0)
+        assert tgt is not None and (tgt.vx, tgt.vy) == (2.0, 0.0)
+        # a stream of only rejected / wrong-target setpoints is no proof of life
+        end = time.monotonic() + 1.6
+        while time.monotonic() < end:
+            client.link.send(_raw_sp(client, **BAD_SETPOINTS["frame_global"]))
+            client.link.send(_raw_sp(client, **WRONG_TARGETS["other_system"]))
+            client.pump(0.05)
+        assert sv.shim.mode == px4.AUTO_LOITER
+        assert sv.shim.counters.offboard_losses == 1
+
+
+def test_timesync_answered_on_sim_clock(tmp_path, client):
+    path = write_scenario(tmp_path)
+    with ServedVehicle(path, client) as sv:
+        _hb(client)
+        client.link.send(mavlink2.MAVLink_timesync_message(0, 123_456_789))
+        rep = client.wait_for(lambda m: m.get_type() == "TIMESYNC" and m.tc1 != 0, 1.0)
+        assert rep is not None and rep.ts1 == 123_456_789
+        assert abs(rep.tc1 / 1e9 - sv.shim.now_s) < 0.1
+        assert sv.shim.counters.timesync_answered >= 1
+        # and the shim asks too, as PX4 does: requests with tc1 = 0 and ts1 = its time
+        req = client.wait_for(lambda m: m.get_type() == "TIMESYNC" and m.tc1 == 0, 1.0)
+        assert req is not None and abs(req.ts1 / 1e9 - sv.shim.now_s) < 0.1
+
+
+def test_message_requests_and_intervals(tmp_path, client):
+    path = write_scenario(tmp_path)
+    with ServedVehicle(path, client):
+        _hb(client)
+        ack = client.cmd.command_long(px4.MAV_CMD_REQUEST_MESSAGE, 148)
+        assert ack.result == px4.MAV_RESULT_ACCEPTED
+        av = client.last.get("AUTOPILOT_VERSION") or client.wait_for(
+            lambda m: m.get_type() == "AUTOPILOT_VERSION", 1.0
+        )
+        assert av is not None and av.capabilities & 8192  # MAVLink 2
+        ack = client.cmd.command_long(px4.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, 1)
+        assert ack.result == px4.MAV_RESULT_ACCEPTED
+        ack = client.cmd.command_long(px4.MAV_CMD_REQUEST_MESSAGE, 242)  # HOME_POSITION
+        assert ack.result == px4.MAV_RESULT_ACCEPTED
+        home = client.last.get("HOME_POSITION") or client.wait_for(
+            lambda m: m.get_type() == "HOME_POSITION", 1.0
+        )
+        assert home is not None and home.latitude == round(32.3589e7)
+        # SET_MESSAGE_INTERVAL: LOCAL_POSITION_NED (32) off, then back at 5 Hz
+        ack = client.cmd.command_long(px4.MAV_CMD_SET_MESSAGE_INTERVAL, 32, -1)
+        assert ack.result == px4.MAV_RESULT_ACCEPTED
+        client.pump(0.1)
+        client.counts.clear()
+        client.pump(0.5)
+        assert client.counts["LOCAL_POSITION_NED"] == 0
+        ack = client.cmd.command_long(px4.MAV_CMD_SET_MESSAGE_INTERVAL, 32, 200_000)
+        assert ack.result == px4.MAV_RESULT_ACCEPTED
+        client.counts.clear()
+        client.pump(1.0)
+        assert 4 <= client.counts["LOCAL_POSITION_NED"] <= 6
+        ack = client.cmd.command_long(px4.MAV_CMD_SET_MESSAGE_INTERVAL, 9999, 1000)
+        assert ack.result == px4.MAV_RESULT_DENIED
+
+
+def test_takeoff_and_land_from_ground(tmp_path, client):
+    path = write_scenario(tmp_path, airborne=False, position_m=(0.0, 0.0, 0.0))
+    with ServedVehicle(path, client, speed=4.0) as sv:
+        _hb(client)
+        ack = client.cmd.command_long(px4.MAV_CMD_NAV_TAKEOFF, *[0] * 6, math.nan)
+        assert ack.result == px4.MAV_RESULT_TEMPORARILY_REJECTED  # disarmed
+        assert client.cmd.arm().result == px4.MAV_RESULT_ACCEPTED
+        ack = client.cmd.command_long(px4.MAV_CMD_NAV_TAKEOFF, *[0] * 6, 100.0 + 3.0)
+        assert ack.result == px4.MAV_RESULT_ACCEPTED
+        hb = client.wait_for(
+            lambda m: m.get_type() == "HEARTBEAT" and m.custom_mode == px4.AUTO_LOITER.custom_mode,
+            6.0,
+        )
+        assert hb is not None, "takeoff did not end in Hold"
+        assert abs(-sv.truths[-1].position_ned_m[2] - 3.0) < 0.6
+        ack = client.cmd.disarm()
+        assert ack.result == px4.MAV_RESULT_TEMPORARILY_REJECTED  # in the air
+        assert client.cmd.command_long(px4.MAV_CMD_NAV_LAND).result == px4.MAV_RESULT_ACCEPTED
+        hb = client.wait_for(
+            lambda m: (
+                m.get_type() == "HEARTBEAT" and not m.base_mode & px4.MAV_MODE_FLAG_SAFETY_ARMED
+            ),
+            10.0,
+        )
+        assert hb is not None, "did not land and disarm"
+        assert sv.truths[-1].on_ground
