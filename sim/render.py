@@ -137,8 +137,15 @@ def undistort_pixels(u: np.ndarray, v: np.ndarray, K: np.ndarray, dist: np.ndarr
         icdist = (1 + k4 * r2 + k5 * r4 + k6 * r6) / (1 + k1 * r2 + k2 * r4 + k3 * r6)
         dx = 2 * p1 * x * y + p2 * (r2 + 2 * x * x) + s1 * r2 + s2 * r4
         dy = p1 * (r2 + 2 * y * y) + 2 * p2 * x * y + s3 * r2 + s4 * r4
-        x = (xd - dx) * icdist
-        y = (yd - dy) * icdist
+        x_new = (xd - dx) * icdist
+        y_new = (yd - dy) * icdist
+        step = max(
+            float(np.max(np.abs(x_new - x), initial=0.0)),
+            float(np.max(np.abs(y_new - y), initial=0.0)),
+        )
+        x, y = x_new, y_new
+        if step < 1e-13:
+            break
     uu, vv = distort(x, y, K, dist)
     return x, y, np.hypot(uu - u, vv - v)
 

@@ -233,20 +233,33 @@ class RedSphereDetector:
         ring = (d3 > 0) & (d1 == 0) & ~other
         inner = cv2.erode(blob, _K3X)
         # Per-pixel coverage c from p - B = a·S - c·B (a = c·shade): shading scales the
-        # sphere colour S but not its direction, so c is unaffected by it. B: ring median,
-        # S: interior median (brightest blob pixel for tiny blobs).
+        # sphere colour S but not its direction, so c is unaffected by it. B: local mean of
+        # the ring around the blob (7x7 window, so a horizon behind the sphere is followed);
+        # S: interior median (the reddest blob pixel for tiny blobs).
+        ringf = ring.astype(np.float32)
         if ring.any():
-            bg = np.median(roi[ring], axis=0)
+            num = cv2.blur(roi * ringf[..., None], (7, 7))
+            den = cv2.blur(ringf, (7, 7))
+            bg_all = np.median(roi[ring], axis=0)
+            bg = np.where(den[..., None] > 1e-3, num / np.maximum(den, 1e-3)[..., None], bg_all)
         else:
-            bg = np.median(roi.reshape(-1, 3), axis=0)
+            bg_all = np.median(roi.reshape(-1, 3), axis=0)
+            bg = np.broadcast_to(bg_all, roi.shape)
         if inner.sum() >= 3:
             sc = np.median(roi[inner > 0], axis=0)
         else:
             pts = roi[blob > 0]
             sc = pts[int(np.argmax(pts[:, 2] - 0.5 * (pts[:, 0] + pts[:, 1])))]
-        A = np.stack([sc, -bg], axis=1).astype(np.float64)  # (3, 2)
-        M = np.linalg.pinv(A)[1]  # row giving c
-        wgt = np.clip((roi - bg) @ M.astype(np.float32), 0.0, 1.0)
+        q = roi - bg
+        ss = float(sc @ sc)
+        sb = bg @ sc
+        bb = np.einsum("ijk,ijk->ij", bg, bg)
+        det = np.maximum(ss * bb - sb * sb, 1e-6)
+        wgt = np.clip((sb * (q @ sc) - ss * np.einsum("ijk,ijk->ij", bg, q)) / det, 0.0, 1.0)
+        # noise of c: d c / d p = (sb·S - ss·B) / det, evaluated at the ring-median background
+        M = (float(bg_all @ sc) * sc - ss * bg_all) / max(
+            ss * float(bg_all @ bg_all) - float(bg_all @ sc) ** 2, 1e-6
+        )
         wgt[(d1 == 0) | other] = 0.0
         wgt[inner > 0] = 1.0
         # image noise: robust per-channel spread in the ring, propagated to c

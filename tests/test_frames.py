@@ -1,0 +1,148 @@
+"""Frame sources: the sim stream over real loopback UDP, and OpenCV VideoCapture on a file."""
+
+from __future__ import annotations
+
+import socket
+import time
+
+import cv2
+import numpy as np
+import pytest
+
+from mavlink_bridge.framestream import HEADER_LEN
+from sim.camera_sim import FrameSender
+from visavoid.frames import Frame, FrameSource, SimStreamSource, VideoCaptureSource
+
+
+def _image(seed: int, w: int = 160, h: int = 120) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    img = np.zeros((h, w, 3), np.uint8)
+    img[: h // 2] = (228, 190, 150)
+    img[h // 2 :] = (70, 110, 100)
+    c = (int(rng.integers(20, w - 20)), int(rng.integers(20, h - 20)))
+    cv2.circle(img, c, 12, (30, 30, 220), -1, cv2.LINE_AA)
+    return img
+
+
+@pytest.fixture()
+def link():
+    src = SimStreamSource(("127.0.0.1", 0))
+    tx = FrameSender(src.address)
+    raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    yield src, tx, raw
+    raw.close()
+    tx.close()
+    src.close()
+
+
+def test_round_trip_header_intact_image_within_jpeg_error(link):
+    src, tx, _ = link
+    img = _image(1)
+    tx.send(7, 123_456_789_012, img, 95)
+    f = src.read(2.0)
+    assert isinstance(f, Frame)
+    assert (f.seq, f.time_usec, f.image_bgr.shape) == (7, 123_456_789_012, img.shape)
+    err = np.abs(f.image_bgr.astype(int) - img.astype(int))
+    assert err.mean() < 2.0 and np.percentile(err, 99) < 25
+    assert src.stats.frames_delivered == 1 and src.stats.dropped() == 0
+
+
+def test_large_frame_is_fragmented_and_reassembled():
+    src = SimStreamSource(("127.0.0.1", 0))
+    tx = FrameSender(src.address, max_datagram=4000)
+    try:
+        img = np.random.default_rng(3).integers(0, 255, (240, 320, 3), dtype=np.uint8)
+        n = len(tx.datagrams(1, 5, img, 90))
+        assert n > 5
+        tx.send(1, 5, img, 90)
+        f = src.read(2.0)
+        assert f is not None and f.time_usec == 5 and src.stats.fragments_ok == n
+    finally:
+        tx.close()
+        src.close()
+
+
+def test_faults_dropped_and_counted_while_stream_goes_on(link):
+    src, tx, raw = link
+    dg = {s: tx.datagrams(s, 1000 * s, _image(s), 90)[0] for s in range(1, 9)}
+    flipped = bytearray(dg[2])
+    flipped[HEADER_LEN + 100] ^= 0xFF
+    badver = bytearray(dg[3])
+    badver[4] = 99
+    sends = [
+        dg[1],
+        bytes(flipped),  # corrupt
+        dg[2][: len(dg[2]) // 2],  # truncated
+        bytes(badver),  # other version
+        dg[4],
+        dg[4],  # duplicate
+        dg[3],  # out of order (4 already delivered)
+        dg[6],
+        dg[5],  # out of order
+        dg[7],
+    ]
+    for d in sends:
+        raw.sendto(d, src.address)
+    got = []
+    while (f := src.read(0.5)) is not None:
+        got.append(f.seq)
+    assert got == [1, 4, 6, 7]
+    s = src.stats
+    assert (s.corrupt, s.truncated, s.bad_version, s.duplicate, s.out_of_order) == (1, 1, 1, 1, 2)
+    # undecodable payload with a valid header: counted as a decode error, stream continues
+    from mavlink_bridge.framestream import Encoding, pack_frame
+
+    (junk,) = pack_frame(8, 8000, 160, 120, Encoding.JPEG, b"not a jpeg at all")
+    raw.sendto(junk, src.address)
+    raw.sendto(tx.datagrams(9, 9000, _image(9), 90)[0], src.address)
+    f = src.read(1.0)
+    assert f is not None and f.seq == 9 and s.decode_errors == 1
+
+
+def test_read_times_out_instead_of_blocking(link):
+    src, _, _ = link
+    t0 = time.monotonic()
+    assert src.read(0.15) is None
+    assert 0.1 < time.monotonic() - t0 < 1.0
+    assert src.read(0.0) is None
+    with pytest.raises(ValueError):
+        src.read(float("nan"))
+
+
+def test_bind_conflict_names_the_port():
+    a = SimStreamSource(("127.0.0.1", 0))
+    try:
+        with pytest.raises(OSError, match=str(a.address[1])):
+            SimStreamSource(a.address)
+    finally:
+        a.close()
+
+
+def test_videocapture_reads_a_written_video(tmp_path):
+    path = str(tmp_path / "clip.avi")
+    fps = 20.0
+    vw = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"MJPG"), fps, (160, 120))
+    assert vw.isOpened()
+    imgs = [_image(s) for s in range(6)]
+    for im in imgs:
+        vw.write(im)
+    vw.release()
+    src: FrameSource
+    with VideoCaptureSource(path, time_offset_usec=1_000_000) as src:
+        frames = []
+        while (f := src.read(0.5)) is not None:
+            frames.append(f)
+        assert src.ended
+    assert len(frames) == 6
+    assert [f.seq for f in frames] == list(range(6))
+    for f, im in zip(frames, imgs, strict=True):
+        assert f.image_bgr.shape == im.shape
+        assert np.abs(f.image_bgr.astype(int) - im.astype(int)).mean() < 4
+    dt = np.diff([f.time_usec for f in frames])
+    assert np.allclose(dt, 1e6 / fps, atol=1000)
+    assert abs(frames[0].time_usec - 1_000_000) <= 1000  # media time 0 + offset
+
+
+def test_videocapture_bad_source_raises(tmp_path):
+    with pytest.raises(OSError, match="cannot open"):
+        VideoCaptureSource(str(tmp_path / "missing.avi"))
