@@ -1,0 +1,71 @@
+"""The kinematic paper flight (point mass, ideal pinhole, 1 px noise) vs the paper's criteria."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+import visavoid.avoider
+from visavoid.guidance import meg_accel_printed_eq27
+from visavoid.kinematic import fly_paper, main
+
+FT = 0.3048
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_paper_flight_meets_the_paper_criteria_with_the_default_margin(seed):
+    res = fly_paper(seed=seed)
+    m = res.metrics
+    assert m["n_tracks"] == 2  # one track per obstacle, no spurious ones
+    for o in m["obstacles"]:
+        assert o["min_separation_ft"] >= 100.0, o
+        assert o["estimation_error_at_closest_ft"] < 10.0, o
+        assert o["measurements_not_on_its_track"] == 0, o
+        assert o["n_measurements"] > 100
+    assert m["obstacles"][0]["track_id"] != m["obstacles"][1]["track_id"]
+    assert m["waypoint_miss_ft"] < 1.0
+    assert m["final_position_error_ft"] < 0.5  # stopped at (2000, 0, -400) ft
+    assert res.passed
+
+
+def test_paper_flight_with_zero_margin_passes_at_about_d(record_property):
+    res = fly_paper(seed=1, margin_m=0.0)
+    seps = [o["min_separation_ft"] for o in res.metrics["obstacles"]]
+    record_property("min_separation_ft_margin0", seps)
+    print(f"margin 0: min separation {seps[0]:.1f} ft, {seps[1]:.1f} ft (d = 100 ft)")
+    assert min(seps) == pytest.approx(100.0, abs=5.0)  # guided to the cone of d itself
+
+
+def test_printed_eq27_breaks_the_separation(monkeypatch):
+    """DESIGN errata 1 in flight: flying the printed (27) passes obstacle 1 well inside d."""
+    monkeypatch.setattr(visavoid.avoider, "meg_accel", meg_accel_printed_eq27)
+    res = fly_paper(seed=1, margin_m=0.0)
+    assert res.metrics["obstacles"][0]["min_separation_ft"] < 90.0
+    assert not res.passed
+
+
+def test_command_writes_metrics_and_plots_and_exits_0(tmp_path, capsys):
+    out = tmp_path / "run"
+    rc = main(["--out", str(out), "--seed", "4"])
+    text = capsys.readouterr().out
+    assert rc == 0 and "PASS" in text and str(out / "metrics.json") in text
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["passed"] and m["seed"] == 4
+    for o in m["obstacles"]:
+        assert o["min_separation_m"] == pytest.approx(o["min_separation_ft"] * FT)
+    for name in ("trajectory.png", "distance.png", "estimation_error.png", "acceleration.png"):
+        data = (out / name).read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000
+
+
+def test_command_exits_1_when_the_criteria_fail(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(visavoid.avoider, "meg_accel", meg_accel_printed_eq27)
+    rc = main(["--out", str(tmp_path / "bad"), "--margin-ft", "0"])
+    assert rc == 1 and "FAIL" in capsys.readouterr().out
+
+
+def test_command_rejects_a_negative_margin(tmp_path):
+    with pytest.raises(SystemExit) as ei:
+        main(["--out", str(tmp_path), "--margin-ft", "-3"])
+    assert ei.value.code == 2
