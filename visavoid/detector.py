@@ -67,9 +67,10 @@ class Detection:
     (u, v) = (j, i)).
 
     u_px, v_px: estimated raw (distorted) pixel position of the projection of the sphere's
-    centre. sigma_px: 1-sigma noise of u_px and v_px each, px. area_px: pixels in the blob
-    mask. bbox: (x, y, w, h) of the blob, px. centroid_u_px, centroid_v_px: the plain
-    coverage-weighted silhouette centroid (for comparison; biased outwards off axis).
+    centre. sigma_px: 1-sigma noise of u_px and v_px each, px. area_px: the blob's
+    coverage-weighted (sub-pixel) area, px² (a split part: its pixel count). bbox:
+    (x, y, w, h) of the blob, px. centroid_u_px, centroid_v_px: the plain coverage-weighted
+    silhouette centroid (for comparison; biased outwards off axis).
     diameter_px: equivalent diameter 2·sqrt(area/pi). angular_radius_rad: the sphere's
     angular radius from its solid angle (NaN without a camera model or if fitted).
     edge_cut: cut by the image border. merged: came from a blob of touching spheres.
@@ -79,7 +80,7 @@ class Detection:
     u_px: float
     v_px: float
     sigma_px: float
-    area_px: int
+    area_px: float
     bbox: tuple[int, int, int, int]
     centroid_u_px: float
     centroid_v_px: float
@@ -99,7 +100,7 @@ class Detection:
             "u_px": r(self.u_px),
             "v_px": r(self.v_px),
             "sigma_px": r(self.sigma_px),
-            "area_px": int(self.area_px),
+            "area_px": r(self.area_px),
             "bbox": [int(b) for b in self.bbox],
             "centroid_u_px": r(self.centroid_u_px),
             "centroid_v_px": r(self.centroid_v_px),
@@ -127,6 +128,8 @@ class DetectorConfig:
     small_area_px: int = 40
     min_solidity: float = 0.88
     min_fit_points: int = 8
+    #: largest rms distance (px) of a split part's free boundary from its fitted outline
+    max_fit_rms_px: float = 0.8
     #: floor of sigma_px, px: discretisation, shading and background-model error
     sigma_floor_px: float = 0.12
     sigma_floor_frac: float = 0.001  # times diameter_px
@@ -277,18 +280,18 @@ class RedSphereDetector:
         var_n = float(
             (((uu - cu) ** 2 + (vv - cv_) ** 2)[edge_band]).sum() * 0.5 * sig_w**2 / wsum**2
         )
-        diam = 2.0 * math.sqrt(area / math.pi)
+        diam = 2.0 * math.sqrt(wsum / math.pi)
         floor = self.cfg.sigma_floor_px + self.cfg.sigma_floor_frac * diam
         sigma = math.sqrt(var_n + floor**2)
         edge_cut = x == 0 or y == 0 or x + w == W or y + h == H
-        common = dict(area_px=area, bbox=bbox, diameter_px=diam)
+        common = dict(area_px=wsum, bbox=bbox, diameter_px=diam)
 
         if edge_cut:
             d = self._fit_boundary(blob, (x0, y0), (W, H), None)
             if d is None:
                 self.stats.rejected_edge += 1
                 return []
-            u, v, s_fit, method = d
+            u, v, s_fit, method, _, _ = d
             return [
                 Detection(
                     u,
@@ -415,7 +418,8 @@ class RedSphereDetector:
         return np.stack([xs[keep], ys[keep]], axis=1).astype(float)
 
     def _fit_boundary(self, part, org, size, exclude):
-        """Fit the sphere's outline to the free boundary -> (u, v, sigma_fit_px, method) or None."""
+        """Fit the sphere's outline to the free boundary -> (u, v, sigma_fit_px, method,
+        rms_px, radius_px) or None; rms_px: geometric residual of the boundary points."""
         pts = self._boundary_points(part, exclude, org, size)
         if len(pts) < self.cfg.min_fit_points:
             return None
@@ -425,13 +429,16 @@ class RedSphereDetector:
         if self._rays is not None:
             P = self._rays[pts[:, 1].astype(int), pts[:, 0].astype(int)]
             n, *_ = np.linalg.lstsq(P, np.ones(len(P)), rcond=None)
+            nn = float(np.linalg.norm(n))
+            if not (np.isfinite(nn) and nn > 1.0):
+                return None
+            # p·n - 1 = cos(alpha + d)/cos(alpha) - 1 ≈ -tan(alpha)·d for a boundary point
+            # displaced by the angle d: residuals are in units of tan(alpha)·angle.
+            tan_a = math.sqrt(nn * nn - 1.0)
             res = P @ n - 1.0
             dof = max(len(P) - 3, 1)
-            s2 = max(float(res @ res) / dof, (0.3 / self._fpx) ** 2 * float(n @ n))
+            s2 = max(float(res @ res) / dof, (tan_a * 0.3 / self._fpx) ** 2)
             cov = s2 * np.linalg.inv(P.T @ P)
-            nn = float(np.linalg.norm(n))
-            if nn <= 1.0 or not np.isfinite(nn):
-                return None
             c_hat = n / nn
             # centre-direction covariance: components of cov perpendicular to c_hat / |n|
             Pp = np.eye(3) - np.outer(c_hat, c_hat)
@@ -440,8 +447,11 @@ class RedSphereDetector:
             if c_hat[0] <= 1e-3:
                 return None
             uv = self.camera.project(c_hat[None, :])[0]  # type: ignore[union-attr]
-            return float(uv[0]), float(uv[1]), sig, "cap_fit"
-        # Kasa circle fit in pixels: u^2 + v^2 + D u + E v + F = 0
+            rms_px = self._fpx * math.sqrt(float(res @ res) / len(P)) / tan_a
+            r_px = self._fpx * math.atan(tan_a)
+            return float(uv[0]), float(uv[1]), sig, "cap_fit", rms_px, r_px
+        # Kasa circle fit in pixels: u^2 + v^2 + D u + E v + F = 0; a radial error dr of a
+        # point gives a residual of about 2·r·dr.
         A = np.column_stack([pts, np.ones(len(pts))])
         b = -(pts**2).sum(axis=1)
         sol, *_ = np.linalg.lstsq(A, b, rcond=None)
@@ -449,11 +459,13 @@ class RedSphereDetector:
         r2 = uc * uc + vc * vc - sol[2]
         if r2 <= 0:
             return None
-        res = np.hypot(pts[:, 0] - uc, pts[:, 1] - vc) - math.sqrt(r2)
-        s2 = max(float(res @ res) / max(len(pts) - 3, 1), 0.3**2)
-        cov = s2 * np.linalg.inv(A.T @ A) * 4.0  # d(uc) = -dD/2 but residual in r units ~ 2r
-        sig = math.sqrt(max((cov[0, 0] + cov[1, 1]) / 8.0, 0.0)) * math.sqrt(r2)
-        return float(uc), float(vc), sig, "circle_fit"
+        res = A @ sol - b
+        s2 = max(float(res @ res) / max(len(pts) - 3, 1), (2.0 * math.sqrt(r2) * 0.3) ** 2)
+        cov = s2 * np.linalg.inv(A.T @ A)
+        sig = math.sqrt(max((cov[0, 0] + cov[1, 1]) / 8.0, 0.0))  # var(uc) = var(D)/4
+        r = math.sqrt(r2)
+        rms_px = math.sqrt(float(np.mean((np.hypot(pts[:, 0] - uc, pts[:, 1] - vc) - r) ** 2)))
+        return float(uc), float(vc), sig, "circle_fit", rms_px, r
 
     def _split(self, blob, org, size):
         """Split a blob of touching spheres at its distance-transform peaks; fit each part to
@@ -490,8 +502,15 @@ class RedSphereDetector:
             d = self._fit_boundary(part, org, size, rest)
             if d is None:
                 continue
-            a = int(part.sum())
             py, px = np.nonzero(part)
+            # accept a part only if it looks like (part of) one disk: boundary on the fitted
+            # outline, and the part inside it (an ellipse or a bar cut in pieces fails this)
+            u, v, _, _, rms_px, r_px = d
+            inside = np.hypot(px + x0 - u, py + y0 - v) <= 1.15 * r_px + 1.5
+            if rms_px > self.cfg.max_fit_rms_px or inside.mean() < 0.97:
+                return []
+            d = d[:4]
+            a = float(part.sum())
             bb = (int(px.min() + x0), int(py.min() + y0), int(np.ptp(px) + 1), int(np.ptp(py) + 1))
             out.append(
                 (
