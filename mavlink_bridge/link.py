@@ -18,6 +18,7 @@ Clocks: this module never decides what time it is; callers pass their clock
 
 from __future__ import annotations
 
+import hashlib
 import math
 import select
 import socket
@@ -127,9 +128,25 @@ class LinkStats:
     messages_in: int = 0
     messages_out: int = 0
     bad_data: int = 0
+    truncated: int = 0
+    unknown: int = 0
     unsigned_rejected: int = 0
     bad_signature: int = 0
     send_errors: int = 0
+
+
+class _VerifyFirstMAVLink(mavlink2.MAVLink):
+    """pymavlink's parser, but a signed packet's HMAC is checked *before* its timestamp
+    updates the stream's replay counter. (pymavlink 2.4.50 updates the counter first,
+    so one forged packet with a future timestamp would lock out the real sender.)"""
+
+    def check_signature(self, msgbuf: bytearray, srcSystem: int, srcComponent: int) -> bool:
+        key = self.signing.secret_key
+        if key is None or len(msgbuf) < 13:
+            return False
+        if hashlib.sha256(key + bytes(msgbuf[:-6])).digest()[:6] != bytes(msgbuf[-6:]):
+            return False
+        return super().check_signature(msgbuf, srcSystem, srcComponent)
 
 
 class _Sink:
@@ -174,7 +191,7 @@ class MavUdp:
         self.lock_peer = lock_peer and self.spec.mode == "udpin"
         self._peer_locked = False
         self._sink = _Sink()
-        self.mav = mavlink2.MAVLink(
+        self.mav = _VerifyFirstMAVLink(
             self._sink, srcSystem=source_system, srcComponent=source_component
         )
         self.mav.robust_parsing = True
@@ -251,10 +268,16 @@ class MavUdp:
             msgs = []
             self.stats.bad_data += 1
         for m in msgs:
-            if m.get_type() in ("BAD_DATA", "UNKNOWN") or isinstance(m, mavlink2.MAVLink_bad_data):
+            if isinstance(m, mavlink2.MAVLink_bad_data):
                 self.stats.bad_data += 1
                 continue
+            if isinstance(m, mavlink2.MAVLink_unknown):
+                # an id outside the dialect: its CRC cannot be checked, so it is dropped
+                self.stats.unknown += 1
+                continue
             out.append(m)
+        if self.mav.buf_len() > 0:
+            self.stats.truncated += 1  # an incomplete packet: dropped with the datagram
         self._reset_parser()
         if self.signing is not None:
             self.stats.bad_signature += self.mav.signing.badsig_count - before_bad
