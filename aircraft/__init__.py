@@ -1,7 +1,8 @@
 """JSBSim model data for visavoid's simulator, shipped as package data.
 
 ``AIRCRAFT_ROOT`` is the root to hand to ``jsbsim.FGFDMExec``: it holds
-``aircraft/<model>/<model>.xml`` plus ``systems/`` and ``engine/``.
+``<model>/<model>.xml`` (``gtmax/gtmax.xml``), so the adapter (``sim.fdm``) sets
+JSBSim's aircraft path to ``.`` and its ``systems``/``engine`` paths below it.
 """
 
 from pathlib import Path

@@ -66,7 +66,8 @@ class ControlLimits:
     takeoff_speed_m_s (MPC_TKO_SPEED 1.5, raised to 2.5), land_speed_m_s
     (MPC_LAND_SPEED 0.7), land_fast_speed_m_s above land_alt1_m (MPC_LAND_ALT1 10).
     yaw_rate_max_rad_s (MPC_YAWRAUTO_MAX 45 deg/s), yaw_p (MC_YAW_P 2.8).
-    accel_ref_tau_s: time constant of the acceleration reference model (not in
+    accel_ref_tau_xy_s, accel_ref_tau_z_s: time constants (horizontal, vertical)
+    of the acceleration reference model (not in
     PX4; the paper's GTMax controller has one). With velocity + acceleration
     feed-forward the velocity error is taken against the velocity the vehicle
     would have if its acceleration followed the feed-forward through this lag:
@@ -74,6 +75,8 @@ class ControlLimits:
     a_ff this is exactly integral of a_model), so the velocity loop does not
     fight the vehicle's own expected lag and the step does not overshoot. When
     a_ff returns to zero the correction vanishes. 0 disables it (plain PX4).
+    Defaults 0.4 s / 0.1 s: the JSBSim rotorcraft's measured acceleration
+    lag areas (lateral: attitude loop; vertical: collective and inflow lags).
     """
 
     tilt_max_rad: float = math.radians(45.0)
@@ -96,7 +99,8 @@ class ControlLimits:
     land_alt1_m: float = 10.0
     yaw_rate_max_rad_s: float = math.radians(45.0)
     yaw_p: float = 2.8
-    accel_ref_tau_s: float = 0.2
+    accel_ref_tau_xy_s: float = 0.4
+    accel_ref_tau_z_s: float = 0.1
 
 
 def _check_group(v: tuple[float, float, float], name: str, bound: float) -> bool:
@@ -311,10 +315,10 @@ class Cascade:
                 vs[1] *= s
         if not math.isnan(vs[2]):
             vs[2] = min(max(vs[2], -self._vz_limit_up), lim.vel_down_max_m_s)
-        # acceleration reference model (see ControlLimits.accel_ref_tau_s)
-        tau_m = lim.accel_ref_tau_s
+        # acceleration reference model (see ControlLimits.accel_ref_tau_xy_s)
         am = self._a_model
         for i in range(3):
+            tau_m = lim.accel_ref_tau_z_s if i == 2 else lim.accel_ref_tau_xy_s
             aff = acc[i]
             if math.isnan(aff):
                 am[i] = 0.0
@@ -368,3 +372,145 @@ class Cascade:
 
     velocity_target_m_s: Vec3 = (NAN, NAN, NAN)
     yaw_rate_ff_rad_s: float = 0.0
+
+
+# ---- the rotorcraft's inner loops ---------------------------------------------
+
+# Nominal model of aircraft/gtmax/gtmax.xml as the controller knows it, SI and
+# dimensionless (the controller's feed-forward; the velocity loop's integrator
+# removes what it gets wrong).
+G0_M_S2 = 9.80665  # thrust law reference: hover thrust = weight at sea level
+THRUST_PER_COLLECTIVE = 0.6  # d(T/W0)/d(collective)
+HEAVE_DAMPING_1_S = 0.7  # -Zw
+DRAG_X_1_M = 1.518e-3  # 0.5 * rho_SL * f_x / m, 1/m (f_x = 1.9 ft^2, m = 157 lb)
+DRAG_Y_1_M = 3.196e-3  # f_y = 4.0 ft^2
+DRAG_Z_1_M = 2.397e-3  # f_z = 3.0 ft^2
+SIDE_DAMPING_1_S = 0.05  # -Yv
+TAIL_THRUST_HOVER_RATIO = 0.05599  # tail thrust / W0 balancing torque at T = W0
+TAIL_THRUST_BIAS_RATIO = 9.0 / 157.0  # tail thrust at zero pedal / W0
+TAIL_THRUST_PER_PEDAL_RATIO = 20.0 / 157.0  # d(tail thrust / W0)/d(pedal)
+# Lead on the velocity used by the drag/damping feed-forward, s: the lag from
+# command to force (tilt via the attitude loop ~0.3 s; thrust via servo + inflow
+# lags 1/25 + 1/20 = 0.09 s), so a ramping damping force is not always late.
+DRAG_LEAD_XY_S = 0.3
+DRAG_LEAD_Z_S = 0.09
+
+
+@dataclass(frozen=True)
+class AttitudeGains:
+    """Gains of the rotorcraft's attitude and rate loops (dimensionless controls).
+
+    roll_att, pitch_att: control per rad of tilt error; roll_rate, pitch_rate:
+    control per rad/s of body rate (damping); yaw_rate_p, yaw_rate_i: pedal per
+    rad/s and per rad of yaw-rate error. Chosen on a linear model of gtmax.xml
+    (servo 25 rad/s, flapping tau 0.05 s, L_b 165 1/s^2, M_a 55 1/s^2) for the
+    fastest tilt response with every closed-loop mode damped >= 0.5, then
+    checked on JSBSim (tests/test_controller.py).
+    """
+
+    roll_att: float = 1.5
+    roll_rate: float = 0.075
+    pitch_att: float = 2.5
+    pitch_rate: float = 0.5
+    yaw_rate_p: float = 0.3
+    yaw_rate_i: float = 0.5
+    drag_compensation: bool = True
+
+
+class AttitudeController:
+    """Acceleration command -> thrust vector -> attitude -> rotor controls.
+
+    Like PX4: the specific thrust needed is t = a_cmd - g - f_other (f_other:
+    the nominal non-rotor forces per mass: drag, heave damping, tail-rotor side
+    force), tilt-limited; body z is aimed along -t (reduced attitude, yaw
+    separate); collective comes from |t| through the nominal thrust law. The
+    tilt error and body rates drive the cyclics (state feedback on the rotor-body
+    dynamics); the yaw-rate loop (PI) drives the pedal around its torque
+    feed-forward. Plain floats throughout.
+    """
+
+    def __init__(self, gains: AttitudeGains | None = None, tilt_max_rad: float = math.radians(45)):
+        self.gains = gains or AttitudeGains()
+        self.tilt_max_rad = tilt_max_rad
+        self._yaw_i = 0.0
+        self._thrust_ratio = 1.0
+        self.tilt_target = (0.0, 0.0, 1.0)
+
+    def reset(self) -> None:
+        """Forget integrator state (after landing / disarm)."""
+        self._yaw_i = 0.0
+
+    def update(
+        self,
+        acc_cmd: Vec3,
+        yaw_rate_cmd: float,
+        R: tuple[float, ...],
+        rates: Vec3,
+        air_vel_body: Vec3,
+        density_ratio: float,
+        rotor_speed: float,
+        gravity_m_s2: float,
+        dt: float,
+        freeze_integrators: bool = False,
+    ) -> tuple[float, float, float, float]:
+        """One step. acc_cmd: NED m/s^2 (gravity excluded); yaw_rate_cmd: Euler
+        yaw rate, rad/s; R: R_LB row-major (9 floats); rates: body (p, q, r) rad/s;
+        air_vel_body: (u, v, w) m/s; density_ratio: rho/rho_SL; rotor_speed: n/n0.
+        Returns (collective, lon, lat, pedal), each clipped to [-1, 1]."""
+        g = self.gains
+        u, v, w = air_vel_body
+        sig = density_ratio
+        n2 = max(rotor_speed * rotor_speed, 0.05)
+        tr = self._thrust_ratio
+        tail_ratio = TAIL_THRUST_HOVER_RATIO * tr**1.5  # tail thrust balancing torque
+        if g.drag_compensation:
+            a0, a1, a2 = acc_cmd
+            u += DRAG_LEAD_XY_S * (R[0] * a0 + R[3] * a1 + R[6] * a2)
+            v += DRAG_LEAD_XY_S * (R[1] * a0 + R[4] * a1 + R[7] * a2)
+            w += DRAG_LEAD_Z_S * (R[2] * a0 + R[5] * a1 + R[8] * a2)
+            fx = -DRAG_X_1_M * sig * u * abs(u)
+            fy = -DRAG_Y_1_M * sig * v * abs(v) - SIDE_DAMPING_1_S * v + G0_M_S2 * tail_ratio
+            fz = -DRAG_Z_1_M * sig * w * abs(w) - HEAVE_DAMPING_1_S * w * rotor_speed
+        else:
+            fx = fy = fz = 0.0
+        fnx = R[0] * fx + R[1] * fy + R[2] * fz
+        fny = R[3] * fx + R[4] * fy + R[5] * fz
+        fnz = R[6] * fx + R[7] * fy + R[8] * fz
+        # specific rotor thrust needed (NED), tilt-limited about the vertical
+        ax, ay, az = limit_tilt(
+            (acc_cmd[0] - fnx, acc_cmd[1] - fny, acc_cmd[2] - fnz + G_M_S2 - gravity_m_s2),
+            self.tilt_max_rad,
+        )
+        tx, ty, tz = ax, ay, az - G_M_S2
+        tn = math.sqrt(tx * tx + ty * ty + tz * tz)
+        self._thrust_ratio = tn / G0_M_S2  # T / W0, for the torque feed-forward
+        collective = (tn / (G0_M_S2 * sig * n2) - 1.0) / THRUST_PER_COLLECTIVE
+        # reduced-attitude error: rotate body z onto -t
+        zdx, zdy, zdz = -tx / tn, -ty / tn, -tz / tn
+        self.tilt_target = (zdx, zdy, zdz)
+        zbx, zby, zbz = R[2], R[5], R[8]
+        ex = zby * zdz - zbz * zdy
+        ey = zbz * zdx - zbx * zdz
+        ez = zbx * zdy - zby * zdx
+        # into body axes (R^T e)
+        ebx = R[0] * ex + R[3] * ey + R[6] * ez
+        eby = R[1] * ex + R[4] * ey + R[7] * ez
+        if zbx * zdx + zby * zdy + zbz * zdz < 0.0:  # more than 90 deg away: full effort
+            m = math.hypot(ebx, eby) or 1.0
+            ebx, eby = ebx / m, eby / m
+        p, q, r = rates
+        lat = g.roll_att * ebx - g.roll_rate * p
+        lon = -(g.pitch_att * eby - g.pitch_rate * q)
+        # yaw: Euler yaw rate -> body r (level-flight approximation cos(roll)cos(pitch))
+        r_cmd = yaw_rate_cmd * R[8]
+        er = r_cmd - r
+        if not freeze_integrators:
+            self._yaw_i = min(max(self._yaw_i + g.yaw_rate_i * er * dt, -0.5), 0.5)
+        pedal_ff = (tail_ratio / n2 - TAIL_THRUST_BIAS_RATIO) / TAIL_THRUST_PER_PEDAL_RATIO
+        pedal = pedal_ff - (g.yaw_rate_p * er + self._yaw_i)
+        return (
+            min(max(collective, -1.0), 1.0),
+            min(max(lon, -1.0), 1.0),
+            min(max(lat, -1.0), 1.0),
+            min(max(pedal, -1.0), 1.0),
+        )

@@ -93,7 +93,8 @@ class PointMassVehicle:
     yaw_rad: initial heading. airborne: start flying (armed, velocity setpoint =
     initial velocity, so an uncommanded vehicle keeps flying straight and level)
     or resting on the ground (disarmed, idle). physics_hz: step rate, Hz.
-    tau_s: acceleration lag time constant, s.
+    tau_s: acceleration lag time constant, s. limits: outer-loop limits and
+    gains (default: ControlLimits with the reference model matched to tau_s).
     """
 
     def __init__(
@@ -120,7 +121,9 @@ class PointMassVehicle:
         self._a = [0.0, 0.0, 0.0]
         self._yaw = float(yaw_rad)
         self._k = 0
-        self.ctrl = Cascade(limits or ControlLimits(), ranges or SetpointRanges())
+        if limits is None:  # reference model matched to this vehicle's own lag
+            limits = ControlLimits(accel_ref_tau_xy_s=self.tau_s, accel_ref_tau_z_s=self.tau_s)
+        self.ctrl = Cascade(limits, ranges or SetpointRanges())
         self.ctrl.yaw_target_rad = self._yaw
         self._on_ground = not airborne
         if airborne:

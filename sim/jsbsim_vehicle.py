@@ -1,0 +1,163 @@
+"""The JSBSim GTMax-class rotorcraft with its PX4-like controller, behind the Vehicle seam.
+
+Each step: read the FDM state, run the outer loops (:class:`sim.controller.Cascade`:
+position -> velocity -> acceleration, limits, modes), the inner loops
+(:class:`sim.controller.AttitudeController`: acceleration -> thrust vector ->
+attitude -> rotor controls), write the controls, advance JSBSim one step.
+
+Airborne start: trimmed (:func:`sim.trim.trim_flight`) at the start position,
+velocity and heading, armed, flying the start velocity as a velocity setpoint
+with the heading held, so an uncommanded vehicle keeps flying straight and
+level. Ground start: resting on its skids on the terrain (home altitude) below
+the start's north/east (its CG ``SKID_HEIGHT_M`` above the ground), disarmed.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from sim.controller import (
+    AttitudeController,
+    AttitudeGains,
+    Cascade,
+    ControlLimits,
+    SetpointRanges,
+    wrap_pi,
+)
+from sim.fdm import SKID_HEIGHT_M, GTMaxFdm, euler_to_quat_f, euler_to_R_f
+from sim.scenario import HomePoint
+from sim.trim import TrimResult, trim_flight
+from sim.vehicle import Setpoint, VehicleTruth
+
+Vec3 = tuple[float, float, float]
+
+
+class JSBSimVehicle:
+    """GTMax-class JSBSim rotorcraft + controller (one fresh FGFDMExec per instance).
+
+    home: geodetic origin of F_L; position_ned_m, velocity_ned_m_s: start state in
+    F_L (SI); yaw_rad: heading; airborne: trimmed flight or on the ground;
+    physics_hz: JSBSim rate. ``trim`` holds the TrimResult of an airborne start.
+    """
+
+    def __init__(
+        self,
+        home: HomePoint,
+        position_ned_m: Vec3 = (0.0, 0.0, 0.0),
+        velocity_ned_m_s: Vec3 = (0.0, 0.0, 0.0),
+        yaw_rad: float = 0.0,
+        *,
+        airborne: bool = True,
+        physics_hz: float = 120.0,
+        limits: ControlLimits | None = None,
+        ranges: SetpointRanges | None = None,
+        gains: AttitudeGains | None = None,
+    ):
+        self.fdm = GTMaxFdm(home, physics_hz)
+        self.physics_hz = self.fdm.physics_hz
+        self.dt = self.fdm.dt
+        lim = limits or ControlLimits()
+        self.ctrl = Cascade(lim, ranges or SetpointRanges())
+        self.att = AttitudeController(gains, lim.tilt_max_rad)
+        yaw = wrap_pi(float(yaw_rad))
+        self.ctrl.yaw_target_rad = yaw
+        self.trim: TrimResult | None = None
+        p = tuple(float(x) for x in position_ned_m)
+        if airborne:
+            if p[2] > -2.0 * SKID_HEIGHT_M:
+                raise ValueError(
+                    "airborne start needs the vehicle above the ground (down < -1.2 m)"
+                )
+            v = tuple(float(x) for x in velocity_ned_m_s)
+            self.trim = trim_flight(self.fdm, p, v, yaw)
+            self.armed = True
+            self.ctrl.set_setpoint(Setpoint(velocity_ned_m_s=v, yaw_rad=yaw))  # type: ignore[arg-type]
+        else:
+            self.fdm.set_rotor_engaged(False)
+            self.fdm.set_controls(-1.0, 0.0, 0.0, 0.0)
+            self.fdm.set_initial_state((p[0], p[1], -SKID_HEIGHT_M), (0, 0, 0), (0.0, 0.0, yaw))
+            self.fdm.settle()
+            self.armed = False
+        self._truth = self.fdm.truth()
+
+    # -- Vehicle protocol -------------------------------------------------------
+    @property
+    def mode(self) -> str:
+        """The controller mode: idle | setpoint | hold | takeoff | land."""
+        return self.ctrl.mode
+
+    def set_setpoint(self, sp: Setpoint) -> None:
+        """Fly ``sp``; SetpointError (previous kept) if invalid."""
+        self.ctrl.set_setpoint(sp)
+
+    def hold(self) -> None:
+        """Position hold at the current position."""
+        self.ctrl.hold(self.fdm.state().position_ned_m)
+
+    def set_armed(self, armed: bool) -> None:
+        """Rotor on (armed) or off; disarming idles the controller."""
+        self.armed = bool(armed)
+        self.fdm.set_rotor_engaged(self.armed)
+        if not self.armed:
+            self.ctrl.idle()
+            self.att.reset()
+
+    def takeoff(self, altitude_m: float) -> None:
+        """Climb vertically to ``altitude_m`` above home (CG height) and hold."""
+        self.ctrl.takeoff(self.fdm.state().position_ned_m, altitude_m)
+
+    def land(self) -> None:
+        """Descend at the current north/east until on the ground, then idle."""
+        self.ctrl.land(self.fdm.state().position_ned_m)
+
+    def truth(self) -> VehicleTruth:
+        """Current truth (no step)."""
+        return self._truth
+
+    def step(self) -> VehicleTruth:
+        """One control + physics step of 1/physics_hz s; returns the new truth."""
+        fdm = self.fdm
+        s = fdm.state()
+        ctrl = self.ctrl
+        if self.armed:
+            if ctrl.mode == "land" and s.contacts == 4 and s.velocity_ned_m_s[2] < 0.2:
+                ctrl.idle()  # touched down on all skids: rotor to idle thrust
+                self.att.reset()
+            elif ctrl.mode == "idle" and not s.on_ground:
+                ctrl.hold(s.position_ned_m)  # armed in the air: never idle
+        if self.armed and ctrl.mode != "idle":
+            roll, pitch, yaw = s.euler_rad
+            acc = ctrl.update(s.position_ned_m, s.velocity_ned_m_s, yaw, self.dt)
+            R = euler_to_R_f(roll, pitch, yaw)
+            c = self.att.update(
+                acc,
+                ctrl.yaw_rate_ff_rad_s,
+                R,
+                s.rates_frd_rad_s,
+                s.air_velocity_frd_m_s,
+                s.density_ratio,
+                s.rotor_speed_norm,
+                s.gravity_m_s2,
+                self.dt,
+                freeze_integrators=s.on_ground,
+            )
+            if s.on_ground and c[0] < 0.0 and s.contacts == 4:
+                c = (c[0], 0.0, 0.0, c[3])  # resting on the skids: no cyclic against friction
+            fdm.set_controls(*c)
+        else:
+            if self.armed:
+                ctrl.update(s.position_ned_m, s.velocity_ned_m_s, s.euler_rad[2], self.dt)
+            fdm.set_controls(-1.0, 0.0, 0.0, 0.0)
+        fdm.run()
+        self._truth = fdm.truth()
+        return self._truth
+
+    # -- extras for tests and logs ---------------------------------------------
+    def state(self):
+        """The FDM's fast state snapshot (:class:`sim.fdm.FdmState`)."""
+        return self.fdm.state()
+
+
+__all__ = ["JSBSimVehicle", "euler_to_quat_f", "math", "np"]

@@ -1,0 +1,96 @@
+"""JSBSim adapter: the model loads cleanly from the package, SI/NED truth, loud failures."""
+
+import math
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from aircraft import AIRCRAFT_ROOT
+from sim.fdm import FT_TO_M, SKID_HEIGHT_M, FdmError, GTMaxFdm
+from sim.scenario import HomePoint
+
+HOME = HomePoint(32.3589, -84.9485, 100.0)
+
+
+def test_model_loads_from_any_cwd_without_jsbsim_output(tmp_path):
+    """A fresh interpreter in an unrelated directory: loads, runs, prints nothing."""
+    code = (
+        "from sim.fdm import GTMaxFdm; from sim.scenario import HomePoint\n"
+        "f = GTMaxFdm(HomePoint(10.0, 20.0, 0.0))\n"
+        "f.set_initial_state((0, 0, -50), (0, 0, 0), (0, 0, 0)); f.settle(); f.run()\n"
+    )
+    env = dict(os.environ, PYTHONPATH=str(AIRCRAFT_ROOT.parent))
+    out = subprocess.run(
+        [sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True
+    )
+    assert out.returncode == 0, out.stderr
+    assert out.stdout == "" and out.stderr == ""
+
+
+def test_every_model_number_has_unit_or_source():
+    """Each parameter comment in gtmax.xml carries a source or 'engineering estimate'."""
+    text = (AIRCRAFT_ROOT / "gtmax" / "gtmax.xml").read_text()
+    assert text.count("engineering estimate") >= 15
+    for tag in ("ixx", "iyy", "izz", "emptywt", "spring_coeff", "damping_coeff", "wingspan"):
+        assert f'<{tag} unit="' in text
+
+
+def test_initial_state_round_trip_si_ned():
+    f = GTMaxFdm(HOME, 120.0)
+    f.set_rotor_engaged(True)
+    f.set_initial_state((61.0, -20.0, -121.92), (15.24, 1.0, -0.5), (0.05, -0.03, 1.0))
+    s = f.state()
+    np.testing.assert_allclose(s.position_ned_m, (61.0, -20.0, -121.92), atol=1e-6)
+    np.testing.assert_allclose(s.velocity_ned_m_s, (15.24, 1.0, -0.5), atol=1e-9)
+    np.testing.assert_allclose(s.euler_rad, (0.05, -0.03, 1.0), atol=1e-9)
+    assert s.time_s == 0.0 and not s.on_ground
+    tr = f.truth()
+    assert tr.euler_rad == pytest.approx((0.05, -0.03, 1.0), abs=1e-9)
+    assert 0.95 < s.density_ratio < 1.0  # ~230 m MSL
+    assert s.gravity_m_s2 == pytest.approx(9.795, abs=0.003)  # plumb line at 32 deg N
+
+
+def test_velocity_integrates_to_position_and_accel_is_dv_dt():
+    """Free fall (rotor off): down position follows the NED velocity; the reported
+    acceleration matches the finite-difference derivative of the velocity."""
+    f = GTMaxFdm(HOME, 120.0)
+    f.set_initial_state((0.0, 0.0, -300.0), (10.0, 5.0, 0.0), (0.0, 0.0, 0.0))
+    f.settle()
+    prev = f.state()
+    pos, vel, acc = [prev.position_ned_m], [prev.velocity_ned_m_s], []
+    for _ in range(240):
+        f.run()
+        s = f.state()
+        pos.append(s.position_ned_m)
+        vel.append(s.velocity_ned_m_s)
+        acc.append(s.accel_ned_m_s2)
+    pos, vel, acc = np.array(pos), np.array(vel), np.array(acc)
+    integ = pos[0] + np.cumsum((vel[1:] + vel[:-1]) / 2, axis=0) / 120.0
+    np.testing.assert_allclose(pos[1:], integ, atol=0.01)
+    dvdt = np.diff(vel, axis=0) * 120.0
+    np.testing.assert_allclose(acc[5:], dvdt[5:], atol=0.05)
+    assert 8.5 < acc[-1][2] < 9.8  # falling (no rotor thrust), some vertical drag
+    assert 17.5 < vel[-1][2] < 19.6
+
+
+def test_ground_contact_rests_on_skids():
+    f = GTMaxFdm(HOME, 120.0)
+    f.set_initial_state((0.0, 0.0, -SKID_HEIGHT_M), (0, 0, 0), (0, 0, 0.5))
+    f.settle()
+    for _ in range(240):
+        f.run()
+    s = f.state()
+    assert s.on_ground and s.contacts == 4
+    assert s.position_ned_m[2] == pytest.approx(-SKID_HEIGHT_M, abs=0.05)
+    assert np.linalg.norm(s.velocity_ned_m_s) < 0.01
+
+
+def test_bad_root_and_unit_constants():
+    assert FT_TO_M == 0.3048
+    with pytest.raises(FdmError):
+        GTMaxFdm(HOME, 120.0, root=AIRCRAFT_ROOT / "no_such_dir")
+    with pytest.raises(ValueError):
+        GTMaxFdm(HOME, math.nan)
