@@ -207,6 +207,8 @@ def test_modes_pn_meg_escape():
     obs = o.position_ned_m + np.array([20.0, 3.0, 0.0])
     out = av.step(o, [px_of(obs, o)], WP)
     assert out.mode == "escape" and out.track(0).cone_kind == "inside" and out.t_go_s == 0.0
+    depth = cfg.d_eff_m - np.linalg.norm(out.track(0).position_rel_ned_m)
+    assert depth > cfg.escape_band_m  # deep inside: full authority
     a = out.accel_cmd_ned_m_s2
     assert np.hypot(a[1], a[2]) == pytest.approx(cfg.accel_limit_m_s2) and a[1] < 0  # go west
 

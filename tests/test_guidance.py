@@ -103,7 +103,9 @@ def test_lateral_limit_keeps_direction_and_bounds_norm():
     assert not sat and np.allclose(b, [0.0, 1.0, 1.0])
 
 
-def test_escape_points_away_from_the_obstacle_at_the_limit():
-    a = escape_accel(np.array([5.0, 3.0, -4.0]), 4.0)  # obstacle east and above
-    np.testing.assert_allclose(a, [0.0, -4.0 * 0.6, 4.0 * 0.8])  # go west and down
-    np.testing.assert_allclose(escape_accel(np.array([5.0, 0.0, 0.0]), 4.0), [0, 4.0, 0])
+def test_escape_points_away_from_the_obstacle_scaled_by_depth():
+    a = escape_accel(np.array([5.0, 3.0, -4.0]), 4.0, depth_m=5.0, band_m=3.0)  # east, above
+    np.testing.assert_allclose(a, [0.0, -4.0 * 0.6, 4.0 * 0.8])  # full limit: west and down
+    half = escape_accel(np.array([5.0, 3.0, -4.0]), 4.0, depth_m=1.5, band_m=3.0)
+    np.testing.assert_allclose(half, 0.5 * a)  # grazing the boundary: gentle
+    np.testing.assert_allclose(escape_accel(np.array([5.0, 0, 0]), 4.0, 3.0, 3.0), [0, 4.0, 0])

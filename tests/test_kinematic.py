@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 
 import pytest
@@ -27,6 +28,13 @@ def test_paper_flight_meets_the_paper_criteria_with_the_default_margin(seed):
     assert m["waypoint_miss_ft"] < 1.0
     assert m["final_position_error_ft"] < 0.5  # stopped at (2000, 0, -400) ft
     assert res.passed
+
+
+def test_no_meg_pn_chatter_while_riding_the_cone_boundary():
+    """Hysteresis: with hysteresis=0 the mode flips MEG/PN 20 times around t = 6-7 s."""
+    modes = fly_paper(seed=1).log.mode
+    flips = sum(1 for a, b in itertools.pairwise(modes) if {a, b} == {"meg", "pn"})
+    assert "meg" in modes and flips <= 2
 
 
 def test_paper_flight_with_zero_margin_passes_at_about_d(record_property):

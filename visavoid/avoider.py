@@ -51,7 +51,12 @@ class AvoiderConfig:
     (14)). t_handover_s: an aiming point (or the waypoint) less than this many
     seconds ahead counts as reached: the obstacle stops being critical (the vehicle
     is at its tangent point) and PN takes over; near the waypoint the command is held
-    at zero (coast). max_tracks: track-table size.
+    at zero (coast). hysteresis: the obstacle that was most critical at the previous
+    frame stays critical while inside the cone of radius (1 + hysteresis)·(d + margin)
+    (its aiming point is still that of d + margin), so riding the cone's boundary does
+    not flip MEG/PN every frame. escape_band_m: inside a safety sphere the escape
+    acceleration grows linearly from 0 at the boundary to the limit this deep.
+    max_tracks: track-table size.
     """
 
     d_m: float = 100.0 * FT_TO_M
@@ -65,6 +70,8 @@ class AvoiderConfig:
     accel_limit_m_s2: float = 0.5 * G_M_S2
     assignment: str = "one_to_one"
     t_handover_s: float = 0.2
+    hysteresis: float = 0.1
+    escape_band_m: float = 3.0
     max_tracks: int = 32
 
     def __post_init__(self) -> None:
@@ -80,7 +87,7 @@ class AvoiderConfig:
 
         for name in ("d_m", "T_s", "ztest_threshold", "sigma_r_m", "sigma_px", "accel_limit_m_s2"):
             pos(name)
-        for name in ("margin_m", "sigma_X", "t_handover_s"):
+        for name in ("margin_m", "sigma_X", "t_handover_s", "hysteresis", "escape_band_m"):
             pos(name, allow_zero=True)
         r0 = self.r0_guess_m
         seq = (r0,) if np.isscalar(r0) else tuple(r0)  # type: ignore[arg-type]
@@ -206,6 +213,7 @@ class Avoider:
             max_tracks=config.max_tracks,
         )
         self._prev: OwnShipState | None = None
+        self._last_critical_id: int | None = None
 
     # ---------------------------------------------------------------- validation
     def _check_measurements(
@@ -293,8 +301,10 @@ class Avoider:
         crits: list[Criticality] = []
         best: int | None = None
         best_key = (math.inf, math.inf)
+        d_stay = d_eff * (1.0 + cfg.hysteresis)
         for k, tr in enumerate(self.tracker.tracks):
-            c = assess(tr.x, pos, vel, d_eff, cfg.T_s, t_f_rel, cfg.t_handover_s)
+            stay = d_stay if tr.track_id == self._last_critical_id else None
+            c = assess(tr.x, pos, vel, d_eff, cfg.T_s, t_f_rel, cfg.t_handover_s, stay)
             crits.append(c)
             if c.critical:
                 key = (c.t_go_rel_s, float(tr.x @ tr.x))
@@ -308,7 +318,8 @@ class Avoider:
             tr = self.tracker.tracks[best]
             if c.cone.kind == "inside":
                 mode = "escape"
-                a_raw = escape_accel(tr.x, cfg.accel_limit_m_s2)
+                depth = d_eff - float(np.sqrt(tr.x @ tr.x))
+                a_raw = escape_accel(tr.x, cfg.accel_limit_m_s2, depth, cfg.escape_band_m)
             else:
                 t1 = c.t_go_rel_s
                 t2 = t_f_rel - t1
@@ -350,6 +361,7 @@ class Avoider:
                 )
             )
         crit_id = None if best is None else self.tracker.tracks[best].track_id
+        self._last_critical_id = crit_id
         return AvoiderStep(
             time_s=t_k,
             accel_cmd_ned_m_s2=a_cmd,
@@ -372,3 +384,4 @@ class Avoider:
         self.tracker.tracks.clear()
         self.tracker.n_created = 0
         self._prev = None
+        self._last_critical_id = None

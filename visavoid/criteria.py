@@ -137,6 +137,7 @@ def assess(
     T_s: float,
     t_f_rel_s: float,
     t_min_s: float = 0.0,
+    d_stay_m: float | None = None,
 ) -> Criticality:
     """Cone (19) AND gate (22) for one obstacle.
 
@@ -146,6 +147,10 @@ def assess(
     reached (the vehicle is at the tangent point; guidance hands back to PN).
     Gate (22) as implemented: t_min < t_go - t_k < T and t_go < t_f (the printed
     "0 < t_go" mixes absolute and relative time; relative is meant).
+    d_stay_m (> d_m): hysteresis for an obstacle that was critical at the previous frame:
+    it stays critical while the velocity is inside the cone of this larger radius, so a
+    vehicle riding the d-cone's boundary towards the aiming point does not flip between
+    MEG and PN every frame. The aiming point and time-to-go are always those of d_m.
     """
     cone = collision_cone(X_rel, velocity_ned_m_s, d_m)
     aim = position_ned_m + cone.aim_rel
@@ -153,7 +158,10 @@ def assess(
         return Criticality(cone, aim, 0.0, True)
     U = float(velocity_ned_m_s[0])
     t_go_rel = float(cone.aim_rel[0]) / U if U > MIN_SPEED_M_S else math.inf
-    critical = bool(cone.in_cone and t_min_s < t_go_rel < T_s and t_go_rel < t_f_rel_s)
+    in_cone = cone.in_cone
+    if not in_cone and d_stay_m is not None and d_stay_m > d_m:
+        in_cone = collision_cone(X_rel, velocity_ned_m_s, d_stay_m).in_cone
+    critical = bool(in_cone and t_min_s < t_go_rel < T_s and t_go_rel < t_f_rel_s)
     return Criticality(cone, aim, t_go_rel, critical)
 
 

@@ -93,18 +93,24 @@ def limit_lateral(accel_ned_m_s2: np.ndarray, limit_m_s2: float) -> tuple[np.nda
     return out, True
 
 
-def escape_accel(rel_obstacle_ned_m: np.ndarray, limit_m_s2: float) -> np.ndarray:
-    """Inside the safety sphere (errata 4): full lateral acceleration away from the obstacle.
+def escape_accel(
+    rel_obstacle_ned_m: np.ndarray, limit_m_s2: float, depth_m: float, band_m: float
+) -> np.ndarray:
+    """Inside the safety sphere (errata 4): lateral acceleration away from the obstacle.
 
-    rel_obstacle_ned_m (3,) = X_obs - X_v. Direction = -(y, z) of it; if the obstacle is
-    exactly ahead (zero lateral part), escape east (to the right of northward flight).
+    rel_obstacle_ned_m (3,) = X_obs - X_v; depth_m = d - |X| >= 0, how far inside;
+    the magnitude is limit · min(1, depth/band): full limit once band_m deep, gentle when
+    merely grazing the boundary (an estimate a few cm inside the margin sphere should not
+    throw a full-authority manoeuvre). Direction = -(y, z) of the relative position; if
+    the obstacle is exactly ahead (zero lateral part), escape east (right of northward flight).
     """
+    mag = limit_m_s2 * min(1.0, max(0.0, depth_m) / band_m) if band_m > 0 else limit_m_s2
     ly, lz = -float(rel_obstacle_ned_m[1]), -float(rel_obstacle_ned_m[2])
     n = math.hypot(ly, lz)
     out = np.zeros(3)
     if n < 1e-9:
-        out[1] = limit_m_s2
+        out[1] = mag
     else:
-        out[1] = limit_m_s2 * ly / n
-        out[2] = limit_m_s2 * lz / n
+        out[1] = mag * ly / n
+        out[2] = mag * lz / n
     return out

@@ -266,7 +266,7 @@ def plot(result: FlightResult, out_dir: Path, d_ft: float) -> list[Path]:
     t = np.array(log.t_s)
     files = []
 
-    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(8, 7), sharex=True)
+    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(10, 6), sharex=True, layout="constrained")
     ax1.plot(P[:, 0], P[:, 1], "b-", label="vehicle")
     ax2.plot(P[:, 0], -P[:, 2], "b-")
     for k, o in enumerate(obstacles):
@@ -280,7 +280,7 @@ def plot(result: FlightResult, out_dir: Path, d_ft: float) -> list[Path]:
                 ax1.plot(E[:, 0], E[:, 1], "m.", ms=1)
                 ax2.plot(E[:, 0], -E[:, 2], "m.", ms=1)
     for ax in (ax1, ax2):
-        ax.set_aspect("equal")
+        ax.set_aspect("equal", adjustable="datalim")
         ax.grid(True)
     ax1.plot([WAYPOINT_FT[0], TERMINAL_FT[0]], [WAYPOINT_FT[1], TERMINAL_FT[1]], "gs")
     ax1.set_ylabel("east (ft)")
