@@ -16,7 +16,7 @@ from mavlink_bridge import px4
 from mavlink_bridge.messages import PositionTarget, decode_state, encode_setpoint
 from tests.shim_helpers import Client, ServedVehicle, write_scenario
 
-MODEL = "point_mass"  # TODO jsbsim when sim.jsbsim_vehicle lands
+MODEL = "jsbsim"
 T_S = 5.0
 SPEED = 2.0  # sim runs at twice the wall clock, paced (real-time mode)
 
@@ -51,6 +51,9 @@ def _fly(tmp_path, kind: str, accel, v_start):
                     break
                 assert time.monotonic() - t_start < 20.0, "flight did not finish"
             assert sv.error is None
+            assert type(sv.server.vehicle).__name__ == (
+                "JSBSimVehicle" if MODEL == "jsbsim" else "PointMassVehicle"
+            )
             t_on = on[0]
             assert all(m == px4.OFFBOARD for tm, m in sv.shim.mode_log if tm >= t_on)
             tr0, tr1 = sv.truth_at(t_on), sv.truth_at(t_on + T_S)
@@ -61,7 +64,8 @@ def _fly(tmp_path, kind: str, accel, v_start):
             else:
                 v_on = v0 + a * (tr0.time_s - t0)  # the commanded velocity at entry
             expected = p0 + v_on * T + 0.5 * a * T * T
-            err = np.linalg.norm(np.asarray(tr1.position_ned_m) - expected)
+            err_v = np.asarray(tr1.position_ned_m) - expected
+            err = np.linalg.norm(err_v)
             moved = np.linalg.norm(0.5 * a * T * T)
             # telemetry the client read shows the same flight
             lp = decode_state(client.last["LOCAL_POSITION_NED"])
