@@ -134,7 +134,7 @@ def test_bad_own_ship_state_is_refused_at_construction(field, value):
         OwnShipState(**kw)
 
 
-@pytest.mark.parametrize("r0", [0.0, -5.0, (100.0, 0.0), (), math.nan])
+@pytest.mark.parametrize("r0", [0.0, -5.0, (100.0, 0.0), (), math.nan, "far", [1.0, math.inf]])
 def test_bad_range_guess_is_refused(r0):
     with pytest.raises(InputError, match="r0_guess_m"):
         AvoiderConfig(r0_guess_m=r0)
@@ -154,6 +154,21 @@ def test_bad_range_guess_is_refused(r0):
 def test_bad_config_names_the_field(field, value):
     with pytest.raises(InputError, match=field):
         AvoiderConfig(**{field: value})
+
+
+def test_range_guess_accepts_scalars_lists_and_arrays():
+    assert AvoiderConfig(r0_guess_m=np.float64(50.0)).r0_guess_m == 50.0
+    assert AvoiderConfig(r0_guess_m=[10.0, 20.0]).r0_guess_m == (10.0, 20.0)
+    assert AvoiderConfig(r0_guess_m=np.array([10.0, 20.0])).r0_guess_m == (10.0, 20.0)
+
+
+def test_diagnostics_cannot_corrupt_the_tracker():
+    av, obs = running_avoider()
+    out = av.step(own(5 / 30), [px_of(obs, own(5 / 30))], WP)
+    with pytest.raises(ValueError):
+        out.tracks[0].position_rel_ned_m[0] = 0.0
+    with pytest.raises(ValueError):
+        out.tracks[0].covariance_ned_m2[0, 0] = 0.0
 
 
 def test_r0_sequence_is_used_in_track_creation_order():

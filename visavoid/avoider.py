@@ -90,7 +90,12 @@ class AvoiderConfig:
         for name in ("margin_m", "sigma_X", "t_handover_s", "hysteresis", "escape_band_m"):
             pos(name, allow_zero=True)
         r0 = self.r0_guess_m
-        seq = (r0,) if np.isscalar(r0) else tuple(r0)  # type: ignore[arg-type]
+        try:
+            seq = (float(r0),) if np.ndim(r0) == 0 else tuple(np.asarray(r0).ravel().tolist())
+        except (TypeError, ValueError):
+            raise InputError(
+                f"AvoiderConfig.r0_guess_m: not a number or sequence ({r0!r})"
+            ) from None
         if not seq:
             raise InputError("AvoiderConfig.r0_guess_m: empty sequence")
         for k, v in enumerate(seq):
@@ -102,6 +107,8 @@ class AvoiderConfig:
                 raise InputError(
                     f"AvoiderConfig.r0_guess_m[{k}]: range guess must be > 0, got {fv}"
                 )
+        if np.ndim(r0) != 0:
+            object.__setattr__(self, "r0_guess_m", tuple(float(v) for v in seq))
         if self.assignment not in ASSIGNMENTS:
             raise InputError(
                 f"AvoiderConfig.assignment: must be one of {ASSIGNMENTS}, got {self.assignment!r}"

@@ -209,7 +209,9 @@ class Tracker:
         self.ztest_threshold = float(ztest_threshold)
         self.sigma_X = float(sigma_X)
         self.sigma_r_m = float(sigma_r_m)
-        r0 = (r0_guess_m,) if np.isscalar(r0_guess_m) else tuple(r0_guess_m)  # type: ignore[arg-type]
+        r0 = np.atleast_1d(np.asarray(r0_guess_m, dtype=float)).ravel()
+        if r0.size == 0 or not (np.isfinite(r0).all() and (r0 > 0).all()):
+            raise InputError(f"r0_guess_m: range guesses must be finite and > 0, got {r0_guess_m}")
         self.r0_guess_m = tuple(float(v) for v in r0)
         self.assignment = assignment
         self.max_tracks = int(max_tracks)
@@ -313,6 +315,9 @@ class Tracker:
             if tid is not None:
                 counts[tid] += 1
         for tr, (x, P) in zip(self.tracks, new_state, strict=True):
+            if x is not tr.x:  # committed state is read-only: diagnostics hand it out as is
+                x.flags.writeable = False
+                P.flags.writeable = False
             tr.x, tr.P = x, P
             if tr.track_id in counts:
                 tr.n_updates += counts[tr.track_id]
@@ -324,6 +329,8 @@ class Tracker:
             if len(self.tracks) >= self.max_tracks:
                 oldest = min(range(len(self.tracks)), key=lambda k: self.tracks[k].last_update_s)
                 del self.tracks[oldest]
+            x.flags.writeable = False
+            P.flags.writeable = False
             self.tracks.append(Track(tid, x, P, time_s, time_s, 1, r0))
             meas_track[i] = tid
             born_ids.append(tid)
