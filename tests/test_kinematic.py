@@ -5,9 +5,11 @@ from __future__ import annotations
 import itertools
 import json
 
+import numpy as np
 import pytest
 
 import visavoid.avoider
+from visavoid.camera import CameraModel
 from visavoid.guidance import meg_accel_printed_eq27
 from visavoid.kinematic import fly_paper, main
 
@@ -28,6 +30,22 @@ def test_paper_flight_meets_the_paper_criteria_with_the_default_margin(seed):
     assert m["waypoint_miss_ft"] < 1.0
     assert m["final_position_error_ft"] < 0.5  # stopped at (2000, 0, -400) ft
     assert res.passed
+
+
+def test_paper_flight_through_a_distorted_lens_on_a_pitched_body():
+    """The undistortion and R_CL = (R_LB R_BC)ᵀ paths in the loop: detections projected by
+    OpenCV through barrel distortion, body pitched 5° nose down, camera mounted 3° up."""
+    K = np.array([[560.0, 0.0, 322.0], [0.0, 558.0, 236.0], [0.0, 0.0, 1.0]])
+    up = np.radians(3.0)
+    R_BC = np.array([[np.cos(up), 0, -np.sin(up)], [0, 1, 0], [np.sin(up), 0, np.cos(up)]])
+    cam = CameraModel(640, 480, K, np.array([-0.12, 0.03, 0.0005, -0.0003, 0.0]), R_BC=R_BC)
+    p = np.radians(-5.0)
+    R_LB = np.array([[np.cos(p), 0, np.sin(p)], [0, 1, 0], [-np.sin(p), 0, np.cos(p)]])
+    res = fly_paper(seed=5, camera=cam, R_LB=R_LB)
+    m = res.metrics
+    assert m["n_tracks"] == 2 and res.passed, m
+    for o in m["obstacles"]:
+        assert o["measurements_not_on_its_track"] == 0
 
 
 def test_no_meg_pn_chatter_while_riding_the_cone_boundary():

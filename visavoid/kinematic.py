@@ -95,17 +95,22 @@ def fly_paper(
     config: AvoiderConfig | None = None,
     frame_rate_hz: float = FRAME_RATE_HZ,
     keep_steps: bool = False,
+    camera: CameraModel | None = None,
+    R_LB: np.ndarray | None = None,
 ) -> FlightResult:
     """Fly the paper's scenario once. seed seeds the pixel noise (numpy Generator);
     margin_m overrides the config's safety margin (None: the config's default);
-    config: avoider parameters (default :meth:`AvoiderConfig.paper`)."""
+    config: avoider parameters (default :meth:`AvoiderConfig.paper`); camera: the
+    camera both renders the detections (OpenCV projection, with its distortion) and
+    is given to the avoider (default: ideal 640x480 pinhole, 60° HFOV); R_LB: fixed
+    body attitude, body FRD -> F_L (default identity: level, facing north)."""
     rng = np.random.default_rng(seed)
     cfg = config if config is not None else AvoiderConfig.paper()
     if margin_m is not None:
         cfg = AvoiderConfig(**{**cfg.__dict__, "margin_m": float(margin_m)})
-    camera = CameraModel.from_hfov(640, 480, 60.0)
+    camera = CameraModel.from_hfov(640, 480, 60.0) if camera is None else camera
     avoider = Avoider(cfg, camera)
-    R_LB = np.eye(3)  # level, facing north: the helicopter holds heading
+    R_LB = np.eye(3) if R_LB is None else np.asarray(R_LB, dtype=float)  # holds heading
     R_CL = (R_LB @ camera.R_BC).T
     obstacles = [ft(o) for o in OBSTACLES_FT]
     wp, terminal = ft(WAYPOINT_FT), ft(TERMINAL_FT)
