@@ -63,7 +63,8 @@ class ControlLimits:
     vel_xy_p, vel_xy_i, vel_z_p, vel_z_i (MPC_XY_VEL_P_ACC 1.8, _I_ACC 0.4,
     MPC_Z_VEL_P_ACC 4.0, _I_ACC 2.0), 1/s and 1/s^2.
     vel_i_max_m_s2: integrator clamp per axis.
-    takeoff_speed_m_s (MPC_TKO_SPEED 1.5, raised to 2.5), land_speed_m_s
+    takeoff_speed_m_s (MPC_TKO_SPEED 1.5, raised to 2.5) reached over
+    takeoff_ramp_s (MPC_TKO_RAMP_T 3 s), land_speed_m_s
     (MPC_LAND_SPEED 0.7), land_fast_speed_m_s above land_alt1_m (MPC_LAND_ALT1 10).
     yaw_rate_max_rad_s (MPC_YAWRAUTO_MAX 45 deg/s), yaw_p (MC_YAW_P 2.8).
     accel_ref_tau_xy_s, accel_ref_tau_z_s: time constants (horizontal, vertical)
@@ -94,6 +95,7 @@ class ControlLimits:
     vel_z_i: float = 2.0
     vel_i_max_m_s2: float = 3.0
     takeoff_speed_m_s: float = 2.5
+    takeoff_ramp_s: float = 3.0
     land_speed_m_s: float = 0.7
     land_fast_speed_m_s: float = 2.0
     land_alt1_m: float = 10.0
@@ -217,6 +219,7 @@ class Cascade:
         self._yaw = NAN
         self._yaw_rate = NAN
         self._vz_limit_up = limits.vel_up_max_m_s
+        self._takeoff_t = 0.0
         self._integ = [0.0, 0.0, 0.0]
         self.yaw_target_rad = 0.0
         self._last_p: Vec3 = (0.0, 0.0, 0.0)
@@ -256,7 +259,8 @@ class Cascade:
         self._acc = (NAN, NAN, NAN)
         self._yaw = self.yaw_target_rad
         self._yaw_rate = NAN
-        self._vz_limit_up = self.limits.takeoff_speed_m_s
+        self._vz_limit_up = 0.0
+        self._takeoff_t = 0.0
         self._integ = [0.0, 0.0, 0.0]
 
     def land(self, p: Vec3) -> None:
@@ -274,9 +278,12 @@ class Cascade:
         self._integ = [0.0, 0.0, 0.0]
 
     # -- the loops ---------------------------------------------------------------
-    def update(self, p: Vec3, v: Vec3, yaw_rad: float, dt: float) -> Vec3:
+    def update(
+        self, p: Vec3, v: Vec3, yaw_rad: float, dt: float, freeze_integrator: bool = False
+    ) -> Vec3:
         """One control step: state in F_L (m, m/s), yaw (rad), dt (s).
 
+        freeze_integrator: hold the velocity integrator (e.g. while on the ground).
         Returns the acceleration command (NED, m/s^2, gravity excluded) after the
         velocity, acceleration and tilt limits; updates ``yaw_target_rad`` and
         ``yaw_rate_ff_rad_s``.
@@ -292,6 +299,9 @@ class Cascade:
             vd = lim.land_fast_speed_m_s if agl > lim.land_alt1_m else lim.land_speed_m_s
             self._vel = (NAN, NAN, vd)
         if self.mode == "takeoff":
+            self._takeoff_t += dt
+            ramp = min(1.0, self._takeoff_t / max(lim.takeoff_ramp_s, 1e-9))
+            self._vz_limit_up = ramp * lim.takeoff_speed_m_s
             if abs(self._pos[2] - p[2]) < 0.3 and abs(v[2]) < 0.3:
                 target = self._pos
                 self.hold(target)
@@ -340,8 +350,9 @@ class Cascade:
             ai = 0.0 if math.isnan(aff) else aff
             if not math.isnan(vs[i]):
                 e = vs[i] - v[i]
-                it = self._integ[i] + ki[i] * e * dt
-                self._integ[i] = min(max(it, -imax), imax)
+                if not freeze_integrator:
+                    it = self._integ[i] + ki[i] * e * dt
+                    self._integ[i] = min(max(it, -imax), imax)
                 ai += kv[i] * e + self._integ[i]
             a[i] = ai
         # acceleration limits then tilt

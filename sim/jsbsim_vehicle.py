@@ -129,7 +129,9 @@ class JSBSimVehicle:
                 ctrl.hold(s.position_ned_m)  # armed in the air: never idle
         if self.armed and ctrl.mode != "idle":
             roll, pitch, yaw = s.euler_rad
-            acc = ctrl.update(s.position_ned_m, s.velocity_ned_m_s, yaw, self.dt)
+            acc = ctrl.update(
+                s.position_ned_m, s.velocity_ned_m_s, yaw, self.dt, freeze_integrator=s.on_ground
+            )
             R = euler_to_R_f(roll, pitch, yaw)
             c = self.att.update(
                 acc,
