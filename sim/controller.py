@@ -377,8 +377,8 @@ class Cascade:
             self.yaw_target_rad = wrap_pi(yaw_rad + rate * dt)
             self.yaw_rate_ff_rad_s = rate
         else:
-            self.yaw_target_rad = yaw_rad if self.mode == "idle" else self.yaw_target_rad
-            self.yaw_rate_ff_rad_s = lim.yaw_p * wrap_pi(self.yaw_target_rad - yaw_rad)
+            rate = lim.yaw_p * wrap_pi(self.yaw_target_rad - yaw_rad)
+            self.yaw_rate_ff_rad_s = min(max(rate, -lim.yaw_rate_max_rad_s), lim.yaw_rate_max_rad_s)
         return out
 
     velocity_target_m_s: Vec3 = (NAN, NAN, NAN)

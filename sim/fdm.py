@@ -195,10 +195,17 @@ class GTMaxFdm:
         fdm.set_aircraft_path(".")
         fdm.set_engine_path("engine")
         fdm.set_systems_path("systems")
-        if not fdm.load_model(MODEL):
+        try:
+            loaded = fdm.load_model(MODEL)
+        except Exception as e:  # JSBSim raises its own LogExceptionError / BaseError
+            raise FdmError(f"JSBSim could not load model {MODEL!r} from {root}: {e}") from None
+        if not loaded:
             raise FdmError(f"JSBSim could not load model {MODEL!r} from {root}")
         fdm.set_dt(self.dt)
         self.fdm = fdm
+        # one run_ic now: JSBSim resolves the model's own property references
+        # lazily, so a model naming an unknown property fails here, not mid-flight
+        self._run_ic_checked(f"JSBSim model {MODEL!r} from {root} failed its first run_ic")
         pm = fdm.get_property_manager()
 
         def node(name: str):
@@ -258,10 +265,17 @@ class GTMaxFdm:
             ic[k].set_double_value(0.0)
         self.run_ic()
 
+    def _run_ic_checked(self, what: str) -> None:
+        try:
+            ok = self.fdm.run_ic()
+        except Exception as e:  # JSBSim's LogExceptionError / BaseError
+            raise FdmError(f"{what}: {e}") from None
+        if not ok:
+            raise FdmError(what)
+
     def run_ic(self) -> None:
         """Apply the initial conditions (JSBSim run_ic); FCS lags step once."""
-        if not self.fdm.run_ic():
-            raise FdmError("JSBSim run_ic failed")
+        self._run_ic_checked("JSBSim run_ic failed")
         self._t0 = self._sim_time_node.get_double_value()
         self._state = None
 
@@ -300,7 +314,11 @@ class GTMaxFdm:
     # -- stepping and reading ---------------------------------------------------
     def run(self) -> None:
         """Advance one physics step (1/physics_hz s)."""
-        if not self.fdm.run():
+        try:
+            ok = self.fdm.run()
+        except Exception as e:  # JSBSim's LogExceptionError / BaseError
+            raise FdmError(f"JSBSim run() failed: {e}") from None
+        if not ok:
             raise FdmError("JSBSim run() returned false")
         self._state = None
 

@@ -14,10 +14,6 @@ the start's north/east (its CG ``SKID_HEIGHT_M`` above the ground), disarmed.
 
 from __future__ import annotations
 
-import math
-
-import numpy as np
-
 from sim.controller import (
     AttitudeController,
     AttitudeGains,
@@ -26,7 +22,7 @@ from sim.controller import (
     SetpointRanges,
     wrap_pi,
 )
-from sim.fdm import SKID_HEIGHT_M, GTMaxFdm, euler_to_quat_f, euler_to_R_f
+from sim.fdm import SKID_HEIGHT_M, FdmState, GTMaxFdm, euler_to_R_f
 from sim.scenario import HomePoint
 from sim.trim import TrimResult, trim_flight
 from sim.vehicle import Setpoint, VehicleTruth
@@ -157,9 +153,9 @@ class JSBSimVehicle:
         return self._truth
 
     # -- extras for tests and logs ---------------------------------------------
-    def state(self):
+    def state(self) -> FdmState:
         """The FDM's fast state snapshot (:class:`sim.fdm.FdmState`)."""
         return self.fdm.state()
 
 
-__all__ = ["JSBSimVehicle", "euler_to_quat_f", "math", "np"]
+__all__ = ["JSBSimVehicle"]

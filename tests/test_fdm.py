@@ -88,6 +88,22 @@ def test_ground_contact_rests_on_skids():
     assert np.linalg.norm(s.velocity_ned_m_s) < 0.01
 
 
+def test_model_errors_and_missing_properties_fail_loudly(tmp_path, monkeypatch):
+    """A model referring to an unknown property does not load; an adapter asking
+    for a property the model lacks raises FdmError instead of creating it."""
+    import sim.fdm as fdm_mod
+
+    bad = tmp_path / "gtmax"
+    bad.mkdir()
+    text = (AIRCRAFT_ROOT / "gtmax" / "gtmax.xml").read_text()
+    (bad / "gtmax.xml").write_text(text.replace("velocities/q-rad_sec <", "velocities/q-radsec <"))
+    with pytest.raises(FdmError, match="q-radsec"):
+        GTMaxFdm(HOME, 120.0, root=tmp_path)
+    monkeypatch.setattr(fdm_mod, "_STATE", (*fdm_mod._STATE, "fcs/no-such-thing"))
+    with pytest.raises(FdmError, match="fcs/no-such-thing"):
+        GTMaxFdm(HOME, 120.0)
+
+
 def test_bad_root_and_unit_constants():
     assert FT_TO_M == 0.3048
     with pytest.raises(FdmError):
