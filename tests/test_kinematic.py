@@ -95,3 +95,14 @@ def test_command_rejects_a_negative_margin(tmp_path):
     with pytest.raises(SystemExit) as ei:
         main(["--out", str(tmp_path), "--margin-ft", "-3"])
     assert ei.value.code == 2
+
+
+@pytest.mark.slow
+def test_paper_flight_passes_on_30_seeds():
+    """Monte Carlo over the pixel noise (about 15 s): every seed meets the paper's criteria."""
+    worst = []
+    for seed in range(10, 40):
+        res = fly_paper(seed=seed)
+        assert res.passed and res.metrics["n_tracks"] == 2, (seed, res.metrics)
+        worst.append(min(o["min_separation_ft"] for o in res.metrics["obstacles"]))
+    print(f"30 seeds: worst min separation {min(worst):.1f} ft")

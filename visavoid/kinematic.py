@@ -383,7 +383,7 @@ def main(argv: list[str] | None = None) -> int:
         )
     wm = m["waypoint_miss_ft"]
     print(
-        f"  waypoint miss {'not reached' if wm is None else f'{wm:.3f} ft'}; "
+        f"  waypoint miss {'not reached' if wm is None else f'{wm:.4f} ft'}; "
         f"final position error {m['final_position_error_ft']:.2f} ft"
     )
     print(
