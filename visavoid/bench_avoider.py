@@ -23,10 +23,10 @@ def run_case(n_tracks: int, n_steps: int, seed: int = 0) -> np.ndarray:
     """Time n_steps avoider steps with n_tracks obstacles in view; returns µs per step."""
     rng = np.random.default_rng(seed)
     cam = CameraModel.from_hfov(640, 480, 60.0)
-    av = Avoider(AvoiderConfig(r0_guess_m=3000.0, sigma_r_m=300.0), cam)
     az = np.linspace(-20.0, 20.0, n_tracks) if n_tracks > 1 else np.zeros(n_tracks)
     el = np.linspace(-12.0, 12.0, n_tracks)[::-1] if n_tracks > 1 else np.zeros(n_tracks)
-    rng_m = 3000.0  # far enough that the pass keeps every obstacle in view
+    rng_m = 6000.0  # far enough that a long pass keeps every obstacle in view
+    av = Avoider(AvoiderConfig(r0_guess_m=rng_m, sigma_r_m=300.0), cam)
     obs = np.array(
         [
             rng_m * np.array([1.0, np.tan(np.radians(a)), np.tan(np.radians(e))])
@@ -46,7 +46,7 @@ def run_case(n_tracks: int, n_steps: int, seed: int = 0) -> np.ndarray:
         meas = []
         if n_tracks:
             uv = cam.project(obs - pos) + rng.normal(0.0, 1.0, (n_tracks, 2))
-            meas = [PixelMeasurement(float(u), float(v)) for u, v in uv]
+            meas = [PixelMeasurement(float(u), float(v)) for u, v in uv if cam.pixel_in_image(u, v)]
         own = OwnShipState(t, pos, vel, acc, R)
         t0 = time.perf_counter_ns()
         av.step(own, meas, wp)
