@@ -138,6 +138,7 @@ class CameraModel:
         self.R_BC = np.eye(3) if R_BC is None else as_rotation(R_BC, "R_BC").copy()
         self.source = source
         self._distorted = bool(np.any(dist != 0.0)) or self.skew != 0.0
+        self._rmax: float | None = None
         # the principal point must lie in the image or in_view tests are meaningless
         if not (0 <= self.cx < self.width_px and 0 <= self.cy < self.height_px):
             raise CalibrationError(f"{where}: key 'camera_matrix': principal point outside image")
@@ -263,7 +264,9 @@ class CameraModel:
             return out
         Xf = X[ok]
         xy = Xf[:, 1:] / Xf[:, :1]
-        rmax = 1.5 * float(np.abs(self._corner_normalised()).max(axis=0).max()) * math.sqrt(2.0)
+        if self._rmax is None:  # computed once: 4 undistortions
+            self._rmax = 1.5 * float(np.abs(self._corner_normalised()).max()) * math.sqrt(2.0)
+        rmax = self._rmax
         near = np.hypot(xy[:, 0], xy[:, 1]) <= rmax
         uv = np.full((Xf.shape[0], 2), np.inf)
         if near.any():
