@@ -195,6 +195,7 @@ class ShimCounters:
     statustext_sent: int = 0
     statustext_suppressed: int = 0
     offboard_losses: int = 0
+    handler_errors: int = 0
     reject_reasons: dict[str, int] = field(default_factory=dict)
 
 
@@ -382,9 +383,13 @@ class AutopilotShim:
         return px4.MAV_RESULT_ACCEPTED
 
     def takeoff(self, altitude_amsl_m: float) -> int:
-        """AUTO.TAKEOFF to ``altitude_amsl_m`` (NaN: MIS_TAKEOFF_ALT above home)."""
+        """AUTO.TAKEOFF to ``altitude_amsl_m`` (NaN: MIS_TAKEOFF_ALT above home); only
+        armed and on the ground (decision: in the air it is refused, not re-flown)."""
         if not self.armed:
             self.statustext(px4.MAV_SEVERITY_CRITICAL, "Takeoff denied: disarmed")
+            return px4.MAV_RESULT_TEMPORARILY_REJECTED
+        if not self._truth.on_ground:
+            self.statustext(px4.MAV_SEVERITY_CRITICAL, "Takeoff denied: already flying")
             return px4.MAV_RESULT_TEMPORARILY_REJECTED
         rel = (
             self.cfg.takeoff_alt_m
@@ -405,8 +410,22 @@ class AutopilotShim:
 
     # ---- incoming ---------------------------------------------------------------
     def handle(self, link: str, msg) -> None:
-        """Act on one received message from ``link`` (never raises on content)."""
+        """Act on one received message from ``link``. Never raises: a message that
+        trips an error is logged, counted (``handler_errors``) and, if it was a
+        command, answered MAV_RESULT_FAILED; the vehicle keeps flying."""
         self.counters.messages += 1
+        try:
+            self._handle(link, msg)
+        except Exception as e:  # the vehicle side must survive any input
+            self.counters.handler_errors += 1
+            self.log(f"error handling {msg.get_type()}: {type(e).__name__}: {e}")
+            if msg.get_type() in ("COMMAND_LONG", "COMMAND_INT"):
+                try:
+                    self._ack(link, int(msg.command), px4.MAV_RESULT_FAILED, msg)
+                except Exception:
+                    pass
+
+    def _handle(self, link: str, msg) -> None:
         t = msg.get_type()
         if t == "SET_POSITION_TARGET_LOCAL_NED":
             self._on_setpoint(msg)
@@ -503,7 +522,8 @@ class AutopilotShim:
         if cmd == px4.MAV_CMD_COMPONENT_ARM_DISARM:
             if p[0] not in (0.0, 1.0):
                 return px4.MAV_RESULT_DENIED
-            return self.arm(p[0] == 1.0, force=round(p[1]) == px4.ARM_FORCE_MAGIC)
+            force = math.isfinite(p[1]) and round(p[1]) == px4.ARM_FORCE_MAGIC
+            return self.arm(p[0] == 1.0, force=force)
         if cmd == px4.MAV_CMD_DO_SET_MODE:
             if not all(math.isfinite(x) for x in p[:3]):
                 return px4.MAV_RESULT_DENIED

@@ -214,3 +214,45 @@ def test_signing_outgoing_is_signed(signed_server):
     # everything the shim sent carried a signature that verified with the key
     assert signed.counts["LOCAL_POSITION_NED"] > 5
     assert s.sig_count > 5 and s.goodsig_count == s.sig_count and s.badsig_count == 0
+
+
+COMMAND_IDS = (400, 176, 22, 512, 511, 520, 410, 31010)
+BAD_PARAMS = (math.nan, math.inf, -math.inf, 1e30, -1e30, -1.0, 3.5)
+
+
+def test_commands_with_nan_inf_absurd_params_answered_and_harmless(tmp_path):
+    client = Client()
+    path = write_scenario(tmp_path, velocity_m_s=(1.0, 0.0, 0.0))
+    try:
+        with ServedVehicle(path, client) as sv:
+            assert client.wait_for(lambda m: m.get_type() == "HEARTBEAT", 3.0)
+            acks = 0
+            for cmd in COMMAND_IDS:
+                for bad in BAD_PARAMS:
+                    for kind in ("COMMAND_LONG", "COMMAND_INT"):
+                        if kind == "COMMAND_LONG":
+                            m = mavlink2.MAVLink_command_long_message(1, 1, cmd, 0, *[bad] * 7)
+                        else:
+                            m = mavlink2.MAVLink_command_int_message(
+                                1, 1, 0, cmd, 0, 0, *[bad] * 4, 2**31 - 1, -(2**31), bad
+                            )
+                        client.link.send(m)
+                        ack = client.wait_for(
+                            lambda a, c=cmd: a.get_type() == "COMMAND_ACK" and a.command == c, 1.0
+                        )
+                        assert ack is not None, (kind, cmd, bad)
+                        acks += 1
+            for bad_mode in (0xFFFFFFFF, 0, 7 << 16, 99 << 16):
+                client.link.send(mavlink2.MAVLink_set_mode_message(1, 1, bad_mode))
+            client.link.send(mavlink2.MAVLink_timesync_message(0, -1))
+            client.link.send(mavlink2.MAVLink_timesync_message(2**63 - 1, 2**63 - 1))
+            client.pump(0.2)
+            assert sv.error is None and sv.thread.is_alive()
+            assert sv.shim.counters.handler_errors == 0
+            assert acks == len(COMMAND_IDS) * len(BAD_PARAMS) * 2
+            # none of it changed what the vehicle does: still armed, cruising in POSCTL
+            assert sv.shim.mode == px4.POSCTL and sv.shim.armed
+            assert client.cmd.arm().result == px4.MAV_RESULT_ACCEPTED
+            assert np.allclose(sv.truths[-1].velocity_ned_m_s, (1.0, 0.0, 0.0), atol=0.05)
+    finally:
+        client.close()
