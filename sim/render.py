@@ -27,6 +27,7 @@ How a frame is made (all per-pixel work is on precomputed rays):
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -240,12 +241,16 @@ class Renderer:
         rays = np.stack([np.ones_like(xn), xn, yn], axis=-1)
         rays /= np.linalg.norm(rays, axis=-1, keepdims=True)
         self.rays = rays.astype(np.float32)  # (H, W, 3) unit rays in F_C
-        self._rays_flat = self.rays.reshape(-1, 3)
+        self._planes = tuple(np.ascontiguousarray(self.rays[..., i]) for i in range(3))
         # local scale in px per rad: sqrt of the pixel area over the ray's solid angle
         dxu = np.gradient(rays, axis=1)
         dyv = np.gradient(rays, axis=0)
         sa = np.linalg.norm(np.cross(dxu, dyv), axis=-1)
         self.px_per_rad = (1.0 / np.sqrt(np.maximum(sa, 1e-12))).astype(np.float32)
+        self._k_min = float(self.px_per_rad.min())
+        self._all_valid = bool(self.valid.all())
+        self._valid_f = self.valid.astype(np.float32)
+        self._luts: dict[tuple[int, int, int], np.ndarray] = {}
         # coarse grid for bounding boxes (includes the last row/column)
         gu = np.unique(np.r_[np.arange(0, W, COARSE_STEP_PX), W - 1])
         gv = np.unique(np.r_[np.arange(0, H, COARSE_STEP_PX), H - 1])
@@ -257,6 +262,13 @@ class Renderer:
         diag = np.arccos(np.clip(np.sum(g[1:, 1:] * g[:-1, :-1], axis=-1), -1, 1)).max()
         diag2 = np.arccos(np.clip(np.sum(g[1:, :-1] * g[:-1, 1:], axis=-1), -1, 1)).max()
         self._grid_margin = float(max(diag, diag2)) + 2.0 / float(self.px_per_rad.min())
+        # vertical strips of the image for the horizon fill: (col0, col1, grid j0, grid j1)
+        nstrip = 8
+        edges = np.linspace(0, len(gu) - 1, nstrip + 1).round().astype(int)
+        self._strips = [
+            (int(gu[j0]) if k else 0, int(gu[j1]) if k < nstrip - 1 else W, int(j0), int(j1) + 1)
+            for k, (j0, j1) in enumerate(itertools.pairwise(edges))
+        ]
         self._sky = np.empty((H, W, 3), np.uint8)
         self._sky[:] = np.array(sky_bgr, np.uint8)
         self._ground = np.empty((H, W, 3), np.uint8)
@@ -276,14 +288,37 @@ class Renderer:
     def background(self, R_CL: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """Sky above, ground below the horizon implied by the attitude R_CL (F_L -> F_C).
 
+        A pixel is ground when its ray has a positive 'down' component. Exact per pixel, but
+        cheap: the coarse ray grid says, per vertical strip of the image, which rows the
+        horizon can touch (grid points within one grid-cell angle of it); only those rows are
+        tested per pixel, the rest of the strip is filled in one go.
         Returns (H, W, 3) uint8 BGR (written into ``out`` if given)."""
         down_C = np.asarray(R_CL, float)[:, 2]  # F_L 'down' expressed in F_C
-        m = np.array([down_C], np.float32)  # (1, 3)
-        d = cv2.transform(self.rays, m)  # (H, W): ray . down
-        ground = cv2.compare(d, 0.0, cv2.CMP_GT)
         img = out if out is not None else np.empty_like(self._sky)
-        np.copyto(img, self._sky)
-        cv2.copyTo(self._ground, ground, img)
+        H = self.cal.height_px
+        g = (self._grid @ down_C).reshape(len(self._gv), len(self._gu))
+        near = np.abs(g) <= self._grid_margin
+        for c0, c1, j0, j1 in self._strips:
+            blk = near[:, j0:j1]
+            rows = np.flatnonzero(blk.any(axis=1))
+            if rows.size == 0:
+                r0 = r1 = 0
+            else:
+                r0 = max(0, int(self._gv[rows[0]]) - COARSE_STEP_PX)
+                r1 = min(H, int(self._gv[rows[-1]]) + COARSE_STEP_PX + 1)
+            # above r0 and below r1 the strip is uniform; its sign from any grid point there
+            for a, b, gi in ((0, r0, 0), (r1, H, len(self._gv) - 1)):
+                if b > a:
+                    src = self._ground if g[gi, j0] > 0 else self._sky
+                    img[a:b, c0:c1] = src[a:b, c0:c1]
+            if r1 > r0:
+                d = self._dot(down_C, r0, r1, c0, c1)
+                img[r0:r1, c0:c1] = self._sky[r0:r1, c0:c1]
+                cv2.copyTo(
+                    self._ground[r0:r1, c0:c1],
+                    cv2.compare(d, 0.0, cv2.CMP_GT),
+                    img[r0:r1, c0:c1],
+                )
         return img
 
     # -- one sphere -------------------------------------------------------------------------
@@ -311,31 +346,74 @@ class Renderer:
         light_C: np.ndarray,
         box: tuple[int, int, int, int],
     ) -> float:
-        """Blend one sphere (centre c in F_C, m) into img within box; returns coverage sum."""
+        """Blend one sphere (centre c in F_C, m) into img within box; returns coverage sum.
+
+        Coverage is 1 where the pixel ray is more than half a pixel inside the silhouette
+        cone, 0 beyond half a pixel outside, and linear in the angle in between; that band
+        is evaluated in float64 with the cross product (no cancellation at small angles),
+        the rest in float32 from one ``cv2.transform`` of the precomputed rays."""
         x0, y0, x1, y1 = box
-        rays = self.rays[y0:y1, x0:x1].astype(np.float64)
         dist = float(np.linalg.norm(c))
         ch = c / dist
         alpha = math.asin(min(1.0, radius_m / dist))
-        cos_t = rays @ ch
-        sin_t = np.linalg.norm(np.cross(rays, ch), axis=-1)  # no cancellation at small angles
-        theta = np.arctan2(sin_t, cos_t)  # angle between pixel ray and centre direction
-        cov = np.clip((alpha - theta) * self.px_per_rad[y0:y1, x0:x1] + 0.5, 0.0, 1.0)
-        cov = cov * self.valid[y0:y1, x0:x1]
-        total = float(cov.sum())
+        half = 0.5 / self._k_min * 1.05
+        cos_t = self._dot(ch, y0, y1, x0, x1)
+        m_out = cv2.compare(cos_t, math.cos(min(alpha + half, math.pi)), cv2.CMP_GT)
+        bx, by, bw, bh = cv2.boundingRect(m_out)
+        if bw == 0 or bh == 0:
+            return 0.0
+        # tight box around the silhouette and its anti-aliasing band
+        cos_t = cos_t[by : by + bh, bx : bx + bw]
+        x0, y0, x1, y1 = x0 + bx, y0 + by, x0 + bx + bw, y0 + by + bh
+        # coverage: 0.5 + (alpha - theta)·k, with alpha - theta from the cosine linearised
+        # at the edge, (cos θ - cos α) / sin α (exact at the edge, where coverage is 0.5;
+        # a function of θ only, so symmetric about the centre direction)
+        cov = cv2.subtract(cos_t, math.cos(alpha))
+        cov = cv2.multiply(cov, self.px_per_rad[y0:y1, x0:x1], scale=1.0 / math.sin(alpha))
+        cov = cv2.min(cv2.max(cv2.add(cov, 0.5), 0.0), 1.0)
+        if not self._all_valid:
+            cov = cv2.multiply(cov, self._valid_f[y0:y1, x0:x1])
+        inside = cv2.compare(cov, 1.0, cv2.CMP_GE)
+        band = cv2.findNonZero(cv2.subtract(cv2.compare(cov, 0.0, cv2.CMP_GT), inside))
+        total = float(cv2.sumElems(cov)[0])
         if total <= 0:
             return 0.0
-        # Lambert shading at the hit point (the limb for edge pixels)
-        perp = dist * sin_t
-        t = dist * cos_t - np.sqrt(np.maximum(radius_m * radius_m - perp * perp, 0.0))
-        n = (rays * t[..., None] - c) / radius_m
-        lam = np.clip(n @ light_C, 0.0, 1.0)
-        shade = AMBIENT + (1.0 - AMBIENT) * lam
-        col = shade[..., None] * np.asarray(color_bgr, float)
-        roi = img[y0:y1, x0:x1].astype(np.float64)
-        a = cov[..., None]
-        img[y0:y1, x0:x1] = np.clip(roi + a * (col - roi) + 0.5, 0, 255).astype(np.uint8)
+        # Lambert shading at the hit point (the limb for edge pixels), float32:
+        # t = dist·cos - sqrt(r² - dist²·sin²) along the ray; n·l = (t·(d·l) - c·l) / r.
+        dl = self._dot(light_C, y0, y1, x0, x1)
+        q = cv2.multiply(cos_t, cos_t, scale=dist * dist)
+        q = cv2.sqrt(cv2.max(cv2.subtract(q, dist * dist - radius_m * radius_m), 0.0))
+        t = cv2.scaleAdd(cos_t, dist, -q)
+        g = 255.0 * (1.0 - AMBIENT) / radius_m
+        ndl = cv2.subtract(cv2.multiply(t, dl, scale=g), float(c @ light_C) * g)
+        shade = cv2.add(cv2.min(cv2.max(ndl, 0.0), 255.0 * (1.0 - AMBIENT)), 255.0 * AMBIENT)
+        s8 = cv2.convertScaleAbs(shade)
+        col = cv2.LUT(cv2.merge([s8, s8, s8]), self._lut(color_bgr))
+        roi = img[y0:y1, x0:x1]
+        cv2.copyTo(col, inside, roi)
+        if band is not None:
+            bxy = band.reshape(-1, 2)
+            bu, bv = bxy[:, 0], bxy[:, 1]
+            w = cov[bv, bu][:, None]
+            old = roi[bv, bu].astype(np.float32)
+            roi[bv, bu] = (old + w * (col[bv, bu] - old) + 0.5).astype(np.uint8)
         return total
+
+    def _lut(self, color_bgr: tuple[int, int, int]) -> np.ndarray:
+        """(256, 1, 3) uint8 table: shade level 0..255 -> shaded colour."""
+        lut = self._luts.get(color_bgr)
+        if lut is None:
+            lvl = np.arange(256, dtype=float)[:, None] / 255.0
+            lut = np.clip(lvl * np.asarray(color_bgr, float) + 0.5, 0, 255).astype(np.uint8)
+            lut = self._luts[color_bgr] = lut.reshape(256, 1, 3)
+        return lut
+
+    def _dot(self, vec: np.ndarray, y0: int, y1: int, x0: int, x1: int) -> np.ndarray:
+        """(h, w) float32: pixel rays in the box dotted with ``vec`` (3,) (F_C)."""
+        px, py, pz = self._planes
+        a = cv2.multiply(px[y0:y1, x0:x1], float(vec[0]))
+        a = cv2.scaleAdd(py[y0:y1, x0:x1], float(vec[1]), a)
+        return cv2.scaleAdd(pz[y0:y1, x0:x1], float(vec[2]), a)
 
     # -- whole frame ------------------------------------------------------------------------
 
@@ -400,10 +478,15 @@ class Renderer:
             if edge and not ins and box is not None:
                 edge = self._touches_border(c, s.radius_m, box)
             occl = False
-            for j, (cj, dj, _) in enumerate(geo):
-                if j == i or dj >= dist or ins:
+            for j, (cj, dj, inside_j) in enumerate(geo):
+                if j == i or ins:
                     continue
-                aj = math.pi / 2 if geo[j][2] else math.asin(spheres[j].radius_m / dj)
+                if inside_j:  # the camera is inside sphere j: it hides everything else
+                    occl = True
+                    continue
+                if dj >= dist:
+                    continue
+                aj = math.asin(spheres[j].radius_m / dj)
                 ang = math.acos(max(-1.0, min(1.0, float(c @ cj) / (dist * dj))))
                 if ang < alpha + aj:
                     occl = True

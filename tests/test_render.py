@@ -188,6 +188,21 @@ def test_horizon_follows_attitude(renderer):
     assert np.all(renderer.background(R_CL_from_euler(pitch=math.pi / 2 - 0.01)) == SKY_BGR)
 
 
+def test_fast_horizon_fill_is_exact_per_pixel(tmp_path):
+    """The strip-wise fill must equal the brute-force per-pixel test, distortion included."""
+    cal = Calibration.from_file(write_cal(tmp_path / "d.yaml", DIST_K, DIST_D))
+    r = Renderer(cal)
+    rng = np.random.default_rng(4)
+    for _ in range(12):
+        R_CL = R_CL_from_euler(*rng.uniform([-3.1, -1.5, -3.1], [3.1, 1.5, 3.1]))
+        ground = (r.rays.astype(float) @ R_CL[:, 2]) > 0
+        expected = np.where(ground[..., None], GROUND_BGR, SKY_BGR).astype(np.uint8)
+        got = r.background(R_CL)
+        # rays within float32 rounding of the horizon may go either way
+        tie = np.abs(r.rays.astype(float) @ R_CL[:, 2]) < 1e-6
+        assert np.array_equal(got[~tie], expected[~tie])
+
+
 def test_behind_and_outside_view_not_drawn(renderer):
     bg = renderer.background(np.eye(3))
     behind = Sphere("b", np.array([-50.0, 0.0, 0.0]), 5.0, RED)
@@ -212,6 +227,9 @@ def test_camera_inside_sphere_and_occlusion(renderer):
     img, trs = renderer.render(np.eye(3), np.zeros(3), [big, other])
     assert trs[0].camera_inside and trs[0].edge_cut and not trs[1].drawn and trs[1].occluded
     assert np.all(img == img[0, 0]) and img[0, 0, 2] > 2 * img[0, 0, 0]
+    # the camera exactly at a sphere's centre (the paper's path goes through obstacle 2)
+    img, trs = renderer.render(np.eye(3), np.zeros(3), [Sphere("z", np.zeros(3), 3.0, RED), other])
+    assert trs[0].camera_inside and trs[1].occluded and math.isnan(trs[0].u_px)
     near = Sphere("n", np.array([50.0, 0.0, 0.0]), 3.0, (40, 180, 40), "distractor")
     far = Sphere("f", np.array([100.0, 0.0, 0.0]), 10.0, RED)
     img, (tn, tf) = renderer.render(np.eye(3), np.zeros(3), [near, far])
