@@ -25,7 +25,13 @@ from visavoid.camera import CameraModel
 from visavoid.criteria import MIN_SPEED_M_S, Criticality, assess
 from visavoid.guidance import escape_accel, limit_lateral, meg_accel, pn_accel
 from visavoid.tracker import ASSIGNMENTS, Tracker
-from visavoid.types import InputError, OwnShipState, PixelMeasurement, as_vec3
+from visavoid.types import (
+    DEFAULT_SIGMA_PX,
+    InputError,
+    OwnShipState,
+    PixelMeasurement,
+    as_vec3,
+)
 
 FT_TO_M = 0.3048
 G_M_S2 = 9.80665
@@ -37,25 +43,29 @@ PAPER_R0_GUESS_M = (300.0 * FT_TO_M, 800.0 * FT_TO_M)
 class AvoiderConfig:
     """Parameters of the avoidance core (SI).
 
-    d_m: minimum separation d (paper: 100 ft). margin_m: safety margin added to d for
-    the cone and aiming point. Default 10 ft (3.048 m): the paper's bound on the
-    estimation error at closest approach, so that an estimate that far off still
-    keeps the true separation at d; with margin 0 the flight passes at about d, a few
-    feet either side. T_s: time-to-go urgency threshold T (22). ztest_threshold: gate
-    on (13). r0_guess_m: range (depth) guess for initialisation (28), scalar or a
-    sequence used in track-creation order (last value reused). sigma_r_m: σ of that
-    guess. sigma_px: detector noise 1σ per axis (px) when a measurement does not carry
-    its own (default 3 px: the detector class of error, DESIGN errata 3). sigma_X:
-    process noise, Q = σ_X²·dt·I (m²). accel_limit_m_s2: bound on the lateral (east,
-    down) command norm (default 0.5 g). assignment: "one_to_one" or "greedy" (paper
-    (14)). t_handover_s: an aiming point (or the waypoint) less than this many
-    seconds ahead counts as reached: the obstacle stops being critical (the vehicle
-    is at its tangent point) and PN takes over; near the waypoint the command is held
-    at zero (coast). hysteresis: the obstacle that was most critical at the previous
-    frame stays critical while inside the cone of radius (1 + hysteresis)·(d + margin)
-    (its aiming point is still that of d + margin), so riding the cone's boundary does
-    not flip MEG/PN every frame. escape_band_m: inside a safety sphere the escape
-    acceleration grows linearly from 0 at the boundary to the limit this deep.
+    d_m: minimum separation d (paper: 100 ft).
+    margin_m: safety margin added to d for the cone and aiming point. Default 10 ft
+      (3.048 m): the paper's bound on the estimation error at closest approach, so an
+      estimate that far off still keeps the true separation at d; with margin 0 the
+      flight passes at about d, a few tenths of a foot either side.
+    T_s: time-to-go urgency threshold T (22).
+    ztest_threshold: gate on (13).
+    r0_guess_m: range (optical-axis depth) guess for initialisation (28), scalar or a
+      sequence used in track-creation order (last value reused). sigma_r_m: its σ.
+    sigma_px: detector noise 1σ per axis (px) when a measurement does not carry its own.
+      Default 3 px, the detector class of error (DESIGN errata 3); with σ equal to the
+      true noise the gate of 3 would reject 22% of correct pairs, (13) being χ²(2).
+    sigma_X: process noise (m/√s), Q = σ_X²·dt·I (m²); the paper's 0.1.
+    accel_limit_m_s2: bound on the lateral (east, down) command norm (default 0.5 g).
+    assignment: "one_to_one" (gated linear_sum_assignment) or "greedy" (paper (14)).
+    t_handover_s: an aiming point (or the waypoint) less than this many seconds ahead
+      counts as reached: the obstacle stops being critical (the vehicle is at its
+      tangent point) and PN takes over; near the waypoint the command is held at zero.
+    hysteresis: the previous frame's most critical obstacle stays critical while inside
+      the cone of radius (1 + hysteresis)·(d + margin) (aiming point still that of
+      d + margin), so riding the cone's boundary does not flip MEG/PN every frame.
+    escape_band_m: inside a safety sphere the escape acceleration grows linearly from 0
+      at the boundary to the limit this deep.
     max_tracks: track-table size.
     """
 
@@ -65,7 +75,7 @@ class AvoiderConfig:
     ztest_threshold: float = 3.0
     r0_guess_m: float | tuple[float, ...] = 100.0
     sigma_r_m: float = 50.0 * FT_TO_M
-    sigma_px: float = 3.0
+    sigma_px: float = DEFAULT_SIGMA_PX
     sigma_X: float = 0.1
     accel_limit_m_s2: float = 0.5 * G_M_S2
     assignment: str = "one_to_one"
