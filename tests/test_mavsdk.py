@@ -1,0 +1,120 @@
+"""MAVSDK-Python (mavsdk 3.17.4 with its bundled mavsdk_server) flies ``serve``.
+
+It connects to the running ``visavoid-sim serve`` (JSBSim vehicle, real time) on the
+offboard link, arms, starts offboard with ``set_velocity_ned`` and then
+``set_acceleration_ned``, and reads flight mode and position/velocity NED back.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import signal
+import socket
+import warnings
+
+import pytest
+
+with warnings.catch_warnings():
+    warnings.simplefilter("ignore", FutureWarning)  # the package's rename notice
+    from mavsdk import System
+    from mavsdk.offboard import AccelerationNed, VelocityNedYaw
+    from mavsdk.telemetry import FlightMode
+
+from tests.shim_helpers import write_scenario
+from tests.test_serve import Serve
+
+# mavsdk 3.17.4 itself: a rename notice on import, importlib.resources.path() on start
+pytestmark = [
+    pytest.mark.filterwarnings("ignore::FutureWarning"),
+    pytest.mark.filterwarnings("ignore:path is deprecated:DeprecationWarning"),
+]
+
+
+def _free_port(kind: int) -> int:
+    s = socket.socket(socket.AF_INET, kind)
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+async def _first(aiter, pred, timeout_s: float):
+    async def scan():
+        async for x in aiter:
+            if pred(x):
+                return x
+        return None
+
+    return await asyncio.wait_for(scan(), timeout_s)
+
+
+async def _fly(udp_port: int, grpc_port: int) -> dict:
+    drone = System(port=grpc_port)
+    out: dict = {}
+    try:
+        await drone.connect(system_address=f"udpin://127.0.0.1:{udp_port}")
+        await _first(drone.core.connection_state(), lambda s: s.is_connected, 15.0)
+        await drone.action.arm()
+        out["armed"] = await _first(drone.telemetry.armed(), lambda a: a, 5.0)
+        pv = await _first(drone.telemetry.position_velocity_ned(), lambda p: True, 5.0)
+        out["start"] = pv
+        await drone.offboard.set_velocity_ned(VelocityNedYaw(3.0, 1.5, 0.0, 0.0))
+        await drone.offboard.start()
+        out["mode_vel"] = await _first(
+            drone.telemetry.flight_mode(), lambda m: m == FlightMode.OFFBOARD, 5.0
+        )
+        await asyncio.sleep(4.0)
+        out["vel"] = await _first(drone.telemetry.position_velocity_ned(), lambda p: True, 2.0)
+        await drone.offboard.set_acceleration_ned(AccelerationNed(0.0, -0.8, 0.0))
+        await asyncio.sleep(2.5)
+        out["acc"] = await _first(drone.telemetry.position_velocity_ned(), lambda p: True, 2.0)
+        out["mode_acc"] = await _first(drone.telemetry.flight_mode(), lambda m: True, 2.0)
+        await drone.offboard.stop()
+        out["mode_stop"] = await _first(
+            drone.telemetry.flight_mode(), lambda m: m != FlightMode.OFFBOARD, 5.0
+        )
+    finally:
+        drone._stop_mavsdk_server()
+    return out
+
+
+def test_mavsdk_arms_flies_offboard_velocity_and_acceleration(tmp_path):
+    path = write_scenario(tmp_path, model="jsbsim", velocity_m_s=(0.0, 0.0, 0.0))
+    udp = _free_port(socket.SOCK_DGRAM)
+    grpc = _free_port(socket.SOCK_STREAM)
+    srv = Serve(
+        [
+            str(path),
+            "--realtime",
+            "--offboard-port",
+            "0",
+            "--offboard-to",
+            f"127.0.0.1:{udp}",
+            "--no-gcs",
+            "--no-camera",
+        ]
+    )
+    try:
+        srv.read_until("offboard link", 20.0)
+        out = asyncio.run(asyncio.wait_for(_fly(udp, grpc), 60.0))
+    finally:
+        rc, text, err = srv.stop(signal.SIGTERM)
+        srv.kill()
+    assert rc == 0, err
+    assert out["armed"] is True
+    assert out["mode_vel"] == FlightMode.OFFBOARD
+    v = out["vel"].velocity
+    assert abs(v.north_m_s - 3.0) < 0.3 and abs(v.east_m_s - 1.5) < 0.3 and abs(v.down_m_s) < 0.3
+    # moved along the commanded velocity
+    p0, p1 = out["start"].position, out["vel"].position
+    assert p1.north_m - p0.north_m > 6.0 and p1.east_m - p0.east_m > 3.0
+    # acceleration-only: east velocity falls by 0.8 m/s^2 x 2.5 s = 2 m/s (less the
+    # vehicle's lag of a few tenths of a second), north holds
+    va = out["acc"].velocity
+    assert out["mode_acc"] == FlightMode.OFFBOARD
+    dv_east = va.east_m_s - v.east_m_s
+    assert -2.3 < dv_east < -1.5, dv_east
+    assert abs(va.north_m_s - v.north_m_s) < 0.6
+    # offboard.stop() puts PX4 in Hold
+    assert out["mode_stop"] == FlightMode.HOLD
+    assert "setpoints accepted" in text
