@@ -281,3 +281,42 @@ def test_avoider_does_not_mutate_its_inputs():
     av.step(o, meas, wp)
     np.testing.assert_array_equal(wp, WP)
     assert meas == keep
+
+
+def inject(av: Avoider, rel_positions):
+    from visavoid.tracker import Track
+
+    av.tracker.tracks = [
+        Track(i, np.asarray(x, dtype=float), np.eye(3) * 0.01, 0.0, 0.0, 10, 100.0)
+        for i, x in enumerate(rel_positions)
+    ]
+    av.tracker.n_created = len(rel_positions)
+
+
+def test_most_critical_is_the_smallest_time_to_go():
+    av = Avoider(AvoiderConfig(), CAM)
+    inject(av, [[55.0, 3.0, 0.0], [40.0, -4.0, 1.0], [300.0, 0.0, 0.0]])
+    out = av.step(own(0.0), [], WP)
+    crit = {t.track_id: t for t in out.tracks if t.critical}
+    assert set(crit) == {0, 1}  # the third is beyond T
+    assert crit[1].t_go_s < crit[0].t_go_s and out.critical_track_id == 1
+    assert out.t_go_s == crit[1].t_go_s
+    np.testing.assert_array_equal(out.aiming_point_ned_m, crit[1].aiming_point_ned_m)
+
+
+def test_aiming_point_beyond_the_waypoint_and_waypoint_passed():
+    av = Avoider(AvoiderConfig(), CAM)
+    o = own(0.0)
+    inject(av, [[50.0, 2.0, 0.0]])
+    near_wp = o.position_ned_m + np.array([45.0, 0.0, 0.0])  # t_f before the aiming point
+    out = av.step(o, [], near_wp, t_f_s=o.time_s + 30.0)  # explicit t_f: aim is before it
+    assert out.mode == "meg" and out.t_f_s == pytest.approx(30.0)
+    t1 = out.t_go_s
+    out = av.step(own(0.0), [], near_wp, t_f_s=t1 + 0.1)  # t2 = 0.1 s < hand-over
+    assert out.mode == "pn_aim"
+    np.testing.assert_allclose(
+        out.accel_unlimited_ned_m_s2, pn_accel(o.position_ned_m, V, out.aiming_point_ned_m, t1)
+    )
+    behind = o.position_ned_m - np.array([10.0, 0.0, 0.0])
+    out = Avoider(AvoiderConfig(), CAM).step(o, [], behind)
+    assert out.mode == "coast" and np.array_equal(out.accel_cmd_ned_m_s2, np.zeros(3))
