@@ -195,13 +195,14 @@ class GTMaxFdm:
         fdm.set_aircraft_path(".")
         fdm.set_engine_path("engine")
         fdm.set_systems_path("systems")
+        # before load_model: the FCS lag filters take their step size from it
+        fdm.set_dt(self.dt)
         try:
             loaded = fdm.load_model(MODEL)
         except Exception as e:  # JSBSim raises its own LogExceptionError / BaseError
             raise FdmError(f"JSBSim could not load model {MODEL!r} from {root}: {e}") from None
         if not loaded:
             raise FdmError(f"JSBSim could not load model {MODEL!r} from {root}")
-        fdm.set_dt(self.dt)
         self.fdm = fdm
         # one run_ic now: JSBSim resolves the model's own property references
         # lazily, so a model naming an unknown property fails here, not mid-flight

@@ -76,6 +76,23 @@ def test_velocity_integrates_to_position_and_accel_is_dv_dt():
     assert 17.5 < vel[-1][2] < 19.6
 
 
+@pytest.mark.parametrize("hz", [120.0, 400.0])
+def test_fcs_lags_run_at_the_physics_rate(hz):
+    """The 25 rad/s servo lag answers a step as 1 - exp(-25 t) at any physics rate
+    (JSBSim fixes the FCS step size when the model loads)."""
+    f = GTMaxFdm(HOME, hz)
+    f.set_rotor_engaged(True)
+    f.set_initial_state((0.0, 0.0, -100.0), (0, 0, 0), (0, 0, 0))
+    f.settle()
+    f.set_controls(1.0, 0.0, 0.0, 0.0)
+    n = round(0.04 * hz)
+    for _ in range(n):
+        f.run()
+    got = f.fdm["fcs/collective-pos-norm"]
+    # Tustin: the first sample sees half the step, i.e. half a step of delay
+    assert got == pytest.approx(1.0 - math.exp(-25.0 * (n - 0.5) / hz), abs=0.01)
+
+
 def test_ground_contact_rests_on_skids():
     f = GTMaxFdm(HOME, 120.0)
     f.set_initial_state((0.0, 0.0, -SKID_HEIGHT_M), (0, 0, 0), (0, 0, 0.5))

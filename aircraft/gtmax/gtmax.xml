@@ -47,6 +47,7 @@
     <wingspan unit="FT"> 10.2 </wingspan>
     <!-- blade chord 0.58 ft: engineering estimate (not used by any function) -->
     <chord unit="FT"> 0.58 </chord>
+    <!-- no tail surfaces are modelled (their drag is in the fuselage drag): 0 = unused -->
     <htailarea unit="FT2"> 0 </htailarea>
     <htailarm unit="FT"> 0 </htailarm>
     <vtailarea unit="FT2"> 0 </vtailarea>
