@@ -245,3 +245,20 @@ def test_track_behind_the_camera_is_not_measured_and_no_nan():
     assert np.isinf(res.ztest[0, 0]) and res.born_ids == (1,)
     for t in tr.tracks:
         assert np.isfinite(t.x).all() and np.isfinite(t.P).all()
+
+
+def test_update_that_would_put_the_obstacle_behind_the_camera_is_refused():
+    """Off axis with a huge depth variance, a large residual linearises to a depth step
+    past zero; the update is refused and the track keeps its prediction (no NaN)."""
+    x, P = np.array([10.0, 2.0, 0.0]), np.diag([1e4, 1e-4, 1e-4])
+    z = CAM.h(x, I3) + np.array([200.0, 0.0])
+    assert CAM.pixel_in_image(*z)
+    assert ekf_update(x, P, z, 1.0, CAM, I3) is None
+    tr = make_tracker()
+    tr.tracks = [Track(0, x, P, 0.0, 0.0, 3, 100.0)]
+    tr.n_created = 1
+    res = tr.step(0.0, 0.0, np.zeros(3), np.zeros(3), z[None], np.ones(1), I3)
+    assert res.ztest[0, 0] < 3.0  # it was associated ...
+    assert res.measurement_track_ids == (None,) and res.updated_ids == ()  # ... not applied
+    np.testing.assert_array_equal(tr.tracks[0].x, x)
+    assert tr.tracks[0].n_updates == 3 and tr.n_created == 1
