@@ -100,8 +100,12 @@ class JSBSimVehicle:
         self.ctrl.set_setpoint(sp)
 
     def hold(self) -> None:
-        """Position hold at the current position."""
-        self.ctrl.hold(self.fdm.state().position_ned_m)
+        """Position hold at the current position (resting on the ground: stay landed, idle)."""
+        s = self.fdm.state()
+        if s.contacts == 4 and self.ctrl.mode in ("idle", "land"):
+            self.ctrl.idle()
+        else:
+            self.ctrl.hold(s.position_ned_m)
 
     def set_armed(self, armed: bool) -> None:
         """Rotor on (armed) or off; disarming idles the controller."""

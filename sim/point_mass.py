@@ -153,8 +153,11 @@ class PointMassVehicle:
         self.ctrl.set_setpoint(sp)
 
     def hold(self) -> None:
-        """Position hold at the current position."""
-        self.ctrl.hold(tuple(self._p))  # type: ignore[arg-type]
+        """Position hold at the current position (on the ground: stay landed, idle)."""
+        if self._on_ground and self.ctrl.mode in ("idle", "land"):
+            self.ctrl.idle()
+        else:
+            self.ctrl.hold(tuple(self._p))  # type: ignore[arg-type]
 
     def set_armed(self, armed: bool) -> None:
         """Arm (thrust available) or disarm (no thrust; controller idle)."""

@@ -10,7 +10,8 @@ Initial state: ``scenario.start`` in F_L (origin ``scenario.home``); heading is
 the start attitude's yaw. An airborne start (``start.airborne = true``) begins
 trimmed at the start velocity, armed, flying that velocity as a velocity
 setpoint with the start heading held, so a vehicle nobody commands yet keeps
-flying straight and level. A ground start rests on the ground plane
+flying straight and level (the start attitude's roll and pitch are replaced by
+the trimmed ones; the point mass is unaccelerated). A ground start rests on the ground plane
 (down = 0, home altitude) below the start's north/east, disarmed and idle.
 Physics rate: ``scenario.sim.physics_hz``.
 """

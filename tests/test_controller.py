@@ -176,6 +176,9 @@ def test_takeoff_to_400ft_hold_and_land():
     first = next(x for x in log if x.on_ground)
     assert first.velocity_ned_m_s[2] < 1.0  # touchdown at the slow landing speed
     np.testing.assert_allclose(log[-1].position_ned_m[:2], (10.0, 5.0), atol=0.5)
+    veh.hold()  # hold while landed: stays landed (idle)
+    assert veh.mode == "idle"
+    assert _fly(veh, 1.0)[-1].on_ground
     veh.set_armed(False)
     assert _fly(veh, 2.0)[-1].on_ground
 

@@ -170,3 +170,12 @@ def test_make_vehicle_point_mass_from_scenario(tmp_path):
     assert tr.time_s == pytest.approx(0.01)
     np.testing.assert_allclose(tr.position_ned_m, np.array([200.0 + 0.5, 0, -400]) * FT_TO_M)
     assert tr.euler_rad[2] == pytest.approx(math.pi / 2)
+
+
+def test_hold_on_the_ground_stays_landed():
+    veh = PointMassVehicle((1.0, 2.0, 0.0), (0, 0, 0), 0.0, airborne=False, physics_hz=HZ)
+    veh.set_armed(True)
+    veh.hold()
+    assert veh.mode == "idle"
+    tr = _fly(veh, 2.0)[-1]
+    assert tr.on_ground and tr.position_ned_m[2] == 0.0
