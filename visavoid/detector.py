@@ -24,7 +24,8 @@ Pipeline per image (BGR uint8):
    a camera). Elongated or non-convex blobs are treated as touching/overlapping spheres: the
    blob is split at its distance-transform peaks, and each part's centre is fitted to the part
    of its boundary that is not shared with the other part (``merged=True``); a blob that
-   cannot be split is dropped and counted in ``stats.rejected_shape``.
+   cannot be split, or any part of which fails its fit, is dropped and counted in
+   ``stats.rejected_shape`` (no measurement is better than a wrong one for the tracker).
 7. Spheres cut by the image border (``edge_cut=True``): the centroid would be pulled inwards,
    so the centre is fitted (cap fit in ray space, circle fit without a camera) to the blob's
    boundary pixels that are not on the image border; if fewer than ``min_fit_points`` such
@@ -128,7 +129,11 @@ class DetectorConfig:
     small_area_px: int = 40
     min_solidity: float = 0.88
     min_fit_points: int = 8
-    #: largest rms distance (px) of a split part's free boundary from its fitted outline
+    #: smallest arc (deg) of free boundary around a fitted centre (edge-cut and split parts)
+    min_arc_deg: float = 120.0
+    #: largest 1-sigma (px) of a fitted centre worth reporting
+    max_fit_sigma_px: float = 3.0
+    #: largest rms distance (px) of a free boundary from its fitted outline
     max_fit_rms_px: float = 0.8
     #: floor of sigma_px, px: discretisation, shading and background-model error
     sigma_floor_px: float = 0.12
@@ -419,8 +424,26 @@ class RedSphereDetector:
 
     def _fit_boundary(self, part, org, size, exclude):
         """Fit the sphere's outline to the free boundary -> (u, v, sigma_fit_px, method,
-        rms_px, radius_px) or None; rms_px: geometric residual of the boundary points."""
+        rms_px, radius_px) or None; rms_px: geometric residual of the boundary points.
+
+        None also when the free boundary spans less than ``min_arc_deg`` of the fitted
+        outline as seen from its centre, when the fit's sigma exceeds ``max_fit_sigma_px`` or
+        its rms residual ``max_fit_rms_px``: a short or ragged arc pins the centre down too
+        poorly to be worth reporting."""
         pts = self._boundary_points(part, exclude, org, size)
+        fit = self._fit_points(pts)
+        if fit is None:
+            return None
+        if fit[2] > self.cfg.max_fit_sigma_px or fit[4] > self.cfg.max_fit_rms_px:
+            return None
+        ang = np.sort(np.arctan2(pts[:, 1] - fit[1], pts[:, 0] - fit[0]))
+        gaps = np.diff(np.r_[ang, ang[0] + 2 * math.pi])
+        if math.degrees(2 * math.pi - float(gaps.max())) < self.cfg.min_arc_deg:
+            return None
+        return fit
+
+    def _fit_points(self, pts: np.ndarray):
+        """Cap fit (with a camera) or circle fit to boundary pixels (N, 2); see _fit_boundary."""
         if len(pts) < self.cfg.min_fit_points:
             return None
         ext = pts.max(axis=0) - pts.min(axis=0)
@@ -500,8 +523,8 @@ class RedSphereDetector:
             part[ys[owner == i], xs[owner == i]] = 1
             rest = (blob > 0) & (part == 0)
             d = self._fit_boundary(part, org, size, rest)
-            if d is None:
-                continue
+            if d is None:  # a part we cannot explain as a sphere: drop the whole blob
+                return []
             py, px = np.nonzero(part)
             # accept a part only if it looks like (part of) one disk: boundary on the fitted
             # outline, and the part inside it (an ellipse or a bar cut in pieces fails this)
