@@ -221,9 +221,13 @@ class Cascade:
         self._vz_limit_up = limits.vel_up_max_m_s
         self._takeoff_t = 0.0
         self._integ = [0.0, 0.0, 0.0]
-        self.yaw_target_rad = 0.0
-        self._last_p: Vec3 = (0.0, 0.0, 0.0)
         self._a_model = [0.0, 0.0, 0.0]
+        #: heading the vehicle holds or turns to, rad
+        self.yaw_target_rad = 0.0
+        #: Euler yaw-rate command for the inner loop, rad/s
+        self.yaw_rate_ff_rad_s = 0.0
+        #: the velocity target after the position loop, limits and reference model, m/s
+        self.velocity_target_m_s: Vec3 = (NAN, NAN, NAN)
 
     # -- commands ---------------------------------------------------------------
     def set_setpoint(self, sp: Setpoint) -> None:
@@ -289,7 +293,6 @@ class Cascade:
         ``yaw_rate_ff_rad_s``.
         """
         lim = self.limits
-        self._last_p = p
         if self.mode == "idle":
             self.yaw_target_rad = yaw_rad
             self.yaw_rate_ff_rad_s = 0.0
@@ -380,9 +383,6 @@ class Cascade:
             rate = lim.yaw_p * wrap_pi(self.yaw_target_rad - yaw_rad)
             self.yaw_rate_ff_rad_s = min(max(rate, -lim.yaw_rate_max_rad_s), lim.yaw_rate_max_rad_s)
         return out
-
-    velocity_target_m_s: Vec3 = (NAN, NAN, NAN)
-    yaw_rate_ff_rad_s: float = 0.0
 
 
 # ---- the rotorcraft's inner loops ---------------------------------------------

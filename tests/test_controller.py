@@ -235,3 +235,34 @@ def test_point_mass_and_jsbsim_agree_on_the_double_integral():
     dv = a_cmd * 2.0
     np.testing.assert_allclose(logs[1][-1], -0.25 * dv, atol=0.05)  # point mass, tau 0.25 s
     np.testing.assert_allclose(logs[0][-1][1:], -np.array([0.4, 0.1]) * dv[1:], atol=0.1)
+
+
+def test_validate_setpoint_accepts_exactly_the_px4_combinations():
+    from sim.controller import ACCEPTED, validate_setpoint
+
+    vec = (1.0, 2.0, -3.0)
+    for (p, v, a), name in ACCEPTED.items():
+        sp = Setpoint(
+            position_ned_m=vec if p else (math.nan,) * 3,
+            velocity_ned_m_s=vec if v else (math.nan,) * 3,
+            accel_ned_m_s2=vec if a else (math.nan,) * 3,
+        )
+        assert validate_setpoint(sp) == name
+    assert len(ACCEPTED) == 6
+    with pytest.raises(SetpointError, match="not a Setpoint"):
+        validate_setpoint((1.0, 2.0, 3.0))  # type: ignore[arg-type]
+    with pytest.raises(SetpointError, match="velocity_ned_m_s"):
+        validate_setpoint(Setpoint(velocity_ned_m_s=(1.0, 2.0)))  # type: ignore[arg-type]
+
+
+def test_limit_tilt_keeps_vertical_and_caps_the_angle():
+    from sim.controller import G_M_S2, limit_tilt
+
+    ax, ay, az = limit_tilt((30.0, 40.0, -2.0), math.radians(45.0))
+    up = G_M_S2 + 2.0
+    assert az == -2.0
+    assert math.hypot(ax, ay) == pytest.approx(up)  # tan 45 = 1
+    assert ay / ax == pytest.approx(40.0 / 30.0)  # direction kept
+    assert limit_tilt((1.0, 0.0, 0.0), math.radians(45.0)) == (1.0, 0.0, 0.0)
+    # a push downwards harder than gravity keeps 10 % of hover thrust upwards
+    assert limit_tilt((0.0, 0.0, 30.0), math.radians(45.0))[2] == pytest.approx(0.9 * G_M_S2)
