@@ -415,8 +415,14 @@ class AttitudeGains:
     control per rad/s of body rate (damping); yaw_rate_p, yaw_rate_i: pedal per
     rad/s and per rad of yaw-rate error. Chosen on a linear model of gtmax.xml
     (servo 25 rad/s, flapping tau 0.05 s, L_b 165 1/s^2, M_a 55 1/s^2) for the
-    fastest tilt response with every closed-loop mode damped >= 0.5, then
-    checked on JSBSim (tests/test_controller.py).
+    fastest tilt response with every closed-loop mode damped >= 0.5. Linear
+    closed-loop modes: roll 8.7 rad/s zeta 0.56 (plus real poles at 9.6 and
+    25.7 rad/s), pitch 6.8 rad/s zeta 0.56; the open-loop rotor-body roll mode
+    is 12.8 rad/s, zeta 0.78. On JSBSim at 120 Hz (one step of control delay)
+    the decay of the free roll oscillation gives zeta ~0.49
+    (tests/test_controller.py). Higher rate gains buy speed with damping:
+    roll_att 3.0 / roll_rate 0.3 rises 25 % faster but leaves zeta ~0.2, the
+    rotor-body coupling the DESIGN notes warn about.
     """
 
     roll_att: float = 1.5

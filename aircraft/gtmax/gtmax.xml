@@ -167,16 +167,16 @@
       <fcs_function name="rotor-thrust-cmd-lbs">
         <function>
           <product>
-            <value> 157.0 </value>
+            <value> 157.0 </value> <!-- lbf: T0 -->
             <quotient>
               <property> atmosphere/rho-slugs_ft3 </property>
-              <value> 0.0023769 </value>
+              <value> 0.0023769 </value> <!-- slug/ft^3: ISA sea-level density -->
             </quotient>
             <property> fcs/rotor-speed-norm </property>
             <property> fcs/rotor-speed-norm </property>
             <sum>
               <value> 1.0 </value>
-              <product> <value> 0.6 </value> <property> fcs/collective-pos-norm </property> </product>
+              <product> <value> 0.6 </value> <property> fcs/collective-pos-norm </property> </product> <!-- per unit collective: Kc -->
             </sum>
           </product>
         </function>
@@ -192,7 +192,7 @@
       <fcs_function name="flap-a1-input-rad">
         <function>
           <sum>
-            <product> <value> 0.15 </value> <property> fcs/lon-cyclic-pos-norm </property> </product>
+            <product> <value> 0.15 </value> <property> fcs/lon-cyclic-pos-norm </property> </product> <!-- rad per unit cyclic: A; s: tau_f -->
             <product> <value> 0.05 </value> <property> velocities/q-rad_sec </property> </product>
           </sum>
         </function>
@@ -206,7 +206,7 @@
       <fcs_function name="flap-b1-input-rad">
         <function>
           <sum>
-            <product> <value> 0.15 </value> <property> fcs/lat-cyclic-pos-norm </property> </product>
+            <product> <value> 0.15 </value> <property> fcs/lat-cyclic-pos-norm </property> </product> <!-- rad per unit cyclic: B; s: tau_f -->
             <product> <value> -0.05 </value> <property> velocities/p-rad_sec </property> </product>
           </sum>
         </function>
@@ -238,7 +238,7 @@
           <sum>
             <product> <value> -1.0 </value> <property> fcs/rotor-thrust-lbs </property> </product>
             <product>
-              <value> -3.42 </value>
+              <value> -3.42 </value> <!-- lbf/(ft/s): m*Zw -->
               <property> velocities/w-aero-fps </property>
               <property> fcs/rotor-speed-norm </property>
             </product>
@@ -251,7 +251,7 @@
       <fcs_function name="rotor-roll-moment-lbsft">
         <function>
           <product>
-            <value> 330.0 </value>
+            <value> 330.0 </value> <!-- ft*lbf/rad: K -->
             <property> fcs/flap-b1-rad </property>
             <property> fcs/rotor-speed-norm </property>
             <property> fcs/rotor-speed-norm </property>
@@ -261,7 +261,7 @@
       <fcs_function name="rotor-pitch-moment-lbsft">
         <function>
           <product>
-            <value> -330.0 </value>
+            <value> -330.0 </value> <!-- ft*lbf/rad: -K -->
             <property> fcs/flap-a1-rad </property>
             <property> fcs/rotor-speed-norm </property>
             <property> fcs/rotor-speed-norm </property>
@@ -274,8 +274,8 @@
         <function>
           <product>
             <sum>
-              <value> 9.0 </value>
-              <product> <value> 20.0 </value> <property> fcs/pedal-pos-norm </property> </product>
+              <value> 9.0 </value> <!-- lbf: tail thrust at zero pedal -->
+              <product> <value> 20.0 </value> <property> fcs/pedal-pos-norm </property> </product> <!-- lbf per unit pedal -->
             </sum>
             <property> fcs/rotor-speed-norm </property>
             <property> fcs/rotor-speed-norm </property>
@@ -290,16 +290,16 @@
         <function>
           <difference>
             <product>
-              <value> 54.5 </value>
+              <value> 54.5 </value> <!-- ft*lbf: Q0 -->
               <pow>
                 <quotient>
                   <max> <property> fcs/rotor-thrust-lbs </property> <value> 0.0 </value> </max>
-                  <value> 157.0 </value>
+                  <value> 157.0 </value> <!-- lbf: T0 -->
                 </quotient>
-                <value> 1.5 </value>
+                <value> 1.5 </value> <!-- dimensionless exponent (momentum theory) -->
               </pow>
             </product>
-            <product> <value> 6.2 </value> <property> fcs/tail-thrust-lbs </property> </product>
+            <product> <value> 6.2 </value> <property> fcs/tail-thrust-lbs </property> </product> <!-- ft: tail arm -->
           </difference>
         </function>
       </fcs_function>
@@ -331,7 +331,7 @@
             <property> velocities/v-aero-fps </property>
             <abs> <property> velocities/v-aero-fps </property> </abs>
           </product>
-          <product> <value> -0.244 </value> <property> velocities/v-aero-fps </property> </product>
+          <product> <value> -0.244 </value> <property> velocities/v-aero-fps </property> </product> <!-- lbf/(ft/s): m*Yv -->
         </sum>
       </function>
     </axis>
@@ -347,15 +347,15 @@
       </function>
     </axis>
     <axis name="ROLL">
-      <function name="aero/roll-moment-lbsft"> <value> 0.0 </value> </function>
+      <function name="aero/roll-moment-lbsft"> <value> 0.0 </value> </function> <!-- no fuselage roll moment (rotor moments are external reactions) -->
     </axis>
     <axis name="PITCH">
-      <function name="aero/pitch-moment-lbsft"> <value> 0.0 </value> </function>
+      <function name="aero/pitch-moment-lbsft"> <value> 0.0 </value> </function> <!-- no fuselage pitch moment (rotor moments are external reactions) -->
     </axis>
     <axis name="YAW">
       <!-- yaw damping Nr = -1 1/s * Izz = -5 ft*lbf per rad/s (tail rotor and fin): engineering estimate -->
       <function name="aero/yaw-damping-lbsft">
-        <product> <value> -5.0 </value> <property> velocities/r-aero-rad_sec </property> </product>
+        <product> <value> -5.0 </value> <property> velocities/r-aero-rad_sec </property> </product> <!-- ft*lbf per rad/s: Nr*Izz -->
       </function>
     </axis>
   </aerodynamics>
