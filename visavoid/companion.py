@@ -76,13 +76,15 @@ from mavlink_bridge.messages import (
 )
 from visavoid.complog import GUIDANCE_MODES, PHASES, CompanionLog
 from visavoid.mission import Mission, MissionError, check_avoid_legs, load_mission
-from visavoid.ownship import OwnShipHistory, StaleOwnShipError
+from visavoid.ownship import STRICT_GUARD_S, OwnShipHistory, StaleOwnShipError
 from visavoid.types import InputError
 
 KEEPALIVE_HZ = 20.0
 HEARTBEAT_HZ = 1.0
 TIMESYNC_HZ = 1.0
 LINK_TIMEOUT_S = 3.0
+#: longest wait (wall s) for the own-ship stream to reach a frame's capture time
+OWNSHIP_WAIT_S = 0.05
 VREF_MAX_DEV_M_S = 3.0
 #: frames of setpoint stream before the first OFFBOARD request, and between retries
 OFFBOARD_AFTER_FRAMES = 2
@@ -300,6 +302,7 @@ class Companion:
         self.frames_processed = 0
         self.frames_skipped = 0
         self.dropped_measurements = 0
+        self.decode_ms = math.nan
         self.start_ned_m: np.ndarray | None = None
 
     # ------------------------------------------------------------------ helpers
@@ -428,7 +431,12 @@ class Companion:
             own = self.history.at(t, strict=True)
         except StaleOwnShipError:
             own = None
-        row: dict[str, object] = {"seq": fr.seq, "t_s": t, "leg": self.leg}
+        row: dict[str, object] = {
+            "seq": fr.seq,
+            "t_s": t,
+            "leg": self.leg,
+            "decode_ms": self.decode_ms,
+        }
         meas, step = [], None
         pos = vel = acc = None
         if self.phase in ("wait", "avoid") and wp.avoid:
@@ -436,12 +444,17 @@ class Companion:
                 self.v_ref = np.array([self.m.cruise_speed_m_s, 0.0, 0.0])
             a_cmd = np.zeros(3)
             if own is not None:
+                t0 = time.perf_counter()
                 meas = self._measurements(fr.image_bgr)
+                t1 = time.perf_counter()
                 try:
                     step = self.avoider.step(own, meas, wp.position_ned_m)
                 except InputError as e:  # never fly on bad input; keep the last reference
                     self._event("avoider_error", str(e))
                     step, meas = None, []
+                row.update(
+                    detect_ms=(t1 - t0) * MS_PER_S, avoid_ms=(time.perf_counter() - t1) * MS_PER_S
+                )
             if step is not None:
                 a_cmd = np.asarray(step.accel_cmd_ned_m_s2, dtype=float).copy()
                 a_cmd[0] = 0.0
@@ -615,6 +628,22 @@ class Companion:
             log_step(log, row, own, step, meas)
         log.frames.row(row)
 
+    def _await_ownship(self, t_s: float) -> None:
+        """Read MAVLink until a position sample stamped within STRICT_GUARD_S of ``t_s`` or
+        later is in (at most OWNSHIP_WAIT_S of wall time). Messages on one socket arrive in
+        the order sent, so then every sample of the earlier physics steps is in too, and
+        the strict own-ship state at the frame does not depend on how the two streams'
+        datagrams interleave (lockstep determinism)."""
+        deadline = time.perf_counter() + OWNSHIP_WAIT_S
+        while True:
+            self.handle_messages(self.link.poll())
+            if self.history.latest_position_time_s >= t_s - STRICT_GUARD_S:
+                return
+            left = deadline - time.perf_counter()
+            if left <= 0:
+                return
+            select.select([self.link.fileno()], [], [], min(left, 0.005))
+
     # ------------------------------------------------------------------ loop
     def run(self, max_wall_s: float | None = None) -> int:
         """Run until the mission ends, the pilot takes over or a stop is requested."""
@@ -656,12 +685,12 @@ class Companion:
             if src_fd is None or src_fd in ready:
                 received = time.perf_counter()
                 frames = self.source.poll()
+                self.decode_ms = (time.perf_counter() - received) * MS_PER_S
                 if frames:
-                    # read everything the vehicle sent before these frames
-                    self.handle_messages(self.link.poll())
-                    self.check_link()
                     self.frames_skipped += len(frames) - 1
                     fr = frames[-1]
+                    self._await_ownship(fr.time_s)
+                    self.check_link()
                     fr.received_perf_s = received
                     self.process_frame(fr)
         if self.stop_requested and self.link_up and self.was_offboard and self.phase != "done":

@@ -9,7 +9,8 @@ A log directory holds:
   clock; NaN when none), guidance acceleration command and the velocity
   reference sent (F_L, m/s², m/s), mission phase (PHASES), guidance mode
   (GUIDANCE_MODES) and leg, and the per-frame latency from frame received to
-  setpoint sent (ms, wall clock: diagnostics only).
+  setpoint sent (ms, wall clock: diagnostics only) and its parts: receive +
+  JPEG decode, detection, avoider step (ms).
 - ``measurements.csv``: one row per pixel measurement: frame, time, index in
   the frame, u/v/σ (px), the track it went to (-1 none) and whether it started
   that track.
@@ -66,6 +67,9 @@ FRAME_COLUMNS = (
     "guidance",
     "leg",
     "latency_ms",
+    "decode_ms",
+    "detect_ms",
+    "avoid_ms",
 )
 MEAS_COLUMNS = ("seq", "t_s", "meas", "u_px", "v_px", "sigma_px", "track", "new_track")
 TRACK_COLUMNS = (

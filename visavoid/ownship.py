@@ -32,6 +32,9 @@ import numpy as np
 
 from visavoid.types import OwnShipState
 
+#: strict mode ignores samples stamped this close before the requested time (s)
+STRICT_GUARD_S = 0.0015
+
 
 class StaleOwnShipError(RuntimeError):
     """No own-ship state can be given for the requested time."""
@@ -97,6 +100,11 @@ class OwnShipHistory:
     def latest_time_s(self) -> float:
         """Newest sample time (s, vehicle clock) of either stream; -inf if empty."""
         return max(self._pt[-1] if self._pt else -math.inf, self._qt[-1] if self._qt else -math.inf)
+
+    @property
+    def latest_position_time_s(self) -> float:
+        """Newest position sample time (s, vehicle clock); -inf if none."""
+        return self._pt[-1] if self._pt else -math.inf
 
     def ready(self) -> bool:
         """True once both a position and an attitude sample are held."""
@@ -176,13 +184,15 @@ class OwnShipHistory:
     def at(self, time_s: float, strict: bool = False) -> OwnShipState:
         """Own-ship state at vehicle time ``time_s`` (s) -> OwnShipState (F_L NED, SI, R_LB).
 
-        strict: use only samples stamped strictly before ``time_s`` (extrapolating from
-        them). In lockstep a sample stamped exactly at a frame's capture time may or may
-        not have been read when the frame arrives; strict makes the answer independent
-        of that race, so repeated flights are identical.
+        strict: use only samples stamped more than STRICT_GUARD_S before ``time_s``
+        (extrapolating from them). In lockstep the samples sent in the same physics step
+        as a frame (stamped at its capture time, or up to 1 ms before it since
+        time_boot_ms is truncated to whole ms) may or may not have been read when the
+        frame is processed; strict makes the answer independent of that race, so
+        repeated flights are identical.
         """
         if strict:
-            return self._strict_view(time_s).at(time_s)
+            return self._strict_view(time_s - STRICT_GUARD_S).at(time_s)
         self._check(self._pt, time_s, "position")
         self._check(self._qt, time_s, "attitude")
         a = self._accel(time_s)

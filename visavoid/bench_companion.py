@@ -1,0 +1,94 @@
+"""``visavoid bench companion``: the companion's per-frame latency and the lockstep
+real-time factor of the paper flight.
+
+    visavoid bench companion [--scenario paper] [--vehicle-model M] [--keep DIR]
+
+Flies the scenario once with ``visavoid-sim fly`` (lockstep, two processes over
+loopback UDP, no report) and reads the flight's own logs:
+
+- per-frame latency, frame received -> setpoint sent (wall clock in the
+  companion process), median and p99, and its parts: receive + JPEG decode,
+  detection, ``Avoider.step`` (the remainder is own-ship interpolation, the
+  setpoint's encode and send);
+- the lockstep real-time factor: simulated seconds over the flight's wall-clock
+  seconds (the simulator's physics, rendering and encoding plus the companion's
+  processing, which alternate in lockstep).
+
+Targets (the flight issue): <= 2 ms median latency; >= 20x real time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+TARGET_MEDIAN_MS = 2.0
+TARGET_RTF = 20.0
+
+
+def _col(rows: list[dict], name: str) -> np.ndarray:
+    v = np.array([float(r.get(name, "nan") or "nan") for r in rows])
+    return v[np.isfinite(v)]
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the benchmark and print its figures; returns 0 (1 if the flight did not run)."""
+    ap = argparse.ArgumentParser(prog="visavoid bench companion", description=__doc__)
+    ap.add_argument("--scenario", default="paper")
+    ap.add_argument("--vehicle-model", choices=("jsbsim", "point_mass"))
+    ap.add_argument("--keep", help="keep the run directory here")
+    args = ap.parse_args(argv)
+    tmp = None
+    if args.keep:
+        out = Path(args.keep)
+    else:
+        tmp = tempfile.TemporaryDirectory(prefix="bench_companion_")
+        out = Path(tmp.name)
+    cmd = [sys.executable, "-m", "sim.cli", "fly", args.scenario, "--out", str(out), "--no-report"]
+    if args.vehicle_model:
+        cmd += ["--vehicle-model", args.vehicle_model]
+    r = subprocess.run(cmd, capture_output=True, text=True)
+    try:
+        m = json.loads((out / "metrics.json").read_text())
+        with open(out / "companion" / "frames.csv", newline="") as f:
+            rows = list(csv.DictReader(f))
+    except (OSError, ValueError):
+        print(r.stdout + r.stderr)
+        return 1
+    lat = _col(rows, "latency_ms")
+    parts = {k: _col(rows, k) for k in ("decode_ms", "detect_ms", "avoid_ms")}
+
+    def q(a: np.ndarray, p: float) -> float:
+        return float(np.percentile(a, p)) if len(a) else math.nan
+
+    med, p99 = q(lat, 50), q(lat, 99)
+    rtf = float(m["realtime_factor"])
+    print(f"companion bench: {args.scenario} ({m.get('vehicle_model')}), {len(lat)} frames")
+    met = "met" if med <= TARGET_MEDIAN_MS else "NOT met"
+    print(
+        f"  latency frame received -> setpoint sent: median {med:.3f} ms, p99 {p99:.3f} ms "
+        f"(target <= {TARGET_MEDIAN_MS:g} ms median: {met})"
+    )
+    for k, a in parts.items():
+        print(f"    {k[:-3]:7s} median {q(a, 50):.3f} ms, p99 {q(a, 99):.3f} ms")
+    print(
+        f"  lockstep real-time factor: {rtf:.2f}x ({m['sim_duration_s']:.1f} s simulated in "
+        f"{m['wall_time_s']:.2f} s; target >= {TARGET_RTF:g}x: "
+        f"{'met' if rtf >= TARGET_RTF else 'NOT met'})"
+    )
+    print(f"  flight passed: {m['passed']}")
+    if tmp is not None:
+        tmp.cleanup()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
