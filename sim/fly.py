@@ -205,6 +205,8 @@ def main(argv: list[str] | None = None) -> int:
     except (OSError, ValueError, KeyError):
         stats, flight_wall, stalls = {}, wall, -1
     m = compute_metrics(scenario, truth, cam_truth, comp_dir, mission, flight_wall)
+    if args.realtime:  # paced to the wall clock: the real-time factor is 1 by design
+        m["criteria"].pop("min_realtime_factor", None)
     m["mission_completed"] = comp_rc == 0 and not killed
     if not killed:
         m["criteria"]["mission_completed"] = {

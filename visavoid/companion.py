@@ -783,6 +783,13 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """``visavoid run`` entry point; returns the exit code."""
     args = build_parser().parse_args(argv)
+    stop_early: list[int] = []  # a signal before the loop is up still stops cleanly
+
+    def _early(signum, _frame):
+        stop_early.append(signum)
+
+    signal.signal(signal.SIGINT, _early)
+    signal.signal(signal.SIGTERM, _early)
     try:
         mission = load_mission(args.mission)
     except MissionError as e:
@@ -844,6 +851,9 @@ def main(argv: list[str] | None = None) -> int:
     log = CompanionLog(args.log) if args.log else None
     comp = Companion(mission, link, source, camera, detect, make_avoider(mission, camera), log)
     comp_ref.append(comp)
+
+    if stop_early:
+        comp.stop_requested = True
 
     def _stop(signum, _frame):
         comp.stop_requested = True

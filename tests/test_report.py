@@ -1,0 +1,135 @@
+"""Metrics joins (measurements vs the renderer's truth) and the report page."""
+
+import numpy as np
+import pytest
+
+from sim.metrics import associate, compute_metrics, judge
+from sim.report import write_report
+from sim.scenario import load_scenario
+
+
+def _truth_frames(n_frames):
+    # two obstacles seen in every frame at fixed pixels, radius 10 px
+    seq = np.repeat(np.arange(n_frames), 2).astype(float)
+    return {
+        "seq": seq,
+        "t_s": seq / 30.0,
+        "obstacle": np.tile([0.0, 1.0], n_frames),
+        "u_px": np.tile([100.0, 400.0], n_frames),
+        "v_px": np.tile([200.0, 240.0], n_frames),
+        "radius_px": np.full(2 * n_frames, 10.0),
+        "drawn": np.ones(2 * n_frames),
+    }
+
+
+def _meas(rows):
+    a = np.array(rows, dtype=float)
+    return {"seq": a[:, 0], "u_px": a[:, 1], "v_px": a[:, 2], "track": a[:, 3]}
+
+
+def test_association_counts_swaps_false_and_duplicate_tracks():
+    cam = _truth_frames(5)
+    good = [(k, 101.0, 199.0, 0) for k in range(5)] + [(k, 399.0, 241.0, 1) for k in range(5)]
+    a = associate(_meas(good), cam, 2)
+    assert a["association_errors"] == 0 and a["track_obstacle"] == {0: 0, 1: 1}
+    swapped = [*good, (5, 400.0, 240.0, 0)]  # obstacle 2 given to obstacle 1's track
+    cam6 = _truth_frames(6)
+    a = associate(_meas(swapped), cam6, 2)
+    assert a["association_errors"] == 1
+    false = [*good, (3, 250.0, 50.0, -1)]  # near no obstacle
+    assert associate(_meas(false), cam, 2)["false_measurements"] == 1
+    dup = [*good, (4, 100.0, 200.0, 7)]  # a second track for obstacle 1
+    a = associate(_meas(dup), cam, 2)
+    assert a["duplicate_tracks"] == 1 and a["association_errors"] == 0
+
+
+def _flight(tmp_path):
+    sc = load_scenario("paper")
+    t = np.arange(0.0, 40.0, 1 / 30)
+    n = len(t)
+    pos = np.stack([61.0 + 15.24 * t, np.zeros(n), np.full(n, -121.92)], axis=1)
+    truth = {"t_s": t, "mode": np.array(["OFFBOARD"] * n)}
+    for k, a in enumerate("ned"):
+        truth[f"pos_{a}_m"] = pos[:, k]
+        truth[f"vel_{a}_m_s"] = np.full(n, 15.24 if a == "n" else 0.0)
+        truth[f"acc_{a}_m_s2"] = np.zeros(n)
+    comp = tmp_path / "companion"
+    comp.mkdir()
+    (comp / "frames.csv").write_text(
+        "seq,t_s,latency_ms,n_meas,aim_n_m,aim_e_m,aim_d_m,vref_n_m_s,vref_e_m_s,vref_d_m_s,"
+        "acmd_n_m_s2,acmd_e_m_s2,acmd_d_m_s2\n"
+        + "".join(f"{i},{t[i]},{1 + i % 3},1,nan,nan,nan,15.24,0,0,0,0,0\n" for i in range(n))
+    )
+    ob = sc.obstacles[1].position_ned_m
+    lines = ["seq,t_s,track,rel_n_m,rel_e_m,rel_d_m,sigma_n_m,sigma_e_m,sigma_d_m,critical\n"]
+    lines += [
+        f"{i},{t[i]},0,{ob[0] - pos[i, 0] + 1.0},{ob[1]},{ob[2] - pos[i, 2]},3,1,1,0\n"
+        for i in range(n)
+    ]
+    (comp / "tracks.csv").write_text("".join(lines))
+    (comp / "measurements.csv").write_text(
+        "seq,t_s,meas,u_px,v_px,sigma_px,track,new_track\n"
+        + "".join(f"{i},{t[i]},0,319.5,239.5,2,0,{int(i == 0)}\n" for i in range(n))
+    )
+    (comp / "ztest.csv").write_text("seq,t_s,meas,track,ztest\n")
+    cam = {
+        "seq": np.arange(n, dtype=float),
+        "t_s": t,
+        "obstacle": np.ones(n),
+        "u_px": np.full(n, 319.5),
+        "v_px": np.full(n, 239.5),
+        "radius_px": np.full(n, 5.0),
+        "drawn": np.ones(n),
+    }
+    return sc, truth, cam, comp
+
+
+def test_metrics_and_report_from_logs(tmp_path):
+    sc, truth, cam, comp = _flight(tmp_path)
+    m = compute_metrics(sc, truth, cam, comp, sc.mission, wall_time_s=4.0)
+    # straight through obstacle 2's centre: separation 0, obstacle 1 at 50 ft east / 20 ft up
+    assert m["min_separation_m"][1] == pytest.approx(0.0, abs=0.3)
+    assert m["min_separation_m"][0] == pytest.approx(np.hypot(50, 20) * 0.3048, abs=0.3)
+    assert m["estimation_error_at_closest_m"][1] == pytest.approx(1.0, abs=1e-6)
+    assert np.isnan(m["estimation_error_at_closest_m"][0])  # never tracked
+    assert m["waypoint_miss_m"] == pytest.approx(0.0, abs=1e-6)
+    assert m["realtime_factor"] == pytest.approx(t_last(truth) / 4.0)
+    assert m["companion_latency_ms"]["median"] == pytest.approx(2.0)
+    assert not m["passed"]
+    assert not m["criteria"]["min_separation_m"]["ok"]
+    assert not m["criteria"]["estimation_error_at_closest_m"]["ok"]
+    assert m["min_separation_ft"][0] == pytest.approx(m["min_separation_m"][0] / 0.3048)
+    page = write_report(tmp_path, sc, truth, cam, m, sc.mission)
+    html = page.read_text()
+    assert "FAILED" in html
+    figs = sorted((tmp_path / "figures").glob("*.png"))
+    assert len(figs) == 10
+    for f in figs:
+        assert f.stat().st_size > 5000
+        assert f"figures/{f.name}" in html
+
+
+def t_last(truth):
+    return float(truth["t_s"][-1] - truth["t_s"][0])
+
+
+def test_judge_only_the_named_criteria():
+    sc = load_scenario("paper")
+    m = {
+        "min_separation_m": [31.0, 40.0],
+        "waypoint_miss_m": 0.1,
+        "final_position_error_m": 2.0,
+        "estimation_error_at_closest_m": [1.0, 2.0],
+        "association_errors": 0,
+        "realtime_factor": 9.0,
+    }
+    c = judge(sc, m)
+    assert set(c) == {
+        "min_separation_m",
+        "waypoint_miss_m",
+        "final_position_error_m",
+        "estimation_error_at_closest_m",
+        "max_association_errors",
+        "min_realtime_factor",
+    }
+    assert [k for k, v in c.items() if not v["ok"]] == ["final_position_error_m"]
