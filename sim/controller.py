@@ -75,7 +75,9 @@ class ControlLimits:
     a_model = lag(a_ff), v_ref = v_sp - tau * a_model (for v_sp = integral of
     a_ff this is exactly integral of a_model), so the velocity loop does not
     fight the vehicle's own expected lag and the step does not overshoot. When
-    a_ff returns to zero the correction vanishes. 0 disables it (plain PX4).
+    a_ff returns to zero the correction vanishes. Not applied where a position
+    setpoint is given (position + velocity + acceleration is tracked in position,
+    as PX4 does). 0 disables it (plain PX4).
     Defaults 0.4 s / 0.1 s: the JSBSim rotorcraft's measured acceleration
     lag areas (lateral: attitude loop; vertical: collective and inflow lags).
     """
@@ -338,7 +340,7 @@ class Cascade:
                 continue
             if tau_m > 0.0:
                 am[i] += (aff - am[i]) * (dt / (tau_m + dt))
-                if not math.isnan(vs[i]):
+                if not math.isnan(vs[i]) and math.isnan(pos[i]):
                     vs[i] -= tau_m * am[i]
             else:
                 am[i] = aff

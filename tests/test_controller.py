@@ -266,3 +266,48 @@ def test_limit_tilt_keeps_vertical_and_caps_the_angle():
     assert limit_tilt((1.0, 0.0, 0.0), math.radians(45.0)) == (1.0, 0.0, 0.0)
     # a push downwards harder than gravity keeps 10 % of hover thrust upwards
     assert limit_tilt((0.0, 0.0, 30.0), math.radians(45.0))[2] == pytest.approx(0.9 * G_M_S2)
+
+
+def test_yaw_setpoint_and_yaw_rate_setpoint_in_hover():
+    veh = JSBSimVehicle(HOME, P0, (0.0, 0.0, 0.0), 0.0)
+    veh.set_setpoint(Setpoint(position_ned_m=P0, yaw_rad=math.pi / 2))
+    log = _fly(veh, 6.0)
+    yaw = np.unwrap([x.euler_rad[2] for x in log])
+    rate = np.diff(yaw) * HZ
+    assert yaw[-1] == pytest.approx(math.pi / 2, abs=math.radians(1.0))
+    assert rate.max() < math.radians(45.0) * 1.1  # yaw-rate limit
+    assert np.linalg.norm(log[-1].position_ned_m - np.array(P0)) < 0.1
+    veh.set_setpoint(Setpoint(position_ned_m=P0, yaw_rate_rad_s=0.2))
+    log = _fly(veh, 4.0)
+    yaw = np.unwrap([x.euler_rad[2] for x in log])
+    assert np.mean(np.diff(yaw[-240:])) * HZ == pytest.approx(0.2, abs=0.01)
+
+
+def test_position_setpoint_and_full_trajectory_from_the_paper_pre_mission():
+    """The paper's pre-mission (Sec. VI.B): from a 400 ft hover, fly forward to
+    reach X0 = (200, 0, -400) ft at V0 = 50 ft/s along a smooth
+    position + velocity + acceleration trajectory, then a plain position setpoint."""
+    start = (0.0, 0.0, -400 * FT_TO_M)
+    veh = JSBSimVehicle(HOME, start, (0.0, 0.0, 0.0), 0.0)
+    # constant-acceleration ramp: 0 -> 50 ft/s over 200 ft takes 8 s at 6.25 ft/s^2
+    a = 6.25 * FT_TO_M
+    err = []
+    for k in range(round(8 * HZ)):
+        t = (k + 1) / HZ
+        sp = Setpoint(
+            position_ned_m=(0.5 * a * t * t, 0.0, start[2]),
+            velocity_ned_m_s=(a * t, 0.0, 0.0),
+            accel_ned_m_s2=(a, 0.0, 0.0),
+        )
+        veh.set_setpoint(sp)
+        tr = veh.step()
+        err.append(np.linalg.norm(tr.position_ned_m - np.array(sp.position_ned_m)))
+    assert tr.position_ned_m[0] == pytest.approx(200 * FT_TO_M, abs=2 * FT_TO_M)
+    assert tr.velocity_ned_m_s[0] == pytest.approx(50 * FT_TO_M, abs=1 * FT_TO_M)
+    assert max(err) < 2 * FT_TO_M
+    # then stop at a point 100 m further on with a position-only setpoint
+    target = (tr.position_ned_m[0] + 100.0, 0.0, start[2])
+    veh.set_setpoint(Setpoint(position_ned_m=target))
+    log = _fly(veh, 30.0)
+    np.testing.assert_allclose(log[-1].position_ned_m, target, atol=0.2)
+    assert max(np.linalg.norm(x.velocity_ned_m_s) for x in log) < 1.15 * 20.0
