@@ -254,7 +254,8 @@ class AutopilotShim:
         self.now_s = self._truth.time_s
         self.last_sp_rx_s = -math.inf  # sim time of the newest valid setpoint
         self.last_sp_stamp_ms = -1  # its time_boot_ms (lockstep reads this)
-        self.latest_sp: Setpoint | None = None
+        self.latest_sp: Setpoint | None = None  # newest valid setpoint received
+        self.latest_due_sp: Setpoint | None = None  # newest whose effect time has come
         self._pending: list[tuple[float, Setpoint]] = []
         self.flown_sp: Setpoint | None = None
         self._last_text_wall: dict[str, float] = {}
@@ -331,10 +332,9 @@ class AutopilotShim:
             self.vehicle.land()
             self.flown_sp = None
         elif mode == px4.OFFBOARD:
-            due = [sp for t, sp in self._pending if t <= self.now_s]
-            sp = due[-1] if due else (None if self._pending else self.latest_sp)
-            if sp is not None:
-                self._apply(sp)
+            self.before_step()  # promote anything due now
+            if self.latest_due_sp is not None:
+                self._apply(self.latest_due_sp)
 
     def _apply(self, sp: Setpoint) -> None:
         try:
@@ -473,6 +473,12 @@ class AutopilotShim:
         self.latest_sp = sp
         stamp_s = min(pt.time_boot_ms / MS_PER_S, self.now_s)
         t_eff = max(self.now_s, stamp_s + self.cfg.latency_s)
+        if t_eff <= self.now_s + 1e-9 and not self._pending:
+            # no latency to model: takes effect now (telemetry right after shows it)
+            self.latest_due_sp = sp
+            if self.mode == px4.OFFBOARD:
+                self._apply(sp)
+            return
         self._pending.append((t_eff, sp))
         if len(self._pending) > 1000:  # a flood cannot grow memory without bound
             del self._pending[:-1000]
@@ -590,6 +596,7 @@ class AutopilotShim:
         if not due:
             return
         self._pending = [(t, sp) for t, sp in self._pending if t > self.now_s + 1e-9]
+        self.latest_due_sp = due[-1]
         if self.mode == px4.OFFBOARD:
             self._apply(due[-1])
 
