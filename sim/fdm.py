@@ -111,7 +111,8 @@ _IC = (
     "ic/q-rad_sec",
     "ic/r-rad_sec",
 )
-N_CONTACTS = 4
+N_SKIDS = 4  # gtmax.xml: contacts 0-3 are the skids, 4-6 hub, nose and tail structure
+N_CONTACTS = 7
 
 
 class FdmError(RuntimeError):
@@ -125,7 +126,9 @@ class FdmState:
     position_ned_m, velocity_ned_m_s, accel_ned_m_s2: 3-tuples; euler_rad:
     (roll, pitch, yaw); rates_frd_rad_s: (p, q, r); air_velocity_frd_m_s: body
     air-relative velocity (u, v, w); density_ratio: rho / rho_SL; rotor_speed_norm:
-    rotor speed / nominal; time_s; on_ground: any skid in contact.
+    rotor speed / nominal; gravity_m_s2: local plumb-line gravity; time_s;
+    on_ground: any contact point (skid or structure) touches; contacts: how many
+    of the four skid points touch.
     """
 
     time_s: float
@@ -353,6 +356,10 @@ class GTMaxFdm:
             rho,
             rotor_n,
         ) = (n.get_double_value() for n in self._st)
+        if not (math.isfinite(h_ft + lat + lon + vn + ve + vd + phi + theta + psi)):
+            raise FdmError(
+                f"JSBSim state is not finite at t={self._sim_time_node.get_double_value():.3f} s"
+            )
         R = euler_to_R_f(phi, theta, psi)
         # kinematic acceleration: d(R v_b)/dt = R (v_b' + w x v_b), ft/s^2 -> m/s^2
         ax = (udot + q * wb - r * vb) * FT_TO_M
@@ -363,7 +370,8 @@ class GTMaxFdm:
             R[3] * ax + R[4] * ay + R[5] * az,
             R[6] * ax + R[7] * ay + R[8] * az,
         )
-        contacts = sum(1 for n in self._wow if n.get_double_value() > 0.5)
+        wow = [n.get_double_value() > 0.5 for n in self._wow]
+        contacts = sum(wow[:N_SKIDS])
         self._state = FdmState(
             time_s=self._sim_time_node.get_double_value() - self._t0,
             position_ned_m=(
@@ -379,7 +387,7 @@ class GTMaxFdm:
             density_ratio=rho / RHO_SL_SLUG_FT3,
             rotor_speed_norm=rotor_n,
             gravity_m_s2=g_fps2 * FT_TO_M - self._centrifugal_down_m_s2,
-            on_ground=contacts > 0,
+            on_ground=any(wow),
             contacts=contacts,
         )
         return self._state

@@ -127,3 +127,18 @@ def test_bad_root_and_unit_constants():
         GTMaxFdm(HOME, 120.0, root=AIRCRAFT_ROOT / "no_such_dir")
     with pytest.raises(ValueError):
         GTMaxFdm(HOME, math.nan)
+
+
+def test_disarmed_fall_from_200ft_ends_on_the_ground_finite():
+    """Rotor off at 60 m: the vehicle falls, hits, and comes to rest on its skids or
+    structure contacts (never through the ground, never NaN)."""
+    from sim.jsbsim_vehicle import JSBSimVehicle
+
+    veh = JSBSimVehicle(HOME, (0.0, 0.0, -60.0), (10.0, 0.0, 0.0), 0.0)
+    veh.set_armed(False)
+    for _ in range(12 * 120):
+        tr = veh.step()
+    assert np.all(np.isfinite(tr.position_ned_m)) and np.all(np.isfinite(tr.q_LB))
+    assert tr.on_ground
+    assert -1.0 < tr.position_ned_m[2] < 0.1  # CG at most a skid's height below level
+    assert np.linalg.norm(tr.velocity_ned_m_s) < 0.05

@@ -105,6 +105,33 @@
       <spring_coeff unit="LBS/FT"> 1000 </spring_coeff>
       <damping_coeff unit="LBS/FT/SEC"> 60 </damping_coeff>
     </contact>
+    <!-- Structure contacts so that a crashed or rolled-over vehicle rests on the
+         ground instead of sinking through it: rotor hub 30 in above the CG, nose
+         30 in ahead, tail-rotor hub 74 in aft (6.2 ft tail arm): engineering
+         estimate. Springs 300 lbf/ft, dampers 20 lbf/(ft/s): soft enough that the
+         rotational contact modes stay below ~45 rad/s (stable at 120 Hz):
+         engineering estimate. -->
+    <contact type="STRUCTURE" name="ROTOR_HUB">
+      <location unit="IN"> <x> 0 </x> <y> 0 </y> <z> 30 </z> </location>
+      <static_friction> 0.8 </static_friction>
+      <dynamic_friction> 0.5 </dynamic_friction>
+      <spring_coeff unit="LBS/FT"> 300 </spring_coeff>
+      <damping_coeff unit="LBS/FT/SEC"> 20 </damping_coeff>
+    </contact>
+    <contact type="STRUCTURE" name="NOSE">
+      <location unit="IN"> <x> -30 </x> <y> 0 </y> <z> 0 </z> </location>
+      <static_friction> 0.8 </static_friction>
+      <dynamic_friction> 0.5 </dynamic_friction>
+      <spring_coeff unit="LBS/FT"> 300 </spring_coeff>
+      <damping_coeff unit="LBS/FT/SEC"> 20 </damping_coeff>
+    </contact>
+    <contact type="STRUCTURE" name="TAIL">
+      <location unit="IN"> <x> 74 </x> <y> 0 </y> <z> 0 </z> </location>
+      <static_friction> 0.8 </static_friction>
+      <dynamic_friction> 0.5 </dynamic_friction>
+      <spring_coeff unit="LBS/FT"> 300 </spring_coeff>
+      <damping_coeff unit="LBS/FT/SEC"> 20 </damping_coeff>
+    </contact>
   </ground_reactions>
 
   <flight_control name="gtmax-rotor">
