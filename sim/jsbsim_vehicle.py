@@ -25,6 +25,9 @@ shows (14 % at 60 Hz, 17 % at 50 Hz).
 
 from __future__ import annotations
 
+import logging
+import math
+
 from sim.controller import (
     AttitudeController,
     AttitudeGains,
@@ -39,6 +42,7 @@ from sim.trim import TrimResult, trim_flight
 from sim.vehicle import Setpoint, VehicleTruth
 
 Vec3 = tuple[float, float, float]
+log = logging.getLogger(__name__)
 
 
 class JSBSimVehicle:
@@ -79,6 +83,18 @@ class JSBSimVehicle:
                 )
             v = tuple(float(x) for x in velocity_ned_m_s)
             self.trim = trim_flight(self.fdm, p, v, yaw)
+            t = self.trim
+            log.info(
+                "trimmed at %s m NED, %s m/s: roll %.2f deg, pitch %.2f deg, controls %s, "
+                "residual body accel %s m/s^2 (%d Newton steps)",
+                [round(x, 2) for x in p],
+                [round(x, 2) for x in v],
+                math.degrees(t.euler_rad[0]),
+                math.degrees(t.euler_rad[1]),
+                [round(c, 4) for c in t.controls],
+                [f"{x:.1e}" for x in t.residual_accel_m_s2],
+                t.iterations,
+            )
             self.armed = True
             self.ctrl.set_setpoint(Setpoint(velocity_ned_m_s=v, yaw_rad=yaw))  # type: ignore[arg-type]
         else:
