@@ -320,3 +320,24 @@ def test_aiming_point_beyond_the_waypoint_and_waypoint_passed():
     behind = o.position_ned_m - np.array([10.0, 0.0, 0.0])
     out = Avoider(AvoiderConfig(), CAM).step(o, [], behind)
     assert out.mode == "coast" and np.array_equal(out.accel_cmd_ned_m_s2, np.zeros(3))
+
+
+def test_side_check_aims_away_from_a_second_obstacle():
+    """Two obstacles with no gap (the generic two_in_view scenario at its start): the
+    nearer tangent point of the critical one leads into the other's sphere, so the far
+    tangent point is taken; with side_check=False the paper's (20) keeps the near one."""
+    ft = 0.3048
+    o = own(0.0, pos=np.array([200.0, 0.0, -400.0]) * ft)
+    left = np.array([900.0, -70.0, -400.0]) * ft - o.position_ned_m
+    right = np.array([1000.0, 110.0, -420.0]) * ft - o.position_ned_m
+    wp = np.array([1800.0, 0.0, -400.0]) * ft
+    res = {}
+    for check in (True, False):
+        av = Avoider(AvoiderConfig(T_s=20.0, side_check=check), CAM)
+        inject(av, [left, right])
+        res[check] = av.step(o, [], wp)
+    assert res[False].critical_track_id == 0 and not res[False].aim_side_switched
+    assert res[False].aiming_point_ned_m[1] > o.position_ned_m[1] + left[1]  # east of left
+    assert res[True].critical_track_id == 0 and res[True].aim_side_switched
+    assert res[True].aiming_point_ned_m[1] < o.position_ned_m[1] + left[1]  # west of left
+    assert res[True].mode == "meg" and res[True].accel_cmd_ned_m_s2[1] < 0  # turning west

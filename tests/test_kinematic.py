@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 import visavoid.avoider
+from visavoid.avoider import AvoiderConfig
 from visavoid.camera import CameraModel
 from visavoid.guidance import meg_accel_printed_eq27
 from visavoid.kinematic import fly_paper, main
@@ -46,6 +47,38 @@ def test_paper_flight_through_a_distorted_lens_on_a_pitched_body():
     assert m["n_tracks"] == 2 and res.passed, m
     for o in m["obstacles"]:
         assert o["measurements_not_on_its_track"] == 0
+
+
+GENERIC = AvoiderConfig(  # sim/scenarios/missions/generic.toml: one range guess for all
+    d_m=100 * FT,
+    margin_m=10 * FT,
+    T_s=7.0,
+    r0_guess_m=600 * FT,
+    sigma_r_m=300 * FT,
+    sigma_px=2.0,
+    sigma_X=0.03,
+    accel_limit_m_s2=4.0,
+)
+
+
+@pytest.mark.parametrize(
+    "name, obstacles_ft",
+    [
+        ("dead_ahead", ((800.0, 0.0, -400.0),)),
+        ("two_in_view", ((900.0, -70.0, -400.0), (1000.0, 110.0, -420.0))),
+        ("three", ((600.0, 40.0, -410.0), (1000.0, -50.0, -390.0), (1400.0, 30.0, -400.0))),
+    ],
+)
+def test_generic_scenarios_with_processing_latency(name, obstacles_ft):
+    """The sim's other scenarios, kinematic, with the paper's 0.12 s latency. Before the
+    birth gate these made duplicate tracks (5 for 3 obstacles); before the side check
+    two_in_view passed its second obstacle at 84 ft."""
+    res = fly_paper(seed=1, config=GENERIC, obstacles_ft=obstacles_ft, latency_s=0.12)
+    m = res.metrics
+    assert m["n_tracks"] == len(obstacles_ft), m
+    for o in m["obstacles"]:
+        assert o["min_separation_ft"] >= 100.0 and o["measurements_not_on_its_track"] == 0, o
+    assert res.passed, m
 
 
 def test_no_meg_pn_chatter_while_riding_the_cone_boundary():

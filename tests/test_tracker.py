@@ -221,17 +221,42 @@ def test_gate_at_3_with_matched_noise_rejects_a_fifth_of_true_pairs():
         zt.append(ztest_value(z - z_hat, HPHt, 1.0))
         x, P = ekf_update(x, P, z, 1.0, CAM, I3)
     assert 0.15 < np.mean(np.array(zt) > 3.0) < 0.30  # 22% ± 2.4% (1σ binomial)
-    # through the tracker: spurious births with σ_px = 1, one track with the default 3 px
+    # through the tracker: the paper's birth rule (every gated-out measurement starts a
+    # track) makes spurious tracks with σ_px = 1; the birth gate (25) drops those
+    # outliers instead; σ_px = 3 avoids them in the first place
     births = {}
-    for sigma in (1.0, 3.0):
+    for sigma, zb in ((1.0, 0.0), (1.0, 25.0), (3.0, 0.0)):
         rng = np.random.default_rng(4)
-        tracker = make_tracker(r0_guess_m=210.0, sigma_r_m=15.0)
+        tracker = make_tracker(r0_guess_m=210.0, sigma_r_m=15.0, ztest_birth=zb)
         X = np.array([200.0, 10.0, -5.0])
         for k in range(300):
             z = noisy_px(rng, X - V * k * DT, I3, 1.0)[None]
             tracker.step(k * DT, DT if k else 0.0, V, np.zeros(3), z, np.full(1, sigma), I3)
-        births[sigma] = tracker.n_created
-    assert births[1.0] > 3 and births[3.0] == 1
+        births[sigma, zb] = tracker.n_created
+    assert births[1.0, 0.0] > 3
+    assert births[1.0, 25.0] == 1 and births[3.0, 0.0] == 1
+
+
+def test_birth_gate_drops_outliers_of_an_idle_track_but_not_a_new_neighbour():
+    tr = make_tracker()
+    x = np.array([100.0, 0.0, 0.0])
+    tr.tracks = [Track(0, x, np.eye(3) * 1e-4, 0.0, 0.0, 50, 100.0)]
+    tr.n_created = 1
+    c = np.array([CAM.cx, CAM.cy])
+    # alone, 2.5 px off (z-test 6.25 with σ 1): an outlier of track 0, no new track
+    res = tr.step(
+        0.0, 0.0, np.zeros(3), np.zeros(3), (c + np.array([2.5, 0.0]))[None], np.ones(1), I3
+    )
+    assert res.outliers == (0,) and res.born_ids == () and res.measurement_track_ids == (None,)
+    # with track 0's own measurement present, the same detection is a second obstacle
+    z = np.array([c, c + np.array([2.5, 0.0])])
+    res = tr.step(0.0, 0.0, np.zeros(3), np.zeros(3), z, np.ones(2), I3)
+    assert res.measurement_track_ids == (0, 1) and res.born_ids == (1,) and res.outliers == ()
+    # far off (z-test 900 > 25): a new obstacle even while track 0 is idle
+    res = tr.step(
+        0.0, 0.0, np.zeros(3), np.zeros(3), (c + np.array([0.0, 30.0]))[None], np.ones(1), I3
+    )
+    assert res.born_ids == (2,)
 
 
 def test_track_behind_the_camera_is_not_measured_and_no_nan():

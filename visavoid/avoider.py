@@ -66,6 +66,14 @@ class AvoiderConfig:
       d + margin), so riding the cone's boundary does not flip MEG/PN every frame.
     escape_band_m: inside a safety sphere the escape acceleration grows linearly from 0
       at the boundary to the limit this deep.
+    ztest_birth: birth gate — a measurement no track takes is dropped as an outlier
+      (not started as a track) if its z-test with a track that took no measurement this
+      frame is at most this (default 25, P(χ²₂ > 25) ≈ 4e-6; 0 = the paper's rule).
+    side_check: when the most critical obstacle's aiming point (20) — the nearer tangent
+      point — leads into another track's safety sphere (the legs vehicle -> aiming point
+      -> waypoint pass within d + margin of it) and the other tangent point does not,
+      aim at the other one (two obstacles with no gap between them; not in the paper,
+      which looks at one obstacle only). False = the paper's rule.
     max_tracks: track-table size.
     """
 
@@ -82,6 +90,8 @@ class AvoiderConfig:
     t_handover_s: float = 0.2
     hysteresis: float = 0.1
     escape_band_m: float = 3.0
+    ztest_birth: float = 25.0
+    side_check: bool = True
     max_tracks: int = 32
 
     def __post_init__(self) -> None:
@@ -99,6 +109,14 @@ class AvoiderConfig:
             pos(name)
         for name in ("margin_m", "sigma_X", "t_handover_s", "hysteresis", "escape_band_m"):
             pos(name, allow_zero=True)
+        try:
+            zb = float(self.ztest_birth)
+        except (TypeError, ValueError):
+            raise InputError(
+                f"AvoiderConfig.ztest_birth: not a number ({self.ztest_birth!r})"
+            ) from None
+        if math.isnan(zb) or zb < 0.0:
+            raise InputError(f"AvoiderConfig.ztest_birth: must be >= 0, got {zb}")
         r0 = self.r0_guess_m
         try:
             seq = (float(r0),) if np.ndim(r0) == 0 else tuple(np.asarray(r0).ravel().tolist())
@@ -165,6 +183,15 @@ class TrackInfo:
     aiming_point_ned_m: np.ndarray
 
 
+def _segment_distance(c: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
+    """Distance (m) from point c to the segment [a, b], all (3,) in F_L."""
+    ab = b - a
+    L2 = float(ab @ ab)
+    t = 0.0 if L2 <= 0.0 else min(1.0, max(0.0, float((c - a) @ ab) / L2))
+    m = a + t * ab - c
+    return math.sqrt(float(m @ m))
+
+
 @dataclass(frozen=True)
 class AvoiderStep:
     """The result of one :meth:`Avoider.step`.
@@ -182,6 +209,8 @@ class AvoiderStep:
     frame's measurements against the predicted tracks whose ids are ztest_track_ids
     (inf: track not measurable). measurement_track_ids: per measurement, the track it
     updated or started (None: unused). born_track_ids: tracks started this step.
+    outlier_measurements: indices of measurements dropped as outliers of an idle track.
+    aim_side_switched: the aiming point is the far tangent point (see side_check).
     """
 
     time_s: float
@@ -198,6 +227,8 @@ class AvoiderStep:
     ztest_track_ids: tuple[int, ...]
     measurement_track_ids: tuple[int | None, ...]
     born_track_ids: tuple[int, ...] = field(default=())
+    outlier_measurements: tuple[int, ...] = field(default=())
+    aim_side_switched: bool = False
 
     def track(self, track_id: int) -> TrackInfo:
         """The :class:`TrackInfo` of ``track_id`` (KeyError if absent)."""
@@ -228,6 +259,7 @@ class Avoider:
             r0_guess_m=config.r0_guess_m,
             assignment=config.assignment,
             max_tracks=config.max_tracks,
+            ztest_birth=config.ztest_birth,
         )
         self._prev: OwnShipState | None = None
         self._last_critical_id: int | None = None
@@ -328,6 +360,13 @@ class Avoider:
                 if key < best_key:
                     best, best_key = k, key
 
+        # ---- aiming-point side: the paper's (20) unless it leads into another obstacle
+        side_switched = False
+        if best is not None and cfg.side_check and len(crits) > 1:
+            alt = self._clear_side(best, crits, pos, vel, wp, d_eff, t_f_rel)
+            if alt is not None:
+                crits[best], side_switched = alt, True
+
         # ---- guidance
         th = cfg.t_handover_s
         if best is not None:
@@ -394,7 +433,45 @@ class Avoider:
             ztest_track_ids=assoc.ztest_track_ids,
             measurement_track_ids=assoc.measurement_track_ids,
             born_track_ids=assoc.born_ids,
+            outlier_measurements=assoc.outliers,
+            aim_side_switched=side_switched,
         )
+
+    def _clear_side(
+        self,
+        best: int,
+        crits: list[Criticality],
+        pos: np.ndarray,
+        vel: np.ndarray,
+        wp: np.ndarray,
+        d_eff: float,
+        t_f_rel: float,
+    ) -> Criticality | None:
+        """The other tangent point of the most critical obstacle, if (20)'s choice is blocked
+        and the other is not; else None. A choice is blocked when the straight legs
+        vehicle -> aiming point -> waypoint pass within d + margin of another track."""
+        c = crits[best]
+        if c.cone.kind not in ("regular", "parallel"):
+            return None
+        others = [pos + tr.x for k, tr in enumerate(self.tracker.tracks) if k != best]
+
+        def blocked(aim: np.ndarray) -> bool:
+            return any(
+                _segment_distance(o, pos, aim) < d_eff or _segment_distance(o, aim, wp) < d_eff
+                for o in others
+            )
+
+        if not blocked(c.aiming_point_ned_m):
+            return None
+        other_rel = c.cone.p2 if c.cone.b <= c.cone.a else c.cone.p1  # (20) chose p1 iff b <= a
+        other = pos + other_rel
+        U = float(vel[0])
+        if U <= MIN_SPEED_M_S:
+            return None
+        t_go = float(other_rel[0]) / U
+        if not (self.config.t_handover_s < t_go < t_f_rel) or blocked(other):
+            return None
+        return Criticality(c.cone, other, t_go, True)
 
     def reset(self) -> None:
         """Forget all tracks and the previous own-ship state."""

@@ -97,13 +97,18 @@ def fly_paper(
     keep_steps: bool = False,
     camera: CameraModel | None = None,
     R_LB: np.ndarray | None = None,
+    obstacles_ft: tuple[tuple[float, float, float], ...] = OBSTACLES_FT,
+    latency_s: float = 0.0,
 ) -> FlightResult:
     """Fly the paper's scenario once. seed seeds the pixel noise (numpy Generator);
     margin_m overrides the config's safety margin (None: the config's default);
     config: avoider parameters (default :meth:`AvoiderConfig.paper`); camera: the
     camera both renders the detections (OpenCV projection, with its distortion) and
     is given to the avoider (default: ideal 640x480 pinhole, 60° HFOV); R_LB: fixed
-    body attitude, body FRD -> F_L (default identity: level, facing north)."""
+    body attitude, body FRD -> F_L (default identity: level, facing north);
+    obstacles_ft: obstacle centres (ft, F_L) — other scenarios than the paper's;
+    latency_s: the command computed at a frame takes effect this much later (a whole
+    number of frames, e.g. the paper's 0.12 s image processing)."""
     rng = np.random.default_rng(seed)
     cfg = config if config is not None else AvoiderConfig.paper()
     if margin_m is not None:
@@ -112,8 +117,10 @@ def fly_paper(
     avoider = Avoider(cfg, camera)
     R_LB = np.eye(3) if R_LB is None else np.asarray(R_LB, dtype=float)  # holds heading
     R_CL = (R_LB @ camera.R_BC).T
-    obstacles = [ft(o) for o in OBSTACLES_FT]
+    obstacles = [ft(o) for o in obstacles_ft]
     wp, terminal = ft(WAYPOINT_FT), ft(TERMINAL_FT)
+    delay_frames = round(latency_s * frame_rate_hz)
+    pending: list[np.ndarray] = []
     pos, vel = ft(START_FT), ft(START_VEL_FT_S)
     accel = np.zeros(3)
     dt = 1.0 / frame_rate_hz
@@ -162,7 +169,8 @@ def fly_paper(
         log.pos_m.append(pos.copy())
         log.vel_m_s.append(vel.copy())
         log.accel_cmd_m_s2.append(a_new.copy())
-        accel = a_new
+        pending.append(a_new)
+        accel = pending.pop(0) if len(pending) > delay_frames else accel
         # ---- integrate eqs. (1-2) over the frame, exactly, sampling the separation
         h = dt / SUBSTEPS
         for _ in range(SUBSTEPS):
@@ -212,7 +220,8 @@ def _metrics(log, obstacles, cfg, wp_miss_m, wp_time_s, terminal, pos, seed):
             j = int(np.argmin(np.abs(times - t_ca)))
             est_err = float(np.linalg.norm(hist[j][1] - o))
         n_meas = len(log.assoc[k])
-        wrong = sum(1 for x in log.assoc[k] if x != tid)
+        wrong = sum(1 for x in log.assoc[k] if x is not None and x != tid)
+        dropped = sum(1 for x in log.assoc[k] if x is None)
         per_obs.append(
             {
                 "name": f"obstacle{k + 1}",
@@ -226,6 +235,7 @@ def _metrics(log, obstacles, cfg, wp_miss_m, wp_time_s, terminal, pos, seed):
                 "estimation_error_at_closest_ft": None if est_err is None else est_err / FT_TO_M,
                 "n_measurements": n_meas,
                 "measurements_not_on_its_track": wrong,
+                "measurements_dropped": dropped,
             }
         )
         ok = ok and d_min >= MIN_SEPARATION_FT * FT_TO_M
@@ -266,7 +276,7 @@ def plot(result: FlightResult, out_dir: Path, d_ft: float) -> list[Path]:
     import matplotlib.pyplot as plt
 
     log = result.log
-    obstacles = [ft(o) for o in OBSTACLES_FT]
+    obstacles = [np.asarray(o["position_m"]) for o in result.metrics["obstacles"]]
     P = np.array(log.pos_m) / FT_TO_M
     t = np.array(log.t_s)
     files = []

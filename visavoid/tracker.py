@@ -170,14 +170,16 @@ class AssociationResult:
     """What one frame did. ztest: (n_meas, n_tracks) z-test values against the predicted
     tracks (inf where a track cannot be measured); ztest_track_ids: the columns' ids;
     measurement_track_ids: per measurement, the track it updated or started (None if
-    none: refused birth or an unusable update); born_ids: tracks started this frame;
-    updated_ids: tracks that took a measurement update this frame."""
+    none: an outlier, a refused birth or an unusable update); born_ids: tracks started
+    this frame; updated_ids: tracks that took a measurement update this frame;
+    outliers: measurements dropped as outliers of an idle track (see Tracker)."""
 
     ztest: np.ndarray
     ztest_track_ids: tuple[int, ...]
     measurement_track_ids: tuple[int | None, ...]
     born_ids: tuple[int, ...]
     updated_ids: tuple[int, ...]
+    outliers: tuple[int, ...] = ()
 
 
 class Tracker:
@@ -189,7 +191,18 @@ class Tracker:
     "one_to_one" (gated linear_sum_assignment on the z-test matrix) or "greedy" (the
     paper's rule (14): each measurement to its least-z-test track, even if another
     measurement already went there), max_tracks (a birth beyond it evicts the track
-    updated longest ago).
+    updated longest ago), ztest_birth (birth gate, below).
+
+    Births. A measurement that no track takes starts a track (28) — unless its z-test
+    with some track that took no measurement this frame is above the gate but at most
+    ``ztest_birth`` (default 25; 0, or anything <= the gate, gives the paper's rule).
+    Such a measurement is an outlier of that track (a correct pair exceeds the gate of
+    3 with probability e^-1.5 ≈ 22% when σ matches the noise, e^-6 ≈ 0.25% at 2x) and
+    is dropped: neither update nor birth. Without this, every noise outlier started a
+    duplicate track, and the duplicate — with its large covariance — then competed with
+    the original for its measurements (seen in the generic scenarios: 5 tracks for 3
+    obstacles). A second obstacle seen next to a tracked one still starts its track:
+    the tracked one took its own measurement, so it does not shield the other.
     """
 
     def __init__(
@@ -202,6 +215,7 @@ class Tracker:
         r0_guess_m: float | Sequence[float],
         assignment: str = "one_to_one",
         max_tracks: int = 32,
+        ztest_birth: float = 25.0,
     ) -> None:
         if assignment not in ASSIGNMENTS:
             raise InputError(f"assignment: must be one of {ASSIGNMENTS}, got {assignment!r}")
@@ -215,6 +229,7 @@ class Tracker:
         self.r0_guess_m = tuple(float(v) for v in r0)
         self.assignment = assignment
         self.max_tracks = int(max_tracks)
+        self.ztest_birth = float(ztest_birth)
         self.tracks: list[Track] = []
         self.n_created = 0
 
@@ -296,11 +311,18 @@ class Tracker:
             meas_track[i] = self.tracks[j].track_id
             if self.tracks[j].track_id not in updated:
                 updated.append(self.tracks[j].track_id)
-        # ---- births (28) from unmatched measurements
+        # ---- births (28) from unmatched measurements, outliers of idle tracks excepted
         births: list[tuple[int, np.ndarray, np.ndarray, float]] = []
         n_created = self.n_created
+        busy = {j for _, j in pairs}
+        idle = [j for j in range(n_tr) if j not in busy]
+        outliers: list[int] = []
         for i in range(n_meas):
             if matched[i]:
+                continue
+            zmin = min((zt[i, j] for j in idle), default=math.inf)
+            if thr < zmin <= self.ztest_birth and zmin < math.inf:
+                outliers.append(i)
                 continue
             r0 = self.r0_guess_m[min(n_created, len(self.r0_guess_m) - 1)]
             x, P = ekf_init(z_px[i], float(sigma_px[i]), r0, self.sigma_r_m, self.camera, R_CL)
@@ -340,4 +362,5 @@ class Tracker:
             measurement_track_ids=tuple(meas_track),
             born_ids=tuple(born_ids),
             updated_ids=tuple(updated),
+            outliers=tuple(outliers),
         )
