@@ -263,3 +263,49 @@ def test_takeoff_and_land_from_ground(tmp_path, client):
         )
         assert hb is not None, "did not land and disarm"
         assert sv.truths[-1].on_ground
+
+
+def test_state_messages_carry_the_truth_in_px4_frames(tmp_path, client):
+    """HIGHRES_IMU is specific force in FRD (so R_LB f + g = kinematic acceleration),
+    ODOMETRY velocity is in the child frame FRD, GLOBAL_POSITION_INT is home + NED."""
+    import numpy as np
+
+    from mavlink_bridge.messages import decode_state
+    from sim.vehicle import quat_to_R
+
+    path = write_scenario(tmp_path, model="jsbsim", velocity_m_s=(5.0, 0.0, 0.0))
+    with ServedVehicle(path, client, speed=2.0) as sv:
+        _hb(client)
+        sp = PositionTarget(0, velocity_m_s=(5.0, 3.0, -1.0), accel_m_s2=(0.0, 1.5, -0.5))
+        _enter_offboard(client, sp)
+        _stream(client, sp, 1.0)  # manoeuvring: tilted, accelerating
+        by_t = {round(tr.time_s * 1e6): tr for tr in sv.truths}
+        checked = manoeuvring = 0
+        for _, m in client.log:
+            t = m.get_type()
+            if t == "HIGHRES_IMU" and m.time_usec in by_t:
+                tr = by_t[m.time_usec]
+                f = np.array(decode_state(m).specific_force_frd_m_s2)
+                a = quat_to_R(tr.q_LB) @ f + np.array([0.0, 0.0, 9.80665])
+                assert np.allclose(a, tr.accel_ned_m_s2, atol=1e-3), (a, tr.accel_ned_m_s2)
+                checked += 1
+                manoeuvring += bool(np.linalg.norm(tr.accel_ned_m_s2) > 0.3)
+            elif t == "ODOMETRY" and m.time_usec in by_t:
+                tr = by_t[m.time_usec]
+                od = decode_state(m)
+                v = quat_to_R(np.array(od.q_LB)) @ np.array(od.velocity_frd_m_s)
+                assert np.allclose(v, tr.velocity_ned_m_s, atol=1e-3)
+                assert (m.frame_id, m.child_frame_id) == (1, 12)
+            elif t == "ATTITUDE_QUATERNION":
+                tr = sv.truth_at(m.time_boot_ms / 1000.0)
+                if abs(tr.time_s * 1000 - m.time_boot_ms) < 1:
+                    assert np.allclose(decode_state(m).q_LB, tr.q_LB, atol=1e-5)
+        assert checked >= 20 and manoeuvring >= 5
+        gp = decode_state(client.last["GLOBAL_POSITION_INT"])
+        tr = sv.truth_at(gp.time_boot_ms / 1000.0)
+        assert gp.relative_alt_m == pytest.approx(-tr.position_ned_m[2], abs=0.01)
+        assert gp.alt_msl_m == pytest.approx(100.0 - tr.position_ned_m[2], abs=0.01)
+        north_m = (gp.lat_deg - 32.3589) * math.pi / 180 * 6_378_137.0
+        assert north_m == pytest.approx(tr.position_ned_m[0], abs=0.05)
+        home = client.cmd.command_long(px4.MAV_CMD_GET_HOME_POSITION)
+        assert home.result == px4.MAV_RESULT_ACCEPTED
