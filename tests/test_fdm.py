@@ -30,6 +30,39 @@ def test_model_loads_from_any_cwd_without_jsbsim_output(tmp_path):
     assert out.stdout == "" and out.stderr == ""
 
 
+def test_model_loads_from_package_data_only_layout(tmp_path):
+    """What an installed wheel ships (the .py files plus pyproject's package data:
+    aircraft/**/*.xml, sim/scenarios/*.toml, sim/data/**) is enough to fly."""
+    import shutil
+
+    repo = AIRCRAFT_ROOT.parent
+    site = tmp_path / "site"
+    patterns = ["sim/*.py", "aircraft/*.py", "aircraft/**/*.xml", "sim/scenarios/**/*.toml"]
+    patterns += ["sim/data/**/*"]
+    for pat in patterns:
+        for src in repo.glob(pat):
+            if src.is_file():
+                dst = site / src.relative_to(repo)
+                dst.parent.mkdir(parents=True, exist_ok=True)
+                shutil.copy2(src, dst)
+    code = (
+        "import aircraft, sim.fdm\n"
+        "from sim.scenario import load_scenario; from sim.vehicles import make_vehicle\n"
+        "v = make_vehicle(load_scenario('paper'))\n"
+        "for _ in range(120): tr = v.step()\n"
+        f"assert str(aircraft.AIRCRAFT_ROOT).startswith({str(site)!r})\n"
+        "print(round(float(tr.position_ned_m[0]), 2))\n"
+    )
+    run = tmp_path / "elsewhere"
+    run.mkdir()
+    env = dict(os.environ, PYTHONPATH=str(site))
+    out = subprocess.run(
+        [sys.executable, "-c", code], cwd=run, env=env, capture_output=True, text=True
+    )
+    assert out.returncode == 0, out.stderr
+    assert float(out.stdout) == pytest.approx((200 + 50) * FT_TO_M, abs=0.05)
+
+
 def test_every_model_number_has_unit_or_source():
     """Each parameter comment in gtmax.xml carries a source or 'engineering estimate'."""
     text = (AIRCRAFT_ROOT / "gtmax" / "gtmax.xml").read_text()
