@@ -29,7 +29,10 @@ import numpy as np
 
 _DOWN = np.array([0.0, 0.0, 1.0])
 _EAST = np.array([0.0, 1.0, 0.0])
-PARALLEL_TOL = 1e-9  # |V ⟂ X| / |V| below which X ∥ V is treated as the degenerate case
+PARALLEL_TOL = 0.02  # |V ⟂ X| / |V| below which X ∥ V is treated as the degenerate case
+# (1.1°: below it the X-V plane is set by estimation noise — a few px of bearing — and
+# can point anywhere, e.g. into a climb the vehicle cannot fly; seen dead ahead in the
+# SITL flight. Edit by engineer E; the former value was 1e-9.)
 MIN_SPEED_M_S = 1e-6
 
 
