@@ -67,19 +67,19 @@ class ControlLimits:
     takeoff_ramp_s (MPC_TKO_RAMP_T 3 s), land_speed_m_s
     (MPC_LAND_SPEED 0.7), land_fast_speed_m_s above land_alt1_m (MPC_LAND_ALT1 10).
     yaw_rate_max_rad_s (MPC_YAWRAUTO_MAX 45 deg/s), yaw_p (MC_YAW_P 2.8).
-    accel_ref_tau_xy_s, accel_ref_tau_z_s: time constants (horizontal, vertical)
-    of the acceleration reference model (not in
-    PX4; the paper's GTMax controller has one). With velocity + acceleration
-    feed-forward the velocity error is taken against the velocity the vehicle
-    would have if its acceleration followed the feed-forward through this lag:
-    a_model = lag(a_ff), v_ref = v_sp - tau * a_model (for v_sp = integral of
-    a_ff this is exactly integral of a_model), so the velocity loop does not
-    fight the vehicle's own expected lag and the step does not overshoot. When
-    a_ff returns to zero the correction vanishes. Not applied where a position
-    setpoint is given (position + velocity + acceleration is tracked in position,
-    as PX4 does). 0 disables it (plain PX4).
-    Defaults 0.4 s / 0.1 s: the JSBSim rotorcraft's measured acceleration
-    lag areas (lateral: attitude loop; vertical: collective and inflow lags).
+    accel_ref_tau_xy_s, accel_ref_tau_z_s, accel_ref_zeta: the acceleration
+    reference model (not in PX4; the paper's GTMax controller has one): a_model =
+    the feed-forward a_ff through a second-order lag of damping accel_ref_zeta and
+    area delay tau (omega = 2 zeta / tau; zeta = 0 selects a first-order lag of
+    time constant tau). With velocity + acceleration feed-forward the velocity
+    error is taken against v_sp - integral(a_ff - a_model), the velocity the
+    vehicle has if its acceleration answers like the model, so the velocity loop
+    does not fight the vehicle's own, expected lag and the step does not
+    overshoot. When a_ff stops, the correction returns to zero. Not applied where
+    a position setpoint is given (position + velocity + acceleration is tracked
+    in position, as PX4 does); tau = 0 disables it (plain PX4). Defaults 0.27 s /
+    0.1 s, zeta 0.7: the JSBSim rotorcraft's measured acceleration responses
+    (lateral: attitude loop; vertical: collective and inflow lags).
     """
 
     tilt_max_rad: float = math.radians(45.0)
@@ -103,8 +103,9 @@ class ControlLimits:
     land_alt1_m: float = 10.0
     yaw_rate_max_rad_s: float = math.radians(45.0)
     yaw_p: float = 2.8
-    accel_ref_tau_xy_s: float = 0.4
+    accel_ref_tau_xy_s: float = 0.27
     accel_ref_tau_z_s: float = 0.1
+    accel_ref_zeta: float = 0.7
 
 
 def _check_group(v: tuple[float, float, float], name: str, bound: float) -> bool:
@@ -224,6 +225,8 @@ class Cascade:
         self._takeoff_t = 0.0
         self._integ = [0.0, 0.0, 0.0]
         self._a_model = [0.0, 0.0, 0.0]
+        self._a_model_rate = [0.0, 0.0, 0.0]
+        self._v_deficit = [0.0, 0.0, 0.0]
         #: heading the vehicle holds or turns to, rad
         self.yaw_target_rad = 0.0
         #: Euler yaw-rate command for the inner loop, rad/s
@@ -331,19 +334,24 @@ class Cascade:
         if not math.isnan(vs[2]):
             vs[2] = min(max(vs[2], -self._vz_limit_up), lim.vel_down_max_m_s)
         # acceleration reference model (see ControlLimits.accel_ref_tau_xy_s)
-        am = self._a_model
+        am, amd, dfc = self._a_model, self._a_model_rate, self._v_deficit
+        zeta = lim.accel_ref_zeta
         for i in range(3):
             tau_m = lim.accel_ref_tau_z_s if i == 2 else lim.accel_ref_tau_xy_s
             aff = acc[i]
-            if math.isnan(aff):
-                am[i] = 0.0
+            if math.isnan(aff) or tau_m <= 0.0:
+                am[i] = 0.0 if math.isnan(aff) else aff
+                amd[i] = dfc[i] = 0.0
                 continue
-            if tau_m > 0.0:
+            if zeta > 0.0:  # second order, area delay 2 zeta / omega = tau_m
+                w = 2.0 * zeta / tau_m
+                amd[i] += dt * (w * w * (aff - am[i]) - 2.0 * zeta * w * amd[i])
+                am[i] += dt * amd[i]
+            else:  # first order
                 am[i] += (aff - am[i]) * (dt / (tau_m + dt))
-                if not math.isnan(vs[i]) and math.isnan(pos[i]):
-                    vs[i] -= tau_m * am[i]
-            else:
-                am[i] = aff
+            dfc[i] += dt * (aff - am[i])
+            if not math.isnan(vs[i]) and math.isnan(pos[i]):
+                vs[i] -= dfc[i]
         self.velocity_target_m_s = (vs[0], vs[1], vs[2])
         # velocity PI -> acceleration (+ feed-forward)
         kv = (lim.vel_xy_p, lim.vel_xy_p, lim.vel_z_p)

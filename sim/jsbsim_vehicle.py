@@ -12,11 +12,11 @@ level. Ground start: resting on its skids on the terrain (home altitude) below
 the start's north/east (its CG ``SKID_HEIGHT_M`` above the ground), disarmed.
 
 Measured at 120 Hz (tests/test_controller.py): velocity + acceleration
-feed-forward steps rise to 90 % in 0.45 s lateral / 0.17 s vertical with about
-10 % / 2 % overshoot; acceleration-only steps have steady errors of ~0.02 /
+feed-forward steps rise to 90 % in 0.47 s lateral / 0.17 s vertical with about
+9 % / 2.5 % overshoot; acceleration-only steps have steady errors of ~0.02 /
 ~0.005 ft/s^2. As any lagging vehicle, a manoeuvre flown from velocity +
 acceleration leaves the position behind the commanded double integral by about
-tau x (velocity change), tau = the reference model's 0.4 s lateral / 0.1 s
+tau x (velocity change), tau = the reference model's 0.27 s lateral / 0.1 s
 vertical; guidance that closes on position (the companion's) removes it.
 Gains are tuned for 120 Hz; 100-400 Hz keep the acceptance figures (lateral
 overshoot 10 % at 100 Hz, 5 % at 400 Hz); below that the one-step control delay

@@ -122,7 +122,9 @@ class PointMassVehicle:
         self._yaw = float(yaw_rad)
         self._k = 0
         if limits is None:  # reference model matched to this vehicle's own lag
-            limits = ControlLimits(accel_ref_tau_xy_s=self.tau_s, accel_ref_tau_z_s=self.tau_s)
+            limits = ControlLimits(
+                accel_ref_tau_xy_s=self.tau_s, accel_ref_tau_z_s=self.tau_s, accel_ref_zeta=0.0
+            )
         self.ctrl = Cascade(limits, ranges or SetpointRanges())
         self.ctrl.yaw_target_rad = self._yaw
         self._on_ground = not airborne

@@ -209,7 +209,8 @@ def test_point_mass_and_jsbsim_agree_on_the_double_integral():
     2 s, then straight on): each vehicle stays within its lag's error of the
     commanded double integral, and so of the other. A first-order lag tau leaves
     the position tau * (velocity change) behind; the largest lag here is the
-    JSBSim lateral one (reference model 0.4 s), so the bound is 0.45 s * dv."""
+    point mass's 0.25 s (JSBSim: reference model 0.27 s lateral, 0.1 s vertical),
+    so the bound is 0.3 s * dv."""
     vehicles = [
         JSBSimVehicle(HOME, P0, V0, 0.0),
         PointMassVehicle(P0, V0, 0.0, physics_hz=HZ),
@@ -227,14 +228,14 @@ def test_point_mass_and_jsbsim_agree_on_the_double_integral():
             veh.set_setpoint(Setpoint(velocity_ned_m_s=tuple(v), accel_ned_m_s2=tuple(a)))
             dev.append(veh.step().position_ned_m - p)
         logs.append(np.array(dev))
-    lag_error = 0.45 * np.abs(a_cmd) * 2.0 + 0.02  # per axis, m
+    lag_error = 0.3 * np.abs(a_cmd) * 2.0 + 0.02  # per axis, m
     for dev in logs:
         assert np.all(np.abs(dev) < lag_error)
     assert np.all(np.abs(logs[0] - logs[1]) < lag_error)
     # the offsets they settle at are their own lags times the velocity change
     dv = a_cmd * 2.0
     np.testing.assert_allclose(logs[1][-1], -0.25 * dv, atol=0.05)  # point mass, tau 0.25 s
-    np.testing.assert_allclose(logs[0][-1][1:], -np.array([0.4, 0.1]) * dv[1:], atol=0.1)
+    np.testing.assert_allclose(logs[0][-1][1:], -np.array([0.27, 0.1]) * dv[1:], atol=0.1)
 
 
 def test_validate_setpoint_accepts_exactly_the_px4_combinations():
