@@ -8,9 +8,11 @@ Two layers, shared by both vehicle models:
   (+ feed-forward), with velocity, acceleration and tilt limits. Output: an
   acceleration command in F_L (NED, m/s^2, gravity excluded) and a yaw target.
   Like PX4, each axis is used only where its reference is finite: an
-  acceleration-only setpoint has no velocity loop (so drag is not removed),
-  a velocity + acceleration setpoint closes the velocity loop around the
-  feed-forward.
+  acceleration-only setpoint has no velocity loop (drag is then removed only by
+  the rotorcraft's model feed-forward), a velocity + acceleration setpoint
+  closes the velocity loop around the feed-forward, against an acceleration
+  reference model (:class:`ControlLimits`) so that the loop does not fight the
+  vehicle's expected lag.
 * :class:`AttitudeController` (JSBSim rotorcraft only) - acceleration command ->
   thrust vector -> attitude (PX4's ``bodyzToAttitude``) -> body-rate command
   -> rate loop -> normalised rotor controls (collective, cyclics, pedal).
