@@ -26,7 +26,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from sim.render import Calibration, Renderer, Sphere
+from sim.render import Calibration, Renderer, Sphere, undistort_pixels
 from sim.render_cli import sphere_json
 from sim.scenario import DATA_DIR, FT_TO_M
 from sim.vehicle import euler_to_quat, quat_to_R
@@ -48,7 +48,8 @@ def random_layout(
 ) -> tuple[np.ndarray, list[Sphere]]:
     """A seeded random scene -> (R_CL (3, 3), spheres in F_L with the camera at the origin).
 
-    Each sphere's centre lies on the ray through a uniformly drawn pixel, at a log-uniform
+    Each sphere's centre lies on the ray through a uniformly drawn (sub-pixel) image point,
+    at a log-uniform
     range in ``range_m`` (m) or, if ``diameter_px`` is given, at the range that makes it that
     many pixels across (log-uniform). Spheres (and distractors, non-red) are kept apart by
     their angular radii plus ``margin_px`` pixels, so none touch or occlude another.
@@ -61,8 +62,12 @@ def random_layout(
     spheres: list[Sphere] = []
     for k in range(n_spheres + n_distractors):
         for _ in range(200):
-            u, v = rng.uniform(0, W - 1), rng.uniform(0, H - 1)
-            d = renderer.rays[int(v), int(u)].astype(float)
+            u, v = rng.uniform(-0.5, W - 0.5), rng.uniform(-0.5, H - 0.5)
+            xn, yn, _ = undistort_pixels(
+                np.array(u), np.array(v), renderer.cal.camera_matrix, renderer.cal.dist
+            )
+            d = np.array([1.0, float(xn), float(yn)])
+            d /= np.linalg.norm(d)
             if diameter_px is not None:
                 dpx = math.exp(rng.uniform(*np.log(diameter_px)))
                 rng_m = radius_m / math.sin(dpx / (2 * f))

@@ -5,10 +5,13 @@ Pipeline per image (BGR uint8):
 1. Segmentation in HSV: red sits at both ends of OpenCV's hue circle (0..180), so the mask is
    ``hue <= hue_lo or hue >= hue_hi`` with saturation and value floors. Sky, ground and the
    non-red distractors fail the hue or saturation test.
-2. Morphology: a 3x3 closing fills pinholes made by sensor noise and specular shading. (No
-   opening: it would erase the smallest spheres, 3 px across, that we must keep.)
-3. Connected components (8-connected) with statistics; blobs smaller than ``min_area_px`` or
-   larger than ``max_area_frac`` of the image (e.g. the camera inside a sphere) are rejected.
+2. Connected components: one external contour per 8-connected blob (``findContours``);
+   blobs smaller than ``min_area_px`` or larger than ``max_area_frac`` of the image (e.g. the
+   camera inside a sphere) are rejected.
+3. Morphology, per blob: the blob's mask is closed (3x3) to fill pinholes and notches left by
+   sensor noise, without bridging the gap to a neighbouring blob; dilations and an erosion
+   give its interior, its edge band and a background ring. (No opening: it would erase the
+   smallest spheres, 3 px across, that we must keep.)
 4. Sub-pixel weights: each pixel near the blob gets a coverage weight c in [0, 1] by
    unmixing its colour p as ``p - B = a·S - c·B`` (B: background colour from a ring around
    the blob, S: sphere colour from its interior, a = c·shade): shading scales S but not its
@@ -126,7 +129,9 @@ class DetectorConfig:
     #: ray-space (or pixel-moment) elongation above which a blob is not one sphere
     max_elongation: float = 1.25
     max_elongation_small: float = 1.8
-    small_area_px: int = 40
+    #: without a camera model: pixel elongation allowed (an off-axis sphere is an ellipse)
+    max_elongation_pix: float = 1.35
+    small_area_px: int = 80
     min_solidity: float = 0.88
     min_fit_points: int = 8
     #: smallest arc (deg) of free boundary around a fitted centre (edge-cut and split parts)
@@ -180,20 +185,31 @@ class RedSphereDetector:
         rays /= np.linalg.norm(rays, axis=-1, keepdims=True)
         du = np.gradient(rays, axis=1)
         dv = np.gradient(rays, axis=0)
-        self._omega = np.linalg.norm(np.cross(du, dv), axis=-1)
+        omega = np.linalg.norm(np.cross(du, dv), axis=-1)
+        self._omega = omega
         self._rays = rays
-        self._fpx = 1.0 / math.sqrt(float(np.median(self._omega)))
+        # (H, W, 4) float32 [Ω·ray, Ω]: summed over a mask with one cv2.mean call
+        self._omray = np.concatenate([rays * omega[..., None], omega[..., None]], axis=-1).astype(
+            np.float32
+        )
+        self._fpx = 1.0 / math.sqrt(float(np.median(omega)))
 
     # ------------------------------------------------------------------------------------
 
     def mask(self, image_bgr: np.ndarray) -> np.ndarray:
-        """(H, W) uint8 0/255 red mask after morphology."""
-        hsv = cv2.cvtColor(image_bgr, cv2.COLOR_BGR2HSV)
+        """(H, W) uint8 0/255 red mask (morphology is applied per blob, in :meth:`detect`).
+
+        Red is ``hue <= hue_lo or hue >= hue_hi`` (both ends of OpenCV's 0..180 hue circle)
+        with saturation >= sat_min and value >= val_min. Computed in one ``inRange`` by
+        converting with R and B swapped (``COLOR_RGB2HSV`` on a BGR image), which maps hue
+        H to 120 - H (mod 180): the two ends of red become the one interval
+        [120 - hue_lo, 300 - hue_hi]. Same pixels, half the work."""
         c = self.cfg
-        m1 = cv2.inRange(hsv, (0, c.sat_min, c.val_min), (c.hue_lo, 255, 255))
-        m2 = cv2.inRange(hsv, (c.hue_hi, c.sat_min, c.val_min), (180, 255, 255))
-        m = cv2.bitwise_or(m1, m2)
-        return cv2.morphologyEx(m, cv2.MORPH_CLOSE, _K3)
+        hsv_swapped = cv2.cvtColor(image_bgr, cv2.COLOR_RGB2HSV)
+        m = cv2.inRange(
+            hsv_swapped, (120 - c.hue_lo, c.sat_min, c.val_min), (300 - c.hue_hi, 255, 255)
+        )
+        return m
 
     def detect(self, image_bgr: np.ndarray) -> list[Detection]:
         """Detect red spheres in one (H, W, 3) uint8 BGR image -> detections (any order)."""
@@ -210,89 +226,124 @@ class RedSphereDetector:
             )
         self.stats.images += 1
         m = self.mask(img)
-        n, labels, st, _ = cv2.connectedComponentsWithStats(m, connectivity=8)
+        # one external contour per 8-connected blob (much cheaper than labelling with stats)
+        contours, _ = cv2.findContours(m, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
         out: list[Detection] = []
-        for k in range(1, n):
-            x, y, w, h, area = (int(v) for v in st[k])
-            if area < self.cfg.min_area_px:
-                self.stats.rejected_small += 1
-                continue
-            if area > self.cfg.max_area_frac * W * H:
+        for cnt in contours:
+            x, y, w, h = cv2.boundingRect(cnt)
+            if w * h > self.cfg.max_area_frac * W * H and (
+                cv2.contourArea(cnt) > self.cfg.max_area_frac * W * H
+            ):
                 self.stats.rejected_large += 1
                 continue
-            out.extend(self._blob(img, labels, k, (x, y, w, h), area))
+            if w * h < self.cfg.min_area_px:
+                self.stats.rejected_small += 1
+                continue
+            out.extend(self._blob(img, m, cnt, (x, y, w, h)))
         self.stats.detections += len(out)
         return out
 
     # ------------------------------------------------------------------------------------
 
-    def _blob(self, img, labels, k, bbox, area) -> list[Detection]:
+    def _blob(self, img, m, cnt, bbox) -> list[Detection]:
         H, W = img.shape[:2]
         x, y, w, h = bbox
         pad = 3
         x0, y0 = max(0, x - pad), max(0, y - pad)
         x1, y1 = min(W, x + w + pad), min(H, y + h + pad)
-        lab = labels[y0:y1, x0:x1]
-        blob = (lab == k).astype(np.uint8)
-        other = (lab != k) & (lab != 0)
-        roi = img[y0:y1, x0:x1].astype(np.float32)
+        hh, ww = y1 - y0, x1 - x0
+        blob = np.zeros((hh, ww), np.uint8)
+        cv2.drawContours(blob, [cnt], -1, 255, -1, offset=(-x0, -y0))
+        # the blob's own pixels, closed (3x3) to fill pinholes and notches that sensor noise
+        # leaves; closing per blob never bridges the gap to a neighbouring blob
+        blob = cv2.bitwise_and(blob, m[y0:y1, x0:x1])
+        blob = cv2.morphologyEx(blob, cv2.MORPH_CLOSE, _K3)
+        area = cv2.countNonZero(blob)
+        if area < self.cfg.min_area_px:
+            self.stats.rejected_small += 1
+            return []
+        other = cv2.subtract(m[y0:y1, x0:x1], blob)  # other blobs near this one
+        roi = img[y0:y1, x0:x1]
         d1 = cv2.dilate(blob, _K3)
-        d3 = cv2.dilate(d1, _K3, iterations=2)
-        ring = (d3 > 0) & (d1 == 0) & ~other
         inner = cv2.erode(blob, _K3X)
+        ring = cv2.subtract(cv2.subtract(cv2.dilate(d1, _K3, iterations=2), d1), other)
+        band = cv2.subtract(cv2.subtract(d1, inner), other)
+        n_inner = cv2.countNonZero(inner)
+        n_ring = cv2.countNonZero(ring)
         # Per-pixel coverage c from p - B = a·S - c·B (a = c·shade): shading scales the
         # sphere colour S but not its direction, so c is unaffected by it. B: local mean of
-        # the ring around the blob (7x7 window, so a horizon behind the sphere is followed);
-        # S: interior median (the reddest blob pixel for tiny blobs).
-        ringf = ring.astype(np.float32)
-        if ring.any():
-            num = cv2.blur(roi * ringf[..., None], (7, 7))
-            den = cv2.blur(ringf, (7, 7))
-            bg_all = np.median(roi[ring], axis=0)
-            bg = np.where(den[..., None] > 1e-3, num / np.maximum(den, 1e-3)[..., None], bg_all)
+        # the ring around the blob in the pixel's direction from the blob centre;
+        # S: interior mean (the reddest blob pixel for tiny blobs). Interior pixels count 1,
+        # so c is only needed in the band between interior and one pixel outside the blob.
+        if n_ring:
+            mean, std = cv2.meanStdDev(roi, mask=ring)
+            bg_all, sig_ch = mean.ravel(), std.ravel()
         else:
-            bg_all = np.median(roi.reshape(-1, 3), axis=0)
-            bg = np.broadcast_to(bg_all, roi.shape)
-        if inner.sum() >= 3:
-            sc = np.median(roi[inner > 0], axis=0)
+            bg_all, sig_ch = np.asarray(cv2.mean(roi)[:3]), np.zeros(3)
+        if n_inner >= 3:
+            sc = np.asarray(cv2.mean(roi, inner)[:3])
         else:
-            pts = roi[blob > 0]
+            pv, pu = np.nonzero(blob)
+            pts = roi[pv, pu].astype(float)
             sc = pts[int(np.argmax(pts[:, 2] - 0.5 * (pts[:, 0] + pts[:, 1])))]
-        q = roi - bg
-        ss = float(sc @ sc)
-        sb = bg @ sc
-        bb = np.einsum("ijk,ijk->ij", bg, bg)
-        det = np.maximum(ss * bb - sb * sb, 1e-6)
-        wgt = np.clip((sb * (q @ sc) - ss * np.einsum("ijk,ijk->ij", bg, q)) / det, 0.0, 1.0)
-        # noise of c: d c / d p = (sb·S - ss·B) / det, evaluated at the ring-median background
-        M = (float(bg_all @ sc) * sc - ss * bg_all) / max(
-            ss * float(bg_all @ bg_all) - float(bg_all @ sc) ** 2, 1e-6
-        )
-        wgt[(d1 == 0) | other] = 0.0
-        wgt[inner > 0] = 1.0
-        # image noise: robust per-channel spread in the ring, propagated to c
-        if ring.sum() >= 8:
-            rr = roi[ring]
-            sig_ch = 1.4826 * np.median(np.abs(rr - np.median(rr, axis=0)), axis=0)
+        nz = cv2.findNonZero(band)
+        if nz is None:
+            bu = bv = np.zeros(0, np.intp)
         else:
-            sig_ch = np.zeros(3)
+            nz = nz.reshape(-1, 2).astype(np.intp)
+            bu, bv = nz[:, 0], nz[:, 1]
+        p = roi[bv, bu].astype(np.float64)
+        if n_ring:
+            # local background: mean ring colour in 16 angular sectors around the blob
+            # centre (cost ~ perimeter, and a horizon behind the sphere is followed)
+            rz = cv2.findNonZero(ring).reshape(-1, 2)
+            c0u, c0v = x + w / 2 - x0, y + h / 2 - y0
+            nsec = 16
+            sec_r = (
+                (np.arctan2(rz[:, 1] - c0v, rz[:, 0] - c0u) + math.pi) * (nsec / (2 * math.pi))
+            ).astype(np.intp) % nsec
+            cnt_s = np.bincount(sec_r, minlength=nsec).astype(float)
+            rc = roi[rz[:, 1], rz[:, 0]].astype(np.float64)
+            sums = np.stack([np.bincount(sec_r, rc[:, k], nsec) for k in range(3)], axis=1)
+            sec_mean = np.where(cnt_s[:, None] > 0, sums / np.maximum(cnt_s, 1)[:, None], bg_all)
+            sec_b = ((np.arctan2(bv - c0v, bu - c0u) + math.pi) * (nsec / (2 * math.pi))).astype(
+                np.intp
+            ) % nsec
+            bgp = sec_mean[sec_b]
+        else:
+            bgp = np.broadcast_to(bg_all, p.shape)
+        q = p - bgp
+        ss = float(sc @ sc)
+        sb = bgp @ sc
+        bb = np.einsum("ij,ij->i", bgp, bgp)
+        det = np.maximum(ss * bb - sb * sb, 1e-6)
+        wb = np.clip((sb * (q @ sc) - ss * np.einsum("ij,ij->i", bgp, q)) / det, 0.0, 1.0)
+        # noise of c: d c / d p = (sb·S - ss·B) / det at the ring-mean background
+        sbb = float(bg_all @ sc)
+        M = (sbb * sc - ss * bg_all) / max(ss * float(bg_all @ bg_all) - sbb**2, 1e-6)
         sig_w = float(np.sqrt(((M * sig_ch) ** 2).sum()))
-        vv, uu = np.mgrid[y0:y1, x0:x1]
-        wsum = float(wgt.sum())
-        cu = float((wgt * uu).sum() / wsum)
-        cv_ = float((wgt * vv).sum() / wsum)
-        edge_band = (wgt > 0) & (inner == 0)
-        var_n = float(
-            (((uu - cu) ** 2 + (vv - cv_) ** 2)[edge_band]).sum() * 0.5 * sig_w**2 / wsum**2
-        )
+        # coverage-weighted pixel centroid: interior from moments, band explicitly
+        mo = cv2.moments(inner, binaryImage=True)
+        wsum = mo["m00"] + float(wb.sum())
+        if wsum <= 0:
+            self.stats.rejected_small += 1
+            return []
+        cu = (mo["m10"] + float(wb @ bu)) / wsum + x0
+        cv_ = (mo["m01"] + float(wb @ bv)) / wsum + y0
+        du, dv = bu + x0 - cu, bv + y0 - cv_
+        var_n = float(((du * du + dv * dv) * (wb > 0)).sum()) * 0.5 * sig_w**2 / wsum**2
         diam = 2.0 * math.sqrt(wsum / math.pi)
         floor = self.cfg.sigma_floor_px + self.cfg.sigma_floor_frac * diam
         sigma = math.sqrt(var_n + floor**2)
         edge_cut = x == 0 or y == 0 or x + w == W or y + h == H
         common = dict(area_px=wsum, bbox=bbox, diameter_px=diam)
+        blob01 = (blob > 0).astype(np.uint8)
 
+        small = area < self.cfg.small_area_px
         if edge_cut:
-            d = self._fit_boundary(blob, (x0, y0), (W, H), None)
+            if not small and self._shape(cnt, None, area)[1] < self.cfg.min_solidity:
+                return self._merged(blob01, (x0, y0), (W, H), sigma)
+            d = self._fit_boundary(blob01, (x0, y0), (W, H), None)
             if d is None:
                 self.stats.rejected_edge += 1
                 return []
@@ -312,34 +363,20 @@ class RedSphereDetector:
                 )
             ]
 
-        elong, solid = self._shape(blob, wgt, uu, vv, (x0, y0))
-        small = area < self.cfg.small_area_px
-        lim = self.cfg.max_elongation_small if small else self.cfg.max_elongation
-        if elong > lim or (not small and solid < self.cfg.min_solidity):
-            parts = self._split(blob, (x0, y0), (W, H))
-            if not parts:
-                self.stats.rejected_shape += 1
-                return []
-            self.stats.merged_split += 1
-            return [
-                Detection(
-                    u,
-                    v,
-                    math.hypot(sigma, s_fit),
-                    area_px=a,
-                    bbox=bb,
-                    diameter_px=dm,
-                    centroid_u_px=cu_p,
-                    centroid_v_px=cv_p,
-                    angular_radius_rad=math.nan,
-                    edge_cut=False,
-                    merged=True,
-                    method=method,
-                )
-                for (u, v, s_fit, method, a, bb, dm, cu_p, cv_p) in parts
-            ]
-
-        if self._rays is None:
+        c_hat = None
+        if self._rays is not None:
+            s4 = np.asarray(cv2.mean(self._omray[y0:y1, x0:x1], inner)) * n_inner
+            s4 = s4 + wb @ self._omray[bv + y0, bu + x0].astype(np.float64)
+            c_hat = s4[:3] / np.linalg.norm(s4[:3])
+            omega = float(s4[3])
+        if not small or self._rays is None:
+            elong, solid = self._shape(cnt, c_hat, area)
+            lim = self.cfg.max_elongation if c_hat is not None else self.cfg.max_elongation_pix
+            if small:
+                lim = max(lim, self.cfg.max_elongation_small)
+            if elong > lim or (not small and solid < self.cfg.min_solidity):
+                return self._merged(blob01, (x0, y0), (W, H), sigma)
+        if c_hat is None:
             return [
                 Detection(
                     cu,
@@ -354,12 +391,7 @@ class RedSphereDetector:
                     **common,
                 )
             ]
-        rays = self._rays[y0:y1, x0:x1]
-        wo = wgt * self._omega[y0:y1, x0:x1]
-        mvec = (rays * wo[..., None]).reshape(-1, 3).sum(axis=0)
-        c_hat = mvec / np.linalg.norm(mvec)
         uv = self.camera.project(c_hat[None, :])[0]  # type: ignore[union-attr]
-        omega = float(wo.sum())
         alpha = math.acos(max(-1.0, 1.0 - omega / (2.0 * math.pi)))
         return [
             Detection(
@@ -376,33 +408,55 @@ class RedSphereDetector:
             )
         ]
 
-    def _shape(self, blob, wgt, uu, vv, org) -> tuple[float, float]:
-        """(elongation, solidity) of a blob: elongation in ray space with a camera, else of
-        the pixel second moments corrected for the expected off-axis stretch."""
-        sel = wgt > 0
-        if self._rays is not None:
-            x0, y0 = org
-            hh, ww = blob.shape
-            r = self._rays[y0 : y0 + hh, x0 : x0 + ww][sel]
-            wv = wgt[sel] * self._omega[y0 : y0 + hh, x0 : x0 + ww][sel]
-            c = (r * wv[:, None]).sum(axis=0)
-            c /= np.linalg.norm(c)
-            a = np.cross(c, [0.0, 0.0, 1.0] if abs(c[2]) < 0.9 else [0.0, 1.0, 0.0])
+    def _merged(self, blob01, org, size, sigma) -> list[Detection]:
+        """Detections for a blob of touching spheres, or [] (counted) if it cannot be split."""
+        parts = self._split(blob01, org, size)
+        if not parts:
+            self.stats.rejected_shape += 1
+            return []
+        self.stats.merged_split += 1
+        W, H = size
+        return [
+            Detection(
+                u,
+                v,
+                math.hypot(sigma, s_fit),
+                area_px=a,
+                bbox=bb,
+                diameter_px=dm,
+                centroid_u_px=cu_p,
+                centroid_v_px=cv_p,
+                angular_radius_rad=math.nan,
+                edge_cut=bb[0] == 0 or bb[1] == 0 or bb[0] + bb[2] == W or bb[1] + bb[3] == H,
+                merged=True,
+                method=method,
+            )
+            for (u, v, s_fit, method, a, bb, dm, cu_p, cv_p) in parts
+        ]
+
+    def _shape(
+        self, cnt: np.ndarray, c_hat: np.ndarray | None, area_px: int
+    ) -> tuple[float, float]:
+        """(elongation, solidity) of a blob from its outer contour. With a camera the contour
+        is mapped to rays and measured in the tangent plane at the centre direction, where a
+        sphere's outline is a circle whatever its off-axis angle; without one, in pixels."""
+        pts = cnt.reshape(-1, 2)
+        if c_hat is not None:
+            r = self._rays[pts[:, 1], pts[:, 0]]  # type: ignore[index]
+            a = np.cross(c_hat, [0.0, 0.0, 1.0] if abs(c_hat[2]) < 0.9 else [0.0, 1.0, 0.0])
             a /= np.linalg.norm(a)
-            b = np.cross(c, a)
-            p = np.stack([r @ a, r @ b], axis=1)
+            b = np.cross(c_hat, a)
+            q = np.stack([r @ a, r @ b], axis=1)
         else:
-            p = np.stack([uu[sel], vv[sel]], axis=1).astype(float)
-            wv = wgt[sel]
-        mu = (p * wv[:, None]).sum(axis=0) / wv.sum()
-        q = p - mu
-        cov = (q * wv[:, None]).T @ q / wv.sum()
-        ev = np.linalg.eigvalsh(cov)
+            q = pts.astype(float)
+        q = q - q.mean(axis=0)
+        ev = np.linalg.eigvalsh(q.T @ q / len(q))
         elong = math.sqrt(ev[1] / max(ev[0], 1e-18))
-        cnts, _ = cv2.findContours(blob, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
-        hull = cv2.convexHull(np.vstack(cnts))
-        ha = cv2.contourArea(hull)
-        solid = float(blob.sum()) / max(ha + 0.5 * cv2.arcLength(hull, True) + 1.0, 1.0)
+        # solidity in pixel counts: a digitised convex shape covers about its hull polygon's
+        # area plus half its perimeter plus one pixel (the polygon runs through pixel centres)
+        hull = cv2.convexHull(cnt)
+        hull_px = cv2.contourArea(hull) + 0.5 * cv2.arcLength(hull, True) + 1.0
+        solid = area_px / hull_px
         return elong, solid
 
     def _boundary_points(self, part: np.ndarray, exclude: np.ndarray, org, size) -> np.ndarray:
@@ -498,7 +552,7 @@ class RedSphereDetector:
         if dmax < 2.0:
             return []
         mx = cv2.dilate(dt, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5)))
-        pk = ((dt >= mx - 1e-4) & (dt >= 0.5 * dmax) & (dt >= 2.0)).astype(np.uint8)
+        pk = ((dt >= mx - 1e-4) & (dt >= 2.0)).astype(np.uint8)
         n, lab = cv2.connectedComponents(pk, connectivity=8)
         peaks = []
         for i in range(1, n):

@@ -1,0 +1,192 @@
+"""``visavoid bench detect``: JPEG decode and detect time per frame; detector accuracy.
+
+Timing (one core, ``cv2.setNumThreads(1)``): median ms per 640x480 frame to decode the JPEG
+(quality ``--jpeg-quality``) and to run :class:`visavoid.detector.RedSphereDetector` with the
+camera model.
+
+Frames: by default drawn here with OpenCV (sky/ground at a random horizon, 1-5 anti-aliased
+red disks 4-120 px across, Gaussian noise) -- good for timing only. With ``--frames DIR``
+(written by ``visavoid-sim bench render --write-set DIR`` or ``visavoid-sim render``, whose
+``truth.json`` carries the true projected centres; the companion never imports the
+simulator) the same timing runs on those frames and the accuracy is reported against the
+truth, on the lossless frames and after the JPEG round trip: error of the estimated centre
+and of the plain silhouette centroid (the bias the estimator removes), by range and by
+off-axis angle, plus missed and false detections.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import math
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from visavoid.camera import CameraModel
+from visavoid.detector import RedSphereDetector
+
+M_PER_FT = 0.3048
+RANGE_BINS_FT = (20, 50, 100, 200, 500, 1000, 2000, 10000)
+OFFAXIS_BINS_DEG = (0, 10, 20, 30, 45)
+
+
+def synthetic_frames(rng: np.random.Generator, n: int, w: int = 640, h: int = 480):
+    """n seeded (H, W, 3) uint8 frames for timing: sky/ground, 1-5 red disks, noise 2 DN."""
+    out = []
+    for _ in range(n):
+        img = np.empty((h, w, 3), np.uint8)
+        hz = int(rng.integers(h // 4, 3 * h // 4))
+        img[:hz] = (228, 190, 150)
+        img[hz:] = (70, 110, 100)
+        for _ in range(int(rng.integers(1, 6))):
+            r = math.exp(rng.uniform(math.log(2), math.log(60)))
+            c = (int(rng.uniform(0, w) * 16), int(rng.uniform(0, h) * 16))
+            cv2.circle(img, c, int(r * 16), (30, 30, 220), -1, cv2.LINE_AA, 4)
+        noise = rng.normal(0, 2.0, img.shape)
+        out.append(np.clip(img + noise, 0, 255).astype(np.uint8))
+    return out
+
+
+def _match(dets, spheres):
+    pairs = sorted(
+        (math.hypot(d.u_px - s["u_px"], d.v_px - s["v_px"]), i, j)
+        for i, s in enumerate(spheres)
+        for j, d in enumerate(dets)
+    )
+    ut, ud, out = set(), set(), []
+    for e, i, j in pairs:
+        if i not in ut and j not in ud and e < max(3.0, 3 * dets[j].sigma_px):
+            ut.add(i)
+            ud.add(j)
+            out.append((spheres[i], dets[j], e))
+    return out
+
+
+def _table(title, rows, key, bins, unit):
+    print(f"  {title}")
+    print(f"    {unit:>12s}    n   median  p95 px  | centroid median  p95 px")
+    v = np.array([key(r) for r in rows])
+    e = np.array([r[1] for r in rows])
+    c = np.array([r[2] for r in rows])
+    for lo, hi in itertools.pairwise(bins):
+        s = (v >= lo) & (v < hi)
+        if s.sum() == 0:
+            continue
+        print(
+            f"    {lo:5g}-{hi:<6g} {s.sum():5d}  {np.median(e[s]):6.3f}"
+            f"  {np.percentile(e[s], 95):6.3f}  |      {np.median(c[s]):6.3f}"
+            f"  {np.percentile(c[s], 95):6.3f}"
+        )
+
+
+def accuracy(frames_dir: Path, det: RedSphereDetector, jpeg_quality: int | None) -> dict:
+    """Detector vs truth.json in ``frames_dir`` (optionally through a JPEG round trip)."""
+    doc = json.loads((frames_dir / "truth.json").read_text())
+    f = det.camera.fx if det.camera is not None else 1.0  # type: ignore[attr-defined]
+    rows, missed, false, cut_found, cut_total = [], 0, 0, 0, 0
+    for fr in doc["frames"]:
+        img = cv2.imread(str(frames_dir / fr["image"]), cv2.IMREAD_COLOR)
+        if jpeg_quality is not None:
+            _, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
+            img = cv2.imdecode(buf, cv2.IMREAD_COLOR)
+        drawn = [s for s in fr["spheres"] if s["kind"] == "obstacle" and s["drawn"]]
+        dets = det.detect(img)
+        m = _match(dets, drawn)
+        false += len(dets) - len(m)
+        hit = {id(s) for s, _, _ in m}
+        missed += sum(1 for s in drawn if not s["edge_cut"] and id(s) not in hit)
+        cut_total += sum(1 for s in drawn if s["edge_cut"])
+        cut_found += sum(1 for s in drawn if s["edge_cut"] and id(s) in hit)
+        for s, d, e in m:
+            if s["edge_cut"] or 2 * s["angular_radius_rad"] * f < 3.0:
+                continue
+            ce = math.hypot(d.centroid_u_px - s["u_px"], d.centroid_v_px - s["v_px"])
+            rows.append((s, e, ce, d.sigma_px))
+    return {
+        "rows": rows,
+        "missed": missed,
+        "false": false,
+        "cut_found": cut_found,
+        "cut_total": cut_total,
+        "frames": len(doc["frames"]),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point; prints the figures; returns the exit code."""
+    ap = argparse.ArgumentParser(prog="visavoid bench detect", description=__doc__.split("\n")[0])
+    ap.add_argument("--frames", type=Path, default=None, metavar="DIR")
+    ap.add_argument("--calibration", type=Path, default=None)
+    ap.add_argument("--n", type=int, default=200, help="synthetic frames (default 200)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--jpeg-quality", type=int, default=90)
+    a = ap.parse_args(argv)
+    cv2.setNumThreads(1)
+    doc = None
+    if a.frames is not None:
+        doc = json.loads((a.frames / "truth.json").read_text())
+    cal = a.calibration or (Path(doc["calibration"]) if doc and "calibration" in doc else None)
+    cam = CameraModel.from_file(cal) if cal else CameraModel.from_hfov(640, 480, 60.0)
+    det = RedSphereDetector(cam)
+    if doc is not None:
+        imgs = [cv2.imread(str(a.frames / fr["image"]), cv2.IMREAD_COLOR) for fr in doc["frames"]]
+        what = f"{len(imgs)} frames from {a.frames}"
+    else:
+        imgs = synthetic_frames(np.random.default_rng(a.seed), a.n, cam.width_px, cam.height_px)
+        what = f"{len(imgs)} synthetic frames (1-5 disks, noise 2 DN)"
+    bufs = [cv2.imencode(".jpg", im, [cv2.IMWRITE_JPEG_QUALITY, a.jpeg_quality])[1] for im in imgs]
+    t_dec, t_det, n_det = [], [], []
+    for k, b in enumerate([bufs[0], *bufs]):
+        t0 = time.perf_counter()
+        im = cv2.imdecode(b, cv2.IMREAD_COLOR)
+        t1 = time.perf_counter()
+        d = det.detect(im)
+        t2 = time.perf_counter()
+        if k:
+            t_dec.append(t1 - t0)
+            t_det.append(t2 - t1)
+            n_det.append(len(d))
+    ms = lambda xs: 1e3 * float(np.median(xs))  # noqa: E731
+    tot = [x + y for x, y in zip(t_dec, t_det, strict=True)]
+    print(f"visavoid bench detect: {what}, {cam.width_px}x{cam.height_px}, one core")
+    print(f"  decode JPEG q{a.jpeg_quality} median {ms(t_dec):6.3f} ms")
+    print(
+        f"  detect          median {ms(t_det):6.3f} ms   p90 {1e3 * np.percentile(t_det, 90):6.3f}"
+        f" ms   ({np.mean(n_det):.1f} detections/frame)"
+    )
+    print(f"  decode+detect   median {ms(tot):6.3f} ms   (target <= 1.5 ms)")
+    if doc is None:
+        return 0
+    for label, q in (("lossless frames", None), (f"after JPEG q{a.jpeg_quality}", a.jpeg_quality)):
+        acc = accuracy(a.frames, RedSphereDetector(cam), q)
+        rows = acc["rows"]
+        if not rows:
+            print(f"  {label}: no uncut spheres >= 3 px to score")
+            continue
+        e = np.array([r[1] for r in rows])
+        c = np.array([r[2] for r in rows])
+        sg = np.array([r[3] for r in rows])
+        print(
+            f"  accuracy, {label}: {len(rows)} uncut spheres >= 3 px in {acc['frames']} frames:"
+            f" median {np.median(e):.3f} px, p95 {np.percentile(e, 95):.3f} px, max {e.max():.3f}"
+            f" px (targets 0.5 / 2); plain centroid median {np.median(c):.3f}, p95"
+            f" {np.percentile(c, 95):.3f} px"
+        )
+        print(
+            f"    missed {acc['missed']}, false {acc['false']}; edge-cut spheres reported"
+            f" {acc['cut_found']}/{acc['cut_total']}; error within 3 sigma:"
+            f" {np.mean(e < 3 * sg) * 100:.1f}%"
+        )
+        _table(
+            "by range (ft)", rows, lambda r: r[0]["range_m"] / M_PER_FT, RANGE_BINS_FT, "range ft"
+        )
+        _table("by off-axis angle", rows, lambda r: r[0]["off_axis_deg"], OFFAXIS_BINS_DEG, "deg")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
