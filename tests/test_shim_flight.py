@@ -69,8 +69,9 @@ def _fly(tmp_path, kind: str, accel, v_start):
             moved = np.linalg.norm(0.5 * a * T * T)
             # telemetry the client read shows the same flight
             lp = decode_state(client.last["LOCAL_POSITION_NED"])
-            tr = sv.truth_at(lp.time_boot_ms / 1000.0)
-            assert np.allclose(lp.position_ned_m, tr.position_ned_m, atol=0.05)
+            (tr,) = [t for t in sv.truths if int(t.time_s * 1000) == lp.time_boot_ms]
+            assert np.allclose(lp.position_ned_m, tr.position_ned_m, atol=1e-3)
+            assert np.allclose(lp.velocity_ned_m_s, tr.velocity_ned_m_s, atol=1e-4)
             return err, moved
     finally:
         client.close()
