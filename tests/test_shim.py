@@ -309,3 +309,50 @@ def test_state_messages_carry_the_truth_in_px4_frames(tmp_path, client):
         assert north_m == pytest.approx(tr.position_ned_m[0], abs=0.05)
         home = client.cmd.command_long(px4.MAV_CMD_GET_HOME_POSITION)
         assert home.result == px4.MAV_RESULT_ACCEPTED
+
+
+MAVUTIL_CLIENT = r"""
+import os, sys, time
+os.environ["MAVLINK20"] = "1"
+from pymavlink import mavutil
+m = mavutil.mavlink_connection("udpin:127.0.0.1:%s" % sys.argv[1], dialect="common",
+                               source_system=255)
+hb = m.wait_heartbeat(timeout=5)
+print("HB", hb.autopilot, hb.type, m.flightmode, bool(m.motors_armed()))
+m.mav.command_long_send(1, 1, 176, 0, 1, 4, 3, 0, 0, 0, 0)  # DO_SET_MODE AUTO.LOITER
+ack = m.recv_match(type="COMMAND_ACK", blocking=True, timeout=3)
+print("ACK", ack.command, ack.result)
+end = time.time() + 3
+while time.time() < end:
+    hb = m.recv_match(type="HEARTBEAT", blocking=True, timeout=1)
+    if hb is not None and m.flightmode != "POSCTL":
+        break
+print("MODE", m.flightmode)
+"""
+
+
+def test_stock_pymavlink_mavutil_decodes_the_px4_modes(tmp_path):
+    """pymavlink's own PX4 mode decoder (mavutil.flightmode) reads what the shim sends."""
+    import subprocess
+    import sys
+
+    port_holder = Client()
+    port = port_holder.address[1]
+    port_holder.close()
+
+    class _At:
+        address = ("127.0.0.1", port)
+
+    path = write_scenario(tmp_path)
+    with ServedVehicle(path, _At()):
+        res = subprocess.run(
+            [sys.executable, "-c", MAVUTIL_CLIENT, str(port)],
+            capture_output=True,
+            text=True,
+            timeout=20,
+        )
+    assert res.returncode == 0, res.stderr
+    lines = res.stdout.splitlines()
+    assert "HB 12 4 POSCTL True" in lines, res.stdout
+    assert "ACK 176 0" in lines
+    assert "MODE LOITER" in lines
