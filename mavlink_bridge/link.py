@@ -293,13 +293,19 @@ class MavUdp:
 
     def recv_datagram(self) -> tuple[bytes, tuple[str, int]] | None:
         """One pending datagram (non-blocking) or None."""
-        try:
-            return self.sock.recvfrom(MAX_DATAGRAM)
-        except (BlockingIOError, InterruptedError):
-            return None
-        except OSError:
-            # e.g. ECONNREFUSED reported for an earlier send on Linux
-            return None
+        for _ in range(8):
+            try:
+                return self.sock.recvfrom(MAX_DATAGRAM)
+            except (BlockingIOError, InterruptedError):
+                return None
+            except ConnectionRefusedError:
+                # Linux reports ICMP port-unreachable for an earlier send here; the
+                # error is cleared by reporting it, so read on
+                self.stats.send_errors += 1
+                continue
+            except OSError:
+                return None
+        return None
 
     def poll(self) -> list:
         """All messages from the datagrams pending now (non-blocking)."""

@@ -22,8 +22,13 @@ every frame's capture time is on it.
   arrived, or ``lockstep_timeout_s`` of wall time has passed (a logged, counted
   lockstep stall). Between frames it runs as fast as it can.
 
+With ``--no-camera`` no frames are rendered or sent, but in lockstep the frame
+schedule still paces the waits (a companion that stamps its setpoints with the
+telemetry's time_boot_ms keeps the sim going).
+
 A setpoint takes effect ``latency_s`` of sim time after its stamp (scenario
-``sim.latency_s``, ``--latency-s`` overrides). Ctrl-C / SIGTERM stop cleanly.
+``sim.latency_s``, ``--latency-s`` overrides). Ctrl-C / SIGTERM stop cleanly (exit
+0, a summary line on stdout); an error inside the simulation stops it with exit 1.
 """
 
 from __future__ import annotations
@@ -471,14 +476,18 @@ def main(argv: list[str] | None = None) -> int:
         server.stop()
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    rc = 0
     try:
         server.run()
+    except Exception as e:  # e.g. the FDM diverged: say so, close cleanly, exit 1
+        print(f"visavoid-sim serve: stopped: {type(e).__name__}: {e}", file=sys.stderr)
+        rc = 1
     finally:
         for s, h in old.items():
             signal.signal(s, h)
         server.close()
     print(server.summary(), flush=True)
-    return 0
+    return rc
 
 
 if __name__ == "__main__":

@@ -211,3 +211,34 @@ def test_serve_bad_signing_key_file_fails_clearly(tmp_path, capsys):
     key.write_text("not a key")
     assert serve_main(["paper", "--signing-key", str(key), "--no-camera"]) == 2
     assert "signing key" in capsys.readouterr().err
+
+
+def test_serve_reports_a_failing_simulation_and_exits_1(tmp_path, monkeypatch, capsys):
+    """A vehicle that fails mid-flight (e.g. a diverged FDM) stops serve with a clear
+    message and exit code 1, links closed, summary printed."""
+    import sim.vehicles
+
+    real = sim.vehicles.make_vehicle
+
+    class Failing:
+        def __init__(self, v):
+            self.v, self.n = v, 0
+            self.physics_hz = v.physics_hz
+
+        def __getattr__(self, name):
+            return getattr(self.v, name)
+
+        def step(self):
+            self.n += 1
+            if self.n > 30:
+                raise FloatingPointError("state went non-finite")
+            return self.v.step()
+
+    monkeypatch.setattr(sim.vehicles, "make_vehicle", lambda sc: Failing(real(sc)))
+    path = write_scenario(tmp_path)
+    args = [str(path), "--realtime", "--speed", "10", "--offboard-port", "0"]
+    args += ["--offboard-to", "127.0.0.1:9", "--no-gcs", "--no-camera"]
+    assert serve_main(args) == 1
+    cap = capsys.readouterr()
+    assert "stopped: FloatingPointError: state went non-finite" in cap.err
+    assert "serve done:" in cap.out and "30 steps" in cap.out
