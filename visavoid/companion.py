@@ -135,6 +135,7 @@ class _Det:
     u_px: float
     v_px: float
     sigma_px: float
+    area_px: float = math.nan
 
 
 @dataclass(frozen=True)
@@ -503,6 +504,10 @@ class Companion:
         except Exception as e:  # a detector fault must not stop the flight
             self._event("detector_error", f"{type(e).__name__}: {e}")
             return out
+        # largest blob first: tracks born in the same frame take the mission's range
+        # guesses (r0, in creation order) nearest-looking first, as when obstacles come
+        # into view one after another (the paper's 300 ft, then 800 ft)
+        dets = sorted(dets, key=lambda d: -float(getattr(d, "area_px", 0.0) or 0.0))
         for d in dets:
             u, v = float(d.u_px), float(d.v_px)
             # a centre fitted to a sphere cut by the border may fall outside the image:
@@ -845,7 +850,7 @@ def main(argv: list[str] | None = None) -> int:
         # models shading/JPEG/motion errors the detector cannot see in one image
         out = []
         for d in detector.detect(image_bgr):
-            out.append(_Det(d.u_px, d.v_px, max(float(d.sigma_px), floor)))
+            out.append(_Det(d.u_px, d.v_px, max(float(d.sigma_px), floor), float(d.area_px)))
         return out
 
     log = CompanionLog(args.log) if args.log else None

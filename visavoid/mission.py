@@ -26,8 +26,9 @@ Schema (see ``sim/scenarios/missions/paper.toml`` for the paper's mission)::
     margin_ft = 0.0                   # added to d by the avoider
     time_to_go_threshold_s = 4.0      # T of eq. (22)
     ztest_threshold = 3.0
-    r0_ft = [300.0, 800.0]            # range guess per new track, creation order;
-                                      # the last one repeats
+    r0_ft = [300.0, 800.0]            # range guess per new track, creation order
+                                      # (the last one repeats); tracks born in one
+                                      # frame are created largest blob first
     sigma_r_ft = 50.0                 # initial range sigma
     sigma_px = 2.0                    # measurement noise, pixels
     sigma_process_m = 0.03            # process noise sigma_X, m per sqrt(s)
