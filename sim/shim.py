@@ -38,6 +38,10 @@ What it does, following PX4 (DESIGN.md "MAVLink interface"):
   sends its own requests at 10 Hz as PX4 does.
 * Streams per link at PX4's onboard rates (sim time); SET_MESSAGE_INTERVAL changes
   them per link.
+* Parameters (PARAM_REQUEST_LIST / _READ / PARAM_SET): COM_OF_LOSS_T, COM_OBL_RC_ACT
+  (0 Position, 4 Land, 5 Hold), MIS_TAKEOFF_ALT settable; MAV_SYS_ID, MAV_TYPE
+  read-only. Integer values travel as floats (C-cast encoding; the shim does not
+  claim PARAM_ENCODE_BYTEWISE).
 
 The shim does no I/O scheduling of its own: the serve loop calls
 :meth:`AutopilotShim.handle` for each received message, :meth:`before_step` and
@@ -128,6 +132,13 @@ CAPABILITIES = (
 )
 FLIGHT_SW_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 255  # "PX4 v1.15.0 official"
 LOSS_ACTIONS = {"hold": px4.AUTO_LOITER, "posctl": px4.POSCTL, "land": px4.AUTO_LAND}
+# COM_OBL_RC_ACT values PX4 defines that the shim can fly (1 Altitude, 2 Manual and
+# 3 Return are PX4 options too; without RC/mission they are not offered here)
+OBL_RC_ACT = {"posctl": 0, "land": 4, "hold": 5}
+OBL_ACTIONS = {v: LOSS_ACTIONS[k] for k, v in OBL_RC_ACT.items()}
+MAV_PARAM_TYPE_INT32 = 6
+MAV_PARAM_TYPE_REAL32 = 9
+PARAM_REAL = ("COM_OF_LOSS_T", "MIS_TAKEOFF_ALT")
 HOLD_MODES = (px4.AUTO_LOITER, px4.POSCTL)
 REFUSED_MODES = (
     px4.MANUAL,
@@ -249,6 +260,14 @@ class AutopilotShim:
         self.armed = bool(airborne_start)
         self.mode: px4.Px4Mode = px4.POSCTL if airborne_start else px4.AUTO_LOITER
         self.failsafe = False
+        # PX4 parameters a client may read (PARAM_REQUEST_*) and set (PARAM_SET)
+        self.params: dict[str, float] = {
+            "COM_OF_LOSS_T": float(config.com_of_loss_t_s),
+            "COM_OBL_RC_ACT": float(OBL_RC_ACT[config.loss_action]),
+            "MIS_TAKEOFF_ALT": float(config.takeoff_alt_m),
+            "MAV_SYS_ID": float(config.system_id),
+            "MAV_TYPE": float(config.mav_type),
+        }
         self.mode_log: list[tuple[float, px4.Px4Mode]] = []  # (sim time, mode entered)
         self._truth: VehicleTruth = vehicle.truth()
         self.now_s = self._truth.time_s
@@ -316,7 +335,7 @@ class AutopilotShim:
     # ---- state machine -----------------------------------------------------------
     def offboard_signal_fresh(self) -> bool:
         """The newest valid setpoint is younger than COM_OF_LOSS_T (sim time)."""
-        return self.now_s - self.last_sp_rx_s <= self.cfg.com_of_loss_t_s
+        return self.now_s - self.last_sp_rx_s <= self.params["COM_OF_LOSS_T"]
 
     def _enter(self, mode: px4.Px4Mode) -> None:
         if mode == self.mode:
@@ -392,7 +411,7 @@ class AutopilotShim:
             self.statustext(px4.MAV_SEVERITY_CRITICAL, "Takeoff denied: already flying")
             return px4.MAV_RESULT_TEMPORARILY_REJECTED
         rel = (
-            self.cfg.takeoff_alt_m
+            self.params["MIS_TAKEOFF_ALT"]
             if not math.isfinite(altitude_amsl_m)
             else altitude_amsl_m - self.cfg.home.alt_m
         )
@@ -438,11 +457,67 @@ class AutopilotShim:
                     self.request_mode(px4.mode_from_pair(main, sub))
                 except px4.ModeError:
                     pass
+        elif t in ("PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET"):
+            if msg.target_system in (0, self.cfg.system_id):
+                self._on_param(link, msg)
         elif t == "TIMESYNC":
             reply = timesync_reply(msg, self.now_ns())
             if reply is not None:
                 self.counters.timesync_answered += 1
                 self._send(link, reply)
+
+    # ---- parameters ------------------------------------------------------------------
+    def _param_value(self, name: str):
+        names = list(self.params)
+        ptype = MAV_PARAM_TYPE_REAL32 if name in PARAM_REAL else MAV_PARAM_TYPE_INT32
+        return mavlink2.MAVLink_param_value_message(
+            name.encode(), self.params[name], ptype, len(names), names.index(name)
+        )
+
+    def _on_param(self, link: str, msg) -> None:
+        t = msg.get_type()
+        if t == "PARAM_REQUEST_LIST":
+            for name in self.params:
+                self._send(link, self._param_value(name))
+            return
+        pid = (
+            msg.param_id.decode("ascii", "replace")
+            if isinstance(msg.param_id, bytes)
+            else msg.param_id
+        )
+        pid = pid.rstrip("\x00")
+        if t == "PARAM_REQUEST_READ":
+            names = list(self.params)
+            if pid in self.params:
+                self._send(link, self._param_value(pid))
+            elif pid == "" and 0 <= msg.param_index < len(names):
+                self._send(link, self._param_value(names[msg.param_index]))
+            return
+        # PARAM_SET: answered with PARAM_VALUE (the new value, or the old one if refused)
+        if pid not in self.params:
+            self.statustext(px4.MAV_SEVERITY_WARNING, f"Unknown parameter {pid[:16]}", True)
+            return
+        err = self._check_param(pid, float(msg.param_value))
+        if err is None:
+            self.params[pid] = float(msg.param_value)
+            self.log(f"t={self.now_s:.3f}s param {pid} = {self.params[pid]:g}")
+        else:
+            self.statustext(px4.MAV_SEVERITY_WARNING, f"{pid}: {err}", True)
+        self._send(link, self._param_value(pid))
+
+    @staticmethod
+    def _check_param(name: str, v: float) -> str | None:
+        if not math.isfinite(v):
+            return "not finite"
+        if name == "COM_OF_LOSS_T" and not 0.05 <= v <= 60.0:
+            return "must be within 0.05..60 s"
+        if name == "COM_OBL_RC_ACT" and v not in OBL_ACTIONS:
+            return f"supported: {sorted(OBL_ACTIONS)}"
+        if name == "MIS_TAKEOFF_ALT" and not 0.5 <= v <= 1000.0:
+            return "must be within 0.5..1000 m"
+        if name in ("MAV_SYS_ID", "MAV_TYPE"):
+            return "read-only here"
+        return None
 
     def now_ns(self) -> int:
         """Sim time since boot, ns."""
@@ -605,7 +680,7 @@ class AutopilotShim:
         self._truth = truth
         self.now_s = truth.time_s
         if self.mode == px4.OFFBOARD and not self.offboard_signal_fresh():
-            action = LOSS_ACTIONS[self.cfg.loss_action]
+            action = OBL_ACTIONS[int(self.params["COM_OBL_RC_ACT"])]
             self.counters.offboard_losses += 1
             self.statustext(
                 px4.MAV_SEVERITY_CRITICAL,

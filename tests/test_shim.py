@@ -356,3 +356,38 @@ def test_stock_pymavlink_mavutil_decodes_the_px4_modes(tmp_path):
     assert "HB 12 4 POSCTL True" in lines, res.stdout
     assert "ACK 176 0" in lines
     assert "MODE LOITER" in lines
+
+
+def _param_set(client: Client, name: str, value: float, ptype: int):
+    client.link.send(mavlink2.MAVLink_param_set_message(1, 1, name.encode(), value, ptype))
+    return client.wait_for(lambda m: m.get_type() == "PARAM_VALUE" and m.param_id == name, 1.0)
+
+
+def test_params_loss_timeout_and_action_settable_like_px4(tmp_path, client):
+    path = write_scenario(tmp_path)
+    with ServedVehicle(path, client) as sv:
+        _hb(client)
+        client.link.send(mavlink2.MAVLink_param_request_list_message(1, 1))
+        client.pump(0.3)
+        names = {m.param_id: m.param_value for _, m in client.log if m.get_type() == "PARAM_VALUE"}
+        assert names["COM_OF_LOSS_T"] == 1.0 and names["COM_OBL_RC_ACT"] == 5.0
+        assert {"MIS_TAKEOFF_ALT", "MAV_SYS_ID", "MAV_TYPE"} <= set(names)
+        pv = _param_set(client, "COM_OF_LOSS_T", 0.5, 9)
+        assert pv is not None and pv.param_value == 0.5
+        pv = _param_set(client, "COM_OBL_RC_ACT", 4, 6)  # loss action: Land
+        assert pv is not None and pv.param_value == 4.0
+        before = dict(sv.shim.params)
+        for bad, val in (("COM_OF_LOSS_T", math.nan), ("COM_OBL_RC_ACT", 2), ("MAV_SYS_ID", 7)):
+            pv = _param_set(client, bad, val, 9)  # refused: the unchanged value comes back
+            assert pv is not None and pv.param_value == before[bad], bad
+        texts = [m.text for _, m in client.log if m.get_type() == "STATUSTEXT"]
+        assert any("COM_OBL_RC_ACT" in t for t in texts)
+        assert sv.shim.params["COM_OF_LOSS_T"] == 0.5 and sv.shim.params["MAV_SYS_ID"] == 1
+        _enter_offboard(client)
+        t_last = _stream(client, VEL_SP, 0.3)
+        hb = client.wait_for(
+            lambda m: m.get_type() == "HEARTBEAT" and m.custom_mode == px4.AUTO_LAND.custom_mode,
+            2.0,
+        )
+        assert hb is not None, "loss action Land not taken"
+        assert 0.4 <= time.monotonic() - t_last <= 0.5 + 0.2
