@@ -161,6 +161,7 @@ class DetectorStats:
 
 _K3 = cv2.getStructuringElement(cv2.MORPH_RECT, (3, 3))
 _K3X = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
+_C3 = np.arange(3)
 
 
 class RedSphereDetector:
@@ -276,8 +277,11 @@ class RedSphereDetector:
         # S: interior mean (the reddest blob pixel for tiny blobs). Interior pixels count 1,
         # so c is only needed in the band between interior and one pixel outside the blob.
         if n_ring:
-            mean, std = cv2.meanStdDev(roi, mask=ring)
+            rz = cv2.findNonZero(ring).reshape(-1, 2)
+            rc8 = roi[rz[:, 1], rz[:, 0]]
+            mean, std = cv2.meanStdDev(rc8.reshape(-1, 1, 3))
             bg_all, sig_ch = mean.ravel(), std.ravel()
+            rc = rc8.astype(np.float64)
         else:
             bg_all, sig_ch = np.asarray(cv2.mean(roi)[:3]), np.zeros(3)
         if n_inner >= 3:
@@ -296,20 +300,15 @@ class RedSphereDetector:
         if n_ring:
             # local background: mean ring colour in 16 angular sectors around the blob
             # centre (cost ~ perimeter, and a horizon behind the sphere is followed)
-            rz = cv2.findNonZero(ring).reshape(-1, 2)
-            c0u, c0v = x + w / 2 - x0, y + h / 2 - y0
-            nsec = 16
-            sec_r = (
-                (np.arctan2(rz[:, 1] - c0v, rz[:, 0] - c0u) + math.pi) * (nsec / (2 * math.pi))
-            ).astype(np.intp) % nsec
-            cnt_s = np.bincount(sec_r, minlength=nsec).astype(float)
-            rc = roi[rz[:, 1], rz[:, 0]].astype(np.float64)
-            sums = np.stack([np.bincount(sec_r, rc[:, k], nsec) for k in range(3)], axis=1)
-            sec_mean = np.where(cnt_s[:, None] > 0, sums / np.maximum(cnt_s, 1)[:, None], bg_all)
-            sec_b = ((np.arctan2(bv - c0v, bu - c0u) + math.pi) * (nsec / (2 * math.pi))).astype(
-                np.intp
-            ) % nsec
-            bgp = sec_mean[sec_b]
+            nr = len(rz)
+            allu = np.concatenate([rz[:, 0], bu]) - (x + w / 2 - x0)
+            allv = np.concatenate([rz[:, 1], bv]) - (y + h / 2 - y0)
+            sec = (np.arctan2(allv, allu) * (8 / math.pi) + 8.0).astype(np.intp) & 15
+            sec_r = sec[:nr]
+            sums = np.bincount((sec_r[:, None] * 4 + _C3).ravel(), rc.ravel(), 64).reshape(16, 4)
+            cnt_s = np.bincount(sec_r, minlength=16)[:, None]
+            sec_mean = np.where(cnt_s > 0, sums[:, :3] / np.maximum(cnt_s, 1), bg_all)
+            bgp = sec_mean[sec[nr:]]
         else:
             bgp = np.broadcast_to(bg_all, p.shape)
         q = p - bgp
@@ -343,7 +342,10 @@ class RedSphereDetector:
         if edge_cut:
             if not small and self._shape(cnt, None, area)[1] < self.cfg.min_solidity:
                 return self._merged(blob01, (x0, y0), (W, H), sigma)
-            d = self._fit_boundary(blob01, (x0, y0), (W, H), None)
+            # the free boundary: the blob's outer contour without the image border
+            cp = cnt.reshape(-1, 2)
+            free = (cp[:, 0] > 0) & (cp[:, 1] > 0) & (cp[:, 0] < W - 1) & (cp[:, 1] < H - 1)
+            d = self._fit_boundary(None, (x0, y0), (W, H), None, cp[free].astype(float))
             if d is None:
                 self.stats.rejected_edge += 1
                 return []
@@ -369,7 +371,7 @@ class RedSphereDetector:
             s4 = s4 + wb @ self._omray[bv + y0, bu + x0].astype(np.float64)
             c_hat = s4[:3] / np.linalg.norm(s4[:3])
             omega = float(s4[3])
-        if not small or self._rays is None:
+        if (not small or self._rays is None) and not self._round(blob, cnt, area):
             elong, solid = self._shape(cnt, c_hat, area)
             lim = self.cfg.max_elongation if c_hat is not None else self.cfg.max_elongation_pix
             if small:
@@ -434,6 +436,18 @@ class RedSphereDetector:
             for (u, v, s_fit, method, a, bb, dm, cu_p, cv_p) in parts
         ]
 
+    def _round(self, blob: np.ndarray, cnt: np.ndarray, area_px: int) -> bool:
+        """Cheap pre-test: nearly round in pixels and solid -> certainly one sphere (the
+        exact test in ray space is only needed for blobs that fail this)."""
+        mo = cv2.moments(blob, binaryImage=True)
+        a, b, c = mo["mu20"], mo["mu02"], mo["mu11"]
+        d = math.sqrt(max((a - b) ** 2 + 4 * c * c, 0.0))
+        if a + b - d <= 0 or (a + b + d) / (a + b - d) > 1.08**2:
+            return False
+        hull = cv2.convexHull(cnt)
+        hull_px = cv2.contourArea(hull) + 0.5 * cv2.arcLength(hull, True) + 1.0
+        return area_px / hull_px >= max(self.cfg.min_solidity, 0.93)
+
     def _shape(
         self, cnt: np.ndarray, c_hat: np.ndarray | None, area_px: int
     ) -> tuple[float, float]:
@@ -443,10 +457,11 @@ class RedSphereDetector:
         pts = cnt.reshape(-1, 2)
         if c_hat is not None:
             r = self._rays[pts[:, 1], pts[:, 0]]  # type: ignore[index]
-            a = np.cross(c_hat, [0.0, 0.0, 1.0] if abs(c_hat[2]) < 0.9 else [0.0, 1.0, 0.0])
-            a /= np.linalg.norm(a)
-            b = np.cross(c_hat, a)
-            q = np.stack([r @ a, r @ b], axis=1)
+            cx_, cy_, cz_ = (float(v) for v in c_hat)
+            n = math.hypot(cx_, cy_)  # c_hat is near the optical axis (x), so n > 0
+            a = np.array([-cy_ / n, cx_ / n, 0.0])  # horizontal, perpendicular to c_hat
+            b = np.array([-cz_ * a[1], cz_ * a[0], cx_ * a[1] - cy_ * a[0]])  # c_hat x a
+            q = r @ np.stack([a, b], axis=1)
         else:
             q = pts.astype(float)
         q = q - q.mean(axis=0)
@@ -476,7 +491,7 @@ class RedSphereDetector:
         keep = (xs > 0) & (ys > 0) & (xs < W - 1) & (ys < H - 1)
         return np.stack([xs[keep], ys[keep]], axis=1).astype(float)
 
-    def _fit_boundary(self, part, org, size, exclude):
+    def _fit_boundary(self, part, org, size, exclude, pts=None):
         """Fit the sphere's outline to the free boundary -> (u, v, sigma_fit_px, method,
         rms_px, radius_px) or None; rms_px: geometric residual of the boundary points.
 
@@ -484,7 +499,8 @@ class RedSphereDetector:
         outline as seen from its centre, when the fit's sigma exceeds ``max_fit_sigma_px`` or
         its rms residual ``max_fit_rms_px``: a short or ragged arc pins the centre down too
         poorly to be worth reporting."""
-        pts = self._boundary_points(part, exclude, org, size)
+        if pts is None:
+            pts = self._boundary_points(part, exclude, org, size)
         fit = self._fit_points(pts)
         if fit is None:
             return None
