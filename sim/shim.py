@@ -451,12 +451,17 @@ class AutopilotShim:
         elif t in ("COMMAND_LONG", "COMMAND_INT"):
             self._on_command(link, msg)
         elif t == "SET_MODE":
+            # PX4 turns SET_MODE into DO_SET_MODE and acks it as that command
             if msg.target_system in (0, self.cfg.system_id):
                 main, sub = px4.decode_custom_mode(msg.custom_mode)
-                try:
-                    self.request_mode(px4.mode_from_pair(main, sub))
-                except px4.ModeError:
-                    pass
+                if not msg.base_mode & px4.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+                    result = px4.MAV_RESULT_UNSUPPORTED
+                else:
+                    try:
+                        result = self.request_mode(px4.mode_from_pair(main, sub))
+                    except px4.ModeError:
+                        result = px4.MAV_RESULT_DENIED
+                self._ack(link, px4.MAV_CMD_DO_SET_MODE, result, msg)
         elif t in ("PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET"):
             if msg.target_system in (0, self.cfg.system_id):
                 self._on_param(link, msg)

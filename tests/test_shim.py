@@ -391,3 +391,19 @@ def test_params_loss_timeout_and_action_settable_like_px4(tmp_path, client):
         )
         assert hb is not None, "loss action Land not taken"
         assert 0.4 <= time.monotonic() - t_last <= 0.5 + 0.2
+
+
+def test_set_mode_message_maps_to_do_set_mode(tmp_path, client):
+    path = write_scenario(tmp_path)
+    with ServedVehicle(path, client) as sv:
+        _hb(client)
+        for custom, base, result in (
+            (px4.AUTO_LOITER.custom_mode, 1, px4.MAV_RESULT_ACCEPTED),
+            (px4.OFFBOARD.custom_mode, 1, px4.MAV_RESULT_TEMPORARILY_REJECTED),  # no stream
+            (99 << 16, 1, px4.MAV_RESULT_DENIED),
+            (px4.POSCTL.custom_mode, 0, px4.MAV_RESULT_UNSUPPORTED),  # custom bit missing
+        ):
+            client.link.send(mavlink2.MAVLink_set_mode_message(1, base, custom))
+            ack = client.wait_for(lambda m: m.get_type() == "COMMAND_ACK", 1.0)
+            assert ack is not None and (ack.command, ack.result) == (176, result), custom
+        assert sv.shim.mode == px4.AUTO_LOITER
