@@ -654,10 +654,11 @@ class Companion:
         """Run until the mission ends, the pilot takes over or a stop is requested."""
         t_start = time.monotonic()
         next_hb = next_ts = 0.0
-        fds = [self.link.fileno()]
+        # Wake on camera frames (and timers) only; MAVLink is drained at every wake-up
+        # (<= 50 ms apart) and before each frame. Waking for each of the ~400 telemetry
+        # datagrams a second cost the lockstep flight a context switch per datagram.
+        # Until the link is up (no frames yet) the MAVLink socket wakes us too.
         src_fd = self.source.fileno()
-        if src_fd is not None:
-            fds.append(src_fd)
         self._event("start", f"mission {self.m.name}")
         while self.exit_code is None and not self.stop_requested:
             now = time.monotonic()
@@ -682,6 +683,9 @@ class Companion:
             self.keepalive()
             wait = min(next_hb, next_ts, self.last_sp_wall + 1.0 / KEEPALIVE_HZ) - time.monotonic()
             try:
+                fds = [src_fd] if src_fd is not None and self.link_up else [self.link.fileno()]
+                if src_fd is not None and src_fd not in fds:
+                    fds.append(src_fd)
                 ready, _, _ = select.select(fds, [], [], min(max(wait, 0.0), 0.05))
             except InterruptedError:
                 continue
