@@ -135,7 +135,7 @@ def test_detection_json_and_cli(tmp_path, capsys):
     p = tmp_path / "a.png"
     cv2.imwrite(str(p), img)
     (tmp_path / "bad.png").write_bytes(b"nope")
-    rc = main([str(p), str(tmp_path / "bad.png"), "--json"])
+    rc = main([str(p), str(tmp_path / "bad.png"), "--json", "--no-camera"])
     lines = capsys.readouterr().out.strip().splitlines()
     assert rc == 1 and len(lines) == 2
     doc = json.loads(lines[0])
@@ -145,6 +145,10 @@ def test_detection_json_and_cli(tmp_path, capsys):
     assert (d["u_px"], d["v_px"]) == pytest.approx((200.25, 150.75), abs=0.15)
     assert json.loads(lines[1])["error"] == "cannot read image"
     assert isinstance(Detection(**{**_fields(d)}), Detection)
+    # default: a 60 deg pinhole for the image size, so the projection-centre estimate
+    assert main([str(p)]) == 0
+    d = json.loads(capsys.readouterr().out)["detections"][0]
+    assert d["method"] == "ray_centroid" and d["angular_radius_rad"] > 0
 
 
 def _fields(d: dict) -> dict:

@@ -5,10 +5,12 @@ With ``--json`` (the default output format, kept for scripts) each image gives o
     {"image": "path", "detections": [{"u_px": .., "v_px": .., "area_px": .., ...}]}
 
 An image that cannot be read gives ``{"image": path, "error": "..."}`` on its line and the
-exit code is 1; the other images are still processed. With ``--calibration`` (an OpenCV
-calibration file of the same image size) the centre is the sphere-projection estimate;
-without it, the silhouette centroid (``method: "pixel_centroid"``). ``--text`` prints a
-human-readable table instead.
+exit code is 1; the other images are still processed. The centre is the estimate of the
+sphere centre's projection, which needs the camera: ``--calibration FILE`` (an OpenCV
+calibration of the same image size), else an ideal pinhole of ``--hfov-deg`` (default 60,
+the simulator's default camera) for each image's size. ``--no-camera`` reports the plain
+silhouette centroid instead (``method: "pixel_centroid"``, biased outwards off axis).
+``--text`` prints a human-readable table instead.
 """
 
 from __future__ import annotations
@@ -30,6 +32,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", action="store_true", help="one JSON object per image (default)")
     ap.add_argument("--text", action="store_true", help="human-readable output")
     ap.add_argument("--calibration", type=Path, default=None, help="OpenCV calibration file")
+    ap.add_argument("--hfov-deg", type=float, default=60.0, help="pinhole camera if no file")
+    ap.add_argument("--no-camera", action="store_true", help="plain centroids, no camera")
     a = ap.parse_args(argv)
     camera = None
     if a.calibration is not None:
@@ -54,7 +58,14 @@ def main(argv: list[str] | None = None) -> int:
             msg = f"image is {w}x{h}, calibration is {camera.width_px}x{camera.height_px}"
             print(json.dumps({"image": str(p), "error": msg}), flush=True)
             continue
-        det = detectors.setdefault((w, h), RedSphereDetector(camera))
+        det = detectors.get((w, h))
+        if det is None:
+            cam = camera
+            if cam is None and not a.no_camera:
+                from visavoid.camera import CameraModel
+
+                cam = CameraModel.from_hfov(w, h, a.hfov_deg)
+            det = detectors[(w, h)] = RedSphereDetector(cam)
         found = det.detect(img)
         if a.text and not a.json:
             print(f"{p}: {len(found)} detection(s)")
