@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import time
 from pathlib import Path
 
@@ -128,6 +129,8 @@ def main(argv: list[str] | None = None) -> int:
     if a.write_set is not None:
         a.write_set.mkdir(parents=True, exist_ok=True)
     t_render, t_encode, sizes, frames = [], [], [], []
+    c_render: list[float] = []
+    c_encode: list[float] = []
     flight = None
     if a.ranges == "flight":
         from sim.camera_sim import SimCamera
@@ -148,15 +151,17 @@ def main(argv: list[str] | None = None) -> int:
                 rng, r, int(rng.integers(1, 6)), n_distractors=a.distractors, **kw
             )
             p_cam = np.zeros(3)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         img, truth = r.render(R_CL, p_cam, spheres)
-        t1 = time.perf_counter()
+        t1, c1 = time.perf_counter(), time.thread_time()
         _, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, a.jpeg_quality])
-        t2 = time.perf_counter()
+        t2, c2 = time.perf_counter(), time.thread_time()
         if i == 0:
             continue  # warm-up
         t_render.append(t1 - t0)
         t_encode.append(t2 - t1)
+        c_render.append(c1 - c0)
+        c_encode.append(c2 - c1)
         sizes.append(len(buf))
         if a.write_set is not None:
             name = f"layout_{i:04d}.png"
@@ -164,20 +169,25 @@ def main(argv: list[str] | None = None) -> int:
             frames.append({"image": name, "spheres": [sphere_json(t) for t in truth]})
     ms = lambda xs: 1e3 * float(np.median(xs))  # noqa: E731
     tot = [x + y for x, y in zip(t_render, t_encode, strict=True)]
+    ctot = [x + y for x, y in zip(c_render, c_encode, strict=True)]
     what = "paper scenario, 2 spheres" if flight else f"1-5 spheres ({a.ranges})"
     print(
         f"visavoid-sim bench render: {a.frames} frames {cal.width_px}x{cal.height_px}, "
-        f"{what}, noise {r.noise_px} DN, blur {r.blur_px} px, one core"
+        f"{what}, noise {r.noise_px} DN, blur {r.blur_px} px, one core "
+        f"(load average {os.getloadavg()[0]:.2f}; cpu = this thread's CPU time)"
     )
     print(
-        f"  render          median {ms(t_render):6.3f} ms   "
-        f"p90 {1e3 * np.percentile(t_render, 90):6.3f} ms"
+        f"  render          median {ms(t_render):6.3f} ms wall  {ms(c_render):6.3f} ms cpu   "
+        f"p90 {1e3 * np.percentile(t_render, 90):6.3f} ms wall"
     )
     print(
-        f"  encode JPEG q{a.jpeg_quality} median {ms(t_encode):6.3f} ms   "
-        f"({np.median(sizes) / 1024:.1f} KiB median)"
+        f"  encode JPEG q{a.jpeg_quality} median {ms(t_encode):6.3f} ms wall  "
+        f"{ms(c_encode):6.3f} ms cpu   ({np.median(sizes) / 1024:.1f} KiB median)"
     )
-    print(f"  render+encode   median {ms(tot):6.3f} ms   (target <= 2 ms)")
+    print(
+        f"  render+encode   median {ms(tot):6.3f} ms wall  {ms(ctot):6.3f} ms cpu"
+        "   (target <= 2 ms)"
+    )
     if a.write_set is not None:
         doc = {
             "calibration": str(Path(a.calibration).resolve()),

@@ -20,6 +20,7 @@ import argparse
 import itertools
 import json
 import math
+import os
 import time
 from pathlib import Path
 
@@ -139,26 +140,37 @@ def main(argv: list[str] | None = None) -> int:
         imgs = synthetic_frames(np.random.default_rng(a.seed), a.n, cam.width_px, cam.height_px)
         what = f"{len(imgs)} synthetic frames (1-5 disks, noise 2 DN)"
     bufs = [cv2.imencode(".jpg", im, [cv2.IMWRITE_JPEG_QUALITY, a.jpeg_quality])[1] for im in imgs]
-    t_dec, t_det, n_det = [], [], []
+    t_dec, t_det, n_det, c_dec, c_det = [], [], [], [], []
     for k, b in enumerate([bufs[0], *bufs]):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         im = cv2.imdecode(b, cv2.IMREAD_COLOR)
-        t1 = time.perf_counter()
+        t1, c1 = time.perf_counter(), time.thread_time()
         d = det.detect(im)
-        t2 = time.perf_counter()
+        t2, c2 = time.perf_counter(), time.thread_time()
         if k:
             t_dec.append(t1 - t0)
             t_det.append(t2 - t1)
+            c_dec.append(c1 - c0)
+            c_det.append(c2 - c1)
             n_det.append(len(d))
     ms = lambda xs: 1e3 * float(np.median(xs))  # noqa: E731
     tot = [x + y for x, y in zip(t_dec, t_det, strict=True)]
-    print(f"visavoid bench detect: {what}, {cam.width_px}x{cam.height_px}, one core")
-    print(f"  decode JPEG q{a.jpeg_quality} median {ms(t_dec):6.3f} ms")
+    ctot = [x + y for x, y in zip(c_dec, c_det, strict=True)]
     print(
-        f"  detect          median {ms(t_det):6.3f} ms   p90 {1e3 * np.percentile(t_det, 90):6.3f}"
-        f" ms   ({np.mean(n_det):.1f} detections/frame)"
+        f"visavoid bench detect: {what}, {cam.width_px}x{cam.height_px}, one core "
+        f"(load average {os.getloadavg()[0]:.2f}; cpu = this thread's CPU time)"
     )
-    print(f"  decode+detect   median {ms(tot):6.3f} ms   (target <= 1.5 ms)")
+    print(
+        f"  decode JPEG q{a.jpeg_quality} median {ms(t_dec):6.3f} ms wall  {ms(c_dec):6.3f} ms cpu"
+    )
+    print(
+        f"  detect          median {ms(t_det):6.3f} ms wall  {ms(c_det):6.3f} ms cpu   p90"
+        f" {1e3 * np.percentile(t_det, 90):6.3f} ms wall   ({np.mean(n_det):.1f} detections/frame)"
+    )
+    print(
+        f"  decode+detect   median {ms(tot):6.3f} ms wall  {ms(ctot):6.3f} ms cpu"
+        "   (target <= 1.5 ms)"
+    )
     if doc is None:
         return 0
     for label, q in (("lossless frames", None), (f"after JPEG q{a.jpeg_quality}", a.jpeg_quality)):
