@@ -341,3 +341,22 @@ def test_side_check_aims_away_from_a_second_obstacle():
     assert res[True].critical_track_id == 0 and res[True].aim_side_switched
     assert res[True].aiming_point_ned_m[1] < o.position_ned_m[1] + left[1]  # west of left
     assert res[True].mode == "meg" and res[True].accel_cmd_ned_m_s2[1] < 0  # turning west
+
+
+def test_uncertain_range_makes_the_criteria_act_earlier():
+    """range_sigma_k: a track 150 m dead ahead whose range σ is 60 m (unobservable so far)
+    is judged at 90 m: critical with T = 7 s, where the mean estimate (k = 0, the
+    paper's rule) is not yet."""
+    from visavoid.tracker import Track
+
+    out = {}
+    for k in (0.0, 1.0):
+        av = Avoider(AvoiderConfig(T_s=7.0, range_sigma_k=k), CAM)
+        P = np.diag([60.0**2, 0.01, 0.01])
+        av.tracker.tracks = [Track(0, np.array([150.0, 0.0, 0.0]), P, 0.0, 0.0, 9, 150.0)]
+        av.tracker.n_created = 1
+        out[k] = av.step(own(0.0), [], WP)
+    assert out[0.0].critical_track_id is None and out[0.0].tracks[0].t_go_s > 7.0
+    assert out[1.0].critical_track_id == 0 and out[1.0].t_go_s < 7.0
+    # the reported track estimate itself is not changed
+    np.testing.assert_array_equal(out[1.0].tracks[0].position_rel_ned_m, [150.0, 0.0, 0.0])

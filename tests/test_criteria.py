@@ -127,3 +127,23 @@ def test_gate_22():
     # hovering
     c = assess(X, np.zeros(3), np.zeros(3), d, 10.0, 100.0)
     assert c.cone.kind == "no_speed" and not c.critical
+
+
+def test_nearly_dead_ahead_uses_the_defined_side():
+    """0.3° above the velocity: the paper's nearer tangent is below, the side the velocity
+    leans to (at 0.3°, estimation noise decides that);
+    within dead_ahead_rad the degenerate answer is used: level, on the right."""
+    V, d = np.array([15.0, 0.0, 0.0]), 30.0
+    X = 150.0 * np.array([1.0, 0.0, -np.tan(np.radians(0.3))])
+    paper = assess(X, np.zeros(3), V, d, T_s=20.0, t_f_rel_s=100.0)
+    assert paper.critical and paper.cone.kind == "regular" and paper.cone.aim_rel[2] > 20.0
+    defined = assess(X, np.zeros(3), V, d, 20.0, 100.0, dead_ahead_rad=np.radians(1.0))
+    assert defined.critical and defined.cone.kind == "parallel"
+    assert defined.cone.aim_rel[1] > 20.0  # right of the velocity
+    # tangent to the sphere around the estimate, in the horizontal plane through X
+    np.testing.assert_allclose(np.linalg.norm(defined.cone.aim_rel - X), d, rtol=1e-12)
+    assert abs(defined.cone.aim_rel[2] - X[2] * (defined.cone.aim_rel[0] / X[0])) < 1e-9
+    # 3° off is not "dead ahead": the nearer side stands
+    X3 = 150.0 * np.array([1.0, 0.0, -np.tan(np.radians(3.0))])
+    c3 = assess(X3, np.zeros(3), V, d, 20.0, 100.0, dead_ahead_rad=np.radians(1.0))
+    assert c3.cone.kind == "regular" and c3.cone.aim_rel[2] > 20.0

@@ -72,20 +72,40 @@ GENERIC = AvoiderConfig(  # sim/scenarios/missions/generic.toml: one range guess
 def test_generic_scenarios_with_processing_latency(name, obstacles_ft):
     """The sim's other scenarios, kinematic, with the paper's 0.12 s latency. Before the
     birth gate these made duplicate tracks (5 for 3 obstacles); before the side check
-    two_in_view passed its second obstacle at 84 ft."""
-    res = fly_paper(seed=1, config=GENERIC, obstacles_ft=obstacles_ft, latency_s=0.12)
-    m = res.metrics
-    assert m["n_tracks"] == len(obstacles_ft), m
-    for o in m["obstacles"]:
-        assert o["min_separation_ft"] >= 100.0 and o["measurements_not_on_its_track"] == 0, o
-    assert res.passed, m
+    two_in_view passed its second obstacle at 84 ft; before range_sigma_k dead_ahead
+    with seed 2 passed at 82 ft (range unobservable, estimate 150 ft too far)."""
+    for seed in (1, 2):
+        res = fly_paper(seed=seed, config=GENERIC, obstacles_ft=obstacles_ft, latency_s=0.12)
+        m = res.metrics
+        assert m["n_tracks"] == len(obstacles_ft), m
+        for o in m["obstacles"]:
+            assert o["min_separation_ft"] >= 100.0, o
+            assert o["measurements_not_on_its_track"] == 0, o
+        assert res.passed, m
+        if name == "dead_ahead":  # the defined degenerate answer: level, on the right
+            P = np.array(res.log.pos_m) / FT
+            assert P[:, 1].max() > 90.0 and np.abs(P[:, 2] + 400.0).max() < 2.0
+
+
+def shortest_guidance_episode(modes: list[str]) -> int:
+    """Frames in the shortest run of "meg" or "pn" that is followed by the other one."""
+    runs, n = [], 1
+    for a, b in itertools.pairwise(modes):
+        if a == b:
+            n += 1
+            continue
+        if {a, b} == {"meg", "pn"}:
+            runs.append(n)
+        n = 1
+    return min(runs, default=len(modes))
 
 
 def test_no_meg_pn_chatter_while_riding_the_cone_boundary():
-    """Hysteresis: with hysteresis=0 the mode flips MEG/PN 20 times around t = 6-7 s."""
-    modes = fly_paper(seed=1).log.mode
-    flips = sum(1 for a, b in itertools.pairwise(modes) if {a, b} == {"meg", "pn"})
-    assert "meg" in modes and flips <= 2
+    """Hysteresis: with hysteresis=0 the mode flips MEG/PN frame by frame around t = 6-7 s
+    (episodes of one frame); with the default, every episode lasts several frames."""
+    assert shortest_guidance_episode(fly_paper(seed=1).log.mode) >= 5
+    no_hyst = AvoiderConfig.paper(hysteresis=0.0)
+    assert shortest_guidance_episode(fly_paper(seed=1, config=no_hyst).log.mode) <= 2
 
 
 def test_paper_flight_with_zero_margin_passes_at_about_d(record_property):

@@ -63,7 +63,8 @@ class AvoiderConfig:
       tangent point) and PN takes over; near the waypoint the command is held at zero.
     hysteresis: the previous frame's most critical obstacle stays critical while inside
       the cone of radius (1 + hysteresis)·(d + margin) (aiming point still that of
-      d + margin), so riding the cone's boundary does not flip MEG/PN every frame.
+      d + margin) and its time-to-go is below (1 + hysteresis)·T, so riding the cone's
+      boundary, or a time-to-go hovering at T, does not flip MEG/PN every frame.
     escape_band_m: inside a safety sphere the escape acceleration grows linearly from 0
       at the boundary to the limit this deep.
     ztest_birth: birth gate — a measurement no track takes is dropped as an outlier
@@ -74,6 +75,17 @@ class AvoiderConfig:
       -> waypoint pass within d + margin of it) and the other tangent point does not,
       aim at the other one (two obstacles with no gap between them; not in the paper,
       which looks at one obstacle only). False = the paper's rule.
+    dead_ahead_deg: an obstacle in the cone less than this angle off the velocity is
+      handled as the dead-ahead (X ∥ V) case: pass on the right, level, instead of on
+      whichever side estimation noise makes nearer (0 = only the exact case).
+    range_sigma_k: the criteria (cone, aiming point, time-to-go) use the estimate pulled
+      towards the vehicle along its line of sight by this many range σ (√(x̂ᵀPx̂)), not
+      nearer than 1.1·(d + margin). A bearing-only range is unobservable until the
+      vehicle moves across the line of sight — for an obstacle dead ahead, until the
+      avoidance itself starts — and the mean estimate can sit far beyond the obstacle
+      (seen: +150 ft with σ 300 ft), which made the manoeuvre start too late (82 ft).
+      Pulled in by 1σ the manoeuvre starts while the range is still uncertain and
+      relaxes as it converges. 0 = the paper's rule (the mean estimate).
     max_tracks: track-table size.
     """
 
@@ -92,6 +104,8 @@ class AvoiderConfig:
     escape_band_m: float = 3.0
     ztest_birth: float = 25.0
     side_check: bool = True
+    dead_ahead_deg: float = 1.15  # asin(0.02)
+    range_sigma_k: float = 1.0
     max_tracks: int = 32
 
     def __post_init__(self) -> None:
@@ -107,7 +121,14 @@ class AvoiderConfig:
 
         for name in ("d_m", "T_s", "ztest_threshold", "sigma_r_m", "sigma_px", "accel_limit_m_s2"):
             pos(name)
-        for name in ("margin_m", "sigma_X", "t_handover_s", "hysteresis", "escape_band_m"):
+        for name in (
+            "margin_m",
+            "sigma_X",
+            "t_handover_s",
+            "hysteresis",
+            "escape_band_m",
+            "dead_ahead_deg",
+        ):
             pos(name, allow_zero=True)
         try:
             zb = float(self.ztest_birth)
@@ -181,6 +202,18 @@ class TrackInfo:
     cone_kind: str
     t_go_s: float
     aiming_point_ned_m: np.ndarray
+
+
+def _pulled_in(x: np.ndarray, P: np.ndarray, k: float, r_floor: float) -> np.ndarray:
+    """x (3,) moved towards the vehicle along its line of sight by k·σ_range (σ_range² =
+    x̂ᵀ P x̂), not below r_floor (nor below |x| if |x| is already smaller)."""
+    r = math.sqrt(float(x @ x))
+    if r <= 0.0:
+        return x
+    xh = x / r
+    s = math.sqrt(max(0.0, float(xh @ P @ xh)))
+    r_new = max(r - k * s, min(r, r_floor))
+    return x * (r_new / r)
 
 
 def _segment_distance(c: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
@@ -351,9 +384,26 @@ class Avoider:
         best: int | None = None
         best_key = (math.inf, math.inf)
         d_stay = d_eff * (1.0 + cfg.hysteresis)
+        dead_ahead = math.radians(cfg.dead_ahead_deg)
         for k, tr in enumerate(self.tracker.tracks):
-            stay = d_stay if tr.track_id == self._last_critical_id else None
-            c = assess(tr.x, pos, vel, d_eff, cfg.T_s, t_f_rel, cfg.t_handover_s, stay)
+            was = tr.track_id == self._last_critical_id
+            stay = d_stay if was else None
+            T_stay = cfg.T_s * (1.0 + cfg.hysteresis) if was else None
+            x_eval = tr.x
+            if cfg.range_sigma_k > 0.0:
+                x_eval = _pulled_in(tr.x, tr.P, cfg.range_sigma_k, 1.1 * d_eff)
+            c = assess(
+                x_eval,
+                pos,
+                vel,
+                d_eff,
+                cfg.T_s,
+                t_f_rel,
+                cfg.t_handover_s,
+                stay,
+                dead_ahead,
+                T_stay,
+            )
             crits.append(c)
             if c.critical:
                 key = (c.t_go_rel_s, float(tr.x @ tr.x))

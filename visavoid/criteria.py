@@ -29,10 +29,12 @@ import numpy as np
 
 _DOWN = np.array([0.0, 0.0, 1.0])
 _EAST = np.array([0.0, 1.0, 0.0])
-PARALLEL_TOL = 0.02  # |V ⟂ X| / |V| below which X ∥ V is treated as the degenerate case
-# (1.1°: below it the X-V plane is set by estimation noise — a few px of bearing — and
-# can point anywhere, e.g. into a climb the vehicle cannot fly; seen dead ahead in the
-# SITL flight. Edit by engineer E; the former value was 1e-9.)
+PARALLEL_TOL = 1e-9  # |V ⟂ X| / |V| below which X ∥ V is the exact degenerate case
+# Nearly dead ahead (within ~1°) the X-V plane is set by estimation noise and can point
+# anywhere, e.g. into a climb the vehicle cannot fly (engineer E saw it in the SITL
+# dead_ahead flight and first widened this tolerance to 0.02). That choice now lives in
+# assess(dead_ahead_rad=...): the cone itself stays exact, so (19) still agrees with the
+# brute-force ray test, and only the aiming side uses the degenerate answer.
 MIN_SPEED_M_S = 1e-6
 
 
@@ -141,6 +143,8 @@ def assess(
     t_f_rel_s: float,
     t_min_s: float = 0.0,
     d_stay_m: float | None = None,
+    dead_ahead_rad: float = 0.0,
+    T_stay_s: float | None = None,
 ) -> Criticality:
     """Cone (19) AND gate (22) for one obstacle.
 
@@ -154,8 +158,20 @@ def assess(
     it stays critical while the velocity is inside the cone of this larger radius, so a
     vehicle riding the d-cone's boundary towards the aiming point does not flip between
     MEG and PN every frame. The aiming point and time-to-go are always those of d_m.
+    T_stay_s (> T_s): the same hysteresis for the urgency threshold (a time-to-go that
+    wanders back above T as the range estimate converges).
+    dead_ahead_rad: an obstacle in the cone less than this angle off the velocity is
+    treated as dead ahead (the X ∥ V case): the side is then a coin toss of estimation
+    noise (seen in a SITL run: noise picked "up", which the climb-rate limit could not
+    follow), so the defined degenerate answer is used — pass on the right, level.
     """
     cone = collision_cone(X_rel, velocity_ned_m_s, d_m)
+    if cone.kind == "regular" and cone.in_cone and dead_ahead_rad > 0.0:
+        V = velocity_ned_m_s
+        r2, vv = float(X_rel @ X_rel), float(V @ V)
+        cos_a = float(X_rel @ V) / math.sqrt(r2 * vv)
+        if cos_a > math.cos(dead_ahead_rad):
+            cone = collision_cone(X_rel, X_rel * math.sqrt(vv / r2), d_m)  # V along X
     aim = position_ned_m + cone.aim_rel
     if cone.kind == "inside":
         return Criticality(cone, aim, 0.0, True)
@@ -164,7 +180,8 @@ def assess(
     in_cone = cone.in_cone
     if not in_cone and d_stay_m is not None and d_stay_m > d_m:
         in_cone = collision_cone(X_rel, velocity_ned_m_s, d_stay_m).in_cone
-    critical = bool(in_cone and t_min_s < t_go_rel < T_s and t_go_rel < t_f_rel_s)
+    T = T_s if T_stay_s is None else max(T_s, T_stay_s)
+    critical = bool(in_cone and t_min_s < t_go_rel < T and t_go_rel < t_f_rel_s)
     return Criticality(cone, aim, t_go_rel, critical)
 
 
