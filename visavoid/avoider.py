@@ -6,9 +6,13 @@
 
 Per call: validate everything (bad input raises :class:`InputError` naming the field and
 leaves the avoider unchanged) -> undistort pixels -> EKF predict with the previous
-own-ship velocity/acceleration -> z-test + assignment -> updates and new tracks ->
-collision criteria per track -> guidance (MEG through the most critical obstacle's
-aiming point, else PN to the waypoint) -> lateral acceleration limit.
+own-ship velocity/acceleration -> z-test + assignment -> updates and new tracks (outliers
+of idle tracks dropped) -> collision criteria per track (estimate pulled in by its range
+σ, hysteresis for the previous critical one) -> most critical = smallest time-to-go ->
+aiming-point side check against the other tracks -> guidance (exact MEG through the
+aiming point, PN to the waypoint when nothing is critical, escape when inside a safety
+sphere) -> lateral acceleration limit. Each departure from the paper is a config field
+whose docstring says how to switch it off.
 
 Time is the vehicle clock ``own.time_s`` (s). Camera attitude R_CL = (R_LB @ R_BC)ᵀ.
 """

@@ -13,10 +13,12 @@ Degenerate cases (DESIGN errata 4), defined as:
 * X ∥ V (obstacle dead ahead, c → ∞ in (16)): the plane is the one through X and the
   horizontal direction ŵ = unit(down × V) (to the right of the velocity); then a = b
   and (20) picks p1, i.e. pass the obstacle on the right. If V is vertical, ŵ = east.
+  :func:`assess` extends this to "nearly" dead ahead (``dead_ahead_rad``), where the
+  plane of X and V is set by estimation noise.
 * r ≤ d (already inside the safety sphere): always critical, urgency first (time-to-go
   0), aiming point = the nearest exit point X_v + (r - d)·x̂ on the sphere; the
-  guidance escapes at full lateral acceleration away from the obstacle (see
-  :mod:`visavoid.guidance`).
+  guidance escapes laterally away from the obstacle, up to the full acceleration
+  limit depending on how deep inside (see :func:`visavoid.guidance.escape_accel`).
 * |V| ≈ 0: no cone (not critical unless inside).
 """
 
