@@ -27,6 +27,7 @@ def write_scenario(
     lockstep_timeout_s: float = 2.0,
     camera_rate_hz: float = 30.0,
     name: str = "shimtest",
+    yaw_deg: float = 0.0,
 ) -> Path:
     """A minimal scenario TOML in tmp_path; returns its path."""
     p = tmp_path / f"{name}.toml"
@@ -42,6 +43,7 @@ alt_m = 100.0
 [start]
 position_m = [{position_m[0]}, {position_m[1]}, {position_m[2]}]
 velocity_m_s = [{velocity_m_s[0]}, {velocity_m_s[1]}, {velocity_m_s[2]}]
+attitude_deg = [0.0, 0.0, {yaw_deg}]
 airborne = {"true" if airborne else "false"}
 [camera]
 rate_hz = {camera_rate_hz}

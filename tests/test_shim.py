@@ -407,3 +407,17 @@ def test_set_mode_message_maps_to_do_set_mode(tmp_path, client):
             ack = client.wait_for(lambda m: m.get_type() == "COMMAND_ACK", 1.0)
             assert ack is not None and (ack.command, ack.result) == (176, result), custom
         assert sv.shim.mode == px4.AUTO_LOITER
+
+
+def test_body_ned_setpoints_rotate_with_the_heading(tmp_path, client):
+    import numpy as np
+
+    path = write_scenario(tmp_path, yaw_deg=90.0)  # facing east
+    with ServedVehicle(path, client) as sv:
+        _hb(client)
+        sp = PositionTarget(0, velocity_m_s=(3.0, 0.0, 0.0), frame=px4.MAV_FRAME_BODY_NED)
+        _enter_offboard(client, sp)
+        _stream(client, sp, 2.5)
+        assert sv.shim.flown_sp.velocity_ned_m_s == pytest.approx((0.0, 3.0, 0.0), abs=1e-6)
+        v = np.mean([tr.velocity_ned_m_s for tr in sv.truths[-30:]], axis=0)
+        assert abs(v[0]) < 0.05 and abs(v[2]) < 0.05 and 2.5 < v[1] < 3.5, v  # east, not north
