@@ -158,3 +158,29 @@ def _fields(d: dict) -> dict:
         math.nan if d["angular_radius_rad"] is None else d["angular_radius_rad"]
     )
     return out
+
+
+def test_red_mask_is_both_ends_of_the_hue_circle():
+    """The one-interval test on R/B-swapped HSV is the two-interval red test (up to the
+    rounding of hue at the interval ends), and the half-size prefilter loses nothing."""
+    rng = np.random.default_rng(0)
+    det = RedSphereDetector()
+    img = rng.integers(0, 256, (240, 320, 3), dtype=np.uint8)
+    hsv = cv2.cvtColor(img, cv2.COLOR_BGR2HSV)
+    two = cv2.bitwise_or(
+        cv2.inRange(hsv, (0, 90, 50), (10, 255, 255)),
+        cv2.inRange(hsv, (165, 90, 50), (180, 255, 255)),
+    )
+    one = cv2.inRange(cv2.cvtColor(img, cv2.COLOR_RGB2HSV), (110, 90, 50), (135, 255, 255))
+    diff = two != one
+    assert diff.mean() < 1e-3 and set(np.unique(hsv[..., 0][diff])) <= {10, 11, 164, 165}
+    # the prefilter: frames of small and large red disks of many shades, sky and ground
+    for seed in range(5):
+        r = np.random.default_rng(seed)
+        img = background(horizon=int(r.integers(100, 380)))
+        for _ in range(12):
+            col = (int(r.integers(0, 90)), int(r.integers(0, 90)), int(r.integers(120, 256)))
+            disk(img, r.uniform(0, 640), r.uniform(0, 480), r.uniform(1.2, 25), col)
+        img = noisy(img, 4, seed)
+        full = cv2.inRange(cv2.cvtColor(img, cv2.COLOR_RGB2HSV), (110, 90, 50), (135, 255, 255))
+        assert np.array_equal(det.mask(img), full)

@@ -204,13 +204,30 @@ class RedSphereDetector:
         with saturation >= sat_min and value >= val_min. Computed in one ``inRange`` by
         converting with R and B swapped (``COLOR_RGB2HSV`` on a BGR image), which maps hue
         H to 120 - H (mod 180): the two ends of red become the one interval
-        [120 - hue_lo, 300 - hue_hi]. Same pixels, half the work."""
+        [120 - hue_lo, 300 - hue_hi]. Same pixels, half the work.
+
+        To save work the test runs first on a half-size (area-averaged) copy with looser
+        thresholds, and at full size only in boxes around what that finds (a sphere 3 px
+        across still leaves a half-red 2x2 block); elsewhere the mask is zero."""
         c = self.cfg
-        hsv_swapped = cv2.cvtColor(image_bgr, cv2.COLOR_RGB2HSV)
-        m = cv2.inRange(
-            hsv_swapped, (120 - c.hue_lo, c.sat_min, c.val_min), (300 - c.hue_hi, 255, 255)
+        H, W = image_bgr.shape[:2]
+        small = cv2.resize(image_bgr, (W // 2, H // 2), interpolation=cv2.INTER_AREA)
+        cand = cv2.inRange(
+            cv2.cvtColor(small, cv2.COLOR_RGB2HSV),
+            (120 - c.hue_lo - 8, c.sat_min // 3, c.val_min // 2),
+            (300 - c.hue_hi + 8, 255, 255),
         )
-        return m
+        out = np.zeros((H, W), np.uint8)
+        boxes, _ = cv2.findContours(cand, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+        lo, hi = (120 - c.hue_lo, c.sat_min, c.val_min), (300 - c.hue_hi, 255, 255)
+        for cb in boxes:
+            x, y, w, h = cv2.boundingRect(cb)
+            x0, y0 = max(0, 2 * x - 4), max(0, 2 * y - 4)
+            x1, y1 = min(W, 2 * (x + w) + 4), min(H, 2 * (y + h) + 4)
+            roi = image_bgr[y0:y1, x0:x1]
+            m = cv2.inRange(cv2.cvtColor(roi, cv2.COLOR_RGB2HSV), lo, hi)
+            np.bitwise_or(out[y0:y1, x0:x1], m, out=out[y0:y1, x0:x1])
+        return out
 
     def detect(self, image_bgr: np.ndarray) -> list[Detection]:
         """Detect red spheres in one (H, W, 3) uint8 BGR image -> detections (any order)."""
