@@ -242,3 +242,20 @@ def test_serve_reports_a_failing_simulation_and_exits_1(tmp_path, monkeypatch, c
     cap = capsys.readouterr()
     assert "stopped: FloatingPointError: state went non-finite" in cap.err
     assert "serve done:" in cap.out and "30 steps" in cap.out
+
+
+def test_serve_defaults_are_px4_sitl_ports_and_scenario_lockstep():
+    """Defaults parsed only (no socket bound: other runs may own these ports)."""
+    from sim.scenario import load_scenario
+    from sim.serve import build_parser, options_from_args
+
+    sc = load_scenario("paper")
+    o = options_from_args(build_parser().parse_args(["paper"]), sc)
+    assert o.offboard_bind_port == 14580 and o.offboard_remote == ("127.0.0.1", 14540)
+    assert o.gcs_bind_port == 18570 and o.gcs_remote == ("127.0.0.1", 14550)
+    assert o.lockstep is sc.sim.lockstep is True and o.latency_s is None
+    assert (
+        options_from_args(build_parser().parse_args(["paper", "--realtime"]), sc).lockstep is False
+    )
+    o = options_from_args(build_parser().parse_args(["paper", "--no-gcs"]), sc)
+    assert o.gcs_bind_port is None
