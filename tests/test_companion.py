@@ -15,24 +15,35 @@ from visavoid.companion import R_to_euler, StopProfile, euler_to_R
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def test_stop_profile_decelerates_to_the_end_point():
+def test_stop_profile_decelerates_smoothly_to_the_end_point():
     p0, p1 = np.array([548.64, 1.0, -121.0]), np.array([609.6, 0.0, -121.92])
     prof = StopProfile(p0, p1, t0_s=30.0, speed0_m_s=15.24)
     L = float(np.linalg.norm(p1 - p0))
-    assert prof.decel_m_s2 == pytest.approx(15.24**2 / (2 * L))
+    assert prof.duration_s == pytest.approx(2 * L / 15.24)
     pos, vel, acc = prof.at(30.0)
     np.testing.assert_allclose(pos, p0)
     assert np.linalg.norm(vel) == pytest.approx(15.24)
+    np.testing.assert_allclose(acc, 0.0, atol=1e-12)  # no step in the feed-forward
     end = 30.0 + prof.duration_s
-    pos, vel, acc = prof.at(end + 5.0)
-    np.testing.assert_allclose(pos, p1, atol=1e-9)
-    np.testing.assert_allclose(vel, 0.0, atol=1e-9)
-    np.testing.assert_allclose(acc, 0.0)
-    # velocity is the derivative of position along the way
-    for t in np.linspace(30.0, end - 0.01, 7):
-        dp = (prof.at(t + 1e-4)[0] - prof.at(t - 1e-4)[0]) / 2e-4 if t > 30.0 else None
-        if dp is not None:
-            np.testing.assert_allclose(dp, prof.at(t)[1], atol=1e-5)
+    for t in (end, end + 5.0):
+        pos, vel, acc = prof.at(t)
+        np.testing.assert_allclose(pos, p1, atol=1e-9)
+        np.testing.assert_allclose(vel, 0.0, atol=1e-9)
+        np.testing.assert_allclose(acc, 0.0)
+    # velocity and acceleration are the derivatives of position and velocity
+    peak = 0.0
+    for t in np.linspace(30.01, end - 0.01, 9):
+        h = 1e-4
+        dp = (prof.at(t + h)[0] - prof.at(t - h)[0]) / (2 * h)
+        dv = (prof.at(t + h)[1] - prof.at(t - h)[1]) / (2 * h)
+        np.testing.assert_allclose(dp, prof.at(t)[1], atol=1e-5)
+        np.testing.assert_allclose(dv, prof.at(t)[2], atol=1e-4)
+        peak = max(peak, float(np.linalg.norm(prof.at(t)[2])))
+    assert peak <= prof.peak_decel_m_s2 + 1e-9
+    assert prof.peak_decel_m_s2 == pytest.approx(np.pi * 15.24**2 / (4 * L))
+    # no speed: a hold at the end point
+    hold = StopProfile(p0, p1, t0_s=0.0, speed0_m_s=0.0)
+    np.testing.assert_allclose(hold.at(1.0)[0], p1)
 
 
 def test_euler_round_trip():

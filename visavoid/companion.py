@@ -50,7 +50,7 @@ import select
 import signal
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -94,6 +94,8 @@ OFFBOARD_RETRY_FRAMES = 15
 ARRIVE_TOL_M = 0.5
 ARRIVE_SPEED_M_S = 0.3
 STOP_SETTLE_MAX_S = 15.0
+#: gain (1/s) of the stop profile's position feedback into the velocity reference
+STOP_POS_GAIN_1_S = 0.5
 MS_PER_S = 1000.0
 US_PER_S = 1e6
 NS_PER_S = 1e9
@@ -140,16 +142,25 @@ class _Det:
 
 @dataclass(frozen=True)
 class StopProfile:
-    """Constant-deceleration stop along a straight line from start to the final point.
+    """A smooth stop along a straight line from start to the final point.
 
+    Speed along the line falls as u(τ) = u0·(1 + cos(πτ/T))/2 over T = 2·length/u0, so
+    the deceleration starts and ends at zero (no step in the acceleration feed-forward
+    for the rotor to ring on) and peaks at π·u0²/(4·length) halfway. Velocity across the
+    line at the start (the guidance arrives at its waypoint at an angle) fades out the
+    same way over ``perp_fade_s``; the companion's position feedback brings the vehicle
+    back onto the line.
     start_ned_m, end_ned_m: (3,) F_L; t0_s: vehicle time it begins; speed0_m_s: initial
-    speed along the line; decel_m_s2 = speed0²/(2·length).
+    speed along the line (m/s); below 0.1 m/s the profile is a position hold at the end.
     """
 
     start_ned_m: np.ndarray
     end_ned_m: np.ndarray
     t0_s: float
     speed0_m_s: float
+    #: initial velocity across the line (F_L, m/s), faded out over perp_fade_s the same way
+    v_perp0_m_s: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    perp_fade_s: float = 2.0
 
     @property
     def length_m(self) -> float:
@@ -157,27 +168,37 @@ class StopProfile:
         return float(np.linalg.norm(self.end_ned_m - self.start_ned_m))
 
     @property
-    def decel_m_s2(self) -> float:
-        """Constant deceleration (m/s²)."""
-        return self.speed0_m_s**2 / (2.0 * max(self.length_m, 1e-3))
+    def duration_s(self) -> float:
+        """Time from start to standstill (s); 0 for a hold."""
+        if self.speed0_m_s < 0.1 or self.length_m < 1e-3:
+            return 0.0
+        return 2.0 * self.length_m / self.speed0_m_s
 
     @property
-    def duration_s(self) -> float:
-        """Time from start to standstill (s)."""
-        return self.speed0_m_s / max(self.decel_m_s2, 1e-6)
+    def peak_decel_m_s2(self) -> float:
+        """Largest deceleration along the way (m/s²)."""
+        T = self.duration_s
+        return math.pi * self.speed0_m_s / (2.0 * T) if T > 0 else 0.0
 
     def at(self, t_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Reference (position m, velocity m/s, acceleration m/s²) in F_L at vehicle time t."""
-        L = self.length_m
-        if L < 1e-3:
+        T = self.duration_s
+        if T <= 0.0:
             return self.end_ned_m.copy(), np.zeros(3), np.zeros(3)
-        u = (self.end_ned_m - self.start_ned_m) / L
-        tau = min(max(t_s - self.t0_s, 0.0), self.duration_s)
-        a = self.decel_m_s2
-        s = self.speed0_m_s * tau - 0.5 * a * tau * tau
-        v = self.speed0_m_s - a * tau
-        acc = -a if tau < self.duration_s else 0.0
-        return self.start_ned_m + u * s, u * v, u * acc
+        tau = min(max(t_s - self.t0_s, 0.0), T)
+        if tau >= T:
+            return self.end_ned_m.copy(), np.zeros(3), np.zeros(3)
+        u0, w = self.speed0_m_s, math.pi / T
+        dirn = (self.end_ned_m - self.start_ned_m) / self.length_m
+        s = 0.5 * u0 * (tau + math.sin(w * tau) / w)
+        v = dirn * (0.5 * u0 * (1.0 + math.cos(w * tau)))
+        a = dirn * (-0.5 * u0 * w * math.sin(w * tau))
+        Tc = self.perp_fade_s
+        if tau < Tc:  # fade the crossing velocity out without a step in acceleration
+            wc = math.pi / Tc
+            v = v + self.v_perp0_m_s * (0.5 * (1.0 + math.cos(wc * tau)))
+            a = a - self.v_perp0_m_s * (0.5 * wc * math.sin(wc * tau))
+        return self.start_ned_m + dirn * s, v, a
 
 
 def make_avoider(mission: Mission, camera):
@@ -474,7 +495,15 @@ class Companion:
                 if own is None:
                     return
                 self._begin_stop(own, t)
-            pos, vel, acc = self.stop_profile.at(t)  # type: ignore[union-attr]
+            prof = self.stop_profile
+            assert prof is not None
+            pos, vel, acc = prof.at(t)
+            if own is not None and t < prof.t0_s + prof.duration_s:
+                # along the profile: velocity + feed-forward with a soft position feedback
+                # of our own; a position setpoint now would meet the vehicle the processing
+                # latency further on and brake it with a jolt
+                vel = vel + STOP_POS_GAIN_1_S * (pos - own.position_ned_m)
+                pos = None
             if own is not None and self.phase == "stop":
                 self._check_arrival(fr, own, t)
         sp = PositionTarget(
@@ -541,7 +570,10 @@ class Companion:
         d = end - own.position_ned_m
         L = float(np.linalg.norm(d))
         speed = float(own.velocity_ned_m_s @ d / L) if L > 1e-3 else 0.0
-        self.stop_profile = StopProfile(own.position_ned_m.copy(), end.copy(), t, max(speed, 0.0))
+        v_perp = own.velocity_ned_m_s - (speed * d / L if L > 1e-3 else 0.0)
+        self.stop_profile = StopProfile(
+            own.position_ned_m.copy(), end.copy(), t, max(speed, 0.0), np.array(v_perp)
+        )
         self.phase = "stop"
         self._event("phase", f"stop at {end.round(2).tolist()} in {L:.1f} m")
 
