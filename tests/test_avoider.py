@@ -221,6 +221,10 @@ def test_modes_pn_meg_escape():
     av = Avoider(AvoiderConfig(r0_guess_m=20.0), CAM)
     obs = o.position_ned_m + np.array([20.0, 3.0, 0.0])
     out = av.step(o, [px_of(obs, o)], WP)
+    assert out.mode == "pn" and out.tracks[0].n_updates == 1  # tentative: not critical yet
+    for k in (1, 2):
+        ok = OwnShipState(k / 30, o.position_ned_m, V * 0.01, np.zeros(3), np.eye(3))
+        out = av.step(ok, [px_of(obs, ok)], WP)
     assert out.mode == "escape" and out.track(0).cone_kind == "inside" and out.t_go_s == 0.0
     depth = cfg.d_eff_m - np.linalg.norm(out.track(0).position_rel_ned_m)
     assert depth > cfg.escape_band_m  # deep inside: full authority
@@ -360,3 +364,21 @@ def test_uncertain_range_makes_the_criteria_act_earlier():
     assert out[1.0].critical_track_id == 0 and out[1.0].t_go_s < 7.0
     # the reported track estimate itself is not changed
     np.testing.assert_array_equal(out[1.0].tracks[0].position_rel_ned_m, [150.0, 0.0, 0.0])
+
+
+def test_a_single_false_detection_never_commands_and_is_forgotten():
+    """Generic range guess 180 m ± 90 m, pulled in by 1σ: a one-frame false detection dead
+    ahead would be critical at once. Tentative, it is not; after 1 s unseen it is gone."""
+    cfg = AvoiderConfig(r0_guess_m=180.0, sigma_r_m=90.0, T_s=7.0)
+    av = Avoider(cfg, CAM)
+    out = av.step(own(0.0), [PixelMeasurement(CAM.cx, CAM.cy)], WP)
+    assert out.born_track_ids == (0,) and out.mode == "pn"
+    assert out.tracks[0].t_go_s < cfg.T_s and out.tracks[0].in_cone  # would be critical
+    assert not out.tracks[0].critical
+    for k in range(1, 40):
+        out = av.step(own(k / 30), [], WP)
+        assert out.mode == "pn"
+        if out.dropped_track_ids:
+            break
+    assert out.dropped_track_ids == (0,) and out.tracks == ()
+    assert out.time_s == pytest.approx(31 / 30)  # first frame more than 1 s after it

@@ -90,6 +90,10 @@ class AvoiderConfig:
       (seen: +150 ft with σ 300 ft), which made the manoeuvre start too late (82 ft).
       Pulled in by 1σ the manoeuvre starts while the range is still uncertain and
       relaxes as it converges. 0 = the paper's rule (the mean estimate).
+    confirm_updates: a track needs this many measurement updates (its first counts)
+      before it can be critical; tentative_timeout_s: a tentative track not updated for
+      this long is deleted. A single false detection, guessed at r0 and pulled in by its
+      large range σ, would otherwise command an avoidance manoeuvre (1 = paper's rule).
     max_tracks: track-table size.
     """
 
@@ -110,6 +114,8 @@ class AvoiderConfig:
     side_check: bool = True
     dead_ahead_deg: float = 1.15  # asin(0.02)
     range_sigma_k: float = 1.0
+    confirm_updates: int = 3
+    tentative_timeout_s: float = 1.0
     max_tracks: int = 32
 
     def __post_init__(self) -> None:
@@ -165,6 +171,10 @@ class AvoiderConfig:
         if self.assignment not in ASSIGNMENTS:
             raise InputError(
                 f"AvoiderConfig.assignment: must be one of {ASSIGNMENTS}, got {self.assignment!r}"
+            )
+        if int(self.confirm_updates) < 1:
+            raise InputError(
+                f"AvoiderConfig.confirm_updates: must be >= 1, got {self.confirm_updates}"
             )
         if int(self.max_tracks) < 1:
             raise InputError(f"AvoiderConfig.max_tracks: must be >= 1, got {self.max_tracks}")
@@ -248,6 +258,7 @@ class AvoiderStep:
     updated or started (None: unused). born_track_ids: tracks started this step.
     outlier_measurements: indices of measurements dropped as outliers of an idle track.
     aim_side_switched: the aiming point is the far tangent point (see side_check).
+    dropped_track_ids: tentative tracks deleted this step (see confirm_updates).
     """
 
     time_s: float
@@ -266,6 +277,7 @@ class AvoiderStep:
     born_track_ids: tuple[int, ...] = field(default=())
     outlier_measurements: tuple[int, ...] = field(default=())
     aim_side_switched: bool = False
+    dropped_track_ids: tuple[int, ...] = field(default=())
 
     def track(self, track_id: int) -> TrackInfo:
         """The :class:`TrackInfo` of ``track_id`` (KeyError if absent)."""
@@ -297,6 +309,8 @@ class Avoider:
             assignment=config.assignment,
             max_tracks=config.max_tracks,
             ztest_birth=config.ztest_birth,
+            confirm_updates=config.confirm_updates,
+            tentative_timeout_s=config.tentative_timeout_s,
         )
         self._prev: OwnShipState | None = None
         self._last_critical_id: int | None = None
@@ -408,6 +422,8 @@ class Avoider:
                 dead_ahead,
                 T_stay,
             )
+            if c.critical and tr.n_updates < cfg.confirm_updates:  # tentative: not yet
+                c = Criticality(c.cone, c.aiming_point_ned_m, c.t_go_rel_s, False)
             crits.append(c)
             if c.critical:
                 key = (c.t_go_rel_s, float(tr.x @ tr.x))
@@ -489,6 +505,7 @@ class Avoider:
             born_track_ids=assoc.born_ids,
             outlier_measurements=assoc.outliers,
             aim_side_switched=side_switched,
+            dropped_track_ids=assoc.dropped_ids,
         )
 
     def _clear_side(

@@ -172,7 +172,8 @@ class AssociationResult:
     measurement_track_ids: per measurement, the track it updated or started (None if
     none: an outlier, a refused birth or an unusable update); born_ids: tracks started
     this frame; updated_ids: tracks that took a measurement update this frame;
-    outliers: measurements dropped as outliers of an idle track (see Tracker)."""
+    outliers: measurements dropped as outliers of an idle track (see Tracker);
+    dropped_ids: tentative tracks deleted this frame (see Tracker)."""
 
     ztest: np.ndarray
     ztest_track_ids: tuple[int, ...]
@@ -180,6 +181,7 @@ class AssociationResult:
     born_ids: tuple[int, ...]
     updated_ids: tuple[int, ...]
     outliers: tuple[int, ...] = ()
+    dropped_ids: tuple[int, ...] = ()
 
 
 class Tracker:
@@ -203,6 +205,12 @@ class Tracker:
     the original for its measurements (seen in the generic scenarios: 5 tracks for 3
     obstacles). A second obstacle seen next to a tracked one still starts its track:
     the tracked one took its own measurement, so it does not shield the other.
+
+    Tentative tracks. A track with fewer than ``confirm_updates`` measurement updates
+    (its birth counts as one) is tentative; one not updated for ``tentative_timeout_s``
+    is deleted (a false detection). The avoider does not let a tentative track be
+    critical. Confirmed tracks are never deleted (only evicted at max_tracks): the paper
+    keeps predicting obstacles that left the view, which is how obstacle 1 is passed.
     """
 
     def __init__(
@@ -216,6 +224,8 @@ class Tracker:
         assignment: str = "one_to_one",
         max_tracks: int = 32,
         ztest_birth: float = 25.0,
+        confirm_updates: int = 3,
+        tentative_timeout_s: float = 1.0,
     ) -> None:
         if assignment not in ASSIGNMENTS:
             raise InputError(f"assignment: must be one of {ASSIGNMENTS}, got {assignment!r}")
@@ -230,6 +240,8 @@ class Tracker:
         self.assignment = assignment
         self.max_tracks = int(max_tracks)
         self.ztest_birth = float(ztest_birth)
+        self.confirm_updates = int(confirm_updates)
+        self.tentative_timeout_s = float(tentative_timeout_s)
         self.tracks: list[Track] = []
         self.n_created = 0
 
@@ -344,6 +356,16 @@ class Tracker:
             if tr.track_id in counts:
                 tr.n_updates += counts[tr.track_id]
                 tr.last_update_s = time_s
+        # tentative tracks (fewer than confirm_updates updates) not seen for a while are
+        # dropped: a false detection or a one-frame glint must not linger as an obstacle
+        dropped = [
+            tr.track_id
+            for tr in self.tracks
+            if tr.n_updates < self.confirm_updates
+            and time_s - tr.last_update_s > self.tentative_timeout_s
+        ]
+        if dropped:
+            self.tracks = [tr for tr in self.tracks if tr.track_id not in dropped]
         born_ids = []
         for i, x, P, r0 in births:
             tid = self.n_created
@@ -363,4 +385,5 @@ class Tracker:
             born_ids=tuple(born_ids),
             updated_ids=tuple(updated),
             outliers=tuple(outliers),
+            dropped_ids=tuple(dropped),
         )
