@@ -96,3 +96,122 @@ def test_bad_calibration_and_camera_are_named(tmp_path):
     r = subprocess.run([*base, "--mavlink", "tcp:1.2.3.4", "--max-wall-s", "1"], cwd=ROOT,
                        capture_output=True, text=True, timeout=60)  # fmt: skip
     assert r.returncode == 2 and "--mavlink" in r.stderr
+
+
+class FakeAutopilot:
+    """A scripted PX4 over real UDP: heartbeat, own-ship streams, camera frames, acks."""
+
+    def __init__(self, companion_port: int, camera_port: int):
+        from mavlink_bridge.link import MavUdp
+        from sim.camera_sim import FrameSender
+
+        self.link = MavUdp(
+            "udpin:127.0.0.1:0",
+            source_system=1,
+            source_component=1,
+            initial_peer=("127.0.0.1", companion_port),
+        )
+        self.frames = FrameSender(("127.0.0.1", camera_port))
+        self.image = np.full((480, 640, 3), (235, 206, 135), np.uint8)  # sky, no obstacle
+        self.t_s = 0.0
+        self.seq = 0
+        self.offboard = False
+        self.setpoints: list = []
+        self.mode_requests: list[int] = []
+        self.frame_stamps_ms: list[int] = []
+
+    def tick(self, dt: float = 1 / 30) -> None:
+        from pymavlink.dialects.v20 import common as m2
+
+        from mavlink_bridge import px4
+
+        ms = int(self.t_s * 1000)
+        mode = px4.OFFBOARD if self.offboard else px4.POSCTL
+        self.link.send(
+            m2.MAVLink_heartbeat_message(
+                px4.MAV_TYPE_HELICOPTER, px4.MAV_AUTOPILOT_PX4,
+                px4.base_mode_for(mode, True), mode.custom_mode, px4.MAV_STATE_ACTIVE, 3,
+            )
+        )  # fmt: skip
+        n = 60.0 + 15.24 * self.t_s
+        self.link.send(m2.MAVLink_local_position_ned_message(ms, n, 0, -121.92, 15.24, 0, 0))
+        self.link.send(m2.MAVLink_attitude_quaternion_message(ms, 1, 0, 0, 0, 0, 0, 0, [0] * 4))
+        usec = round(self.t_s * 1e6)
+        self.frames.send(self.seq, usec, self.image, 80)
+        self.frame_stamps_ms.append(-(-usec // 1000))  # ceil: the frame's capture time in ms
+        self.seq += 1
+        deadline = time.monotonic() + 0.2
+        while time.monotonic() < deadline:  # lockstep by hand: wait for this frame's answer
+            self._read()
+            if self.setpoints and self.setpoints[-1].time_boot_ms >= ms:
+                break
+            time.sleep(0.002)
+        self.t_s += dt
+
+    def _read(self) -> None:
+        from pymavlink.dialects.v20 import common as m2
+
+        from mavlink_bridge import px4
+
+        for msg in self.link.poll():
+            t = msg.get_type()
+            if t == "SET_POSITION_TARGET_LOCAL_NED":
+                self.setpoints.append(msg)
+            elif t == "COMMAND_LONG" and msg.command == px4.MAV_CMD_DO_SET_MODE:
+                self.mode_requests.append(int(msg.param2))
+                self.offboard = int(msg.param2) == px4.MAIN_OFFBOARD
+                self.link.send(m2.MAVLink_command_ack_message(msg.command, 0))
+
+    def close(self) -> None:
+        self.link.close()
+        self.frames.close()
+
+
+def test_setpoint_per_frame_offboard_link_loss_and_reconnect(tmp_path):
+    from mavlink_bridge import px4
+
+    p_mav, p_cam = _free_port(), _free_port()
+    cmd = [
+        sys.executable, "-m", "visavoid.cli", "run",
+        "--mavlink", f"udpin:127.0.0.1:{p_mav}", "--camera", f"sim:127.0.0.1:{p_cam}",
+        "--mission", str(ROOT / "sim/scenarios/missions/paper.toml"),
+        "--log", str(tmp_path / "log"), "--max-wall-s", "60",
+    ]  # fmt: skip
+    comp = subprocess.Popen(
+        cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
+    ap = FakeAutopilot(p_mav, p_cam)
+    try:
+        deadline = time.monotonic() + 20
+        while not (tmp_path / "log" / "events.csv").exists() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        for _ in range(45):
+            ap.tick()
+        # one setpoint per frame, stamped with the frame's capture time (ceil to ms)
+        stamps = sorted({sp.time_boot_ms for sp in ap.setpoints})
+        assert len(stamps) >= 40
+        assert set(stamps) <= set(ap.frame_stamps_ms)
+        sp = ap.setpoints[-1]
+        assert sp.type_mask & 0b111 == 0b111  # position ignored: velocity + acceleration
+        assert sp.vx == pytest.approx(15.24, abs=1e-3)
+        assert ap.mode_requests[:1] == [px4.MAIN_OFFBOARD] and ap.offboard
+        # the vehicle goes silent: the companion stops commanding
+        n_before = len(ap.setpoints)
+        time.sleep(4.0)
+        ap._read()
+        silent = ap.setpoints[n_before:]
+        assert len(silent) <= 12  # keep-alive repeats end 0.5 s after the last frame
+        # the vehicle is back (its offboard-loss rule put it in hold): re-engage
+        ap.offboard = False
+        n_req = len(ap.mode_requests)
+        for _ in range(30):
+            ap.tick()
+        assert len(ap.mode_requests) > n_req and ap.mode_requests[-1] == px4.MAIN_OFFBOARD
+        assert ap.setpoints[-1].time_boot_ms >= int(ap.t_s * 1000) - 40
+    finally:
+        comp.send_signal(signal.SIGTERM)
+        _, err = comp.communicate(timeout=10)
+        ap.close()
+    assert comp.returncode == 0, err
+    events = (tmp_path / "log" / "events.csv").read_text()
+    assert "link,lost" in events and events.count("link,up") == 2

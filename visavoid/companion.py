@@ -31,9 +31,13 @@ LOCAL_POSITION_NED (see :mod:`visavoid.ownship`).
 Determinism (lockstep regression flights): nothing that shapes a setpoint
 depends on wall-clock time. Mode commands are issued on frame events, before
 that frame's setpoint, so the simulator meets them at the same simulated
-instant every run; the own-ship state is taken from samples stamped strictly
-before the frame (``OwnShipHistory.at(strict=True)``). Wall clock is used only
-for link-loss detection, heartbeats, keep-alive repeats and latency figures.
+instant every run; before a frame is processed the companion waits (at most
+``OWNSHIP_WAIT_S``) for the own-ship stream to reach its capture time and then
+uses only samples of earlier physics steps (``OwnShipHistory.at(strict=True)``),
+so how the two sockets' datagrams interleave does not matter. Wall clock is used
+only for link-loss detection, heartbeats, keep-alive repeats and latency figures.
+Tracks born in the same frame are created largest blob first (they take the
+mission's range guesses in that order).
 
 Link loss (no MAVLink message for ``LINK_TIMEOUT_S``): stop commanding, forget
 the own-ship history, wait for the vehicle again and re-engage. If the
