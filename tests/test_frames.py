@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import socket
 import time
 
@@ -45,6 +46,26 @@ def test_round_trip_header_intact_image_within_jpeg_error(link):
     err = np.abs(f.image_bgr.astype(int) - img.astype(int))
     assert err.mean() < 2.0 and np.percentile(err, 99) < 25
     assert src.stats.frames_delivered == 1 and src.stats.dropped() == 0
+
+
+def test_full_resolution_chroma_keeps_a_tiny_sphere_sharp():
+    """4:2:0 JPEG halves colour resolution; with chroma_444 a sphere 3 px across keeps its
+    colour edge where it is (centre error ~0.01 px instead of ~0.1 px here)."""
+    from visavoid.detector import RedSphereDetector
+
+    img = np.empty((120, 160, 3), np.uint8)
+    img[:] = (228, 190, 150)
+    cv2.circle(img, (80 * 16 + 5, 60 * 16 + 9), 24, (30, 30, 220), -1, cv2.LINE_AA, 4)
+    err = {}
+    for full in (False, True):
+        tx = FrameSender(("127.0.0.1", 9), chroma_444=full)  # encode only, nothing sent
+        try:
+            dec = cv2.imdecode(np.frombuffer(tx.encode(img, 90), np.uint8), cv2.IMREAD_COLOR)
+        finally:
+            tx.close()
+        (d,) = RedSphereDetector().detect(dec)
+        err[full] = math.hypot(d.u_px - (80 + 5 / 16), d.v_px - (60 + 9 / 16))
+    assert err[True] < 0.05 and err[True] < 0.5 * err[False]
 
 
 def test_large_frame_is_fragmented_and_reassembled():
