@@ -257,6 +257,7 @@ class Renderer:
         self._gu, self._gv = gu, gv
         g = self.rays[np.ix_(gv, gu)]  # (nv, nu, 3)
         self._grid = g.reshape(-1, 3).astype(float)
+        self._grid_img = np.ascontiguousarray(g, dtype=np.float32)  # (nv, nu, 3)
         # largest angle from any pixel to its nearest coarse-grid corner, bounded by the cell
         # diagonal angle (plus one pixel for the anti-aliasing ramp)
         diag = np.arccos(np.clip(np.sum(g[1:, 1:] * g[:-1, :-1], axis=-1), -1, 1)).max()
@@ -274,6 +275,7 @@ class Renderer:
         self._ground = np.empty((H, W, 3), np.uint8)
         self._ground[:] = np.array(ground_bgr, np.uint8)
         self._noise: list[tuple[np.ndarray, np.ndarray]] = []
+        self._noise_off = (NOISE_MARGIN_PX, NOISE_MARGIN_PX)
         if self.noise_px > 0:
             assert rng is not None
             for _ in range(NOISE_BANK):
@@ -324,17 +326,19 @@ class Renderer:
     # -- one sphere -------------------------------------------------------------------------
 
     def _bbox(self, c_hat: np.ndarray, alpha: float) -> tuple[int, int, int, int] | None:
+        """Pixel box (x0, y0, x1, y1) that surely contains the cone of half-angle alpha about
+        c_hat: coarse-grid rays within alpha + grid margin, widened by one grid step."""
         cosmin = math.cos(min(math.pi, alpha + self._grid_margin))
-        hit = self._grid @ c_hat >= cosmin
-        if not hit.any():
+        dots = cv2.transform(self._grid_img, np.array([c_hat], np.float32))
+        bx, by, bw, bh = cv2.boundingRect(cv2.compare(dots, cosmin, cv2.CMP_GE))
+        if bw == 0 or bh == 0:
             return None
-        iv, iu = np.nonzero(hit.reshape(len(self._gv), len(self._gu)))
         W, H = self.cal.width_px, self.cal.height_px
         s = COARSE_STEP_PX
-        x0 = max(0, int(self._gu[iu.min()]) - s)
-        x1 = min(W, int(self._gu[iu.max()]) + s + 1)
-        y0 = max(0, int(self._gv[iv.min()]) - s)
-        y1 = min(H, int(self._gv[iv.max()]) + s + 1)
+        x0 = max(0, int(self._gu[bx]) - s)
+        x1 = min(W, int(self._gu[bx + bw - 1]) + s + 1)
+        y0 = max(0, int(self._gv[by]) - s)
+        y1 = min(H, int(self._gv[by + bh - 1]) + s + 1)
         return x0, y0, x1, y1
 
     def _draw_sphere(
@@ -345,8 +349,9 @@ class Renderer:
         color_bgr: tuple[int, int, int],
         light_C: np.ndarray,
         box: tuple[int, int, int, int],
-    ) -> float:
-        """Blend one sphere (centre c in F_C, m) into img within box; returns coverage sum.
+    ) -> tuple[float, bool]:
+        """Blend one sphere (centre c in F_C, m) into img within box -> (coverage sum, whether
+        some coverage lies on the image border).
 
         Coverage is 1 where the pixel ray is more than half a pixel inside the silhouette
         cone, 0 beyond half a pixel outside, and linear in the angle in between; that band
@@ -361,7 +366,7 @@ class Renderer:
         m_out = cv2.compare(cos_t, math.cos(min(alpha + half, math.pi)), cv2.CMP_GT)
         bx, by, bw, bh = cv2.boundingRect(m_out)
         if bw == 0 or bh == 0:
-            return 0.0
+            return 0.0, False
         # tight box around the silhouette and its anti-aliasing band
         cos_t = cos_t[by : by + bh, bx : bx + bw]
         x0, y0, x1, y1 = x0 + bx, y0 + by, x0 + bx + bw, y0 + by + bh
@@ -377,7 +382,14 @@ class Renderer:
         band = cv2.findNonZero(cv2.subtract(cv2.compare(cov, 0.0, cv2.CMP_GT), inside))
         total = float(cv2.sumElems(cov)[0])
         if total <= 0:
-            return 0.0
+            return 0.0, False
+        W, H = self.cal.width_px, self.cal.height_px
+        edge = bool(
+            (x0 == 0 and cov[:, 0].max() > 0)
+            or (x1 == W and cov[:, -1].max() > 0)
+            or (y0 == 0 and cov[0].max() > 0)
+            or (y1 == H and cov[-1].max() > 0)
+        )
         # Lambert shading at the hit point (the limb for edge pixels), float32:
         # t = dist·cos - sqrt(r² - dist²·sin²) along the ray; n·l = (t·(d·l) - c·l) / r.
         dl = self._dot(light_C, y0, y1, x0, x1)
@@ -397,7 +409,7 @@ class Renderer:
             w = cov[bv, bu][:, None]
             old = roi[bv, bu].astype(np.float32)
             roi[bv, bu] = (old + w * (col[bv, bu] - old) + 0.5).astype(np.uint8)
-        return total
+        return total, edge
 
     def _lut(self, color_bgr: tuple[int, int, int]) -> np.ndarray:
         """(256, 1, 3) uint8 table: shade level 0..255 -> shaded colour."""
@@ -437,12 +449,12 @@ class Renderer:
             geo.append((c, dist, dist <= s.radius_m))
         inside = [i for i, g in enumerate(geo) if g[2]]
         img = self.background(R_CL)
-        drawn: dict[int, tuple[float, tuple[int, int, int, int] | None]] = {}
+        drawn: dict[int, tuple[float, tuple[int, int, int, int] | None, bool]] = {}
         if inside:
             # The camera is inside a sphere: it sees the inside of the nearest such shell.
             i = min(inside, key=lambda k: geo[k][1] - spheres[k].radius_m)
             img[:] = (np.asarray(spheres[i].color_bgr, float) * AMBIENT * 0.8).astype(np.uint8)
-            drawn[i] = (float(W * H), (0, 0, W, H))
+            drawn[i] = (float(W * H), (0, 0, W, H), True)
         else:
             order = sorted(range(len(spheres)), key=lambda k: -geo[k][1])  # far to near
             for i in order:
@@ -450,18 +462,17 @@ class Renderer:
                 alpha = math.asin(spheres[i].radius_m / dist)
                 box = self._bbox(c / dist, alpha)
                 if box is None or box[2] <= box[0] or box[3] <= box[1]:
-                    drawn[i] = (0.0, None)
+                    drawn[i] = (0.0, None, False)
                     continue
-                cov = self._draw_sphere(
+                cov, edge = self._draw_sphere(
                     img, c, spheres[i].radius_m, spheres[i].color_bgr, light_C, box
                 )
-                drawn[i] = (cov, box if cov > 0 else None)
+                drawn[i] = (cov, box if cov > 0 else None, edge)
         if self.blur_px > 0:
             cv2.GaussianBlur(img, (0, 0), self.blur_px, dst=img)
         if self._noise:
             assert self.rng is not None
-            k = int(self.rng.integers(len(self._noise)))
-            oy, ox = (int(v) for v in self.rng.integers(0, NOISE_MARGIN_PX, 2))
+            k, oy, ox = (int(v) for v in self.rng.integers(0, (len(self._noise), *self._noise_off)))
             pos, neg = self._noise[k]
             cv2.add(img, pos[oy : oy + H, ox : ox + W], dst=img)
             cv2.subtract(img, neg[oy : oy + H, ox : ox + W], dst=img)
@@ -469,14 +480,12 @@ class Renderer:
         for i, s in enumerate(spheres):
             c, dist, ins = geo[i]
             alpha = math.pi / 2 if ins else math.asin(s.radius_m / dist)
-            uv = project_camera_points(c[None, :], self.cal)[0]
+            if c[0] > 0:
+                uv = distort(c[1] / c[0], c[2] / c[0], self.cal.camera_matrix, self.cal.dist)
+            else:
+                uv = (math.nan, math.nan)
             in_img = bool(c[0] > 0 and -0.5 <= uv[0] < W - 0.5 and -0.5 <= uv[1] < H - 0.5)
-            cov, box = drawn.get(i, (0.0, None))
-            edge = box is not None and (
-                ins or box[0] == 0 or box[1] == 0 or box[2] == W or box[3] == H
-            )
-            if edge and not ins and box is not None:
-                edge = self._touches_border(c, s.radius_m, box)
+            cov, box, edge = drawn.get(i, (0.0, None, False))
             occl = False
             for j, (cj, dj, inside_j) in enumerate(geo):
                 if j == i or ins:
@@ -510,24 +519,6 @@ class Renderer:
                 )
             )
         return img, truths
-
-    def _touches_border(self, c: np.ndarray, radius_m: float, box) -> bool:
-        """True if any border pixel of the image inside ``box`` is (partly) covered."""
-        W, H = self.cal.width_px, self.cal.height_px
-        x0, y0, x1, y1 = box
-        dist = float(np.linalg.norm(c))
-        cosa = math.cos(math.asin(radius_m / dist) + 1.0 / float(self.px_per_rad.min()))
-        ch = c / dist
-        strips = []
-        if x0 == 0:
-            strips.append(self.rays[y0:y1, 0])
-        if x1 == W:
-            strips.append(self.rays[y0:y1, W - 1])
-        if y0 == 0:
-            strips.append(self.rays[0, x0:x1])
-        if y1 == H:
-            strips.append(self.rays[H - 1, x0:x1])
-        return any(bool(np.any(s @ ch >= cosa)) for s in strips)
 
 
 __all__ = [
