@@ -538,7 +538,12 @@ class RedSphereDetector:
             return None
         if self._rays is not None:
             P = self._rays[pts[:, 1].astype(int), pts[:, 0].astype(int)]
-            n, *_ = np.linalg.lstsq(P, np.ones(len(P)), rcond=None)
+            PtP = P.T @ P
+            try:
+                PtP_inv = np.linalg.inv(PtP)
+            except np.linalg.LinAlgError:
+                return None
+            n = PtP_inv @ P.sum(axis=0)  # least squares of P n = 1 (normal equations)
             nn = float(np.linalg.norm(n))
             if not (np.isfinite(nn) and nn > 1.0):
                 return None
@@ -548,7 +553,7 @@ class RedSphereDetector:
             res = P @ n - 1.0
             dof = max(len(P) - 3, 1)
             s2 = max(float(res @ res) / dof, (tan_a * 0.3 / self._fpx) ** 2)
-            cov = s2 * np.linalg.inv(P.T @ P)
+            cov = s2 * PtP_inv
             c_hat = n / nn
             # centre-direction covariance: components of cov perpendicular to c_hat / |n|
             Pp = np.eye(3) - np.outer(c_hat, c_hat)
