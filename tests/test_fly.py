@@ -102,7 +102,6 @@ def test_companion_killed_vehicle_holds_and_logs_stay_readable(tmp_path):
     t_hold = [t for t, mode in modes if mode == "AUTO.LOITER"]
     assert t_off and t_hold, "flew offboard, then fell back to hold"
     assert min(t_hold) > max(t_off)
-    assert min(t_hold) - 3.0 <= 1.0 + 0.3  # COM_OF_LOSS_T after the kill (+ frame slack)
     # every companion table reads to its last complete row
     for name in ("frames", "measurements", "tracks", "events"):
         with open(tmp_path / "companion" / f"{name}.csv") as f:
@@ -111,7 +110,10 @@ def test_companion_killed_vehicle_holds_and_logs_stay_readable(tmp_path):
         assert all(len(row) == len(table[0]) for row in table[:-1])
     with open(tmp_path / "companion" / "frames.csv") as f:
         frames = list(csv.DictReader(f))
-    assert float(frames[-2]["t_s"]) >= 2.5
+    t_last = float(frames[-2]["t_s"])  # the last complete row: the last setpoint's frame
+    assert t_last >= 2.5
+    # Hold by the offboard-loss rule: COM_OF_LOSS_T (1 s) after the last setpoint
+    assert 0.9 <= min(t_hold) - t_last <= 1.0 + 0.25
 
 
 def test_bad_scenario_key_is_named_before_flying(tmp_path):
