@@ -12,7 +12,8 @@ detector against the truth (the companion never imports the simulator, so the se
 hand-over). Layouts: camera at the origin with random roll/pitch/yaw (so frames show sky,
 ground or both behind the spheres), each sphere on the ray through a random pixel at a
 log-uniform range, spheres separated in angle so that none touch; ``--ranges near`` puts the
-20 ft spheres at 45-1,000 ft, ``far`` makes them 3-14 px across.
+20 ft spheres at 21-1,000 ft (below ~55 ft a sphere is always cut by the frame), ``far``
+makes them 3-14 px across.
 """
 
 from __future__ import annotations
@@ -111,7 +112,7 @@ def main(argv: list[str] | None = None) -> int:
         "--ranges",
         choices=("paper", "near", "far", "flight"),
         default="paper",
-        help="paper: 20 ft spheres at 100-1,000 ft; near: 45-1,000 ft; far: 3-14 px across; "
+        help="paper: 20 ft spheres at 100-1,000 ft; near: 21-1,000 ft; far: 3-14 px across; "
         "flight: the paper scenario's own frames along its straight start line, 0-25 s",
     )
     ap.add_argument("--distractors", type=int, default=0, help="non-red spheres per frame")
@@ -123,7 +124,7 @@ def main(argv: list[str] | None = None) -> int:
     r = Renderer(cal, noise_px=a.noise_px, blur_px=a.blur_px, rng=rng)
     kw: dict = {}
     if a.ranges == "near":
-        kw = {"range_m": (45 * FT_TO_M, 1000 * FT_TO_M)}
+        kw = {"range_m": (21 * FT_TO_M, 1000 * FT_TO_M)}
     elif a.ranges == "far":
         kw = {"diameter_px": (3.0, 14.0)}
     if a.write_set is not None:

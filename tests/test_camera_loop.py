@@ -80,14 +80,14 @@ def _check_one_each(k, dets, truth):
 
 def test_accuracy_over_random_layouts(setup):
     """Median <= 0.5 px, p95 <= 2 px for spheres >= 3 px across, sensor noise 4 DN, sky and
-    ground behind them, ranges from a 20 ft sphere at 45 ft to one 3 px across; each sphere
+    ground behind them, ranges from a 20 ft sphere at 21 ft to one 3 px across; each sphere
     detected once and nothing else; the silhouette centroid's outward bias removed."""
     path, r, det, rng = setup
     kind = "pinhole" if path == DEFAULT_CAL else "distorted"
     f = float(r.cal.camera_matrix[0, 0])
     errs, cerrs, offaxis, diam, backgrounds = [], [], [], [], set()
-    for k in range(90):
-        kw = [{"range_m": (45 * 0.3048, 1000 * 0.3048)}, {"diameter_px": (3.0, 14.0)}][k % 2]
+    for k in range(160):
+        kw = [{"range_m": (21 * 0.3048, 1000 * 0.3048)}, {"diameter_px": (3.0, 14.0)}][k % 2]
         R_CL, spheres = random_layout(rng, r, int(rng.integers(1, 6)), n_distractors=1, **kw)
         img, truth = r.render(R_CL, np.zeros(3), spheres)
         dets = det.detect(img)

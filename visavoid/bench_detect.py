@@ -88,7 +88,7 @@ def accuracy(frames_dir: Path, det: RedSphereDetector, jpeg_quality: int | None)
     """Detector vs truth.json in ``frames_dir`` (optionally through a JPEG round trip)."""
     doc = json.loads((frames_dir / "truth.json").read_text())
     f = det.camera.fx if det.camera is not None else 1.0  # type: ignore[attr-defined]
-    rows, missed, false, cut_found, cut_total = [], 0, 0, 0, 0
+    rows, cut_rows, missed, false, cut_found, cut_total = [], [], 0, 0, 0, 0
     for fr in doc["frames"]:
         img = cv2.imread(str(frames_dir / fr["image"]), cv2.IMREAD_COLOR)
         if jpeg_quality is not None:
@@ -103,12 +103,16 @@ def accuracy(frames_dir: Path, det: RedSphereDetector, jpeg_quality: int | None)
         cut_total += sum(1 for s in drawn if s["edge_cut"])
         cut_found += sum(1 for s in drawn if s["edge_cut"] and id(s) in hit)
         for s, d, e in m:
-            if s["edge_cut"] or 2 * s["angular_radius_rad"] * f < 3.0:
+            if s["edge_cut"]:
+                cut_rows.append((s, e, d.sigma_px))
+                continue
+            if 2 * s["angular_radius_rad"] * f < 3.0:
                 continue
             ce = math.hypot(d.centroid_u_px - s["u_px"], d.centroid_v_px - s["v_px"])
             rows.append((s, e, ce, d.sigma_px))
     return {
         "rows": rows,
+        "cut_rows": cut_rows,
         "missed": missed,
         "false": false,
         "cut_found": cut_found,
@@ -193,6 +197,16 @@ def main(argv: list[str] | None = None) -> int:
             f" {acc['cut_found']}/{acc['cut_total']}; error within 3 sigma:"
             f" {np.mean(e < 3 * sg) * 100:.1f}%"
         )
+        cr = acc["cut_rows"]
+        if cr:
+            ce = np.array([r[1] for r in cr])
+            cs = np.array([r[2] for r in cr])
+            print(
+                f"    edge-cut spheres reported: error median {np.median(ce):.3f} px, p95"
+                f" {np.percentile(ce, 95):.3f} px, within 3 sigma {np.mean(ce < 3 * cs) * 100:.1f}%"
+                f", ranges {min(r[0]['range_m'] for r in cr) / M_PER_FT:.0f}-"
+                f"{max(r[0]['range_m'] for r in cr) / M_PER_FT:.0f} ft"
+            )
         _table(
             "by range (ft)", rows, lambda r: r[0]["range_m"] / M_PER_FT, RANGE_BINS_FT, "range ft"
         )
