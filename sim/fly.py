@@ -60,7 +60,16 @@ def _versions() -> dict:
     from importlib import metadata
 
     out = {"python": sys.version.split()[0]}
-    for pkg in ("visavoid", "numpy", "opencv-python-headless", "pymavlink", "jsbsim"):
+    try:  # the project itself: from the installed metadata, else pyproject (source tree)
+        out["project"] = metadata.version("visavoid")
+    except metadata.PackageNotFoundError:
+        import tomllib
+
+        pp = Path(__file__).resolve().parents[1] / "pyproject.toml"
+        out["project"] = (
+            tomllib.loads(pp.read_text())["project"]["version"] if pp.exists() else None
+        )
+    for pkg in ("numpy", "opencv-python-headless", "pymavlink", "jsbsim"):
         try:
             out[pkg] = metadata.version(pkg)
         except metadata.PackageNotFoundError:

@@ -58,6 +58,7 @@ METRIC_UNITS = {
     "realtime_factor": "simulated s / wall-clock s",
     "companion_latency_ms": "ms, {median, p99}: frame received -> setpoint sent",
     "closest_approach_time_s": "s, vehicle clock, per obstacle",
+    "waypoint_time_s": "s, vehicle clock, per avoiding waypoint: when it was crossed",
     "sim_duration_s": "s, simulated time flown",
     "wall_time_s": "s, wall clock of the flight",
     "seed": "int, the scenario's random seed used",
@@ -194,11 +195,12 @@ def compute_metrics(
         t_closest.append(float(t[k]))
 
     wps = mission_waypoints(mission_path) if mission_path else []
-    misses = []
+    misses, wp_times = [], []
     for p, avoid in wps:
         if avoid:
             c = _crossing(t, P, float(p[0]))
             misses.append(math.inf if c is None else float(np.linalg.norm(c[1] - p)))
+            wp_times.append(math.nan if c is None else c[0])
     waypoint_miss = max(misses) if misses else math.nan
     final_err = float(np.linalg.norm(P[-1] - wps[-1][0])) if wps else math.nan
 
@@ -233,6 +235,7 @@ def compute_metrics(
         "min_separation_m": min_sep,
         "closest_approach_time_s": t_closest,
         "waypoint_miss_m": waypoint_miss,
+        "waypoint_time_s": wp_times,
         "final_position_error_m": final_err,
         "estimation_error_at_closest_m": est_err,
         "association_errors": assoc["association_errors"],
