@@ -120,6 +120,19 @@ def test_faults_dropped_and_counted_while_stream_goes_on(link):
     assert f is not None and f.seq == 9 and s.decode_errors == 1
 
 
+def test_read_latest_skips_a_backlog(link):
+    src, tx, _ = link
+    for seq in range(4):
+        tx.send(seq, seq * 1000, _image(seq), 80)
+    time.sleep(0.05)  # let the loopback deliver everything
+    f = src.read_latest(1.0)
+    assert f is not None and f.seq == 3 and src.skipped == 3
+    assert src.read(0.05) is None
+    tx.send(4, 4000, _image(4), 80)
+    f = src.read_latest(1.0)  # nothing queued before: waits for the next one
+    assert f is not None and f.seq == 4
+
+
 def test_read_times_out_instead_of_blocking(link):
     src, _, _ = link
     t0 = time.monotonic()

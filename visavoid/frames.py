@@ -78,7 +78,8 @@ class SimStreamSource:
             self.sock.close()
             raise OSError(f"frame stream: cannot bind UDP {bind[0]}:{bind[1]}: {e}") from None
         self._reasm = Reassembler(partial_timeout_s=partial_timeout_s)
-        self.size_mismatch = 0
+        #: frames decoded but passed over by :meth:`read_latest`
+        self.skipped = 0
 
     @property
     def address(self) -> tuple[str, int]:
@@ -117,6 +118,17 @@ class SimStreamSource:
                 self.stats.decode_errors += 1
                 continue
             return Frame(img, ef.time_usec, ef.seq, "sim-stream")
+
+    def read_latest(self, timeout_s: float) -> Frame | None:
+        """The newest complete frame: everything already queued is read without waiting and
+        older complete frames are skipped (counted in :attr:`skipped`); if nothing is
+        queued, waits like :meth:`read`. For real-time use when processing falls behind."""
+        newest = None
+        while (f := self.read(0.0)) is not None:
+            if newest is not None:
+                self.skipped += 1
+            newest = f
+        return newest if newest is not None else self.read(timeout_s)
 
     @staticmethod
     def _decode(payload: bytes, encoding: int) -> np.ndarray | None:
