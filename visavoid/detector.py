@@ -4,7 +4,8 @@ Pipeline per image (BGR uint8):
 
 1. Segmentation in HSV: red sits at both ends of OpenCV's hue circle (0..180), so the mask is
    ``hue <= hue_lo or hue >= hue_hi`` with saturation and value floors. Sky, ground and the
-   non-red distractors fail the hue or saturation test.
+   non-red distractors fail the hue or saturation test. (Computed as one interval on the
+   R/B-swapped HSV, first on a half-size copy; see :meth:`RedSphereDetector.mask`.)
 2. Connected components: one external contour per 8-connected blob (``findContours``);
    blobs smaller than ``min_area_px`` or larger than ``max_area_frac`` of the image (e.g. the
    camera inside a sphere) are rejected.
@@ -13,9 +14,11 @@ Pipeline per image (BGR uint8):
    give its interior, its edge band and a background ring. (No opening: it would erase the
    smallest spheres, 3 px across, that we must keep.)
 4. Sub-pixel weights: each pixel near the blob gets a coverage weight c in [0, 1] by
-   unmixing its colour p as ``p - B = a·S - c·B`` (B: background colour from a ring around
-   the blob, S: sphere colour from its interior, a = c·shade): shading scales S but not its
-   direction, so anti-aliased edge pixels count by their true coverage even on the dark limb.
+   unmixing its colour p as ``p - B = a·S - c·B`` (B: background colour from the ring
+   around the blob, in the pixel's direction from the blob centre, 16 sectors; S: sphere
+   colour from its interior; a = c·shade): shading scales S but not its direction, so
+   anti-aliased edge pixels count by their true coverage even on the dark limb, and a
+   horizon behind the sphere is followed.
 5. Centre of the sphere's *projection*, not of its silhouette. A sphere is a circular cap
    on the unit sphere of ray directions; off the optical axis its image is an ellipse whose
    centroid lies *outwards* of the projected centre. With a camera model we map every pixel
@@ -23,27 +26,32 @@ Pipeline per image (BGR uint8):
    weighted mean ray, which points exactly at the sphere centre, and project it back through
    the distortion. Without a camera model the coverage-weighted pixel centroid is reported
    (``method="pixel_centroid"``), biased outwards off axis.
-6. Shape test: a single unclipped sphere is a round cap in ray space (pixel moments without
-   a camera). Elongated or non-convex blobs are treated as touching/overlapping spheres: the
+6. Shape test: a single unclipped sphere is a round cap in ray space: its outline, mapped
+   to rays, is a circle about the centre direction (in pixels without a camera, allowing an
+   off-axis ellipse). Elongated or non-convex blobs are treated as touching spheres: the
    blob is split at its distance-transform peaks, and each part's centre is fitted to the part
    of its boundary that is not shared with the other part (``merged=True``); a blob that
    cannot be split, or any part of which fails its fit, is dropped and counted in
    ``stats.rejected_shape`` (no measurement is better than a wrong one for the tracker).
 7. Spheres cut by the image border (``edge_cut=True``): the centroid would be pulled inwards,
    so the centre is fitted (cap fit in ray space, circle fit without a camera) to the blob's
-   boundary pixels that are not on the image border; if fewer than ``min_fit_points`` such
-   points remain the blob is dropped (``stats.rejected_edge``).
+   boundary pixels that are not on the image border. A fit is only reported if it rests on
+   at least ``min_fit_points`` points spanning ``min_arc_deg`` of the outline, with sigma
+   <= ``max_fit_sigma_px`` and rms residual <= ``max_fit_rms_px``; otherwise the blob is
+   dropped (``stats.rejected_edge``): a sliver at the border pins the centre down poorly.
+   A border-cut blob that is not convex is split like touching spheres.
 
-Noise estimate ``sigma_px`` (1-sigma per axis, px): propagated from the image noise (robust
-spread of each colour channel in the background ring) through the weights of the edge
-pixels, plus a floor for discretisation and shading, and for fitted centres the
-boundary-fit covariance.
+Noise estimate ``sigma_px`` (1-sigma per axis, px): propagated from the image noise (spread
+of each colour channel in the background ring) through the weights of the edge pixels, plus
+a floor for discretisation and shading (``sigma_floor_px`` + ``sigma_floor_frac`` x
+diameter), and for fitted centres the boundary-fit covariance. Measured on rendered frames
+it is conservative (errors stay within 3 sigma; ``visavoid bench detect --frames``).
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Protocol
 
 import cv2
@@ -156,7 +164,6 @@ class DetectorStats:
     rejected_shape: int = 0
     rejected_edge: int = 0
     merged_split: int = 0
-    extra: dict = field(default_factory=dict)
 
 
 _K3 = cv2.getStructuringElement(cv2.MORPH_RECT, (3, 3))
