@@ -84,6 +84,9 @@ from visavoid.ownship import STRICT_GUARD_S, OwnShipHistory, StaleOwnShipError
 from visavoid.types import InputError
 
 KEEPALIVE_HZ = 20.0
+#: ATTITUDE, GLOBAL_POSITION_INT, POSITION_TARGET_LOCAL_NED, HIGHRES_IMU, ODOMETRY: the
+#: companion reads LOCAL_POSITION_NED and ATTITUDE_QUATERNION (and the control messages)
+UNUSED_STREAMS = (30, 33, 85, 105, 331)
 HEARTBEAT_HZ = 1.0
 TIMESYNC_HZ = 1.0
 LINK_TIMEOUT_S = 3.0
@@ -425,6 +428,10 @@ class Companion:
         if up and not self.link_up:
             self.link_up = True
             self._event("link", "up")
+            # streams the companion does not read: ask the autopilot to stop them on this
+            # link (MAV_CMD_SET_MESSAGE_INTERVAL, -1), as a bandwidth-minded companion does
+            for msg_id in UNUSED_STREAMS:
+                self._send_command(px4.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, -1)
         elif not up and self.link_up:
             self.link_up = False
             self.streaming = False
