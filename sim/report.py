@@ -385,6 +385,29 @@ def _fmt(v) -> str:
     return html.escape(str(v))
 
 
+def _timeline(scenario: Scenario, metrics: dict) -> str:
+    """The paper's Sec. VI.C narrative for this flight: start, passes, waypoint, stop."""
+    parts = ["start at X0: t = 0.0 s"]
+    for ob, tc, sep in zip(
+        scenario.obstacles,
+        metrics.get("closest_approach_time_s", []),
+        metrics.get("min_separation_m", []),
+        strict=False,
+    ):
+        parts.append(
+            f"passed {html.escape(ob.name)} at t = {tc:.1f} s, {sep * M2FT:.1f} ft from its centre"
+        )
+    for tw in metrics.get("waypoint_time_s", []):
+        if tw is not None and math.isfinite(tw):
+            parts.append(f"reached the waypoint at t = {tw:.1f} s")
+    dur = metrics.get("sim_duration_s")
+    if dur:
+        err = metrics.get("final_position_error_m")
+        errs = f", {err * M2FT:.1f} ft from the final point" if err is not None else ""
+        parts.append(f"stopped and handed back by t = {dur:.1f} s{errs}")
+    return "; ".join(parts) + "."
+
+
 def _html(scenario: Scenario, metrics: dict, figs) -> str:
     ok = metrics.get("passed")
     rows = []
@@ -430,6 +453,7 @@ figure{{margin:1.5em 0}}</style></head><body>
 <p>{html.escape(scenario.description)}</p>
 <h2>Pass criteria (SI)</h2>
 <table><tr><th>criterion</th><th>value</th><th>limit</th><th></th></tr>{"".join(rows)}</table>
+<h2>Timeline (vehicle clock)</h2><p>{_timeline(scenario, metrics)}</p>
 <h2>Metrics</h2><table>{mrows}</table>
 <p>All metrics with units: <a href="metrics.json">metrics.json</a>. Logs:
 <code>truth.csv</code>, <code>camera_truth.csv</code>, <code>companion/*.csv</code>,
