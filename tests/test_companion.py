@@ -116,6 +116,8 @@ class FakeAutopilot:
         self.t_s = 0.0
         self.seq = 0
         self.offboard = False
+        self.armed = True
+        self.arm_requests = 0
         self.setpoints: list = []
         self.mode_requests: list[int] = []
         self.frame_stamps_ms: list[int] = []
@@ -130,7 +132,7 @@ class FakeAutopilot:
         self.link.send(
             m2.MAVLink_heartbeat_message(
                 px4.MAV_TYPE_HELICOPTER, px4.MAV_AUTOPILOT_PX4,
-                px4.base_mode_for(mode, True), mode.custom_mode, px4.MAV_STATE_ACTIVE, 3,
+                px4.base_mode_for(mode, self.armed), mode.custom_mode, px4.MAV_STATE_ACTIVE, 3,
             )
         )  # fmt: skip
         n = 60.0 + 15.24 * self.t_s
@@ -157,6 +159,10 @@ class FakeAutopilot:
             t = msg.get_type()
             if t == "SET_POSITION_TARGET_LOCAL_NED":
                 self.setpoints.append(msg)
+            elif t == "COMMAND_LONG" and msg.command == px4.MAV_CMD_COMPONENT_ARM_DISARM:
+                self.arm_requests += 1
+                self.armed = msg.param1 == 1
+                self.link.send(m2.MAVLink_command_ack_message(msg.command, 0))
             elif t == "COMMAND_LONG" and msg.command == px4.MAV_CMD_DO_SET_MODE:
                 self.mode_requests.append(int(msg.param2))
                 self.offboard = int(msg.param2) == px4.MAIN_OFFBOARD
@@ -236,3 +242,34 @@ def test_product_and_test_world_stay_apart():
         assert "sim" not in imports(ROOT / "visavoid" / f"{name}.py"), name
     for name in ("fly", "fly_serve", "metrics", "report"):
         assert "visavoid" not in imports(ROOT / "sim" / f"{name}.py"), name
+
+
+def test_arms_first_when_the_mission_asks(tmp_path):
+    from mavlink_bridge import px4
+
+    text = (ROOT / "sim/scenarios/missions/paper.toml").read_text()
+    mission = tmp_path / "m.toml"
+    mission.write_text(
+        text.replace('"../../data', f'"{ROOT}/sim/data').replace("arm = false", "arm = true")
+    )
+    p_mav, p_cam = _free_port(), _free_port()
+    cmd = [
+        sys.executable, "-m", "visavoid.cli", "run",
+        "--mavlink", f"udpin:127.0.0.1:{p_mav}", "--camera", f"sim:127.0.0.1:{p_cam}",
+        "--mission", str(mission), "--max-wall-s", "60",
+    ]  # fmt: skip
+    comp = subprocess.Popen(
+        cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
+    ap = FakeAutopilot(p_mav, p_cam)
+    ap.armed = False
+    try:
+        time.sleep(1.5)  # the companion binds its sockets
+        for _ in range(30):
+            ap.tick()
+    finally:
+        comp.send_signal(signal.SIGTERM)
+        comp.communicate(timeout=10)
+        ap.close()
+    assert ap.arm_requests == 1 and ap.armed
+    assert ap.mode_requests and ap.mode_requests[0] == px4.MAIN_OFFBOARD and ap.offboard
