@@ -148,6 +148,8 @@ class DetectorConfig:
     max_fit_sigma_px: float = 3.0
     #: largest rms distance (px) of a free boundary from its fitted outline
     max_fit_rms_px: float = 0.8
+    #: ring colour spread (DN, any channel) up to which the background is taken as uniform
+    uniform_ring_std: float = 12.0
     #: floor of sigma_px, px: discretisation, shading and background-model error
     sigma_floor_px: float = 0.12
     sigma_floor_frac: float = 0.001  # times diameter_px
@@ -321,9 +323,9 @@ class RedSphereDetector:
             nz = nz.reshape(-1, 2).astype(np.intp)
             bu, bv = nz[:, 0], nz[:, 1]
         p = roi[bv, bu].astype(np.float64)
-        if n_ring:
-            # local background: mean ring colour in 16 angular sectors around the blob
-            # centre (cost ~ perimeter, and a horizon behind the sphere is followed)
+        if n_ring and float(sig_ch.max()) > self.cfg.uniform_ring_std:
+            # a varied ring (say the horizon behind the sphere): local background as the mean
+            # ring colour in 16 angular sectors around the blob centre (cost ~ perimeter)
             nr = len(rz)
             allu = np.concatenate([rz[:, 0], bu]) - (x + w / 2 - x0)
             allv = np.concatenate([rz[:, 1], bv]) - (y + h / 2 - y0)
