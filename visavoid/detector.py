@@ -207,7 +207,11 @@ class RedSphereDetector:
     # ------------------------------------------------------------------------------------
 
     def mask(self, image_bgr: np.ndarray) -> np.ndarray:
-        """(H, W) uint8 0/255 red mask (morphology is applied per blob, in :meth:`detect`).
+        """(H, W) uint8 0/255 red mask (morphology is applied per blob, in :meth:`detect`)."""
+        return self._mask_boxes(image_bgr)[0]
+
+    def _mask_boxes(self, image_bgr: np.ndarray):
+        """(mask, candidate boxes [(x0, y0, x1, y1)]): see :meth:`mask`.
 
         Red is ``hue <= hue_lo or hue >= hue_hi`` (both ends of OpenCV's 0..180 hue circle)
         with saturation >= sat_min and value >= val_min. Computed in one ``inRange`` by
@@ -226,17 +230,43 @@ class RedSphereDetector:
             (120 - c.hue_lo - 8, c.sat_min // 3, c.val_min // 2),
             (300 - c.hue_hi + 8, 255, 255),
         )
-        out = np.zeros((H, W), np.uint8)
-        boxes, _ = cv2.findContours(cand, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
-        lo, hi = (120 - c.hue_lo, c.sat_min, c.val_min), (300 - c.hue_hi, 255, 255)
-        for cb in boxes:
+        cnts, _ = cv2.findContours(cand, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+        boxes = []
+        for cb in cnts:
             x, y, w, h = cv2.boundingRect(cb)
-            x0, y0 = max(0, 2 * x - 4), max(0, 2 * y - 4)
-            x1, y1 = min(W, 2 * (x + w) + 4), min(H, 2 * (y + h) + 4)
+            boxes.append(
+                [
+                    max(0, 2 * x - 4),
+                    max(0, 2 * y - 4),
+                    min(W, 2 * (x + w) + 4),
+                    min(H, 2 * (y + h) + 4),
+                ]
+            )
+        # merge overlapping boxes, so that every full-size blob lies inside exactly one box
+        merged = True
+        while merged and len(boxes) > 1:
+            merged = False
+            for i in range(len(boxes)):
+                for j in range(i + 1, len(boxes)):
+                    a, b = boxes[i], boxes[j]
+                    if a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]:
+                        boxes[i] = [
+                            min(a[0], b[0]),
+                            min(a[1], b[1]),
+                            max(a[2], b[2]),
+                            max(a[3], b[3]),
+                        ]
+                        del boxes[j]
+                        merged = True
+                        break
+                if merged:
+                    break
+        out = np.zeros((H, W), np.uint8)
+        lo, hi = (120 - c.hue_lo, c.sat_min, c.val_min), (300 - c.hue_hi, 255, 255)
+        for x0, y0, x1, y1 in boxes:
             roi = image_bgr[y0:y1, x0:x1]
-            m = cv2.inRange(cv2.cvtColor(roi, cv2.COLOR_RGB2HSV), lo, hi)
-            np.bitwise_or(out[y0:y1, x0:x1], m, out=out[y0:y1, x0:x1])
-        return out
+            out[y0:y1, x0:x1] = cv2.inRange(cv2.cvtColor(roi, cv2.COLOR_RGB2HSV), lo, hi)
+        return out, boxes
 
     def detect(self, image_bgr: np.ndarray) -> list[Detection]:
         """Detect red spheres in one (H, W, 3) uint8 BGR image -> detections (any order)."""
@@ -252,9 +282,15 @@ class RedSphereDetector:
                 f"{self.camera.width_px}x{self.camera.height_px}"
             )
         self.stats.images += 1
-        m = self.mask(img)
-        # one external contour per 8-connected blob (much cheaper than labelling with stats)
-        contours, _ = cv2.findContours(m, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        m, boxes = self._mask_boxes(img)
+        # one external contour per 8-connected blob (much cheaper than labelling with
+        # stats), searched only inside the mask's candidate boxes
+        contours = []
+        for x0, y0, x1, y1 in boxes:
+            cs, _ = cv2.findContours(
+                m[y0:y1, x0:x1], cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE, offset=(x0, y0)
+            )
+            contours.extend(cs)
         out: list[Detection] = []
         for cnt in contours:
             x, y, w, h = cv2.boundingRect(cnt)
