@@ -86,8 +86,21 @@ def test_same_seed_same_figures(paper_runs):
     ma = json.loads((a / "metrics.json").read_text())
     mb = json.loads((b / "metrics.json").read_text())
     assert (b / "metrics.json").exists(), rb.stdout + rb.stderr
+    assert ma["lockstep_stalls"] == mb["lockstep_stalls"] == 0
     for key in ("min_separation_m", "waypoint_miss_m", "estimation_error_at_closest_m"):
-        assert ma[key] == mb[key], key
+        assert ma[key] == mb[key], (key, _first_difference(a, b))
+
+
+def _first_difference(a: Path, b: Path) -> str:
+    """Where two flights' companion logs first differ (for the failure message)."""
+    with open(a / "companion" / "frames.csv") as fa, open(b / "companion" / "frames.csv") as fb:
+        ra, rb = list(csv.DictReader(fa)), list(csv.DictReader(fb))
+    skip = {"latency_ms", "decode_ms", "detect_ms", "avoid_ms"}
+    for x, y in zip(ra, rb, strict=False):
+        diff = [k for k in x if k not in skip and x[k] != y[k]]
+        if diff:
+            return f"frame {x['seq']} t={x['t_s']}: {diff[:6]}"
+    return f"no frame differs ({len(ra)} vs {len(rb)} frames)"
 
 
 def test_companion_killed_vehicle_holds_and_logs_stay_readable(tmp_path):

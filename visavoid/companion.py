@@ -809,6 +809,30 @@ def log_step(log: CompanionLog, row: dict, own, step, meas) -> None:
         )
 
 
+def warm_up(mission: Mission, camera, detect) -> None:
+    """Run decode, detection and a throwaway avoider once before the vehicle is heard,
+    so the first frames are not slowed by first-call imports and caches (in lockstep a
+    first frame that took longer than the simulator's timeout would be a stall)."""
+    import cv2
+
+    from visavoid.types import OwnShipState, PixelMeasurement
+
+    img = np.zeros((camera.height_px, camera.width_px, 3), np.uint8)
+    img[200:240, 300:340] = (30, 30, 220)
+    ok, buf = cv2.imencode(".jpg", img)
+    if ok:
+        cv2.imdecode(buf, cv2.IMREAD_COLOR)
+    try:
+        detect(img)
+    except Exception:  # a detector fault is handled per frame in flight
+        pass
+    av = make_avoider(mission, camera)
+    wp = mission.waypoints[0].position_ned_m
+    for k in range(3):
+        own = OwnShipState(k / 30.0, [k * 0.5, 0.0, wp[2]], [15.0, 0.0, 0.0], [0.0] * 3, np.eye(3))
+        av.step(own, [PixelMeasurement(camera.cx + 3.0, camera.cy, 2.0)], wp)
+
+
 # ---------------------------------------------------------------------- CLI
 
 
@@ -900,6 +924,7 @@ def main(argv: list[str] | None = None) -> int:
             out.append(_Det(d.u_px, d.v_px, max(float(d.sigma_px), floor), float(d.area_px)))
         return out
 
+    warm_up(mission, camera, detect)
     log = CompanionLog(args.log) if args.log else None
     comp = Companion(mission, link, source, camera, detect, make_avoider(mission, camera), log)
     comp_ref.append(comp)
