@@ -839,7 +839,11 @@ def warm_up(mission: Mission, camera, detect) -> None:
 def build_parser() -> argparse.ArgumentParser:
     """The ``visavoid run`` argument parser."""
     ap = argparse.ArgumentParser(prog="visavoid run", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--mavlink", default="udpin:0.0.0.0:14540", help="MAVLink connection")
+    ap.add_argument(
+        "--mavlink",
+        default="udpin:0.0.0.0:14540",
+        help="MAVLink connection (default: PX4 SITL's offboard link, udpin:0.0.0.0:14540)",
+    )
     ap.add_argument(
         "--camera",
         default="sim:0.0.0.0:5600",
