@@ -55,7 +55,7 @@ METRIC_UNITS = {
     "false_measurements": "count of measurements near no obstacle's true projection",
     "duplicate_tracks": "count of tracks beyond one per obstacle",
     "measurements": "count of pixel measurements the companion used",
-    "realtime_factor": "simulated s / wall-clock s",
+    "realtime_factor": "simulated s / wall-clock s of the flight (sim start to end)",
     "companion_latency_ms": "ms, {median, p99}: frame received -> setpoint sent",
     "closest_approach_time_s": "s, vehicle clock, per obstacle",
     "waypoint_time_s": "s, vehicle clock, per avoiding waypoint: when it was crossed",
