@@ -745,6 +745,9 @@ class Companion:
                     self.check_link()
                     fr.received_perf_s = received
                     self.process_frame(fr)
+                    # drain what the vehicle sent meanwhile (the physics steps after our
+                    # setpoint) now, off the next frame's latency path
+                    self.handle_messages(self.link.poll())
         if self.stop_requested and self.link_up and self.was_offboard and self.phase != "done":
             self._set_mode(px4.AUTO_LOITER)
             self._event("stop", "signal: requested Hold and stopped commanding")
