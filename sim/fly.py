@@ -211,8 +211,9 @@ def main(argv: list[str] | None = None) -> int:
         stats = json.loads((out / "serve_stats.json").read_text())
         flight_wall = float(stats["wall_s"]) - float(stats["start_wait_s"])
         stalls = int(stats["lockstep_stalls"])
+        waited = float(stats["lockstep_wait_s"])
     except (OSError, ValueError, KeyError):
-        stats, flight_wall, stalls = {}, wall, -1
+        stats, flight_wall, stalls, waited = {}, wall, -1, math.nan
     m = compute_metrics(scenario, truth, cam_truth, comp_dir, mission, flight_wall)
     if args.realtime:  # paced to the wall clock: the real-time factor is 1 by design
         m["criteria"].pop("min_realtime_factor", None)
@@ -231,6 +232,7 @@ def main(argv: list[str] | None = None) -> int:
         lockstep=not args.realtime,
         latency_s=scenario.sim.latency_s,
         lockstep_stalls=stalls,
+        lockstep_wait_s=waited,
         companion_exit_code=comp_rc,
         serve_exit_code=sim_rc,
         companion_killed=killed,

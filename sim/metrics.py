@@ -61,6 +61,7 @@ METRIC_UNITS = {
     "waypoint_time_s": "s, vehicle clock, per avoiding waypoint: when it was crossed",
     "sim_duration_s": "s, simulated time flown",
     "wall_time_s": "s, wall clock of the flight",
+    "lockstep_wait_s": "s, wall clock the simulator spent waiting for the companion",
     "seed": "int, the scenario's random seed used",
     "versions": "package versions",
     "*_ft": "the same length in feet (the paper's units)",

@@ -84,6 +84,12 @@ def main(argv: list[str] | None = None) -> int:
         f"{m['wall_time_s']:.2f} s; target >= {TARGET_RTF:g}x: "
         f"{'met' if rtf >= TARGET_RTF else 'NOT met'})"
     )
+    wait = m.get("lockstep_wait_s")
+    if wait is not None:
+        print(
+            f"    of which the simulator waited for the companion {wait:.2f} s and worked "
+            f"{m['wall_time_s'] - wait:.2f} s (physics, rendering, encoding, streams)"
+        )
     print(f"  flight passed: {m['passed']}")
     if tmp is not None:
         tmp.cleanup()
