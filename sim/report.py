@@ -31,6 +31,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
+from matplotlib.ticker import MaxNLocator
 
 from sim.metrics import mission_waypoints, read_csv
 from sim.scenario import FT_TO_M, Scenario
@@ -177,6 +178,7 @@ def write_report(
         )
         axs[1].legend(fontsize=7)
     axs[1].set_ylabel("assigned track")
+    axs[1].yaxis.set_major_locator(MaxNLocator(integer=True))  # track ids are integers
     axs[1].set_xlabel("t (s)")
     axs[0].set_title("Fig. 7  Correspondence: z-test values and assignments")
     _save(fig, figdir / "fig07_ztest.png")
