@@ -102,6 +102,7 @@ def write_report(
     if frames:
         axs[0].step(frames["t_s"], frames["n_meas"], where="post", color="k")
     axs[0].set_ylabel("detections")
+    axs[0].yaxis.set_major_locator(MaxNLocator(integer=True))
     for k, lab in ((1, "u_px"), (2, "v_px")):
         if cam_truth:
             for j, ob in enumerate(obs):
