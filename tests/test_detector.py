@@ -184,3 +184,23 @@ def test_red_mask_is_both_ends_of_the_hue_circle():
         img = noisy(img, 4, seed)
         full = cv2.inRange(cv2.cvtColor(img, cv2.COLOR_RGB2HSV), (110, 90, 50), (135, 255, 255))
         assert np.array_equal(det.mask(img), full)
+
+
+@pytest.mark.parametrize("with_camera", [False, True])
+def test_degenerate_edge_fit_drops_the_blob_instead_of_raising(with_camera):
+    """A red band across the whole top of the frame: its only free boundary is one straight
+    row, which fixes no circle (the Kasa fit's normal matrix is singular). It used to raise
+    numpy.linalg.LinAlgError('Singular matrix'); now the blob is dropped and counted."""
+    from visavoid.camera import CameraModel
+
+    cam = CameraModel.from_hfov(640, 480, 60.0) if with_camera else None
+    det = RedSphereDetector(cam)
+    img = background()
+    img[0:30, :] = (30, 30, 220)
+    disk(img, 320.3, 300.6, 15.0)  # a sphere in the same frame is still reported
+    dets = det.detect(noisy(img, 2, 5))
+    assert len(dets) == 1 and math.hypot(dets[0].u_px - 320.3, dets[0].v_px - 300.6) < 0.5
+    assert det.stats.rejected_edge == 1
+    # the fit itself, on exactly collinear boundary points, says "no fit"
+    row = np.stack([np.arange(5.0, 200.0), np.full(195, 29.0)], axis=1)
+    assert det._fit_points(row) is None

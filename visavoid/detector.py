@@ -39,7 +39,10 @@ Pipeline per image (BGR uint8):
    at least ``min_fit_points`` points spanning ``min_arc_deg`` of the outline, with sigma
    <= ``max_fit_sigma_px`` and rms residual <= ``max_fit_rms_px``; otherwise the blob is
    dropped (``stats.rejected_edge``): a sliver at the border pins the centre down poorly.
-   A border-cut blob that is not convex is split like touching spheres.
+   A border-cut blob that is not convex is split like touching spheres. A degenerate free
+   boundary (all its points on one straight line, or rays in one plane through the camera
+   centre) fixes no outline: the fit returns nothing and the blob is dropped and counted the
+   same way; the detector never raises numpy's ``LinAlgError``.
 
 Noise estimate ``sigma_px`` (1-sigma per axis, px): propagated from the image noise (spread
 of each colour channel in the background ring) through the weights of the edge pixels, plus
@@ -584,9 +587,15 @@ class RedSphereDetector:
         if self._rays is not None:
             P = self._rays[pts[:, 1].astype(int), pts[:, 0].astype(int)]
             PtP = P.T @ P
+            # Rays in one plane through the camera centre (boundary pixels on one straight
+            # image line, without distortion) fix no cap: PtP is singular, exactly (inv
+            # raises) or to rounding (a huge condition number; a real arc of >= 120 deg of
+            # even a 3 px sphere stays below ~1e7). No fit then: the blob is dropped.
             try:
                 PtP_inv = np.linalg.inv(PtP)
             except np.linalg.LinAlgError:
+                return None
+            if not float(np.sqrt((PtP * PtP).sum() * (PtP_inv * PtP_inv).sum())) < 1e12:
                 return None
             n = PtP_inv @ P.sum(axis=0)  # least squares of P n = 1 (normal equations)
             nn = float(np.linalg.norm(n))
@@ -612,16 +621,25 @@ class RedSphereDetector:
             return float(uv[0]), float(uv[1]), sig, "cap_fit", rms_px, r_px
         # Kasa circle fit in pixels: u^2 + v^2 + D u + E v + F = 0; a radial error dr of a
         # point gives a residual of about 2·r·dr.
+        # Degenerate input: boundary points on one straight line (say the free boundary of a
+        # blob spanning the whole image width is a single row) fix no circle: A has rank < 3
+        # and A^T A is singular. Such a blob is dropped (None -> stats.rejected_edge, or
+        # rejected_shape for a split part) instead of raising numpy's LinAlgError.
         A = np.column_stack([pts, np.ones(len(pts))])
         b = -(pts**2).sum(axis=1)
-        sol, *_ = np.linalg.lstsq(A, b, rcond=None)
+        sol, _, rank, _ = np.linalg.lstsq(A, b, rcond=None)
+        if rank < 3:
+            return None
         uc, vc = -sol[0] / 2, -sol[1] / 2
         r2 = uc * uc + vc * vc - sol[2]
-        if r2 <= 0:
+        if not r2 > 0:
             return None
         res = A @ sol - b
         s2 = max(float(res @ res) / max(len(pts) - 3, 1), (2.0 * math.sqrt(r2) * 0.3) ** 2)
-        cov = s2 * np.linalg.inv(A.T @ A)
+        try:
+            cov = s2 * np.linalg.inv(A.T @ A)
+        except np.linalg.LinAlgError:  # rank 3 by lstsq's tolerance but singular here
+            return None
         sig = math.sqrt(max((cov[0, 0] + cov[1, 1]) / 8.0, 0.0))  # var(uc) = var(D)/4
         r = math.sqrt(r2)
         rms_px = math.sqrt(float(np.mean((np.hypot(pts[:, 0] - uc, pts[:, 1] - vc) - r) ** 2)))
