@@ -16,7 +16,10 @@ and lockstep as ``visavoid-sim serve``) and records, into DIR:
   MAVProxy and pymavlink's ``mavlogdump.py`` read;
 - ``serve_stats.json``: the run's counters (sim and wall time, frames, stalls).
 
-Every row is flushed as written, so a killed run leaves readable logs.
+Rows are written as they happen and flushed whenever the simulator waits (for
+the companion in lockstep, for the wall clock in real time; at least once a
+frame) and at exit, so a killed run leaves readable logs up to its last wait
+without a write system call per physics step and MAVLink packet.
 """
 
 from __future__ import annotations
@@ -47,16 +50,22 @@ CAMERA_COLUMNS = (
 )  # fmt: skip
 
 
+LOG_BUFFER_BYTES = 1 << 20  # rows between two flushes never fill it (no torn rows)
+
+
 class _Csv:
     def __init__(self, path: Path, columns: tuple[str, ...]):
-        self.f = open(path, "w", newline="")  # closed in close()
+        self.f = open(path, "w", newline="", buffering=LOG_BUFFER_BYTES)  # closed in close()
         self.w = csv.writer(self.f)
         self.w.writerow(columns)
         self.f.flush()
 
     def row(self, values) -> None:
         self.w.writerow(values)
-        self.f.flush()
+
+    def flush(self) -> None:
+        if not self.f.closed:
+            self.f.flush()
 
     def close(self) -> None:
         if not self.f.closed:
@@ -67,14 +76,19 @@ class Tlog:
     """A MAVLink telemetry log: [uint64 big-endian µs][raw packet] per packet."""
 
     def __init__(self, path: Path):
-        self.f = open(path, "wb")  # closed in close()
+        self.f = open(path, "wb", buffering=LOG_BUFFER_BYTES)  # closed in close()
 
     def write(self, data: bytes) -> None:
-        """Append one packet (or a datagram of packets) stamped with the wall clock."""
+        """Append one packet (or a datagram of packets) stamped with the wall clock
+        (buffered: see :meth:`flush`)."""
         if self.f.closed:
             return
         self.f.write(struct.pack(">Q", int(time.time() * 1e6)) + bytes(data))
-        self.f.flush()
+
+    def flush(self) -> None:
+        """Write what is buffered to the file."""
+        if not self.f.closed:
+            self.f.flush()
 
     def close(self) -> None:
         """Close the file."""
@@ -110,13 +124,8 @@ class RecordingCameraSink(CameraFrameSink):
         self.table = table
         self.fx = float(self.cam.calibration.camera_matrix[0, 0])
 
-    def on_frame(self, seq: int, time_usec: int, truth: VehicleTruth) -> None:
-        """Render, send and record frame ``seq``."""
-        frame = self.cam.render(truth)
-        try:
-            self.sender.send(seq, frame.time_usec, frame.image_bgr, self.quality)
-        except OSError:
-            self.errors += 1
+    def rendered(self, seq: int, frame) -> None:
+        """Record what rendered frame ``seq`` shows (before it is encoded and sent)."""
         t = frame.time_usec / 1e6
         for j, st in enumerate(frame.obstacle_truth()):
             r_px = math.tan(min(st.angular_radius_rad, 1.5)) * self.fx
@@ -169,6 +178,13 @@ def main(argv: list[str] | None = None) -> int:
 
     on_step(server.vehicle.truth())
     server.step_hook = on_step
+
+    def flush_logs() -> None:
+        truth_t.flush()
+        cam_t.flush()
+        tlog.flush()
+
+    server.wait_hook = flush_logs
     print(server.describe(), flush=True)
 
     def on_signal(signum, _frame):

@@ -21,6 +21,18 @@ every frame's capture time is on it.
   does not advance until a SET_POSITION_TARGET_LOCAL_NED with time_boot_ms >= t has
   arrived, or ``lockstep_timeout_s`` of wall time has passed (a logged, counted
   lockstep stall). Between frames it runs as fast as it can.
+* ``--lockstep`` with a processing latency L > 0 (pipelined, the default then;
+  ``--no-pipeline`` keeps the strict wait): a setpoint stamped t_k cannot act on
+  the physics before t_k + L, so after sending frame k the sim keeps stepping and
+  renders frame k+1, and blocks only before it would begin a step at or past
+  t_k + L, or send frame k+1, without frame k's setpoint. Its physics is the
+  strict one: every setpoint still takes effect at min(stamp, t_k) + L. For
+  determinism the sim reads the companion's messages only at those blocking
+  points (its commands therefore take effect there, at the next frame time
+  instead of at t_k: a mode switch acts one frame period later than in strict
+  lockstep) and never has more than one frame unanswered, so a companion that
+  takes the newest frame never skips one. Sim and companion then work at the
+  same time, one core each.
 
 With ``--no-camera`` no frames are rendered or sent, but in lockstep the frame
 schedule still paces the waits (a companion that stamps its setpoints with the
@@ -55,6 +67,7 @@ from sim.vehicle import Vehicle, VehicleTruth
 
 US_PER_S = 1_000_000
 US_PER_MS = 1000
+MS_PER_S = 1000
 START_HEARTBEAT_PERIOD_S = 1.0
 
 
@@ -69,7 +82,12 @@ class FrameSink(Protocol):
 
 
 class CameraFrameSink:
-    """The real camera: :class:`sim.camera_sim.SimCamera` + ``FrameSender`` to ``addr``."""
+    """The real camera: :class:`sim.camera_sim.SimCamera` + ``FrameSender`` to ``addr``.
+
+    Besides ``on_frame`` it offers the split the pipelined lockstep uses:
+    :meth:`prepare` (render + JPEG-encode, done while the companion works) and
+    :meth:`send_prepared` (the datagrams, sent once the previous frame is answered).
+    """
 
     def __init__(self, scenario: Scenario, addr: tuple[str, int], rng: np.random.Generator):
         from sim.camera_sim import FrameSender, SimCamera
@@ -79,11 +97,32 @@ class CameraFrameSink:
         self.quality = scenario.camera.jpeg_quality
         self.errors = 0
 
+    def rendered(self, seq: int, frame) -> None:
+        """Called with each rendered frame (a ``RenderedFrame``) before it is encoded."""
+
+    def prepare(self, seq: int, time_usec: int, truth: VehicleTruth) -> list[bytes]:
+        """Render frame ``seq`` for ``truth`` and encode it -> its datagrams (not sent)."""
+        frame = self.cam.render(truth)
+        self.rendered(seq, frame)
+        return self.sender.datagrams(seq, frame.time_usec, frame.image_bgr, self.quality)
+
+    def send_prepared(self, datagrams: list[bytes]) -> None:
+        """Send what :meth:`prepare` returned; a datagram the OS refuses is counted (in
+        ``errors`` and the sender's ``send_errors``) and the rest of the frame dropped."""
+        snd = self.sender
+        try:
+            for d in datagrams:
+                snd.sock.sendto(d, snd.addr)
+        except OSError:
+            snd.send_errors += 1
+            self.errors += 1
+            return
+        snd.frames_sent += 1
+
     def on_frame(self, seq: int, time_usec: int, truth: VehicleTruth) -> None:
         """Render the frame for ``truth`` and send it; send errors are counted."""
-        frame = self.cam.render(truth)
         try:
-            self.sender.send(seq, frame.time_usec, frame.image_bgr, self.quality)
+            self.send_prepared(self.prepare(seq, time_usec, truth))
         except OSError:
             self.errors += 1
 
@@ -99,6 +138,8 @@ class ServeOptions:
     latency_s / lockstep_timeout_s: None = the scenario's value.
     duration_s: stop after this much sim time (None: run until stopped).
     speed: real-time factor for --realtime pacing (1 = wall clock).
+    pipeline: in lockstep with a latency > 0, run ahead of the companion by up to the
+    latency (module doc); False keeps the strict wait at every frame.
     """
 
     lockstep: bool
@@ -115,6 +156,7 @@ class ServeOptions:
     loss_action: str = "hold"
     signing_key: bytes | None = None
     speed: float = 1.0
+    pipeline: bool = True
 
 
 @dataclass
@@ -199,6 +241,10 @@ class Server:
         self.dt = 1.0 / self.vehicle.physics_hz
         self._stop = threading.Event()
         self.step_hook: Callable[[VehicleTruth], None] | None = None
+        #: called whenever the loop is about to wait (for the companion or the wall
+        #: clock): a cheap moment to flush logs
+        self.wait_hook: Callable[[], None] | None = None
+        self.pipelined = bool(options.lockstep and options.pipeline and latency > 0)
 
     # ---- addresses ----------------------------------------------------------------
     def describe(self) -> str:
@@ -206,6 +252,8 @@ class Server:
         ob = self.offboard.local_address
         rem = self.opt.offboard_remote
         mode = "lockstep" if self.opt.lockstep else "real time"
+        if self.pipelined:
+            mode += f" (pipelined, latency {self.shim.cfg.latency_s:g} s)"
         lines = [
             f"visavoid-sim serve: scenario {self.scenario.name!r} "
             f"({self.scenario.vehicle_model}, {self.scenario.mav_type}), {mode}, "
@@ -274,6 +322,8 @@ class Server:
 
     def _lockstep_wait(self, frame_usec: int) -> None:
         need_ms = frame_usec // US_PER_MS
+        if self.wait_hook is not None:
+            self.wait_hook()
         t0 = time.monotonic()
         deadline = t0 + self.lockstep_timeout_s
         self.service()
@@ -290,6 +340,15 @@ class Server:
             self._wait_io(min(left, 0.05))
         self.stats.lockstep_wait_s += time.monotonic() - t0
 
+    def _step(self) -> VehicleTruth:
+        self.shim.before_step()
+        truth = self.vehicle.step()
+        self.shim.after_step(truth)
+        if self.step_hook is not None:
+            self.step_hook(truth)
+        self.stats.steps += 1
+        return truth
+
     def run(self) -> ServeStats:
         """Serve until stopped (or duration_s of sim time); returns the stats."""
         wall_start = time.monotonic()
@@ -300,6 +359,12 @@ class Server:
             self._wait_start()
         else:
             self.stats.started = True
+        if self.pipelined:
+            try:
+                self._run_pipelined(truth, t_start)
+            finally:
+                self.stats.wall_s = time.monotonic() - wall_start
+            return self.stats
         next_frame_s = t_start
         seq = 0
         wall0 = time.monotonic()
@@ -320,12 +385,7 @@ class Server:
                             self._lockstep_wait(usec)
                             if self._stop.is_set():
                                 break
-                self.shim.before_step()
-                truth = self.vehicle.step()
-                self.shim.after_step(truth)
-                if self.step_hook is not None:
-                    self.step_hook(truth)
-                self.stats.steps += 1
+                truth = self._step()
                 self.stats.sim_time_s = truth.time_s - t_start
                 if self.opt.duration_s is not None and self.stats.sim_time_s >= (
                     self.opt.duration_s - eps
@@ -333,6 +393,8 @@ class Server:
                     break
                 if not self.opt.lockstep:
                     target = wall0 + self.stats.sim_time_s / speed
+                    if self.wait_hook is not None and target > time.monotonic():
+                        self.wait_hook()
                     while not self._stop.is_set():
                         left = target - time.monotonic()
                         if left <= 0:
@@ -341,6 +403,66 @@ class Server:
         finally:
             self.stats.wall_s = time.monotonic() - wall_start
         return self.stats
+
+    def _run_pipelined(self, truth: VehicleTruth, t_start: float) -> None:
+        """Lockstep with latency L > 0 (module doc). Invariants: at most one frame is
+        sent and unanswered (``pending``), at most one more is rendered and held
+        (``held``); no step begins at or past ``floor_ms(t_k) + L`` while frame k is
+        unanswered (no setpoint stamped >= t_k could be due by then: each takes effect at
+        min(stamp, t_k) + L >= floor_ms(t_k) + L); the links are read only while
+        blocked, so every message is handled at a sim time the frame schedule fixes."""
+        sink = self.frame_sink
+        latency = self.shim.cfg.latency_s
+        eps = 1e-6
+        seq = 0
+        next_frame_s = t_start
+        pending: int | None = None  # capture time (µs) of the sent, unanswered frame
+        held: tuple | None = None  # (usec, send) of a rendered frame not yet sent
+
+        def frame_sender(seq: int, usec: int, tr: VehicleTruth):
+            if sink is None:
+                return lambda: None
+            prepare = getattr(sink, "prepare", None)
+            if prepare is None:  # a sink without the split renders when it sends
+                return lambda: sink.on_frame(seq, usec, tr)
+            data = prepare(seq, usec, tr)
+            return lambda: sink.send_prepared(data)
+
+        while not self._stop.is_set():
+            if truth.time_s + eps >= next_frame_s:
+                usec = round(truth.time_s * US_PER_S)
+                send = frame_sender(seq, usec, truth)
+                self.stats.frames += 1
+                seq += 1
+                next_frame_s = t_start + seq * self.frame_period_s
+                if pending is None:
+                    send()
+                    pending = usec
+                else:
+                    held = (usec, send)
+            # block: before a second frame would be outstanding, or before a step that
+            # could need the unanswered frame's setpoint
+            while pending is not None and (
+                held is not None
+                or truth.time_s + eps >= (pending // US_PER_MS) / MS_PER_S + latency
+            ):
+                self.shim.stamp_ceiling_s = pending / US_PER_S
+                try:
+                    self._lockstep_wait(pending)
+                finally:
+                    self.shim.stamp_ceiling_s = None
+                pending = None
+                if self._stop.is_set():
+                    return
+                if held is not None:
+                    held[1]()
+                    pending, held = held[0], None
+            truth = self._step()
+            self.stats.sim_time_s = truth.time_s - t_start
+            if self.opt.duration_s is not None and self.stats.sim_time_s >= (
+                self.opt.duration_s - eps
+            ):
+                return
 
     def close(self) -> None:
         """Close links and the frame sink."""
@@ -415,6 +537,11 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--signing-key", help="file with a MAVLink 2 signing key (64 hex digits)")
     ap.add_argument("--vehicle-model", choices=("jsbsim", "point_mass"), help="override model")
     ap.add_argument("--speed", type=float, default=1.0, help="real-time factor (--realtime)")
+    ap.add_argument(
+        "--no-pipeline",
+        action="store_true",
+        help="lockstep: wait at every frame even with a latency (no running ahead)",
+    )
     return ap
 
 
@@ -444,6 +571,7 @@ def options_from_args(args: argparse.Namespace, scenario: Scenario) -> ServeOpti
         loss_action=args.loss_action,
         signing_key=load_signing_key(args.signing_key) if args.signing_key else None,
         speed=args.speed,
+        pipeline=not args.no_pipeline,
     )
 
 

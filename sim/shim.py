@@ -29,7 +29,11 @@ What it does, following PX4 (DESIGN.md "MAVLink interface"):
   position) into F_L.
 * Latency: a setpoint takes effect at sim time ``min(stamp, now) + latency_s`` (never
   before it arrived): ``stamp`` is its time_boot_ms on the vehicle clock; stamps from
-  a client on another clock (later than now) are taken as "now".
+  a client on another clock (later than now) are taken as "now". The pipelined
+  lockstep (:mod:`sim.serve`) handles setpoints after the sim has run ahead of the
+  frame they answer; it sets ``stamp_ceiling_s`` to that frame's capture time, which
+  then replaces "now" in the clamp, so the effect time is the one strict lockstep
+  gives (the frame's time + latency_s), not the arrival time.
 * Commands answered with COMMAND_ACK: ARM_DISARM, DO_SET_MODE (and the SET_MODE
   message), NAV_TAKEOFF, NAV_LAND, REQUEST_MESSAGE (512), SET_MESSAGE_INTERVAL (511),
   REQUEST_AUTOPILOT_CAPABILITIES (520), GET_HOME_POSITION (410); anything else
@@ -276,6 +280,10 @@ class AutopilotShim:
         self.latest_sp: Setpoint | None = None  # newest valid setpoint received
         self.latest_due_sp: Setpoint | None = None  # newest whose effect time has come
         self._pending: list[tuple[float, Setpoint]] = []
+        #: set by the pipelined lockstep while it handles a frame's answer: stamps are
+        #: clamped to this (the frame's capture time, s) instead of to now
+        self.stamp_ceiling_s: float | None = None
+        self._streams_due_s = -math.inf  # no stream is due before this sim time
         self.flown_sp: Setpoint | None = None
         self._last_text_wall: dict[str, float] = {}
         self._recent_texts: deque[float] = deque()
@@ -551,7 +559,10 @@ class AutopilotShim:
         self.last_sp_rx_s = self.now_s
         self.last_sp_stamp_ms = max(self.last_sp_stamp_ms, pt.time_boot_ms)
         self.latest_sp = sp
-        stamp_s = min(pt.time_boot_ms / MS_PER_S, self.now_s)
+        ceiling = self.now_s
+        if self.stamp_ceiling_s is not None:
+            ceiling = min(ceiling, self.stamp_ceiling_s)
+        stamp_s = min(pt.time_boot_ms / MS_PER_S, ceiling)
         t_eff = max(self.now_s, stamp_s + self.cfg.latency_s)
         if t_eff <= self.now_s + 1e-9 and not self._pending:
             # no latency to model: takes effect now (telemetry right after shows it)
@@ -655,6 +666,7 @@ class AutopilotShim:
         name = MSG_NAMES.get(int(msg_id_f))
         if name is None or name == "AUTOPILOT_VERSION":
             return px4.MAV_RESULT_DENIED
+        self._streams_due_s = -math.inf  # the schedule changed: look at every stream again
         if interval_us == -1:
             st.streams.pop(name, None)
         elif interval_us == 0:
@@ -705,14 +717,18 @@ class AutopilotShim:
     def send_streams(self) -> None:
         """Send every stream message that is due at the current sim time."""
         now = self.now_s
+        if now + 1e-9 < self._streams_due_s:  # most physics steps: nothing is due
+            return
+        due = math.inf
         for name, st in self.links.items():
             for msg_name, s in st.streams.items():
-                if now + 1e-9 < s.next_s:
-                    continue
-                s.next_s += s.period_s
-                if s.next_s < now - s.period_s:  # after a pause: no burst to catch up
-                    s.next_s = now + s.period_s
-                self._send(name, self._build(msg_name))
+                if now + 1e-9 >= s.next_s:
+                    s.next_s += s.period_s
+                    if s.next_s < now - s.period_s:  # after a pause: no burst to catch up
+                        s.next_s = now + s.period_s
+                    self._send(name, self._build(msg_name))
+                due = min(due, s.next_s)
+        self._streams_due_s = due
 
     def heartbeat(self) -> mavlink2.MAVLink_heartbeat_message:
         """The HEARTBEAT for the current state."""
