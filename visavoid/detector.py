@@ -174,6 +174,7 @@ class DetectorStats:
 _K3 = cv2.getStructuringElement(cv2.MORPH_RECT, (3, 3))
 _K3X = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
 _C3 = np.arange(3)
+_BLOB_PAD = 3  # px around a blob's box: its background ring lies within
 
 
 class RedSphereDetector:
@@ -295,8 +296,9 @@ class RedSphereDetector:
             )
             contours.extend(cs)
         out: list[Detection] = []
-        for cnt in contours:
-            x, y, w, h = cv2.boundingRect(cnt)
+        rects = [cv2.boundingRect(cnt) for cnt in contours]
+        for k, cnt in enumerate(contours):
+            x, y, w, h = rects[k]
             if w * h > self.cfg.max_area_frac * W * H and (
                 cv2.contourArea(cnt) > self.cfg.max_area_frac * W * H
             ):
@@ -305,35 +307,51 @@ class RedSphereDetector:
             if w * h < self.cfg.min_area_px:
                 self.stats.rejected_small += 1
                 continue
-            out.extend(self._blob(img, m, cnt, (x, y, w, h)))
+            # alone: no other blob's box reaches this blob's padded box (_BLOB_PAD), so the
+            # mask there is this blob's alone and its per-blob copy needs no masking
+            x0, y0, x1, y1 = x - _BLOB_PAD, y - _BLOB_PAD, x + w + _BLOB_PAD, y + h + _BLOB_PAD
+            alone = not any(
+                j != k and rx < x1 and x0 < rx + rw and ry < y1 and y0 < ry + rh
+                for j, (rx, ry, rw, rh) in enumerate(rects)
+            )
+            out.extend(self._blob(img, m, cnt, (x, y, w, h), alone))
         self.stats.detections += len(out)
         return out
 
     # ------------------------------------------------------------------------------------
 
-    def _blob(self, img, m, cnt, bbox) -> list[Detection]:
+    def _blob(self, img, m, cnt, bbox, alone=False) -> list[Detection]:
+        """Detections from one blob (outer contour ``cnt``, bounding box ``bbox``). ``alone``:
+        no other blob lies within ``_BLOB_PAD`` px of its box, so the mask there is its own."""
         H, W = img.shape[:2]
         x, y, w, h = bbox
-        pad = 3
+        pad = _BLOB_PAD
         x0, y0 = max(0, x - pad), max(0, y - pad)
         x1, y1 = min(W, x + w + pad), min(H, y + h + pad)
         hh, ww = y1 - y0, x1 - x0
-        blob = np.zeros((hh, ww), np.uint8)
-        cv2.drawContours(blob, [cnt], -1, 255, -1, offset=(-x0, -y0))
         # the blob's own pixels, closed (3x3) to fill pinholes and notches that sensor noise
         # leaves; closing per blob never bridges the gap to a neighbouring blob
-        blob = cv2.bitwise_and(blob, m[y0:y1, x0:x1])
-        blob = cv2.morphologyEx(blob, cv2.MORPH_CLOSE, _K3)
+        if alone:
+            blob = cv2.morphologyEx(m[y0:y1, x0:x1], cv2.MORPH_CLOSE, _K3)
+            other = None
+        else:
+            blob = np.zeros((hh, ww), np.uint8)
+            cv2.drawContours(blob, [cnt], -1, 255, -1, offset=(-x0, -y0))
+            blob = cv2.bitwise_and(blob, m[y0:y1, x0:x1])
+            blob = cv2.morphologyEx(blob, cv2.MORPH_CLOSE, _K3)
         area = cv2.countNonZero(blob)
         if area < self.cfg.min_area_px:
             self.stats.rejected_small += 1
             return []
-        other = cv2.subtract(m[y0:y1, x0:x1], blob)  # other blobs near this one
         roi = img[y0:y1, x0:x1]
         d1 = cv2.dilate(blob, _K3)
         inner = cv2.erode(blob, _K3X)
-        ring = cv2.subtract(cv2.subtract(cv2.dilate(d1, _K3, iterations=2), d1), other)
-        band = cv2.subtract(cv2.subtract(d1, inner), other)
+        ring = cv2.subtract(cv2.dilate(d1, _K3, iterations=2), d1)
+        band = cv2.subtract(d1, inner)
+        if not alone:
+            other = cv2.subtract(m[y0:y1, x0:x1], blob)  # other blobs near this one
+            ring = cv2.subtract(ring, other)
+            band = cv2.subtract(band, other)
         n_inner = cv2.countNonZero(inner)
         n_ring = cv2.countNonZero(ring)
         # Per-pixel coverage c from p - B = a·S - c·B (a = c·shade): shading scales the
@@ -342,11 +360,8 @@ class RedSphereDetector:
         # S: interior mean (the reddest blob pixel for tiny blobs). Interior pixels count 1,
         # so c is only needed in the band between interior and one pixel outside the blob.
         if n_ring:
-            rz = cv2.findNonZero(ring).reshape(-1, 2)
-            rc8 = roi[rz[:, 1], rz[:, 0]]
-            mean, std = cv2.meanStdDev(rc8.reshape(-1, 1, 3))
+            mean, std = cv2.meanStdDev(roi, mask=ring)
             bg_all, sig_ch = mean.ravel(), std.ravel()
-            rc = rc8.astype(np.float64)
         else:
             bg_all, sig_ch = np.asarray(cv2.mean(roi)[:3]), np.zeros(3)
         if n_inner >= 3:
@@ -362,9 +377,12 @@ class RedSphereDetector:
             nz = nz.reshape(-1, 2).astype(np.intp)
             bu, bv = nz[:, 0], nz[:, 1]
         p = roi[bv, bu].astype(np.float64)
+        ss = float(sc @ sc)
         if n_ring and float(sig_ch.max()) > self.cfg.uniform_ring_std:
             # a varied ring (say the horizon behind the sphere): local background as the mean
             # ring colour in 16 angular sectors around the blob centre (cost ~ perimeter)
+            rz = cv2.findNonZero(ring).reshape(-1, 2)
+            rc = roi[rz[:, 1], rz[:, 0]].astype(np.float64)
             nr = len(rz)
             allu = np.concatenate([rz[:, 0], bu]) - (x + w / 2 - x0)
             allv = np.concatenate([rz[:, 1], bv]) - (y + h / 2 - y0)
@@ -374,39 +392,51 @@ class RedSphereDetector:
             cnt_s = np.bincount(sec_r, minlength=16)[:, None]
             sec_mean = np.where(cnt_s > 0, sums[:, :3] / np.maximum(cnt_s, 1), bg_all)
             bgp = sec_mean[sec[nr:]]
-        else:
-            bgp = np.broadcast_to(bg_all, p.shape)
-        q = p - bgp
-        ss = float(sc @ sc)
-        sb = bgp @ sc
-        bb = np.einsum("ij,ij->i", bgp, bgp)
-        det = np.maximum(ss * bb - sb * sb, 1e-6)
-        wb = np.clip((sb * (q @ sc) - ss * np.einsum("ij,ij->i", bgp, q)) / det, 0.0, 1.0)
+            q = p - bgp
+            sb = bgp @ sc
+            bb = np.einsum("ij,ij->i", bgp, bgp)
+            det = np.maximum(ss * bb - sb * sb, 1e-6)
+            wb = np.clip((sb * (q @ sc) - ss * np.einsum("ij,ij->i", bgp, q)) / det, 0.0, 1.0)
+        else:  # one background colour: the same unmixing with scalars
+            sb = float(bg_all @ sc)
+            bb = float(bg_all @ bg_all)
+            det = max(ss * bb - sb * sb, 1e-6)
+            wb = np.clip((sb * (p @ sc - sb) - ss * (p @ bg_all - bb)) / det, 0.0, 1.0)
         # noise of c: d c / d p = (sb·S - ss·B) / det at the ring-mean background
         sbb = float(bg_all @ sc)
         M = (sbb * sc - ss * bg_all) / max(ss * float(bg_all @ bg_all) - sbb**2, 1e-6)
         sig_w = float(np.sqrt(((M * sig_ch) ** 2).sum()))
         # coverage-weighted pixel centroid: interior from moments, band explicitly
-        mo = cv2.moments(inner, binaryImage=True)
-        wsum = mo["m00"] + float(wb.sum())
+        small = area < self.cfg.small_area_px
+        edge_cut = x == 0 or y == 0 or x + w == W or y + h == H
+        # the roundness pre-test needs the blob's moments; then the interior's follow from
+        # them minus the blob's edge pixels (all in the band), exactly, in integers
+        mo_b = None
+        if not edge_cut and (not small or self._rays is None):
+            mo_b = cv2.moments(blob, binaryImage=True)
+            e = blob[bv, bu] > 0
+            m00 = mo_b["m00"] - float(np.count_nonzero(e))
+            m10 = mo_b["m10"] - float(bu[e].sum())
+            m01 = mo_b["m01"] - float(bv[e].sum())
+        else:
+            mo = cv2.moments(inner, binaryImage=True)
+            m00, m10, m01 = mo["m00"], mo["m10"], mo["m01"]
+        wsum = m00 + float(wb.sum())
         if wsum <= 0:
             self.stats.rejected_small += 1
             return []
-        cu = (mo["m10"] + float(wb @ bu)) / wsum + x0
-        cv_ = (mo["m01"] + float(wb @ bv)) / wsum + y0
+        cu = (m10 + float(wb @ bu)) / wsum + x0
+        cv_ = (m01 + float(wb @ bv)) / wsum + y0
         du, dv = bu + x0 - cu, bv + y0 - cv_
         var_n = float(((du * du + dv * dv) * (wb > 0)).sum()) * 0.5 * sig_w**2 / wsum**2
         diam = 2.0 * math.sqrt(wsum / math.pi)
         floor = self.cfg.sigma_floor_px + self.cfg.sigma_floor_frac * diam
         sigma = math.sqrt(var_n + floor**2)
-        edge_cut = x == 0 or y == 0 or x + w == W or y + h == H
         common = dict(area_px=wsum, bbox=bbox, diameter_px=diam)
-        blob01 = (blob > 0).astype(np.uint8)
 
-        small = area < self.cfg.small_area_px
         if edge_cut:
-            if not small and self._shape(cnt, None, area)[1] < self.cfg.min_solidity:
-                return self._merged(blob01, (x0, y0), (W, H), sigma)
+            if not small and self._solidity(cnt, area) < self.cfg.min_solidity:
+                return self._merged((blob > 0).astype(np.uint8), (x0, y0), (W, H), sigma)
             # the free boundary: the blob's outer contour without the image border
             cp = cnt.reshape(-1, 2)
             free = (cp[:, 0] > 0) & (cp[:, 1] > 0) & (cp[:, 0] < W - 1) & (cp[:, 1] < H - 1)
@@ -434,15 +464,15 @@ class RedSphereDetector:
         if self._rays is not None:
             s4 = np.asarray(cv2.mean(self._omray[y0:y1, x0:x1], inner)) * n_inner
             s4 = s4 + wb @ self._omray[bv + y0, bu + x0].astype(np.float64)
-            c_hat = s4[:3] / np.linalg.norm(s4[:3])
+            c_hat = s4[:3] / math.sqrt(float(s4[:3] @ s4[:3]))
             omega = float(s4[3])
-        if (not small or self._rays is None) and not self._round(blob, cnt, area):
+        if mo_b is not None and not self._round(mo_b, cnt, area):
             elong, solid = self._shape(cnt, c_hat, area)
             lim = self.cfg.max_elongation if c_hat is not None else self.cfg.max_elongation_pix
             if small:
                 lim = max(lim, self.cfg.max_elongation_small)
             if elong > lim or (not small and solid < self.cfg.min_solidity):
-                return self._merged(blob01, (x0, y0), (W, H), sigma)
+                return self._merged((blob > 0).astype(np.uint8), (x0, y0), (W, H), sigma)
         if c_hat is None:
             return [
                 Detection(
@@ -501,10 +531,10 @@ class RedSphereDetector:
             for (u, v, s_fit, method, a, bb, dm, cu_p, cv_p) in parts
         ]
 
-    def _round(self, blob: np.ndarray, cnt: np.ndarray, area_px: int) -> bool:
+    def _round(self, mo: dict, cnt: np.ndarray, area_px: int) -> bool:
         """Cheap pre-test: nearly round in pixels and solid -> certainly one sphere (the
-        exact test in ray space is only needed for blobs that fail this)."""
-        mo = cv2.moments(blob, binaryImage=True)
+        exact test in ray space is only needed for blobs that fail this). ``mo``: the blob
+        mask's ``cv2.moments``."""
         a, b, c = mo["mu20"], mo["mu02"], mo["mu11"]
         d = math.sqrt(max((a - b) ** 2 + 4 * c * c, 0.0))
         if a + b - d <= 0 or (a + b + d) / (a + b - d) > 1.08**2:
@@ -530,14 +560,23 @@ class RedSphereDetector:
         else:
             q = pts.astype(float)
         q = q - q.mean(axis=0)
-        ev = np.linalg.eigvalsh(q.T @ q / len(q))
-        elong = math.sqrt(ev[1] / max(ev[0], 1e-18))
-        # solidity in pixel counts: a digitised convex shape covers about its hull polygon's
-        # area plus half its perimeter plus one pixel (the polygon runs through pixel centres)
+        # eigenvalues of the 2x2 scatter matrix [[a, c], [c, b]] in closed form
+        a_, b_, c_ = (
+            float(v) for v in ((q[:, 0] @ q[:, 0]), (q[:, 1] @ q[:, 1]), (q[:, 0] @ q[:, 1]))
+        )
+        d = math.sqrt(max((a_ - b_) ** 2 + 4.0 * c_ * c_, 0.0))
+        n_q = len(q)
+        ev0, ev1 = 0.5 * (a_ + b_ - d) / n_q, 0.5 * (a_ + b_ + d) / n_q
+        elong = math.sqrt(ev1 / max(ev0, 1e-18))
+        return elong, self._solidity(cnt, area_px)
+
+    @staticmethod
+    def _solidity(cnt: np.ndarray, area_px: int) -> float:
+        """Blob pixel count over its convex hull's, in pixel counts: a digitised convex shape
+        covers about its hull polygon's area plus half its perimeter plus one pixel (the
+        polygon runs through pixel centres)."""
         hull = cv2.convexHull(cnt)
-        hull_px = cv2.contourArea(hull) + 0.5 * cv2.arcLength(hull, True) + 1.0
-        solid = area_px / hull_px
-        return elong, solid
+        return area_px / (cv2.contourArea(hull) + 0.5 * cv2.arcLength(hull, True) + 1.0)
 
     def _boundary_points(self, part: np.ndarray, exclude: np.ndarray, org, size) -> np.ndarray:
         """Pixel coords (N, 2) of part's boundary pixels that touch the background, not the
@@ -572,8 +611,8 @@ class RedSphereDetector:
         if fit[2] > self.cfg.max_fit_sigma_px or fit[4] > self.cfg.max_fit_rms_px:
             return None
         ang = np.sort(np.arctan2(pts[:, 1] - fit[1], pts[:, 0] - fit[0]))
-        gaps = np.diff(np.r_[ang, ang[0] + 2 * math.pi])
-        if math.degrees(2 * math.pi - float(gaps.max())) < self.cfg.min_arc_deg:
+        gap = max(float(np.diff(ang).max()), float(ang[0]) + 2 * math.pi - float(ang[-1]))
+        if math.degrees(2 * math.pi - gap) < self.cfg.min_arc_deg:
             return None
         return fit
 
@@ -581,11 +620,11 @@ class RedSphereDetector:
         """Cap fit (with a camera) or circle fit to boundary pixels (N, 2); see _fit_boundary."""
         if len(pts) < self.cfg.min_fit_points:
             return None
-        ext = pts.max(axis=0) - pts.min(axis=0)
-        if max(ext) < 3:
+        if max(float(np.ptp(pts[:, 0])), float(np.ptp(pts[:, 1]))) < 3:
             return None
         if self._rays is not None:
-            P = self._rays[pts[:, 1].astype(int), pts[:, 0].astype(int)]
+            ip = pts.astype(np.intp)
+            P = self._rays[ip[:, 1], ip[:, 0]]
             PtP = P.T @ P
             # Rays in one plane through the camera centre (boundary pixels on one straight
             # image line, without distortion) fix no cap: PtP is singular, exactly (inv
@@ -610,9 +649,9 @@ class RedSphereDetector:
             cov = s2 * PtP_inv
             c_hat = n / nn
             # centre-direction covariance: components of cov perpendicular to c_hat / |n|
-            Pp = np.eye(3) - np.outer(c_hat, c_hat)
-            cperp = Pp @ cov @ Pp / nn**2
-            sig = self._fpx * math.sqrt(max(float(np.trace(cperp)) / 2.0, 0.0))
+            # (trace of Pp·cov·Pp with Pp = I - c c^T, a projector: trace(cov) - c^T cov c)
+            tr_perp = (float(np.trace(cov)) - float(c_hat @ cov @ c_hat)) / nn**2
+            sig = self._fpx * math.sqrt(max(tr_perp / 2.0, 0.0))
             if c_hat[0] <= 1e-3:
                 return None
             uv = self.camera.project(c_hat[None, :])[0]  # type: ignore[union-attr]
