@@ -20,7 +20,8 @@ the figures ``figures/*.png`` and ``report.html``.
 The run-in (decision): the paper's vehicle flies to X0 at V0 and only then
 switches avoidance on. A scenario here starts airborne, trimmed at X0 with V0
 (the shim keeps that velocity in POSCTL); the companion's avoidance runs from
-its first frame and it switches the vehicle to OFFBOARD two frames (67 ms) in,
+its first frame and it switches the vehicle to OFFBOARD two frames (67 ms) in
+(in the pipelined lockstep the switch takes effect at the next frame, 100 ms),
 so "avoidance on at X0" holds to within a few centimetres.
 
 Before anything flies the scenario is loaded and the mission and calibration

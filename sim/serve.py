@@ -416,8 +416,9 @@ class Server:
         eps = 1e-6
         seq = 0
         next_frame_s = t_start
-        pending: int | None = None  # capture time (µs) of the sent, unanswered frame
-        held: tuple | None = None  # (usec, send) of a rendered frame not yet sent
+        # the sent, unanswered frame: (capture time µs, its exact sim time s)
+        pending: tuple[int, float] | None = None
+        held: tuple | None = None  # (usec, sim time, send) of a rendered frame not yet sent
 
         def frame_sender(seq: int, usec: int, tr: VehicleTruth):
             if sink is None:
@@ -437,26 +438,28 @@ class Server:
                 next_frame_s = t_start + seq * self.frame_period_s
                 if pending is None:
                     send()
-                    pending = usec
+                    pending = (usec, truth.time_s)
                 else:
-                    held = (usec, send)
+                    held = (usec, truth.time_s, send)
             # block: before a second frame would be outstanding, or before a step that
             # could need the unanswered frame's setpoint
             while pending is not None and (
                 held is not None
-                or truth.time_s + eps >= (pending // US_PER_MS) / MS_PER_S + latency
+                or truth.time_s + eps >= (pending[0] // US_PER_MS) / MS_PER_S + latency
             ):
-                self.shim.stamp_ceiling_s = pending / US_PER_S
+                # the clamp strict lockstep applies (it reads the answer at the frame's
+                # time): exactly the frame's sim time, not its rounded µs stamp
+                self.shim.stamp_ceiling_s = pending[1]
                 try:
-                    self._lockstep_wait(pending)
+                    self._lockstep_wait(pending[0])
                 finally:
                     self.shim.stamp_ceiling_s = None
                 pending = None
                 if self._stop.is_set():
                     return
                 if held is not None:
-                    held[1]()
-                    pending, held = held[0], None
+                    held[2]()
+                    pending, held = held[:2], None
             truth = self._step()
             self.stats.sim_time_s = truth.time_s - t_start
             if self.opt.duration_s is not None and self.stats.sim_time_s >= (

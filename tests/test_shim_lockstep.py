@@ -1,5 +1,9 @@
 """Lockstep: the sim does not advance past a frame time until the matching setpoint
-arrives (or the timeout, logged and counted); latency is applied in sim time."""
+arrives (or the timeout, logged and counted); latency is applied in sim time.
+
+With a latency L > 0 the lockstep is pipelined: the sim runs ahead of frame k up to
+floor_ms(t_k) + L, holds a rendered frame k+1 until frame k is answered, and its
+physics is the strict lockstep's (same setpoint at every step)."""
 
 from __future__ import annotations
 
@@ -114,3 +118,134 @@ def test_lockstep_latency_delays_setpoints_in_sim_time(tmp_path):
                 assert expect - 1e-9 <= first - PHYS_DT <= expect + PHYS_DT, (seq, first, expect)
     finally:
         client.close()
+
+
+# ---- pipelined lockstep (latency L > 0): the sim runs ahead, the physics does not change
+
+
+def test_pipelined_runs_ahead_at_most_to_the_latency_bound(tmp_path):
+    # L = 20 ms < one frame (33 ms): after frame k the sim may begin steps only before
+    # floor_ms(t_k) + L; the step that would begin at or past it waits for frame k's setpoint
+    latency = 0.02
+    path = write_scenario(tmp_path, lockstep=True, latency_s=latency, lockstep_timeout_s=2.0)
+    client = Client()
+    sink = RecordingSink()
+    try:
+        with ServedVehicle(path, client, lockstep=True, frame_sink=sink) as sv:
+            assert sv.server.pipelined
+            assert client.wait_for(lambda m: m.get_type() == "HEARTBEAT", 3.0)
+            client.link.send(client.link.mav.heartbeat_encode(18, 8, 0, 0, 0))
+            client.pump(0.3)
+            # frame 0 out at t = 0; steps began at 0, 8.3, 16.7 ms (< 20 ms); not at 25 ms
+            assert [f[:2] for f in sink.frames] == [(0, 0)]
+            assert sv.server.stats.steps == 3 and math.isclose(sv.shim.now_s, 3 * PHYS_DT)
+            client.link.send(_sp(0))
+            client.pump(0.3)
+            # frame 1 (33.3 ms) sent on the way; now blocked before 58.3 ms >= 33 + 20 ms
+            assert [f[:2] for f in sink.frames] == [(0, 0), (1, 33333)]
+            assert sv.server.stats.steps == 7
+            # a setpoint stamped before frame 1 does not release it
+            client.link.send(_sp(20))
+            client.pump(0.3)
+            assert sv.server.stats.steps == 7
+            t_max = max(
+                m.time_boot_ms for _, m in client.log if m.get_type() == "LOCAL_POSITION_NED"
+            )
+            assert t_max <= 59  # no telemetry from past the latency bound
+            client.link.send(_sp(33))
+            client.pump(0.3)
+            assert [f[:2] for f in sink.frames][-1] == (2, 66667)
+            assert sv.server.stats.steps == 11  # 91.7 ms >= 66 + 20 ms
+            assert sv.server.stats.lockstep_stalls == 0
+    finally:
+        client.close()
+
+
+def test_pipelined_holds_the_next_frame_until_the_previous_is_answered(tmp_path):
+    # L = 0.12 s > one frame: the sim renders frame k+1 and waits there (never two
+    # frames unanswered), so a companion that reads the newest frame never skips one
+    path = write_scenario(tmp_path, lockstep=True, latency_s=0.12, lockstep_timeout_s=2.0)
+    client = Client()
+    sink = RecordingSink()
+    try:
+        with ServedVehicle(path, client, lockstep=True, frame_sink=sink) as sv:
+            assert client.wait_for(lambda m: m.get_type() == "HEARTBEAT", 3.0)
+            client.link.send(client.link.mav.heartbeat_encode(18, 8, 0, 0, 0))
+            client.pump(0.3)
+            assert [f[:2] for f in sink.frames] == [(0, 0)]
+            assert sv.server.stats.steps == 4  # at frame 1's time, frame 1 held back
+            client.link.send(_sp(0))
+            client.pump(0.3)
+            assert [f[:2] for f in sink.frames] == [(0, 0), (1, 33333)]
+            assert sv.server.stats.steps == 8
+    finally:
+        client.close()
+
+
+def _answer_frames(sv, client, sink, n_frames: int) -> list[tuple[float, int, float]]:
+    """Act as a lockstep companion for n_frames: answer each frame sent with a setpoint
+    stamped as the companion stamps (ceil ms of the capture time), vx naming the frame.
+    Returns per physics step (step end time, setpoints accepted, vx of the newest due
+    setpoint) — what the physics saw, independent of the mode."""
+    rows: list[tuple[float, int, float]] = []
+
+    def hook(truth):
+        sp = sv.shim.latest_due_sp
+        vx = math.nan if sp is None else sp.velocity_ned_m_s[0]
+        rows.append((truth.time_s, sv.shim.counters.setpoints_accepted, vx))
+
+    sv.server.step_hook = hook
+    assert client.wait_for(lambda m: m.get_type() == "HEARTBEAT", 3.0)
+    client.link.send(client.link.mav.heartbeat_encode(18, 8, 0, 0, 0))
+    answered = 0
+    t_end = time.monotonic() + 20.0
+    while answered < n_frames and time.monotonic() < t_end:
+        if len(sink.frames) > answered:
+            seq, usec = sink.frames[answered][:2]
+            client.link.send(_sp(math.ceil(usec / 1000), 1.0 + 0.01 * seq))
+            answered += 1
+        client.pump(0.002)
+    assert answered == n_frames and sv.server.stats.lockstep_stalls == 0
+    sv.server.stop()
+    sv.thread.join(5.0)
+    return rows
+
+
+def test_pipelined_setpoints_arrive_late_but_act_exactly_as_in_strict_lockstep(tmp_path):
+    latency = 0.1
+    n = 20
+    runs = {}
+    for pipeline in (False, True):
+        path = write_scenario(tmp_path, lockstep=True, latency_s=latency, lockstep_timeout_s=2.0)
+        client = Client()
+        sink = RecordingSink()
+        try:
+            with ServedVehicle(
+                path, client, lockstep=True, frame_sink=sink, pipeline=pipeline
+            ) as sv:
+                assert sv.server.pipelined is pipeline
+                runs[pipeline] = (_answer_frames(sv, client, sink, n), list(sink.frames))
+        finally:
+            client.close()
+    (strict, strict_frames), (piped, piped_frames) = runs[False], runs[True]
+    # the same frames at the same capture times
+    assert [f[:2] for f in piped_frames[:n]] == [f[:2] for f in strict_frames[:n]]
+    # and the physics saw the same setpoint at every step
+    m = min(len(strict), len(piped), int((n - 1) / 30.0 * 120))
+    assert m > 60
+    assert [(t, v) for t, _, v in strict[:m]] == [(t, v) for t, _, v in piped[:m]]
+    for seq in range(1, n - 2):
+        usec = piped_frames[seq][1]
+        t_frame = usec / 1e6
+        # pipelined: frame seq's setpoint was read at the next frame's time (the sim ran
+        # ahead), strict: at the frame's own time
+        got = {
+            name: next(t - PHYS_DT for t, c, _ in rows if c >= seq + 1)
+            for name, rows in (("strict", strict), ("piped", piped))
+        }
+        assert math.isclose(got["strict"], t_frame, abs_tol=1e-6), (seq, got)
+        assert math.isclose(got["piped"], piped_frames[seq + 1][1] / 1e6, abs_tol=1e-6), got
+        # ... yet it acted at the first physics tick at or after t_frame + L, not later
+        vx = 1.0 + 0.01 * seq
+        first = next(t - PHYS_DT for t, _, v in piped if math.isclose(v, vx, abs_tol=1e-5))
+        assert t_frame + latency - 1e-6 <= first < t_frame + latency + PHYS_DT - 1e-6, (seq, first)
