@@ -43,6 +43,7 @@ AMBIENT = 0.6
 COARSE_STEP_PX = 8
 NOISE_BANK = 4
 NOISE_MARGIN_PX = 32
+_LIGHT_UNIT_NED = LIGHT_DIR_NED / np.linalg.norm(LIGHT_DIR_NED)
 
 
 class CalibrationError(ValueError):
@@ -264,7 +265,7 @@ class Renderer:
         diag2 = np.arccos(np.clip(np.sum(g[1:, :-1] * g[:-1, 1:], axis=-1), -1, 1)).max()
         self._grid_margin = float(max(diag, diag2)) + 2.0 / float(self.px_per_rad.min())
         # vertical strips of the image for the horizon fill: (col0, col1, grid j0, grid j1)
-        nstrip = 8
+        nstrip = 4  # measured: fewer, taller strips cost less per frame than 8 or more
         edges = np.linspace(0, len(gu) - 1, nstrip + 1).round().astype(int)
         self._strips = [
             (int(gu[j0]) if k else 0, int(gu[j1]) if k < nstrip - 1 else W, int(j0), int(j1) + 1)
@@ -398,9 +399,10 @@ class Renderer:
         t = cv2.scaleAdd(cos_t, dist, -q)
         g = 255.0 * (1.0 - AMBIENT) / radius_m
         ndl = cv2.subtract(cv2.multiply(t, dl, scale=g), float(c @ light_C) * g)
-        shade = cv2.add(cv2.min(cv2.max(ndl, 0.0), 255.0 * (1.0 - AMBIENT)), 255.0 * AMBIENT)
-        s8 = cv2.convertScaleAbs(shade)
-        col = cv2.LUT(cv2.merge([s8, s8, s8]), self._lut(color_bgr))
+        # shade level max(n·l, 0) + ambient, in 8 bits: the cap at 255 (full light) is the
+        # conversion's saturation
+        s8 = cv2.convertScaleAbs(cv2.max(ndl, 0.0), beta=255.0 * AMBIENT)
+        col = cv2.LUT(cv2.cvtColor(s8, cv2.COLOR_GRAY2BGR), self._lut(color_bgr))
         roi = img[y0:y1, x0:x1]
         cv2.copyTo(col, inside, roi)
         if band is not None:
@@ -441,7 +443,7 @@ class Renderer:
         R_CL = np.asarray(R_CL, float)
         p_cam = np.asarray(p_cam_ned_m, float).reshape(3)
         W, H = self.cal.width_px, self.cal.height_px
-        light_C = R_CL @ (LIGHT_DIR_NED / np.linalg.norm(LIGHT_DIR_NED))
+        light_C = R_CL @ _LIGHT_UNIT_NED
         geo = []
         for s in spheres:
             c = R_CL @ (np.asarray(s.position_ned_m, float) - p_cam)

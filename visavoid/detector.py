@@ -175,6 +175,33 @@ _K3 = cv2.getStructuringElement(cv2.MORPH_RECT, (3, 3))
 _K3X = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
 _C3 = np.arange(3)
 _BLOB_PAD = 3  # px around a blob's box: its background ring lies within
+_SECTOR_R = 160  # px: half-size of the precomputed sector-index tables
+
+
+def _sectors(du: np.ndarray, dv: np.ndarray) -> np.ndarray:
+    """Index 0..15 of the 22.5 deg sector of each offset (du, dv) px from a blob centre."""
+    return (np.arctan2(dv, du) * (8 / math.pi) + 8.0).astype(np.intp) & 15
+
+
+_SECTOR_TABLES: dict[tuple[int, int], np.ndarray] = {}
+
+
+def _sector_image(cu: float, cv: float, hh: int, ww: int) -> np.ndarray | None:
+    """(hh, ww) uint8 view: :func:`_sectors` of every ROI pixel about the centre (cu, cv),
+    whole or half pixels; None if the ROI reaches beyond the table (then compute directly).
+    Same values as the direct formula (the offsets are the same exact floats)."""
+    iu, iv = math.floor(cu), math.floor(cv)
+    fu, fv = cu - iu, cv - iv
+    R = _SECTOR_R
+    if iu > R or iv > R or ww - iu > R or hh - iv > R:
+        return None
+    key = (int(fu * 2), int(fv * 2))
+    t = _SECTOR_TABLES.get(key)
+    if t is None:
+        off = np.arange(-R, R + 1, dtype=np.float64)
+        t = _sectors((off - fu)[None, :], (off - fv)[:, None]).astype(np.uint8)
+        t = _SECTOR_TABLES[key] = t
+    return t[R - iv : R - iv + hh, R - iu : R - iu + ww]
 
 
 class RedSphereDetector:
@@ -383,20 +410,22 @@ class RedSphereDetector:
             # ring colour in 16 angular sectors around the blob centre (cost ~ perimeter)
             rz = cv2.findNonZero(ring).reshape(-1, 2)
             rc = roi[rz[:, 1], rz[:, 0]].astype(np.float64)
-            nr = len(rz)
-            allu = np.concatenate([rz[:, 0], bu]) - (x + w / 2 - x0)
-            allv = np.concatenate([rz[:, 1], bv]) - (y + h / 2 - y0)
-            sec = (np.arctan2(allv, allu) * (8 / math.pi) + 8.0).astype(np.intp) & 15
-            sec_r = sec[:nr]
+            S = _sector_image(x + w / 2 - x0, y + h / 2 - y0, hh, ww)
+            if S is not None:
+                sec_r, sec_b = S[rz[:, 1], rz[:, 0]].astype(np.intp), S[bv, bu].astype(np.intp)
+            else:
+                sec_r = _sectors(rz[:, 0] - (x + w / 2 - x0), rz[:, 1] - (y + h / 2 - y0))
+                sec_b = _sectors(bu - (x + w / 2 - x0), bv - (y + h / 2 - y0))
             sums = np.bincount((sec_r[:, None] * 4 + _C3).ravel(), rc.ravel(), 64).reshape(16, 4)
             cnt_s = np.bincount(sec_r, minlength=16)[:, None]
             sec_mean = np.where(cnt_s > 0, sums[:, :3] / np.maximum(cnt_s, 1), bg_all)
-            bgp = sec_mean[sec[nr:]]
-            q = p - bgp
-            sb = bgp @ sc
-            bb = np.einsum("ij,ij->i", bgp, bgp)
+            # per sector: B·S and B·B; per band pixel p·B from the (N, 16) products
+            sb_k = sec_mean @ sc
+            bb_k = np.einsum("ij,ij->i", sec_mean, sec_mean)
+            sb, bb = sb_k[sec_b], bb_k[sec_b]
+            pb = np.take_along_axis(p @ sec_mean.T, sec_b[:, None], axis=1)[:, 0]
             det = np.maximum(ss * bb - sb * sb, 1e-6)
-            wb = np.clip((sb * (q @ sc) - ss * np.einsum("ij,ij->i", bgp, q)) / det, 0.0, 1.0)
+            wb = np.clip((sb * (p @ sc - sb) - ss * (pb - bb)) / det, 0.0, 1.0)
         else:  # one background colour: the same unmixing with scalars
             sb = float(bg_all @ sc)
             bb = float(bg_all @ bg_all)
