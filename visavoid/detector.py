@@ -423,7 +423,7 @@ class RedSphereDetector:
             sb_k = sec_mean @ sc
             bb_k = np.einsum("ij,ij->i", sec_mean, sec_mean)
             sb, bb = sb_k[sec_b], bb_k[sec_b]
-            pb = np.take_along_axis(p @ sec_mean.T, sec_b[:, None], axis=1)[:, 0]
+            pb = (p @ sec_mean.T)[np.arange(len(sec_b)), sec_b]
             det = np.maximum(ss * bb - sb * sb, 1e-6)
             wb = np.clip((sb * (p @ sc - sb) - ss * (pb - bb)) / det, 0.0, 1.0)
         else:  # one background colour: the same unmixing with scalars
