@@ -409,13 +409,14 @@ class RedSphereDetector:
             # a varied ring (say the horizon behind the sphere): local background as the mean
             # ring colour in 16 angular sectors around the blob centre (cost ~ perimeter)
             rz = cv2.findNonZero(ring).reshape(-1, 2)
-            rc = roi[rz[:, 1], rz[:, 0]].astype(np.float64)
-            S = _sector_image(x + w / 2 - x0, y + h / 2 - y0, hh, ww)
-            if S is not None:
-                sec_r, sec_b = S[rz[:, 1], rz[:, 0]].astype(np.intp), S[bv, bu].astype(np.intp)
+            ru, rv = rz[:, 0], rz[:, 1]
+            rc = roi[rv, ru]  # (integer colours: the sector sums below are exact)
+            cu0, cv0 = x + w / 2 - x0, y + h / 2 - y0
+            S = _sector_image(cu0, cv0, hh, ww)
+            if S is not None:  # uint8 sector indices
+                sec_r, sec_b = S[rv, ru], S[bv, bu]
             else:
-                sec_r = _sectors(rz[:, 0] - (x + w / 2 - x0), rz[:, 1] - (y + h / 2 - y0))
-                sec_b = _sectors(bu - (x + w / 2 - x0), bv - (y + h / 2 - y0))
+                sec_r, sec_b = _sectors(ru - cu0, rv - cv0), _sectors(bu - cu0, bv - cv0)
             sums = np.bincount((sec_r[:, None] * 4 + _C3).ravel(), rc.ravel(), 64).reshape(16, 4)
             cnt_s = np.bincount(sec_r, minlength=16)[:, None]
             sec_mean = np.where(cnt_s > 0, sums[:, :3] / np.maximum(cnt_s, 1), bg_all)
