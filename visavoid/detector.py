@@ -433,9 +433,17 @@ class RedSphereDetector:
             det = max(ss * bb - sb * sb, 1e-6)
             wb = np.clip((sb * (p @ sc - sb) - ss * (p @ bg_all - bb)) / det, 0.0, 1.0)
         # noise of c: d c / d p = (sb·S - ss·B) / det at the ring-mean background
-        sbb = float(bg_all @ sc)
-        M = (sbb * sc - ss * bg_all) / max(ss * float(bg_all @ bg_all) - sbb**2, 1e-6)
-        sig_w = float(np.sqrt(((M * sig_ch) ** 2).sum()))
+        # (three-vectors: plain floats are cheaper than numpy here)
+        b0, b1, b2 = bg_all.tolist()
+        s0, s1, s2 = sc.tolist()
+        sbb = b0 * s0 + b1 * s1 + b2 * s2
+        den = max(ss * (b0 * b0 + b1 * b1 + b2 * b2) - sbb * sbb, 1e-6)
+        sig_w = math.sqrt(
+            sum(
+                ((sbb * si - ss * bi) / den * ni) ** 2
+                for si, bi, ni in zip((s0, s1, s2), (b0, b1, b2), sig_ch.tolist(), strict=True)
+            )
+        )
         # coverage-weighted pixel centroid: interior from moments, band explicitly
         small = area < self.cfg.small_area_px
         edge_cut = x == 0 or y == 0 or x + w == W or y + h == H
