@@ -296,7 +296,7 @@ class RedSphereDetector:
         lo, hi = (120 - c.hue_lo, c.sat_min, c.val_min), (300 - c.hue_hi, 255, 255)
         for x0, y0, x1, y1 in boxes:
             roi = image_bgr[y0:y1, x0:x1]
-            out[y0:y1, x0:x1] = cv2.inRange(cv2.cvtColor(roi, cv2.COLOR_RGB2HSV), lo, hi)
+            cv2.inRange(cv2.cvtColor(roi, cv2.COLOR_RGB2HSV), lo, hi, dst=out[y0:y1, x0:x1])
         return out, boxes
 
     def detect(self, image_bgr: np.ndarray) -> list[Detection]:
