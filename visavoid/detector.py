@@ -420,13 +420,14 @@ class RedSphereDetector:
             sums = np.bincount((sec_r[:, None] * 4 + _C3).ravel(), rc.ravel(), 64).reshape(16, 4)
             cnt_s = np.bincount(sec_r, minlength=16)[:, None]
             sec_mean = np.where(cnt_s > 0, sums[:, :3] / np.maximum(cnt_s, 1), bg_all)
-            # per sector: B·S and B·B; per band pixel p·B from the (N, 16) products
+            # per sector k the unmixing is affine in p: c = p·V_k + g_k with
+            # V_k = (sb·S - ss·B_k) / det_k, g_k = (ss·bb - sb²) / det_k (sb = B_k·S, bb = B_k·B_k)
             sb_k = sec_mean @ sc
-            bb_k = np.einsum("ij,ij->i", sec_mean, sec_mean)
-            sb, bb = sb_k[sec_b], bb_k[sec_b]
-            pb = (p @ sec_mean.T)[np.arange(len(sec_b)), sec_b]
-            det = np.maximum(ss * bb - sb * sb, 1e-6)
-            wb = np.clip((sb * (p @ sc - sb) - ss * (pb - bb)) / det, 0.0, 1.0)
+            bb_k = (sec_mean * sec_mean).sum(axis=1)
+            det_k = np.maximum(ss * bb_k - sb_k * sb_k, 1e-6)
+            V = (sb_k[:, None] * sc - ss * sec_mean) / det_k[:, None]
+            g_k = (ss * bb_k - sb_k * sb_k) / det_k
+            wb = np.clip((p @ V.T)[np.arange(len(sec_b)), sec_b] + g_k[sec_b], 0.0, 1.0)
         else:  # one background colour: the same unmixing with scalars
             sb = float(bg_all @ sc)
             bb = float(bg_all @ bg_all)
