@@ -91,6 +91,19 @@ def test_same_seed_same_figures(paper_runs):
         assert ma[key] == mb[key], (key, _first_difference(a, b))
 
 
+def test_paper_flight_matches_its_golden_reference(paper_runs):
+    """The checked-in figures of the paper flight (sim/data/golden/paper.json) still hold;
+    the failure names each metric that moved. An intended change of behaviour records
+    new figures with `visavoid-sim golden update RUN_DIR`."""
+    from sim.golden import compare, reference_path
+
+    (out, _), _ = paper_runs
+    m = json.loads((out / "metrics.json").read_text())
+    ref = json.loads(reference_path("paper").read_text())
+    moved = [d.describe() for d in compare(m, ref) if d.moved]
+    assert not moved, "golden paper flight moved:\n" + "\n".join(moved)
+
+
 def _first_difference(a: Path, b: Path) -> str:
     """Where two flights' companion logs first differ (for the failure message)."""
     with open(a / "companion" / "frames.csv") as fa, open(b / "companion" / "frames.csv") as fb:

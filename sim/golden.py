@@ -1,0 +1,156 @@
+"""Golden regression flights: reference figures checked in, and a diff that says which
+metric moved.
+
+A reference (``sim/data/golden/<scenario>.json``) holds the figures of one flight of a
+scenario at its seed. Flights are deterministic (same scenario and seed, same figures),
+so a metric that moves beyond its tolerance means the behaviour changed: either a bug,
+or an intended change whose new figures are then recorded with ``golden update``.
+
+    visavoid-sim golden check RUN_DIR [--reference FILE]   # exit 1 if a metric moved
+    visavoid-sim golden update RUN_DIR [--reference FILE]  # record RUN_DIR as reference
+
+Tolerances are sized to each quantity: lengths in m well below anything a change of
+behaviour would give (5 cm for a flight whose figures are ~30 m), counts exact. Timing
+figures (real-time factor, latency) depend on the machine and are not compared.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+GOLDEN_DIR = Path(__file__).parent / "data" / "golden"
+
+#: metric -> absolute tolerance in the metric's own unit (metrics.json's "units").
+TOLERANCES: dict[str, float] = {
+    "min_separation_m": 0.05,
+    "closest_approach_time_s": 0.05,
+    "waypoint_miss_m": 0.05,
+    "final_position_error_m": 0.05,
+    "estimation_error_at_closest_m": 0.05,
+    "association_errors": 0.0,
+    "false_measurements": 0.0,
+    "duplicate_tracks": 0.0,
+    "measurements": 0.0,
+    "lockstep_stalls": 0.0,
+}
+
+
+class GoldenError(ValueError):
+    """A reference or run that cannot be compared (missing file, missing key)."""
+
+
+@dataclass(frozen=True)
+class MetricDrift:
+    """One compared figure. index: position in a per-obstacle list (None for a scalar)."""
+
+    key: str
+    index: int | None
+    reference: float
+    value: float
+    tolerance: float
+
+    @property
+    def moved(self) -> bool:
+        """True when |value - reference| exceeds the tolerance (or one side is NaN)."""
+        d = abs(self.value - self.reference)
+        return not (d <= self.tolerance)  # NaN compares False: counts as moved
+
+    def describe(self) -> str:
+        """One line: key[index]: reference -> value (delta, tolerance)."""
+        name = self.key if self.index is None else f"{self.key}[{self.index}]"
+        return (
+            f"{name}: {self.reference:.6g} -> {self.value:.6g} "
+            f"(delta {self.value - self.reference:+.3g}, tolerance {self.tolerance:g})"
+        )
+
+
+def _as_list(v: object, key: str, where: str) -> list[float]:
+    if isinstance(v, list):
+        return [float(x) for x in v]
+    if isinstance(v, bool | int | float):
+        return [float(v)]
+    raise GoldenError(f"{where}: '{key}' is neither a number nor a list: {v!r}")
+
+
+def compare(metrics: dict, reference: dict) -> list[MetricDrift]:
+    """Compare a run's metrics.json dict with a reference dict, key by key.
+
+    Returns one MetricDrift per compared number (per obstacle for list metrics), in
+    TOLERANCES order. A key missing from either side, or a list of another length,
+    raises GoldenError naming it.
+    """
+    out: list[MetricDrift] = []
+    for key, tol in TOLERANCES.items():
+        if key not in reference:
+            raise GoldenError(f"reference has no '{key}'")
+        if key not in metrics:
+            raise GoldenError(f"run has no '{key}'")
+        ref = _as_list(reference[key], key, "reference")
+        val = _as_list(metrics[key], key, "run")
+        if len(ref) != len(val):
+            raise GoldenError(f"'{key}': reference has {len(ref)} values, run has {len(val)}")
+        scalar = not isinstance(reference[key], list)
+        for i, (r, v) in enumerate(zip(ref, val, strict=True)):
+            out.append(MetricDrift(key, None if scalar else i, r, v, tol))
+    return out
+
+
+def reference_path(scenario: str) -> Path:
+    """The checked-in reference for a scenario name."""
+    return GOLDEN_DIR / f"{scenario}.json"
+
+
+def _load_json(path: Path, what: str) -> dict:
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        raise GoldenError(f"{what} not found: {path}") from None
+    except json.JSONDecodeError as e:
+        raise GoldenError(f"{what} {path} is not valid JSON: {e}") from None
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``golden check|update RUN_DIR [--reference FILE]``; exit 0 ok, 1 moved, 2 error."""
+    ap = argparse.ArgumentParser(prog="visavoid-sim golden", description=__doc__.split("\n")[0])
+    ap.add_argument("action", choices=("check", "update"))
+    ap.add_argument("run_dir", type=Path, help="a `visavoid-sim fly` output directory")
+    ap.add_argument("--reference", type=Path, help="default: sim/data/golden/<scenario>.json")
+    args = ap.parse_args(argv)
+    try:
+        metrics = _load_json(args.run_dir / "metrics.json", "run metrics")
+        ref_path = args.reference or reference_path(str(metrics.get("scenario", "")))
+        if args.action == "update":
+            keep = {k: metrics[k] for k in TOLERANCES if k in metrics}
+            missing = sorted(set(TOLERANCES) - set(keep))
+            if missing:
+                raise GoldenError(f"run has no {missing}")
+            keep |= {k: metrics.get(k) for k in ("scenario", "seed", "versions")}
+            ref_path.parent.mkdir(parents=True, exist_ok=True)
+            ref_path.write_text(json.dumps(keep, indent=2, sort_keys=True) + "\n")
+            print(f"golden: recorded {args.run_dir} as {ref_path}")
+            return 0
+        reference = _load_json(ref_path, "reference")
+        if reference.get("seed") != metrics.get("seed"):
+            raise GoldenError(
+                f"seed differs: reference {reference.get('seed')}, run {metrics.get('seed')}"
+            )
+        drifts = compare(metrics, reference)
+    except GoldenError as e:
+        print(f"golden: error: {e}")
+        return 2
+    moved = [d for d in drifts if d.moved]
+    for d in drifts:
+        print(("MOVED " if d.moved else "ok    ") + d.describe())
+    print(
+        f"golden: {len(moved)} of {len(drifts)} figures moved against {ref_path}"
+        if moved
+        else f"golden: all {len(drifts)} figures match {ref_path}"
+    )
+    return 1 if moved else 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
