@@ -1,4 +1,4 @@
-"""The other scenarios, flown end to end like `paper` (slow: about a minute each)."""
+"""The other scenarios, flown end to end like `paper` (about 5 s each, so in the default suite)."""
 
 import json
 import subprocess
@@ -10,7 +10,6 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize("scenario", ["dead_ahead", "three_obstacles", "two_in_view", "above_path"])
 def test_scenario_passes_its_criteria(tmp_path, scenario):
     r = subprocess.run(
