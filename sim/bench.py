@@ -5,8 +5,9 @@ Each part is a module with ``main(argv) -> int`` printing its figures.
 
 from __future__ import annotations
 
-import importlib
 import sys
+
+from sim.cli import dispatch
 
 PARTS = {
     "vehicle": ("sim.bench_vehicle", "closed-loop physics + controller steps per second"),
@@ -17,10 +18,4 @@ PARTS = {
 
 def main(argv: list[str] | None = None) -> int:
     """Dispatch ``bench PART ...``; returns the exit code."""
-    argv = sys.argv[1:] if argv is None else argv
-    if not argv or argv[0] not in PARTS:
-        print("usage: bench PART [args]\n\nparts:")
-        for name, (_, helptext) in PARTS.items():
-            print(f"  {name:10s} {helptext}")
-        return 2
-    return int(importlib.import_module(PARTS[argv[0]][0]).main(argv[1:]) or 0)
+    return dispatch("visavoid-sim bench", PARTS, sys.argv[1:] if argv is None else argv)

@@ -17,16 +17,22 @@ COMMANDS = {
 }
 
 
+def dispatch(prog: str, table: dict[str, tuple[str, str]], argv: list[str]) -> int:
+    """Run ``table[argv[0]]``'s module ``main(argv[1:])``; print the table on no/unknown name.
+
+    table: name -> (module path, one-line help). Returns the exit code (2 for a bad name).
+    """
+    if not argv or argv[0] in ("-h", "--help") or argv[0] not in table:
+        print(f"usage: {prog} NAME [args]\n")
+        for name, (_, helptext) in table.items():
+            print(f"  {name:16s} {helptext}")
+        return 0 if argv and argv[0] in ("-h", "--help") else 2
+    return int(importlib.import_module(table[argv[0]][0]).main(argv[1:]) or 0)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Dispatch ``visavoid COMMAND ...``; returns the process exit code."""
-    argv = sys.argv[1:] if argv is None else argv
-    if not argv or argv[0] in ("-h", "--help") or argv[0] not in COMMANDS:
-        print("usage: visavoid COMMAND [args]\n\ncommands:")
-        for name, (_, helptext) in COMMANDS.items():
-            print(f"  {name:8s} {helptext}")
-        return 0 if argv and argv[0] in ("-h", "--help") else 2
-    module = importlib.import_module(COMMANDS[argv[0]][0])
-    return int(module.main(argv[1:]) or 0)
+    return dispatch("visavoid", COMMANDS, sys.argv[1:] if argv is None else argv)
 
 
 if __name__ == "__main__":
