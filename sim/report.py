@@ -97,6 +97,11 @@ def write_report(
     d_m = scenario.pass_criteria.get("min_separation_m", 100 * FT_TO_M)
     figs: list[tuple[str, str, str]] = []
 
+    def add(fig, fname: str, label: str, caption: str) -> None:
+        """Save one figure and list it (file, "Fig. N", caption) for the page."""
+        _save(fig, figdir / fname)
+        figs.append((fname, label, caption))
+
     # ---- Fig 6: image measurements
     fig, axs = plt.subplots(3, 1, figsize=(8, 7.5), sharex=True)
     if frames:
@@ -133,14 +138,12 @@ def write_report(
     axs[2].invert_yaxis()
     axs[2].set_xlabel("t (s)")
     axs[0].set_title("Fig. 6  Image processor outputs: detections and image coordinates")
-    _save(fig, figdir / "fig06_measurements.png")
-    figs.append(
-        (
-            "fig06_measurements.png",
-            "Fig. 6",
-            "detections per frame; measured u, v by "
-            "track (dots) over the true projections of the obstacle centres (grey)",
-        )
+    add(
+        fig,
+        "fig06_measurements.png",
+        "Fig. 6",
+        "detections per frame; measured u, v by "
+        "track (dots) over the true projections of the obstacle centres (grey)",
     )
 
     # ---- Fig 7: z-test values + assignments
@@ -182,15 +185,13 @@ def write_report(
     axs[1].yaxis.set_major_locator(MaxNLocator(integer=True))  # track ids are integers
     axs[1].set_xlabel("t (s)")
     axs[0].set_title("Fig. 7  Correspondence: z-test values and assignments")
-    _save(fig, figdir / "fig07_ztest.png")
-    figs.append(
-        (
-            "fig07_ztest.png",
-            "Fig. 7",
-            "z-test of each measurement against each "
-            "predicted track (log scale) with the threshold; the track each measurement "
-            "updated, stars where a track was created",
-        )
+    add(
+        fig,
+        "fig07_ztest.png",
+        "Fig. 7",
+        "z-test of each measurement against each "
+        "predicted track (log scale) with the threshold; the track each measurement "
+        "updated, stars where a track was created",
     )
 
     # ---- Fig 8, 9: estimation errors and sigmas
@@ -228,17 +229,14 @@ def write_report(
         axs8[k].set_ylim(max(lim[0], -250), min(lim[1], 250))
     axs8[0].set_title("Fig. 8  Position estimation errors (estimate − truth), ±1σ shaded")
     axs9[0].set_title("Fig. 9  Standard deviation of the estimates")
-    _save(fig8, figdir / "fig08_est_error.png")
-    _save(fig9, figdir / "fig09_est_sigma.png")
-    figs.append(
-        (
-            "fig08_est_error.png",
-            "Fig. 8",
-            "error of each track's relative-position "
-            "estimate against the truth of the obstacle it belongs to, per axis, ±1σ",
-        )
+    add(
+        fig8,
+        "fig08_est_error.png",
+        "Fig. 8",
+        "error of each track's relative-position "
+        "estimate against the truth of the obstacle it belongs to, per axis, ±1σ",
     )
-    figs.append(("fig09_est_sigma.png", "Fig. 9", "the estimates' standard deviations"))
+    add(fig9, "fig09_est_sigma.png", "Fig. 9", "the estimates' standard deviations")
 
     # ---- Fig 10: trajectory
     wps = mission_waypoints(mission_path) if mission_path else []
@@ -279,14 +277,12 @@ def write_report(
     axs[1].set_xlabel("north (ft)")
     axs[0].legend(fontsize=7, loc="upper left")
     axs[0].set_title("Fig. 10  Vehicle trajectory (top: from above; bottom: from the side)")
-    _save(fig, figdir / "fig10_trajectory.png")
-    figs.append(
-        (
-            "fig10_trajectory.png",
-            "Fig. 10",
-            "trajectory with obstacles (filled), "
-            "their d circles (dashed), start, waypoints and the aiming points used",
-        )
+    add(
+        fig,
+        "fig10_trajectory.png",
+        "Fig. 10",
+        "trajectory with obstacles (filled), "
+        "their d circles (dashed), start, waypoints and the aiming points used",
     )
 
     # ---- Fig 11: distances
@@ -300,8 +296,7 @@ def write_report(
     ax.set_ylabel("distance (ft)")
     ax.legend(fontsize=8)
     ax.set_title("Fig. 11  Distance from obstacles")
-    _save(fig, figdir / "fig11_distance.png")
-    figs.append(("fig11_distance.png", "Fig. 11", "distance from each obstacle's centre, d marked"))
+    add(fig, "fig11_distance.png", "Fig. 11", "distance from each obstacle's centre, d marked")
 
     # ---- Fig 12-14: position, velocity, acceleration
     specs = (
@@ -344,8 +339,7 @@ def write_report(
         axs[0].legend(fontsize=7)
         axs[2].set_xlabel("t (s)")
         axs[0].set_title(title)
-        _save(fig, figdir / fname)
-        figs.append((fname, title.split("  ")[0], title.split("  ")[1]))
+        add(fig, fname, *title.split("  ", 1))
 
     # ---- Fig 15: critical flags
     fig, ax = plt.subplots(figsize=(8, 3.5))
@@ -363,14 +357,12 @@ def write_report(
     ax.set_ylabel("critical flag (offset per track)")
     ax.legend(fontsize=7)
     ax.set_title("Fig. 15  Critical obstacle flags")
-    _save(fig, figdir / "fig15_critical.png")
-    figs.append(
-        (
-            "fig15_critical.png",
-            "Fig. 15",
-            "1 while a track is the critical obstacle "
-            "candidate (cone (19) and time-to-go (22) both hold), per track",
-        )
+    add(
+        fig,
+        "fig15_critical.png",
+        "Fig. 15",
+        "1 while a track is the critical obstacle "
+        "candidate (cone (19) and time-to-go (22) both hold), per track",
     )
 
     page = run_dir / "report.html"
