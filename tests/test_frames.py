@@ -120,6 +120,30 @@ def test_faults_dropped_and_counted_while_stream_goes_on(link):
     assert f is not None and f.seq == 9 and s.decode_errors == 1
 
 
+def test_decode_gives_opencvs_pixels_and_rejects_a_cut_jpeg(link):
+    """The stream decoder (simplejpeg) must see what ``cv2.imdecode`` sees, pixel for pixel,
+    so the detector's accuracy figures carry over; a payload cut short inside a valid header
+    is a decode error, not a half-grey frame."""
+    from mavlink_bridge.framestream import Encoding, pack_frame
+    from visavoid.frames import decode_image
+
+    src, tx, raw = link
+    rng = np.random.default_rng(11)
+    img = np.clip(_image(5).astype(int) + rng.normal(0, 4, (120, 160, 3)), 0, 255)
+    jpg = tx.encode(img.astype(np.uint8), 90)
+    ref = cv2.imdecode(np.frombuffer(jpg, np.uint8), cv2.IMREAD_COLOR)
+    got = decode_image(jpg, Encoding.JPEG)
+    assert got is not None and got.shape == ref.shape
+    assert int(np.abs(got.astype(int) - ref).max()) == 0
+    assert decode_image(jpg[: len(jpg) * 2 // 3], Encoding.JPEG) is None
+    assert decode_image(b"", Encoding.JPEG) is None
+    (cut,) = pack_frame(1, 1000, 160, 120, Encoding.JPEG, jpg[: len(jpg) * 2 // 3])
+    raw.sendto(cut, src.address)
+    raw.sendto(tx.datagrams(2, 2000, _image(2), 90)[0], src.address)
+    f = src.read(1.0)
+    assert f is not None and f.seq == 2 and src.stats.decode_errors == 1
+
+
 def test_read_latest_skips_a_backlog(link):
     src, tx, _ = link
     for seq in range(4):

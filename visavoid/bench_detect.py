@@ -27,8 +27,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from mavlink_bridge.framestream import Encoding
 from visavoid.camera import CameraModel
 from visavoid.detector import RedSphereDetector
+from visavoid.frames import decode_image
 
 M_PER_FT = 0.3048
 RANGE_BINS_FT = (20, 50, 100, 200, 500, 1000, 2000, 10000)
@@ -93,7 +95,7 @@ def accuracy(frames_dir: Path, det: RedSphereDetector, jpeg_quality: int | None)
         img = cv2.imread(str(frames_dir / fr["image"]), cv2.IMREAD_COLOR)
         if jpeg_quality is not None:
             _, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
-            img = cv2.imdecode(buf, cv2.IMREAD_COLOR)
+            img = decode_image(buf.tobytes(), Encoding.JPEG)
         drawn = [s for s in fr["spheres"] if s["kind"] == "obstacle" and s["drawn"]]
         dets = det.detect(img)
         m = _match(dets, drawn)
@@ -143,11 +145,12 @@ def main(argv: list[str] | None = None) -> int:
     else:
         imgs = synthetic_frames(np.random.default_rng(a.seed), a.n, cam.width_px, cam.height_px)
         what = f"{len(imgs)} synthetic frames (1-5 disks, noise 2 DN)"
-    bufs = [cv2.imencode(".jpg", im, [cv2.IMWRITE_JPEG_QUALITY, a.jpeg_quality])[1] for im in imgs]
+    q = [cv2.IMWRITE_JPEG_QUALITY, a.jpeg_quality]
+    bufs = [cv2.imencode(".jpg", im, q)[1].tobytes() for im in imgs]
     t_dec, t_det, n_det, c_dec, c_det = [], [], [], [], []
     for k, b in enumerate([bufs[0], *bufs]):
         t0, c0 = time.perf_counter(), time.thread_time()
-        im = cv2.imdecode(b, cv2.IMREAD_COLOR)
+        im = decode_image(b, Encoding.JPEG)  # what the companion's stream source runs
         t1, c1 = time.perf_counter(), time.thread_time()
         d = det.detect(im)
         t2, c2 = time.perf_counter(), time.thread_time()

@@ -23,6 +23,7 @@ from typing import Protocol
 
 import cv2
 import numpy as np
+import simplejpeg
 
 from mavlink_bridge.framestream import Encoding, Reassembler, StreamStats
 
@@ -132,14 +133,7 @@ class SimStreamSource:
 
     @staticmethod
     def _decode(payload: bytes, encoding: int) -> np.ndarray | None:
-        if encoding not in (Encoding.JPEG, Encoding.PNG):
-            return None
-        buf = np.frombuffer(payload, np.uint8)
-        try:
-            img = cv2.imdecode(buf, cv2.IMREAD_COLOR)
-        except cv2.error:
-            return None
-        return img
+        return decode_image(payload, encoding)
 
     def close(self) -> None:
         """Close the socket."""
@@ -150,6 +144,27 @@ class SimStreamSource:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def decode_image(payload: bytes, encoding: int) -> np.ndarray | None:
+    """A frame payload -> (H, W, 3) uint8 BGR image, or None if it is not a valid image of
+    that encoding.
+
+    JPEG goes through simplejpeg (libjpeg-turbo, accurate integer IDCT and smooth chroma
+    upsampling: the same pixels as ``cv2.imdecode``, in about half the time, because OpenCV's
+    decoder adds its own copies and conversions). ``strict``: a JPEG libjpeg can only
+    partly recover (truncated or corrupt data) is rejected, not returned half grey."""
+    if encoding == Encoding.JPEG:
+        try:
+            return simplejpeg.decode_jpeg(payload, colorspace="BGR", strict=True)
+        except ValueError:
+            return None
+    if encoding == Encoding.PNG:
+        try:
+            return cv2.imdecode(np.frombuffer(payload, np.uint8), cv2.IMREAD_COLOR)
+        except cv2.error:
+            return None
+    return None
 
 
 def _monotonic_usec() -> int:
@@ -220,4 +235,11 @@ class VideoCaptureSource:
         self.close()
 
 
-__all__ = ["DEFAULT_FRAME_PORT", "Frame", "FrameSource", "SimStreamSource", "VideoCaptureSource"]
+__all__ = [
+    "DEFAULT_FRAME_PORT",
+    "Frame",
+    "FrameSource",
+    "SimStreamSource",
+    "VideoCaptureSource",
+    "decode_image",
+]
