@@ -23,6 +23,9 @@ How a frame is made (all per-pixel work is on precomputed rays):
 * optional Gaussian blur (sigma ``blur_px``) and additive Gaussian sensor noise
   (``noise_px``: standard deviation in 8-bit grey levels per channel), drawn from the seeded
   Generator as a small bank of noise fields at construction and picked/shifted per frame.
+  Without blur the noise is folded into the background (sky and ground are read ready-noised
+  from the bank, and only the sphere boxes are noised after drawing): the same pixels as
+  noising the whole frame, one pass over the frame instead of three.
 """
 
 from __future__ import annotations
@@ -208,6 +211,23 @@ class Sphere:
     kind: str = "obstacle"
 
 
+def _disjoint_boxes(boxes: list[tuple[int, int, int, int]]) -> list[tuple[int, int, int, int]]:
+    """Boxes (x0, y0, x1, y1) -> disjoint boxes covering them: overlapping ones merged into
+    their bounding box until none overlap (so each input box lies inside exactly one)."""
+    out = [list(b) for b in boxes]
+    merged = True
+    while merged:
+        merged = False
+        for i, j in itertools.combinations(range(len(out)), 2):
+            a, b = out[i], out[j]
+            if a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]:
+                out[i] = [min(a[0], b[0]), min(a[1], b[1]), max(a[2], b[2]), max(a[3], b[3])]
+                del out[j]
+                merged = True
+                break
+    return [(a, b, c, d) for a, b, c, d in out]
+
+
 class Renderer:
     """Renders spheres over a sky/ground background for one calibration.
 
@@ -276,28 +296,51 @@ class Renderer:
         self._ground = np.empty((H, W, 3), np.uint8)
         self._ground[:] = np.array(ground_bgr, np.uint8)
         self._noise: list[tuple[np.ndarray, np.ndarray]] = []
+        # the same bank applied to plain sky and ground: a background pixel's noisy value,
+        # (sky + n+) - n- with saturation, read in one copy instead of two passes per frame
+        self._noisy_bg: list[tuple[np.ndarray, np.ndarray]] = []
+        self._canvas = np.empty((H, W, 3), np.uint8)  # plain-background sphere boxes
         self._noise_off = (NOISE_MARGIN_PX, NOISE_MARGIN_PX)
         if self.noise_px > 0:
             assert rng is not None
+            Hm, Wm = H + NOISE_MARGIN_PX, W + NOISE_MARGIN_PX
             for _ in range(NOISE_BANK):
-                n = rng.normal(0.0, self.noise_px, (H + NOISE_MARGIN_PX, W + NOISE_MARGIN_PX, 3))
+                n = rng.normal(0.0, self.noise_px, (Hm, Wm, 3))
                 n = np.rint(n)
-                self._noise.append(
-                    (np.clip(n, 0, 255).astype(np.uint8), np.clip(-n, 0, 255).astype(np.uint8))
+                pos = np.clip(n, 0, 255).astype(np.uint8)
+                neg = np.clip(-n, 0, 255).astype(np.uint8)
+                self._noise.append((pos, neg))
+                self._noisy_bg.append(
+                    tuple(
+                        cv2.subtract(
+                            cv2.add(np.broadcast_to(np.array(c, np.uint8), pos.shape).copy(), pos),
+                            neg,
+                        )
+                        for c in (sky_bgr, ground_bgr)
+                    )
                 )
 
     # -- background -------------------------------------------------------------------------
 
-    def background(self, R_CL: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    def background(
+        self,
+        R_CL: np.ndarray,
+        out: np.ndarray | None = None,
+        sky: np.ndarray | None = None,
+        ground: np.ndarray | None = None,
+    ) -> np.ndarray:
         """Sky above, ground below the horizon implied by the attitude R_CL (F_L -> F_C).
 
         A pixel is ground when its ray has a positive 'down' component. Exact per pixel, but
         cheap: the coarse ray grid says, per vertical strip of the image, which rows the
         horizon can touch (grid points within one grid-cell angle of it); only those rows are
-        tested per pixel, the rest of the strip is filled in one go.
+        tested per pixel, the rest of the strip is filled in one go. ``sky``, ``ground``:
+        (H, W, 3) images to take those pixels from (default: the plain colours).
         Returns (H, W, 3) uint8 BGR (written into ``out`` if given)."""
         down_C = np.asarray(R_CL, float)[:, 2]  # F_L 'down' expressed in F_C
         img = out if out is not None else np.empty_like(self._sky)
+        sky = self._sky if sky is None else sky
+        ground = self._ground if ground is None else ground
         H = self.cal.height_px
         g = (self._grid @ down_C).reshape(len(self._gv), len(self._gu))
         near = np.abs(g) <= self._grid_margin
@@ -312,17 +355,21 @@ class Renderer:
             # above r0 and below r1 the strip is uniform; its sign from any grid point there
             for a, b, gi in ((0, r0, 0), (r1, H, len(self._gv) - 1)):
                 if b > a:
-                    src = self._ground if g[gi, j0] > 0 else self._sky
+                    src = ground if g[gi, j0] > 0 else sky
                     img[a:b, c0:c1] = src[a:b, c0:c1]
             if r1 > r0:
                 d = self._dot(down_C, r0, r1, c0, c1)
-                img[r0:r1, c0:c1] = self._sky[r0:r1, c0:c1]
-                cv2.copyTo(
-                    self._ground[r0:r1, c0:c1],
-                    cv2.compare(d, 0.0, cv2.CMP_GT),
-                    img[r0:r1, c0:c1],
-                )
+                img[r0:r1, c0:c1] = sky[r0:r1, c0:c1]
+                cv2.copyTo(ground[r0:r1, c0:c1], cv2.compare(d, 0.0, cv2.CMP_GT), img[r0:r1, c0:c1])
         return img
+
+    def _background_box(self, down_C: np.ndarray, img: np.ndarray, box) -> None:
+        """Plain sky/ground into img within box (x0, y0, x1, y1), per pixel: the same pixels
+        :meth:`background` gives there."""
+        x0, y0, x1, y1 = box
+        img[y0:y1, x0:x1] = self._sky[y0:y1, x0:x1]
+        d = self._dot(down_C, y0, y1, x0, x1)
+        cv2.copyTo(self._ground[y0:y1, x0:x1], cv2.compare(d, 0.0, cv2.CMP_GT), img[y0:y1, x0:x1])
 
     # -- one sphere -------------------------------------------------------------------------
 
@@ -450,31 +497,58 @@ class Renderer:
             dist = float(np.linalg.norm(c))
             geo.append((c, dist, dist <= s.radius_m))
         inside = [i for i, g in enumerate(geo) if g[2]]
-        img = self.background(R_CL)
         drawn: dict[int, tuple[float, tuple[int, int, int, int] | None, bool]] = {}
+        noise = None  # (bank, row offset, column offset) of this frame's sensor noise
+        if self._noise:
+            assert self.rng is not None
+            k, oy, ox = (int(v) for v in self.rng.integers(0, (len(self._noise), *self._noise_off)))
+            noise = (k, oy, ox)
+        # Noise without blur is folded: the background comes noisy from the bank, spheres are
+        # drawn on a plain background in their boxes and only those boxes are noised. The
+        # same pixels as noising the whole frame, in one pass over it instead of three.
+        folded = noise is not None and self.blur_px == 0 and not inside
+        if folded:
+            k, oy, ox = noise
+            sky_n, ground_n = self._noisy_bg[k]
+            win = (slice(oy, oy + H), slice(ox, ox + W))
+            img = self.background(R_CL, sky=sky_n[win], ground=ground_n[win])
+            canvas = self._canvas
+        else:
+            img = canvas = self.background(R_CL)
         if inside:
             # The camera is inside a sphere: it sees the inside of the nearest such shell.
             i = min(inside, key=lambda k: geo[k][1] - spheres[k].radius_m)
             img[:] = (np.asarray(spheres[i].color_bgr, float) * AMBIENT * 0.8).astype(np.uint8)
             drawn[i] = (float(W * H), (0, 0, W, H), True)
         else:
-            order = sorted(range(len(spheres)), key=lambda k: -geo[k][1])  # far to near
-            for i in order:
+            plan = []  # (sphere index, pixel box), far to near
+            for i in sorted(range(len(spheres)), key=lambda k: -geo[k][1]):
                 c, dist, _ = geo[i]
-                alpha = math.asin(spheres[i].radius_m / dist)
-                box = self._bbox(c / dist, alpha)
+                box = self._bbox(c / dist, math.asin(spheres[i].radius_m / dist))
                 if box is None or box[2] <= box[0] or box[3] <= box[1]:
                     drawn[i] = (0.0, None, False)
-                    continue
+                else:
+                    plan.append((i, box))
+            rects = _disjoint_boxes([b for _, b in plan]) if folded else []
+            for r in rects:
+                self._background_box(R_CL[:, 2], canvas, r)
+            for i, box in plan:
+                s = spheres[i]
                 cov, edge = self._draw_sphere(
-                    img, c, spheres[i].radius_m, spheres[i].color_bgr, light_C, box
+                    canvas, geo[i][0], s.radius_m, s.color_bgr, light_C, box
                 )
                 drawn[i] = (cov, box if cov > 0 else None, edge)
+            if folded:
+                pos, neg = self._noise[k]
+                for x0, y0, x1, y1 in rects:
+                    box_n = cv2.add(canvas[y0:y1, x0:x1], pos[oy + y0 : oy + y1, ox + x0 : ox + x1])
+                    cv2.subtract(
+                        box_n, neg[oy + y0 : oy + y1, ox + x0 : ox + x1], img[y0:y1, x0:x1]
+                    )
         if self.blur_px > 0:
             cv2.GaussianBlur(img, (0, 0), self.blur_px, dst=img)
-        if self._noise:
-            assert self.rng is not None
-            k, oy, ox = (int(v) for v in self.rng.integers(0, (len(self._noise), *self._noise_off)))
+        if noise is not None and not folded:
+            k, oy, ox = noise
             pos, neg = self._noise[k]
             cv2.add(img, pos[oy : oy + H, ox : ox + W], dst=img)
             cv2.subtract(img, neg[oy : oy + H, ox : ox + W], dst=img)

@@ -254,6 +254,39 @@ def test_noise_is_seeded_and_has_the_stated_std():
         Renderer(cal, 2.0)
 
 
+def test_folded_noise_is_the_clean_frame_plus_the_noise_field():
+    """Without blur the renderer takes noisy sky/ground from its bank and noises only the
+    sphere boxes; every pixel must equal the clean frame plus the frame's noise field
+    (saturating), with overlapping, horizon-crossing and edge-cut spheres."""
+    import copy
+
+    cal = Calibration.from_file(DEFAULT_CAL)
+    clean_r = Renderer(cal)
+    noisy_r = Renderer(cal, 4.0, rng=np.random.default_rng(9))
+    g = np.random.default_rng(3)
+    for n_frame in range(25):
+        R_CL = R_CL_from_euler(*g.uniform([-0.6, -0.4, -3.1], [0.6, 0.4, 3.1]))
+        spheres = [
+            Sphere(
+                f"s{j}",
+                R_CL.T @ np.array([g.uniform(20, 300), g.uniform(-150, 150), g.uniform(-110, 110)]),
+                g.uniform(2.0, 30.0),
+                RED if j % 2 else (200, 60, 40),
+            )
+            for j in range(int(g.integers(0, 6)))
+        ]
+        rng_next = copy.deepcopy(noisy_r.rng)  # the draw render() is about to make
+        k, oy, ox = (int(v) for v in rng_next.integers(0, (4, 32, 32)))
+        pos, neg = noisy_r._noise[k]
+        clean, _ = clean_r.render(R_CL, np.zeros(3), spheres)
+        want = cv2.subtract(
+            cv2.add(clean, pos[oy : oy + 480, ox : ox + 640]), neg[oy : oy + 480, ox : ox + 640]
+        )
+        got, _ = noisy_r.render(R_CL, np.zeros(3), spheres)
+        bad = np.argwhere(np.any(got != want, axis=-1))
+        assert len(bad) == 0, f"frame {n_frame}: {len(bad)} pixels differ, first at (v, u) {bad[0]}"
+
+
 def test_blur_softens_edges():
     cal = Calibration.from_file(DEFAULT_CAL)
     s = [Sphere("s", np.array([60.0, 0.0, 0.0]), 3.0, RED)]
