@@ -171,6 +171,8 @@ class ServeStats:
     lockstep_wait_s: float = 0.0
     started: bool = False
     start_wait_s: float = 0.0
+    #: CPU seconds this process used from the start (after start_wait_s) to the end
+    cpu_s: float = 0.0
 
 
 class Server:
@@ -359,11 +361,13 @@ class Server:
             self._wait_start()
         else:
             self.stats.started = True
+        cpu0 = time.process_time()
         if self.pipelined:
             try:
                 self._run_pipelined(truth, t_start)
             finally:
                 self.stats.wall_s = time.monotonic() - wall_start
+                self.stats.cpu_s = time.process_time() - cpu0
             return self.stats
         next_frame_s = t_start
         seq = 0
@@ -402,6 +406,7 @@ class Server:
                         self._wait_io(left)
         finally:
             self.stats.wall_s = time.monotonic() - wall_start
+            self.stats.cpu_s = time.process_time() - cpu0
         return self.stats
 
     def _run_pipelined(self, truth: VehicleTruth, t_start: float) -> None:

@@ -23,6 +23,7 @@ import argparse
 import csv
 import json
 import math
+import os
 import subprocess
 import sys
 import tempfile
@@ -90,6 +91,19 @@ def main(argv: list[str] | None = None) -> int:
             f"    of which the simulator waited for the companion {wait:.2f} s and worked "
             f"{m['wall_time_s'] - wait:.2f} s (physics, rendering, encoding, streams)"
         )
+    # CPU per frame of each process: what 2 cores must hold for a real-time factor
+    # (at 1/frame_period frames per simulated second)
+    cpu = _col(rows, "cpu_s")
+    try:
+        st = json.loads((out / "serve_stats.json").read_text())
+        sim_cpu_ms = 1e3 * float(st["cpu_s"]) / max(int(st["frames"]), 1)
+    except (OSError, ValueError, KeyError):
+        sim_cpu_ms = math.nan
+    comp_cpu_ms = 1e3 * float(cpu[-1] - cpu[0]) / (len(cpu) - 1) if len(cpu) > 1 else math.nan
+    print(
+        f"  CPU per frame: simulator {sim_cpu_ms:.2f} ms, companion {comp_cpu_ms:.2f} ms "
+        f"(sum {sim_cpu_ms + comp_cpu_ms:.2f} ms on {os.cpu_count()} cores)"
+    )
     print(f"  flight passed: {m['passed']}")
     if tmp is not None:
         tmp.cleanup()

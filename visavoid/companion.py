@@ -530,7 +530,12 @@ class Companion:
         self._send_setpoint(sp)
         latency_ms = (time.perf_counter() - fr.received_perf_s) * MS_PER_S
         self.latencies_ms.append(latency_ms)
-        row.update(latency_ms=latency_ms, phase=PHASES[self.phase], n_meas=len(meas))
+        row.update(
+            latency_ms=latency_ms,
+            phase=PHASES[self.phase],
+            n_meas=len(meas),
+            cpu_s=time.process_time(),
+        )
         if self.log is not None:
             self._log_frame(row, own, step, meas, vel, acc)
 

@@ -10,7 +10,8 @@ A log directory holds:
   reference sent (F_L, m/s², m/s), mission phase (PHASES), guidance mode
   (GUIDANCE_MODES) and leg, and the per-frame latency from frame received to
   setpoint sent (ms, wall clock: diagnostics only) and its parts: receive +
-  JPEG decode, detection, avoider step (ms).
+  JPEG decode, detection, avoider step (ms); the process CPU time when the
+  setpoint was sent (s, ``time.process_time``: its differences are CPU per frame).
 - ``measurements.csv``: one row per pixel measurement: frame, time, index in
   the frame, u/v/σ (px), the track it went to (-1 none) and whether it started
   that track.
@@ -70,6 +71,7 @@ FRAME_COLUMNS = (
     "decode_ms",
     "detect_ms",
     "avoid_ms",
+    "cpu_s",
 )
 MEAS_COLUMNS = ("seq", "t_s", "meas", "u_px", "v_px", "sigma_px", "track", "new_track")
 TRACK_COLUMNS = (
