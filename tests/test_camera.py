@@ -156,6 +156,32 @@ def test_undistort_inverts_opencv_projection_with_distortion():
     np.testing.assert_allclose(pin.undistort(uv), ref, atol=1e-12)
 
 
+@pytest.mark.parametrize(
+    "dist",
+    [
+        [0.0] * 5,
+        [-0.25, 0.08, 0.001, -0.0005, -0.01],
+        [-0.2, 0.05, 0.002, 0.001, -0.01, 0.03, -0.01, 0.005],
+        [-0.2, 0.05, 0.002, 0.001, -0.01, 0.03, -0.01, 0.005, 0.001, -0.002, 0.0015, 0.0005],
+        [-0.2, 0.05, 0.002, 0.001, -0.01, 0, 0, 0, 0, 0, 0, 0, 0.01, -0.02],  # tilted sensor
+    ],
+)
+def test_project_point_is_opencvs_projection(dist):
+    """The one-point path writes OpenCV's distortion model out by hand; it must give
+    cv2.projectPoints' pixels (to 1e-9 px) for every coefficient it handles."""
+    K = np.array([[500.0, 0.7, 330.0], [0.0, 505.0, 235.0], [0.0, 0.0, 1.0]])
+    cam = CameraModel(640, 480, K, np.array(dist))
+    rng = np.random.default_rng(8)
+    X = np.c_[np.ones(100), rng.uniform(-0.6, 0.6, (100, 2))] * rng.uniform(0.5, 300, (100, 1))
+    ref = cam.project(X)
+    got = np.array([cam.project_point(*x) for x in X.tolist()])
+    np.testing.assert_allclose(got, ref, atol=1e-9, rtol=0)
+    with pytest.raises(InputError, match="front"):
+        cam.project_point(-1.0, 0.0, 0.0)
+    with pytest.raises(InputError, match="finite"):
+        cam.project_point(1.0, float("nan"), 0.0)
+
+
 def test_in_view():
     cam = CameraModel.from_hfov(640, 480, 60.0)
     t30 = np.tan(np.radians(30.0))

@@ -138,6 +138,10 @@ class CameraModel:
         self.R_BC = np.eye(3) if R_BC is None else as_rotation(R_BC, "R_BC").copy()
         self.source = source
         self._distorted = bool(np.any(dist != 0.0)) or self.skew != 0.0
+        # the 12 coefficients project_point writes out (None: a tilted sensor, use OpenCV)
+        d12 = np.zeros(12)
+        d12[: min(dist.size, 12)] = dist[:12]
+        self._dist12 = None if np.any(dist[12:] != 0.0) else tuple(float(v) for v in d12)
         self._rmax: float | None = None
         # the principal point must lie in the image or in_view tests are meaningless
         if not (0 <= self.cx < self.width_px and 0 <= self.cy < self.height_px):
@@ -245,6 +249,30 @@ class CameraModel:
             paper_to_opencv(X).reshape(-1, 1, 3), zero, zero, self.K, self.dist
         )
         return uv.reshape(-1, 2)
+
+    def project_point(self, x_c: float, y_c: float, z_c: float) -> tuple[float, float]:
+        """One point in F_C (m) -> raw distorted pixel (u, v): :meth:`project` without the
+        array set-up (the detector projects one direction per sphere, and the overhead of
+        ``cv2.projectPoints`` was most of it). OpenCV's model written out: radial k1..k6,
+        tangential p1, p2, thin prism s1..s4; a tilted sensor (tau) goes through
+        :meth:`project`. Raises :class:`InputError` as :meth:`project` does."""
+        if not (math.isfinite(x_c) and math.isfinite(y_c) and math.isfinite(z_c)):
+            raise InputError("CameraModel.project_point: non-finite point")
+        if x_c <= MIN_DEPTH_M:
+            raise InputError("CameraModel.project_point: point is not in front of the camera")
+        d = self._dist12
+        if d is None:
+            u, v = self.project(np.array([[x_c, y_c, z_c]]))[0]
+            return float(u), float(v)
+        k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4 = d
+        x, y = y_c / x_c, z_c / x_c  # OpenCV's normalised coordinates
+        r2 = x * x + y * y
+        r4 = r2 * r2
+        radial = (1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))) / (1.0 + r2 * (k4 + r2 * (k5 + r2 * k6)))
+        xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x) + s1 * r2 + s2 * r4
+        yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y + s3 * r2 + s4 * r4
+        # (like cv2.projectPoints, which :meth:`project` uses, K's skew is not applied)
+        return self.fx * xd + self.cx, self.fy * yd + self.cy
 
     def pixel_in_image(self, u_px: float, v_px: float) -> bool:
         """True if (u, v) lies on the sensor: [-0.5, w-0.5] x [-0.5, h-0.5] (centres at ints)."""

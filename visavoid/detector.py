@@ -75,6 +75,10 @@ class CameraLike(Protocol):
         """Points (N, 3) in F_C -> raw distorted pixels (N, 2)."""
         ...
 
+    def project_point(self, x_c: float, y_c: float, z_c: float) -> tuple[float, float]:
+        """One point in F_C -> raw distorted pixel (u, v)."""
+        ...
+
 
 @dataclass(frozen=True)
 class Detection:
@@ -527,7 +531,7 @@ class RedSphereDetector:
                     **common,
                 )
             ]
-        uv = self.camera.project(c_hat[None, :])[0]  # type: ignore[union-attr]
+        uv = self.camera.project_point(*c_hat.tolist())  # type: ignore[union-attr]
         alpha = math.acos(max(-1.0, 1.0 - omega / (2.0 * math.pi)))
         return [
             Detection(
@@ -693,7 +697,7 @@ class RedSphereDetector:
             sig = self._fpx * math.sqrt(max(tr_perp / 2.0, 0.0))
             if c_hat[0] <= 1e-3:
                 return None
-            uv = self.camera.project(c_hat[None, :])[0]  # type: ignore[union-attr]
+            uv = self.camera.project_point(*c_hat.tolist())  # type: ignore[union-attr]
             rms_px = self._fpx * math.sqrt(float(res @ res) / len(P)) / tan_a
             r_px = self._fpx * math.atan(tan_a)
             return float(uv[0]), float(uv[1]), sig, "cap_fit", rms_px, r_px
