@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from visavoid.companion import R_to_euler, StopProfile, euler_to_R
+from visavoid.companion import R_to_euler, StopProfile, TransitProfile, euler_to_R
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -44,6 +44,42 @@ def test_stop_profile_decelerates_smoothly_to_the_end_point():
     # no speed: a hold at the end point
     hold = StopProfile(p0, p1, t0_s=0.0, speed0_m_s=0.0)
     np.testing.assert_allclose(hold.at(1.0)[0], p1)
+
+
+@pytest.mark.parametrize(
+    ("p1", "rate_name"),
+    [((0.0, 0.0, -30.48), "climb"), ((40.0, -30.0, 0.0), None), ((5.0, 0.0, 20.0), "descent")],
+)
+def test_transit_profile_from_rest_to_rest_within_its_rates(p1, rate_name):
+    p0, p1 = np.array([0.0, 0.0, -0.6]), np.array(p1)
+    prof = TransitProfile(p0, p1, 3.0, speed_m_s=5.0, climb_rate_m_s=2.5, descent_rate_m_s=1.0)
+    L = float(np.linalg.norm(p1 - p0))
+    u = prof.peak_speed_m_s
+    limit = {"climb": 2.5, "descent": 1.0, None: 5.0}[rate_name]
+    dz = abs(p1[2] - p0[2]) / L
+    # the binding limit is met exactly: the line speed, or the height rate
+    assert (u * dz if rate_name else u) == pytest.approx(limit)
+    assert prof.duration_s == pytest.approx(2 * L / u)
+    for t, where in ((3.0, p0), (3.0 + prof.duration_s, p1), (3.0 + prof.duration_s + 9, p1)):
+        pos, vel, acc = prof.at(t)
+        np.testing.assert_allclose(pos, where, atol=1e-9, err_msg=f"position at t={t}")
+        np.testing.assert_allclose(vel, 0.0, atol=1e-9, err_msg=f"velocity at t={t}")
+        np.testing.assert_allclose(acc, 0.0, atol=1e-9, err_msg=f"acceleration at t={t}")
+    h = 1e-4
+    for t in np.linspace(3.01, 3.0 + prof.duration_s - 0.01, 11):
+        pos, vel, acc = prof.at(t)
+        dp = (prof.at(t + h)[0] - prof.at(t - h)[0]) / (2 * h)
+        dv = (prof.at(t + h)[1] - prof.at(t - h)[1]) / (2 * h)
+        np.testing.assert_allclose(dp, vel, atol=1e-5, err_msg="velocity is not d(position)/dt")
+        np.testing.assert_allclose(dv, acc, atol=1e-4, err_msg="accel is not d(velocity)/dt")
+        assert -vel[2] <= 2.5 + 1e-9 and vel[2] <= 1.0 + 1e-9, f"height rate {vel[2]} at {t}"
+        assert np.linalg.norm(vel) <= 5.0 + 1e-9
+    # a velocity left over at the start fades out, with no step in acceleration
+    v0 = np.array([3.0, 0.0, 0.0])
+    moving = TransitProfile(p0, p1, 0.0, 5.0, 2.5, 1.0, v0_m_s=v0)
+    np.testing.assert_allclose(moving.at(0.0)[1], v0, atol=1e-12)
+    np.testing.assert_allclose(moving.at(0.0)[2], 0.0, atol=1e-12)
+    np.testing.assert_allclose(moving.at(moving.fade_s)[1], prof.at(3.0 + moving.fade_s)[1])
 
 
 def test_euler_round_trip():

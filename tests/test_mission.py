@@ -71,6 +71,21 @@ def test_bad_keys_are_named(tmp_path, edit, names):
         load_mission(_write(tmp_path, text))
 
 
+def test_transit_legs_and_their_speed_limits(tmp_path):
+    m = load_mission("sim/scenarios/missions/ground_start.toml")
+    legs = [(w.avoid, w.transit) for w in m.waypoints]
+    assert legs == [(False, True), (True, False), (False, False)]
+    assert m.arm and m.transit_climb_rate_m_s == 2.5 and m.transit_descent_rate_m_s == 1.0
+    top = "cruise_speed_m_s = 10.0"
+    m = load_mission(_write(tmp_path, BASE.replace(top, top + "\ntransit_speed_ft_s = 10.0")))
+    assert m.transit_speed_m_s == pytest.approx(10 * FT_TO_M) and not m.waypoints[0].transit
+    wp = "position_m = [100.0, 0.0, -50.0]"
+    with pytest.raises(MissionError, match=r"waypoints\[0\]\.transit.*avoid = false"):
+        load_mission(_write(tmp_path, BASE.replace(wp, wp + "\ntransit = true")))
+    with pytest.raises(MissionError, match="transit_climb_rate_m_s"):
+        load_mission(_write(tmp_path, BASE.replace(top, top + "\ntransit_climb_rate_m_s = 0")))
+
+
 def test_missing_calibration_and_missing_file(tmp_path):
     with pytest.raises(MissionError, match=r"calibration.*not found"):
         load_mission(_write(tmp_path, BASE, cal=tmp_path / "nope.yaml"))

@@ -15,8 +15,11 @@ original stamp), the proof of life PX4's offboard mode needs.
 Mission lifecycle: stream setpoints, arm if the mission asks, switch to
 OFFBOARD (retried, also after TEMPORARILY_REJECTED), fly each waypoint in
 turn — avoiding legs with the avoider's guidance at the cruise speed along
-north (a_x = 0 as in the paper), the last leg decelerating to a stop at its
-waypoint — then hand back to the autopilot's Hold (AUTO.LOITER) and exit 0.
+north (a_x = 0 as in the paper; ramped up at the acceleration limit when the
+leg begins from a hover), transit legs (the take-off from the ground) on a
+straight line from rest to rest (:class:`TransitProfile`), the last leg
+decelerating to a stop at its waypoint — then hand back to the autopilot's Hold
+(AUTO.LOITER) and exit 0.
 The companion knows of obstacles only what its camera shows.
 
 Guidance to setpoint: the avoider's acceleration a (F_L) is integrated into a
@@ -208,6 +211,68 @@ class StopProfile:
         return self.start_ned_m + dirn * s, v, a
 
 
+@dataclass(frozen=True)
+class TransitProfile:
+    """A straight flight from rest to rest: start -> end in F_L, for transit legs
+    (take-off and climb, repositioning).
+
+    Speed along the line u(τ) = u_pk·(1 - cos(2πτ/T))/2 over T = 2·length/u_pk: the
+    acceleration starts and ends at zero and peaks at π·u_pk/T. u_pk is the mission's
+    transit speed, lowered so that the height rate stays within its climb / descent
+    rate. A velocity the vehicle still has at the start (v0_m_s) fades out over
+    ``fade_s`` as in :class:`StopProfile`. start_ned_m, end_ned_m: (3,) m; t0_s: vehicle
+    time it begins (s).
+    """
+
+    start_ned_m: np.ndarray
+    end_ned_m: np.ndarray
+    t0_s: float
+    speed_m_s: float
+    climb_rate_m_s: float
+    descent_rate_m_s: float
+    v0_m_s: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    fade_s: float = 2.0
+
+    @property
+    def length_m(self) -> float:
+        """Distance start -> end (m)."""
+        return float(np.linalg.norm(self.end_ned_m - self.start_ned_m))
+
+    @property
+    def peak_speed_m_s(self) -> float:
+        """Speed at the middle of the line (m/s), within every limit."""
+        L = self.length_m
+        if L < 1e-3:
+            return 0.0
+        up = -(self.end_ned_m[2] - self.start_ned_m[2]) / L  # climb per metre of line
+        rate = self.climb_rate_m_s if up > 0 else self.descent_rate_m_s
+        return min(self.speed_m_s, rate / abs(up)) if abs(up) > 1e-9 else self.speed_m_s
+
+    @property
+    def duration_s(self) -> float:
+        """Time from start to standstill at the end (s); 0 for a zero-length line."""
+        u = self.peak_speed_m_s
+        return 2.0 * self.length_m / u if u > 0 else 0.0
+
+    def at(self, t_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Reference (position m, velocity m/s, acceleration m/s²) in F_L at vehicle time t."""
+        T = self.duration_s
+        tau = max(t_s - self.t0_s, 0.0)
+        if T <= 0.0 or tau >= T:
+            pos, v, a = self.end_ned_m.copy(), np.zeros(3), np.zeros(3)
+        else:
+            u, w = self.peak_speed_m_s, 2.0 * math.pi / T
+            dirn = (self.end_ned_m - self.start_ned_m) / self.length_m
+            pos = self.start_ned_m + dirn * (0.5 * u * (tau - math.sin(w * tau) / w))
+            v = dirn * (0.5 * u * (1.0 - math.cos(w * tau)))
+            a = dirn * (0.5 * u * w * math.sin(w * tau))
+        if tau < self.fade_s:
+            wc = math.pi / self.fade_s
+            v = v + self.v0_m_s * (0.5 * (1.0 + math.cos(wc * tau)))
+            a = a - self.v0_m_s * (0.5 * wc * math.sin(wc * tau))
+        return pos, v, a
+
+
 def make_avoider(mission: Mission, camera):
     """The mission's avoidance parameters -> an :class:`~visavoid.avoider.Avoider`."""
     from visavoid.avoider import Avoider, AvoiderConfig
@@ -313,8 +378,11 @@ class Companion:
         # mission state
         self.leg = 0
         self.phase = "wait"
-        self.stop_profile: StopProfile | None = None
+        self.stop_profile: StopProfile | TransitProfile | None = None
         self.v_ref: np.ndarray | None = None
+        #: north velocity reference while an avoiding leg ramps up from rest (after a
+        #: transit leg), m/s; None at the cruise speed
+        self.v_north_ramp: float | None = None
         self.prev_frame_t: float | None = None
         self.frames_streamed = 0
         self.frames_since_request = 10**9
@@ -406,8 +474,8 @@ class Companion:
             self.was_offboard = True
             self.offboard_pending = False
             if self.phase == "wait":
-                self.phase = "avoid" if self.m.waypoints[self.leg].avoid else "stop"
-        elif self.was_offboard and self.phase in ("avoid", "stop") and self.link_up:
+                self._enter_leg_phase()
+        elif self.was_offboard and self.phase in ("avoid", "stop", "transit") and self.link_up:
             # the pilot or a failsafe took the vehicle: respect it
             self._event("handover", f"vehicle left OFFBOARD for {new.name if new else new}")
             self.streaming = False
@@ -475,6 +543,7 @@ class Companion:
         if self.phase in ("wait", "avoid") and wp.avoid:
             if self.v_ref is None:
                 self.v_ref = np.array([self.m.cruise_speed_m_s, 0.0, 0.0])
+            v_north, a_north = self._north_reference(dt)
             a_cmd = np.zeros(3)
             if own is not None:
                 t0 = time.perf_counter()
@@ -492,30 +561,38 @@ class Companion:
                 a_cmd = np.asarray(step.accel_cmd_ned_m_s2, dtype=float).copy()
                 a_cmd[0] = 0.0
                 self.v_ref = self.v_ref + a_cmd * dt
-                self.v_ref[0] = self.m.cruise_speed_m_s
+                self.v_ref[0] = v_north
                 dev = self.v_ref - own.velocity_ned_m_s
                 self.v_ref = own.velocity_ned_m_s + np.clip(
                     dev, -VREF_MAX_DEV_M_S, VREF_MAX_DEV_M_S
                 )
-                self.v_ref[0] = self.m.cruise_speed_m_s
+            self.v_ref[0] = v_north
+            a_cmd[0] = a_north
             vel, acc = self.v_ref.copy(), a_cmd
             if own is not None and own.position_ned_m[0] >= wp.position_ned_m[0]:
                 self._waypoint_reached(fr, own)
-        elif self.phase in ("wait", "stop", "hold"):
-            if self.stop_profile is None:
-                if own is None:
-                    return
+        elif self.phase in ("wait", "stop", "transit", "hold"):
+            if self.stop_profile is None and own is None and self.phase == "wait":
+                # no own-ship state yet (the first frame): answer with a zero velocity,
+                # which does nothing before OFFBOARD, so a lockstep sim is not kept waiting
+                vel, acc = np.zeros(3), np.zeros(3)
+            elif self.stop_profile is None and own is None:
+                return
+            elif self.stop_profile is None and wp.transit:
+                # before OFFBOARD: hold where the vehicle is; the line starts with it
+                self._begin_transit(own, t, hold=self.phase == "wait")
+            elif self.stop_profile is None:
                 self._begin_stop(own, t)
             prof = self.stop_profile
-            assert prof is not None
-            pos, vel, acc = prof.at(t)
-            if own is not None and t < prof.t0_s + prof.duration_s:
+            if prof is not None:
+                pos, vel, acc = prof.at(t)
+            if prof is not None and own is not None and t < prof.t0_s + prof.duration_s:
                 # along the profile: velocity + feed-forward with a soft position feedback
                 # of our own; a position setpoint now would meet the vehicle the processing
                 # latency further on and brake it with a jolt
                 vel = vel + STOP_POS_GAIN_1_S * (pos - own.position_ned_m)
                 pos = None
-            if own is not None and self.phase == "stop":
+            if prof is not None and own is not None and self.phase in ("stop", "transit"):
                 self._check_arrival(fr, own, t)
         sp = PositionTarget(
             time_boot_ms=math.ceil(t * MS_PER_S - 1e-6),
@@ -576,10 +653,59 @@ class Companion:
         if self.leg >= len(self.m.waypoints):
             self.leg = len(self.m.waypoints) - 1
             self._begin_stop(own, fr.time_s, at_current=True)
+        elif self.m.waypoints[self.leg].transit:
+            self._begin_transit(own, fr.time_s)
         elif not self.m.waypoints[self.leg].avoid:
             self._begin_stop(own, fr.time_s)
         else:
             self.phase = "avoid"
+
+    def _enter_leg_phase(self) -> None:
+        """On entering OFFBOARD: the phase of the current leg. A transit leg's line starts
+        at the next frame from where the vehicle then is (the wait phase held it)."""
+        wp = self.m.waypoints[self.leg]
+        if wp.avoid:
+            self.phase = "avoid"
+        elif wp.transit:
+            self.phase = "transit"
+            self.stop_profile = None
+        else:
+            self.phase = "stop"
+
+    def _north_reference(self, dt: float) -> tuple[float, float]:
+        """(north velocity reference m/s, north acceleration feed-forward m/s²) on an
+        avoiding leg: the cruise speed, or after a transit leg a ramp up to it at the
+        mission's acceleration limit (a leg entered at rest does not ask for a step of
+        the whole cruise speed)."""
+        cruise = self.m.cruise_speed_m_s
+        if self.v_north_ramp is None:
+            return cruise, 0.0
+        a = self.m.avoidance.accel_limit_m_s2
+        self.v_north_ramp = min(cruise, self.v_north_ramp + a * dt)
+        if self.v_north_ramp >= cruise:
+            self.v_north_ramp = None
+            return cruise, 0.0
+        return self.v_north_ramp, a
+
+    def _begin_transit(self, own, t: float, hold: bool = False) -> None:
+        """Start the current (transit) leg's straight line from the vehicle's position,
+        fading out the velocity it has; ``hold``: a zero-length line (hold here)."""
+        end = own.position_ned_m.copy() if hold else self.m.waypoints[self.leg].position_ned_m
+        self.stop_profile = TransitProfile(
+            own.position_ned_m.copy(),
+            np.array(end, dtype=float),
+            t,
+            self.m.transit_speed_m_s,
+            self.m.transit_climb_rate_m_s,
+            self.m.transit_descent_rate_m_s,
+            v0_m_s=np.zeros(3) if hold else own.velocity_ned_m_s.copy(),
+        )
+        if not hold:
+            self.phase = "transit"
+            self._event(
+                "phase",
+                f"transit to {end.round(2).tolist()} in {self.stop_profile.duration_s:.1f} s",
+            )
 
     def _begin_stop(self, own, t: float, at_current: bool = False) -> None:
         end = own.position_ned_m.copy() if at_current else self.m.waypoints[self.leg].position_ned_m
@@ -602,11 +728,29 @@ class Companion:
         timeout = t > prof.t0_s + prof.duration_s + STOP_SETTLE_MAX_S
         if t >= prof.t0_s + prof.duration_s and (settled or timeout):
             self._event("arrived", f"final error {err:.2f} m, speed {speed:.2f} m/s")
+            if self.phase == "transit" and self.leg + 1 < len(self.m.waypoints):
+                self._next_leg_after_transit(own, t)
+                return
             if self.m.hold_at_end:
                 self.phase = "hold"
             else:
                 self.phase = "done"
                 self.exit_code = EXIT_OK
+
+    def _next_leg_after_transit(self, own, t: float) -> None:
+        """A transit leg settled at its waypoint: begin the next leg from rest."""
+        self.waypoint_events.append((self.leg, t, own.position_ned_m.copy()))
+        self.leg += 1
+        self.stop_profile = None
+        wp = self.m.waypoints[self.leg]
+        if wp.avoid:
+            self.phase = "avoid"
+            self.v_ref = None
+            self.v_north_ramp = max(0.0, float(own.velocity_ned_m_s[0]))
+        elif wp.transit:
+            self._begin_transit(own, t)
+        else:
+            self._begin_stop(own, t)
 
     def _lifecycle_commands(self, fr: Frame) -> None:
         self.frames_since_request += 1
@@ -616,7 +760,7 @@ class Companion:
                 self.hold_sent_frame = fr.seq
                 self.frames_since_request = 0
             return
-        if self.phase not in ("wait", "avoid", "stop") or self.mode == px4.OFFBOARD:
+        if self.phase not in ("wait", "avoid", "stop", "transit") or self.mode == px4.OFFBOARD:
             return
         if self.was_offboard:
             return

@@ -94,7 +94,7 @@ ZTEST_COLUMNS = ("seq", "t_s", "meas", "track", "ztest")
 EVENT_COLUMNS = ("t_s", "wall_s", "kind", "text")
 
 # Mission phases as logged (integers so frames.csv stays numeric).
-PHASES = {"wait": 0, "engage": 1, "avoid": 2, "stop": 3, "hold": 4, "done": 5}
+PHASES = {"wait": 0, "engage": 1, "avoid": 2, "stop": 3, "hold": 4, "done": 5, "transit": 6}
 # The avoider's guidance mode per frame (AvoiderStep.mode); -1 when it did not run.
 GUIDANCE_MODES = {"pn": 0, "meg": 1, "pn_aim": 2, "escape": 3, "coast": 4}
 

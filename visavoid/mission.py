@@ -21,6 +21,14 @@ Schema (see ``sim/scenarios/missions/paper.toml`` for the paper's mission)::
     position_ft = [2000.0, 0.0, -400.0]
     avoid = false                     # basic guidance: decelerate and stop
 
+A leg with ``transit = true`` (and ``avoid = false``) is flown without avoidance on
+a straight line, starting and ending at rest: from the ground it is the take-off and
+climb to the avoiding leg's start (a PX4 SITL vehicle starts landed). Its speed
+along the line peaks at ``transit_speed`` (default 5 m/s), and at
+``transit_climb_rate`` / ``transit_descent_rate`` (defaults 2.5 / 1.0 m/s, under
+PX4's MPC_Z_VEL_MAX_UP / MPC_Z_VEL_MAX_DN of 3 / 1.5) in height; once settled
+there the next leg begins. A transit leg last in the list ends the mission there.
+
     [avoidance]
     d_ft = 100.0                      # minimum separation
     margin_ft = 0.0                   # added to d by the avoider
@@ -66,6 +74,8 @@ class Waypoint:
 
     position_ned_m: np.ndarray
     avoid: bool
+    #: a non-avoiding leg flown from rest to rest, then on to the next leg (module doc)
+    transit: bool = False
 
 
 @dataclass(frozen=True)
@@ -102,6 +112,10 @@ class Mission:
     hold_at_end: bool
     waypoints: tuple[Waypoint, ...]
     avoidance: AvoidanceParams
+    #: transit legs' speed limits (m/s): along the line, and up / down
+    transit_speed_m_s: float = 5.0
+    transit_climb_rate_m_s: float = 2.5
+    transit_descent_rate_m_s: float = 1.0
 
 
 class _T:
@@ -227,12 +241,14 @@ def load_mission(path: str | Path) -> Mission:
     waypoints = []
     for i, w in enumerate(wps_raw):
         t = _T(w, f"waypoints[{i}]", path)
-        waypoints.append(
-            Waypoint(
-                position_ned_m=t.quantity_list("position", LENGTH_UNITS, 3),
-                avoid=t.boolean("avoid", True),
-            )
+        wp = Waypoint(
+            position_ned_m=t.quantity_list("position", LENGTH_UNITS, 3),
+            avoid=t.boolean("avoid", True),
+            transit=t.boolean("transit", False),
         )
+        if wp.transit and wp.avoid:
+            raise t.err("transit", "a transit leg is flown without avoidance: set avoid = false")
+        waypoints.append(wp)
         t.finish()
 
     a = _T(top.raw("avoidance", {}), "avoidance", path)
@@ -266,6 +282,11 @@ def load_mission(path: str | Path) -> Mission:
         hold_at_end=top.boolean("hold_at_end", True),
         waypoints=tuple(waypoints),
         avoidance=avoid,
+        transit_speed_m_s=top.quantity("transit_speed", SPEED_UNITS, 5.0, positive=True),
+        transit_climb_rate_m_s=top.quantity("transit_climb_rate", SPEED_UNITS, 2.5, positive=True),
+        transit_descent_rate_m_s=top.quantity(
+            "transit_descent_rate", SPEED_UNITS, 1.0, positive=True
+        ),
     )
     top.finish()
     return m
