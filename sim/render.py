@@ -104,6 +104,12 @@ class Calibration:
         K = K.astype(float)
         if not (K[0, 0] > 0 and K[1, 1] > 0 and w > 0 and h > 0):
             raise CalibrationError(f"{path}: focal lengths and image size must be positive")
+        if K[0, 1] != 0.0:
+            # the companion's OpenCV projection ignores K[0][1]: render nothing it cannot see
+            raise CalibrationError(
+                f"{path}: 'camera_matrix' skew K[0][1] = {K[0, 1]:g} is not supported "
+                "(OpenCV's projectPoints ignores it)"
+            )
         return Calibration(w, h, K, dist, path)
 
 

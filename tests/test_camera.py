@@ -96,6 +96,7 @@ def test_json_and_yaml_files_load_the_same(tmp_path):
         ("bad_dist_len", "distortion_coefficients"),
         ("negative_width", "image_width"),
         ("zero_focal", "camera_matrix"),
+        ("skew", "skew"),
     ],
 )
 def test_malformed_calibration_names_file_and_key(tmp_path, case, expect):
@@ -118,6 +119,8 @@ def test_malformed_calibration_names_file_and_key(tmp_path, case, expect):
         write_fs(p, width=-640)
     elif case == "zero_focal":
         write_fs(p, K=np.array([[0.0, 0, 320], [0, 500, 240], [0, 0, 1]]))
+    elif case == "skew":  # OpenCV's projection ignores it: refused, not half applied
+        write_fs(p, K=np.array([[500.0, 0.7, 320], [0, 500, 240], [0, 0, 1]]))
     with pytest.raises(CalibrationError) as ei:
         CameraModel.from_file(p)
     msg = str(ei.value)
@@ -169,7 +172,7 @@ def test_undistort_inverts_opencv_projection_with_distortion():
 def test_project_point_is_opencvs_projection(dist):
     """The one-point path writes OpenCV's distortion model out by hand; it must give
     cv2.projectPoints' pixels (to 1e-9 px) for every coefficient it handles."""
-    K = np.array([[500.0, 0.7, 330.0], [0.0, 505.0, 235.0], [0.0, 0.0, 1.0]])
+    K = np.array([[500.0, 0.0, 330.0], [0.0, 505.0, 235.0], [0.0, 0.0, 1.0]])
     cam = CameraModel(640, 480, K, np.array(dist))
     rng = np.random.default_rng(8)
     X = np.c_[np.ones(100), rng.uniform(-0.6, 0.6, (100, 2))] * rng.uniform(0.5, 300, (100, 1))

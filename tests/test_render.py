@@ -72,6 +72,11 @@ def test_calibration_errors_name_file_and_field(tmp_path):
     p = write_cal(tmp_path / "tilt.yaml", DIST_K, [0.0] * 12 + [0.01, 0.0])
     with pytest.raises(CalibrationError, match="tau"):
         Calibration.from_file(p)
+    p = write_cal(
+        tmp_path / "skew.yaml", [[560.0, 0.5, 322.3], [0.0, 558.0, 236.8], [0, 0, 1]], DIST_D
+    )
+    with pytest.raises(CalibrationError, match=r"skew\.yaml.*skew"):
+        Calibration.from_file(p)
     p = tmp_path / "nokey.yaml"
     fs = cv2.FileStorage(str(p), cv2.FILE_STORAGE_WRITE)
     fs.write("image_width", 640)

@@ -121,7 +121,14 @@ class CameraModel:
             or K[2, 1]
         ):
             raise CalibrationError(
-                f"{where}: key 'camera_matrix' must be [[fx,s,cx],[0,fy,cy],[0,0,1]], fx, fy > 0"
+                f"{where}: key 'camera_matrix' must be [[fx,0,cx],[0,fy,cy],[0,0,1]], fx, fy > 0"
+            )
+        if K[0, 1] != 0.0:
+            # cv2.projectPoints and cv2.undistortPoints ignore K[0][1], so a skewed matrix
+            # would be half applied (the simulator's renderer does apply it)
+            raise CalibrationError(
+                f"{where}: key 'camera_matrix': skew K[0][1] = {K[0, 1]:g} is not supported "
+                "(OpenCV's projection ignores it; cv2.calibrateCamera fixes it at 0)"
             )
         dist = np.zeros(5) if dist is None else np.asarray(dist, dtype=float).ravel()
         if dist.size not in _DIST_LENGTHS or not np.isfinite(dist).all():
@@ -134,10 +141,9 @@ class CameraModel:
         self.dist = dist.copy()
         self.fx, self.fy = float(K[0, 0]), float(K[1, 1])
         self.cx, self.cy = float(K[0, 2]), float(K[1, 2])
-        self.skew = float(K[0, 1])
         self.R_BC = np.eye(3) if R_BC is None else as_rotation(R_BC, "R_BC").copy()
         self.source = source
-        self._distorted = bool(np.any(dist != 0.0)) or self.skew != 0.0
+        self._distorted = bool(np.any(dist != 0.0))
         # the 12 coefficients project_point writes out (None: a tilted sensor, use OpenCV)
         d12 = np.zeros(12)
         d12[: min(dist.size, 12)] = dist[:12]
@@ -205,7 +211,7 @@ class CameraModel:
         """Raw pixels (N,2) -> undistorted normalised coordinates (N,2) = (y_c/x_c, z_c/x_c).
 
         Through ``cv2.undistortPoints`` (iterated to convergence); for a camera without
-        distortion or skew this is exactly (uv - c)/f and is computed directly.
+        distortion this is exactly (uv - c)/f and is computed directly.
         """
         uv = np.asarray(uv_px, dtype=float).reshape(-1, 2)
         if uv.shape[0] == 0:
@@ -271,7 +277,6 @@ class CameraModel:
         radial = (1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))) / (1.0 + r2 * (k4 + r2 * (k5 + r2 * k6)))
         xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x) + s1 * r2 + s2 * r4
         yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y + s3 * r2 + s4 * r4
-        # (like cv2.projectPoints, which :meth:`project` uses, K's skew is not applied)
         return self.fx * xd + self.cx, self.fy * yd + self.cy
 
     def pixel_in_image(self, u_px: float, v_px: float) -> bool:
