@@ -1,8 +1,9 @@
 """``visavoid bench detect``: JPEG decode and detect time per frame; detector accuracy.
 
 Timing (one core, ``cv2.setNumThreads(1)``): median ms per 640x480 frame to decode the JPEG
-(quality ``--jpeg-quality``) and to run :class:`visavoid.detector.RedSphereDetector` with the
-camera model.
+(quality ``--jpeg-quality``) as the companion does (:func:`visavoid.frames.decode_image`), with
+``cv2.imdecode`` on the same frames as the baseline, and to run
+:class:`visavoid.detector.RedSphereDetector` with the camera model.
 
 Frames: by default drawn here with OpenCV (sky/ground at a random horizon, 1-5 anti-aliased
 red disks 4-120 px across, Gaussian noise) -- good for timing only. With ``--frames DIR``
@@ -147,14 +148,18 @@ def main(argv: list[str] | None = None) -> int:
         what = f"{len(imgs)} synthetic frames (1-5 disks, noise 2 DN)"
     q = [cv2.IMWRITE_JPEG_QUALITY, a.jpeg_quality]
     bufs = [cv2.imencode(".jpg", im, q)[1].tobytes() for im in imgs]
-    t_dec, t_det, n_det, c_dec, c_det = [], [], [], [], []
+    t_dec, t_det, n_det, c_dec, c_det, t_cv = [], [], [], [], [], []
     for k, b in enumerate([bufs[0], *bufs]):
+        # baseline in the same run, on the same frame: OpenCV's own decoder
+        tb = time.perf_counter()
+        cv2.imdecode(np.frombuffer(b, np.uint8), cv2.IMREAD_COLOR)
         t0, c0 = time.perf_counter(), time.thread_time()
         im = decode_image(b, Encoding.JPEG)  # what the companion's stream source runs
         t1, c1 = time.perf_counter(), time.thread_time()
         d = det.detect(im)
         t2, c2 = time.perf_counter(), time.thread_time()
         if k:
+            t_cv.append(t0 - tb)
             t_dec.append(t1 - t0)
             t_det.append(t2 - t1)
             c_dec.append(c1 - c0)
@@ -169,6 +174,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     print(
         f"  decode JPEG q{a.jpeg_quality} median {ms(t_dec):6.3f} ms wall  {ms(c_dec):6.3f} ms cpu"
+        f"   (cv2.imdecode, same frames: {ms(t_cv):6.3f} ms wall, {ms(t_cv) / ms(t_dec):.2f}x)"
     )
     print(
         f"  detect          median {ms(t_det):6.3f} ms wall  {ms(c_det):6.3f} ms cpu   p90"
