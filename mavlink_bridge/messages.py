@@ -14,13 +14,15 @@ Two directions:
 
 type_mask semantics (DESIGN.md, MAVLink POSITION_TARGET_TYPEMASK): a field is used
 unless its ignore bit is set — position 1/2/4, velocity 8/16/32, acceleration
-64/128/256, FORCE 512, yaw 1024, yaw rate 2048. A group (position, velocity,
-acceleration) must be used on all three axes or none (mixed axes are rejected:
-decision, PX4 would fly them per axis). Accepted combinations: position; velocity;
-acceleration; position+velocity; velocity+acceleration; position+velocity+
-acceleration. FORCE with an acceleration, frames other than LOCAL_NED (1) and
-BODY_NED (8), all groups ignored, and non-finite or absurd used fields are
-rejected. Timestamps are the vehicle clock (time since boot).
+64/128/256, FORCE 512, yaw 1024, yaw rate 2048. Accepted combinations
+(DESIGN.md), per axis as PX4's position controller takes them (an ignored
+component is NaN there): position; velocity; acceleration; position+velocity;
+velocity+acceleration; position+velocity+acceleration. North and east must use the
+same combination (PX4 pairs x and y); down may differ, so "velocity north/east,
+position down" (hold the height) is accepted. FORCE with an acceleration, frames
+other than LOCAL_NED (1) and BODY_NED (8), an axis with no setpoint, and
+non-finite or absurd used fields are rejected. Timestamps are the vehicle clock
+(time since boot).
 """
 
 from __future__ import annotations
@@ -75,7 +77,8 @@ Vec3 = tuple[float, float, float]
 
 @dataclass(frozen=True)
 class PositionTarget:
-    """A decoded/encodable offboard setpoint (SI); ``None`` marks an unused part.
+    """A decoded/encodable offboard setpoint (SI); ``None`` marks an unused part, a NaN
+    component an unused axis of a part (see the module doc for what may be mixed).
 
     time_boot_ms: sender's stamp on the vehicle clock, ms.
     frame: MAV_FRAME_LOCAL_NED (1) or MAV_FRAME_BODY_NED (8).
@@ -97,12 +100,14 @@ class PositionTarget:
     def type_mask(self) -> int:
         """The MAVLink type_mask for the parts that are set."""
         m = 0
-        if self.position_m is None:
-            m |= IGNORE_POSITION
-        if self.velocity_m_s is None:
-            m |= IGNORE_VELOCITY
-        if self.accel_m_s2 is None:
-            m |= IGNORE_ACCEL
+        for v, bits in (
+            (self.position_m, (IGNORE_PX, IGNORE_PY, IGNORE_PZ)),
+            (self.velocity_m_s, (IGNORE_VX, IGNORE_VY, IGNORE_VZ)),
+            (self.accel_m_s2, (IGNORE_AX, IGNORE_AY, IGNORE_AZ)),
+        ):
+            for i, b in enumerate(bits):
+                if v is None or math.isnan(v[i]):
+                    m |= b
         if self.yaw_rad is None:
             m |= IGNORE_YAW
         if self.yaw_rate_rad_s is None:
@@ -111,7 +116,10 @@ class PositionTarget:
 
 
 def _vec(v: Vec3 | None) -> Vec3:
-    return (0.0, 0.0, 0.0) if v is None else (float(v[0]), float(v[1]), float(v[2]))
+    """A part's fields on the wire: 0 where unused (its ignore bit says so)."""
+    if v is None:
+        return (0.0, 0.0, 0.0)
+    return tuple(0.0 if math.isnan(float(x)) else float(x) for x in v)  # type: ignore[return-value]
 
 
 def encode_setpoint(sp: PositionTarget) -> mavlink2.MAVLink_set_position_target_local_ned_message:
@@ -134,18 +142,54 @@ def encode_setpoint(sp: PositionTarget) -> mavlink2.MAVLink_set_position_target_
     return msg
 
 
+#: per-axis (position, velocity, acceleration) used -> name (DESIGN.md's accepted list)
+AXIS_COMBINATIONS = {
+    (True, False, False): "position",
+    (False, True, False): "velocity",
+    (False, False, True): "acceleration",
+    (True, True, False): "position+velocity",
+    (False, True, True): "velocity+acceleration",
+    (True, True, True): "position+velocity+acceleration",
+}
+AXES = ("north", "east", "down")
+
+
 def _group(msg, names: tuple[str, str, str], bits: tuple[int, int, int], what: str, limit: float):
+    """A part's components, NaN where the ignore bit is set; None if all are."""
     used = [not (msg.type_mask & b) for b in bits]
     if not any(used):
         return None
-    if not all(used):
-        raise SetpointRejected(f"{what}: mixed axes in type_mask {msg.type_mask}")
-    v = tuple(float(getattr(msg, n)) for n in names)
-    if not all(math.isfinite(x) for x in v):
+    v = tuple(float(getattr(msg, n)) if u else math.nan for n, u in zip(names, used, strict=True))
+    if not all(math.isfinite(x) for x, u in zip(v, used, strict=True) if u):
         raise SetpointRejected(f"{what} not finite: {v}")
-    if max(abs(x) for x in v) > limit:
+    if max(abs(x) for x, u in zip(v, used, strict=True) if u) > limit:
         raise SetpointRejected(f"{what} beyond {limit:g}: {v}")
     return v
+
+
+def axis_combinations(pos, vel, acc) -> tuple[str, str, str]:
+    """Parts (each a 3-sequence with NaN for an unused axis, or None) -> the accepted
+    combination's name per axis (north, east, down). Raises SetpointRejected naming the
+    axis when one has no setpoint or an unaccepted one, or north and east differ."""
+    names = []
+    for i, axis in enumerate(AXES):
+        used = tuple(v is not None and not math.isnan(v[i]) for v in (pos, vel, acc))
+        if not any(used):
+            raise SetpointRejected(
+                "all setpoint groups ignored" if pos is vel is acc is None
+                else f"axis {axis} has no setpoint"
+            )  # fmt: skip
+        name = AXIS_COMBINATIONS.get(used)
+        if name is None:
+            raise SetpointRejected(
+                f"axis {axis}: position+acceleration without velocity unsupported"
+            )
+        names.append(name)
+    if names[0] != names[1]:
+        raise SetpointRejected(
+            f"north ({names[0]}) and east ({names[1]}) must use the same parts (PX4 pairs x, y)"
+        )
+    return names[0], names[1], names[2]
 
 
 def decode_setpoint(
@@ -177,11 +221,7 @@ def decode_setpoint(
         "acceleration",
         MAX_ACCEL_M_S2,
     )
-    combo = (pos is not None, vel is not None, acc is not None)
-    if combo == (False, False, False):
-        raise SetpointRejected("all setpoint groups ignored")
-    if combo == (True, False, True):
-        raise SetpointRejected("position+acceleration without velocity unsupported")
+    axis_combinations(pos, vel, acc)
     yaw = None
     if not msg.type_mask & IGNORE_YAW:
         yaw = float(msg.yaw)

@@ -26,6 +26,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from mavlink_bridge.messages import SetpointRejected, axis_combinations
 from sim.vehicle import Setpoint, SetpointError
 
 G_M_S2 = 9.80665  # standard gravity, m/s^2
@@ -110,55 +111,45 @@ class ControlLimits:
     accel_ref_zeta: float = 0.7
 
 
-def _check_group(v: tuple[float, float, float], name: str, bound: float) -> bool:
+def _check_group(v: tuple[float, float, float], name: str, bound: float) -> tuple | None:
+    """A part's three components (NaN = unused axis), or None if all are unused."""
     try:
         vals = tuple(float(x) for x in v)
     except (TypeError, ValueError):
         raise SetpointError(f"setpoint {name}: not three numbers: {v!r}") from None
     if len(vals) != 3:
         raise SetpointError(f"setpoint {name}: needs 3 components, got {len(vals)}")
-    nans = [math.isnan(x) for x in vals]
-    if all(nans):
-        return False
-    if any(nans):
-        raise SetpointError(f"setpoint {name}: mixes NaN and numbers: {vals}")
+    if all(math.isnan(x) for x in vals):
+        return None
     for x in vals:
         if math.isinf(x):
             raise SetpointError(f"setpoint {name}: infinite component: {vals}")
         if abs(x) > bound:
             raise SetpointError(f"setpoint {name}: component {x} outside +-{bound}")
-    return True
-
-
-ACCEPTED = {
-    (True, False, False): "position",
-    (False, True, False): "velocity",
-    (False, False, True): "acceleration",
-    (True, True, False): "position+velocity",
-    (False, True, True): "velocity+acceleration",
-    (True, True, True): "position+velocity+acceleration",
-}
+    return vals
 
 
 def validate_setpoint(sp: Setpoint, ranges: SetpointRanges = SetpointRanges()) -> str:
-    """Check ``sp`` against PX4's accepted combinations and ``ranges``.
+    """Check ``sp`` against PX4's accepted combinations, per axis as PX4's position
+    controller takes them (:func:`mavlink_bridge.messages.axis_combinations`: one rule
+    set for the wire and the vehicle), and ``ranges``.
 
-    Returns the combination's name (e.g. ``"velocity+acceleration"``); raises
-    SetpointError naming the offending field otherwise. Pure: changes nothing.
+    Returns the combination's name, e.g. ``"velocity+acceleration"``, or per axis,
+    e.g. ``"north/east velocity, down position"``; raises SetpointError naming the
+    offending field or axis otherwise. Pure: changes nothing.
     """
     if not isinstance(sp, Setpoint):
         raise SetpointError(f"not a Setpoint: {type(sp).__name__}")
-    used = (
+    parts = (
         _check_group(sp.position_ned_m, "position_ned_m", ranges.position_m),
         _check_group(sp.velocity_ned_m_s, "velocity_ned_m_s", ranges.velocity_m_s),
         _check_group(sp.accel_ned_m_s2, "accel_ned_m_s2", ranges.accel_m_s2),
     )
-    combo = ACCEPTED.get(used)
-    if combo is None:
-        raise SetpointError(
-            "setpoint combination not accepted (PX4 offboard): "
-            f"position={used[0]} velocity={used[1]} acceleration={used[2]}"
-        )
+    try:
+        xy, _, z = axis_combinations(*parts)
+    except SetpointRejected as e:
+        raise SetpointError(f"setpoint combination not accepted (PX4 offboard): {e}") from None
+    combo = xy if xy == z else f"north/east {xy}, down {z}"
     for name, x, bound in (
         ("yaw_rad", sp.yaw_rad, ranges.yaw_rad),
         ("yaw_rate_rad_s", sp.yaw_rate_rad_s, ranges.yaw_rate_rad_s),

@@ -21,7 +21,9 @@ What it does, following PX4 (DESIGN.md "MAVLink interface"):
   longer than COM_OF_LOSS_T switches to the loss action (default Hold = AUTO.LOITER;
   ``posctl`` and ``land`` selectable), flags failsafe (system_status CRITICAL until
   the next accepted mode change) and says so in a STATUSTEXT.
-* Setpoints: validated by :func:`mavlink_bridge.messages.decode_setpoint`. Rejected
+* Setpoints: validated by :func:`mavlink_bridge.messages.decode_setpoint`; each axis
+  is flown by itself as PX4 does (velocity north/east with a position down, say),
+  north and east alike. Rejected
   ones (NaN/inf/absurd fields, FORCE, unsupported frame, bad type_mask) are never
   flown, are not proof of life, and raise a (rate-limited) STATUSTEXT; ones for
   another system/component are silently ignored (counted), as PX4 does. BODY_NED
@@ -852,12 +854,9 @@ class AutopilotShim:
                 )
             pos, vel, acc = sp.position_ned_m, sp.velocity_ned_m_s, sp.accel_ned_m_s2
             mask = 0
-            if math.isnan(pos[0]):
-                mask |= 7
-            if math.isnan(vel[0]):
-                mask |= 56
-            if math.isnan(acc[0]):
-                mask |= 448
+            for k, x in enumerate((*pos, *vel, *acc)):  # ignore bits 1 << 0 .. 1 << 8
+                if math.isnan(x):
+                    mask |= 1 << k
             if math.isnan(sp.yaw_rad):
                 mask |= 1024
             if math.isnan(sp.yaw_rate_rad_s):

@@ -61,12 +61,12 @@ NAN3 = (math.nan, math.nan, math.nan)
 
 @dataclass(frozen=True)
 class Setpoint:
-    """A PX4-style trajectory setpoint in F_L (NED), SI; NaN marks an unused part.
+    """A PX4-style trajectory setpoint in F_L (NED), SI; NaN marks an unused component.
 
-    Accepted combinations (as PX4's offboard mode): position; velocity;
+    Accepted combinations (as PX4's offboard mode), per axis: position; velocity;
     acceleration; position+velocity; velocity+acceleration (feed-forward);
-    position+velocity+acceleration. Each of position/velocity/acceleration is
-    either all finite or all NaN. yaw_rad and yaw_rate_rad_s: NaN = unused.
+    position+velocity+acceleration; north and east alike, down may differ (e.g.
+    velocity north/east with position down). yaw_rad and yaw_rate_rad_s: NaN = unused.
     """
 
     position_ned_m: tuple[float, float, float] = NAN3
@@ -76,11 +76,11 @@ class Setpoint:
     yaw_rate_rad_s: float = math.nan
 
     def uses(self) -> tuple[bool, bool, bool]:
-        """(position used, velocity used, acceleration used)."""
+        """(position used, velocity used, acceleration used) on any axis."""
         return (
-            not math.isnan(self.position_ned_m[0]),
-            not math.isnan(self.velocity_ned_m_s[0]),
-            not math.isnan(self.accel_ned_m_s2[0]),
+            not all(math.isnan(x) for x in self.position_ned_m),
+            not all(math.isnan(x) for x in self.velocity_ned_m_s),
+            not all(math.isnan(x) for x in self.accel_ned_m_s2),
         )
 
 

@@ -239,17 +239,33 @@ def test_point_mass_and_jsbsim_agree_on_the_double_integral():
 
 
 def test_validate_setpoint_accepts_exactly_the_px4_combinations():
-    from sim.controller import ACCEPTED, validate_setpoint
+    from mavlink_bridge.messages import AXIS_COMBINATIONS
+    from sim.controller import validate_setpoint
 
     vec = (1.0, 2.0, -3.0)
-    for (p, v, a), name in ACCEPTED.items():
+    nan3 = (math.nan,) * 3
+    for (p, v, a), name in AXIS_COMBINATIONS.items():
         sp = Setpoint(
-            position_ned_m=vec if p else (math.nan,) * 3,
-            velocity_ned_m_s=vec if v else (math.nan,) * 3,
-            accel_ned_m_s2=vec if a else (math.nan,) * 3,
+            position_ned_m=vec if p else nan3,
+            velocity_ned_m_s=vec if v else nan3,
+            accel_ned_m_s2=vec if a else nan3,
         )
         assert validate_setpoint(sp) == name
-    assert len(ACCEPTED) == 6
+    assert len(AXIS_COMBINATIONS) == 6
+    # per axis as PX4 flies it: velocity north/east, hold the height by position
+    hold_z = Setpoint(
+        position_ned_m=(math.nan, math.nan, -30.0), velocity_ned_m_s=(2.0, 1.0, math.nan)
+    )
+    assert validate_setpoint(hold_z) == "north/east velocity, down position"
+    for bad, why in [
+        (Setpoint(position_ned_m=(1.0, math.nan, -3.0), velocity_ned_m_s=(math.nan, 1.0, math.nan)),
+         "north .position. and east .velocity."),
+        (Setpoint(velocity_ned_m_s=(1.0, 2.0, math.nan)), "axis down has no setpoint"),
+        (Setpoint(position_ned_m=vec, accel_ned_m_s2=vec), "position.acceleration"),
+        (Setpoint(), "all setpoint groups ignored"),
+    ]:  # fmt: skip
+        with pytest.raises(SetpointError, match=why):
+            validate_setpoint(bad)
     with pytest.raises(SetpointError, match="not a Setpoint"):
         validate_setpoint((1.0, 2.0, 3.0))  # type: ignore[arg-type]
     with pytest.raises(SetpointError, match="velocity_ned_m_s"):

@@ -110,6 +110,19 @@ def test_accepted_setpoint_combinations(mask, used):
         assert sp.velocity_m_s == (4.0, 5.0, -0.5)
 
 
+def test_mixed_axes_as_px4_flies_them():
+    """PX4 takes each axis by itself (x and y paired): velocity north/east with a height
+    to hold by position; the ignored components come back NaN and re-encode alike."""
+    m = _raw(1 | 2 | 32 | A | NOYAW)  # position down + velocity north/east
+    sp = decode_setpoint(m, 1, 1)
+    assert sp.position_m[:2] == pytest.approx((math.nan, math.nan), nan_ok=True)
+    assert sp.position_m[2] == -3.0 and sp.velocity_m_s[:2] == (4.0, 5.0)
+    assert math.isnan(sp.velocity_m_s[2]) and sp.accel_m_s2 is None
+    again = encode_setpoint(sp)
+    assert again.type_mask == m.type_mask and (again.x, again.vz) == (0.0, 0.0)
+    assert decode_setpoint(again).velocity_m_s[:2] == (4.0, 5.0)
+
+
 @pytest.mark.parametrize(
     "msg,why",
     [
@@ -118,7 +131,8 @@ def test_accepted_setpoint_combinations(mask, used):
         (_raw(P | A | NOYAW, frame=12), "frame"),
         (_raw(P | A | NOYAW, frame=0), "frame"),
         (_raw(P | V | A | NOYAW), "all setpoint groups ignored"),
-        (_raw(0b110111111011), "mixed"),
+        (_raw(0b110111111011), "axis north has no setpoint"),  # position down only
+        (_raw(0b110111000101), "north (velocity) and east (position+velocity)"),
         (_raw(V | NOYAW), "position+acceleration"),
         (_raw(P | A | NOYAW, vx=math.nan), "not finite"),
         (_raw(P | A | NOYAW, vy=math.inf), "not finite"),

@@ -265,6 +265,28 @@ def test_takeoff_and_land_from_ground(tmp_path, client):
         assert sv.truths[-1].on_ground
 
 
+def test_mixed_axes_fly_velocity_north_east_while_holding_the_height(tmp_path, client):
+    """PX4 flies each axis by itself: velocity north/east with a position down holds the
+    height while the vehicle moves; the echoed POSITION_TARGET_LOCAL_NED says which
+    components are flown."""
+    path = write_scenario(tmp_path, model="jsbsim", position_m=(0.0, 0.0, -50.0))
+    sp = PositionTarget(
+        0, position_m=(math.nan, math.nan, -45.0), velocity_m_s=(4.0, -2.0, math.nan)
+    )
+    with ServedVehicle(path, client, speed=4.0) as sv:
+        _hb(client)
+        _enter_offboard(client, sp)
+        _stream(client, sp, 4.0)  # ~16 s of sim time at 4x
+        tr = sv.truths[-1]
+        assert tr.time_s > 10.0
+        assert tr.position_ned_m[2] == pytest.approx(-45.0, abs=0.5), "height not held"
+        assert tr.velocity_ned_m_s[:2] == pytest.approx((4.0, -2.0), abs=0.3)
+        assert sv.shim.counters.setpoints_rejected == 0
+        echo = [m for _, m in client.log if m.get_type() == "POSITION_TARGET_LOCAL_NED"]
+        assert echo and echo[-1].type_mask & 0x1FF == 1 | 2 | 32 | 448
+        assert echo[-1].z == pytest.approx(-45.0) and echo[-1].vx == pytest.approx(4.0)
+
+
 def test_state_messages_carry_the_truth_in_px4_frames(tmp_path, client):
     """HIGHRES_IMU is specific force in FRD (so R_LB f + g = kinematic acceleration),
     ODOMETRY velocity is in the child frame FRD, GLOBAL_POSITION_INT is home + NED."""
