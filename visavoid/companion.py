@@ -150,8 +150,31 @@ class _Det:
     area_px: float = math.nan
 
 
+def _fade_out(v0_m_s: np.ndarray, tau_s: float, fade_s: float):
+    """A velocity v0 (F_L, m/s) faded to zero over fade_s as v0·(1 + cos(πτ/T))/2, so
+    with no step in acceleration -> (velocity, acceleration) at τ, zeros after."""
+    if tau_s >= fade_s:
+        return np.zeros(3), np.zeros(3)
+    w = math.pi / fade_s
+    return v0_m_s * (0.5 * (1.0 + math.cos(w * tau_s))), -v0_m_s * (0.5 * w * math.sin(w * tau_s))
+
+
 @dataclass(frozen=True)
-class StopProfile:
+class _Line:
+    """A reference along the straight line start -> end (F_L, m) from vehicle time t0_s."""
+
+    start_ned_m: np.ndarray
+    end_ned_m: np.ndarray
+    t0_s: float
+
+    @property
+    def length_m(self) -> float:
+        """Distance start -> end (m)."""
+        return float(np.linalg.norm(self.end_ned_m - self.start_ned_m))
+
+
+@dataclass(frozen=True)
+class StopProfile(_Line):
     """A smooth stop along a straight line from start to the final point.
 
     Speed along the line falls as u(τ) = u0·(1 + cos(πτ/T))/2 over T = 2·length/u0, so
@@ -164,18 +187,10 @@ class StopProfile:
     speed along the line (m/s); below 0.1 m/s the profile is a position hold at the end.
     """
 
-    start_ned_m: np.ndarray
-    end_ned_m: np.ndarray
-    t0_s: float
     speed0_m_s: float
     #: initial velocity across the line (F_L, m/s), faded out over perp_fade_s the same way
     v_perp0_m_s: np.ndarray = field(default_factory=lambda: np.zeros(3))
     perp_fade_s: float = 2.0
-
-    @property
-    def length_m(self) -> float:
-        """Distance start -> end (m)."""
-        return float(np.linalg.norm(self.end_ned_m - self.start_ned_m))
 
     @property
     def duration_s(self) -> float:
@@ -203,16 +218,12 @@ class StopProfile:
         s = 0.5 * u0 * (tau + math.sin(w * tau) / w)
         v = dirn * (0.5 * u0 * (1.0 + math.cos(w * tau)))
         a = dirn * (-0.5 * u0 * w * math.sin(w * tau))
-        Tc = self.perp_fade_s
-        if tau < Tc:  # fade the crossing velocity out without a step in acceleration
-            wc = math.pi / Tc
-            v = v + self.v_perp0_m_s * (0.5 * (1.0 + math.cos(wc * tau)))
-            a = a - self.v_perp0_m_s * (0.5 * wc * math.sin(wc * tau))
-        return self.start_ned_m + dirn * s, v, a
+        dv, da = _fade_out(self.v_perp0_m_s, tau, self.perp_fade_s)  # the crossing velocity
+        return self.start_ned_m + dirn * s, v + dv, a + da
 
 
 @dataclass(frozen=True)
-class TransitProfile:
+class TransitProfile(_Line):
     """A straight flight from rest to rest: start -> end in F_L, for transit legs
     (take-off and climb, repositioning).
 
@@ -224,19 +235,11 @@ class TransitProfile:
     time it begins (s).
     """
 
-    start_ned_m: np.ndarray
-    end_ned_m: np.ndarray
-    t0_s: float
     speed_m_s: float
     climb_rate_m_s: float
     descent_rate_m_s: float
     v0_m_s: np.ndarray = field(default_factory=lambda: np.zeros(3))
     fade_s: float = 2.0
-
-    @property
-    def length_m(self) -> float:
-        """Distance start -> end (m)."""
-        return float(np.linalg.norm(self.end_ned_m - self.start_ned_m))
 
     @property
     def peak_speed_m_s(self) -> float:
@@ -266,11 +269,8 @@ class TransitProfile:
             pos = self.start_ned_m + dirn * (0.5 * u * (tau - math.sin(w * tau) / w))
             v = dirn * (0.5 * u * (1.0 - math.cos(w * tau)))
             a = dirn * (0.5 * u * w * math.sin(w * tau))
-        if tau < self.fade_s:
-            wc = math.pi / self.fade_s
-            v = v + self.v0_m_s * (0.5 * (1.0 + math.cos(wc * tau)))
-            a = a - self.v0_m_s * (0.5 * wc * math.sin(wc * tau))
-        return pos, v, a
+        dv, da = _fade_out(self.v0_m_s, tau, self.fade_s)
+        return pos, v + dv, a + da
 
 
 def make_avoider(mission: Mission, camera):
