@@ -7,9 +7,11 @@ What it does, following PX4 (DESIGN.md "MAVLink interface"):
   CRITICAL (failsafe); plus one at once on every mode or arming change (so a
   client sees a failsafe without waiting for the next 1 Hz tick).
 * Modes: POSCTL and AUTO.LOITER (both: position hold), OFFBOARD, AUTO.TAKEOFF,
-  AUTO.LAND. Manual-input modes (MANUAL, STABILIZED, ACRO, ALTCTL) and AUTO.MISSION /
-  AUTO.RTL / AUTO.READY are refused with TEMPORARILY_REJECTED and a STATUSTEXT (no
-  RC, no mission), as PX4 refuses them without RC/mission.
+  AUTO.LAND, AUTO.RTL (PX4's default return: climb to RTL_RETURN_ALT above home if
+  lower, fly to above home at MPC_XY_CRUISE, land there and disarm; refused on the
+  ground). Manual-input modes (MANUAL, STABILIZED, ACRO, ALTCTL) and AUTO.MISSION /
+  AUTO.READY are refused with TEMPORARILY_REJECTED and a STATUSTEXT (no RC, no
+  mission), as PX4 refuses them without RC/mission.
 * Start mode (decision): a ground start is disarmed in AUTO.LOITER; an airborne
   start is armed in POSCTL — a pilot cruising in position mode: the vehicle keeps
   its start velocity until a client switches mode (Hold stops it; OFFBOARD flies
@@ -37,15 +39,17 @@ What it does, following PX4 (DESIGN.md "MAVLink interface"):
   then replaces "now" in the clamp, so the effect time is the one strict lockstep
   gives (the frame's time + latency_s), not the arrival time.
 * Commands answered with COMMAND_ACK: ARM_DISARM, DO_SET_MODE (and the SET_MODE
-  message), NAV_TAKEOFF, NAV_LAND, REQUEST_MESSAGE (512), SET_MESSAGE_INTERVAL (511),
-  REQUEST_AUTOPILOT_CAPABILITIES (520), GET_HOME_POSITION (410); anything else
-  UNSUPPORTED. COMMAND_INT is handled as COMMAND_LONG. Commands for another system are ignored.
+  message), NAV_TAKEOFF, NAV_LAND, NAV_RETURN_TO_LAUNCH, REQUEST_MESSAGE (512),
+  SET_MESSAGE_INTERVAL (511), REQUEST_AUTOPILOT_CAPABILITIES (520), GET_HOME_POSITION
+  (410); anything else UNSUPPORTED. COMMAND_INT is handled as COMMAND_LONG. Commands for
+  another system are ignored.
 * TIMESYNC: requests answered with tc1 = sim time since boot (ns); the shim also
   sends its own requests at 10 Hz as PX4 does.
 * Streams per link at PX4's onboard rates (sim time); SET_MESSAGE_INTERVAL changes
   them per link.
 * Parameters (PARAM_REQUEST_LIST / _READ / PARAM_SET): COM_OF_LOSS_T, COM_OBL_RC_ACT
-  (0 Position, 4 Land, 5 Hold), MIS_TAKEOFF_ALT settable; MAV_SYS_ID, MAV_TYPE
+  (0 Position, 3 Return, 4 Land, 5 Hold), MIS_TAKEOFF_ALT, RTL_RETURN_ALT,
+  MPC_XY_CRUISE settable; MAV_SYS_ID, MAV_TYPE
   read-only. Integer values travel as floats (C-cast encoding; the shim does not
   claim PARAM_ENCODE_BYTEWISE).
 
@@ -137,14 +141,19 @@ CAPABILITIES = (
     | _S.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
 )
 FLIGHT_SW_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 255  # "PX4 v1.15.0 official"
-LOSS_ACTIONS = {"hold": px4.AUTO_LOITER, "posctl": px4.POSCTL, "land": px4.AUTO_LAND}
-# COM_OBL_RC_ACT values PX4 defines that the shim can fly (1 Altitude, 2 Manual and
-# 3 Return are PX4 options too; without RC/mission they are not offered here)
-OBL_RC_ACT = {"posctl": 0, "land": 4, "hold": 5}
+LOSS_ACTIONS = {
+    "hold": px4.AUTO_LOITER,
+    "posctl": px4.POSCTL,
+    "land": px4.AUTO_LAND,
+    "rtl": px4.AUTO_RTL,
+}
+# COM_OBL_RC_ACT values PX4 defines that the shim can fly (1 Altitude and 2 Manual
+# are PX4 options too; without RC they are not offered here)
+OBL_RC_ACT = {"posctl": 0, "rtl": 3, "land": 4, "hold": 5}
 OBL_ACTIONS = {v: LOSS_ACTIONS[k] for k, v in OBL_RC_ACT.items()}
 MAV_PARAM_TYPE_INT32 = 6
 MAV_PARAM_TYPE_REAL32 = 9
-PARAM_REAL = ("COM_OF_LOSS_T", "MIS_TAKEOFF_ALT")
+PARAM_REAL = ("COM_OF_LOSS_T", "MIS_TAKEOFF_ALT", "RTL_RETURN_ALT", "MPC_XY_CRUISE")
 HOLD_MODES = (px4.AUTO_LOITER, px4.POSCTL)
 REFUSED_MODES = (
     px4.MANUAL,
@@ -152,11 +161,17 @@ REFUSED_MODES = (
     px4.ACRO,
     px4.ALTCTL,
     px4.AUTO_MISSION,
-    px4.AUTO_RTL,
     px4.AUTO_READY,
 )
 STATUSTEXT_MIN_INTERVAL_S = 0.1  # wall clock; a UI throttle, not estimation
 TAKEOFF_REACHED_M = 0.5
+#: return: height error that ends the climb, and distance / speed over home that ends
+#: the flight back (then it lands), m and m/s
+RTL_CLIMB_REACHED_M = 0.5
+#: acceleration of the return's point along its line, m/s² (under PX4's MPC_ACC_HOR 3)
+RTL_ACCEL_M_S2 = 2.0
+RTL_HOME_REACHED_M = 0.3
+RTL_HOME_SPEED_M_S = 0.3
 
 
 class MessageSink(Protocol):
@@ -171,9 +186,11 @@ class ShimConfig:
     """The shim's parameters (PX4 names in brackets).
 
     com_of_loss_t_s [COM_OF_LOSS_T]: offboard stream timeout, s (sim time).
-    loss_action [COM_OBL_RC_ACT]: "hold" (AUTO.LOITER), "posctl" or "land".
+    loss_action [COM_OBL_RC_ACT]: "hold" (AUTO.LOITER), "posctl", "land" or "rtl".
     latency_s: modelled processing latency before a setpoint takes effect, s.
     takeoff_alt_m [MIS_TAKEOFF_ALT]: takeoff altitude above home when not given, m.
+    rtl_return_alt_m [RTL_RETURN_ALT]: height above home a return climbs to, m.
+    xy_cruise_m_s [MPC_XY_CRUISE]: horizontal speed of a return, m/s.
     """
 
     home: HomePoint
@@ -184,6 +201,8 @@ class ShimConfig:
     loss_action: str = "hold"
     latency_s: float = 0.0
     takeoff_alt_m: float = 2.5
+    rtl_return_alt_m: float = 60.0
+    xy_cruise_m_s: float = 5.0
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.com_of_loss_t_s) and self.com_of_loss_t_s > 0):
@@ -234,6 +253,26 @@ def _heading(q: np.ndarray) -> float:
     return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
 
 
+def _trapezoid(length_m: float, speed_m_s: float, accel_m_s2: float, t_s: float):
+    """(distance m, speed m/s, acceleration m/s²) at time t_s (s) along a straight line
+    of length_m flown from rest to rest: accelerate at accel_m_s2 to speed_m_s, cruise,
+    decelerate (a triangle when the line is too short to reach the speed)."""
+    if length_m <= 0.0 or t_s <= 0.0:
+        return 0.0, 0.0, 0.0
+    a = accel_m_s2
+    v = min(speed_m_s, math.sqrt(a * length_m))
+    t1 = v / a
+    t2 = t1 + (length_m - v * t1) / v
+    if t_s < t1:
+        return 0.5 * a * t_s * t_s, a * t_s, a
+    if t_s < t2:
+        return 0.5 * v * t1 + v * (t_s - t1), v, 0.0
+    left = t2 + t1 - t_s
+    if left > 0.0:
+        return length_m - 0.5 * a * left * left, a * left, -a
+    return length_m, 0.0, 0.0
+
+
 class AutopilotShim:
     """The PX4-style vehicle side for one vehicle; see the module doc.
 
@@ -271,10 +310,17 @@ class AutopilotShim:
             "COM_OF_LOSS_T": float(config.com_of_loss_t_s),
             "COM_OBL_RC_ACT": float(OBL_RC_ACT[config.loss_action]),
             "MIS_TAKEOFF_ALT": float(config.takeoff_alt_m),
+            "RTL_RETURN_ALT": float(config.rtl_return_alt_m),
+            "MPC_XY_CRUISE": float(config.xy_cruise_m_s),
             "MAV_SYS_ID": float(config.system_id),
             "MAV_TYPE": float(config.mav_type),
         }
         self.mode_log: list[tuple[float, px4.Px4Mode]] = []  # (sim time, mode entered)
+        # return to launch: phase ("climb", "return", "land"), height, line start and time
+        self._rtl_phase = ""
+        self._rtl_alt_m = 0.0
+        self._rtl_from = (0.0, 0.0)
+        self._rtl_t0 = 0.0
         self._truth: VehicleTruth = vehicle.truth()
         self.now_s = self._truth.time_s
         self.last_sp_rx_s = -math.inf  # sim time of the newest valid setpoint
@@ -360,6 +406,9 @@ class AutopilotShim:
         elif mode == px4.AUTO_LAND:
             self.vehicle.land()
             self.flown_sp = None
+        elif mode == px4.AUTO_RTL:
+            self.flown_sp = None
+            self._rtl_begin()
         elif mode == px4.OFFBOARD:
             self.before_step()  # promote anything due now
             if self.latest_due_sp is not None:
@@ -385,7 +434,9 @@ class AutopilotShim:
             return px4.MAV_RESULT_TEMPORARILY_REJECTED
         if mode == px4.AUTO_TAKEOFF:
             return self.takeoff(math.nan)
-        if mode == px4.AUTO_LAND and self._truth.on_ground:
+        if mode in (px4.AUTO_LAND, px4.AUTO_RTL) and (self._truth.on_ground or not self.armed):
+            if mode == px4.AUTO_RTL:
+                self.statustext(px4.MAV_SEVERITY_CRITICAL, "Return denied: landed")
             return px4.MAV_RESULT_TEMPORARILY_REJECTED
         self.failsafe = False
         self._enter(mode)
@@ -528,8 +579,10 @@ class AutopilotShim:
             return "must be within 0.05..60 s"
         if name == "COM_OBL_RC_ACT" and v not in OBL_ACTIONS:
             return f"supported: {sorted(OBL_ACTIONS)}"
-        if name == "MIS_TAKEOFF_ALT" and not 0.5 <= v <= 1000.0:
+        if name in ("MIS_TAKEOFF_ALT", "RTL_RETURN_ALT") and not 0.5 <= v <= 1000.0:
             return "must be within 0.5..1000 m"
+        if name == "MPC_XY_CRUISE" and not 0.5 <= v <= 20.0:
+            return "must be within 0.5..20 m/s"
         if name in ("MAV_SYS_ID", "MAV_TYPE"):
             return "read-only here"
         return None
@@ -637,6 +690,8 @@ class AutopilotShim:
             return self.takeoff(p[6])
         if cmd == px4.MAV_CMD_NAV_LAND:
             return self.request_mode(px4.AUTO_LAND)
+        if cmd == px4.MAV_CMD_NAV_RETURN_TO_LAUNCH:
+            return self.request_mode(px4.AUTO_RTL)
         if cmd == px4.MAV_CMD_REQUEST_MESSAGE:
             return self._request_message(link, p[0])
         if cmd == px4.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
@@ -710,11 +765,65 @@ class AutopilotShim:
         elif self.mode == px4.AUTO_TAKEOFF:
             if abs(-truth.position_ned_m[2] - self._takeoff_alt_m) < TAKEOFF_REACHED_M:
                 self._enter(px4.AUTO_LOITER)
-        elif self.mode == px4.AUTO_LAND and truth.on_ground and self.armed:
+        elif self.mode == px4.AUTO_RTL and self._rtl_phase != "land":
+            self._rtl_step()
+        elif self.mode in (px4.AUTO_LAND, px4.AUTO_RTL) and truth.on_ground and self.armed:
             self.armed = False
             self.vehicle.set_armed(False)
             self.log(f"t={self.now_s:.3f}s landed, disarmed")
+            self._broadcast(self.heartbeat())
         self.send_streams()
+
+    # ---- return to launch ---------------------------------------------------------
+    def _rtl_begin(self) -> None:
+        """Enter the return: climb (vertically, here) to RTL_RETURN_ALT if lower."""
+        p = self._truth.position_ned_m
+        if self._truth.on_ground:  # (an offboard loss on the ground): stay there
+            self._rtl_phase = "land"
+            self.vehicle.land()
+            return
+        self._rtl_alt_m = max(-float(p[2]), self.params["RTL_RETURN_ALT"])
+        self._rtl_phase = "climb"
+        self.vehicle.set_setpoint(
+            Setpoint(position_ned_m=(float(p[0]), float(p[1]), -self._rtl_alt_m))
+        )
+        self.log(f"t={self.now_s:.3f}s return: climb to {self._rtl_alt_m:.1f} m")
+
+    def _rtl_step(self) -> None:
+        """One physics step of the return: climb -> back over home at MPC_XY_CRUISE along
+        a straight line (a point moving at that speed, with its velocity fed forward)
+        -> land (AUTO.LAND's descent) and disarm on touchdown."""
+        tr = self._truth
+        p = tr.position_ned_m
+        if self._rtl_phase == "climb":
+            if abs(-float(p[2]) - self._rtl_alt_m) >= RTL_CLIMB_REACHED_M:
+                return
+            self._rtl_phase = "return"
+            self._rtl_from = (float(p[0]), float(p[1]))
+            self._rtl_t0 = self.now_s
+            self.log(f"t={self.now_s:.3f}s return: to home at {self.params['MPC_XY_CRUISE']:g} m/s")
+        x0, y0 = self._rtl_from
+        dist = math.hypot(x0, y0)
+        s, v, a = _trapezoid(
+            dist, self.params["MPC_XY_CRUISE"], RTL_ACCEL_M_S2, self.now_s - self._rtl_t0
+        )
+        ux, uy = (-x0 / dist, -y0 / dist) if dist > 1e-6 else (0.0, 0.0)
+        self.vehicle.set_setpoint(
+            Setpoint(
+                position_ned_m=(x0 + ux * s, y0 + uy * s, -self._rtl_alt_m),
+                velocity_ned_m_s=(ux * v, uy * v, 0.0),
+                accel_ned_m_s2=(ux * a, uy * a, 0.0),
+            )
+        )
+        home_err = math.hypot(float(p[0]), float(p[1]))
+        if (
+            s >= dist
+            and home_err < RTL_HOME_REACHED_M
+            and (float(np.linalg.norm(tr.velocity_ned_m_s)) < RTL_HOME_SPEED_M_S)
+        ):
+            self._rtl_phase = "land"
+            self.vehicle.land()
+            self.log(f"t={self.now_s:.3f}s return: over home ({home_err:.2f} m), landing")
 
     def send_streams(self) -> None:
         """Send every stream message that is due at the current sim time."""

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import time
 
+import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
@@ -262,7 +263,10 @@ def test_takeoff_and_land_from_ground(tmp_path, client):
             10.0,
         )
         assert hb is not None, "did not land and disarm"
-        assert sv.truths[-1].on_ground
+        # the disarm is announced at once (a HEARTBEAT on the arming change), from inside
+        # the step whose truth the recorder appends just after
+        client.pump(0.1)
+        assert sv.truths[-1].on_ground and not sv.shim.armed
 
 
 def test_mixed_axes_fly_velocity_north_east_while_holding_the_height(tmp_path, client):
@@ -285,6 +289,58 @@ def test_mixed_axes_fly_velocity_north_east_while_holding_the_height(tmp_path, c
         echo = [m for _, m in client.log if m.get_type() == "POSITION_TARGET_LOCAL_NED"]
         assert echo and echo[-1].type_mask & 0x1FF == 1 | 2 | 32 | 448
         assert echo[-1].z == pytest.approx(-45.0) and echo[-1].vx == pytest.approx(4.0)
+
+
+def test_return_to_launch_climbs_flies_home_lands_and_disarms(tmp_path, client):
+    """PX4's default return: climb to RTL_RETURN_ALT, back over home at MPC_XY_CRUISE,
+    land there, disarm. Refused on the ground; also the offboard-loss action 3."""
+    path = write_scenario(tmp_path, position_m=(60.0, -30.0, -40.0))
+    with ServedVehicle(path, client, speed=10.0) as sv:
+        _hb(client)
+        pv = _param_set(client, "RTL_RETURN_ALT", 50.0, 9)
+        assert pv is not None and pv.param_value == 50.0
+        ack = client.cmd.command_long(px4.MAV_CMD_NAV_RETURN_TO_LAUNCH)
+        assert ack.result == px4.MAV_RESULT_ACCEPTED and sv.shim.mode == px4.AUTO_RTL
+        hb = client.wait_for(
+            lambda m: (
+                m.get_type() == "HEARTBEAT" and not m.base_mode & px4.MAV_MODE_FLAG_SAFETY_ARMED
+            ),
+            12.0,
+        )
+        assert hb is not None and hb.custom_mode == px4.AUTO_RTL.custom_mode, "did not land"
+        tr = np.array([tr.position_ned_m for tr in sv.truths])
+        t = np.array([tr.time_s for tr in sv.truths])
+        v = np.array([tr.velocity_ned_m_s for tr in sv.truths])
+        assert -tr[:, 2].min() == pytest.approx(50.0, abs=1.0), "return height"
+        # it climbed before it went home, and flew home at the cruise speed
+        k_top = int(np.argmax(-tr[:, 2] > 49.5))
+        assert np.hypot(*tr[k_top, :2]) == pytest.approx(np.hypot(60.0, -30.0), abs=1.0)
+        cruise = np.hypot(v[:, 0], v[:, 1])
+        assert np.percentile(cruise, 99) == pytest.approx(5.0, abs=0.5)
+        assert np.hypot(*tr[-1, :2]) < 0.5, "did not land at home"
+        client.pump(0.1)
+        assert sv.truths[-1].on_ground and not sv.shim.armed
+        assert t[-1] > 15.0
+        # on the ground now: a return is refused
+        ack = client.cmd.command_long(px4.MAV_CMD_NAV_RETURN_TO_LAUNCH)
+        assert ack.result == px4.MAV_RESULT_TEMPORARILY_REJECTED
+
+
+def test_offboard_loss_can_return_to_launch(tmp_path, client):
+    path = write_scenario(tmp_path, position_m=(20.0, 0.0, -30.0))
+    with ServedVehicle(path, client, speed=4.0) as sv:
+        _hb(client)
+        pv = _param_set(client, "COM_OBL_RC_ACT", 3, 6)  # loss action: Return
+        assert pv is not None and pv.param_value == 3.0
+        _enter_offboard(client)
+        _stream(client, VEL_SP, 0.2)
+        hb = client.wait_for(
+            lambda m: m.get_type() == "HEARTBEAT" and m.custom_mode == px4.AUTO_RTL.custom_mode,
+            2.0,
+        )
+        assert hb is not None, "loss action Return not taken"
+        client.pump(1.0)
+        assert sv.truths[-1].position_ned_m[2] < -31.0  # climbing towards RTL_RETURN_ALT
 
 
 def test_state_messages_carry_the_truth_in_px4_frames(tmp_path, client):
