@@ -154,6 +154,8 @@ class FakeAutopilot:
         self.offboard = False
         self.armed = True
         self.arm_requests = 0
+        #: arm requests to refuse first, as PX4 does before its preflight checks pass
+        self.deny_arms = 0
         self.setpoints: list = []
         self.mode_requests: list[int] = []
         self.frame_stamps_ms: list[int] = []
@@ -197,6 +199,13 @@ class FakeAutopilot:
                 self.setpoints.append(msg)
             elif t == "COMMAND_LONG" and msg.command == px4.MAV_CMD_COMPONENT_ARM_DISARM:
                 self.arm_requests += 1
+                if self.arm_requests <= self.deny_arms:
+                    self.link.send(
+                        m2.MAVLink_command_ack_message(
+                            msg.command, px4.MAV_RESULT_TEMPORARILY_REJECTED
+                        )
+                    )
+                    continue
                 self.armed = msg.param1 == 1
                 self.link.send(m2.MAVLink_command_ack_message(msg.command, 0))
             elif t == "COMMAND_LONG" and msg.command == px4.MAV_CMD_DO_SET_MODE:
@@ -280,7 +289,10 @@ def test_product_and_test_world_stay_apart():
         assert "visavoid" not in imports(ROOT / "sim" / f"{name}.py"), name
 
 
-def test_arms_first_when_the_mission_asks(tmp_path):
+@pytest.mark.parametrize("denied", [0, 2])
+def test_arms_first_when_the_mission_asks(tmp_path, denied):
+    """Arms before OFFBOARD; an arm PX4 refuses (preflight checks not passed yet) is
+    asked again every OFFBOARD_RETRY_FRAMES frames until it takes."""
     from mavlink_bridge import px4
 
     text = (ROOT / "sim/scenarios/missions/paper.toml").read_text()
@@ -299,13 +311,14 @@ def test_arms_first_when_the_mission_asks(tmp_path):
     )
     ap = FakeAutopilot(p_mav, p_cam)
     ap.armed = False
+    ap.deny_arms = denied
     try:
         time.sleep(1.5)  # the companion binds its sockets
-        for _ in range(30):
+        for _ in range(30 + 15 * denied):
             ap.tick()
     finally:
         comp.send_signal(signal.SIGTERM)
         comp.communicate(timeout=10)
         ap.close()
-    assert ap.arm_requests == 1 and ap.armed
+    assert ap.arm_requests == 1 + denied and ap.armed
     assert ap.mode_requests and ap.mode_requests[0] == px4.MAIN_OFFBOARD and ap.offboard

@@ -488,6 +488,8 @@ class Companion:
         self._event("ack", f"command {ack.command} result {ack.result}")
         if ack.command == px4.MAV_CMD_DO_SET_MODE and ack.result != px4.MAV_RESULT_ACCEPTED:
             self.offboard_pending = False  # retry on a later frame
+        if ack.command == px4.MAV_CMD_COMPONENT_ARM_DISARM and not ack.accepted:
+            self._event("arm_denied", f"result {ack.result}; retried")
 
     def check_link(self) -> None:
         """Link-loss tracking (wall clock): lost -> stop commanding, forget own-ship."""
@@ -764,10 +766,16 @@ class Companion:
             return
         if self.was_offboard:
             return
-        if self.m.arm and not self.armed and not self.arm_sent and self.frames_streamed >= 1:
-            self._send_command(px4.MAV_CMD_COMPONENT_ARM_DISARM, 1)
-            self.arm_sent = True
-            self._event("command", "arm")
+        # arm, and again every OFFBOARD_RETRY_FRAMES frames while it has not taken: PX4
+        # denies arming until its preflight checks pass (the estimator needs a few
+        # seconds after boot), and disarms by itself when left on the ground
+        retry = self.frames_since_request >= OFFBOARD_RETRY_FRAMES
+        if self.m.arm and not self.armed and (not self.arm_sent or retry):
+            if self.frames_streamed >= 1:
+                self._send_command(px4.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+                self.arm_sent = True
+                self.frames_since_request = 0
+                self._event("command", "arm")
             return
         ready = self.frames_streamed >= OFFBOARD_AFTER_FRAMES
         if ready and (
