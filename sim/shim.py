@@ -39,7 +39,8 @@ What it does, following PX4 (DESIGN.md "MAVLink interface"):
   then replaces "now" in the clamp, so the effect time is the one strict lockstep
   gives (the frame's time + latency_s), not the arrival time.
 * Commands answered with COMMAND_ACK: ARM_DISARM, DO_SET_MODE (and the SET_MODE
-  message), NAV_TAKEOFF, NAV_LAND, NAV_RETURN_TO_LAUNCH, REQUEST_MESSAGE (512),
+  message), NAV_TAKEOFF, NAV_LAND, NAV_RETURN_TO_LAUNCH, DO_REPOSITION (192: Hold,
+  flying straight to the point, as QGroundControl's "Go to location"), REQUEST_MESSAGE (512),
   SET_MESSAGE_INTERVAL (511), REQUEST_AUTOPILOT_CAPABILITIES (520), GET_HOME_POSITION
   (410); anything else UNSUPPORTED. COMMAND_INT is handled as COMMAND_LONG. Commands for
   another system are ignored.
@@ -168,8 +169,17 @@ TAKEOFF_REACHED_M = 0.5
 #: return: height error that ends the climb, and distance / speed over home that ends
 #: the flight back (then it lands), m and m/s
 RTL_CLIMB_REACHED_M = 0.5
-#: acceleration of the return's point along its line, m/s² (under PX4's MPC_ACC_HOR 3)
-RTL_ACCEL_M_S2 = 2.0
+#: acceleration of the point a return or reposition flies along its line, m/s² (under
+#: PX4's MPC_ACC_HOR 3), and PX4's height-rate limits MPC_Z_VEL_MAX_UP / _DN, m/s
+LINE_ACCEL_M_S2 = 2.0
+Z_VEL_MAX_UP_M_S = 3.0
+Z_VEL_MAX_DN_M_S = 1.5
+#: COMMAND_INT frames whose z is relative to home (else above mean sea level)
+RELATIVE_ALT_FRAMES = (3, 6)  # MAV_FRAME_GLOBAL_RELATIVE_ALT(_INT)
+#: farthest a reposition may go, m (a typo in a coordinate must not send it off)
+MAX_REPOSITION_M = 10_000.0
+#: fastest a reposition flies, m/s (the controller's horizontal velocity limit)
+MAX_XY_SPEED_M_S = 20.0
 RTL_HOME_REACHED_M = 0.3
 RTL_HOME_SPEED_M_S = 0.3
 
@@ -273,6 +283,36 @@ def _trapezoid(length_m: float, speed_m_s: float, accel_m_s2: float, t_s: float)
     return length_m, 0.0, 0.0
 
 
+@dataclass(frozen=True)
+class _LineFlight:
+    """A straight flight start -> end (F_L, m) from rest to rest, begun at t0_s: a point
+    moving along the line (:func:`_trapezoid` at ``speed_m_s``, the height rate within
+    PX4's limits), flown as position + velocity + acceleration setpoints."""
+
+    start: tuple[float, float, float]
+    end: tuple[float, float, float]
+    t0_s: float
+    speed_m_s: float
+
+    def setpoint(self, t_s: float) -> tuple[Setpoint, bool]:
+        """(the setpoint at sim time t_s, whether the point has reached the end)."""
+        d = [e - s for s, e in zip(self.start, self.end, strict=True)]
+        length = math.sqrt(sum(x * x for x in d))
+        if length < 1e-6:
+            return Setpoint(position_ned_m=self.end, velocity_ned_m_s=(0.0, 0.0, 0.0)), True
+        u = [x / length for x in d]
+        speed = self.speed_m_s
+        if abs(u[2]) > 1e-9:  # the height rate within MPC_Z_VEL_MAX_UP / _DN
+            speed = min(speed, (Z_VEL_MAX_UP_M_S if u[2] < 0 else Z_VEL_MAX_DN_M_S) / abs(u[2]))
+        s, v, a = _trapezoid(length, speed, LINE_ACCEL_M_S2, t_s - self.t0_s)
+        sp = Setpoint(
+            position_ned_m=tuple(p + k * s for p, k in zip(self.start, u, strict=True)),
+            velocity_ned_m_s=tuple(k * v for k in u),
+            accel_ned_m_s2=tuple(k * a for k in u),
+        )  # type: ignore[arg-type]
+        return sp, s >= length
+
+
 class AutopilotShim:
     """The PX4-style vehicle side for one vehicle; see the module doc.
 
@@ -316,11 +356,11 @@ class AutopilotShim:
             "MAV_TYPE": float(config.mav_type),
         }
         self.mode_log: list[tuple[float, px4.Px4Mode]] = []  # (sim time, mode entered)
-        # return to launch: phase ("climb", "return", "land"), height, line start and time
+        # return to launch: phase ("climb", "return", "land") and height; the line flown
+        # home, or to a DO_REPOSITION target in Hold (None: none)
         self._rtl_phase = ""
         self._rtl_alt_m = 0.0
-        self._rtl_from = (0.0, 0.0)
-        self._rtl_t0 = 0.0
+        self._line: _LineFlight | None = None
         self._truth: VehicleTruth = vehicle.truth()
         self.now_s = self._truth.time_s
         self.last_sp_rx_s = -math.inf  # sim time of the newest valid setpoint
@@ -399,6 +439,7 @@ class AutopilotShim:
         self.log(f"t={self.now_s:.3f}s mode {self.mode.name} -> {mode.name}")
         self.mode = mode
         self.mode_log.append((self.now_s, mode))
+        self._line = None
         self._broadcast(self.heartbeat())  # announce the change now, not at the next 1 Hz tick
         if mode in HOLD_MODES:
             self.vehicle.hold()
@@ -661,6 +702,9 @@ class AutopilotShim:
             return
         self.counters.commands += 1
         cmd = int(msg.command)
+        if cmd == px4.MAV_CMD_DO_REPOSITION:
+            self._ack(link, cmd, self._reposition_command(msg), msg)
+            return
         p = [float(msg.param1), float(msg.param2), float(msg.param3), float(msg.param4)]
         if msg.get_type() == "COMMAND_INT":
             p += [float(msg.x), float(msg.y), float(msg.z)]
@@ -767,12 +811,64 @@ class AutopilotShim:
                 self._enter(px4.AUTO_LOITER)
         elif self.mode == px4.AUTO_RTL and self._rtl_phase != "land":
             self._rtl_step()
+        elif self.mode == px4.AUTO_LOITER and self._line is not None:
+            self.vehicle.set_setpoint(self._line.setpoint(self.now_s)[0])  # a reposition
         elif self.mode in (px4.AUTO_LAND, px4.AUTO_RTL) and truth.on_ground and self.armed:
             self.armed = False
             self.vehicle.set_armed(False)
             self.log(f"t={self.now_s:.3f}s landed, disarmed")
             self._broadcast(self.heartbeat())
         self.send_streams()
+
+    # ---- reposition ("Go to location") --------------------------------------------
+    def _reposition_command(self, msg) -> int:
+        """MAV_CMD_DO_REPOSITION as PX4 takes it: switch to Hold and fly there. param1
+        ground speed (m/s; -1 or NaN: MPC_XY_CRUISE), param5/6 latitude/longitude (deg;
+        COMMAND_INT: x/y in degE7), param7 altitude (m above sea level, or above home in
+        a *_RELATIVE_ALT frame); NaN (or INT32_MAX) keeps that coordinate."""
+        if msg.get_type() == "COMMAND_INT":
+            lat = math.nan if msg.x == 0x7FFFFFFF else msg.x * 1e-7
+            lon = math.nan if msg.y == 0x7FFFFFFF else msg.y * 1e-7
+            alt = float(msg.z) + (self.cfg.home.alt_m if msg.frame in RELATIVE_ALT_FRAMES else 0.0)
+        else:
+            lat, lon, alt = float(msg.param5), float(msg.param6), float(msg.param7)
+        speed = float(msg.param1)
+        return self.reposition(lat, lon, alt, speed if speed > 0 else math.nan)
+
+    def reposition(
+        self, lat_deg: float, lon_deg: float, alt_amsl_m: float, speed_m_s: float
+    ) -> int:
+        """Hold, flying straight to (lat, lon, alt AMSL) at speed_m_s (NaN: MPC_XY_CRUISE);
+        NaN coordinates are kept. Returns the MAV_RESULT (refused landed or disarmed)."""
+        if not self.armed or self._truth.on_ground:
+            self.statustext(px4.MAV_SEVERITY_CRITICAL, "Reposition denied: landed")
+            return px4.MAV_RESULT_TEMPORARILY_REJECTED
+        p = [float(x) for x in self._truth.position_ned_m]
+        h = self.cfg.home
+        end = list(p)
+        if math.isfinite(lat_deg):
+            end[0] = math.radians(lat_deg - h.lat_deg) * EARTH_RADIUS_M
+        if math.isfinite(lon_deg):
+            end[1] = (
+                math.radians(lon_deg - h.lon_deg)
+                * EARTH_RADIUS_M
+                * math.cos(math.radians(h.lat_deg))
+            )
+        if math.isfinite(alt_amsl_m):
+            end[2] = -(alt_amsl_m - h.alt_m)
+        if not (
+            all(math.isfinite(x) for x in end)
+            and math.hypot(end[0] - p[0], end[1] - p[1]) <= MAX_REPOSITION_M
+            and -end[2] >= 0.0
+        ):
+            return px4.MAV_RESULT_DENIED
+        speed = speed_m_s if math.isfinite(speed_m_s) else self.params["MPC_XY_CRUISE"]
+        self.failsafe = False
+        self._enter(px4.AUTO_LOITER)
+        start, target = (p[0], p[1], p[2]), (end[0], end[1], end[2])
+        self._line = _LineFlight(start, target, self.now_s, min(speed, MAX_XY_SPEED_M_S))
+        self.log(f"t={self.now_s:.3f}s reposition to {[round(x, 2) for x in end]} at {speed:g} m/s")
+        return px4.MAV_RESULT_ACCEPTED
 
     # ---- return to launch ---------------------------------------------------------
     def _rtl_begin(self) -> None:
@@ -799,25 +895,20 @@ class AutopilotShim:
             if abs(-float(p[2]) - self._rtl_alt_m) >= RTL_CLIMB_REACHED_M:
                 return
             self._rtl_phase = "return"
-            self._rtl_from = (float(p[0]), float(p[1]))
-            self._rtl_t0 = self.now_s
-            self.log(f"t={self.now_s:.3f}s return: to home at {self.params['MPC_XY_CRUISE']:g} m/s")
-        x0, y0 = self._rtl_from
-        dist = math.hypot(x0, y0)
-        s, v, a = _trapezoid(
-            dist, self.params["MPC_XY_CRUISE"], RTL_ACCEL_M_S2, self.now_s - self._rtl_t0
-        )
-        ux, uy = (-x0 / dist, -y0 / dist) if dist > 1e-6 else (0.0, 0.0)
-        self.vehicle.set_setpoint(
-            Setpoint(
-                position_ned_m=(x0 + ux * s, y0 + uy * s, -self._rtl_alt_m),
-                velocity_ned_m_s=(ux * v, uy * v, 0.0),
-                accel_ned_m_s2=(ux * a, uy * a, 0.0),
+            z = -self._rtl_alt_m
+            self._line = _LineFlight(
+                (float(p[0]), float(p[1]), z),
+                (0.0, 0.0, z),
+                self.now_s,
+                self.params["MPC_XY_CRUISE"],
             )
-        )
+            self.log(f"t={self.now_s:.3f}s return: to home at {self.params['MPC_XY_CRUISE']:g} m/s")
+        assert self._line is not None
+        sp, at_end = self._line.setpoint(self.now_s)
+        self.vehicle.set_setpoint(sp)
         home_err = math.hypot(float(p[0]), float(p[1]))
         if (
-            s >= dist
+            at_end
             and home_err < RTL_HOME_REACHED_M
             and (float(np.linalg.norm(tr.velocity_ned_m_s)) < RTL_HOME_SPEED_M_S)
         ):

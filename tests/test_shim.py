@@ -326,6 +326,39 @@ def test_return_to_launch_climbs_flies_home_lands_and_disarms(tmp_path, client):
         assert ack.result == px4.MAV_RESULT_TEMPORARILY_REJECTED
 
 
+def test_reposition_flies_to_the_point_in_hold(tmp_path, client):
+    """DO_REPOSITION (QGroundControl's "Go to location", COMMAND_INT in degE7 with a
+    home-relative height): Hold, straight to the point at the given speed, then hold it."""
+    path = write_scenario(tmp_path, position_m=(0.0, 0.0, -30.0))
+    with ServedVehicle(path, client, speed=10.0) as sv:
+        _hb(client)
+        lat, lon = sv.shim.ned_to_geodetic((40.0, 20.0, 0.0))
+        client.link.send(
+            mavlink2.MAVLink_command_int_message(
+                1, 1, 6, px4.MAV_CMD_DO_REPOSITION, 0, 0, 4.0, 1, 0, math.nan,
+                round(lat * 1e7), round(lon * 1e7), 35.0,
+            )
+        )  # fmt: skip
+        ack = client.wait_for(lambda m: m.get_type() == "COMMAND_ACK" and m.command == 192, 2.0)
+        assert ack is not None and ack.result == px4.MAV_RESULT_ACCEPTED
+        assert sv.shim.mode == px4.AUTO_LOITER
+        client.pump(2.5)  # ~25 s of sim time
+        p = sv.truths[-1].position_ned_m
+        assert p == pytest.approx((40.0, 20.0, -35.0), abs=0.3), "not at the point"
+        speed = np.linalg.norm([tr.velocity_ned_m_s for tr in sv.truths], axis=1)
+        cruise = speed[speed > 3.6]  # at its speed along the line (rest to rest)
+        assert len(cruise) > 120 * 5 and np.median(cruise) == pytest.approx(4.0, abs=0.1)
+        assert speed.max() < 1.15 * 4.0 and speed[-1] < 0.1  # then holding there
+        far = mavlink2.MAVLink_command_long_message(
+            1, 1, px4.MAV_CMD_DO_REPOSITION, 0, -1, 1, 0, math.nan, lat + 1.0, lon, math.nan
+        )
+        client.link.send(far)  # 111 km away: refused
+        ack = client.wait_for(
+            lambda m: m.get_type() == "COMMAND_ACK" and m.command == 192 and m.result != 0, 2.0
+        )
+        assert ack is not None and ack.result == px4.MAV_RESULT_DENIED
+
+
 def test_offboard_loss_can_return_to_launch(tmp_path, client):
     path = write_scenario(tmp_path, position_m=(20.0, 0.0, -30.0))
     with ServedVehicle(path, client, speed=4.0) as sv:
