@@ -13,6 +13,7 @@ COMMANDS = {
     "serve": ("sim.serve", "run JSBSim and the PX4-style autopilot shim for a scenario"),
     "render": ("sim.render_cli", "write camera frames of a scenario at given times"),
     "fly": ("sim.fly", "fly a scenario end to end with the companion; write logs + report"),
+    "campaign": ("sim.campaign", "fly scenarios x seeds; one verdict, a summary page"),
     "golden": ("sim.golden", "compare a flight's figures with its checked-in reference"),
     "bench": ("sim.bench", "benchmarks of the simulator's parts"),
 }
