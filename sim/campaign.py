@@ -174,8 +174,18 @@ def _page(doc: dict, rows: list[dict], path: Path) -> None:
             return "nan" if math.isnan(v) else f"{v:.3f}"
         return html.escape(str(v))
 
+    def link(res: dict) -> str:  # the flight's report if drawn, else its metrics
+        run = Path(res["run_dir"])
+        page = "report.html" if (run / "report.html").is_file() else "metrics.json"
+        try:
+            href = (run / page).relative_to(path.parent)
+        except ValueError:
+            href = (run / page).resolve()
+        return f"<td><a href='{html.escape(str(href))}'>{page}</a></td>"
+
     body = "".join(
-        "<tr>" + "".join(f"<td>{cell(row[c])}</td>" for c in cols) + "</tr>" for row in rows
+        "<tr>" + "".join(f"<td>{cell(row[c])}</td>" for c in cols) + link(res) + "</tr>"
+        for row, res in zip(rows, doc["results"], strict=True)
     )
     verdict = "PASSED" if doc["passed"] else "FAILED"
     path.write_text(
@@ -185,7 +195,7 @@ def _page(doc: dict, rows: list[dict], path: Path) -> None:
         f"<h1>Campaign {verdict}: {doc['flights_passed']}/{doc['flights']} flights</h1>"
         f"<p><code>{html.escape(' '.join(doc['command']))}</code></p>"
         "<img src='campaign.png' alt='separation and estimation error per flight'>"
-        "<table><tr>" + "".join(f"<th>{html.escape(c)}</th>" for c in cols) + "</tr>"
+        "<table><tr>" + "".join(f"<th>{html.escape(c)}</th>" for c in cols) + "<th>run</th></tr>"
         f"{body}</table>"
     )
 

@@ -53,6 +53,7 @@ def test_campaign_flies_each_seed_and_fails_on_one_failed_flight(tmp_path):
     assert (out / "campaign.png").stat().st_size > 10_000
     page = (out / "campaign.html").read_text()
     assert "Campaign FAILED: 2/4 flights" in page and "campaign.png" in page
+    assert "href='dead_ahead/seed_2/metrics.json'" in page  # each row links its flight
 
 
 def test_campaign_refuses_a_bad_scenario_before_flying(tmp_path):
