@@ -28,6 +28,7 @@ non-finite or absurd used fields are rejected. Timestamps are the vehicle clock
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import common as mavlink2
@@ -167,7 +168,9 @@ def _group(msg, names: tuple[str, str, str], bits: tuple[int, int, int], what: s
     return v
 
 
-def axis_combinations(pos, vel, acc) -> tuple[str, str, str]:
+def axis_combinations(
+    pos: Sequence[float] | None, vel: Sequence[float] | None, acc: Sequence[float] | None
+) -> tuple[str, str, str]:
     """Parts (each a 3-sequence with NaN for an unused axis, or None) -> the accepted
     combination's name per axis (north, east, down). Raises SetpointRejected naming the
     axis when one has no setpoint or an unaccepted one, or north and east differ."""
