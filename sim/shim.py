@@ -12,6 +12,9 @@ What it does, following PX4 (DESIGN.md "MAVLink interface"):
   ground). Manual-input modes (MANUAL, STABILIZED, ACRO, ALTCTL) and AUTO.MISSION /
   AUTO.READY are refused with TEMPORARILY_REJECTED and a STATUSTEXT (no RC, no
   mission), as PX4 refuses them without RC/mission.
+* Mission protocol: the vehicle holds no plan. MISSION_REQUEST_LIST (any type) is
+  answered with a count of 0, MISSION_CLEAR_ALL is accepted, an upload is refused at
+  once (MISSION_ACK MAV_MISSION_UNSUPPORTED).
 * Start mode (decision): a ground start is disarmed in AUTO.LOITER; an airborne
   start is armed in POSCTL — a pilot cruising in position mode: the vehicle keeps
   its start velocity until a client switches mode (Hold stops it; OFFBOARD flies
@@ -567,11 +570,32 @@ class AutopilotShim:
         elif t in ("PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET"):
             if msg.target_system in (0, self.cfg.system_id):
                 self._on_param(link, msg)
+        elif t in ("MISSION_REQUEST_LIST", "MISSION_COUNT", "MISSION_CLEAR_ALL"):
+            if msg.target_system in (0, self.cfg.system_id):
+                self._on_mission(link, msg)
         elif t == "TIMESYNC":
             reply = timesync_reply(msg, self.now_ns())
             if reply is not None:
                 self.counters.timesync_answered += 1
                 self._send(link, reply)
+
+    # ---- mission protocol: an empty plan ----------------------------------------------
+    def _on_mission(self, link: str, msg) -> None:
+        """The vehicle holds no plan (AUTO.MISSION is refused): a download of any type
+        (mission, geofence, rally) gets a count of 0, as QGroundControl and MAVProxy ask
+        on connect; clearing is accepted; an upload of items is refused at once with
+        MAV_MISSION_UNSUPPORTED instead of leaving the client to time out."""
+        t = msg.get_type()
+        ts, tc, kind = msg.get_srcSystem(), msg.get_srcComponent(), int(msg.mission_type)
+        if t == "MISSION_REQUEST_LIST":
+            self._send(link, mavlink2.MAVLink_mission_count_message(ts, tc, 0, kind))
+            return
+        if t == "MISSION_COUNT" and msg.count > 0:
+            self.statustext(px4.MAV_SEVERITY_WARNING, "Mission upload not supported", True)
+            result = mavlink2.MAV_MISSION_UNSUPPORTED
+        else:  # MISSION_CLEAR_ALL, or an upload of nothing
+            result = mavlink2.MAV_MISSION_ACCEPTED
+        self._send(link, mavlink2.MAVLink_mission_ack_message(ts, tc, result, kind))
 
     # ---- parameters ------------------------------------------------------------------
     def _param_value(self, name: str):

@@ -504,6 +504,31 @@ def test_params_loss_timeout_and_action_settable_like_px4(tmp_path, client):
         assert 0.4 <= time.monotonic() - t_last <= 0.5 + 0.2
 
 
+def test_mission_protocol_answers_an_empty_plan(tmp_path, client):
+    """QGroundControl and MAVProxy download the mission, fence and rally plans on connect:
+    each gets a count of 0; an upload is refused at once, not left to time out."""
+    path = write_scenario(tmp_path)
+    with ServedVehicle(path, client):
+        _hb(client)
+        for kind in (0, 1, 2):
+            client.link.send(mavlink2.MAVLink_mission_request_list_message(1, 1, kind))
+            m = client.wait_for(
+                lambda m, k=kind: m.get_type() == "MISSION_COUNT" and m.mission_type == k, 1.0
+            )
+            assert m is not None and m.count == 0, kind
+        client.link.send(mavlink2.MAVLink_mission_count_message(1, 1, 3, 0))
+        ack = client.wait_for(lambda m: m.get_type() == "MISSION_ACK", 1.0)
+        assert ack is not None and ack.type == mavlink2.MAV_MISSION_UNSUPPORTED
+        client.link.send(mavlink2.MAVLink_mission_clear_all_message(1, 1, 0))
+        ack = client.wait_for(
+            lambda m: m.get_type() == "MISSION_ACK" and m.type == mavlink2.MAV_MISSION_ACCEPTED,
+            1.0,
+        )
+        assert ack is not None
+        texts = [m.text for _, m in client.log if m.get_type() == "STATUSTEXT"]
+        assert any("Mission upload not supported" in t for t in texts)
+
+
 def test_set_mode_message_maps_to_do_set_mode(tmp_path, client):
     path = write_scenario(tmp_path)
     with ServedVehicle(path, client) as sv:
