@@ -9,12 +9,14 @@ What it does, following PX4 (DESIGN.md "MAVLink interface"):
 * Modes: POSCTL and AUTO.LOITER (both: position hold), OFFBOARD, AUTO.TAKEOFF,
   AUTO.LAND, AUTO.RTL (PX4's default return: climb to RTL_RETURN_ALT above home if
   lower, fly to above home at MPC_XY_CRUISE, land there and disarm; refused on the
-  ground). Manual-input modes (MANUAL, STABILIZED, ACRO, ALTCTL) and AUTO.MISSION /
-  AUTO.READY are refused with TEMPORARILY_REJECTED and a STATUSTEXT (no RC, no
-  mission), as PX4 refuses them without RC/mission.
-* Mission protocol: the vehicle holds no plan. MISSION_REQUEST_LIST (any type) is
-  answered with a count of 0, MISSION_CLEAR_ALL is accepted, an upload is refused at
-  once (MISSION_ACK MAV_MISSION_UNSUPPORTED).
+  ground), AUTO.MISSION (the uploaded plan, armed only: a mission started landed takes
+  off first; waypoints flown rest to rest at MPC_XY_CRUISE or the plan's
+  DO_CHANGE_SPEED, MISSION_CURRENT and MISSION_ITEM_REACHED as it goes; a land item
+  lands and disarms; at the end it holds). Manual-input modes (MANUAL, STABILIZED,
+  ACRO, ALTCTL) and AUTO.READY are refused with TEMPORARILY_REJECTED and a STATUSTEXT
+  (no RC), as PX4 refuses them without RC.
+* Mission protocol (:mod:`sim.shim_mission`): upload, download, clear and set-current
+  of one mission plan; geofence and rally plans are empty.
 * Start mode (decision): a ground start is disarmed in AUTO.LOITER; an airborne
   start is armed in POSCTL — a pilot cruising in position mode: the vehicle keeps
   its start velocity until a client switches mode (Hold stops it; OFFBOARD flies
@@ -78,6 +80,12 @@ from mavlink_bridge import px4
 from mavlink_bridge.link import timesync_reply
 from mavlink_bridge.messages import PositionTarget, SetpointRejected, decode_setpoint
 from sim.scenario import HomePoint
+from sim.shim_mission import (
+    FIRST_DO_COMMAND,
+    MAV_CMD_DO_CHANGE_SPEED,
+    MAV_CMD_NAV_WAYPOINT,
+    MissionProtocol,
+)
 from sim.vehicle import NAN3, Setpoint, SetpointError, Vehicle, VehicleTruth
 
 G_M_S2 = 9.80665
@@ -143,6 +151,7 @@ CAPABILITIES = (
     _S.MAV_PROTOCOL_CAPABILITY_MAVLINK2
     | _S.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
     | _S.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+    | _S.MAV_PROTOCOL_CAPABILITY_MISSION_INT
 )
 FLIGHT_SW_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 255  # "PX4 v1.15.0 official"
 LOSS_ACTIONS = {
@@ -164,7 +173,6 @@ REFUSED_MODES = (
     px4.STABILIZED,
     px4.ACRO,
     px4.ALTCTL,
-    px4.AUTO_MISSION,
     px4.AUTO_READY,
 )
 STATUSTEXT_MIN_INTERVAL_S = 0.1  # wall clock; a UI throttle, not estimation
@@ -179,6 +187,10 @@ Z_VEL_MAX_UP_M_S = 3.0
 Z_VEL_MAX_DN_M_S = 1.5
 #: COMMAND_INT frames whose z is relative to home (else above mean sea level)
 RELATIVE_ALT_FRAMES = (3, 6)  # MAV_FRAME_GLOBAL_RELATIVE_ALT(_INT)
+MISSION_MESSAGES = (
+    "MISSION_REQUEST_LIST", "MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_COUNT",
+    "MISSION_ITEM_INT", "MISSION_ITEM", "MISSION_CLEAR_ALL", "MISSION_SET_CURRENT",
+)  # fmt: skip
 #: farthest a reposition may go, m (a typo in a coordinate must not send it off)
 MAX_REPOSITION_M = 10_000.0
 #: fastest a reposition flies, m/s (the controller's horizontal velocity limit)
@@ -364,6 +376,13 @@ class AutopilotShim:
         self._rtl_phase = ""
         self._rtl_alt_m = 0.0
         self._line: _LineFlight | None = None
+        # the mission: its plan and protocol, and the flight through it (phase "": start
+        # the current item; "takeoff": climbing first; "fly": the line; "land"; "done")
+        self.mission = MissionProtocol(config.home.alt_m, (config.system_id, config.component_id))
+        self._mis_phase = ""
+        self._mis_plan = 0
+        self._mis_speed = config.xy_cruise_m_s
+        self._mis_target_alt = 0.0
         self._truth: VehicleTruth = vehicle.truth()
         self.now_s = self._truth.time_s
         self.last_sp_rx_s = -math.inf  # sim time of the newest valid setpoint
@@ -453,6 +472,9 @@ class AutopilotShim:
         elif mode == px4.AUTO_RTL:
             self.flown_sp = None
             self._rtl_begin()
+        elif mode == px4.AUTO_MISSION:
+            self.flown_sp = None
+            self._mission_restart()
         elif mode == px4.OFFBOARD:
             self.before_step()  # promote anything due now
             if self.latest_due_sp is not None:
@@ -478,6 +500,10 @@ class AutopilotShim:
             return px4.MAV_RESULT_TEMPORARILY_REJECTED
         if mode == px4.AUTO_TAKEOFF:
             return self.takeoff(math.nan)
+        if mode == px4.AUTO_MISSION and not (self.mission.items and self.armed):
+            why = "no mission" if not self.mission.items else "disarmed"
+            self.statustext(px4.MAV_SEVERITY_CRITICAL, f"Mission denied: {why}")
+            return px4.MAV_RESULT_TEMPORARILY_REJECTED
         if mode in (px4.AUTO_LAND, px4.AUTO_RTL) and (self._truth.on_ground or not self.armed):
             if mode == px4.AUTO_RTL:
                 self.statustext(px4.MAV_SEVERITY_CRITICAL, "Return denied: landed")
@@ -570,32 +596,17 @@ class AutopilotShim:
         elif t in ("PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET"):
             if msg.target_system in (0, self.cfg.system_id):
                 self._on_param(link, msg)
-        elif t in ("MISSION_REQUEST_LIST", "MISSION_COUNT", "MISSION_CLEAR_ALL"):
+        elif t in MISSION_MESSAGES:
             if msg.target_system in (0, self.cfg.system_id):
-                self._on_mission(link, msg)
+                for reply in self.mission.handle(msg):
+                    self._send(link, reply)
+                if self.mission.changed != self._mis_plan and self.mode == px4.AUTO_MISSION:
+                    self._mission_restart()
         elif t == "TIMESYNC":
             reply = timesync_reply(msg, self.now_ns())
             if reply is not None:
                 self.counters.timesync_answered += 1
                 self._send(link, reply)
-
-    # ---- mission protocol: an empty plan ----------------------------------------------
-    def _on_mission(self, link: str, msg) -> None:
-        """The vehicle holds no plan (AUTO.MISSION is refused): a download of any type
-        (mission, geofence, rally) gets a count of 0, as QGroundControl and MAVProxy ask
-        on connect; clearing is accepted; an upload of items is refused at once with
-        MAV_MISSION_UNSUPPORTED instead of leaving the client to time out."""
-        t = msg.get_type()
-        ts, tc, kind = msg.get_srcSystem(), msg.get_srcComponent(), int(msg.mission_type)
-        if t == "MISSION_REQUEST_LIST":
-            self._send(link, mavlink2.MAVLink_mission_count_message(ts, tc, 0, kind))
-            return
-        if t == "MISSION_COUNT" and msg.count > 0:
-            self.statustext(px4.MAV_SEVERITY_WARNING, "Mission upload not supported", True)
-            result = mavlink2.MAV_MISSION_UNSUPPORTED
-        else:  # MISSION_CLEAR_ALL, or an upload of nothing
-            result = mavlink2.MAV_MISSION_ACCEPTED
-        self._send(link, mavlink2.MAVLink_mission_ack_message(ts, tc, result, kind))
 
     # ---- parameters ------------------------------------------------------------------
     def _param_value(self, name: str):
@@ -835,9 +846,18 @@ class AutopilotShim:
                 self._enter(px4.AUTO_LOITER)
         elif self.mode == px4.AUTO_RTL and self._rtl_phase != "land":
             self._rtl_step()
+        elif self.mode == px4.AUTO_MISSION and self._mis_phase not in ("land", "done"):
+            self._mission_step()
         elif self.mode == px4.AUTO_LOITER and self._line is not None:
             self.vehicle.set_setpoint(self._line.setpoint(self.now_s)[0])  # a reposition
-        elif self.mode in (px4.AUTO_LAND, px4.AUTO_RTL) and truth.on_ground and self.armed:
+        elif (
+            truth.on_ground
+            and self.armed
+            and (
+                self.mode in (px4.AUTO_LAND, px4.AUTO_RTL)
+                or (self.mode == px4.AUTO_MISSION and self._mis_phase == "land")
+            )
+        ):
             self.armed = False
             self.vehicle.set_armed(False)
             self.log(f"t={self.now_s:.3f}s landed, disarmed")
@@ -868,18 +888,7 @@ class AutopilotShim:
             self.statustext(px4.MAV_SEVERITY_CRITICAL, "Reposition denied: landed")
             return px4.MAV_RESULT_TEMPORARILY_REJECTED
         p = [float(x) for x in self._truth.position_ned_m]
-        h = self.cfg.home
-        end = list(p)
-        if math.isfinite(lat_deg):
-            end[0] = math.radians(lat_deg - h.lat_deg) * EARTH_RADIUS_M
-        if math.isfinite(lon_deg):
-            end[1] = (
-                math.radians(lon_deg - h.lon_deg)
-                * EARTH_RADIUS_M
-                * math.cos(math.radians(h.lat_deg))
-            )
-        if math.isfinite(alt_amsl_m):
-            end[2] = -(alt_amsl_m - h.alt_m)
+        end = self.geodetic_to_ned(lat_deg, lon_deg, alt_amsl_m - self.cfg.home.alt_m, p)
         if not (
             all(math.isfinite(x) for x in end)
             and math.hypot(end[0] - p[0], end[1] - p[1]) <= MAX_REPOSITION_M
@@ -893,6 +902,91 @@ class AutopilotShim:
         self._line = _LineFlight(start, target, self.now_s, min(speed, MAX_XY_SPEED_M_S))
         self.log(f"t={self.now_s:.3f}s reposition to {[round(x, 2) for x in end]} at {speed:g} m/s")
         return px4.MAV_RESULT_ACCEPTED
+
+    # ---- mission flight (AUTO.MISSION) --------------------------------------------
+    def _mission_restart(self) -> None:
+        """(Re)start the mission flight at its current item (item 0 of a new plan)."""
+        self._mis_plan = self.mission.changed
+        self._mis_phase = ""
+        self._line = None
+        self._mis_speed = self.params["MPC_XY_CRUISE"]
+        self._broadcast(self.mission.current_msg(active=True))
+        self.log(f"t={self.now_s:.3f}s mission: from item {self.mission.current}")
+
+    def _mission_next(self, reached: bool) -> None:
+        """On to the next item (MISSION_ITEM_REACHED first if the current one was flown)."""
+        self.log(f"t={self.now_s:.3f}s mission: item {self.mission.current} done")
+        if reached:
+            self._broadcast(mavlink2.MAVLink_mission_item_reached_message(self.mission.current))
+        self.mission.current += 1
+        self._mis_phase = ""
+        self._line = None
+        self._broadcast(self.mission.current_msg(active=True))
+
+    def _mission_step(self) -> None:
+        """One physics step of the mission: start the current item, fly it, or wait for
+        the climb. Items are flown rest to rest (PX4 would round the corners)."""
+        items, tr = self.mission.items, self._truth
+        p = [float(x) for x in tr.position_ned_m]
+        if self._mis_phase == "takeoff":
+            if abs(-p[2] - self._mis_target_alt) >= TAKEOFF_REACHED_M:
+                return
+            self._mis_phase = ""
+            if items[self.mission.current].command == px4.MAV_CMD_NAV_TAKEOFF:
+                self._mission_next(reached=True)
+            return
+        if self._mis_phase == "fly":
+            assert self._line is not None
+            sp, at_end = self._line.setpoint(self.now_s)
+            self.vehicle.set_setpoint(sp)
+            item = items[self.mission.current]
+            radius = item.params[1] if item.command == MAV_CMD_NAV_WAYPOINT else 0.0
+            if at_end and math.dist(p, self._line.end) <= max(radius, 0.5):
+                if item.command == px4.MAV_CMD_NAV_LAND:
+                    self._broadcast(mavlink2.MAVLink_mission_item_reached_message(item.seq))
+                    self._mis_phase = "land"
+                    self.vehicle.land()
+                elif item.command == px4.MAV_CMD_NAV_LOITER_UNLIM:
+                    self._broadcast(mavlink2.MAVLink_mission_item_reached_message(item.seq))
+                    self._mis_phase = "done"  # loiters there until told otherwise
+                else:
+                    self._mission_next(reached=True)
+            return
+        if self.mission.current >= len(items):  # the end: hold at the last point
+            self._mis_phase = "done"
+            self.vehicle.hold()
+            self.log(f"t={self.now_s:.3f}s mission: finished, holding")
+            return
+        item = items[self.mission.current]
+        if item.command == MAV_CMD_DO_CHANGE_SPEED:
+            if item.params[1] > 0:
+                self._mis_speed = min(item.params[1], MAX_XY_SPEED_M_S)
+            self._mission_next(reached=True)  # PX4 reports DO items reached too
+            return
+        if item.command >= FIRST_DO_COMMAND:  # other DO_/condition items: passed over
+            self._mission_next(reached=True)
+            return
+        if item.command == px4.MAV_CMD_NAV_RETURN_TO_LAUNCH:
+            self._mission_next(reached=True)
+            self._enter(px4.AUTO_RTL)
+            return
+        alt = item.alt_rel_m if math.isfinite(item.alt_rel_m) else -p[2]
+        if tr.on_ground:  # take off first, as PX4 does for a mission started landed
+            if item.command == px4.MAV_CMD_NAV_LAND:
+                self._mission_next(reached=True)
+                return
+            if alt < 0.5:
+                alt = self.params["MIS_TAKEOFF_ALT"]
+            self._mis_target_alt = alt
+            self._mis_phase = "takeoff"
+            self.vehicle.takeoff(alt)
+            return
+        end = self.geodetic_to_ned(item.lat_deg, item.lon_deg, alt, p)
+        if item.command == px4.MAV_CMD_NAV_LAND:
+            end[2] = p[2]  # over the landing point first, then down
+        start, target = (p[0], p[1], p[2]), (end[0], end[1], end[2])
+        self._line = _LineFlight(start, target, self.now_s, self._mis_speed)
+        self._mis_phase = "fly"
 
     # ---- return to launch ---------------------------------------------------------
     def _rtl_begin(self) -> None:
@@ -1111,6 +1205,22 @@ class AutopilotShim:
             0,
             self.cfg.system_id,
         )
+
+    def geodetic_to_ned(
+        self, lat_deg: float, lon_deg: float, alt_rel_m: float, keep: list[float]
+    ) -> list[float]:
+        """(lat, lon) deg and height above home (m) -> local NED (m), flat earth about
+        home (the inverse of :meth:`ned_to_geodetic`); a NaN input keeps ``keep``'s."""
+        h = self.cfg.home
+        out = list(keep)
+        if math.isfinite(lat_deg):
+            out[0] = math.radians(lat_deg - h.lat_deg) * EARTH_RADIUS_M
+        if math.isfinite(lon_deg):
+            east_m_per_rad = EARTH_RADIUS_M * math.cos(math.radians(h.lat_deg))
+            out[1] = math.radians(lon_deg - h.lon_deg) * east_m_per_rad
+        if math.isfinite(alt_rel_m):
+            out[2] = -alt_rel_m
+        return out
 
     def ned_to_geodetic(self, p_ned_m) -> tuple[float, float]:
         """Local NED position (m) -> (lat, lon) deg, flat earth about home."""

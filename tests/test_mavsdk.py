@@ -8,6 +8,7 @@ offboard link, arms, starts offboard with ``set_velocity_ned`` and then
 from __future__ import annotations
 
 import asyncio
+import math
 import signal
 import socket
 import warnings
@@ -118,3 +119,60 @@ def test_mavsdk_arms_flies_offboard_velocity_and_acceleration(tmp_path):
     # offboard.stop() puts PX4 in Hold
     assert out["mode_stop"] == FlightMode.HOLD
     assert "setpoints accepted" in text
+
+
+async def _mission(udp_port: int, grpc_port: int, lat0: float, lon0: float) -> dict:
+    from mavsdk.mission import MissionItem, MissionPlan
+
+    def item(north_m: float, east_m: float, speed_m_s: float) -> MissionItem:
+        lat = lat0 + north_m / 6_378_137.0 * 57.29577951308232
+        lon = lon0 + east_m / (6_378_137.0 * math.cos(math.radians(lat0))) * 57.29577951308232
+        nan = float("nan")
+        return MissionItem(
+            lat, lon, 20.0, speed_m_s, True, nan, nan, MissionItem.CameraAction.NONE,
+            nan, nan, 1.0, nan, nan, MissionItem.VehicleAction.NONE,
+        )  # fmt: skip
+
+    drone = System(port=grpc_port)
+    out: dict = {}
+    try:
+        await drone.connect(system_address=f"udpin://127.0.0.1:{udp_port}")
+        await _first(drone.core.connection_state(), lambda s: s.is_connected, 15.0)
+        plan = MissionPlan([item(25.0, 0.0, 5.0), item(25.0, 20.0, 3.0)])
+        await drone.mission.upload_mission(plan)
+        out["downloaded"] = await drone.mission.download_mission()
+        await drone.mission.start_mission()
+        out["mode"] = await _first(
+            drone.telemetry.flight_mode(), lambda m: m == FlightMode.MISSION, 5.0
+        )
+        out["progress"] = await _first(
+            drone.mission.mission_progress(), lambda p: p.current == p.total, 30.0
+        )
+        out["finished"] = await drone.mission.is_mission_finished()
+        out["pos"] = await _first(drone.telemetry.position_velocity_ned(), lambda p: True, 2.0)
+    finally:
+        drone._stop_mavsdk_server()
+    return out
+
+
+def test_mavsdk_uploads_and_flies_a_mission(tmp_path):
+    """MAVSDK's mission plugin: upload (with its DO_CHANGE_SPEED items), download it
+    back, start it, follow its progress to the end; the vehicle ends at the last point."""
+    path = write_scenario(tmp_path, model="point_mass", position_m=(0.0, 0.0, -20.0))
+    udp = _free_port(socket.SOCK_DGRAM)
+    grpc = _free_port(socket.SOCK_STREAM)
+    srv = Serve([str(path), "--realtime", "--speed", "3", "--offboard-port", "0",
+                 "--offboard-to", f"127.0.0.1:{udp}", "--no-gcs", "--no-camera"])  # fmt: skip
+    try:
+        srv.read_until("offboard link", 20.0)
+        out = asyncio.run(asyncio.wait_for(_mission(udp, grpc, 32.3589, -84.9485), 60.0))
+    finally:
+        rc, _, err = srv.stop(signal.SIGTERM)
+        srv.kill()
+    assert rc == 0, err
+    items = out["downloaded"].mission_items
+    assert len(items) == 2 and items[1].speed_m_s == pytest.approx(3.0)
+    assert out["mode"] == FlightMode.MISSION
+    assert out["progress"].total == 2 and out["finished"]
+    p = out["pos"].position
+    assert (p.north_m, p.east_m, p.down_m) == pytest.approx((25.0, 20.0, -20.0), abs=1.0)

@@ -504,29 +504,102 @@ def test_params_loss_timeout_and_action_settable_like_px4(tmp_path, client):
         assert 0.4 <= time.monotonic() - t_last <= 0.5 + 0.2
 
 
-def test_mission_protocol_answers_an_empty_plan(tmp_path, client):
-    """QGroundControl and MAVProxy download the mission, fence and rally plans on connect:
-    each gets a count of 0; an upload is refused at once, not left to time out."""
+def _upload(client: Client, items: list) -> int:
+    """Upload MISSION_ITEM_INTs as a ground station does: count, then each item the
+    vehicle asks for. Returns the MISSION_ACK result."""
+    client.link.send(mavlink2.MAVLink_mission_count_message(1, 1, len(items), 0))
+    for _ in range(len(items) + 2):
+        m = client.wait_for(lambda m: m.get_type() in ("MISSION_REQUEST_INT", "MISSION_ACK"), 1.0)
+        assert m is not None, "no answer during the upload"
+        if m.get_type() == "MISSION_ACK":
+            return m.type
+        client.link.send(items[m.seq])
+    raise AssertionError("upload did not end")
+
+
+def _item(seq: int, cmd: int, ned=None, alt: float = math.nan, p=(0.0, 0.0, 0.0, math.nan)):
+    lat, lon = ned if ned is not None else (0, 0)
+    return mavlink2.MAVLink_mission_item_int_message(
+        1, 1, seq, 6, cmd, 0, 1, *p, lat, lon, alt
+    )  # frame 6: MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
+
+
+def test_mission_upload_download_and_bad_items(tmp_path, client):
     path = write_scenario(tmp_path)
-    with ServedVehicle(path, client):
+    with ServedVehicle(path, client) as sv:
         _hb(client)
-        for kind in (0, 1, 2):
+        for kind in (0, 1, 2):  # what QGroundControl and MAVProxy ask on connect
             client.link.send(mavlink2.MAVLink_mission_request_list_message(1, 1, kind))
             m = client.wait_for(
                 lambda m, k=kind: m.get_type() == "MISSION_COUNT" and m.mission_type == k, 1.0
             )
             assert m is not None and m.count == 0, kind
-        client.link.send(mavlink2.MAVLink_mission_count_message(1, 1, 3, 0))
-        ack = client.wait_for(lambda m: m.get_type() == "MISSION_ACK", 1.0)
+        g = [round(x * 1e7) for x in sv.shim.ned_to_geodetic((30.0, 20.0, 0.0))]
+        plan = [_item(0, 22, alt=10.0), _item(1, 16, g, 15.0), _item(2, 178, p=(1, 3.0, -1, 0))]
+        assert _upload(client, plan) == mavlink2.MAV_MISSION_ACCEPTED
+        assert [i.command for i in sv.shim.mission.items] == [22, 16, 178]
+        # download it back
+        client.link.send(mavlink2.MAVLink_mission_request_list_message(1, 1, 0))
+        m = client.wait_for(lambda m: m.get_type() == "MISSION_COUNT" and m.count == 3, 1.0)
+        assert m is not None
+        client.link.send(mavlink2.MAVLink_mission_request_int_message(1, 1, 1, 0))
+        it = client.wait_for(lambda m: m.get_type() == "MISSION_ITEM_INT" and m.seq == 1, 1.0)
+        assert it is not None and (it.command, it.x, it.y, it.z) == (16, g[0], g[1], 15.0)
+        # an item the vehicle cannot fly ends the upload and keeps the plan
+        bad = [_item(0, 16, g, 15.0), _item(1, 31, g, 15.0)]  # 31: NAV_LOITER_TO_ALT
+        assert _upload(client, bad) == mavlink2.MAV_MISSION_UNSUPPORTED
+        assert len(sv.shim.mission.items) == 3
+        frame_bad = [
+            mavlink2.MAVLink_mission_item_int_message(1, 1, 0, 1, 16, 0, 1, 0, 0, 0, 0, 5, 5, 5)
+        ]
+        assert _upload(client, frame_bad) == mavlink2.MAV_MISSION_UNSUPPORTED_FRAME
+        client.link.send(mavlink2.MAVLink_mission_count_message(1, 1, 2, 1))  # a fence
+        ack = client.wait_for(lambda m: m.get_type() == "MISSION_ACK" and m.mission_type == 1, 1.0)
         assert ack is not None and ack.type == mavlink2.MAV_MISSION_UNSUPPORTED
         client.link.send(mavlink2.MAVLink_mission_clear_all_message(1, 1, 0))
-        ack = client.wait_for(
-            lambda m: m.get_type() == "MISSION_ACK" and m.type == mavlink2.MAV_MISSION_ACCEPTED,
-            1.0,
+        client.pump(0.2)
+        assert sv.shim.mission.items == ()
+
+
+def test_mission_flown_from_the_ground_takeoff_waypoints_speed_land(tmp_path, client):
+    """AUTO.MISSION from a landed start: takes off, flies each waypoint (the second at the
+    plan's DO_CHANGE_SPEED), reports each item reached, lands on the land item, disarms."""
+    path = write_scenario(tmp_path, airborne=False, position_m=(0.0, 0.0, 0.0))
+    with ServedVehicle(path, client, speed=10.0) as sv:
+        _hb(client)
+        geo = lambda n, e: [round(x * 1e7) for x in sv.shim.ned_to_geodetic((n, e, 0.0))]  # noqa: E731
+        plan = [
+            _item(0, 22, alt=12.0),
+            _item(1, 16, geo(30.0, 20.0), 15.0),
+            _item(2, 178, p=(1, 3.0, -1, 0)),
+            _item(3, 16, geo(0.0, 40.0), 15.0),
+            _item(4, 21, geo(0.0, 40.0), 0.0),
+        ]
+        assert _upload(client, plan) == mavlink2.MAV_MISSION_ACCEPTED
+        mission = px4.AUTO_MISSION
+        assert client.cmd.set_mode(mission).result == px4.MAV_RESULT_TEMPORARILY_REJECTED
+        assert client.cmd.arm().result == px4.MAV_RESULT_ACCEPTED
+        assert client.cmd.set_mode(mission).result == px4.MAV_RESULT_ACCEPTED
+        hb = client.wait_for(
+            lambda m: (
+                m.get_type() == "HEARTBEAT" and not m.base_mode & px4.MAV_MODE_FLAG_SAFETY_ARMED
+            ),
+            15.0,
         )
-        assert ack is not None
-        texts = [m.text for _, m in client.log if m.get_type() == "STATUSTEXT"]
-        assert any("Mission upload not supported" in t for t in texts)
+        assert hb is not None, "mission did not end in a landing"
+        reached = [m.seq for _, m in client.log if m.get_type() == "MISSION_ITEM_REACHED"]
+        assert reached == [0, 1, 2, 3, 4]  # DO items too, as PX4 reports them
+        tr = np.array([t.position_ned_m for t in sv.truths])
+        v = np.array([t.velocity_ned_m_s for t in sv.truths])
+        assert -tr[:, 2].min() == pytest.approx(15.0, abs=0.5)
+        k1 = int(np.argmin(np.hypot(tr[:, 0] - 30.0, tr[:, 1] - 20.0)))
+        assert np.hypot(tr[k1, 0] - 30.0, tr[k1, 1] - 20.0) < 0.6  # the first waypoint
+        leg2 = np.hypot(v[k1:, 0], v[k1:, 1])  # after the DO_CHANGE_SPEED to 3 m/s
+        assert np.median(leg2[leg2 > 2.7]) == pytest.approx(3.0, abs=0.1)
+        assert leg2.max() < 1.2 * 3.0 and np.hypot(v[:k1, 0], v[:k1, 1]).max() > 4.5
+        client.pump(0.1)
+        assert np.hypot(*sv.truths[-1].position_ned_m[:2] - np.array([0.0, 40.0])) < 0.6
+        assert sv.truths[-1].on_ground and not sv.shim.armed
 
 
 def test_set_mode_message_maps_to_do_set_mode(tmp_path, client):
