@@ -1,5 +1,6 @@
 """The companion process: stop profile, signals, and the frame-to-setpoint contract."""
 
+import os
 import signal
 import socket
 import subprocess
@@ -116,6 +117,38 @@ def test_sigterm_stops_cleanly_and_closes_the_log(tmp_path):
     events = (tmp_path / "log" / "events.csv").read_text()
     assert "start" in events and "exit" in events
     assert "visavoid run: exit 0" in out
+
+
+def _cpu_s(pid: int) -> float:
+    """utime + stime of a process, s (Linux /proc)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs Linux /proc")
+def test_waiting_for_a_vehicle_sleeps_instead_of_spinning(tmp_path):
+    # no vehicle on the link and no frames: the loop must block in select between its
+    # 1 Hz timers, not poll with a zero timeout (it once burned a whole core here)
+    cmd = [
+        sys.executable, "-m", "visavoid.cli", "run",
+        "--mavlink", f"udpin:127.0.0.1:{_free_port()}",
+        "--camera", f"sim:127.0.0.1:{_free_port()}",
+        "--mission", str(ROOT / "sim/scenarios/missions/paper.toml"),
+        "--log", str(tmp_path / "log"),
+    ]  # fmt: skip
+    p = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 20
+        while not (tmp_path / "log" / "events.csv").exists() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(0.3)  # past start-up
+        c0, t0 = _cpu_s(p.pid), time.monotonic()
+        time.sleep(1.5)
+        used, wall = _cpu_s(p.pid) - c0, time.monotonic() - t0
+    finally:
+        p.send_signal(signal.SIGTERM)
+        p.communicate(timeout=10)
+    assert used < 0.25 * wall, f"waiting companion used {used:.2f} s CPU in {wall:.2f} s"
 
 
 def test_bad_calibration_and_camera_are_named(tmp_path):

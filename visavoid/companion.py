@@ -614,6 +614,7 @@ class Companion:
             phase=PHASES[self.phase],
             n_meas=len(meas),
             cpu_s=time.process_time(),
+            received_s=fr.received_perf_s,
         )
         if self.log is not None:
             self._log_frame(row, own, step, meas, vel, acc)
@@ -798,16 +799,20 @@ class Companion:
         self.streaming = True
         self.frames_streamed += 1
 
+    def keepalive_due(self, now: float) -> float:
+        """Monotonic time (s) the newest setpoint is next due to be repeated; inf while
+        there is none to repeat (not streaming, link down, or no frame for 0.5 s), so
+        that the loop then sleeps until a datagram or timer instead of spinning."""
+        if not (self.streaming and self.last_sp is not None and self.link_up):
+            return math.inf
+        if now - self.last_frame_wall >= 0.5:
+            return math.inf
+        return self.last_sp_wall + 1.0 / KEEPALIVE_HZ
+
     def keepalive(self) -> None:
         """Repeat the newest setpoint (same stamp) if frames are still coming."""
         now = time.monotonic()
-        if (
-            self.streaming
-            and self.last_sp is not None
-            and self.link_up
-            and now - self.last_sp_wall >= 1.0 / KEEPALIVE_HZ
-            and now - self.last_frame_wall < 0.5
-        ):
+        if now >= self.keepalive_due(now):
             self.link.send(encode_setpoint(self.last_sp))
             self.last_sp_wall = now
 
@@ -881,7 +886,10 @@ class Companion:
                 self.link.send(self.timesync.request(time.monotonic_ns()))
                 next_ts = now + 1.0 / TIMESYNC_HZ
             self.keepalive()
-            wait = min(next_hb, next_ts, self.last_sp_wall + 1.0 / KEEPALIVE_HZ) - time.monotonic()
+            now = time.monotonic()
+            # timers that cannot fire (no peer to time-sync with yet) must not wake us
+            ts_due = next_ts if self.link.peer is not None else math.inf
+            wait = min(next_hb, ts_due, self.keepalive_due(now)) - now
             try:
                 fds = [src_fd] if src_fd is not None and self.link_up else [self.link.fileno()]
                 if src_fd is not None and src_fd not in fds:
