@@ -104,6 +104,17 @@ def main(argv: list[str] | None = None) -> int:
         f"  CPU per frame: simulator {sim_cpu_ms:.2f} ms, companion {comp_cpu_ms:.2f} ms "
         f"(sum {sim_cpu_ms + comp_cpu_ms:.2f} ms on {os.cpu_count()} cores)"
     )
+    # the lockstep cycle, seen from the companion: wall time from one frame's arrival to
+    # the next, split into its own CPU time and the time it waited for the simulator
+    rx = _col(rows, "received_s")
+    if len(rx) > 1 and len(rx) == len(cpu):
+        cycle = 1e3 * np.diff(rx)
+        busy = 1e3 * np.diff(cpu)
+        print(
+            f"  lockstep cycle (frame to frame, wall): median {q(cycle, 50):.2f} ms, mean "
+            f"{float(cycle.mean()):.2f} ms = companion busy {float(busy.mean()):.2f} + waiting "
+            f"for the simulator {float((cycle - busy).mean()):.2f} ms"
+        )
     print(f"  flight passed: {m['passed']}")
     if tmp is not None:
         tmp.cleanup()

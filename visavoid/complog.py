@@ -11,7 +11,10 @@ A log directory holds:
   (GUIDANCE_MODES) and leg, and the per-frame latency from frame received to
   setpoint sent (ms, wall clock: diagnostics only) and its parts: receive +
   JPEG decode, detection, avoider step (ms); the process CPU time when the
-  setpoint was sent (s, ``time.process_time``: its differences are CPU per frame).
+  setpoint was sent (s, ``time.process_time``: its differences are CPU per frame)
+  and the wall time the frame was received (s, ``time.perf_counter``: its
+  differences are the frame-to-frame cycle, which in lockstep sets the
+  real-time factor).
 - ``measurements.csv``: one row per pixel measurement: frame, time, index in
   the frame, u/v/σ (px), the track it went to (-1 none) and whether it started
   that track.
@@ -72,6 +75,7 @@ FRAME_COLUMNS = (
     "detect_ms",
     "avoid_ms",
     "cpu_s",
+    "received_s",
 )
 MEAS_COLUMNS = ("seq", "t_s", "meas", "u_px", "v_px", "sigma_px", "track", "new_track")
 TRACK_COLUMNS = (
