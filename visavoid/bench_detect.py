@@ -13,15 +13,29 @@ simulator) the same timing runs on those frames and the accuracy is reported aga
 truth, on the lossless frames and after the JPEG round trip: error of the estimated centre
 and of the plain silhouette centroid (the bias the estimator removes), by range and by
 off-axis angle, plus missed and false detections.
+
+``--instructions``: the same decode and detect as machine instructions per frame, counted by
+valgrind's callgrind (needs ``valgrind``). Wall and CPU time moved by up to 45% within
+minutes on the shared machine this was written on; the count was the same to the
+instruction in two runs over the same 30 frames, so it shows what a change to the code
+costs or saves (it does not see cache misses and memory traffic).
+Callgrind counts only the per-frame work over the first ``--instructions-frames`` frames
+(three runs, two at a time), so set-up and start-up are left out.
 """
 
 from __future__ import annotations
 
 import argparse
+import collections
 import itertools
 import json
 import math
 import os
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -124,6 +138,59 @@ def accuracy(frames_dir: Path, det: RedSphereDetector, jpeg_quality: int | None)
     }
 
 
+#: what a counting run does per frame; only that is counted (see count_instructions)
+COUNT_STAGES = ("imdecode", "decode", "detect")
+
+
+def _count_child(bufs: list[bytes], det: RedSphereDetector, stage: str, k: int) -> None:
+    """The work one callgrind run counts: ``stage`` on the first k JPEG frames, inside
+    ``itertools.starmap`` (whose C function is the only one collected)."""
+    det.detect(decode_image(bufs[0], Encoding.JPEG))  # lazy set-up: not counted
+    if stage == "imdecode":
+        work = lambda b: cv2.imdecode(np.frombuffer(b, np.uint8), cv2.IMREAD_COLOR)  # noqa: E731
+        args = [(b,) for b in bufs[:k]]
+    elif stage == "decode":
+        work = lambda b: decode_image(b, Encoding.JPEG)  # noqa: E731
+        args = [(b,) for b in bufs[:k]]
+    else:
+        work = det.detect
+        args = [(decode_image(b, Encoding.JPEG),) for b in bufs[:k]]
+    collections.deque(itertools.starmap(work, args), maxlen=0)
+
+
+def count_instructions(argv: list[str], k: int) -> dict[str, float] | None:
+    """Instructions per frame for cv2.imdecode, decode and detect (callgrind, run as
+    ``argv`` plus a counting stage); None if valgrind is not installed.
+
+    Callgrind collects only inside ``itertools.starmap``'s C function, which runs the
+    stage's work and nothing else: set-up, imports and start-up are not counted."""
+    valgrind = shutil.which("valgrind")
+    if valgrind is None:
+        return None
+    env = dict(os.environ, PYTHONHASHSEED="0")
+    out: dict[str, float] = {}
+    with tempfile.TemporaryDirectory(prefix="bench_detect_cg_") as tmp:
+        procs = {}
+        for stage in COUNT_STAGES:
+            cmd = [valgrind, "--tool=callgrind", "--toggle-collect=starmap_next"]
+            cmd += [f"--callgrind-out-file={tmp}/{stage}.out"]
+            cmd += [sys.executable, "-m", "visavoid.bench_detect", *argv]
+            cmd += ["--count-stage", stage, "--instructions-frames", str(k)]
+            procs[stage] = subprocess.Popen(
+                cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env, text=True
+            )
+            if len(procs) - len(out) == 2 or stage == COUNT_STAGES[-1]:  # two at a time
+                for st, p in procs.items():
+                    if st in out:
+                        continue
+                    _, err = p.communicate()
+                    m = re.search(r"Collected : (\d+)", err)
+                    if p.returncode != 0 or m is None:
+                        raise RuntimeError(f"callgrind run '{st}' failed: {err[-500:]}")
+                    out[st] = int(m.group(1)) / k
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point; prints the figures; returns the exit code."""
     ap = argparse.ArgumentParser(prog="visavoid bench detect", description=__doc__.split("\n")[0])
@@ -132,7 +199,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--n", type=int, default=200, help="synthetic frames (default 200)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--jpeg-quality", type=int, default=90)
+    ap.add_argument("--instructions", action="store_true", help="also count instructions per frame")
+    ap.add_argument("--instructions-frames", type=int, default=30, metavar="K")
+    ap.add_argument("--count-stage", choices=COUNT_STAGES, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
+    if a.instructions_frames < 1:
+        ap.error("--instructions-frames must be >= 1")
     cv2.setNumThreads(1)
     doc = None
     if a.frames is not None:
@@ -141,13 +213,19 @@ def main(argv: list[str] | None = None) -> int:
     cam = CameraModel.from_file(cal) if cal else CameraModel.from_hfov(640, 480, 60.0)
     det = RedSphereDetector(cam)
     if doc is not None:
-        imgs = [cv2.imread(str(a.frames / fr["image"]), cv2.IMREAD_COLOR) for fr in doc["frames"]]
+        # a counting run reads only the frames it counts: a smaller set-up, less noise
+        listed = doc["frames"][: a.instructions_frames] if a.count_stage else doc["frames"]
+        imgs = [cv2.imread(str(a.frames / fr["image"]), cv2.IMREAD_COLOR) for fr in listed]
         what = f"{len(imgs)} frames from {a.frames}"
     else:
-        imgs = synthetic_frames(np.random.default_rng(a.seed), a.n, cam.width_px, cam.height_px)
+        n = min(a.n, a.instructions_frames) if a.count_stage else a.n
+        imgs = synthetic_frames(np.random.default_rng(a.seed), n, cam.width_px, cam.height_px)
         what = f"{len(imgs)} synthetic frames (1-5 disks, noise 2 DN)"
     q = [cv2.IMWRITE_JPEG_QUALITY, a.jpeg_quality]
     bufs = [cv2.imencode(".jpg", im, q)[1].tobytes() for im in imgs]
+    if a.count_stage is not None:  # one run under callgrind (count_instructions)
+        _count_child(bufs, det, a.count_stage, a.instructions_frames)
+        return 0
     t_dec, t_det, n_det, c_dec, c_det, t_cv = [], [], [], [], [], []
     for k, b in enumerate([bufs[0], *bufs]):
         # baseline in the same run, on the same frame: OpenCV's own decoder
@@ -184,6 +262,22 @@ def main(argv: list[str] | None = None) -> int:
         f"  decode+detect   median {ms(tot):6.3f} ms wall  {ms(ctot):6.3f} ms cpu"
         "   (target <= 1.5 ms)"
     )
+    if a.instructions:
+        child = [] if a.frames is None else ["--frames", str(a.frames)]
+        child += ["--n", str(a.n), "--seed", str(a.seed), "--jpeg-quality", str(a.jpeg_quality)]
+        if a.calibration is not None:
+            child += ["--calibration", str(a.calibration)]
+        k = min(a.instructions_frames, len(bufs))
+        ins = count_instructions(child, k)
+        if ins is None:
+            print("  instructions: valgrind is not installed")
+        else:
+            print(
+                f"  instructions per frame (callgrind, first {k} frames): decode"
+                f" {ins['decode'] / 1e6:.2f} M (cv2.imdecode {ins['imdecode'] / 1e6:.2f} M,"
+                f" {ins['imdecode'] / ins['decode']:.2f}x), detect {ins['detect'] / 1e6:.2f} M,"
+                f" decode+detect {(ins['decode'] + ins['detect']) / 1e6:.2f} M"
+            )
     if doc is None:
         return 0
     for label, q in (("lossless frames", None), (f"after JPEG q{a.jpeg_quality}", a.jpeg_quality)):
