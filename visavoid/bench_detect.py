@@ -145,7 +145,6 @@ COUNT_STAGES = ("imdecode", "decode", "detect")
 def _count_child(bufs: list[bytes], det: RedSphereDetector, stage: str, k: int) -> None:
     """The work one callgrind run counts: ``stage`` on the first k JPEG frames, inside
     ``itertools.starmap`` (whose C function is the only one collected)."""
-    det.detect(decode_image(bufs[0], Encoding.JPEG))  # lazy set-up: not counted
     if stage == "imdecode":
         work = lambda b: cv2.imdecode(np.frombuffer(b, np.uint8), cv2.IMREAD_COLOR)  # noqa: E731
         args = [(b,) for b in bufs[:k]]
@@ -155,6 +154,8 @@ def _count_child(bufs: list[bytes], det: RedSphereDetector, stage: str, k: int) 
     else:
         work = det.detect
         args = [(decode_image(b, Encoding.JPEG),) for b in bufs[:k]]
+    for a in args:  # a first pass fills lazy tables and caches: they are not per frame
+        work(*a)
     collections.deque(itertools.starmap(work, args), maxlen=0)
 
 
