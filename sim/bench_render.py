@@ -13,7 +13,10 @@ hand-over). Layouts: camera at the origin with random roll/pitch/yaw (so frames 
 ground or both behind the spheres), each sphere on the ray through a random pixel at a
 log-uniform range, spheres separated in angle so that none touch; ``--ranges near`` puts the
 20 ft spheres at 21-1,000 ft (below ~55 ft a sphere is always cut by the frame), ``far``
-makes them 3-14 px across.
+makes them 3-14 px across. ``flight`` and ``flown`` are the paper scenario's own frames (its
+camera, noise and spheres): along the straight start line, which runs through both spheres,
+or along a flown trajectory (``--truth`` the truth.csv of a ``visavoid-sim fly paper`` run),
+which passes them at the avoidance distance.
 """
 
 from __future__ import annotations
@@ -31,7 +34,7 @@ import numpy as np
 from sim.render import Calibration, Renderer, Sphere, undistort_pixels
 from sim.render_cli import sphere_json
 from sim.scenario import DATA_DIR, FT_TO_M
-from sim.vehicle import euler_to_quat, quat_to_R
+from sim.vehicle import VehicleTruth, euler_to_quat, quat_to_R
 
 DEFAULT_CAL = DATA_DIR / "cameras" / "default_640x480.yaml"
 RED_BGR = (30, 30, 220)
@@ -97,6 +100,32 @@ def random_layout(
     return R_LC.T, spheres
 
 
+def flown_poses(truth_csv: Path, n: int) -> list[VehicleTruth]:
+    """n vehicle poses evenly spread in time over a flight's truth.csv (F_L NED, SI; the
+    recorded rows, not interpolated)."""
+    from sim.metrics import read_csv
+
+    t = read_csv(truth_csv)
+    if len(t.get("t_s", ())) < 2:
+        raise ValueError("no flight recorded in it")
+    idx = np.linspace(0, len(t["t_s"]) - 1, n).round().astype(int)
+    cols = lambda *names: np.column_stack([t[c] for c in names])  # noqa: E731
+    pos = cols("pos_n_m", "pos_e_m", "pos_d_m")
+    vel = cols("vel_n_m_s", "vel_e_m_s", "vel_d_m_s")
+    eul = cols("roll_rad", "pitch_rad", "yaw_rad")
+    return [
+        VehicleTruth(
+            time_s=float(t["t_s"][i]),
+            position_ned_m=pos[i].copy(),
+            velocity_ned_m_s=vel[i].copy(),
+            accel_ned_m_s2=np.zeros(3),
+            q_LB=euler_to_quat(*(float(x) for x in eul[i])),
+            rates_frd_rad_s=np.zeros(3),
+        )
+        for i in idx
+    ]
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point; prints the figures; returns the exit code."""
     ap = argparse.ArgumentParser(
@@ -110,14 +139,30 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--jpeg-quality", type=int, default=90)
     ap.add_argument(
         "--ranges",
-        choices=("paper", "near", "far", "flight"),
+        choices=("paper", "near", "far", "flight", "flown"),
         default="paper",
         help="paper: 20 ft spheres at 100-1,000 ft; near: 21-1,000 ft; far: 3-14 px across; "
-        "flight: the paper scenario's own frames along its straight start line, 0-25 s",
+        "flight: the paper scenario's own frames along its straight start line, 0-25 s "
+        "(through both spheres: the hardest frames); flown: its frames along a flown "
+        "trajectory (--truth)",
+    )
+    ap.add_argument(
+        "--truth",
+        type=Path,
+        metavar="CSV",
+        help="with --ranges flown: truth.csv of a `visavoid-sim fly paper` run",
     )
     ap.add_argument("--distractors", type=int, default=0, help="non-red spheres per frame")
     ap.add_argument("--write-set", type=Path, default=None, metavar="DIR")
     a = ap.parse_args(argv)
+    if (a.ranges == "flown") != (a.truth is not None):
+        ap.error("--truth CSV goes with --ranges flown, and --ranges flown needs it")
+    flown: list[VehicleTruth] = []
+    if a.truth is not None:
+        try:
+            flown = flown_poses(a.truth, a.frames + 1)
+        except (OSError, KeyError, ValueError) as e:
+            ap.error(f"--truth {a.truth}: {e}")
     cv2.setNumThreads(1)
     rng = np.random.default_rng(a.seed)
     cal = Calibration.from_file(a.calibration)
@@ -133,7 +178,7 @@ def main(argv: list[str] | None = None) -> int:
     c_render: list[float] = []
     c_encode: list[float] = []
     flight = None
-    if a.ranges == "flight":
+    if a.ranges in ("flight", "flown"):
         from sim.camera_sim import SimCamera
         from sim.render_cli import straight_line_truth
         from sim.scenario import load_scenario
@@ -145,7 +190,7 @@ def main(argv: list[str] | None = None) -> int:
     for i in range(a.frames + 1):
         if flight is not None:
             sc, cam = flight
-            tr = straight_line_truth(sc, 25.0 * i / a.frames)
+            tr = flown[i] if flown else straight_line_truth(sc, 25.0 * i / a.frames)
             R_CL, spheres, p_cam = cam.R_CL(tr), cam.spheres, tr.position_ned_m
         else:
             R_CL, spheres = random_layout(
@@ -171,7 +216,7 @@ def main(argv: list[str] | None = None) -> int:
     ms = lambda xs: 1e3 * float(np.median(xs))  # noqa: E731
     tot = [x + y for x, y in zip(t_render, t_encode, strict=True)]
     ctot = [x + y for x, y in zip(c_render, c_encode, strict=True)]
-    what = "paper scenario, 2 spheres" if flight else f"1-5 spheres ({a.ranges})"
+    what = f"paper scenario, 2 spheres ({a.ranges})" if flight else f"1-5 spheres ({a.ranges})"
     print(
         f"visavoid-sim bench render: {a.frames} frames {cal.width_px}x{cal.height_px}, "
         f"{what}, noise {r.noise_px} DN, blur {r.blur_px} px, one core "

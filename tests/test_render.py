@@ -353,3 +353,30 @@ def test_render_cli_writes_frames_and_truth(tmp_path):
         assert img[v, u, 2] > 2 * img[v, u, 0]  # red at the truth centre
     assert main(["no-such-scenario", "--at", "1", "--out", str(out)]) == 2
     assert main(["paper", "--at", "-1", "--out", str(out)]) == 2
+
+
+def test_flown_poses_follow_the_recorded_truth(tmp_path):
+    """``bench render --ranges flown`` poses the camera at recorded truth rows, spread evenly
+    in time; attitude comes back as the quaternion of the logged Euler angles."""
+    from sim.bench_render import flown_poses
+    from sim.vehicle import euler_to_quat
+
+    rows = [
+        "t_s,pos_n_m,pos_e_m,pos_d_m,vel_n_m_s,vel_e_m_s,vel_d_m_s,roll_rad,pitch_rad,yaw_rad,mode"
+    ]
+    for k in range(121):  # 1 s at 120 Hz, turning and climbing
+        t = k / 120
+        rows.append(
+            f"{t},{15 * t},{2 * t * t},{-30 - t},15,{4 * t},-1,0.1,{-0.05 * t},{0.3 * t},OFFBOARD"
+        )
+    path = tmp_path / "truth.csv"
+    path.write_text("\n".join(rows) + "\n")
+    poses = flown_poses(path, 5)
+    assert [p.time_s for p in poses] == pytest.approx([0, 0.25, 0.5, 0.75, 1.0], abs=1e-12)
+    last = poses[-1]
+    assert np.allclose(last.position_ned_m, [15, 2, -31]), last.position_ned_m
+    assert np.allclose(last.velocity_ned_m_s, [15, 4, -1]), last.velocity_ned_m_s
+    assert np.allclose(last.q_LB, euler_to_quat(0.1, -0.05, 0.3)), last.q_LB
+    (tmp_path / "empty.csv").write_text(rows[0] + "\n")
+    with pytest.raises(ValueError, match="no flight"):
+        flown_poses(tmp_path / "empty.csv", 5)
