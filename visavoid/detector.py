@@ -219,6 +219,8 @@ class RedSphereDetector:
         self._rays: np.ndarray | None = None  # (H, W, 3) unit rays, F_C
         self._omega: np.ndarray | None = None  # (H, W) solid angle per pixel, sr
         self._fpx = 1.0
+        self._mask_buf: np.ndarray | None = None  # (H, W) uint8, see _mask_boxes
+        self._mask_boxes_prev: list = []
         if camera is not None:
             self._prepare(camera)
 
@@ -243,7 +245,7 @@ class RedSphereDetector:
 
     def mask(self, image_bgr: np.ndarray) -> np.ndarray:
         """(H, W) uint8 0/255 red mask (morphology is applied per blob, in :meth:`detect`)."""
-        return self._mask_boxes(image_bgr)[0]
+        return self._mask_boxes(image_bgr)[0].copy()
 
     def _mask_boxes(self, image_bgr: np.ndarray):
         """(mask, candidate boxes [(x0, y0, x1, y1)]): see :meth:`mask`.
@@ -296,7 +298,15 @@ class RedSphereDetector:
                         break
                 if merged:
                     break
-        out = np.zeros((H, W), np.uint8)
+        # one mask buffer for the detector's life: only the last frame's boxes are cleared
+        # (not the whole 300 KB each frame); outside the boxes it stays zero
+        out = self._mask_buf
+        if out is None or out.shape != (H, W):
+            out = self._mask_buf = np.zeros((H, W), np.uint8)
+        else:
+            for x0, y0, x1, y1 in self._mask_boxes_prev:
+                out[y0:y1, x0:x1] = 0
+        self._mask_boxes_prev = boxes
         lo, hi = (120 - c.hue_lo, c.sat_min, c.val_min), (300 - c.hue_hi, 255, 255)
         for x0, y0, x1, y1 in boxes:
             roi = image_bgr[y0:y1, x0:x1]
