@@ -201,6 +201,37 @@ def test_videocapture_reads_a_written_video(tmp_path):
     assert abs(frames[0].time_usec - 1_000_000) <= 1000  # media time 0 + offset
 
 
+def test_videocapture_plays_a_file_back_as_a_live_camera(tmp_path):
+    """playback=True: frames are released at their media spacing in wall time and stamped
+    by the given clock on release (the vehicle clock, in the companion)."""
+    path = str(tmp_path / "clip.avi")
+    fps = 20.0
+    vw = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"MJPG"), fps, (160, 120))
+    for s in range(5):
+        vw.write(_image(s))
+    vw.release()
+    offset_us = 7_000_000_000  # a vehicle clock far from our monotonic one
+
+    def clock() -> int:
+        return time.monotonic_ns() // 1000 + offset_us
+
+    with VideoCaptureSource(path, clock_usec=clock, playback=True) as src:
+        first = src.read(1.0)
+        assert first is not None
+        assert src.read(0.0) is None, "the second frame was released before it was due"
+        frames, walls = [first], [time.monotonic()]
+        while (f := src.read(1.0)) is not None:
+            frames.append(f)
+            walls.append(time.monotonic())
+        assert src.ended
+    assert [f.seq for f in frames] == list(range(5))
+    gaps = np.diff(walls)
+    assert gaps.min() > 0.8 / fps, f"frames released faster than {fps} fps: {gaps}"
+    stamps = np.array([f.time_usec for f in frames], dtype=float)
+    now = clock()
+    assert np.all(np.abs(stamps - (now - 1e6 * (walls[-1] - np.array(walls)))) < 20_000)
+
+
 def test_videocapture_bad_source_raises(tmp_path):
     with pytest.raises(OSError, match="cannot open"):
         VideoCaptureSource(str(tmp_path / "missing.avi"))

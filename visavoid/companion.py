@@ -332,8 +332,9 @@ class StreamAdapter:
 
 def open_source(spec: str, clock_usec=None):
     """--camera SPEC -> a visavoid.frames source. ``sim:HOST:PORT`` is the simulator's
-    stream; an integer is a device index; anything else a file or URL for VideoCapture.
-    clock_usec: for live VideoCapture sources, the vehicle-clock estimate in us."""
+    stream; an integer is a device index; anything else a file or URL for VideoCapture
+    (a file is played back in real time, as a stand-in camera). clock_usec: for
+    VideoCapture sources, the vehicle-clock estimate in us."""
     from visavoid import frames
 
     if spec.startswith("sim:"):
@@ -347,7 +348,10 @@ def open_source(spec: str, clock_usec=None):
         )
     if "://" not in spec and not Path(spec).is_file():
         raise ValueError(f"camera source not found: {spec}")
-    return frames.VideoCaptureSource(spec, **({"clock_usec": clock_usec} if clock_usec else {}))
+    # a file plays back as a live camera would: in real time, stamped on arrival
+    return frames.VideoCaptureSource(
+        spec, playback=True, **({"clock_usec": clock_usec} if clock_usec else {})
+    )
 
 
 class Companion:

@@ -174,9 +174,13 @@ def _monotonic_usec() -> int:
 class VideoCaptureSource:
     """Frames from ``cv2.VideoCapture(source)``: an int device index, a file path or a URL.
 
-    Files are timestamped by their media position; live sources by ``clock_usec()`` at grab
-    time. A live source that delivers nothing is retried until ``timeout_s`` passes; a file
-    that has ended returns None (and :attr:`ended` becomes True).
+    Files are timestamped by their media position (plus ``time_offset_usec``) and read as
+    fast as asked, for offline work; with ``playback=True`` a file stands in for a live
+    camera instead: each frame is released at its media position after the first one (in
+    wall time) and stamped on the ``clock_usec()`` clock at that moment, even if read later. Live
+    sources are stamped by ``clock_usec()`` at grab time. A live source that delivers
+    nothing is retried until ``timeout_s`` passes; a file that has ended returns None (and
+    :attr:`ended` becomes True).
     """
 
     def __init__(
@@ -184,6 +188,7 @@ class VideoCaptureSource:
         source: int | str,
         clock_usec: Callable[[], int] = _monotonic_usec,
         time_offset_usec: int = 0,
+        playback: bool = False,
     ) -> None:
         self.source = source
         self.cap = cv2.VideoCapture(source)
@@ -191,38 +196,82 @@ class VideoCaptureSource:
             self.cap.release()
             raise OSError(f"VideoCapture: cannot open {source!r}")
         self.is_file = isinstance(source, str) and "://" not in source
+        self.playback = bool(playback) and self.is_file
         self.clock_usec = clock_usec
         self.time_offset_usec = int(time_offset_usec)
         self.ended = False
         self._n = 0
+        # playback: the grabbed frame not yet due (image, media time us), and the wall
+        # time (s, monotonic) and media time (us) of the first frame
+        self._held: tuple[np.ndarray, int] | None = None
+        self._t0: tuple[float, int] | None = None
 
     def read(self, timeout_s: float) -> Frame | None:
-        """Next frame or None (end of file, or nothing from a live source within timeout_s).
+        """Next frame or None (end of file, or nothing from a live source within timeout_s;
+        in playback, no frame due within timeout_s).
 
         Note: OpenCV's own read may block for a device's frame period; the timeout bounds
         the retries, not a single OpenCV call."""
         if self.ended:
             return None
         deadline = time.monotonic() + max(0.0, float(timeout_s))
+        if self.playback:
+            return self._read_playback(deadline)
         while True:
-            ok = self.cap.grab()
-            if ok:
-                t = self.clock_usec()
-                ok, img = self.cap.retrieve()
-                if ok and img is not None:
-                    if self.is_file:
-                        t = round(self.cap.get(cv2.CAP_PROP_POS_MSEC) * 1000.0)
-                    if img.ndim == 2:
-                        img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
-                    f = Frame(img, int(t) + self.time_offset_usec, self._n, str(self.source))
-                    self._n += 1
-                    return f
+            got = self._grab()
+            if got is not None:
+                img, t = got
+                if self.is_file:
+                    t = self._media_usec()
+                return self._frame(img, t + self.time_offset_usec)
             if self.is_file:
                 self.ended = True
                 return None
             if time.monotonic() >= deadline:
                 return None
             time.sleep(0.002)
+
+    def _grab(self) -> tuple[np.ndarray, int] | None:
+        """(BGR image, clock_usec() at grab) of the next frame, or None."""
+        if not self.cap.grab():
+            return None
+        t = self.clock_usec()
+        ok, img = self.cap.retrieve()
+        if not ok or img is None:
+            return None
+        if img.ndim == 2:
+            img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+        return img, t
+
+    def _media_usec(self) -> int:
+        return round(self.cap.get(cv2.CAP_PROP_POS_MSEC) * 1000.0)
+
+    def _frame(self, img: np.ndarray, t_usec: int) -> Frame:
+        f = Frame(img, int(t_usec), self._n, str(self.source))
+        self._n += 1
+        return f
+
+    def _read_playback(self, deadline: float) -> Frame | None:
+        if self._held is None:
+            got = self._grab()
+            if got is None:
+                self.ended = True
+                return None
+            self._held = (got[0], self._media_usec())
+        img, media_us = self._held
+        now = time.monotonic()
+        if self._t0 is None:
+            self._t0 = (now, media_us)
+        due = self._t0[0] + (media_us - self._t0[1]) / 1e6
+        if due > deadline:
+            return None
+        if due > now:
+            time.sleep(due - now)
+        self._held = None
+        # stamped when it was due (its capture time, had the file been a camera), not when
+        # the caller came for it
+        late_us = round((time.monotonic() - due) * 1e6)
+        return self._frame(img, self.clock_usec() - late_us + self.time_offset_usec)
 
     def close(self) -> None:
         """Release the capture."""

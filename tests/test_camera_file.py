@@ -1,0 +1,118 @@
+"""The companion on a video file as its camera, against the simulator in real time: the
+real-camera path (VideoCapture, playback on the vehicle clock, detection, OFFBOARD) end to
+end, over real UDP. The video is the paper scenario's camera along its start line."""
+
+from __future__ import annotations
+
+import csv
+import math
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from sim.camera_sim import SimCamera
+from sim.fly import free_udp_port
+from sim.render_cli import straight_line_truth
+from sim.scenario import load_scenario
+
+ROOT = Path(__file__).resolve().parents[1]
+FPS = 30.0
+VIDEO_S = 6.0
+
+
+def _rows(path: Path) -> list[dict]:
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def _write_video(path: Path) -> list[list[tuple[float, float]]]:
+    """The paper camera along the start line at FPS, as MJPG; per frame the true pixel
+    centres of the obstacles in view."""
+    sc = load_scenario("paper")
+    cam = SimCamera(sc, np.random.default_rng(5))
+    w, h = cam.calibration.width_px, cam.calibration.height_px
+    vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), FPS, (w, h))
+    assert vw.isOpened()
+    truth = []
+    for k in range(int(VIDEO_S * FPS)):
+        fr = cam.render(straight_line_truth(sc, k / FPS))
+        vw.write(fr.image_bgr)
+        truth.append([(t.u_px, t.v_px) for t in fr.truth if t.kind == "obstacle" and t.drawn])
+    vw.release()
+    return truth
+
+
+def test_companion_flies_on_a_video_file_as_its_camera(tmp_path):
+    video = tmp_path / "paper_start.avi"
+    truth = _write_video(video)
+    p_sim, p_comp = free_udp_port(), free_udp_port()
+    log = tmp_path / "log"
+    serve_cmd = [
+        sys.executable, "-m", "sim.cli", "serve", "paper", "--realtime",
+        "--offboard-port", str(p_sim), "--offboard-to", f"127.0.0.1:{p_comp}",
+        "--no-gcs", "--no-camera", "--duration-s", "60",
+    ]  # fmt: skip
+    comp_cmd = [
+        sys.executable, "-m", "visavoid.cli", "run",
+        "--mavlink", f"udpin:127.0.0.1:{p_comp}",
+        "--camera", str(video),
+        "--mission", str(ROOT / "sim/scenarios/missions/paper.toml"),
+        "--log", str(log),
+    ]  # fmt: skip
+    pipe = {"stdout": subprocess.PIPE, "stderr": subprocess.STDOUT, "text": True, "cwd": ROOT}
+    serve = subprocess.Popen(serve_cmd, **pipe)
+    comp = None
+    try:
+        assert "visavoid-sim serve:" in serve.stdout.readline()
+        # the vehicle clock runs a few seconds ahead of the file's media clock, so that
+        # frames stamped by media position would miss the own-ship history
+        time.sleep(4.0)
+        comp = subprocess.Popen(comp_cmd, **pipe)
+        deadline = time.monotonic() + 60
+        # the file plays once; the companion then has no frames and stops commanding
+        while time.monotonic() < deadline and comp.poll() is None:
+            frames = log / "frames.csv"
+            if frames.exists() and len(_rows(frames)) >= 0.6 * len(truth):
+                time.sleep(1.5)  # the rest of the file
+                break
+            time.sleep(0.2)
+    finally:
+        for p in (comp, serve):
+            if p is not None and p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        for p in (comp, serve):
+            if p is not None:
+                try:
+                    p.communicate(timeout=15)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+    rows = _rows(log / "frames.csv")
+    assert len(rows) >= 0.6 * len(truth), f"{len(rows)} of {len(truth)} video frames processed"
+    # played back as a live camera: every frame in turn, stamped on the vehicle clock at
+    # its arrival, 1/FPS apart
+    seqs = [int(r["seq"]) for r in rows]
+    assert seqs == list(range(seqs[0], seqs[0] + len(seqs))), "frames skipped or reordered"
+    t = np.array([float(r["t_s"]) for r in rows])
+    assert abs(float(np.median(np.diff(t))) - 1.0 / FPS) < 0.005, np.diff(t)[:10]
+    wall = np.array([float(r["received_s"]) for r in rows])
+    pace = (wall[-1] - wall[0]) / (len(wall) - 1)
+    assert abs(pace - 1.0 / FPS) < 0.003, f"read every {pace * 1e3:.1f} ms, not at the file's rate"
+    # on the vehicle clock, the own-ship state is known at each frame's stamp
+    pos = np.array([float(r["pos_n_m"]) for r in rows])
+    assert np.isfinite(pos).mean() > 0.9, f"own-ship unknown at {np.isnan(pos).sum()} frames"
+    # each measurement is on a true sphere centre of its video frame
+    meas = _rows(log / "measurements.csv")
+    assert len(meas) >= 0.6 * len(rows), f"{len(meas)} measurements in {len(rows)} frames"
+    errs = []
+    for m in meas:
+        u, v = float(m["u_px"]), float(m["v_px"])
+        errs.append(min(math.hypot(u - tu, v - tv) for tu, tv in truth[int(m["seq"])]))
+    assert max(errs) < 2.0, f"detections off the true centres by up to {max(errs):.2f} px"
+    # and it flew: the vehicle was switched to OFFBOARD on this camera
+    events = (log / "events.csv").read_text()
+    assert "OFFBOARD" in events, events
