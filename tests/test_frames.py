@@ -232,6 +232,28 @@ def test_videocapture_plays_a_file_back_as_a_live_camera(tmp_path):
     assert np.all(np.abs(stamps - (now - 1e6 * (walls[-1] - np.array(walls)))) < 20_000)
 
 
+def test_camera_latency_is_taken_off_video_stamps(tmp_path):
+    """The mission's camera_latency_s: the companion's VideoCapture sources (live or
+    playback) stamp each frame that much earlier; the sim stream is left as it is."""
+    from visavoid.companion import open_source
+
+    path = str(tmp_path / "clip.avi")
+    vw = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"MJPG"), 20.0, (160, 120))
+    for s in range(2):
+        vw.write(_image(s))
+    vw.release()
+
+    def clock() -> int:
+        return 5_000_000  # a stopped vehicle clock: the stamp is clock - latency
+
+    with open_source(path, clock, latency_s=0.08) as src:
+        f = src.read(1.0)
+    # (playback also takes off the microseconds between the frame falling due and its read)
+    assert f is not None and abs(f.time_usec - (5_000_000 - 80_000)) < 1000, f.time_usec
+    with open_source("sim:127.0.0.1:0", clock, latency_s=0.08) as sim:
+        assert isinstance(sim, SimStreamSource)
+
+
 def test_videocapture_bad_source_raises(tmp_path):
     with pytest.raises(OSError, match="cannot open"):
         VideoCaptureSource(str(tmp_path / "missing.avi"))

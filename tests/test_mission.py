@@ -48,6 +48,7 @@ def test_minimal_mission_defaults(tmp_path):
     assert m.avoidance.assignment == "one_to_one"
     assert m.avoidance.ztest_threshold == 3.0
     assert m.arm is False and m.hold_at_end is True
+    assert m.camera_latency_s == 0.0
 
 
 @pytest.mark.parametrize(
@@ -62,6 +63,14 @@ def test_minimal_mission_defaults(tmp_path):
         (("r0_m = [100.0]", "r0_m = [0.0]"), "avoidance.r0"),
         (("sigma_r_m = 10.0", 'sigma_r_m = 10.0\nassignment = "nearest"'), "assignment"),
         (("[avoidance]", "[avoidance]\nd_mm = 3"), "avoidance.d_mm"),
+        (
+            ("cruise_speed_m_s = 10.0", "cruise_speed_m_s = 10.0\ncamera_latency_s = -0.1"),
+            "camera_latency_s",
+        ),
+        (
+            ("cruise_speed_m_s = 10.0", "cruise_speed_m_s = 10.0\ncamera_latency_s = 2.0"),
+            "camera_latency_s",
+        ),
     ],
 )
 def test_bad_keys_are_named(tmp_path, edit, names):

@@ -330,11 +330,12 @@ class StreamAdapter:
         self.src.close()
 
 
-def open_source(spec: str, clock_usec=None):
+def open_source(spec: str, clock_usec=None, latency_s: float = 0.0):
     """--camera SPEC -> a visavoid.frames source. ``sim:HOST:PORT`` is the simulator's
     stream; an integer is a device index; anything else a file or URL for VideoCapture
     (a file is played back in real time, as a stand-in camera). clock_usec: for
-    VideoCapture sources, the vehicle-clock estimate in us."""
+    VideoCapture sources, the vehicle-clock estimate in us; latency_s: their exposure to
+    delivery time, taken off their stamps (the sim stream carries capture times)."""
     from visavoid import frames
 
     if spec.startswith("sim:"):
@@ -342,16 +343,15 @@ def open_source(spec: str, clock_usec=None):
         if not host or not port.isdigit():
             raise ValueError(f"expected sim:HOST:PORT, got {spec!r}")
         return frames.SimStreamSource((host, int(port)))
+    kw: dict = {"time_offset_usec": -round(latency_s * 1e6)}
+    if clock_usec:
+        kw["clock_usec"] = clock_usec
     if spec.isdigit():
-        return frames.VideoCaptureSource(
-            int(spec), **({"clock_usec": clock_usec} if clock_usec else {})
-        )
+        return frames.VideoCaptureSource(int(spec), **kw)
     if "://" not in spec and not Path(spec).is_file():
         raise ValueError(f"camera source not found: {spec}")
     # a file plays back as a live camera would: in real time, stamped on arrival
-    return frames.VideoCaptureSource(
-        spec, playback=True, **({"clock_usec": clock_usec} if clock_usec else {})
-    )
+    return frames.VideoCaptureSource(spec, playback=True, **kw)
 
 
 class Companion:
@@ -1074,7 +1074,9 @@ def main(argv: list[str] | None = None) -> int:
         return int(ts.remote_ns(now_ns)) // 1000
 
     try:
-        source = StreamAdapter(open_source(args.camera, vehicle_clock_usec))
+        source = StreamAdapter(
+            open_source(args.camera, vehicle_clock_usec, mission.camera_latency_s)
+        )
     except (ValueError, OSError) as e:
         print(f"visavoid run: --camera: {e}", file=sys.stderr)
         return EXIT_USAGE

@@ -10,6 +10,7 @@ Schema (see ``sim/scenarios/missions/paper.toml`` for the paper's mission)::
     name = "paper"
     calibration = "../../data/cameras/default_640x480.yaml"  # relative to this file
     camera_mount_rpy_deg = [0, 0, 0]  # F_C relative to body FRD (roll, pitch, yaw)
+    camera_latency_s = 0.0            # exposure -> frame delivered, for a real camera
     arm = false                       # arm the vehicle if it is disarmed
     cruise_speed_ft_s = 50.0          # along north on avoiding legs (a_x = 0)
     hold_at_end = true                # hand back to the autopilot's Hold at the end
@@ -42,6 +43,11 @@ there the next leg begins. A transit leg last in the list ends the mission there
     sigma_process_m = 0.03            # process noise sigma_X, m per sqrt(s)
     accel_limit_m_s2 = 4.0            # guidance command bound
     assignment = "one_to_one"         # or "greedy" (the paper's rule 14)
+
+``camera_latency_s`` is how long a real camera's frame takes from exposure to reaching
+the companion (USB cameras: tens of ms); a VideoCapture frame is stamped that much before
+it arrived, so the own-ship pose is taken at the exposure. The simulator's stream carries
+its capture times and ignores it.
 
 An avoiding leg is flown at the cruise speed along +north (the paper's a_x = 0
 geometry), so its waypoint must lie north of where the leg starts.
@@ -116,6 +122,8 @@ class Mission:
     transit_speed_m_s: float = 5.0
     transit_climb_rate_m_s: float = 2.5
     transit_descent_rate_m_s: float = 1.0
+    #: real camera, exposure -> frame delivered (s): subtracted from VideoCapture stamps
+    camera_latency_s: float = 0.0
 
 
 class _T:
@@ -234,6 +242,9 @@ def load_mission(path: str | Path) -> Mission:
     if not cal.is_file():
         raise top.err("calibration", f"file not found: {cal}")
     mount = top.numbers("camera_mount_rpy_deg", 3, [0.0, 0.0, 0.0])
+    latency = top.number("camera_latency_s", 0.0)
+    if latency >= 1.0:
+        raise top.err("camera_latency_s", f"must be < 1 s, got {latency!r}")
 
     wps_raw = top.raw("waypoints")
     if not isinstance(wps_raw, list) or not wps_raw:
@@ -287,6 +298,7 @@ def load_mission(path: str | Path) -> Mission:
         transit_descent_rate_m_s=top.quantity(
             "transit_descent_rate", SPEED_UNITS, 1.0, positive=True
         ),
+        camera_latency_s=latency,
     )
     top.finish()
     return m
