@@ -850,6 +850,11 @@ class Companion:
         datagrams interleave (lockstep determinism)."""
         deadline = time.perf_counter() + OWNSHIP_WAIT_S
         while True:
+            # usually already in (drained when the frame woke us): then the telemetry the
+            # vehicle sent during the decode waits until after the setpoint, off the
+            # latency path (it is stamped after the frame: the strict view ignores it)
+            if self.history.latest_position_time_s >= t_s - STRICT_GUARD_S:
+                return
             self.handle_messages(self.link.poll())
             if self.history.latest_position_time_s >= t_s - STRICT_GUARD_S:
                 return
