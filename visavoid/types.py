@@ -32,6 +32,9 @@ def as_vec3(value: object, name: str) -> np.ndarray:
     return arr
 
 
+_EYE3 = np.eye(3)
+
+
 def as_rotation(value: object, name: str, tol: float = 1e-6) -> np.ndarray:
     """Return ``value`` as a finite proper rotation (3,3) array, or raise :class:`InputError`."""
     try:
@@ -42,9 +45,13 @@ def as_rotation(value: object, name: str, tol: float = 1e-6) -> np.ndarray:
         raise InputError(f"{name}: expected shape (3, 3), got {arr.shape}")
     if not np.isfinite(arr).all():
         raise InputError(f"{name}: non-finite entries")
-    err = float(np.abs(arr @ arr.T - np.eye(3)).max())
-    if err > tol or np.linalg.det(arr) < 0.0:
-        raise InputError(f"{name}: not a proper rotation matrix (|R Rᵀ - I| = {err:.2e})")
+    err = float(np.abs(arr @ arr.T - _EYE3).max())
+    (a, b, c), (d, e, f), (g, h, i) = arr.tolist()
+    det = a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)  # np.linalg.det: 5x
+    if err > tol or det < 0.0:
+        raise InputError(
+            f"{name}: not a proper rotation matrix (|R Rᵀ - I| = {err:.2e}, det = {det:.3g})"
+        )
     return arr
 
 
