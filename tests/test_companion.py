@@ -98,19 +98,26 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def test_sigterm_stops_cleanly_and_closes_the_log(tmp_path):
+def _companion_alone(log: Path) -> subprocess.Popen:
+    """`visavoid run` with no vehicle and no camera on its ports, once it has started
+    (its log begun)."""
     cmd = [
         sys.executable, "-m", "visavoid.cli", "run",
         "--mavlink", f"udpin:127.0.0.1:{_free_port()}",
         "--camera", f"sim:127.0.0.1:{_free_port()}",
         "--mission", str(ROOT / "sim/scenarios/missions/paper.toml"),
-        "--log", str(tmp_path / "log"),
+        "--log", str(log),
     ]  # fmt: skip
     p = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 20
-    while not (tmp_path / "log" / "events.csv").exists() and time.monotonic() < deadline:
+    while not (log / "events.csv").exists() and time.monotonic() < deadline:
         time.sleep(0.05)
-    time.sleep(0.3)
+    time.sleep(0.3)  # past start-up
+    return p
+
+
+def test_sigterm_stops_cleanly_and_closes_the_log(tmp_path):
+    p = _companion_alone(tmp_path / "log")
     p.send_signal(signal.SIGTERM)
     out, err = p.communicate(timeout=10)
     assert p.returncode == 0, err
@@ -129,19 +136,8 @@ def _cpu_s(pid: int) -> float:
 def test_waiting_for_a_vehicle_sleeps_instead_of_spinning(tmp_path):
     # no vehicle on the link and no frames: the loop must block in select between its
     # 1 Hz timers, not poll with a zero timeout (it once burned a whole core here)
-    cmd = [
-        sys.executable, "-m", "visavoid.cli", "run",
-        "--mavlink", f"udpin:127.0.0.1:{_free_port()}",
-        "--camera", f"sim:127.0.0.1:{_free_port()}",
-        "--mission", str(ROOT / "sim/scenarios/missions/paper.toml"),
-        "--log", str(tmp_path / "log"),
-    ]  # fmt: skip
-    p = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    p = _companion_alone(tmp_path / "log")
     try:
-        deadline = time.monotonic() + 20
-        while not (tmp_path / "log" / "events.csv").exists() and time.monotonic() < deadline:
-            time.sleep(0.05)
-        time.sleep(0.3)  # past start-up
         c0, t0 = _cpu_s(p.pid), time.monotonic()
         time.sleep(1.5)
         used, wall = _cpu_s(p.pid) - c0, time.monotonic() - t0
