@@ -350,7 +350,7 @@ def open_source(spec: str, clock_usec=None, latency_s: float = 0.0):
         return frames.VideoCaptureSource(int(spec), **kw)
     if "://" not in spec and not Path(spec).is_file():
         raise ValueError(f"camera source not found: {spec}")
-    # a file plays back as a live camera would: in real time, stamped on arrival
+    # a file plays back as a live camera would: in real time, each frame stamped when due
     return frames.VideoCaptureSource(spec, playback=True, **kw)
 
 

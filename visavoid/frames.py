@@ -177,10 +177,11 @@ class VideoCaptureSource:
     Files are timestamped by their media position (plus ``time_offset_usec``) and read as
     fast as asked, for offline work; with ``playback=True`` a file stands in for a live
     camera instead: each frame is released at its media position after the first one (in
-    wall time) and stamped on the ``clock_usec()`` clock at that moment, even if read later. Live
-    sources are stamped by ``clock_usec()`` at grab time. A live source that delivers
-    nothing is retried until ``timeout_s`` passes; a file that has ended returns None (and
-    :attr:`ended` becomes True).
+    wall time) and stamped on the ``clock_usec()`` clock at that moment, even if read
+    later. Live sources are stamped by ``clock_usec()`` at grab time (all plus
+    ``time_offset_usec``). A live source that delivers nothing is retried until
+    ``timeout_s`` passes; a file that has ended returns None (and :attr:`ended` becomes
+    True).
     """
 
     def __init__(
