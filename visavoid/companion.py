@@ -840,7 +840,7 @@ class Companion:
                 row[f"acmd_{k}_m_s2"] = float(v)
         if step is not None:
             log_step(log, row, own, step, meas)
-        log.frames.row(row)
+        log.frame(row)
 
     def _await_ownship(self, t_s: float) -> None:
         """Read MAVLink until a position sample stamped within STRICT_GUARD_S of ``t_s`` or
@@ -930,7 +930,8 @@ class Companion:
 
 
 def log_step(log: CompanionLog, row: dict, own, step, meas) -> None:
-    """Write an AvoiderStep's diagnostics (tracks, z-tests, assignments) to the log."""
+    """Write an AvoiderStep's diagnostics (tracks, z-tests, assignments) to the log,
+    unflushed: :meth:`CompanionLog.frame` writes the frame's row and flushes them all."""
     seq, t = row["seq"], row["t_s"]
     row["n_tracks"] = len(step.tracks)
     row["critical_track"] = -1 if step.critical_track_id is None else int(step.critical_track_id)
@@ -953,14 +954,16 @@ def log_step(log: CompanionLog, row: dict, own, step, meas) -> None:
                 "sigma_px": math.nan if m.sigma_px is None else m.sigma_px,
                 "track": -1 if tid is None else int(tid),
                 "new_track": int(tid is not None and tid in born),
-            }
+            },
+            flush=False,
         )
     z = np.asarray(step.ztest, dtype=float)
     if z.ndim == 2 and z.size:
         for i in range(z.shape[0]):
             for j, tid in enumerate(step.ztest_track_ids):
                 log.ztest.row(
-                    {"seq": seq, "t_s": t, "meas": i, "track": int(tid), "ztest": float(z[i, j])}
+                    {"seq": seq, "t_s": t, "meas": i, "track": int(tid), "ztest": float(z[i, j])},
+                    flush=False,
                 )
     for tr in step.tracks:
         rel = np.asarray(tr.position_rel_ned_m, dtype=float)
@@ -982,7 +985,8 @@ def log_step(log: CompanionLog, row: dict, own, step, meas) -> None:
                 "sigma_d_m": sig[2],
                 "updated": int(tr.updated),
                 "critical": int(tr.critical),
-            }
+            },
+            flush=False,
         )
 
 

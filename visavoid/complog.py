@@ -1,4 +1,4 @@
-"""The companion log: plain CSV tables, one row per record, flushed per record.
+"""The companion log: plain CSV tables, one row per record, flushed once per frame.
 
 A log directory holds:
 
@@ -28,7 +28,8 @@ A log directory holds:
 
 Every file starts with a header row; ``numpy.genfromtxt(path, delimiter=",",
 names=True)`` (or pandas ``read_csv``) reads it, and a killed process leaves
-every row written before the kill intact (each row is flushed as written).
+every frame logged before the kill intact: a frame's rows in all tables are
+flushed together after its frames.csv row, events as they happen.
 """
 
 from __future__ import annotations
@@ -111,17 +112,30 @@ def _fmt(x: object) -> object:
     return x
 
 
+#: file buffer: far more than one frame's rows, so that none is written out half
+LOG_BUFFER_BYTES = 1 << 16
+
+
 class _Table:
     def __init__(self, path: Path, columns: tuple[str, ...]):
         self.columns = columns
-        self.f = open(path, "w", newline="")  # closed in close()
+        self.f = open(path, "w", newline="", buffering=LOG_BUFFER_BYTES)  # closed in close()
         self.w = csv.writer(self.f)
         self.w.writerow(columns)
         self.f.flush()
+        self.dirty = False
 
-    def row(self, values: dict[str, object]) -> None:
+    def row(self, values: dict[str, object], flush: bool = True) -> None:
         self.w.writerow([_fmt(values.get(c, math.nan)) for c in self.columns])
-        self.f.flush()
+        if flush:
+            self.f.flush()
+        else:
+            self.dirty = True
+
+    def flush(self) -> None:
+        if self.dirty and not self.f.closed:
+            self.f.flush()
+            self.dirty = False
 
     def close(self) -> None:
         if not self.f.closed:
@@ -139,6 +153,14 @@ class CompanionLog:
         self.tracks = _Table(self.dir / "tracks.csv", TRACK_COLUMNS)
         self.ztest = _Table(self.dir / "ztest.csv", ZTEST_COLUMNS)
         self.events = _Table(self.dir / "events.csv", EVENT_COLUMNS)
+
+    def frame(self, row: dict[str, object]) -> None:
+        """Write a frame's frames.csv row, then flush every table: the frame's
+        measurement, z-test and track rows (written unflushed before it) and this row
+        reach the files together, once a frame."""
+        self.frames.row(row, flush=False)
+        for t in (self.measurements, self.ztest, self.tracks, self.frames):
+            t.flush()
 
     def event(self, t_s: float, kind: str, text: str = "") -> None:
         """Log an event at vehicle time ``t_s`` (s; NaN if unknown)."""
