@@ -63,6 +63,11 @@ class _Csv:
     def row(self, values) -> None:
         self.w.writerow(values)
 
+    def text_row(self, fields: list[str]) -> None:
+        """A row of fields that need no CSV quoting (numbers, plain names): the bytes
+        ``row`` writes, without the csv module's per-field work."""
+        self.f.write(",".join(fields) + "\r\n")
+
     def flush(self) -> None:
         if not self.f.closed:
             self.f.flush()
@@ -168,13 +173,10 @@ def main(argv: list[str] | None = None) -> int:
     record_link(server.offboard, tlog)
 
     def on_step(tr: VehicleTruth) -> None:
-        r, p, y = tr.euler_rad
-        truth_t.row(
-            (repr(tr.time_s), *(repr(float(x)) for x in tr.position_ned_m),
-             *(repr(float(x)) for x in tr.velocity_ned_m_s),
-             *(repr(float(x)) for x in tr.accel_ned_m_s2), repr(r), repr(p), repr(y),
-             server.shim.mode.name)
-        )  # fmt: skip
+        # once per physics step: plain floats (tolist) and repr, no per-field csv work
+        vals = [tr.time_s, *tr.position_ned_m.tolist(), *tr.velocity_ned_m_s.tolist(),
+                *tr.accel_ned_m_s2.tolist(), *tr.euler_rad]  # fmt: skip
+        truth_t.text_row([*map(repr, vals), server.shim.mode.name])
 
     on_step(server.vehicle.truth())
     server.step_hook = on_step
