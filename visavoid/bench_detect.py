@@ -37,6 +37,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import cv2
@@ -169,27 +170,24 @@ def count_instructions(argv: list[str], k: int) -> dict[str, float] | None:
     if valgrind is None:
         return None
     env = dict(os.environ, PYTHONHASHSEED="0")
-    out: dict[str, float] = {}
+
+    def per_frame(stage: str, tmp: str) -> float:
+        cmd = [valgrind, "--tool=callgrind", "--toggle-collect=starmap_next"]
+        cmd += [f"--callgrind-out-file={tmp}/{stage}.out"]
+        cmd += [sys.executable, "-m", "visavoid.bench_detect", *argv]
+        cmd += ["--count-stage", stage, "--instructions-frames", str(k)]
+        r = subprocess.run(
+            cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env, text=True
+        )
+        m = re.search(r"Collected : (\d+)", r.stderr)
+        if r.returncode != 0 or m is None:
+            raise RuntimeError(f"callgrind run '{stage}' failed: {r.stderr[-500:]}")
+        return int(m.group(1)) / k
+
     with tempfile.TemporaryDirectory(prefix="bench_detect_cg_") as tmp:
-        procs = {}
-        for stage in COUNT_STAGES:
-            cmd = [valgrind, "--tool=callgrind", "--toggle-collect=starmap_next"]
-            cmd += [f"--callgrind-out-file={tmp}/{stage}.out"]
-            cmd += [sys.executable, "-m", "visavoid.bench_detect", *argv]
-            cmd += ["--count-stage", stage, "--instructions-frames", str(k)]
-            procs[stage] = subprocess.Popen(
-                cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env, text=True
-            )
-            if len(procs) - len(out) == 2 or stage == COUNT_STAGES[-1]:  # two at a time
-                for st, p in procs.items():
-                    if st in out:
-                        continue
-                    _, err = p.communicate()
-                    m = re.search(r"Collected : (\d+)", err)
-                    if p.returncode != 0 or m is None:
-                        raise RuntimeError(f"callgrind run '{st}' failed: {err[-500:]}")
-                    out[st] = int(m.group(1)) / k
-    return out
+        with ThreadPoolExecutor(max_workers=2) as pool:  # two at a time (2 cores)
+            counts = list(pool.map(lambda st: per_frame(st, tmp), COUNT_STAGES))
+    return dict(zip(COUNT_STAGES, counts, strict=True))
 
 
 def main(argv: list[str] | None = None) -> int:
