@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import select
 import socket
 import time
 
@@ -12,7 +13,13 @@ import pytest
 
 from mavlink_bridge.framestream import HEADER_LEN
 from sim.camera_sim import FrameSender
-from visavoid.frames import Frame, FrameSource, SimStreamSource, VideoCaptureSource
+from visavoid.frames import (
+    CaptureThread,
+    Frame,
+    FrameSource,
+    SimStreamSource,
+    VideoCaptureSource,
+)
 
 
 def _image(seed: int, w: int = 160, h: int = 120) -> np.ndarray:
@@ -252,6 +259,68 @@ def test_camera_latency_is_taken_off_video_stamps(tmp_path):
     assert f is not None and abs(f.time_usec - (5_000_000 - 80_000)) < 1000, f.time_usec
     with open_source("sim:127.0.0.1:0", clock, latency_s=0.08) as sim:
         assert isinstance(sim, SimStreamSource)
+
+
+def test_capture_thread_hands_over_the_newest_frame_and_counts_the_rest(tmp_path):
+    """A reader slower than its camera gets the newest frame (not a stale queued one), the
+    older ones are counted as dropped, select wakes on the descriptor when a frame
+    waits, and the end of a file is reported once everything was read."""
+    path = str(tmp_path / "clip.avi")
+    n = 12
+    vw = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"MJPG"), 20.0, (160, 120))
+    for s in range(n):
+        vw.write(_image(s))
+    vw.release()
+    with CaptureThread(VideoCaptureSource(path)) as cap:
+        ready, _, _ = select.select([cap], [], [], 2.0)
+        assert ready, "no wake-up while the capture thread had frames"
+        got = []
+        deadline = time.monotonic() + 5.0
+        while not cap.ended and time.monotonic() < deadline:
+            f = cap.read(0.5)
+            if f is not None:
+                got.append(f)
+                time.sleep(0.02)  # a slow consumer: the file is read much faster
+        assert cap.ended, "the end of the file was not reported"
+        assert cap.read(0.0) is None
+    seqs = [f.seq for f in got]
+    assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs), seqs
+    assert seqs[-1] == n - 1, f"the newest frame was not handed over: {seqs}"
+    assert len(got) + cap.dropped == n, (len(got), cap.dropped)
+    assert cap.dropped > 0, "a consumer 10x slower than the file dropped nothing"
+    assert not cap._thread.is_alive()
+
+
+def test_capture_thread_read_times_out_and_close_stops_it(tmp_path):
+    """Nothing due (a file played back as a camera, its second frame a second away): read
+    returns None after its timeout, and close ends the thread promptly."""
+    path = str(tmp_path / "slow.avi")
+    vw = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"MJPG"), 1.0, (160, 120))
+    for s in range(3):
+        vw.write(_image(s))
+    vw.release()
+    cap = CaptureThread(VideoCaptureSource(path, playback=True), poll_s=0.02)
+    try:
+        assert cap.read(2.0) is not None
+        t0 = time.monotonic()
+        assert cap.read(0.1) is None
+        assert 0.09 <= time.monotonic() - t0 < 0.6
+    finally:
+        t0 = time.monotonic()
+        cap.close()
+    assert not cap._thread.is_alive()
+    assert time.monotonic() - t0 < 1.5
+
+
+def test_bench_capture_runs_both_ways(capsys):
+    from visavoid import bench_capture
+
+    assert bench_capture.main(["--frames", "8", "--repeats", "1"]) == 0
+    out = capsys.readouterr().out
+    lines = {ln.split()[0]: ln for ln in out.splitlines()[1:]}
+    assert set(lines) == {"direct", "thread"}, out
+    # playback hands every frame over to a loop that keeps up with it, either way
+    assert all(ln.split()[1] == "8" for ln in lines.values()), out
 
 
 def test_videocapture_bad_source_raises(tmp_path):

@@ -13,6 +13,7 @@ PARTS = {
     "avoider": ("visavoid.bench_avoider", "Avoider.step with 0, 2, 10 tracks: us per call"),
     "detect": ("visavoid.bench_detect", "decode and detect ms per frame"),
     "companion": ("visavoid.bench_companion", "frame received -> setpoint sent latency"),
+    "capture": ("visavoid.bench_capture", "how late a live camera's frame reaches the loop"),
 }
 
 

@@ -296,37 +296,42 @@ def make_avoider(mission: Mission, camera):
 class StreamAdapter:
     """Wraps a :mod:`visavoid.frames` source as ``fileno()`` + non-blocking ``poll()``.
 
-    Sources with a socket (the sim stream) are polled with ``read(0)`` when select says
-    readable; others (VideoCapture) are read with a short timeout each loop.
+    The sim stream is polled with ``read(0)`` when select says its socket is readable.
+    A source without a socket (VideoCapture) is read on its own thread
+    (:class:`visavoid.frames.CaptureThread`), whose wake-up descriptor is selected on
+    instead: the loop wakes as a frame arrives and never blocks in OpenCV.
     ``to_vehicle_s``: capture time_usec -> vehicle-clock seconds.
     """
 
     def __init__(self, source, to_vehicle_s=None):
-        self.src = source
+        from visavoid.frames import CaptureThread
+
         sock = getattr(source, "sock", None)
-        self._fd = sock.fileno() if sock is not None else None
+        self.src = source if sock is not None else CaptureThread(source)
+        self._fd = self.src.fileno() if sock is None else sock.fileno()
         self.to_vehicle_s = to_vehicle_s or (lambda t_usec: t_usec / US_PER_S)
 
-    def fileno(self) -> int | None:
-        """Socket descriptor for select, or None."""
+    def fileno(self) -> int:
+        """Descriptor for select: readable when a frame may be waiting."""
         return self._fd
 
+    @property
+    def dropped(self) -> int:
+        """Frames the capture thread replaced by newer ones before we read them."""
+        return getattr(self.src, "dropped", 0)
+
     def poll(self) -> list[Frame]:
-        """Every frame available now (blocking at most ~10 ms for sources without a socket)."""
+        """Every frame available now (never blocks)."""
         out = []
-        timeout = 0.0 if self._fd is not None else 0.01
         for _ in range(64):
-            f = self.src.read(timeout)
+            f = self.src.read(0.0)
             if f is None:
                 break
             out.append(Frame(int(f.seq), self.to_vehicle_s(f.time_usec), f.image_bgr, 0.0))
-            timeout = 0.0
-            if self._fd is None:
-                break
         return out
 
     def close(self) -> None:
-        """Close the underlying source."""
+        """Close the underlying source (and its capture thread)."""
         self.src.close()
 
 
@@ -925,7 +930,12 @@ class Companion:
         if self.stop_requested and self.link_up and self.was_offboard and self.phase != "done":
             self._set_mode(px4.AUTO_LOITER)
             self._event("stop", "signal: requested Hold and stopped commanding")
-        self._event("exit", f"code {self.exit_code if self.exit_code is not None else 0}")
+        skipped = self.frames_skipped + getattr(self.source, "dropped", 0)
+        self._event(
+            "exit",
+            f"code {self.exit_code if self.exit_code is not None else 0}; "
+            f"{self.frames_processed} frames processed, {skipped} skipped for newer ones",
+        )
         return self.exit_code if self.exit_code is not None else EXIT_OK
 
 

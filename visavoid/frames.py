@@ -10,12 +10,17 @@
 
 Both implement :class:`FrameSource`: ``read(timeout_s)`` returns the next :class:`Frame` or
 None when nothing arrived within the timeout, so the companion is never blocked forever.
+:class:`CaptureThread` reads a source without a socket (VideoCapture) on its own thread,
+keeping the newest frame, so a live camera's frames are neither stale nor late-stamped and
+the companion can ``select`` on it.
 """
 
 from __future__ import annotations
 
 import math
+import select
 import socket
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -285,8 +290,115 @@ class VideoCaptureSource:
         self.close()
 
 
+class CaptureThread:
+    """A :class:`FrameSource` read on its own thread, keeping only the newest frame.
+
+    For sources without a socket to select on (``VideoCaptureSource``): OpenCV's read
+    blocks for up to a frame period, and a device queues frames it delivered while
+    nobody read (V4L2 keeps several buffers), so a frame read late is both stale and, as
+    live frames are stamped at grab time, stamped late. Here a thread reads the source
+    as fast as it delivers, stamping each frame at grab; the caller gets the newest one
+    (older ones are counted in :attr:`dropped`) and can ``select`` on :meth:`fileno`,
+    which is readable while a frame waits, so its loop never blocks on the camera.
+
+    poll_s: the longest single ``read`` on the thread (how soon :meth:`close` returns).
+    """
+
+    def __init__(self, source: FrameSource, poll_s: float = 0.05) -> None:
+        self.src = source
+        self.poll_s = float(poll_s)
+        self._wake_r, self._wake_w = socket.socketpair()
+        self._wake_r.setblocking(False)
+        self._wake_w.setblocking(False)
+        self._lock = threading.Lock()
+        self._latest: Frame | None = None
+        self._stop = threading.Event()
+        #: frames replaced by a newer one before they were read
+        self.dropped = 0
+        #: the source has ended (a file at its end) and every frame was read
+        self.ended = False
+        self._src_ended = False
+        #: an exception the source raised on the thread (re-raised by :meth:`read`)
+        self.error: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, name="capture", daemon=True)
+        self._thread.start()
+
+    def fileno(self) -> int:
+        """Descriptor that is readable while a frame (or the end) waits to be read."""
+        return self._wake_r.fileno()
+
+    def read(self, timeout_s: float) -> Frame | None:
+        """The newest frame, waiting up to ``timeout_s`` for one; None if none came (or the
+        source ended: then :attr:`ended` is True)."""
+        deadline = time.monotonic() + max(0.0, float(timeout_s))
+        while True:
+            with self._lock:
+                f, self._latest = self._latest, None
+                if self.error is not None:
+                    raise self.error
+                if f is None and self._src_ended:
+                    self.ended = True
+                self._drain_wake()
+            if f is not None or self.ended:
+                return f
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return None
+            select.select([self._wake_r], [], [], left)
+
+    def _drain_wake(self) -> None:
+        try:
+            while self._wake_r.recv(4096):
+                pass
+        except (BlockingIOError, InterruptedError):
+            pass
+
+    def _run(self) -> None:
+        try:
+            while not self._stop.is_set():
+                f = self.src.read(self.poll_s)
+                if f is None:
+                    if getattr(self.src, "ended", False):
+                        with self._lock:
+                            self._src_ended = True
+                        self._wake()
+                        return
+                    continue
+                with self._lock:
+                    if self._latest is not None:
+                        self.dropped += 1
+                    self._latest = f
+                self._wake()
+        except Exception as e:  # e.g. a device unplugged: the reader sees it on read()
+            with self._lock:
+                self.error = e
+            self._wake()
+
+    def _wake(self) -> None:
+        try:
+            self._wake_w.send(b"\x00")
+        except (BlockingIOError, OSError):
+            pass  # a wake-up is already pending, or we are closing
+
+    def close(self) -> None:
+        """Stop the thread (within about ``poll_s`` plus one OpenCV read) and close the
+        source."""
+        self._stop.set()
+        self._thread.join(timeout=self.poll_s + 2.0)
+        self.src.close()
+        self._wake_r.close()
+        self._wake_w.close()
+
+    def __enter__(self) -> CaptureThread:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
 __all__ = [
     "DEFAULT_FRAME_PORT",
+    "CaptureThread",
     "Frame",
     "FrameSource",
     "SimStreamSource",
