@@ -351,3 +351,35 @@ def test_arms_first_when_the_mission_asks(tmp_path, denied):
         ap.close()
     assert ap.arm_requests == 1 + denied and ap.armed
     assert ap.mode_requests and ap.mode_requests[0] == px4.MAIN_OFFBOARD and ap.offboard
+
+
+def test_log_tables_write_what_the_csv_module_writes(tmp_path):
+    """The numeric tables skip the csv module for speed: the bytes must be the ones
+    csv.writer gives (floats, numpy's too, as repr; NaN/inf; bools as 0/1; a stray text
+    field quoted), and read_table must read them back."""
+    import csv
+    import io
+    import math
+
+    from visavoid.complog import _fmt, _Table, read_table
+
+    values = [0.0, -0.0, 1.5, 1e-300, 1e300, math.nan, math.inf, -math.inf, 3, -1, True,
+              False, np.float64(2.25), np.float32(0.1), np.int64(7), "a", "a,b", 'q"x']  # fmt: skip
+    cols = tuple(f"c{i}" for i in range(len(values)))
+    t = _Table(tmp_path / "t.csv", cols)
+    t.row(dict(zip(cols, values, strict=True)))
+    t.row({"c0": 1.0})  # missing keys are NaN
+    t.close()
+    want = io.StringIO(newline="")
+    w = csv.writer(want)
+    w.writerow(cols)
+    w.writerow([_fmt(v) for v in values])
+    w.writerow([_fmt(1.0)] + [_fmt(math.nan)] * (len(cols) - 1))
+    assert (tmp_path / "t.csv").read_bytes().decode() == want.getvalue()
+    numeric = tuple(c for c, v in zip(cols, values, strict=True) if not isinstance(v, str))
+    t = _Table(tmp_path / "n.csv", numeric)
+    t.row({c: v for c, v in zip(cols, values, strict=True) if c in numeric})
+    t.close()
+    back = read_table(tmp_path / "n.csv")
+    assert len(back) == 1 and back["c2"][0] == 1.5 and math.isnan(back["c5"][0])
+    assert back["c10"][0] == 1 and back["c12"][0] == 2.25

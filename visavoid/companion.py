@@ -359,6 +359,19 @@ def open_source(spec: str, clock_usec=None, latency_s: float = 0.0):
     return frames.VideoCaptureSource(spec, playback=True, **kw)
 
 
+# frames.csv keys of the 3-vectors (complog.FRAME_COLUMNS), F_L north, east, down
+_POS_KEYS = ("pos_n_m", "pos_e_m", "pos_d_m")
+_VEL_KEYS = ("vel_n_m_s", "vel_e_m_s", "vel_d_m_s")
+_ACC_KEYS = ("acc_n_m_s2", "acc_e_m_s2", "acc_d_m_s2")
+_VREF_KEYS = ("vref_n_m_s", "vref_e_m_s", "vref_d_m_s")
+_ACMD_KEYS = ("acmd_n_m_s2", "acmd_e_m_s2", "acmd_d_m_s2")
+
+
+def _put3(row: dict, keys: tuple[str, str, str], v) -> None:
+    """row[keys[i]] = float(v[i]) for a 3-vector v (one conversion for the three)."""
+    row.update(zip(keys, np.asarray(v, dtype=float).tolist(), strict=True))
+
+
 class Companion:
     """The companion's loop; see the module docstring.
 
@@ -830,19 +843,14 @@ class Companion:
         log = self.log
         if own is not None:
             r, p, y = R_to_euler(own.R_LB)
-            for k, v in zip(("n", "e", "d"), own.position_ned_m, strict=True):
-                row[f"pos_{k}_m"] = float(v)
-            for k, v in zip(("n", "e", "d"), own.velocity_ned_m_s, strict=True):
-                row[f"vel_{k}_m_s"] = float(v)
-            for k, v in zip(("n", "e", "d"), own.accel_ned_m_s2, strict=True):
-                row[f"acc_{k}_m_s2"] = float(v)
+            _put3(row, _POS_KEYS, own.position_ned_m)
+            _put3(row, _VEL_KEYS, own.velocity_ned_m_s)
+            _put3(row, _ACC_KEYS, own.accel_ned_m_s2)
             row.update(roll_rad=r, pitch_rad=p, yaw_rad=y)
         if vel is not None:
-            for k, v in zip(("n", "e", "d"), vel, strict=True):
-                row[f"vref_{k}_m_s"] = float(v)
+            _put3(row, _VREF_KEYS, vel)
         if acc is not None:
-            for k, v in zip(("n", "e", "d"), acc, strict=True):
-                row[f"acmd_{k}_m_s2"] = float(v)
+            _put3(row, _ACMD_KEYS, acc)
         if step is not None:
             log_step(log, row, own, step, meas)
         log.frame(row)
@@ -969,16 +977,17 @@ def log_step(log: CompanionLog, row: dict, own, step, meas) -> None:
         )
     z = np.asarray(step.ztest, dtype=float)
     if z.ndim == 2 and z.size:
-        for i in range(z.shape[0]):
+        for i, zi in enumerate(z.tolist()):
             for j, tid in enumerate(step.ztest_track_ids):
                 log.ztest.row(
-                    {"seq": seq, "t_s": t, "meas": i, "track": int(tid), "ztest": float(z[i, j])},
+                    {"seq": seq, "t_s": t, "meas": i, "track": int(tid), "ztest": zi[j]},
                     flush=False,
                 )
     for tr in step.tracks:
-        rel = np.asarray(tr.position_rel_ned_m, dtype=float)
-        sig = np.sqrt(np.clip(np.diag(np.asarray(tr.covariance_ned_m2, dtype=float)), 0, None))
-        obs = np.asarray(tr.obstacle_position_ned_m, dtype=float)
+        rel = np.asarray(tr.position_rel_ned_m, dtype=float).tolist()
+        var = np.diagonal(np.asarray(tr.covariance_ned_m2, dtype=float)).tolist()
+        sig = [math.sqrt(v) if v >= 0 else (math.nan if math.isnan(v) else 0.0) for v in var]
+        obs = np.asarray(tr.obstacle_position_ned_m, dtype=float).tolist()
         log.tracks.row(
             {
                 "seq": seq,

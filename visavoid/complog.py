@@ -112,21 +112,47 @@ def _fmt(x: object) -> object:
     return x
 
 
+def _cell(x: object) -> str:
+    """One field of a numeric table: the text csv.writer writes for ``_fmt(x)`` (floats,
+    numpy's too, as repr; bools as 0/1), without its per-row overhead."""
+    t = type(x)
+    if t is float:
+        return repr(x)  # repr(nan) is "nan", as _fmt writes it
+    if t is int:
+        return repr(x)
+    if t is bool:
+        return "1" if x else "0"
+    if isinstance(x, float):
+        return repr(float(x))
+    if isinstance(x, str):
+        if any(ch in x for ch in ',"\r\n'):
+            return '"' + x.replace('"', '""') + '"'
+        return x
+    return str(_fmt(x))
+
+
 #: file buffer: far more than one frame's rows, so that none is written out half
 LOG_BUFFER_BYTES = 1 << 16
 
 
 class _Table:
-    def __init__(self, path: Path, columns: tuple[str, ...]):
+    """One CSV table. ``text``: it has free-text columns (quoted by the csv module);
+    numeric tables are written field by field (:func:`_cell`, the same bytes)."""
+
+    def __init__(self, path: Path, columns: tuple[str, ...], text: bool = False):
         self.columns = columns
         self.f = open(path, "w", newline="", buffering=LOG_BUFFER_BYTES)  # closed in close()
-        self.w = csv.writer(self.f)
-        self.w.writerow(columns)
+        self.w = csv.writer(self.f) if text else None
+        csv.writer(self.f).writerow(columns)
         self.f.flush()
         self.dirty = False
 
     def row(self, values: dict[str, object], flush: bool = True) -> None:
-        self.w.writerow([_fmt(values.get(c, math.nan)) for c in self.columns])
+        get = values.get
+        if self.w is not None:
+            self.w.writerow([_fmt(get(c, math.nan)) for c in self.columns])
+        else:
+            self.f.write(",".join([_cell(get(c, math.nan)) for c in self.columns]) + "\r\n")
         if flush:
             self.f.flush()
         else:
@@ -152,7 +178,7 @@ class CompanionLog:
         self.measurements = _Table(self.dir / "measurements.csv", MEAS_COLUMNS)
         self.tracks = _Table(self.dir / "tracks.csv", TRACK_COLUMNS)
         self.ztest = _Table(self.dir / "ztest.csv", ZTEST_COLUMNS)
-        self.events = _Table(self.dir / "events.csv", EVENT_COLUMNS)
+        self.events = _Table(self.dir / "events.csv", EVENT_COLUMNS, text=True)
 
     def frame(self, row: dict[str, object]) -> None:
         """Write a frame's frames.csv row, then flush every table: the frame's
