@@ -299,7 +299,9 @@ class StreamAdapter:
     The sim stream is polled with ``read(0)`` when select says its socket is readable.
     A source without a socket (VideoCapture) is read on its own thread
     (:class:`visavoid.frames.CaptureThread`), whose wake-up descriptor is selected on
-    instead: the loop wakes as a frame arrives and never blocks in OpenCV.
+    instead: the loop wakes as a frame arrives and never blocks in OpenCV. (The thread
+    keeps only the newest frame, so a file must be played back in real time, as
+    :func:`open_source` opens it, or most of its frames would be skipped.)
     ``to_vehicle_s``: capture time_usec -> vehicle-clock seconds.
     """
 
