@@ -185,6 +185,36 @@ def test_project_point_is_opencvs_projection(dist):
         cam.project_point(1.0, float("nan"), 0.0)
 
 
+def test_half_resolution_sees_the_same_rays_on_half_pixels():
+    """Half pixel (u', v') covers full pixels 2u'..2u'+1: every point projects to
+    ((u - 0.5) / 2, (v - 0.5) / 2) in the half camera, distortion included, and a
+    libjpeg 1/2-scale decode of a one-dot image puts the dot there."""
+    import simplejpeg
+
+    cam = distorted_camera()
+    half = cam.half_resolution()
+    assert (half.width_px, half.height_px) == (320, 240)
+    rng = np.random.default_rng(3)
+    X = np.c_[np.ones(200), rng.uniform(-0.6, 0.6, (200, 2))] * rng.uniform(0.5, 300, (200, 1))
+    np.testing.assert_allclose(half.project(X), (cam.project(X) - 0.5) / 2.0, atol=1e-9, rtol=0)
+    np.testing.assert_allclose(half.R_BC, cam.R_BC, atol=0)
+    # a 4x4 white square at full pixels 100..103 x 60..63 (centre 101.5, 61.5) -> half
+    # pixels 50..51 x 30..31 (centre 50.5, 30.5), from the decoder's own scaling
+    img = np.zeros((480, 640, 3), np.uint8)
+    img[60:64, 100:104] = 255
+    h = simplejpeg.decode_jpeg(
+        simplejpeg.encode_jpeg(img, 95, colorspace="BGR"), colorspace="BGR",
+        min_height=240, min_width=320,
+    )  # fmt: skip
+    assert h.shape == (240, 320, 3)
+    w = h[..., 1].astype(float)
+    vv, uu = np.mgrid[0:240, 0:320]
+    u_c, v_c = (w * uu).sum() / w.sum(), (w * vv).sum() / w.sum()
+    assert abs(u_c - (101.5 - 0.5) / 2) < 0.05 and abs(v_c - (61.5 - 0.5) / 2) < 0.05, (u_c, v_c)
+    with pytest.raises(CalibrationError, match="even"):
+        CameraModel.from_hfov(641, 480, 60.0).half_resolution()
+
+
 def test_in_view():
     cam = CameraModel.from_hfov(640, 480, 60.0)
     t30 = np.tan(np.radians(30.0))

@@ -206,6 +206,27 @@ class CameraModel:
         K = np.array([[f, 0.0, (width_px - 1) / 2.0], [0.0, f, (height_px - 1) / 2.0], [0, 0, 1.0]])
         return cls(width_px, height_px, K, np.zeros(5), R_BC=R_BC)
 
+    def half_resolution(self) -> CameraModel:
+        """The same camera seen at half resolution (width and height halved, as libjpeg's
+        1/2 DCT scaling decodes a frame): half pixel (u', v') covers full pixels 2u'..2u'+1,
+        so u = 2u' + 0.5 (pixel centres at integers), fx' = fx/2, cx' = (cx - 0.5)/2;
+        distortion acts on normalised coordinates and is unchanged. Needs even sizes."""
+        if self.width_px % 2 or self.height_px % 2:
+            raise CalibrationError(
+                f"half_resolution: needs an even image size, got {self.width_px}x{self.height_px}"
+            )
+        K = self.K.copy()
+        K[0, 0], K[1, 1] = self.fx / 2.0, self.fy / 2.0
+        K[0, 2], K[1, 2] = (self.cx - 0.5) / 2.0, (self.cy - 0.5) / 2.0
+        return CameraModel(
+            self.width_px // 2,
+            self.height_px // 2,
+            K,
+            self.dist,
+            R_BC=self.R_BC,
+            source=self.source,
+        )
+
     # ------------------------------------------------------------ pixel geometry
     def undistort(self, uv_px: np.ndarray) -> np.ndarray:
         """Raw pixels (N,2) -> undistorted normalised coordinates (N,2) = (y_c/x_c, z_c/x_c).
