@@ -151,6 +151,35 @@ def test_decode_gives_opencvs_pixels_and_rejects_a_cut_jpeg(link):
     assert f is not None and f.seq == 2 and src.stats.decode_errors == 1
 
 
+def test_lazy_stream_hands_over_the_jpeg_and_still_drops_a_cut_one():
+    """SimStreamSource(lazy=True), as the companion uses it: a frame comes still encoded
+    (decoded in full only on demand, to OpenCV's pixels; at half scale to the DCT-scaled
+    image), and a JPEG cut short is still dropped and counted before it reaches anyone."""
+    from mavlink_bridge.framestream import Encoding, pack_frame
+    from visavoid.frames import JpegImage
+
+    with SimStreamSource(("127.0.0.1", 0), lazy=True) as src, FrameSender(src.address) as tx:
+        img = _image(3)
+        jpg = tx.encode(img, 90)
+        (cut,) = pack_frame(1, 1000, 160, 120, Encoding.JPEG, jpg[: len(jpg) * 2 // 3])
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as raw:
+            raw.sendto(cut, src.address)
+        tx.send(2, 2000, img, 90)
+        f = src.read(1.0)
+        assert f is not None and f.seq == 2 and src.stats.decode_errors == 1
+    assert f.image_bgr is None and isinstance(f.encoded, JpegImage)
+    half, full = f.encoded.half_bgr(), f.encoded.bgr()
+    assert half is not None and half.shape == (60, 80, 3)
+    ref = cv2.imdecode(np.frombuffer(jpg, np.uint8), cv2.IMREAD_COLOR)
+    assert full is not None and int(np.abs(full.astype(int) - ref).max()) == 0
+    assert f.encoded.bgr() is full  # decoded once
+    # the half-scale image is the full one averaged over 2x2 blocks, to JPEG error
+    avg = cv2.resize(ref, (80, 60), interpolation=cv2.INTER_AREA).astype(int)
+    assert np.abs(half.astype(int) - avg).mean() < 3.0
+    assert JpegImage(jpg[:100], 160, 120).half_bgr() is None
+    assert JpegImage(jpg, 161, 120).half_bgr() is None  # odd size: no half-scale image
+
+
 def test_read_latest_skips_a_backlog(link):
     src, tx, _ = link
     for seq in range(4):

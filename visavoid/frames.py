@@ -38,14 +38,17 @@ _RECV_BYTES = 65536
 
 @dataclass(frozen=True)
 class Frame:
-    """One image. image_bgr: (H, W, 3) uint8. time_usec: capture time, us (vehicle clock for
-    the sim stream; see the module docstring for VideoCapture). seq: frame counter (sender's
-    for the stream, 0-based read count for VideoCapture). source: a short description."""
+    """One image. image_bgr: (H, W, 3) uint8, or None when the frame comes still encoded
+    (``encoded``: a :class:`JpegImage`, from ``SimStreamSource(lazy=True)``). time_usec:
+    capture time, us (vehicle clock for the sim stream; see the module docstring for
+    VideoCapture). seq: frame counter (sender's for the stream, 0-based read count for
+    VideoCapture). source: a short description."""
 
-    image_bgr: np.ndarray
+    image_bgr: np.ndarray | None
     time_usec: int
     seq: int
     source: str
+    encoded: JpegImage | None = None
 
 
 class FrameSource(Protocol):
@@ -65,14 +68,20 @@ class SimStreamSource:
     """Receives the simulator's frame stream on UDP ``bind`` = (host, port); port 0 lets the
     OS choose (see :attr:`address`). Bad datagrams are dropped and counted in :attr:`stats`
     (a :class:`~mavlink_bridge.framestream.StreamStats`); frames come out in sequence order,
-    the newest complete frame winning over older incomplete ones."""
+    the newest complete frame winning over older incomplete ones.
+
+    lazy: JPEG frames come still encoded (``Frame.encoded``, ``image_bgr`` None), checked
+    by a half-scale decode (which finds a cut or corrupt JPEG as a full one would), so that
+    a :class:`visavoid.detector.MultiScaleDetector` decodes only what it needs."""
 
     def __init__(
         self,
         bind: tuple[str, int] = ("127.0.0.1", DEFAULT_FRAME_PORT),
         partial_timeout_s: float = 1.0,
         rcvbuf_bytes: int = 4 * 1024 * 1024,
+        lazy: bool = False,
     ) -> None:
+        self.lazy = bool(lazy)
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
             self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf_bytes)
@@ -119,6 +128,13 @@ class SimStreamSource:
             ef = self._reasm.feed(data)
             if ef is None:
                 continue
+            even = ef.width_px % 2 == 0 and ef.height_px % 2 == 0
+            if self.lazy and ef.encoding == Encoding.JPEG and even:
+                enc = JpegImage(ef.payload, ef.width_px, ef.height_px)
+                if enc.half_bgr() is None:
+                    self.stats.decode_errors += 1
+                    continue
+                return Frame(None, ef.time_usec, ef.seq, "sim-stream", enc)
             img = self._decode(ef.payload, ef.encoding)
             if img is None or img.shape[1] != ef.width_px or img.shape[0] != ef.height_px:
                 self.stats.decode_errors += 1
@@ -170,6 +186,52 @@ def decode_image(payload: bytes, encoding: int) -> np.ndarray | None:
         except cv2.error:
             return None
     return None
+
+
+class JpegImage:
+    """A JPEG frame decoded on demand, at full or half resolution, each at most once
+    (:class:`visavoid.detector.MultiScaleDetector` decodes only what it needs).
+
+    width_px, height_px: the frame's size (from the stream header). Decoding is strict,
+    as in :func:`decode_image`: a JPEG libjpeg can only partly recover gives None. The
+    half-scale decode entropy-decodes all of the data, so it already finds a cut or
+    corrupt JPEG."""
+
+    __slots__ = ("_full", "_half", "height_px", "payload", "width_px")
+
+    def __init__(self, payload: bytes, width_px: int, height_px: int) -> None:
+        self.payload = payload
+        self.width_px = int(width_px)
+        self.height_px = int(height_px)
+        self._half: np.ndarray | bool | None = False  # False: not decoded yet
+        self._full: np.ndarray | bool | None = False
+
+    def half_bgr(self) -> np.ndarray | None:
+        """(H/2, W/2, 3) uint8 BGR by libjpeg's 1/2 DCT scaling, or None."""
+        if self._half is False:
+            self._half = None
+            if self.width_px % 2 == 0 and self.height_px % 2 == 0:
+                try:
+                    img = simplejpeg.decode_jpeg(
+                        self.payload,
+                        colorspace="BGR",
+                        strict=True,
+                        min_height=self.height_px // 2,
+                        min_width=self.width_px // 2,
+                    )
+                except ValueError:
+                    img = None
+                if img is not None and img.shape == (self.height_px // 2, self.width_px // 2, 3):
+                    self._half = img
+        return self._half  # type: ignore[return-value]
+
+    def bgr(self) -> np.ndarray | None:
+        """(H, W, 3) uint8 BGR (:func:`decode_image`), or None."""
+        if self._full is False:
+            img = decode_image(self.payload, Encoding.JPEG)
+            ok = img is not None and img.shape == (self.height_px, self.width_px, 3)
+            self._full = img if ok else None
+        return self._full  # type: ignore[return-value]
 
 
 def _monotonic_usec() -> int:
@@ -401,6 +463,7 @@ __all__ = [
     "CaptureThread",
     "Frame",
     "FrameSource",
+    "JpegImage",
     "SimStreamSource",
     "VideoCaptureSource",
     "decode_image",
