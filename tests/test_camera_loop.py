@@ -185,3 +185,49 @@ def test_sim_camera_over_the_stream_to_the_detector():
         tx.close()
         src.close()
     assert len(errs) >= 10 and np.median(errs) < 0.5 and max(errs) < 2.0
+
+
+def test_multiscale_detector_on_jpeg_frames(setup):
+    """What the companion runs on the sim stream: the JPEG to MultiScaleDetector. Frames
+    whose spheres are all >= 16 px across are measured on the half-scale decode (scale 2)
+    and still meet the accuracy targets with errors within 3 sigma; frames with a smaller
+    one take the full-resolution path and give exactly RedSphereDetector's detections."""
+    import cv2
+
+    from visavoid.detector import MultiScaleDetector
+    from visavoid.frames import JpegImage, decode_image
+
+    path, r, det, rng = setup
+    msd = MultiScaleDetector(CameraModel.from_file(path))
+    f = float(r.cal.camera_matrix[0, 0])
+    errs, z = [], []
+    for k in range(100):
+        kw = [{"range_m": (60 * 0.3048, 1000 * 0.3048)}, {"diameter_px": (3.0, 14.0)}][k % 2]
+        R_CL, spheres = random_layout(rng, r, int(rng.integers(1, 4)), n_distractors=1, **kw)
+        img, truth = r.render(R_CL, np.zeros(3), spheres)
+        ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 90])
+        assert ok
+        half0, full0 = msd.frames_half, msd.frames_full
+        dets = msd.detect(JpegImage(buf.tobytes(), 640, 480))
+        if msd.frames_full > full0:
+            ref = det.detect(decode_image(buf.tobytes(), 1))
+            key = lambda d: (d.u_px, d.v_px)  # noqa: E731  (detections come in any order)
+            got = [d.to_json() for d in sorted(dets, key=key)]
+            assert got == [d.to_json() for d in sorted(ref, key=key)], f"layout {k}"
+            continue
+        assert msd.frames_half == half0 + 1
+        assert all(d.scale == 2 for d in dets), f"layout {k}: {dets}"
+        for t, d, e in _check_one_each(k, dets, truth):
+            if t.edge_cut:
+                continue
+            assert 2 * t.angular_radius_rad * f >= 14.0, f"layout {k}: a small sphere at half scale"
+            errs.append(e)
+            z.append(e / d.sigma_px)
+    assert msd.frames_half >= 20 and msd.frames_full >= 20, (msd.frames_half, msd.frames_full)
+    errs, z = np.array(errs), np.array(z)
+    assert len(errs) >= 40
+    assert np.median(errs) <= 0.5 and np.percentile(errs, 95) <= 2.0, (np.median(errs), errs.max())
+    assert np.mean(z < 3.0) >= 0.97, f"half-scale errors beyond 3 sigma: {np.sort(z)[-5:]}"
+    # far below the targets (measured: medians 0.01-0.04 px): a quarter-pixel slip in the
+    # half-to-full pixel mapping (u = 2u' + 0.5) would show here
+    assert np.median(errs) < 0.15, np.median(errs)
