@@ -45,8 +45,8 @@ import numpy as np
 
 from mavlink_bridge.framestream import Encoding
 from visavoid.camera import CameraModel
-from visavoid.detector import RedSphereDetector
-from visavoid.frames import decode_image
+from visavoid.detector import MultiScaleDetector, RedSphereDetector
+from visavoid.frames import JpegImage, decode_image
 
 M_PER_FT = 0.3048
 RANGE_BINS_FT = (20, 50, 100, 200, 500, 1000, 2000, 10000)
@@ -102,16 +102,23 @@ def _table(title, rows, key, bins, unit):
         )
 
 
-def accuracy(frames_dir: Path, det: RedSphereDetector, jpeg_quality: int | None) -> dict:
-    """Detector vs truth.json in ``frames_dir`` (optionally through a JPEG round trip)."""
+def accuracy(
+    frames_dir: Path, det: RedSphereDetector | MultiScaleDetector, jpeg_quality: int | None
+) -> dict:
+    """Detector vs truth.json in ``frames_dir`` (optionally through a JPEG round trip; a
+    MultiScaleDetector then gets the JPEG, as the companion's does)."""
     doc = json.loads((frames_dir / "truth.json").read_text())
-    f = det.camera.fx if det.camera is not None else 1.0  # type: ignore[attr-defined]
+    cam = det.full.camera if isinstance(det, MultiScaleDetector) else det.camera
+    f = cam.fx if cam is not None else 1.0  # type: ignore[attr-defined]
     rows, cut_rows, missed, false, cut_found, cut_total = [], [], 0, 0, 0, 0
     for fr in doc["frames"]:
         img = cv2.imread(str(frames_dir / fr["image"]), cv2.IMREAD_COLOR)
         if jpeg_quality is not None:
             _, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
-            img = decode_image(buf.tobytes(), Encoding.JPEG)
+            if isinstance(det, MultiScaleDetector):
+                img = JpegImage(buf.tobytes(), img.shape[1], img.shape[0])
+            else:
+                img = decode_image(buf.tobytes(), Encoding.JPEG)
         drawn = [s for s in fr["spheres"] if s["kind"] == "obstacle" and s["drawn"]]
         dets = det.detect(img)
         m = _match(dets, drawn)
@@ -225,22 +232,31 @@ def main(argv: list[str] | None = None) -> int:
     if a.count_stage is not None:  # one run under callgrind (count_instructions)
         _count_child(bufs, det, a.count_stage, a.instructions_frames)
         return 0
-    t_dec, t_det, n_det, c_dec, c_det, t_cv = [], [], [], [], [], []
+    msd = MultiScaleDetector(cam)
+    t_dec, t_det, n_det, c_dec, c_det, t_cv, t_ms, c_ms = [], [], [], [], [], [], [], []
+    H, W = imgs[0].shape[:2]
     for k, b in enumerate([bufs[0], *bufs]):
         # baseline in the same run, on the same frame: OpenCV's own decoder
         tb = time.perf_counter()
         cv2.imdecode(np.frombuffer(b, np.uint8), cv2.IMREAD_COLOR)
         t0, c0 = time.perf_counter(), time.thread_time()
-        im = decode_image(b, Encoding.JPEG)  # what the companion's stream source runs
+        im = decode_image(b, Encoding.JPEG)  # the full-resolution path
         t1, c1 = time.perf_counter(), time.thread_time()
         d = det.detect(im)
         t2, c2 = time.perf_counter(), time.thread_time()
-        if k:
+        # what the companion runs: the JPEG to MultiScaleDetector (half-scale decode first)
+        msd.detect(JpegImage(b, W, H))
+        t3, c3 = time.perf_counter(), time.thread_time()
+        if not k:  # the warm-up frame: not timed, not counted
+            msd.frames_half = msd.frames_full = 0
+        else:
             t_cv.append(t0 - tb)
             t_dec.append(t1 - t0)
             t_det.append(t2 - t1)
             c_dec.append(c1 - c0)
             c_det.append(c2 - c1)
+            t_ms.append(t3 - t2)
+            c_ms.append(c3 - c2)
             n_det.append(len(d))
     ms = lambda xs: 1e3 * float(np.median(xs))  # noqa: E731
     tot = [x + y for x, y in zip(t_dec, t_det, strict=True)]
@@ -259,7 +275,12 @@ def main(argv: list[str] | None = None) -> int:
     )
     print(
         f"  decode+detect   median {ms(tot):6.3f} ms wall  {ms(ctot):6.3f} ms cpu"
-        "   (target <= 1.5 ms)"
+        "   (full resolution)"
+    )
+    print(
+        f"  decode+detect   median {ms(t_ms):6.3f} ms wall  {ms(c_ms):6.3f} ms cpu   as the"
+        f" companion runs it (target <= 1.5 ms): half-scale decode; {msd.frames_half} of"
+        f" {len(bufs)} frames measured at half resolution (every candidate >= 16 px across)"
     )
     if a.instructions:
         child = [] if a.frames is None else ["--frames", str(a.frames)]
@@ -279,8 +300,17 @@ def main(argv: list[str] | None = None) -> int:
             )
     if doc is None:
         return 0
-    for label, q in (("lossless frames", None), (f"after JPEG q{a.jpeg_quality}", a.jpeg_quality)):
-        acc = accuracy(a.frames, RedSphereDetector(cam), q)
+    runs = (
+        ("lossless frames", None, RedSphereDetector(cam)),
+        (f"after JPEG q{a.jpeg_quality}, full resolution", a.jpeg_quality, RedSphereDetector(cam)),
+        (
+            f"after JPEG q{a.jpeg_quality}, as the companion",
+            a.jpeg_quality,
+            MultiScaleDetector(cam),
+        ),
+    )
+    for label, q, detector in runs:
+        acc = accuracy(a.frames, detector, q)
         rows = acc["rows"]
         if not rows:
             print(f"  {label}: no uncut spheres >= 3 px to score")

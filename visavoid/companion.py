@@ -134,11 +134,12 @@ def R_to_euler(R: np.ndarray) -> tuple[float, float, float]:
 @dataclass
 class Frame:
     """A camera frame as the companion uses it: seq, capture time on the vehicle clock
-    (s), BGR image (H, W, 3) uint8, and the wall time (perf_counter s) it was received."""
+    (s), the image (BGR (H, W, 3) uint8, or a :class:`visavoid.frames.JpegImage` still
+    to decode, from the sim stream), and the wall time (perf_counter s) it was received."""
 
     seq: int
     time_s: float
-    image_bgr: np.ndarray
+    image: object
     received_perf_s: float
 
 
@@ -329,7 +330,8 @@ class StreamAdapter:
             f = self.src.read(0.0)
             if f is None:
                 break
-            out.append(Frame(int(f.seq), self.to_vehicle_s(f.time_usec), f.image_bgr, 0.0))
+            image = f.encoded if f.encoded is not None else f.image_bgr
+            out.append(Frame(int(f.seq), self.to_vehicle_s(f.time_usec), image, 0.0))
         return out
 
     def close(self) -> None:
@@ -349,7 +351,8 @@ def open_source(spec: str, clock_usec=None, latency_s: float = 0.0):
         host, _, port = spec[4:].rpartition(":")
         if not host or not port.isdigit():
             raise ValueError(f"expected sim:HOST:PORT, got {spec!r}")
-        return frames.SimStreamSource((host, int(port)))
+        # frames stay JPEG until the detector decodes what it needs (MultiScaleDetector)
+        return frames.SimStreamSource((host, int(port)), lazy=True)
     kw: dict = {"time_offset_usec": -round(latency_s * 1e6)}
     if clock_usec:
         kw["clock_usec"] = clock_usec
@@ -573,7 +576,7 @@ class Companion:
             a_cmd = np.zeros(3)
             if own is not None:
                 t0 = time.perf_counter()
-                meas = self._measurements(fr.image_bgr)
+                meas = self._measurements(fr.image)
                 t1 = time.perf_counter()
                 try:
                     step = self.avoider.step(own, meas, wp.position_ned_m)
@@ -643,13 +646,13 @@ class Companion:
         if self.log is not None:
             self._log_frame(row, own, step, meas, vel, acc)
 
-    def _measurements(self, image_bgr: np.ndarray) -> list:
+    def _measurements(self, image) -> list:
         from visavoid.types import PixelMeasurement
 
         out = []
         cam = self.camera
         try:
-            dets = self.detect(image_bgr)
+            dets = self.detect(image)
         except Exception as e:  # a detector fault must not stop the flight
             self._event("detector_error", f"{type(e).__name__}: {e}")
             return out
@@ -1017,17 +1020,22 @@ def warm_up(mission: Mission, camera, detect) -> None:
     first frame that took longer than the simulator's timeout would be a stall)."""
     import cv2
 
+    from visavoid.frames import JpegImage
     from visavoid.types import OwnShipState, PixelMeasurement
 
-    img = np.zeros((camera.height_px, camera.width_px, 3), np.uint8)
-    img[200:240, 300:340] = (30, 30, 220)
-    ok, buf = cv2.imencode(".jpg", img)
-    if ok:
-        cv2.imdecode(buf, cv2.IMREAD_COLOR)
-    try:
-        detect(img)
-    except Exception:  # a detector fault is handled per frame in flight
-        pass
+    W, H = camera.width_px, camera.height_px
+    img = np.zeros((H, W, 3), np.uint8)
+    img[H // 2 - 20 : H // 2 + 20, W // 2 - 20 : W // 2 + 20] = (30, 30, 220)  # a big blob
+    big = img.copy()
+    img[10:13, 10:13] = (30, 30, 220)  # and a small one: both of the detector's paths
+    for im in (img, big):
+        ok, buf = cv2.imencode(".jpg", im)
+        images = [im] + ([JpegImage(buf.tobytes(), W, H)] if ok else [])
+        for x in images:
+            try:
+                detect(x)
+            except Exception:  # a detector fault is handled per frame in flight
+                pass
     av = make_avoider(mission, camera)
     wp = mission.waypoints[0].position_ned_m
     for k in range(3):
@@ -1119,20 +1127,21 @@ def main(argv: list[str] | None = None) -> int:
     except (ConnectionStringError, OSError) as e:
         print(f"visavoid run: --mavlink: {e}", file=sys.stderr)
         return EXIT_USAGE
-    from visavoid.detector import RedSphereDetector
+    from visavoid.detector import MultiScaleDetector
 
-    detector = RedSphereDetector(camera)
+    detector = MultiScaleDetector(camera)
     floor = mission.avoidance.sigma_px
 
-    def detect(image_bgr):
+    def detect(image):
         # the detector's own noise estimate, floored by the mission's sigma_px: it
         # models shading/JPEG/motion errors the detector cannot see in one image
         out = []
-        for d in detector.detect(image_bgr):
+        for d in detector.detect(image):
             out.append(_Det(d.u_px, d.v_px, max(float(d.sigma_px), floor), float(d.area_px)))
         return out
 
     warm_up(mission, camera, detect)
+    detector.frames_half = detector.frames_full = detector.frames_plain = 0
     log = CompanionLog(args.log) if args.log else None
     comp = Companion(mission, link, source, camera, detect, make_avoider(mission, camera), log)
     comp_ref.append(comp)
@@ -1159,7 +1168,9 @@ def main(argv: list[str] | None = None) -> int:
     lat = np.array(comp.latencies_ms) if comp.latencies_ms else np.array([math.nan])
     print(
         f"visavoid run: exit {code}; {comp.frames_processed} frames, "
-        f"latency median {np.median(lat):.2f} ms p99 {np.percentile(lat, 99):.2f} ms",
+        f"latency median {np.median(lat):.2f} ms p99 {np.percentile(lat, 99):.2f} ms; "
+        f"detector: {detector.frames_half} JPEG frames measured at half resolution, "
+        f"{detector.frames_full} at full, {detector.frames_plain} plain images",
         flush=True,
     )
     return code

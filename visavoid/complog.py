@@ -10,7 +10,8 @@ A log directory holds:
   reference sent (F_L, m/s², m/s), mission phase (PHASES), guidance mode
   (GUIDANCE_MODES) and leg, and the per-frame latency from frame received to
   setpoint sent (ms, wall clock: diagnostics only) and its parts: receive +
-  JPEG decode, detection, avoider step (ms); the process CPU time when the
+  JPEG decode (at half scale for the sim stream: a full decode, when the detector needs
+  one, counts in detection), detection, avoider step (ms); the process CPU time when the
   setpoint was sent (s, ``time.process_time``: its differences are CPU per frame)
   and the wall time the frame was received (s, ``time.perf_counter``: its
   differences are the frame-to-frame cycle, which in lockstep sets the
