@@ -59,6 +59,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
@@ -85,6 +86,9 @@ from visavoid.complog import GUIDANCE_MODES, PHASES, CompanionLog
 from visavoid.mission import Mission, MissionError, check_avoid_legs, load_mission
 from visavoid.ownship import STRICT_GUARD_S, OwnShipHistory, StaleOwnShipError
 from visavoid.types import InputError
+
+if TYPE_CHECKING:  # frames (OpenCV, simplejpeg) is imported lazily at run time
+    from visavoid.frames import JpegImage
 
 KEEPALIVE_HZ = 20.0
 #: ATTITUDE, GLOBAL_POSITION_INT, POSITION_TARGET_LOCAL_NED, HIGHRES_IMU, ODOMETRY: the
@@ -139,7 +143,7 @@ class Frame:
 
     seq: int
     time_s: float
-    image: object
+    image: np.ndarray | JpegImage
     received_perf_s: float
 
 

@@ -871,7 +871,7 @@ class MultiScaleDetector:
 
     libjpeg decodes at 1/2 scale in the DCT domain (an area-like average; 4:2:0 chroma at
     its own resolution) in about 60% of the time of a full decode. The candidate test
-    (:meth:`RedSphereDetector.candidates`) runs on that image in any case. If every
+    (:meth:`RedSphereDetector.loose_candidates`) runs on that image in any case. If every
     candidate is at least ``min_half_side_px`` wide and high on it (16 full pixels by
     default), the frame is measured there, by a detector with the half-resolution camera
     (:meth:`visavoid.camera.CameraModel.half_resolution`), and the detections are mapped
@@ -911,11 +911,8 @@ class MultiScaleDetector:
             return self.full.detect(image)
         W, H = int(image.width_px), int(image.height_px)
         if self.half is None or W % 2 or H % 2:
-            img = image.bgr()
-            if img is None:
-                raise ValueError(f"frame does not decode to {W}x{H}")
             self.frames_full += 1
-            return self.full.detect(img)
+            return self.full.detect(self._full_image(image))
         half = image.half_bgr()
         if half is None or half.shape != (H // 2, W // 2, 3):
             raise ValueError(f"frame does not decode to {W // 2}x{H // 2} at half scale")
@@ -927,11 +924,16 @@ class MultiScaleDetector:
             self.frames_half += 1
             boxes = self.half.candidate_boxes(rects, 1, 2, (W // 2, H // 2))
             return [d.from_half_resolution() for d in self.half.detect(half, boxes)]
+        self.frames_full += 1
+        boxes = self.full.candidate_boxes(rects, 2, 4, (W, H))
+        return self.full.detect(self._full_image(image), boxes)
+
+    @staticmethod
+    def _full_image(image: EncodedImage) -> np.ndarray:
         img = image.bgr()
         if img is None:
-            raise ValueError(f"frame does not decode to {W}x{H}")
-        self.frames_full += 1
-        return self.full.detect(img, self.full.candidate_boxes(rects, 2, 4, (W, H)))
+            raise ValueError(f"frame does not decode to {image.width_px}x{image.height_px}")
+        return img
 
 
 __all__ = [
