@@ -1,9 +1,11 @@
 """``visavoid bench detect``: JPEG decode and detect time per frame; detector accuracy.
 
 Timing (one core, ``cv2.setNumThreads(1)``): median ms per 640x480 frame to decode the JPEG
-(quality ``--jpeg-quality``) as the companion does (:func:`visavoid.frames.decode_image`), with
+(quality ``--jpeg-quality``) at full resolution (:func:`visavoid.frames.decode_image`), with
 ``cv2.imdecode`` on the same frames as the baseline, and to run
-:class:`visavoid.detector.RedSphereDetector` with the camera model.
+:class:`visavoid.detector.RedSphereDetector` with the camera model; and decode + detect as
+the companion runs them: the JPEG (:class:`visavoid.frames.JpegImage`) to
+:class:`visavoid.detector.MultiScaleDetector`, which decodes at half scale first.
 
 Frames: by default drawn here with OpenCV (sky/ground at a random horizon, 1-5 anti-aliased
 red disks 4-120 px across, Gaussian noise) -- good for timing only. With ``--frames DIR``

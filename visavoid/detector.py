@@ -922,10 +922,10 @@ class MultiScaleDetector:
             return []
         if min(min(r[2], r[3]) for r in rects) >= self.min_half_side_px:
             self.frames_half += 1
-            boxes = self.half.candidate_boxes(rects, 1, 2, (W // 2, H // 2))
+            boxes = RedSphereDetector.candidate_boxes(rects, 1, 2, (W // 2, H // 2))
             return [d.from_half_resolution() for d in self.half.detect(half, boxes)]
         self.frames_full += 1
-        boxes = self.full.candidate_boxes(rects, 2, 4, (W, H))
+        boxes = RedSphereDetector.candidate_boxes(rects, 2, 4, (W, H))
         return self.full.detect(self._full_image(image), boxes)
 
     @staticmethod
