@@ -1,10 +1,11 @@
 """``visavoid-sim bench render``: render and JPEG-encode time per frame; accuracy test sets.
 
 Timing (one core: ``cv2.setNumThreads(1)``): median ms per frame for ``render`` (sky/ground,
-spheres, blur, noise) and ``encode`` (JPEG) over seeded random layouts of 1-5 spheres of the
-paper's 20 ft radius at 100-1,000 ft, camera noise from ``--noise-px`` (default 2 grey
-levels), calibration ``--calibration`` (default 640x480, 60 deg). The first frame is
-not timed (warm-up).
+spheres, blur, noise) and ``encode`` (JPEG, banded with plain bands reused, as the simulator
+does: :mod:`sim.jpeg_bands`; the whole-frame encode of the same bytes is timed beside it)
+over seeded random layouts of 1-5 spheres of the paper's 20 ft radius at 100-1,000 ft,
+camera noise from ``--noise-px`` (default 2 grey levels), calibration ``--calibration``
+(default 640x480, 60 deg). The first frame is not timed (warm-up).
 
 ``--write-set DIR`` also writes the layouts as lossless PNG frames plus ``truth.json`` (the
 ``visavoid-sim render`` format) for ``visavoid bench detect --frames DIR``, which measures the
@@ -31,6 +32,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from sim.jpeg_bands import BAND_PX, BandJpegEncoder
 from sim.render import Calibration, Renderer, Sphere, undistort_pixels
 from sim.render_cli import sphere_json
 from sim.scenario import DATA_DIR, FT_TO_M
@@ -174,7 +176,8 @@ def main(argv: list[str] | None = None) -> int:
         kw = {"diameter_px": (3.0, 14.0)}
     if a.write_set is not None:
         a.write_set.mkdir(parents=True, exist_ok=True)
-    t_render, t_encode, sizes, frames = [], [], [], []
+    t_render, t_encode, t_whole, sizes, frames = [], [], [], [], []
+    enc = BandJpegEncoder(cal.width_px, cal.height_px, a.jpeg_quality)
     c_render: list[float] = []
     c_encode: list[float] = []
     flight = None
@@ -200,12 +203,17 @@ def main(argv: list[str] | None = None) -> int:
         t0, c0 = time.perf_counter(), time.thread_time()
         img, truth = r.render(R_CL, p_cam, spheres)
         t1, c1 = time.perf_counter(), time.thread_time()
-        _, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, a.jpeg_quality])
+        buf = enc.encode(img, r.band_keys(BAND_PX))
         t2, c2 = time.perf_counter(), time.thread_time()
+        whole = enc.encode_whole(img)
+        t3 = time.perf_counter()
+        if whole != buf:
+            raise AssertionError(f"frame {i}: the banded encoding differs from the whole frame's")
         if i == 0:
             continue  # warm-up
         t_render.append(t1 - t0)
         t_encode.append(t2 - t1)
+        t_whole.append(t3 - t2)
         c_render.append(c1 - c0)
         c_encode.append(c2 - c1)
         sizes.append(len(buf))
@@ -226,9 +234,15 @@ def main(argv: list[str] | None = None) -> int:
         f"  render          median {ms(t_render):6.3f} ms wall  {ms(c_render):6.3f} ms cpu   "
         f"p90 {1e3 * np.percentile(t_render, 90):6.3f} ms wall"
     )
+    n_bands = enc.bands_encoded + enc.bands_reused
     print(
         f"  encode JPEG q{a.jpeg_quality} median {ms(t_encode):6.3f} ms wall  "
-        f"{ms(c_encode):6.3f} ms cpu   ({np.median(sizes) / 1024:.1f} KiB median)"
+        f"{ms(c_encode):6.3f} ms cpu   ({np.median(sizes) / 1024:.1f} KiB median; banded as "
+        f"the simulator does: {enc.bands_reused} of {n_bands} bands reused)"
+    )
+    print(
+        f"  whole-frame encode median {ms(t_whole):6.3f} ms wall   (the same bytes in one "
+        f"libjpeg call: banded/whole {np.median(t_encode) / np.median(t_whole):.2f})"
     )
     print(
         f"  render+encode   median {ms(tot):6.3f} ms wall  {ms(ctot):6.3f} ms cpu"

@@ -20,12 +20,13 @@ from __future__ import annotations
 
 import math
 import socket
+from collections.abc import Hashable, Sequence
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 
 from mavlink_bridge.framestream import DEFAULT_MAX_DATAGRAM, Encoding, pack_frame
+from sim.jpeg_bands import BAND_PX, BandJpegEncoder
 from sim.render import Calibration, Renderer, Sphere, SphereTruth
 from sim.scenario import CameraSpec, Scenario
 from sim.vehicle import VehicleTruth, euler_to_quat, quat_to_R
@@ -49,6 +50,8 @@ class RenderedFrame:
     image_bgr: np.ndarray
     time_usec: int
     truth: tuple[SphereTruth, ...]
+    #: per 16-row band, a key naming its pixels when plain background (Renderer.band_keys)
+    band_keys: tuple[Hashable | None, ...] | None = None
 
     def obstacle_truth(self) -> tuple[SphereTruth, ...]:
         """Only the obstacles (kind == "obstacle")."""
@@ -83,7 +86,12 @@ class SimCamera:
     def render(self, truth: VehicleTruth) -> RenderedFrame:
         """Render the frame captured at ``truth.time_s`` from ``truth``'s pose."""
         img, spheres = self.renderer.render(self.R_CL(truth), truth.position_ned_m, self.spheres)
-        return RenderedFrame(img, round(truth.time_s * USEC_PER_S), tuple(spheres))
+        return RenderedFrame(
+            img,
+            round(truth.time_s * USEC_PER_S),
+            tuple(spheres),
+            self.renderer.band_keys(BAND_PX),
+        )
 
 
 class FrameSender:
@@ -114,32 +122,48 @@ class FrameSender:
             pass
         self.frames_sent = 0
         self.send_errors = 0
+        self._encoder: BandJpegEncoder | None = None
 
-    def encode(self, image_bgr: np.ndarray, jpeg_quality: int) -> bytes:
-        """JPEG-encode a (H, W, 3) uint8 BGR image at quality 1..100."""
-        if not 1 <= int(jpeg_quality) <= 100:
-            raise ValueError(f"jpeg_quality must be 1..100, got {jpeg_quality}")
-        params = [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)]
-        if self.chroma_444:
-            params += [cv2.IMWRITE_JPEG_SAMPLING_FACTOR, cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444]
-        ok, buf = cv2.imencode(".jpg", image_bgr, params)
-        if not ok:
-            raise ValueError("JPEG encoding failed")
-        return buf.tobytes()
+    def encode(
+        self,
+        image_bgr: np.ndarray,
+        jpeg_quality: int,
+        band_keys: Sequence[Hashable | None] | None = None,
+    ) -> bytes:
+        """JPEG-encode a (H, W, 3) uint8 BGR image at quality 1..100, with a restart marker
+        every 16 rows when the size allows; band_keys (RenderedFrame.band_keys) lets plain
+        background bands be reused (:mod:`sim.jpeg_bands`)."""
+        h, w = image_bgr.shape[:2]
+        enc = self._encoder
+        if enc is None or (enc.width_px, enc.height_px, enc.quality) != (w, h, jpeg_quality):
+            enc = self._encoder = BandJpegEncoder(w, h, jpeg_quality, self.chroma_444)
+        return enc.encode(image_bgr, band_keys)
 
     def datagrams(
-        self, seq: int, time_usec: int, image_bgr: np.ndarray, jpeg_quality: int
+        self,
+        seq: int,
+        time_usec: int,
+        image_bgr: np.ndarray,
+        jpeg_quality: int,
+        band_keys: Sequence[Hashable | None] | None = None,
     ) -> list[bytes]:
         """The datagrams ``send`` would send (for tests and fault injection)."""
         h, w = image_bgr.shape[:2]
-        payload = self.encode(image_bgr, jpeg_quality)
+        payload = self.encode(image_bgr, jpeg_quality, band_keys)
         return pack_frame(seq, time_usec, w, h, Encoding.JPEG, payload, self.max_datagram)
 
-    def send(self, seq: int, time_usec: int, image_bgr: np.ndarray, jpeg_quality: int) -> int:
+    def send(
+        self,
+        seq: int,
+        time_usec: int,
+        image_bgr: np.ndarray,
+        jpeg_quality: int,
+        band_keys: Sequence[Hashable | None] | None = None,
+    ) -> int:
         """Encode and send one frame; seq: uint32 frame counter, time_usec: capture time on
         the vehicle clock. Returns the bytes sent (0 if the OS refused a datagram)."""
         sent = 0
-        for d in self.datagrams(seq, time_usec, image_bgr, jpeg_quality):
+        for d in self.datagrams(seq, time_usec, image_bgr, jpeg_quality, band_keys):
             try:
                 sent += self.sock.sendto(d, self.addr)
             except OSError:

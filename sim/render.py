@@ -22,7 +22,9 @@ How a frame is made (all per-pixel work is on precomputed rays):
   pixels in the sphere's bounding box are touched. A camera inside a sphere sees only it;
 * optional Gaussian blur (sigma ``blur_px``) and additive Gaussian sensor noise
   (``noise_px``: standard deviation in 8-bit grey levels per channel), drawn from the seeded
-  Generator as a small bank of noise fields at construction and picked/shifted per frame.
+  Generator as a small bank of noise fields at construction and picked/shifted per frame
+  (shifted in whole 16-px steps, so that plain background bands repeat exactly and the
+  camera's JPEG encoder can reuse their encoding: :mod:`sim.jpeg_bands`).
   Without blur the noise is folded into the background (sky and ground are read ready-noised
   from the bank, and only the sphere boxes are noised after drawing): the same pixels as
   noising the whole frame, one pass over the frame instead of three.
@@ -32,6 +34,7 @@ from __future__ import annotations
 
 import itertools
 import math
+from collections.abc import Hashable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -45,8 +48,14 @@ LIGHT_DIR_NED = np.array([-0.3, -0.2, -0.93])
 AMBIENT = 0.6
 COARSE_STEP_PX = 8
 NOISE_BANK = 4
-NOISE_MARGIN_PX = 32
+NOISE_MARGIN_PX = 64
+#: a frame's noise window starts on this grid (one JPEG MCU row, sim.jpeg_bands.BAND_PX), so
+#: that background bands repeat exactly and their encoding can be reused
+NOISE_ALIGN_PX = 16
+#: row codes of Renderer.background(row_sources=...): not plain background, plain sky, plain ground
+ROW_MIXED, ROW_SKY, ROW_GROUND = 0, 1, 2
 _LIGHT_UNIT_NED = LIGHT_DIR_NED / np.linalg.norm(LIGHT_DIR_NED)
+_RENDERER_IDS = itertools.count()
 
 
 class CalibrationError(ValueError):
@@ -306,7 +315,13 @@ class Renderer:
         # (sky + n+) - n- with saturation, read in one copy instead of two passes per frame
         self._noisy_bg: list[tuple[np.ndarray, np.ndarray]] = []
         self._canvas = np.empty((H, W, 3), np.uint8)  # plain-background sphere boxes
-        self._noise_off = (NOISE_MARGIN_PX, NOISE_MARGIN_PX)
+        self._noise_off = (NOISE_MARGIN_PX // NOISE_ALIGN_PX,) * 2  # window offsets, in steps
+        self._token = next(_RENDERER_IDS)  # names this renderer's pixels in band keys
+        #: the last frame: per row, ROW_SKY / ROW_GROUND when the whole row is a plain copy
+        #: of the (noisy) background, else ROW_MIXED; None when unknown (blur, inside)
+        self._rows: np.ndarray | None = None
+        self._row_buf = np.empty(H, np.int8)
+        self._last_noise: tuple[int, int, int] | None = None
         if self.noise_px > 0:
             assert rng is not None
             Hm, Wm = H + NOISE_MARGIN_PX, W + NOISE_MARGIN_PX
@@ -334,6 +349,7 @@ class Renderer:
         out: np.ndarray | None = None,
         sky: np.ndarray | None = None,
         ground: np.ndarray | None = None,
+        row_sources: np.ndarray | None = None,
     ) -> np.ndarray:
         """Sky above, ground below the horizon implied by the attitude R_CL (F_L -> F_C).
 
@@ -341,7 +357,9 @@ class Renderer:
         cheap: the coarse ray grid says, per vertical strip of the image, which rows the
         horizon can touch (grid points within one grid-cell angle of it); only those rows are
         tested per pixel, the rest of the strip is filled in one go. ``sky``, ``ground``:
-        (H, W, 3) images to take those pixels from (default: the plain colours).
+        (H, W, 3) images to take those pixels from (default: the plain colours). ``rows``:
+        an (H,) int8 array to receive, per row, ROW_SKY or ROW_GROUND if every pixel of the
+        row was copied from that image, else ROW_MIXED.
         Returns (H, W, 3) uint8 BGR (written into ``out`` if given)."""
         down_C = np.asarray(R_CL, float)[:, 2]  # F_L 'down' expressed in F_C
         img = out if out is not None else np.empty_like(self._sky)
@@ -350,6 +368,8 @@ class Renderer:
         H = self.cal.height_px
         g = (self._grid @ down_C).reshape(len(self._gv), len(self._gu))
         near = np.abs(g) <= self._grid_margin
+        out_rows = row_sources
+        first = True
         for c0, c1, j0, j1 in self._strips:
             blk = near[:, j0:j1]
             rows = np.flatnonzero(blk.any(axis=1))
@@ -361,8 +381,18 @@ class Renderer:
             # above r0 and below r1 the strip is uniform; its sign from any grid point there
             for a, b, gi in ((0, r0, 0), (r1, H, len(self._gv) - 1)):
                 if b > a:
-                    src = ground if g[gi, j0] > 0 else sky
-                    img[a:b, c0:c1] = src[a:b, c0:c1]
+                    is_ground = g[gi, j0] > 0
+                    img[a:b, c0:c1] = (ground if is_ground else sky)[a:b, c0:c1]
+                    if out_rows is not None:
+                        code = ROW_GROUND if is_ground else ROW_SKY
+                        if first:
+                            out_rows[a:b] = code
+                        else:  # a row is plain only if every strip took it from one image
+                            seg = out_rows[a:b]
+                            seg[seg != code] = ROW_MIXED
+            if out_rows is not None:
+                out_rows[r0:r1] = ROW_MIXED
+            first = False
             if r1 > r0:
                 d = self._dot(down_C, r0, r1, c0, c1)
                 img[r0:r1, c0:c1] = sky[r0:r1, c0:c1]
@@ -484,6 +514,29 @@ class Renderer:
 
     # -- whole frame ------------------------------------------------------------------------
 
+    def band_keys(self, band_px: int) -> tuple[Hashable | None, ...] | None:
+        """Per band of ``band_px`` rows of the last rendered frame (top to bottom), a key
+        naming its exact pixels when the band is plain background (sky or ground, with this
+        frame's noise window), else None; None when the frame's rows are not known (blur,
+        camera inside a sphere) or H is not a whole number of bands. Two bands of this
+        renderer with equal keys hold identical pixels, so their encodings can be shared.
+        A key is a tuple whose second item is the band's ROW_SKY or ROW_GROUND."""
+        rows, H = self._rows, self.cal.height_px
+        if rows is None or band_px <= 0 or H % band_px:
+            return None
+        b = rows.reshape(-1, band_px)
+        code = b[:, 0]
+        plain = (b.min(axis=1) == code) & (b.max(axis=1) == code) & (code != ROW_MIXED)
+        if self._last_noise is None:  # plain colours: every sky (ground) band is the same
+            return tuple(
+                (self._token, int(c)) if p else None for c, p in zip(code, plain, strict=True)
+            )
+        k, oy, ox = self._last_noise
+        return tuple(
+            (self._token, int(c), k, oy + i * band_px, ox) if p else None
+            for i, (c, p) in enumerate(zip(code, plain, strict=True))
+        )
+
     def render(
         self, R_CL: np.ndarray, p_cam_ned_m: np.ndarray, spheres: list[Sphere] | tuple
     ) -> tuple[np.ndarray, list[SphereTruth]]:
@@ -507,20 +560,23 @@ class Renderer:
         noise = None  # (bank, row offset, column offset) of this frame's sensor noise
         if self._noise:
             assert self.rng is not None
-            k, oy, ox = (int(v) for v in self.rng.integers(0, (len(self._noise), *self._noise_off)))
-            noise = (k, oy, ox)
+            k, sy, sx = (int(v) for v in self.rng.integers(0, (len(self._noise), *self._noise_off)))
+            noise = (k, sy * NOISE_ALIGN_PX, sx * NOISE_ALIGN_PX)
         # Noise without blur is folded: the background comes noisy from the bank, spheres are
         # drawn on a plain background in their boxes and only those boxes are noised. The
         # same pixels as noising the whole frame, in one pass over it instead of three.
         folded = noise is not None and self.blur_px == 0 and not inside
+        # which rows stay plain background copies (for band_keys): known without blur
+        rows = self._row_buf if self.blur_px == 0 and not inside else None
+        self._rows, self._last_noise = None, noise
         if folded:
             k, oy, ox = noise
             sky_n, ground_n = self._noisy_bg[k]
             win = (slice(oy, oy + H), slice(ox, ox + W))
-            img = self.background(R_CL, sky=sky_n[win], ground=ground_n[win])
+            img = self.background(R_CL, sky=sky_n[win], ground=ground_n[win], row_sources=rows)
             canvas = self._canvas
         else:
-            img = canvas = self.background(R_CL)
+            img = canvas = self.background(R_CL, row_sources=rows)
         if inside:
             # The camera is inside a sphere: it sees the inside of the nearest such shell.
             i = min(inside, key=lambda k: geo[k][1] - spheres[k].radius_m)
@@ -536,6 +592,10 @@ class Renderer:
                 else:
                     plan.append((i, box))
             rects = _disjoint_boxes([b for _, b in plan]) if folded else []
+            if rows is not None:  # rows a sphere box (or, folded, a noised box) touches
+                for _, y0, _, y1 in rects if folded else [b for _, b in plan]:
+                    rows[y0:y1] = ROW_MIXED
+                self._rows = rows
             for r in rects:
                 self._background_box(R_CL[:, 2], canvas, r)
             for i, box in plan:

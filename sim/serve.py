@@ -104,7 +104,9 @@ class CameraFrameSink:
         """Render frame ``seq`` for ``truth`` and encode it -> its datagrams (not sent)."""
         frame = self.cam.render(truth)
         self.rendered(seq, frame)
-        return self.sender.datagrams(seq, frame.time_usec, frame.image_bgr, self.quality)
+        return self.sender.datagrams(
+            seq, frame.time_usec, frame.image_bgr, self.quality, frame.band_keys
+        )
 
     def send_prepared(self, datagrams: list[bytes]) -> None:
         """Send what :meth:`prepare` returned; a datagram the OS refuses is counted (in

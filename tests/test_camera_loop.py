@@ -16,7 +16,7 @@ import pytest
 from sim.bench_render import random_layout
 from sim.render import Calibration, Renderer, Sphere
 from visavoid.camera import CameraModel
-from visavoid.detector import RedSphereDetector
+from visavoid.detector import DetectorConfig, RedSphereDetector
 
 DEFAULT_CAL = Path(__file__).parents[1] / "sim" / "data" / "cameras" / "default_640x480.yaml"
 
@@ -35,15 +35,16 @@ def _write_distorted(path: Path) -> Path:
 
 @pytest.fixture(scope="module", params=["pinhole", "distorted"])
 def setup(request, tmp_path_factory):
-    """(calibration path, renderer with noise, detector with the camera model)."""
+    """(calibration path, renderer with noise, detector with the camera model, seed for
+    layouts)."""
     if request.param == "pinhole":
         path = DEFAULT_CAL
     else:
         path = _write_distorted(tmp_path_factory.mktemp("cal") / "distorted.yaml")
-    rng = np.random.default_rng(11 if request.param == "pinhole" else 12)
-    r = Renderer(Calibration.from_file(path), noise_px=4.0, rng=rng)
+    seed = 11 if request.param == "pinhole" else 12
+    r = Renderer(Calibration.from_file(path), noise_px=4.0, rng=np.random.default_rng(seed + 100))
     det = RedSphereDetector(CameraModel.from_file(path))
-    return path, r, det, rng
+    return path, r, det, seed
 
 
 def _match(dets, truths):
@@ -63,11 +64,14 @@ def _match(dets, truths):
     return out
 
 
-def _check_one_each(k, dets, truth):
+def _check_one_each(k, dets, truth, image_px=640 * 480):
     """Every drawn, uncut obstacle detected exactly once; every detection is an obstacle (a
-    sliver of a sphere cut by the border may go undetected; distractors never are)."""
+    sliver of a sphere cut by the border may go undetected; distractors never are). A sphere
+    covering more than ``max_area_frac`` of the image is rejected by design (as when the
+    camera is inside one), so it need not be found, but it must not be found elsewhere."""
     drawn = [t for t in truth if t.kind == "obstacle" and t.drawn]
-    required = [t for t in drawn if not t.edge_cut]
+    too_big = DetectorConfig().max_area_frac * image_px
+    required = [t for t in drawn if not t.edge_cut and t.coverage_px <= too_big]
     m = _match(dets, drawn)
     assert len(m) == len(dets), f"layout {k}: more detections than spheres"
     for t, d, e in m:
@@ -82,7 +86,8 @@ def test_accuracy_over_random_layouts(setup):
     """Median <= 0.5 px, p95 <= 2 px for spheres >= 3 px across, sensor noise 4 DN, sky and
     ground behind them, ranges from a 20 ft sphere at 21 ft to one 3 px across; each sphere
     detected once and nothing else; the silhouette centroid's outward bias removed."""
-    path, r, det, rng = setup
+    path, r, det, seed = setup
+    rng = np.random.default_rng(seed)  # the layouts' own: renderer noise draws do not move them
     kind = "pinhole" if path == DEFAULT_CAL else "distorted"
     f = float(r.cal.camera_matrix[0, 0])
     errs, cerrs, offaxis, diam, backgrounds = [], [], [], [], set()

@@ -13,6 +13,9 @@ import pytest
 from sim.camera_sim import SimCamera, mount_R_BC
 from sim.render import (
     GROUND_BGR,
+    NOISE_ALIGN_PX,
+    NOISE_BANK,
+    NOISE_MARGIN_PX,
     SKY_BGR,
     Calibration,
     CalibrationError,
@@ -281,7 +284,9 @@ def test_folded_noise_is_the_clean_frame_plus_the_noise_field():
             for j in range(int(g.integers(0, 6)))
         ]
         rng_next = copy.deepcopy(noisy_r.rng)  # the draw render() is about to make
-        k, oy, ox = (int(v) for v in rng_next.integers(0, (4, 32, 32)))
+        steps = NOISE_MARGIN_PX // NOISE_ALIGN_PX  # windows start on the 16-px band grid
+        k, sy, sx = (int(v) for v in rng_next.integers(0, (NOISE_BANK, steps, steps)))
+        oy, ox = sy * NOISE_ALIGN_PX, sx * NOISE_ALIGN_PX
         pos, neg = noisy_r._noise[k]
         clean, _ = clean_r.render(R_CL, np.zeros(3), spheres)
         want = cv2.subtract(

@@ -1,0 +1,156 @@
+"""Banded JPEG encoding (sim.jpeg_bands): the spliced bytes are libjpeg's own whole-frame
+encoding, and the renderer's band keys name bands whose pixels really are identical."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import simplejpeg
+
+from sim.camera_sim import SimCamera
+from sim.jpeg_bands import BAND_PX, BandJpegEncoder, split_scan
+from sim.render import (
+    GROUND_BGR,
+    ROW_GROUND,
+    ROW_SKY,
+    SKY_BGR,
+    Calibration,
+    Renderer,
+    Sphere,
+)
+from sim.render_cli import straight_line_truth
+from sim.scenario import load_scenario
+from sim.vehicle import euler_to_quat, quat_to_R
+
+DEFAULT_CAL = Path(__file__).parents[1] / "sim" / "data" / "cameras" / "default_640x480.yaml"
+RED = (30, 30, 220)
+
+
+def _noisy_image(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
+    img = np.empty((h, w, 3), np.uint8)
+    img[: h // 2] = (228, 190, 150)
+    img[h // 2 :] = (70, 110, 100)
+    cv2.circle(img, (int(rng.integers(0, w)), int(rng.integers(0, h))), 40, RED, -1)
+    n = np.rint(rng.normal(0, 3, img.shape)).astype(np.int16)
+    return np.clip(img.astype(np.int16) + n, 0, 255).astype(np.uint8)
+
+
+@pytest.mark.parametrize("size", [(480, 640), (240, 320), (64, 48)])
+@pytest.mark.parametrize("chroma_444", [False, True])
+def test_banded_encoding_is_libjpegs_whole_frame_encoding(size, chroma_444):
+    """Every band encoded afresh and spliced: the bytes equal libjpeg's one-call encoding
+    with a restart marker per band, and decode to the pixels of the frame encoded without
+    restart markers (the restart markers change the bytes, not the image)."""
+    h, w = size
+    enc = BandJpegEncoder(w, h, 90, chroma_444)
+    assert enc.banded and enc.n_bands == h // BAND_PX
+    rng = np.random.default_rng(5)
+    plain_params = [cv2.IMWRITE_JPEG_QUALITY, 90]
+    if chroma_444:
+        plain_params += [cv2.IMWRITE_JPEG_SAMPLING_FACTOR, cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444]
+    for k in range(3):
+        img = _noisy_image(rng, h, w)
+        got = enc.encode(img)
+        assert got == enc.encode_whole(img), f"image {k}: spliced bytes differ from libjpeg's"
+        plain = cv2.imencode(".jpg", img, plain_params)[1].tobytes()
+        assert plain != got  # the restart markers are there
+        a = simplejpeg.decode_jpeg(got, colorspace="BGR", strict=True)
+        b = simplejpeg.decode_jpeg(plain, colorspace="BGR", strict=True)
+        assert np.array_equal(a, b), f"image {k}: restart markers changed the decoded pixels"
+        half = cv2.imdecode(np.frombuffer(got, np.uint8), cv2.IMREAD_REDUCED_COLOR_2)
+        half_plain = cv2.imdecode(np.frombuffer(plain, np.uint8), cv2.IMREAD_REDUCED_COLOR_2)
+        assert np.array_equal(half, half_plain), f"image {k}: half-scale decode differs"
+    assert enc.bands_reused == 0 and enc.bands_encoded == 3 * enc.n_bands
+
+
+def test_sizes_off_the_band_grid_are_encoded_whole():
+    """A size that is not whole bands and MCUs: one plain libjpeg encode, no restart markers."""
+    img = _noisy_image(np.random.default_rng(1), 120, 100)  # 100 is not a multiple of 16
+    enc = BandJpegEncoder(100, 120, 85)
+    assert not enc.banded
+    want = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 85])[1].tobytes()
+    assert enc.encode(img, [None] * 7) == want
+
+
+def test_bad_input_is_refused_with_what_was_wrong():
+    enc = BandJpegEncoder(64, 48, 90)
+    with pytest.raises(ValueError, match=r"\(48, 64, 3\) uint8"):
+        enc.encode(np.zeros((48, 64), np.uint8))
+    with pytest.raises(ValueError, match="2 band keys for 3 bands"):
+        enc.encode(np.zeros((48, 64, 3), np.uint8), [None, None])
+    with pytest.raises(ValueError, match=r"jpeg_quality must be 1\.\.100, got 0"):
+        BandJpegEncoder(64, 48, 0)
+    with pytest.raises(ValueError, match="SOI"):
+        split_scan(b"not a jpeg")
+    with pytest.raises(ValueError, match="marker expected"):
+        split_scan(b"\xff\xd8\x00\x00\x00\x00\xff\xd9")
+
+
+def _pose_R_CL(rng: np.random.Generator) -> np.ndarray:
+    r, p, y = rng.uniform([-0.5, -0.4, -3.1], [0.5, 0.4, 3.1])
+    return quat_to_R(euler_to_quat(r, p, y)).T  # camera axes = body axes here
+
+
+@pytest.mark.parametrize("noise_px", [0.0, 2.0])
+def test_band_keys_name_identical_pixels(noise_px):
+    """Bands the renderer names with equal keys hold identical pixels, over attitudes that
+    tilt the horizon across the frame and spheres on either side of it; no key for a band a
+    sphere touches; none at all with blur or with the camera inside a sphere."""
+    cal = Calibration.from_file(DEFAULT_CAL)
+    rng = np.random.default_rng(7)
+    r = Renderer(cal, noise_px=noise_px, rng=np.random.default_rng(8))
+    seen: dict = {}
+    keyed = repeats = 0
+    for n in range(120):
+        # half the frames level (plain bands repeat), half at random attitudes
+        R_CL = _pose_R_CL(rng) if n % 2 else np.eye(3)
+        spheres = [
+            Sphere(f"s{j}", R_CL.T @ [rng.uniform(30, 300), *rng.uniform(-80, 80, 2)], 3.0, RED)
+            for j in range(int(rng.integers(0, 3)))
+        ]
+        img, truths = r.render(R_CL, np.zeros(3), spheres)
+        keys = r.band_keys(BAND_PX)
+        assert keys is not None and len(keys) == cal.height_px // BAND_PX
+        for t in truths:
+            if t.bbox is not None:  # a band the sphere's pixels touch has no key
+                _, y0, _, y1 = t.bbox
+                for b in range(y0 // BAND_PX, (y1 - 1) // BAND_PX + 1):
+                    assert keys[b] is None, f"frame {n}: band {b} has sphere {t.name} in it"
+        for b, key in enumerate(keys):
+            if key is None:
+                continue
+            keyed += 1
+            band = img[b * BAND_PX : (b + 1) * BAND_PX].copy()
+            # all of it the named background (sky and ground are 80+ grey levels apart)
+            colour = {ROW_SKY: SKY_BGR, ROW_GROUND: GROUND_BGR}[key[1]]
+            off = np.abs(band.astype(int) - colour).max()
+            assert off <= 6 * noise_px + 1, f"frame {n} band {b}: {off} levels off {colour}"
+            if key in seen:
+                repeats += 1
+                assert np.array_equal(seen[key], band), f"frame {n} band {b}: key {key} reused"
+            else:
+                seen[key] = band
+    assert keyed > 30 * 120 // 2 and repeats > keyed // 2, (keyed, repeats)
+    blurred = Renderer(cal, blur_px=1.0)
+    blurred.render(np.eye(3), np.zeros(3), [])
+    assert blurred.band_keys(BAND_PX) is None
+    r.render(np.eye(3), np.zeros(3), [Sphere("around", np.array([1.0, 0, 0]), 5.0, RED)])
+    assert r.band_keys(BAND_PX) is None
+    assert r.band_keys(7) is None  # 480 rows are not whole 7-row bands
+
+
+def test_paper_frames_reuse_bands_and_keep_libjpegs_bytes():
+    """The paper camera along its start line (through both spheres): the simulator's encode,
+    with bands reused, gives the whole-frame encoding's bytes on every frame, and reuses
+    most plain bands once the cache has seen the noise windows."""
+    sc = load_scenario("paper")
+    cam = SimCamera(sc, np.random.default_rng(2))
+    enc = BandJpegEncoder(cam.calibration.width_px, cam.calibration.height_px, 90)
+    for i in range(400):
+        fr = cam.render(straight_line_truth(sc, 25.0 * i / 400))
+        got = enc.encode(fr.image_bgr, fr.band_keys)
+        assert got == enc.encode_whole(fr.image_bgr), f"frame {i}: reused bands changed bytes"
+    assert enc.bands_reused > 0.5 * (enc.bands_reused + enc.bands_encoded)
