@@ -21,6 +21,7 @@ restart markers.
 
 from __future__ import annotations
 
+import re
 from collections.abc import Hashable, Sequence
 
 import cv2
@@ -32,6 +33,9 @@ BAND_PX = 16
 MAX_CACHED_BANDS = 8192
 
 _SOS, _EOI, _RST0 = 0xDA, b"\xff\xd9", 0xD0
+_SOS_SEG = 2 + 12  # bytes of the SOS marker and its segment for three components
+#: a restart marker: in entropy-coded data 0xFF is always followed by 0x00 or a marker
+_RST = re.compile(rb"\xff[\xd0-\xd7]")
 
 
 def split_scan(jpeg: bytes) -> tuple[bytes, bytes]:
@@ -73,6 +77,7 @@ class BandJpegEncoder:
             self.width_px % mcu_px == 0 and self.height_px % BAND_PX == 0 and self.n_bands > 1
         )
         self._cache: dict[Hashable, bytes] = {}
+        self._run_header_len: dict[int, int] = {}  # header bytes of a run of n bands
         self.bands_encoded = 0
         self.bands_reused = 0
         if self.banded:
@@ -88,6 +93,25 @@ class BandJpegEncoder:
         if not ok:
             raise ValueError("JPEG encoding failed")
         return buf.tobytes()
+
+    def _encode_run(self, image_bgr: np.ndarray, b0: int, b1: int) -> list[bytes]:
+        """Scan data of bands b0..b1-1, encoded in one call as an image of those rows with a
+        restart marker per band, split at the markers."""
+        rows = image_bgr[b0 * BAND_PX : b1 * BAND_PX]
+        n = b1 - b0
+        # one band needs no marker; in a longer run the interval is one band, as in the frame
+        jpeg = self._imencode(rows, self._params if n == 1 else self._params_rst)
+        hlen = self._run_header_len.get(n)  # the header depends on the run's size only
+        if hlen is None or jpeg[hlen - _SOS_SEG : hlen - _SOS_SEG + 2] != b"\xff\xda":
+            hlen = len(split_scan(jpeg)[0])  # first run of this height, or a surprise
+            self._run_header_len[n] = hlen
+        scan = jpeg[hlen:-2]
+        if n == 1:
+            return [scan]
+        parts = _RST.split(scan)
+        if len(parts) != n:
+            raise ValueError(f"{len(parts)} restart intervals in a run of {n} bands")
+        return parts
 
     def encode_whole(self, image_bgr: np.ndarray) -> bytes:
         """The frame as libjpeg encodes it in one go, with the same restart markers as
@@ -112,23 +136,31 @@ class BandJpegEncoder:
             return self.encode_whole(image_bgr)
         if band_keys is not None and len(band_keys) != self.n_bands:
             raise ValueError(f"{len(band_keys)} band keys for {self.n_bands} bands")
-        out = [self._header]
+        keys = band_keys if band_keys is not None else (None,) * self.n_bands
         cache = self._cache
-        for i in range(self.n_bands):
-            key = band_keys[i] if band_keys is not None else None
-            data = cache.get(key) if key is not None else None
-            if data is None:
-                band = image_bgr[i * BAND_PX : (i + 1) * BAND_PX]
-                data = split_scan(self._imencode(band, self._params))[1]
-                self.bands_encoded += 1
-                if key is not None:
+        datas: list[bytes | None] = [None if k is None else cache.get(k) for k in keys]
+        self.bands_reused += sum(d is not None for d in datas)
+        # runs of bands to encode afresh, each in one libjpeg call
+        i = 0
+        while i < self.n_bands:
+            if datas[i] is not None:
+                i += 1
+                continue
+            j = i + 1
+            while j < self.n_bands and datas[j] is None:
+                j += 1
+            for b, data in enumerate(self._encode_run(image_bgr, i, j), start=i):
+                datas[b] = data
+                if keys[b] is not None:
                     if len(cache) >= MAX_CACHED_BANDS:
                         cache.clear()
-                    cache[key] = data
-            else:
-                self.bands_reused += 1
+                    cache[keys[b]] = data
+            self.bands_encoded += j - i
+            i = j
+        out = [self._header]
+        for data, marker in zip(datas, self._markers, strict=True):
             out.append(data)
-            out.append(self._markers[i])
+            out.append(marker)
         return b"".join(out)
 
 

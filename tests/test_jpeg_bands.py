@@ -41,9 +41,9 @@ def _noisy_image(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
 @pytest.mark.parametrize("size", [(480, 640), (240, 320), (64, 48)])
 @pytest.mark.parametrize("chroma_444", [False, True])
 def test_banded_encoding_is_libjpegs_whole_frame_encoding(size, chroma_444):
-    """Every band encoded afresh and spliced: the bytes equal libjpeg's one-call encoding
-    with a restart marker per band, and decode to the pixels of the frame encoded without
-    restart markers (the restart markers change the bytes, not the image)."""
+    """Bands encoded in runs and spliced between cached ones: the bytes equal libjpeg's
+    one-call encoding with a restart marker per band, and decode to the pixels of the frame
+    encoded without restart markers (the markers change the bytes, not the image)."""
     h, w = size
     enc = BandJpegEncoder(w, h, 90, chroma_444)
     assert enc.banded and enc.n_bands == h // BAND_PX
@@ -53,8 +53,13 @@ def test_banded_encoding_is_libjpegs_whole_frame_encoding(size, chroma_444):
         plain_params += [cv2.IMWRITE_JPEG_SAMPLING_FACTOR, cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444]
     for k in range(3):
         img = _noisy_image(rng, h, w)
-        got = enc.encode(img)
+        got = enc.encode(img)  # one run of every band
         assert got == enc.encode_whole(img), f"image {k}: spliced bytes differ from libjpeg's"
+        for every in (2, 3):  # cached bands between fresh runs of 1 and 2 bands
+            keys = [(k, every, b) if b % every == 0 else None for b in range(enc.n_bands)]
+            enc.encode(img, keys)  # fills the cache
+            spliced = enc.encode(img, keys)
+            assert spliced == got, f"image {k}: splicing runs between every {every} differs"
         plain = cv2.imencode(".jpg", img, plain_params)[1].tobytes()
         assert plain != got  # the restart markers are there
         a = simplejpeg.decode_jpeg(got, colorspace="BGR", strict=True)
@@ -63,7 +68,8 @@ def test_banded_encoding_is_libjpegs_whole_frame_encoding(size, chroma_444):
         half = cv2.imdecode(np.frombuffer(got, np.uint8), cv2.IMREAD_REDUCED_COLOR_2)
         half_plain = cv2.imdecode(np.frombuffer(plain, np.uint8), cv2.IMREAD_REDUCED_COLOR_2)
         assert np.array_equal(half, half_plain), f"image {k}: half-scale decode differs"
-    assert enc.bands_reused == 0 and enc.bands_encoded == 3 * enc.n_bands
+    n = enc.n_bands
+    assert enc.bands_reused == 3 * (len(range(0, n, 2)) + len(range(0, n, 3)))
 
 
 def test_sizes_off_the_band_grid_are_encoded_whole():
