@@ -12,7 +12,9 @@ loopback UDP, no report) and reads the flight's own logs:
   setpoint's encode and send);
 - the lockstep real-time factor: simulated seconds over the flight's wall-clock
   seconds (the simulator's physics, rendering and encoding plus the companion's
-  processing, which alternate in lockstep).
+  processing, which alternate in lockstep);
+- the lockstep cycle (frame to frame) split into the companion's CPU and its wait for
+  the simulator, over the flight and in five phases of it (which side sets the pace).
 
 Targets (the flight issue): <= 2 ms median latency; >= 20x real time.
 """
@@ -21,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import itertools
 import json
 import math
 import os
@@ -33,6 +36,8 @@ import numpy as np
 
 TARGET_MEDIAN_MS = 2.0
 TARGET_RTF = 20.0
+#: the flight is split into this many equal runs of frames for the by-phase cycle figures
+PHASES = 5
 
 
 def _col(rows: list[dict], name: str) -> np.ndarray:
@@ -115,6 +120,19 @@ def main(argv: list[str] | None = None) -> int:
             f"{float(cycle.mean()):.2f} ms = companion busy {float(busy.mean()):.2f} + waiting "
             f"for the simulator {float((cycle - busy).mean()):.2f} ms"
         )
+        # by flight phase: while spheres are in view the companion sets the pace, after
+        # them the simulator does
+        n_meas = np.array([float(r.get("n_meas") or "nan") for r in rows])
+        print("    by phase (mean ms a frame; spheres: measured per frame):")
+        for a, b in itertools.pairwise(np.linspace(0, len(cycle), PHASES + 1).astype(int)):
+            if b <= a:
+                continue
+            c, u = cycle[a:b], busy[a:b]
+            print(
+                f"      frames {a:4d}-{b - 1:4d}: cycle {c.mean():.2f} = companion busy "
+                f"{u.mean():.2f} + waiting {(c - u).mean():.2f}; spheres "
+                f"{np.nanmean(n_meas[a + 1 : b + 1]):.1f}"
+            )
     print(f"  flight passed: {m['passed']}")
     if tmp is not None:
         tmp.cleanup()
