@@ -357,7 +357,7 @@ class Renderer:
         cheap: the coarse ray grid says, per vertical strip of the image, which rows the
         horizon can touch (grid points within one grid-cell angle of it); only those rows are
         tested per pixel, the rest of the strip is filled in one go. ``sky``, ``ground``:
-        (H, W, 3) images to take those pixels from (default: the plain colours). ``rows``:
+        (H, W, 3) images to take those pixels from (default: the plain colours). ``row_sources``:
         an (H,) int8 array to receive, per row, ROW_SKY or ROW_GROUND if every pixel of the
         row was copied from that image, else ROW_MIXED.
         Returns (H, W, 3) uint8 BGR (written into ``out`` if given)."""
@@ -368,9 +368,7 @@ class Renderer:
         H = self.cal.height_px
         g = (self._grid @ down_C).reshape(len(self._gv), len(self._gu))
         near = np.abs(g) <= self._grid_margin
-        out_rows = row_sources
-        first = True
-        for c0, c1, j0, j1 in self._strips:
+        for k, (c0, c1, j0, j1) in enumerate(self._strips):
             blk = near[:, j0:j1]
             rows = np.flatnonzero(blk.any(axis=1))
             if rows.size == 0:
@@ -383,16 +381,15 @@ class Renderer:
                 if b > a:
                     is_ground = g[gi, j0] > 0
                     img[a:b, c0:c1] = (ground if is_ground else sky)[a:b, c0:c1]
-                    if out_rows is not None:
+                    if row_sources is not None:
                         code = ROW_GROUND if is_ground else ROW_SKY
-                        if first:
-                            out_rows[a:b] = code
+                        if k == 0:
+                            row_sources[a:b] = code
                         else:  # a row is plain only if every strip took it from one image
-                            seg = out_rows[a:b]
+                            seg = row_sources[a:b]
                             seg[seg != code] = ROW_MIXED
-            if out_rows is not None:
-                out_rows[r0:r1] = ROW_MIXED
-            first = False
+            if row_sources is not None:
+                row_sources[r0:r1] = ROW_MIXED
             if r1 > r0:
                 d = self._dot(down_C, r0, r1, c0, c1)
                 img[r0:r1, c0:c1] = sky[r0:r1, c0:c1]
