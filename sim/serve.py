@@ -69,6 +69,10 @@ US_PER_S = 1_000_000
 US_PER_MS = 1000
 MS_PER_S = 1000
 START_HEARTBEAT_PERIOD_S = 1.0
+#: lockstep: poll for the awaited setpoint this long (wall s) before blocking. Measured on
+#: a 2-vCPU VM (8 interleaved paper flights each): blocking at once, the simulator's
+#: halted vCPU woke late and cold; polling for 3 ms raised the real-time factor by 6%
+LOCKSTEP_SPIN_S = 0.003
 
 
 class FrameSink(Protocol):
@@ -142,6 +146,9 @@ class ServeOptions:
     speed: real-time factor for --realtime pacing (1 = wall clock).
     pipeline: in lockstep with a latency > 0, run ahead of the companion by up to the
     latency (module doc); False keeps the strict wait at every frame.
+    lockstep_spin_s: in lockstep, how long (wall s) to poll the links for the awaited
+    setpoint before blocking in select (0: block at once). On a virtual machine an idle
+    vCPU halts, and waking it again costs more than the poll (see LOCKSTEP_SPIN_S).
     """
 
     lockstep: bool
@@ -159,6 +166,7 @@ class ServeOptions:
     signing_key: bytes | None = None
     speed: float = 1.0
     pipeline: bool = True
+    lockstep_spin_s: float = LOCKSTEP_SPIN_S
 
 
 @dataclass
@@ -171,6 +179,8 @@ class ServeStats:
     frames: int = 0
     lockstep_stalls: int = 0
     lockstep_wait_s: float = 0.0
+    #: of lockstep_wait_s, the time spent polling before blocking (CPU, not idle)
+    lockstep_spin_s: float = 0.0
     started: bool = False
     start_wait_s: float = 0.0
     #: CPU seconds this process used from the start (after start_wait_s) to the end
@@ -331,6 +341,14 @@ class Server:
         t0 = time.monotonic()
         deadline = t0 + self.lockstep_timeout_s
         self.service()
+        if self.opt.lockstep_spin_s > 0 and self.shim.last_sp_stamp_ms < need_ms:
+            # poll before blocking: the answer is usually a fraction of a millisecond away
+            spin_end = t0 + self.opt.lockstep_spin_s
+            now = t0
+            while self.shim.last_sp_stamp_ms < need_ms and now < spin_end:
+                self.service()
+                now = time.monotonic()
+            self.stats.lockstep_spin_s += now - t0
         while self.shim.last_sp_stamp_ms < need_ms and not self._stop.is_set():
             left = deadline - time.monotonic()
             if left <= 0:
@@ -548,6 +566,13 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--vehicle-model", choices=("jsbsim", "point_mass"), help="override model")
     ap.add_argument("--speed", type=float, default=1.0, help="real-time factor (--realtime)")
     ap.add_argument(
+        "--lockstep-spin-ms",
+        type=float,
+        default=LOCKSTEP_SPIN_S * MS_PER_S,
+        help="lockstep: poll for the awaited setpoint this long before blocking "
+        f"(default {LOCKSTEP_SPIN_S * MS_PER_S:g}; 0 blocks at once)",
+    )
+    ap.add_argument(
         "--no-pipeline",
         action="store_true",
         help="lockstep: wait at every frame even with a latency (no running ahead)",
@@ -562,6 +587,10 @@ def options_from_args(args: argparse.Namespace, scenario: Scenario) -> ServeOpti
         v = getattr(args, name)
         if v is not None and not (math.isfinite(v) and v >= 0):
             raise ValueError(f"--{name.replace('_', '-')} must be a finite number >= 0, got {v}")
+    if not (math.isfinite(args.lockstep_spin_ms) and args.lockstep_spin_ms >= 0):
+        raise ValueError(
+            f"--lockstep-spin-ms must be a finite number >= 0, got {args.lockstep_spin_ms}"
+        )
     for name in ("com_of_loss_t", "start_timeout_s", "speed"):
         v = getattr(args, name)
         if not (math.isfinite(v) and v > 0):
@@ -582,6 +611,7 @@ def options_from_args(args: argparse.Namespace, scenario: Scenario) -> ServeOpti
         signing_key=load_signing_key(args.signing_key) if args.signing_key else None,
         speed=args.speed,
         pipeline=not args.no_pipeline,
+        lockstep_spin_s=args.lockstep_spin_ms / MS_PER_S,
     )
 
 

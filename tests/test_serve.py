@@ -259,3 +259,9 @@ def test_serve_defaults_are_px4_sitl_ports_and_scenario_lockstep():
     )
     o = options_from_args(build_parser().parse_args(["paper", "--no-gcs"]), sc)
     assert o.gcs_bind_port is None
+    assert o.lockstep_spin_s == 0.003
+    o = options_from_args(build_parser().parse_args(["paper", "--lockstep-spin-ms", "0"]), sc)
+    assert o.lockstep_spin_s == 0.0
+    for bad in ("-1", "nan", "inf"):
+        with pytest.raises(ValueError, match=f"--lockstep-spin-ms must be .* got {bad}"):
+            options_from_args(build_parser().parse_args(["paper", "--lockstep-spin-ms", bad]), sc)

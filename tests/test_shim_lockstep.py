@@ -75,6 +75,11 @@ def test_lockstep_waits_for_first_packet_then_for_each_frames_setpoint(tmp_path)
             assert len(sink.frames) >= 3
             assert sink.frames[3][3] - t_wait0 >= 0.95
             assert sink.frames[3][1] == 100000
+            # it polled before blocking, a few ms a wait, and then blocked (no busy stall)
+            st = sv.server.stats
+            assert 0 < st.lockstep_spin_s < 0.1 < 0.95 < st.lockstep_wait_s, (
+                f"spin {st.lockstep_spin_s} s of wait {st.lockstep_wait_s} s"
+            )
     finally:
         client.close()
 

@@ -101,13 +101,16 @@ def main(argv: list[str] | None = None) -> int:
     cpu = _col(rows, "cpu_s")
     try:
         st = json.loads((out / "serve_stats.json").read_text())
-        sim_cpu_ms = 1e3 * float(st["cpu_s"]) / max(int(st["frames"]), 1)
+        n_frames = max(int(st["frames"]), 1)
+        sim_cpu_ms = 1e3 * float(st["cpu_s"]) / n_frames
+        spin_ms = 1e3 * float(st.get("lockstep_spin_s", 0.0)) / n_frames
     except (OSError, ValueError, KeyError):
-        sim_cpu_ms = math.nan
+        sim_cpu_ms = spin_ms = math.nan
     comp_cpu_ms = 1e3 * float(cpu[-1] - cpu[0]) / (len(cpu) - 1) if len(cpu) > 1 else math.nan
     print(
-        f"  CPU per frame: simulator {sim_cpu_ms:.2f} ms, companion {comp_cpu_ms:.2f} ms "
-        f"(sum {sim_cpu_ms + comp_cpu_ms:.2f} ms on {os.cpu_count()} cores)"
+        f"  CPU per frame: simulator {sim_cpu_ms:.2f} ms (of which polling for the setpoint "
+        f"{spin_ms:.2f} ms), companion {comp_cpu_ms:.2f} ms (sum {sim_cpu_ms + comp_cpu_ms:.2f} "
+        f"ms on {os.cpu_count()} cores)"
     )
     # the lockstep cycle, seen from the companion: wall time from one frame's arrival to
     # the next, split into its own CPU time and the time it waited for the simulator
