@@ -583,14 +583,10 @@ def build_parser() -> argparse.ArgumentParser:
 def options_from_args(args: argparse.Namespace, scenario: Scenario) -> ServeOptions:
     """argparse result -> ServeOptions (lockstep default: the scenario's sim.lockstep)."""
     lockstep = scenario.sim.lockstep if not (args.realtime or args.lockstep) else args.lockstep
-    for name in ("latency_s", "lockstep_timeout_s", "duration_s"):
+    for name in ("latency_s", "lockstep_timeout_s", "duration_s", "lockstep_spin_ms"):
         v = getattr(args, name)
         if v is not None and not (math.isfinite(v) and v >= 0):
             raise ValueError(f"--{name.replace('_', '-')} must be a finite number >= 0, got {v}")
-    if not (math.isfinite(args.lockstep_spin_ms) and args.lockstep_spin_ms >= 0):
-        raise ValueError(
-            f"--lockstep-spin-ms must be a finite number >= 0, got {args.lockstep_spin_ms}"
-        )
     for name in ("com_of_loss_t", "start_timeout_s", "speed"):
         v = getattr(args, name)
         if not (math.isfinite(v) and v > 0):

@@ -123,8 +123,8 @@ def main(argv: list[str] | None = None) -> int:
             f"{float(cycle.mean()):.2f} ms = companion busy {float(busy.mean()):.2f} + waiting "
             f"for the simulator {float((cycle - busy).mean()):.2f} ms"
         )
-        # by flight phase: while spheres are in view the companion sets the pace, after
-        # them the simulator does
+        # by flight phase: which side sets the pace changes along the flight (in the paper
+        # flight the companion does while the spheres are in view)
         n_meas = np.array([float(r.get("n_meas") or "nan") for r in rows])
         print("    by phase (mean ms a frame; spheres: measured per frame):")
         for a, b in itertools.pairwise(np.linspace(0, len(cycle), PHASES + 1).astype(int)):
