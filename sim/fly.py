@@ -210,9 +210,9 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_FAIL
     try:
         stats = json.loads((out / "serve_stats.json").read_text())
-        flight_wall = float(stats["wall_s"]) - float(stats["start_wait_s"])
+        flight_wall = float(stats["flight_wall_s"])
         stalls = int(stats["lockstep_stalls"])
-        waited = float(stats["lockstep_wait_s"])
+        waited = float(stats["flight_lockstep_wait_s"])
     except (OSError, ValueError, KeyError):
         stats, flight_wall, stalls, waited = {}, wall, -1, math.nan
     m = compute_metrics(scenario, truth, cam_truth, comp_dir, mission, flight_wall)

@@ -27,7 +27,8 @@ paper's feet beside them under ``*_ft``):
   track belongs to the obstacle most of its measurements came from.
   ``false_measurements`` counts measurements near no obstacle,
   ``duplicate_tracks`` extra tracks for one obstacle (reported, not a pass rule).
-- ``realtime_factor``: simulated seconds flown over wall-clock seconds.
+- ``realtime_factor``: simulated seconds flown over the wall-clock seconds that
+  simulating them took (from the simulator's start to its last physics step).
 - ``companion_latency_ms``: median and p99 of frame received -> setpoint sent.
 """
 
@@ -55,13 +56,13 @@ METRIC_UNITS = {
     "false_measurements": "count of measurements near no obstacle's true projection",
     "duplicate_tracks": "count of tracks beyond one per obstacle",
     "measurements": "count of pixel measurements the companion used",
-    "realtime_factor": "simulated s / wall-clock s of the flight (sim start to end)",
+    "realtime_factor": "simulated s / wall_time_s",
     "companion_latency_ms": "ms, {median, p99}: frame received -> setpoint sent",
     "closest_approach_time_s": "s, vehicle clock, per obstacle",
     "waypoint_time_s": "s, vehicle clock, per avoiding waypoint: when it was crossed",
     "sim_duration_s": "s, simulated time flown",
-    "wall_time_s": "s, wall clock of the flight",
-    "lockstep_wait_s": "s, wall clock the simulator spent waiting for the companion",
+    "wall_time_s": "s, wall clock of the flight (sim start to its last physics step)",
+    "lockstep_wait_s": "s, of wall_time_s, the time the simulator waited for the companion",
     "seed": "int, the scenario's random seed used",
     "versions": "package versions",
     "*_ft": "the same length in feet (the paper's units)",

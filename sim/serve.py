@@ -183,6 +183,13 @@ class ServeStats:
     lockstep_spin_s: float = 0.0
     started: bool = False
     start_wait_s: float = 0.0
+    #: wall seconds of the flight itself: from the end of the start wait to the end of
+    #: the last physics step. It leaves out what follows the last step (in lockstep, the
+    #: wait for a companion that has finished, until the run is stopped): nothing is
+    #: simulated then. The real-time factor is sim_time_s over this.
+    flight_wall_s: float = 0.0
+    #: of lockstep_wait_s, the part before the end of the last physics step
+    flight_lockstep_wait_s: float = 0.0
     #: CPU seconds this process used from the start (after start_wait_s) to the end
     cpu_s: float = 0.0
 
@@ -251,6 +258,8 @@ class Server:
             self.vehicle, cfg, links, airborne_start=scenario.start.airborne, log=self.log
         )
         self.stats = ServeStats()
+        # monotonic s: the flight's start (after the start wait) and its last step's end
+        self._flight_start_s = self._last_step_end_s = 0.0
         self.frame_period_s = 1.0 / scenario.camera.rate_hz
         self.dt = 1.0 / self.vehicle.physics_hz
         self._stop = threading.Event()
@@ -369,6 +378,8 @@ class Server:
         if self.step_hook is not None:
             self.step_hook(truth)
         self.stats.steps += 1
+        self._last_step_end_s = time.monotonic()
+        self.stats.flight_lockstep_wait_s = self.stats.lockstep_wait_s
         return truth
 
     def run(self) -> ServeStats:
@@ -382,12 +393,12 @@ class Server:
         else:
             self.stats.started = True
         cpu0 = time.process_time()
+        self._flight_start_s = self._last_step_end_s = time.monotonic()
         if self.pipelined:
             try:
                 self._run_pipelined(truth, t_start)
             finally:
-                self.stats.wall_s = time.monotonic() - wall_start
-                self.stats.cpu_s = time.process_time() - cpu0
+                self._finish_stats(wall_start, cpu0)
             return self.stats
         next_frame_s = t_start
         seq = 0
@@ -425,9 +436,13 @@ class Server:
                             break
                         self._wait_io(left)
         finally:
-            self.stats.wall_s = time.monotonic() - wall_start
-            self.stats.cpu_s = time.process_time() - cpu0
+            self._finish_stats(wall_start, cpu0)
         return self.stats
+
+    def _finish_stats(self, wall_start: float, cpu0: float) -> None:
+        self.stats.wall_s = time.monotonic() - wall_start
+        self.stats.flight_wall_s = self._last_step_end_s - self._flight_start_s
+        self.stats.cpu_s = time.process_time() - cpu0
 
     def _run_pipelined(self, truth: VehicleTruth, t_start: float) -> None:
         """Lockstep with latency L > 0 (module doc). Invariants: at most one frame is
@@ -502,7 +517,7 @@ class Server:
     def summary(self) -> str:
         """One-paragraph account of the run (counters of shim, links, lockstep)."""
         c, s = self.shim.counters, self.stats
-        rtf = s.sim_time_s / s.wall_s if s.wall_s > 0 else math.nan
+        rtf = s.sim_time_s / s.flight_wall_s if s.flight_wall_s > 0 else math.nan
         link_txt = "; ".join(
             f"{n}: in {lk.stats.messages_in} msgs/{lk.stats.datagrams_in} datagrams, "
             f"bad {lk.stats.bad_data}, unsigned rejected {lk.stats.unsigned_rejected}, "
@@ -510,8 +525,8 @@ class Server:
             for n, lk in self.links.items()
         )
         return (
-            f"serve done: sim {s.sim_time_s:.2f} s in {s.wall_s:.2f} s wall "
-            f"(x{rtf:.2f}), {s.steps} steps, {s.frames} frames, "
+            f"serve done: sim {s.sim_time_s:.2f} s in {s.flight_wall_s:.2f} s of flight "
+            f"(x{rtf:.2f}; {s.wall_s:.2f} s wall in all), {s.steps} steps, {s.frames} frames, "
             f"{s.lockstep_stalls} lockstep stalls; setpoints accepted {c.setpoints_accepted}, "
             f"rejected {c.setpoints_rejected}, wrong target {c.setpoints_wrong_target}; "
             f"commands {c.commands}; offboard losses {c.offboard_losses}; {link_txt}"

@@ -84,6 +84,41 @@ def test_lockstep_waits_for_first_packet_then_for_each_frames_setpoint(tmp_path)
         client.close()
 
 
+def test_flight_wall_time_ends_at_the_last_step_not_at_the_stop(tmp_path):
+    """The real-time factor's wall time is the flight's: a lockstep sim left waiting for
+    a companion that has gone quiet (a finished flight, until the run is stopped)
+    simulates nothing, and that wait is not flight time."""
+    path = write_scenario(tmp_path, lockstep=True, lockstep_timeout_s=5.0)
+    client = Client()
+    sink = RecordingSink()
+    silence_s = 0.6
+    try:
+        with ServedVehicle(path, client, lockstep=True, frame_sink=sink) as sv:
+            assert client.wait_for(lambda m: m.get_type() == "HEARTBEAT", 3.0)
+            client.link.send(client.link.mav.heartbeat_encode(18, 8, 0, 0, 0))
+            for ms in (0, 33, 66):
+                client.pump(0.1)
+                client.link.send(_sp(ms))
+            client.pump(0.1)
+            t_quiet = time.monotonic()
+            client.pump(silence_s)
+            assert sv.server.stats.steps == 12 and sv.server.stats.lockstep_stalls == 0
+        st = sv.server.stats
+        assert st.wall_s - st.flight_wall_s >= silence_s, (
+            f"flight_wall_s {st.flight_wall_s:.3f} s of wall_s {st.wall_s:.3f} s: it should "
+            f"leave out the {silence_s} s wait after the last step"
+        )
+        # it ends after the last step, which followed the last setpoint
+        assert 0 < st.flight_wall_s <= st.wall_s - (time.monotonic() - t_quiet) + 0.1
+        assert st.lockstep_wait_s - st.flight_lockstep_wait_s >= silence_s, (
+            f"flight_lockstep_wait_s {st.flight_lockstep_wait_s:.3f} s of "
+            f"lockstep_wait_s {st.lockstep_wait_s:.3f} s"
+        )
+        assert 0 < st.flight_lockstep_wait_s < st.flight_wall_s
+    finally:
+        client.close()
+
+
 def test_lockstep_latency_delays_setpoints_in_sim_time(tmp_path):
     latency = 0.1
     path = write_scenario(tmp_path, lockstep=True, latency_s=latency, lockstep_timeout_s=2.0)
