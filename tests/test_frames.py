@@ -180,6 +180,24 @@ def test_lazy_stream_hands_over_the_jpeg_and_still_drops_a_cut_one():
     assert JpegImage(jpg, 161, 120).half_bgr() is None  # odd size: no half-scale image
 
 
+def test_lazy_stream_decodes_a_repeated_restart_interval_once():
+    """The lazy stream's half-scale decode goes through the stream's own
+    HalfScaleJpegDecoder: a frame sent again (the same restart intervals) is taken from
+    its cache, to the same pixels as decoding the JPEG whole."""
+    from visavoid.jpeg_half import decode_half
+
+    with SimStreamSource(("127.0.0.1", 0), lazy=True) as src, FrameSender(src.address) as tx:
+        img = _image(4, 160, 128)  # 8 bands of 16 rows: restart markers
+        jpg = tx.encode(img, 90)
+        for seq in (1, 2):
+            tx.send(seq, seq * 1000, img, 90)
+            f = src.read(1.0)
+            assert f is not None and f.seq == seq
+            assert np.array_equal(f.encoded.half_bgr(), decode_half(jpg, 160, 128))
+        dec = src.half_decoder
+        assert (dec.intervals_decoded, dec.intervals_reused, dec.frames_whole) == (8, 8, 0)
+
+
 def test_read_latest_skips_a_backlog(link):
     src, tx, _ = link
     for seq in range(4):

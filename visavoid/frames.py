@@ -31,6 +31,7 @@ import numpy as np
 import simplejpeg
 
 from mavlink_bridge.framestream import Encoding, Reassembler, StreamStats
+from visavoid.jpeg_half import HalfScaleJpegDecoder, decode_half
 
 DEFAULT_FRAME_PORT = 5600
 _RECV_BYTES = 65536
@@ -72,7 +73,9 @@ class SimStreamSource:
 
     lazy: JPEG frames come still encoded (``Frame.encoded``, ``image_bgr`` None), checked
     by a half-scale decode (which finds a cut or corrupt JPEG as a full one would), so that
-    a :class:`visavoid.detector.MultiScaleDetector` decodes only what it needs."""
+    a :class:`visavoid.detector.MultiScaleDetector` decodes only what it needs. The
+    half-scale decode reuses the restart intervals the stream repeats
+    (:class:`visavoid.jpeg_half.HalfScaleJpegDecoder`, the same pixels)."""
 
     def __init__(
         self,
@@ -95,6 +98,9 @@ class SimStreamSource:
         self._reasm = Reassembler(partial_timeout_s=partial_timeout_s)
         #: frames decoded but passed over by :meth:`read_latest`
         self.skipped = 0
+        #: lazy: the half-scale decoder of this stream's frames (it reuses the restart
+        #: intervals the stream repeats; :mod:`visavoid.jpeg_half`)
+        self.half_decoder = HalfScaleJpegDecoder()
 
     @property
     def address(self) -> tuple[str, int]:
@@ -130,7 +136,7 @@ class SimStreamSource:
                 continue
             even = ef.width_px % 2 == 0 and ef.height_px % 2 == 0
             if self.lazy and ef.encoding == Encoding.JPEG and even:
-                enc = JpegImage(ef.payload, ef.width_px, ef.height_px)
+                enc = JpegImage(ef.payload, ef.width_px, ef.height_px, self.half_decoder)
                 if enc.half_bgr() is None:
                     self.stats.decode_errors += 1
                     continue
@@ -197,32 +203,30 @@ class JpegImage:
     half-scale decode entropy-decodes all of the data, so it already finds a cut or
     corrupt JPEG."""
 
-    __slots__ = ("_full", "_half", "height_px", "payload", "width_px")
+    __slots__ = ("_decoder", "_full", "_half", "height_px", "payload", "width_px")
 
-    def __init__(self, payload: bytes, width_px: int, height_px: int) -> None:
+    def __init__(
+        self,
+        payload: bytes,
+        width_px: int,
+        height_px: int,
+        decoder: HalfScaleJpegDecoder | None = None,
+    ) -> None:
         self.payload = payload
         self.width_px = int(width_px)
         self.height_px = int(height_px)
+        self._decoder = decoder  # the stream's half-scale decoder (it caches across frames)
         self._half: np.ndarray | bool | None = False  # False: not decoded yet
         self._full: np.ndarray | bool | None = False
 
     def half_bgr(self) -> np.ndarray | None:
         """(H/2, W/2, 3) uint8 BGR by libjpeg's 1/2 DCT scaling, or None."""
         if self._half is False:
-            self._half = None
-            if self.width_px % 2 == 0 and self.height_px % 2 == 0:
-                try:
-                    img = simplejpeg.decode_jpeg(
-                        self.payload,
-                        colorspace="BGR",
-                        strict=True,
-                        min_height=self.height_px // 2,
-                        min_width=self.width_px // 2,
-                    )
-                except ValueError:
-                    img = None
-                if img is not None and img.shape == (self.height_px // 2, self.width_px // 2, 3):
-                    self._half = img
+            dec = self._decoder
+            if dec is None:
+                self._half = decode_half(self.payload, self.width_px, self.height_px)
+            else:
+                self._half = dec.decode(self.payload, self.width_px, self.height_px)
         return self._half  # type: ignore[return-value]
 
     def bgr(self) -> np.ndarray | None:
