@@ -299,6 +299,9 @@ class Renderer:
         diag = np.arccos(np.clip(np.sum(g[1:, 1:] * g[:-1, :-1], axis=-1), -1, 1)).max()
         diag2 = np.arccos(np.clip(np.sum(g[1:, :-1] * g[:-1, 1:], axis=-1), -1, 1)).max()
         self._grid_margin = float(max(diag, diag2)) + 2.0 / float(self.px_per_rad.min())
+        # the widest angle of any pixel ray from the optical axis (F_C x): a cone farther
+        # off axis than this plus its half-angle (and the grid margin) cannot reach a pixel
+        self._max_off_axis = float(np.arccos(np.clip(self.rays[..., 0].min(), -1.0, 1.0)))
         # vertical strips of the image for the horizon fill: (col0, col1, grid j0, grid j1)
         nstrip = 4  # measured: fewer, taller strips cost less per frame than 8 or more
         edges = np.linspace(0, len(gu) - 1, nstrip + 1).round().astype(int)
@@ -408,7 +411,16 @@ class Renderer:
 
     def _bbox(self, c_hat: np.ndarray, alpha: float) -> tuple[int, int, int, int] | None:
         """Pixel box (x0, y0, x1, y1) that surely contains the cone of half-angle alpha about
-        c_hat: coarse-grid rays within alpha + grid margin, widened by one grid step."""
+        c_hat: coarse-grid rays within alpha + grid margin, widened by one grid step. None
+        at once for a cone wholly outside the field of view (behind the camera, say): no ray
+        is within alpha + margin of c_hat when c_hat is farther than that from every ray."""
+        off_axis = math.acos(max(-1.0, min(1.0, float(c_hat[0]))))
+        if off_axis > self._max_off_axis + alpha + self._grid_margin:
+            return None
+        return self._bbox_grid(c_hat, alpha)
+
+    def _bbox_grid(self, c_hat: np.ndarray, alpha: float) -> tuple[int, int, int, int] | None:
+        """:meth:`_bbox` by the coarse grid alone."""
         cosmin = math.cos(min(math.pi, alpha + self._grid_margin))
         dots = cv2.transform(self._grid_img, np.array([c_hat], np.float32))
         bx, by, bw, bh = cv2.boundingRect(cv2.compare(dots, cosmin, cv2.CMP_GE))

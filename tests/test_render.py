@@ -222,6 +222,29 @@ def test_behind_and_outside_view_not_drawn(renderer):
     assert trs[1].in_front and not trs[1].centre_in_image
 
 
+def test_field_of_view_pretest_of_the_sphere_box_changes_no_box(tmp_path):
+    """The sphere box's quick out (a cone wholly outside the field of view) gives the grid
+    search's answer for directions all round the camera, at the edge of the view too, with
+    and without distortion."""
+    cals = [DEFAULT_CAL, write_cal(tmp_path / "d.yaml", DIST_K, DIST_D)]
+    rng = np.random.default_rng(11)
+    for cal in cals:
+        r = Renderer(Calibration.from_file(cal))
+        c = rng.normal(size=(3000, 3))
+        c /= np.linalg.norm(c, axis=1, keepdims=True)
+        alpha = 10.0 ** rng.uniform(-3.0, -0.2, len(c))
+        quick = 0
+        for c_hat, a in zip(c, alpha, strict=True):
+            box = r._bbox(c_hat, float(a))
+            assert box == r._bbox_grid(c_hat, float(a)), f"{cal.name}: c {c_hat}, alpha {a}"
+            off = math.acos(float(c_hat[0]))
+            quick += off > r._max_off_axis + a + r._grid_margin
+        assert 1000 < quick < 2900, f"{quick} of 3000 took the quick out"
+        # the boundary: the field of view's widest ray is reached, and not just beyond it
+        edge = r.rays.reshape(-1, 3)[np.argmin(r.rays[..., 0])].astype(float)
+        assert r._bbox(edge / np.linalg.norm(edge), 1e-3) is not None
+
+
 def test_partly_visible_sphere_centre_outside_image_is_cut(renderer):
     s = Sphere("e", np.array([20.0, 12.5, 0.0]), 2.0, RED)  # centre just right of the image
     img, (t,) = renderer.render(np.eye(3), np.zeros(3), [s])
