@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import math
 import socket
-from collections.abc import Hashable, Sequence
+from collections.abc import Container, Hashable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -52,6 +52,9 @@ class RenderedFrame:
     truth: tuple[SphereTruth, ...]
     #: per 16-row band, a key naming its pixels when plain background (Renderer.band_keys)
     band_keys: tuple[Hashable | None, ...] | None = None
+    #: bands left unpainted because the encoder holds their encoding (render(reused=...)):
+    #: their pixels in image_bgr are undefined
+    unpainted_bands: tuple[int, ...] = ()
 
     def obstacle_truth(self) -> tuple[SphereTruth, ...]:
         """Only the obstacles (kind == "obstacle")."""
@@ -83,14 +86,22 @@ class SimCamera:
         """(3, 3) rotation F_L -> F_C at this truth."""
         return (truth.R_LB @ self.R_BC).T
 
-    def render(self, truth: VehicleTruth) -> RenderedFrame:
-        """Render the frame captured at ``truth.time_s`` from ``truth``'s pose."""
-        img, spheres = self.renderer.render(self.R_CL(truth), truth.position_ned_m, self.spheres)
+    def render(
+        self, truth: VehicleTruth, reused: Container[Hashable] | None = None
+    ) -> RenderedFrame:
+        """Render the frame captured at ``truth.time_s`` from ``truth``'s pose. reused: the
+        band keys the frame's encoder holds (:attr:`BandJpegEncoder.cached_bands`); those
+        bands are not painted (``RenderedFrame.unpainted_bands``)."""
+        r = self.renderer
+        img, spheres = r.render(
+            self.R_CL(truth), truth.position_ned_m, self.spheres, reused, BAND_PX
+        )
         return RenderedFrame(
             img,
             round(truth.time_s * USEC_PER_S),
             tuple(spheres),
-            self.renderer.band_keys(BAND_PX),
+            r.band_keys(BAND_PX),
+            r.unpainted_bands,
         )
 
 
@@ -134,10 +145,16 @@ class FrameSender:
         every 16 rows when the size allows; band_keys (RenderedFrame.band_keys) lets plain
         background bands be reused (:mod:`sim.jpeg_bands`)."""
         h, w = image_bgr.shape[:2]
+        return self.encoder(w, h, jpeg_quality).encode(image_bgr, band_keys)
+
+    def encoder(self, width_px: int, height_px: int, jpeg_quality: int) -> BandJpegEncoder:
+        """The banded encoder for frames of this size and quality (kept while they last)."""
         enc = self._encoder
-        if enc is None or (enc.width_px, enc.height_px, enc.quality) != (w, h, jpeg_quality):
-            enc = self._encoder = BandJpegEncoder(w, h, jpeg_quality, self.chroma_444)
-        return enc.encode(image_bgr, band_keys)
+        key = (width_px, height_px, jpeg_quality)
+        if enc is None or (enc.width_px, enc.height_px, enc.quality) != key:
+            enc = BandJpegEncoder(width_px, height_px, jpeg_quality, self.chroma_444)
+            self._encoder = enc
+        return enc
 
     def datagrams(
         self,

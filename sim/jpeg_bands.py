@@ -22,7 +22,7 @@ restart markers.
 from __future__ import annotations
 
 import re
-from collections.abc import Hashable, Sequence
+from collections.abc import Container, Hashable, Sequence
 
 import cv2
 import numpy as np
@@ -88,6 +88,12 @@ class BandJpegEncoder:
             self._markers = [bytes((0xFF, _RST0 + i % 8)) for i in range(self.n_bands - 1)]
             self._markers.append(_EOI)
 
+    @property
+    def cached_bands(self) -> Container[Hashable]:
+        """The band keys whose encoding is cached (a live view): a band whose key is in it
+        is spliced from the cache, its pixels never read."""
+        return self._cache.keys()
+
     def _imencode(self, img: np.ndarray, params: list[int]) -> bytes:
         ok, buf = cv2.imencode(".jpg", img, params)
         if not ok:
@@ -138,6 +144,8 @@ class BandJpegEncoder:
             raise ValueError(f"{len(band_keys)} band keys for {self.n_bands} bands")
         keys = band_keys if band_keys is not None else (None,) * self.n_bands
         cache = self._cache
+        # every cached band is looked up before any is added (a full cache is cleared then):
+        # a band the renderer left unpainted because its key was cached is never encoded
         datas: list[bytes | None] = [None if k is None else cache.get(k) for k in keys]
         self.bands_reused += sum(d is not None for d in datas)
         # runs of bands to encode afresh, each in one libjpeg call

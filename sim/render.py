@@ -34,7 +34,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from collections.abc import Hashable
+from collections.abc import Container, Hashable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -243,6 +243,21 @@ def _disjoint_boxes(boxes: list[tuple[int, int, int, int]]) -> list[tuple[int, i
     return [(a, b, c, d) for a, b, c, d in out]
 
 
+def _band_runs(skip: list[bool], band_px: int) -> list[tuple[int, int]]:
+    """Row runs [a, b) of the bands not skipped (bands of band_px rows, top to bottom)."""
+    runs, i, n = [], 0, len(skip)
+    while i < n:
+        if skip[i]:
+            i += 1
+            continue
+        j = i + 1
+        while j < n and not skip[j]:
+            j += 1
+        runs.append((i * band_px, j * band_px))
+        i = j
+    return runs
+
+
 class Renderer:
     """Renders spheres over a sky/ground background for one calibration.
 
@@ -324,6 +339,8 @@ class Renderer:
         #: of the (noisy) background, else ROW_MIXED; None when unknown (blur, inside)
         self._rows: np.ndarray | None = None
         self._row_buf = np.empty(H, np.int8)
+        #: the bands the last render left unpainted (``render(reused=...)``), top = 0
+        self.unpainted_bands: tuple[int, ...] = ()
         self._last_noise: tuple[int, int, int] | None = None
         if self.noise_px > 0:
             assert rng is not None
@@ -365,39 +382,65 @@ class Renderer:
         row was copied from that image, else ROW_MIXED.
         Returns (H, W, 3) uint8 BGR (written into ``out`` if given)."""
         down_C = np.asarray(R_CL, float)[:, 2]  # F_L 'down' expressed in F_C
+        strips = self._horizon_strips(down_C)
+        if row_sources is not None:
+            self._row_sources(strips, row_sources)
         img = out if out is not None else np.empty_like(self._sky)
-        sky = self._sky if sky is None else sky
-        ground = self._ground if ground is None else ground
+        self._paint(down_C, strips, img, sky, ground)
+        return img
+
+    def _horizon_strips(self, down_C: np.ndarray) -> list[tuple[int, int, int, int, bool, bool]]:
+        """Per vertical strip of the image, (c0, c1, r0, r1, top_ground, bottom_ground): its
+        columns [c0, c1), the rows [r0, r1) the horizon can touch, and whether the rows
+        above r0 and below r1 (uniform) are ground."""
         H = self.cal.height_px
         g = (self._grid @ down_C).reshape(len(self._gv), len(self._gu))
         near = np.abs(g) <= self._grid_margin
-        for k, (c0, c1, j0, j1) in enumerate(self._strips):
-            blk = near[:, j0:j1]
-            rows = np.flatnonzero(blk.any(axis=1))
+        out = []
+        for c0, c1, j0, j1 in self._strips:
+            rows = np.flatnonzero(near[:, j0:j1].any(axis=1))
             if rows.size == 0:
                 r0 = r1 = 0
             else:
                 r0 = max(0, int(self._gv[rows[0]]) - COARSE_STEP_PX)
                 r1 = min(H, int(self._gv[rows[-1]]) + COARSE_STEP_PX + 1)
             # above r0 and below r1 the strip is uniform; its sign from any grid point there
-            for a, b, gi in ((0, r0, 0), (r1, H, len(self._gv) - 1)):
+            out.append((c0, c1, r0, r1, bool(g[0, j0] > 0), bool(g[-1, j0] > 0)))
+        return out
+
+    def _row_sources(self, strips, row_sources: np.ndarray) -> None:
+        """Per row, ROW_SKY / ROW_GROUND when every strip copies it from that image, else
+        ROW_MIXED (see :meth:`background`)."""
+        H = self.cal.height_px
+        for k, (_, _, r0, r1, top_ground, bottom_ground) in enumerate(strips):
+            for a, b, is_ground in ((0, r0, top_ground), (r1, H, bottom_ground)):
                 if b > a:
-                    is_ground = g[gi, j0] > 0
-                    img[a:b, c0:c1] = (ground if is_ground else sky)[a:b, c0:c1]
-                    if row_sources is not None:
-                        code = ROW_GROUND if is_ground else ROW_SKY
-                        if k == 0:
-                            row_sources[a:b] = code
-                        else:  # a row is plain only if every strip took it from one image
-                            seg = row_sources[a:b]
-                            seg[seg != code] = ROW_MIXED
-            if row_sources is not None:
-                row_sources[r0:r1] = ROW_MIXED
+                    code = ROW_GROUND if is_ground else ROW_SKY
+                    if k == 0:
+                        row_sources[a:b] = code
+                    else:  # a row is plain only if every strip took it from one image
+                        seg = row_sources[a:b]
+                        seg[seg != code] = ROW_MIXED
+            row_sources[r0:r1] = ROW_MIXED
+
+    def _paint(self, down_C, strips, img, sky=None, ground=None, rows=None) -> None:
+        """Paint the background of :meth:`_horizon_strips` into img; ``rows``: the row runs
+        [a, b) to paint (default all), which must contain every strip's horizon rows."""
+        H = self.cal.height_px
+        sky = self._sky if sky is None else sky
+        ground = self._ground if ground is None else ground
+        runs = ((0, H),) if rows is None else rows
+        for c0, c1, r0, r1, top_ground, bottom_ground in strips:
+            for a, b, is_ground in ((0, r0, top_ground), (r1, H, bottom_ground)):
+                src = ground if is_ground else sky
+                for a2, b2 in runs:
+                    a2, b2 = max(a, a2), min(b, b2)
+                    if b2 > a2:
+                        img[a2:b2, c0:c1] = src[a2:b2, c0:c1]
             if r1 > r0:
                 d = self._dot(down_C, r0, r1, c0, c1)
                 img[r0:r1, c0:c1] = sky[r0:r1, c0:c1]
                 cv2.copyTo(ground[r0:r1, c0:c1], cv2.compare(d, 0.0, cv2.CMP_GT), img[r0:r1, c0:c1])
-        return img
 
     def _background_box(self, down_C: np.ndarray, img: np.ndarray, box) -> None:
         """Plain sky/ground into img within box (x0, y0, x1, y1), per pixel: the same pixels
@@ -547,13 +590,23 @@ class Renderer:
         )
 
     def render(
-        self, R_CL: np.ndarray, p_cam_ned_m: np.ndarray, spheres: list[Sphere] | tuple
+        self,
+        R_CL: np.ndarray,
+        p_cam_ned_m: np.ndarray,
+        spheres: list[Sphere] | tuple,
+        reused: Container[Hashable] | None = None,
+        band_px: int = NOISE_ALIGN_PX,
     ) -> tuple[np.ndarray, list[SphereTruth]]:
         """Render one frame.
 
         R_CL: (3, 3) rotation F_L -> F_C; p_cam_ned_m: (3,) camera position in F_L (NED), m;
         spheres: what to draw. Returns (image (H, W, 3) uint8 BGR, one SphereTruth per sphere
         in the order given).
+
+        reused: band keys (:meth:`band_keys` of ``band_px`` rows) whose pixels the caller
+        already holds encoded (a :class:`sim.jpeg_bands.BandJpegEncoder`'s cache). Those
+        plain background bands are left unpainted, their pixels undefined, and listed in
+        :attr:`unpainted_bands`: the image is then only for that encoder.
         """
         R_CL = np.asarray(R_CL, float)
         p_cam = np.asarray(p_cam_ned_m, float).reshape(3)
@@ -578,14 +631,20 @@ class Renderer:
         # which rows stay plain background copies (for band_keys): known without blur
         rows = self._row_buf if self.blur_px == 0 and not inside else None
         self._rows, self._last_noise = None, noise
+        self.unpainted_bands = ()
+        down_C = R_CL[:, 2]  # F_L 'down' expressed in F_C
+        strips = self._horizon_strips(down_C)
+        if rows is not None:
+            self._row_sources(strips, rows)
+        img = np.empty((H, W, 3), np.uint8)
+        sky_src = ground_src = None
+        canvas = img
         if folded:
             k, oy, ox = noise
             sky_n, ground_n = self._noisy_bg[k]
             win = (slice(oy, oy + H), slice(ox, ox + W))
-            img = self.background(R_CL, sky=sky_n[win], ground=ground_n[win], row_sources=rows)
+            sky_src, ground_src = sky_n[win], ground_n[win]
             canvas = self._canvas
-        else:
-            img = canvas = self.background(R_CL, row_sources=rows)
         if inside:
             # The camera is inside a sphere: it sees the inside of the nearest such shell.
             i = min(inside, key=lambda k: geo[k][1] - spheres[k].radius_m)
@@ -605,6 +664,13 @@ class Renderer:
                 for _, y0, _, y1 in rects if folded else [b for _, b in plan]:
                     rows[y0:y1] = ROW_MIXED
                 self._rows = rows
+            paint = None
+            keys = self.band_keys(band_px) if reused is not None else None
+            if keys is not None:
+                skip = [key is not None and key in reused for key in keys]  # type: ignore[operator]
+                self.unpainted_bands = tuple(b for b, sk in enumerate(skip) if sk)
+                paint = _band_runs(skip, band_px)
+            self._paint(down_C, strips, img, sky_src, ground_src, paint)
             for r in rects:
                 self._background_box(R_CL[:, 2], canvas, r)
             for i, box in plan:

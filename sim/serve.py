@@ -106,7 +106,10 @@ class CameraFrameSink:
 
     def prepare(self, seq: int, time_usec: int, truth: VehicleTruth) -> list[bytes]:
         """Render frame ``seq`` for ``truth`` and encode it -> its datagrams (not sent)."""
-        frame = self.cam.render(truth)
+        cal = self.cam.calibration
+        enc = self.sender.encoder(cal.width_px, cal.height_px, self.quality)
+        # bands the encoder holds are not even painted
+        frame = self.cam.render(truth, enc.cached_bands if enc.banded else None)
         self.rendered(seq, frame)
         return self.sender.datagrams(
             seq, frame.time_usec, frame.image_bgr, self.quality, frame.band_keys

@@ -160,3 +160,41 @@ def test_paper_frames_reuse_bands_and_keep_libjpegs_bytes():
         got = enc.encode(fr.image_bgr, fr.band_keys)
         assert got == enc.encode_whole(fr.image_bgr), f"frame {i}: reused bands changed bytes"
     assert enc.bands_reused > 0.5 * (enc.bands_reused + enc.bands_encoded)
+
+
+@pytest.mark.parametrize("max_cached", [8192, 40])
+def test_bands_the_encoder_holds_need_not_be_painted(max_cached, monkeypatch):
+    """The simulator renders with its encoder's cache (Renderer.render(reused=...)): the
+    bands whose encoding the encoder holds are left unpainted, and the JPEG is still, byte
+    for byte, that of the fully painted frame. Also with a cache that fills and is cleared
+    within a frame (40 bands: 30 make a frame)."""
+    from sim import jpeg_bands
+
+    monkeypatch.setattr(jpeg_bands, "MAX_CACHED_BANDS", max_cached)
+    sc = load_scenario("paper")
+    lazy, full = (SimCamera(sc, np.random.default_rng(7)) for _ in range(2))
+    W, H = lazy.calibration.width_px, lazy.calibration.height_px
+    enc_lazy, enc_full = BandJpegEncoder(W, H, 90), BandJpegEncoder(W, H, 90)
+    unpainted = 0
+    for i in range(150):
+        tr = straight_line_truth(sc, 25.0 * i / 150)
+        fl = lazy.render(tr, enc_lazy.cached_bands)
+        ff = full.render(tr)
+        # the same bands named (keys lead with their renderer's token; None: camera inside)
+        untokened = [None if fr.band_keys is None else [k and k[1:] for k in fr.band_keys]
+                     for fr in (fl, ff)]  # fmt: skip
+        assert untokened[0] == untokened[1] and not ff.unpainted_bands
+        for b in fl.unpainted_bands:
+            assert fl.band_keys[b] in enc_lazy.cached_bands, f"frame {i}: band {b} not held"
+        painted = np.ones(H, bool)
+        for b in fl.unpainted_bands:
+            painted[b * BAND_PX : (b + 1) * BAND_PX] = False
+        assert np.array_equal(fl.image_bgr[painted], ff.image_bgr[painted]), f"frame {i}"
+        got = enc_lazy.encode(fl.image_bgr, fl.band_keys)
+        assert got == enc_full.encode_whole(ff.image_bgr), f"frame {i}: bytes differ"
+        unpainted += len(fl.unpainted_bands)
+    share = unpainted / (150 * H // BAND_PX)
+    if max_cached > 1000:
+        assert share > 0.5, f"only {share:.0%} of bands unpainted"
+    else:  # the small cache was cleared time and again, and bands were still left out
+        assert enc_lazy.bands_encoded > 10 * max_cached and unpainted > 0
