@@ -130,3 +130,30 @@ def test_a_new_header_or_a_full_cache_starts_the_cache_afresh(stream):
     assert dec.intervals_reused > reused
     check(stream[1], "stream[1]")  # back to the first tables: decoded afresh
     assert stream[1].startswith(dec._lay.header) and len(dec._cache) == 30
+
+
+def test_the_detectors_candidate_test_reuses_band_masks_by_interval(stream):
+    """The companion's candidate test (the loose red test on the half-scale image) takes
+    the mask of each restart interval it has tested before from a cache: the same boxes as
+    testing the whole image, frame after frame, and the same detections."""
+    from visavoid.camera import CameraModel
+    from visavoid.detector import MultiScaleDetector, RedSphereDetector
+    from visavoid.frames import JpegImage
+
+    dec = HalfScaleJpegDecoder(verify_frames=0)
+    keyed, plain = RedSphereDetector(), RedSphereDetector()
+    cam = CameraModel.from_file(load_scenario("paper").camera.calibration)
+    msd_keyed, msd_plain = MultiScaleDetector(cam), MultiScaleDetector(cam)
+    found = 0
+    for k, jpg in enumerate(stream):
+        half, intervals = dec.decode_intervals(jpg, W, H)
+        assert intervals is not None and len(intervals) == H // 16
+        got, ref = keyed.loose_candidates(half, intervals), plain.loose_candidates(half)
+        assert got == ref, f"frame {k}: candidate boxes differ"
+        # the same frame again: every band from the cache, the sphere's too
+        assert keyed.loose_candidates(half, intervals) == ref, f"frame {k} again"
+        found += len(ref)
+        a = msd_keyed.detect(JpegImage(jpg, W, H, dec))
+        b = msd_plain.detect(JpegImage(jpg, W, H))
+        assert a == b, f"frame {k}: detections differ"
+    assert found > 50 and len(keyed._loose_cache) > 0.5 * len(stream) * H // 16 / 10

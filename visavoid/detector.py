@@ -64,6 +64,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Hashable, Sequence
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -209,6 +210,8 @@ class DetectorStats:
 _K3 = cv2.getStructuringElement(cv2.MORPH_RECT, (3, 3))
 _K3X = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
 _C3 = np.arange(3)
+#: loose-test masks of bands kept for reuse before the cache is started afresh
+_LOOSE_CACHE_BANDS = 8192
 _BLOB_PAD = 3  # px around a blob's box: its background ring lies within
 _SECTOR_R = 160  # px: half-size of the precomputed sector-index tables
 
@@ -252,6 +255,9 @@ class RedSphereDetector:
         self._fpx = 1.0
         self._mask_buf: np.ndarray | None = None  # (H, W) uint8, see _mask_boxes
         self._mask_boxes_prev: list = []
+        # loose_candidates' mask of a band by its key (band_keys), for one image size
+        self._loose_cache: dict[Hashable, np.ndarray] = {}
+        self._loose_shape: tuple[int, int] | None = None
         if camera is not None:
             self._prepare(camera)
 
@@ -278,19 +284,57 @@ class RedSphereDetector:
         """(H, W) uint8 0/255 red mask (morphology is applied per blob, in :meth:`detect`)."""
         return self._mask_boxes(image_bgr)[0].copy()
 
-    def loose_candidates(self, small_bgr: np.ndarray) -> list[tuple[int, int, int, int]]:
+    def loose_candidates(
+        self, small_bgr: np.ndarray, band_keys: Sequence[Hashable] | None = None
+    ) -> list[tuple[int, int, int, int]]:
         """Where red may be: bounding boxes (x, y, w, h), px, of the blobs that pass loose
         thresholds on ``small_bgr`` (a half-size copy of the image: a sphere 3 px across
         still leaves a half-red 2x2 block there). Every blob of the full test lies inside
-        one of them, doubled."""
+        one of them, doubled.
+
+        band_keys: the image cut into len(band_keys) equal bands of rows, a key per band
+        naming its exact pixels (``JpegImage.half_intervals``: equal restart-interval bytes
+        decode to equal pixels). A band seen before takes its test result from a cache
+        (the test is per pixel, so it is the same mask); the rest are tested as usual."""
         c = self.cfg
-        cand = cv2.inRange(
-            cv2.cvtColor(small_bgr, cv2.COLOR_RGB2HSV),
-            (120 - c.hue_lo - 8, c.sat_min // 3, c.val_min // 2),
-            (300 - c.hue_hi + 8, 255, 255),
-        )
+        lo = (120 - c.hue_lo - 8, c.sat_min // 3, c.val_min // 2)
+        hi = (300 - c.hue_hi + 8, 255, 255)
+        H = small_bgr.shape[0]
+        if band_keys is None or not band_keys or H % len(band_keys):
+            cand = cv2.inRange(cv2.cvtColor(small_bgr, cv2.COLOR_RGB2HSV), lo, hi)
+        else:
+            cand = self._loose_mask_banded(small_bgr, band_keys, lo, hi)
         cnts, _ = cv2.findContours(cand, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
         return [cv2.boundingRect(cb) for cb in cnts]
+
+    def _loose_mask_banded(self, small_bgr, band_keys, lo, hi) -> np.ndarray:
+        """The loose test's mask, band by band, with the masks of bands seen before reused."""
+        H, W = small_bgr.shape[:2]
+        n = len(band_keys)
+        bh = H // n
+        cache = self._loose_cache
+        if self._loose_shape != (H, W):
+            cache.clear()
+            self._loose_shape = (H, W)
+        cand = np.empty((H, W), np.uint8)
+        i = 0
+        while i < n:
+            m = cache.get(band_keys[i])
+            if m is not None:
+                cand[i * bh : (i + 1) * bh] = m
+                i += 1
+                continue
+            j = i + 1
+            while j < n and band_keys[j] not in cache:
+                j += 1
+            run = cand[i * bh : j * bh]
+            cv2.inRange(cv2.cvtColor(small_bgr[i * bh : j * bh], cv2.COLOR_RGB2HSV), lo, hi, run)
+            if len(cache) + (j - i) > _LOOSE_CACHE_BANDS:
+                cache.clear()
+            for k in range(i, j):
+                cache[band_keys[k]] = run[(k - i) * bh : (k - i + 1) * bh].copy()
+            i = j
+        return cand
 
     @staticmethod
     def candidate_boxes(
@@ -916,7 +960,8 @@ class MultiScaleDetector:
         half = image.half_bgr()
         if half is None or half.shape != (H // 2, W // 2, 3):
             raise ValueError(f"frame does not decode to {W // 2}x{H // 2} at half scale")
-        rects = self.full.loose_candidates(half)
+        # the frame's restart intervals, if its decoder split it there: equal bands, keyed
+        rects = self.full.loose_candidates(half, getattr(image, "half_intervals", None))
         if not rects:
             self.frames_half += 1
             return []

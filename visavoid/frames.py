@@ -203,7 +203,7 @@ class JpegImage:
     half-scale decode entropy-decodes all of the data, so it already finds a cut or
     corrupt JPEG."""
 
-    __slots__ = ("_decoder", "_full", "_half", "height_px", "payload", "width_px")
+    __slots__ = ("_decoder", "_full", "_half", "half_intervals", "height_px", "payload", "width_px")
 
     def __init__(
         self,
@@ -218,6 +218,9 @@ class JpegImage:
         self._decoder = decoder  # the stream's half-scale decoder (it caches across frames)
         self._half: np.ndarray | bool | None = False  # False: not decoded yet
         self._full: np.ndarray | bool | None = False
+        #: after half_bgr(): the frame's restart intervals, top to bottom (equal bands of
+        #: rows; equal bytes, equal pixels), or None if it was decoded whole
+        self.half_intervals: list[bytes] | None = None
 
     def half_bgr(self) -> np.ndarray | None:
         """(H/2, W/2, 3) uint8 BGR by libjpeg's 1/2 DCT scaling, or None."""
@@ -226,7 +229,9 @@ class JpegImage:
             if dec is None:
                 self._half = decode_half(self.payload, self.width_px, self.height_px)
             else:
-                self._half = dec.decode(self.payload, self.width_px, self.height_px)
+                self._half, self.half_intervals = dec.decode_intervals(
+                    self.payload, self.width_px, self.height_px
+                )
         return self._half  # type: ignore[return-value]
 
     def bgr(self) -> np.ndarray | None:

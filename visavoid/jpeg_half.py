@@ -138,32 +138,42 @@ class HalfScaleJpegDecoder:
     def decode(self, jpeg: bytes, width_px: int, height_px: int) -> np.ndarray | None:
         """(H/2, W/2, 3) uint8 BGR, the same pixels as :func:`decode_half`, or None if the
         frame does not decode strictly to that size."""
-        if self.banding:
-            img = self._banded(jpeg, width_px, height_px)
-            if img is not None:
-                return img
-        self.frames_whole += 1
-        return decode_half(jpeg, width_px, height_px)
+        return self.decode_intervals(jpeg, width_px, height_px)[0]
 
-    def _banded(self, jpeg: bytes, width_px: int, height_px: int) -> np.ndarray | None:
+    def decode_intervals(
+        self, jpeg: bytes, width_px: int, height_px: int
+    ) -> tuple[np.ndarray | None, list[bytes] | None]:
+        """(:meth:`decode`'s image, the frame's restart intervals top to bottom, or None
+        when it was decoded whole). Each interval is an equal band of the image's rows, and
+        equal interval bytes mean equal pixels there: a key for work done on the band."""
+        if self.banding:
+            img, parts = self._banded(jpeg, width_px, height_px)
+            if img is not None:
+                return img, parts
+        self.frames_whole += 1
+        return decode_half(jpeg, width_px, height_px), None
+
+    def _banded(
+        self, jpeg: bytes, width_px: int, height_px: int
+    ) -> tuple[np.ndarray | None, list[bytes]]:
         lay = self._lay
         if lay is None or not jpeg.startswith(lay.header):
             lay = _layout(jpeg)
             if lay is None or (lay.width_px, lay.height_px) != (width_px, height_px):
-                return None
+                return None, []
             self._lay = lay
             self._cache.clear()
             self._cache_bytes = 0
             self._run_headers.clear()
         if not jpeg.endswith(_EOI):
-            return None
+            return None, []
         split = _RST.split(jpeg[len(lay.header) : -2])
         parts = split[0::2]
         n = lay.n_bands
         # exactly one marker between intervals, numbered 0..7 in turn (else: decoded whole,
         # which judges a cut or corrupt frame as it always did)
         if len(parts) != n or split[1::2] != lay.markers:
-            return None
+            return None, []
         half_rows = lay.band_px // 2
         out = np.empty((lay.height_px // 2, lay.width_px // 2, 3), np.uint8)
         cache = self._cache
@@ -185,7 +195,7 @@ class HalfScaleJpegDecoder:
         for i, j in fresh:
             run = self._decode_run(lay, parts, i, j)
             if run is None:
-                return None
+                return None, []
             out[i * half_rows : j * half_rows] = run
             band_bytes = run.nbytes // (j - i)
             for k in range(i, j):
@@ -202,8 +212,8 @@ class HalfScaleJpegDecoder:
             if whole is None or not np.array_equal(whole, out):
                 self.banding = False  # this libjpeg does not decode intervals alone: stop
                 cache.clear()
-                return None
-        return out
+                return None, []
+        return out, parts
 
     def _decode_run(self, lay: _Layout, parts: list[bytes], i: int, j: int) -> np.ndarray | None:
         """Half-scale pixels of intervals i..j-1, decoded as one image of their rows."""
