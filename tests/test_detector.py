@@ -204,3 +204,36 @@ def test_degenerate_edge_fit_drops_the_blob_instead_of_raising(with_camera):
     # the fit itself, on exactly collinear boundary points, says "no fit"
     row = np.stack([np.arange(5.0, 200.0), np.full(195, 29.0)], axis=1)
     assert det._fit_points(row) is None
+
+
+def test_a_speck_on_a_large_spheres_rim_keeps_the_frame_at_half_scale():
+    """MultiScaleDetector: a candidate too small for the half-scale path sends the frame to
+    the full decode, unless it lies within RIM_PX of a large candidate's box (a speck at
+    the sphere's edge, too small for either path to measure). The speck is a 2x2 block of
+    red: one half-scale pixel."""
+    from visavoid.detector import RIM_PX, MultiScaleDetector
+    from visavoid.frames import JpegImage
+
+    big_u, big_v, big_r = 300.0, 200.0, 30.0
+
+    def frame(speck_at: tuple[int, int]) -> JpegImage:
+        img = disk(background(), big_u, big_v, big_r)
+        x, y = speck_at
+        img[y : y + 2, x : x + 2] = (30, 30, 220)
+        ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 95])
+        assert ok
+        return JpegImage(buf.tobytes(), 640, 480)
+
+    # on the rim: 2 half px left of the big candidate's box; far: a separate red dot
+    rim = (int(big_u - big_r) - 2 * 2 - 2, int(big_v))
+    far = (500, 100)
+    for speck, path in ((rim, "half"), (far, "full")):
+        msd = MultiScaleDetector()
+        half = frame(speck).half_bgr()
+        rects = msd.full.loose_candidates(half)
+        assert sorted(min(w, h) for *_, w, h in rects)[0] < msd.min_half_side_px, rects
+        dets = msd.detect(frame(speck))
+        taken = "half" if msd.frames_half else "full"
+        assert taken == path, f"speck at {speck} (RIM_PX {RIM_PX}): {rects} took {taken}"
+        big = [d for d in dets if math.hypot(d.u_px - big_u, d.v_px - big_v) < 1.0]
+        assert len(big) == 1, f"speck at {speck}: {dets}"

@@ -210,6 +210,9 @@ class DetectorStats:
 _K3 = cv2.getStructuringElement(cv2.MORPH_RECT, (3, 3))
 _K3X = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
 _C3 = np.arange(3)
+#: half-scale px around a large candidate's box within which a small one is its rim
+#: (MultiScaleDetector): the paper flight's specks sit 1-3 px off the sphere's box
+RIM_PX = 3
 #: loose-test masks of bands kept for reuse before the cache is started afresh
 _LOOSE_CACHE_BANDS = 8192
 _BLOB_PAD = 3  # px around a blob's box: its background ring lies within
@@ -920,8 +923,10 @@ class MultiScaleDetector:
     default), the frame is measured there, by a detector with the half-resolution camera
     (:meth:`visavoid.camera.CameraModel.half_resolution`), and the detections are mapped
     to full-resolution pixels (``Detection.scale == 2``, ``sigma_px`` doubled with them).
-    Otherwise (a small or distant sphere, a sliver at the border) the frame is decoded in
-    full and measured as :class:`RedSphereDetector` does. Plain BGR images (VideoCapture)
+    A smaller candidate within ``RIM_PX`` of a large one's box counts as its rim (a speck
+    of JPEG chroma or noise at the sphere's edge, which the full path finds too small to
+    measure). Otherwise (a small or distant sphere, a sliver at the border) the frame is
+    decoded in full and measured as :class:`RedSphereDetector` does. Plain BGR images (VideoCapture)
     always take the full-resolution path.
 
     Counters: ``frames_half`` / ``frames_full`` (which path each encoded frame took;
@@ -965,13 +970,29 @@ class MultiScaleDetector:
         if not rects:
             self.frames_half += 1
             return []
-        if min(min(r[2], r[3]) for r in rects) >= self.min_half_side_px:
+        if self._half_scale_will_do(rects):
             self.frames_half += 1
             boxes = RedSphereDetector.candidate_boxes(rects, 1, 2, (W // 2, H // 2))
             return [d.from_half_resolution() for d in self.half.detect(half, boxes)]
         self.frames_full += 1
         boxes = RedSphereDetector.candidate_boxes(rects, 2, 4, (W, H))
         return self.full.detect(self._full_image(image), boxes)
+
+    def _half_scale_will_do(self, rects: list[tuple[int, int, int, int]]) -> bool:
+        """True when every candidate (x, y, w, h), half-scale px, is large enough to measure
+        there, or lies on the rim of one that is (within RIM_PX of its box): a speck of
+        chroma or noise at a large sphere's edge, which the full-resolution path would
+        reject as too small, is no reason to decode the frame in full."""
+        m, g = self.min_half_side_px, RIM_PX
+        large = [r for r in rects if min(r[2], r[3]) >= m]
+        return all(
+            min(w, h) >= m
+            or any(
+                x >= lx - g and y >= ly - g and x + w <= lx + lw + g and y + h <= ly + lh + g
+                for lx, ly, lw, lh in large
+            )
+            for x, y, w, h in rects
+        )
 
     @staticmethod
     def _full_image(image: EncodedImage) -> np.ndarray:
