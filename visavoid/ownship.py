@@ -52,29 +52,30 @@ def quat_to_R(q: np.ndarray) -> np.ndarray:
     )
 
 
-def slerp(q0: np.ndarray, q1: np.ndarray, s: float) -> np.ndarray:
-    """Spherical interpolation of unit quaternions [w,x,y,z], s in [0, 1] -> (4,) unit."""
-    q0 = np.asarray(q0, float)
-    q1 = np.asarray(q1, float)
-    dot = float(q0 @ q1)
-    if dot < 0.0:
-        q1, dot = -q1, -dot
-    if dot > 0.9995:
-        q = q0 + s * (q1 - q0)
-        return q / np.linalg.norm(q)
-    th = math.acos(min(1.0, dot))
-    q = (math.sin((1 - s) * th) * q0 + math.sin(s * th) * q1) / math.sin(th)
-    return q / np.linalg.norm(q)
+def _bracket(times: list[float], t: float, n: int | None = None) -> int:
+    """Index i with times[i] <= t < times[i+1] among the first n times (default all),
+    clamped to [0, n-2]."""
+    n = len(times) if n is None else n
+    i = bisect.bisect_right(times, t, 0, n) - 1
+    return max(0, min(i, n - 2))
 
 
-def _bracket(times: list[float], t: float) -> int:
-    """Index i with times[i] <= t < times[i+1] (clamped to [0, len-2])."""
-    i = bisect.bisect_right(times, t) - 1
-    return max(0, min(i, len(times) - 2))
+Vec3 = tuple[float, float, float]
+Quat = tuple[float, float, float, float]
+
+
+def _vec(value, n: int, what: str) -> tuple[float, ...]:
+    """A sample's vector as n plain floats (ValueError if it has another length)."""
+    out = tuple(float(x) for x in value)
+    if len(out) != n:
+        raise ValueError(f"{what}: expected {n} values, got {len(out)}")
+    return out
 
 
 class OwnShipHistory:
-    """Own-ship samples on the vehicle clock; see the module docstring."""
+    """Own-ship samples on the vehicle clock; see the module docstring. Samples are kept
+    as plain float tuples (a few dozen a second, read once a frame: numpy's per-call
+    overhead would be most of the work)."""
 
     def __init__(
         self,
@@ -90,11 +91,11 @@ class OwnShipHistory:
     def clear(self) -> None:
         """Forget every sample."""
         self._pt: list[float] = []
-        self._pos: list[np.ndarray] = []
-        self._vel: list[np.ndarray] = []
+        self._pos: list[Vec3] = []
+        self._vel: list[Vec3] = []
         self._qt: list[float] = []
-        self._q: list[np.ndarray] = []
-        self._w: list[np.ndarray] = []
+        self._q: list[Quat] = []
+        self._w: list[Vec3] = []
 
     @property
     def latest_time_s(self) -> float:
@@ -114,43 +115,43 @@ class OwnShipHistory:
         """Add a position/velocity sample (F_L NED, m and m/s) at vehicle time ``time_s``.
 
         Non-finite samples are ignored; a time earlier than the newest clears the history
-        (reboot); a repeated time replaces the sample.
+        (reboot); a repeated time replaces the sample. ValueError if a vector is not 3 long.
         """
-        p = np.asarray(position_ned_m, dtype=float).reshape(3)
-        v = np.asarray(velocity_ned_m_s, dtype=float).reshape(3)
-        if not (math.isfinite(time_s) and np.all(np.isfinite(p)) and np.all(np.isfinite(v))):
+        p = _vec(position_ned_m, 3, "position_ned_m")
+        v = _vec(velocity_ned_m_s, 3, "velocity_ned_m_s")
+        if not math.isfinite(time_s + sum(p) + sum(v)):
             return
         if self._pt and time_s < self._pt[-1] - 1.0:
             self.clear()
         if self._pt and time_s <= self._pt[-1]:
             if time_s == self._pt[-1]:
-                self._pos[-1], self._vel[-1] = p, v
+                self._pos[-1], self._vel[-1] = p, v  # type: ignore[assignment]
             return
         self._pt.append(float(time_s))
-        self._pos.append(p)
-        self._vel.append(v)
+        self._pos.append(p)  # type: ignore[arg-type]
+        self._vel.append(v)  # type: ignore[arg-type]
         self._trim(self._pt, self._pos, self._vel)
 
     def add_attitude(self, time_s: float, q_LB, rates_frd_rad_s=(0.0, 0.0, 0.0)) -> None:
         """Add an attitude sample: q_LB (4,) [w,x,y,z] rotating body FRD into F_L, and the
         body rates (3,) FRD rad/s (used only to extrapolate past the newest sample)."""
-        q = np.asarray(q_LB, dtype=float).reshape(4)
-        w = np.asarray(rates_frd_rad_s, dtype=float).reshape(3)
-        if not np.all(np.isfinite(w)):
-            w = np.zeros(3)
-        n = float(np.linalg.norm(q)) if np.all(np.isfinite(q)) else 0.0
+        q = _vec(q_LB, 4, "q_LB")
+        w = _vec(rates_frd_rad_s, 3, "rates_frd_rad_s")
+        if not math.isfinite(sum(w)):
+            w = (0.0, 0.0, 0.0)
+        n = math.sqrt(sum(c * c for c in q)) if math.isfinite(sum(q)) else 0.0
         if not math.isfinite(time_s) or n < 0.5:
             return
-        q = q / n
+        q = tuple(c / n for c in q)
         if self._qt and time_s < self._qt[-1] - 1.0:
             self.clear()
         if self._qt and time_s <= self._qt[-1]:
             if time_s == self._qt[-1]:
-                self._q[-1], self._w[-1] = q, w
+                self._q[-1], self._w[-1] = q, w  # type: ignore[assignment]
             return
         self._qt.append(float(time_s))
-        self._q.append(q)
-        self._w.append(w)
+        self._q.append(q)  # type: ignore[arg-type]
+        self._w.append(w)  # type: ignore[arg-type]
         self._trim(self._qt, self._q, self._w)
 
     def _trim(self, times: list[float], *series: list) -> None:
@@ -160,26 +161,31 @@ class OwnShipHistory:
             for s in series:
                 del s[:cut]
 
-    def _check(self, times: list[float], t: float, what: str) -> None:
-        if not times:
+    def _check(self, times: list[float], n: int, t: float, what: str) -> None:
+        """The first n samples of ``times`` can give a state at t, else StaleOwnShipError."""
+        if n == 0:
             raise StaleOwnShipError(f"no {what} sample yet")
         if t < times[0] - 1e-9:
             raise StaleOwnShipError(f"t={t:.3f} s is before the oldest {what} sample {times[0]}")
-        if t > times[-1] + self.max_extrapolation_s:
+        if t > times[n - 1] + self.max_extrapolation_s:
             raise StaleOwnShipError(
-                f"newest {what} sample is {t - times[-1]:.3f} s older than t={t:.3f} s"
+                f"newest {what} sample is {t - times[n - 1]:.3f} s older than t={t:.3f} s"
             )
 
-    def _accel(self, t: float) -> np.ndarray:
+    def _accel(self, t: float, n: int) -> Vec3:
+        """Velocity difference across accel_window_s about t, over the first n samples."""
         times = self._pt
-        if len(times) < 2:
-            return np.zeros(3)
-        lo = bisect.bisect_left(times, t - self.accel_window_s)
-        hi = bisect.bisect_right(times, t + self.accel_window_s) - 1
-        lo = max(0, min(lo, len(times) - 2))
-        hi = max(lo + 1, min(hi, len(times) - 1))
+        if n < 2:
+            return (0.0, 0.0, 0.0)
+        lo = bisect.bisect_left(times, t - self.accel_window_s, 0, n)
+        hi = bisect.bisect_right(times, t + self.accel_window_s, 0, n) - 1
+        lo = max(0, min(lo, n - 2))
+        hi = max(lo + 1, min(hi, n - 1))
         dt = times[hi] - times[lo]
-        return (self._vel[hi] - self._vel[lo]) / dt if dt > 0 else np.zeros(3)
+        if not dt > 0:
+            return (0.0, 0.0, 0.0)
+        v0, v1 = self._vel[lo], self._vel[hi]
+        return ((v1[0] - v0[0]) / dt, (v1[1] - v0[1]) / dt, (v1[2] - v0[2]) / dt)
 
     def at(self, time_s: float, strict: bool = False) -> OwnShipState:
         """Own-ship state at vehicle time ``time_s`` (s) -> OwnShipState (F_L NED, SI, R_LB).
@@ -191,18 +197,21 @@ class OwnShipHistory:
         frame is processed; strict makes the answer independent of that race, so
         repeated flights are identical.
         """
+        pt, qt = self._pt, self._qt
+        n_p, n_q = len(pt), len(qt)
         if strict:
-            return self._strict_view(time_s - STRICT_GUARD_S).at(time_s)
-        self._check(self._pt, time_s, "position")
-        self._check(self._qt, time_s, "attitude")
-        a = self._accel(time_s)
-        pt = self._pt
-        if len(pt) == 1 or time_s >= pt[-1]:
-            dt = time_s - pt[-1]
-            p = self._pos[-1] + self._vel[-1] * dt + 0.5 * a * dt * dt
-            v = self._vel[-1] + a * dt
+            n_p = bisect.bisect_left(pt, time_s - STRICT_GUARD_S)
+            n_q = bisect.bisect_left(qt, time_s - STRICT_GUARD_S)
+        self._check(pt, n_p, time_s, "position")
+        self._check(qt, n_q, time_s, "attitude")
+        a = self._accel(time_s, n_p)
+        if n_p == 1 or time_s >= pt[n_p - 1]:
+            dt = time_s - pt[n_p - 1]
+            p0, v0 = self._pos[n_p - 1], self._vel[n_p - 1]
+            p = tuple(p0[k] + v0[k] * dt + 0.5 * a[k] * dt * dt for k in range(3))
+            v = tuple(v0[k] + a[k] * dt for k in range(3))
         else:
-            i = _bracket(pt, time_s)
+            i = _bracket(pt, time_s, n_p)
             h = pt[i + 1] - pt[i]
             s = (time_s - pt[i]) / h
             p0, p1, v0, v1 = self._pos[i], self._pos[i + 1], self._vel[i], self._vel[i + 1]
@@ -210,13 +219,14 @@ class OwnShipHistory:
             h10 = s**3 - 2 * s**2 + s
             h01 = -2 * s**3 + 3 * s**2
             h11 = s**3 - s**2
-            p = h00 * p0 + h10 * h * v0 + h01 * p1 + h11 * h * v1
-            v = (1 - s) * v0 + s * v1
-        qt = self._qt
-        if len(qt) == 1 or time_s >= qt[-1]:
-            q = _integrate_rates(self._q[-1], self._w[-1], time_s - qt[-1])
+            p = tuple(
+                h00 * p0[k] + h10 * h * v0[k] + h01 * p1[k] + h11 * h * v1[k] for k in range(3)
+            )
+            v = tuple((1 - s) * v0[k] + s * v1[k] for k in range(3))
+        if n_q == 1 or time_s >= qt[n_q - 1]:
+            q = _integrate_rates(self._q[n_q - 1], self._w[n_q - 1], time_s - qt[n_q - 1])
         else:
-            j = _bracket(qt, time_s)
+            j = _bracket(qt, time_s, n_q)
             s = (time_s - qt[j]) / (qt[j + 1] - qt[j])
             q = slerp(self._q[j], self._q[j + 1], min(1.0, max(0.0, s)))
         return OwnShipState(
@@ -227,30 +237,37 @@ class OwnShipHistory:
             R_LB=quat_to_R(q),
         )
 
-    def _strict_view(self, time_s: float) -> OwnShipHistory:
-        v = OwnShipHistory(self.horizon_s, self.max_extrapolation_s, self.accel_window_s)
-        i = bisect.bisect_left(self._pt, time_s)
-        j = bisect.bisect_left(self._qt, time_s)
-        v._pt, v._pos, v._vel = self._pt[:i], self._pos[:i], self._vel[:i]
-        v._qt, v._q, v._w = self._qt[:j], self._q[:j], self._w[:j]
-        return v
+
+def slerp(q0: Quat, q1: Quat, s: float) -> Quat:
+    """Spherical interpolation of unit quaternions [w,x,y,z] (4-sequences), s in [0, 1]
+    -> a unit 4-tuple."""
+    dot = q0[0] * q1[0] + q0[1] * q1[1] + q0[2] * q1[2] + q0[3] * q1[3]
+    if dot < 0.0:
+        q1, dot = (-q1[0], -q1[1], -q1[2], -q1[3]), -dot
+    if dot > 0.9995:
+        q = tuple(a + s * (b - a) for a, b in zip(q0, q1, strict=True))
+    else:
+        th = math.acos(min(1.0, dot))
+        k0, k1 = math.sin((1 - s) * th) / math.sin(th), math.sin(s * th) / math.sin(th)
+        q = tuple(k0 * a + k1 * b for a, b in zip(q0, q1, strict=True))
+    n = math.sqrt(sum(c * c for c in q))
+    return tuple(c / n for c in q)  # type: ignore[return-value]
 
 
-def _integrate_rates(q: np.ndarray, w_frd: np.ndarray, dt: float) -> np.ndarray:
+def _integrate_rates(q: Quat, w_frd: Vec3, dt: float) -> Quat:
     """q_LB advanced by body rates w (rad/s) over dt (s): q ⊗ exp(½·w·dt)."""
-    ang = float(np.linalg.norm(w_frd)) * dt
+    wn = math.sqrt(w_frd[0] ** 2 + w_frd[1] ** 2 + w_frd[2] ** 2)
+    ang = wn * dt
     if ang < 1e-12:
         return q
-    axis = w_frd / np.linalg.norm(w_frd)
-    dq = np.concatenate(([math.cos(ang / 2)], math.sin(ang / 2) * axis))
+    c, sn = math.cos(ang / 2), math.sin(ang / 2) / wn
+    w1, x1, y1, z1 = c, sn * w_frd[0], sn * w_frd[1], sn * w_frd[2]
     w0, x0, y0, z0 = q
-    w1, x1, y1, z1 = dq
-    out = np.array(
-        [
-            w0 * w1 - x0 * x1 - y0 * y1 - z0 * z1,
-            w0 * x1 + x0 * w1 + y0 * z1 - z0 * y1,
-            w0 * y1 - x0 * z1 + y0 * w1 + z0 * x1,
-            w0 * z1 + x0 * y1 - y0 * x1 + z0 * w1,
-        ]
+    out = (
+        w0 * w1 - x0 * x1 - y0 * y1 - z0 * z1,
+        w0 * x1 + x0 * w1 + y0 * z1 - z0 * y1,
+        w0 * y1 - x0 * z1 + y0 * w1 + z0 * x1,
+        w0 * z1 + x0 * y1 - y0 * x1 + z0 * w1,
     )
-    return out / np.linalg.norm(out)
+    n = math.sqrt(sum(v * v for v in out))
+    return tuple(v / n for v in out)  # type: ignore[return-value]
