@@ -341,6 +341,8 @@ class Renderer:
         self._row_buf = np.empty(H, np.int8)
         #: the bands the last render left unpainted (``render(reused=...)``), top = 0
         self.unpainted_bands: tuple[int, ...] = ()
+        # (band_px, band_keys(band_px)) of the last frame, once worked out
+        self._keys_of_last: tuple[int, tuple[Hashable | None, ...] | None] | None = None
         self._last_noise: tuple[int, int, int] | None = None
         if self.noise_px > 0:
             assert rng is not None
@@ -573,6 +575,13 @@ class Renderer:
         camera inside a sphere) or H is not a whole number of bands. Two bands of this
         renderer with equal keys hold identical pixels, so their encodings can be shared.
         A key is a tuple whose second item is the band's ROW_SKY or ROW_GROUND."""
+        if self._keys_of_last is not None and self._keys_of_last[0] == band_px:
+            return self._keys_of_last[1]  # worked out already for this frame (render)
+        keys = self._band_keys(band_px)
+        self._keys_of_last = (band_px, keys)
+        return keys
+
+    def _band_keys(self, band_px: int) -> tuple[Hashable | None, ...] | None:
         rows, H = self._rows, self.cal.height_px
         if rows is None or band_px <= 0 or H % band_px:
             return None
@@ -631,6 +640,7 @@ class Renderer:
         # which rows stay plain background copies (for band_keys): known without blur
         rows = self._row_buf if self.blur_px == 0 and not inside else None
         self._rows, self._last_noise = None, noise
+        self._keys_of_last = None
         self.unpainted_bands = ()
         down_C = R_CL[:, 2]  # F_L 'down' expressed in F_C
         strips = self._horizon_strips(down_C)
