@@ -71,6 +71,8 @@ from typing import Protocol
 import cv2
 import numpy as np
 
+from visavoid.jpeg_half import fill_cached_bands
+
 
 class CameraLike(Protocol):
     """What the detector needs from ``visavoid.camera.CameraModel``."""
@@ -313,30 +315,19 @@ class RedSphereDetector:
     def _loose_mask_banded(self, small_bgr, band_keys, lo, hi) -> np.ndarray:
         """The loose test's mask, band by band, with the masks of bands seen before reused."""
         H, W = small_bgr.shape[:2]
-        n = len(band_keys)
-        bh = H // n
+        bh = H // len(band_keys)
         cache = self._loose_cache
         if self._loose_shape != (H, W):
             cache.clear()
             self._loose_shape = (H, W)
         cand = np.empty((H, W), np.uint8)
-        i = 0
-        while i < n:
-            m = cache.get(band_keys[i])
-            if m is not None:
-                cand[i * bh : (i + 1) * bh] = m
-                i += 1
-                continue
-            j = i + 1
-            while j < n and band_keys[j] not in cache:
-                j += 1
+        for i, j in fill_cached_bands(cand, band_keys, cache, bh):
             run = cand[i * bh : j * bh]
             cv2.inRange(cv2.cvtColor(small_bgr[i * bh : j * bh], cv2.COLOR_RGB2HSV), lo, hi, run)
             if len(cache) + (j - i) > _LOOSE_CACHE_BANDS:
                 cache.clear()
             for k in range(i, j):
                 cache[band_keys[k]] = run[(k - i) * bh : (k - i + 1) * bh].copy()
-            i = j
         return cand
 
     @staticmethod

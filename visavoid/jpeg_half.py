@@ -28,6 +28,7 @@ gains nothing from the cache.
 from __future__ import annotations
 
 import re
+from collections.abc import Hashable, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -58,6 +59,29 @@ def decode_half(jpeg: bytes, width_px: int, height_px: int) -> np.ndarray | None
     except ValueError:
         return None
     return img if img.shape == (height_px // 2, width_px // 2, 3) else None
+
+
+def fill_cached_bands(
+    out: np.ndarray, keys: Sequence[Hashable], cache: Mapping[Hashable, np.ndarray], band_rows: int
+) -> list[tuple[int, int]]:
+    """Copy into ``out`` every band whose key is in ``cache`` (band b: rows
+    b*band_rows .. (b+1)*band_rows, its cached array of that many rows); return the runs
+    [i, j) of the other bands, top to bottom. Every lookup is made before the caller adds
+    anything, so a cache the caller clears while filling the runs spoils nothing."""
+    runs: list[tuple[int, int]] = []
+    n, i = len(keys), 0
+    while i < n:
+        px = cache.get(keys[i])
+        if px is not None:
+            out[i * band_rows : (i + 1) * band_rows] = px
+            i += 1
+            continue
+        j = i + 1
+        while j < n and keys[j] not in cache:
+            j += 1
+        runs.append((i, j))
+        i = j
+    return runs
 
 
 @dataclass(frozen=True)
@@ -177,21 +201,8 @@ class HalfScaleJpegDecoder:
         half_rows = lay.band_px // 2
         out = np.empty((lay.height_px // 2, lay.width_px // 2, 3), np.uint8)
         cache = self._cache
-        fresh: list[tuple[int, int]] = []  # runs [i, j) of intervals not in the cache
-        reused = 0
-        i = 0
-        while i < n:
-            px = cache.get(parts[i])
-            if px is not None:
-                out[i * half_rows : (i + 1) * half_rows] = px
-                reused += 1
-                i += 1
-                continue
-            j = i + 1
-            while j < n and parts[j] not in cache:
-                j += 1
-            fresh.append((i, j))
-            i = j
+        fresh = fill_cached_bands(out, parts, cache, half_rows)  # runs [i, j) to decode
+        reused = n - sum(j - i for i, j in fresh)
         for i, j in fresh:
             run = self._decode_run(lay, parts, i, j)
             if run is None:
@@ -242,4 +253,4 @@ class HalfScaleJpegDecoder:
         return img if img.shape == (rows // 2, lay.width_px // 2, 3) else None
 
 
-__all__ = ["HalfScaleJpegDecoder", "decode_half"]
+__all__ = ["HalfScaleJpegDecoder", "decode_half", "fill_cached_bands"]
