@@ -128,6 +128,31 @@ def flown_poses(truth_csv: Path, n: int) -> list[VehicleTruth]:
     ]
 
 
+def _render_as_the_simulator(a, sc, flown, sent: list[bytes]) -> tuple[list[float], int]:
+    """The flight / flown frames again, rendered as the simulator renders them (with its
+    encoder's cache: bands it holds are not painted) -> (render wall s per frame, bands
+    left unpainted). Raises if a frame's JPEG is not the bytes of the first pass."""
+    from sim.camera_sim import SimCamera
+    from sim.render_cli import straight_line_truth
+
+    cam = SimCamera(sc, np.random.default_rng(a.seed))
+    enc = BandJpegEncoder(cam.calibration.width_px, cam.calibration.height_px, a.jpeg_quality)
+    times, unpainted = [], 0
+    for i in range(a.frames + 1):
+        tr = flown[i] if flown else straight_line_truth(sc, 25.0 * i / a.frames)
+        t0 = time.perf_counter()
+        fr = cam.render(tr, enc.cached_bands)
+        t1 = time.perf_counter()
+        buf = enc.encode(fr.image_bgr, fr.band_keys)
+        if i == 0:
+            continue
+        if buf != sent[i - 1]:
+            raise AssertionError(f"frame {i}: unpainted bands changed the JPEG")
+        times.append(t1 - t0)
+        unpainted += len(fr.unpainted_bands)
+    return times, unpainted
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point; prints the figures; returns the exit code."""
     ap = argparse.ArgumentParser(
@@ -177,6 +202,7 @@ def main(argv: list[str] | None = None) -> int:
     if a.write_set is not None:
         a.write_set.mkdir(parents=True, exist_ok=True)
     t_render, t_encode, t_whole, sizes, frames = [], [], [], [], []
+    sent: list[bytes] = []  # the banded bytes of each frame (flight / flown)
     enc = BandJpegEncoder(cal.width_px, cal.height_px, a.jpeg_quality)
     c_render: list[float] = []
     c_encode: list[float] = []
@@ -187,7 +213,7 @@ def main(argv: list[str] | None = None) -> int:
         from sim.scenario import load_scenario
 
         sc = load_scenario("paper")
-        cam = SimCamera(sc, rng)
+        cam = SimCamera(sc, np.random.default_rng(a.seed))  # as in _render_as_the_simulator
         r = cam.renderer
         flight = (sc, cam)
     for i in range(a.frames + 1):
@@ -217,6 +243,8 @@ def main(argv: list[str] | None = None) -> int:
         c_render.append(c1 - c0)
         c_encode.append(c2 - c1)
         sizes.append(len(buf))
+        if flight is not None:
+            sent.append(buf)
         if a.write_set is not None:
             name = f"layout_{i:04d}.png"
             cv2.imwrite(str(a.write_set / name), img)
@@ -248,6 +276,13 @@ def main(argv: list[str] | None = None) -> int:
         f"  render+encode   median {ms(tot):6.3f} ms wall  {ms(ctot):6.3f} ms cpu"
         "   (target <= 2 ms)"
     )
+    if flight is not None:
+        sc, _ = flight
+        t_lazy, unpainted = _render_as_the_simulator(a, sc, flown, sent)
+        print(
+            f"  render as the simulator does (bands its encoder holds left unpainted: "
+            f"{unpainted} of {n_bands}) median {ms(t_lazy):6.3f} ms wall; the same bytes"
+        )
     if a.write_set is not None:
         doc = {
             "calibration": str(Path(a.calibration).resolve()),
