@@ -67,9 +67,16 @@ def _fly(tmp_path, kind: str, accel, v_start):
             err_v = np.asarray(tr1.position_ned_m) - expected
             err = np.linalg.norm(err_v)
             moved = np.linalg.norm(0.5 * a * T * T)
-            # telemetry the client read shows the same flight
+            # telemetry the client read shows the same flight (the server records a step's
+            # truth just after sending its telemetry: wait for the record, a moment at most)
             lp = decode_state(client.last["LOCAL_POSITION_NED"])
-            (tr,) = [t for t in sv.truths if int(t.time_s * 1000) == lp.time_boot_ms]
+            deadline = time.monotonic() + 2.0
+            while True:
+                match = [t for t in sv.truths if int(t.time_s * 1000) == lp.time_boot_ms]
+                if match or time.monotonic() > deadline:
+                    break
+                time.sleep(0.001)
+            (tr,) = match
             assert np.allclose(lp.position_ned_m, tr.position_ned_m, atol=1e-3)
             assert np.allclose(lp.velocity_ned_m_s, tr.velocity_ned_m_s, atol=1e-4)
             return err, moved
