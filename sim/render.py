@@ -440,7 +440,7 @@ class Renderer:
                     if b2 > a2:
                         img[a2:b2, c0:c1] = src[a2:b2, c0:c1]
             if r1 > r0:
-                d = self._dot(down_C, r0, r1, c0, c1)
+                d = self._down_dot(down_C, r0, r1, c0, c1)
                 img[r0:r1, c0:c1] = sky[r0:r1, c0:c1]
                 cv2.copyTo(ground[r0:r1, c0:c1], cv2.compare(d, 0.0, cv2.CMP_GT), img[r0:r1, c0:c1])
 
@@ -449,7 +449,7 @@ class Renderer:
         :meth:`background` gives there."""
         x0, y0, x1, y1 = box
         img[y0:y1, x0:x1] = self._sky[y0:y1, x0:x1]
-        d = self._dot(down_C, y0, y1, x0, x1)
+        d = self._down_dot(down_C, y0, y1, x0, x1)
         cv2.copyTo(self._ground[y0:y1, x0:x1], cv2.compare(d, 0.0, cv2.CMP_GT), img[y0:y1, x0:x1])
 
     # -- one sphere -------------------------------------------------------------------------
@@ -558,6 +558,12 @@ class Renderer:
             lut = np.clip(lvl * np.asarray(color_bgr, float) + 0.5, 0, 255).astype(np.uint8)
             lut = self._luts[color_bgr] = lut.reshape(256, 1, 3)
         return lut
+
+    def _down_dot(self, down_C: np.ndarray, y0: int, y1: int, x0: int, x1: int) -> np.ndarray:
+        """(h, w) float32: the box's pixel rays dotted with F_L 'down' (3,) in F_C, in one
+        pass (cv2.transform); only its sign is used (sky or ground), by :meth:`background`
+        and :meth:`_background_box` alike, so the two give the same pixels."""
+        return cv2.transform(self.rays[y0:y1, x0:x1], np.asarray([down_C], np.float32))
 
     def _dot(self, vec: np.ndarray, y0: int, y1: int, x0: int, x1: int) -> np.ndarray:
         """(h, w) float32: pixel rays in the box dotted with ``vec`` (3,) (F_C)."""
