@@ -179,8 +179,15 @@ class FrameSender:
     ) -> int:
         """Encode and send one frame; seq: uint32 frame counter, time_usec: capture time on
         the vehicle clock. Returns the bytes sent (0 if the OS refused a datagram)."""
+        return self.send_datagrams(
+            self.datagrams(seq, time_usec, image_bgr, jpeg_quality, band_keys)
+        )
+
+    def send_datagrams(self, datagrams: list[bytes]) -> int:
+        """Send one frame's datagrams (:meth:`datagrams`) -> bytes sent. A datagram the OS
+        refuses is counted in ``send_errors`` and the rest of the frame dropped (0)."""
         sent = 0
-        for d in self.datagrams(seq, time_usec, image_bgr, jpeg_quality, band_keys):
+        for d in datagrams:
             try:
                 sent += self.sock.sendto(d, self.addr)
             except OSError:

@@ -118,15 +118,10 @@ class CameraFrameSink:
     def send_prepared(self, datagrams: list[bytes]) -> None:
         """Send what :meth:`prepare` returned; a datagram the OS refuses is counted (in
         ``errors`` and the sender's ``send_errors``) and the rest of the frame dropped."""
-        snd = self.sender
-        try:
-            for d in datagrams:
-                snd.sock.sendto(d, snd.addr)
-        except OSError:
-            snd.send_errors += 1
+        refused = self.sender.send_errors
+        self.sender.send_datagrams(datagrams)
+        if self.sender.send_errors != refused:
             self.errors += 1
-            return
-        snd.frames_sent += 1
 
     def on_frame(self, seq: int, time_usec: int, truth: VehicleTruth) -> None:
         """Render the frame for ``truth`` and send it; send errors are counted."""
