@@ -14,7 +14,9 @@ parallel runs can stay off the defaults.
 Time (DESIGN.md "Lockstep and real time"): one sim clock; every MAVLink stamp and
 every frame's capture time is on it.
 
-* ``--realtime``: the sim paces itself to the wall clock; nothing waits.
+* ``--realtime``: the sim paces itself to the wall clock; nothing waits. A sim that
+  falls more than ``REALTIME_MAX_LAG_S`` behind (the host stalled it) slips its pacing
+  instead of catching up, counted in :class:`ServeStats`.
 * ``--lockstep``: the sim stays at t = 0 (sending heartbeats once a second) until
   the first MAVLink packet arrives on the offboard link (``--start-timeout-s``;
   after it the sim starts anyway, logged). After each camera frame captured at t it
@@ -73,6 +75,11 @@ START_HEARTBEAT_PERIOD_S = 1.0
 #: a 2-vCPU VM (8 interleaved paper flights each): blocking at once, the simulator's
 #: halted vCPU woke late and cold; polling for 3 ms raised the real-time factor by 6%
 LOCKSTEP_SPIN_S = 0.003
+#: --realtime: a sim more than this far (wall s) behind the wall clock (the host stalled
+#: the process) gives the lag up rather than stepping flat out to catch up. A catch-up
+#: sprint would advance sim time while the clients, stalled too, sent nothing: at
+#: --speed 4 a 0.3 s stall became 1.2 s of sim time without a setpoint, an offboard loss.
+REALTIME_MAX_LAG_S = 0.1
 
 
 class FrameSink(Protocol):
@@ -147,6 +154,8 @@ class ServeOptions:
     lockstep_spin_s: in lockstep, how long (wall s) to poll the links for the awaited
     setpoint before blocking in select (0: block at once). On a virtual machine an idle
     vCPU halts, and waking it again costs more than the poll (see LOCKSTEP_SPIN_S).
+    realtime_max_lag_s: in --realtime, the most the sim may fall behind the wall clock
+    (wall s) before it gives the time up instead of catching up (REALTIME_MAX_LAG_S).
     """
 
     lockstep: bool
@@ -165,6 +174,7 @@ class ServeOptions:
     speed: float = 1.0
     pipeline: bool = True
     lockstep_spin_s: float = LOCKSTEP_SPIN_S
+    realtime_max_lag_s: float = REALTIME_MAX_LAG_S
 
 
 @dataclass
@@ -190,6 +200,10 @@ class ServeStats:
     flight_lockstep_wait_s: float = 0.0
     #: CPU seconds this process used from the start (after start_wait_s) to the end
     cpu_s: float = 0.0
+    #: --realtime: times the sim fell more than realtime_max_lag_s behind the wall clock
+    #: and gave the lag up, and the wall seconds given up in all
+    realtime_slips: int = 0
+    realtime_slipped_s: float = 0.0
 
 
 class Server:
@@ -426,6 +440,13 @@ class Server:
                     break
                 if not self.opt.lockstep:
                     target = wall0 + self.stats.sim_time_s / speed
+                    lag = time.monotonic() - target
+                    if lag > self.opt.realtime_max_lag_s:
+                        # behind (the host stalled us): slip, do not sprint to catch up
+                        wall0 += lag
+                        target += lag
+                        self.stats.realtime_slips += 1
+                        self.stats.realtime_slipped_s += lag
                     if self.wait_hook is not None and target > time.monotonic():
                         self.wait_hook()
                     while not self._stop.is_set():

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import csv
 import math
+import re
 import signal
 import subprocess
 import sys
@@ -93,14 +94,23 @@ def test_companion_flies_on_a_video_file_as_its_camera(tmp_path):
                     p.kill()
     rows = _rows(log / "frames.csv")
     assert len(rows) >= 0.6 * len(truth), f"{len(rows)} of {len(truth)} video frames processed"
-    # played back as a live camera: every frame in turn, stamped on the vehicle clock at
-    # its arrival, 1/FPS apart
-    seqs = [int(r["seq"]) for r in rows]
-    assert seqs == list(range(seqs[0], seqs[0] + len(seqs))), "frames skipped or reordered"
+    # played back as a live camera: the frames in order, stamped on the vehicle clock at
+    # their arrival, 1/FPS apart. A live camera's reader keeps only the newest frame, so a
+    # companion descheduled for a frame period (a busy machine) skips one: allowed, but
+    # every gap in the sequence must be one the companion counted and reported.
+    seqs = np.array([int(r["seq"]) for r in rows])
+    assert np.all(np.diff(seqs) > 0), "frames reordered or repeated"
+    gaps = int(seqs[-1] - seqs[0] + 1 - len(seqs))
+    events = (log / "events.csv").read_text()
+    said = re.search(r"(\d+) frames processed, (\d+) skipped for newer ones", events)
+    assert said is not None, events
+    assert int(said.group(1)) >= len(rows), "exit line's processed count < frames.csv rows"
+    assert gaps <= int(said.group(2)), f"{gaps} frames missing, {said.group(2)} reported skipped"
     t = np.array([float(r["t_s"]) for r in rows])
-    assert abs(float(np.median(np.diff(t))) - 1.0 / FPS) < 0.005, np.diff(t)[:10]
+    dt_per_seq = np.diff(t) / np.diff(seqs)
+    assert abs(float(np.median(dt_per_seq)) - 1.0 / FPS) < 0.005, dt_per_seq[:10]
     wall = np.array([float(r["received_s"]) for r in rows])
-    pace = (wall[-1] - wall[0]) / (len(wall) - 1)
+    pace = (wall[-1] - wall[0]) / float(seqs[-1] - seqs[0])
     assert abs(pace - 1.0 / FPS) < 0.003, f"read every {pace * 1e3:.1f} ms, not at the file's rate"
     # on the vehicle clock, the own-ship state is known at each frame's stamp
     pos = np.array([float(r["pos_n_m"]) for r in rows])
@@ -114,5 +124,4 @@ def test_companion_flies_on_a_video_file_as_its_camera(tmp_path):
         errs.append(min(math.hypot(u - tu, v - tv) for tu, tv in truth[int(m["seq"])]))
     assert max(errs) < 2.0, f"detections off the true centres by up to {max(errs):.2f} px"
     # and it flew: the vehicle was switched to OFFBOARD on this camera
-    events = (log / "events.csv").read_text()
     assert "OFFBOARD" in events, events

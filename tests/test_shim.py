@@ -11,6 +11,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from mavlink_bridge import px4
 from mavlink_bridge.messages import PositionTarget, encode_setpoint
+from sim.serve import REALTIME_MAX_LAG_S
 from tests.shim_helpers import Client, ServedVehicle, write_scenario
 
 VEL_SP = PositionTarget(0, velocity_m_s=(2.0, 0.0, 0.0), accel_m_s2=(0.0, 0.0, 0.0))
@@ -630,3 +631,37 @@ def test_body_ned_setpoints_rotate_with_the_heading(tmp_path, client):
         assert sv.shim.flown_sp.velocity_ned_m_s == pytest.approx((0.0, 3.0, 0.0), abs=1e-6)
         v = np.mean([tr.velocity_ned_m_s for tr in sv.truths[-30:]], axis=0)
         assert abs(v[0]) < 0.05 and abs(v[2]) < 0.05 and 2.5 < v[1] < 3.5, v  # east, not north
+
+
+def test_realtime_gives_up_a_host_stall_instead_of_sprinting(tmp_path):
+    """A real-time sim stalled by its host (here: one step that takes 0.4 s of wall time)
+    resumes at its pace; it does not step flat out to catch up, which would advance sim
+    time past the clients' timeouts (COM_OF_LOSS_T) while they, stalled too, sent nothing."""
+    path = write_scenario(tmp_path, position_m=(0.0, 0.0, -30.0))
+    speed, stall_s = 4.0, 0.4
+    samples: list[tuple[float, float]] = []  # (wall s, sim s) at each step
+    with ServedVehicle(path, None, speed=speed) as sv:
+
+        def hook(tr):
+            samples.append((time.monotonic(), tr.time_s))
+            if len(samples) == 60:
+                time.sleep(stall_s)
+
+        sv.server.step_hook = hook
+        deadline = time.monotonic() + 20.0
+        while time.monotonic() < deadline and (
+            len(samples) < 60 or samples[-1][0] - samples[59][0] < 1.0
+        ):
+            time.sleep(0.02)
+    assert len(samples) > 60 and samples[-1][0] - samples[59][0] >= 1.0, "sim stopped stepping"
+    stats = sv.server.stats
+    assert stats.realtime_slips >= 1
+    assert stats.realtime_slipped_s >= stall_s - REALTIME_MAX_LAG_S - 0.05
+    # after the stall, sim time never runs ahead of speed x wall time by more than the
+    # allowed lag (plus a step)
+    w0, s0 = samples[60]
+    dt = 1.0 / 120
+    for w, s in samples[61:]:
+        assert s - s0 <= speed * (w - w0 + REALTIME_MAX_LAG_S) + dt, (
+            f"sim ran {s - s0:.2f} s in {w - w0:.2f} s of wall time after a stall"
+        )
