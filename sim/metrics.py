@@ -16,7 +16,9 @@ paper's feet beside them under ``*_ft``):
 - ``min_separation_m``: per obstacle (scenario order), the least distance from
   the vehicle to the obstacle's centre over the flight (the paper's ‖X‖ ≥ d).
 - ``waypoint_miss_m``: distance from each avoiding waypoint where the vehicle
-  crosses its north coordinate (the paper's (3)); the largest if several.
+  crosses the plane through it perpendicular to its leg (the paper's (3) at t_f; the
+  leg from the previous waypoint, or from the start for the first; each searched
+  after the previous one's); the largest if several.
 - ``final_position_error_m``: distance from the final waypoint at the end.
 - ``estimation_error_at_closest_m``: per obstacle, ‖estimated − true relative
   position‖ of the track that belongs to it, at the last companion frame at or
@@ -44,12 +46,14 @@ import numpy as np
 from sim.scenario import FT_TO_M, Scenario
 
 GATE_PX = 4.0
+#: a leg that stops at its waypoint counts as arrived this close to the waypoint's plane (m)
+STOP_SHORT_M = 1.0
 
 METRIC_UNITS = {
     "passed": "bool: every pass criterion of the scenario holds",
     "criteria": "per criterion: {limit, value, ok}, SI units as the key says",
     "min_separation_m": "m, per obstacle in scenario order (centre distance)",
-    "waypoint_miss_m": "m, at the crossing of the avoiding waypoint's north coordinate",
+    "waypoint_miss_m": "m, where the vehicle crosses the waypoint's plane across its leg",
     "final_position_error_m": "m, distance from the final waypoint at the end of the flight",
     "estimation_error_at_closest_m": "m, per obstacle, |estimate - truth| of its track",
     "association_errors": "count of measurements assigned to another obstacle's track",
@@ -111,13 +115,29 @@ def _interp_rows(t: np.ndarray, X: np.ndarray, tq: np.ndarray) -> np.ndarray:
     return np.stack([np.interp(tq, t, X[:, k]) for k in range(X.shape[1])], axis=1)
 
 
-def _crossing(t: np.ndarray, P: np.ndarray, north_m: float) -> tuple[float, np.ndarray] | None:
-    idx = np.nonzero((P[:-1, 0] < north_m) & (P[1:, 0] >= north_m))[0]
-    if not len(idx):
+def _crossing(
+    t: np.ndarray, P: np.ndarray, start_m: np.ndarray, waypoint_m: np.ndarray, after_s: float
+) -> tuple[float, np.ndarray] | None:
+    """Where the trajectory (t (N,), P (N, 3) NED) after ``after_s`` first crosses the plane
+    through the waypoint perpendicular to the leg start -> waypoint (the paper's t_f): (time
+    s, position). A leg that stops at its waypoint may end a hair short of the plane: then
+    the point of the trajectory furthest along the leg, if within ``STOP_SHORT_M`` of it.
+    None if the leg never got there."""
+    axis = waypoint_m - start_m
+    axis = axis / np.linalg.norm(axis)
+    ahead = (P - waypoint_m) @ axis  # signed distance past the plane, m
+    ok = t >= after_s
+    idx = np.nonzero(ok[:-1] & (ahead[:-1] < 0.0) & (ahead[1:] >= 0.0))[0]
+    if len(idx):
+        i = int(idx[0])
+        s = -ahead[i] / (ahead[i + 1] - ahead[i])
+        return float(t[i] + s * (t[i + 1] - t[i])), P[i] + s * (P[i + 1] - P[i])
+    if not np.any(ok):
         return None
-    i = int(idx[0])
-    s = (north_m - P[i, 0]) / (P[i + 1, 0] - P[i, 0])
-    return float(t[i] + s * (t[i + 1] - t[i])), P[i] + s * (P[i + 1] - P[i])
+    k = int(np.flatnonzero(ok)[np.argmax(ahead[ok])])
+    if ahead[k] < -STOP_SHORT_M:
+        return None
+    return float(t[k]), P[k] - ahead[k] * axis
 
 
 def associate(
@@ -198,11 +218,14 @@ def compute_metrics(
 
     wps = mission_waypoints(mission_path) if mission_path else []
     misses, wp_times = [], []
+    leg_start, after = P[0], float(t[0])
     for p, avoid in wps:
         if avoid:
-            c = _crossing(t, P, float(p[0]))
+            c = _crossing(t, P, leg_start, p, after) if len(t) > 1 else None
             misses.append(math.inf if c is None else float(np.linalg.norm(c[1] - p)))
             wp_times.append(math.nan if c is None else c[0])
+            after = after if c is None else c[0]
+        leg_start = p
     waypoint_miss = max(misses) if misses else math.nan
     final_err = float(np.linalg.norm(P[-1] - wps[-1][0])) if wps else math.nan
 

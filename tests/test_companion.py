@@ -11,7 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from visavoid.companion import R_to_euler, StopProfile, TransitProfile, euler_to_R
+from visavoid.profiles import StopProfile, TransitProfile
+from visavoid.rotations import R_to_euler, euler_to_R
 
 ROOT = Path(__file__).resolve().parents[1]
 

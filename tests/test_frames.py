@@ -289,7 +289,7 @@ def test_videocapture_plays_a_file_back_as_a_live_camera(tmp_path):
 def test_camera_latency_is_taken_off_video_stamps(tmp_path):
     """The mission's camera_latency_s: the companion's VideoCapture sources (live or
     playback) stamp each frame that much earlier; the sim stream is left as it is."""
-    from visavoid.companion import open_source
+    from visavoid.sources import open_source
 
     path = str(tmp_path / "clip.avi")
     vw = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"MJPG"), 20.0, (160, 120))

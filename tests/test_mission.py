@@ -102,8 +102,31 @@ def test_missing_calibration_and_missing_file(tmp_path):
         load_mission(tmp_path / "absent.toml")
 
 
-def test_avoid_leg_must_head_north(tmp_path):
+def test_avoid_legs_any_heading_but_not_zero_length_or_vertical(tmp_path):
+    """A leg may head anywhere and climb; one with no direction (zero length) or no
+    heading to face (vertical) is refused before anything flies, naming the waypoint."""
     m = load_mission(_write(tmp_path, BASE))
-    check_avoid_legs(m, np.array([0.0, 0.0, -50.0]))
-    with pytest.raises(MissionError, match=r"waypoints\[0\]"):
-        check_avoid_legs(m, np.array([150.0, 0.0, -50.0]))
+    for start in ([0.0, 0.0, -50.0], [150.0, 0.0, -50.0], [100.0, 80.0, -30.0]):
+        check_avoid_legs(m, np.array(start))  # north, south, west and climbing: all fine
+    with pytest.raises(MissionError, match=r"waypoints\[0\].*length 0.000 m"):
+        check_avoid_legs(m, np.array([100.0, 0.0, -50.0]))
+    with pytest.raises(MissionError, match=r"waypoints\[0\].*from horizontal"):
+        check_avoid_legs(m, np.array([100.0, 0.5, 0.0]))
+    two = BASE.replace(
+        "[avoidance]", "[[waypoints]]\nposition_m = [100.0, 0.0, -50.0]\n[avoidance]"
+    )
+    with pytest.raises(MissionError, match=r"waypoints\[1\].*from waypoints\[0\]"):
+        load_mission(_write(tmp_path, two))
+    up = BASE.replace(
+        "[avoidance]", "[[waypoints]]\nposition_m = [100.5, 0.0, -90.0]\n[avoidance]"
+    )
+    with pytest.raises(MissionError, match=r"waypoints\[1\].*from horizontal"):
+        load_mission(_write(tmp_path, up))
+
+
+def test_yaw_rate_beyond_the_autopilots_limit_is_refused(tmp_path):
+    m = load_mission(_write(tmp_path, BASE))
+    assert m.yaw_rate_rad_s == pytest.approx(np.radians(30.0))
+    fast = "yaw_rate_deg_s = 60.0\n" + BASE
+    with pytest.raises(MissionError, match=r"yaw_rate_deg_s.*cannot be reached.*MPC_YAWRAUTO_MAX"):
+        load_mission(_write(tmp_path, fast))

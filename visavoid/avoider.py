@@ -34,6 +34,7 @@ from visavoid.types import (
     InputError,
     OwnShipState,
     PixelMeasurement,
+    as_rotation,
     as_vec3,
 )
 
@@ -543,6 +544,28 @@ class Avoider:
         if not (self.config.t_handover_s < t_go < t_f_rel) or blocked(other):
             return None
         return Criticality(c.cone, other, t_go, True)
+
+    def rotate_frame(self, R_new_old: np.ndarray) -> None:
+        """Re-express everything held in F_L in a new F_L (the next leg's frame).
+
+        R_new_old: (3,3) rotation, old-frame vectors -> new-frame vectors. The tracks'
+        relative positions and covariances rotate (they are relative, so the move of the
+        origin does not enter); so do the stored previous own-ship state's vectors, which
+        the next prediction uses (its position, unused by the prediction, rotates about
+        the old origin)."""
+        R = as_rotation(R_new_old, "R_new_old")
+        for tr in self.tracker.tracks:
+            tr.x = R @ tr.x
+            tr.P = R @ tr.P @ R.T
+        prev = self._prev
+        if prev is not None:
+            self._prev = OwnShipState(
+                prev.time_s,
+                R @ prev.position_ned_m,
+                R @ prev.velocity_ned_m_s,
+                R @ prev.accel_ned_m_s2,
+                R @ prev.R_LB,
+            )
 
     def reset(self) -> None:
         """Forget all tracks and the previous own-ship state."""

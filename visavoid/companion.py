@@ -14,19 +14,21 @@ original stamp), the proof of life PX4's offboard mode needs.
 
 Mission lifecycle: stream setpoints, arm if the mission asks, switch to
 OFFBOARD (retried, also after TEMPORARILY_REJECTED), fly each waypoint in
-turn — avoiding legs with the avoider's guidance at the cruise speed along
-north (a_x = 0 as in the paper; ramped up at the acceleration limit when the
-leg begins from a hover), transit legs (the take-off from the ground) on a
-straight line from rest to rest (:class:`TransitProfile`), the last leg
-decelerating to a stop at its waypoint — then hand back to the autopilot's Hold
-(AUTO.LOITER) and exit 0.
+turn — avoiding legs with the avoider's guidance at the cruise speed along the
+leg, facing it (a_x = 0 as in the paper, in the leg's frame F_L; ramped up at the
+acceleration limit when the leg begins from a hover), transit legs (the take-off
+from the ground) on a straight line from rest to rest, the last leg decelerating to
+a stop at its waypoint — then hand back to the autopilot's Hold (AUTO.LOITER) and
+exit 0. The phases, legs and profiles are :mod:`visavoid.mission_runner` (a state
+machine, pure logic); this module is the loop, the link and the log around it.
 The companion knows of obstacles only what its camera shows.
 
-Guidance to setpoint: the avoider's acceleration a (F_L) is integrated into a
-velocity reference v_ref (north fixed at the cruise speed; kept within
-``VREF_MAX_DEV_M_S`` of the measured velocity so it cannot wind up), and both
-are sent: the autopilot's velocity loop removes drag and disturbances, the
-feed-forward gives the response (DESIGN.md).
+Guidance to setpoint: the avoider runs in the current leg's frame
+(:mod:`visavoid.legs`); the runner integrates its acceleration into a velocity
+reference (the along-track part fixed at the cruise speed) and converts both to NED,
+and :mod:`visavoid.setpoints` builds the SET_POSITION_TARGET_LOCAL_NED (velocity,
+acceleration feed-forward and the leg's heading as yaw): the autopilot's velocity
+loop removes drag and disturbances, the feed-forward gives the response (DESIGN.md).
 
 Own-ship acceleration for the EKF prediction: differenced velocity from
 LOCAL_POSITION_NED (see :mod:`visavoid.ownship`).
@@ -57,9 +59,8 @@ import select
 import signal
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
@@ -83,12 +84,14 @@ from mavlink_bridge.messages import (
     encode_setpoint,
 )
 from visavoid.complog import GUIDANCE_MODES, PHASES, CompanionLog
-from visavoid.mission import Mission, MissionError, check_avoid_legs, load_mission
+from visavoid.legs import LegFrame
+from visavoid.mission import Mission, MissionError, load_mission
+from visavoid.mission_runner import COMMANDED_PHASES, MissionRunner, Phase
 from visavoid.ownship import STRICT_GUARD_S, OwnShipHistory, StaleOwnShipError
+from visavoid.rotations import R_to_euler, euler_to_R
+from visavoid.setpoints import GuidanceCommand, position_target
+from visavoid.sources import Frame, StreamAdapter, open_source
 from visavoid.types import InputError
-
-if TYPE_CHECKING:  # frames (OpenCV, simplejpeg) is imported lazily at run time
-    from visavoid.frames import JpegImage
 
 KEEPALIVE_HZ = 20.0
 #: ATTITUDE, GLOBAL_POSITION_INT, POSITION_TARGET_LOCAL_NED, HIGHRES_IMU, ODOMETRY: the
@@ -99,52 +102,13 @@ TIMESYNC_HZ = 1.0
 LINK_TIMEOUT_S = 3.0
 #: longest wait (wall s) for the own-ship stream to reach a frame's capture time
 OWNSHIP_WAIT_S = 0.05
-VREF_MAX_DEV_M_S = 3.0
 #: frames of setpoint stream before the first OFFBOARD request, and between retries
 OFFBOARD_AFTER_FRAMES = 2
 OFFBOARD_RETRY_FRAMES = 15
-#: end of mission: at the final point within this distance and speed, or after
-#: STOP_SETTLE_MAX_S past the end of the deceleration profile
-ARRIVE_TOL_M = 0.5
-ARRIVE_SPEED_M_S = 0.3
-STOP_SETTLE_MAX_S = 15.0
-#: gain (1/s) of the stop profile's position feedback into the velocity reference
-STOP_POS_GAIN_1_S = 0.5
 MS_PER_S = 1000.0
 US_PER_S = 1e6
 NS_PER_S = 1e9
 EXIT_OK, EXIT_USAGE, EXIT_ERROR, EXIT_PILOT = 0, 2, 1, 3
-
-
-def euler_to_R(roll_rad: float, pitch_rad: float, yaw_rad: float) -> np.ndarray:
-    """ZYX Euler angles (rad) -> (3,3) R = Rz(yaw)·Ry(pitch)·Rx(roll)."""
-    cr, sr = math.cos(roll_rad), math.sin(roll_rad)
-    cp, sp = math.cos(pitch_rad), math.sin(pitch_rad)
-    cy, sy = math.cos(yaw_rad), math.sin(yaw_rad)
-    Rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1.0]])
-    Ry = np.array([[cp, 0, sp], [0, 1.0, 0], [-sp, 0, cp]])
-    Rx = np.array([[1.0, 0, 0], [0, cr, -sr], [0, sr, cr]])
-    return Rz @ Ry @ Rx
-
-
-def R_to_euler(R: np.ndarray) -> tuple[float, float, float]:
-    """(3,3) rotation body -> F_L -> (roll, pitch, yaw) rad, ZYX."""
-    pitch = -math.asin(max(-1.0, min(1.0, float(R[2, 0]))))
-    roll = math.atan2(float(R[2, 1]), float(R[2, 2]))
-    yaw = math.atan2(float(R[1, 0]), float(R[0, 0]))
-    return roll, pitch, yaw
-
-
-@dataclass
-class Frame:
-    """A camera frame as the companion uses it: seq, capture time on the vehicle clock
-    (s), the image (BGR (H, W, 3) uint8, or a :class:`visavoid.frames.JpegImage` still
-    to decode, from the sim stream), and the wall time (perf_counter s) it was received."""
-
-    seq: int
-    time_s: float
-    image: np.ndarray | JpegImage
-    received_perf_s: float
 
 
 @dataclass(frozen=True)
@@ -153,129 +117,6 @@ class _Det:
     v_px: float
     sigma_px: float
     area_px: float = math.nan
-
-
-def _fade_out(v0_m_s: np.ndarray, tau_s: float, fade_s: float):
-    """A velocity v0 (F_L, m/s) faded to zero over fade_s as v0·(1 + cos(πτ/T))/2, so
-    with no step in acceleration -> (velocity, acceleration) at τ, zeros after."""
-    if tau_s >= fade_s:
-        return np.zeros(3), np.zeros(3)
-    w = math.pi / fade_s
-    return v0_m_s * (0.5 * (1.0 + math.cos(w * tau_s))), -v0_m_s * (0.5 * w * math.sin(w * tau_s))
-
-
-@dataclass(frozen=True)
-class _Line:
-    """A reference along the straight line start -> end (F_L, m) from vehicle time t0_s."""
-
-    start_ned_m: np.ndarray
-    end_ned_m: np.ndarray
-    t0_s: float
-
-    @property
-    def length_m(self) -> float:
-        """Distance start -> end (m)."""
-        return float(np.linalg.norm(self.end_ned_m - self.start_ned_m))
-
-
-@dataclass(frozen=True)
-class StopProfile(_Line):
-    """A smooth stop along a straight line from start to the final point.
-
-    Speed along the line falls as u(τ) = u0·(1 + cos(πτ/T))/2 over T = 2·length/u0, so
-    the deceleration starts and ends at zero (no step in the acceleration feed-forward
-    for the rotor to ring on) and peaks at π·u0²/(4·length) halfway. Velocity across the
-    line at the start (the guidance arrives at its waypoint at an angle) fades out the
-    same way over ``perp_fade_s``; the companion's position feedback brings the vehicle
-    back onto the line.
-    start_ned_m, end_ned_m: (3,) F_L; t0_s: vehicle time it begins; speed0_m_s: initial
-    speed along the line (m/s); below 0.1 m/s the profile is a position hold at the end.
-    """
-
-    speed0_m_s: float
-    #: initial velocity across the line (F_L, m/s), faded out over perp_fade_s the same way
-    v_perp0_m_s: np.ndarray = field(default_factory=lambda: np.zeros(3))
-    perp_fade_s: float = 2.0
-
-    @property
-    def duration_s(self) -> float:
-        """Time from start to standstill (s); 0 for a hold."""
-        if self.speed0_m_s < 0.1 or self.length_m < 1e-3:
-            return 0.0
-        return 2.0 * self.length_m / self.speed0_m_s
-
-    @property
-    def peak_decel_m_s2(self) -> float:
-        """Largest deceleration along the way (m/s²)."""
-        T = self.duration_s
-        return math.pi * self.speed0_m_s / (2.0 * T) if T > 0 else 0.0
-
-    def at(self, t_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Reference (position m, velocity m/s, acceleration m/s²) in F_L at vehicle time t."""
-        T = self.duration_s
-        if T <= 0.0:
-            return self.end_ned_m.copy(), np.zeros(3), np.zeros(3)
-        tau = min(max(t_s - self.t0_s, 0.0), T)
-        if tau >= T:
-            return self.end_ned_m.copy(), np.zeros(3), np.zeros(3)
-        u0, w = self.speed0_m_s, math.pi / T
-        dirn = (self.end_ned_m - self.start_ned_m) / self.length_m
-        s = 0.5 * u0 * (tau + math.sin(w * tau) / w)
-        v = dirn * (0.5 * u0 * (1.0 + math.cos(w * tau)))
-        a = dirn * (-0.5 * u0 * w * math.sin(w * tau))
-        dv, da = _fade_out(self.v_perp0_m_s, tau, self.perp_fade_s)  # the crossing velocity
-        return self.start_ned_m + dirn * s, v + dv, a + da
-
-
-@dataclass(frozen=True)
-class TransitProfile(_Line):
-    """A straight flight from rest to rest: start -> end in F_L, for transit legs
-    (take-off and climb, repositioning).
-
-    Speed along the line u(τ) = u_pk·(1 - cos(2πτ/T))/2 over T = 2·length/u_pk: the
-    acceleration starts and ends at zero and peaks at π·u_pk/T. u_pk is the mission's
-    transit speed, lowered so that the height rate stays within its climb / descent
-    rate. A velocity the vehicle still has at the start (v0_m_s) fades out over
-    ``fade_s`` as in :class:`StopProfile`. start_ned_m, end_ned_m: (3,) m; t0_s: vehicle
-    time it begins (s).
-    """
-
-    speed_m_s: float
-    climb_rate_m_s: float
-    descent_rate_m_s: float
-    v0_m_s: np.ndarray = field(default_factory=lambda: np.zeros(3))
-    fade_s: float = 2.0
-
-    @property
-    def peak_speed_m_s(self) -> float:
-        """Speed at the middle of the line (m/s), within every limit."""
-        L = self.length_m
-        if L < 1e-3:
-            return 0.0
-        up = -(self.end_ned_m[2] - self.start_ned_m[2]) / L  # climb per metre of line
-        rate = self.climb_rate_m_s if up > 0 else self.descent_rate_m_s
-        return min(self.speed_m_s, rate / abs(up)) if abs(up) > 1e-9 else self.speed_m_s
-
-    @property
-    def duration_s(self) -> float:
-        """Time from start to standstill at the end (s); 0 for a zero-length line."""
-        u = self.peak_speed_m_s
-        return 2.0 * self.length_m / u if u > 0 else 0.0
-
-    def at(self, t_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Reference (position m, velocity m/s, acceleration m/s²) in F_L at vehicle time t."""
-        T = self.duration_s
-        tau = max(t_s - self.t0_s, 0.0)
-        if T <= 0.0 or tau >= T:
-            pos, v, a = self.end_ned_m.copy(), np.zeros(3), np.zeros(3)
-        else:
-            u, w = self.peak_speed_m_s, 2.0 * math.pi / T
-            dirn = (self.end_ned_m - self.start_ned_m) / self.length_m
-            pos = self.start_ned_m + dirn * (0.5 * u * (tau - math.sin(w * tau) / w))
-            v = dirn * (0.5 * u * (1.0 - math.cos(w * tau)))
-            a = dirn * (0.5 * u * w * math.sin(w * tau))
-        dv, da = _fade_out(self.v0_m_s, tau, self.fade_s)
-        return pos, v + dv, a + da
 
 
 def make_avoider(mission: Mission, camera):
@@ -298,82 +139,14 @@ def make_avoider(mission: Mission, camera):
     return Avoider(cfg, camera)
 
 
-class StreamAdapter:
-    """Wraps a :mod:`visavoid.frames` source as ``fileno()`` + non-blocking ``poll()``.
-
-    The sim stream is polled with ``read(0)`` when select says its socket is readable.
-    A source without a socket (VideoCapture) is read on its own thread
-    (:class:`visavoid.frames.CaptureThread`), whose wake-up descriptor is selected on
-    instead: the loop wakes as a frame arrives and never blocks in OpenCV. (The thread
-    keeps only the newest frame, so a file must be played back in real time, as
-    :func:`open_source` opens it, or most of its frames would be skipped.)
-    ``to_vehicle_s``: capture time_usec -> vehicle-clock seconds.
-    """
-
-    def __init__(self, source, to_vehicle_s=None):
-        from visavoid.frames import CaptureThread
-
-        sock = getattr(source, "sock", None)
-        self.src = source if sock is not None else CaptureThread(source)
-        self._fd = self.src.fileno() if sock is None else sock.fileno()
-        self.to_vehicle_s = to_vehicle_s or (lambda t_usec: t_usec / US_PER_S)
-
-    def fileno(self) -> int:
-        """Descriptor for select: readable when a frame may be waiting."""
-        return self._fd
-
-    @property
-    def dropped(self) -> int:
-        """Frames the capture thread replaced by newer ones before we read them."""
-        return getattr(self.src, "dropped", 0)
-
-    def poll(self) -> list[Frame]:
-        """Every frame available now (never blocks)."""
-        out = []
-        for _ in range(64):
-            f = self.src.read(0.0)
-            if f is None:
-                break
-            image = f.encoded if f.encoded is not None else f.image_bgr
-            out.append(Frame(int(f.seq), self.to_vehicle_s(f.time_usec), image, 0.0))
-        return out
-
-    def close(self) -> None:
-        """Close the underlying source (and its capture thread)."""
-        self.src.close()
-
-
-def open_source(spec: str, clock_usec=None, latency_s: float = 0.0):
-    """--camera SPEC -> a visavoid.frames source. ``sim:HOST:PORT`` is the simulator's
-    stream; an integer is a device index; anything else a file or URL for VideoCapture
-    (a file is played back in real time, as a stand-in camera). clock_usec: for
-    VideoCapture sources, the vehicle-clock estimate in us; latency_s: their exposure to
-    delivery time, taken off their stamps (the sim stream carries capture times)."""
-    from visavoid import frames
-
-    if spec.startswith("sim:"):
-        host, _, port = spec[4:].rpartition(":")
-        if not host or not port.isdigit():
-            raise ValueError(f"expected sim:HOST:PORT, got {spec!r}")
-        # frames stay JPEG until the detector decodes what it needs (MultiScaleDetector)
-        return frames.SimStreamSource((host, int(port)), lazy=True)
-    kw: dict = {"time_offset_usec": -round(latency_s * 1e6)}
-    if clock_usec:
-        kw["clock_usec"] = clock_usec
-    if spec.isdigit():
-        return frames.VideoCaptureSource(int(spec), **kw)
-    if "://" not in spec and not Path(spec).is_file():
-        raise ValueError(f"camera source not found: {spec}")
-    # a file plays back as a live camera would: in real time, each frame stamped when due
-    return frames.VideoCaptureSource(spec, playback=True, **kw)
-
-
 # frames.csv keys of the 3-vectors (complog.FRAME_COLUMNS), F_L north, east, down
 _POS_KEYS = ("pos_n_m", "pos_e_m", "pos_d_m")
 _VEL_KEYS = ("vel_n_m_s", "vel_e_m_s", "vel_d_m_s")
 _ACC_KEYS = ("acc_n_m_s2", "acc_e_m_s2", "acc_d_m_s2")
 _VREF_KEYS = ("vref_n_m_s", "vref_e_m_s", "vref_d_m_s")
 _ACMD_KEYS = ("acmd_n_m_s2", "acmd_e_m_s2", "acmd_d_m_s2")
+# the own-ship position in the current leg frame F_L: along, right of, below the leg
+_LEG_KEYS = ("leg_x_m", "leg_y_m", "leg_z_m")
 
 
 def _put3(row: dict, keys: tuple[str, str, str], v) -> None:
@@ -406,15 +179,8 @@ class Companion:
         self.link_up = False
         self.vehicle_time_s = -math.inf
         self.was_offboard = False
-        # mission state
-        self.leg = 0
-        self.phase = "wait"
-        self.stop_profile: StopProfile | TransitProfile | None = None
-        self.v_ref: np.ndarray | None = None
-        #: north velocity reference while an avoiding leg ramps up from rest (after a
-        #: transit leg), m/s; None at the cruise speed
-        self.v_north_ramp: float | None = None
-        self.prev_frame_t: float | None = None
+        # mission state: the phases, legs and profiles (visavoid.mission_runner)
+        self.runner = MissionRunner(mission, emit=self._event, on_new_frame=self._on_new_frame)
         self.frames_streamed = 0
         self.frames_since_request = 10**9
         self.offboard_pending = False
@@ -426,12 +192,23 @@ class Companion:
         self.streaming = False
         self.exit_code: int | None = None
         self.latencies_ms: list[float] = []
-        self.waypoint_events: list[tuple[int, float, np.ndarray]] = []
         self.frames_processed = 0
         self.frames_skipped = 0
         self.dropped_measurements = 0
         self.decode_ms = math.nan
-        self.start_ned_m: np.ndarray | None = None
+
+    @property
+    def phase(self) -> Phase:
+        """The mission phase (:class:`~visavoid.mission_runner.Phase`)."""
+        return self.runner.phase
+
+    def _on_new_frame(self, old: LegFrame | None, new: LegFrame) -> None:
+        """The runner moved to a new leg frame: the avoider's tracks follow it, and the log
+        records the frame (legs.csv)."""
+        if old is not None:
+            self.avoider.rotate_frame(new.R_NL.T @ old.R_NL)
+        if self.log is not None:
+            self.log.leg(self.vehicle_time_s, self.runner.leg, new)
 
     # ------------------------------------------------------------------ helpers
     def _event(self, kind: str, text: str = "") -> None:
@@ -504,15 +281,14 @@ class Companion:
         if new == px4.OFFBOARD:
             self.was_offboard = True
             self.offboard_pending = False
-            if self.phase == "wait":
-                self._enter_leg_phase()
-        elif self.was_offboard and self.phase in ("avoid", "stop", "transit") and self.link_up:
+            self.runner.on_offboard()
+        elif self.was_offboard and self.phase in COMMANDED_PHASES and self.link_up:
             # the pilot or a failsafe took the vehicle: respect it
             self._event("handover", f"vehicle left OFFBOARD for {new.name if new else new}")
             self.streaming = False
             self.exit_code = EXIT_PILOT
-        elif self.phase == "hold" and new == px4.AUTO_LOITER:
-            self.phase = "done"
+        elif self.phase == Phase.HOLD and new == px4.AUTO_LOITER:
+            self.runner.on_hold()
             self.exit_code = EXIT_OK
 
     def _on_ack(self, ack: CommandAck) -> None:
@@ -540,9 +316,7 @@ class Companion:
             self.offboard_pending = False
             self.history.clear()
             self.hb = None
-            self.v_ref = None
-            if self.phase in ("avoid", "stop"):
-                self.phase = "wait"
+            self.runner.on_link_lost()
             self._event("link", "lost: stopped commanding; waiting for the vehicle")
 
     # ------------------------------------------------------------------ frames
@@ -550,17 +324,19 @@ class Companion:
         """One camera frame -> avoider step -> one setpoint (see module docstring)."""
         t = fr.time_s
         self.frames_processed += 1
-        if not self.link_up or self.phase == "done":
+        runner = self.runner
+        if not self.link_up or self.phase == Phase.DONE:
             return
-        if self.start_ned_m is None and self.history.ready():
+        if runner.start_ned_m is None and self.history.ready():
             try:
-                self.start_ned_m = self.history.at(t).position_ned_m.copy()
-                check_avoid_legs(self.m, self.start_ned_m)
+                runner.begin(self.history.at(t))
             except StaleOwnShipError:
-                self.start_ned_m = None
-        wp = self.m.waypoints[self.leg]
-        dt = 0.0 if self.prev_frame_t is None else max(0.0, t - self.prev_frame_t)
-        self.prev_frame_t = t
+                pass
+            except MissionError as e:  # a leg that cannot be flown: nothing flies
+                self._event("mission_error", str(e))
+                print(f"visavoid run: {e}", file=sys.stderr, flush=True)
+                self.exit_code = EXIT_USAGE
+                return
         try:
             own = self.history.at(t, strict=True)
         except StaleOwnShipError:
@@ -568,87 +344,45 @@ class Companion:
         row: dict[str, object] = {
             "seq": fr.seq,
             "t_s": t,
-            "leg": self.leg,
+            "leg": runner.leg,
             "decode_ms": self.decode_ms,
         }
         meas, step = [], None
-        pos = vel = acc = None
-        if self.phase in ("wait", "avoid") and wp.avoid:
-            if self.v_ref is None:
-                self.v_ref = np.array([self.m.cruise_speed_m_s, 0.0, 0.0])
-            v_north, a_north = self._north_reference(dt)
-            a_cmd = np.zeros(3)
-            if own is not None:
-                t0 = time.perf_counter()
-                meas = self._measurements(fr.image)
-                t1 = time.perf_counter()
-                try:
-                    step = self.avoider.step(own, meas, wp.position_ned_m)
-                except InputError as e:  # never fly on bad input; keep the last reference
-                    self._event("avoider_error", str(e))
-                    step, meas = None, []
-                row.update(
-                    detect_ms=(t1 - t0) * MS_PER_S, avoid_ms=(time.perf_counter() - t1) * MS_PER_S
-                )
-            if step is not None:
-                a_cmd = np.asarray(step.accel_cmd_ned_m_s2, dtype=float).copy()
-                a_cmd[0] = 0.0
-                self.v_ref = self.v_ref + a_cmd * dt
-                self.v_ref[0] = v_north
-                dev = self.v_ref - own.velocity_ned_m_s
-                self.v_ref = own.velocity_ned_m_s + np.clip(
-                    dev, -VREF_MAX_DEV_M_S, VREF_MAX_DEV_M_S
-                )
-            self.v_ref[0] = v_north
-            a_cmd[0] = a_north
-            vel, acc = self.v_ref.copy(), a_cmd
-            if own is not None and own.position_ned_m[0] >= wp.position_ned_m[0]:
-                self._waypoint_reached(fr, own)
-        elif self.phase in ("wait", "stop", "transit", "hold"):
-            if self.stop_profile is None and own is None and self.phase == "wait":
-                # no own-ship state yet (the first frame): answer with a zero velocity,
-                # which does nothing before OFFBOARD, so a lockstep sim is not kept waiting
-                vel, acc = np.zeros(3), np.zeros(3)
-            elif self.stop_profile is None and own is None:
-                return
-            elif self.stop_profile is None and wp.transit:
-                # before OFFBOARD: hold where the vehicle is; the line starts with it
-                self._begin_transit(own, t, hold=self.phase == "wait")
-            elif self.stop_profile is None:
-                self._begin_stop(own, t)
-            prof = self.stop_profile
-            if prof is not None:
-                pos, vel, acc = prof.at(t)
-            if prof is not None and own is not None and t < prof.t0_s + prof.duration_s:
-                # along the profile: velocity + feed-forward with a soft position feedback
-                # of our own; a position setpoint now would meet the vehicle the processing
-                # latency further on and brake it with a jolt
-                vel = vel + STOP_POS_GAIN_1_S * (pos - own.position_ned_m)
-                pos = None
-            if prof is not None and own is not None and self.phase in ("stop", "transit"):
-                self._check_arrival(fr, own, t)
-        sp = PositionTarget(
-            time_boot_ms=math.ceil(t * MS_PER_S - 1e-6),
-            position_m=None if pos is None else tuple(pos),
-            velocity_m_s=None if vel is None else tuple(vel),
-            accel_m_s2=None if acc is None else tuple(acc),
-            target_system=1,
-            target_component=1,
-        )
+        frame = runner.frame  # the leg frame the avoider's step is in
+        if runner.avoider_reset:
+            self.avoider.reset()
+            runner.avoider_reset = False
+        if runner.runs_avoider and own is not None and frame is not None:
+            t0 = time.perf_counter()
+            meas = self._measurements(fr.image)
+            t1 = time.perf_counter()
+            try:
+                step = self.avoider.step(frame.own_to_leg(own), meas, frame.waypoint_leg_m)
+            except InputError as e:  # never fly on bad input; keep the last reference
+                self._event("avoider_error", str(e))
+                step, meas = None, []
+            row.update(
+                detect_ms=(t1 - t0) * MS_PER_S, avoid_ms=(time.perf_counter() - t1) * MS_PER_S
+            )
+        cmd = runner.update(t, own, step)
+        if runner.finished and self.exit_code is None:
+            self.exit_code = EXIT_OK
+        if cmd is None:
+            return
         # mode commands go out before this frame's setpoint (deterministic in lockstep)
         self._lifecycle_commands(fr)
-        self._send_setpoint(sp)
+        self._send_setpoint(position_target(cmd, t))
         latency_ms = (time.perf_counter() - fr.received_perf_s) * MS_PER_S
         self.latencies_ms.append(latency_ms)
         row.update(
             latency_ms=latency_ms,
-            phase=PHASES[self.phase],
+            phase=PHASES[self.phase.value],
             n_meas=len(meas),
             cpu_s=time.process_time(),
             received_s=fr.received_perf_s,
         )
         if self.log is not None:
-            self._log_frame(row, own, step, meas, vel, acc)
+            self._log_frame(row, own, step, meas, cmd, frame)
 
     def _measurements(self, image) -> list:
         from visavoid.types import PixelMeasurement
@@ -674,127 +408,15 @@ class Companion:
             out.append(PixelMeasurement(u, v, getattr(d, "sigma_px", None)))
         return out
 
-    def _waypoint_reached(self, fr: Frame, own) -> None:
-        wp = self.m.waypoints[self.leg]
-        miss = own.position_ned_m - wp.position_ned_m
-        self.waypoint_events.append((self.leg, fr.time_s, own.position_ned_m.copy()))
-        self._event(
-            "waypoint",
-            f"leg {self.leg} reached at north {own.position_ned_m[0]:.2f} m, "
-            f"cross-track miss {float(np.hypot(miss[1], miss[2])):.2f} m",
-        )
-        self.leg += 1
-        if self.leg >= len(self.m.waypoints):
-            self.leg = len(self.m.waypoints) - 1
-            self._begin_stop(own, fr.time_s, at_current=True)
-        elif self.m.waypoints[self.leg].transit:
-            self._begin_transit(own, fr.time_s)
-        elif not self.m.waypoints[self.leg].avoid:
-            self._begin_stop(own, fr.time_s)
-        else:
-            self.phase = "avoid"
-
-    def _enter_leg_phase(self) -> None:
-        """On entering OFFBOARD: the phase of the current leg. A transit leg's line starts
-        at the next frame from where the vehicle then is (the wait phase held it)."""
-        wp = self.m.waypoints[self.leg]
-        if wp.avoid:
-            self.phase = "avoid"
-        elif wp.transit:
-            self.phase = "transit"
-            self.stop_profile = None
-        else:
-            self.phase = "stop"
-
-    def _north_reference(self, dt: float) -> tuple[float, float]:
-        """(north velocity reference m/s, north acceleration feed-forward m/s²) on an
-        avoiding leg: the cruise speed, or after a transit leg a ramp up to it at the
-        mission's acceleration limit (a leg entered at rest does not ask for a step of
-        the whole cruise speed)."""
-        cruise = self.m.cruise_speed_m_s
-        if self.v_north_ramp is None:
-            return cruise, 0.0
-        a = self.m.avoidance.accel_limit_m_s2
-        self.v_north_ramp = min(cruise, self.v_north_ramp + a * dt)
-        if self.v_north_ramp >= cruise:
-            self.v_north_ramp = None
-            return cruise, 0.0
-        return self.v_north_ramp, a
-
-    def _begin_transit(self, own, t: float, hold: bool = False) -> None:
-        """Start the current (transit) leg's straight line from the vehicle's position,
-        fading out the velocity it has; ``hold``: a zero-length line (hold here)."""
-        end = own.position_ned_m.copy() if hold else self.m.waypoints[self.leg].position_ned_m
-        self.stop_profile = TransitProfile(
-            own.position_ned_m.copy(),
-            np.array(end, dtype=float),
-            t,
-            self.m.transit_speed_m_s,
-            self.m.transit_climb_rate_m_s,
-            self.m.transit_descent_rate_m_s,
-            v0_m_s=np.zeros(3) if hold else own.velocity_ned_m_s.copy(),
-        )
-        if not hold:
-            self.phase = "transit"
-            self._event(
-                "phase",
-                f"transit to {end.round(2).tolist()} in {self.stop_profile.duration_s:.1f} s",
-            )
-
-    def _begin_stop(self, own, t: float, at_current: bool = False) -> None:
-        end = own.position_ned_m.copy() if at_current else self.m.waypoints[self.leg].position_ned_m
-        d = end - own.position_ned_m
-        L = float(np.linalg.norm(d))
-        speed = float(own.velocity_ned_m_s @ d / L) if L > 1e-3 else 0.0
-        v_perp = own.velocity_ned_m_s - (speed * d / L if L > 1e-3 else 0.0)
-        self.stop_profile = StopProfile(
-            own.position_ned_m.copy(), end.copy(), t, max(speed, 0.0), np.array(v_perp)
-        )
-        self.phase = "stop"
-        self._event("phase", f"stop at {end.round(2).tolist()} in {L:.1f} m")
-
-    def _check_arrival(self, fr: Frame, own, t: float) -> None:
-        prof = self.stop_profile
-        assert prof is not None
-        err = float(np.linalg.norm(own.position_ned_m - prof.end_ned_m))
-        speed = float(np.linalg.norm(own.velocity_ned_m_s))
-        settled = err < ARRIVE_TOL_M and speed < ARRIVE_SPEED_M_S
-        timeout = t > prof.t0_s + prof.duration_s + STOP_SETTLE_MAX_S
-        if t >= prof.t0_s + prof.duration_s and (settled or timeout):
-            self._event("arrived", f"final error {err:.2f} m, speed {speed:.2f} m/s")
-            if self.phase == "transit" and self.leg + 1 < len(self.m.waypoints):
-                self._next_leg_after_transit(own, t)
-                return
-            if self.m.hold_at_end:
-                self.phase = "hold"
-            else:
-                self.phase = "done"
-                self.exit_code = EXIT_OK
-
-    def _next_leg_after_transit(self, own, t: float) -> None:
-        """A transit leg settled at its waypoint: begin the next leg from rest."""
-        self.waypoint_events.append((self.leg, t, own.position_ned_m.copy()))
-        self.leg += 1
-        self.stop_profile = None
-        wp = self.m.waypoints[self.leg]
-        if wp.avoid:
-            self.phase = "avoid"
-            self.v_ref = None
-            self.v_north_ramp = max(0.0, float(own.velocity_ned_m_s[0]))
-        elif wp.transit:
-            self._begin_transit(own, t)
-        else:
-            self._begin_stop(own, t)
-
     def _lifecycle_commands(self, fr: Frame) -> None:
         self.frames_since_request += 1
-        if self.phase == "hold":
+        if self.phase == Phase.HOLD:
             if self.hold_sent_frame is None or self.frames_since_request >= OFFBOARD_RETRY_FRAMES:
                 self._set_mode(px4.AUTO_LOITER)
                 self.hold_sent_frame = fr.seq
                 self.frames_since_request = 0
             return
-        if self.phase not in ("wait", "avoid", "stop", "transit") or self.mode == px4.OFFBOARD:
+        if self.phase not in (Phase.WAIT, *COMMANDED_PHASES) or self.mode == px4.OFFBOARD:
             return
         if self.was_offboard:
             return
@@ -820,7 +442,7 @@ class Companion:
             self.frames_since_request = 0
 
     def _send_setpoint(self, sp: PositionTarget) -> None:
-        if self.phase == "done" or self.exit_code == EXIT_PILOT:
+        if self.phase == Phase.DONE or self.exit_code == EXIT_PILOT:
             return
         msg = encode_setpoint(sp)
         self.link.send(msg)
@@ -848,7 +470,9 @@ class Companion:
             self.last_sp_wall = now
 
     # ------------------------------------------------------------------ logging
-    def _log_frame(self, row, own, step, meas, vel, acc) -> None:
+    def _log_frame(self, row, own, step, meas, cmd: GuidanceCommand, frame) -> None:
+        """frames.csv (NED, and the leg frame's coordinates on avoiding legs) and the step's
+        tables; ``frame``: the leg frame the step was computed in."""
         log = self.log
         if own is not None:
             r, p, y = R_to_euler(own.R_LB)
@@ -856,12 +480,16 @@ class Companion:
             _put3(row, _VEL_KEYS, own.velocity_ned_m_s)
             _put3(row, _ACC_KEYS, own.accel_ned_m_s2)
             row.update(roll_rad=r, pitch_rad=p, yaw_rad=y)
-        if vel is not None:
-            _put3(row, _VREF_KEYS, vel)
-        if acc is not None:
-            _put3(row, _ACMD_KEYS, acc)
-        if step is not None:
-            log_step(log, row, own, step, meas)
+            if frame is not None:
+                _put3(row, _LEG_KEYS, frame.point_to_leg(own.position_ned_m))
+        if cmd.velocity_ned_m_s is not None:
+            _put3(row, _VREF_KEYS, cmd.velocity_ned_m_s)
+        if cmd.accel_ned_m_s2 is not None:
+            _put3(row, _ACMD_KEYS, cmd.accel_ned_m_s2)
+        if cmd.yaw_rad is not None:
+            row["yaw_sp_rad"] = float(cmd.yaw_rad)
+        if step is not None and frame is not None:
+            log_step(log, row, step, meas, frame)
         log.frame(row)
 
     def _await_ownship(self, t_s: float) -> None:
@@ -944,7 +572,7 @@ class Companion:
                     # drain what the vehicle sent meanwhile (the physics steps after our
                     # setpoint) now, off the next frame's latency path
                     self.handle_messages(self.link.poll())
-        if self.stop_requested and self.link_up and self.was_offboard and self.phase != "done":
+        if self.stop_requested and self.link_up and self.was_offboard and self.phase != Phase.DONE:
             self._set_mode(px4.AUTO_LOITER)
             self._event("stop", "signal: requested Hold and stopped commanding")
         skipped = self.frames_skipped + getattr(self.source, "dropped", 0)
@@ -956,14 +584,15 @@ class Companion:
         return self.exit_code if self.exit_code is not None else EXIT_OK
 
 
-def log_step(log: CompanionLog, row: dict, own, step, meas) -> None:
+def log_step(log: CompanionLog, row: dict, step, meas, frame: LegFrame) -> None:
     """Write an AvoiderStep's diagnostics (tracks, z-tests, assignments) to the log,
-    unflushed: :meth:`CompanionLog.frame` writes the frame's row and flushes them all."""
+    unflushed: :meth:`CompanionLog.frame` writes the frame's row and flushes them all.
+    The step is in the leg frame ``frame``; the log is in NED."""
     seq, t = row["seq"], row["t_s"]
     row["n_tracks"] = len(step.tracks)
     row["critical_track"] = -1 if step.critical_track_id is None else int(step.critical_track_id)
     if step.aiming_point_ned_m is not None:
-        aim = step.aiming_point_ned_m
+        aim = frame.point_to_ned(step.aiming_point_ned_m)
         row.update(aim_n_m=float(aim[0]), aim_e_m=float(aim[1]), aim_d_m=float(aim[2]))
     row["t_go_s"] = math.nan if step.t_go_s is None else float(step.t_go_s)
     row["t_f_s"] = float(step.t_f_s) if math.isfinite(step.t_f_s) else math.nan
@@ -992,11 +621,12 @@ def log_step(log: CompanionLog, row: dict, own, step, meas) -> None:
                     {"seq": seq, "t_s": t, "meas": i, "track": int(tid), "ztest": zi[j]},
                     flush=False,
                 )
+    R_NL = frame.R_NL
     for tr in step.tracks:
-        rel = np.asarray(tr.position_rel_ned_m, dtype=float).tolist()
-        var = np.diagonal(np.asarray(tr.covariance_ned_m2, dtype=float)).tolist()
+        rel = frame.to_ned(tr.position_rel_ned_m).tolist()
+        var = np.diagonal(R_NL @ np.asarray(tr.covariance_ned_m2, dtype=float) @ R_NL.T).tolist()
         sig = [math.sqrt(v) if v >= 0 else (math.nan if math.isnan(v) else 0.0) for v in var]
-        obs = np.asarray(tr.obstacle_position_ned_m, dtype=float).tolist()
+        obs = frame.point_to_ned(tr.obstacle_position_ned_m).tolist()
         log.tracks.row(
             {
                 "seq": seq,
@@ -1041,9 +671,9 @@ def warm_up(mission: Mission, camera, detect) -> None:
             except Exception:  # a detector fault is handled per frame in flight
                 pass
     av = make_avoider(mission, camera)
-    wp = mission.waypoints[0].position_ned_m
+    wp = np.array([100.0, 0.0, 0.0])  # a leg frame's waypoint
     for k in range(3):
-        own = OwnShipState(k / 30.0, [k * 0.5, 0.0, wp[2]], [15.0, 0.0, 0.0], [0.0] * 3, np.eye(3))
+        own = OwnShipState(k / 30.0, [k * 0.5, 0.0, 0.0], [15.0, 0.0, 0.0], [0.0] * 3, np.eye(3))
         av.step(own, [PixelMeasurement(camera.cx + 3.0, camera.cy, 2.0)], wp)
 
 

@@ -2,13 +2,18 @@
 
 A log directory holds:
 
+Every position, velocity and acceleration is NED (m, m/s, m/s²), origin at home, even
+where the avoider computed it in a leg frame F_L (:mod:`visavoid.legs`).
+
 - ``frames.csv``: one row per processed camera frame: frame sequence, capture
-  time on the vehicle clock (s), own-ship state used (F_L NED, m, m/s, m/s²,
+  time on the vehicle clock (s), own-ship state used (m, m/s, m/s²,
   roll/pitch/yaw rad), number of measurements and tracks, the most critical
-  track (-1 none), aiming point (F_L, m; NaN when none), time-to-go (s, vehicle
+  track (-1 none), aiming point (m; NaN when none), time-to-go (s, vehicle
   clock; NaN when none), guidance acceleration command and the velocity
-  reference sent (F_L, m/s², m/s), mission phase (PHASES), guidance mode
-  (GUIDANCE_MODES) and leg, and the per-frame latency from frame received to
+  reference sent (m/s², m/s) and the yaw sent (rad), mission phase (PHASES),
+  guidance mode (GUIDANCE_MODES) and leg, the own-ship position in the leg's frame
+  (``leg_x_m`` along the leg, ``leg_y_m`` right of it, ``leg_z_m`` below it; NaN off
+  avoiding legs), and the per-frame latency from frame received to
   setpoint sent (ms, wall clock: diagnostics only) and its parts: receive +
   JPEG decode (at half scale for the sim stream: a full decode, when the detector needs
   one, counts in detection), detection, avoider step (ms); the process CPU time when the
@@ -20,12 +25,15 @@ A log directory holds:
   the frame, u/v/σ (px), the track it went to (-1 none) and whether it started
   that track.
 - ``tracks.csv``: one row per track per frame: estimated relative position
-  (obstacle − vehicle, F_L, m), estimated obstacle position (F_L, m), the
+  (obstacle − vehicle, m), estimated obstacle position (m), the
   estimate's standard deviations (m), whether it was updated this frame and its
   critical flag.
 - ``ztest.csv``: one row per measurement × track pair: the z-test value (13).
 - ``events.csv``: vehicle time, wall time, kind, text (mode changes, phases,
   link loss, errors).
+- ``legs.csv``: one row per leg frame the companion began to use: the mission leg,
+  vehicle time (s), origin and waypoint (m), the axes x (along the leg) and y (right
+  of it, horizontal) as NED unit vectors, length (m), heading and climb (deg).
 
 Every file starts with a header row; ``numpy.genfromtxt(path, delimiter=",",
 names=True)`` (or pandas ``read_csv``) reads it, and a killed process leaves
@@ -78,6 +86,10 @@ FRAME_COLUMNS = (
     "avoid_ms",
     "cpu_s",
     "received_s",
+    "yaw_sp_rad",
+    "leg_x_m",
+    "leg_y_m",
+    "leg_z_m",
 )
 MEAS_COLUMNS = ("seq", "t_s", "meas", "u_px", "v_px", "sigma_px", "track", "new_track")
 TRACK_COLUMNS = (
@@ -98,9 +110,38 @@ TRACK_COLUMNS = (
 )
 ZTEST_COLUMNS = ("seq", "t_s", "meas", "track", "ztest")
 EVENT_COLUMNS = ("t_s", "wall_s", "kind", "text")
+LEG_COLUMNS = (
+    "leg",
+    "t_s",
+    "origin_n_m",
+    "origin_e_m",
+    "origin_d_m",
+    "waypoint_n_m",
+    "waypoint_e_m",
+    "waypoint_d_m",
+    "x_n",
+    "x_e",
+    "x_d",
+    "y_n",
+    "y_e",
+    "y_d",
+    "length_m",
+    "heading_deg",
+    "climb_deg",
+)
 
 # Mission phases as logged (integers so frames.csv stays numeric).
-PHASES = {"wait": 0, "engage": 1, "avoid": 2, "stop": 3, "hold": 4, "done": 5, "transit": 6}
+PHASES = {
+    "wait": 0,
+    "engage": 1,
+    "avoid": 2,
+    "stop": 3,
+    "hold": 4,
+    "done": 5,
+    "transit": 6,
+    "align": 7,
+    "brake": 8,
+}
 # The avoider's guidance mode per frame (AvoiderStep.mode); -1 when it did not run.
 GUIDANCE_MODES = {"pn": 0, "meg": 1, "pn_aim": 2, "escape": 3, "coast": 4}
 
@@ -180,6 +221,7 @@ class CompanionLog:
         self.tracks = _Table(self.dir / "tracks.csv", TRACK_COLUMNS)
         self.ztest = _Table(self.dir / "ztest.csv", ZTEST_COLUMNS)
         self.events = _Table(self.dir / "events.csv", EVENT_COLUMNS, text=True)
+        self.legs = _Table(self.dir / "legs.csv", LEG_COLUMNS)
 
     def frame(self, row: dict[str, object]) -> None:
         """Write a frame's frames.csv row, then flush every table: the frame's
@@ -193,9 +235,28 @@ class CompanionLog:
         """Log an event at vehicle time ``t_s`` (s; NaN if unknown)."""
         self.events.row({"t_s": t_s, "wall_s": time.time(), "kind": kind, "text": text})
 
+    def leg(self, t_s: float, index: int, frame) -> None:
+        """Log a leg frame (:class:`visavoid.legs.LegFrame`) that the companion begins to
+        use at vehicle time ``t_s`` for mission leg ``index``: its origin and waypoint
+        (NED, m) and axes x (along the leg) and y (right of it) in NED."""
+        o, w, R = frame.origin_ned_m, frame.waypoint_ned_m, frame.R_NL
+        self.legs.row(
+            {
+                "leg": index,
+                "t_s": t_s,
+                **{f"origin_{a}_m": float(o[i]) for i, a in enumerate("ned")},
+                **{f"waypoint_{a}_m": float(w[i]) for i, a in enumerate("ned")},
+                **{f"x_{a}": float(R[i, 0]) for i, a in enumerate("ned")},
+                **{f"y_{a}": float(R[i, 1]) for i, a in enumerate("ned")},
+                "length_m": frame.length_m,
+                "heading_deg": math.degrees(frame.heading_rad),
+                "climb_deg": math.degrees(frame.climb_rad),
+            }
+        )
+
     def close(self) -> None:
         """Close every table."""
-        for t in (self.frames, self.measurements, self.tracks, self.ztest, self.events):
+        for t in (self.frames, self.measurements, self.tracks, self.ztest, self.events, self.legs):
             t.close()
 
 

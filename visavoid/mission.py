@@ -12,7 +12,8 @@ Schema (see ``sim/scenarios/missions/paper.toml`` for the paper's mission)::
     camera_mount_rpy_deg = [0, 0, 0]  # F_C relative to body FRD (roll, pitch, yaw)
     camera_latency_s = 0.0            # exposure -> frame delivered, for a real camera
     arm = false                       # arm the vehicle if it is disarmed
-    cruise_speed_ft_s = 50.0          # along north on avoiding legs (a_x = 0)
+    cruise_speed_ft_s = 50.0          # along avoiding legs (a_x = 0)
+    yaw_rate_deg_s = 30.0             # turning to face a leg (<= 45, MPC_YAWRAUTO_MAX)
     hold_at_end = true                # hand back to the autopilot's Hold at the end
 
     [[waypoints]]                     # flown in order, positions in F_L (NED)
@@ -49,8 +50,14 @@ the companion (USB cameras: tens of ms); a VideoCapture frame is stamped that mu
 it arrived, so the own-ship pose is taken at the exposure. The simulator's stream carries
 its capture times and ignores it.
 
-An avoiding leg is flown at the cruise speed along +north (the paper's a_x = 0
-geometry), so its waypoint must lie north of where the leg starts.
+An avoiding leg is flown at the cruise speed along the leg, from where it starts (the
+vehicle's position for the first leg, else the previous waypoint) to its waypoint, facing
+along it (the leg frame F_L of :mod:`visavoid.legs`: the paper's a_x = 0 along the leg).
+Legs may climb and descend, but a leg of zero length or a (nearly) vertical one has no
+heading to face and is refused before anything flies. Between avoiding legs that turn by
+more than a few degrees the vehicle stops at the waypoint and turns to face the next leg
+at ``yaw_rate_deg_s`` (default 30; at most PX4's default MPC_YAWRAUTO_MAX, 45 deg/s,
+else the yaw cannot be reached as asked and the mission is refused).
 """
 
 from __future__ import annotations
@@ -64,6 +71,9 @@ from typing import Any
 import numpy as np
 
 FT_TO_M = 0.3048
+#: PX4's default MPC_YAWRAUTO_MAX (deg/s): the fastest an autopilot turns to a yaw setpoint
+PX4_YAW_RATE_MAX_DEG_S = 45.0
+DEFAULT_YAW_RATE_DEG_S = 30.0
 LENGTH_UNITS = {"m": 1.0, "ft": FT_TO_M}
 SPEED_UNITS = {"m_s": 1.0, "ft_s": FT_TO_M}
 ACCEL_UNITS = {"m_s2": 1.0, "ft_s2": FT_TO_M}
@@ -124,6 +134,8 @@ class Mission:
     transit_descent_rate_m_s: float = 1.0
     #: real camera, exposure -> frame delivered (s): subtracted from VideoCapture stamps
     camera_latency_s: float = 0.0
+    #: rate (rad/s) at which the vehicle is turned to face an avoiding leg
+    yaw_rate_rad_s: float = math.radians(30.0)
 
 
 class _T:
@@ -243,6 +255,13 @@ def load_mission(path: str | Path) -> Mission:
         raise top.err("calibration", f"file not found: {cal}")
     mount = top.numbers("camera_mount_rpy_deg", 3, [0.0, 0.0, 0.0])
     latency = top.number("camera_latency_s", 0.0)
+    yaw_rate = top.number("yaw_rate_deg_s", DEFAULT_YAW_RATE_DEG_S, positive=True)
+    if yaw_rate > PX4_YAW_RATE_MAX_DEG_S:
+        raise top.err(
+            "yaw_rate_deg_s",
+            f"{yaw_rate!r} deg/s cannot be reached: the autopilot turns at most "
+            f"{PX4_YAW_RATE_MAX_DEG_S:g} deg/s (PX4's MPC_YAWRAUTO_MAX)",
+        )
     if latency >= 1.0:
         raise top.err("camera_latency_s", f"must be < 1 s, got {latency!r}")
 
@@ -261,6 +280,7 @@ def load_mission(path: str | Path) -> Mission:
             raise t.err("transit", "a transit leg is flown without avoidance: set avoid = false")
         waypoints.append(wp)
         t.finish()
+    _check_legs_between_waypoints(path, waypoints)
 
     a = _T(top.raw("avoidance", {}), "avoidance", path)
     assignment = a.string("assignment", "one_to_one")
@@ -299,22 +319,48 @@ def load_mission(path: str | Path) -> Mission:
             "transit_descent_rate", SPEED_UNITS, 1.0, positive=True
         ),
         camera_latency_s=latency,
+        yaw_rate_rad_s=math.radians(yaw_rate),
     )
     top.finish()
     return m
 
 
-def check_avoid_legs(mission: Mission, start_ned_m: np.ndarray) -> None:
-    """Raise MissionError if an avoiding leg does not head north from where it starts.
+def _check_legs_between_waypoints(path: Path, waypoints: list[Waypoint]) -> None:
+    """The avoiding legs that start at a waypoint (all but the first, which starts where
+    the vehicle is: :func:`check_avoid_legs`) must have a direction and a heading."""
+    from visavoid.legs import LegFrame
+    from visavoid.types import InputError
 
-    start_ned_m: (3,) vehicle position in F_L when the mission begins.
+    for i in range(1, len(waypoints)):
+        if waypoints[i].avoid:
+            try:
+                LegFrame.between(waypoints[i - 1].position_ned_m, waypoints[i].position_ned_m)
+            except InputError as e:
+                raise MissionError(
+                    f"{path}: key 'waypoints[{i}].position': the avoiding leg from "
+                    f"waypoints[{i - 1}] cannot be flown: {e}"
+                ) from None
+
+
+def check_avoid_legs(mission: Mission, start_ned_m: np.ndarray) -> None:
+    """Raise MissionError if an avoiding leg cannot be flown: shorter than
+    ``legs.MIN_LEG_LENGTH_M`` or (nearly) vertical, so that it has no direction or no
+    heading to face (the vehicle faces along its legs).
+
+    start_ned_m: (3,) vehicle position (NED) when the mission begins: the first leg's start.
     """
+    from visavoid.legs import LegFrame
+    from visavoid.types import InputError
+
     prev = np.asarray(start_ned_m, dtype=float)
     for i, w in enumerate(mission.waypoints):
-        if w.avoid and w.position_ned_m[0] <= prev[0]:
-            raise MissionError(
-                f"{mission.source}: key 'waypoints[{i}].position': an avoiding leg is flown "
-                f"along +north; waypoint north {w.position_ned_m[0]:.1f} m is not north of "
-                f"the leg start {prev[0]:.1f} m"
-            )
+        if w.avoid:
+            try:
+                LegFrame.between(prev, w.position_ned_m)
+            except InputError as e:
+                start = "the vehicle's start" if i == 0 else f"waypoints[{i - 1}]"
+                raise MissionError(
+                    f"{mission.source}: key 'waypoints[{i}].position': the avoiding leg from "
+                    f"{start} cannot be flown: {e}"
+                ) from None
         prev = w.position_ned_m
