@@ -665,3 +665,31 @@ def test_realtime_gives_up_a_host_stall_instead_of_sprinting(tmp_path):
         assert s - s0 <= speed * (w - w0 + REALTIME_MAX_LAG_S) + dt, (
             f"sim ran {s - s0:.2f} s in {w - w0:.2f} s of wall time after a stall"
         )
+
+
+def test_a_yaw_setpoint_is_flown_within_the_yaw_rate_limit(tmp_path, client):
+    """SET_POSITION_TARGET_LOCAL_NED with a yaw (bit 1024 clear) turns the vehicle to it at
+    no more than MPC_YAWRAUTO_MAX (45 deg/s), as PX4 does; the companion relies on it to
+    face each leg."""
+    path = write_scenario(tmp_path, model="jsbsim")
+    sp = PositionTarget(0, velocity_m_s=(0.0, 0.0, 0.0), yaw_rad=math.radians(120.0))
+    with ServedVehicle(path, client, speed=4.0) as sv:
+        _hb(client)
+        _enter_offboard(client, sp)
+        _stream(client, sp, 2.0)  # ~8 s of sim time at 4x
+    yaw = np.unwrap([R_to_yaw(tr.R_LB) for tr in sv.truths])
+    t = np.array([tr.time_s for tr in sv.truths])
+    assert math.degrees(yaw[-1]) == pytest.approx(120.0, abs=1.0), "yaw setpoint not flown"
+    # the commanded rate is limited; the body's rate loop overshoots it briefly (48 deg/s
+    # over a quarter second, as test_controller allows): the turn as a whole is at the limit
+    k = int(round(0.25 / float(np.median(np.diff(t)))))
+    peak = math.degrees(float(((yaw[k:] - yaw[:-k]) / (t[k:] - t[:-k])).max()))
+    assert peak < 45.0 * 1.1, f"turned at {peak:.1f} deg/s over 0.25 s"
+    t10, t90 = (t[np.argmax(yaw >= math.radians(f * 120.0))] for f in (0.1, 0.9))
+    mean = 0.8 * 120.0 / (t90 - t10)
+    assert 45.0 * 0.9 < mean < 45.0 * 1.05, f"turned at {mean:.1f} deg/s on average"
+
+
+def R_to_yaw(R_LB) -> float:
+    """Yaw (rad) of a body -> NED rotation (ZYX)."""
+    return math.atan2(float(R_LB[1][0]), float(R_LB[0][0]))

@@ -16,7 +16,7 @@ Mission lifecycle: stream setpoints, arm if the mission asks, switch to
 OFFBOARD (retried, also after TEMPORARILY_REJECTED), fly each waypoint in
 turn — avoiding legs with the avoider's guidance at the cruise speed along the
 leg, facing it (a_x = 0 as in the paper, in the leg's frame F_L; ramped up at the
-acceleration limit when the leg begins from a hover), transit legs (the take-off
+gentle acceleration when the leg begins from a hover), transit legs (the take-off
 from the ground) on a straight line from rest to rest, the last leg decelerating to
 a stop at its waypoint — then hand back to the autopilot's Hold (AUTO.LOITER) and
 exit 0. The phases, legs and profiles are :mod:`visavoid.mission_runner` (a state

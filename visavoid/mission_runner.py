@@ -24,8 +24,8 @@ Phases (:class:`Phase`) and their transitions::
 Avoiding legs (ALIGN, AVOID, BRAKE) work in the leg's frame F_L (:mod:`visavoid.legs`;
 the frame is defined by :meth:`MissionRunner._set_frame`): the avoider's lateral
 acceleration (y, z of F_L) is integrated into a velocity reference, the along-track
-velocity is the cruise speed (the paper's a_x = 0; ramped up at the acceleration limit
-from rest), and both go to NED in :meth:`LegFrame.to_ned`. The vehicle faces along the
+velocity is the cruise speed (the paper's a_x = 0; ramped up at RAMP_ACCEL_M_S2 from
+rest), and both go to NED in :meth:`LegFrame.to_ned`. The vehicle faces along the
 leg: every setpoint carries the leg's heading as its yaw, and a leg is not flown before
 the vehicle faces it (ALIGN turns it at the mission's ``yaw_rate``, holding position).
 A leg that ends in a turn of more than TURN_CONTINUE_DEG brakes to rest at its waypoint
@@ -66,6 +66,12 @@ TURN_CONTINUE_DEG = 5.0
 ALIGN_TOL_DEG = 1.0
 #: BRAKE's peak deceleration, as a fraction of the mission's acceleration limit
 BRAKE_DECEL_FRACTION = 0.5
+#: along-track acceleration (m/s², at most the mission's limit) of a leg that begins
+#: below the cruise speed. It keeps the nose within about 9 deg of level, so that a
+#: forward camera keeps the leg in view while the vehicle speeds up: at the 4 m/s² limit
+#: the rotorcraft pitched 22 deg down, and a camera mounted 10 deg down lost a sphere
+#: 180 m ahead until the cruise speed was reached (square scenario)
+RAMP_ACCEL_M_S2 = 1.5
 
 
 class Phase(Enum):
@@ -233,11 +239,11 @@ class MissionRunner:
 
     def _along_reference(self, dt: float) -> tuple[float, float]:
         """(along-track velocity reference m/s, along-track acceleration m/s²): the cruise
-        speed, or a ramp up to it at the acceleration limit from a lower speed."""
+        speed, or a ramp up to it at RAMP_ACCEL_M_S2 from a lower speed."""
         cruise = self.m.cruise_speed_m_s
         if self.v_along_ramp is None:
             return cruise, 0.0
-        a = self.m.avoidance.accel_limit_m_s2
+        a = min(RAMP_ACCEL_M_S2, self.m.avoidance.accel_limit_m_s2)
         self.v_along_ramp = min(cruise, self.v_along_ramp + a * dt)
         if self.v_along_ramp >= cruise:
             self.v_along_ramp = None
