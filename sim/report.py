@@ -13,9 +13,14 @@ Figures (paper numbering):
    track each measurement was assigned to;
  8 position estimation errors (estimate − truth) per axis and obstacle;
  9 the estimates' standard deviations per axis;
-10 trajectory (top and side view) with the obstacles, their d circles, start and waypoints;
+10 trajectory (top and side view) with the obstacles, their d circles, start and waypoints,
+   one row per avoiding leg in that leg's frame;
 11 distance from each obstacle with d marked;
-12–14 position, velocity and acceleration with the commands;
+12–14 position, velocity and acceleration with the commands.
+
+Figures 8, 9 and 12–14 show vectors in the frame of the leg flown at the time (the
+companion's ``legs.csv``: along the leg, right of it, below it; a rotation of NED, so a
+level leg to the north reads north, east, down, as in the paper), see :class:`LegView`;
 15 critical-obstacle flags per track.
 """
 
@@ -47,6 +52,87 @@ def _c(i: int) -> str:
 
 def _vec(t: dict, prefix: str, suffix: str) -> np.ndarray:
     return np.stack([t[f"{prefix}_{a}_{suffix}"] for a in ("n", "e", "d")], axis=1)
+
+
+class LegView:
+    """The companion's leg frames (``companion/legs.csv``) as the report's axes.
+
+    A vector (NED) at time t is shown in the frame of the leg in use then, F_L: along
+    the leg (x), right of it (y) and below it (z), a rotation only, in which the filter
+    and the guidance work. A position is shown over the ground instead
+    (:meth:`position`): along the route, right of the leg, height above home. A level leg
+    flown to the east then reads like the paper's leg to the north (north, east, down).
+    Before the first leg frame (a take-off) the first leg's frame; without any (no
+    avoiding leg) plain NED.
+    """
+
+    AXES = ("along-track", "cross-track (right)", "below")
+    NED_AXES = AX
+    #: the axes of :meth:`position`
+    POSITION_AXES = ("along the route", "cross-track (right)", "height")
+
+    def __init__(self, legs: dict[str, np.ndarray]):
+        if not legs or not len(np.atleast_1d(legs["t_s"])):
+            self.t0_s, self.legs = np.array([-math.inf]), np.array([-1])
+            self.R_LN = self.R_HN = np.eye(3)[None]
+            self.origin_m, self.route_m = np.zeros((1, 3)), np.zeros(1)
+            self.axes = self.NED_AXES
+            return
+        t = np.atleast_1d(legs["t_s"]).astype(float)
+        x = np.stack([np.atleast_1d(legs[f"x_{a}"]) for a in "ned"], axis=1)
+        y = np.stack([np.atleast_1d(legs[f"y_{a}"]) for a in "ned"], axis=1)
+        z = np.cross(x, y)
+        self.R_LN = np.stack([x, y, z], axis=1)  # rows: the leg's axes in NED
+        # the heading frame: the leg's along and right axes made horizontal (positions)
+        xh = np.stack([x[:, 0], x[:, 1], np.zeros(len(x))], axis=1)
+        xh /= np.linalg.norm(xh, axis=1, keepdims=True)
+        self.R_HN = np.stack([xh, y, np.tile([0.0, 0.0, 1.0], (len(x), 1))], axis=1)
+        self.t0_s = np.where(np.isfinite(t), t, -math.inf)
+        self.legs = np.atleast_1d(legs["leg"]).astype(int)
+        self.axes = self.AXES
+        self.origin_m = np.stack([np.atleast_1d(legs[f"origin_{a}_m"]) for a in "ned"], axis=1)
+        # distance along the route (over the ground) at each frame's origin: the first
+        # leg's from home, as the paper's north; each leg after the previous one's end
+        ground = np.atleast_1d(legs["length_m"]).astype(float) * np.hypot(x[:, 0], x[:, 1])
+        self.route_m = np.zeros(len(t))
+        for i in range(len(t)):
+            if i == 0:
+                self.route_m[i] = float(self.origin_m[0] @ self.R_HN[0, 0])
+            elif self.legs[i] == self.legs[i - 1]:
+                d = self.origin_m[i] - self.origin_m[i - 1]
+                self.route_m[i] = self.route_m[i - 1] + float(d @ self.R_HN[i - 1, 0])
+            else:
+                self.route_m[i] = self.route_m[i - 1] + float(ground[i - 1])
+
+    def _rows(self, t_s) -> np.ndarray:
+        return np.clip(np.searchsorted(self.t0_s, np.asarray(t_s), side="right") - 1, 0, None)
+
+    def rotate(self, t_s: np.ndarray, V_ned: np.ndarray) -> np.ndarray:
+        """(N,) times (s), (N, 3) NED vectors -> (N, 3) in the leg frame in use then."""
+        k = self._rows(t_s)
+        return np.einsum("kij,kj->ki", self.R_LN[k], np.asarray(V_ned, dtype=float))
+
+    def position(self, t_s: np.ndarray, P_ned_m: np.ndarray, row: int | None = None) -> np.ndarray:
+        """(N, 3) NED positions (m) at (N,) times -> (along the route, right of the leg,
+        height) in m, over the ground: the distance along the route's legs (the paper's
+        north for a leg to the north from home), the offset to the right of the leg's
+        line, and the height above home (a climbing leg climbs in it). ``row``: use that
+        frame for every position instead of the one in use at t."""
+        P = np.atleast_2d(np.asarray(P_ned_m, dtype=float))
+        k = self._rows(t_s) if row is None else np.full(len(P), row)
+        Q = np.einsum("kij,kj->ki", self.R_HN[k], P - self.origin_m[k])
+        return np.stack([Q[:, 0] + self.route_m[k], Q[:, 1], -P[:, 2]], axis=1)
+
+    def windows(self, t_end_s: float) -> list[tuple[int, float, float, int]]:
+        """Per mission leg: (leg, from s, to s, the row of its last frame)."""
+        out = []
+        idx = sorted(set(self.legs.tolist()))
+        for n, leg in enumerate(idx):
+            rows = np.flatnonzero(self.legs == leg)
+            t_from = -math.inf if n == 0 else float(self.t0_s[rows[0]])
+            later = [float(self.t0_s[np.flatnonzero(self.legs == j)[0]]) for j in idx[n + 1 :]]
+            out.append((leg, t_from, later[0] if later else t_end_s, int(rows[-1])))
+        return out
 
 
 def _save(fig, path: Path) -> None:
@@ -88,6 +174,7 @@ def write_report(
         table("tracks.csv"),
         table("ztest.csv"),
     )
+    view = LegView(table("legs.csv"))
     tob = metrics.get("track_obstacle", {})
     t = truth["t_s"]
     P = _vec(truth, "pos", "m")
@@ -203,23 +290,26 @@ def write_report(
             name = tob.get(str(tid))
             sel = tracks["track"] == tid
             tt = tracks["t_s"][sel]
-            est = np.stack([tracks[f"rel_{a}_m"][sel] for a in "ned"], axis=1)
-            sig = np.stack([tracks[f"sigma_{a}_m"][sel] for a in "ned"], axis=1)
+            est = view.rotate(tt, np.stack([tracks[f"rel_{a}_m"][sel] for a in "ned"], axis=1))
+            leg_sig = "sigma_x_m" in tracks and view.axes is LegView.AXES
+            sig = np.stack(
+                [tracks[f"sigma_{a}_m"][sel] for a in ("xyz" if leg_sig else "ned")], axis=1
+            )
             for k in range(3):
                 axs9[k].plot(tt, sig[:, k] * M2FT, color=_c(tid), label=_track_label(tid, tob))
             if name is None:
                 continue
             ob = next(o for o in obs if o.name == name)
-            err = est - (ob.position_ned_m - p_at[sel])
+            err = est - view.rotate(tt, ob.position_ned_m - p_at[sel])
             for k in range(3):
                 axs8[k].plot(tt, err[:, k] * M2FT, color=_c(tid), label=_track_label(tid, tob))
                 axs8[k].fill_between(
                     tt, -sig[:, k] * M2FT, sig[:, k] * M2FT, color=_c(tid), alpha=0.15
                 )
     for k in range(3):
-        axs8[k].set_ylabel(f"e_{AX[k]} (ft)")
+        axs8[k].set_ylabel(f"e {view.axes[k]} (ft)", fontsize=8)
         axs8[k].axhline(0, color="k", lw=0.5)
-        axs9[k].set_ylabel(f"σ_{AX[k]} (ft)")
+        axs9[k].set_ylabel(f"σ {view.axes[k]} (ft)", fontsize=8)
         axs9[k].set_yscale("log")
     for ax_ in (axs8, axs9):
         ax_[0].legend(fontsize=7)
@@ -238,51 +328,69 @@ def write_report(
     )
     add(fig9, "fig09_est_sigma.png", "Fig. 9", "the estimates' standard deviations")
 
-    # ---- Fig 10: trajectory
+    # ---- Fig 10: trajectory, one row per avoiding leg in its own frame
     wps = mission_waypoints(mission_path) if mission_path else []
-    fig, axs = plt.subplots(2, 1, figsize=(9, 7))
-    for k, (j, lab) in enumerate(((1, "east (ft)"), (2, "altitude (ft)"))):
-        sign = 1.0 if j == 1 else -1.0
-        axs[k].plot(P[:, 0] * M2FT, sign * P[:, j] * M2FT, "b-", label="vehicle")
-        for i, ob in enumerate(obs):
-            c = ob.position_ned_m
-            axs[k].add_patch(
-                plt.Circle(
-                    (c[0] * M2FT, sign * c[j] * M2FT), ob.radius_m * M2FT, color="r", alpha=0.8
+    t_closest = [float(t[np.argmin(np.linalg.norm(P - ob.position_ned_m, axis=1))]) for ob in obs]
+    windows = view.windows(float(t[-1]))
+    fig, axs = plt.subplots(len(windows), 2, figsize=(13, 3.8 * len(windows)), squeeze=False)
+    for row, (leg, t_from, t_to, frame_row) in enumerate(windows):
+        sel = (t >= t_from) & (t <= t_to)
+
+        def at(p_ned, frame_row=frame_row):
+            return view.position(np.zeros(len(np.atleast_2d(p_ned))), p_ned, frame_row)
+
+        Q = at(P[sel]) if np.any(sel) else np.zeros((0, 3))  # along, right, height
+        R_LN = view.R_LN[frame_row]  # for the heading in the title
+        for k, (j, lab) in enumerate(((1, f"{view.axes[1]} (ft)"), (2, "height (ft)"))):
+            ax = axs[row, k]
+            ax.plot(Q[:, 0] * M2FT, Q[:, j] * M2FT, "b-", label="vehicle")
+            for i, ob in enumerate(obs):
+                if not t_from <= t_closest[i] <= t_to:
+                    continue
+                c = at(ob.position_ned_m)[0]
+                xy = (c[0] * M2FT, c[j] * M2FT)
+                ax.add_patch(plt.Circle(xy, ob.radius_m * M2FT, color="r", alpha=0.8))
+                ax.add_patch(
+                    plt.Circle(xy, d_m * M2FT, color="r", fill=False, ls="--", label="d boundary")
                 )
-            )
-            axs[k].add_patch(
-                plt.Circle(
-                    (c[0] * M2FT, sign * c[j] * M2FT),
-                    d_m * M2FT,
-                    color="r",
-                    fill=False,
-                    ls="--",
-                    label="d boundary" if i == 0 else None,
-                )
-            )
-            axs[k].annotate(ob.name, (c[0] * M2FT, sign * c[j] * M2FT), fontsize=7)
-        axs[k].plot(P[0, 0] * M2FT, sign * P[0, j] * M2FT, "go", label="start")
-        for i, (p, _) in enumerate(wps):
-            axs[k].plot(
-                p[0] * M2FT, sign * p[j] * M2FT, "k^", label="waypoints" if i == 0 else None
-            )
-        if frames:
-            sel = np.isfinite(frames["aim_n_m"])
-            pa = sign * frames[f"aim_{'ned'[j]}_m"][sel]
-            axs[k].plot(frames["aim_n_m"][sel] * M2FT, pa * M2FT, "m.", ms=2, label="aiming points")
-        axs[k].set_aspect("equal", adjustable="datalim")
-        axs[k].set_ylabel(lab)
-    axs[0].invert_yaxis()  # east to the right of north: plot as seen from above
-    axs[1].set_xlabel("north (ft)")
-    axs[0].legend(fontsize=7, loc="upper left")
-    axs[0].set_title("Fig. 10  Vehicle trajectory (top: from above; bottom: from the side)")
+                ax.annotate(ob.name, xy, fontsize=7)
+            if len(Q):
+                ax.plot(Q[0, 0] * M2FT, Q[0, j] * M2FT, "go", label="start")
+            lo, hi = (Q.min(axis=0), Q.max(axis=0)) if len(Q) else (np.zeros(3), np.zeros(3))
+            shown = 0
+            for wp, _ in wps:
+                w = at(wp)[0]
+                if np.all(w >= lo - 1.0) and np.all(w <= hi + 1.0):
+                    ax.plot(w[0] * M2FT, w[j] * M2FT, "k^", label=None if shown else "waypoint")
+                    shown += 1
+            if frames:
+                fs = np.isfinite(frames["aim_n_m"]) & (frames["t_s"] >= t_from)
+                fs &= frames["t_s"] <= t_to
+                aim = np.stack([frames[f"aim_{a}_m"][fs] for a in "ned"], axis=1)
+                if len(aim):
+                    aim = at(aim)
+                    ax.plot(aim[:, 0] * M2FT, aim[:, j] * M2FT, "m.", ms=2, label="aim")
+            ax.set_aspect("equal", adjustable="datalim")
+            ax.set_ylabel(lab)
+            ax.set_xlabel("along the route (ft)")
+            if k == 0:
+                ax.invert_yaxis()  # right of the leg downwards: as seen from above
+                heading = math.degrees(math.atan2(R_LN[0, 1], R_LN[0, 0]))
+                ax.set_title(f"leg {leg}: heading {heading:.0f} deg, from above", fontsize=9)
+            else:
+                ax.set_title(f"leg {leg}: from the side", fontsize=9)
+            handles, labels = ax.get_legend_handles_labels()
+            keep = dict(zip(labels, handles, strict=True))
+            if row == 0 and k == 0:
+                ax.legend(keep.values(), keep.keys(), fontsize=7, loc="upper left")
+    fig.suptitle("Fig. 10  Vehicle trajectory per leg: along the route, right of the leg, height")
     add(
         fig,
         "fig10_trajectory.png",
         "Fig. 10",
         "trajectory with obstacles (filled), "
-        "their d circles (dashed), start, waypoints and the aiming points used",
+        "their d circles (dashed), start, waypoints and the aiming points used; one row "
+        "per avoiding leg, in that leg's along-track / cross-track / height coordinates",
     )
 
     # ---- Fig 11: distances
@@ -322,20 +430,17 @@ def write_report(
     )
     for fname, title, X, _pre, suf, unit, cmd in specs:
         fig, axs = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
+        XL = view.position(t, X) if fname.startswith("fig12") else view.rotate(t, X)
+        CL = None
+        if cmd and frames:
+            C = np.stack([frames[f"{cmd}_{a}_{suf}"] for a in "ned"], axis=1)
+            CL = view.rotate(frames["t_s"], C)
         for k in range(3):
-            axs[k].plot(t, X[:, k] * M2FT, "b-", lw=1, label="true")
-            if cmd and frames:
-                axs[k].plot(
-                    frames["t_s"],
-                    frames[f"{cmd}_{'ned'[k]}_{suf}"] * M2FT,
-                    "r-",
-                    lw=0.8,
-                    label="command",
-                )
-            if fname.startswith("fig12") and wps:
-                for p, _ in wps:
-                    axs[k].axhline(p[k] * M2FT, color="0.7", ls=":", lw=0.8)
-            axs[k].set_ylabel(f"{AX[k]} ({unit})")
+            axs[k].plot(t, XL[:, k] * M2FT, "b-", lw=1, label="true")
+            if CL is not None:
+                axs[k].plot(frames["t_s"], CL[:, k] * M2FT, "r-", lw=0.8, label="command")
+            names = view.POSITION_AXES if fname.startswith("fig12") else view.axes
+            axs[k].set_ylabel(f"{names[k]} ({unit})", fontsize=8)
         axs[0].legend(fontsize=7)
         axs[2].set_xlabel("t (s)")
         axs[0].set_title(title)

@@ -133,3 +133,37 @@ def test_judge_only_the_named_criteria():
         "min_realtime_factor",
     }
     assert [k for k, v in c.items() if not v["ok"]] == ["final_position_error_m"]
+
+
+def _legs_table(heading_deg: float, origin_ned_m, length_m: float) -> dict:
+    psi = np.radians(heading_deg)
+    x = np.array([np.cos(psi), np.sin(psi), 0.0])
+    y = np.array([-np.sin(psi), np.cos(psi), 0.0])
+    row = {"leg": 0, "t_s": 0.0, "length_m": length_m, "heading_deg": heading_deg}
+    row |= {f"origin_{a}_m": origin_ned_m[i] for i, a in enumerate("ned")}
+    row |= {f"x_{a}": x[i] for i, a in enumerate("ned")}
+    row |= {f"y_{a}": y[i] for i, a in enumerate("ned")}
+    return {k: np.array([v], dtype=float) for k, v in row.items()}
+
+
+def test_leg_view_shows_a_turned_flight_as_the_unturned_one():
+    """Fig. 10 and 12-14's axes: a flight to the east in its leg frame is the same flight
+    to the north in its own (the paper's north, east, down)."""
+    from sim.report import LegView
+    from sim.turn import R_turn
+
+    rng = np.random.default_rng(3)
+    t = np.linspace(0.0, 30.0, 50)
+    P = np.stack([61.0 + 15.0 * t, 5.0 * np.sin(t / 5), -122.0 + rng.normal(0, 1, 50)], axis=1)
+    V = rng.normal(0.0, 3.0, (50, 3))
+    north = LegView(_legs_table(0.0, [61.0, 0.0, -122.0], 488.0))
+    for psi in (90.0, 217.0):
+        R = R_turn(psi)
+        turned = LegView(_legs_table(psi, R @ [61.0, 0.0, -122.0], 488.0))
+        np.testing.assert_allclose(turned.position(t, P @ R.T), north.position(t, P), atol=1e-9)
+        np.testing.assert_allclose(turned.rotate(t, V @ R.T), north.rotate(t, V), atol=1e-9)
+    # a level leg north from home: along the route = north, right = east, height = up
+    np.testing.assert_allclose(north.position(t, P), P * [1.0, 1.0, -1.0], atol=1e-9)
+    np.testing.assert_allclose(north.rotate(t, V), V, atol=1e-12)
+    # no leg frames (no avoiding leg): plain NED
+    assert LegView({}).axes == ("north", "east", "down")

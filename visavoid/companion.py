@@ -584,6 +584,11 @@ class Companion:
         return self.exit_code if self.exit_code is not None else EXIT_OK
 
 
+def _sigmas(var: np.ndarray) -> list[float]:
+    """Standard deviations from variances (a variance a hair below 0 from rounding: 0)."""
+    return [math.sqrt(v) if v >= 0 else (math.nan if math.isnan(v) else 0.0) for v in var]
+
+
 def log_step(log: CompanionLog, row: dict, step, meas, frame: LegFrame) -> None:
     """Write an AvoiderStep's diagnostics (tracks, z-tests, assignments) to the log,
     unflushed: :meth:`CompanionLog.frame` writes the frame's row and flushes them all.
@@ -624,8 +629,9 @@ def log_step(log: CompanionLog, row: dict, step, meas, frame: LegFrame) -> None:
     R_NL = frame.R_NL
     for tr in step.tracks:
         rel = frame.to_ned(tr.position_rel_ned_m).tolist()
-        var = np.diagonal(R_NL @ np.asarray(tr.covariance_ned_m2, dtype=float) @ R_NL.T).tolist()
-        sig = [math.sqrt(v) if v >= 0 else (math.nan if math.isnan(v) else 0.0) for v in var]
+        P_L = np.asarray(tr.covariance_ned_m2, dtype=float)
+        sig = _sigmas(np.diagonal(R_NL @ P_L @ R_NL.T))
+        sig_L = _sigmas(np.diagonal(P_L))
         obs = frame.point_to_ned(tr.obstacle_position_ned_m).tolist()
         log.tracks.row(
             {
@@ -641,6 +647,9 @@ def log_step(log: CompanionLog, row: dict, step, meas, frame: LegFrame) -> None:
                 "sigma_n_m": sig[0],
                 "sigma_e_m": sig[1],
                 "sigma_d_m": sig[2],
+                "sigma_x_m": sig_L[0],
+                "sigma_y_m": sig_L[1],
+                "sigma_z_m": sig_L[2],
                 "updated": int(tr.updated),
                 "critical": int(tr.critical),
             },

@@ -26,7 +26,8 @@ where the avoider computed it in a leg frame F_L (:mod:`visavoid.legs`).
   that track.
 - ``tracks.csv``: one row per track per frame: estimated relative position
   (obstacle − vehicle, m), estimated obstacle position (m), the
-  estimate's standard deviations (m), whether it was updated this frame and its
+  estimate's standard deviations (m; along NED, and ``sigma_x/y/z_m`` along the leg
+  frame's axes, in which the filter works), whether it was updated this frame and its
   critical flag.
 - ``ztest.csv``: one row per measurement × track pair: the z-test value (13).
 - ``events.csv``: vehicle time, wall time, kind, text (mode changes, phases,
@@ -105,6 +106,9 @@ TRACK_COLUMNS = (
     "sigma_n_m",
     "sigma_e_m",
     "sigma_d_m",
+    "sigma_x_m",
+    "sigma_y_m",
+    "sigma_z_m",
     "updated",
     "critical",
 )
