@@ -14,6 +14,7 @@ COMMANDS = {
     "render": ("sim.render_cli", "write camera frames of a scenario at given times"),
     "fly": ("sim.fly", "fly a scenario end to end with the companion; write logs + report"),
     "campaign": ("sim.campaign", "fly scenarios x seeds; one verdict, a summary page"),
+    "layouts": ("sim.layouts", "write random obstacle layouts on a scenario's route"),
     "turn": ("sim.turn", "write a scenario and its mission turned about the vertical"),
     "golden": ("sim.golden", "compare a flight's figures with its checked-in reference"),
     "bench": ("sim.bench", "benchmarks of the simulator's parts"),
