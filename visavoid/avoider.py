@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from visavoid.camera import CameraModel
-from visavoid.criteria import MIN_SPEED_M_S, Criticality, assess
+from visavoid.criteria import MIN_SPEED_M_S, Criticality, assess, collision_cone
 from visavoid.guidance import escape_accel, limit_lateral, meg_accel, pn_accel
 from visavoid.tracker import ASSIGNMENTS, Tracker
 from visavoid.types import (
@@ -42,6 +42,16 @@ FT_TO_M = 0.3048
 G_M_S2 = 9.80665
 #: The paper's range guesses, in track-creation order: 300 ft and 800 ft.
 PAPER_R0_GUESS_M = (300.0 * FT_TO_M, 800.0 * FT_TO_M)
+#: PX4's default vertical speed limits (MPC_Z_VEL_MAX_UP, MPC_Z_VEL_MAX_DN), m/s
+PX4_Z_VEL_MAX_UP_M_S = 3.0
+PX4_Z_VEL_MAX_DN_M_S = 1.5
+#: level_exit: a climb or descent to the aiming point is flyable if its average rate over
+#: the time-to-go is at most this fraction of the limit (a minimum-effort profile peaks at
+#: 1.5 times its average: 1/1.5 with some margin for the vehicle's lag)
+LEVEL_EXIT_RATE_FRACTION = 0.6
+#: manoeuvre_urgency: the vehicle's response to a new command plus the processing latency
+#: (s): the attitude loop's lag (about 0.3 s) and the paper's 0.12 s image processor
+MANOEUVRE_LAG_S = 0.5
 
 
 @dataclass(frozen=True)
@@ -96,6 +106,25 @@ class AvoiderConfig:
       this long is deleted. A single false detection, guessed at r0 and pulled in by its
       large range σ, would otherwise command an avoidance manoeuvre (1 = paper's rule).
     max_tracks: track-table size.
+    manoeuvre_urgency: an obstacle is critical from the time-to-go its manoeuvre needs, if
+      that exceeds T: sqrt(3Δ/a) + MANOEUVRE_LAG_S for an aiming point Δ off the line of
+      flight at the acceleration limit a (see :func:`visavoid.criteria.assess`). With the
+      paper's T = 4 s an obstacle on the path (Δ = 33.5 m, 5.2 s needed at 4 m/s²) became
+      critical too late: random layouts broke d at 50-90 ft with good estimates.
+      False = the paper's fixed T.
+    climb_rate_max_m_s, descent_rate_max_m_s: the autopilot's vertical speed limits
+      (PX4's MPC_Z_VEL_MAX_UP / _DN; default PX4's 3 and 1.5 m/s), along F_L's z (down
+      on a level leg). None = unlimited (the paper's point mass).
+    level_exit: when the aiming point (20) asks for a climb or descent the vertical
+      speed limits cannot fly by its time-to-go (more than LEVEL_EXIT_RATE_FRACTION of
+      the limit on average; a minimum-effort climb peaks at 1.5x its average), aim in
+      the vehicle's level plane instead: the tangent point of the circle in which the
+      safety sphere cuts that plane (radius sqrt(d² - Z²) for a centre Z below or above),
+      so the obstacle is passed beside at the same height and at >= d in 3-D. Once a
+      track's exit is level it stays level while it is the critical one. Measured on 40
+      random layouts (point mass): the vertical reference sat beyond the autopilot's
+      limits in 20-50 % of the frames of most failed flights, which then broke d or
+      missed the waypoint. False = the paper's rule.
     """
 
     d_m: float = 100.0 * FT_TO_M
@@ -118,6 +147,10 @@ class AvoiderConfig:
     confirm_updates: int = 3
     tentative_timeout_s: float = 1.0
     max_tracks: int = 32
+    manoeuvre_urgency: bool = True
+    climb_rate_max_m_s: float | None = PX4_Z_VEL_MAX_UP_M_S
+    descent_rate_max_m_s: float | None = PX4_Z_VEL_MAX_DN_M_S
+    level_exit: bool = True
 
     def __post_init__(self) -> None:
         def pos(name: str, allow_zero: bool = False) -> None:
@@ -132,6 +165,9 @@ class AvoiderConfig:
 
         for name in ("d_m", "T_s", "ztest_threshold", "sigma_r_m", "sigma_px", "accel_limit_m_s2"):
             pos(name)
+        for name in ("climb_rate_max_m_s", "descent_rate_max_m_s"):
+            if getattr(self, name) is not None:
+                pos(name)
         for name in (
             "margin_m",
             "sigma_X",
@@ -315,6 +351,8 @@ class Avoider:
         )
         self._prev: OwnShipState | None = None
         self._last_critical_id: int | None = None
+        #: the critical track whose exit was made level (config.level_exit), or None
+        self._level_exit_id: int | None = None
 
     # ---------------------------------------------------------------- validation
     def _check_measurements(
@@ -422,6 +460,8 @@ class Avoider:
                 stay,
                 dead_ahead,
                 T_stay,
+                cfg.accel_limit_m_s2 if cfg.manoeuvre_urgency else None,
+                MANOEUVRE_LAG_S,
             )
             if c.critical and tr.n_updates < cfg.confirm_updates:  # tentative: not yet
                 c = Criticality(c.cone, c.aiming_point_ned_m, c.t_go_rel_s, False)
@@ -430,6 +470,17 @@ class Avoider:
                 key = (c.t_go_rel_s, float(tr.x @ tr.x))
                 if key < best_key:
                     best, best_key = k, key
+
+        # ---- a level exit where the climb or descent to (20)'s point cannot be flown
+        level = False
+        if best is not None and cfg.level_exit:
+            tid = self.tracker.tracks[best].track_id
+            alt = self._level_exit(crits[best], pos, vel, d_eff, tid == self._level_exit_id)
+            if alt is not None:
+                crits[best], level = alt, True
+        self._level_exit_id = (
+            self.tracker.tracks[best].track_id if best is not None and level else None
+        )
 
         # ---- aiming-point side: the paper's (20) unless it leads into another obstacle
         side_switched = False
@@ -509,6 +560,38 @@ class Avoider:
             dropped_track_ids=assoc.dropped_ids,
         )
 
+    def _level_exit(
+        self, c: Criticality, pos: np.ndarray, vel: np.ndarray, d_eff: float, keep: bool
+    ) -> Criticality | None:
+        """The level-plane aiming point for the critical obstacle (config.level_exit), or
+        None to keep (20)'s. ``keep``: this track's exit was level at the previous frame."""
+        cfg = self.config
+        if c.cone.kind not in ("regular", "parallel"):
+            return None
+        U = float(vel[0])
+        if U <= MIN_SPEED_M_S:
+            return None
+        if not keep:
+            dz = float(c.cone.aim_rel[2])  # > 0: below (F_L z is down on a level leg)
+            limit = cfg.descent_rate_max_m_s if dz > 0.0 else cfg.climb_rate_max_m_s
+            if limit is None or abs(dz) <= LEVEL_EXIT_RATE_FRACTION * limit * c.t_go_rel_s:
+                return None
+        X = c.cone.p1 - d_eff * c.cone.u1  # the obstacle centre relative to the vehicle
+        rho2 = d_eff * d_eff - float(X[2]) ** 2
+        X2 = np.array([float(X[0]), float(X[1]), 0.0])
+        V2 = np.array([U, float(vel[1]), 0.0])
+        if rho2 <= (0.05 * d_eff) ** 2:
+            # the sphere (nearly) misses the level plane: fly level past it
+            aim_rel = np.array([float(X[0]), 0.0, 0.0])
+            cone = c.cone
+        else:
+            cone = collision_cone(X2, V2, math.sqrt(rho2))
+            aim_rel = cone.aim_rel
+        t_go = float(aim_rel[0]) / U
+        if not (cfg.t_handover_s < t_go):
+            return None
+        return Criticality(cone, pos + aim_rel, t_go, True)
+
     def _clear_side(
         self,
         best: int,
@@ -573,3 +656,4 @@ class Avoider:
         self.tracker.n_created = 0
         self._prev = None
         self._last_critical_id = None
+        self._level_exit_id = None

@@ -135,6 +135,8 @@ def make_avoider(mission: Mission, camera):
         sigma_X=p.sigma_process_m,
         accel_limit_m_s2=p.accel_limit_m_s2,
         assignment=p.assignment,
+        climb_rate_max_m_s=mission.climb_rate_max_m_s,
+        descent_rate_max_m_s=mission.descent_rate_max_m_s,
     )
     return Avoider(cfg, camera)
 

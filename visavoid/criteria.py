@@ -147,6 +147,8 @@ def assess(
     d_stay_m: float | None = None,
     dead_ahead_rad: float = 0.0,
     T_stay_s: float | None = None,
+    manoeuvre_accel_m_s2: float | None = None,
+    manoeuvre_lag_s: float = 0.0,
 ) -> Criticality:
     """Cone (19) AND gate (22) for one obstacle.
 
@@ -166,6 +168,12 @@ def assess(
     treated as dead ahead (the X ∥ V case): the side is then a coin toss of estimation
     noise (seen in a SITL run: noise picked "up", which the climb-rate limit could not
     follow), so the defined degenerate answer is used — pass on the right, level.
+    manoeuvre_accel_m_s2: if given, the urgency threshold is at least the time the
+    manoeuvre to the aiming point needs: its offset Δ from the current line of flight,
+    flown on a smooth profile at up to this acceleration, sqrt(3Δ/a), plus
+    ``manoeuvre_lag_s`` (the vehicle's response and the processing latency). The paper's
+    fixed T = 4 s leaves a 0.5 g vehicle too little time for an obstacle on its path: it
+    must move d + margin = 33.5 m sideways, which takes 5.2 s on such a profile.
     """
     cone = collision_cone(X_rel, velocity_ned_m_s, d_m)
     if cone.kind == "regular" and cone.in_cone and dead_ahead_rad > 0.0:
@@ -183,6 +191,12 @@ def assess(
     if not in_cone and d_stay_m is not None and d_stay_m > d_m:
         in_cone = collision_cone(X_rel, velocity_ned_m_s, d_stay_m).in_cone
     T = T_s if T_stay_s is None else max(T_s, T_stay_s)
+    speed = math.sqrt(float(velocity_ned_m_s @ velocity_ned_m_s))
+    if manoeuvre_accel_m_s2 is not None and manoeuvre_accel_m_s2 > 0.0 and speed > MIN_SPEED_M_S:
+        v = velocity_ned_m_s / speed
+        off = cone.aim_rel - float(cone.aim_rel @ v) * v
+        delta = float(np.linalg.norm(off))
+        T = max(T, math.sqrt(3.0 * delta / manoeuvre_accel_m_s2) + manoeuvre_lag_s)
     critical = bool(in_cone and t_min_s < t_go_rel < T and t_go_rel < t_f_rel_s)
     return Criticality(cone, aim, t_go_rel, critical)
 

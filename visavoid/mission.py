@@ -14,6 +14,8 @@ Schema (see ``sim/scenarios/missions/paper.toml`` for the paper's mission)::
     arm = false                       # arm the vehicle if it is disarmed
     cruise_speed_ft_s = 50.0          # along avoiding legs (a_x = 0)
     yaw_rate_deg_s = 30.0             # turning to face a leg (<= 45, MPC_YAWRAUTO_MAX)
+    climb_rate_max_m_s = 3.0          # the autopilot's vertical speed limits: PX4's
+    descent_rate_max_m_s = 1.5        # MPC_Z_VEL_MAX_UP / _DN (defaults as PX4's)
     hold_at_end = true                # hand back to the autopilot's Hold at the end
 
     [[waypoints]]                     # flown in order, positions in F_L (NED)
@@ -136,6 +138,9 @@ class Mission:
     camera_latency_s: float = 0.0
     #: rate (rad/s) at which the vehicle is turned to face an avoiding leg
     yaw_rate_rad_s: float = math.radians(30.0)
+    #: the autopilot's vertical speed limits (m/s): PX4's MPC_Z_VEL_MAX_UP / _DN
+    climb_rate_max_m_s: float = 3.0
+    descent_rate_max_m_s: float = 1.5
 
 
 class _T:
@@ -320,6 +325,8 @@ def load_mission(path: str | Path) -> Mission:
         ),
         camera_latency_s=latency,
         yaw_rate_rad_s=math.radians(yaw_rate),
+        climb_rate_max_m_s=top.quantity("climb_rate_max", SPEED_UNITS, 3.0, positive=True),
+        descent_rate_max_m_s=top.quantity("descent_rate_max", SPEED_UNITS, 1.5, positive=True),
     )
     top.finish()
     return m

@@ -271,8 +271,16 @@ class MissionRunner:
             self.v_ref_L = own_L.velocity_ned_m_s + dev
         self.v_ref_L[0] = v_al
         a_L[0] = a_al
+        v_ned = frame.to_ned(self.v_ref_L)
+        # the autopilot flies no faster vertically than its limits: a reference beyond them
+        # only winds up (and the feed-forward with it)
+        vz = min(max(float(v_ned[2]), -self.m.climb_rate_max_m_s), self.m.descent_rate_max_m_s)
+        if vz != float(v_ned[2]):
+            v_ned[2] = vz
+            self.v_ref_L = frame.to_leg(v_ned)
+            self.v_ref_L[0] = v_al
         cmd = GuidanceCommand(
-            velocity_ned_m_s=frame.to_ned(self.v_ref_L),
+            velocity_ned_m_s=v_ned,
             accel_ned_m_s2=frame.to_ned(a_L),
             yaw_rad=frame.heading_rad,
         )
