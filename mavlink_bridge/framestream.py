@@ -21,7 +21,11 @@ neither. Every datagram is a fixed 44-byte little-endian header followed by a pa
 
 The CRC covers header and payload, so a flipped bit anywhere is caught as ``corrupt``; a short
 datagram is ``truncated``. :class:`Reassembler` turns datagrams back into whole frames and drops,
-and counts, everything that cannot be delivered in order (see its docstring for the policy).
+and counts, everything that cannot be delivered in order (see its docstring for the policy),
+including frames whose sequence number or capture time jumps implausibly far (``outliers``): one
+such frame never moves the stream's window, a stream that keeps coming from a new place is
+accepted after :data:`RESYNC_FRAMES` consistent frames. :func:`encoded_image_size` reads an
+encoded image's own size, so a receiver can reject a frame whose header declares another.
 """
 
 from __future__ import annotations
@@ -41,8 +45,18 @@ _CRC_OFFSET = HEADER_LEN - 4
 MAX_UDP_PAYLOAD = 65507
 #: Default datagram budget: one datagram per frame on loopback for typical JPEGs.
 DEFAULT_MAX_DATAGRAM = 65000
-#: A sequence number this far below the last delivered one means the sender restarted.
-RESTART_GAP = 1000
+#: Frames a sequence number may lie ahead of (or behind) the newest delivered one: further
+#: is an outlier (3 s of frames at 30 Hz; a real gap that long resyncs, see RESYNC_FRAMES).
+MAX_SEQ_JUMP = 90
+#: Longest plausible capture-time step per sequence step, us (a camera slower than 2 Hz is
+#: not one to avoid obstacles with).
+MAX_FRAME_PERIOD_US = 500_000
+#: Longest plausible capture-time step between two delivered frames, us, whatever their
+#: sequence numbers.
+MAX_TIME_JUMP_US = 3_000_000
+#: Consecutive frames, each plausible after the one before, that are accepted as the stream's
+#: new place (a sender restart, a long gap) when they are all outliers to the current window.
+RESYNC_FRAMES = 3
 
 assert HEADER_LEN == 44
 
@@ -206,8 +220,15 @@ class StreamStats:
     out_of_order: a fragment of a frame older than the newest delivered one (arrived too late
     to be delivered in order). late_frames: partial frames abandoned because a newer frame was
     completed first or because they stayed incomplete longer than ``partial_timeout_s``.
+    outliers: a fragment of a frame whose sequence number lies more than MAX_SEQ_JUMP from
+    the newest delivered one, or whose capture time does not follow it plausibly (not later,
+    more than MAX_FRAME_PERIOD_US per sequence step or MAX_TIME_JUMP_US in all): dropped
+    without moving the window.
     decode_errors: whole frames whose payload would not decode (counted by the receiver).
-    restarts: sequence jumped back by more than RESTART_GAP (sender restarted): state reset.
+    size_mismatch: whole frames whose image is not the declared width x height (counted by
+    the receiver, see :func:`encoded_image_size`).
+    restarts: RESYNC_FRAMES consecutive consistent outliers (or late frames) were accepted as
+    the stream's new place (a sender restart, a long gap): state reset. Not a drop.
     """
 
     fragments_ok: int = 0
@@ -219,11 +240,40 @@ class StreamStats:
     out_of_order: int = 0
     late_frames: int = 0
     decode_errors: int = 0
+    outliers: int = 0
+    size_mismatch: int = 0
     restarts: int = 0
 
     def dropped(self) -> int:
         """Datagrams dropped (not counting abandoned partial frames or decode errors)."""
-        return self.corrupt + self.truncated + self.bad_version + self.duplicate + self.out_of_order
+        return (
+            self.corrupt
+            + self.truncated
+            + self.bad_version
+            + self.duplicate
+            + self.out_of_order
+            + self.outliers
+        )
+
+    def drops(self) -> dict[str, int]:
+        """Every drop counter by reason: datagrams (corrupt, truncated, bad_version,
+        duplicate, out_of_order, outliers) and whole frames (late_frames, decode_errors,
+        size_mismatch)."""
+        return {k: int(getattr(self, k)) for k in DROP_REASONS}
+
+
+#: The drop counters of :class:`StreamStats`, in the order logs print them.
+DROP_REASONS = (
+    "corrupt",
+    "truncated",
+    "bad_version",
+    "duplicate",
+    "out_of_order",
+    "outliers",
+    "late_frames",
+    "decode_errors",
+    "size_mismatch",
+)
 
 
 @dataclass
@@ -243,6 +293,16 @@ class Reassembler:
     abandoned too, so memory stays bounded; at most ``max_partials`` frames are held at once.
     A fragment whose header disagrees with the first fragment of its frame is ``corrupt``.
     ``clock`` is only used for the partial-frame timeout.
+
+    Outliers: a frame is plausible after the newest delivered one (seq N, capture time T) if
+    N < seq <= N + MAX_SEQ_JUMP and T < time <= T + min((seq - N)·MAX_FRAME_PERIOD_US,
+    MAX_TIME_JUMP_US). A frame ahead of N that is not plausible is an ``outlier``; so is one
+    more than MAX_SEQ_JUMP behind. Neither moves the window, so one spoofed or garbled frame
+    costs the real stream nothing. But a stream that keeps coming from a new place (a
+    restarted sender, a gap longer than MAX_SEQ_JUMP, or a window a bad frame did move) is
+    followed: RESYNC_FRAMES consecutive rejected frames (outliers or late ones), each
+    plausible after the one before, reset the state and the last of them is taken in
+    (``restarts``).
     """
 
     def __init__(
@@ -254,6 +314,11 @@ class Reassembler:
         self._clock = clock
         self._partials: dict[int, _Partial] = {}
         self._last_delivered: int | None = None
+        self._last_time_usec = 0
+        # the run of rejected frames that may be the stream's new place: (seq, time_usec)
+        # of its newest frame and its length
+        self._cand: tuple[int, int] | None = None
+        self._cand_n = 0
 
     @property
     def last_delivered_seq(self) -> int | None:
@@ -271,16 +336,18 @@ class Reassembler:
         now = self._clock()
         self._expire(now)
         last = self._last_delivered
-        if last is not None and h.seq + RESTART_GAP < last:
-            self.stats.restarts += 1
-            self.stats.late_frames += len(self._partials)
-            self._partials.clear()
-            self._last_delivered = last = None
-        if last is not None and h.seq <= last:
-            if h.seq == last:
-                self.stats.duplicate += 1
-            else:
-                self.stats.out_of_order += 1
+        if last is not None and h.seq != last:
+            ok = plausible_after(last, self._last_time_usec, h.seq, h.time_usec)
+            if not ok and self._resync(h):
+                last = None
+            elif not ok:
+                if h.seq > last or last - h.seq > MAX_SEQ_JUMP:
+                    self.stats.outliers += 1
+                else:
+                    self.stats.out_of_order += 1
+                return None
+        if last is not None and h.seq == last:
+            self.stats.duplicate += 1
             return None
         p = self._partials.get(h.seq)
         if p is None:
@@ -322,9 +389,31 @@ class Reassembler:
             del self._partials[s]
             self.stats.late_frames += 1
         self._last_delivered = h.seq
+        self._last_time_usec = h.time_usec
+        self._cand, self._cand_n = None, 0
         self.stats.frames_delivered += 1
         f = p.first
         return EncodedFrame(f.seq, f.time_usec, f.width_px, f.height_px, f.encoding, blob)
+
+    def _resync(self, h: FragmentHeader) -> bool:
+        """Track a rejected frame as part of a possible new place of the stream; True (and
+        the state reset) once RESYNC_FRAMES consistent ones came in a row."""
+        c = self._cand
+        if c is not None and h.seq == c[0]:
+            return False  # another fragment of the same frame
+        if c is not None and plausible_after(c[0], c[1], h.seq, h.time_usec):
+            self._cand_n += 1
+        else:
+            self._cand_n = 1
+        self._cand = (h.seq, h.time_usec)
+        if self._cand_n < RESYNC_FRAMES:
+            return False
+        self.stats.restarts += 1
+        self.stats.late_frames += len(self._partials)
+        self._partials.clear()
+        self._last_delivered = None
+        self._cand, self._cand_n = None, 0
+        return True
 
     def _expire(self, now: float) -> None:
         for s in [
@@ -334,10 +423,59 @@ class Reassembler:
             self.stats.late_frames += 1
 
 
+def plausible_after(seq0: int, time0_usec: int, seq: int, time_usec: int) -> bool:
+    """Whether frame (seq, time_usec) can follow frame (seq0, time0_usec) of the same stream:
+    ahead by 1..MAX_SEQ_JUMP frames, and captured later, by at most MAX_FRAME_PERIOD_US per
+    sequence step and MAX_TIME_JUMP_US in all (times in us)."""
+    ds = seq - seq0
+    dt = time_usec - time0_usec
+    return 0 < ds <= MAX_SEQ_JUMP and 0 < dt <= min(ds * MAX_FRAME_PERIOD_US, MAX_TIME_JUMP_US)
+
+
+_JPEG_SOF = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}  # start-of-frame markers
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def encoded_image_size(payload: bytes, encoding: int) -> tuple[int, int] | None:
+    """(width_px, height_px) an encoded image declares itself (JPEG: its start-of-frame
+    segment; PNG: IHDR), or None if it has none where it must. Reads only headers."""
+    if encoding == Encoding.PNG:
+        if len(payload) < 24 or payload[:8] != _PNG_SIGNATURE or payload[12:16] != b"IHDR":
+            return None
+        w, h = struct.unpack_from(">II", payload, 16)
+        return w, h
+    if encoding != Encoding.JPEG or payload[:2] != b"\xff\xd8":
+        return None
+    i, n = 2, len(payload)
+    while i + 4 <= n:
+        if payload[i] != 0xFF:
+            return None
+        marker = payload[i + 1]
+        if marker == 0xFF:  # fill byte
+            i += 1
+            continue
+        if marker in (0x01, *range(0xD0, 0xD8)):  # no length field
+            i += 2
+            continue
+        (seg_len,) = struct.unpack_from(">H", payload, i + 2)
+        if marker in _JPEG_SOF:
+            if seg_len < 7 or i + 9 > n:
+                return None
+            h, w = struct.unpack_from(">HH", payload, i + 5)
+            return w, h
+        if marker in (0xD9, 0xDA) or seg_len < 2:  # end, or scan data before any frame
+            return None
+        i += 2 + seg_len
+    return None
+
+
 __all__ = [
     "DEFAULT_MAX_DATAGRAM",
+    "DROP_REASONS",
     "HEADER_LEN",
     "MAGIC",
+    "MAX_SEQ_JUMP",
+    "RESYNC_FRAMES",
     "VERSION",
     "EncodedFrame",
     "Encoding",
@@ -345,6 +483,8 @@ __all__ = [
     "FrameStreamError",
     "Reassembler",
     "StreamStats",
+    "encoded_image_size",
     "pack_frame",
+    "plausible_after",
     "unpack_datagram",
 ]

@@ -373,3 +373,22 @@ def test_bench_capture_runs_both_ways(capsys):
 def test_videocapture_bad_source_raises(tmp_path):
     with pytest.raises(OSError, match="cannot open"):
         VideoCaptureSource(str(tmp_path / "missing.avi"))
+
+
+@pytest.mark.parametrize("lazy", [False, True])
+def test_declared_size_that_is_not_the_jpegs_is_rejected_and_counted(lazy):
+    """A frame declared 320x240 that holds a 640x480 JPEG (or the reverse) is dropped with a
+    count (``size_mismatch``), not processed with no word; the stream goes on."""
+    from mavlink_bridge.framestream import Encoding, pack_frame
+
+    with SimStreamSource(("127.0.0.1", 0), lazy=lazy) as src, FrameSender(src.address) as tx:
+        big = tx.encode(_image(1, 640, 480), 90)
+        small = tx.encode(_image(2, 320, 240), 90)
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as raw:
+            for seq, (w, h, jpg) in enumerate([(320, 240, big), (640, 480, small)], start=1):
+                for d in pack_frame(seq, seq * 33_333, w, h, Encoding.JPEG, jpg):
+                    raw.sendto(d, src.address)
+        tx.send(3, 3 * 33_333, _image(3, 320, 240), 90)
+        f = src.read(2.0)
+        assert f is not None and f.seq == 3
+        assert src.stats.size_mismatch == 2 and src.stats.drops()["size_mismatch"] == 2

@@ -7,12 +7,15 @@ import struct
 import pytest
 
 from mavlink_bridge.framestream import (
+    DROP_REASONS,
     HEADER_LEN,
     MAGIC,
+    RESYNC_FRAMES,
     VERSION,
     Encoding,
     FrameStreamError,
     Reassembler,
+    encoded_image_size,
     pack_frame,
     unpack_datagram,
 )
@@ -122,12 +125,102 @@ def test_inconsistent_fragment_is_corrupt():
     assert r.feed(b[1]) is None and r.stats.corrupt == 1
 
 
-def test_sender_restart_resets():
+def test_sender_restart_is_followed_after_a_few_consistent_frames():
     r = Reassembler()
     for s in (5000, 5001):
-        assert r.feed(pack_frame(s, s, 8, 8, Encoding.JPEG, b"x")[0]) is not None
-    f = r.feed(pack_frame(0, 0, 8, 8, Encoding.JPEG, b"y")[0])
-    assert f is not None and f.seq == 0 and r.stats.restarts == 1
+        assert r.feed(pack_frame(s, s * 33_333, 8, 8, Encoding.JPEG, b"x")[0]) is not None
+    got = [r.feed(pack_frame(s, s * 33_333, 8, 8, Encoding.JPEG, b"y")[0]) for s in range(5)]
+    # the first RESYNC_FRAMES - 1 frames of the new place are outliers, then it is followed
+    assert [f is not None for f in got] == [False] * (RESYNC_FRAMES - 1) + [True] * (
+        5 - RESYNC_FRAMES + 1
+    )
+    assert r.stats.restarts == 1 and r.stats.outliers == RESYNC_FRAMES - 1
+    assert got[-1].seq == 4
+
+
+def _stream(seqs, period_us=33_333, t0_us=10**6):
+    return [pack_frame(s, t0_us + s * period_us, 8, 8, Encoding.JPEG, b"z")[0] for s in seqs]
+
+
+@pytest.mark.parametrize(
+    "seq_off,time_off_us",
+    [
+        (900, 900 * 33_333),  # the spoof: 900 frames ahead, time consistent
+        (1, 3_600 * 10**6),  # next seq, an hour ahead
+        (1, -5 * 33_333),  # next seq, captured earlier
+        (40, 100 * 10**6),  # a plausible seq, an implausible time
+        (-5000, 0),  # far behind
+        (2**31, 0),
+    ],
+)
+def test_isolated_outlier_is_dropped_counted_and_never_moves_the_window(seq_off, time_off_us):
+    r = Reassembler()
+    real = _stream(range(100, 130))
+    for d in real[:10]:
+        assert r.feed(d) is not None
+    seq = (109 + seq_off) % 2**32
+    t = max(0, 10**6 + 109 * 33_333 + time_off_us)
+    assert r.feed(pack_frame(seq, t, 8, 8, Encoding.JPEG, b"spoof")[0]) is None
+    # every real frame after it is delivered, in order
+    out = [r.feed(d) for d in real[10:]]
+    assert [f.seq for f in out if f is not None] == list(range(110, 130))
+    assert r.stats.outliers == 1 and r.stats.restarts == 0
+
+
+def test_a_run_of_outliers_that_is_not_consistent_never_resyncs():
+    import numpy as np
+
+    rng = np.random.default_rng(7)
+    r = Reassembler()
+    real = _stream(range(0, 200))
+    n_spoof = 0
+    for d in real:
+        assert r.feed(d) is not None
+        for _ in range(3):  # three random frames between each pair of real ones
+            seq = int(rng.integers(0, 2**32))
+            t = int(rng.integers(0, 2**63))
+            assert r.feed(pack_frame(seq, t, 8, 8, Encoding.JPEG, b"s")[0]) is None
+            n_spoof += 1
+    assert r.stats.frames_delivered == 200 and r.stats.restarts == 0
+    assert r.stats.outliers + r.stats.out_of_order == n_spoof
+
+
+def test_stream_moved_by_a_bad_frame_comes_back():
+    # a bad frame that is plausible (seq + 50, time + 50 periods) moves the window; the
+    # real stream, now behind it, is taken back after RESYNC_FRAMES frames
+    r = Reassembler()
+    real = _stream(range(0, 40))
+    for d in real[:10]:
+        r.feed(d)
+    spoof = pack_frame(59, 10**6 + 59 * 33_333, 8, 8, Encoding.JPEG, b"s")[0]
+    assert r.feed(spoof) is not None
+    out = [r.feed(d) for d in real[10:]]
+    assert [f is None for f in out[: RESYNC_FRAMES - 1]] == [True] * (RESYNC_FRAMES - 1)
+    assert all(f is not None for f in out[RESYNC_FRAMES - 1 :])
+    assert r.stats.restarts == 1
+
+
+def test_drops_by_reason_names_every_counter():
+    r = Reassembler()
+    r.feed(b"junk")
+    d = r.stats.drops()
+    assert set(d) == set(DROP_REASONS) and d["truncated"] == 1 and sum(d.values()) == 1
+
+
+def test_encoded_image_size_reads_jpeg_and_png_headers():
+    import cv2
+    import numpy as np
+
+    img = np.zeros((48, 64, 3), np.uint8)
+    for ext, enc in ((".jpg", Encoding.JPEG), (".png", Encoding.PNG)):
+        ok, buf = cv2.imencode(ext, img)
+        assert ok
+        b = buf.tobytes()
+        assert encoded_image_size(b, enc) == (64, 48)
+        assert encoded_image_size(b[:10], enc) is None
+        assert encoded_image_size(b"\x00" * 100, enc) is None
+    ok, buf = cv2.imencode(".jpg", img)
+    assert encoded_image_size(buf.tobytes(), Encoding.PNG) is None
 
 
 def test_fields_inconsistent_with_crc_recomputed_are_corrupt():

@@ -30,7 +30,7 @@ import cv2
 import numpy as np
 import simplejpeg
 
-from mavlink_bridge.framestream import Encoding, Reassembler, StreamStats
+from mavlink_bridge.framestream import Encoding, Reassembler, StreamStats, encoded_image_size
 from visavoid.jpeg_half import HalfScaleJpegDecoder, decode_half
 
 DEFAULT_FRAME_PORT = 5600
@@ -68,8 +68,11 @@ class FrameSource(Protocol):
 class SimStreamSource:
     """Receives the simulator's frame stream on UDP ``bind`` = (host, port); port 0 lets the
     OS choose (see :attr:`address`). Bad datagrams are dropped and counted in :attr:`stats`
-    (a :class:`~mavlink_bridge.framestream.StreamStats`); frames come out in sequence order,
-    the newest complete frame winning over older incomplete ones.
+    (a :class:`~mavlink_bridge.framestream.StreamStats`; ``stats.drops()`` by reason); frames
+    come out in sequence order, the newest complete frame winning over older incomplete
+    ones. A frame whose image is not the size its header declares is dropped
+    (``size_mismatch``) before it is decoded, and so is one with no readable image header
+    (``decode_errors``).
 
     lazy: JPEG frames come still encoded (``Frame.encoded``, ``image_bgr`` None), checked
     by a half-scale decode (which finds a cut or corrupt JPEG as a full one would), so that
@@ -133,6 +136,13 @@ class SimStreamSource:
                 continue
             ef = self._reasm.feed(data)
             if ef is None:
+                continue
+            size = encoded_image_size(ef.payload, ef.encoding)
+            if size is None:
+                self.stats.decode_errors += 1
+                continue
+            if size != (ef.width_px, ef.height_px):
+                self.stats.size_mismatch += 1
                 continue
             even = ef.width_px % 2 == 0 and ef.height_px % 2 == 0
             if self.lazy and ef.encoding == Encoding.JPEG and even:
