@@ -12,6 +12,17 @@ Connection strings follow pymavlink's style:
 127.0.0.1:14540 (``initial_peer``). Each datagram is parsed on its own (a
 truncated datagram cannot swallow the next one); bad data is counted, never raised.
 
+Budgets: at most ``MAX_MESSAGES_PER_DATAGRAM`` messages are parsed from one datagram (the
+rest is dropped unparsed and counted, ``over_budget``), and one :meth:`MavUdp.poll` reads at
+most ``MAX_DATAGRAMS_PER_POLL`` datagrams and parses at most ``MAX_MESSAGES_PER_POLL``
+messages (the rest waits in the socket for the next poll, ``poll_budget_hits``), so a flood
+of large datagrams packed with messages cannot starve the caller's loop.
+
+Vehicle lock (``vehicle_lock``, the companion's side): only one peer is listened to, the
+first that sends a HEARTBEAT from the expected system id, or a fixed address; datagrams from
+anyone else are dropped unparsed and counted (``foreign``). A vehicle that moves (a new port
+after a restart) is re-acquired only after the old peer has been silent for ``silence_s``.
+
 Clocks: this module never decides what time it is; callers pass their clock
 (the vehicle clock on the vehicle, a monotonic clock on the companion).
 """
@@ -33,6 +44,16 @@ from mavlink_bridge import px4
 from mavlink_bridge.messages import CommandAck, Heartbeat, decode_state
 
 MAX_DATAGRAM = 65535
+#: Messages parsed from one datagram at most (pymavlink senders put one in each; a
+#: MAVLink router may batch a few). The rest of the datagram is dropped, counted.
+MAX_MESSAGES_PER_DATAGRAM = 32
+#: Bytes of one datagram looked at at most: that many largest MAVLink 2 packets (280 B,
+#: signed). Junk between packets is scanned byte by byte in Python, so this bounds it.
+MAX_BYTES_PER_DATAGRAM = MAX_MESSAGES_PER_DATAGRAM * 280
+#: Datagrams read, and messages parsed, by one poll at most (a 30 Hz frame's worth of
+#: normal telemetry is ~15 datagrams); the rest waits in the socket for the next poll.
+MAX_DATAGRAMS_PER_POLL = 256
+MAX_MESSAGES_PER_POLL = 512
 _SIGNING_EPOCH_UNIX_S = 1420070400  # 2015-01-01, MAVLink 2 signing timestamp origin
 _SIGNING_TICKS_PER_S = 100_000  # 10 µs units
 
@@ -133,6 +154,46 @@ class LinkStats:
     unsigned_rejected: int = 0
     bad_signature: int = 0
     send_errors: int = 0
+    #: datagrams that gave no valid message (whatever the reason)
+    datagrams_dropped: int = 0
+    #: datagrams with more than MAX_MESSAGES_PER_DATAGRAM messages: the rest dropped
+    over_budget: int = 0
+    #: polls that stopped at MAX_DATAGRAMS_PER_POLL / MAX_MESSAGES_PER_POLL
+    poll_budget_hits: int = 0
+    #: datagrams from a sender other than the locked vehicle, dropped unparsed
+    foreign: int = 0
+    #: times the vehicle lock moved to a new address (after the old peer fell silent)
+    peer_changes: int = 0
+
+    def drops(self) -> dict[str, int]:
+        """The drop counters by reason (for logs)."""
+        return {k: int(getattr(self, k)) for k in LINK_DROP_REASONS}
+
+
+#: The drop counters of :class:`LinkStats`, in the order logs print them.
+LINK_DROP_REASONS = (
+    "datagrams_dropped",
+    "bad_data",
+    "truncated",
+    "unknown",
+    "unsigned_rejected",
+    "bad_signature",
+    "over_budget",
+    "foreign",
+)
+
+
+@dataclass(frozen=True)
+class VehicleLock:
+    """Whom a companion's link listens to: the first peer that sends a HEARTBEAT from
+    ``system`` (and ``component``, None = any), or only ``address`` (host, port) if given.
+    ``silence_s``: how long (s, the link's clock) the locked peer must have been silent
+    before another address may take its place (the companion's link-loss time)."""
+
+    system: int = 1
+    component: int | None = 1
+    address: tuple[str, int] | None = None
+    silence_s: float = 3.0
 
 
 class _VerifyFirstMAVLink(mavlink2.MAVLink):
@@ -166,6 +227,8 @@ class MavUdp:
     initial_peer: (host, port) to send to before anything is received (udpin).
     lock_peer: udpin only; keep the first valid sender as the peer (PX4 behaviour).
     signing: optional SigningConfig.
+    vehicle_lock: optional :class:`VehicleLock` (module doc): listen to one vehicle only.
+    clock: monotonic seconds, for the vehicle lock's silence time.
     """
 
     def __init__(
@@ -177,8 +240,19 @@ class MavUdp:
         initial_peer: tuple[str, int] | None = None,
         lock_peer: bool = False,
         signing: SigningConfig | None = None,
+        vehicle_lock: VehicleLock | None = None,
+        clock: Callable[[], float] = time.monotonic,
     ):
         self.spec = parse_connection(conn)
+        self.vehicle_lock = vehicle_lock
+        self._clock = clock
+        #: the address the vehicle lock holds (None: not locked yet) and when it last sent
+        self.vehicle_address: tuple[str, int] | None = None
+        self._vehicle_rx_s = -math.inf
+        if vehicle_lock is not None and vehicle_lock.address is not None:
+            host, port = vehicle_lock.address
+            self.vehicle_address = (socket.gethostbyname(host), int(port))
+            initial_peer = self.vehicle_address
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
         if self.spec.mode == "udpin":
@@ -256,27 +330,78 @@ class MavUdp:
         self.mav.expected_length = mavlink2.HEADER_LEN_V1 + 2
 
     def parse_datagram(self, data: bytes, addr: tuple[str, int] | None = None) -> list:
-        """Parse one datagram -> list of valid messages; bad data counted and dropped."""
+        """Parse one datagram -> list of valid messages (at most MAX_MESSAGES_PER_DATAGRAM);
+        bad data counted and dropped; with a vehicle lock, a datagram from anyone but the
+        vehicle is dropped unparsed (``foreign``)."""
         self.stats.datagrams_in += 1
+        lock = self.vehicle_lock
+        now = self._clock() if lock is not None else 0.0
+        if lock is not None and addr is not None and self.vehicle_address is not None:
+            if addr != self.vehicle_address and (
+                lock.address is not None or now - self._vehicle_rx_s < lock.silence_s
+            ):
+                self.stats.foreign += 1
+                self.stats.datagrams_dropped += 1
+                return []
+        out = self._parse(data)
+        if lock is not None and addr is not None and addr != self.vehicle_address:
+            # not locked yet, or the vehicle has been silent: a HEARTBEAT from the expected
+            # system takes the lock; anything else from this sender is ignored
+            if not any(self._is_vehicle_heartbeat(m, lock) for m in out):
+                self.stats.foreign += 1
+                self.stats.datagrams_dropped += 1 if out else 0
+                return []
+            if self.vehicle_address is not None:
+                self.stats.peer_changes += 1
+            self.vehicle_address = self.peer = addr
+        if lock is not None and out:
+            self._vehicle_rx_s = now
+        if out and addr is not None and self.spec.mode == "udpin" and lock is None:
+            if not (self.lock_peer and self._peer_locked):
+                self.peer = addr
+                self._peer_locked = True
+        self.stats.messages_in += len(out)
+        return out
+
+    @staticmethod
+    def _is_vehicle_heartbeat(m, lock: VehicleLock) -> bool:
+        return (
+            m.get_type() == "HEARTBEAT"
+            and m.get_srcSystem() == lock.system
+            and (lock.component is None or m.get_srcComponent() == lock.component)
+        )
+
+    def _parse(self, data: bytes) -> list:
+        """The valid messages of one datagram, at most MAX_MESSAGES_PER_DATAGRAM."""
         self._reset_parser()
+        cut = len(data) > MAX_BYTES_PER_DATAGRAM
+        if cut:
+            data = data[:MAX_BYTES_PER_DATAGRAM]
         out = []
         before_reject = self.mav.signing.reject_count
         before_bad = self.mav.signing.badsig_count
         try:
-            msgs = self.mav.parse_buffer(data) or []
+            m = self.mav.parse_char(data)
+            n = 0
+            while m is not None:
+                n += 1
+                if isinstance(m, mavlink2.MAVLink_bad_data):
+                    self.stats.bad_data += 1
+                elif isinstance(m, mavlink2.MAVLink_unknown):
+                    # an id outside the dialect: its CRC cannot be checked, so it is dropped
+                    self.stats.unknown += 1
+                else:
+                    out.append(m)
+                if n >= MAX_MESSAGES_PER_DATAGRAM:
+                    cut = cut or self.mav.buf_len() > 0
+                    self._reset_parser()
+                    break
+                m = self.mav.parse_char(b"")
         except Exception:  # a parser bug must not kill the link
-            msgs = []
             self.stats.bad_data += 1
-        for m in msgs:
-            if isinstance(m, mavlink2.MAVLink_bad_data):
-                self.stats.bad_data += 1
-                continue
-            if isinstance(m, mavlink2.MAVLink_unknown):
-                # an id outside the dialect: its CRC cannot be checked, so it is dropped
-                self.stats.unknown += 1
-                continue
-            out.append(m)
-        if self.mav.buf_len() > 0:
+        if cut:
+            self.stats.over_budget += 1  # the rest of the datagram is dropped unparsed
+        elif self.mav.buf_len() > 0:
             self.stats.truncated += 1  # an incomplete packet: dropped with the datagram
         self._reset_parser()
         if self.signing is not None:
@@ -284,11 +409,8 @@ class MavUdp:
             self.stats.unsigned_rejected += (self.mav.signing.reject_count - before_reject) - (
                 self.mav.signing.badsig_count - before_bad
             )
-        if out and addr is not None and self.spec.mode == "udpin":
-            if not (self.lock_peer and self._peer_locked):
-                self.peer = addr
-                self._peer_locked = True
-        self.stats.messages_in += len(out)
+        if not out:
+            self.stats.datagrams_dropped += 1
         return out
 
     def recv_datagram(self) -> tuple[bytes, tuple[str, int]] | None:
@@ -308,13 +430,17 @@ class MavUdp:
         return None
 
     def poll(self) -> list:
-        """All messages from the datagrams pending now (non-blocking)."""
+        """The messages of the datagrams pending now (non-blocking), within the per-poll
+        budget (module doc): what is over it stays queued for the next poll."""
         out: list = []
-        for _ in range(10_000):
+        for _ in range(MAX_DATAGRAMS_PER_POLL):
+            if len(out) >= MAX_MESSAGES_PER_POLL:
+                break
             d = self.recv_datagram()
             if d is None:
-                break
+                return out
             out.extend(self.parse_datagram(*d))
+        self.stats.poll_budget_hits += 1
         return out
 
     def recv(self, timeout_s: float) -> list:
