@@ -68,8 +68,13 @@ from mavlink_bridge import px4
 from mavlink_bridge.link import (
     ConnectionStringError,
     MavUdp,
+    SigningConfig,
+    SigningKeyError,
     TimesyncEstimator,
+    VehicleLock,
     heartbeat_msg,
+    load_signing_key,
+    parse_host_port,
     timesync_reply,
 )
 from mavlink_bridge.messages import (
@@ -110,6 +115,11 @@ ARRIVE_SPEED_M_S = 0.3
 STOP_SETTLE_MAX_S = 15.0
 #: gain (1/s) of the stop profile's position feedback into the velocity reference
 STOP_POS_GAIN_1_S = 0.5
+#: drop counts (camera stream, MAVLink link) go to the events log at most this often (wall s)
+DROPS_LOG_S = 1.0
+#: signed packets failing (or unsigned ones) with none accepted for this long (wall s): an
+#: error naming the cause
+SIGNING_ERROR_S = 2.0
 MS_PER_S = 1000.0
 US_PER_S = 1e6
 NS_PER_S = 1e9
@@ -327,6 +337,11 @@ class StreamAdapter:
         """Frames the capture thread replaced by newer ones before we read them."""
         return getattr(self.src, "dropped", 0)
 
+    def drops(self) -> dict[str, int]:
+        """The frame stream's drop counters by reason ({} for a source without them)."""
+        stats = getattr(self.src, "stats", None)
+        return stats.drops() if stats is not None and hasattr(stats, "drops") else {}
+
     def poll(self) -> list[Frame]:
         """Every frame available now (never blocks)."""
         out = []
@@ -432,6 +447,11 @@ class Companion:
         self.dropped_measurements = 0
         self.decode_ms = math.nan
         self.start_ned_m: np.ndarray | None = None
+        # drop counts last written to the events log, and when (wall s)
+        self._drops_logged: tuple[dict, dict] | None = None
+        self._drops_log_wall = -math.inf
+        self._signing_bad_since: float | None = None
+        self.signing_error: str | None = None
 
     # ------------------------------------------------------------------ helpers
     def _event(self, kind: str, text: str = "") -> None:
@@ -521,6 +541,53 @@ class Companion:
             self.offboard_pending = False  # retry on a later frame
         if ack.command == px4.MAV_CMD_COMPONENT_ARM_DISARM and not ack.accepted:
             self._event("arm_denied", f"result {ack.result}; retried")
+
+    def log_drops(self, force: bool = False) -> None:
+        """Write the camera stream's and the MAVLink link's drop counts by reason to the
+        events log (``camera_dropped``, ``mavlink_dropped``: ``reason=count ...``) when
+        they changed, at most every DROPS_LOG_S (``force``: now, if changed)."""
+        now = time.monotonic()
+        if not force and now - self._drops_log_wall < DROPS_LOG_S:
+            return
+        self._drops_log_wall = now
+        cam = self.source.drops() if hasattr(self.source, "drops") else {}
+        mav = self.link.stats.drops()
+        if self._drops_logged == (cam, mav):
+            return
+        quiet = not any(cam.values()) and not any(mav.values())
+        if self._drops_logged is None and quiet and not force:
+            return
+        self._drops_logged = (cam, mav)
+        self._event("camera_dropped", _counts_text(cam))
+        self._event("mavlink_dropped", _counts_text(mav))
+
+    def check_signing(self) -> None:
+        """With signing on: packets from the vehicle that fail the signature check (or
+        come unsigned) while none has been accepted for SIGNING_ERROR_S -> one error line
+        (stderr and events) naming the cause."""
+        st = self.link.stats
+        if self.link.signing is None or self.signing_error is not None:
+            return
+        bad = st.bad_signature + st.unsigned_rejected
+        if bad == 0 or st.messages_in > 0:
+            self._signing_bad_since = None
+            return
+        now = time.monotonic()
+        if self._signing_bad_since is None:
+            self._signing_bad_since = now
+            return
+        if now - self._signing_bad_since < SIGNING_ERROR_S:
+            return
+        cause = (
+            f"{st.bad_signature} packets failed the signature check: the vehicle signs with "
+            "another key (--signing-key)"
+            if st.bad_signature
+            else f"{st.unsigned_rejected} packets came unsigned: the vehicle does not sign "
+            "(start it with the same --signing-key)"
+        )
+        self.signing_error = f"MAVLink signing: no packet from the vehicle accepted; {cause}"
+        print(f"visavoid run: error: {self.signing_error}", file=sys.stderr, flush=True)
+        self._event("signing_error", self.signing_error)
 
     def check_link(self) -> None:
         """Link-loss tracking (wall clock): lost -> stop commanding, forget own-ship."""
@@ -930,6 +997,8 @@ class Companion:
                 continue
             self.handle_messages(self.link.poll())
             self.check_link()
+            self.check_signing()
+            self.log_drops()
             if src_fd is None or src_fd in ready:
                 received = time.perf_counter()
                 frames = self.source.poll()
@@ -948,12 +1017,22 @@ class Companion:
             self._set_mode(px4.AUTO_LOITER)
             self._event("stop", "signal: requested Hold and stopped commanding")
         skipped = self.frames_skipped + getattr(self.source, "dropped", 0)
+        self.log_drops(force=True)
+        cam = self.source.drops() if hasattr(self.source, "drops") else {}
         self._event(
             "exit",
             f"code {self.exit_code if self.exit_code is not None else 0}; "
-            f"{self.frames_processed} frames processed, {skipped} skipped for newer ones",
+            f"{self.frames_processed} frames processed, {skipped} skipped for newer ones; "
+            f"camera frames dropped: {_counts_text(cam, nonzero=True)}; "
+            f"MAVLink datagrams dropped: {_counts_text(self.link.stats.drops(), nonzero=True)}",
         )
         return self.exit_code if self.exit_code is not None else EXIT_OK
+
+
+def _counts_text(counts: dict[str, int], nonzero: bool = False) -> str:
+    """{'corrupt': 2, ...} -> 'corrupt=2 ...' (``nonzero``: only those > 0, 'none' if all 0)."""
+    items = [(k, v) for k, v in counts.items() if v or not nonzero]
+    return " ".join(f"{k}={v}" for k, v in items) if items else "none"
 
 
 def log_step(log: CompanionLog, row: dict, own, step, meas) -> None:
@@ -1067,6 +1146,16 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--calibration", help="camera calibration file (default: the mission's)")
     ap.add_argument("--mission", required=True, help="mission TOML file")
     ap.add_argument("--log", help="directory for the companion log")
+    ap.add_argument(
+        "--signing-key",
+        help="MAVLink 2 signing key file (64 hex digits, as visavoid-sim serve --signing-key): "
+        "sign what we send, accept only signed packets from the vehicle",
+    )
+    ap.add_argument(
+        "--vehicle-address",
+        help="HOST:PORT of the vehicle: listen to it only (default: the first sender of a "
+        "HEARTBEAT from system 1)",
+    )
     ap.add_argument("--max-wall-s", type=float, default=None, help="give up after this long")
     ap.add_argument(
         "--check", action="store_true", help="only validate the mission and calibration, then exit"
@@ -1123,10 +1212,28 @@ def main(argv: list[str] | None = None) -> int:
         print(f"visavoid run: --camera: {e}", file=sys.stderr)
         return EXIT_USAGE
     try:
+        signing = SigningConfig(load_signing_key(args.signing_key)) if args.signing_key else None
+    except SigningKeyError as e:
+        print(f"visavoid run: --signing-key: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        address = parse_host_port(args.vehicle_address) if args.vehicle_address else None
+        lock = VehicleLock(
+            system=1,
+            component=px4.MAV_COMP_ID_AUTOPILOT1,
+            address=address,
+            silence_s=LINK_TIMEOUT_S,
+        )
+    except ValueError as e:
+        print(f"visavoid run: --vehicle-address: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    try:
         link = MavUdp(
             args.mavlink,
             source_system=1,
             source_component=px4.MAV_COMP_ID_ONBOARD_COMPUTER,
+            signing=signing,
+            vehicle_lock=lock,
         )
     except (ConnectionStringError, OSError) as e:
         print(f"visavoid run: --mavlink: {e}", file=sys.stderr)
@@ -1174,7 +1281,9 @@ def main(argv: list[str] | None = None) -> int:
         f"visavoid run: exit {code}; {comp.frames_processed} frames, "
         f"latency median {np.median(lat):.2f} ms p99 {np.percentile(lat, 99):.2f} ms; "
         f"detector: {detector.frames_half} JPEG frames measured at half resolution, "
-        f"{detector.frames_full} at full, {detector.frames_plain} plain images",
+        f"{detector.frames_full} at full, {detector.frames_plain} plain images; "
+        f"camera frames dropped: {_counts_text(source.drops(), nonzero=True)}; "
+        f"MAVLink datagrams dropped: {_counts_text(link.stats.drops(), nonzero=True)}",
         flush=True,
     )
     return code
