@@ -115,6 +115,10 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         help="(test) SIGKILL the companion after this much simulated time",
     )
+    ap.add_argument(
+        "--signing-key",
+        help="MAVLink 2 signing key file for both sides (serve and run --signing-key)",
+    )
     ap.add_argument("--timeout-s", type=float, default=900.0, help="wall-clock limit")
     return ap
 
@@ -159,6 +163,8 @@ def main(argv: list[str] | None = None) -> int:
         "--mission", str(mission),
         "--log", str(comp_dir),
     ]  # fmt: skip
+    key = ["--signing-key", str(Path(args.signing_key).resolve())] if args.signing_key else []
+    comp_cmd += key
     sim_cmd = [
         py, "-m", "sim.fly_serve", str(scenario.source),
         "--realtime" if args.realtime else "--lockstep",
@@ -168,6 +174,7 @@ def main(argv: list[str] | None = None) -> int:
         "--vehicle-model", scenario.vehicle_model,
         "--seed", str(seed), "--record", str(out),
     ]  # fmt: skip
+    sim_cmd += key
     comp_out = open(out / "companion.out", "w")
     sim_out = open(out / "serve.out", "w")
     t_wall0 = time.monotonic()
@@ -235,6 +242,7 @@ def main(argv: list[str] | None = None) -> int:
         lockstep_stalls=stalls,
         lockstep_wait_s=waited,
         companion_exit_code=comp_rc,
+        vehicle_link_stats=stats.get("links", {}),
         serve_exit_code=sim_rc,
         companion_killed=killed,
         final_mode=str(truth["mode"][-1]) if "mode" in truth else None,

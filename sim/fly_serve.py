@@ -14,7 +14,8 @@ and lockstep as ``visavoid-sim serve``) and records, into DIR:
 - ``flight.tlog``: every MAVLink packet of the offboard link in both directions,
   each prefixed by its wall-clock time in µs (big-endian uint64), the format
   MAVProxy and pymavlink's ``mavlogdump.py`` read;
-- ``serve_stats.json``: the run's counters (sim and wall time, frames, stalls).
+- ``serve_stats.json``: the run's counters (sim and wall time, frames, stalls), and each
+  MAVLink link's (``links``: messages in/out, drops by reason).
 
 Rows are written as they happen and flushed whenever the simulator waits (for
 the companion in lockstep, for the wall clock in real time; at least once a
@@ -201,7 +202,10 @@ def main(argv: list[str] | None = None) -> int:
         truth_t.close()
         cam_t.close()
         tlog.close()
-    (out / "serve_stats.json").write_text(json.dumps(dataclasses.asdict(stats), indent=1))
+    record = dataclasses.asdict(stats)
+    # each link's counters (messages in/out, every drop by reason)
+    record["links"] = {n: dataclasses.asdict(lk.stats) for n, lk in server.links.items()}
+    (out / "serve_stats.json").write_text(json.dumps(record, indent=1))
     print(server.summary(), flush=True)
     return 0
 

@@ -30,6 +30,11 @@ paper's feet beside them under ``*_ft``):
 - ``realtime_factor``: simulated seconds flown over the wall-clock seconds that
   simulating them took (from the simulator's start to its last physics step).
 - ``companion_latency_ms``: median and p99 of frame received -> setpoint sent.
+- ``camera_frames_dropped``: the companion's camera-stream drops by reason (corrupt,
+  truncated, bad_version, duplicate, out_of_order, outliers, late_frames, decode_errors,
+  size_mismatch), and ``mavlink_datagrams_dropped`` its MAVLink link's, from the last
+  ``camera_dropped`` / ``mavlink_dropped`` rows of its ``events.csv`` (``reason=count``
+  pairs; empty if it dropped nothing).
 """
 
 from __future__ import annotations
@@ -58,6 +63,9 @@ METRIC_UNITS = {
     "measurements": "count of pixel measurements the companion used",
     "realtime_factor": "simulated s / wall_time_s",
     "companion_latency_ms": "ms, {median, p99}: frame received -> setpoint sent",
+    "camera_frames_dropped": "count per reason: camera datagrams/frames the companion dropped",
+    "mavlink_datagrams_dropped": "count per reason: MAVLink datagrams the companion dropped",
+    "vehicle_link_stats": "counts per link of the simulator: messages in/out, drops by reason",
     "closest_approach_time_s": "s, vehicle clock, per obstacle",
     "waypoint_time_s": "s, vehicle clock, per avoiding waypoint: when it was crossed",
     "sim_duration_s": "s, simulated time flown",
@@ -86,6 +94,28 @@ def read_csv(path: Path) -> dict[str, np.ndarray]:
             out[c] = np.array([float(x) for x in col], dtype=float)
         except ValueError:
             out[c] = np.array(col, dtype=str)
+    return out
+
+
+def companion_drops(events_csv: Path) -> dict[str, dict[str, int]]:
+    """The last ``camera_dropped`` and ``mavlink_dropped`` events of a companion log ->
+    {"camera": {reason: count}, "mavlink": {...}} (empty dicts if there are none)."""
+    out: dict[str, dict[str, int]] = {"camera": {}, "mavlink": {}}
+    try:
+        with open(events_csv, newline="") as f:
+            rows = list(csv.DictReader(f))
+    except OSError:
+        return out
+    for row in rows:
+        kind = {"camera_dropped": "camera", "mavlink_dropped": "mavlink"}.get(row.get("kind"))
+        if kind is None:
+            continue
+        counts = {}
+        for item in (row.get("text") or "").split():
+            k, sep, v = item.partition("=")
+            if sep and v.isdigit():
+                counts[k] = int(v)
+        out[kind] = counts
     return out
 
 
@@ -253,6 +283,9 @@ def compute_metrics(
             "p99": float(np.percentile(lat, 99)) if len(lat) else math.nan,
         },
     }
+    drops = companion_drops(comp_dir / "events.csv")
+    m["camera_frames_dropped"] = drops["camera"]
+    m["mavlink_datagrams_dropped"] = drops["mavlink"]
     m["criteria"] = judge(scenario, m)
     m["passed"] = bool(m["criteria"]) and all(c["ok"] for c in m["criteria"].values())
     add_feet(m)

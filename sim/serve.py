@@ -540,7 +540,10 @@ class Server:
         link_txt = "; ".join(
             f"{n}: in {lk.stats.messages_in} msgs/{lk.stats.datagrams_in} datagrams, "
             f"bad {lk.stats.bad_data}, unsigned rejected {lk.stats.unsigned_rejected}, "
-            f"bad signature {lk.stats.bad_signature}, out {lk.stats.messages_out}"
+            f"bad signature {lk.stats.bad_signature}, out {lk.stats.messages_out}, "
+            f"datagrams dropped {lk.stats.datagrams_dropped} (over budget "
+            f"{lk.stats.over_budget}, truncated {lk.stats.truncated}, unknown "
+            f"{lk.stats.unknown}), polls over budget {lk.stats.poll_budget_hits}"
             for n, lk in self.links.items()
         )
         return (
