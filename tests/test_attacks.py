@@ -30,6 +30,8 @@ from mavlink_bridge.link import heartbeat_msg
 ROOT = Path(__file__).resolve().parents[1]
 STARTUP_S = 60.0
 FLIGHT_TIMEOUT_S = 300.0
+#: wall-clock limit handed to `fly` (a broken defence stalls the lockstep flight), s
+FLIGHT_WALL_LIMIT_S = 90.0
 #: the paper camera's image size (sim/data calibration), px
 CAM_W, CAM_H = 640, 480
 #: the flood of the probe: 65 kB datagrams of HEARTBEATs, 40 a second for 6 s
@@ -59,7 +61,7 @@ class Flight:
         self.out = out
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "sim.cli", "fly", "paper", "--no-report", "--out", str(out),
-             *args],
+             "--timeout-s", str(FLIGHT_WALL_LIMIT_S), *args],
             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
         )  # fmt: skip
         deadline = time.monotonic() + STARTUP_S
@@ -275,7 +277,8 @@ def test_spoofed_heartbeats_get_no_setpoint_and_the_flight_passes(tmp_path):
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as spoof:
         spoof.bind(("127.0.0.1", 0))
         next_t = time.monotonic()
-        while f.running():
+        t_end = next_t + FLIGHT_WALL_LIMIT_S
+        while f.running() and time.monotonic() < t_end:
             if time.monotonic() >= next_t:
                 spoof.sendto(hb, ("127.0.0.1", f.comp_port))
                 sent += 1
