@@ -48,12 +48,12 @@ DEFAULT_MAX_DATAGRAM = 65000
 #: Frames a sequence number may lie ahead of (or behind) the newest delivered one: further
 #: is an outlier (3 s of frames at 30 Hz; a real gap that long resyncs, see RESYNC_FRAMES).
 MAX_SEQ_JUMP = 90
-#: Longest plausible capture-time step per sequence step, us (a camera slower than 2 Hz is
+#: Longest plausible capture-time step per sequence step, us (a camera slower than 0.5 Hz is
 #: not one to avoid obstacles with).
-MAX_FRAME_PERIOD_US = 500_000
+MAX_FRAME_PERIOD_US = 2_000_000
 #: Longest plausible capture-time step between two delivered frames, us, whatever their
 #: sequence numbers.
-MAX_TIME_JUMP_US = 3_000_000
+MAX_TIME_JUMP_US = 10_000_000
 #: Consecutive frames, each plausible after the one before, that are accepted as the stream's
 #: new place (a sender restart, a long gap) when they are all outliers to the current window.
 RESYNC_FRAMES = 3
