@@ -57,6 +57,11 @@ class StreamAdapter:
         """Frames the capture thread replaced by newer ones before we read them."""
         return getattr(self.src, "dropped", 0)
 
+    def drops(self) -> dict[str, int]:
+        """The frame stream's drop counters by reason ({} for a source without them)."""
+        stats = getattr(self.src, "stats", None)
+        return stats.drops() if stats is not None and hasattr(stats, "drops") else {}
+
     def poll(self) -> list[Frame]:
         """Every frame available now (never blocks)."""
         out = []
