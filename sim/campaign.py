@@ -11,13 +11,19 @@ noise, so the seeds are a Monte Carlo over what the camera sees. A line per
 flight shows progress. Afterwards DIR holds:
 
 - ``campaign.json``: per flight the scenario, seed, verdict, the criteria that
-  failed, its run directory and its key figures (units in the key names); the
-  totals; the command line;
+  failed, the causes of a failure (``sim/campaign_stats.py`` CAUSES, decided from
+  its logs), its run directory and its key figures (units in the key names); the
+  totals; under ``statistics`` the pass rate with its 95 % Wilson interval, the
+  distribution of the smallest separation and of the waypoint miss, and the
+  failed flights grouped by cause; the command line;
 - ``summary.csv``: the same figures, one row per flight;
-- ``campaign.png``: each flight's smallest separation from any obstacle against
-  the scenario's required ``d``, and its largest estimation error at closest
-  approach, by scenario;
-- ``campaign.html``: the table and the figure, to open in a browser.
+- ``campaign.png``: every flight's smallest separation, flights sorted by it (no
+  per-flight labels, so it reads at 1,000 flights), histograms of the separation
+  against the required ``d`` and of the waypoint miss against its limit, and
+  the failures per cause;
+- ``campaign.html``: the statistics, the figure, the failures by cause (each
+  failed flight links to its own ``report.html``: a campaign without
+  ``--report`` still draws the report of every flight that failed) and the table.
 
 Exit 0 iff every flight passed (1 otherwise; 2 for bad arguments).
 """
@@ -40,7 +46,9 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
+import numpy as np
 
+from sim.campaign_stats import CAUSES, campaign_statistics, classify_failure
 from sim.scenario import SCENARIO_DIR, ScenarioError, load_scenario
 
 M_PER_FT = 0.3048
@@ -60,7 +68,8 @@ SUMMARY_KEYS = (
 class FlightResult:
     """One flight of the campaign. passed: the flight's own verdict (False if it did not
     run); failed: names of the criteria that failed (or why it did not run);
-    metrics: its metrics.json ({} if none); run_dir: where its logs are; wall_s: s."""
+    metrics: its metrics.json ({} if none); run_dir: where its logs are; wall_s: s;
+    source: the scenario as given (name or path; "" if unknown), for the classifier."""
 
     scenario: str
     seed: int
@@ -69,6 +78,7 @@ class FlightResult:
     metrics: dict
     run_dir: Path
     wall_s: float
+    source: str = ""
 
     def row(self) -> dict:
         """The summary row: scenario, seed, verdict and the SUMMARY_KEYS figures (lists
@@ -83,6 +93,25 @@ class FlightResult:
         out["failed"] = ";".join(self.failed)
         return out
 
+    def limit(self, criterion: str) -> float:
+        """The limit of one of the flight's criteria (m for lengths; nan if none)."""
+        v = self.metrics.get("criteria", {}).get(criterion, {}).get("limit")
+        return float(v) if isinstance(v, int | float) and not isinstance(v, bool) else math.nan
+
+    def causes(self) -> tuple[str, ...]:
+        """Why the flight failed (sim.campaign_stats CAUSES; () if it passed)."""
+        if self.passed:
+            return ()
+        if not self.metrics:
+            return ("not_flown",)
+        if not self.source:
+            return ("other",)
+        try:
+            return classify_failure(self.run_dir, self.source) or ("other",)
+        except (OSError, ValueError, KeyError) as e:  # a log too broken to read
+            print(f"visavoid-sim campaign: {self.run_dir}: not classified: {e}", file=sys.stderr)
+            return ("other",)
+
 
 def fly_one(
     scenario: str, seed: int, run_dir: Path, extra: list[str], name: str | None = None
@@ -90,6 +119,7 @@ def fly_one(
     """Fly one scenario (built-in name or path) with one seed through ``visavoid-sim fly``
     (a subprocess, so flights share nothing) -> its result, read back from its
     metrics.json; ``name``: the scenario's name for the result (default: ``scenario``)."""
+    source = scenario
     cmd = [sys.executable, "-m", "sim.cli", "fly", scenario, "--out", str(run_dir)]
     cmd += ["--seed", str(seed), *extra]
     t0 = time.monotonic()
@@ -102,72 +132,175 @@ def fly_one(
         m = json.loads((run_dir / "metrics.json").read_text())
     except (OSError, ValueError):
         why = (r.stderr.strip().splitlines() or [f"exit {r.returncode}"])[-1]
-        return FlightResult(scenario, seed, False, (f"no metrics: {why}",), {}, run_dir, wall)
+        return FlightResult(
+            scenario, seed, False, (f"no metrics: {why}",), {}, run_dir, wall, source
+        )
     failed = tuple(k for k, c in m.get("criteria", {}).items() if not c.get("ok"))
     passed = bool(m.get("passed")) and r.returncode == 0
     if not passed and not failed:
         failed = (f"fly exit {r.returncode}",)
-    return FlightResult(scenario, seed, passed, failed, m, run_dir, wall)
+    return FlightResult(scenario, seed, passed, failed, m, run_dir, wall, source)
 
 
 def summarize(results: list[FlightResult], out: Path, argv: list[str]) -> dict:
     """Write campaign.json, summary.csv, campaign.png and campaign.html into ``out``;
     returns the campaign.json content."""
     rows = [r.row() for r in results]
+    entries = [
+        {
+            **row,
+            "failed": list(r.failed),
+            "causes": list(r.causes()),
+            "separation_limit_m": r.limit("min_separation_m"),
+            "waypoint_limit_m": r.limit("waypoint_miss_m"),
+            "run_dir": str(r.run_dir),
+            "wall_s": r.wall_s,
+        }
+        for row, r in zip(rows, results, strict=True)
+    ]
+    for row, e in zip(rows, entries, strict=True):
+        row["causes"] = ";".join(e["causes"])
     doc = {
         "passed": all(r.passed for r in results) and bool(results),
         "flights": len(results),
         "flights_passed": sum(r.passed for r in results),
         "command": ["visavoid-sim", "campaign", *argv],
         "units": "lengths in m (the _m keys), real-time factor in simulated s per wall s",
-        "results": [
-            {**row, "failed": list(r.failed), "run_dir": str(r.run_dir), "wall_s": r.wall_s}
-            for row, r in zip(rows, results, strict=True)
-        ],
+        "statistics": campaign_statistics(entries),
+        "results": entries,
     }
-    (out / "campaign.json").write_text(json.dumps(doc, indent=1))
+    (out / "campaign.json").write_text(json.dumps(_strict(doc), indent=1))
     with open(out / "summary.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0]) if rows else ["scenario"])
         w.writeheader()
         w.writerows(rows)
-    _plot(results, out / "campaign.png")
+    plot_campaign(doc, out / "campaign.png")
     _page(doc, rows, out / "campaign.html")
     return doc
 
 
-def _plot(results: list[FlightResult], path: Path) -> None:
-    names = sorted({r.scenario for r in results})
-    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4.2))
-    for i, name in enumerate(names):
-        rs = [r for r in results if r.scenario == name]
-        sep = [r.row()["min_separation_m"] / M_PER_FT for r in rs]
-        est = [r.row()["estimation_error_at_closest_m"] / M_PER_FT for r in rs]
-        colours = ["tab:green" if r.passed else "tab:red" for r in rs]
-        x = [i + 0.08 * (k - (len(rs) - 1) / 2) for k in range(len(rs))]
-        ax1.scatter(x, sep, c=colours, zorder=3)
-        ax2.scatter(x, est, c=colours, zorder=3)
-        limit = rs[0].metrics.get("criteria", {}).get("min_separation_m", {}).get("limit")
-        if isinstance(limit, int | float):
-            ax1.hlines(limit / M_PER_FT, i - 0.4, i + 0.4, colors="k", linestyles="--")
-    for ax, title in (
-        (ax1, "smallest separation from any obstacle (ft); dashed: required d"),
-        (ax2, "largest estimation error at closest approach (ft)"),
-    ):
-        ax.set_xticks(range(len(names)), names, rotation=20, ha="right")
-        ax.set_title(title, fontsize=9)
+def _strict(x):
+    """NaN/inf -> None, so campaign.json is strict JSON."""
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
+    if isinstance(x, dict):
+        return {k: _strict(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_strict(v) for v in x]
+    return x
+
+
+#: histogram bins per panel (enough for 1,000 flights, few enough for 10)
+HIST_BINS = 40
+#: marker size of the sorted per-flight plot: large for a few flights, small for many
+POINT_SIZE_PT2 = (30.0, 4.0)
+
+
+def _ft(rows: list[dict], key: str) -> np.ndarray:
+    return np.array(
+        [r[key] / M_PER_FT if isinstance(r.get(key), int | float) else np.nan for r in rows]
+    )
+
+
+def plot_campaign(doc: dict, path: Path) -> None:
+    """The campaign figure from campaign.json content ``doc`` (results need passed,
+    min_separation_m, waypoint_miss_m, separation_limit_m, waypoint_limit_m, causes):
+    every flight's smallest separation (ft) with flights sorted by it, histograms of the
+    separation against the required d and of the waypoint miss against its limit, and
+    the failed flights per cause. No per-flight labels: it reads alike at 10 and 1,000."""
+    rows = doc["results"]
+    st = doc.get("statistics") or {}
+    passed = np.array([bool(r.get("passed")) for r in rows], bool)
+    sep, miss = _ft(rows, "min_separation_m"), _ft(rows, "waypoint_miss_m")
+    d_ft = np.unique(_ft(rows, "separation_limit_m")[np.isfinite(_ft(rows, "separation_limit_m"))])
+    w_ft = np.unique(_ft(rows, "waypoint_limit_m")[np.isfinite(_ft(rows, "waypoint_limit_m"))])
+    fig, axs = plt.subplots(2, 2, figsize=(12, 8))
+    (ax_sorted, ax_sep), (ax_miss, ax_cause) = axs
+    # 1. per flight, sorted by separation: x is the flight's rank, not its name
+    order = np.argsort(np.where(np.isfinite(sep), sep, np.inf), kind="stable")
+    rank = np.arange(1, len(rows) + 1)
+    size = POINT_SIZE_PT2[0] if len(rows) <= 100 else POINT_SIZE_PT2[1]
+    for ok, colour, label in ((True, "tab:green", "passed"), (False, "tab:red", "failed")):
+        sel = passed[order] == ok
+        ax_sorted.scatter(rank[sel], sep[order][sel], s=size, c=colour, label=label, zorder=3)
+    for d in d_ft:
+        ax_sorted.axhline(d, color="k", ls="--", lw=1, label=f"required d = {d:g} ft")
+    ax_sorted.set_xlabel("flights, sorted by their smallest separation")
+    ax_sorted.set_ylabel("smallest separation from any obstacle (ft)")
+    ax_sorted.legend(fontsize=8, loc="lower right")
+    # 2. histogram of the smallest separation against d
+    fin = np.isfinite(sep)
+    if fin.any():
+        bins = np.histogram_bin_edges(sep[fin], bins=HIST_BINS)
+        ax_sep.hist(
+            [sep[fin & passed], sep[fin & ~passed]],
+            bins=bins, stacked=True, color=["tab:green", "tab:red"], label=["passed", "failed"],
+        )  # fmt: skip
+    for d in d_ft:
+        ax_sep.axvline(d, color="k", ls="--", lw=1, label=f"d = {d:g} ft")
+    below = st.get("flights_below_d", int(np.sum(fin & (sep < (d_ft.min() if len(d_ft) else -1)))))
+    ax_sep.set_title(f"smallest separation: {below} of {len(rows)} flights below d", fontsize=9)
+    ax_sep.set_xlabel("smallest separation from any obstacle (ft)")
+    ax_sep.set_ylabel("flights")
+    ax_sep.legend(fontsize=8)
+    # 3. histogram of the waypoint miss against its limit
+    fin = np.isfinite(miss)
+    if fin.any():
+        bins = np.histogram_bin_edges(miss[fin], bins=HIST_BINS)
+        ax_miss.hist(
+            [miss[fin & passed], miss[fin & ~passed]],
+            bins=bins, stacked=True, color=["tab:green", "tab:red"], label=["passed", "failed"],
+        )  # fmt: skip
+    for w in w_ft:
+        ax_miss.axvline(w, color="k", ls="--", lw=1, label=f"limit = {w:g} ft")
+    over = st.get("flights_over_waypoint_limit", 0)
+    ax_miss.set_title(f"waypoint miss: {over} of {len(rows)} flights over the limit", fontsize=9)
+    ax_miss.set_xlabel("waypoint miss (ft)")
+    ax_miss.set_ylabel("flights")
+    ax_miss.legend(fontsize=8)
+    # 4. failures per cause (a flight may have several)
+    by = st.get("failures_by_cause", {})
+    names = [c for c in by if by[c]["count"]]
+    counts = [by[c]["count"] for c in names]
+    ax_cause.barh(range(len(names)), counts, color="tab:red")
+    ax_cause.set_yticks(range(len(names)), [c.replace("_", " ") for c in names], fontsize=8)
+    ax_cause.invert_yaxis()
+    for i, n in enumerate(counts):
+        ax_cause.text(n, i, f" {n}", va="center", fontsize=8)
+    ax_cause.set_xlabel("failed flights with this cause (a flight may have several)")
+    ax_cause.set_title(f"{int(np.sum(~passed))} failed flights by cause", fontsize=9)
+    if not names:
+        ax_cause.text(0.5, 0.5, "no failures", ha="center", transform=ax_cause.transAxes)
+    for ax in axs.flat:
         ax.grid(alpha=0.3)
+    lo, hi = st.get("pass_rate_interval", [math.nan, math.nan])
+    lo, hi = (math.nan if v is None else v for v in (lo, hi))
     fig.suptitle(
-        f"campaign: {sum(r.passed for r in results)}/{len(results)} flights passed "
-        "(green passed, red failed)",
-        fontsize=10,
+        f"campaign: {int(passed.sum())}/{len(rows)} flights passed "
+        f"({100 * passed.mean() if len(rows) else math.nan:.1f} %, "
+        f"95 % Wilson interval {100 * lo:.1f}-{100 * hi:.1f} %)",
+        fontsize=11,
     )
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)
 
 
+def _href(run_dir: str, base: Path) -> tuple[str, str]:
+    """(link, label) of a flight's page: its report.html if drawn, else its metrics.json;
+    relative to the campaign directory where it can be."""
+    run = Path(run_dir)
+    page = "report.html" if (run / "report.html").is_file() else "metrics.json"
+    try:
+        href = (run / page).relative_to(base)
+    except ValueError:
+        href = (run / page).resolve()
+    return html.escape(str(href)), page
+
+
 def _page(doc: dict, rows: list[dict], path: Path) -> None:
     cols = list(rows[0]) if rows else []
+    st = doc.get("statistics") or {}
 
     def cell(v) -> str:
         if isinstance(v, float):
@@ -175,26 +308,57 @@ def _page(doc: dict, rows: list[dict], path: Path) -> None:
         return html.escape(str(v))
 
     def link(res: dict) -> str:  # the flight's report if drawn, else its metrics
-        run = Path(res["run_dir"])
-        page = "report.html" if (run / "report.html").is_file() else "metrics.json"
-        try:
-            href = (run / page).relative_to(path.parent)
-        except ValueError:
-            href = (run / page).resolve()
-        return f"<td><a href='{html.escape(str(href))}'>{page}</a></td>"
+        href, page = _href(res["run_dir"], path.parent)
+        return f"<td><a href='{href}'>{page}</a></td>"
 
     body = "".join(
         "<tr>" + "".join(f"<td>{cell(row[c])}</td>" for c in cols) + link(res) + "</tr>"
         for row, res in zip(rows, doc["results"], strict=True)
     )
+    lo, hi = (math.nan if v is None else v for v in st.get("pass_rate_interval", [None, None]))
+    sep = st.get("min_separation_m") or {}
+    miss = st.get("waypoint_miss_m") or {}
+    stats = (
+        f"<p><b>Pass rate {doc['flights_passed']}/{doc['flights']}"
+        f" = {100 * (st.get('pass_rate') or 0):.1f} %</b>, 95 % Wilson score interval "
+        f"<b>{100 * lo:.1f} % – {100 * hi:.1f} %</b>. "
+        f"Smallest separation: worst {sep.get('min', math.nan) / M_PER_FT:.1f} ft, "
+        f"median {sep.get('median', math.nan) / M_PER_FT:.1f} ft; "
+        f"{st.get('flights_below_d', 0)} flights below d. Waypoint miss: median "
+        f"{miss.get('median', math.nan) / M_PER_FT:.1f} ft, worst "
+        f"{miss.get('max', math.nan) / M_PER_FT:.1f} ft; "
+        f"{st.get('flights_over_waypoint_limit', 0)} flights over the limit.</p>"
+    )
+    by_flight = {f"{r['scenario']} seed {r['seed']}": r for r in doc["results"]}
+    causes = []
+    for c, g in st.get("failures_by_cause", {}).items():
+        links = ", ".join(
+            f"<a href='{_href(by_flight[f]['run_dir'], path.parent)[0]}'>{html.escape(f)}</a>"
+            if f in by_flight
+            else html.escape(f)
+            for f in g["flights"]
+        )
+        causes.append(
+            f"<tr><th id='cause-{html.escape(c)}'>{html.escape(c)}</th><td>{g['count']}</td>"
+            f"<td>{html.escape(g['definition'] or CAUSES.get(c, ''))}</td><td>{links}</td></tr>"
+        )
+    failures = (
+        "<h2>Failures by cause</h2><p>Decided from each failed flight's logs by "
+        "<code>sim/campaign_stats.py</code>; a flight may have several causes. Each flight "
+        "links to its own report.</p><table><tr><th>cause</th><th>flights</th>"
+        "<th>definition</th><th>failed flights</th></tr>" + "".join(causes) + "</table>"
+        if causes
+        else "<h2>Failures by cause</h2><p>No flight failed.</p>"
+    )
     verdict = "PASSED" if doc["passed"] else "FAILED"
     path.write_text(
         "<!doctype html><meta charset='utf-8'><title>visavoid campaign</title>"
-        "<style>body{font-family:sans-serif}td,th{padding:2px 8px;border-bottom:1px solid #ddd}"
-        "</style>"
+        "<style>body{font-family:sans-serif}td,th{padding:2px 8px;border-bottom:1px solid #ddd;"
+        "vertical-align:top;text-align:left}</style>"
         f"<h1>Campaign {verdict}: {doc['flights_passed']}/{doc['flights']} flights</h1>"
-        f"<p><code>{html.escape(' '.join(doc['command']))}</code></p>"
-        "<img src='campaign.png' alt='separation and estimation error per flight'>"
+        f"<p><code>{html.escape(' '.join(doc['command']))}</code></p>{stats}"
+        "<img src='campaign.png' alt='separation, waypoint miss and failure causes'>"
+        f"{failures}<h2>Flights</h2>"
         "<table><tr>" + "".join(f"<th>{html.escape(c)}</th>" for c in cols) + "<th>run</th></tr>"
         f"{body}</table>"
     )
@@ -245,7 +409,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    extra = [] if args.report else ["--no-report"]
+    extra = [] if args.report else ["--report-if-failed"]
     if args.vehicle_model:
         extra += ["--vehicle-model", args.vehicle_model]
     plan = [(g, s, out / n / f"seed_{s}", n) for g, n in names.items() for s in seeds]

@@ -111,6 +111,11 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--mission", help="companion mission file (default: the scenario's)")
     ap.add_argument("--no-report", action="store_true", help="metrics only, no figures")
     ap.add_argument(
+        "--report-if-failed",
+        action="store_true",
+        help="draw the report only if the flight failed (campaigns: a failed flight's page)",
+    )
+    ap.add_argument(
         "--kill-companion-at-s",
         type=float,
         help="(test) SIGKILL the companion after this much simulated time",
@@ -243,7 +248,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     m["ztest_threshold"] = _mission_ztest(mission)
     (out / "metrics.json").write_text(json.dumps(_clean(m), indent=1))
-    if not args.no_report:
+    if not args.no_report and (not args.report_if_failed or not m["passed"]):
         from sim.report import write_report
 
         page = write_report(out, scenario, truth, cam_truth, m, mission)

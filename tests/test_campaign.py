@@ -54,6 +54,19 @@ def test_campaign_flies_each_seed_and_fails_on_one_failed_flight(tmp_path):
     page = (out / "campaign.html").read_text()
     assert "Campaign FAILED: 2/4 flights" in page and "campaign.png" in page
     assert "href='dead_ahead/seed_2/metrics.json'" in page  # each row links its flight
+    # a failed flight's own report is drawn (fly --report-if-failed), and linked
+    assert (out / "impossible" / "seed_1" / "report.html").is_file()
+    assert not (out / "dead_ahead" / "seed_1" / "report.html").exists()
+    assert "href='impossible/seed_1/report.html'" in page and "Wilson" in page
+    st = doc["statistics"]
+    assert (
+        st["flights_passed"] == 2
+        and st["pass_rate_interval"][0] < 0.5 < st["pass_rate_interval"][1]
+    )
+    assert st["flights_below_d"] == 2  # d = 10,000 ft in the impossible scenario
+    for seed in (1, 2):
+        assert by[("impossible", seed)]["causes"] and by[("dead_ahead", seed)]["causes"] == []
+    assert sum(g["count"] for g in st["failures_by_cause"].values()) >= 2
 
 
 def test_campaign_refuses_a_bad_scenario_before_flying(tmp_path):
