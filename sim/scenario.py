@@ -12,6 +12,7 @@ Names: ``paper`` (or any stem in ``sim/scenarios``) or a path to a ``.toml``.
 
 from __future__ import annotations
 
+import difflib
 import math
 import tomllib
 from dataclasses import dataclass, field
@@ -138,18 +139,31 @@ class _Table:
             raise ScenarioError(f"{source}: [{where}] must be a table")
         self.data, self.where, self.source = data, where, source
         self.used: set[str] = set()
+        #: every key asked for, present or not (the valid names, for suggestions)
+        self.asked: set[str] = set()
 
     def err(self, key: str, msg: str) -> ScenarioError:
         path = f"{self.where}.{key}" if self.where else key
         return ScenarioError(f"{self.source}: key '{path}': {msg}")
 
     def has(self, key: str) -> bool:
+        self.asked.add(key)
         return key in self.data
 
+    def _misspelt(self, wanted: list[str]) -> ScenarioError | None:
+        """A missing key that an unknown key in the table is a misspelling of: the error
+        naming the unknown key and the one meant, or None."""
+        unknown = [k for k in self.data if k not in self.used and k not in self.asked]
+        ratio = difflib.SequenceMatcher
+        pairs = [(ratio(None, w, k).ratio(), k, w) for w in wanted for k in unknown]
+        score, key, meant = max(pairs, default=(0.0, "", ""))
+        return self.err(key, f"unknown key (did you mean '{meant}'?)") if score >= 0.6 else None
+
     def raw(self, key: str, default: Any = ...) -> Any:
+        self.asked.add(key)
         if key not in self.data:
             if default is ...:
-                raise self.err(key, "missing")
+                raise self._misspelt([key]) or self.err(key, "missing")
             return default
         self.used.add(key)
         return self.data[key]
@@ -195,12 +209,13 @@ class _Table:
         return np.array(v, dtype=float)
 
     def _unit(self, base: str, units: dict[str, float], default: Any, kind: str):
+        self.asked.update(f"{base}_{s}" for s in units)
         present = [s for s in units if f"{base}_{s}" in self.data]
         if len(present) > 1:
             raise self.err(base, f"give one of {[f'{base}_{s}' for s in units]}, not both")
         if not present:
             if default is ...:
-                raise self.err(
+                raise self._misspelt([f"{base}_{s}" for s in units]) or self.err(
                     f"{base}_{next(iter(units))}",
                     f"missing (or {' / '.join(f'{base}_{s}' for s in units)})",
                 )
@@ -235,9 +250,11 @@ class _Table:
     def finish(self) -> None:
         extra = sorted(set(self.data) - self.used)
         if extra:
+            close = difflib.get_close_matches(extra[0], sorted(self.asked), n=1)
             raise self.err(
                 extra[0],
                 "unknown key"
+                + (f" (did you mean '{close[0]}'?)" if close else "")
                 + (f" (also unknown: {', '.join(extra[1:])})" if len(extra) > 1 else ""),
             )
 

@@ -276,3 +276,21 @@ def test_mount_R_BC_rotates_the_view():
     np.testing.assert_allclose(cam.h(below, R_CL), [cam.cx, cam.cy], atol=1e-12)
     with pytest.raises(InputError, match="R_BC"):
         CameraModel.from_hfov(640, 480, 60.0, R_BC=np.diag([1.0, 1.0, -1.0]))
+
+
+@pytest.mark.parametrize(
+    ("text", "suffix", "expect"),
+    [
+        ("%YAML:1.0\n---\nimage_width: 640\nimage_height 480\n", ".yaml",
+         r"line 4 at key 'image_height': Missing ':'"),
+        ('{"image_width": 640, "camera_matrix": [1, 2,\n', ".json", r"line 1 at key 'image_width'"),
+    ],
+)  # fmt: skip
+def test_a_calibration_parse_error_names_the_line_and_key(tmp_path, text, suffix, expect):
+    """Not OpenCV's "returned a result with an exception set": the line, the key there and
+    what the parser says."""
+    path = tmp_path / f"cal{suffix}"
+    path.write_text(text)
+    with pytest.raises(CalibrationError, match=expect) as err:
+        CameraModel.from_file(path)
+    assert "exception set" not in str(err.value)

@@ -117,9 +117,7 @@ def test_avoid_legs_any_heading_but_not_zero_length_or_vertical(tmp_path):
     )
     with pytest.raises(MissionError, match=r"waypoints\[1\].*from waypoints\[0\]"):
         load_mission(_write(tmp_path, two))
-    up = BASE.replace(
-        "[avoidance]", "[[waypoints]]\nposition_m = [100.5, 0.0, -90.0]\n[avoidance]"
-    )
+    up = BASE.replace("[avoidance]", "[[waypoints]]\nposition_m = [100.5, 0.0, -90.0]\n[avoidance]")
     with pytest.raises(MissionError, match=r"waypoints\[1\].*from horizontal"):
         load_mission(_write(tmp_path, up))
 
@@ -130,3 +128,26 @@ def test_yaw_rate_beyond_the_autopilots_limit_is_refused(tmp_path):
     fast = "yaw_rate_deg_s = 60.0\n" + BASE
     with pytest.raises(MissionError, match=r"yaw_rate_deg_s.*cannot be reached.*MPC_YAWRAUTO_MAX"):
         load_mission(_write(tmp_path, fast))
+
+
+def test_a_misspelt_key_is_named_as_unknown_with_the_key_meant(tmp_path):
+    """The probe's typo: 'cruise_sped_ft_s' was reported as 'cruise_speed_m_s' missing."""
+    typo = BASE.replace("cruise_speed_m_s = 10.0", "cruise_sped_ft_s = 10.0")
+    with pytest.raises(
+        MissionError,
+        match=r"'cruise_sped_ft_s': unknown key "
+        r"\(did you mean 'cruise_speed_ft_s'\?\)",
+    ):
+        load_mission(_write(tmp_path, typo))
+    # an unknown key of an optional one: named, with the nearest valid key
+    extra = "hold_at_ned = true\n" + BASE
+    with pytest.raises(
+        MissionError,
+        match=r"'hold_at_ned': unknown key "
+        r"\(did you mean 'hold_at_end'\?\)",
+    ):
+        load_mission(_write(tmp_path, extra))
+    # nothing close: no guess
+    far = "zzz = 1\n" + BASE
+    with pytest.raises(MissionError, match=r"'zzz': unknown key$"):
+        load_mission(_write(tmp_path, far))

@@ -1,5 +1,7 @@
 """Scenario files: the shared schema loads, converts units once, and names bad keys."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -63,3 +65,26 @@ def test_missing_file_and_unknown_name(tmp_path):
         load_scenario(tmp_path / "missing.toml")
     with pytest.raises(ScenarioError, match="unknown scenario"):
         load_scenario("no-such-scenario")
+
+
+def test_a_misspelt_scenario_key_is_named_with_the_key_meant(tmp_path):
+    src = Path(__file__).resolve().parents[1] / "sim/scenarios/paper.toml"
+    text = src.read_text().replace('calibration = "../data', f'calibration = "{src.parent}/../data')
+    text = text.replace(
+        'mission = "missions/paper.toml"', f'mission = "{src.parent}/missions/paper.toml"'
+    )
+    bad = tmp_path / "s.toml"
+    bad.write_text(text.replace("radius_ft = 20.0", "radius_fit = 20.0", 1))
+    with pytest.raises(
+        ScenarioError,
+        match=r"'obstacles\[0\]\.radius_fit': unknown key "
+        r"\(did you mean 'radius_ft'\?\)",
+    ):
+        load_scenario(bad)
+    bad.write_text(text.replace("noise_px = 1.0", "nois_px = 1.0"))
+    with pytest.raises(
+        ScenarioError,
+        match=r"'camera\.nois_px': unknown key "
+        r"\(did you mean 'noise_px'\?\)",
+    ):
+        load_scenario(bad)

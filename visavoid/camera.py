@@ -18,6 +18,7 @@ distortions of a calibrated lens this is ignored.)
 from __future__ import annotations
 
 import math
+import re
 from pathlib import Path
 
 import cv2
@@ -85,6 +86,27 @@ def _read_int(fs: cv2.FileStorage, key: str, path: Path) -> int:
     if not math.isfinite(value) or value != int(value) or value <= 0:
         raise CalibrationError(f"{path}: key '{key}': must be a positive integer, got {value}")
     return int(value)
+
+
+def _parse_error_text(path: Path, exc: BaseException) -> str:
+    """OpenCV's FileStorage parse error (a SystemError wrapping a cv2.error that says
+    ``FILE(LINE): WHAT``) -> one line naming the file, the line, the key there and what is
+    wrong."""
+    cause = exc.__cause__ or exc.__context__ or exc
+    m = re.search(r"\((\d+)\): (.*?)'?\s*$", str(cause).strip())
+    if m is None:
+        return f"{path}: not a readable OpenCV FileStorage file ({cause})"
+    line_no, what = int(m.group(1)), m.group(2).strip()
+    try:
+        text = path.read_text(errors="replace").splitlines()[line_no - 1].strip()
+    except (OSError, IndexError):
+        text = ""
+    key = re.split(r"[:\s]", text.lstrip("{[ "), maxsplit=1)[0].strip('"') if text else ""
+    near = f" at key '{key}'" if key and not key.startswith(("%", "-", "#")) else ""
+    return (
+        f"{path}: not a readable OpenCV FileStorage file: line {line_no}{near}: {what} "
+        f"({text!r})"
+    )
 
 
 class CameraModel:
@@ -168,9 +190,7 @@ class CameraModel:
         try:
             fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
         except Exception as exc:  # OpenCV raises cv2.error/SystemError on parse errors
-            raise CalibrationError(
-                f"{path}: not a readable OpenCV FileStorage file ({exc})"
-            ) from None
+            raise CalibrationError(_parse_error_text(path, exc)) from None
         try:
             if not fs.isOpened():
                 raise CalibrationError(f"{path}: not a readable OpenCV FileStorage file")

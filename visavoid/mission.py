@@ -64,6 +64,7 @@ else the yaw cannot be reached as asked and the mission is refused).
 
 from __future__ import annotations
 
+import difflib
 import math
 import tomllib
 from dataclasses import dataclass
@@ -150,6 +151,8 @@ class _T:
         if not isinstance(data, dict):
             raise MissionError(f"{source}: [{where}] must be a table")
         self.data, self.where, self.source, self.used = data, where, source, set()
+        #: every key asked for, present or not (the valid names, for suggestions)
+        self.asked: set[str] = set()
 
     def err(self, key: str, msg: str) -> MissionError:
         return MissionError(
@@ -157,9 +160,10 @@ class _T:
         )
 
     def raw(self, key: str, default: Any = ...) -> Any:
+        self.asked.add(key)
         if key not in self.data:
             if default is ...:
-                raise self.err(key, "missing")
+                raise self._misspelt([key]) or self.err(key, "missing")
             return default
         self.used.add(key)
         return self.data[key]
@@ -201,7 +205,17 @@ class _T:
             raise self.err(key, f"must be {what} finite numbers, got {v!r}")
         return [float(x) for x in v]
 
+    def _misspelt(self, wanted: list[str]) -> MissionError | None:
+        """A missing key that an unknown key in the table is a misspelling of: the error
+        naming the unknown key and the one meant, or None."""
+        unknown = [k for k in self.data if k not in self.used and k not in self.asked]
+        ratio = difflib.SequenceMatcher
+        pairs = [(ratio(None, w, k).ratio(), k, w) for w in wanted for k in unknown]
+        score, key, meant = max(pairs, default=(0.0, "", ""))
+        return self.err(key, f"unknown key (did you mean '{meant}'?)") if score >= 0.6 else None
+
     def unit_key(self, base: str, units: dict[str, float], required: bool) -> tuple[str, float]:
+        self.asked.update(f"{base}_{s}" for s in units)
         present = [f"{base}_{s}" for s in units if f"{base}_{s}" in self.data]
         bad = [
             k
@@ -214,7 +228,7 @@ class _T:
             raise self.err(base, f"give one of {present}, not both")
         if not present:
             if required:
-                raise self.err(
+                raise self._misspelt([f"{base}_{s}" for s in units]) or self.err(
                     f"{base}_{next(iter(units))}",
                     "missing (or " + " / ".join(f"{base}_{s}" for s in units) + ")",
                 )
@@ -237,8 +251,10 @@ class _T:
     def finish(self) -> None:
         extra = sorted(set(self.data) - self.used)
         if extra:
+            close = difflib.get_close_matches(extra[0], sorted(self.asked), n=1)
+            hint = f" (did you mean '{close[0]}'?)" if close else ""
             also = f" (also unknown: {', '.join(extra[1:])})" if len(extra) > 1 else ""
-            raise self.err(extra[0], "unknown key" + also)
+            raise self.err(extra[0], "unknown key" + hint + also)
 
 
 def load_mission(path: str | Path) -> Mission:
