@@ -106,6 +106,12 @@ class AvoiderConfig:
       this long is deleted. A single false detection, guessed at r0 and pulled in by its
       large range σ, would otherwise command an avoidance manoeuvre (1 = paper's rule).
     max_tracks: track-table size.
+    birth_shadow: no track is born from a measurement whose line of sight passes within
+      d + margin of a confirmed track nearer than 2(d + margin) that took no measurement
+      this frame (the tracker's shadow, :class:`~visavoid.tracker.Tracker`): close up, a
+      sphere sweeping across the image fails its track's z-test, and each measurement
+      had started a duplicate at r0 (19 tracks of one sphere in a flight that passed it
+      at 20 ft). False = the paper's rule (every unmatched measurement starts a track).
     manoeuvre_urgency: an obstacle is critical from the time-to-go its manoeuvre needs, if
       that exceeds T: sqrt(3Δ/a) + MANOEUVRE_LAG_S for an aiming point Δ off the line of
       flight at the acceleration limit a (see :func:`visavoid.criteria.assess`). With the
@@ -148,6 +154,7 @@ class AvoiderConfig:
     tentative_timeout_s: float = 1.0
     max_tracks: int = 32
     manoeuvre_urgency: bool = True
+    birth_shadow: bool = True
     climb_rate_max_m_s: float | None = PX4_Z_VEL_MAX_UP_M_S
     descent_rate_max_m_s: float | None = PX4_Z_VEL_MAX_DN_M_S
     level_exit: bool = True
@@ -348,6 +355,8 @@ class Avoider:
             ztest_birth=config.ztest_birth,
             confirm_updates=config.confirm_updates,
             tentative_timeout_s=config.tentative_timeout_s,
+            shadow_range_m=2.0 * config.d_eff_m if config.birth_shadow else 0.0,
+            shadow_radius_m=config.d_eff_m,
         )
         self._prev: OwnShipState | None = None
         self._last_critical_id: int | None = None

@@ -173,7 +173,8 @@ class AssociationResult:
     none: an outlier, a refused birth or an unusable update); born_ids: tracks started
     this frame; updated_ids: tracks that took a measurement update this frame;
     outliers: measurements dropped as outliers of an idle track (see Tracker);
-    dropped_ids: tentative tracks deleted this frame (see Tracker)."""
+    dropped_ids: tentative tracks deleted this frame (see Tracker); shadowed: measurements
+    neither used nor born because a near confirmed track stands on their line of sight."""
 
     ztest: np.ndarray
     ztest_track_ids: tuple[int, ...]
@@ -182,6 +183,8 @@ class AssociationResult:
     updated_ids: tuple[int, ...]
     outliers: tuple[int, ...] = ()
     dropped_ids: tuple[int, ...] = ()
+    #: measurements in the shadow of a near confirmed track (see Tracker): no birth
+    shadowed: tuple[int, ...] = ()
 
 
 class Tracker:
@@ -206,6 +209,16 @@ class Tracker:
     obstacles). A second obstacle seen next to a tracked one still starts its track:
     the tracked one took its own measurement, so it does not shield the other.
 
+    Shadow of a near track (``shadow_range_m`` > 0). A measurement no track takes does not
+    start a track either if its line of sight passes within ``shadow_radius_m`` of a
+    confirmed track that took no measurement this frame and is nearer than
+    ``shadow_range_m``. Close up, a sphere sweeps across the image faster than a converged
+    track's prediction follows, and its measurements failed the z-test frame after frame:
+    each started a track at r0, far away, and such a duplicate then guided the vehicle
+    (seen: 19 tracks of one sphere in one flight, passed at 20 ft). The near track is kept
+    and predicted (exact for a static obstacle). Off by default (0); the avoider sets it
+    to twice and once its d + margin.
+
     Tentative tracks. A track with fewer than ``confirm_updates`` measurement updates
     (its birth counts as one) is tentative; one not updated for ``tentative_timeout_s``
     is deleted (a false detection). The avoider does not let a tentative track be
@@ -226,6 +239,8 @@ class Tracker:
         ztest_birth: float = 25.0,
         confirm_updates: int = 3,
         tentative_timeout_s: float = 1.0,
+        shadow_range_m: float = 0.0,
+        shadow_radius_m: float = 0.0,
     ) -> None:
         if assignment not in ASSIGNMENTS:
             raise InputError(f"assignment: must be one of {ASSIGNMENTS}, got {assignment!r}")
@@ -242,6 +257,8 @@ class Tracker:
         self.ztest_birth = float(ztest_birth)
         self.confirm_updates = int(confirm_updates)
         self.tentative_timeout_s = float(tentative_timeout_s)
+        self.shadow_range_m = float(shadow_range_m)
+        self.shadow_radius_m = float(shadow_radius_m)
         self.tracks: list[Track] = []
         self.n_created = 0
 
@@ -329,12 +346,22 @@ class Tracker:
         busy = {j for _, j in pairs}
         idle = [j for j in range(n_tr) if j not in busy]
         outliers: list[int] = []
+        shadowed: list[int] = []
+        near = [
+            pred[j][0]
+            for j in idle
+            if self.tracks[j].n_updates >= self.confirm_updates
+            and float(pred[j][0] @ pred[j][0]) < self.shadow_range_m**2
+        ]
         for i in range(n_meas):
             if matched[i]:
                 continue
             zmin = min((zt[i, j] for j in idle), default=math.inf)
             if thr < zmin <= self.ztest_birth and zmin < math.inf:
                 outliers.append(i)
+                continue
+            if near and self._in_shadow(z_px[i], R_CL, near):
+                shadowed.append(i)
                 continue
             r0 = self.r0_guess_m[min(n_created, len(self.r0_guess_m) - 1)]
             x, P = ekf_init(z_px[i], float(sigma_px[i]), r0, self.sigma_r_m, self.camera, R_CL)
@@ -386,4 +413,21 @@ class Tracker:
             updated_ids=tuple(updated),
             outliers=tuple(outliers),
             dropped_ids=tuple(dropped),
+            shadowed=tuple(shadowed),
         )
+
+    def _in_shadow(self, z_px: np.ndarray, R_CL: np.ndarray, near: list[np.ndarray]) -> bool:
+        """Does the line of sight of ideal pixel z_px (camera attitude R_CL) pass within
+        shadow_radius_m of one of the ``near`` relative positions (F_L, m), ahead?"""
+        cam = self.camera
+        ray_C = np.array([1.0, (z_px[0] - cam.cx) / cam.fx, (z_px[1] - cam.cy) / cam.fy])
+        ray = R_CL.T @ ray_C
+        ray /= math.sqrt(float(ray @ ray))
+        for x in near:
+            along = float(x @ ray)
+            if along <= 0.0:
+                continue
+            off = x - along * ray
+            if float(off @ off) < self.shadow_radius_m**2:
+                return True
+        return False
