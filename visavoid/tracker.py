@@ -187,6 +187,10 @@ class AssociationResult:
     shadowed: tuple[int, ...] = ()
 
 
+#: the shadow of a near track is at most this wide (tangent of its half angle, ~27 deg)
+SHADOW_HALF_ANGLE_TAN = 0.5
+
+
 class Tracker:
     """The set of EKF tracks plus z-test association (paper Sec. III.C).
 
@@ -418,7 +422,9 @@ class Tracker:
 
     def _in_shadow(self, z_px: np.ndarray, R_CL: np.ndarray, near: list[np.ndarray]) -> bool:
         """Does the line of sight of ideal pixel z_px (camera attitude R_CL) pass within
-        shadow_radius_m of one of the ``near`` relative positions (F_L, m), ahead?"""
+        shadow_radius_m of one of the ``near`` relative positions (F_L, m), ahead, and within
+        about 27 deg of its bearing (SHADOW_HALF_ANGLE_TAN: a track within d of the
+        vehicle would otherwise shadow the whole view)?"""
         cam = self.camera
         ray_C = np.array([1.0, (z_px[0] - cam.cx) / cam.fx, (z_px[1] - cam.cy) / cam.fy])
         ray = R_CL.T @ ray_C
@@ -428,6 +434,7 @@ class Tracker:
             if along <= 0.0:
                 continue
             off = x - along * ray
-            if float(off @ off) < self.shadow_radius_m**2:
+            radius = min(self.shadow_radius_m, SHADOW_HALF_ANGLE_TAN * math.sqrt(float(x @ x)))
+            if float(off @ off) < radius * radius:
                 return True
         return False
