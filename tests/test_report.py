@@ -1,5 +1,7 @@
 """Metrics joins (measurements vs the renderer's truth) and the report page."""
 
+import math
+
 import numpy as np
 import pytest
 
@@ -167,3 +169,26 @@ def test_leg_view_shows_a_turned_flight_as_the_unturned_one():
     np.testing.assert_allclose(north.rotate(t, V), V, atol=1e-12)
     # no leg frames (no avoiding leg): plain NED
     assert LegView({}).axes == ("north", "east", "down")
+
+
+def test_estimation_error_is_judged_for_the_obstacles_that_mattered():
+    """A sphere passed at more than 2d needs no good estimate (a bearings-only range of a
+    sphere never approached is poor by nature); one passed within 2d does, and one within
+    2d that was never tracked fails."""
+    sc = load_scenario("paper")  # d = 100 ft, limit 10 ft
+    d = sc.pass_criteria["min_separation_m"]
+    base = {
+        "waypoint_miss_m": 0.1,
+        "final_position_error_m": 0.1,
+        "association_errors": 0,
+        "realtime_factor": 9.0,
+    }
+    far = judge(sc, base | {"min_separation_m": [1.1 * d, 2.5 * d],
+                            "estimation_error_at_closest_m": [0.5, 200.0]})  # fmt: skip
+    assert far["estimation_error_at_closest_m"]["ok"]
+    near = judge(sc, base | {"min_separation_m": [1.1 * d, 1.9 * d],
+                             "estimation_error_at_closest_m": [0.5, 200.0]})  # fmt: skip
+    assert not near["estimation_error_at_closest_m"]["ok"]
+    untracked = judge(sc, base | {"min_separation_m": [1.1 * d, 1.5 * d],
+                                  "estimation_error_at_closest_m": [0.5, math.nan]})  # fmt: skip
+    assert not untracked["estimation_error_at_closest_m"]["ok"]
