@@ -43,9 +43,15 @@ def _fly(scenario: str | Path, out: Path) -> dict:
     return m
 
 
+#: a figure of the machine, not of the flight: a busy machine may miss it (benchmarks
+#: measure it, tests do not)
+TIMING = {"min_realtime_factor"}
+
+
 def _assert_passed(m: dict) -> None:
     failed = {k: c for k, c in m["criteria"].items() if not c["ok"]}
-    assert not failed and m["_returncode"] == 0, (failed, m["_stdout"])
+    assert not (set(failed) - TIMING), (failed, m["_stdout"])
+    assert m["_returncode"] == (0 if not failed else 1), m["_stdout"]
 
 
 @pytest.fixture(scope="module")
