@@ -154,6 +154,8 @@ def main(argv: list[str] | None = None) -> int:
             scenario = dataclasses.replace(scenario, vehicle_model=args.vehicle_model)
         if args.seed is not None:
             scenario = dataclasses.replace(scenario, seed=int(args.seed))
+        if args.home is not None:
+            scenario = dataclasses.replace(scenario, home=args.home)
         opts = options_from_args(args, scenario)
     except (ScenarioError, ValueError) as e:
         print(f"fly_serve: {e}", file=sys.stderr)

@@ -48,6 +48,23 @@ class HomePoint:
     alt_m: float
 
 
+#: PX4 SITL's default home (PX4_HOME_LAT / _LON / _ALT: Zurich, 488 m AMSL), the one
+#: the MAVSDK and QGroundControl examples are written for
+PX4_SITL_HOME = HomePoint(47.397742, 8.545594, 488.0)
+
+
+def check_home(home: HomePoint) -> HomePoint:
+    """``home`` if its latitude/longitude (deg) and altitude (m AMSL) are usable, else
+    ValueError naming the bad one."""
+    if not (math.isfinite(home.lat_deg) and -90 <= home.lat_deg <= 90):
+        raise ValueError(f"lat_deg must be within [-90, 90], got {home.lat_deg}")
+    if not (math.isfinite(home.lon_deg) and -180 <= home.lon_deg <= 180):
+        raise ValueError(f"lon_deg must be within [-180, 180], got {home.lon_deg}")
+    if not (math.isfinite(home.alt_m) and -500 <= home.alt_m <= 9000):
+        raise ValueError(f"alt_m must be within [-500, 9000] m, got {home.alt_m}")
+    return home
+
+
 @dataclass(frozen=True)
 class StartState:
     """Initial state in F_L (NED, SI); attitude (roll, pitch, yaw) in rad."""
@@ -310,13 +327,16 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
     mav_type = veh.string("mav_type", "helicopter", MAV_TYPES)
     veh.finish()
 
-    h = top.sub("home")
-    home = HomePoint(h.number("lat_deg"), h.number("lon_deg"), h.number("alt_m"))
-    if not -90 <= home.lat_deg <= 90:
-        raise h.err("lat_deg", f"must be within [-90, 90], got {home.lat_deg}")
-    if not -180 <= home.lon_deg <= 180:
-        raise h.err("lon_deg", f"must be within [-180, 180], got {home.lon_deg}")
-    h.finish()
+    if "home" in data:
+        h = top.sub("home")
+        home = HomePoint(h.number("lat_deg"), h.number("lon_deg"), h.number("alt_m"))
+        h.finish()
+    else:  # no [home]: where PX4 SITL starts, so the ecosystem's examples fly unmodified
+        home = PX4_SITL_HOME
+    try:
+        check_home(home)
+    except ValueError as e:
+        raise ScenarioError(f"{path}: [home] {e}") from None
 
     s = top.sub("start")
     start = StartState(

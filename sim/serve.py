@@ -63,7 +63,7 @@ import numpy as np
 
 from mavlink_bridge import px4
 from mavlink_bridge.link import MavUdp, SigningConfig, load_signing_key, parse_host_port
-from sim.scenario import Scenario, ScenarioError, load_scenario
+from sim.scenario import HomePoint, Scenario, ScenarioError, check_home, load_scenario
 from sim.shim import LOSS_ACTIONS, AutopilotShim, ShimConfig
 from sim.vehicle import Vehicle, VehicleTruth
 
@@ -565,6 +565,15 @@ def _port(s: str) -> int:
     return int(s)
 
 
+def parse_home(s: str) -> HomePoint:
+    """``LAT,LON,ALT`` (deg, deg, m AMSL) -> the home point (argparse type)."""
+    try:
+        lat, lon, alt = (float(x) for x in s.split(","))
+        return check_home(HomePoint(lat, lon, alt))
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(f"--home LAT,LON,ALT: {e} (got {s!r})") from None
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``serve`` command line."""
     ap = argparse.ArgumentParser(
@@ -599,6 +608,12 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--signing-key", help="file with a MAVLink 2 signing key (64 hex digits)")
     ap.add_argument("--vehicle-model", choices=("jsbsim", "point_mass"), help="override model")
     ap.add_argument("--speed", type=float, default=1.0, help="real-time factor (--realtime)")
+    ap.add_argument(
+        "--home",
+        type=parse_home,
+        help="home LAT,LON,ALT (deg, deg, m AMSL) instead of the scenario's "
+        "(a scenario without [home] starts at PX4 SITL's, 47.397742,8.545594,488)",
+    )
     ap.add_argument(
         "--lockstep-spin-ms",
         type=float,
@@ -652,6 +667,8 @@ def main(argv: list[str] | None = None) -> int:
         scenario = load_scenario(args.scenario)
         if args.vehicle_model:
             scenario = dataclasses.replace(scenario, vehicle_model=args.vehicle_model)
+        if args.home is not None:
+            scenario = dataclasses.replace(scenario, home=args.home)
         opts = options_from_args(args, scenario)
     except (ScenarioError, ValueError) as e:
         print(f"visavoid-sim serve: {e}", file=sys.stderr)
