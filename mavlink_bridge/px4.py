@@ -53,6 +53,10 @@ SUB_AUTO_LOITER = 3
 SUB_AUTO_MISSION = 4
 SUB_AUTO_RTL = 5
 SUB_AUTO_LAND = 6
+#: POSCTL sub-modes (px4_custom_mode.h PX4_CUSTOM_SUB_MODE_POSCTL): PX4 reports its
+#: multicopter Orbit mode (NAVIGATION_STATE_ORBIT) as POSCTL with sub-mode ORBIT
+SUB_POSCTL_POSCTL = 0
+SUB_POSCTL_ORBIT = 1
 
 
 class ModeError(ValueError):
@@ -85,6 +89,7 @@ AUTO_LOITER = Px4Mode(MAIN_AUTO, SUB_AUTO_LOITER, "AUTO.LOITER")
 AUTO_MISSION = Px4Mode(MAIN_AUTO, SUB_AUTO_MISSION, "AUTO.MISSION")
 AUTO_RTL = Px4Mode(MAIN_AUTO, SUB_AUTO_RTL, "AUTO.RTL")
 AUTO_LAND = Px4Mode(MAIN_AUTO, SUB_AUTO_LAND, "AUTO.LAND")
+POSCTL_ORBIT = Px4Mode(MAIN_POSCTL, SUB_POSCTL_ORBIT, "POSCTL.ORBIT")
 
 ALL_MODES: tuple[Px4Mode, ...] = (
     MANUAL,
@@ -99,6 +104,7 @@ ALL_MODES: tuple[Px4Mode, ...] = (
     AUTO_MISSION,
     AUTO_RTL,
     AUTO_LAND,
+    POSCTL_ORBIT,
 )
 _BY_PAIR = {(m.main_mode, m.sub_mode): m for m in ALL_MODES}
 _BY_NAME = {m.name: m for m in ALL_MODES}
@@ -120,15 +126,22 @@ def decode_custom_mode(custom_mode: int) -> tuple[int, int]:
 def mode_from_custom(custom_mode: int) -> Px4Mode:
     """HEARTBEAT.custom_mode -> the PX4 mode; raises ModeError if it is none.
 
-    For non-AUTO main modes PX4 ignores the sub-mode, and so does this.
+    For main modes other than AUTO and POSCTL PX4 ignores the sub-mode, and so does
+    this; POSCTL's sub-mode ORBIT is the Orbit mode, any other POSCTL sub-mode POSCTL.
     """
     main, sub = decode_custom_mode(custom_mode)
     return mode_from_pair(main, sub)
 
 
 def mode_from_pair(main_mode: int, sub_mode: int = 0) -> Px4Mode:
-    """(main_mode, sub_mode) -> the PX4 mode; sub_mode matters only for AUTO."""
-    key = (main_mode, sub_mode if main_mode == MAIN_AUTO else 0)
+    """(main_mode, sub_mode) -> the PX4 mode; sub_mode matters for AUTO, and for POSCTL
+    (ORBIT)."""
+    if main_mode == MAIN_AUTO:
+        key = (main_mode, sub_mode)
+    elif main_mode == MAIN_POSCTL and sub_mode == SUB_POSCTL_ORBIT:
+        key = (main_mode, sub_mode)
+    else:
+        key = (main_mode, 0)
     if key not in _BY_PAIR:
         raise ModeError(f"not a PX4 mode: main_mode={main_mode} sub_mode={sub_mode}")
     return _BY_PAIR[key]
@@ -170,6 +183,13 @@ MAV_CMD_NAV_LAND = 21
 MAV_CMD_NAV_TAKEOFF = 22
 MAV_CMD_NAV_LOITER_UNLIM = 17
 MAV_CMD_NAV_RETURN_TO_LAUNCH = 20
+MAV_CMD_DO_ORBIT = 34
+MAV_CMD_NAV_FENCE_RETURN_POINT = 5000
+MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION = 5001
+MAV_CMD_NAV_FENCE_POLYGON_VERTEX_EXCLUSION = 5002
+MAV_CMD_NAV_FENCE_CIRCLE_INCLUSION = 5003
+MAV_CMD_NAV_FENCE_CIRCLE_EXCLUSION = 5004
+MAV_CMD_NAV_RALLY_POINT = 5100
 MAV_CMD_DO_SET_MODE = 176
 MAV_CMD_DO_REPOSITION = 192
 MAV_CMD_COMPONENT_ARM_DISARM = 400
@@ -179,6 +199,28 @@ MAV_CMD_REQUEST_MESSAGE = 512
 MAV_CMD_REQUEST_PROTOCOL_VERSION = 519
 MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES = 520
 ARM_FORCE_MAGIC = 21196  # COMPONENT_ARM_DISARM param2 that forces (dis)arming
+
+# ---- DO_ORBIT param3 (ORBIT_YAW_BEHAVIOUR) --------------------------------------
+ORBIT_YAW_HOLD_FRONT_TO_CENTER = 0
+ORBIT_YAW_HOLD_INITIAL_HEADING = 1
+ORBIT_YAW_UNCONTROLLED = 2
+ORBIT_YAW_HOLD_FRONT_TANGENT = 3
+ORBIT_YAW_RC_CONTROLLED = 4
+ORBIT_YAW_UNCHANGED = 5
+
+# ---- mission protocol plan types (MAV_MISSION_TYPE) ----------------------------
+MAV_MISSION_TYPE_MISSION = 0
+MAV_MISSION_TYPE_FENCE = 1
+MAV_MISSION_TYPE_RALLY = 2
+MAV_MISSION_TYPE_ALL = 255
+
+# ---- SET_ATTITUDE_TARGET.type_mask (ATTITUDE_TARGET_TYPEMASK) -------------------
+ATT_IGNORE_ROLL_RATE = 1
+ATT_IGNORE_PITCH_RATE = 2
+ATT_IGNORE_YAW_RATE = 4
+ATT_THRUST_BODY_SET = 32
+ATT_IGNORE_THROTTLE = 64
+ATT_IGNORE_ATTITUDE = 128
 
 # ---- COMMAND_ACK results (MAV_RESULT) ----------------------------------------
 MAV_RESULT_ACCEPTED = 0

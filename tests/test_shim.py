@@ -554,9 +554,16 @@ def test_mission_upload_download_and_bad_items(tmp_path, client):
             mavlink2.MAVLink_mission_item_int_message(1, 1, 0, 1, 16, 0, 1, 0, 0, 0, 0, 5, 5, 5)
         ]
         assert _upload(client, frame_bad) == mavlink2.MAV_MISSION_UNSUPPORTED_FRAME
-        client.link.send(mavlink2.MAVLink_mission_count_message(1, 1, 2, 1))  # a fence
+        # a fence plan is its own: a mission item in it is refused, the mission is kept
+        client.link.send(mavlink2.MAVLink_mission_count_message(1, 1, 1, 1))
+        req = client.wait_for(lambda m: m.get_type() == "MISSION_REQUEST_INT", 1.0)
+        assert req is not None and req.mission_type == 1
+        client.link.send(
+            mavlink2.MAVLink_mission_item_int_message(1, 1, 0, 6, 16, 0, 1, 0, 0, 0, 0, *g, 5, 1)
+        )
         ack = client.wait_for(lambda m: m.get_type() == "MISSION_ACK" and m.mission_type == 1, 1.0)
         assert ack is not None and ack.type == mavlink2.MAV_MISSION_UNSUPPORTED
+        assert len(sv.shim.mission.items) == 3 and sv.shim.mission.plans[1] == ()
         client.link.send(mavlink2.MAVLink_mission_clear_all_message(1, 1, 0))
         client.pump(0.2)
         assert sv.shim.mission.items == ()
