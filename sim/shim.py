@@ -16,7 +16,19 @@ What it does, following PX4 (DESIGN.md "MAVLink interface"):
   ACRO, ALTCTL) and AUTO.READY are refused with TEMPORARILY_REJECTED and a STATUSTEXT
   (no RC), as PX4 refuses them without RC.
 * Mission protocol (:mod:`sim.shim_mission`): upload, download, clear and set-current
-  of one mission plan; geofence and rally plans are empty.
+  of the mission plan; upload, download and clear of the geofence and rally plans.
+* Geofence (:mod:`sim.shim_fence`): checked every 200 ms of sim time while armed and
+  in the air; a breach says "Geofence violated" and takes GF_ACTION (1 warning, the
+  default; 2 Hold; 3 Return; 5 Land; 0 none). Return flies to home or the closest
+  rally point by RTL_TYPE (0 closest of home and rally points; 1 rally point first).
+* Orbit (:mod:`sim.shim_orbit`): MAV_CMD_DO_ORBIT (34), armed and in the air, flies
+  PX4's multicopter Orbit mode (reported POSCTL / sub-mode ORBIT): a straight
+  approach to the circle if it is off it, then round it; it ends in Hold after
+  param4 turns (0: never).
+* Attitude offboard (:mod:`sim.shim_attitude`): SET_ATTITUDE_TARGET (attitude +
+  thrust, or body rates + thrust) is a setpoint like SET_POSITION_TARGET_LOCAL_NED
+  (proof of life, target check); the newest setpoint message decides what OFFBOARD
+  flies, as in PX4.
 * Start mode (decision): a ground start is disarmed in AUTO.LOITER; an airborne
   start is armed in POSCTL — a pilot cruising in position mode: the vehicle keeps
   its start velocity until a client switches mode (Hold stops it; OFFBOARD flies
@@ -55,7 +67,7 @@ What it does, following PX4 (DESIGN.md "MAVLink interface"):
   them per link.
 * Parameters (PARAM_REQUEST_LIST / _READ / PARAM_SET): COM_OF_LOSS_T, COM_OBL_RC_ACT
   (0 Position, 3 Return, 4 Land, 5 Hold), MIS_TAKEOFF_ALT, RTL_RETURN_ALT,
-  MPC_XY_CRUISE settable; MAV_SYS_ID, MAV_TYPE
+  MPC_XY_CRUISE, GF_ACTION, RTL_TYPE settable; MAV_SYS_ID, MAV_TYPE
   read-only. Integer values travel as floats (C-cast encoding; the shim does not
   claim PARAM_ENCODE_BYTEWISE).
 
@@ -79,12 +91,31 @@ from pymavlink.dialects.v20 import common as mavlink2
 from mavlink_bridge import px4
 from mavlink_bridge.link import timesync_reply
 from mavlink_bridge.messages import PositionTarget, SetpointRejected, decode_setpoint
+from sim import shim_fence as fence
 from sim.scenario import HomePoint
+from sim.shim_attitude import (
+    AttitudeRejected,
+    decode_attitude_target,
+    integrate_rates,
+    thrust_setpoint,
+)
 from sim.shim_mission import (
+    FENCE,
     FIRST_DO_COMMAND,
     MAV_CMD_DO_CHANGE_SPEED,
     MAV_CMD_NAV_WAYPOINT,
+    RALLY,
     MissionProtocol,
+)
+from sim.shim_orbit import (
+    ORBIT_ON_CIRCLE_M,
+    ORBIT_RADIUS_DEFAULT_M,
+    ORBIT_RADIUS_MAX_M,
+    ORBIT_RADIUS_MIN_M,
+    ORBIT_SPEED_DEFAULT_M_S,
+    YAW_BEHAVIOURS,
+    OrbitCircle,
+    limited_speed,
 )
 from sim.vehicle import NAN3, Setpoint, SetpointError, Vehicle, VehicleTruth
 
@@ -167,6 +198,12 @@ OBL_ACTIONS = {v: LOSS_ACTIONS[k] for k, v in OBL_RC_ACT.items()}
 MAV_PARAM_TYPE_INT32 = 6
 MAV_PARAM_TYPE_REAL32 = 9
 PARAM_REAL = ("COM_OF_LOSS_T", "MIS_TAKEOFF_ALT", "RTL_RETURN_ALT", "MPC_XY_CRUISE")
+#: GF_ACTION -> the mode a breach switches to (warning and none: no switch)
+GF_MODES = {
+    fence.GF_ACTION_HOLD: px4.AUTO_LOITER,
+    fence.GF_ACTION_RTL: px4.AUTO_RTL,
+    fence.GF_ACTION_LAND: px4.AUTO_LAND,
+}
 HOLD_MODES = (px4.AUTO_LOITER, px4.POSCTL)
 REFUSED_MODES = (
     px4.MANUAL,
@@ -191,6 +228,7 @@ MISSION_MESSAGES = (
     "MISSION_REQUEST_LIST", "MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_COUNT",
     "MISSION_ITEM_INT", "MISSION_ITEM", "MISSION_CLEAR_ALL", "MISSION_SET_CURRENT",
 )  # fmt: skip
+INT32_MAX = 0x7FFFFFFF  # COMMAND_INT x/y meaning "not given"
 #: farthest a reposition may go, m (a typo in a coordinate must not send it off)
 MAX_REPOSITION_M = 10_000.0
 #: fastest a reposition flies, m/s (the controller's horizontal velocity limit)
@@ -367,6 +405,8 @@ class AutopilotShim:
             "MIS_TAKEOFF_ALT": float(config.takeoff_alt_m),
             "RTL_RETURN_ALT": float(config.rtl_return_alt_m),
             "MPC_XY_CRUISE": float(config.xy_cruise_m_s),
+            "GF_ACTION": float(fence.GF_ACTION_DEFAULT),
+            "RTL_TYPE": float(fence.RTL_TYPE_CLOSEST),
             "MAV_SYS_ID": float(config.system_id),
             "MAV_TYPE": float(config.mav_type),
         }
@@ -375,7 +415,27 @@ class AutopilotShim:
         # home, or to a DO_REPOSITION target in Hold (None: none)
         self._rtl_phase = ""
         self._rtl_alt_m = 0.0
+        self._rtl_dest_ne: tuple[float, float] = (0.0, 0.0)
         self._line: _LineFlight | None = None
+        # geofence and rally points (rebuilt when their plans change), the next check
+        # time (sim s) and whether the vehicle is out of the fence
+        self._fence = fence.Geofence()
+        self._rally: list[tuple[float, float]] = []
+        self._geo_revs = (0, 0)
+        self._fence_next_s = 0.0
+        self._fence_breached = False
+        #: the sim time of the last breach action, s (tests read the reaction time)
+        self.fence_breach_s: float | None = None
+        # orbit: the circle, its phase ("approach" along self._line, "circle"), the
+        # bearing the point is at and the angle turned so far, rad
+        self._orbit: OrbitCircle | None = None
+        self._orbit_phase = ""
+        self._orbit_theta = 0.0
+        self._orbit_turned = 0.0
+        # attitude offboard: body-rate control's thrust, rates and integrated attitude
+        self._att_rates: tuple[float, float, float] | None = None
+        self._att_thrust = 0.0
+        self._att_q: tuple[float, float, float, float] | None = None
         # the mission: its plan and protocol, and the flight through it (phase "": start
         # the current item; "takeoff": climbing first; "fly": the line; "land"; "done")
         self.mission = MissionProtocol(config.home.alt_m, (config.system_id, config.component_id))
@@ -475,9 +535,15 @@ class AutopilotShim:
         elif mode == px4.AUTO_MISSION:
             self.flown_sp = None
             self._mission_restart()
+        elif mode == px4.POSCTL_ORBIT:
+            self.flown_sp = None
+            self._orbit_begin()
         elif mode == px4.OFFBOARD:
             self.before_step()  # promote anything due now
-            if self.latest_due_sp is not None:
+            self._att_q = None  # body-rate control integrates from the attitude of now
+            if self._att_rates is not None:
+                self._rates_step()
+            elif self.latest_due_sp is not None:
                 self._apply(self.latest_due_sp)
 
     def _apply(self, sp: Setpoint) -> None:
@@ -497,6 +563,9 @@ class AutopilotShim:
             return px4.MAV_RESULT_TEMPORARILY_REJECTED
         if mode == px4.OFFBOARD and not self.offboard_signal_fresh():
             self.statustext(px4.MAV_SEVERITY_CRITICAL, "Switching to Offboard is not possible")
+            return px4.MAV_RESULT_TEMPORARILY_REJECTED
+        if mode == px4.POSCTL_ORBIT:
+            self.statustext(px4.MAV_SEVERITY_CRITICAL, "Orbit: use MAV_CMD_DO_ORBIT")
             return px4.MAV_RESULT_TEMPORARILY_REJECTED
         if mode == px4.AUTO_TAKEOFF:
             return self.takeoff(math.nan)
@@ -579,6 +648,8 @@ class AutopilotShim:
         t = msg.get_type()
         if t == "SET_POSITION_TARGET_LOCAL_NED":
             self._on_setpoint(msg)
+        elif t == "SET_ATTITUDE_TARGET":
+            self._on_attitude(msg)
         elif t in ("COMMAND_LONG", "COMMAND_INT"):
             self._on_command(link, msg)
         elif t == "SET_MODE":
@@ -602,6 +673,7 @@ class AutopilotShim:
                     self._send(link, reply)
                 if self.mission.changed != self._mis_plan and self.mode == px4.AUTO_MISSION:
                     self._mission_restart()
+                self._geo_update()
         elif t == "TIMESYNC":
             reply = timesync_reply(msg, self.now_ns())
             if reply is not None:
@@ -659,6 +731,10 @@ class AutopilotShim:
             return "must be within 0.5..1000 m"
         if name == "MPC_XY_CRUISE" and not 0.5 <= v <= 20.0:
             return "must be within 0.5..20 m/s"
+        if name == "GF_ACTION" and v not in fence.GF_ACTIONS:
+            return f"supported: {list(fence.GF_ACTIONS)}"
+        if name == "RTL_TYPE" and v not in fence.RTL_TYPES:
+            return f"supported: {list(fence.RTL_TYPES)}"
         if name in ("MAV_SYS_ID", "MAV_TYPE"):
             return "read-only here"
         return None
@@ -686,6 +762,7 @@ class AutopilotShim:
             self._reject(e.reason)
             return
         sp = self._to_local(pt)
+        self._att_rates = None  # the newest setpoint message decides what is flown
         self.counters.setpoints_accepted += 1
         self.last_sp_rx_s = self.now_s
         self.last_sp_stamp_ms = max(self.last_sp_stamp_ms, pt.time_boot_ms)
@@ -739,6 +816,9 @@ class AutopilotShim:
         cmd = int(msg.command)
         if cmd == px4.MAV_CMD_DO_REPOSITION:
             self._ack(link, cmd, self._reposition_command(msg), msg)
+            return
+        if cmd == px4.MAV_CMD_DO_ORBIT:
+            self._ack(link, cmd, self._orbit_command(msg), msg)
             return
         p = [float(msg.param1), float(msg.param2), float(msg.param3), float(msg.param4)]
         if msg.get_type() == "COMMAND_INT":
@@ -850,6 +930,10 @@ class AutopilotShim:
             self._mission_step()
         elif self.mode == px4.AUTO_LOITER and self._line is not None:
             self.vehicle.set_setpoint(self._line.setpoint(self.now_s)[0])  # a reposition
+        elif self.mode == px4.POSCTL_ORBIT:
+            self._orbit_step()
+        elif self.mode == px4.OFFBOARD and self._att_rates is not None:
+            self._rates_step()
         elif (
             truth.on_ground
             and self.armed
@@ -862,7 +946,205 @@ class AutopilotShim:
             self.vehicle.set_armed(False)
             self.log(f"t={self.now_s:.3f}s landed, disarmed")
             self._broadcast(self.heartbeat())
+        if self.now_s + 1e-9 >= self._fence_next_s:
+            self._fence_next_s = self.now_s + fence.GEOFENCE_CHECK_INTERVAL_S
+            self._fence_check()
         self.send_streams()
+
+    # ---- attitude offboard (SET_ATTITUDE_TARGET) -----------------------------------
+    def _on_attitude(self, msg) -> None:
+        """An attitude / body-rate setpoint (see :mod:`sim.shim_attitude`): validated,
+        proof of life, flown at once in OFFBOARD (no modelled latency)."""
+        if msg.target_system not in (0, self.cfg.system_id) or msg.target_component not in (
+            0,
+            self.cfg.component_id,
+        ):
+            self.counters.setpoints_wrong_target += 1
+            return
+        try:
+            at = decode_attitude_target(msg)
+        except AttitudeRejected as e:
+            self._reject(e.reason)
+            return
+        self.counters.setpoints_accepted += 1
+        self.last_sp_rx_s = self.now_s
+        self.last_sp_stamp_ms = max(self.last_sp_stamp_ms, at.time_boot_ms)
+        self._pending.clear()  # the newest setpoint message decides what is flown
+        self._att_thrust = at.thrust
+        if at.q_LB is not None:
+            self._att_rates = None
+            sp = thrust_setpoint(at.q_LB, at.thrust)
+            self.latest_sp = self.latest_due_sp = sp
+            if self.mode == px4.OFFBOARD:
+                self._apply(sp)
+            return
+        if self._att_rates is None:
+            self._att_q = None
+        self._att_rates = at.rates_frd_rad_s
+        if self.mode == px4.OFFBOARD:
+            self._rates_step()
+
+    def _rates_step(self) -> None:
+        """Body-rate control: advance the attitude target by the commanded rates since
+        the last step (from the vehicle's attitude when it starts) and fly it."""
+        assert self._att_rates is not None
+        if self._att_q is None:
+            self._att_q = tuple(float(x) for x in self._truth.q_LB)  # type: ignore[assignment]
+            self._att_t = self.now_s
+        dt = max(0.0, self.now_s - self._att_t)
+        self._att_t = self.now_s
+        self._att_q = integrate_rates(self._att_q, self._att_rates, dt)
+        sp = thrust_setpoint(self._att_q, self._att_thrust)
+        self.latest_sp = self.latest_due_sp = sp
+        self._apply(sp)
+
+    # ---- geofence and rally points ----------------------------------------------------
+    def _to_ne(self, lat_deg: float, lon_deg: float) -> tuple[float, float]:
+        n, e, _ = self.geodetic_to_ned(lat_deg, lon_deg, math.nan, [0.0, 0.0, 0.0])
+        return (n, e)
+
+    def _geo_update(self) -> None:
+        """Rebuild the fence and rally points after either plan changed."""
+        revs = (self.mission.revisions[FENCE], self.mission.revisions[RALLY])
+        if revs == self._geo_revs:
+            return
+        self._geo_revs = revs
+        self._fence = fence.fence_from_items(self.mission.plans[FENCE], self._to_ne)
+        self._rally = fence.rally_points(self.mission.plans[RALLY], self._to_ne)
+        self._fence_breached = False
+        self.log(
+            f"t={self.now_s:.3f}s geofence: {len(self._fence.areas)} areas, "
+            f"{len(self._rally)} rally points"
+        )
+
+    def _fence_check(self) -> None:
+        """PX4's geofence check (every GEOFENCE_CHECK_INTERVAL_S): armed, in the air,
+        with a fence and GF_ACTION not none; on entering a breach, GF_ACTION."""
+        action = int(self.params["GF_ACTION"])
+        tr = self._truth
+        if self._fence.empty or action == fence.GF_ACTION_NONE or not self.armed or tr.on_ground:
+            self._fence_breached = False
+            return
+        p = tr.position_ned_m
+        out = not self._fence.inside(float(p[0]), float(p[1]))
+        if out and not self._fence_breached:
+            self.fence_breach_s = self.now_s
+            mode = GF_MODES.get(action)
+            what = "warning" if mode is None else mode.name
+            self.statustext(px4.MAV_SEVERITY_CRITICAL, f"Geofence violated: {what}")
+            if mode is not None and mode != self.mode:
+                self.failsafe = True
+                self._enter(mode)
+        self._fence_breached = out
+
+    # ---- orbit (MAV_CMD_DO_ORBIT) ---------------------------------------------------
+    def _orbit_command(self, msg) -> int:
+        """MAV_CMD_DO_ORBIT (see :mod:`sim.shim_orbit` for the parameters) -> MAV_RESULT."""
+        if not self.armed or self._truth.on_ground:
+            self.statustext(px4.MAV_SEVERITY_CRITICAL, "Orbit denied: landed")
+            return px4.MAV_RESULT_TEMPORARILY_REJECTED
+        radius, speed, yaw_b, orbits = (float(msg.param1), float(msg.param2),
+                                        float(msg.param3), float(msg.param4))  # fmt: skip
+        if msg.get_type() == "COMMAND_INT":
+            lat = math.nan if msg.x == INT32_MAX else msg.x * 1e-7
+            lon = math.nan if msg.y == INT32_MAX else msg.y * 1e-7
+            alt = float(msg.z) + (self.cfg.home.alt_m if msg.frame in RELATIVE_ALT_FRAMES else 0.0)
+        else:
+            lat, lon, alt = float(msg.param5), float(msg.param6), float(msg.param7)
+        old = self._orbit if self.mode == px4.POSCTL_ORBIT else None
+        p = [float(x) for x in self._truth.position_ned_m]
+        if math.isnan(radius):
+            radius = old.radius_m if old else ORBIT_RADIUS_DEFAULT_M
+        if not (math.isfinite(radius) and ORBIT_RADIUS_MIN_M <= abs(radius) <= ORBIT_RADIUS_MAX_M):
+            self.statustext(px4.MAV_SEVERITY_CRITICAL, f"Orbit radius {radius:g} m out of range")
+            return px4.MAV_RESULT_DENIED
+        if math.isnan(speed):
+            speed = old.speed_m_s if old else ORBIT_SPEED_DEFAULT_M_S
+        if not math.isfinite(speed):
+            return px4.MAV_RESULT_DENIED
+        if math.isnan(yaw_b) or int(yaw_b) == px4.ORBIT_YAW_UNCHANGED:
+            yaw_b = old.yaw_behaviour if old else px4.ORBIT_YAW_HOLD_FRONT_TO_CENTER
+        if int(yaw_b) not in YAW_BEHAVIOURS:
+            return px4.MAV_RESULT_DENIED
+        if math.isnan(lat) or math.isnan(lon):
+            centre = old.center_ne_m if old else (p[0], p[1])
+        else:
+            c = self.geodetic_to_ned(lat, lon, math.nan, p)
+            centre = (c[0], c[1])
+        down = p[2] if math.isnan(alt) else -(alt - self.cfg.home.alt_m)
+        ok = all(math.isfinite(x) for x in (*centre, down))
+        if not ok or math.dist(centre, p[:2]) > MAX_REPOSITION_M or -down < 0.0:
+            return px4.MAV_RESULT_DENIED
+        self._orbit = OrbitCircle(
+            center_ne_m=centre,
+            radius_m=abs(radius),
+            speed_m_s=limited_speed(speed, abs(radius)),
+            clockwise=(radius > 0) == (speed >= 0),
+            down_m=down,
+            yaw_behaviour=int(yaw_b),
+            initial_yaw_rad=_heading(self._truth.q_LB),
+            orbits=orbits if math.isfinite(orbits) and orbits > 0 else 0.0,
+        )
+        self.failsafe = False
+        if self.mode == px4.POSCTL_ORBIT:
+            self._orbit_begin()  # a new circle: from where the vehicle is
+        else:
+            self._enter(px4.POSCTL_ORBIT)
+        o = self._orbit
+        self.log(
+            f"t={self.now_s:.3f}s orbit: centre {[round(x, 1) for x in centre]} m, r "
+            f"{o.radius_m:g} m, {o.speed_m_s:g} m/s {'cw' if o.clockwise else 'ccw'}, "
+            f"yaw behaviour {o.yaw_behaviour}"
+        )
+        return px4.MAV_RESULT_ACCEPTED
+
+    def _orbit_begin(self) -> None:
+        """Start the orbit: on the circle already, or a straight approach to its nearest
+        point first."""
+        o = self._orbit
+        if o is None:  # (cannot happen: the mode is entered only by the command)
+            self._enter(px4.AUTO_LOITER)
+            return
+        p = [float(x) for x in self._truth.position_ned_m]
+        self._orbit_theta = o.bearing(p[0], p[1])
+        self._orbit_turned = 0.0
+        target = o.point(self._orbit_theta)
+        if math.dist(p, target) <= ORBIT_ON_CIRCLE_M:
+            self._orbit_phase = "circle"
+            self._line = None
+        else:
+            self._orbit_phase = "approach"
+            speed = min(self.params["MPC_XY_CRUISE"], MAX_XY_SPEED_M_S)
+            self._line = _LineFlight((p[0], p[1], p[2]), target, self.now_s, speed)
+
+    def _orbit_step(self) -> None:
+        """One physics step of the orbit: the approach line, then the point round the
+        circle at the commanded speed (Hold after the commanded turns)."""
+        o = self._orbit
+        if o is None:
+            return
+        if self._orbit_phase == "approach":
+            assert self._line is not None
+            sp, at_end = self._line.setpoint(self.now_s)
+            self.vehicle.set_setpoint(sp)
+            if at_end:
+                self._orbit_phase = "circle"
+                self._line = None
+                self.log(f"t={self.now_s:.3f}s orbit: on the circle")
+            return
+        dtheta = o.angular_rate_rad_s * self.vehicle_dt()
+        self._orbit_theta = math.remainder(self._orbit_theta + dtheta, 2 * math.pi)
+        self._orbit_turned += abs(dtheta)
+        sp = o.setpoint(self._orbit_theta)
+        self.vehicle.set_setpoint(sp)
+        self.flown_sp = sp
+        if o.orbits > 0 and self._orbit_turned >= o.orbits * 2 * math.pi:
+            self.log(f"t={self.now_s:.3f}s orbit: {o.orbits:g} turns done, holding")
+            self._enter(px4.AUTO_LOITER)
+
+    def vehicle_dt(self) -> float:
+        """The vehicle's physics step, s."""
+        return 1.0 / float(self.vehicle.physics_hz)
 
     # ---- reposition ("Go to location") --------------------------------------------
     def _reposition_command(self, msg) -> int:
@@ -997,6 +1279,9 @@ class AutopilotShim:
             self.vehicle.land()
             return
         self._rtl_alt_m = max(-float(p[2]), self.params["RTL_RETURN_ALT"])
+        self._rtl_dest_ne = fence.return_destination(
+            (float(p[0]), float(p[1])), self._rally, int(self.params["RTL_TYPE"])
+        )
         self._rtl_phase = "climb"
         self.vehicle.set_setpoint(
             Setpoint(position_ned_m=(float(p[0]), float(p[1]), -self._rtl_alt_m))
@@ -1014,17 +1299,23 @@ class AutopilotShim:
                 return
             self._rtl_phase = "return"
             z = -self._rtl_alt_m
+            dn, de = self._rtl_dest_ne
             self._line = _LineFlight(
                 (float(p[0]), float(p[1]), z),
-                (0.0, 0.0, z),
+                (dn, de, z),
                 self.now_s,
                 self.params["MPC_XY_CRUISE"],
             )
-            self.log(f"t={self.now_s:.3f}s return: to home at {self.params['MPC_XY_CRUISE']:g} m/s")
+            where = "home" if (dn, de) == (0.0, 0.0) else f"rally point ({dn:.1f}, {de:.1f}) m"
+            self.log(
+                f"t={self.now_s:.3f}s return: to {where} at {self.params['MPC_XY_CRUISE']:g} m/s"
+            )
         assert self._line is not None
         sp, at_end = self._line.setpoint(self.now_s)
         self.vehicle.set_setpoint(sp)
-        home_err = math.hypot(float(p[0]), float(p[1]))
+        home_err = math.hypot(
+            float(p[0]) - self._rtl_dest_ne[0], float(p[1]) - self._rtl_dest_ne[1]
+        )
         if (
             at_end
             and home_err < RTL_HOME_REACHED_M

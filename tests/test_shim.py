@@ -689,7 +689,7 @@ def test_a_yaw_setpoint_is_flown_within_the_yaw_rate_limit(tmp_path, client):
     assert math.degrees(yaw[-1]) == pytest.approx(120.0, abs=1.0), "yaw setpoint not flown"
     # the commanded rate is limited; the body's rate loop overshoots it briefly (48 deg/s
     # over a quarter second, as test_controller allows): the turn as a whole is at the limit
-    k = int(round(0.25 / float(np.median(np.diff(t)))))
+    k = round(0.25 / float(np.median(np.diff(t))))
     peak = math.degrees(float(((yaw[k:] - yaw[:-k]) / (t[k:] - t[:-k])).max()))
     assert peak < 45.0 * 1.1, f"turned at {peak:.1f} deg/s over 0.25 s"
     t10, t90 = (t[np.argmax(yaw >= math.radians(f * 120.0))] for f in (0.1, 0.9))
