@@ -14,6 +14,10 @@ and lockstep as ``visavoid-sim serve``) and records, into DIR:
 - ``flight.tlog``: every MAVLink packet of the offboard link in both directions,
   each prefixed by its wall-clock time in µs (big-endian uint64), the format
   MAVProxy and pymavlink's ``mavlogdump.py`` read;
+- ``flight.ulg``: the vehicle side as a PX4 ULog (:mod:`sim.ulog`: PX4's topics
+  vehicle_local_position, vehicle_global_position, vehicle_attitude, vehicle_status,
+  trajectory_setpoint, vehicle_command, battery_status), readable by pyulog,
+  PlotJuggler and Flight Review; vehicle_local_position is the truth at every step;
 - ``serve_stats.json``: the run's counters (sim and wall time, frames, stalls).
 
 Rows are written as they happen and flushed whenever the simulator waits (for
@@ -38,6 +42,7 @@ import numpy as np
 
 from sim.scenario import ScenarioError, load_scenario
 from sim.serve import CameraFrameSink, Server, build_parser, options_from_args
+from sim.ulog import VehicleULog
 from sim.vehicle import VehicleTruth
 
 TRUTH_COLUMNS = (
@@ -173,12 +178,15 @@ def main(argv: list[str] | None = None) -> int:
         print(f"fly_serve: cannot bind: {e}", file=sys.stderr)
         return 1
     record_link(server.offboard, tlog)
+    ulog = VehicleULog(out / "flight.ulg", server.shim)
+    server.shim.on_command = ulog.command
 
     def on_step(tr: VehicleTruth) -> None:
         # once per physics step: plain floats (tolist) and repr, no per-field csv work
         vals = [tr.time_s, *tr.position_ned_m.tolist(), *tr.velocity_ned_m_s.tolist(),
                 *tr.accel_ned_m_s2.tolist(), *tr.euler_rad]  # fmt: skip
         truth_t.text_row([*map(repr, vals), server.shim.mode.name])
+        ulog.step(tr)
 
     on_step(server.vehicle.truth())
     server.step_hook = on_step
@@ -187,6 +195,7 @@ def main(argv: list[str] | None = None) -> int:
         truth_t.flush()
         cam_t.flush()
         tlog.flush()
+        ulog.flush()
 
     server.wait_hook = flush_logs
     print(server.describe(), flush=True)
@@ -203,6 +212,7 @@ def main(argv: list[str] | None = None) -> int:
         truth_t.close()
         cam_t.close()
         tlog.close()
+        ulog.close()
     (out / "serve_stats.json").write_text(json.dumps(dataclasses.asdict(stats), indent=1))
     print(server.summary(), flush=True)
     return 0

@@ -458,6 +458,10 @@ class AutopilotShim:
         self._last_text_wall: dict[str, float] = {}
         self._recent_texts: deque[float] = deque()
         self._wall_unix_at_boot_s = time.time() - self.now_s
+        #: called with (command, params 1-7, source ids, target ids) for every command
+        self.on_command: Callable[[int, tuple, tuple[int, int], tuple[int, int]], None] | None = (
+            None
+        )
         if not airborne_start:
             vehicle.set_armed(False)
 
@@ -814,6 +818,16 @@ class AutopilotShim:
             return
         self.counters.commands += 1
         cmd = int(msg.command)
+        if self.on_command is not None:  # the vehicle's log (sim.ulog) sees every command
+            xyz = (msg.x, msg.y, msg.z) if msg.get_type() == "COMMAND_INT" else (
+                msg.param5, msg.param6, msg.param7
+            )  # fmt: skip
+            self.on_command(
+                cmd,
+                (msg.param1, msg.param2, msg.param3, msg.param4, *xyz),
+                (msg.get_srcSystem(), msg.get_srcComponent()),
+                (msg.target_system, msg.target_component),
+            )
         if cmd == px4.MAV_CMD_DO_REPOSITION:
             self._ack(link, cmd, self._reposition_command(msg), msg)
             return
