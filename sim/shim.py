@@ -1062,7 +1062,9 @@ class AutopilotShim:
         if msg.get_type() == "COMMAND_INT":
             lat = math.nan if msg.x == INT32_MAX else msg.x * 1e-7
             lon = math.nan if msg.y == INT32_MAX else msg.y * 1e-7
-            alt = float(msg.z) + (self.cfg.home.alt_m if msg.frame in RELATIVE_ALT_FRAMES else 0.0)
+            # z is AMSL whatever the frame, as PX4 reads DO_ORBIT (MAVSDK sends an
+            # absolute altitude in a COMMAND_INT whose frame says relative)
+            alt = float(msg.z)
         else:
             lat, lon, alt = float(msg.param5), float(msg.param6), float(msg.param7)
         old = self._orbit if self.mode == px4.POSCTL_ORBIT else None

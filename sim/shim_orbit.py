@@ -5,7 +5,8 @@ above, < 0 counter-clockwise; NaN: keep / the default); param2 tangential veloci
 m/s (its sign also flips the direction; NaN: keep / 1 m/s); param3 yaw behaviour
 (ORBIT_YAW_BEHAVIOUR; NaN or 5: keep); param4 orbits (0 or NaN: forever, then Hold);
 x/y the centre (NaN: the vehicle's position, or the current centre when orbiting); z
-the altitude (NaN: the current one). Limits as PX4's: radius 1..MC_ORBIT_RAD_MAX
+the altitude above mean sea level whatever the COMMAND_INT frame, as PX4 reads it
+(NaN: the current one). Limits as PX4's: radius 1..MC_ORBIT_RAD_MAX
 (1000 m); speed at most 10 m/s and at most sqrt(MPC_ACC_HOR * r) so the centripetal
 acceleration stays within MPC_ACC_HOR (3 m/s²).
 
