@@ -14,6 +14,10 @@ and lockstep as ``visavoid-sim serve``) and records, into DIR:
 - ``flight.tlog``: every MAVLink packet of the offboard link in both directions,
   each prefixed by its wall-clock time in µs (big-endian uint64), the format
   MAVProxy and pymavlink's ``mavlogdump.py`` read;
+- ``flight.ulg``: the vehicle side as a PX4 ULog (:mod:`sim.ulog`: PX4's topics
+  vehicle_local_position, vehicle_global_position, vehicle_attitude, vehicle_status,
+  trajectory_setpoint, vehicle_command, battery_status), readable by pyulog,
+  PlotJuggler and Flight Review; vehicle_local_position is the truth at every step;
 - ``serve_stats.json``: the run's counters (sim and wall time, frames, stalls), and each
   MAVLink link's (``links``: messages in/out, drops by reason).
 
@@ -39,6 +43,7 @@ import numpy as np
 
 from sim.scenario import ScenarioError, load_scenario
 from sim.serve import CameraFrameSink, Server, build_parser, options_from_args
+from sim.ulog import VehicleULog
 from sim.vehicle import VehicleTruth
 
 TRUTH_COLUMNS = (
@@ -155,6 +160,8 @@ def main(argv: list[str] | None = None) -> int:
             scenario = dataclasses.replace(scenario, vehicle_model=args.vehicle_model)
         if args.seed is not None:
             scenario = dataclasses.replace(scenario, seed=int(args.seed))
+        if args.home is not None:
+            scenario = dataclasses.replace(scenario, home=args.home)
         opts = options_from_args(args, scenario)
     except (ScenarioError, ValueError) as e:
         print(f"fly_serve: {e}", file=sys.stderr)
@@ -172,12 +179,15 @@ def main(argv: list[str] | None = None) -> int:
         print(f"fly_serve: cannot bind: {e}", file=sys.stderr)
         return 1
     record_link(server.offboard, tlog)
+    ulog = VehicleULog(out / "flight.ulg", server.shim)
+    server.shim.on_command = ulog.command
 
     def on_step(tr: VehicleTruth) -> None:
         # once per physics step: plain floats (tolist) and repr, no per-field csv work
         vals = [tr.time_s, *tr.position_ned_m.tolist(), *tr.velocity_ned_m_s.tolist(),
                 *tr.accel_ned_m_s2.tolist(), *tr.euler_rad]  # fmt: skip
         truth_t.text_row([*map(repr, vals), server.shim.mode.name])
+        ulog.step(tr)
 
     on_step(server.vehicle.truth())
     server.step_hook = on_step
@@ -186,6 +196,7 @@ def main(argv: list[str] | None = None) -> int:
         truth_t.flush()
         cam_t.flush()
         tlog.flush()
+        ulog.flush()
 
     server.wait_hook = flush_logs
     print(server.describe(), flush=True)
@@ -202,6 +213,7 @@ def main(argv: list[str] | None = None) -> int:
         truth_t.close()
         cam_t.close()
         tlog.close()
+        ulog.close()
     record = dataclasses.asdict(stats)
     # each link's counters (messages in/out, every drop by reason)
     record["links"] = {n: dataclasses.asdict(lk.stats) for n, lk in server.links.items()}
