@@ -651,7 +651,7 @@ class Avoider:
             tr.P = R @ tr.P @ R.T
         prev = self._prev
         if prev is not None:
-            self._prev = OwnShipState(
+            self._prev = OwnShipState.derived(
                 prev.time_s,
                 R @ prev.position_ned_m,
                 R @ prev.velocity_ned_m_s,

@@ -117,12 +117,12 @@ class LegFrame:
     def own_to_leg(self, own: OwnShipState) -> OwnShipState:
         """An own-ship state in NED (R_LB: body -> NED) -> the same state in F_L."""
         R_LN = self.R_NL.T
-        return OwnShipState(
-            time_s=own.time_s,
-            position_ned_m=R_LN @ (own.position_ned_m - self.origin_ned_m),
-            velocity_ned_m_s=R_LN @ own.velocity_ned_m_s,
-            accel_ned_m_s2=R_LN @ own.accel_ned_m_s2,
-            R_LB=R_LN @ own.R_LB,
+        return OwnShipState.derived(
+            own.time_s,
+            R_LN @ (own.position_ned_m - self.origin_ned_m),
+            R_LN @ own.velocity_ned_m_s,
+            R_LN @ own.accel_ned_m_s2,
+            R_LN @ own.R_LB,
         )
 
     def along_track_m(self, p_ned_m: np.ndarray) -> float:

@@ -87,6 +87,31 @@ class OwnShipState:
         R.flags.writeable = False
         object.__setattr__(self, "R_LB", R)
 
+    @classmethod
+    def derived(
+        cls,
+        time_s: float,
+        position_ned_m: np.ndarray,
+        velocity_ned_m_s: np.ndarray,
+        accel_ned_m_s2: np.ndarray,
+        R_LB: np.ndarray,
+    ) -> OwnShipState:
+        """A state computed from a validated one (the same state in another frame: a
+        rotation and a shift of finite vectors), built without repeating the checks,
+        which cost 50 µs a frame. Arrays are taken as they are (float (3,) and (3,3)) and
+        made read-only."""
+        self = object.__new__(cls)
+        for name, v in (
+            ("position_ned_m", position_ned_m),
+            ("velocity_ned_m_s", velocity_ned_m_s),
+            ("accel_ned_m_s2", accel_ned_m_s2),
+            ("R_LB", R_LB),
+        ):
+            v.flags.writeable = False
+            object.__setattr__(self, name, v)
+        object.__setattr__(self, "time_s", float(time_s))
+        return self
+
 
 @dataclass(frozen=True)
 class PixelMeasurement:
