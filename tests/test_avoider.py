@@ -337,7 +337,7 @@ def test_side_check_aims_away_from_a_second_obstacle():
     wp = np.array([1800.0, 0.0, -400.0]) * ft
     res = {}
     for check in (True, False):
-        av = Avoider(AvoiderConfig(T_s=20.0, side_check=check), CAM)
+        av = Avoider(AvoiderConfig(T_s=20.0, side_check=check, cluster_merge=False), CAM)
         inject(av, [left, right])
         res[check] = av.step(o, [], wp)
     assert res[False].critical_track_id == 0 and not res[False].aim_side_switched

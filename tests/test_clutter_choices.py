@@ -191,3 +191,36 @@ def test_the_leg_frame_carries_the_level_exit_on_a_climbing_leg():
     assert math.degrees(f.climb_rad) == pytest.approx(10.0, abs=0.01)
     z_axis_ned = f.R_NL[:, 2]
     assert z_axis_ned[0] > 0.15 and z_axis_ned[2] > 0.95  # below the leg, tilted forward
+
+
+def test_a_cluster_with_no_way_between_is_avoided_as_one_obstacle():
+    """Two spheres 63 m apart (less than 2(d + margin) = 67 m: no way between them at d):
+    with cluster_merge the aiming point clears both, and the legs to it and on to the
+    waypoint pass neither within d + margin; sphere by sphere (with only the side check),
+    the aiming point leads within d of one of them."""
+    from tests.test_avoider import inject
+    from visavoid.avoider import _segment_distance
+
+    ft = 0.3048
+    o = _own(0.0, np.array([200.0, 0.0, -400.0]) * ft)
+    left = np.array([900.0, -70.0, -400.0]) * ft - o.position_ned_m
+    right = np.array([1000.0, 110.0, -420.0]) * ft - o.position_ned_m
+    wp = np.array([1800.0, 0.0, -400.0]) * ft
+    res = {}
+    for merge in (True, False):
+        av = Avoider(AvoiderConfig(T_s=20.0, cluster_merge=merge), CAM)
+        inject(av, [left, right])
+        res[merge] = av.step(o, [], wp)
+    d = AvoiderConfig().d_eff_m
+
+    def clearance(step) -> float:
+        aim = np.asarray(step.aiming_point_ned_m)
+        centres = [o.position_ned_m + left, o.position_ned_m + right]
+        return min(
+            min(_segment_distance(c, o.position_ned_m, aim), _segment_distance(c, aim, wp))
+            for c in centres
+        )
+
+    assert res[True].critical_track_id is not None
+    assert clearance(res[True]) >= d * 0.98, f"merged: legs pass {clearance(res[True]):.1f} m"
+    assert clearance(res[False]) < d, "one sphere at a time: the aim leads into the other"

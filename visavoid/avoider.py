@@ -106,6 +106,14 @@ class AvoiderConfig:
       this long is deleted. A single false detection, guessed at r0 and pulled in by its
       large range σ, would otherwise command an avoidance manoeuvre (1 = paper's rule).
     max_tracks: track-table size.
+    cluster_merge: the critical obstacle and every track whose safety sphere leaves no way
+      between it and the cluster (centres closer than 2(d + margin), transitively) are
+      avoided as one obstacle: the sphere enclosing their safety spheres (centred between
+      the two farthest, radius their farthest distance from it plus d + margin), its
+      tangent point the aiming point. Aiming at one sphere's tangent point led into its
+      neighbour (DESIGN errata 10; random layouts: 10 of 19 failures had a neighbour within
+      2(d + margin) and good estimates). Between the spheres already, or past the
+      enclosing tangent point, sphere by sphere as before. False = one sphere at a time.
     birth_shadow: no track is born from a measurement whose line of sight passes within
       d + margin of a confirmed track nearer than 2(d + margin) that took no measurement
       this frame (the tracker's shadow, :class:`~visavoid.tracker.Tracker`): close up, a
@@ -155,6 +163,7 @@ class AvoiderConfig:
     max_tracks: int = 32
     manoeuvre_urgency: bool = True
     birth_shadow: bool = True
+    cluster_merge: bool = True
     climb_rate_max_m_s: float | None = PX4_Z_VEL_MAX_UP_M_S
     descent_rate_max_m_s: float | None = PX4_Z_VEL_MAX_DN_M_S
     level_exit: bool = True
@@ -272,6 +281,30 @@ def _pulled_in(x: np.ndarray, P: np.ndarray, k: float, r_floor: float) -> np.nda
     s = math.sqrt(max(0.0, float(xh @ P @ xh)))
     r_new = max(r - k * s, min(r, r_floor))
     return x * (r_new / r)
+
+
+def _cluster(best: int, centres: list[np.ndarray], d_eff: float) -> set[int]:
+    """The tracks (indices) whose safety spheres chain to ``best``'s with no gap the vehicle
+    could pass through at d from both: centres closer than 2·d_eff, transitively."""
+    out, todo = {best}, [best]
+    while todo:
+        k = todo.pop()
+        for j, c in enumerate(centres):
+            if j not in out and float(np.linalg.norm(c - centres[k])) < 2.0 * d_eff:
+                out.add(j)
+                todo.append(j)
+    return out
+
+
+def _enclosing(centres: list[np.ndarray], d_eff: float) -> tuple[np.ndarray, float]:
+    """A sphere (centre (3,), radius m) enclosing the safety spheres (radius d_eff) around
+    ``centres``: centred between the two farthest apart, radius the farthest centre's
+    distance from it plus d_eff (not the smallest such sphere, but never smaller)."""
+    pts = np.asarray(centres, dtype=float)
+    diff = pts[:, None, :] - pts[None, :, :]
+    i, j = np.unravel_index(int(np.argmax((diff**2).sum(axis=2))), (len(pts), len(pts)))
+    c = 0.5 * (pts[i] + pts[j])
+    return c, float(np.linalg.norm(pts - c, axis=1).max()) + d_eff
 
 
 def _segment_distance(c: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
@@ -451,6 +484,7 @@ class Avoider:
         best_key = (math.inf, math.inf)
         d_stay = d_eff * (1.0 + cfg.hysteresis)
         dead_ahead = math.radians(cfg.dead_ahead_deg)
+        x_evals: list[np.ndarray] = []
         for k, tr in enumerate(self.tracker.tracks):
             was = tr.track_id == self._last_critical_id
             stay = d_stay if was else None
@@ -458,6 +492,7 @@ class Avoider:
             x_eval = tr.x
             if cfg.range_sigma_k > 0.0:
                 x_eval = _pulled_in(tr.x, tr.P, cfg.range_sigma_k, 1.1 * d_eff)
+            x_evals.append(x_eval)
             c = assess(
                 x_eval,
                 pos,
@@ -480,11 +515,28 @@ class Avoider:
                 if key < best_key:
                     best, best_key = k, key
 
+        # ---- safety spheres with no way between them: one obstacle, their enclosing sphere
+        d_crit = d_eff
+        cluster = {best} if best is not None else set()
+        if best is not None and cfg.cluster_merge and crits[best].cone.kind != "inside":
+            cluster = _cluster(best, x_evals, d_eff)
+            if len(cluster) > 1:
+                centre, radius = _enclosing([x_evals[k] for k in cluster], d_eff)
+                c = assess(
+                    centre, pos, vel, radius, cfg.T_s, t_f_rel, cfg.t_handover_s, None,
+                    dead_ahead, None,
+                )  # fmt: skip
+                if c.cone.kind in ("regular", "parallel") and c.t_go_rel_s > cfg.t_handover_s:
+                    crits[best] = Criticality(c.cone, c.aiming_point_ned_m, c.t_go_rel_s, True)
+                    d_crit = radius
+                else:  # between them already, or past the enclosing tangent: sphere by sphere
+                    cluster = {best}
+
         # ---- a level exit where the climb or descent to (20)'s point cannot be flown
         level = False
         if best is not None and cfg.level_exit:
             tid = self.tracker.tracks[best].track_id
-            alt = self._level_exit(crits[best], pos, vel, d_eff, tid == self._level_exit_id)
+            alt = self._level_exit(crits[best], pos, vel, d_crit, tid == self._level_exit_id)
             if alt is not None:
                 crits[best], level = alt, True
         self._level_exit_id = (
@@ -493,8 +545,8 @@ class Avoider:
 
         # ---- aiming-point side: the paper's (20) unless it leads into another obstacle
         side_switched = False
-        if best is not None and cfg.side_check and len(crits) > 1:
-            alt = self._clear_side(best, crits, pos, vel, wp, d_eff, t_f_rel)
+        if best is not None and cfg.side_check and len(crits) > len(cluster):
+            alt = self._clear_side(best, crits, pos, vel, wp, d_eff, t_f_rel, cluster)
             if alt is not None:
                 crits[best], side_switched = alt, True
 
@@ -610,6 +662,7 @@ class Avoider:
         wp: np.ndarray,
         d_eff: float,
         t_f_rel: float,
+        cluster: set[int] | None = None,
     ) -> Criticality | None:
         """The other tangent point of the most critical obstacle, if (20)'s choice is blocked
         and the other is not; else None. A choice is blocked when the straight legs
@@ -617,7 +670,8 @@ class Avoider:
         c = crits[best]
         if c.cone.kind not in ("regular", "parallel"):
             return None
-        others = [pos + tr.x for k, tr in enumerate(self.tracker.tracks) if k != best]
+        skip = cluster or {best}
+        others = [pos + tr.x for k, tr in enumerate(self.tracker.tracks) if k not in skip]
 
         def blocked(aim: np.ndarray) -> bool:
             return any(
