@@ -8,6 +8,12 @@ or an intended change whose new figures are then recorded with ``golden update``
 
     visavoid-sim golden check RUN_DIR [--reference FILE]   # exit 1 if a metric moved
     visavoid-sim golden update RUN_DIR [--reference FILE]  # record RUN_DIR as reference
+    visavoid-sim golden check-campaign CAMPAIGN_DIR --reference FILE   # every flight
+    visavoid-sim golden update-campaign CAMPAIGN_DIR --reference FILE
+
+A campaign reference holds, per flight (its scenario name), the verdict and the same
+figures: a regression set of generated layouts (``tests/test_layouts_regression.py``)
+then names the flight, and the metric, that moved, and a flight whose verdict changed.
 
 Tolerances are sized to each quantity: lengths in m well below anything a change of
 behaviour would give (5 cm for a flight whose figures are ~30 m), counts exact. Timing
@@ -98,6 +104,40 @@ def compare(metrics: dict, reference: dict) -> list[MetricDrift]:
     return out
 
 
+def _figures(metrics: dict, where: str) -> dict:
+    keep = {k: metrics[k] for k in TOLERANCES if k in metrics}
+    missing = sorted(set(TOLERANCES) - set(keep))
+    if missing:
+        raise GoldenError(f"{where} has no {missing}")
+    return keep | {k: metrics.get(k) for k in ("scenario", "seed", "passed")}
+
+
+def campaign_flights(campaign_dir: Path) -> dict[str, dict]:
+    """A campaign directory's flights: 'scenario seed S' -> that flight's metrics.json."""
+    doc = _load_json(Path(campaign_dir) / "campaign.json", "campaign")
+    out = {}
+    for r in doc.get("results", []):
+        name = f"{r['scenario']} seed {r['seed']}"
+        out[name] = _load_json(Path(r["run_dir"]) / "metrics.json", f"{name}'s metrics")
+    return out
+
+
+def compare_campaign(flights: dict[str, dict], reference: dict) -> list[str]:
+    """Every flight against its reference -> one line per difference (empty: none): a
+    flight missing on either side, a verdict that changed, a figure that moved."""
+    lines = []
+    for name in sorted(set(reference) | set(flights)):
+        if name not in flights or name not in reference:
+            side = "run" if name not in flights else "reference"
+            lines.append(f"{name}: not in the {side}")
+            continue
+        m, ref = flights[name], reference[name]
+        if bool(m.get("passed")) != bool(ref.get("passed")):
+            lines.append(f"{name}: verdict {ref.get('passed')} -> {m.get('passed')}")
+        lines += [f"{name}: {d.describe()}" for d in compare(m, ref) if d.moved]
+    return lines
+
+
 def reference_path(scenario: str) -> Path:
     """The checked-in reference for a scenario name."""
     return GOLDEN_DIR / f"{scenario}.json"
@@ -115,10 +155,12 @@ def _load_json(path: Path, what: str) -> dict:
 def main(argv: list[str] | None = None) -> int:
     """``golden check|update RUN_DIR [--reference FILE]``; exit 0 ok, 1 moved, 2 error."""
     ap = argparse.ArgumentParser(prog="visavoid-sim golden", description=__doc__.split("\n")[0])
-    ap.add_argument("action", choices=("check", "update"))
-    ap.add_argument("run_dir", type=Path, help="a `visavoid-sim fly` output directory")
+    ap.add_argument("action", choices=("check", "update", "check-campaign", "update-campaign"))
+    ap.add_argument("run_dir", type=Path, help="a `fly` (or `campaign`) output directory")
     ap.add_argument("--reference", type=Path, help="default: sim/data/golden/<scenario>.json")
     args = ap.parse_args(argv)
+    if args.action.endswith("campaign"):
+        return _campaign_main(args)
     try:
         metrics = _load_json(args.run_dir / "metrics.json", "run metrics")
         ref_path = args.reference or reference_path(str(metrics.get("scenario", "")))
@@ -150,6 +192,32 @@ def main(argv: list[str] | None = None) -> int:
         else f"golden: all {len(drifts)} figures match {ref_path}"
     )
     return 1 if moved else 0
+
+
+def _campaign_main(args) -> int:
+    if args.reference is None:
+        print("golden: error: a campaign needs --reference FILE")
+        return 2
+    try:
+        flights = campaign_flights(args.run_dir)
+        if args.action == "update-campaign":
+            ref = {n: _figures(m, n) for n, m in flights.items()}
+            args.reference.parent.mkdir(parents=True, exist_ok=True)
+            args.reference.write_text(json.dumps(ref, indent=1, sort_keys=True) + "\n")
+            print(f"golden: recorded {len(ref)} flights of {args.run_dir} as {args.reference}")
+            return 0
+        lines = compare_campaign(flights, _load_json(args.reference, "reference"))
+    except GoldenError as e:
+        print(f"golden: error: {e}")
+        return 2
+    for line in lines:
+        print("MOVED " + line)
+    print(
+        f"golden: {len(lines)} differences in {len(flights)} flights against {args.reference}"
+        if lines
+        else f"golden: all {len(flights)} flights match {args.reference}"
+    )
+    return 1 if lines else 0
 
 
 if __name__ == "__main__":
