@@ -23,9 +23,11 @@ paper's feet beside them under ``*_ft``):
 - ``estimation_error_at_closest_m``: per obstacle, ‖estimated − true relative
   position‖ of the track that belongs to it, at the last companion frame at or
   before the closest approach; NaN if no track ever belonged to it. Its pass criterion
-  judges only the obstacles passed within ``ESTIMATION_JUDGED_WITHIN_D`` (2) times d:
-  a sphere passed far away was never a threat, and a range estimate from bearings is
-  poor for it by nature (seen: 570-810 ft errors for spheres passed at 200+ ft).
+  judges the obstacles the avoidance acted on (``avoided``: a track of theirs was
+  critical at some frame) and any passed within d: a sphere passed far away without a
+  manoeuvre was never a threat, and a range estimate from bearings is poor for it by
+  nature (seen: 570-810 ft errors for spheres passed at 180 ft and more).
+- ``avoided``: per obstacle, whether a track of it was ever critical.
 - ``association_errors``: measurements given to a track that belongs to a
   different obstacle. Each measurement is matched to the obstacle whose true
   projection is nearest (within the sphere's image radius + ``GATE_PX``); a
@@ -54,9 +56,6 @@ import numpy as np
 from sim.scenario import FT_TO_M, Scenario
 
 GATE_PX = 4.0
-#: the estimation error at closest approach is judged for obstacles passed within this many
-#: times the required separation d (the ones whose estimate the avoidance depended on)
-ESTIMATION_JUDGED_WITHIN_D = 2.0
 #: a leg that stops at its waypoint counts as arrived this close to the waypoint's plane (m)
 STOP_SHORT_M = 1.0
 
@@ -275,7 +274,7 @@ def compute_metrics(
             "duplicate_tracks": 0,
         }
     )
-    est_err = []
+    est_err, acted = [], []
     for j, ob in enumerate(obstacles):
         tids = [tid for tid, o in assoc["track_obstacle"].items() if o == j]
         best = math.nan
@@ -288,6 +287,11 @@ def compute_metrics(
                 p_true = _interp_rows(t, P, np.array([tk]))[0]
                 best = float(np.linalg.norm(rel_est - (ob.position_ned_m - p_true)))
         est_err.append(best)
+        # did the avoidance act on this obstacle (one of its tracks critical at some frame)?
+        acted.append(
+            bool(tids and tracks)
+            and bool(np.any(np.isin(tracks["track"].astype(int), tids) & (tracks["critical"] > 0)))
+        )
 
     lat = frames.get("latency_ms", np.zeros(0)) if frames else np.zeros(0)
     lat = lat[np.isfinite(lat)]
@@ -299,6 +303,7 @@ def compute_metrics(
         "waypoint_time_s": wp_times,
         "final_position_error_m": final_err,
         "estimation_error_at_closest_m": est_err,
+        "avoided": acted,
         "association_errors": assoc["association_errors"],
         "false_measurements": assoc["false_measurements"],
         "duplicate_tracks": assoc["duplicate_tracks"],
@@ -344,12 +349,14 @@ def judge(scenario: Scenario, m: dict) -> dict:
             v <= pc["final_position_error_m"],
         )
     if "estimation_error_at_closest_m" in pc:
-        # judged for the obstacles that mattered: passed within ESTIMATION_JUDGED_WITHIN_D
-        # times d (an obstacle passed far away, or never in view, needs no good estimate;
-        # one that mattered and was never tracked fails)
+        # judged for the obstacles that mattered: those the avoidance acted on (a track of
+        # theirs was critical) and those passed within d (an obstacle passed far away
+        # without a manoeuvre, or never in view, needs no good estimate; one passed within
+        # d that was never tracked fails)
         d = pc.get("min_separation_m", math.inf)
-        pairs = zip(m["estimation_error_at_closest_m"], m["min_separation_m"], strict=True)
-        errs = [e for e, sep in pairs if sep < ESTIMATION_JUDGED_WITHIN_D * d]
+        acted = m.get("avoided") or [True] * len(m["min_separation_m"])
+        rows = zip(m["estimation_error_at_closest_m"], m["min_separation_m"], acted, strict=True)
+        errs = [e for e, sep, a in rows if a or sep < d]
         v = max(errs) if errs and not any(math.isnan(e) for e in errs) else math.inf
         v = 0.0 if not errs else v
         lim = pc["estimation_error_at_closest_m"]

@@ -172,9 +172,9 @@ def test_leg_view_shows_a_turned_flight_as_the_unturned_one():
 
 
 def test_estimation_error_is_judged_for_the_obstacles_that_mattered():
-    """A sphere passed at more than 2d needs no good estimate (a bearings-only range of a
-    sphere never approached is poor by nature); one passed within 2d does, and one within
-    2d that was never tracked fails."""
+    """A sphere passed without a manoeuvre needs no good estimate (a bearings-only range
+    of a sphere never approached is poor by nature); one the avoidance acted on does, and
+    one passed within d that was never tracked fails."""
     sc = load_scenario("paper")  # d = 100 ft, limit 10 ft
     d = sc.pass_criteria["min_separation_m"]
     base = {
@@ -182,13 +182,14 @@ def test_estimation_error_is_judged_for_the_obstacles_that_mattered():
         "final_position_error_m": 0.1,
         "association_errors": 0,
         "realtime_factor": 9.0,
+        "min_separation_m": [1.1 * d, 1.8 * d],
+        "estimation_error_at_closest_m": [0.5, 200.0],
     }
-    far = judge(sc, base | {"min_separation_m": [1.1 * d, 2.5 * d],
-                            "estimation_error_at_closest_m": [0.5, 200.0]})  # fmt: skip
-    assert far["estimation_error_at_closest_m"]["ok"]
-    near = judge(sc, base | {"min_separation_m": [1.1 * d, 1.9 * d],
-                             "estimation_error_at_closest_m": [0.5, 200.0]})  # fmt: skip
-    assert not near["estimation_error_at_closest_m"]["ok"]
-    untracked = judge(sc, base | {"min_separation_m": [1.1 * d, 1.5 * d],
-                                  "estimation_error_at_closest_m": [0.5, math.nan]})  # fmt: skip
+    passed_by = judge(sc, base | {"avoided": [True, False]})
+    assert passed_by["estimation_error_at_closest_m"]["ok"]
+    acted_on = judge(sc, base | {"avoided": [True, True]})
+    assert not acted_on["estimation_error_at_closest_m"]["ok"]
+    breach = base | {"min_separation_m": [1.1 * d, 0.9 * d], "avoided": [True, False]}
+    untracked = judge(sc, breach | {"estimation_error_at_closest_m": [0.5, math.nan]})
     assert not untracked["estimation_error_at_closest_m"]["ok"]
+    assert judge(sc, base)["estimation_error_at_closest_m"]["ok"] is False  # no flags: all
