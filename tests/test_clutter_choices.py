@@ -224,3 +224,24 @@ def test_a_cluster_with_no_way_between_is_avoided_as_one_obstacle():
     assert res[True].critical_track_id is not None
     assert clearance(res[True]) >= d * 0.98, f"merged: legs pass {clearance(res[True]):.1f} m"
     assert clearance(res[False]) < d, "one sphere at a time: the aim leads into the other"
+
+
+@pytest.mark.parametrize("keep", [True, False])
+def test_the_aiming_side_is_kept_while_the_obstacle_stays_critical(keep):
+    """An obstacle near the line of flight whose estimate crosses it (2 m right, then 2 m
+    left, 60 m ahead): (20)'s nearer tangent point flips sides; with keep_side the aim
+    stays on the side chosen first."""
+    from tests.test_avoider import inject
+
+    av = Avoider(AvoiderConfig(T_s=20.0, keep_side=keep), CAM)
+    sides = []
+    for k, y in enumerate((2.0, -2.0, 2.0, -2.0)):
+        o = _own(k / 30.0, V * k / 30.0)
+        inject(av, [[60.0, y, 0.0]])
+        step = av.step(o, [], WP)
+        assert step.critical_track_id == 0
+        sides.append(np.sign(step.aiming_point_ned_m[1] - o.position_ned_m[1]))
+    if keep:
+        assert len(set(sides)) == 1, f"the side flipped: {sides}"
+    else:
+        assert len(set(sides)) == 2, f"(20) should flip with the estimate: {sides}"

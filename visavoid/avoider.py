@@ -106,6 +106,12 @@ class AvoiderConfig:
       this long is deleted. A single false detection, guessed at r0 and pulled in by its
       large range σ, would otherwise command an avoidance manoeuvre (1 = paper's rule).
     max_tracks: track-table size.
+    keep_side: while an obstacle stays the critical one, its aiming point stays on the side
+      (across the velocity) chosen at the first frame: when (20), a level exit or the
+      cluster's enclosing sphere now picks the other tangent point, the one on the
+      chosen side is taken if it is still ahead. The nearer tangent point flips with the
+      estimate of an obstacle close to the line of flight; a random layout flipped five
+      times in 1.6 s and passed its sphere at 27 ft. False = the paper's (20) each frame.
     cluster_merge: the critical obstacle and every track whose safety sphere leaves no way
       between it and the cluster (centres closer than 2(d + margin), transitively) are
       avoided as one obstacle: the sphere enclosing their safety spheres (centred between
@@ -164,6 +170,7 @@ class AvoiderConfig:
     manoeuvre_urgency: bool = True
     birth_shadow: bool = True
     cluster_merge: bool = True
+    keep_side: bool = True
     climb_rate_max_m_s: float | None = PX4_Z_VEL_MAX_UP_M_S
     descent_rate_max_m_s: float | None = PX4_Z_VEL_MAX_DN_M_S
     level_exit: bool = True
@@ -395,6 +402,9 @@ class Avoider:
         self._last_critical_id: int | None = None
         #: the critical track whose exit was made level (config.level_exit), or None
         self._level_exit_id: int | None = None
+        #: (track id, unit vector across the velocity towards its aiming point) of the last
+        #: critical track (config.keep_side), or None
+        self._side: tuple[int, np.ndarray] | None = None
 
     # ---------------------------------------------------------------- validation
     def _check_measurements(
@@ -550,6 +560,12 @@ class Avoider:
             if alt is not None:
                 crits[best], side_switched = alt, True
 
+        # ---- the side chosen for the critical obstacle is kept while it stays critical
+        if best is not None and cfg.keep_side:
+            crits[best] = self._kept_side(self.tracker.tracks[best].track_id, crits[best], pos, vel)
+        else:
+            self._side = None
+
         # ---- guidance
         th = cfg.t_handover_s
         if best is not None:
@@ -620,6 +636,32 @@ class Avoider:
             aim_side_switched=side_switched,
             dropped_track_ids=assoc.dropped_ids,
         )
+
+    def _kept_side(self, tid: int, c: Criticality, pos: np.ndarray, vel: np.ndarray) -> Criticality:
+        """config.keep_side: if (20) now picks the other tangent point of the obstacle
+        that was critical at the previous frame, the one on the side chosen before (when
+        it is still ahead); remembers the side of what is returned."""
+        speed = math.sqrt(float(vel @ vel))
+        if speed <= MIN_SPEED_M_S or c.cone.kind not in ("regular", "parallel"):
+            self._side = None
+            return c
+        v = vel / speed
+
+        def across(rel: np.ndarray) -> np.ndarray:
+            return rel - float(rel @ v) * v
+
+        rel = c.aiming_point_ned_m - pos
+        side = self._side
+        if side is not None and side[0] == tid and float(across(rel) @ side[1]) < 0.0:
+            for other in (c.cone.p1, c.cone.p2):
+                t_go = float(other[0]) / float(vel[0]) if vel[0] > MIN_SPEED_M_S else -1.0
+                if float(across(other) @ side[1]) > 0.0 and t_go > self.config.t_handover_s:
+                    c, rel = Criticality(c.cone, pos + other, t_go, True), other
+                    break
+        a = across(rel)
+        n = math.sqrt(float(a @ a))
+        self._side = (tid, a / n) if n > 1e-9 else None
+        return c
 
     def _level_exit(
         self, c: Criticality, pos: np.ndarray, vel: np.ndarray, d_eff: float, keep: bool
@@ -703,6 +745,8 @@ class Avoider:
         for tr in self.tracker.tracks:
             tr.x = R @ tr.x
             tr.P = R @ tr.P @ R.T
+        if self._side is not None:
+            self._side = (self._side[0], R @ self._side[1])
         prev = self._prev
         if prev is not None:
             self._prev = OwnShipState.derived(
@@ -720,3 +764,4 @@ class Avoider:
         self._prev = None
         self._last_critical_id = None
         self._level_exit_id = None
+        self._side = None
