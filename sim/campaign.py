@@ -202,6 +202,22 @@ def _ft(rows: list[dict], key: str) -> np.ndarray:
     )
 
 
+def _histogram(ax, values: np.ndarray, passed: np.ndarray, limits, name: str) -> None:
+    """A histogram of one figure per flight (ft), passed and failed stacked, its limits
+    marked (``name = value ft``)."""
+    fin = np.isfinite(values)
+    if fin.any():
+        bins = np.histogram_bin_edges(values[fin], bins=HIST_BINS)
+        ax.hist(
+            [values[fin & passed], values[fin & ~passed]],
+            bins=bins, stacked=True, color=["tab:green", "tab:red"], label=["passed", "failed"],
+        )  # fmt: skip
+    for v in limits:
+        ax.axvline(v, color="k", ls="--", lw=1, label=f"{name} = {v:g} ft")
+    ax.set_ylabel("flights")
+    ax.legend(fontsize=8)
+
+
 def plot_campaign(doc: dict, path: Path) -> None:
     """The campaign figure from campaign.json content ``doc`` (results need passed,
     min_separation_m, waypoint_miss_m, separation_limit_m, waypoint_limit_m, causes):
@@ -229,35 +245,15 @@ def plot_campaign(doc: dict, path: Path) -> None:
     ax_sorted.set_ylabel("smallest separation from any obstacle (ft)")
     ax_sorted.legend(fontsize=8, loc="lower right")
     # 2. histogram of the smallest separation against d
-    fin = np.isfinite(sep)
-    if fin.any():
-        bins = np.histogram_bin_edges(sep[fin], bins=HIST_BINS)
-        ax_sep.hist(
-            [sep[fin & passed], sep[fin & ~passed]],
-            bins=bins, stacked=True, color=["tab:green", "tab:red"], label=["passed", "failed"],
-        )  # fmt: skip
-    for d in d_ft:
-        ax_sep.axvline(d, color="k", ls="--", lw=1, label=f"d = {d:g} ft")
-    below = st.get("flights_below_d", int(np.sum(fin & (sep < (d_ft.min() if len(d_ft) else -1)))))
+    below = st.get("flights_below_d", 0)
+    _histogram(ax_sep, sep, passed, d_ft, "d")
     ax_sep.set_title(f"smallest separation: {below} of {len(rows)} flights below d", fontsize=9)
     ax_sep.set_xlabel("smallest separation from any obstacle (ft)")
-    ax_sep.set_ylabel("flights")
-    ax_sep.legend(fontsize=8)
     # 3. histogram of the waypoint miss against its limit
-    fin = np.isfinite(miss)
-    if fin.any():
-        bins = np.histogram_bin_edges(miss[fin], bins=HIST_BINS)
-        ax_miss.hist(
-            [miss[fin & passed], miss[fin & ~passed]],
-            bins=bins, stacked=True, color=["tab:green", "tab:red"], label=["passed", "failed"],
-        )  # fmt: skip
-    for w in w_ft:
-        ax_miss.axvline(w, color="k", ls="--", lw=1, label=f"limit = {w:g} ft")
     over = st.get("flights_over_waypoint_limit", 0)
+    _histogram(ax_miss, miss, passed, w_ft, "limit")
     ax_miss.set_title(f"waypoint miss: {over} of {len(rows)} flights over the limit", fontsize=9)
     ax_miss.set_xlabel("waypoint miss (ft)")
-    ax_miss.set_ylabel("flights")
-    ax_miss.legend(fontsize=8)
     # 4. failures per cause (a flight may have several)
     by = st.get("failures_by_cause", {})
     names = [c for c in by if by[c]["count"]]
