@@ -246,6 +246,14 @@ def _answer_frames(sv, client, sink, n_frames: int) -> list[tuple[float, int, fl
             answered += 1
         client.pump(0.002)
     assert answered == n_frames and sv.server.stats.lockstep_stalls == 0
+    # pipelined, the answers act a latency after their frames: let the physics get past
+    # the last one the test checks (frame n - 3) before stopping; on a busy machine the
+    # stop could otherwise come first. (Strict lockstep already stepped past it.)
+    t_needed = (n_frames - 3) / 30.0 + sv.shim.cfg.latency_s + 2 * PHYS_DT
+    while sv.server.pipelined and (not rows or rows[-1][0] < t_needed):
+        assert time.monotonic() < t_end, f"the sim stopped at {rows[-1][0] if rows else 0} s"
+        client.pump(0.002)
+        client.pump(0.002)
     sv.server.stop()
     sv.thread.join(5.0)
     return rows
