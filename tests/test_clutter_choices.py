@@ -245,3 +245,28 @@ def test_the_aiming_side_is_kept_while_the_obstacle_stays_critical(keep):
         assert len(set(sides)) == 1, f"the side flipped: {sides}"
     else:
         assert len(set(sides)) == 2, f"(20) should flip with the estimate: {sides}"
+
+
+def test_an_obstacle_critical_from_its_manoeuvre_time_stays_critical_as_the_vehicle_moves_aside():
+    """manoeuvre_urgency's time shrinks as the vehicle starts to move aside; the urgency
+    the obstacle became critical with is kept (as T is), so guidance does not hand back
+    to PN half-way through the manoeuvre and come back to it too late."""
+    from tests.test_avoider import inject
+
+    cfg = AvoiderConfig(accel_limit_m_s2=3.0)  # 33.5 m aside: 6.3 s needed
+    av = Avoider(cfg, CAM)
+    inject(av, [[100.0, 0.5, 0.0]])  # on the path, 5.8 s to its tangent point
+    first = av.step(_own(0.0), [], WP)
+    assert first.critical_track_id == 0 and first.t_go_s > cfg.T_s * (1 + cfg.hysteresis)
+    side = float(np.sign(first.aiming_point_ned_m[1]))
+    # 0.3 s later, moving aside towards the aiming point at 4 m/s
+    moved = _own(0.3, (4.6, side * 0.6, 0.0), (15.24, side * 4.0, 0.0))
+    x_then = [100.0 - 4.6, 0.5 - side * 0.6, 0.0]
+    inject(av, [x_then])
+    later = av.step(moved, [], WP)
+    assert later.t_go_s > cfg.T_s * (1 + cfg.hysteresis), "T's own hysteresis would keep it"
+    assert later.critical_track_id == 0, "handed back to PN half-way through the manoeuvre"
+    # a fresh avoider in that state would not call it critical yet: it is the kept urgency
+    fresh = Avoider(cfg, CAM)
+    inject(fresh, [x_then])
+    assert fresh.step(moved, [], WP).critical_track_id is None

@@ -402,6 +402,8 @@ class Avoider:
         self._last_critical_id: int | None = None
         #: the critical track whose exit was made level (config.level_exit), or None
         self._level_exit_id: int | None = None
+        #: the urgency threshold (s) the critical track became critical with
+        self._urgency_s = 0.0
         #: (track id, unit vector across the velocity towards its aiming point) of the last
         #: critical track (config.keep_side), or None
         self._side: tuple[int, np.ndarray] | None = None
@@ -495,10 +497,13 @@ class Avoider:
         d_stay = d_eff * (1.0 + cfg.hysteresis)
         dead_ahead = math.radians(cfg.dead_ahead_deg)
         x_evals: list[np.ndarray] = []
+        urgencies: list[float] = []
         for k, tr in enumerate(self.tracker.tracks):
             was = tr.track_id == self._last_critical_id
             stay = d_stay if was else None
-            T_stay = cfg.T_s * (1.0 + cfg.hysteresis) if was else None
+            # the urgency it became critical with stays, as T does (manoeuvre_urgency's
+            # time shrinks as the vehicle starts to move aside)
+            T_stay = max(cfg.T_s, self._urgency_s) * (1.0 + cfg.hysteresis) if was else None
             x_eval = tr.x
             if cfg.range_sigma_k > 0.0:
                 x_eval = _pulled_in(tr.x, tr.P, cfg.range_sigma_k, 1.1 * d_eff)
@@ -517,6 +522,7 @@ class Avoider:
                 cfg.accel_limit_m_s2 if cfg.manoeuvre_urgency else None,
                 MANOEUVRE_LAG_S,
             )
+            urgencies.append(c.urgency_s)
             if c.critical and tr.n_updates < cfg.confirm_updates:  # tentative: not yet
                 c = Criticality(c.cone, c.aiming_point_ned_m, c.t_go_rel_s, False)
             crits.append(c)
@@ -616,6 +622,10 @@ class Avoider:
                 )
             )
         crit_id = None if best is None else self.tracker.tracks[best].track_id
+        if crit_id is None:
+            self._urgency_s = 0.0
+        elif crit_id != self._last_critical_id or not math.isfinite(self._urgency_s):
+            self._urgency_s = urgencies[best]
         self._last_critical_id = crit_id
         return AvoiderStep(
             time_s=t_k,
@@ -765,3 +775,4 @@ class Avoider:
         self._last_critical_id = None
         self._level_exit_id = None
         self._side = None
+        self._urgency_s = 0.0

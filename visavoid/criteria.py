@@ -134,6 +134,8 @@ class Criticality:
     aiming_point_ned_m: np.ndarray
     t_go_rel_s: float
     critical: bool
+    #: the urgency threshold the gate (22) used (s): T, or the manoeuvre's time if larger
+    urgency_s: float = math.nan
 
 
 def assess(
@@ -198,7 +200,7 @@ def assess(
         delta = float(np.linalg.norm(off))
         T = max(T, math.sqrt(3.0 * delta / manoeuvre_accel_m_s2) + manoeuvre_lag_s)
     critical = bool(in_cone and t_min_s < t_go_rel < T and t_go_rel < t_f_rel_s)
-    return Criticality(cone, aim, t_go_rel, critical)
+    return Criticality(cone, aim, t_go_rel, critical, T)
 
 
 def ray_enters_sphere(X: np.ndarray, V: np.ndarray, d: float) -> bool:
