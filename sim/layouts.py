@@ -1,4 +1,5 @@
-"""``visavoid-sim layouts random --n N --seed S --out DIR [--base SCENARIO] [--any-heading]``
+"""``visavoid-sim layouts random --n N --seed S --out DIR [--base SCENARIO] [--any-heading]
+[--mission FILE]``
 
 Random obstacle layouts on a scenario's route, as scenario files that ``fly`` and
 ``campaign`` take. The family (``LayoutFamily``; the README names the one measured):
@@ -198,11 +199,17 @@ def write_layouts(
     family: LayoutFamily = LayoutFamily(),
     any_heading: bool = False,
     progress=None,
+    mission: str | Path | None = None,
 ) -> list[Path]:
     """Write n layouts of the family on the base scenario's route into out_dir (module
-    doc); the draws come from ``numpy.random.default_rng(seed)``. Returns their paths."""
+    doc); the draws come from ``numpy.random.default_rng(seed)``. ``mission``: the
+    mission file the layouts fly (default: the base scenario's; its first avoiding leg
+    must be the base's). Returns their paths."""
     src = resolve_scenario_path(base)
-    route, mission = route_of(src)
+    route, base_mission = route_of(src)
+    mission = Path(mission) if mission is not None else base_mission
+    if not mission.is_file():
+        raise ScenarioError(f"--mission: file not found: {mission}")
     data0 = tomllib.loads(src.read_text())
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -280,6 +287,7 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--out", required=True, help="directory for the scenario files")
     r.add_argument("--base", default="paper", help="scenario whose route and mission to use")
     r.add_argument("--any-heading", action="store_true", help="turn each route at random")
+    r.add_argument("--mission", help="the mission the layouts fly (default: the base's)")
     args = ap.parse_args(argv)
     if args.n < 1 or args.seed < 0:
         print("visavoid-sim layouts: --n must be >= 1 and --seed >= 0", file=sys.stderr)
@@ -292,6 +300,7 @@ def main(argv: list[str] | None = None) -> int:
             args.out,
             any_heading=args.any_heading,
             progress=_progress_printer(args.n),
+            mission=args.mission,
         )
     except ScenarioError as e:
         print(f"visavoid-sim layouts: {e}", file=sys.stderr)

@@ -5,7 +5,8 @@
   (``sim/data/golden/layouts_regression.json``): a verdict that changes or a figure that
   moves names the flight and the metric. Record new figures after an intended change:
 
-      visavoid-sim layouts random --n 10 --seed 2026 --out L
+      visavoid-sim layouts random --n 10 --seed 2026 --out L \\
+          --mission sim/scenarios/missions/paper_unknown_range.toml
       visavoid-sim campaign L/*.toml --out C --seeds 1 --jobs 2
       visavoid-sim golden update-campaign C --reference sim/data/golden/layouts_regression.json
 
@@ -30,6 +31,8 @@ from sim.layouts import write_layouts
 
 ROOT = Path(__file__).resolve().parents[1]
 REFERENCE = ROOT / "sim" / "data" / "golden" / "layouts_regression.json"
+#: the paper's mission without its range guesses, which encode where its spheres are
+MISSION = ROOT / "sim" / "scenarios" / "missions" / "paper_unknown_range.toml"
 REGRESSION_SEED, REGRESSION_N = 2026, 10
 ACCEPT_RATE, ACCEPT_MIN_SEP_FT = 0.995, 95.0
 FT = 0.3048
@@ -44,7 +47,9 @@ def _campaign(layouts: list[Path], out: Path, jobs: int = 2, extra: tuple = ()) 
 
 
 def test_the_regression_layouts_fly_as_recorded(tmp_path):
-    layouts = write_layouts("paper", REGRESSION_N, REGRESSION_SEED, tmp_path / "layouts")
+    layouts = write_layouts(
+        "paper", REGRESSION_N, REGRESSION_SEED, tmp_path / "layouts", mission=MISSION
+    )
     _campaign(layouts, tmp_path / "campaign")
     lines = compare_campaign(
         campaign_flights(tmp_path / "campaign"), json.loads(REFERENCE.read_text())
@@ -63,12 +68,14 @@ def _accept(doc: dict) -> None:
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason="issue 16 open: the pass rate is below 99.5 % (README)")
 def test_1000_layouts_on_the_papers_route(tmp_path):
-    layouts = write_layouts("paper", 1000, 16, tmp_path / "layouts")
+    layouts = write_layouts("paper", 1000, 16, tmp_path / "layouts", mission=MISSION)
     _accept(_campaign(layouts, tmp_path / "campaign"))
 
 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason="issue 16 open: the pass rate is below 99.5 % (README)")
 def test_200_layouts_on_turned_routes(tmp_path):
-    layouts = write_layouts("paper", 200, 17, tmp_path / "layouts", any_heading=True)
+    layouts = write_layouts(
+        "paper", 200, 17, tmp_path / "layouts", any_heading=True, mission=MISSION
+    )
     _accept(_campaign(layouts, tmp_path / "campaign"))
