@@ -9,9 +9,10 @@ sequence), and then checks what the vehicle did. Where an example sleeps, the fl
 for the state the sleep is meant to reach, with a deadline.
 
 Default suite: the flows that need no long flight (firmware_version, geofence,
-mission_import) share one served vehicle; offboard_attitude and do_orbit fly. The long
-flights (takeoff_and_land, telemetry_takeoff_and_land, the three offboard examples,
-goto, mission) are ``-m slow``.
+mission_import) share one served vehicle. The flights (offboard_attitude, do_orbit,
+takeoff_and_land, telemetry_takeoff_and_land, the three offboard examples, goto,
+mission) are ``-m slow``, to keep the default suite under ten minutes; the shim's own
+tests of orbit and attitude offboard (``tests/test_shim_services.py``) stay in it.
 """
 
 from __future__ import annotations
@@ -404,6 +405,7 @@ def test_examples_firmware_version_geofence_and_mission_import(tmp_path):
     assert rally[0].x == round((HOME[0] - 0.0002) * 1e7)
 
 
+@pytest.mark.slow
 def test_example_offboard_attitude_rolls_both_ways_and_lands(tmp_path):
     out = _run([offboard_attitude], 150.0)
     assert out["att_mode"] == FlightMode.OFFBOARD
@@ -412,6 +414,7 @@ def test_example_offboard_attitude_rolls_both_ways_and_lands(tmp_path):
     assert out["att_level"] is not None and out["att_landed"]
 
 
+@pytest.mark.slow
 def test_example_do_orbit_flies_px4s_orbit_facing_the_centre(tmp_path):
     out = _run([do_orbit], 150.0)
     assert out["orbit_on"] is not None
