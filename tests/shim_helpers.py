@@ -163,3 +163,17 @@ class ServedVehicle:
     def truth_at(self, t_s: float):
         """The recorded truth closest to sim time t_s."""
         return min(self.truths, key=lambda tr: abs(tr.time_s - t_s))
+
+
+async def first_async(aiter, pred, timeout_s: float):
+    """The first item of an async iterator (a MAVSDK telemetry stream) for which pred is
+    true, or None if it ends; asyncio.TimeoutError after timeout_s."""
+    import asyncio
+
+    async def scan():
+        async for x in aiter:
+            if pred(x):
+                return x
+        return None
+
+    return await asyncio.wait_for(scan(), timeout_s)

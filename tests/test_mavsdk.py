@@ -21,7 +21,7 @@ with warnings.catch_warnings():
     from mavsdk.offboard import AccelerationNed, VelocityNedYaw
     from mavsdk.telemetry import FlightMode
 
-from tests.shim_helpers import write_scenario
+from tests.shim_helpers import first_async, write_scenario
 from tests.test_serve import Serve
 
 # mavsdk 3.17.4 itself: a rename notice on import, importlib.resources.path() on start
@@ -39,39 +39,29 @@ def _free_port(kind: int) -> int:
     return port
 
 
-async def _first(aiter, pred, timeout_s: float):
-    async def scan():
-        async for x in aiter:
-            if pred(x):
-                return x
-        return None
-
-    return await asyncio.wait_for(scan(), timeout_s)
-
-
 async def _fly(udp_port: int, grpc_port: int) -> dict:
     drone = System(port=grpc_port)
     out: dict = {}
     try:
         await drone.connect(system_address=f"udpin://127.0.0.1:{udp_port}")
-        await _first(drone.core.connection_state(), lambda s: s.is_connected, 15.0)
+        await first_async(drone.core.connection_state(), lambda s: s.is_connected, 15.0)
         await drone.action.arm()
-        out["armed"] = await _first(drone.telemetry.armed(), lambda a: a, 5.0)
-        pv = await _first(drone.telemetry.position_velocity_ned(), lambda p: True, 5.0)
+        out["armed"] = await first_async(drone.telemetry.armed(), lambda a: a, 5.0)
+        pv = await first_async(drone.telemetry.position_velocity_ned(), lambda p: True, 5.0)
         out["start"] = pv
         await drone.offboard.set_velocity_ned(VelocityNedYaw(3.0, 1.5, 0.0, 0.0))
         await drone.offboard.start()
-        out["mode_vel"] = await _first(
+        out["mode_vel"] = await first_async(
             drone.telemetry.flight_mode(), lambda m: m == FlightMode.OFFBOARD, 5.0
         )
         await asyncio.sleep(4.0)
-        out["vel"] = await _first(drone.telemetry.position_velocity_ned(), lambda p: True, 2.0)
+        out["vel"] = await first_async(drone.telemetry.position_velocity_ned(), lambda p: True, 2.0)
         await drone.offboard.set_acceleration_ned(AccelerationNed(0.0, -0.8, 0.0))
         await asyncio.sleep(2.5)
-        out["acc"] = await _first(drone.telemetry.position_velocity_ned(), lambda p: True, 2.0)
-        out["mode_acc"] = await _first(drone.telemetry.flight_mode(), lambda m: True, 2.0)
+        out["acc"] = await first_async(drone.telemetry.position_velocity_ned(), lambda p: True, 2.0)
+        out["mode_acc"] = await first_async(drone.telemetry.flight_mode(), lambda m: True, 2.0)
         await drone.offboard.stop()
-        out["mode_stop"] = await _first(
+        out["mode_stop"] = await first_async(
             drone.telemetry.flight_mode(), lambda m: m != FlightMode.OFFBOARD, 5.0
         )
     finally:
@@ -137,19 +127,19 @@ async def _mission(udp_port: int, grpc_port: int, lat0: float, lon0: float) -> d
     out: dict = {}
     try:
         await drone.connect(system_address=f"udpin://127.0.0.1:{udp_port}")
-        await _first(drone.core.connection_state(), lambda s: s.is_connected, 15.0)
+        await first_async(drone.core.connection_state(), lambda s: s.is_connected, 15.0)
         plan = MissionPlan([item(25.0, 0.0, 5.0), item(25.0, 20.0, 3.0)])
         await drone.mission.upload_mission(plan)
         out["downloaded"] = await drone.mission.download_mission()
         await drone.mission.start_mission()
-        out["mode"] = await _first(
+        out["mode"] = await first_async(
             drone.telemetry.flight_mode(), lambda m: m == FlightMode.MISSION, 5.0
         )
-        out["progress"] = await _first(
+        out["progress"] = await first_async(
             drone.mission.mission_progress(), lambda p: p.current == p.total, 30.0
         )
         out["finished"] = await drone.mission.is_mission_finished()
-        out["pos"] = await _first(drone.telemetry.position_velocity_ned(), lambda p: True, 2.0)
+        out["pos"] = await first_async(drone.telemetry.position_velocity_ned(), lambda p: True, 2.0)
     finally:
         drone._stop_mavsdk_server()
     return out

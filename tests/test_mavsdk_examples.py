@@ -40,6 +40,7 @@ with warnings.catch_warnings():
     )
     from mavsdk.telemetry import FlightMode
 
+from tests.shim_helpers import first_async
 from tests.test_serve import Serve
 
 pytestmark = [
@@ -66,22 +67,12 @@ def _ne(lat: float, lon: float) -> tuple[float, float]:
     return n, e
 
 
-async def _first(aiter, pred, timeout_s: float):
-    async def scan():
-        async for x in aiter:
-            if pred(x):
-                return x
-        return None
-
-    return await asyncio.wait_for(scan(), timeout_s)
-
-
 async def _connected(grpc: int, udp: int) -> System:
     """Connect as the examples do, and wait for the health they wait for."""
     drone = System(port=grpc)
     await drone.connect(system_address=f"udpin://127.0.0.1:{udp}")
-    await _first(drone.core.connection_state(), lambda s: s.is_connected, 20.0)
-    await _first(
+    await first_async(drone.core.connection_state(), lambda s: s.is_connected, 20.0)
+    await first_async(
         drone.telemetry.health(),
         lambda h: h.is_global_position_ok and h.is_home_position_ok,
         20.0,
@@ -90,17 +81,17 @@ async def _connected(grpc: int, udp: int) -> System:
 
 
 async def _pos(drone):
-    return await _first(drone.telemetry.position_velocity_ned(), lambda p: True, 5.0)
+    return await first_async(drone.telemetry.position_velocity_ned(), lambda p: True, 5.0)
 
 
 async def _up_to(drone, alt_m: float, timeout_s: float):
-    return await _first(
+    return await first_async(
         drone.telemetry.position(), lambda p: p.relative_altitude_m > alt_m, timeout_s
     )
 
 
 async def _landed(drone, timeout_s: float) -> bool:
-    return await _first(drone.telemetry.in_air(), lambda a: not a, timeout_s) is False
+    return await first_async(drone.telemetry.in_air(), lambda a: not a, timeout_s) is False
 
 
 def _run(flows, timeout_s: float) -> dict:
@@ -138,7 +129,7 @@ async def firmware_version(drone, out):
 
 
 async def geofence(drone, out):
-    home = await _first(drone.telemetry.home(), lambda h: True, 5.0)
+    home = await first_async(drone.telemetry.home(), lambda h: True, 5.0)
     lat, lon = home.latitude_deg, home.longitude_deg
     pts = [Point(lat - 0.0001, lon - 0.0001), Point(lat + 0.0001, lon - 0.0001),
            Point(lat + 0.0001, lon + 0.0001), Point(lat - 0.0001, lon + 0.0001)]  # fmt: skip
@@ -189,7 +180,7 @@ async def offboard_attitude(drone, out):
     await drone.action.arm()
     await drone.offboard.set_attitude(Attitude(0.0, 0.0, 0.0, 0.0))
     await drone.offboard.start()
-    out["att_mode"] = await _first(
+    out["att_mode"] = await first_async(
         drone.telemetry.flight_mode(), lambda m: m == FlightMode.OFFBOARD, 5.0
     )
     await drone.offboard.set_attitude(Attitude(0.0, 0.0, 0.0, 0.7))
@@ -197,12 +188,12 @@ async def offboard_attitude(drone, out):
     rolls = {}
     for roll in (30.0, -30.0):
         await drone.offboard.set_attitude(Attitude(roll, 0.0, 0.0, 0.6))
-        rolls[roll] = await _first(
+        rolls[roll] = await first_async(
             drone.telemetry.attitude_euler(), lambda a, r=roll: abs(a.roll_deg - r) < 3.0, 5.0
         )
     out["att_rolls"] = rolls
     await drone.offboard.set_attitude(Attitude(0.0, 0.0, 0.0, 0.6))
-    out["att_level"] = await _first(
+    out["att_level"] = await first_async(
         drone.telemetry.attitude_euler(), lambda a: abs(a.roll_deg) < 3.0, 5.0
     )
     await drone.offboard.stop()
@@ -211,12 +202,12 @@ async def offboard_attitude(drone, out):
 
 
 async def do_orbit(drone, out):
-    position = await _first(drone.telemetry.position(), lambda p: True, 5.0)
+    position = await first_async(drone.telemetry.position(), lambda p: True, 5.0)
     orbit_height = position.absolute_altitude_m + 10
     await drone.action.arm()
     await drone.action.takeoff()
     await _up_to(drone, 2.0, 30.0)
-    await _first(drone.telemetry.flight_mode(), lambda m: m == FlightMode.HOLD, 30.0)
+    await first_async(drone.telemetry.flight_mode(), lambda m: m == FlightMode.HOLD, 30.0)
     lat, lon = 47.398036222362471, 8.5450146439425509
     await drone.action.do_orbit(
         radius_m=10,
@@ -240,25 +231,25 @@ async def do_orbit(drone, out):
         run = run + 1 if on_circle(pv) else 0
         return run >= 60
 
-    out["orbit_on"] = await _first(drone.telemetry.position_velocity_ned(), settled, 90.0)
+    out["orbit_on"] = await first_async(drone.telemetry.position_velocity_ned(), settled, 90.0)
     # the yaw turns to the centre at MPC_YAWRAUTO_MAX once the circle is reached
     for _ in range(40):
-        pv = await _first(drone.telemetry.position_velocity_ned(), lambda p: True, 2.0)
-        att = await _first(drone.telemetry.attitude_euler(), lambda a: True, 2.0)
+        pv = await first_async(drone.telemetry.position_velocity_ned(), lambda p: True, 2.0)
+        att = await first_async(drone.telemetry.attitude_euler(), lambda a: True, 2.0)
         to_c = math.degrees(math.atan2(ce - pv.position.east_m, cn - pv.position.north_m))
         if abs(math.remainder(att.yaw_deg - to_c, 360.0)) < 5.0:
             break
         await asyncio.sleep(0.25)
     samples = []
     for _ in range(10):  # a quarter of a turn or so
-        pv = await _first(drone.telemetry.position_velocity_ned(), lambda p: True, 2.0)
-        att = await _first(drone.telemetry.attitude_euler(), lambda a: True, 2.0)
+        pv = await first_async(drone.telemetry.position_velocity_ned(), lambda p: True, 2.0)
+        att = await first_async(drone.telemetry.attitude_euler(), lambda a: True, 2.0)
         samples.append((pv, att))
         await asyncio.sleep(0.5)
     out["orbit_samples"], out["orbit_centre"] = samples, (cn, ce)
-    out["orbit_alt"] = await _first(drone.telemetry.position(), lambda p: True, 2.0)
+    out["orbit_alt"] = await first_async(drone.telemetry.position(), lambda p: True, 2.0)
     await drone.action.return_to_launch()
-    out["orbit_rtl"] = await _first(
+    out["orbit_rtl"] = await first_async(
         drone.telemetry.flight_mode(), lambda m: m == FlightMode.RETURN_TO_LAUNCH, 5.0
     )
 
@@ -266,15 +257,15 @@ async def do_orbit(drone, out):
 async def takeoff_and_land(drone, out):
     await drone.action.arm()
     await drone.action.takeoff()
-    out["tl_hold"] = await _first(
+    out["tl_hold"] = await first_async(
         drone.telemetry.flight_mode(), lambda m: m == FlightMode.HOLD, 30.0
     )
     out["tl_alt"] = (
-        await _first(drone.telemetry.position(), lambda p: True, 2.0)
+        await first_async(drone.telemetry.position(), lambda p: True, 2.0)
     ).relative_altitude_m
     await drone.action.land()
     out["tl_landed"] = await _landed(drone, 60.0)
-    out["tl_disarmed"] = await _first(drone.telemetry.armed(), lambda a: not a, 10.0) is False
+    out["tl_disarmed"] = await first_async(drone.telemetry.armed(), lambda a: not a, 10.0) is False
 
 
 async def telemetry_takeoff_and_land(drone, out):
@@ -293,11 +284,11 @@ async def offboard_velocity_ned(drone, out):
     await drone.offboard.set_velocity_ned(VelocityNedYaw(0.0, 0.0, -1.0, 0.0))
     await _up_to(drone, 3.0, 15.0)
     await drone.offboard.set_velocity_ned(VelocityNedYaw(0.0, 0.0, 0.0, 90.0))
-    out["vn_yaw"] = await _first(
+    out["vn_yaw"] = await first_async(
         drone.telemetry.attitude_euler(), lambda a: abs(a.yaw_deg - 90.0) < 3.0, 15.0
     )
     await drone.offboard.set_velocity_ned(VelocityNedYaw(5.0, 0.0, 0.0, 90.0))
-    out["vn_fwd"] = await _first(
+    out["vn_fwd"] = await first_async(
         drone.telemetry.velocity_ned(), lambda v: abs(v.north_m_s - 5.0) < 0.3, 10.0
     )
     await drone.offboard.set_velocity_ned(VelocityNedYaw(0.0, 0.0, 0.0, 0.0))
@@ -313,7 +304,7 @@ async def offboard_position_ned(drone, out):
     reached = []
     for target in ((0.0, 0.0, -5.0), (5.0, 0.0, -5.0), (5.0, 10.0, -5.0), (0.0, 0.0, -10.0)):
         await drone.offboard.set_position_ned(PositionNedYaw(*target, 0.0))
-        reached.append(await _first(
+        reached.append(await first_async(
             drone.telemetry.position_velocity_ned(),
             lambda pv, t=target: math.dist(
                 (pv.position.north_m, pv.position.east_m, pv.position.down_m), t) < 0.5,
@@ -332,7 +323,7 @@ async def offboard_velocity_body(drone, out):
     await drone.offboard.set_velocity_body(VelocityBodyYawspeed(0.0, 0.0, -1.0, 60.0))
     await _up_to(drone, 3.0, 15.0)
     await drone.offboard.set_velocity_body(VelocityBodyYawspeed(5.0, 0.0, 0.0, 30.0))
-    out["vb_speed"] = await _first(
+    out["vb_speed"] = await first_async(
         drone.telemetry.velocity_ned(),
         lambda v: abs(math.hypot(v.north_m_s, v.east_m_s) - 5.0) < 0.4,
         15.0,
@@ -344,14 +335,14 @@ async def offboard_velocity_body(drone, out):
 
 
 async def goto(drone, out):
-    home = await _first(drone.telemetry.home(), lambda h: True, 5.0)
+    home = await first_async(drone.telemetry.home(), lambda h: True, 5.0)
     await drone.action.arm()
     await drone.action.takeoff()
     await _up_to(drone, 2.0, 30.0)
-    await _first(drone.telemetry.flight_mode(), lambda m: m == FlightMode.HOLD, 30.0)
+    await first_async(drone.telemetry.flight_mode(), lambda m: m == FlightMode.HOLD, 30.0)
     await drone.action.goto_location(47.397606, 8.543060, home.absolute_altitude_m + 20.0, 0)
     tn, te = _ne(47.397606, 8.543060)
-    out["goto_at"] = await _first(
+    out["goto_at"] = await first_async(
         drone.telemetry.position_velocity_ned(),
         lambda pv: (
             math.hypot(pv.position.north_m - tn, pv.position.east_m - te) < 1.0
@@ -374,10 +365,10 @@ async def mission(drone, out):
     await drone.mission.upload_mission(plan)
     await drone.action.arm()
     await drone.mission.start_mission()
-    out["mis_progress"] = await _first(
+    out["mis_progress"] = await first_async(
         drone.mission.mission_progress(), lambda p: p.current == p.total == 3, 120.0
     )
-    await _first(drone.telemetry.in_air(), lambda a: a, 5.0)
+    await first_async(drone.telemetry.in_air(), lambda a: a, 5.0)
     out["mis_landed"] = await _landed(drone, 240.0)
     out["mis_end"] = await _pos(drone)
 
