@@ -396,6 +396,8 @@ class AutopilotShim:
         }
         self.counters = ShimCounters()
         self.armed = bool(airborne_start)
+        #: the vehicle left the ground since it was last armed (an airborne start has)
+        self._flown_since_arm = bool(airborne_start)
         self.mode: px4.Px4Mode = px4.POSCTL if airborne_start else px4.AUTO_LOITER
         self.failsafe = False
         # PX4 parameters a client may read (PARAM_REQUEST_*) and set (PARAM_SET)
@@ -590,6 +592,7 @@ class AutopilotShim:
         if arm:
             if not self.armed:
                 self.armed = True
+                self._flown_since_arm = False
                 self.vehicle.set_armed(True)
                 self.log(f"t={self.now_s:.3f}s armed")
                 self._broadcast(self.heartbeat())
@@ -926,6 +929,8 @@ class AutopilotShim:
         """After a physics step: mode logic (offboard loss, takeoff/land done), streams."""
         self._truth = truth
         self.now_s = truth.time_s
+        if self.armed and not truth.on_ground:
+            self._flown_since_arm = True
         if self.mode == px4.OFFBOARD and not self.offboard_signal_fresh():
             action = OBL_ACTIONS[int(self.params["COM_OBL_RC_ACT"])]
             self.counters.offboard_losses += 1
@@ -951,6 +956,9 @@ class AutopilotShim:
         elif (
             truth.on_ground
             and self.armed
+            # PX4 disarms on landing only a vehicle that has flown since it was armed; one
+            # armed on the ground (again, after a landing) waits for its takeoff
+            and self._flown_since_arm
             and (
                 self.mode in (px4.AUTO_LAND, px4.AUTO_RTL)
                 or (self.mode == px4.AUTO_MISSION and self._mis_phase == "land")

@@ -700,3 +700,33 @@ def test_a_yaw_setpoint_is_flown_within_the_yaw_rate_limit(tmp_path, client):
 def R_to_yaw(R_LB) -> float:
     """Yaw (rad) of a body -> NED rotation (ZYX)."""
     return math.atan2(float(R_LB[1][0]), float(R_LB[0][0]))
+
+
+def test_armed_again_on_the_ground_after_a_landing_it_waits_for_its_takeoff(tmp_path, client):
+    """PX4 disarms on landing only a vehicle that has flown since it was armed: MAVSDK's
+    telemetry_takeoff_and_land, run after takeoff_and_land, arms the landed vehicle again
+    (still in AUTO.LAND) and must be able to take off."""
+    path = write_scenario(tmp_path, airborne=False, position_m=(0.0, 0.0, 0.0))
+    with ServedVehicle(path, client, speed=4.0) as sv:
+        _hb(client)
+        assert client.cmd.arm().result == px4.MAV_RESULT_ACCEPTED
+        ack = client.cmd.command_long(px4.MAV_CMD_NAV_TAKEOFF, *([math.nan] * 6), math.nan)
+        assert ack.result == px4.MAV_RESULT_ACCEPTED
+        up = client.wait_for(
+            lambda m: m.get_type() == "HEARTBEAT" and m.custom_mode == px4.AUTO_LOITER.custom_mode,
+            15.0,
+        )
+        assert up is not None, "takeoff did not end in Hold"
+        assert client.cmd.command_long(px4.MAV_CMD_NAV_LAND).result == px4.MAV_RESULT_ACCEPTED
+        down = client.wait_for(
+            lambda m: (
+                m.get_type() == "HEARTBEAT" and not m.base_mode & px4.MAV_MODE_FLAG_SAFETY_ARMED
+            ),
+            20.0,
+        )
+        assert down is not None, "did not land and disarm"
+        assert client.cmd.arm().result == px4.MAV_RESULT_ACCEPTED
+        client.pump(0.3)
+        assert sv.shim.armed, "disarmed at once, as if it had just landed"
+        ack = client.cmd.command_long(px4.MAV_CMD_NAV_TAKEOFF, *([math.nan] * 6), math.nan)
+        assert ack.result == px4.MAV_RESULT_ACCEPTED
