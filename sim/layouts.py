@@ -249,7 +249,8 @@ def write_layouts(
         path = out / f"{name}.toml"
         path.write_text(tomli_w.dumps(data))
         if any_heading:
-            turned = turn_scenario(path, heading, out)
+            # the turned mission goes to DIR/missions, so that DIR/*.toml are the layouts
+            turned = turn_scenario(path, heading, out / "missions")
             path.unlink()
             path = turned.rename(out / f"{name}.toml")
             data = tomllib.loads(path.read_text())

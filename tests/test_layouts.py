@@ -57,6 +57,8 @@ def test_layouts_are_of_the_family_deterministic_and_load(tmp_path, any_heading)
         if any_heading:
             assert abs(math.degrees(math.atan2(axis[1], axis[0]))) > 1e-6 or len(a) == 1
     assert len(counts) >= 3, "the sphere counts do not vary"
+    # DIR/*.toml are the layouts alone (a turned layout's mission lives in DIR/missions)
+    assert sorted((tmp_path / "a").glob("*.toml")) == sorted(a)
 
 
 def test_the_witness_finds_the_obvious_path_and_refuses_a_blocked_waypoint():
