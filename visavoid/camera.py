@@ -104,8 +104,7 @@ def _parse_error_text(path: Path, exc: BaseException) -> str:
     key = re.split(r"[:\s]", text.lstrip("{[ "), maxsplit=1)[0].strip('"') if text else ""
     near = f" at key '{key}'" if key and not key.startswith(("%", "-", "#")) else ""
     return (
-        f"{path}: not a readable OpenCV FileStorage file: line {line_no}{near}: {what} "
-        f"({text!r})"
+        f"{path}: not a readable OpenCV FileStorage file: line {line_no}{near}: {what} ({text!r})"
     )
 
 
