@@ -177,3 +177,12 @@ async def first_async(aiter, pred, timeout_s: float):
         return None
 
     return await asyncio.wait_for(scan(), timeout_s)
+
+
+def free_port(kind: int) -> int:
+    """An OS-assigned free port on 127.0.0.1 of socket ``kind`` (SOCK_DGRAM, SOCK_STREAM)."""
+    import socket
+
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])

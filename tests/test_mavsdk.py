@@ -21,7 +21,7 @@ with warnings.catch_warnings():
     from mavsdk.offboard import AccelerationNed, VelocityNedYaw
     from mavsdk.telemetry import FlightMode
 
-from tests.shim_helpers import first_async, write_scenario
+from tests.shim_helpers import first_async, free_port, write_scenario
 from tests.test_serve import Serve
 
 # mavsdk 3.17.4 itself: a rename notice on import, importlib.resources.path() on start
@@ -29,14 +29,6 @@ pytestmark = [
     pytest.mark.filterwarnings("ignore::FutureWarning"),
     pytest.mark.filterwarnings("ignore:path is deprecated:DeprecationWarning"),
 ]
-
-
-def _free_port(kind: int) -> int:
-    s = socket.socket(socket.AF_INET, kind)
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
 
 
 async def _fly(udp_port: int, grpc_port: int) -> dict:
@@ -71,8 +63,8 @@ async def _fly(udp_port: int, grpc_port: int) -> dict:
 
 def test_mavsdk_arms_flies_offboard_velocity_and_acceleration(tmp_path):
     path = write_scenario(tmp_path, model="jsbsim", velocity_m_s=(0.0, 0.0, 0.0))
-    udp = _free_port(socket.SOCK_DGRAM)
-    grpc = _free_port(socket.SOCK_STREAM)
+    udp = free_port(socket.SOCK_DGRAM)
+    grpc = free_port(socket.SOCK_STREAM)
     srv = Serve(
         [
             str(path),
@@ -149,8 +141,8 @@ def test_mavsdk_uploads_and_flies_a_mission(tmp_path):
     """MAVSDK's mission plugin: upload (with its DO_CHANGE_SPEED items), download it
     back, start it, follow its progress to the end; the vehicle ends at the last point."""
     path = write_scenario(tmp_path, model="point_mass", position_m=(0.0, 0.0, -20.0))
-    udp = _free_port(socket.SOCK_DGRAM)
-    grpc = _free_port(socket.SOCK_STREAM)
+    udp = free_port(socket.SOCK_DGRAM)
+    grpc = free_port(socket.SOCK_STREAM)
     srv = Serve([str(path), "--realtime", "--speed", "3", "--offboard-port", "0",
                  "--offboard-to", f"127.0.0.1:{udp}", "--no-gcs", "--no-camera"])  # fmt: skip
     try:

@@ -40,7 +40,7 @@ with warnings.catch_warnings():
     )
     from mavsdk.telemetry import FlightMode
 
-from tests.shim_helpers import first_async
+from tests.shim_helpers import first_async, free_port
 from tests.test_serve import Serve
 
 pytestmark = [
@@ -50,14 +50,6 @@ pytestmark = [
 
 HOME = (47.397742, 8.545594, 488.0)  # PX4 SITL's default home
 EARTH_RADIUS_M = 6_378_137.0
-
-
-def _free_port(kind: int) -> int:
-    s = socket.socket(socket.AF_INET, kind)
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
 
 
 def _ne(lat: float, lon: float) -> tuple[float, float]:
@@ -97,7 +89,7 @@ async def _landed(drone, timeout_s: float) -> bool:
 def _run(flows, timeout_s: float) -> dict:
     """Serve ground_start in real time, run each flow (async (drone, out)) in turn on
     one MAVSDK connection; returns what the flows stored."""
-    udp, grpc = _free_port(socket.SOCK_DGRAM), _free_port(socket.SOCK_STREAM)
+    udp, grpc = free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_STREAM)
     srv = Serve(["ground_start", "--realtime", "--offboard-port", "0",
                  "--offboard-to", f"127.0.0.1:{udp}", "--no-gcs", "--no-camera"])  # fmt: skip
     out: dict = {}
