@@ -298,7 +298,8 @@ def inject(av: Avoider, rel_positions):
 
 
 def test_most_critical_is_the_smallest_time_to_go():
-    av = Avoider(AvoiderConfig(), CAM)
+    """The paper's rule (aim_search off; with it: the first along the leg, test_aim_search)."""
+    av = Avoider(AvoiderConfig(aim_search=False), CAM)
     inject(av, [[55.0, 3.0, 0.0], [40.0, -4.0, 1.0], [300.0, 0.0, 0.0]])
     out = av.step(own(0.0), [], WP)
     crit = {t.track_id: t for t in out.tracks if t.critical}
@@ -337,7 +338,8 @@ def test_side_check_aims_away_from_a_second_obstacle():
     wp = np.array([1800.0, 0.0, -400.0]) * ft
     res = {}
     for check in (True, False):
-        av = Avoider(AvoiderConfig(T_s=20.0, side_check=check, cluster_merge=False), CAM)
+        cfg = AvoiderConfig(T_s=20.0, side_check=check, cluster_merge=False, aim_search=False)
+        av = Avoider(cfg, CAM)
         inject(av, [left, right])
         res[check] = av.step(o, [], wp)
     assert res[False].critical_track_id == 0 and not res[False].aim_side_switched

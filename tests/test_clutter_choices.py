@@ -9,6 +9,10 @@ with the choice switched off.
 * ``birth_shadow``: a near sphere that sweeps across the image does not start a track
   per frame;
 * the velocity reference never asks the autopilot for more than its vertical limits.
+
+``level_exit``, ``manoeuvre_urgency``, ``cluster_merge`` and ``keep_side`` act only
+without ``aim_search`` (tests/test_aim_search.py), which replaces them: their tests here
+run with ``aim_search=False`` (``LEGACY``).
 """
 
 from __future__ import annotations
@@ -30,6 +34,9 @@ from visavoid.tracker import Tracker
 from visavoid.types import OwnShipState, PixelMeasurement
 
 ROOT = Path(__file__).resolve().parents[1]
+#: the choices before aim_search (which replaces level_exit, manoeuvre_urgency,
+#: cluster_merge, side_check and keep_side)
+LEGACY = AvoiderConfig(aim_search=False)
 CAM = CameraModel.from_hfov(640, 480, 60.0)
 V = np.array([15.24, 0.0, 0.0])
 WP = np.array([490.0, 0.0, 0.0])
@@ -73,7 +80,7 @@ def test_level_exit_replaces_a_climb_the_vertical_limits_cannot_fly():
     # plane of X and V, nearly straight up (about 30 m within the time-to-go), which a
     # vehicle limited to 3 m/s up cannot fly
     obstacle = np.array([110.0, 1.5, 7.0])
-    cfg = AvoiderConfig(range_sigma_k=0.0)  # the criteria on the estimate itself
+    cfg = dataclasses.replace(LEGACY, range_sigma_k=0.0)  # the criteria on the estimate itself
     d = cfg.d_eff_m
     av, _ = _converged(cfg, obstacle, frames=30)
     o, step = _first_critical(av, obstacle, 30)
@@ -95,7 +102,7 @@ def test_level_exit_replaces_a_climb_the_vertical_limits_cannot_fly():
 
 def test_a_small_climb_within_the_limits_keeps_the_papers_aiming_point():
     obstacle = np.array([160.0, 20.0, 3.0])  # mostly beside: (20)'s exit is nearly level
-    cfg = AvoiderConfig(range_sigma_k=0.0)
+    cfg = dataclasses.replace(LEGACY, range_sigma_k=0.0)
     av, _ = _converged(cfg, obstacle, frames=30)
     paper, _ = _converged(dataclasses.replace(cfg, level_exit=False), obstacle, frames=30)
     o, a = _first_critical(av, obstacle, 30)
@@ -107,7 +114,7 @@ def test_a_small_climb_within_the_limits_keeps_the_papers_aiming_point():
 
 
 def test_an_obstacle_on_the_path_is_critical_as_early_as_its_manoeuvre_needs():
-    cfg = AvoiderConfig()  # T = 4 s, 4 m/s²
+    cfg = LEGACY  # T = 4 s, 4 m/s²
     d = cfg.d_eff_m
     X = np.array([15.24 * 5.0 + d * 0.3, 0.5, 0.0])  # on the path, 5 s out (tangent point)
     pos, vel = np.zeros(3), V
@@ -208,7 +215,7 @@ def test_a_cluster_with_no_way_between_is_avoided_as_one_obstacle():
     wp = np.array([1800.0, 0.0, -400.0]) * ft
     res = {}
     for merge in (True, False):
-        av = Avoider(AvoiderConfig(T_s=20.0, cluster_merge=merge), CAM)
+        av = Avoider(dataclasses.replace(LEGACY, T_s=20.0, cluster_merge=merge), CAM)
         inject(av, [left, right])
         res[merge] = av.step(o, [], wp)
     d = AvoiderConfig().d_eff_m
@@ -233,7 +240,7 @@ def test_the_aiming_side_is_kept_while_the_obstacle_stays_critical(keep):
     stays on the side chosen first."""
     from tests.test_avoider import inject
 
-    av = Avoider(AvoiderConfig(T_s=20.0, keep_side=keep), CAM)
+    av = Avoider(dataclasses.replace(LEGACY, T_s=20.0, keep_side=keep), CAM)
     sides = []
     for k, y in enumerate((2.0, -2.0, 2.0, -2.0)):
         o = _own(k / 30.0, V * k / 30.0)
@@ -253,7 +260,7 @@ def test_an_obstacle_critical_from_its_manoeuvre_time_stays_critical_as_the_vehi
     to PN half-way through the manoeuvre and come back to it too late."""
     from tests.test_avoider import inject
 
-    cfg = AvoiderConfig(accel_limit_m_s2=3.0)  # 33.5 m aside: 6.3 s needed
+    cfg = dataclasses.replace(LEGACY, accel_limit_m_s2=3.0)  # 33.5 m aside: 6.3 s needed
     av = Avoider(cfg, CAM)
     inject(av, [[100.0, 0.5, 0.0]])  # on the path, 5.8 s to its tangent point
     first = av.step(_own(0.0), [], WP)

@@ -101,11 +101,23 @@ def shortest_guidance_episode(modes: list[str]) -> int:
 
 
 def test_no_meg_pn_chatter_while_riding_the_cone_boundary():
-    """Hysteresis: with hysteresis=0 the mode flips MEG/PN frame by frame around t = 6-7 s
-    (episodes of one frame); with the default, every episode lasts several frames."""
-    assert shortest_guidance_episode(fly_paper(seed=1).log.mode) >= 5
-    no_hyst = AvoiderConfig.paper(hysteresis=0.0)
-    assert shortest_guidance_episode(fly_paper(seed=1, config=no_hyst).log.mode) <= 2
+    """Without aim_search, hysteresis: with hysteresis=0 the mode flips MEG/PN frame by
+    frame around t = 6-7 s (episodes of one frame); with the default, every episode
+    lasts several frames. With aim_search (the default) an obstacle stays critical until
+    the direct plan to the waypoint is clear, and nothing chatters either. The PN before
+    the first track is confirmed is not counted."""
+
+    def after_first_manoeuvre(modes: list[str]) -> list[str]:
+        return modes[next(i for i, m in enumerate(modes) if m != "pn") :]
+
+    def shortest(config: AvoiderConfig) -> int:
+        return shortest_guidance_episode(
+            after_first_manoeuvre(fly_paper(seed=1, config=config).log.mode)
+        )
+
+    assert shortest(AvoiderConfig.paper()) >= 5
+    assert shortest(AvoiderConfig.paper(aim_search=False)) >= 5
+    assert shortest(AvoiderConfig.paper(aim_search=False, hysteresis=0.0)) <= 2
 
 
 def test_paper_flight_with_zero_margin_passes_at_about_d(record_property):

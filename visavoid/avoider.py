@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from visavoid.aim_search import AimPlan, direct_clearance_m, search_aim
 from visavoid.camera import CameraModel
 from visavoid.criteria import MIN_SPEED_M_S, Criticality, assess, collision_cone
 from visavoid.guidance import escape_accel, limit_lateral, meg_accel, pn_accel
@@ -52,6 +53,8 @@ LEVEL_EXIT_RATE_FRACTION = 0.6
 #: manoeuvre_urgency: the vehicle's response to a new command plus the processing latency
 #: (s): the attitude loop's lag (about 0.3 s) and the paper's 0.12 s image processor
 MANOEUVRE_LAG_S = 0.5
+#: aim_search: the side across the leg preferred for an obstacle dead ahead (y right)
+_RIGHT_YZ = np.array([1.0, 0.0])
 
 
 @dataclass(frozen=True)
@@ -145,6 +148,19 @@ class AvoiderConfig:
       random layouts (point mass): the vertical reference sat beyond the autopilot's
       limits in 20-50 % of the frames of most failed flights, which then broke d or
       missed the waypoint. False = the paper's rule.
+    aim_search: the aiming point is searched among points on rings around the critical
+      obstacle (:mod:`visavoid.aim_search`): the minimum-effort plan through each is
+      checked against every track's safety sphere, the acceleration limit and the
+      vertical speed limits, and the least-effort clear and flyable one is flown, its side
+      kept from frame to frame. The critical obstacle is the confirmed one in the cone
+      with the smallest time-to-go; it becomes critical when that is below T or when its
+      plan asks for urgency_accel_fraction of the acceleration limit, and stays critical
+      until it is abeam or the direct plan to the waypoint clears every track by
+      hysteresis·(d + margin). This replaces cluster_merge, side_check, level_exit,
+      keep_side and manoeuvre_urgency (which then do nothing). Measured on random layouts
+      (point mass with the vehicle's lag, in process): see docs/measurements.md. False =
+      the paper's (20) and the choices above.
+    urgency_accel_fraction: see aim_search.
     """
 
     d_m: float = 100.0 * FT_TO_M
@@ -174,6 +190,8 @@ class AvoiderConfig:
     climb_rate_max_m_s: float | None = PX4_Z_VEL_MAX_UP_M_S
     descent_rate_max_m_s: float | None = PX4_Z_VEL_MAX_DN_M_S
     level_exit: bool = True
+    aim_search: bool = True
+    urgency_accel_fraction: float = 0.5
 
     def __post_init__(self) -> None:
         def pos(name: str, allow_zero: bool = False) -> None:
@@ -186,7 +204,15 @@ class AvoiderConfig:
                 rel = ">= 0" if allow_zero else "> 0"
                 raise InputError(f"AvoiderConfig.{name}: must be finite and {rel}, got {v}")
 
-        for name in ("d_m", "T_s", "ztest_threshold", "sigma_r_m", "sigma_px", "accel_limit_m_s2"):
+        for name in (
+            "d_m",
+            "T_s",
+            "ztest_threshold",
+            "sigma_r_m",
+            "sigma_px",
+            "accel_limit_m_s2",
+            "urgency_accel_fraction",
+        ):
             pos(name)
         for name in ("climb_rate_max_m_s", "descent_rate_max_m_s"):
             if getattr(self, name) is not None:
@@ -407,6 +433,10 @@ class Avoider:
         #: (track id, unit vector across the velocity towards its aiming point) of the last
         #: critical track (config.keep_side), or None
         self._side: tuple[int, np.ndarray] | None = None
+        #: (track id, side across the leg (y, z)) of the last plan (config.aim_search)
+        self._plan_side: tuple[int, np.ndarray] | None = None
+        #: the last step's plan (config.aim_search), for diagnostics
+        self.last_plan: AimPlan | None = None
 
     # ---------------------------------------------------------------- validation
     def _check_measurements(
@@ -519,22 +549,27 @@ class Avoider:
                 stay,
                 dead_ahead,
                 T_stay,
-                cfg.accel_limit_m_s2 if cfg.manoeuvre_urgency else None,
+                cfg.accel_limit_m_s2 if cfg.manoeuvre_urgency and not cfg.aim_search else None,
                 MANOEUVRE_LAG_S,
             )
             urgencies.append(c.urgency_s)
             if c.critical and tr.n_updates < cfg.confirm_updates:  # tentative: not yet
                 c = Criticality(c.cone, c.aiming_point_ned_m, c.t_go_rel_s, False)
             crits.append(c)
-            if c.critical:
+            if c.critical and not cfg.aim_search:
                 key = (c.t_go_rel_s, float(tr.x @ tr.x))
                 if key < best_key:
                     best, best_key = k, key
+        self.last_plan = None
+        if cfg.aim_search:
+            best = self._search_critical(crits, x_evals, pos, vel, wp, t_f_rel)
 
         # ---- safety spheres with no way between them: one obstacle, their enclosing sphere
         d_crit = d_eff
         cluster = {best} if best is not None else set()
-        if best is not None and cfg.cluster_merge and crits[best].cone.kind != "inside":
+        search = cfg.aim_search
+        merge = cfg.cluster_merge and not search
+        if best is not None and merge and crits[best].cone.kind != "inside":
             cluster = _cluster(best, x_evals, d_eff)
             if len(cluster) > 1:
                 centre, radius = _enclosing([x_evals[k] for k in cluster], d_eff)
@@ -550,7 +585,7 @@ class Avoider:
 
         # ---- a level exit where the climb or descent to (20)'s point cannot be flown
         level = False
-        if best is not None and cfg.level_exit:
+        if best is not None and cfg.level_exit and not search:
             tid = self.tracker.tracks[best].track_id
             alt = self._level_exit(crits[best], pos, vel, d_crit, tid == self._level_exit_id)
             if alt is not None:
@@ -561,13 +596,13 @@ class Avoider:
 
         # ---- aiming-point side: the paper's (20) unless it leads into another obstacle
         side_switched = False
-        if best is not None and cfg.side_check and len(crits) > len(cluster):
+        if best is not None and cfg.side_check and not search and len(crits) > len(cluster):
             alt = self._clear_side(best, crits, pos, vel, wp, d_eff, t_f_rel, cluster)
             if alt is not None:
                 crits[best], side_switched = alt, True
 
         # ---- the side chosen for the critical obstacle is kept while it stays critical
-        if best is not None and cfg.keep_side:
+        if best is not None and cfg.keep_side and not search:
             crits[best] = self._kept_side(self.tracker.tracks[best].track_id, crits[best], pos, vel)
         else:
             self._side = None
@@ -646,6 +681,86 @@ class Avoider:
             aim_side_switched=side_switched,
             dropped_track_ids=assoc.dropped_ids,
         )
+
+    def _search_critical(
+        self,
+        crits: list[Criticality],
+        x_evals: list[np.ndarray],
+        pos: np.ndarray,
+        vel: np.ndarray,
+        wp: np.ndarray,
+        t_f_rel: float,
+    ) -> int | None:
+        """config.aim_search: the index of the critical track (its entry in ``crits``
+        replaced by the searched aiming point), or None. See AvoiderConfig.aim_search."""
+        cfg = self.config
+        tracks = self.tracker.tracks
+        D = cfg.d_eff_m
+        confirmed = [k for k, tr in enumerate(tracks) if tr.n_updates >= cfg.confirm_updates]
+        inside = [k for k in confirmed if crits[k].cone.kind == "inside"]
+        if inside:  # escape from the nearest
+            self._plan_side = None
+            return min(inside, key=lambda k: float(x_evals[k] @ x_evals[k]))
+        U = float(vel[0])
+        if U <= MIN_SPEED_M_S:
+            return None
+        prev_id = self._last_critical_id
+        eligible = []
+        for k in confirmed:
+            c = crits[k]
+            if c.cone.kind not in ("regular", "parallel"):
+                continue
+            t_go = float(x_evals[k][0]) / U
+            was = tracks[k].track_id == prev_id
+            if cfg.t_handover_s < t_go < t_f_rel and (c.cone.in_cone or was):
+                eligible.append(k)
+        if not eligible:
+            self._plan_side = None
+            return None
+        best = min(eligible, key=lambda k: float(x_evals[k][0]))
+        tid = tracks[best].track_id
+        was = tid == prev_id
+        side = self._plan_side
+        prev_dir = side[1] if side is not None and side[0] == tid else None
+        if prev_dir is None:  # nearly dead ahead, the side is noise: the defined right
+            X = x_evals[best]
+            cos_a = float(X @ vel) / math.sqrt(float(X @ X) * float(vel @ vel))
+            if cos_a > math.cos(math.radians(cfg.dead_ahead_deg)):
+                prev_dir = _RIGHT_YZ
+        others = np.array([x_evals[j] for j in confirmed if j != best]).reshape(-1, 3)
+        plan = search_aim(
+            x_evals[best],
+            others,
+            vel,
+            wp - pos,
+            t_f_rel,
+            D,
+            cfg.accel_limit_m_s2,
+            cfg.climb_rate_max_m_s,
+            cfg.descent_rate_max_m_s,
+            prev_dir,
+        )
+        if plan is None:
+            self._plan_side = None
+            return None
+        if was:  # stays critical until the direct plan to the waypoint is clear
+            direct = direct_clearance_m(
+                np.array([x_evals[j] for j in confirmed]), vel, wp - pos, t_f_rel, D
+            )
+            critical = direct < cfg.hysteresis * D
+        else:
+            critical = (
+                plan.t1_s < cfg.T_s
+                or plan.peak_accel_m_s2 >= cfg.urgency_accel_fraction * cfg.accel_limit_m_s2
+            )
+        if not critical:
+            self._plan_side = None
+            return None
+        self.last_plan = plan
+        self._plan_side = (tid, plan.direction_yz)
+        c = crits[best]
+        crits[best] = Criticality(c.cone, pos + plan.aim_rel_m, plan.t1_s, True, c.urgency_s)
+        return best
 
     def _kept_side(self, tid: int, c: Criticality, pos: np.ndarray, vel: np.ndarray) -> Criticality:
         """config.keep_side: if (20) now picks the other tangent point of the obstacle
@@ -757,6 +872,7 @@ class Avoider:
             tr.P = R @ tr.P @ R.T
         if self._side is not None:
             self._side = (self._side[0], R @ self._side[1])
+        self._plan_side = None  # a side across the old leg
         prev = self._prev
         if prev is not None:
             self._prev = OwnShipState.derived(
@@ -775,4 +891,5 @@ class Avoider:
         self._last_critical_id = None
         self._level_exit_id = None
         self._side = None
+        self._plan_side = None
         self._urgency_s = 0.0

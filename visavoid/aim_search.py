@@ -1,0 +1,300 @@
+"""Aiming points searched against every track (clutter; not in the paper).
+
+The paper aims at the nearer tangent point of the most critical obstacle's cone (20) and
+looks at no other obstacle. In clutter that point can lead into a neighbour, flip side
+with the estimate from frame to frame, or ask for a climb the autopilot cannot fly. Here
+the aiming point is chosen among candidates on rings around the critical obstacle, by
+the path that minimum-effort guidance would fly through each:
+
+* candidates: points abeam the obstacle's centre (same along-leg x), at distance ρ from
+  it across the leg, ρ = RING_FACTORS · D (D = d + margin), in N_DIRECTIONS directions
+  in the leg's y-z plane (0 = right, 90° = down);
+* each candidate's plan is the exact MEG of :func:`visavoid.guidance.meg_accel` through
+  the candidate and on to the waypoint: per lateral axis the acceleration is linear in
+  time on [0, t1] and on [t1, t1 + t2], continuous at t1 and 0 at the end (free final
+  velocity), so the whole path is known in closed form (:func:`plan_coefficients`);
+* a plan is *clear* if, sampled around each nearby track's along-leg position, it stays
+  at least (1 - CLEARANCE_TOL) · D from every track; *flyable* if its peak lateral
+  acceleration is within the limit and its vertical speed within the autopilot's limits
+  (with VERTICAL_RATE_FRACTION to spare for the vehicle's lag);
+* of the clear and flyable plans the one of least effort ∫|a|² dt wins, vertical effort
+  weighted by VERTICAL_EFFORT_WEIGHT (the vertical speed limits are far tighter than
+  the lateral ones) and a change of side from the previous frame's choice penalised by
+  SIDE_SWITCH_PENALTY (estimates of an obstacle near the line of flight move the
+  nearer side from frame to frame).
+
+Everything is relative to the vehicle, in the leg frame F_L (x along the leg, y right,
+z down on a level leg), SI units. The vehicle holds its along-leg speed U (a_x = 0).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+#: rings around the critical obstacle, in units of D = d + margin
+RING_FACTORS = (1.0, 1.12, 1.3, 1.6, 2.0, 2.6, 3.4)
+#: directions around each ring (in the leg's y-z plane)
+N_DIRECTIONS = 12
+#: a plan may dip this fraction of D inside a safety sphere (the path curves between
+#: samples and around the aiming point; the margin in D absorbs it)
+CLEARANCE_TOL = 0.03
+#: samples of the path around each track's along-leg position, over ±SAMPLE_SPAN_D · D
+N_SAMPLES = 9
+SAMPLE_SPAN_D = 1.5
+#: tracks further along the leg than the critical one by more than this many D are left
+#: to later frames (the next critical obstacle); a cluster's members are within 2 D
+WINDOW_D = 3.0
+#: a plan's vertical speed must stay within this fraction of the autopilot's limits
+VERTICAL_RATE_FRACTION = 0.8
+#: weight of the vertical axis in the effort
+VERTICAL_EFFORT_WEIGHT = 3.0
+#: cost factor for a candidate on the other side (more than 60° round the obstacle) of
+#: the previous frame's choice
+SIDE_SWITCH_PENALTY = 3.0
+SIDE_SWITCH_COS = 0.5
+#: with no clear plan, a change of side must gain this many D of clearance
+SWITCH_CLEARANCE_D = 0.1
+#: a tiny preference for the right, then level, so that symmetric cases are decided
+RIGHT_BIAS = 1e-3
+
+
+_ANG = np.arange(N_DIRECTIONS) * (2.0 * math.pi / N_DIRECTIONS)
+#: per candidate: its direction across the leg (y, z), its ring (units of D), the offset
+_DIRS = np.repeat(np.stack([np.cos(_ANG), np.sin(_ANG)], axis=1), len(RING_FACTORS), axis=0)
+_RING_ARRAY = np.asarray(RING_FACTORS)
+_RINGS = np.tile(_RING_ARRAY, N_DIRECTIONS)
+_OFFSETS = _RINGS[:, None] * _DIRS
+_SPAN = np.linspace(-SAMPLE_SPAN_D, SAMPLE_SPAN_D, N_SAMPLES)
+_UNIT17 = np.linspace(0.0, 1.0, 17)
+_A01 = np.array([[0.0, 0.0], [1.0, 1.0]])
+
+
+@dataclass(frozen=True)
+class AimPlan:
+    """The chosen aiming point and the plan through it.
+
+    aim_rel_m (3,): aiming point relative to the vehicle (m, F_L). t1_s: time to it,
+    t2_s: from it to the waypoint (s). direction_yz (2,): unit offset of the aiming point
+    from the obstacle across the leg (y, z). ring_m: its distance ρ from the obstacle's
+    centre across the leg (m). effort: weighted ∫|a|² dt (m²/s³). peak_accel_m_s2:
+    largest lateral acceleration of the plan. clearance_m: smallest sampled distance to
+    a track minus D (m; < 0 inside a safety sphere). clear, flyable: see the module
+    docstring. n_candidates: how many were weighed.
+    """
+
+    aim_rel_m: np.ndarray
+    t1_s: float
+    t2_s: float
+    direction_yz: np.ndarray
+    ring_m: float
+    effort: float
+    peak_accel_m_s2: float
+    clearance_m: float
+    clear: bool
+    flyable: bool
+    n_candidates: int
+
+
+def plan_coefficients(
+    t1: float, t2: float, v0: np.ndarray, A: np.ndarray, B: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The exact two-point MEG plan per lateral axis, batched.
+
+    t1, t2 > 0 (s); v0 (2,) lateral velocity now (m/s); A (N, 2) aiming points and B (2,)
+    the waypoint, lateral, relative to the vehicle (m). On [0, t1] a(t) = α + β·t, on
+    [t1, t1 + t2] a = κ·(t1 + t2 - t): position A at t1, B at t1 + t2, a continuous at
+    t1. Returns α, β, κ, each (N, 2). α is :func:`visavoid.guidance.meg_accel`'s command.
+    """
+    M = np.array(
+        [
+            [0.5 * t1 * t1, t1**3 / 6.0, 0.0],
+            [1.0, t1, -t2],
+            [t1 * t2, 0.5 * t1 * t1 * t2, t2**3 / 3.0],
+        ]
+    )
+    Minv = np.linalg.inv(M)
+    r1 = A - v0 * t1  # (N, 2)
+    r3 = B - A - v0 * t2
+    # coefficients = Minv @ [r1, 0, r3] per candidate and axis
+    alpha = Minv[0, 0] * r1 + Minv[0, 2] * r3
+    beta = Minv[1, 0] * r1 + Minv[1, 2] * r3
+    kappa = Minv[2, 0] * r1 + Minv[2, 2] * r3
+    return alpha, beta, kappa
+
+
+def _lateral(
+    t: np.ndarray,
+    t1: float,
+    t2: float,
+    v0: np.ndarray,
+    A: np.ndarray,
+    alpha: np.ndarray,
+    beta: np.ndarray,
+    kappa: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Plan positions and velocities at times t (S,) for N candidates: (N, S, 2) each."""
+    t = np.asarray(t, dtype=float)[None, :, None]
+    a_, b_, k_ = alpha[:, None, :], beta[:, None, :], kappa[:, None, :]
+    v0_ = v0[None, None, :]
+    p1 = v0_ * t + a_ * t * t / 2.0 + b_ * t**3 / 6.0
+    w1 = v0_ + a_ * t + b_ * t * t / 2.0
+    s = np.clip(t - t1, 0.0, t2)
+    v1 = v0_ + a_ * t1 + b_ * t1 * t1 / 2.0
+    p2 = A[:, None, :] + v1 * s + k_ * (t2 * s * s / 2.0 - s**3 / 6.0)
+    w2 = v1 + k_ * (t2 * s - s * s / 2.0)
+    first = t <= t1
+    return np.where(first, p1, p2), np.where(first, w1, w2)
+
+
+def search_aim(
+    X_crit_m: np.ndarray,
+    X_others_m: np.ndarray,
+    velocity_m_s: np.ndarray,
+    waypoint_rel_m: np.ndarray,
+    t_f_rel_s: float,
+    D_m: float,
+    accel_limit_m_s2: float,
+    climb_rate_max_m_s: float | None,
+    descent_rate_max_m_s: float | None,
+    previous_direction_yz: np.ndarray | None = None,
+) -> AimPlan | None:
+    """The aiming point for the critical obstacle, weighed against every track.
+
+    X_crit_m (3,): the critical obstacle relative to the vehicle (m, F_L); X_others_m
+    (K, 3): the other tracks likewise; velocity_m_s (3,): the vehicle's, x > 0 (U);
+    waypoint_rel_m (3,): the waypoint relative to the vehicle; t_f_rel_s: seconds to it;
+    D_m: safety radius d + margin; accel_limit_m_s2: lateral limit; climb/descent rate
+    limits (m/s, along -z / +z; None = unlimited); previous_direction_yz (2,): the side
+    chosen at the previous frame for this obstacle, or None. Returns None when no plan
+    is defined (no along-leg speed, the obstacle abeam or behind, or beyond the waypoint).
+    """
+    U = float(velocity_m_s[0])
+    if U <= 1e-6:
+        return None
+    t1 = float(X_crit_m[0]) / U
+    t2 = float(t_f_rel_s) - t1
+    if not (t1 > 1e-3 and t2 > 1e-3):
+        return None
+    v0 = np.asarray(velocity_m_s[1:], dtype=float)
+    B = np.asarray(waypoint_rel_m[1:], dtype=float)
+    # the ring points, and on each ring the two at the vehicle's own height (level)
+    Xz = float(X_crit_m[2])
+    half = np.sqrt(np.maximum(_RING_ARRAY**2 - (Xz / D_m) ** 2, 0.0))
+    level = np.concatenate([np.column_stack([half, np.full_like(half, -Xz / D_m)]),
+                            np.column_stack([-half, np.full_like(half, -Xz / D_m)])])  # fmt: skip
+    ok = np.concatenate([half > 0.0, half > 0.0])
+    offsets = np.vstack([_OFFSETS, level[ok]])  # (N, 2), units of D
+    rho = D_m * np.sqrt((offsets * offsets).sum(axis=1))
+    dir_c = offsets / np.sqrt((offsets * offsets).sum(axis=1))[:, None]
+    A = np.asarray(X_crit_m[1:], dtype=float)[None, :] + D_m * offsets  # (N, 2)
+    # A plan is affine in its aiming point, with the same scalar gain on both axes
+    # (plan_coefficients' matrix depends on t1, t2 only): evaluate it for A = 0 and A = 1
+    # and combine, instead of evaluating every candidate.
+    A01 = _A01
+    alpha2, beta2, kappa2 = plan_coefficients(t1, t2, v0, A01, B)
+
+    def affine(x2: np.ndarray) -> np.ndarray:
+        """(2, ..., 2) values for A = 0 and A = 1 -> (N, ..., 2) for every candidate."""
+        base, gain = x2[0], (x2[1] - x2[0])[..., :1]
+        return base[None] + gain[None] * A.reshape((len(A),) + (1,) * (x2.ndim - 2) + (2,))
+
+    alpha = affine(alpha2)
+    kappa = affine(kappa2)
+
+    # ---- clearance from every track near the critical one (the critical one included)
+    tracks = [np.asarray(X_crit_m, dtype=float)]
+    x_lo, x_hi = -D_m, float(X_crit_m[0]) + WINDOW_D * D_m
+    for X in np.asarray(X_others_m, dtype=float).reshape(-1, 3):
+        if x_lo < float(X[0]) < x_hi:
+            tracks.append(X)
+    T = np.asarray(tracks)  # (K, 3)
+    offs = _SPAN * (D_m / U)
+    t_s = np.clip((T[:, 0] / U)[:, None] + offs[None, :], 0.0, t1 + t2)  # (K, S)
+    pos2, _ = _lateral(t_s.ravel(), t1, t2, v0, A01, alpha2, beta2, kappa2)  # (2, K*S, 2)
+    pos = affine(pos2).reshape(len(A), len(T), N_SAMPLES, 2)
+    dx = U * t_s[None, :, :] - T[None, :, 0, None]  # (1, K, S)
+    dyz = pos - T[None, :, None, 1:]
+    dist2 = dx * dx + (dyz * dyz).sum(axis=3)  # (N, K, S)
+    clearance = np.sqrt(dist2.min(axis=(1, 2))) - D_m  # (N,)
+    clear = clearance >= -CLEARANCE_TOL * D_m
+
+    # ---- flyable: peak lateral acceleration (at 0 or t1: a is piecewise linear) and
+    # vertical speed over the plan
+    a_t1 = kappa * t2
+    peak = np.sqrt(np.maximum((alpha * alpha).sum(axis=1), (a_t1 * a_t1).sum(axis=1)))
+    flyable = peak <= accel_limit_m_s2
+    if climb_rate_max_m_s is not None or descent_rate_max_m_s is not None:
+        tv = _UNIT17 * (t1 + t2)
+        _, vel2 = _lateral(tv, t1, t2, v0, A01, alpha2, beta2, kappa2)
+        vz = affine(vel2)[:, :, 1]
+        if descent_rate_max_m_s is not None:
+            flyable &= vz.max(axis=1) <= VERTICAL_RATE_FRACTION * descent_rate_max_m_s
+        if climb_rate_max_m_s is not None:
+            flyable &= -vz.min(axis=1) <= VERTICAL_RATE_FRACTION * climb_rate_max_m_s
+
+    beta = affine(beta2)
+    # ---- effort ∫|a|² dt, weighted, and the side preference
+    w = np.array([1.0, VERTICAL_EFFORT_WEIGHT])
+    effort = ((alpha * alpha * t1 + alpha * beta * t1 * t1 + beta * beta * t1**3 / 3.0) * w).sum(
+        axis=1
+    ) + ((kappa * kappa) * (t2**3 / 3.0) * w).sum(axis=1)
+    bias = 1.0 + RIGHT_BIAS * (1.0 - dir_c[:, 0]) + RIGHT_BIAS * np.abs(dir_c[:, 1])
+    switch = np.zeros(len(A), dtype=bool)
+    if previous_direction_yz is not None:
+        switch = dir_c @ np.asarray(previous_direction_yz, dtype=float) < SIDE_SWITCH_COS
+    factor = np.where(switch, SIDE_SWITCH_PENALTY, 1.0) * bias
+
+    good = clear & flyable
+    if good.any():
+        k = int(np.argmin(np.where(good, effort * factor, np.inf)))
+    elif clear.any():  # none flyable: the clear plan asking least of the vehicle
+        k = int(np.argmin(np.where(clear, peak * factor, np.inf)))
+    else:  # none clear: the one furthest from every sphere (the side kept if nearly so)
+        k = int(np.argmax(clearance - np.where(switch, SWITCH_CLEARANCE_D * D_m, 0.0)))
+    aim = np.array([float(X_crit_m[0]), float(A[k, 0]), float(A[k, 1])])
+    return AimPlan(
+        aim_rel_m=aim,
+        t1_s=t1,
+        t2_s=t2,
+        direction_yz=dir_c[k].copy(),
+        ring_m=float(rho[k]),
+        effort=float(effort[k]),
+        peak_accel_m_s2=float(peak[k]),
+        clearance_m=float(clearance[k]),
+        clear=bool(clear[k]),
+        flyable=bool(flyable[k]),
+        n_candidates=len(A),
+    )
+
+
+def direct_clearance_m(
+    X_tracks_m: np.ndarray,
+    velocity_m_s: np.ndarray,
+    waypoint_rel_m: np.ndarray,
+    t_f_rel_s: float,
+    D_m: float,
+) -> float:
+    """Smallest sampled distance (m) minus D of the direct plan to the waypoint (PN (25):
+    a = κ·(t_f - t), free final velocity) from the tracks X_tracks_m (K, 3) that lie
+    ahead of the vehicle before the waypoint; +inf if there are none."""
+    U = float(velocity_m_s[0])
+    T = np.asarray(X_tracks_m, dtype=float).reshape(-1, 3)
+    if U <= 1e-6 or t_f_rel_s <= 1e-3 or len(T) == 0:
+        return math.inf
+    T = T[(T[:, 0] > -D_m) & (T[:, 0] < float(waypoint_rel_m[0]) + D_m)]
+    if len(T) == 0:
+        return math.inf
+    tf = float(t_f_rel_s)
+    v0 = np.asarray(velocity_m_s[1:], dtype=float)
+    B = np.asarray(waypoint_rel_m[1:], dtype=float)
+    kappa = 3.0 * (B - v0 * tf) / tf**3  # a(t) = κ (tf - t): reaches B at tf
+    offs = _SPAN * (D_m / U)
+    t = np.clip((T[:, 0] / U)[:, None] + offs[None, :], 0.0, tf)  # (K, S)
+    p = v0 * t[..., None] + kappa * (tf * t[..., None] ** 2 / 2.0 - t[..., None] ** 3 / 6.0)
+    dx = U * t - T[:, 0, None]
+    dyz = p - T[:, None, 1:]
+    dist = np.sqrt(dx * dx + (dyz * dyz).sum(axis=2))
+    return float(dist.min()) - D_m
