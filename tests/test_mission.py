@@ -151,3 +151,18 @@ def test_a_misspelt_key_is_named_as_unknown_with_the_key_meant(tmp_path):
     far = "zzz = 1\n" + BASE
     with pytest.raises(MissionError, match=r"'zzz': unknown key$"):
         load_mission(_write(tmp_path, far))
+
+
+def test_aim_search_is_on_by_default_and_can_be_switched_off(tmp_path):
+    from visavoid.camera import CameraModel
+    from visavoid.companion import make_avoider
+
+    cam = CameraModel.from_hfov(640, 480, 60.0)
+    assert load_mission(_write(tmp_path, BASE)).avoidance.aim_search
+    assert make_avoider(load_mission(_write(tmp_path, BASE)), cam).config.aim_search
+    off = BASE.replace("[avoidance]", "[avoidance]\naim_search = false")
+    m = load_mission(_write(tmp_path, off))
+    assert not m.avoidance.aim_search and not make_avoider(m, cam).config.aim_search
+    bad = BASE.replace("[avoidance]", '[avoidance]\naim_search = "yes"')
+    with pytest.raises(MissionError, match=r"aim_search"):
+        load_mission(_write(tmp_path, bad))

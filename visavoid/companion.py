@@ -105,8 +105,19 @@ UNUSED_STREAMS = (30, 33, 85, 105, 331)
 HEARTBEAT_HZ = 1.0
 TIMESYNC_HZ = 1.0
 LINK_TIMEOUT_S = 3.0
-#: longest wait (wall s) for the own-ship stream to reach a frame's capture time
-OWNSHIP_WAIT_S = 0.05
+#: longest wait (wall s) for the own-ship stream to reach a frame's capture time. It
+#: ends as soon as the sample is in (well under a millisecond when the stream flows); on
+#: a machine starved of CPU the vehicle's telemetry can trail its camera frame by tens of
+#: ms, and a frame processed with an older own-ship state makes a lockstep flight's
+#: figures depend on the machine's load (seen: 109.49 vs 109.75 ft on the paper's first
+#: sphere, a flight on a worker pinned to one core).
+OWNSHIP_WAIT_S = 0.5
+#: a frame the companion stamps itself that is this far (s) ahead of the newest own-ship
+#: sample was stamped before TIMESYNC mapped the clocks (the host's clock, hours ahead)
+CLOCK_AHEAD_MAX_S = 1.0
+#: after a wait that ran out (the stream stopped: a link gap), the following frames wait
+#: only this long, until a sample is in time again, so a gap costs one long wait
+OWNSHIP_WAIT_GAP_S = 0.05
 #: frames of setpoint stream before the first OFFBOARD request, and between retries
 OFFBOARD_AFTER_FRAMES = 2
 OFFBOARD_RETRY_FRAMES = 15
@@ -145,6 +156,7 @@ def make_avoider(mission: Mission, camera):
         sigma_X=p.sigma_process_m,
         accel_limit_m_s2=p.accel_limit_m_s2,
         assignment=p.assignment,
+        aim_search=p.aim_search,
         climb_rate_max_m_s=mission.climb_rate_max_m_s,
         descent_rate_max_m_s=mission.descent_rate_max_m_s,
     )
@@ -206,6 +218,15 @@ class Companion:
         self.latencies_ms: list[float] = []
         self.frames_processed = 0
         self.frames_skipped = 0
+        #: frames processed with an own-ship state older than their capture time (the
+        #: stream had not reached it within the wait)
+        self.ownship_late = 0
+        self._ownship_was_late = False
+        #: the source's frames are stamped by the companion's clock mapped to the
+        #: vehicle's (a live camera, a video file), not by the vehicle (the sim stream)
+        self.stamps_by_companion = bool(getattr(source, "stamps_by_companion", False))
+        #: such frames dropped because TIMESYNC had no clock offset yet
+        self.frames_unsynced = 0
         self.dropped_measurements = 0
         self.decode_ms = math.nan
         # drop counts last written to the events log, and when (wall s)
@@ -556,13 +577,23 @@ class Companion:
             log_step(log, row, step, meas, frame)
         log.frame(row)
 
+    def _stamped_ahead(self, t_s: float) -> bool:
+        """A frame the companion stamped (stamps_by_companion) more than CLOCK_AHEAD_MAX_S
+        after the newest own-ship sample: stamped on its own clock before the sync."""
+        if not self.stamps_by_companion:
+            return False
+        latest = self.history.latest_position_time_s
+        return math.isfinite(latest) and t_s > latest + CLOCK_AHEAD_MAX_S
+
     def _await_ownship(self, t_s: float) -> None:
         """Read MAVLink until a position sample stamped within STRICT_GUARD_S of ``t_s`` or
         later is in (at most OWNSHIP_WAIT_S of wall time). Messages on one socket arrive in
         the order sent, so then every sample of the earlier physics steps is in too, and
         the strict own-ship state at the frame does not depend on how the two streams'
         datagrams interleave (lockstep determinism)."""
-        deadline = time.perf_counter() + OWNSHIP_WAIT_S
+        wait = OWNSHIP_WAIT_GAP_S if self._ownship_was_late else OWNSHIP_WAIT_S
+        deadline = time.perf_counter() + wait
+        self._ownship_was_late = False
         while True:
             # usually already in (drained when the frame woke us): then the telemetry the
             # vehicle sent during the decode waits until after the setpoint, off the
@@ -574,6 +605,8 @@ class Companion:
                 return
             left = deadline - time.perf_counter()
             if left <= 0:
+                self.ownship_late += 1
+                self._ownship_was_late = True
                 return
             select.select([self.link.fileno()], [], [], min(left, 0.005))
 
@@ -628,7 +661,14 @@ class Companion:
                 received = time.perf_counter()
                 frames = self.source.poll()
                 self.decode_ms = (time.perf_counter() - received) * MS_PER_S
-                if frames:
+                if frames and self.stamps_by_companion and self.timesync.offset_ns is None:
+                    # stamped on our own clock: meaningless on the vehicle's until TIMESYNC
+                    # maps one to the other (a frame stamped 4 h ahead, the host's uptime,
+                    # would set the clock of every later step)
+                    self.frames_unsynced += len(frames)
+                elif frames and self._stamped_ahead(frames[-1].time_s):
+                    self.frames_unsynced += len(frames)  # grabbed before the sync
+                elif frames:
                     self.frames_skipped += len(frames) - 1
                     fr = frames[-1]
                     self._await_ownship(fr.time_s)
@@ -649,7 +689,9 @@ class Companion:
             f"code {self.exit_code if self.exit_code is not None else 0}; "
             f"{self.frames_processed} frames processed, {skipped} skipped for newer ones; "
             f"camera frames dropped: {_counts_text(cam, nonzero=True)}; "
-            f"MAVLink datagrams dropped: {_counts_text(self.link.stats.drops(), nonzero=True)}",
+            f"MAVLink datagrams dropped: {_counts_text(self.link.stats.drops(), nonzero=True)}; "
+            f"own-ship state late for {self.ownship_late} frames"
+            + (f"; {self.frames_unsynced} before the clock sync" if self.frames_unsynced else ""),
         )
         return self.exit_code if self.exit_code is not None else EXIT_OK
 
@@ -842,7 +884,8 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         source = StreamAdapter(
-            open_source(args.camera, vehicle_clock_usec, mission.camera_latency_s)
+            open_source(args.camera, vehicle_clock_usec, mission.camera_latency_s),
+            stamps_by_companion=not args.camera.startswith("sim:"),
         )
     except (ValueError, OSError) as e:
         print(f"visavoid run: --camera: {e}", file=sys.stderr)

@@ -46,6 +46,8 @@ there the next leg begins. A transit leg last in the list ends the mission there
     sigma_process_m = 0.03            # process noise sigma_X, m per sqrt(s)
     accel_limit_m_s2 = 4.0            # guidance command bound
     assignment = "one_to_one"         # or "greedy" (the paper's rule 14)
+    aim_search = true                 # aiming points weighed against every track
+                                      # (false: the paper's eq. 20 and earlier choices)
 
 ``camera_latency_s`` is how long a real camera's frame takes from exposure to reaching
 the companion (USB cameras: tens of ms); a VideoCapture frame is stamped that much before
@@ -112,6 +114,7 @@ class AvoidanceParams:
     sigma_process_m: float
     accel_limit_m_s2: float
     assignment: str
+    aim_search: bool = True
 
     def r0_for_track(self, index: int) -> float:
         """Range guess (m) for the ``index``-th track created (0-based)."""
@@ -321,6 +324,7 @@ def load_mission(path: str | Path) -> Mission:
         sigma_process_m=a.quantity("sigma_process", LENGTH_UNITS, 0.03),
         accel_limit_m_s2=a.quantity("accel_limit", ACCEL_UNITS, 4.0, positive=True),
         assignment=assignment,
+        aim_search=a.boolean("aim_search", True),
     )
     a.finish()
 

@@ -37,10 +37,14 @@ class StreamAdapter:
     instead: the loop wakes as a frame arrives and never blocks in OpenCV. (The thread
     keeps only the newest frame, so a file must be played back in real time, as
     :func:`open_source` opens it, or most of its frames would be skipped.)
-    ``to_vehicle_s``: capture time_usec -> vehicle-clock seconds.
+    ``to_vehicle_s``: capture time_usec -> vehicle-clock seconds. ``stamps_by_companion``:
+    the frames are stamped on the companion's clock mapped to the vehicle's (a live camera
+    or a file; True), not by the vehicle (the sim stream; False): the companion then
+    waits for the clock sync before it uses them.
     """
 
-    def __init__(self, source, to_vehicle_s=None):
+    def __init__(self, source, to_vehicle_s=None, stamps_by_companion: bool = False):
+        self.stamps_by_companion = stamps_by_companion
         from visavoid.frames import CaptureThread
 
         sock = getattr(source, "sock", None)
