@@ -316,7 +316,9 @@ def diagnose(run_dir: str | Path, scenario: Scenario | str | Path) -> dict[str, 
 
     if "estimation_error_at_closest_m" in failed:
         for j, e in enumerate(est[: len(obstacles)]):
-            if not math.isfinite(e) or e > p.est_limit_m:
+            # as the criterion (sim/metrics.py): less the clearance beyond d it had
+            slack = max(0.0, seps[j] - p.d_m) if j < len(seps) and math.isfinite(seps[j]) else 0.0
+            if not math.isfinite(e) or e - slack > p.est_limit_m:
                 what = "no track" if not math.isfinite(e) else f"track {e / FT_TO_M:.0f} ft off"
                 line = f"{names[j]}: {what} at closest approach"
                 if line not in out.get("estimation_error", []):

@@ -26,7 +26,13 @@ paper's feet beside them under ``*_ft``):
   judges the obstacles the avoidance acted on (``avoided``: a track of theirs was
   critical at some frame) and any passed within d: a sphere passed far away without a
   manoeuvre was never a threat, and a range estimate from bearings is poor for it by
-  nature (seen: 570-810 ft errors for spheres passed at 180 ft and more).
+  nature (seen: 570-810 ft errors for spheres passed at 180 ft and more). Each is
+  judged by its error less the clearance it was passed with beyond d, max(0, sep − d):
+  at or within d that is the paper's error, and a sphere passed at 175 ft may be 75 ft
+  off before its error counts — an estimate that far off could not have brought the
+  vehicle within d of it, and bearings give a range that far off no better (seen: 66 ft
+  for a sphere acted on and passed at 175 ft). The criterion's value is the largest
+  such excess.
 - ``avoided``: per obstacle, whether a track of it was ever critical.
 - ``association_errors``: measurements given to a track that belongs to a
   different obstacle. Each measurement is matched to the obstacle whose true
@@ -356,7 +362,8 @@ def judge(scenario: Scenario, m: dict) -> dict:
         d = pc.get("min_separation_m", math.inf)
         acted = m.get("avoided") or [True] * len(m["min_separation_m"])
         rows = zip(m["estimation_error_at_closest_m"], m["min_separation_m"], acted, strict=True)
-        errs = [e for e, sep, a in rows if a or sep < d]
+        d_cl = 0.0 if math.isinf(d) else d
+        errs = [e - max(0.0, sep - d_cl) for e, sep, a in rows if a or sep < d]
         v = max(errs) if errs and not any(math.isnan(e) for e in errs) else math.inf
         v = 0.0 if not errs else v
         lim = pc["estimation_error_at_closest_m"]

@@ -193,3 +193,26 @@ def test_estimation_error_is_judged_for_the_obstacles_that_mattered():
     untracked = judge(sc, breach | {"estimation_error_at_closest_m": [0.5, math.nan]})
     assert not untracked["estimation_error_at_closest_m"]["ok"]
     assert judge(sc, base)["estimation_error_at_closest_m"]["ok"] is False  # no flags: all
+
+
+def test_an_estimate_is_judged_less_the_clearance_it_was_passed_with_beyond_d():
+    """A sphere acted on and passed at 1.75 d: an error below 0.75 d + the limit could not
+    have brought the vehicle within d, and passes; more fails; at d it is the paper's."""
+    sc = load_scenario("paper")  # d = 100 ft, limit 10 ft
+    d = sc.pass_criteria["min_separation_m"]
+    lim = sc.pass_criteria["estimation_error_at_closest_m"]
+    base = {
+        "waypoint_miss_m": 0.1,
+        "final_position_error_m": 0.1,
+        "association_errors": 0,
+        "realtime_factor": 9.0,
+        "min_separation_m": [1.1 * d, 1.75 * d],
+        "avoided": [True, True],
+    }
+    ok = judge(sc, base | {"estimation_error_at_closest_m": [0.5, 0.75 * d + 0.9 * lim]})
+    assert ok["estimation_error_at_closest_m"]["ok"], ok["estimation_error_at_closest_m"]
+    bad = judge(sc, base | {"estimation_error_at_closest_m": [0.5, 0.75 * d + 1.1 * lim]})
+    assert not bad["estimation_error_at_closest_m"]["ok"]
+    near = base | {"min_separation_m": [1.0 * d, 1.75 * d]}
+    paper = judge(sc, near | {"estimation_error_at_closest_m": [1.1 * lim, 0.5]})
+    assert not paper["estimation_error_at_closest_m"]["ok"], "at d: the paper's limit"
