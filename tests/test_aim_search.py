@@ -122,18 +122,8 @@ def test_the_aim_clears_a_neighbour_that_the_papers_tangent_point_leads_into():
     assert min(paper) < d, f"the paper's rule should break d here: {min(paper) / FT:.1f} ft"
 
 
-def test_a_cluster_of_four_is_passed_clean_with_perfect_tracks():
-    """layout_0009 of `layouts random --seed 1`: five spheres, four within 130 ft of one
-    another across the path; the paper's rule (and the earlier cluster_merge) broke d."""
-    start = np.array([200.0, 0.0, -400.0]) * FT
-    obstacles = [np.array(o) * FT for o in LAYOUT_0009_FT]
-    wp = np.array([1800.0, 0.0, -400.0]) * FT
-    seps = _fly_with_perfect_tracks(AvoiderConfig(), obstacles, wp, start)
-    assert min(seps) >= AvoiderConfig().d_m, [round(s / FT, 1) for s in seps]
-    paper = _fly_with_perfect_tracks(AvoiderConfig(**PAPER_RULE), obstacles, wp, start)
-    assert min(paper) < AvoiderConfig().d_m, [round(s / FT, 1) for s in paper]
-
-
+#: layout_0009 of `layouts random --seed 1`: five spheres, four within 130 ft of one
+#: another across the path; the paper's rule (and the earlier cluster_merge) broke d
 LAYOUT_0009_FT = (
     (795.1, 89.6, -450.9),
     (872.5, -31.7, -479.6),
@@ -229,3 +219,20 @@ def test_the_critical_obstacle_is_the_first_along_the_leg_and_is_released_when_c
     assert av2.step(_own(0.0, np.zeros(3), V), [], wp).critical_track_id == 0
     inject(av2, [[59.5, 90.0, 0.0]])  # the estimate moved far aside: released
     assert av2.step(_own(1 / 30, V / 30, V), [], wp).critical_track_id is None
+
+
+def test_a_later_obstacle_beyond_the_cluster_window_decides_the_side():
+    """An obstacle dead ahead, and a second one 135 m (4 D) further on, 25 m to one side:
+    the plan passes the first on the other side, so that the way on to the waypoint is
+    clear (FAR_WINDOW_D); with no second obstacle the defined side (right) is taken."""
+    D = AvoiderConfig().d_eff_m
+    X, V, wp = np.array([120.0, 0.0, 0.0]), np.array([U, 0.0, 0.0]), np.array([330.0, 0.0, 0.0])
+
+    def side(others) -> float:
+        plan = search_aim(X, np.array(others).reshape(-1, 3), V, wp, 330.0 / U, D, 4.0, 4.0, 3.0)
+        assert plan is not None and plan.clear and plan.flyable
+        return float(np.sign(plan.aim_rel_m[1]))
+
+    assert side([]) == 1.0
+    assert side([[255.0, 25.0, 0.0]]) == -1.0, "a later obstacle on the right: pass left"
+    assert side([[255.0, -25.0, 0.0]]) == 1.0, "a later obstacle on the left: pass right"

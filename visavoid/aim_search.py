@@ -44,9 +44,17 @@ CLEARANCE_TOL = 0.03
 #: samples of the path around each track's along-leg position, over ±SAMPLE_SPAN_D · D
 N_SAMPLES = 9
 SAMPLE_SPAN_D = 1.5
-#: tracks further along the leg than the critical one by more than this many D are left
-#: to later frames (the next critical obstacle); a cluster's members are within 2 D
+#: tracks up to this many D further along the leg than the critical one must be cleared
+#: (a cluster's members are within 2 D of one another) ...
 WINDOW_D = 3.0
+#: ... and those up to FAR_WINDOW_D further that lie less than WAYPOINT_ROOM_D before the
+#: waypoint should be: a plan that leads into one costs FAR_PENALTY times its effort. An
+#: obstacle close before the waypoint leaves no room to pass it and come back to the
+#: waypoint if the vehicle arrives on its wrong side (at 15 m/s, 4 D is 8.8 s: a return
+#: from d + margin aside at 1.3 m/s²); one further back is avoided when it is critical.
+FAR_WINDOW_D = 8.0
+WAYPOINT_ROOM_D = 4.0
+FAR_PENALTY = 4.0
 #: a plan's vertical speed must stay within this fraction of the autopilot's limits
 VERTICAL_RATE_FRACTION = 0.8
 #: weight of the vertical axis in the effort
@@ -69,7 +77,7 @@ _RINGS = np.tile(_RING_ARRAY, N_DIRECTIONS)
 _OFFSETS = _RINGS[:, None] * _DIRS
 _SPAN = np.linspace(-SAMPLE_SPAN_D, SAMPLE_SPAN_D, N_SAMPLES)
 _UNIT17 = np.linspace(0.0, 1.0, 17)
-_A01 = np.array([[0.0, 0.0], [1.0, 1.0]])
+_EFFORT_WEIGHTS = np.array([1.0, VERTICAL_EFFORT_WEIGHT])
 
 
 @dataclass(frozen=True)
@@ -80,9 +88,10 @@ class AimPlan:
     t2_s: from it to the waypoint (s). direction_yz (2,): unit offset of the aiming point
     from the obstacle across the leg (y, z). ring_m: its distance ρ from the obstacle's
     centre across the leg (m). effort: weighted ∫|a|² dt (m²/s³). peak_accel_m_s2:
-    largest lateral acceleration of the plan. clearance_m: smallest sampled distance to
-    a track minus D (m; < 0 inside a safety sphere). clear, flyable: see the module
-    docstring. n_candidates: how many were weighed.
+    largest lateral acceleration of the plan. demand: the largest of the peak acceleration
+    and the vertical speeds as fractions of their limits (flyable: <= 1). clearance_m:
+    smallest sampled distance to a near track minus D (m; < 0 inside a safety sphere).
+    clear, flyable: see the module docstring. n_candidates: how many were weighed.
     """
 
     aim_rel_m: np.ndarray
@@ -92,10 +101,23 @@ class AimPlan:
     ring_m: float
     effort: float
     peak_accel_m_s2: float
+    demand: float
     clearance_m: float
     clear: bool
     flyable: bool
     n_candidates: int
+
+
+def _plan_matrix(t1: float, t2: float) -> np.ndarray:
+    """The plan's conditions on (α, β, κ): position at t1, a continuous at t1, position
+    at t1 + t2 (see plan_coefficients)."""
+    return np.array(
+        [
+            [0.5 * t1 * t1, t1**3 / 6.0, 0.0],
+            [1.0, t1, -t2],
+            [t1 * t2, 0.5 * t1 * t1 * t2, t2**3 / 3.0],
+        ]
+    )
 
 
 def plan_coefficients(
@@ -108,14 +130,7 @@ def plan_coefficients(
     [t1, t1 + t2] a = κ·(t1 + t2 - t): position A at t1, B at t1 + t2, a continuous at
     t1. Returns α, β, κ, each (N, 2). α is :func:`visavoid.guidance.meg_accel`'s command.
     """
-    M = np.array(
-        [
-            [0.5 * t1 * t1, t1**3 / 6.0, 0.0],
-            [1.0, t1, -t2],
-            [t1 * t2, 0.5 * t1 * t1 * t2, t2**3 / 3.0],
-        ]
-    )
-    Minv = np.linalg.inv(M)
+    Minv = np.linalg.inv(_plan_matrix(t1, t2))
     r1 = A - v0 * t1  # (N, 2)
     r3 = B - A - v0 * t2
     # coefficients = Minv @ [r1, 0, r3] per candidate and axis
@@ -190,54 +205,89 @@ def search_aim(
     rho = D_m * np.sqrt((offsets * offsets).sum(axis=1))
     dir_c = offsets / np.sqrt((offsets * offsets).sum(axis=1))[:, None]
     A = np.asarray(X_crit_m[1:], dtype=float)[None, :] + D_m * offsets  # (N, 2)
-    # A plan is affine in its aiming point, with the same scalar gain on both axes
-    # (plan_coefficients' matrix depends on t1, t2 only): evaluate it for A = 0 and A = 1
-    # and combine, instead of evaluating every candidate.
-    A01 = _A01
-    alpha2, beta2, kappa2 = plan_coefficients(t1, t2, v0, A01, B)
+    # A plan is affine in its aiming point A, with one scalar gain for both axes (the
+    # matrix of plan_coefficients depends on t1, t2 only): x = x0 + g·A for α, β, κ and
+    # for the position and velocity at any time. So every candidate costs a few array
+    # operations, not a plan of its own.
+    Minv = np.linalg.inv(_plan_matrix(t1, t2))
+    r1_0, r3_0 = -v0 * t1, B - v0 * t2  # right-hand sides for A = 0; A enters as +A, -A
+    alpha0 = Minv[0, 0] * r1_0 + Minv[0, 2] * r3_0
+    beta0 = Minv[1, 0] * r1_0 + Minv[1, 2] * r3_0
+    kappa0 = Minv[2, 0] * r1_0 + Minv[2, 2] * r3_0
+    g_a, g_b, g_k = (float(Minv[r, 0] - Minv[r, 2]) for r in range(3))
+    alpha = alpha0 + g_a * A
+    beta = beta0 + g_b * A
+    kappa = kappa0 + g_k * A
+    v1_0 = v0 + alpha0 * t1 + beta0 * t1 * t1 / 2.0  # velocity at t1
+    g_v1 = g_a * t1 + g_b * t1 * t1 / 2.0
 
-    def affine(x2: np.ndarray) -> np.ndarray:
-        """(2, ..., 2) values for A = 0 and A = 1 -> (N, ..., 2) for every candidate."""
-        base, gain = x2[0], (x2[1] - x2[0])[..., :1]
-        return base[None] + gain[None] * A.reshape((len(A),) + (1,) * (x2.ndim - 2) + (2,))
+    def position(tau: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Plan position at times tau (M,): P (M, 2) and gain G (M,), position P + G·A."""
+        s = np.clip(tau - t1, 0.0, t2)
+        c = t2 * s * s / 2.0 - s**3 / 6.0
+        first = (tau <= t1)[:, None]
+        p1 = v0 * tau[:, None] + alpha0 * (tau * tau / 2.0)[:, None]
+        p1 = p1 + beta0 * (tau**3 / 6.0)[:, None]
+        P = np.where(first, p1, v1_0 * s[:, None] + kappa0 * c[:, None])
+        G = np.where(
+            first[:, 0], g_a * tau * tau / 2.0 + g_b * tau**3 / 6.0, 1.0 + g_v1 * s + g_k * c
+        )
+        return P, G
 
-    alpha = affine(alpha2)
-    kappa = affine(kappa2)
-
-    # ---- clearance from every track near the critical one (the critical one included)
-    tracks = [np.asarray(X_crit_m, dtype=float)]
-    x_lo, x_hi = -D_m, float(X_crit_m[0]) + WINDOW_D * D_m
-    for X in np.asarray(X_others_m, dtype=float).reshape(-1, 3):
-        if x_lo < float(X[0]) < x_hi:
-            tracks.append(X)
-    T = np.asarray(tracks)  # (K, 3)
-    offs = _SPAN * (D_m / U)
-    t_s = np.clip((T[:, 0] / U)[:, None] + offs[None, :], 0.0, t1 + t2)  # (K, S)
-    pos2, _ = _lateral(t_s.ravel(), t1, t2, v0, A01, alpha2, beta2, kappa2)  # (2, K*S, 2)
-    pos = affine(pos2).reshape(len(A), len(T), N_SAMPLES, 2)
-    dx = U * t_s[None, :, :] - T[None, :, 0, None]  # (1, K, S)
-    dyz = pos - T[None, :, None, 1:]
-    dist2 = dx * dx + (dyz * dyz).sum(axis=3)  # (N, K, S)
-    clearance = np.sqrt(dist2.min(axis=(1, 2))) - D_m  # (N,)
+    # ---- clearance from every track near the critical one (the critical one included),
+    # and from those further on (soft)
+    x_lo = -D_m
+    x_near, x_far = float(X_crit_m[0]) + WINDOW_D * D_m, float(X_crit_m[0]) + FAR_WINDOW_D * D_m
+    others = np.asarray(X_others_m, dtype=float).reshape(-1, 3)
+    ox = others[:, 0]
+    near = others[(ox > x_lo) & (ox < x_near)]
+    wp_x = float(waypoint_rel_m[0])
+    far = others[(ox >= x_near) & (ox < x_far) & (ox > wp_x - WAYPOINT_ROOM_D * D_m)]
+    T = np.vstack([np.asarray(X_crit_m, dtype=float)[None, :], near, far])  # (K, 3)
+    tau = np.clip((T[:, 0] / U)[:, None] + (_SPAN * (D_m / U))[None, :], 0.0, t1 + t2).ravel()
+    T_m = np.repeat(T, N_SAMPLES, axis=0)  # the track each sample is for, (M, 3)
+    P, G = position(tau)
+    E = P - T_m[:, 1:]
+    dx = U * tau - T_m[:, 0]
+    # |P + G·A - T|² + dx² = |E|² + dx² + 2·G·(E·A) + G²·|A|²
+    dist2 = (
+        ((E * E).sum(axis=1) + dx * dx)[None, :]
+        + 2.0 * (A @ (E * G[:, None]).T)
+        + (A * A).sum(axis=1)[:, None] * (G * G)[None, :]
+    )  # (N, M)
+    n_near = (1 + len(near)) * N_SAMPLES
+    clearance = np.sqrt(np.maximum(dist2[:, :n_near].min(axis=1), 0.0)) - D_m  # (N,)
     clear = clearance >= -CLEARANCE_TOL * D_m
+    far_clear = np.ones(len(A), dtype=bool)
+    if len(far):
+        far_gap = np.sqrt(np.maximum(dist2[:, n_near:].min(axis=1), 0.0)) - D_m
+        far_clear = far_gap >= -CLEARANCE_TOL * D_m
 
-    # ---- flyable: peak lateral acceleration (at 0 or t1: a is piecewise linear) and
-    # vertical speed over the plan
+    # ---- demand: the plan's peak lateral acceleration (at 0 or t1: a is piecewise
+    # linear) and vertical speeds, as fractions of what the vehicle can fly; flyable <= 1
     a_t1 = kappa * t2
     peak = np.sqrt(np.maximum((alpha * alpha).sum(axis=1), (a_t1 * a_t1).sum(axis=1)))
-    flyable = peak <= accel_limit_m_s2
+    demand = peak / accel_limit_m_s2
     if climb_rate_max_m_s is not None or descent_rate_max_m_s is not None:
         tv = _UNIT17 * (t1 + t2)
-        _, vel2 = _lateral(tv, t1, t2, v0, A01, alpha2, beta2, kappa2)
-        vz = affine(vel2)[:, :, 1]
+        s = np.clip(tv - t1, 0.0, t2)
+        q = t2 * s - s * s / 2.0
+        first = tv <= t1
+        Pv = np.where(
+            first, v0[1] + alpha0[1] * tv + beta0[1] * tv * tv / 2.0, v1_0[1] + kappa0[1] * q
+        )
+        Gv = np.where(first, g_a * tv + g_b * tv * tv / 2.0, g_v1 + g_k * q)
+        vz = Pv[None, :] + A[:, 1:2] * Gv[None, :]  # (N, 17)
         if descent_rate_max_m_s is not None:
-            flyable &= vz.max(axis=1) <= VERTICAL_RATE_FRACTION * descent_rate_max_m_s
+            lim = VERTICAL_RATE_FRACTION * descent_rate_max_m_s
+            demand = np.maximum(demand, vz.max(axis=1) / lim)
         if climb_rate_max_m_s is not None:
-            flyable &= -vz.min(axis=1) <= VERTICAL_RATE_FRACTION * climb_rate_max_m_s
+            lim = VERTICAL_RATE_FRACTION * climb_rate_max_m_s
+            demand = np.maximum(demand, -vz.min(axis=1) / lim)
+    flyable = demand <= 1.0
 
-    beta = affine(beta2)
     # ---- effort ∫|a|² dt, weighted, and the side preference
-    w = np.array([1.0, VERTICAL_EFFORT_WEIGHT])
+    w = _EFFORT_WEIGHTS
     effort = ((alpha * alpha * t1 + alpha * beta * t1 * t1 + beta * beta * t1**3 / 3.0) * w).sum(
         axis=1
     ) + ((kappa * kappa) * (t2**3 / 3.0) * w).sum(axis=1)
@@ -245,13 +295,14 @@ def search_aim(
     switch = np.zeros(len(A), dtype=bool)
     if previous_direction_yz is not None:
         switch = dir_c @ np.asarray(previous_direction_yz, dtype=float) < SIDE_SWITCH_COS
-    factor = np.where(switch, SIDE_SWITCH_PENALTY, 1.0) * bias
+    factor = np.where(switch, SIDE_SWITCH_PENALTY, 1.0) * np.where(far_clear, 1.0, FAR_PENALTY)
+    factor = factor * bias
 
     good = clear & flyable
     if good.any():
         k = int(np.argmin(np.where(good, effort * factor, np.inf)))
     elif clear.any():  # none flyable: the clear plan asking least of the vehicle
-        k = int(np.argmin(np.where(clear, peak * factor, np.inf)))
+        k = int(np.argmin(np.where(clear, demand * factor, np.inf)))
     else:  # none clear: the one furthest from every sphere (the side kept if nearly so)
         k = int(np.argmax(clearance - np.where(switch, SWITCH_CLEARANCE_D * D_m, 0.0)))
     aim = np.array([float(X_crit_m[0]), float(A[k, 0]), float(A[k, 1])])
@@ -263,6 +314,7 @@ def search_aim(
         ring_m=float(rho[k]),
         effort=float(effort[k]),
         peak_accel_m_s2=float(peak[k]),
+        demand=float(demand[k]),
         clearance_m=float(clearance[k]),
         clear=bool(clear[k]),
         flyable=bool(flyable[k]),

@@ -154,7 +154,8 @@ class AvoiderConfig:
       vertical speed limits, and the least-effort clear and flyable one is flown, its side
       kept from frame to frame. The critical obstacle is the confirmed one in the cone
       with the smallest time-to-go; it becomes critical when that is below T or when its
-      plan asks for urgency_accel_fraction of the acceleration limit, and stays critical
+      plan asks for urgency_accel_fraction of what the vehicle can fly (acceleration or
+      vertical speed, :attr:`~visavoid.aim_search.AimPlan.demand`), and stays critical
       until it is abeam or the direct plan to the waypoint clears every track by
       hysteresis·(d + margin). This replaces cluster_merge, side_check, level_exit,
       keep_side and manoeuvre_urgency (which then do nothing). Measured on random layouts
@@ -749,10 +750,7 @@ class Avoider:
             )
             critical = direct < cfg.hysteresis * D
         else:
-            critical = (
-                plan.t1_s < cfg.T_s
-                or plan.peak_accel_m_s2 >= cfg.urgency_accel_fraction * cfg.accel_limit_m_s2
-            )
+            critical = plan.t1_s < cfg.T_s or plan.demand >= cfg.urgency_accel_fraction
         if not critical:
             self._plan_side = None
             return None
