@@ -89,6 +89,18 @@ class Client:
             for m in self.link.recv(min(left, 0.05)):
                 self.record(m)
 
+    def pump_until(self, cond, timeout_s: float) -> bool:
+        """Receive and record until cond() (no argument) holds or timeout_s of wall time
+        has passed; returns cond(). A deadline, not a duration: it ends once cond holds."""
+        end = time.monotonic() + timeout_s
+        while not cond():
+            left = end - time.monotonic()
+            if left <= 0:
+                return bool(cond())
+            for m in self.link.recv(min(left, 0.01)):
+                self.record(m)
+        return True
+
     def wait_for(self, pred, timeout_s: float):
         """Receive until pred(msg) is true for a new message; returns it or None."""
         end = time.monotonic() + timeout_s
@@ -160,9 +172,67 @@ class ServedVehicle:
         """The running AutopilotShim."""
         return self.server.shim
 
+    @property
+    def sim_time_s(self) -> float:
+        """Sim time (s) of the newest recorded truth (0 before the first step)."""
+        return self.truths[-1].time_s if self.truths else 0.0
+
     def truth_at(self, t_s: float):
         """The recorded truth closest to sim time t_s."""
         return min(self.truths, key=lambda tr: abs(tr.time_s - t_s))
+
+
+def _idle(client: Client | None, dt_s: float = 0.01) -> None:
+    if client is not None:
+        client.pump(dt_s)
+    else:
+        time.sleep(dt_s)
+
+
+def wait_sim_time(
+    sv: ServedVehicle, client: Client | None, t_s: float, deadline_s: float = 60.0
+) -> float:
+    """Receive on ``client`` (if any) until the served sim has stepped to sim time t_s (s,
+    the truth clock); returns the sim time reached. AssertionError after deadline_s of
+    wall time, or at once if the server thread failed. On a busy machine the sim runs
+    slower than its real-time multiple: wait on this, never on a wall-clock duration."""
+    end = time.monotonic() + deadline_s
+    while sv.sim_time_s < t_s:
+        assert sv.error is None, f"the server failed: {sv.error!r}"
+        assert time.monotonic() < end, (
+            f"sim at {sv.sim_time_s:.3f} s, not {t_s:.3f} s, after {deadline_s} s of wall time"
+        )
+        _idle(client)
+    return sv.sim_time_s
+
+
+def wait_sim_elapsed(
+    sv: ServedVehicle, client: Client | None, dt_s: float, deadline_s: float = 60.0
+) -> float:
+    """wait_sim_time for dt_s (s) of sim time from now; returns the sim time reached."""
+    return wait_sim_time(sv, client, sv.sim_time_s + dt_s, deadline_s)
+
+
+def wait_received(
+    sv: ServedVehicle, client: Client | None, n_datagrams: int, deadline_s: float = 10.0
+) -> None:
+    """Wait until the server's offboard link has read n_datagrams datagrams in all
+    (``stats.datagrams_in``) and then stepped twice, so that what they carried has been
+    handled (a poll is handled before the step that follows it). AssertionError after
+    deadline_s of wall time."""
+    st = sv.server.offboard.stats
+    end = time.monotonic() + deadline_s
+    while st.datagrams_in < n_datagrams:
+        assert sv.error is None, f"the server failed: {sv.error!r}"
+        assert time.monotonic() < end, (
+            f"server read {st.datagrams_in} of {n_datagrams} datagrams in {deadline_s} s"
+        )
+        _idle(client, 0.002)
+    n_steps = len(sv.truths) + 2
+    while len(sv.truths) < n_steps:
+        assert sv.error is None, f"the server failed: {sv.error!r}"
+        assert time.monotonic() < end, f"server did not step within {deadline_s} s"
+        _idle(client, 0.002)
 
 
 async def first_async(aiter, pred, timeout_s: float):

@@ -12,7 +12,14 @@ from pymavlink.dialects.v20 import common as mavlink2
 from mavlink_bridge import px4
 from mavlink_bridge.messages import PositionTarget, encode_setpoint
 from sim.serve import REALTIME_MAX_LAG_S
-from tests.shim_helpers import Client, ServedVehicle, write_scenario
+from tests.shim_helpers import (
+    Client,
+    ServedVehicle,
+    wait_received,
+    wait_sim_elapsed,
+    wait_sim_time,
+    write_scenario,
+)
 
 VEL_SP = PositionTarget(0, velocity_m_s=(2.0, 0.0, 0.0), accel_m_s2=(0.0, 0.0, 0.0))
 
@@ -24,14 +31,15 @@ def client():
     c.close()
 
 
-def _hb(client: Client, timeout_s: float = 3.0):
+def _hb(client: Client, timeout_s: float = 10.0):
     m = client.wait_for(lambda m: m.get_type() == "HEARTBEAT", timeout_s)
     assert m is not None, "no HEARTBEAT from the shim"
     return m
 
 
 def _stream(client: Client, sp: PositionTarget, duration_s: float, hz: float = 20.0) -> float:
-    """Send ``sp`` at ``hz`` for duration_s; returns the wall time of the last send."""
+    """Send ``sp`` at ``hz`` for duration_s of wall time (a stream to start offboard with,
+    not a stand-in for sim time: see _stream_sim); returns the wall time of the last send."""
     end = time.monotonic() + duration_s
     t_sent = time.monotonic()
     while time.monotonic() < end:
@@ -39,6 +47,34 @@ def _stream(client: Client, sp: PositionTarget, duration_s: float, hz: float = 2
         t_sent = time.monotonic()
         client.pump(1.0 / hz)
     return t_sent
+
+
+def _stream_sim(
+    client: Client,
+    sv: ServedVehicle,
+    sp: PositionTarget,
+    sim_s: float,
+    hz: float = 20.0,
+    deadline_s: float = 60.0,
+) -> float:
+    """Send ``sp`` at ``hz`` (wall) until the sim has run sim_s (s) more of sim time;
+    AssertionError after deadline_s of wall time. Returns the sim time read just before
+    the last send (the shim read it at its next step, no earlier)."""
+    t_end = sv.sim_time_s + sim_s
+    wall_end = time.monotonic() + deadline_s
+    t_sent = sv.sim_time_s
+    while sv.sim_time_s < t_end:
+        assert sv.error is None, f"the server failed: {sv.error!r}"
+        assert time.monotonic() < wall_end, f"sim at {sv.sim_time_s:.2f} s, not {t_end:.2f} s"
+        t_sent = sv.sim_time_s
+        client.link.send(encode_setpoint(sp))
+        client.pump(1.0 / hz)
+    return t_sent
+
+
+def _caught_up(sv: ServedVehicle, client: Client) -> None:
+    """Wait until the server has read and handled every datagram the client sent."""
+    wait_received(sv, client, client.link.stats.messages_out)
 
 
 def _enter_offboard(client: Client, sp: PositionTarget = VEL_SP) -> None:
@@ -62,7 +98,7 @@ def test_heartbeat_identity_arming_and_ground_start(tmp_path, client):
         assert ack.result == px4.MAV_RESULT_ACCEPTED
         hb = client.wait_for(
             lambda m: m.get_type() == "HEARTBEAT" and m.base_mode & px4.MAV_MODE_FLAG_SAFETY_ARMED,
-            2.0,
+            10.0,
         )
         assert hb is not None and hb.system_status == px4.MAV_STATE_ACTIVE
         # disarming on the ground is fine; an unknown command is UNSUPPORTED
@@ -83,24 +119,28 @@ def test_offboard_needs_stream_then_accepted_and_loss_goes_to_hold(tmp_path, cli
         assert client.cmd.arm().result == px4.MAV_RESULT_ACCEPTED  # already armed
         ack = client.cmd.start_offboard()
         assert ack.result == px4.MAV_RESULT_TEMPORARILY_REJECTED
-        client.pump(0.1)
-        texts = [m.text for _, m in client.log if m.get_type() == "STATUSTEXT"]
-        assert any("Offboard" in t for t in texts), texts
+
+        def texts() -> list[str]:
+            return [m.text for _, m in client.log if m.get_type() == "STATUSTEXT"]
+
+        client.pump_until(lambda: any("Offboard" in t for t in texts()), 10.0)
+        assert any("Offboard" in t for t in texts()), texts()
         _enter_offboard(client)
         hb = client.wait_for(
             lambda m: m.get_type() == "HEARTBEAT" and m.custom_mode == px4.OFFBOARD.custom_mode,
-            2.0,
+            10.0,
         )
         assert hb is not None
         assert hb.base_mode == 1 | 128 | 4 | 8 | 16
-        # fly the stream for a while, then stop it
-        t_last = _stream(client, VEL_SP, 1.0)
+        # fly the stream for a while, then stop it; times on the sim clock (a busy
+        # machine runs the sim slower than the wall clock)
+        t_last = _stream_sim(client, sv, VEL_SP, 1.0)
         hb = client.wait_for(
             lambda m: m.get_type() == "HEARTBEAT" and m.custom_mode == px4.AUTO_LOITER.custom_mode,
-            3.0,
+            30.0,
         )
-        t_hold = time.monotonic()
         assert hb is not None, "no switch to Hold after the stream stopped"
+        t_hold = sv.shim.mode_log[-1][0]  # when the shim switched (and announced it)
         assert hb.system_status == px4.MAV_STATE_CRITICAL  # failsafe shown
         assert 0.9 <= t_hold - t_last <= 1.0 + 0.2, t_hold - t_last
         t_mode = sv.shim.mode_log[-1][0]
@@ -110,7 +150,7 @@ def test_offboard_needs_stream_then_accepted_and_loss_goes_to_hold(tmp_path, cli
         _enter_offboard(client)
         hb = client.wait_for(
             lambda m: m.get_type() == "HEARTBEAT" and m.custom_mode == px4.OFFBOARD.custom_mode,
-            2.0,
+            10.0,
         )
         assert hb is not None and hb.system_status == px4.MAV_STATE_ACTIVE
 
@@ -169,7 +209,7 @@ def test_force_frames_targets_rejected_and_not_proof_of_life(tmp_path, client):
             client.pump(0.06)
         for kw in WRONG_TARGETS.values():
             client.link.send(_raw_sp(client, **kw))
-        client.pump(0.2)
+        _caught_up(sv, client)
         c = sv.shim.counters
         assert c.setpoints_rejected - rej0 == len(BAD_SETPOINTS)
         assert c.setpoints_wrong_target - wt0 == len(WRONG_TARGETS)
@@ -179,11 +219,14 @@ def test_force_frames_targets_rejected_and_not_proof_of_life(tmp_path, client):
         assert any("FORCE" in t for t in ignored) and any("frame" in t for t in ignored)
         # nothing flown from them: still the valid velocity setpoint
         assert sv.shim.flown_sp.velocity_ned_m_s == (2.0, 0.0, 0.0)
-        tgt = client.wait_for(lambda m: m.get_type() == "POSITION_TARGET_LOCAL_NED", 1.0)
+        tgt = client.wait_for(lambda m: m.get_type() == "POSITION_TARGET_LOCAL_NED", 5.0)
         assert tgt is not None and (tgt.vx, tgt.vy) == (2.0, 0.0)
-        # a stream of only rejected / wrong-target setpoints is no proof of life
-        end = time.monotonic() + 1.6
-        while time.monotonic() < end:
+        # a stream of only rejected / wrong-target setpoints is no proof of life: 1.6 s
+        # of sim time of it, past COM_OF_LOSS_T
+        t_end = sv.sim_time_s + 1.6
+        wall_end = time.monotonic() + 60.0
+        while sv.sim_time_s < t_end:
+            assert time.monotonic() < wall_end, f"sim at {sv.sim_time_s:.2f} s, not {t_end:.2f} s"
             client.link.send(_raw_sp(client, **BAD_SETPOINTS["frame_global"]))
             client.link.send(_raw_sp(client, **WRONG_TARGETS["other_system"]))
             client.pump(0.05)
@@ -196,23 +239,33 @@ def test_timesync_answered_on_sim_clock(tmp_path, client):
     with ServedVehicle(path, client) as sv:
         _hb(client)
         client.link.send(mavlink2.MAVLink_timesync_message(0, 123_456_789))
-        rep = client.wait_for(lambda m: m.get_type() == "TIMESYNC" and m.tc1 != 0, 1.0)
+        rep = client.wait_for(lambda m: m.get_type() == "TIMESYNC" and m.tc1 != 0, 5.0)
         assert rep is not None and rep.ts1 == 123_456_789
         assert abs(rep.tc1 / 1e9 - sv.shim.now_s) < 0.1
         assert sv.shim.counters.timesync_answered >= 1
         # and the shim asks too, as PX4 does: requests with tc1 = 0 and ts1 = its time
-        req = client.wait_for(lambda m: m.get_type() == "TIMESYNC" and m.tc1 == 0, 1.0)
+        req = client.wait_for(lambda m: m.get_type() == "TIMESYNC" and m.tc1 == 0, 5.0)
         assert req is not None and abs(req.ts1 / 1e9 - sv.shim.now_s) < 0.1
+
+
+def _received_up_to(client: Client, t_s: float, deadline_s: float = 10.0) -> None:
+    """Receive until a stream message stamped at sim time >= t_s (s) has arrived: the
+    client has everything the shim sent before it (loopback UDP keeps the order)."""
+    ok = client.pump_until(
+        lambda: "ATTITUDE" in client.last and client.last["ATTITUDE"].time_boot_ms >= t_s * 1e3,
+        deadline_s,
+    )
+    assert ok, f"nothing stamped at or after {t_s:.3f} s received"
 
 
 def test_message_requests_and_intervals(tmp_path, client):
     path = write_scenario(tmp_path)
-    with ServedVehicle(path, client):
+    with ServedVehicle(path, client) as sv:
         _hb(client)
         ack = client.cmd.command_long(px4.MAV_CMD_REQUEST_MESSAGE, 148)
         assert ack.result == px4.MAV_RESULT_ACCEPTED
         av = client.last.get("AUTOPILOT_VERSION") or client.wait_for(
-            lambda m: m.get_type() == "AUTOPILOT_VERSION", 1.0
+            lambda m: m.get_type() == "AUTOPILOT_VERSION", 5.0
         )
         assert av is not None and av.capabilities & 8192  # MAVLink 2
         ack = client.cmd.command_long(px4.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, 1)
@@ -220,21 +273,28 @@ def test_message_requests_and_intervals(tmp_path, client):
         ack = client.cmd.command_long(px4.MAV_CMD_REQUEST_MESSAGE, 242)  # HOME_POSITION
         assert ack.result == px4.MAV_RESULT_ACCEPTED
         home = client.last.get("HOME_POSITION") or client.wait_for(
-            lambda m: m.get_type() == "HOME_POSITION", 1.0
+            lambda m: m.get_type() == "HOME_POSITION", 5.0
         )
         assert home is not None and home.latitude == round(32.3589e7)
         # SET_MESSAGE_INTERVAL: LOCAL_POSITION_NED (32) off, then back at 5 Hz
+        # (windows of sim time: a busy machine runs the sim slower than the wall clock)
         ack = client.cmd.command_long(px4.MAV_CMD_SET_MESSAGE_INTERVAL, 32, -1)
         assert ack.result == px4.MAV_RESULT_ACCEPTED
-        client.pump(0.1)
+        wait_sim_elapsed(sv, client, 0.1)
         client.counts.clear()
-        client.pump(0.5)
+        _received_up_to(client, wait_sim_elapsed(sv, client, 0.5))
         assert client.counts["LOCAL_POSITION_NED"] == 0
         ack = client.cmd.command_long(px4.MAV_CMD_SET_MESSAGE_INTERVAL, 32, 200_000)
         assert ack.result == px4.MAV_RESULT_ACCEPTED
-        client.counts.clear()
-        client.pump(1.0)
-        assert 4 <= client.counts["LOCAL_POSITION_NED"] <= 6
+        t0 = sv.sim_time_s
+        t1 = t0 + 1.0
+        _received_up_to(client, wait_sim_time(sv, client, t1))
+        n = sum(
+            1
+            for _, m in client.log
+            if m.get_type() == "LOCAL_POSITION_NED" and t0 < m.time_boot_ms / 1000.0 <= t1
+        )
+        assert 4 <= n <= 6, n
         ack = client.cmd.command_long(px4.MAV_CMD_SET_MESSAGE_INTERVAL, 9999, 1000)
         assert ack.result == px4.MAV_RESULT_DENIED
 
@@ -250,7 +310,7 @@ def test_takeoff_and_land_from_ground(tmp_path, client):
         assert ack.result == px4.MAV_RESULT_ACCEPTED
         hb = client.wait_for(
             lambda m: m.get_type() == "HEARTBEAT" and m.custom_mode == px4.AUTO_LOITER.custom_mode,
-            6.0,
+            60.0,  # a deadline; 24 s of sim time at 4x
         )
         assert hb is not None, "takeoff did not end in Hold"
         assert abs(-sv.truths[-1].position_ned_m[2] - 3.0) < 0.6
@@ -261,12 +321,12 @@ def test_takeoff_and_land_from_ground(tmp_path, client):
             lambda m: (
                 m.get_type() == "HEARTBEAT" and not m.base_mode & px4.MAV_MODE_FLAG_SAFETY_ARMED
             ),
-            10.0,
+            100.0,  # a deadline; 40 s of sim time at 4x
         )
         assert hb is not None, "did not land and disarm"
         # the disarm is announced at once (a HEARTBEAT on the arming change), from inside
         # the step whose truth the recorder appends just after
-        client.pump(0.1)
+        wait_sim_elapsed(sv, client, 0.02)
         assert sv.truths[-1].on_ground and not sv.shim.armed
 
 
@@ -281,7 +341,7 @@ def test_mixed_axes_fly_velocity_north_east_while_holding_the_height(tmp_path, c
     with ServedVehicle(path, client, speed=4.0) as sv:
         _hb(client)
         _enter_offboard(client, sp)
-        _stream(client, sp, 4.0)  # ~16 s of sim time at 4x
+        _stream_sim(client, sv, sp, 16.0)  # 4 s of wall time at 4x when idle
         tr = sv.truths[-1]
         assert tr.time_s > 10.0
         assert tr.position_ned_m[2] == pytest.approx(-45.0, abs=0.5), "height not held"
@@ -306,7 +366,7 @@ def test_return_to_launch_climbs_flies_home_lands_and_disarms(tmp_path, client):
             lambda m: (
                 m.get_type() == "HEARTBEAT" and not m.base_mode & px4.MAV_MODE_FLAG_SAFETY_ARMED
             ),
-            12.0,
+            120.0,  # a deadline: ~25 s of sim time, 2.5 s of wall time at 10x when idle
         )
         assert hb is not None and hb.custom_mode == px4.AUTO_RTL.custom_mode, "did not land"
         tr = np.array([tr.position_ned_m for tr in sv.truths])
@@ -319,7 +379,7 @@ def test_return_to_launch_climbs_flies_home_lands_and_disarms(tmp_path, client):
         cruise = np.hypot(v[:, 0], v[:, 1])
         assert np.percentile(cruise, 99) == pytest.approx(5.0, abs=0.5)
         assert np.hypot(*tr[-1, :2]) < 0.5, "did not land at home"
-        client.pump(0.1)
+        wait_sim_elapsed(sv, client, 0.02)
         assert sv.truths[-1].on_ground and not sv.shim.armed
         assert t[-1] > 15.0
         # on the ground now: a return is refused
@@ -340,10 +400,10 @@ def test_reposition_flies_to_the_point_in_hold(tmp_path, client):
                 round(lat * 1e7), round(lon * 1e7), 35.0,
             )
         )  # fmt: skip
-        ack = client.wait_for(lambda m: m.get_type() == "COMMAND_ACK" and m.command == 192, 2.0)
+        ack = client.wait_for(lambda m: m.get_type() == "COMMAND_ACK" and m.command == 192, 10.0)
         assert ack is not None and ack.result == px4.MAV_RESULT_ACCEPTED
         assert sv.shim.mode == px4.AUTO_LOITER
-        client.pump(2.5)  # ~25 s of sim time
+        wait_sim_elapsed(sv, client, 25.0)  # 2.5 s of wall time at 10x on an idle machine
         p = sv.truths[-1].position_ned_m
         assert p == pytest.approx((40.0, 20.0, -35.0), abs=0.3), "not at the point"
         speed = np.linalg.norm([tr.velocity_ned_m_s for tr in sv.truths], axis=1)
@@ -355,7 +415,7 @@ def test_reposition_flies_to_the_point_in_hold(tmp_path, client):
         )
         client.link.send(far)  # 111 km away: refused
         ack = client.wait_for(
-            lambda m: m.get_type() == "COMMAND_ACK" and m.command == 192 and m.result != 0, 2.0
+            lambda m: m.get_type() == "COMMAND_ACK" and m.command == 192 and m.result != 0, 10.0
         )
         assert ack is not None and ack.result == px4.MAV_RESULT_DENIED
 
@@ -370,10 +430,10 @@ def test_offboard_loss_can_return_to_launch(tmp_path, client):
         _stream(client, VEL_SP, 0.2)
         hb = client.wait_for(
             lambda m: m.get_type() == "HEARTBEAT" and m.custom_mode == px4.AUTO_RTL.custom_mode,
-            2.0,
+            20.0,
         )
         assert hb is not None, "loss action Return not taken"
-        client.pump(1.0)
+        wait_sim_elapsed(sv, client, 4.0)  # 1 s of wall time at 4x when idle
         assert sv.truths[-1].position_ned_m[2] < -31.0  # climbing towards RTL_RETURN_ALT
 
 
@@ -390,7 +450,7 @@ def test_state_messages_carry_the_truth_in_px4_frames(tmp_path, client):
         _hb(client)
         sp = PositionTarget(0, velocity_m_s=(5.0, 3.0, -1.0), accel_m_s2=(0.0, 1.5, -0.5))
         _enter_offboard(client, sp)
-        _stream(client, sp, 1.0)  # manoeuvring: tilted, accelerating
+        _stream_sim(client, sv, sp, 2.0)  # manoeuvring: tilted, accelerating
         by_t = {round(tr.time_s * 1e6): tr for tr in sv.truths}
         checked = manoeuvring = 0
         for _, m in client.log:
@@ -472,7 +532,7 @@ def test_stock_pymavlink_mavutil_decodes_the_px4_modes(tmp_path):
 
 def _param_set(client: Client, name: str, value: float, ptype: int):
     client.link.send(mavlink2.MAVLink_param_set_message(1, 1, name.encode(), value, ptype))
-    return client.wait_for(lambda m: m.get_type() == "PARAM_VALUE" and m.param_id == name, 1.0)
+    return client.wait_for(lambda m: m.get_type() == "PARAM_VALUE" and m.param_id == name, 5.0)
 
 
 def test_params_loss_timeout_and_action_settable_like_px4(tmp_path, client):
@@ -480,7 +540,12 @@ def test_params_loss_timeout_and_action_settable_like_px4(tmp_path, client):
     with ServedVehicle(path, client) as sv:
         _hb(client)
         client.link.send(mavlink2.MAVLink_param_request_list_message(1, 1))
-        client.pump(0.3)
+
+        def all_params() -> bool:
+            pv = [m for _, m in client.log if m.get_type() == "PARAM_VALUE"]
+            return bool(pv) and len({m.param_index for m in pv}) >= pv[0].param_count
+
+        client.pump_until(all_params, 10.0)
         names = {m.param_id: m.param_value for _, m in client.log if m.get_type() == "PARAM_VALUE"}
         assert names["COM_OF_LOSS_T"] == 1.0 and names["COM_OBL_RC_ACT"] == 5.0
         assert {"MIS_TAKEOFF_ALT", "MAV_SYS_ID", "MAV_TYPE"} <= set(names)
@@ -496,13 +561,14 @@ def test_params_loss_timeout_and_action_settable_like_px4(tmp_path, client):
         assert any("COM_OBL_RC_ACT" in t for t in texts)
         assert sv.shim.params["COM_OF_LOSS_T"] == 0.5 and sv.shim.params["MAV_SYS_ID"] == 1
         _enter_offboard(client)
-        t_last = _stream(client, VEL_SP, 0.3)
+        t_last = _stream_sim(client, sv, VEL_SP, 0.3)  # on the sim clock
         hb = client.wait_for(
             lambda m: m.get_type() == "HEARTBEAT" and m.custom_mode == px4.AUTO_LAND.custom_mode,
-            2.0,
+            20.0,
         )
         assert hb is not None, "loss action Land not taken"
-        assert 0.4 <= time.monotonic() - t_last <= 0.5 + 0.2
+        assert sv.shim.mode_log[-1][1] == px4.AUTO_LAND
+        assert 0.4 <= sv.shim.mode_log[-1][0] - t_last <= 0.5 + 0.2
 
 
 def _upload(client: Client, items: list) -> int:
@@ -510,7 +576,7 @@ def _upload(client: Client, items: list) -> int:
     vehicle asks for. Returns the MISSION_ACK result."""
     client.link.send(mavlink2.MAVLink_mission_count_message(1, 1, len(items), 0))
     for _ in range(len(items) + 2):
-        m = client.wait_for(lambda m: m.get_type() in ("MISSION_REQUEST_INT", "MISSION_ACK"), 1.0)
+        m = client.wait_for(lambda m: m.get_type() in ("MISSION_REQUEST_INT", "MISSION_ACK"), 5.0)
         assert m is not None, "no answer during the upload"
         if m.get_type() == "MISSION_ACK":
             return m.type
@@ -532,7 +598,7 @@ def test_mission_upload_download_and_bad_items(tmp_path, client):
         for kind in (0, 1, 2):  # what QGroundControl and MAVProxy ask on connect
             client.link.send(mavlink2.MAVLink_mission_request_list_message(1, 1, kind))
             m = client.wait_for(
-                lambda m, k=kind: m.get_type() == "MISSION_COUNT" and m.mission_type == k, 1.0
+                lambda m, k=kind: m.get_type() == "MISSION_COUNT" and m.mission_type == k, 5.0
             )
             assert m is not None and m.count == 0, kind
         g = [round(x * 1e7) for x in sv.shim.ned_to_geodetic((30.0, 20.0, 0.0))]
@@ -541,10 +607,10 @@ def test_mission_upload_download_and_bad_items(tmp_path, client):
         assert [i.command for i in sv.shim.mission.items] == [22, 16, 178]
         # download it back
         client.link.send(mavlink2.MAVLink_mission_request_list_message(1, 1, 0))
-        m = client.wait_for(lambda m: m.get_type() == "MISSION_COUNT" and m.count == 3, 1.0)
+        m = client.wait_for(lambda m: m.get_type() == "MISSION_COUNT" and m.count == 3, 5.0)
         assert m is not None
         client.link.send(mavlink2.MAVLink_mission_request_int_message(1, 1, 1, 0))
-        it = client.wait_for(lambda m: m.get_type() == "MISSION_ITEM_INT" and m.seq == 1, 1.0)
+        it = client.wait_for(lambda m: m.get_type() == "MISSION_ITEM_INT" and m.seq == 1, 5.0)
         assert it is not None and (it.command, it.x, it.y, it.z) == (16, g[0], g[1], 15.0)
         # an item the vehicle cannot fly ends the upload and keeps the plan
         bad = [_item(0, 16, g, 15.0), _item(1, 31, g, 15.0)]  # 31: NAV_LOITER_TO_ALT
@@ -556,16 +622,16 @@ def test_mission_upload_download_and_bad_items(tmp_path, client):
         assert _upload(client, frame_bad) == mavlink2.MAV_MISSION_UNSUPPORTED_FRAME
         # a fence plan is its own: a mission item in it is refused, the mission is kept
         client.link.send(mavlink2.MAVLink_mission_count_message(1, 1, 1, 1))
-        req = client.wait_for(lambda m: m.get_type() == "MISSION_REQUEST_INT", 1.0)
+        req = client.wait_for(lambda m: m.get_type() == "MISSION_REQUEST_INT", 5.0)
         assert req is not None and req.mission_type == 1
         client.link.send(
             mavlink2.MAVLink_mission_item_int_message(1, 1, 0, 6, 16, 0, 1, 0, 0, 0, 0, *g, 5, 1)
         )
-        ack = client.wait_for(lambda m: m.get_type() == "MISSION_ACK" and m.mission_type == 1, 1.0)
+        ack = client.wait_for(lambda m: m.get_type() == "MISSION_ACK" and m.mission_type == 1, 5.0)
         assert ack is not None and ack.type == mavlink2.MAV_MISSION_UNSUPPORTED
         assert len(sv.shim.mission.items) == 3 and sv.shim.mission.plans[1] == ()
         client.link.send(mavlink2.MAVLink_mission_clear_all_message(1, 1, 0))
-        client.pump(0.2)
+        _caught_up(sv, client)
         assert sv.shim.mission.items == ()
 
 
@@ -592,7 +658,7 @@ def test_mission_flown_from_the_ground_takeoff_waypoints_speed_land(tmp_path, cl
             lambda m: (
                 m.get_type() == "HEARTBEAT" and not m.base_mode & px4.MAV_MODE_FLAG_SAFETY_ARMED
             ),
-            15.0,
+            150.0,  # a deadline; the flight is ~15 s of wall time at 10x when idle
         )
         assert hb is not None, "mission did not end in a landing"
         reached = [m.seq for _, m in client.log if m.get_type() == "MISSION_ITEM_REACHED"]
@@ -605,7 +671,7 @@ def test_mission_flown_from_the_ground_takeoff_waypoints_speed_land(tmp_path, cl
         leg2 = np.hypot(v[k1:, 0], v[k1:, 1])  # after the DO_CHANGE_SPEED to 3 m/s
         assert np.median(leg2[leg2 > 2.7]) == pytest.approx(3.0, abs=0.1)
         assert leg2.max() < 1.2 * 3.0 and np.hypot(v[:k1, 0], v[:k1, 1]).max() > 4.5
-        client.pump(0.1)
+        wait_sim_elapsed(sv, client, 0.02)
         assert np.hypot(*sv.truths[-1].position_ned_m[:2] - np.array([0.0, 40.0])) < 0.6
         assert sv.truths[-1].on_ground and not sv.shim.armed
 
@@ -621,7 +687,7 @@ def test_set_mode_message_maps_to_do_set_mode(tmp_path, client):
             (px4.POSCTL.custom_mode, 0, px4.MAV_RESULT_UNSUPPORTED),  # custom bit missing
         ):
             client.link.send(mavlink2.MAVLink_set_mode_message(1, base, custom))
-            ack = client.wait_for(lambda m: m.get_type() == "COMMAND_ACK", 1.0)
+            ack = client.wait_for(lambda m: m.get_type() == "COMMAND_ACK", 5.0)
             assert ack is not None and (ack.command, ack.result) == (176, result), custom
         assert sv.shim.mode == px4.AUTO_LOITER
 
@@ -634,7 +700,7 @@ def test_body_ned_setpoints_rotate_with_the_heading(tmp_path, client):
         _hb(client)
         sp = PositionTarget(0, velocity_m_s=(3.0, 0.0, 0.0), frame=px4.MAV_FRAME_BODY_NED)
         _enter_offboard(client, sp)
-        _stream(client, sp, 2.5)
+        _stream_sim(client, sv, sp, 2.5)
         assert sv.shim.flown_sp.velocity_ned_m_s == pytest.approx((0.0, 3.0, 0.0), abs=1e-6)
         v = np.mean([tr.velocity_ned_m_s for tr in sv.truths[-30:]], axis=0)
         assert abs(v[0]) < 0.05 and abs(v[2]) < 0.05 and 2.5 < v[1] < 3.5, v  # east, not north
@@ -683,7 +749,7 @@ def test_a_yaw_setpoint_is_flown_within_the_yaw_rate_limit(tmp_path, client):
     with ServedVehicle(path, client, speed=4.0) as sv:
         _hb(client)
         _enter_offboard(client, sp)
-        _stream(client, sp, 2.0)  # ~8 s of sim time at 4x
+        _stream_sim(client, sv, sp, 8.0)  # 2 s of wall time at 4x when idle
     yaw = np.unwrap([R_to_yaw(tr.R_LB) for tr in sv.truths])
     t = np.array([tr.time_s for tr in sv.truths])
     assert math.degrees(yaw[-1]) == pytest.approx(120.0, abs=1.0), "yaw setpoint not flown"
@@ -714,7 +780,7 @@ def test_armed_again_on_the_ground_after_a_landing_it_waits_for_its_takeoff(tmp_
         assert ack.result == px4.MAV_RESULT_ACCEPTED
         up = client.wait_for(
             lambda m: m.get_type() == "HEARTBEAT" and m.custom_mode == px4.AUTO_LOITER.custom_mode,
-            15.0,
+            60.0,
         )
         assert up is not None, "takeoff did not end in Hold"
         assert client.cmd.command_long(px4.MAV_CMD_NAV_LAND).result == px4.MAV_RESULT_ACCEPTED
@@ -722,11 +788,11 @@ def test_armed_again_on_the_ground_after_a_landing_it_waits_for_its_takeoff(tmp_
             lambda m: (
                 m.get_type() == "HEARTBEAT" and not m.base_mode & px4.MAV_MODE_FLAG_SAFETY_ARMED
             ),
-            20.0,
+            80.0,
         )
         assert down is not None, "did not land and disarm"
         assert client.cmd.arm().result == px4.MAV_RESULT_ACCEPTED
-        client.pump(0.3)
+        wait_sim_elapsed(sv, client, 1.2)  # 0.3 s of wall time at 4x when idle
         assert sv.shim.armed, "disarmed at once, as if it had just landed"
         ack = client.cmd.command_long(px4.MAV_CMD_NAV_TAKEOFF, *([math.nan] * 6), math.nan)
         assert ack.result == px4.MAV_RESULT_ACCEPTED

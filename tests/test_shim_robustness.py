@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import time
 
 import numpy as np
 import pytest
@@ -11,7 +12,13 @@ from pymavlink.dialects.v20 import common as mavlink2
 from mavlink_bridge import px4
 from mavlink_bridge.link import CommandTimeout, MavUdp, SigningConfig
 from mavlink_bridge.messages import PositionTarget, encode_setpoint
-from tests.shim_helpers import Client, ServedVehicle, write_scenario
+from tests.shim_helpers import (
+    Client,
+    ServedVehicle,
+    wait_received,
+    wait_sim_elapsed,
+    write_scenario,
+)
 
 VEL_SP = PositionTarget(0, velocity_m_s=(2.0, 1.0, 0.0))
 
@@ -87,20 +94,36 @@ def _absurd_setpoints() -> list:
     return bad
 
 
+#: garbage datagrams sent before the sender waits for the server to have read them all: a
+#: burst small enough for the server's socket buffer whenever the server is descheduled
+FUZZ_BURST = 30
+
+
+def _wait_read(sv: ServedVehicle, client: Client, n: int, deadline_s: float = 10.0) -> None:
+    """Wait until the server's offboard link has read n datagrams in all."""
+    st = sv.server.offboard.stats
+    end = time.monotonic() + deadline_s
+    while st.datagrams_in < n:
+        assert sv.error is None, f"the server failed: {sv.error!r}"
+        assert time.monotonic() < end, f"server read {st.datagrams_in} of {n} datagrams"
+        client.pump(0.001)
+
+
 def test_fuzz_10000_bad_datagrams_and_absurd_setpoints(tmp_path):
     rng = np.random.default_rng(20240)
     client = Client()
     path = write_scenario(tmp_path)
     try:
         with ServedVehicle(path, client) as sv:
-            assert client.wait_for(lambda m: m.get_type() == "HEARTBEAT", 3.0)
+            assert client.wait_for(lambda m: m.get_type() == "HEARTBEAT", 10.0)
             for _ in range(6):
                 client.link.send(encode_setpoint(VEL_SP))
                 client.pump(0.05)
             assert client.cmd.start_offboard().result == px4.MAV_RESULT_ACCEPTED
-            for _ in range(50):  # let the velocity settle before the storm
+            t_settled = sv.sim_time_s + 2.5  # let the velocity settle before the storm
+            while sv.sim_time_s < t_settled:
                 client.link.send(encode_setpoint(VEL_SP))
-                client.pump(0.05)
+                wait_sim_elapsed(sv, client, 0.05)
             valid = _valid_packets(client.link)
             garbage = _garbage(rng, valid, 10_500)
             absurd = _absurd_setpoints()
@@ -110,17 +133,24 @@ def test_fuzz_10000_bad_datagrams_and_absurd_setpoints(tmp_path):
             msgs0 = sv.server.offboard.stats.messages_in
             n_valid = n_absurd_sent = 0
             rej0 = sv.shim.counters.setpoints_rejected
+            # paced: a small burst, then wait until the server has read all that was sent,
+            # so that no datagram is lost to a full socket buffer (the kernel's, not ours)
+            n_sent = in0
             for k in range(0, len(garbage), 150):
-                for g in garbage[k : k + 150]:
-                    sock.sendto(g, dest)
+                for b in range(k, min(k + 150, len(garbage)), FUZZ_BURST):
+                    for g in garbage[b : min(b + FUZZ_BURST, k + 150)]:
+                        sock.sendto(g, dest)
+                        n_sent += 1
+                    _wait_read(sv, client, n_sent)
                 for j in range(3):
-                    client.link.send(absurd[(k // 50 + j) % len(absurd)])
+                    assert client.link.send(absurd[(k // 50 + j) % len(absurd)])
                     n_valid += 1
                     n_absurd_sent += 1
-                client.link.send(encode_setpoint(VEL_SP))  # the valid stream goes on
+                    n_sent += 1
+                assert client.link.send(encode_setpoint(VEL_SP))  # the valid stream goes on
                 n_valid += 1
-                client.pump(0.004)
-            client.pump(0.3)
+                n_sent += 1
+            wait_received(sv, client, n_sent)  # read, and handled
             assert sv.shim.mode == px4.OFFBOARD and sv.shim.counters.offboard_losses == 0
             # nothing flown from the bad input: only the valid setpoint, finite truth
             assert sv.shim.flown_sp.velocity_ned_m_s == (2.0, 1.0, 0.0)
@@ -141,7 +171,7 @@ def test_fuzz_10000_bad_datagrams_and_absurd_setpoints(tmp_path):
             assert any("ignored" in t for t in texts)
             # still serving: heartbeats flow, commands are answered, mode is OFFBOARD
             assert client.cmd.arm().result == px4.MAV_RESULT_ACCEPTED
-            assert client.wait_for(lambda m: m.get_type() == "HEARTBEAT", 2.0)
+            assert client.wait_for(lambda m: m.get_type() == "HEARTBEAT", 10.0)
     finally:
         client.close()
 
@@ -160,7 +190,7 @@ def signed_server(tmp_path):
 
 def test_signing_unsigned_ignored_and_counted_signed_work(signed_server):
     sv, signed = signed_server
-    hb = signed.wait_for(lambda m: m.get_type() == "HEARTBEAT", 3.0)
+    hb = signed.wait_for(lambda m: m.get_type() == "HEARTBEAT", 10.0)
     assert hb is not None
     # signed commands work (and this client becomes the link's peer)
     assert signed.cmd.arm().result == px4.MAV_RESULT_ACCEPTED
@@ -180,21 +210,26 @@ def test_signing_unsigned_ignored_and_counted_signed_work(signed_server):
         acc0 = sv.shim.counters.setpoints_accepted
         cmd0 = sv.shim.counters.commands
         u0, b0 = st.unsigned_rejected, st.bad_signature
+        n_sent = st.datagrams_in
         for _ in range(20):
             unsigned.send(encode_setpoint(VEL_SP))
             unsigned.send(mavlink2.MAVLink_command_long_message(1, 1, 176, 0, 1, 6, 0, 0, 0, 0, 0))
             wrong.send(encode_setpoint(VEL_SP))
+            n_sent += 3
             signed.pump(0.01)
-        signed.pump(0.2)
+        wait_received(sv, signed, n_sent)
         assert st.unsigned_rejected - u0 == 40
         assert st.bad_signature - b0 == 20
         assert sv.shim.counters.setpoints_accepted == acc0
         assert sv.shim.counters.commands == cmd0
         assert sv.shim.mode == px4.POSCTL
         # signed setpoints and mode change work
+        n_sent = st.datagrams_in
         for _ in range(5):
             signed.link.send(encode_setpoint(VEL_SP))
+            n_sent += 1
             signed.pump(0.05)
+        wait_received(sv, signed, n_sent)
         assert sv.shim.counters.setpoints_accepted - acc0 == 5
         assert signed.cmd.start_offboard().result == px4.MAV_RESULT_ACCEPTED
         # an unsigned client gets no answer to its commands
@@ -209,7 +244,7 @@ def test_signing_unsigned_ignored_and_counted_signed_work(signed_server):
 
 def test_signing_outgoing_is_signed(signed_server):
     _, signed = signed_server
-    signed.pump(0.5)
+    signed.pump_until(lambda: signed.counts["LOCAL_POSITION_NED"] > 5, 10.0)
     s = signed.link.mav.signing
     # everything the shim sent carried a signature that verified with the key
     assert signed.counts["LOCAL_POSITION_NED"] > 5
@@ -225,7 +260,7 @@ def test_commands_with_nan_inf_absurd_params_answered_and_harmless(tmp_path):
     path = write_scenario(tmp_path, velocity_m_s=(1.0, 0.0, 0.0))
     try:
         with ServedVehicle(path, client) as sv:
-            assert client.wait_for(lambda m: m.get_type() == "HEARTBEAT", 3.0)
+            assert client.wait_for(lambda m: m.get_type() == "HEARTBEAT", 10.0)
             acks = 0
             for cmd in COMMAND_IDS:
                 for bad in BAD_PARAMS:
@@ -238,7 +273,7 @@ def test_commands_with_nan_inf_absurd_params_answered_and_harmless(tmp_path):
                             )
                         client.link.send(m)
                         ack = client.wait_for(
-                            lambda a, c=cmd: a.get_type() == "COMMAND_ACK" and a.command == c, 1.0
+                            lambda a, c=cmd: a.get_type() == "COMMAND_ACK" and a.command == c, 5.0
                         )
                         assert ack is not None, (kind, cmd, bad)
                         acks += 1
@@ -246,7 +281,7 @@ def test_commands_with_nan_inf_absurd_params_answered_and_harmless(tmp_path):
                 client.link.send(mavlink2.MAVLink_set_mode_message(1, 1, bad_mode))
             client.link.send(mavlink2.MAVLink_timesync_message(0, -1))
             client.link.send(mavlink2.MAVLink_timesync_message(2**63 - 1, 2**63 - 1))
-            client.pump(0.2)
+            wait_received(sv, client, client.link.stats.messages_out)
             assert sv.error is None and sv.thread.is_alive()
             assert sv.shim.counters.handler_errors == 0
             assert acks == len(COMMAND_IDS) * len(BAD_PARAMS) * 2
