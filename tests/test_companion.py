@@ -99,9 +99,20 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+def _wait_loop_started(p: subprocess.Popen, log: Path, deadline_s: float = 60.0) -> None:
+    """Wait until the companion's loop has begun: its ``start`` event is in the log (the
+    log is opened after the imports and the warm-up, which a busy machine slows)."""
+    events = log / "events.csv"
+    deadline = time.monotonic() + deadline_s
+    while not (events.exists() and ",start," in events.read_text()):
+        assert p.poll() is None, f"companion exited {p.returncode}: {p.communicate()[1]}"
+        assert time.monotonic() < deadline, f"companion loop not started in {deadline_s} s"
+        time.sleep(0.05)
+
+
 def _companion_alone(log: Path) -> subprocess.Popen:
-    """`visavoid run` with no vehicle and no camera on its ports, once it has started
-    (its log begun)."""
+    """`visavoid run` with no vehicle and no camera on its ports, once its loop has
+    started."""
     cmd = [
         sys.executable, "-m", "visavoid.cli", "run",
         "--mavlink", f"udpin:127.0.0.1:{_free_port()}",
@@ -110,10 +121,7 @@ def _companion_alone(log: Path) -> subprocess.Popen:
         "--log", str(log),
     ]  # fmt: skip
     p = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 20
-    while not (log / "events.csv").exists() and time.monotonic() < deadline:
-        time.sleep(0.05)
-    time.sleep(0.3)  # past start-up
+    _wait_loop_started(p, log)
     return p
 
 
@@ -263,9 +271,7 @@ def test_setpoint_per_frame_offboard_link_loss_and_reconnect(tmp_path):
     )
     ap = FakeAutopilot(p_mav, p_cam)
     try:
-        deadline = time.monotonic() + 20
-        while not (tmp_path / "log" / "events.csv").exists() and time.monotonic() < deadline:
-            time.sleep(0.05)
+        _wait_loop_started(comp, tmp_path / "log")
         for _ in range(45):
             ap.tick()
         # one setpoint per frame, stamped with the frame's capture time (ceil to ms)
@@ -334,7 +340,7 @@ def test_arms_first_when_the_mission_asks(tmp_path, denied):
     cmd = [
         sys.executable, "-m", "visavoid.cli", "run",
         "--mavlink", f"udpin:127.0.0.1:{p_mav}", "--camera", f"sim:127.0.0.1:{p_cam}",
-        "--mission", str(mission), "--max-wall-s", "60",
+        "--mission", str(mission), "--max-wall-s", "60", "--log", str(tmp_path / "log"),
     ]  # fmt: skip
     comp = subprocess.Popen(
         cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
@@ -343,7 +349,7 @@ def test_arms_first_when_the_mission_asks(tmp_path, denied):
     ap.armed = False
     ap.deny_arms = denied
     try:
-        time.sleep(1.5)  # the companion binds its sockets
+        _wait_loop_started(comp, tmp_path / "log")  # its sockets are bound
         for _ in range(30 + 15 * denied):
             ap.tick()
     finally:

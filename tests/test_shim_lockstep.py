@@ -30,6 +30,19 @@ class RecordingSink:
         pass
 
 
+def _settle(client: Client, cond, window_s: float, deadline_s: float = 10.0) -> None:
+    """Receive for window_s of wall time (what the sim must not do, it would do in it),
+    then on until cond() holds (what it must do: on a busy machine the server may not
+    have run yet) or deadline_s has passed; the test's asserts follow."""
+    client.pump(window_s)
+    client.pump_until(cond, deadline_s)
+
+
+def _all_read(sv: ServedVehicle, client: Client):
+    """A condition: the server's offboard link has read every datagram client sent."""
+    return lambda: sv.server.offboard.stats.datagrams_in >= client.link.stats.messages_out
+
+
 def _sp(ms: int, vx: float = 1.0) -> bytes:
     return encode_setpoint(PositionTarget(ms, velocity_m_s=(vx, 0.0, 0.0)))
 
@@ -41,21 +54,22 @@ def test_lockstep_waits_for_first_packet_then_for_each_frames_setpoint(tmp_path)
     try:
         with ServedVehicle(path, client, lockstep=True, frame_sink=sink) as sv:
             # heartbeats flow while the sim waits at t = 0 for its first packet
-            assert client.wait_for(lambda m: m.get_type() == "HEARTBEAT", 3.0)
+            assert client.wait_for(lambda m: m.get_type() == "HEARTBEAT", 10.0)
             client.pump(0.2)
             assert sv.server.stats.steps == 0 and sink.frames == []
             client.link.send(client.link.mav.heartbeat_encode(18, 8, 0, 0, 0))
-            client.pump(0.2)
+            _settle(client, lambda: len(sink.frames) >= 1, 0.2)
             # frame 0 at t = 0 captured; nothing advances without a setpoint
             assert [f[:2] for f in sink.frames] == [(0, 0)]
             assert sv.server.stats.steps == 0
             client.link.send(_sp(0))
-            client.pump(0.2)
+            _settle(client, lambda: len(sink.frames) >= 2 and sv.server.stats.steps >= 4, 0.2)
             assert [f[:2] for f in sink.frames] == [(0, 0), (1, 33333)]
             assert sv.server.stats.steps == 4 and math.isclose(sv.shim.now_s, 4 * PHYS_DT)
             # a setpoint stamped before the frame does not release it
             client.link.send(_sp(20))
-            client.pump(0.2)
+            _settle(client, _all_read(sv, client), 0.2)
+            client.pump(0.05)  # read: now handled too
             assert len(sink.frames) == 2 and sv.server.stats.steps == 4
             # no telemetry from beyond the frame time was sent
             t_max = max(
@@ -63,13 +77,15 @@ def test_lockstep_waits_for_first_packet_then_for_each_frames_setpoint(tmp_path)
             )
             assert t_max <= 33
             client.link.send(_sp(33))
-            client.pump(0.2)
+            _settle(client, lambda: len(sink.frames) >= 3 and sv.server.stats.steps >= 8, 0.2)
             assert [f[:2] for f in sink.frames][-1] == (2, 66667)
             assert sv.server.stats.steps == 8
             assert sv.server.stats.lockstep_stalls == 0
             # silence: after lockstep_timeout_s of wall time a stall is logged and counted
             t_wait0 = sink.frames[-1][3]
-            client.pump(1.3)
+            _settle(
+                client, lambda: sv.server.stats.lockstep_stalls >= 1 and len(sink.frames) >= 4, 1.3
+            )
             assert sv.server.stats.lockstep_stalls >= 1
             assert any("lockstep stall" in line for line in sv.lines)
             assert len(sink.frames) >= 3
@@ -94,12 +110,12 @@ def test_flight_wall_time_ends_at_the_last_step_not_at_the_stop(tmp_path):
     silence_s = 0.6
     try:
         with ServedVehicle(path, client, lockstep=True, frame_sink=sink) as sv:
-            assert client.wait_for(lambda m: m.get_type() == "HEARTBEAT", 3.0)
+            assert client.wait_for(lambda m: m.get_type() == "HEARTBEAT", 10.0)
             client.link.send(client.link.mav.heartbeat_encode(18, 8, 0, 0, 0))
             for ms in (0, 33, 66):
                 client.pump(0.1)
                 client.link.send(_sp(ms))
-            client.pump(0.1)
+            _settle(client, lambda: sv.server.stats.steps >= 12, 0.1)
             t_quiet = time.monotonic()
             client.pump(silence_s)
             assert sv.server.stats.steps == 12 and sv.server.stats.lockstep_stalls == 0
@@ -133,7 +149,7 @@ def test_lockstep_latency_delays_setpoints_in_sim_time(tmp_path):
                 flown.append((truth.time_s, math.nan if sp is None else sp.velocity_ned_m_s[0]))
 
             sv.server.step_hook = hook
-            assert client.wait_for(lambda m: m.get_type() == "HEARTBEAT", 3.0)
+            assert client.wait_for(lambda m: m.get_type() == "HEARTBEAT", 10.0)
             client.link.send(_sp(0, 1.0))
             assert client.cmd.start_offboard().result == px4.MAV_RESULT_ACCEPTED
             # act as a lockstep companion: answer each frame with a setpoint stamped at its
@@ -173,27 +189,28 @@ def test_pipelined_runs_ahead_at_most_to_the_latency_bound(tmp_path):
     try:
         with ServedVehicle(path, client, lockstep=True, frame_sink=sink) as sv:
             assert sv.server.pipelined
-            assert client.wait_for(lambda m: m.get_type() == "HEARTBEAT", 3.0)
+            assert client.wait_for(lambda m: m.get_type() == "HEARTBEAT", 10.0)
             client.link.send(client.link.mav.heartbeat_encode(18, 8, 0, 0, 0))
-            client.pump(0.3)
+            _settle(client, lambda: len(sink.frames) >= 1 and sv.server.stats.steps >= 3, 0.3)
             # frame 0 out at t = 0; steps began at 0, 8.3, 16.7 ms (< 20 ms); not at 25 ms
             assert [f[:2] for f in sink.frames] == [(0, 0)]
             assert sv.server.stats.steps == 3 and math.isclose(sv.shim.now_s, 3 * PHYS_DT)
             client.link.send(_sp(0))
-            client.pump(0.3)
+            _settle(client, lambda: len(sink.frames) >= 2 and sv.server.stats.steps >= 7, 0.3)
             # frame 1 (33.3 ms) sent on the way; now blocked before 58.3 ms >= 33 + 20 ms
             assert [f[:2] for f in sink.frames] == [(0, 0), (1, 33333)]
             assert sv.server.stats.steps == 7
             # a setpoint stamped before frame 1 does not release it
             client.link.send(_sp(20))
-            client.pump(0.3)
+            _settle(client, _all_read(sv, client), 0.3)
+            client.pump(0.05)  # read: now handled too
             assert sv.server.stats.steps == 7
             t_max = max(
                 m.time_boot_ms for _, m in client.log if m.get_type() == "LOCAL_POSITION_NED"
             )
             assert t_max <= 59  # no telemetry from past the latency bound
             client.link.send(_sp(33))
-            client.pump(0.3)
+            _settle(client, lambda: len(sink.frames) >= 3 and sv.server.stats.steps >= 11, 0.3)
             assert [f[:2] for f in sink.frames][-1] == (2, 66667)
             assert sv.server.stats.steps == 11  # 91.7 ms >= 66 + 20 ms
             assert sv.server.stats.lockstep_stalls == 0
@@ -209,13 +226,13 @@ def test_pipelined_holds_the_next_frame_until_the_previous_is_answered(tmp_path)
     sink = RecordingSink()
     try:
         with ServedVehicle(path, client, lockstep=True, frame_sink=sink) as sv:
-            assert client.wait_for(lambda m: m.get_type() == "HEARTBEAT", 3.0)
+            assert client.wait_for(lambda m: m.get_type() == "HEARTBEAT", 10.0)
             client.link.send(client.link.mav.heartbeat_encode(18, 8, 0, 0, 0))
-            client.pump(0.3)
+            _settle(client, lambda: len(sink.frames) >= 1 and sv.server.stats.steps >= 4, 0.3)
             assert [f[:2] for f in sink.frames] == [(0, 0)]
             assert sv.server.stats.steps == 4  # at frame 1's time, frame 1 held back
             client.link.send(_sp(0))
-            client.pump(0.3)
+            _settle(client, lambda: len(sink.frames) >= 2 and sv.server.stats.steps >= 8, 0.3)
             assert [f[:2] for f in sink.frames] == [(0, 0), (1, 33333)]
             assert sv.server.stats.steps == 8
     finally:
@@ -235,7 +252,7 @@ def _answer_frames(sv, client, sink, n_frames: int) -> list[tuple[float, int, fl
         rows.append((truth.time_s, sv.shim.counters.setpoints_accepted, vx))
 
     sv.server.step_hook = hook
-    assert client.wait_for(lambda m: m.get_type() == "HEARTBEAT", 3.0)
+    assert client.wait_for(lambda m: m.get_type() == "HEARTBEAT", 10.0)
     client.link.send(client.link.mav.heartbeat_encode(18, 8, 0, 0, 0))
     answered = 0
     t_end = time.monotonic() + 20.0
