@@ -31,6 +31,14 @@ pytestmark = [
 ]
 
 
+async def _sim_sleep(drone, dt_s: float, deadline_s: float = 60.0) -> None:
+    """Wait for dt_s (s) of the vehicle's clock (ODOMETRY time_usec): a busy machine runs
+    the real-time sim slower than the wall clock, so asyncio.sleep would be too short."""
+    t0 = (await first_async(drone.telemetry.odometry(), lambda o: True, 10.0)).time_usec
+    t1 = t0 + round(dt_s * 1e6)
+    await first_async(drone.telemetry.odometry(), lambda o: o.time_usec >= t1, deadline_s)
+
+
 async def _fly(udp_port: int, grpc_port: int) -> dict:
     drone = System(port=grpc_port)
     out: dict = {}
@@ -46,10 +54,10 @@ async def _fly(udp_port: int, grpc_port: int) -> dict:
         out["mode_vel"] = await first_async(
             drone.telemetry.flight_mode(), lambda m: m == FlightMode.OFFBOARD, 5.0
         )
-        await asyncio.sleep(4.0)
+        await _sim_sleep(drone, 4.0)
         out["vel"] = await first_async(drone.telemetry.position_velocity_ned(), lambda p: True, 2.0)
         await drone.offboard.set_acceleration_ned(AccelerationNed(0.0, -0.8, 0.0))
-        await asyncio.sleep(2.5)
+        await _sim_sleep(drone, 2.5)
         out["acc"] = await first_async(drone.telemetry.position_velocity_ned(), lambda p: True, 2.0)
         out["mode_acc"] = await first_async(drone.telemetry.flight_mode(), lambda m: True, 2.0)
         await drone.offboard.stop()
@@ -79,7 +87,7 @@ def test_mavsdk_arms_flies_offboard_velocity_and_acceleration(tmp_path):
     )
     try:
         srv.read_until("offboard link", 20.0)
-        out = asyncio.run(asyncio.wait_for(_fly(udp, grpc), 60.0))
+        out = asyncio.run(asyncio.wait_for(_fly(udp, grpc), 180.0))
     finally:
         rc, text, err = srv.stop(signal.SIGTERM)
         srv.kill()
@@ -128,7 +136,7 @@ async def _mission(udp_port: int, grpc_port: int, lat0: float, lon0: float) -> d
             drone.telemetry.flight_mode(), lambda m: m == FlightMode.MISSION, 5.0
         )
         out["progress"] = await first_async(
-            drone.mission.mission_progress(), lambda p: p.current == p.total, 30.0
+            drone.mission.mission_progress(), lambda p: p.current == p.total, 120.0
         )
         out["finished"] = await drone.mission.is_mission_finished()
         out["pos"] = await first_async(drone.telemetry.position_velocity_ned(), lambda p: True, 2.0)
@@ -147,7 +155,7 @@ def test_mavsdk_uploads_and_flies_a_mission(tmp_path):
                  "--offboard-to", f"127.0.0.1:{udp}", "--no-gcs", "--no-camera"])  # fmt: skip
     try:
         srv.read_until("offboard link", 20.0)
-        out = asyncio.run(asyncio.wait_for(_mission(udp, grpc, 32.3589, -84.9485), 60.0))
+        out = asyncio.run(asyncio.wait_for(_mission(udp, grpc, 32.3589, -84.9485), 180.0))
     finally:
         rc, _, err = srv.stop(signal.SIGTERM)
         srv.kill()
