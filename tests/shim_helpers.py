@@ -219,7 +219,7 @@ def wait_received(
     """Wait until the server's offboard link has read n_datagrams datagrams in all
     (``stats.datagrams_in``) and then stepped twice, so that what they carried has been
     handled (a poll is handled before the step that follows it). AssertionError after
-    deadline_s of wall time."""
+    deadline_s of wall time. Then receives on ``client`` what has already arrived."""
     st = sv.server.offboard.stats
     end = time.monotonic() + deadline_s
     while st.datagrams_in < n_datagrams:
@@ -233,6 +233,9 @@ def wait_received(
         assert sv.error is None, f"the server failed: {sv.error!r}"
         assert time.monotonic() < end, f"server did not step within {deadline_s} s"
         _idle(client, 0.002)
+    if client is not None:  # and take in the answers already sent (STATUSTEXT, ACK)
+        for m in client.link.poll():
+            client.record(m)
 
 
 async def first_async(aiter, pred, timeout_s: float):
