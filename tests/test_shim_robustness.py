@@ -113,6 +113,11 @@ def test_fuzz_10000_bad_datagrams_and_absurd_setpoints(tmp_path):
     rng = np.random.default_rng(20240)
     client = Client()
     path = write_scenario(tmp_path)
+    # made before the flight: on a busy machine making them took over COM_OF_LOSS_T of
+    # sim time between the last setpoint of the settling stream and the storm's first
+    valid = _valid_packets(client.link)
+    garbage = _garbage(rng, valid, 10_500)
+    absurd = _absurd_setpoints()
     try:
         with ServedVehicle(path, client) as sv:
             assert client.wait_for(lambda m: m.get_type() == "HEARTBEAT", 10.0)
@@ -124,9 +129,6 @@ def test_fuzz_10000_bad_datagrams_and_absurd_setpoints(tmp_path):
             while sv.sim_time_s < t_settled:
                 client.link.send(encode_setpoint(VEL_SP))
                 wait_sim_elapsed(sv, client, 0.05)
-            valid = _valid_packets(client.link)
-            garbage = _garbage(rng, valid, 10_500)
-            absurd = _absurd_setpoints()
             dest = sv.server.offboard.local_address
             sock = client.link.sock
             in0 = sv.server.offboard.stats.datagrams_in
