@@ -1,21 +1,31 @@
 """``visavoid-sim campaign``: many regression flights, one verdict.
 
     visavoid-sim campaign [SCENARIO ...] --out DIR [--seeds N | --seed-list 1,5,9]
-                          [--jobs J] [--vehicle-model M] [--report]
+                          [--layouts N [--layout-seed S]] [--jobs J] [--report]
+                          [--executor local | --executor dask [--scheduler tcp://HOST:PORT]]
+                          [--vehicle-model M] [--resume]
 
-Flies every scenario (default: all built-in ones) with every seed, each flight
-exactly as ``visavoid-sim fly SCENARIO --seed S`` does (its own run directory
-``DIR/SCENARIO/seed_S``, lockstep over loopback UDP), ``J`` flights at a time
-(default 1: a flight already keeps two cores busy). The seed drives the sensor
-noise, so the seeds are a Monte Carlo over what the camera sees. A line per
-flight shows progress. Afterwards DIR holds:
+Flies the product of its factors (``sim/campaign_plan.py``): every scenario (default:
+all built-in ones; ``--layouts N``: also N random layouts of the generator) with every
+seed (and every value of any further factor), each flight exactly as ``visavoid-sim fly
+SCENARIO --seed S`` does (its own run directory ``DIR/SCENARIO/seed_S``, lockstep over
+loopback UDP). Where the flights run is the executor (``sim/executors.py``): ``local``,
+``J`` at a time on this machine (default 1: a flight already keeps two cores busy), or
+``dask``, one task per flight on a dask.distributed cluster whose workers write the
+run directories under DIR. The seed drives the sensor noise, so the seeds are a Monte
+Carlo over what the camera sees. A progress bar (plain lines when stdout is not a
+terminal) shows the flights done, the running pass rate and an ETA. ``DIR/plan.json``
+records the flights; ``--resume`` continues an interrupted campaign without losing
+or repeating a flight. Afterwards DIR holds:
 
 - ``campaign.json``: per flight the scenario, seed, verdict, the criteria that
   failed, the causes of a failure (``sim/campaign_stats.py`` CAUSES, decided from
   its logs), its run directory and its key figures (units in the key names); the
   totals; under ``statistics`` the pass rate with its 95 % Wilson interval, the
-  distribution of the smallest separation and of the waypoint miss, and the
-  failed flights grouped by cause; the command line;
+  distribution of the smallest separation and of the waypoint miss, the failed
+  flights grouped by cause, the pass rate by each factor's value (``by_factor``)
+  and the infrastructure failures (apart: no verdict); per flight also its host,
+  attempt, wall and CPU seconds; the command line;
 - ``summary.csv``: the same figures, one row per flight;
 - ``campaign.png``: every flight's smallest separation, flights sorted by it (no
   per-flight labels, so it reads at 1,000 flights), histograms of the separation
@@ -25,7 +35,7 @@ flight shows progress. Afterwards DIR holds:
   failed flight links to its own ``report.html``: a campaign without
   ``--report`` still draws the report of every flight that failed) and the table.
 
-Exit 0 iff every flight passed (1 otherwise; 2 for bad arguments).
+Exit 0 iff every flight passed (1 otherwise; 2 for bad arguments; 3 incomplete).
 """
 
 from __future__ import annotations
@@ -35,10 +45,7 @@ import csv
 import html
 import json
 import math
-import subprocess
 import sys
-import time
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -48,7 +55,29 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-from sim.campaign_stats import CAUSES, campaign_statistics, classify_failure
+from sim.campaign_plan import (
+    PLAN_FILE,
+    Factor,
+    PlanError,
+    plan_flights,
+    read_plan,
+    split_done,
+    write_plan,
+)
+from sim.campaign_progress import Progress
+from sim.campaign_stats import (
+    CAUSES,
+    campaign_statistics,
+    classify_failure,
+    pass_rates_by_factor,
+)
+from sim.executors import (
+    FlightSpec,
+    OutNotWritableError,
+    SchedulerLostError,
+    fly_flight,
+    make_executor,
+)
 from sim.scenario import SCENARIO_DIR, ScenarioError, load_scenario
 
 M_PER_FT = 0.3048
@@ -68,8 +97,12 @@ SUMMARY_KEYS = (
 class FlightResult:
     """One flight of the campaign. passed: the flight's own verdict (False if it did not
     run); failed: names of the criteria that failed (or why it did not run);
-    metrics: its metrics.json ({} if none); run_dir: where its logs are; wall_s: s;
-    source: the scenario as given (name or path; "" if unknown), for the classifier."""
+    metrics: its metrics.json ({} if none); run_dir: where its logs are; wall_s, cpu_s:
+    the flight's wall and CPU seconds (fly and both its processes); source: the scenario
+    as given (name or path; "" if unknown), for the classifier; key: its key in the plan;
+    factors: the sweep's (factor, value) pairs; host, attempt: where it flew and which
+    attempt it was (sim/executors.py); infrastructure_failure: it could not be flown
+    (its worker died on every attempt), no verdict of its own."""
 
     scenario: str
     seed: int
@@ -79,11 +112,44 @@ class FlightResult:
     run_dir: Path
     wall_s: float
     source: str = ""
+    key: str = ""
+    factors: tuple[tuple[str, str], ...] = ()
+    host: str = ""
+    attempt: int = 1
+    infrastructure_failure: bool = False
+    cpu_s: float = math.nan
+
+    @classmethod
+    def from_outcome(cls, d: dict) -> FlightResult:
+        """A flight's outcome (``sim.executors.fly_flight``; its result.json) -> result."""
+
+        def num(x) -> float:
+            return float(x) if isinstance(x, int | float) else math.nan
+
+        return cls(
+            scenario=d["scenario"],
+            seed=int(d["seed"]),
+            passed=bool(d["passed"]),
+            failed=tuple(d.get("failed", ())),
+            metrics=d.get("metrics") or {},
+            run_dir=Path(d["run_dir"]),
+            wall_s=num(d.get("wall_s")),
+            source=d.get("source", ""),
+            key=d.get("key", ""),
+            factors=tuple((str(k), str(v)) for k, v in (d.get("factors") or {}).items()),
+            host=str(d.get("host", "")),
+            attempt=int(d.get("attempt") or 0),
+            infrastructure_failure=bool(d.get("infrastructure_failure")),
+            cpu_s=num(d.get("cpu_s")),
+        )
 
     def row(self) -> dict:
-        """The summary row: scenario, seed, verdict and the SUMMARY_KEYS figures (lists
-        of per-obstacle values reduced to the worst: min separation, max otherwise)."""
-        out = {"scenario": self.scenario, "seed": self.seed, "passed": self.passed}
+        """The summary row: scenario, any further sweep factor, seed, verdict and the
+        SUMMARY_KEYS figures (lists of per-obstacle values reduced to the worst: min
+        separation, max otherwise), the failed criteria, host and attempt."""
+        out = {"scenario": self.scenario}
+        out.update((k, v) for k, v in self.factors if k not in ("scenario", "seed"))
+        out.update(seed=self.seed, passed=self.passed)
         for k in SUMMARY_KEYS:
             v = self.metrics.get(k, math.nan)
             if isinstance(v, list):
@@ -91,6 +157,9 @@ class FlightResult:
                 v = (min(vals) if k == "min_separation_m" else max(vals)) if vals else math.nan
             out[k] = v
         out["failed"] = ";".join(self.failed)
+        out.update(
+            host=self.host, attempt=self.attempt, infrastructure_failure=self.infrastructure_failure
+        )
         return out
 
     def limit(self, criterion: str) -> float:
@@ -99,8 +168,9 @@ class FlightResult:
         return float(v) if isinstance(v, int | float) and not isinstance(v, bool) else math.nan
 
     def causes(self) -> tuple[str, ...]:
-        """Why the flight failed (sim.campaign_stats CAUSES; () if it passed)."""
-        if self.passed:
+        """Why the flight failed (sim.campaign_stats CAUSES; () if it passed, and for an
+        infrastructure failure, which is not a failure of the flight)."""
+        if self.passed or self.infrastructure_failure:
             return ()
         if not self.metrics:
             return ("not_flown",)
@@ -117,56 +187,67 @@ def fly_one(
     scenario: str, seed: int, run_dir: Path, extra: list[str], name: str | None = None
 ) -> FlightResult:
     """Fly one scenario (built-in name or path) with one seed through ``visavoid-sim fly``
-    (a subprocess, so flights share nothing) -> its result, read back from its
-    metrics.json; ``name``: the scenario's name for the result (default: ``scenario``)."""
-    source = scenario
-    cmd = [sys.executable, "-m", "sim.cli", "fly", scenario, "--out", str(run_dir)]
-    cmd += ["--seed", str(seed), *extra]
-    t0 = time.monotonic()
-    r = subprocess.run(cmd, capture_output=True, text=True)
-    wall = time.monotonic() - t0
-    scenario = name or scenario
-    run_dir.mkdir(parents=True, exist_ok=True)
-    (run_dir / "fly.out").write_text(r.stdout + r.stderr)
-    try:
-        m = json.loads((run_dir / "metrics.json").read_text())
-    except (OSError, ValueError):
-        why = (r.stderr.strip().splitlines() or [f"exit {r.returncode}"])[-1]
-        return FlightResult(
-            scenario, seed, False, (f"no metrics: {why}",), {}, run_dir, wall, source
-        )
-    failed = tuple(k for k, c in m.get("criteria", {}).items() if not c.get("ok"))
-    passed = bool(m.get("passed")) and r.returncode == 0
-    if not passed and not failed:
-        failed = (f"fly exit {r.returncode}",)
-    return FlightResult(scenario, seed, passed, failed, m, run_dir, wall, source)
+    here, exactly as a campaign flight (``sim.executors.fly_flight``: a subprocess, so
+    flights share nothing) -> its result; ``name``: the scenario's name for the result
+    (default: ``scenario``)."""
+    name = name or scenario
+    spec = FlightSpec(
+        key=f"{name} seed {seed}",
+        source=scenario,
+        name=name,
+        seed=int(seed),
+        factors=(("scenario", name), ("seed", str(seed))),
+        run_dir=str(Path(run_dir).resolve()),
+        fly_args=tuple(extra),
+    )
+    return FlightResult.from_outcome(fly_flight(spec))
 
 
-def summarize(results: list[FlightResult], out: Path, argv: list[str]) -> dict:
+def summarize(
+    results: list[FlightResult], out: Path, argv: list[str], complete: bool = True
+) -> dict:
     """Write campaign.json, summary.csv, campaign.png and campaign.html into ``out``;
-    returns the campaign.json content."""
+    returns the campaign.json content. The statistics are over the flights that flew to
+    a verdict; infrastructure failures are listed apart. ``complete``: every planned
+    flight is in ``results`` (False: an interrupted campaign, to be resumed)."""
     rows = [r.row() for r in results]
     entries = [
         {
             **row,
+            "key": r.key,
+            "factors": dict(r.factors),
             "failed": list(r.failed),
             "causes": list(r.causes()),
             "separation_limit_m": r.limit("min_separation_m"),
             "waypoint_limit_m": r.limit("waypoint_miss_m"),
             "run_dir": str(r.run_dir),
             "wall_s": r.wall_s,
+            "cpu_s": r.cpu_s,
         }
         for row, r in zip(rows, results, strict=True)
     ]
     for row, e in zip(rows, entries, strict=True):
         row["causes"] = ";".join(e["causes"])
+    judged = [e for e in entries if not e["infrastructure_failure"]]
+    infra = [e for e in entries if e["infrastructure_failure"]]
+    stats = campaign_statistics(judged)
+    stats["by_factor"] = pass_rates_by_factor(entries)
+    stats["infrastructure_failures"] = {
+        "count": len(infra),
+        "definition": "the flight's worker died on every attempt (sim/executors.py): "
+        "no verdict of the flight, not counted in the pass rate",
+        "flights": [{"key": e["key"], "host": e["host"], "attempts": e["attempt"]} for e in infra],
+    }
     doc = {
-        "passed": all(r.passed for r in results) and bool(results),
+        "passed": complete and bool(results) and all(r.passed for r in results),
+        "complete": complete,
         "flights": len(results),
         "flights_passed": sum(r.passed for r in results),
+        "flights_infrastructure_failed": len(infra),
         "command": ["visavoid-sim", "campaign", *argv],
-        "units": "lengths in m (the _m keys), real-time factor in simulated s per wall s",
-        "statistics": campaign_statistics(entries),
+        "units": "lengths in m (the _m keys), real-time factor in simulated s per wall s, "
+        "wall_s and cpu_s in s",
+        "statistics": stats,
         "results": entries,
     }
     (out / "campaign.json").write_text(json.dumps(_strict(doc), indent=1))
@@ -346,7 +427,22 @@ def _page(doc: dict, rows: list[dict], path: Path) -> None:
         if causes
         else "<h2>Failures by cause</h2><p>No flight failed.</p>"
     )
+    factors = _factor_tables(st.get("by_factor") or {})
+    infra = st.get("infrastructure_failures") or {}
+    if infra.get("count"):
+        failures += (
+            f"<h2>Infrastructure failures: {infra['count']}</h2><p>"
+            f"{html.escape(infra.get('definition', ''))}</p><ul>"
+            + "".join(
+                f"<li>{html.escape(x['key'])} (host {html.escape(str(x['host']))}, "
+                f"{x['attempts']} attempts)</li>"
+                for x in infra["flights"]
+            )
+            + "</ul>"
+        )
     verdict = "PASSED" if doc["passed"] else "FAILED"
+    if not doc.get("complete", True):
+        verdict = "INCOMPLETE (continue with --resume)"
     path.write_text(
         "<!doctype html><meta charset='utf-8'><title>visavoid campaign</title>"
         "<style>body{font-family:sans-serif}td,th{padding:2px 8px;border-bottom:1px solid #ddd;"
@@ -354,89 +450,294 @@ def _page(doc: dict, rows: list[dict], path: Path) -> None:
         f"<h1>Campaign {verdict}: {doc['flights_passed']}/{doc['flights']} flights</h1>"
         f"<p><code>{html.escape(' '.join(doc['command']))}</code></p>{stats}"
         "<img src='campaign.png' alt='separation, waypoint miss and failure causes'>"
-        f"{failures}<h2>Flights</h2>"
+        f"{factors}{failures}<h2>Flights</h2>"
         "<table><tr>" + "".join(f"<th>{html.escape(c)}</th>" for c in cols) + "<th>run</th></tr>"
         f"{body}</table>"
     )
 
 
+#: a factor with more values than this is summarised in campaign.json only
+FACTOR_TABLE_MAX_VALUES = 50
+
+
+def _factor_tables(by_factor: dict) -> str:
+    """The pass rate per value of each factor that has more than one value (HTML)."""
+    parts = []
+    for f, groups in by_factor.items():
+        if len(groups) < 2:
+            continue
+        if len(groups) > FACTOR_TABLE_MAX_VALUES:
+            parts.append(
+                f"<p>{html.escape(f)}: {len(groups)} values, pass rate of each under "
+                "statistics.by_factor in campaign.json</p>"
+            )
+            continue
+        rows = "".join(
+            f"<tr><td>{html.escape(v)}</td><td>{g['flights_passed']}/{g['flights']}</td>"
+            f"<td>{100 * (g['pass_rate'] or 0):.1f} %</td><td>"
+            + (
+                f"{100 * g['pass_rate_interval'][0]:.1f}–{100 * g['pass_rate_interval'][1]:.1f} %"
+                if math.isfinite(g["pass_rate_interval"][0] or math.nan)
+                else "–"
+            )
+            + f"</td><td>{g['infrastructure_failures']}</td></tr>"
+            for v, g in groups.items()
+        )
+        parts.append(
+            f"<h3>by {html.escape(f)}</h3><table><tr><th>{html.escape(f)}</th><th>passed</th>"
+            "<th>pass rate</th><th>95 % Wilson</th><th>infrastructure failures</th></tr>"
+            f"{rows}</table>"
+        )
+    return "<h2>Pass rate by factor</h2>" + "".join(parts) if parts else ""
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``campaign`` command line."""
-    ap = argparse.ArgumentParser(prog="visavoid-sim campaign", description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(
+        prog="visavoid-sim campaign",
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=EPILOG,
+    )
     ap.add_argument("scenarios", nargs="*", help="built-in names or .toml paths (default: all)")
-    ap.add_argument("--out", required=True, help="campaign directory (created)")
+    ap.add_argument(
+        "--out",
+        required=True,
+        help="campaign directory (created); each flight's run directory goes under it, "
+        "written by the worker that flies it: with --executor dask it must be on storage "
+        "every worker reaches at the same path (checked before anything flies)",
+    )
     seeds = ap.add_mutually_exclusive_group()
-    seeds.add_argument("--seeds", type=int, default=3, help="seeds 1..N (default 3)")
+    seeds.add_argument("--seeds", type=int, help="seeds 1..N (default 3)")
     seeds.add_argument("--seed-list", help="comma-separated seeds, e.g. 1,5,9")
-    ap.add_argument("--jobs", type=int, default=1, help="flights at a time (default 1)")
+    ap.add_argument(
+        "--layouts",
+        type=int,
+        metavar="N",
+        help="also fly N random layouts of the generator (visavoid-sim layouts random; "
+        "written to OUT/layouts), each with every seed",
+    )
+    ap.add_argument("--layout-seed", type=int, default=1, help="seed of the layouts' draws")
+    ap.add_argument("--layout-base", default="paper", help="scenario the layouts are drawn on")
+    ap.add_argument("--layout-mission", help="mission the layouts fly (default: the base's)")
+    ap.add_argument(
+        "--executor",
+        choices=("local", "dask"),
+        default="local",
+        help="local (default): flights on this machine, --jobs at a time; dask: each "
+        "flight a task on a dask.distributed cluster (--scheduler, or a LocalCluster of "
+        "--jobs one-thread workers)",
+    )
+    ap.add_argument(
+        "--scheduler",
+        metavar="tcp://HOST:PORT",
+        help="with --executor dask: the running scheduler to submit to",
+    )
+    ap.add_argument(
+        "--jobs",
+        type=int,
+        default=1,
+        help="local: flights at a time (default 1: a flight already keeps two cores "
+        "busy); dask without --scheduler: LocalCluster workers",
+    )
+    ap.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue the campaign in --out (its plan.json): fly only the flights "
+        "without a result; takes no scenarios, seeds or flight options",
+    )
     ap.add_argument("--vehicle-model", choices=("jsbsim", "point_mass"))
     ap.add_argument("--report", action="store_true", help="also draw each flight's report")
     return ap
 
 
-def main(argv: list[str] | None = None) -> int:
-    """``visavoid-sim campaign``; returns 0 iff every flight passed."""
-    argv = sys.argv[1:] if argv is None else list(argv)
-    args = build_parser().parse_args(argv)
-    given = args.scenarios or sorted(p.stem for p in SCENARIO_DIR.glob("*.toml"))
+EPILOG = """\
+executors:
+  --executor local            flights here, --jobs at a time (the default)
+  --executor dask             a dask LocalCluster of --jobs workers on this machine
+  --executor dask --scheduler tcp://HOST:PORT
+                              a running dask.distributed cluster: every flight is one
+                              task; the simulator and the companion run on the worker,
+                              over its loopback. Workers need this project installed
+                              and must reach --out at the same path.
+
+resume: visavoid-sim campaign --out DIR --resume [--executor ...] continues an
+interrupted campaign (Ctrl-C, a killed worker, a lost scheduler): a flight with a
+result is never flown again; one whose worker died is retried once, then reported as
+an infrastructure failure (no verdict, apart from the criteria failures).
+
+exit: 0 every flight passed; 1 a flight failed (or an infrastructure failure);
+2 bad arguments; 3 incomplete (interrupted, scheduler lost): --resume continues it.
+"""
+
+#: exit codes
+EXIT_PASS, EXIT_FAIL, EXIT_USAGE, EXIT_INCOMPLETE = 0, 1, 2, 3
+
+
+def sweep_factors(args: argparse.Namespace) -> list[Factor]:
+    """The sweep's factors besides scenario and seed (sim/campaign_plan.py), from the
+    command line: a new factor is one more entry here (and its option)."""
+    factors: list[Factor] = []
+    faults = getattr(args, "faults", None)  # --faults PRESET[,PRESET] (fault injection)
+    if faults:
+        factors.append(Factor("faults", tuple(faults.split(",")), "--faults"))
+    return factors
+
+
+def _err(text: str) -> int:
+    print(f"visavoid-sim campaign: {text}", file=sys.stderr)
+    return EXIT_USAGE
+
+
+def _new_plan(args: argparse.Namespace, argv: list[str], out: Path) -> list[FlightSpec] | int:
+    """The flights of a new campaign (every scenario loaded first), or an exit code."""
     try:
         seeds = (
             [int(s) for s in args.seed_list.split(",")]
             if args.seed_list
-            else list(range(1, args.seeds + 1))
+            else list(range(1, (3 if args.seeds is None else args.seeds) + 1))
         )
     except ValueError:
-        print(
-            f"visavoid-sim campaign: --seed-list: not integers: {args.seed_list!r}", file=sys.stderr
-        )
-        return 2
-    if not seeds or args.jobs < 1:
-        print("visavoid-sim campaign: need at least one seed and --jobs >= 1", file=sys.stderr)
-        return 2
+        return _err(f"--seed-list: not integers: {args.seed_list!r}")
+    if not seeds:
+        return _err("need at least one seed")
+    given = list(args.scenarios)
+    if args.layouts is not None and args.layouts < 1:
+        return _err("--layouts must be >= 1")
+    if not given and not args.layouts:
+        given = sorted(p.stem for p in SCENARIO_DIR.glob("*.toml"))
     names: dict[str, str] = {}  # as given -> scenario name; every one loads before a flight
     for g in dict.fromkeys(given):
         try:
             names[g] = load_scenario(g).name
         except ScenarioError as e:
-            print(f"visavoid-sim campaign: {e}", file=sys.stderr)
-            return 2
+            return _err(str(e))
+    if (out / PLAN_FILE).exists():
+        return _err(
+            f"{out} holds a campaign already ({PLAN_FILE}): --resume continues it; "
+            "or choose a new --out"
+        )
+    if args.layouts:
+        from sim.layouts import write_layouts
+
+        try:
+            paths = write_layouts(
+                args.layout_base, args.layouts, args.layout_seed, out / "layouts",
+                mission=args.layout_mission,
+            )  # fmt: skip
+        except ScenarioError as e:
+            return _err(f"--layouts: {e}")
+        for p in paths:
+            names[str(p)] = load_scenario(p).name
     if len(set(names.values())) < len(names):
-        print("visavoid-sim campaign: two scenarios share a name", file=sys.stderr)
-        return 2
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+        return _err("two scenarios share a name")
     extra = [] if args.report else ["--report-if-failed"]
     if args.vehicle_model:
         extra += ["--vehicle-model", args.vehicle_model]
-    plan = [(g, s, out / n / f"seed_{s}", n) for g, n in names.items() for s in seeds]
-    print(
-        f"visavoid-sim campaign: {len(plan)} flights "
-        f"({len(names)} scenarios x {len(seeds)} seeds) -> {out}"
-    )
-    results: list[FlightResult] = []
+    return plan_flights(names, seeds, out, sweep_factors(args), tuple(extra))
 
-    def run(item):
-        g, s, run_dir, n = item
-        return fly_one(g, s, run_dir, extra, name=n)
 
-    with ThreadPoolExecutor(args.jobs) as pool:
-        for k, r in enumerate(pool.map(run, plan), start=1):
-            results.append(r)
-            row = r.row()
-            print(
-                f"  [{k}/{len(plan)}] {r.scenario} seed {r.seed}: "
-                f"{'PASSED' if r.passed else 'FAILED ' + ','.join(r.failed)}  "
-                f"min sep {row['min_separation_m'] / M_PER_FT:.1f} ft, "
-                f"est. error {row['estimation_error_at_closest_m'] / M_PER_FT:.2f} ft "
-                f"({r.wall_s:.1f} s)",
-                flush=True,
-            )
-    doc = summarize(results, out, argv)
-    print(
-        f"visavoid-sim campaign: {doc['flights_passed']}/{doc['flights']} passed; "
-        f"summary {out / 'campaign.html'}"
+def _describe(specs: list[FlightSpec]) -> str:
+    """'N flights (3 scenarios x 2 seeds)' from the factors of the plan."""
+    values: dict[str, set] = {}
+    for s in specs:
+        for f, v in s.factors:
+            values.setdefault(f, set()).add(v)
+    axes = " x ".join(f"{len(v)} {f}s" for f, v in values.items())
+    return f"{len(specs)} flights ({axes})"
+
+
+def _line(r: FlightResult) -> str:
+    """One flight's progress line."""
+    row = r.row()
+    where = f" on {r.host}" + (f", attempt {r.attempt}" if r.attempt > 1 else "")
+    if r.infrastructure_failure:
+        return f"{r.key}: INFRASTRUCTURE FAILURE {'; '.join(r.failed)}{where}"
+    return (
+        f"{r.key}: {'PASSED' if r.passed else 'FAILED ' + ','.join(r.failed)}  "
+        f"min sep {row['min_separation_m'] / M_PER_FT:.1f} ft, "
+        f"est. error {row['estimation_error_at_closest_m'] / M_PER_FT:.2f} ft "
+        f"({r.wall_s:.1f} s{where})"
     )
-    return 0 if doc["passed"] else 1
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``visavoid-sim campaign``; returns 0 iff every flight passed (EPILOG)."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = build_parser().parse_args(argv)
+    if args.jobs < 1:
+        return _err("--jobs must be >= 1")
+    if args.scheduler and args.executor != "dask":
+        return _err("--scheduler needs --executor dask")
+    out = Path(args.out)
+    if args.resume:
+        given = [
+            f"--{k.replace('_', '-')}" if k != "scenarios" else "SCENARIO"
+            for k in ("scenarios", "seeds", "seed_list", "layouts", "vehicle_model", "report")
+            if getattr(args, k)
+        ]
+        if given:
+            return _err(f"--resume takes the plan from {out / PLAN_FILE}; drop {', '.join(given)}")
+        try:
+            specs, _ = read_plan(out)
+        except PlanError as e:
+            return _err(str(e))
+    else:
+        plan = _new_plan(args, argv, out)
+        if isinstance(plan, int):
+            return plan
+        specs = plan
+        out.mkdir(parents=True, exist_ok=True)
+        write_plan(out, specs, ["visavoid-sim", "campaign", *argv])
+    done, todo = split_done(specs)
+    try:
+        executor = make_executor(args.executor, args.jobs, args.scheduler, out.resolve())
+    except OutNotWritableError as e:
+        return _err(str(e))
+    except (OSError, TimeoutError, ValueError) as e:
+        return _err(f"--executor {args.executor}: {type(e).__name__}: {e}")
+    print(
+        f"visavoid-sim campaign: {_describe(specs)} -> {out}; {executor.describe()}"
+        + (f"; {len(done)} flown before, {len(todo)} to fly" if done else ""),
+        flush=True,
+    )
+    results = {k: FlightResult.from_outcome(d) for k, d in done.items()}
+    judged = [r for r in results.values() if not r.infrastructure_failure]
+    progress = Progress(len(specs), len(results), sum(r.passed for r in judged), len(judged))
+    stopped = ""
+    try:
+        for outcome in executor.run(todo):
+            r = FlightResult.from_outcome(outcome)
+            results[r.key] = r
+            progress.flight(r.passed, not r.infrastructure_failure, _line(r))
+    except KeyboardInterrupt:
+        stopped = "interrupted"
+    except SchedulerLostError as e:
+        stopped = str(e)
+    except OutNotWritableError as e:
+        stopped = str(e)
+    finally:
+        progress.close()
+        try:
+            executor.close()
+        except Exception as e:  # a cluster already gone: nothing left to release
+            print(f"visavoid-sim campaign: closing the executor: {e}", file=sys.stderr)
+    ordered = [results[s.key] for s in specs if s.key in results]
+    doc = summarize(ordered, out, argv, complete=len(ordered) == len(specs))
+    if stopped:
+        print(
+            f"visavoid-sim campaign: {stopped}: {len(ordered)} of {len(specs)} flights "
+            f"done; continue with: visavoid-sim campaign --out {out} --resume",
+            file=sys.stderr,
+        )
+        return EXIT_INCOMPLETE
+    infra = doc["flights_infrastructure_failed"]
+    print(
+        f"visavoid-sim campaign: {doc['flights_passed']}/{doc['flights']} passed"
+        + (f", {infra} infrastructure failures" if infra else "")
+        + f"; summary {out / 'campaign.html'}"
+    )
+    return EXIT_PASS if doc["passed"] else EXIT_FAIL
 
 
 if __name__ == "__main__":

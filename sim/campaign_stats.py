@@ -398,3 +398,28 @@ def campaign_statistics(results: list[dict], z: float = Z_95) -> dict:
             if f
         },
     }
+
+
+def pass_rates_by_factor(results: list[dict], z: float = Z_95) -> dict:
+    """The pass rate broken down by each factor of the sweep: results are campaign.json
+    ``results`` rows with ``factors`` ({factor: value}) and ``passed``; infrastructure
+    failures (``infrastructure_failure``) have no verdict and are counted apart ->
+    {factor: {value: {flights, flights_passed, pass_rate, pass_rate_interval,
+    infrastructure_failures}}}, factors and values in the order first met."""
+    out: dict[str, dict[str, dict]] = {}
+    for r in results:
+        for f, v in (r.get("factors") or {}).items():
+            g = out.setdefault(f, {}).setdefault(
+                str(v), {"flights": 0, "flights_passed": 0, "infrastructure_failures": 0}
+            )
+            if r.get("infrastructure_failure"):
+                g["infrastructure_failures"] += 1
+            else:
+                g["flights"] += 1
+                g["flights_passed"] += bool(r.get("passed"))
+    for groups in out.values():
+        for g in groups.values():
+            n, k = g["flights"], g["flights_passed"]
+            g["pass_rate"] = k / n if n else math.nan
+            g["pass_rate_interval"] = list(wilson_interval(k, n, z))
+    return out

@@ -44,6 +44,7 @@ import sys
 import time
 from pathlib import Path
 
+from sim.procs import die_with_parent
 from sim.scenario import ScenarioError, load_scenario
 
 EXIT_PASS, EXIT_FAIL, EXIT_USAGE = 0, 1, 2
@@ -183,14 +184,19 @@ def main(argv: list[str] | None = None) -> int:
     comp_out = open(out / "companion.out", "w")
     sim_out = open(out / "serve.out", "w")
     t_wall0 = time.monotonic()
-    comp = subprocess.Popen(comp_cmd, stdout=comp_out, stderr=subprocess.STDOUT, env=env)
+    # both die with this process (sim.procs): a killed campaign worker leaves no orphans
+    comp = subprocess.Popen(
+        comp_cmd, stdout=comp_out, stderr=subprocess.STDOUT, env=env, preexec_fn=die_with_parent
+    )
     # the companion binds its MAVLink and camera ports before the simulator sends
     deadline = time.monotonic() + STARTUP_TIMEOUT_S
     while time.monotonic() < deadline and comp.poll() is None:
         if "visavoid run: mission" in (out / "companion.out").read_text():
             break
         time.sleep(0.05)
-    sim = subprocess.Popen(sim_cmd, stdout=sim_out, stderr=subprocess.STDOUT, env=env)
+    sim = subprocess.Popen(
+        sim_cmd, stdout=sim_out, stderr=subprocess.STDOUT, env=env, preexec_fn=die_with_parent
+    )
     print(f"visavoid-sim fly: {scenario.name} (seed {seed}) -> {out}", flush=True)
     killed = False
     try:
