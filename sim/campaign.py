@@ -45,6 +45,7 @@ import csv
 import html
 import json
 import math
+import signal
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -296,7 +297,8 @@ def _histogram(ax, values: np.ndarray, passed: np.ndarray, limits, name: str) ->
     for v in limits:
         ax.axvline(v, color="k", ls="--", lw=1, label=f"{name} = {v:g} ft")
     ax.set_ylabel("flights")
-    ax.legend(fontsize=8)
+    if ax.get_legend_handles_labels()[0]:  # nothing to label in a campaign without figures
+        ax.legend(fontsize=8)
 
 
 def plot_campaign(doc: dict, path: Path) -> None:
@@ -705,6 +707,11 @@ def main(argv: list[str] | None = None) -> int:
     judged = [r for r in results.values() if not r.infrastructure_failure]
     progress = Progress(len(specs), len(results), sum(r.passed for r in judged), len(judged))
     stopped = ""
+
+    def on_term(signum, _frame):  # a batch system's SIGTERM stops like Ctrl-C
+        raise KeyboardInterrupt
+
+    old_term = signal.signal(signal.SIGTERM, on_term)
     try:
         for outcome in executor.run(todo):
             r = FlightResult.from_outcome(outcome)
@@ -717,6 +724,7 @@ def main(argv: list[str] | None = None) -> int:
     except OutNotWritableError as e:
         stopped = str(e)
     finally:
+        signal.signal(signal.SIGTERM, old_term)
         progress.close()
         try:
             executor.close()

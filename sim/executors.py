@@ -454,15 +454,16 @@ class DaskExecutor:
                 try:
                     out = f.result()
                 except KilledWorker as e:
-                    if n < MAX_ATTEMPTS:
+                    # the ledger counts the attempts that died; a task killed before it
+                    # began to fly counts only here (bounded: 2 x MAX_ATTEMPTS tasks)
+                    ledger = FlightLedger(Path(spec.run_dir))
+                    dead = ledger.dead_attempts()
+                    if len(dead) < MAX_ATTEMPTS and n < 2 * MAX_ATTEMPTS:
                         nf = submit(spec, n + 1)
                         pending[nf] = (spec, n + 1)
                         ac.add(nf)
                         continue
-                    ledger = FlightLedger(Path(spec.run_dir))
-                    out = infrastructure_failure(
-                        spec, f"the worker died ({e})", ledger.dead_attempts()
-                    )
+                    out = infrastructure_failure(spec, f"the worker died ({e})", dead)
                     ledger.write_result(out)
                 except (CancelledError, CommClosedError, OSError, TimeoutError) as e:
                     if isinstance(e, OutNotWritableError):

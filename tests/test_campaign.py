@@ -2,9 +2,15 @@
 
 import csv
 import json
+import socket
 import subprocess
 import sys
+import time
 from pathlib import Path
+
+import pytest
+
+from tests.dask_helpers import LoopbackCluster
 
 ROOT = Path(__file__).resolve().parents[1]
 SCEN = ROOT / "sim" / "scenarios"
@@ -17,19 +23,37 @@ def _campaign(*args: str) -> subprocess.CompletedProcess:
     )  # fmt: skip
 
 
-def test_campaign_flies_each_seed_and_fails_on_one_failed_flight(tmp_path):
-    # the same obstacle dead ahead, once with a criterion no flight can meet
+def _write_impossible(tmp: Path) -> Path:
+    """dead_ahead with a criterion no flight can meet (d = 10,000 ft)."""
     text = (SCEN / "dead_ahead.toml").read_text()
-    impossible = tmp_path / "impossible.toml"
+    impossible = tmp / "impossible.toml"
     impossible.write_text(
         text.replace('name = "dead_ahead"', 'name = "impossible"')
         .replace('"missions/', f'"{SCEN}/missions/')
         .replace('"../data/', f'"{SCEN.parent}/data/')
         .replace("min_separation_ft = 100.0", "min_separation_ft = 10000.0")
     )
-    out = tmp_path / "camp"
-    r = _campaign("dead_ahead", str(impossible), "--seed-list", "1,2", "--out", str(out),
-                  "--vehicle-model", "point_mass")  # fmt: skip
+    return impossible
+
+
+#: the four flights of the campaign tests: the same obstacle dead ahead, once with a
+#: criterion no flight can meet, two seeds each (point mass: the executor is the point)
+def _flights(tmp: Path) -> list[str]:
+    return ["dead_ahead", str(_write_impossible(tmp)), "--seed-list", "1,2",
+            "--vehicle-model", "point_mass"]  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def local_campaign(tmp_path_factory):
+    """The four flights through --executor local, two at a time: (out, completed)."""
+    tmp = tmp_path_factory.mktemp("local")
+    out = tmp / "camp"
+    r = _campaign(*_flights(tmp), "--out", str(out), "--jobs", "2")
+    return out, r
+
+
+def test_campaign_flies_each_seed_and_fails_on_one_failed_flight(local_campaign):
+    out, r = local_campaign
     assert r.returncode == 1, r.stdout + r.stderr
     assert "[4/4]" in r.stdout  # progress, one line per flight
     doc = json.loads((out / "campaign.json").read_text())
@@ -75,3 +99,99 @@ def test_campaign_refuses_a_bad_scenario_before_flying(tmp_path):
     assert not (tmp_path / "c").exists()
     r = _campaign("dead_ahead", "--seed-list", "1,x", "--out", str(tmp_path / "c"))
     assert r.returncode == 2 and "seed-list" in r.stderr
+
+
+#: figures of the machine, not of the flight: they differ between any two runs
+MACHINE_KEYS = ("realtime_factor", "wall_s", "cpu_s", "host", "run_dir")
+
+
+def _figures(doc: dict) -> tuple[dict, dict]:
+    flights = {
+        r["key"]: {k: v for k, v in r.items() if k not in MACHINE_KEYS} for r in doc["results"]
+    }
+    return flights, doc["statistics"]
+
+
+def test_dask_scheduler_and_worker_give_the_figures_of_local(local_campaign, tmp_path):
+    from sim.executors import DaskExecutor, OutNotWritableError
+
+    out_local, _ = local_campaign
+    out = tmp_path / "camp"
+    with LoopbackCluster(tmp_path, nthreads=2) as cluster:
+        # a worker that cannot write under --out is refused before anything flies
+        blocker = tmp_path / "a_file"
+        blocker.write_text("")
+        with pytest.raises(OutNotWritableError, match=r"worker tcp://127\.0\.0\.1:\d+"):
+            DaskExecutor(cluster.address, 1, blocker / "campaign")
+        # two of the local campaign's four flights (one passes, one fails), to save time
+        flights = _flights(tmp_path)
+        flights[flights.index("1,2")] = "2"
+        r = _campaign(*flights, "--out", str(out), "--executor", "dask",
+                      "--scheduler", cluster.address)  # fmt: skip
+    assert r.returncode == 1, r.stdout + r.stderr
+    assert f"dask scheduler {cluster.address}, 1 workers, 2 threads" in r.stdout
+    local = _figures(json.loads((out_local / "campaign.json").read_text()))[0]
+    dask = json.loads((out / "campaign.json").read_text())
+    flown = _figures(dask)[0]
+    assert set(flown) == {"dead_ahead seed 2", "impossible seed 2"}
+    assert flown == {k: local[k] for k in flown}
+    assert {(x["host"], x["attempt"]) for x in dask["results"]} == {(socket.gethostname(), 1)}
+    for x in dask["results"]:  # the worker wrote each run directory
+        run = Path(x["run_dir"])
+        assert run.parent.parent == out.resolve() and (run / "truth.csv").is_file()
+
+
+@pytest.mark.slow
+def test_twenty_flights_local_and_dask_give_identical_campaign_figures(tmp_path):
+    # the acceptance: 5 built-in scenarios x 4 seeds, full SITL, both executors
+    args = ["dead_ahead", "paper", "two_in_view", "three_obstacles", "above_path",
+            "--seeds", "4"]  # fmt: skip
+    r = _campaign(*args, "--out", str(tmp_path / "local"), "--jobs", "2")
+    assert r.returncode in (0, 1) and "[20/20]" in r.stdout, r.stdout + r.stderr
+    with LoopbackCluster(tmp_path, nthreads=2) as cluster:
+        r = _campaign(*args, "--out", str(tmp_path / "dask"), "--executor", "dask",
+                      "--scheduler", cluster.address)  # fmt: skip
+    assert r.returncode in (0, 1) and "[20/20]" in r.stdout, r.stdout + r.stderr
+    a, b = (json.loads((tmp_path / d / "campaign.json").read_text()) for d in ("local", "dask"))
+    assert len(a["results"]) == 20 and _figures(a) == _figures(b)
+
+
+@pytest.mark.slow
+def test_a_killed_worker_and_resume_fly_every_flight_once(tmp_path):
+    # three flights on one worker; the worker is killed during the second, the campaign
+    # stopped (SIGTERM, as Ctrl-C); a new worker and --resume finish it
+    out = tmp_path / "camp"
+    args = ["dead_ahead", "--seed-list", "1,2,3", "--vehicle-model", "point_mass"]
+    with LoopbackCluster(tmp_path, nthreads=1) as cluster:
+        cmd = [sys.executable, "-m", "sim.cli", "campaign", *args, "--out", str(out),
+               "--executor", "dask", "--scheduler", cluster.address]  # fmt: skip
+        camp = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+        runs = [out / "dead_ahead" / f"seed_{s}" for s in (1, 2, 3)]
+        deadline = time.monotonic() + 300
+        # wait for one flight done and another flying (its lease taken)
+        while time.monotonic() < deadline and camp.poll() is None:
+            done = [r for r in runs if (r / "result.json").is_file()]
+            flying = [r for r in runs if (r / "lease.json").is_file() and r not in done]
+            if done and flying:
+                break
+            time.sleep(0.1)
+        assert done and flying, camp.stdout.read().decode()
+        cluster.kill_worker()
+        camp.terminate()
+        text = camp.communicate(timeout=120)[0].decode()
+        assert camp.returncode == 3 and "--resume" in text, text
+        cluster.start_worker()
+        r = _campaign("--out", str(out), "--resume", "--executor", "dask",
+                      "--scheduler", cluster.address)  # fmt: skip
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "flown before" in r.stdout
+    doc = json.loads((out / "campaign.json").read_text())
+    assert doc["complete"] and doc["flights"] == 3 and doc["flights_passed"] == 3
+    by = {x["seed"]: x for x in doc["results"]}
+    for run in runs:
+        events = [json.loads(x) for x in (run / "attempts.jsonl").read_text().splitlines()]
+        assert sum(e["event"] == "finish" for e in events) == 1, events  # flown once
+    killed = flying[0]
+    seed = int(killed.name.split("_")[1])
+    assert by[seed]["attempt"] == 2  # its first attempt died with the worker
+    assert by[int(done[0].name.split("_")[1])]["attempt"] == 1
