@@ -47,6 +47,7 @@ import json
 import math
 import signal
 import sys
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -204,8 +205,28 @@ def fly_one(
     return FlightResult.from_outcome(fly_flight(spec))
 
 
+def throughput(flown: list[FlightResult], wall_s: float, where: str) -> dict:
+    """This session's throughput: the flights flown (not taken from an earlier session),
+    the wall s from the first submission to the last result, flights per minute, and per
+    flight the mean CPU s (fly and the two processes it waited for) and wall s."""
+    cpu = [r.cpu_s for r in flown if math.isfinite(r.cpu_s)]
+    wall = [r.wall_s for r in flown if math.isfinite(r.wall_s)]
+    return {
+        "executor": where,
+        "flights": len(flown),
+        "wall_s": wall_s,
+        "flights_per_min": 60.0 * len(flown) / wall_s if flown and wall_s > 0 else math.nan,
+        "cpu_s_per_flight": float(np.mean(cpu)) if cpu else math.nan,
+        "wall_s_per_flight": float(np.mean(wall)) if wall else math.nan,
+    }
+
+
 def summarize(
-    results: list[FlightResult], out: Path, argv: list[str], complete: bool = True
+    results: list[FlightResult],
+    out: Path,
+    argv: list[str],
+    complete: bool = True,
+    throughput: dict | None = None,
 ) -> dict:
     """Write campaign.json, summary.csv, campaign.png and campaign.html into ``out``;
     returns the campaign.json content. The statistics are over the flights that flew to
@@ -246,6 +267,7 @@ def summarize(
         "flights_passed": sum(r.passed for r in results),
         "flights_infrastructure_failed": len(infra),
         "command": ["visavoid-sim", "campaign", *argv],
+        "throughput": throughput or {},
         "units": "lengths in m (the _m keys), real-time factor in simulated s per wall s, "
         "wall_s and cpu_s in s",
         "statistics": stats,
@@ -704,6 +726,8 @@ def main(argv: list[str] | None = None) -> int:
         flush=True,
     )
     results = {k: FlightResult.from_outcome(d) for k, d in done.items()}
+    flown: list[FlightResult] = []  # in this session
+    t_start = time.monotonic()
     judged = [r for r in results.values() if not r.infrastructure_failure]
     progress = Progress(len(specs), len(results), sum(r.passed for r in judged), len(judged))
     stopped = ""
@@ -716,6 +740,7 @@ def main(argv: list[str] | None = None) -> int:
         for outcome in executor.run(todo):
             r = FlightResult.from_outcome(outcome)
             results[r.key] = r
+            flown.append(r)
             progress.flight(r.passed, not r.infrastructure_failure, _line(r))
     except KeyboardInterrupt:
         stopped = "interrupted"
@@ -731,7 +756,8 @@ def main(argv: list[str] | None = None) -> int:
         except Exception as e:  # a cluster already gone: nothing left to release
             print(f"visavoid-sim campaign: closing the executor: {e}", file=sys.stderr)
     ordered = [results[s.key] for s in specs if s.key in results]
-    doc = summarize(ordered, out, argv, complete=len(ordered) == len(specs))
+    rate = throughput(flown, time.monotonic() - t_start, executor.describe_text)
+    doc = summarize(ordered, out, argv, complete=len(ordered) == len(specs), throughput=rate)
     if stopped:
         print(
             f"visavoid-sim campaign: {stopped}: {len(ordered)} of {len(specs)} flights "
@@ -745,6 +771,12 @@ def main(argv: list[str] | None = None) -> int:
         + (f", {infra} infrastructure failures" if infra else "")
         + f"; summary {out / 'campaign.html'}"
     )
+    if rate["flights"]:
+        print(
+            f"  throughput: {rate['flights']} flights in {rate['wall_s']:.1f} s = "
+            f"{rate['flights_per_min']:.1f} flights/min; CPU {rate['cpu_s_per_flight']:.2f} s "
+            f"a flight (fly + simulator + companion), wall {rate['wall_s_per_flight']:.2f} s"
+        )
     return EXIT_PASS if doc["passed"] else EXIT_FAIL
 
 

@@ -376,6 +376,11 @@ class LocalExecutor:
         """One line: where the flights run."""
         return f"local, {self.jobs} at a time on {_host()}"
 
+    @property
+    def describe_text(self) -> str:
+        """:meth:`describe`, as recorded in campaign.json."""
+        return self.describe()
+
     def run(self, specs: list[FlightSpec]) -> Iterator[dict]:
         """Fly ``specs`` here; outcomes as they complete."""
         futs = [self.pool.submit(fly_flight, s, self.cancel) for s in specs]
@@ -416,6 +421,7 @@ class DaskExecutor:
                 )
             self.client = Client(self.cluster)
         self.scheduler = self.client.scheduler.address
+        self.describe_text = f"dask {self.scheduler}"
         bad = {w: e for w, e in self.client.run(check_writable, str(out)).items() if e}
         if bad:
             lines = "; ".join(f"worker {w}: {e}" for w, e in sorted(bad.items()))
@@ -431,7 +437,10 @@ class DaskExecutor:
         workers = self.client.scheduler_info().get("workers", {})
         threads = sum(int(w.get("nthreads", 0)) for w in workers.values())
         kind = "LocalCluster" if self.cluster is not None else "scheduler"
-        return f"dask {kind} {self.scheduler}, {len(workers)} workers, {threads} threads"
+        self.describe_text = (
+            f"dask {kind} {self.scheduler}, {len(workers)} workers, {threads} threads"
+        )
+        return self.describe_text
 
     def run(self, specs: list[FlightSpec]) -> Iterator[dict]:
         """Submit every flight as one task; outcomes as they complete. A task whose
