@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import html
 import json
 import math
@@ -565,6 +566,12 @@ def build_parser() -> argparse.ArgumentParser:
         "busy); dask without --scheduler: LocalCluster workers",
     )
     ap.add_argument(
+        "--warm",
+        action="store_true",
+        help="warm flight workers (sim/warm.py): each worker keeps its interpreters and "
+        "loaded modules across flights, starting every flight afresh inside them",
+    )
+    ap.add_argument(
         "--resume",
         action="store_true",
         help="continue the campaign in --out (its plan.json): fly only the flights "
@@ -714,6 +721,8 @@ def main(argv: list[str] | None = None) -> int:
         out.mkdir(parents=True, exist_ok=True)
         write_plan(out, specs, ["visavoid-sim", "campaign", *argv])
     done, todo = split_done(specs)
+    if args.warm:
+        todo = [dataclasses.replace(s, warm=True) for s in todo]
     try:
         executor = make_executor(args.executor, args.jobs, args.scheduler, out.resolve())
     except OutNotWritableError as e:

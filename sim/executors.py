@@ -82,6 +82,8 @@ class FlightSpec:
     factors: tuple[tuple[str, str], ...]
     run_dir: str
     fly_args: tuple[str, ...] = ()
+    #: fly in this thread's warm worker (sim/warm.py) instead of fresh processes
+    warm: bool = False
 
     def to_json(self) -> dict:
         """A JSON-ready dict (lists for tuples)."""
@@ -98,6 +100,7 @@ class FlightSpec:
             factors=tuple((str(a), str(b)) for a, b in d["factors"]),
             run_dir=d["run_dir"],
             fly_args=tuple(d.get("fly_args", ())),
+            warm=bool(d.get("warm", False)),
         )
 
 
@@ -275,6 +278,8 @@ def _fly_attempt(
     ledger.event("start", attempt)
     cmd = [sys.executable, "-m", "sim.procs", str(os.getpid()), "fly", spec.source]
     cmd += ["--out", str(run), "--seed", str(spec.seed), *spec.fly_args]
+    if spec.warm:
+        return _fly_attempt_warm(spec, ledger, attempt, cancel)
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     t0 = time.monotonic()
     with open(run / "fly.out", "w") as log:
@@ -300,9 +305,56 @@ def _fly_attempt(
             time.sleep(POLL_S)
         rc = os.waitstatus_to_exitcode(status)
         proc.returncode = rc  # reaped here (wait4 gives its CPU); Popen must not reap it
-    wall = time.monotonic() - t0
     cpu = usage.ru_utime + usage.ru_stime  # fly and the simulator and companion it waited for
-    if cancelled_at is not None:
+    return _attempt_outcome(
+        spec, ledger, attempt, rc, time.monotonic() - t0, cpu, cancelled_at is not None
+    )
+
+
+def _fly_attempt_warm(
+    spec: FlightSpec, ledger: FlightLedger, attempt: int, cancel: threading.Event | None
+) -> dict | str | None:
+    """One attempt in this thread's warm worker (sim/warm.py); as :func:`_fly_attempt`."""
+    from sim.warm import thread_worker
+
+    run_dir = Path(spec.run_dir)
+    (run_dir / "fly.out").write_text("")
+    worker = thread_worker()
+    t0 = time.monotonic()
+    argv = [spec.source, "--out", str(run_dir), "--seed", str(spec.seed), *spec.fly_args]
+    run = worker.start(argv, str(run_dir / "fly.out"))
+    ledger.lease(attempt, worker.pid)
+    next_lease = t0 + LEASE_REFRESH_S
+    cancelled = False
+    while run.poll() is None:
+        if cancel is not None and cancel.is_set():
+            cancelled = True
+            run.kill()
+            break
+        if time.monotonic() >= next_lease:
+            ledger.lease(attempt, worker.pid)
+            next_lease = time.monotonic() + LEASE_REFRESH_S
+        time.sleep(POLL_S)
+    rc = run.returncode if run.returncode is not None else -signal.SIGKILL
+    out = _attempt_outcome(spec, ledger, attempt, rc, time.monotonic() - t0, run.cpu_s, cancelled)
+    if isinstance(out, dict):  # fly's own part and each program's (sim.fly_serve, ...)
+        out["cpu_parts_s"] = run.cpu_parts_s
+    return out
+
+
+def _attempt_outcome(
+    spec: FlightSpec,
+    ledger: FlightLedger,
+    attempt: int,
+    rc: int,
+    wall: float,
+    cpu: float,
+    cancelled: bool,
+) -> dict | str | None:
+    """An attempt's end (exit code ``rc``) -> its outcome read from the run directory,
+    "died" (killed by a signal), or None (cancelled); the ledger records which."""
+    run = Path(spec.run_dir)
+    if cancelled:
         ledger.event("interrupted", attempt)
         ledger.lease_path.unlink(missing_ok=True)
         return None

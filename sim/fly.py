@@ -129,8 +129,24 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
-def main(argv: list[str] | None = None) -> int:
-    """``visavoid-sim fly``; returns 0 iff the scenario's pass criteria hold."""
+def spawn_process(cmd: list[str], out, env: dict) -> subprocess.Popen:
+    """Start one of the flight's two processes (``cmd``, output to the file ``out``); it
+    dies with this process (sim.procs). ``sim.warm`` passes resident ones instead."""
+    return subprocess.Popen(
+        cmd, stdout=out, stderr=subprocess.STDOUT, env=env, preexec_fn=die_with_parent
+    )
+
+
+def run_check(cmd: list[str]) -> tuple[int, str]:
+    """Run the companion's ``--check`` -> (exit code, its output)."""
+    r = subprocess.run(cmd, capture_output=True, text=True)
+    return r.returncode, r.stderr or r.stdout
+
+
+def main(argv: list[str] | None = None, *, spawn=spawn_process, check=run_check) -> int:
+    """``visavoid-sim fly``; returns 0 iff the scenario's pass criteria hold. ``spawn``,
+    ``check``: how the two processes and the mission check run (default: fresh
+    subprocesses; ``sim.warm`` keeps resident interpreters across flights)."""
     args = build_parser().parse_args(argv)
     try:
         scenario = load_scenario(args.scenario)
@@ -148,13 +164,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"visavoid-sim fly: mission file not found: {mission}", file=sys.stderr)
         return EXIT_USAGE
     py = sys.executable
-    chk = subprocess.run(
-        [py, "-m", "visavoid.cli", "run", "--check", "--mission", str(mission)],
-        capture_output=True,
-        text=True,
-    )
-    if chk.returncode != 0:
-        sys.stderr.write(chk.stderr or chk.stdout)
+    chk_cmd = [py, "-m", "visavoid.cli", "run", "--check", "--mission", str(mission)]
+    chk_rc, chk_text = check(chk_cmd)
+    if chk_rc != 0:
+        sys.stderr.write(chk_text)
         return EXIT_USAGE
 
     out = Path(args.out)
@@ -185,18 +198,14 @@ def main(argv: list[str] | None = None) -> int:
     sim_out = open(out / "serve.out", "w")
     t_wall0 = time.monotonic()
     # both die with this process (sim.procs): a killed campaign worker leaves no orphans
-    comp = subprocess.Popen(
-        comp_cmd, stdout=comp_out, stderr=subprocess.STDOUT, env=env, preexec_fn=die_with_parent
-    )
+    comp = spawn(comp_cmd, comp_out, env)
     # the companion binds its MAVLink and camera ports before the simulator sends
     deadline = time.monotonic() + STARTUP_TIMEOUT_S
     while time.monotonic() < deadline and comp.poll() is None:
         if "visavoid run: mission" in (out / "companion.out").read_text():
             break
         time.sleep(0.05)
-    sim = subprocess.Popen(
-        sim_cmd, stdout=sim_out, stderr=subprocess.STDOUT, env=env, preexec_fn=die_with_parent
-    )
+    sim = spawn(sim_cmd, sim_out, env)
     print(f"visavoid-sim fly: {scenario.name} (seed {seed}) -> {out}", flush=True)
     killed = False
     try:

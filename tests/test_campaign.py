@@ -195,3 +195,46 @@ def test_a_killed_worker_and_resume_fly_every_flight_once(tmp_path):
     seed = int(killed.name.split("_")[1])
     assert by[seed]["attempt"] == 2  # its first attempt died with the worker
     assert by[int(done[0].name.split("_")[1])]["attempt"] == 1
+
+
+#: metrics.json keys that are figures of the machine (wall clock), not of the flight
+MACHINE_METRICS = ("companion_latency_ms", "lockstep_wait_s", "realtime_factor",
+                   "vehicle_link_stats", "wall_time_s")  # fmt: skip
+
+
+def test_warm_flights_give_the_figures_of_a_cold_fly_to_the_last_digit(local_campaign):
+    from sim.executors import FlightSpec, fly_flight
+    from sim.warm import thread_worker
+
+    out_local, _ = local_campaign
+    cold = {r["key"]: r for r in json.loads((out_local / "campaign.json").read_text())["results"]}
+    tmp = out_local.parent
+    flights = [("impossible", str(tmp / "impossible.toml"), 2), ("dead_ahead", "dead_ahead", 1)]
+    pids = []
+    try:
+        for name, source, seed in flights:  # one warm worker flies both, one after the other
+            key = f"{name} seed {seed}"
+            spec = FlightSpec(
+                key=key, source=source, name=name, seed=seed,
+                factors=(("scenario", name), ("seed", str(seed))),
+                run_dir=str(tmp / "warm" / name / f"seed_{seed}"),
+                fly_args=("--report-if-failed", "--vehicle-model", "point_mass"), warm=True,
+            )  # fmt: skip
+            out = fly_flight(spec)
+            pids.append(thread_worker().pid)
+            warm_run, cold_run = Path(spec.run_dir), Path(cold[key]["run_dir"])
+            # the truth, step by step, to the last digit; and every figure of the flight
+            for log in ("truth.csv", "camera_truth.csv"):
+                assert (warm_run / log).read_bytes() == (cold_run / log).read_bytes(), key
+            m_warm, m_cold = (json.loads((d / "metrics.json").read_text())
+                              for d in (warm_run, cold_run))  # fmt: skip
+            for k in MACHINE_METRICS:
+                m_warm.pop(k), m_cold.pop(k)
+            assert m_warm == m_cold, key
+            assert out["passed"] == cold[key]["passed"] and out["attempt"] == 1
+            parts = out["cpu_parts_s"]
+            assert set(parts) == {"sim.fly", "sim.fly_serve", "visavoid.cli"}
+            assert out["cpu_s"] >= sum(parts.values()) - 1e-6 and parts["sim.fly_serve"] > 0
+        assert pids[0] == pids[1] > 0  # the same resident interpreters, reset in between
+    finally:
+        thread_worker().close()
