@@ -340,6 +340,9 @@ def main(argv: list[str] | None = None) -> int:
             pair.reset_cpu()
             cpu0 = time.process_time()
             rc = _run_main_fly(fly, req["argv"], pair)
+            for run in pair.runs:  # a fly that failed half-way: no run may outlive it,
+                if run.poll() is None:  # or its reply would answer the next flight
+                    run.kill()
             parts = {"sim.fly": time.process_time() - cpu0, **pair.cpu_by_program()}
             return {"rc": rc, "cpu_s": pair.cpu_s(), "cpu_parts_s": parts}
 
