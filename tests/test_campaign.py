@@ -2,6 +2,8 @@
 
 import csv
 import json
+import os
+import signal
 import socket
 import subprocess
 import sys
@@ -238,3 +240,39 @@ def test_warm_flights_give_the_figures_of_a_cold_fly_to_the_last_digit(local_cam
         assert pids[0] == pids[1] > 0  # the same resident interpreters, reset in between
     finally:
         thread_worker().close()
+
+
+@pytest.mark.slow
+def test_ctrl_c_then_resume_loses_no_flight_and_flies_none_twice(tmp_path):
+    # local executor: Ctrl-C (SIGINT) during the second of three flights
+    out = tmp_path / "camp"
+    cmd = [sys.executable, "-m", "sim.cli", "campaign", "dead_ahead", "--seed-list", "1,2,3",
+           "--vehicle-model", "point_mass", "--out", str(out)]  # fmt: skip
+    camp = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    runs = [out / "dead_ahead" / f"seed_{s}" for s in (1, 2, 3)]
+    deadline = time.monotonic() + 300
+    flying = []
+    while time.monotonic() < deadline and camp.poll() is None:
+        done = [r for r in runs if (r / "result.json").is_file()]
+        flying = [r for r in runs if (r / "lease.json").is_file() and r not in done]
+        if done and flying:
+            break
+        time.sleep(0.1)
+    assert flying, camp.stdout.read().decode()
+    fly_pid = json.loads((flying[0] / "lease.json").read_text())["pid"]
+    camp.send_signal(signal.SIGINT)
+    text = camp.communicate(timeout=120)[0].decode()
+    assert camp.returncode == 3 and "--resume" in text, text
+    events = [json.loads(x) for x in (flying[0] / "attempts.jsonl").read_text().splitlines()]
+    assert [e["event"] for e in events] == ["start", "interrupted"]
+    with pytest.raises(ProcessLookupError):  # the interrupted flight's fly is gone
+        os.kill(fly_pid, 0)
+    partial = json.loads((out / "campaign.json").read_text())
+    assert not partial["complete"] and not partial["passed"]
+    r = _campaign("--out", str(out), "--resume")
+    assert r.returncode == 0, r.stdout + r.stderr
+    doc = json.loads((out / "campaign.json").read_text())
+    assert doc["complete"] and doc["flights"] == 3 and doc["flights_passed"] == 3
+    for run in runs:
+        events = [json.loads(x) for x in (run / "attempts.jsonl").read_text().splitlines()]
+        assert sum(e["event"] == "finish" for e in events) == 1, events
