@@ -111,6 +111,24 @@ _IC = (
     "ic/q-rad_sec",
     "ic/r-rad_sec",
 )
+_WIND = ("atmosphere/wind-north-fps", "atmosphere/wind-east-fps", "atmosphere/wind-down-fps")
+#: run_ic resets the atmosphere's wind to the IC's: both are written. The IC's
+#: ic/vw-north-fps etc. are read-only; magnitude then direction (the azimuth the wind
+#: blows towards, deg: measured, JSBSim 1.3) set it
+_IC_WIND = ("ic/vw-mag-fps", "ic/vw-dir-deg")
+_TOTAL_WIND = (
+    "atmosphere/total-wind-north-fps",
+    "atmosphere/total-wind-east-fps",
+    "atmosphere/total-wind-down-fps",
+)
+_TURB = (
+    "atmosphere/turb-type",
+    "atmosphere/turbulence/milspec/windspeed_at_20ft_AGL-fps",
+    "atmosphere/turbulence/milspec/severity",
+    "simulation/randomseed",
+)
+#: JSBSim's atmosphere/turb-type for the MIL-F-8785C Dryden model (MIL-STD-1797A form)
+TURB_TYPE_MILSPEC = 3
 N_SKIDS = 4  # gtmax.xml: contacts 0-3 are the skids, 4-6 hub, nose and tail structure
 N_CONTACTS = 7
 
@@ -225,6 +243,10 @@ class GTMaxFdm:
         self._res = [node(n) for n in _RESIDUALS]
         self._ic = {n: node(n) for n in _IC}
         self._wow = [node(f"contact/unit[{i}]/WOW") for i in range(N_CONTACTS)]
+        self._wind = [node(n) for n in _WIND]
+        self._ic_wind = [node(n) for n in _IC_WIND]
+        self._total_wind = [node(n) for n in _TOTAL_WIND]
+        self._turb = [node(n) for n in _TURB]
         lat0 = math.radians(home.lat_deg)
         s2 = math.sin(lat0) ** 2
         w = math.sqrt(1.0 - WGS84_E2 * s2)
@@ -297,6 +319,35 @@ class GTMaxFdm:
         for b, v in zip(self._bw, self._bw_nominal, strict=True):
             b.set_double_value(v)
         self.run_ic()
+
+    # -- the atmosphere ---------------------------------------------------------
+    def set_wind(self, wind_ned_m_s) -> None:
+        """Steady wind: the air's velocity over the ground, (3,) F_L NED, m/s. Written to the
+        atmosphere and to the initial conditions (JSBSim's run_ic resets the one from the
+        other), so it survives trim and re-initialisation."""
+        w = [float(x) * M_TO_FT for x in wind_ned_m_s]
+        if abs(w[2]) > 1e-9:
+            raise ValueError("a steady vertical wind is not supported (JSBSim's IC drops it)")
+        for n, x in zip(self._wind, w, strict=True):
+            n.set_double_value(x)
+        mag, to = self._ic_wind
+        mag.set_double_value(math.hypot(w[0], w[1]))
+        to.set_double_value(math.degrees(math.atan2(w[1], w[0])))
+
+    def set_turbulence(self, wind_at_20ft_m_s: float, poe_index: int, seed: int) -> None:
+        """JSBSim's MIL-F-8785C Dryden turbulence: intensity set by the wind speed at 20 ft
+        (m/s, low altitude) and the probability-of-exceedance curve (1-7, high altitude;
+        0 = off); its Gaussian draws seeded with ``seed`` (simulation/randomseed)."""
+        kind, w20, sev, rs = self._turb
+        rs.set_double_value(float(int(seed) % (2**31 - 1)))
+        on = poe_index > 0
+        kind.set_double_value(TURB_TYPE_MILSPEC if on else 0)
+        w20.set_double_value(float(wind_at_20ft_m_s) * M_TO_FT)
+        sev.set_double_value(float(poe_index))
+
+    def wind_ned_m_s(self) -> tuple[float, float, float]:
+        """The wind at the vehicle now, steady + turbulence (JSBSim's total wind), F_L NED m/s."""
+        return tuple(n.get_double_value() * FT_TO_M for n in self._total_wind)  # type: ignore[return-value]
 
     # -- controls -------------------------------------------------------------
     def set_controls(self, collective: float, lon: float, lat: float, pedal: float) -> None:

@@ -7,7 +7,8 @@ and lockstep as ``visavoid-sim serve``) and records, into DIR:
 
 - ``truth.csv``: vehicle truth after every physics step (time s on the vehicle
   clock; position/velocity/acceleration in F_L NED, SI; roll/pitch/yaw rad;
-  the shim's mode name);
+  the shim's mode name; the wind at the vehicle, steady + turbulence, F_L NED m/s:
+  zero for the point mass, which has no aerodynamics);
 - ``camera_truth.csv``: per camera frame and obstacle (scenario order), what the
   renderer drew: the true distorted pixel projection of the centre, its image
   radius (px), whether it was drawn, occluded or cut by the border;
@@ -49,6 +50,7 @@ from sim.vehicle import VehicleTruth
 TRUTH_COLUMNS = (
     "t_s", "pos_n_m", "pos_e_m", "pos_d_m", "vel_n_m_s", "vel_e_m_s", "vel_d_m_s",
     "acc_n_m_s2", "acc_e_m_s2", "acc_d_m_s2", "roll_rad", "pitch_rad", "yaw_rad", "mode",
+    "wind_n_m_s", "wind_e_m_s", "wind_d_m_s",
 )  # fmt: skip
 CAMERA_COLUMNS = (
     "seq", "t_s", "obstacle", "name", "u_px", "v_px", "radius_px", "range_m", "drawn",
@@ -182,11 +184,15 @@ def main(argv: list[str] | None = None) -> int:
     ulog = VehicleULog(out / "flight.ulg", server.shim)
     server.shim.on_command = ulog.command
 
+    wind_of = getattr(server.vehicle, "wind_ned_m_s", None)
+    still = ["0.0", "0.0", "0.0"]
+
     def on_step(tr: VehicleTruth) -> None:
         # once per physics step: plain floats (tolist) and repr, no per-field csv work
         vals = [tr.time_s, *tr.position_ned_m.tolist(), *tr.velocity_ned_m_s.tolist(),
                 *tr.accel_ned_m_s2.tolist(), *tr.euler_rad]  # fmt: skip
-        truth_t.text_row([*map(repr, vals), server.shim.mode.name])
+        wind = list(map(repr, wind_of())) if wind_of is not None else still
+        truth_t.text_row([*map(repr, vals), server.shim.mode.name, *wind])
         ulog.step(tr)
 
     on_step(server.vehicle.truth())

@@ -36,6 +36,7 @@ from sim.controller import (
     SetpointRanges,
     wrap_pi,
 )
+from sim.faults import TURBULENCE_POE_INDEX, TURBULENCE_W20_M_S, WindSpec
 from sim.fdm import SKID_HEIGHT_M, FdmState, GTMaxFdm, euler_to_R_f
 from sim.scenario import HomePoint
 from sim.trim import TrimResult, trim_flight
@@ -65,8 +66,13 @@ class JSBSimVehicle:
         limits: ControlLimits | None = None,
         ranges: SetpointRanges | None = None,
         gains: AttitudeGains | None = None,
+        wind: WindSpec | None = None,
+        seed: int = 0,
     ):
         self.fdm = GTMaxFdm(home, physics_hz)
+        self.wind = wind or WindSpec()
+        # the steady wind before the trim (trimmed in the moving air); turbulence after it
+        self.fdm.set_wind(self.wind.velocity_ned_m_s())
         self.physics_hz = self.fdm.physics_hz
         self.dt = self.fdm.dt
         lim = limits or ControlLimits()
@@ -103,7 +109,13 @@ class JSBSimVehicle:
             self.fdm.set_initial_state((p[0], p[1], -SKID_HEIGHT_M), (0, 0, 0), (0.0, 0.0, yaw))
             self.fdm.settle()
             self.armed = False
+        lvl = self.wind.turbulence
+        self.fdm.set_turbulence(TURBULENCE_W20_M_S[lvl], TURBULENCE_POE_INDEX[lvl], seed)
         self._truth = self.fdm.truth()
+
+    def wind_ned_m_s(self) -> tuple[float, float, float]:
+        """The wind at the vehicle (steady + turbulence), F_L NED, m/s (for the truth log)."""
+        return self.fdm.wind_ned_m_s()
 
     # -- Vehicle protocol -------------------------------------------------------
     @property

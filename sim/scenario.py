@@ -7,6 +7,10 @@ unit suffix: ``_m`` / ``_ft`` and ``_m_s`` / ``_ft_s``; everything is converted
 to SI here, once. Unknown keys, missing keys, both units given, and bad values
 raise :class:`ScenarioError` naming the file and the key, before anything flies.
 
+Weather and faults: the optional ``[wind]`` and ``[faults]`` tables (:mod:`sim.faults`
+documents their keys); fault presets (``sim/scenarios/faults/*.toml``) can be laid over
+them (``load_scenario(..., faults=("gusty",))``).
+
 Names: ``paper`` (or any stem in ``sim/scenarios``) or a path to a ``.toml``.
 """
 
@@ -20,6 +24,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from sim.faults import FaultSpec, PresetError, WindSpec, merge_presets, parse_faults, parse_wind
 
 FT_TO_M = 0.3048
 SCENARIO_DIR = Path(__file__).parent / "scenarios"
@@ -126,6 +132,12 @@ class Scenario:
     sim: SimSettings
     mission: Path | None
     pass_criteria: dict[str, float] = field(default_factory=dict)
+    #: steady wind + turbulence ([wind], sim.faults.WindSpec) and injected faults
+    #: ([faults], sim.faults.FaultSpec); the defaults are still air and no faults
+    wind: WindSpec = field(default_factory=WindSpec)
+    faults: FaultSpec = field(default_factory=FaultSpec)
+    #: the fault presets laid over this scenario's [wind]/[faults] (sim.faults)
+    fault_presets: tuple[str, ...] = ()
 
 
 VEHICLE_MODELS = ("jsbsim", "point_mass")
@@ -329,13 +341,19 @@ def _obstacle(t: _Table, i: int, default_name: str) -> Obstacle:
     return ob
 
 
-def load_scenario(name_or_path: str | Path) -> Scenario:
-    """Read and validate a scenario; see the module docstring for the schema."""
+def load_scenario(name_or_path: str | Path, faults: tuple[str, ...] = ()) -> Scenario:
+    """Read and validate a scenario; see the module docstring for the schema. faults:
+    fault preset names (``sim/scenarios/faults``) laid over its [wind] and [faults]."""
     path = resolve_scenario_path(name_or_path)
     try:
         data = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as e:
         raise ScenarioError(f"{path}: not valid TOML: {e}") from None
+    if faults:
+        try:
+            data = merge_presets(data, tuple(faults))
+        except PresetError as e:
+            raise ScenarioError(str(e)) from None
     base = path.parent
     top = _Table(data, "", path)
 
@@ -416,6 +434,9 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
             criteria[k if kind != "length" else f"{k}_m"] = float(v)
     pc.finish()
 
+    wind = parse_wind(top.sub("wind")) if "wind" in data else WindSpec()
+    fault_spec = parse_faults(top.sub("faults")) if "faults" in data else FaultSpec()
+
     sc = Scenario(
         name=top.string("name", path.stem),
         description=top.string("description", ""),
@@ -431,6 +452,9 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
         sim=sim,
         mission=mission,
         pass_criteria=criteria,
+        wind=wind,
+        faults=fault_spec,
+        fault_presets=tuple(faults),
     )
     top.finish()
     return sc

@@ -13,7 +13,9 @@ setpoint with the start heading held, so a vehicle nobody commands yet keeps
 flying straight and level (the start attitude's roll and pitch are replaced by
 the trimmed ones; the point mass is unaccelerated). A ground start rests on the ground plane
 (down = 0, home altitude) below the start's north/east, disarmed and idle.
-Physics rate: ``scenario.sim.physics_hz``.
+Physics rate: ``scenario.sim.physics_hz``. Wind and turbulence (``scenario.wind``) act on
+the JSBSim rotorcraft through JSBSim's atmosphere (turbulence seeded with the scenario's
+seed); the point mass has no aerodynamics and flies in still air whatever [wind] says.
 """
 
 from __future__ import annotations
@@ -42,6 +44,8 @@ def make_vehicle(scenario: Scenario) -> Vehicle:
             yaw_rad=yaw,
             airborne=st.airborne,
             physics_hz=scenario.sim.physics_hz,
+            wind=scenario.wind,
+            seed=scenario.seed,
         )
     raise ValueError(
         f"scenario {scenario.name!r}: unknown vehicle_model {scenario.vehicle_model!r}"
