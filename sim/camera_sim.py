@@ -26,6 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mavlink_bridge.framestream import DEFAULT_MAX_DATAGRAM, Encoding, pack_frame
+from sim.fault_inject import CameraFaults, DistractorBoxes, FaultEvents
 from sim.jpeg_bands import BAND_PX, BandJpegEncoder
 from sim.render import Calibration, Renderer, Sphere, SphereTruth
 from sim.scenario import CameraSpec, Scenario
@@ -64,10 +65,31 @@ class RenderedFrame:
 class SimCamera:
     """Renders the scenario's obstacles and distractors as the vehicle's camera sees them."""
 
-    def __init__(self, scenario: Scenario, rng: np.random.Generator) -> None:
+    def __init__(
+        self, scenario: Scenario, rng: np.random.Generator, events: FaultEvents | None = None
+    ) -> None:
         cam = scenario.camera
+        faults = scenario.faults
         self.calibration = Calibration.from_file(cam.calibration)
-        self.R_BC = mount_R_BC(cam)
+        # the true mount: the scenario's (the one the companion's mission believes) turned
+        # by the [faults] mount error, F_C -> F_C' first (R_BC_true = R_BC @ R_err)
+        er, ep, ey = (math.radians(a) for a in faults.mount_error_deg)
+        self.R_BC = mount_R_BC(cam) @ quat_to_R(euler_to_quat(er, ep, ey))
+        self.events = events or FaultEvents()
+        if any(faults.mount_error_deg):
+            rpy = list(faults.mount_error_deg)
+            self.events.emit(0.0, "mount_error", f"roll/pitch/yaw {rpy} deg")
+        self.camera_faults = (
+            CameraFaults(faults, scenario.seed, self.events) if faults.camera_faults else None
+        )
+        self.boxes = None
+        if faults.distractors:
+            st = scenario.start
+            self.boxes = DistractorBoxes(
+                faults.distractors, st.position_ned_m, float(st.attitude_rad[2]), scenario.seed
+            )
+            for i, c in enumerate(self.boxes.centres_ned_m):
+                self.events.emit(0.0, "distractor", f"box {i} at NED {np.round(c, 1).tolist()} m")
         self.spec = cam
         self.renderer = Renderer(
             self.calibration, noise_px=cam.noise_px, blur_px=cam.blur_px, rng=rng
@@ -93,9 +115,21 @@ class SimCamera:
         band keys the frame's encoder holds (:attr:`BandJpegEncoder.cached_bands`); those
         bands are not painted (``RenderedFrame.unpainted_bands``)."""
         r = self.renderer
-        img, spheres = r.render(
-            self.R_CL(truth), truth.position_ned_m, self.spheres, reused, BAND_PX
-        )
+        cf = self.camera_faults
+        changed = self.boxes is not None or (cf is not None and cf.changes_image)
+        if changed:  # pixels change after the render: no band may be reused
+            reused = None
+        R_CL = self.R_CL(truth)
+        img, spheres = r.render(R_CL, truth.position_ned_m, self.spheres, reused, BAND_PX)
+        if changed:
+            img = img.copy()
+            if self.boxes is not None:
+                self.boxes.draw(img, R_CL, truth.position_ned_m, self.calibration)
+            if cf is not None:
+                img = cf.apply(
+                    img, truth.time_s, truth.rates_frd_rad_s, self.R_BC, self.calibration
+                )
+            return RenderedFrame(img, round(truth.time_s * USEC_PER_S), tuple(spheres))
         return RenderedFrame(
             img,
             round(truth.time_s * USEC_PER_S),

@@ -47,6 +47,9 @@ KT_TO_M_S = 0.514444  # international knot, m/s
 FAULT_PRESET_DIR = Path(__file__).parent / "scenarios" / "faults"
 #: the restarted companion comes back this long (sim s) after it was killed
 COMPANION_RESTART_S = 2.0
+#: written into the record directory when a killed companion is due to restart; fly.py
+#: then starts it again and the simulator waits for its first packet
+RESTART_REQUEST = "restart_companion.request"
 TURBULENCE_LEVELS = ("none", "light", "moderate", "severe")
 #: MIL-F-8785C low-altitude turbulence: wind speed at 20 ft (m/s) by severity
 TURBULENCE_W20_M_S = {"none": 0.0, "light": 15 * KT_TO_M_S, "moderate": 30 * KT_TO_M_S,

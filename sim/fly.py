@@ -44,6 +44,7 @@ import sys
 import time
 from pathlib import Path
 
+from sim.faults import RESTART_REQUEST, PresetError, parse_preset_list
 from sim.scenario import ScenarioError, load_scenario
 
 EXIT_PASS, EXIT_FAIL, EXIT_USAGE = 0, 1, 2
@@ -125,6 +126,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="MAVLink 2 signing key file for both sides (serve and run --signing-key)",
     )
     ap.add_argument("--timeout-s", type=float, default=900.0, help="wall-clock limit")
+    ap.add_argument(
+        "--faults",
+        help="fault presets (sim/scenarios/faults/*.toml) laid over the scenario's [wind] "
+        "and [faults]: PRESET[,PRESET]",
+    )
     return ap
 
 
@@ -132,8 +138,9 @@ def main(argv: list[str] | None = None) -> int:
     """``visavoid-sim fly``; returns 0 iff the scenario's pass criteria hold."""
     args = build_parser().parse_args(argv)
     try:
-        scenario = load_scenario(args.scenario)
-    except ScenarioError as e:
+        presets = parse_preset_list(args.faults) if args.faults else ()
+        scenario = load_scenario(args.scenario, faults=presets)
+    except (ScenarioError, PresetError) as e:
         print(f"visavoid-sim fly: {e}", file=sys.stderr)
         return EXIT_USAGE
     if args.vehicle_model:
@@ -180,22 +187,33 @@ def main(argv: list[str] | None = None) -> int:
         "--seed", str(seed), "--record", str(out),
     ]  # fmt: skip
     sim_cmd += key
+    if presets:
+        sim_cmd += ["--faults", ",".join(presets)]
     comp_out = open(out / "companion.out", "w")
     sim_out = open(out / "serve.out", "w")
     t_wall0 = time.monotonic()
-    comp = subprocess.Popen(comp_cmd, stdout=comp_out, stderr=subprocess.STDOUT, env=env)
-    # the companion binds its MAVLink and camera ports before the simulator sends
-    deadline = time.monotonic() + STARTUP_TIMEOUT_S
-    while time.monotonic() < deadline and comp.poll() is None:
-        if "visavoid run: mission" in (out / "companion.out").read_text():
-            break
-        time.sleep(0.05)
+    comp = _start_companion(comp_cmd, comp_out, out / "companion.out", env)
+    restart = scenario.faults.companion_kill_at_s is not None
+    if restart:  # the simulator kills it at that sim time, and asks for it again
+        sim_cmd += ["--companion-pid", str(comp.pid)]
     sim = subprocess.Popen(sim_cmd, stdout=sim_out, stderr=subprocess.STDOUT, env=env)
     print(f"visavoid-sim fly: {scenario.name} (seed {seed}) -> {out}", flush=True)
     killed = False
+    restarted: subprocess.Popen | None = None
+    comp2_out = None
+    first_rc: int | None = None
     try:
         while time.monotonic() - t_wall0 < args.timeout_s:
-            if comp.poll() is not None or sim.poll() is not None:
+            if restart and restarted is None and (out / RESTART_REQUEST).exists():
+                first_rc = _stop(comp)
+                comp2_out = open(out / "companion_restart.out", "w")
+                cmd2 = [*comp_cmd]
+                cmd2[cmd2.index("--log") + 1] = str(out / RESTART_LOG)
+                restarted = _start_companion(cmd2, comp2_out, out / "companion_restart.out", env)
+                comp = restarted
+            if sim.poll() is not None:
+                break
+            if comp.poll() is not None and not (restart and restarted is None):
                 break
             if args.kill_companion_at_s is not None and not killed:
                 t_now = _last_truth_time(out / "truth.csv")
@@ -211,7 +229,11 @@ def main(argv: list[str] | None = None) -> int:
         sim_rc = _stop(sim)
         comp_out.close()
         sim_out.close()
+        if comp2_out is not None:
+            comp2_out.close()
     wall = time.monotonic() - t_wall0
+    if restarted is not None:  # one companion log for the metrics: the restart's appended
+        merge_restart_log(comp_dir, out / RESTART_LOG)
 
     from sim.metrics import METRIC_UNITS, compute_metrics, read_csv
 
@@ -250,6 +272,15 @@ def main(argv: list[str] | None = None) -> int:
         vehicle_link_stats=stats.get("links", {}),
         serve_exit_code=sim_rc,
         companion_killed=killed,
+        companion_restarted=restarted is not None,
+        first_companion_exit_code=first_rc,
+        fault_presets=list(presets),
+        faults_injected=stats.get("faults_injected", {}),
+        wind={
+            "speed_m_s": scenario.wind.speed_m_s,
+            "from_deg": scenario.wind.from_deg,
+            "turbulence": scenario.wind.turbulence,
+        },
         final_mode=str(truth["mode"][-1]) if "mode" in truth else None,
         versions=_versions(),
         units=METRIC_UNITS,
@@ -263,6 +294,53 @@ def main(argv: list[str] | None = None) -> int:
         print(f"visavoid-sim fly: report {page}", flush=True)
     _summary(m, out)
     return EXIT_PASS if m["passed"] else EXIT_FAIL
+
+
+def _start_companion(cmd: list[str], out_f, out_path: Path, env: dict) -> subprocess.Popen:
+    """Start the companion; return once it has bound its ports (its 'mission' line)."""
+    proc = subprocess.Popen(cmd, stdout=out_f, stderr=subprocess.STDOUT, env=env)
+    # the companion binds its MAVLink and camera ports before the simulator sends
+    deadline = time.monotonic() + STARTUP_TIMEOUT_S
+    while time.monotonic() < deadline and proc.poll() is None:
+        if "visavoid run: mission" in out_path.read_text():
+            break
+        time.sleep(0.05)
+    return proc
+
+
+#: the restarted companion's log directory ([faults] companion_kill_at_s)
+RESTART_LOG = "companion_restart"
+#: track ids of the restarted companion are shifted by this in the merged log
+RESTART_TRACK_OFFSET = 1000
+
+
+def merge_restart_log(comp_dir: Path, restart_dir: Path) -> None:
+    """Append the restarted companion's log tables to the first one's (same columns), its
+    track ids shifted by RESTART_TRACK_OFFSET so that they name other tracks."""
+    import csv
+
+    for src in sorted(restart_dir.glob("*.csv")):
+        dst = comp_dir / src.name
+        with open(src, newline="") as f:
+            rows = list(csv.reader(f))
+        if not rows or not dst.exists():
+            continue
+        header, body = rows[0], rows[1:]
+        with open(dst, newline="") as f:
+            if next(csv.reader(f), None) != header:
+                continue
+        cols = [i for i, c in enumerate(header) if c in ("track", "critical_track")]
+        for r in body:
+            for i in cols:
+                if i < len(r):
+                    try:
+                        v = int(float(r[i]))
+                    except ValueError:
+                        continue
+                    if v >= 0:
+                        r[i] = str(v + RESTART_TRACK_OFFSET)
+        with open(dst, "a", newline="") as f:
+            csv.writer(f).writerows(body)
 
 
 def _mission_ztest(mission: Path) -> float:

@@ -19,6 +19,10 @@ and lockstep as ``visavoid-sim serve``) and records, into DIR:
   vehicle_local_position, vehicle_global_position, vehicle_attitude, vehicle_status,
   trajectory_setpoint, vehicle_command, battery_status), readable by pyulog,
   PlotJuggler and Flight Review; vehicle_local_position is the truth at every step;
+- ``faults.csv``: what was injected and when ([wind], [faults], presets; sim time s,
+  fault, detail): the wind, each dropped or delayed frame, the exposure step, the mount
+  error, the distractor boxes, the own-ship noise and bias, each dropped telemetry
+  message, the offboard outage's start and end, the companion's kill and restart;
 - ``serve_stats.json``: the run's counters (sim and wall time, frames, stalls), and each
   MAVLink link's (``links``: messages in/out, drops by reason).
 
@@ -42,6 +46,8 @@ from pathlib import Path
 
 import numpy as np
 
+from sim.fault_inject import FaultEvents
+from sim.faults import RESTART_REQUEST, parse_preset_list
 from sim.scenario import ScenarioError, load_scenario
 from sim.serve import CameraFrameSink, Server, build_parser, options_from_args
 from sim.ulog import VehicleULog
@@ -57,6 +63,8 @@ CAMERA_COLUMNS = (
     "occluded", "edge_cut", "in_front",
 )  # fmt: skip
 
+
+FAULT_COLUMNS = ("t_s", "fault", "detail")
 
 LOG_BUFFER_BYTES = 1 << 20  # rows between two flushes never fill it (no torn rows)
 
@@ -132,8 +140,8 @@ def record_link(link, tlog: Tlog) -> None:
 class RecordingCameraSink(CameraFrameSink):
     """The serve camera, also writing what each frame shows to ``camera_truth.csv``."""
 
-    def __init__(self, scenario, addr, rng, table: _Csv):
-        super().__init__(scenario, addr, rng)
+    def __init__(self, scenario, addr, rng, table: _Csv, events: FaultEvents | None = None):
+        super().__init__(scenario, addr, rng, events)
         self.table = table
         self.fx = float(self.cam.calibration.camera_matrix[0, 0])
 
@@ -155,9 +163,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.prog = "python -m sim.fly_serve"
     ap.add_argument("--record", required=True, help="directory for the truth logs and tlog")
     ap.add_argument("--seed", type=int, help="override the scenario's seed")
+    ap.add_argument("--faults", help="fault presets laid over the scenario (PRESET[,PRESET])")
+    ap.add_argument(
+        "--companion-pid",
+        type=int,
+        help="[faults] companion_kill_at_s: the companion process to kill (fly.py's)",
+    )
     args = ap.parse_args(argv)
     try:
-        scenario = load_scenario(args.scenario)
+        presets = parse_preset_list(args.faults) if args.faults else ()
+        scenario = load_scenario(args.scenario, faults=presets)
         if args.vehicle_model:
             scenario = dataclasses.replace(scenario, vehicle_model=args.vehicle_model)
         if args.seed is not None:
@@ -172,11 +187,24 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     truth_t = _Csv(out / "truth.csv", TRUTH_COLUMNS)
     cam_t = _Csv(out / "camera_truth.csv", CAMERA_COLUMNS)
+    faults_t = _Csv(out / "faults.csv", FAULT_COLUMNS)
+    events = FaultEvents(lambda t, kind, detail: faults_t.row((repr(float(t)), kind, detail)))
+    if scenario.wind.active:
+        w = scenario.wind
+        events.emit(
+            0.0,
+            "wind",
+            f"{w.speed_m_s:.3f} m/s from {w.from_deg:g} deg, turbulence {w.turbulence}",
+        )
     tlog = Tlog(out / "flight.tlog")
     rng = np.random.default_rng(scenario.seed)
-    sink = None if args.no_camera else RecordingCameraSink(scenario, args.camera_to, rng, cam_t)
+    sink = (
+        None
+        if args.no_camera
+        else RecordingCameraSink(scenario, args.camera_to, rng, cam_t, events)
+    )
     try:
-        server = Server(scenario, opts, frame_sink=sink)
+        server = Server(scenario, opts, frame_sink=sink, fault_events=events)
     except OSError as e:
         print(f"fly_serve: cannot bind: {e}", file=sys.stderr)
         return 1
@@ -205,6 +233,15 @@ def main(argv: list[str] | None = None) -> int:
         ulog.flush()
 
     server.wait_hook = flush_logs
+    server.companion_pid = args.companion_pid
+    restart_request = out / RESTART_REQUEST
+
+    def restart_hook() -> None:
+        flush_logs()
+        faults_t.flush()
+        restart_request.write_text(f"{server.shim.now_s!r}\n")
+
+    server.restart_hook = restart_hook
     print(server.describe(), flush=True)
 
     def on_signal(signum, _frame):
@@ -220,7 +257,9 @@ def main(argv: list[str] | None = None) -> int:
         cam_t.close()
         tlog.close()
         ulog.close()
+        faults_t.close()
     record = dataclasses.asdict(stats)
+    record["faults_injected"] = dict(events.counts)
     # each link's counters (messages in/out, every drop by reason)
     record["links"] = {n: dataclasses.asdict(lk.stats) for n, lk in server.links.items()}
     (out / "serve_stats.json").write_text(json.dumps(record, indent=1))

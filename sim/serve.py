@@ -63,6 +63,8 @@ import numpy as np
 
 from mavlink_bridge import px4
 from mavlink_bridge.link import MavUdp, SigningConfig, load_signing_key, parse_host_port
+from sim.fault_inject import FaultEvents, TelemetryFaults
+from sim.faults import COMPANION_RESTART_S
 from sim.scenario import HomePoint, Scenario, ScenarioError, check_home, load_scenario
 from sim.shim import LOSS_ACTIONS, AutopilotShim, ShimConfig
 from sim.vehicle import Vehicle, VehicleTruth
@@ -100,16 +102,28 @@ class CameraFrameSink:
     :meth:`send_prepared` (the datagrams, sent once the previous frame is answered).
     """
 
-    def __init__(self, scenario: Scenario, addr: tuple[str, int], rng: np.random.Generator):
+    def __init__(
+        self,
+        scenario: Scenario,
+        addr: tuple[str, int],
+        rng: np.random.Generator,
+        events: FaultEvents | None = None,
+    ):
         from sim.camera_sim import FrameSender, SimCamera
 
-        self.cam = SimCamera(scenario, rng)
+        self.cam = SimCamera(scenario, rng, events)
         self.sender = FrameSender(addr)
         self.quality = scenario.camera.jpeg_quality
         self.errors = 0
 
     def rendered(self, seq: int, frame) -> None:
         """Called with each rendered frame (a ``RenderedFrame``) before it is encoded."""
+
+    def fate(self, seq: int, time_usec: int) -> float | None:
+        """Frame ``seq``'s fate under the scenario's camera faults: None = dropped (never
+        rendered or sent), else its extra delivery delay, sim s (0 without faults)."""
+        cf = self.cam.camera_faults
+        return 0.0 if cf is None else cf.fate(seq, time_usec / US_PER_S)
 
     def prepare(self, seq: int, time_usec: int, truth: VehicleTruth) -> list[bytes]:
         """Render frame ``seq`` for ``truth`` and encode it -> its datagrams (not sent)."""
@@ -221,6 +235,7 @@ class Server:
         vehicle: Vehicle | None = None,
         frame_sink: FrameSink | None = None,
         log: Callable[[str], None] | None = None,
+        fault_events: FaultEvents | None = None,
     ):
         self.scenario = scenario
         self.opt = options
@@ -280,6 +295,39 @@ class Server:
         #: clock): a cheap moment to flush logs
         self.wait_hook: Callable[[], None] | None = None
         self.pipelined = bool(options.lockstep and options.pipeline and latency > 0)
+        # ---- injected faults ([faults], sim.faults; sim.fault_inject)
+        self.fault_events = fault_events or FaultEvents()
+        self.faults = scenario.faults
+        if self.faults.telemetry_faults:
+            tf = TelemetryFaults(self.faults, scenario.seed, self.fault_events)
+            raw_send = self.offboard.send
+
+            def send_faulty(msg) -> bool:
+                out = tf.apply(msg, self.shim.now_s)
+                return False if out is None else raw_send(out)
+
+            self.offboard.send = send_faulty  # type: ignore[method-assign]
+        #: sim-time window in which the companion's packets are dropped
+        f = self.faults
+        self._outage = (
+            (f.offboard_outage_at_s, f.offboard_outage_at_s + f.offboard_outage_s)
+            if f.offboard_outage_at_s is not None
+            else None
+        )
+        self._outage_state = "before"
+        #: newest setpoint stamp among the dropped packets: lockstep still paces on it, so
+        #: a flight with an outage stays deterministic
+        self._dropped_sp_stamp_ms = -1
+        #: companion kill: (kill time, restart time) sim s; the pid to kill; the hook that
+        #: starts it again (fly.py), called when the restart is due
+        self._kill = (
+            (f.companion_kill_at_s, f.companion_kill_at_s + COMPANION_RESTART_S)
+            if f.companion_kill_at_s is not None
+            else None
+        )
+        self._kill_state = "before"
+        self.companion_pid: int | None = None
+        self.restart_hook: Callable[[], None] | None = None
 
     # ---- addresses ----------------------------------------------------------------
     def describe(self) -> str:
@@ -317,13 +365,78 @@ class Server:
         return list(self.links.values())
 
     def service(self) -> int:
-        """Handle every pending message on every link; returns how many."""
+        """Handle every pending message on every link; returns how many. In an offboard
+        outage ([faults]) the companion's messages are read and dropped."""
         n = 0
+        drop = self._outage is not None and self._in_outage()
         for name, link in self.links.items():
             for m in link.poll():
-                self.shim.handle(name, m)
                 n += 1
+                if drop and name == "offboard":
+                    if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED":
+                        self._dropped_sp_stamp_ms = max(
+                            self._dropped_sp_stamp_ms, int(m.time_boot_ms)
+                        )
+                    continue
+                self.shim.handle(name, m)
         return n
+
+    def _in_outage(self) -> bool:
+        a, b = self._outage  # type: ignore[misc]
+        now = self.shim.now_s
+        inside = a - 1e-9 <= now < b - 1e-9
+        if inside and self._outage_state == "before":
+            self._outage_state = "in"
+            self.fault_events.emit(now, "offboard_outage", f"begins: {b - a:g} s")
+        elif not inside and self._outage_state == "in":
+            self._outage_state = "after"
+            self.fault_events.emit(now, "offboard_outage", "ends")
+        return inside
+
+    def _answered_ms(self) -> int:
+        """The newest setpoint stamp from the companion, dropped ones included (ms)."""
+        return max(self.shim.last_sp_stamp_ms, self._dropped_sp_stamp_ms)
+
+    def _kill_companion(self) -> None:
+        """[faults] companion_kill_at_s has come: SIGKILL the companion (at a frame's
+        answer, so that what it did before is the same every run)."""
+        self._kill_state = "dead"
+        now = self.shim.now_s
+        if self.companion_pid is not None:
+            import os
+
+            try:
+                os.kill(self.companion_pid, signal.SIGKILL)
+            except OSError:
+                pass
+        self.fault_events.emit(now, "companion_kill", f"pid {self.companion_pid}")
+        self.log(f"t={now:.3f}s companion killed (fault)")
+
+    def _restart_companion(self) -> None:
+        """The restart is due: start it again (``restart_hook``, fly.py's) and hold the sim
+        until it speaks."""
+        self._kill_state = "done"
+        now = self.shim.now_s
+        self.fault_events.emit(now, "companion_restart", "")
+        self.log(f"t={now:.3f}s companion restarting (fault)")
+        if self.restart_hook is not None:
+            before = self.offboard.stats.messages_in
+            self.restart_hook()
+            self._wait_restart(before)
+
+    def _wait_restart(self, messages_before: int) -> None:
+        """Hold the sim (heartbeats at 1 Hz of wall time) until the restarted companion
+        speaks on the offboard link, or the start timeout."""
+        t0 = time.monotonic()
+        next_hb = t0
+        while not self._stop.is_set() and time.monotonic() - t0 < self.opt.start_timeout_s:
+            if self.offboard.stats.messages_in > messages_before:
+                return
+            if time.monotonic() >= next_hb:
+                self.offboard.send(self.shim.heartbeat())
+                next_hb = time.monotonic() + START_HEARTBEAT_PERIOD_S
+            self._wait_io(0.02)
+        self.log("companion restart: no packet from it within the start timeout")
 
     def _wait_io(self, timeout_s: float) -> None:
         if timeout_s > 0:
@@ -357,33 +470,41 @@ class Server:
 
     def _lockstep_wait(self, frame_usec: int) -> None:
         need_ms = frame_usec // US_PER_MS
+        kill = self._kill
+        if kill is not None and self._kill_state != "before" and frame_usec / US_PER_S < kill[1]:
+            self.service()  # a frame sent to a dead companion: nobody answers it
+            return
         if self.wait_hook is not None:
             self.wait_hook()
         t0 = time.monotonic()
         deadline = t0 + self.lockstep_timeout_s
         self.service()
-        if self.opt.lockstep_spin_s > 0 and self.shim.last_sp_stamp_ms < need_ms:
+        if self.opt.lockstep_spin_s > 0 and self._answered_ms() < need_ms:
             # poll before blocking: the answer is usually a fraction of a millisecond away
             spin_end = t0 + self.opt.lockstep_spin_s
             now = t0
-            while self.shim.last_sp_stamp_ms < need_ms and now < spin_end:
+            while self._answered_ms() < need_ms and now < spin_end:
                 self.service()
                 now = time.monotonic()
             self.stats.lockstep_spin_s += now - t0
-        while self.shim.last_sp_stamp_ms < need_ms and not self._stop.is_set():
+        while self._answered_ms() < need_ms and not self._stop.is_set():
             left = deadline - time.monotonic()
             if left <= 0:
                 self.stats.lockstep_stalls += 1
                 self.log(
                     f"lockstep stall #{self.stats.lockstep_stalls}: no setpoint with "
                     f"time_boot_ms >= {need_ms} within {self.lockstep_timeout_s:g} s "
-                    f"(newest {self.shim.last_sp_stamp_ms})"
+                    f"(newest {self._answered_ms()})"
                 )
                 break
             self._wait_io(min(left, 0.05))
         self.stats.lockstep_wait_s += time.monotonic() - t0
+        if kill is not None and self._kill_state == "before" and self.shim.now_s + 1e-9 >= kill[0]:
+            self._kill_companion()
 
     def _step(self) -> VehicleTruth:
+        if self._kill_state == "dead" and self.shim.now_s + 1e-9 >= self._kill[1]:  # type: ignore[index]
+            self._restart_companion()
         self.shim.before_step()
         truth = self.vehicle.step()
         self.shim.after_step(truth)
@@ -423,12 +544,13 @@ class Server:
                 if self.frame_sink is not None or self.opt.lockstep:
                     if truth.time_s + eps >= next_frame_s:
                         usec = round(truth.time_s * US_PER_S)
-                        if self.frame_sink is not None:
+                        fate = self._fate(seq, usec)  # strict loop: a delay is not modelled
+                        if self.frame_sink is not None and fate is not None:
                             self.frame_sink.on_frame(seq, usec, truth)
                         self.stats.frames += 1
                         seq += 1
                         next_frame_s = t_start + seq * self.frame_period_s
-                        if self.opt.lockstep:
+                        if self.opt.lockstep and fate is not None:
                             self._lockstep_wait(usec)
                             if self._stop.is_set():
                                 break
@@ -463,13 +585,22 @@ class Server:
         self.stats.flight_wall_s = self._last_step_end_s - self._flight_start_s
         self.stats.cpu_s = time.process_time() - cpu0
 
+    def _fate(self, seq: int, usec: int) -> float | None:
+        """Frame ``seq``'s fate under the camera faults: None dropped, else its extra
+        delivery delay (sim s)."""
+        fate = getattr(self.frame_sink, "fate", None)
+        return 0.0 if fate is None else fate(seq, usec)
+
     def _run_pipelined(self, truth: VehicleTruth, t_start: float) -> None:
         """Lockstep with latency L > 0 (module doc). Invariants: at most one frame is
-        sent and unanswered (``pending``), at most one more is rendered and held
-        (``held``); no step begins at or past ``floor_ms(t_k) + L`` while frame k is
-        unanswered (no setpoint stamped >= t_k could be due by then: each takes effect at
-        min(stamp, t_k) + L >= floor_ms(t_k) + L); the links are read only while
-        blocked, so every message is handled at a sim time the frame schedule fixes."""
+        sent and unanswered (``pending``); rendered frames wait in ``queue`` for their
+        delivery time (capture time + the camera fault's extra delay, 0 without one) and
+        for the pending frame's answer; no step begins at or past ``floor_ms(t_k) + L``
+        while frame k is unanswered (no setpoint stamped >= t_k could be due by then: each
+        takes effect at min(stamp, t_k) + L >= floor_ms(t_k) + L); the links are read only
+        while blocked, so every message is handled at a sim time the frame schedule fixes.
+        A frame delivered after a newer one (out of order, by its delay) is sent but not
+        waited for: the companion drops it. A dropped frame is neither rendered nor sent."""
         sink = self.frame_sink
         latency = self.shim.cfg.latency_s
         eps = 1e-6
@@ -477,7 +608,9 @@ class Server:
         next_frame_s = t_start
         # the sent, unanswered frame: (capture time µs, its exact sim time s)
         pending: tuple[int, float] | None = None
-        held: tuple | None = None  # (usec, sim time, send) of a rendered frame not yet sent
+        # rendered, not yet sent: (delivery sim time s, capture µs, capture sim time, send)
+        queue: list[tuple[float, int, float, Callable[[], None]]] = []
+        newest_sent_usec = -1
 
         def frame_sender(seq: int, usec: int, tr: VehicleTruth):
             if sink is None:
@@ -488,22 +621,31 @@ class Server:
             data = prepare(seq, usec, tr)
             return lambda: sink.send_prepared(data)
 
+        def deliver(now_s: float) -> None:
+            nonlocal pending, newest_sent_usec
+            while pending is None and queue and queue[0][0] <= now_s + eps:
+                _, usec, t_cap, send = queue.pop(0)
+                send()
+                if usec > newest_sent_usec:
+                    newest_sent_usec = usec
+                    pending = (usec, t_cap)
+
         while not self._stop.is_set():
             if truth.time_s + eps >= next_frame_s:
                 usec = round(truth.time_s * US_PER_S)
-                send = frame_sender(seq, usec, truth)
+                delay = self._fate(seq, usec)
+                if delay is not None:
+                    queue.append((truth.time_s + delay, usec, truth.time_s,
+                                  frame_sender(seq, usec, truth)))  # fmt: skip
+                    queue.sort(key=lambda q: (q[0], q[1]))
                 self.stats.frames += 1
                 seq += 1
                 next_frame_s = t_start + seq * self.frame_period_s
-                if pending is None:
-                    send()
-                    pending = (usec, truth.time_s)
-                else:
-                    held = (usec, truth.time_s, send)
+            deliver(truth.time_s)
             # block: before a second frame would be outstanding, or before a step that
             # could need the unanswered frame's setpoint
             while pending is not None and (
-                held is not None
+                (queue and queue[0][0] <= truth.time_s + eps)
                 or truth.time_s + eps >= (pending[0] // US_PER_MS) / MS_PER_S + latency
             ):
                 # the clamp strict lockstep applies (it reads the answer at the frame's
@@ -516,9 +658,7 @@ class Server:
                 pending = None
                 if self._stop.is_set():
                     return
-                if held is not None:
-                    held[2]()
-                    pending, held = held[:2], None
+                deliver(truth.time_s)
             truth = self._step()
             self.stats.sim_time_s = truth.time_s - t_start
             if self.opt.duration_s is not None and self.stats.sim_time_s >= (
