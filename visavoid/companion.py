@@ -47,7 +47,10 @@ mission's range guesses in that order).
 Link loss (no MAVLink message for ``LINK_TIMEOUT_S``): stop commanding, forget
 the own-ship history, wait for the vehicle again and re-engage. If the
 vehicle leaves OFFBOARD while the link is up (pilot or failsafe), the
-companion respects it: it stops commanding and exits with code 3. SIGINT or
+companion respects it: it stops commanding and exits with code 3 — unless it was
+the autopilot's offboard-loss failsafe (the heartbeat's system_status CRITICAL) and
+the mission says ``on_offboard_loss = "reengage"``: then it waits as before OFFBOARD
+(streaming what it would fly from the vehicle's state) and asks for OFFBOARD again. SIGINT or
 SIGTERM: request Hold, stop, close the log, exit 0.
 """
 
@@ -207,6 +210,8 @@ class Companion:
         self.frames_processed = 0
         self.frames_skipped = 0
         self.dropped_measurements = 0
+        #: times the offboard-loss failsafe was answered by re-engaging (mission says so)
+        self.reengagements = 0
         self.decode_ms = math.nan
         # drop counts last written to the events log, and when (wall s)
         self._drops_logged: tuple[dict, dict] | None = None
@@ -300,8 +305,21 @@ class Companion:
             self.offboard_pending = False
             self.runner.on_offboard()
         elif self.was_offboard and self.phase in COMMANDED_PHASES and self.link_up:
+            name = new.name if new else new
+            failsafe = self.hb is not None and self.hb.system_status == px4.MAV_STATE_CRITICAL
+            if failsafe and self.m.on_offboard_loss == "reengage":
+                # the autopilot's offboard-loss failsafe (our setpoints did not reach it):
+                # the mission says fly on. Wait as before OFFBOARD (streaming what we would
+                # fly from where the vehicle is), then ask for OFFBOARD again
+                self._event("failsafe", f"vehicle left OFFBOARD for {name}: re-engaging")
+                self.reengagements += 1
+                self.was_offboard = False
+                self.offboard_pending = False
+                self.frames_since_request = 0
+                self.runner.on_link_lost()
+                return
             # the pilot or a failsafe took the vehicle: respect it
-            self._event("handover", f"vehicle left OFFBOARD for {new.name if new else new}")
+            self._event("handover", f"vehicle left OFFBOARD for {name}")
             self.streaming = False
             self.exit_code = EXIT_PILOT
         elif self.phase == Phase.HOLD and new == px4.AUTO_LOITER:
@@ -392,8 +410,12 @@ class Companion:
         if not self.link_up or self.phase == Phase.DONE:
             return
         if runner.start_ned_m is None and self.history.ready():
+            # a vehicle armed and holding (AUTO.LOITER) is one whose mission is under way:
+            # an airborne start is in POSCTL and a ground start disarmed (sim.shim), so this
+            # is a restarted companion (or a re-engagement after a failsafe hold): rejoin
+            rejoin = self.armed and self.mode == px4.AUTO_LOITER
             try:
-                runner.begin(self.history.at(t))
+                runner.begin(self.history.at(t), rejoin=rejoin)
             except StaleOwnShipError:
                 pass
             except MissionError as e:  # a leg that cannot be flown: nothing flies
@@ -462,6 +484,7 @@ class Companion:
         # guesses (r0, in creation order) nearest-looking first, as when obstacles come
         # into view one after another (the paper's 300 ft, then 800 ft)
         dets = sorted(dets, key=lambda d: -float(getattr(d, "area_px", 0.0) or 0.0))
+        extra = self.extra_sigma_px()
         for d in dets:
             u, v = float(d.u_px), float(d.v_px)
             # a centre fitted to a sphere cut by the border may fall outside the image:
@@ -469,8 +492,19 @@ class Companion:
             if not (math.isfinite(u) and math.isfinite(v) and cam.pixel_in_image(u, v)):
                 self.dropped_measurements += 1
                 continue
-            out.append(PixelMeasurement(u, v, getattr(d, "sigma_px", None)))
+            s = getattr(d, "sigma_px", None)
+            if extra > 0.0:
+                s = math.hypot(self.avoider.config.sigma_px if s is None else float(s), extra)
+            out.append(PixelMeasurement(u, v, s))
         return out
+
+    def extra_sigma_px(self) -> float:
+        """Pixel noise (1 sigma) a measurement carries beyond the detector's: the camera
+        mount's stated uncertainty (the mission's camera_mount_sigma_deg) and the attitude
+        error left in the own-ship state (a noisy attitude stream, OwnShipHistory), both
+        angles seen at the focal length. 0 for a calibrated mount and a clean stream."""
+        ang = math.hypot(self.m.camera_mount_sigma_rad, self.history.attitude_error_rad)
+        return float(self.camera.fx) * ang if ang > 0.0 else 0.0
 
     def _lifecycle_commands(self, fr: Frame) -> None:
         self.frames_since_request += 1

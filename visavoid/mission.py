@@ -11,6 +11,8 @@ Schema (see ``sim/scenarios/missions/paper.toml`` for the paper's mission)::
     calibration = "../../data/cameras/default_640x480.yaml"  # relative to this file
     camera_mount_rpy_deg = [0, 0, 0]  # F_C relative to body FRD (roll, pitch, yaw)
     camera_latency_s = 0.0            # exposure -> frame delivered, for a real camera
+    camera_mount_sigma_deg = 0.0      # mount calibration uncertainty, 1 sigma per axis
+    on_offboard_loss = "hold"         # after PX4's offboard-loss failsafe: "hold" | "reengage"
     arm = false                       # arm the vehicle if it is disarmed
     cruise_speed_ft_s = 50.0          # along avoiding legs (a_x = 0)
     yaw_rate_deg_s = 30.0             # turning to face a leg (<= 45, MPC_YAWRAUTO_MAX)
@@ -77,6 +79,8 @@ FT_TO_M = 0.3048
 #: PX4's default MPC_YAWRAUTO_MAX (deg/s): the fastest an autopilot turns to a yaw setpoint
 PX4_YAW_RATE_MAX_DEG_S = 45.0
 DEFAULT_YAW_RATE_DEG_S = 30.0
+#: what the companion does after the autopilot's offboard-loss failsafe (Mission.on_offboard_loss)
+OFFBOARD_LOSS_ANSWERS = ("hold", "reengage")
 LENGTH_UNITS = {"m": 1.0, "ft": FT_TO_M}
 SPEED_UNITS = {"m_s": 1.0, "ft_s": FT_TO_M}
 ACCEL_UNITS = {"m_s2": 1.0, "ft_s2": FT_TO_M}
@@ -142,6 +146,13 @@ class Mission:
     #: the autopilot's vertical speed limits (m/s): PX4's MPC_Z_VEL_MAX_UP / _DN
     climb_rate_max_m_s: float = 3.0
     descent_rate_max_m_s: float = 1.5
+    #: 1-sigma uncertainty (rad) of the camera mount per axis, as calibrated: carried as
+    #: measurement noise (f x sigma px, in quadrature with the detector's)
+    camera_mount_sigma_rad: float = 0.0
+    #: when the autopilot's offboard-loss failsafe took the vehicle: "hold" hands it over
+    #: (the companion stops, exit 3, as for a pilot), "reengage" asks for OFFBOARD again
+    #: once the vehicle hears the setpoints and flies on
+    on_offboard_loss: str = "hold"
 
 
 class _T:
@@ -276,6 +287,14 @@ def load_mission(path: str | Path) -> Mission:
         raise top.err("calibration", f"file not found: {cal}")
     mount = top.numbers("camera_mount_rpy_deg", 3, [0.0, 0.0, 0.0])
     latency = top.number("camera_latency_s", 0.0)
+    mount_sigma = top.number("camera_mount_sigma_deg", 0.0)
+    if not 0.0 <= mount_sigma <= 10.0:
+        raise top.err("camera_mount_sigma_deg", f"must be within [0, 10] deg, got {mount_sigma!r}")
+    on_loss = top.raw("on_offboard_loss", "hold")
+    if on_loss not in OFFBOARD_LOSS_ANSWERS:
+        raise top.err(
+            "on_offboard_loss", f"must be one of {list(OFFBOARD_LOSS_ANSWERS)}, got {on_loss!r}"
+        )
     yaw_rate = top.number("yaw_rate_deg_s", DEFAULT_YAW_RATE_DEG_S, positive=True)
     if yaw_rate > PX4_YAW_RATE_MAX_DEG_S:
         raise top.err(
@@ -343,6 +362,8 @@ def load_mission(path: str | Path) -> Mission:
         yaw_rate_rad_s=math.radians(yaw_rate),
         climb_rate_max_m_s=top.quantity("climb_rate_max", SPEED_UNITS, 3.0, positive=True),
         descent_rate_max_m_s=top.quantity("descent_rate_max", SPEED_UNITS, 1.5, positive=True),
+        camera_mount_sigma_rad=math.radians(mount_sigma),
+        on_offboard_loss=on_loss,
     )
     top.finish()
     return m

@@ -94,6 +94,25 @@ AVOIDER_PHASES = frozenset({Phase.ALIGN, Phase.AVOID, Phase.BRAKE})
 COMMANDED_PHASES = frozenset({Phase.ALIGN, Phase.AVOID, Phase.BRAKE, Phase.STOP, Phase.TRANSIT})
 
 
+def rejoin_leg(mission: Mission, position_ned_m: np.ndarray) -> int:
+    """The leg a mission already under way resumes at, from the vehicle's position (NED m):
+    the leg i >= 1 whose line from waypoint i-1 to waypoint i passes nearest, if that is
+    nearer than the first waypoint; else 0. (A restarted companion knows only where the
+    vehicle is: the leg it was flying is the one it is on.)"""
+    p = np.asarray(position_ned_m, dtype=float)
+    wps = [np.asarray(w.position_ned_m, dtype=float) for w in mission.waypoints]
+    best, best_d = 0, float(np.linalg.norm(p - wps[0]))
+    for i in range(1, len(wps)):
+        a, b = wps[i - 1], wps[i]
+        ab = b - a
+        L2 = float(ab @ ab)
+        s = 0.0 if L2 == 0.0 else min(1.0, max(0.0, float((p - a) @ ab) / L2))
+        d = float(np.linalg.norm(p - (a + s * ab)))
+        if d < best_d - 1e-6:
+            best, best_d = i, d
+    return best
+
+
 def yaw_of(own: OwnShipState) -> float:
     """The vehicle's yaw (rad, clockwise from north) from an own-ship state in NED."""
     return R_to_euler(own.R_LB)[2]
@@ -162,14 +181,21 @@ class MissionRunner:
         return abs(self.frame.heading_error_rad(yaw_of(own))) <= math.radians(ALIGN_TOL_DEG)
 
     # ------------------------------------------------------------------ events
-    def begin(self, own: OwnShipState) -> None:
+    def begin(self, own: OwnShipState, rejoin: bool = False) -> None:
         """The first own-ship state: the mission starts here. Checks every avoiding leg
         (raises :class:`~visavoid.mission.MissionError`) and defines the first leg's frame
-        if it is an avoiding one."""
+        if it is an avoiding one.
+
+        rejoin: the vehicle is already flying this mission (a restarted companion finds it
+        armed, in the air, holding): the mission resumes at :func:`rejoin_leg`'s leg, from
+        where the vehicle is, instead of its first (no take-off leg flown again)."""
         start = np.array(own.position_ned_m, dtype=float)
         check_avoid_legs(self.m, start)
         self.start_ned_m = start
         self.yaw_sp = yaw_of(own)
+        if rejoin:
+            self.leg = rejoin_leg(self.m, start)
+            self.emit("rejoin", f"resuming at leg {self.leg} from {start.round(2).tolist()}")
         if self.waypoint.avoid:
             self._set_frame(LegFrame.between(start, self.waypoint.position_ned_m))
 

@@ -13,7 +13,11 @@ state at that instant:
   neighbourhood (``accel_window_s``, default 0.1 s) — the EKF prediction needs
   only its order of magnitude (½·a·Δt² over a 33 ms frame), and differencing
   works unchanged against a real PX4, whose HIGHRES_IMU rates vary;
-- attitude: quaternion slerp between the bracketing samples.
+- attitude: quaternion slerp between the bracketing samples. A noisy attitude stream
+  (its samples scatter about what the body rates predict: ``attitude_noise_rad``) is
+  first fused with the rates (a complementary filter, ATT_FILTER_GAIN); the attitude
+  error left after it is ``attitude_error_rad``, which the companion adds to its
+  measurement noise.
 
 Past the newest sample the state is extrapolated (constant velocity and
 acceleration; attitude integrated with the newest body rates) for at most
@@ -34,6 +38,16 @@ from visavoid.types import OwnShipState
 
 #: strict mode ignores samples stamped this close before the requested time (s)
 STRICT_GUARD_S = 0.0015
+#: attitude noise: the samples' scatter about the body rates' prediction is tracked (an
+#: exponential mean of the squared residual angle, this weight per sample); once the
+#: per-axis noise it gives exceeds ATT_NOISE_MIN_RAD the samples are fused with the rates
+#: (a complementary filter of gain ATT_FILTER_GAIN), which cuts white attitude noise to
+#: sqrt(k / (2 - k)) = 23 % of it. A clean stream (residuals ~1e-5 rad) is kept as sent.
+ATT_NOISE_EMA = 0.05
+ATT_NOISE_MIN_RAD = math.radians(0.05)
+ATT_FILTER_GAIN = 0.1
+#: longest gap between attitude samples (s) across which the filter predicts with rates
+ATT_FILTER_MAX_GAP_S = 0.2
 
 
 class StaleOwnShipError(RuntimeError):
@@ -96,6 +110,23 @@ class OwnShipHistory:
         self._qt: list[float] = []
         self._q: list[Quat] = []
         self._w: list[Vec3] = []
+        self._q_raw: Quat | None = None
+        self._att_res2 = 0.0
+        self._att_n = 0
+
+    @property
+    def attitude_noise_rad(self) -> float:
+        """Estimated per-axis noise (1 sigma, rad) of the attitude samples as received."""
+        return math.sqrt(self._att_res2 / 6.0) if self._att_n >= 10 else 0.0
+
+    @property
+    def attitude_error_rad(self) -> float:
+        """Per-axis attitude error (1 sigma, rad) left in what :meth:`at` gives: the noise
+        after the rate fusion, 0 for a clean stream."""
+        sig = self.attitude_noise_rad
+        if sig <= ATT_NOISE_MIN_RAD:
+            return 0.0
+        return sig * math.sqrt(ATT_FILTER_GAIN / (2.0 - ATT_FILTER_GAIN))
 
     @property
     def latest_time_s(self) -> float:
@@ -149,8 +180,21 @@ class OwnShipHistory:
             if time_s == self._qt[-1]:
                 self._q[-1], self._w[-1] = q, w  # type: ignore[assignment]
             return
+        q_store = q
+        if self._qt and self._q_raw is not None and time_s - self._qt[-1] <= ATT_FILTER_MAX_GAP_S:
+            dt = time_s - self._qt[-1]
+            w0 = self._w[-1]
+            w_mid = tuple(0.5 * (w0[k] + w[k]) for k in range(3))
+            pred_raw = _integrate_rates(self._q_raw, w_mid, dt)  # type: ignore[arg-type]
+            res = _angle_between(pred_raw, q)  # type: ignore[arg-type]
+            self._att_res2 += ATT_NOISE_EMA * (res * res - self._att_res2)
+            self._att_n += 1
+            if self.attitude_noise_rad > ATT_NOISE_MIN_RAD:
+                pred = _integrate_rates(self._q[-1], w_mid, dt)  # type: ignore[arg-type]
+                q_store = slerp(pred, q, ATT_FILTER_GAIN)  # type: ignore[arg-type]
+        self._q_raw = q  # type: ignore[assignment]
         self._qt.append(float(time_s))
-        self._q.append(q)  # type: ignore[arg-type]
+        self._q.append(q_store)  # type: ignore[arg-type]
         self._w.append(w)  # type: ignore[arg-type]
         self._trim(self._qt, self._q, self._w)
 
@@ -252,6 +296,12 @@ def slerp(q0: Quat, q1: Quat, s: float) -> Quat:
         q = tuple(k0 * a + k1 * b for a, b in zip(q0, q1, strict=True))
     n = math.sqrt(sum(c * c for c in q))
     return tuple(c / n for c in q)  # type: ignore[return-value]
+
+
+def _angle_between(q0: Quat, q1: Quat) -> float:
+    """The rotation angle (rad) between two unit quaternions."""
+    dot = abs(sum(a * b for a, b in zip(q0, q1, strict=True)))
+    return 2.0 * math.acos(min(1.0, dot))
 
 
 def _integrate_rates(q: Quat, w_frd: Vec3, dt: float) -> Quat:
