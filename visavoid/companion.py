@@ -108,6 +108,8 @@ UNUSED_STREAMS = (30, 33, 85, 105, 331)
 HEARTBEAT_HZ = 1.0
 TIMESYNC_HZ = 1.0
 LINK_TIMEOUT_S = 3.0
+#: a frame older than this (s) behind the vehicle clock when it arrives is not flown on
+FRAME_MAX_AGE_S = 0.25
 #: longest wait (wall s) for the own-ship stream to reach a frame's capture time
 OWNSHIP_WAIT_S = 0.05
 #: frames of setpoint stream before the first OFFBOARD request, and between retries
@@ -212,6 +214,11 @@ class Companion:
         self.dropped_measurements = 0
         #: times the offboard-loss failsafe was answered by re-engaging (mission says so)
         self.reengagements = 0
+        #: frames refused: captured before the newest one processed, or older than
+        #: FRAME_MAX_AGE_S behind the vehicle clock when they arrived
+        self.frames_out_of_order = 0
+        self.frames_too_late = 0
+        self._newest_frame_s = -math.inf
         self.decode_ms = math.nan
         # drop counts last written to the events log, and when (wall s)
         self._drops_logged: tuple[dict, dict] | None = None
@@ -341,7 +348,7 @@ class Companion:
         if not force and now - self._drops_log_wall < DROPS_LOG_S:
             return
         self._drops_log_wall = now
-        cam = self.source.drops() if hasattr(self.source, "drops") else {}
+        cam = self.camera_drops()
         mav = self.link.stats.drops()
         if self._drops_logged == (cam, mav):
             return
@@ -351,6 +358,32 @@ class Companion:
         self._drops_logged = (cam, mav)
         self._event("camera_dropped", _counts_text(cam))
         self._event("mavlink_dropped", _counts_text(mav))
+
+    def camera_drops(self) -> dict[str, int]:
+        """The camera drops by reason: the stream's (fragments, decode) and the frames the
+        companion refused (``frames_out_of_order``, ``frames_too_late``)."""
+        cam = dict(self.source.drops()) if hasattr(self.source, "drops") else {}
+        cam["frames_out_of_order"] = self.frames_out_of_order
+        cam["frames_too_late"] = self.frames_too_late
+        return cam
+
+    def accept_frame(self, fr: Frame) -> bool:
+        """Whether to process frame ``fr``: not if it was captured at or before the newest
+        frame processed (it arrived out of order: guidance on an older view than the one
+        already acted on) nor if it is more than FRAME_MAX_AGE_S older than the vehicle's
+        clock (the newest telemetry stamp): a late view of a moving scene. Counted."""
+        if fr.time_s <= self._newest_frame_s:
+            self.frames_out_of_order += 1
+            self._event("frame_dropped", f"seq {fr.seq}: out of order")
+            return False
+        if math.isfinite(self.vehicle_time_s) and self.vehicle_time_s - fr.time_s > FRAME_MAX_AGE_S:
+            self.frames_too_late += 1
+            self._event(
+                "frame_dropped", f"seq {fr.seq}: {self.vehicle_time_s - fr.time_s:.3f} s late"
+            )
+            return False
+        self._newest_frame_s = fr.time_s
+        return True
 
     def check_signing(self) -> None:
         """With signing on: packets from the vehicle that fail the signature check (or
@@ -397,6 +430,7 @@ class Companion:
             self.was_offboard = False
             self.offboard_pending = False
             self.history.clear()
+            self._newest_frame_s = -math.inf  # the vehicle may come back rebooted
             self.hb = None
             self.runner.on_link_lost()
             self._event("link", "lost: stopped commanding; waiting for the vehicle")
@@ -664,11 +698,12 @@ class Companion:
                 self.decode_ms = (time.perf_counter() - received) * MS_PER_S
                 if frames:
                     self.frames_skipped += len(frames) - 1
-                    fr = frames[-1]
+                    fr = max(frames, key=lambda f: f.time_s)  # the newest view
                     self._await_ownship(fr.time_s)
                     self.check_link()
                     fr.received_perf_s = received
-                    self.process_frame(fr)
+                    if self.accept_frame(fr):
+                        self.process_frame(fr)
                     # drain what the vehicle sent meanwhile (the physics steps after our
                     # setpoint) now, off the next frame's latency path
                     self.handle_messages(self.link.poll())
@@ -677,7 +712,7 @@ class Companion:
             self._event("stop", "signal: requested Hold and stopped commanding")
         skipped = self.frames_skipped + getattr(self.source, "dropped", 0)
         self.log_drops(force=True)
-        cam = self.source.drops() if hasattr(self.source, "drops") else {}
+        cam = self.camera_drops()
         self._event(
             "exit",
             f"code {self.exit_code if self.exit_code is not None else 0}; "
@@ -952,7 +987,7 @@ def main(argv: list[str] | None = None) -> int:
         f"latency median {np.median(lat):.2f} ms p99 {np.percentile(lat, 99):.2f} ms; "
         f"detector: {detector.frames_half} JPEG frames measured at half resolution, "
         f"{detector.frames_full} at full, {detector.frames_plain} plain images; "
-        f"camera frames dropped: {_counts_text(source.drops(), nonzero=True)}; "
+        f"camera frames dropped: {_counts_text(comp.camera_drops(), nonzero=True)}; "
         f"MAVLink datagrams dropped: {_counts_text(link.stats.drops(), nonzero=True)}",
         flush=True,
     )
