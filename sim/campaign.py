@@ -1,7 +1,12 @@
 """``visavoid-sim campaign``: many regression flights, one verdict.
 
     visavoid-sim campaign [SCENARIO ...] --out DIR [--seeds N | --seed-list 1,5,9]
-                          [--jobs J] [--vehicle-model M] [--report]
+                          [--jobs J] [--vehicle-model M] [--report] [--faults P[,P]]
+
+With ``--faults`` every scenario and seed is flown once under each fault preset
+(``sim/scenarios/faults``; ``a+b`` flies two together, ``all`` each built-in one), in
+``DIR/SCENARIO/PRESET/seed_S``, and ``statistics.by_preset`` in campaign.json gives the
+pass rate per preset with its 95 % Wilson interval (printed at the end too).
 
 Flies every scenario (default: all built-in ones) with every seed, each flight
 exactly as ``visavoid-sim fly SCENARIO --seed S`` does (its own run directory
@@ -32,6 +37,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import html
 import json
 import math
@@ -79,11 +85,15 @@ class FlightResult:
     run_dir: Path
     wall_s: float
     source: str = ""
+    #: the fault presets it was flown under (``--faults``; "" for none; "a+b" together)
+    preset: str = ""
 
     def row(self) -> dict:
         """The summary row: scenario, seed, verdict and the SUMMARY_KEYS figures (lists
         of per-obstacle values reduced to the worst: min separation, max otherwise)."""
         out = {"scenario": self.scenario, "seed": self.seed, "passed": self.passed}
+        if self.preset:
+            out["preset"] = self.preset
         for k in SUMMARY_KEYS:
             v = self.metrics.get(k, math.nan)
             if isinstance(v, list):
@@ -169,6 +179,8 @@ def summarize(results: list[FlightResult], out: Path, argv: list[str]) -> dict:
         "statistics": campaign_statistics(entries),
         "results": entries,
     }
+    if any(r.preset for r in results):
+        doc["statistics"]["by_preset"] = preset_breakdown(results)
     (out / "campaign.json").write_text(json.dumps(_strict(doc), indent=1))
     with open(out / "summary.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0]) if rows else ["scenario"])
@@ -177,6 +189,42 @@ def summarize(results: list[FlightResult], out: Path, argv: list[str]) -> dict:
     plot_campaign(doc, out / "campaign.png")
     _page(doc, rows, out / "campaign.html")
     return doc
+
+
+def preset_breakdown(results: list[FlightResult]) -> dict:
+    """Pass rate per fault preset (``--faults``): {preset: {flights, passed, pass_rate,
+    wilson_95: [lo, hi], failed: [scenario/seed, ...]}}, presets in campaign order."""
+    from sim.campaign_stats import wilson_interval
+
+    out: dict[str, dict] = {}
+    for r in results:
+        d = out.setdefault(r.preset, {"flights": 0, "passed": 0, "failed": []})
+        d["flights"] += 1
+        d["passed"] += int(r.passed)
+        if not r.passed:
+            d["failed"].append(f"{r.scenario}/seed_{r.seed}")
+    for d in out.values():
+        d["pass_rate"] = d["passed"] / d["flights"]
+        d["wilson_95"] = list(wilson_interval(d["passed"], d["flights"]))
+    return out
+
+
+def parse_fault_arms(text: str) -> list[str]:
+    """``--faults`` -> the campaign's arms: comma-separated, each a preset or several
+    joined by '+' (flown together); ``all`` = every built-in preset, one arm each.
+    ValueError naming an unknown preset."""
+    from sim.faults import parse_preset_list, preset_names
+
+    arms = []
+    for arm in (a.strip() for a in text.split(",") if a.strip()):
+        if arm == "all":
+            arms += preset_names()
+            continue
+        parse_preset_list(arm.replace("+", ","))
+        arms.append(arm)
+    if not arms:
+        raise ValueError("--faults: give one or more preset names")
+    return list(dict.fromkeys(arms))
 
 
 def _strict(x):
@@ -371,6 +419,12 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--jobs", type=int, default=1, help="flights at a time (default 1)")
     ap.add_argument("--vehicle-model", choices=("jsbsim", "point_mass"))
     ap.add_argument("--report", action="store_true", help="also draw each flight's report")
+    ap.add_argument(
+        "--faults",
+        help="fault presets (sim/scenarios/faults): every flight is flown under each, "
+        "PRESET[,PRESET] ('a+b' together; 'all' every one); the summary breaks the pass "
+        "rate down by preset",
+    )
     return ap
 
 
@@ -403,28 +457,43 @@ def main(argv: list[str] | None = None) -> int:
     if len(set(names.values())) < len(names):
         print("visavoid-sim campaign: two scenarios share a name", file=sys.stderr)
         return 2
+    try:
+        arms = parse_fault_arms(args.faults) if args.faults else [""]
+    except ValueError as e:
+        print(f"visavoid-sim campaign: {e}", file=sys.stderr)
+        return 2
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     extra = [] if args.report else ["--report-if-failed"]
     if args.vehicle_model:
         extra += ["--vehicle-model", args.vehicle_model]
-    plan = [(g, s, out / n / f"seed_{s}", n) for g, n in names.items() for s in seeds]
+    plan = [
+        (g, s, out / n / a / f"seed_{s}" if a else out / n / f"seed_{s}", n, a)
+        for g, n in names.items()
+        for a in arms
+        for s in seeds
+    ]
     print(
         f"visavoid-sim campaign: {len(plan)} flights "
-        f"({len(names)} scenarios x {len(seeds)} seeds) -> {out}"
+        f"({len(names)} scenarios x {len(seeds)} seeds"
+        + (f" x {len(arms)} fault presets" if args.faults else "")
+        + f") -> {out}"
     )
     results: list[FlightResult] = []
 
     def run(item):
-        g, s, run_dir, n = item
-        return fly_one(g, s, run_dir, extra, name=n)
+        g, s, run_dir, n, a = item
+        faults = ["--faults", a.replace("+", ",")] if a else []
+        r = fly_one(g, s, run_dir, extra + faults, name=n)
+        return dataclasses.replace(r, preset=a) if a else r
 
     with ThreadPoolExecutor(args.jobs) as pool:
         for k, r in enumerate(pool.map(run, plan), start=1):
             results.append(r)
             row = r.row()
             print(
-                f"  [{k}/{len(plan)}] {r.scenario} seed {r.seed}: "
+                f"  [{k}/{len(plan)}] {r.scenario}{' [' + r.preset + ']' if r.preset else ''} "
+                f"seed {r.seed}: "
                 f"{'PASSED' if r.passed else 'FAILED ' + ','.join(r.failed)}  "
                 f"min sep {row['min_separation_m'] / M_PER_FT:.1f} ft, "
                 f"est. error {row['estimation_error_at_closest_m'] / M_PER_FT:.2f} ft "
@@ -432,6 +501,12 @@ def main(argv: list[str] | None = None) -> int:
                 flush=True,
             )
     doc = summarize(results, out, argv)
+    for a, d in doc["statistics"].get("by_preset", {}).items():
+        lo, hi = d["wilson_95"]
+        print(
+            f"  preset {a}: {d['passed']}/{d['flights']} passed "
+            f"({100 * d['pass_rate']:.1f} %, 95 % Wilson {100 * lo:.1f}-{100 * hi:.1f} %)"
+        )
     print(
         f"visavoid-sim campaign: {doc['flights_passed']}/{doc['flights']} passed; "
         f"summary {out / 'campaign.html'}"

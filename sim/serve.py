@@ -218,6 +218,9 @@ class ServeStats:
     #: and gave the lag up, and the wall seconds given up in all
     realtime_slips: int = 0
     realtime_slipped_s: float = 0.0
+    #: wall seconds held for a restarted companion ([faults] companion_kill_at_s): left
+    #: out of flight_wall_s (nothing is simulated meanwhile)
+    restart_wait_s: float = 0.0
 
 
 class Server:
@@ -420,9 +423,11 @@ class Server:
         self.fault_events.emit(now, "companion_restart", "")
         self.log(f"t={now:.3f}s companion restarting (fault)")
         if self.restart_hook is not None:
+            t0 = time.monotonic()
             before = self.offboard.stats.messages_in
             self.restart_hook()
             self._wait_restart(before)
+            self.stats.restart_wait_s += time.monotonic() - t0
 
     def _wait_restart(self, messages_before: int) -> None:
         """Hold the sim (heartbeats at 1 Hz of wall time) until the restarted companion
@@ -582,7 +587,9 @@ class Server:
 
     def _finish_stats(self, wall_start: float, cpu0: float) -> None:
         self.stats.wall_s = time.monotonic() - wall_start
-        self.stats.flight_wall_s = self._last_step_end_s - self._flight_start_s
+        self.stats.flight_wall_s = (
+            self._last_step_end_s - self._flight_start_s - self.stats.restart_wait_s
+        )
         self.stats.cpu_s = time.process_time() - cpu0
 
     def _fate(self, seq: int, usec: int) -> float | None:

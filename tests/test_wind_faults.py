@@ -116,3 +116,22 @@ def test_cascade_rejects_crosswind_and_turbulence():
     assert errs[True] < 0.15, errs
     assert errs[False] > 2 * errs[True], errs
     assert math.isfinite(errs[False])
+
+
+def test_campaign_fault_arms_and_breakdown(tmp_path):
+    from sim.campaign import FlightResult, parse_fault_arms, preset_breakdown
+
+    assert parse_fault_arms("gusty,lossy_camera+noisy_nav") == ["gusty", "lossy_camera+noisy_nav"]
+    assert set(parse_fault_arms("all")) == set(preset_names())
+    with pytest.raises(ValueError, match="gustyy"):
+        parse_fault_arms("gustyy")
+    res = [
+        FlightResult("a", 1, True, (), {}, tmp_path, 1.0, preset="gusty"),
+        FlightResult("b", 1, False, ("x",), {}, tmp_path, 1.0, preset="gusty"),
+        FlightResult("a", 1, True, (), {}, tmp_path, 1.0, preset="noisy_nav"),
+    ]
+    br = preset_breakdown(res)
+    assert br["gusty"]["flights"] == 2 and br["gusty"]["passed"] == 1
+    assert br["gusty"]["failed"] == ["b/seed_1"] and br["noisy_nav"]["pass_rate"] == 1.0
+    lo, hi = br["gusty"]["wilson_95"]
+    assert 0.0 < lo < 0.5 < hi < 1.0
