@@ -154,3 +154,54 @@ def test_camera_fault_fates_are_seeded_and_bursty():
         and delays.max() <= 0.02
         and delays.mean() == pytest.approx(0.01, abs=2e-3)
     )
+
+
+def test_exposure_step_and_motion_blur_change_the_image_as_specified():
+    from sim.fault_inject import CameraFaults
+    from sim.faults import FaultSpec
+    from sim.render import Calibration
+    from sim.scenario import DATA_DIR
+
+    cal = Calibration.from_file(DATA_DIR / "cameras" / "default_640x480.yaml")
+    img = np.full((480, 640, 3), 60, np.uint8)
+    img[240, 320] = 255
+    ev = FaultEvents()
+    cf = CameraFaults(FaultSpec(exposure_step=2.0, exposure_step_at_s=5.0), 1, ev)
+    assert cf.apply(img, 4.9, np.zeros(3), np.eye(3), cal)[0, 0, 0] == 60
+    assert cf.apply(img, 5.0, np.zeros(3), np.eye(3), cal)[0, 0, 0] == 120
+    assert ev.counts == {"exposure_step": 1}
+    # a yaw rate smears a point sideways (u), a pitch rate up/down (v): f x rate x exposure
+    blur = CameraFaults(FaultSpec(motion_blur=True, exposure_s=0.02), 1, ev)
+    w = np.array([0.0, 0.0, 1.0])  # 1 rad/s yaw, camera along body x
+    out = blur.apply(img, 0.0, w, np.eye(3), cal)
+    row = out[240, :, 0].astype(int)
+    lit = np.flatnonzero(row > 61)
+    length = cal.camera_matrix[0, 0] * 1.0 * 0.02
+    assert lit.size == pytest.approx(length, abs=3) and np.all(out[235, :, 0] == 60)
+    still = blur.apply(img, 0.0, np.zeros(3), np.eye(3), cal)
+    assert np.array_equal(still, img)
+
+
+def test_distractor_boxes_are_drawn_red_on_the_ground(tmp_path):
+    from sim.camera_sim import SimCamera
+    from sim.scenario import load_scenario
+    from sim.vehicle import VehicleTruth, euler_to_quat
+
+    path = _with_faults(write_scenario(tmp_path, position_m=(0.0, 0.0, -60.0)), "distractors = 8\n")
+    sc = load_scenario(path)
+    ev = FaultEvents()
+    cam = SimCamera(sc, np.random.default_rng(0), ev)
+    assert ev.counts["distractor"] == 8
+    # looking 30 deg down from 60 m: the ground ahead, where the boxes are
+    tr = VehicleTruth(
+        0.0, np.array([0.0, 0.0, -60.0]), np.zeros(3), np.zeros(3),
+        euler_to_quat(0.0, math.radians(-30.0), 0.0), np.zeros(3),
+    )  # fmt: skip
+    img = cam.render(tr).image_bgr
+    red = (img[:, :, 2] > 150) & (img[:, :, 0] < 90) & (img[:, :, 1] < 90)
+    assert red.sum() > 50
+    plain = SimCamera(
+        load_scenario(write_scenario(tmp_path, name="plain")), np.random.default_rng(0)
+    )
+    img0 = plain.render(tr).image_bgr
+    assert ((img0[:, :, 2] > 150) & (img0[:, :, 0] < 90) & (img0[:, :, 1] < 90)).sum() == 0
