@@ -215,8 +215,9 @@ def main(argv: list[str] | None = None) -> int:
                 break
             # the first companion killed by the simulator ([faults]): wait for its restart;
             # one that ended by itself (mission done, handed over) ends the flight as usual
-            awaiting_restart = restart and restarted is None and comp.returncode == -signal.SIGKILL
-            if comp.poll() is not None and not awaiting_restart:
+            rc = comp.poll()
+            awaiting_restart = restart and restarted is None and rc == -signal.SIGKILL
+            if rc is not None and not awaiting_restart:
                 break
             if args.kill_companion_at_s is not None and not killed:
                 t_now = _last_truth_time(out / "truth.csv")
