@@ -40,6 +40,19 @@ With ``--no-camera`` no frames are rendered or sent, but in lockstep the frame
 schedule still paces the waits (a companion that stamps its setpoints with the
 telemetry's time_boot_ms keeps the sim going).
 
+Faults (the scenario's ``[faults]``, :mod:`sim.faults`, injected by
+:mod:`sim.fault_inject`): a dropped camera frame is neither rendered nor sent nor waited
+for; a delayed one (``frame_latency_jitter_s``) waits in the pipelined loop's delivery
+queue until its capture time + delay (the strict loop sends it at once), and its
+setpoint still acts at capture time + L when it comes before that (the delay is part
+of the modelled latency), else when it arrives; one overtaken by a newer frame is sent
+but not waited for. Telemetry faults filter what the offboard link sends. In an offboard
+outage the companion's messages are read and dropped, their setpoint stamps still pace
+the lockstep (so the flight stays deterministic). ``companion_kill_at_s`` (lockstep
+only): the companion (``companion_pid``) is SIGKILLed at the first frame answered at or
+after that time, frames are not waited for while it is dead, and at the restart time
+``restart_hook`` is called and the sim holds until the new companion speaks.
+
 A setpoint takes effect ``latency_s`` of sim time after its stamp (scenario
 ``sim.latency_s``, ``--latency-s`` overrides). Ctrl-C / SIGTERM stop cleanly (exit
 0, a summary line on stdout); an error inside the simulation stops it with exit 1.
