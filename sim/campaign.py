@@ -3,7 +3,12 @@
     visavoid-sim campaign [SCENARIO ...] --out DIR [--seeds N | --seed-list 1,5,9]
                           [--layouts N [--layout-seed S]] [--jobs J] [--report]
                           [--executor local | --executor dask [--scheduler tcp://HOST:PORT]]
-                          [--vehicle-model M] [--resume]
+                          [--vehicle-model M] [--faults P[,P]] [--resume]
+
+With ``--faults`` every scenario and seed is flown once under each fault preset
+(``sim/scenarios/faults``; ``a+b`` flies two together, ``all`` each built-in one), in
+``DIR/SCENARIO/faults_PRESET/seed_S``, and ``statistics.by_factor.faults`` in
+campaign.json gives the pass rate per preset with its 95 % Wilson interval.
 
 Flies the product of its factors (``sim/campaign_plan.py``): every scenario (default:
 all built-in ones; ``--layouts N``: also N random layouts of the generator) with every
@@ -579,6 +584,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ap.add_argument("--vehicle-model", choices=("jsbsim", "point_mass"))
     ap.add_argument("--report", action="store_true", help="also draw each flight's report")
+    ap.add_argument(
+        "--faults",
+        metavar="P[,P]",
+        help="fly every scenario and seed under each fault preset (sim/scenarios/faults; "
+        "a+b: two together; all: each built-in one); the pass rate per preset is in "
+        "statistics.by_factor.faults",
+    )
     return ap
 
 
@@ -611,8 +623,26 @@ def sweep_factors(args: argparse.Namespace) -> list[Factor]:
     factors: list[Factor] = []
     faults = getattr(args, "faults", None)  # --faults PRESET[,PRESET] (fault injection)
     if faults:
-        factors.append(Factor("faults", tuple(faults.split(",")), "--faults"))
+        factors.append(Factor("faults", tuple(parse_fault_arms(faults)), "--faults"))
     return factors
+
+
+def parse_fault_arms(text: str) -> list[str]:
+    """``--faults`` -> the campaign's arms: comma-separated, each a preset or several
+    joined by '+' (flown together); ``all`` = every built-in preset, one arm each.
+    ValueError naming an unknown preset."""
+    from sim.faults import parse_preset_list, preset_names
+
+    arms = []
+    for arm in (a.strip() for a in text.split(",") if a.strip()):
+        if arm == "all":
+            arms += preset_names()
+            continue
+        parse_preset_list(arm.replace("+", ","))
+        arms.append(arm)
+    if not arms:
+        raise ValueError("--faults: give one or more preset names")
+    return list(dict.fromkeys(arms))
 
 
 def _err(text: str) -> int:
@@ -665,7 +695,11 @@ def _new_plan(args: argparse.Namespace, argv: list[str], out: Path) -> list[Flig
     extra = [] if args.report else ["--report-if-failed"]
     if args.vehicle_model:
         extra += ["--vehicle-model", args.vehicle_model]
-    return plan_flights(names, seeds, out, sweep_factors(args), tuple(extra))
+    try:
+        factors = sweep_factors(args)
+    except ValueError as e:  # an unknown fault preset, named
+        return _err(str(e))
+    return plan_flights(names, seeds, out, factors, tuple(extra))
 
 
 def _describe(specs: list[FlightSpec]) -> str:

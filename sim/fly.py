@@ -44,6 +44,7 @@ import sys
 import time
 from pathlib import Path
 
+from sim.faults import RESTART_REQUEST, PresetError, parse_preset_list
 from sim.procs import die_with_parent
 from sim.scenario import ScenarioError, load_scenario
 
@@ -126,6 +127,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="MAVLink 2 signing key file for both sides (serve and run --signing-key)",
     )
     ap.add_argument("--timeout-s", type=float, default=900.0, help="wall-clock limit")
+    ap.add_argument(
+        "--faults",
+        help="fault presets (sim/scenarios/faults/*.toml) laid over the scenario's [wind] "
+        "and [faults]: PRESET[,PRESET]",
+    )
     return ap
 
 
@@ -149,8 +155,10 @@ def main(argv: list[str] | None = None, *, spawn=spawn_process, check=run_check)
     subprocesses; ``sim.warm`` keeps resident interpreters across flights)."""
     args = build_parser().parse_args(argv)
     try:
-        scenario = load_scenario(args.scenario)
-    except ScenarioError as e:
+        # a campaign's arm "a+b" flies a and b together, as "a,b" does
+        presets = parse_preset_list(args.faults.replace("+", ",")) if args.faults else ()
+        scenario = load_scenario(args.scenario, faults=presets)
+    except (ScenarioError, PresetError) as e:
         print(f"visavoid-sim fly: {e}", file=sys.stderr)
         return EXIT_USAGE
     if args.vehicle_model:
@@ -194,23 +202,40 @@ def main(argv: list[str] | None = None, *, spawn=spawn_process, check=run_check)
         "--seed", str(seed), "--record", str(out),
     ]  # fmt: skip
     sim_cmd += key
+    if presets:
+        sim_cmd += ["--faults", ",".join(presets)]
     comp_out = open(out / "companion.out", "w")
     sim_out = open(out / "serve.out", "w")
     t_wall0 = time.monotonic()
     # both die with this process (sim.procs): a killed campaign worker leaves no orphans
-    comp = spawn(comp_cmd, comp_out, env)
-    # the companion binds its MAVLink and camera ports before the simulator sends
-    deadline = time.monotonic() + STARTUP_TIMEOUT_S
-    while time.monotonic() < deadline and comp.poll() is None:
-        if "visavoid run: mission" in (out / "companion.out").read_text():
-            break
-        time.sleep(0.05)
+    comp = _start_companion(comp_cmd, comp_out, out / "companion.out", env, spawn)
+    restart = scenario.faults.companion_kill_at_s is not None
+    if restart:  # the simulator kills it at that sim time, and asks for it again
+        sim_cmd += ["--companion-pid", str(comp.pid)]
     sim = spawn(sim_cmd, sim_out, env)
     print(f"visavoid-sim fly: {scenario.name} (seed {seed}) -> {out}", flush=True)
     killed = False
+    restarted: subprocess.Popen | None = None
+    comp2_out = None
+    first_rc: int | None = None
     try:
         while time.monotonic() - t_wall0 < args.timeout_s:
-            if comp.poll() is not None or sim.poll() is not None:
+            if restart and restarted is None and (out / RESTART_REQUEST).exists():
+                first_rc = _stop(comp)
+                comp2_out = open(out / "companion_restart.out", "w")
+                cmd2 = [*comp_cmd]
+                cmd2[cmd2.index("--log") + 1] = str(out / RESTART_LOG)
+                restarted = _start_companion(
+                    cmd2, comp2_out, out / "companion_restart.out", env, spawn
+                )
+                comp = restarted
+            if sim.poll() is not None:
+                break
+            # the first companion killed by the simulator ([faults]): wait for its restart;
+            # one that ended by itself (mission done, handed over) ends the flight as usual
+            rc = comp.poll()
+            awaiting_restart = restart and restarted is None and rc == -signal.SIGKILL
+            if rc is not None and not awaiting_restart:
                 break
             if args.kill_companion_at_s is not None and not killed:
                 t_now = _last_truth_time(out / "truth.csv")
@@ -226,7 +251,11 @@ def main(argv: list[str] | None = None, *, spawn=spawn_process, check=run_check)
         sim_rc = _stop(sim)
         comp_out.close()
         sim_out.close()
+        if comp2_out is not None:
+            comp2_out.close()
     wall = time.monotonic() - t_wall0
+    if restarted is not None:  # one companion log for the metrics: the restart's appended
+        merge_restart_log(comp_dir, out / RESTART_LOG)
 
     from sim.metrics import METRIC_UNITS, compute_metrics, read_csv
 
@@ -265,6 +294,15 @@ def main(argv: list[str] | None = None, *, spawn=spawn_process, check=run_check)
         vehicle_link_stats=stats.get("links", {}),
         serve_exit_code=sim_rc,
         companion_killed=killed,
+        companion_restarted=restarted is not None,
+        first_companion_exit_code=first_rc,
+        fault_presets=list(presets),
+        faults_injected=stats.get("faults_injected", {}),
+        wind={
+            "speed_m_s": scenario.wind.speed_m_s,
+            "from_deg": scenario.wind.from_deg,
+            "turbulence": scenario.wind.turbulence,
+        },
         final_mode=str(truth["mode"][-1]) if "mode" in truth else None,
         versions=_versions(),
         units=METRIC_UNITS,
@@ -278,6 +316,56 @@ def main(argv: list[str] | None = None, *, spawn=spawn_process, check=run_check)
         print(f"visavoid-sim fly: report {page}", flush=True)
     _summary(m, out)
     return EXIT_PASS if m["passed"] else EXIT_FAIL
+
+
+def _start_companion(
+    cmd: list[str], out_f, out_path: Path, env: dict, spawn=None
+) -> subprocess.Popen:
+    """Start the companion (with ``spawn``, default :func:`spawn_process`); return once it
+    has bound its ports (its 'mission' line)."""
+    proc = (spawn or spawn_process)(cmd, out_f, env)
+    # the companion binds its MAVLink and camera ports before the simulator sends
+    deadline = time.monotonic() + STARTUP_TIMEOUT_S
+    while time.monotonic() < deadline and proc.poll() is None:
+        if "visavoid run: mission" in out_path.read_text():
+            break
+        time.sleep(0.05)
+    return proc
+
+
+#: the restarted companion's log directory ([faults] companion_kill_at_s)
+RESTART_LOG = "companion_restart"
+#: track ids of the restarted companion are shifted by this in the merged log
+RESTART_TRACK_OFFSET = 1000
+
+
+def merge_restart_log(comp_dir: Path, restart_dir: Path) -> None:
+    """Append the restarted companion's log tables to the first one's (same columns), its
+    track ids shifted by RESTART_TRACK_OFFSET so that they name other tracks."""
+    import csv
+
+    for src in sorted(restart_dir.glob("*.csv")):
+        dst = comp_dir / src.name
+        with open(src, newline="") as f:
+            rows = list(csv.reader(f))
+        if not rows or not dst.exists():
+            continue
+        header, body = rows[0], rows[1:]
+        with open(dst, newline="") as f:
+            if next(csv.reader(f), None) != header:
+                continue
+        cols = [i for i, c in enumerate(header) if c in ("track", "critical_track")]
+        for r in body:
+            for i in cols:
+                if i < len(r):
+                    try:
+                        v = int(float(r[i]))
+                    except ValueError:
+                        continue
+                    if v >= 0:
+                        r[i] = str(v + RESTART_TRACK_OFFSET)
+        with open(dst, "a", newline="") as f:
+            csv.writer(f).writerows(body)
 
 
 def _mission_ztest(mission: Path) -> float:

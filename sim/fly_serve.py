@@ -7,7 +7,8 @@ and lockstep as ``visavoid-sim serve``) and records, into DIR:
 
 - ``truth.csv``: vehicle truth after every physics step (time s on the vehicle
   clock; position/velocity/acceleration in F_L NED, SI; roll/pitch/yaw rad;
-  the shim's mode name);
+  the shim's mode name; the wind at the vehicle, steady + turbulence, F_L NED m/s:
+  zero for the point mass, which has no aerodynamics);
 - ``camera_truth.csv``: per camera frame and obstacle (scenario order), what the
   renderer drew: the true distorted pixel projection of the centre, its image
   radius (px), whether it was drawn, occluded or cut by the border;
@@ -18,6 +19,10 @@ and lockstep as ``visavoid-sim serve``) and records, into DIR:
   vehicle_local_position, vehicle_global_position, vehicle_attitude, vehicle_status,
   trajectory_setpoint, vehicle_command, battery_status), readable by pyulog,
   PlotJuggler and Flight Review; vehicle_local_position is the truth at every step;
+- ``faults.csv``: what was injected and when ([wind], [faults], presets; sim time s,
+  fault, detail): the wind, each dropped or delayed frame, the exposure step, the mount
+  error, the distractor boxes, the own-ship noise and bias, each dropped telemetry
+  message, the offboard outage's start and end, the companion's kill and restart;
 - ``serve_stats.json``: the run's counters (sim and wall time, frames, stalls), and each
   MAVLink link's (``links``: messages in/out, drops by reason).
 
@@ -41,6 +46,8 @@ from pathlib import Path
 
 import numpy as np
 
+from sim.fault_inject import FaultEvents
+from sim.faults import RESTART_REQUEST, parse_preset_list
 from sim.scenario import ScenarioError, load_scenario
 from sim.serve import CameraFrameSink, Server, build_parser, options_from_args
 from sim.ulog import VehicleULog
@@ -49,12 +56,15 @@ from sim.vehicle import VehicleTruth
 TRUTH_COLUMNS = (
     "t_s", "pos_n_m", "pos_e_m", "pos_d_m", "vel_n_m_s", "vel_e_m_s", "vel_d_m_s",
     "acc_n_m_s2", "acc_e_m_s2", "acc_d_m_s2", "roll_rad", "pitch_rad", "yaw_rad", "mode",
+    "wind_n_m_s", "wind_e_m_s", "wind_d_m_s",
 )  # fmt: skip
 CAMERA_COLUMNS = (
     "seq", "t_s", "obstacle", "name", "u_px", "v_px", "radius_px", "range_m", "drawn",
     "occluded", "edge_cut", "in_front",
 )  # fmt: skip
 
+
+FAULT_COLUMNS = ("t_s", "fault", "detail")
 
 LOG_BUFFER_BYTES = 1 << 20  # rows between two flushes never fill it (no torn rows)
 
@@ -130,8 +140,8 @@ def record_link(link, tlog: Tlog) -> None:
 class RecordingCameraSink(CameraFrameSink):
     """The serve camera, also writing what each frame shows to ``camera_truth.csv``."""
 
-    def __init__(self, scenario, addr, rng, table: _Csv):
-        super().__init__(scenario, addr, rng)
+    def __init__(self, scenario, addr, rng, table: _Csv, events: FaultEvents | None = None):
+        super().__init__(scenario, addr, rng, events)
         self.table = table
         self.fx = float(self.cam.calibration.camera_matrix[0, 0])
 
@@ -153,9 +163,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.prog = "python -m sim.fly_serve"
     ap.add_argument("--record", required=True, help="directory for the truth logs and tlog")
     ap.add_argument("--seed", type=int, help="override the scenario's seed")
+    ap.add_argument("--faults", help="fault presets laid over the scenario (PRESET[,PRESET])")
+    ap.add_argument(
+        "--companion-pid",
+        type=int,
+        help="[faults] companion_kill_at_s: the companion process to kill (fly.py's)",
+    )
     args = ap.parse_args(argv)
     try:
-        scenario = load_scenario(args.scenario)
+        presets = parse_preset_list(args.faults) if args.faults else ()
+        scenario = load_scenario(args.scenario, faults=presets)
         if args.vehicle_model:
             scenario = dataclasses.replace(scenario, vehicle_model=args.vehicle_model)
         if args.seed is not None:
@@ -170,11 +187,24 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     truth_t = _Csv(out / "truth.csv", TRUTH_COLUMNS)
     cam_t = _Csv(out / "camera_truth.csv", CAMERA_COLUMNS)
+    faults_t = _Csv(out / "faults.csv", FAULT_COLUMNS)
+    events = FaultEvents(lambda t, kind, detail: faults_t.row((repr(float(t)), kind, detail)))
+    if scenario.wind.active:
+        w = scenario.wind
+        events.emit(
+            0.0,
+            "wind",
+            f"{w.speed_m_s:.3f} m/s from {w.from_deg:g} deg, turbulence {w.turbulence}",
+        )
     tlog = Tlog(out / "flight.tlog")
     rng = np.random.default_rng(scenario.seed)
-    sink = None if args.no_camera else RecordingCameraSink(scenario, args.camera_to, rng, cam_t)
+    sink = (
+        None
+        if args.no_camera
+        else RecordingCameraSink(scenario, args.camera_to, rng, cam_t, events)
+    )
     try:
-        server = Server(scenario, opts, frame_sink=sink)
+        server = Server(scenario, opts, frame_sink=sink, fault_events=events)
     except OSError as e:
         print(f"fly_serve: cannot bind: {e}", file=sys.stderr)
         return 1
@@ -182,11 +212,15 @@ def main(argv: list[str] | None = None) -> int:
     ulog = VehicleULog(out / "flight.ulg", server.shim)
     server.shim.on_command = ulog.command
 
+    wind_of = getattr(server.vehicle, "wind_ned_m_s", None)
+    still = ["0.0", "0.0", "0.0"]
+
     def on_step(tr: VehicleTruth) -> None:
         # once per physics step: plain floats (tolist) and repr, no per-field csv work
         vals = [tr.time_s, *tr.position_ned_m.tolist(), *tr.velocity_ned_m_s.tolist(),
                 *tr.accel_ned_m_s2.tolist(), *tr.euler_rad]  # fmt: skip
-        truth_t.text_row([*map(repr, vals), server.shim.mode.name])
+        wind = list(map(repr, wind_of())) if wind_of is not None else still
+        truth_t.text_row([*map(repr, vals), server.shim.mode.name, *wind])
         ulog.step(tr)
 
     on_step(server.vehicle.truth())
@@ -199,6 +233,15 @@ def main(argv: list[str] | None = None) -> int:
         ulog.flush()
 
     server.wait_hook = flush_logs
+    server.companion_pid = args.companion_pid
+    restart_request = out / RESTART_REQUEST
+
+    def restart_hook() -> None:
+        flush_logs()
+        faults_t.flush()
+        restart_request.write_text(f"{server.shim.now_s!r}\n")
+
+    server.restart_hook = restart_hook
     print(server.describe(), flush=True)
 
     def on_signal(signum, _frame):
@@ -214,7 +257,9 @@ def main(argv: list[str] | None = None) -> int:
         cam_t.close()
         tlog.close()
         ulog.close()
+        faults_t.close()
     record = dataclasses.asdict(stats)
+    record["faults_injected"] = dict(events.counts)
     # each link's counters (messages in/out, every drop by reason)
     record["links"] = {n: dataclasses.asdict(lk.stats) for n, lk in server.links.items()}
     (out / "serve_stats.json").write_text(json.dumps(record, indent=1))

@@ -47,7 +47,10 @@ mission's range guesses in that order).
 Link loss (no MAVLink message for ``LINK_TIMEOUT_S``): stop commanding, forget
 the own-ship history, wait for the vehicle again and re-engage. If the
 vehicle leaves OFFBOARD while the link is up (pilot or failsafe), the
-companion respects it: it stops commanding and exits with code 3. SIGINT or
+companion respects it: it stops commanding and exits with code 3 — unless it was
+the autopilot's offboard-loss failsafe (the heartbeat's system_status CRITICAL) and
+the mission says ``on_offboard_loss = "reengage"``: then it waits as before OFFBOARD
+(streaming what it would fly from the vehicle's state) and asks for OFFBOARD again. SIGINT or
 SIGTERM: request Hold, stop, close the log, exit 0.
 """
 
@@ -105,6 +108,8 @@ UNUSED_STREAMS = (30, 33, 85, 105, 331)
 HEARTBEAT_HZ = 1.0
 TIMESYNC_HZ = 1.0
 LINK_TIMEOUT_S = 3.0
+#: a frame older than this (s) behind the vehicle clock when it arrives is not flown on
+FRAME_MAX_AGE_S = 0.25
 #: longest wait (wall s) for the own-ship stream to reach a frame's capture time. It
 #: ends as soon as the sample is in (well under a millisecond when the stream flows); on
 #: a machine starved of CPU the vehicle's telemetry can trail its camera frame by tens of
@@ -228,6 +233,13 @@ class Companion:
         #: such frames dropped because TIMESYNC had no clock offset yet
         self.frames_unsynced = 0
         self.dropped_measurements = 0
+        #: times the offboard-loss failsafe was answered by re-engaging (mission says so)
+        self.reengagements = 0
+        #: frames refused: captured before the newest one processed, or older than
+        #: FRAME_MAX_AGE_S behind the vehicle clock when they arrived
+        self.frames_out_of_order = 0
+        self.frames_too_late = 0
+        self._newest_frame_s = -math.inf
         self.decode_ms = math.nan
         # drop counts last written to the events log, and when (wall s)
         self._drops_logged: tuple[dict, dict] | None = None
@@ -321,8 +333,21 @@ class Companion:
             self.offboard_pending = False
             self.runner.on_offboard()
         elif self.was_offboard and self.phase in COMMANDED_PHASES and self.link_up:
+            name = new.name if new else new
+            failsafe = self.hb is not None and self.hb.system_status == px4.MAV_STATE_CRITICAL
+            if failsafe and self.m.on_offboard_loss == "reengage":
+                # the autopilot's offboard-loss failsafe (our setpoints did not reach it):
+                # the mission says fly on. Wait as before OFFBOARD (streaming what we would
+                # fly from where the vehicle is), then ask for OFFBOARD again
+                self._event("failsafe", f"vehicle left OFFBOARD for {name}: re-engaging")
+                self.reengagements += 1
+                self.was_offboard = False
+                self.offboard_pending = False
+                self.frames_since_request = 0
+                self.runner.on_link_lost()
+                return
             # the pilot or a failsafe took the vehicle: respect it
-            self._event("handover", f"vehicle left OFFBOARD for {new.name if new else new}")
+            self._event("handover", f"vehicle left OFFBOARD for {name}")
             self.streaming = False
             self.exit_code = EXIT_PILOT
         elif self.phase == Phase.HOLD and new == px4.AUTO_LOITER:
@@ -344,7 +369,7 @@ class Companion:
         if not force and now - self._drops_log_wall < DROPS_LOG_S:
             return
         self._drops_log_wall = now
-        cam = self.source.drops() if hasattr(self.source, "drops") else {}
+        cam = self.camera_drops()
         mav = self.link.stats.drops()
         if self._drops_logged == (cam, mav):
             return
@@ -354,6 +379,32 @@ class Companion:
         self._drops_logged = (cam, mav)
         self._event("camera_dropped", _counts_text(cam))
         self._event("mavlink_dropped", _counts_text(mav))
+
+    def camera_drops(self) -> dict[str, int]:
+        """The camera drops by reason: the stream's (fragments, decode) and the frames the
+        companion refused (``frames_out_of_order``, ``frames_too_late``)."""
+        cam = dict(self.source.drops()) if hasattr(self.source, "drops") else {}
+        cam["frames_out_of_order"] = self.frames_out_of_order
+        cam["frames_too_late"] = self.frames_too_late
+        return cam
+
+    def accept_frame(self, fr: Frame) -> bool:
+        """Whether to process frame ``fr``: not if it was captured at or before the newest
+        frame processed (it arrived out of order: guidance on an older view than the one
+        already acted on) nor if it is more than FRAME_MAX_AGE_S older than the vehicle's
+        clock (the newest telemetry stamp): a late view of a moving scene. Counted."""
+        if fr.time_s <= self._newest_frame_s:
+            self.frames_out_of_order += 1
+            self._event("frame_dropped", f"seq {fr.seq}: out of order")
+            return False
+        if math.isfinite(self.vehicle_time_s) and self.vehicle_time_s - fr.time_s > FRAME_MAX_AGE_S:
+            self.frames_too_late += 1
+            self._event(
+                "frame_dropped", f"seq {fr.seq}: {self.vehicle_time_s - fr.time_s:.3f} s late"
+            )
+            return False
+        self._newest_frame_s = fr.time_s
+        return True
 
     def check_signing(self) -> None:
         """With signing on: packets from the vehicle that fail the signature check (or
@@ -400,6 +451,7 @@ class Companion:
             self.was_offboard = False
             self.offboard_pending = False
             self.history.clear()
+            self._newest_frame_s = -math.inf  # the vehicle may come back rebooted
             self.hb = None
             self.runner.on_link_lost()
             self._event("link", "lost: stopped commanding; waiting for the vehicle")
@@ -413,8 +465,12 @@ class Companion:
         if not self.link_up or self.phase == Phase.DONE:
             return
         if runner.start_ned_m is None and self.history.ready():
+            # a vehicle armed and holding (AUTO.LOITER) is one whose mission is under way:
+            # an airborne start is in POSCTL and a ground start disarmed (sim.shim), so this
+            # is a restarted companion (or a re-engagement after a failsafe hold): rejoin
+            rejoin = self.armed and self.mode == px4.AUTO_LOITER
             try:
-                runner.begin(self.history.at(t))
+                runner.begin(self.history.at(t), rejoin=rejoin)
             except StaleOwnShipError:
                 pass
             except MissionError as e:  # a leg that cannot be flown: nothing flies
@@ -483,6 +539,7 @@ class Companion:
         # guesses (r0, in creation order) nearest-looking first, as when obstacles come
         # into view one after another (the paper's 300 ft, then 800 ft)
         dets = sorted(dets, key=lambda d: -float(getattr(d, "area_px", 0.0) or 0.0))
+        extra = self.extra_sigma_px()
         for d in dets:
             u, v = float(d.u_px), float(d.v_px)
             # a centre fitted to a sphere cut by the border may fall outside the image:
@@ -490,8 +547,19 @@ class Companion:
             if not (math.isfinite(u) and math.isfinite(v) and cam.pixel_in_image(u, v)):
                 self.dropped_measurements += 1
                 continue
-            out.append(PixelMeasurement(u, v, getattr(d, "sigma_px", None)))
+            s = getattr(d, "sigma_px", None)
+            if extra > 0.0:
+                s = math.hypot(self.avoider.config.sigma_px if s is None else float(s), extra)
+            out.append(PixelMeasurement(u, v, s))
         return out
+
+    def extra_sigma_px(self) -> float:
+        """Pixel noise (1 sigma) a measurement carries beyond the detector's: the camera
+        mount's stated uncertainty (the mission's camera_mount_sigma_deg) and the attitude
+        error left in the own-ship state (a noisy attitude stream, OwnShipHistory), both
+        angles seen at the focal length. 0 for a calibrated mount and a clean stream."""
+        ang = math.hypot(self.m.camera_mount_sigma_rad, self.history.attitude_error_rad)
+        return float(self.camera.fx) * ang if ang > 0.0 else 0.0
 
     def _lifecycle_commands(self, fr: Frame) -> None:
         self.frames_since_request += 1
@@ -666,15 +734,16 @@ class Companion:
                     # maps one to the other (a frame stamped 4 h ahead, the host's uptime,
                     # would set the clock of every later step)
                     self.frames_unsynced += len(frames)
-                elif frames and self._stamped_ahead(frames[-1].time_s):
+                elif frames and self._stamped_ahead(max(f.time_s for f in frames)):
                     self.frames_unsynced += len(frames)  # grabbed before the sync
                 elif frames:
                     self.frames_skipped += len(frames) - 1
-                    fr = frames[-1]
+                    fr = max(frames, key=lambda f: f.time_s)  # the newest view
                     self._await_ownship(fr.time_s)
                     self.check_link()
                     fr.received_perf_s = received
-                    self.process_frame(fr)
+                    if self.accept_frame(fr):
+                        self.process_frame(fr)
                     # drain what the vehicle sent meanwhile (the physics steps after our
                     # setpoint) now, off the next frame's latency path
                     self.handle_messages(self.link.poll())
@@ -683,7 +752,7 @@ class Companion:
             self._event("stop", "signal: requested Hold and stopped commanding")
         skipped = self.frames_skipped + getattr(self.source, "dropped", 0)
         self.log_drops(force=True)
-        cam = self.source.drops() if hasattr(self.source, "drops") else {}
+        cam = self.camera_drops()
         self._event(
             "exit",
             f"code {self.exit_code if self.exit_code is not None else 0}; "
@@ -961,7 +1030,7 @@ def main(argv: list[str] | None = None) -> int:
         f"latency median {np.median(lat):.2f} ms p99 {np.percentile(lat, 99):.2f} ms; "
         f"detector: {detector.frames_half} JPEG frames measured at half resolution, "
         f"{detector.frames_full} at full, {detector.frames_plain} plain images; "
-        f"camera frames dropped: {_counts_text(source.drops(), nonzero=True)}; "
+        f"camera frames dropped: {_counts_text(comp.camera_drops(), nonzero=True)}; "
         f"MAVLink datagrams dropped: {_counts_text(link.stats.drops(), nonzero=True)}",
         flush=True,
     )
