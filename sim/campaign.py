@@ -85,6 +85,7 @@ from sim.executors import (
     SchedulerLostError,
     fly_flight,
     make_executor,
+    strict_json,
 )
 from sim.scenario import SCENARIO_DIR, ScenarioError, load_scenario
 
@@ -279,7 +280,7 @@ def summarize(
         "statistics": stats,
         "results": entries,
     }
-    (out / "campaign.json").write_text(json.dumps(_strict(doc), indent=1))
+    (out / "campaign.json").write_text(json.dumps(strict_json(doc), indent=1))
     with open(out / "summary.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0]) if rows else ["scenario"])
         w.writeheader()
@@ -287,17 +288,6 @@ def summarize(
     plot_campaign(doc, out / "campaign.png")
     _page(doc, rows, out / "campaign.html")
     return doc
-
-
-def _strict(x):
-    """NaN/inf -> None, so campaign.json is strict JSON."""
-    if isinstance(x, float):
-        return x if math.isfinite(x) else None
-    if isinstance(x, dict):
-        return {k: _strict(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_strict(v) for v in x]
-    return x
 
 
 #: histogram bins per panel (enough for 1,000 flights, few enough for 10)

@@ -118,13 +118,15 @@ def _pid_alive(pid: int) -> bool:
     return True
 
 
-def _strict(x):
+def strict_json(x):
+    """NaN/inf -> None, recursively through dicts, lists and tuples: strict JSON (the
+    flight ledger's result.json and the campaign's campaign.json)."""
     if isinstance(x, float):
         return x if math.isfinite(x) else None
     if isinstance(x, dict):
-        return {k: _strict(v) for k, v in x.items()}
+        return {k: strict_json(v) for k, v in x.items()}
     if isinstance(x, list | tuple):
-        return [_strict(v) for v in x]
+        return [strict_json(v) for v in x]
     return x
 
 
@@ -183,7 +185,7 @@ class FlightLedger:
 
     def write_result(self, outcome: dict) -> None:
         """Record the outcome (atomically) and drop the lease."""
-        _write_atomic(self.result_path, json.dumps(_strict(outcome), indent=1))
+        _write_atomic(self.result_path, json.dumps(strict_json(outcome), indent=1))
         self.lease_path.unlink(missing_ok=True)
 
     def lease(self, attempt: int, pid: int) -> None:
