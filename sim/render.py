@@ -508,6 +508,13 @@ class Renderer:
         # tight box around the silhouette and its anti-aliasing band
         cos_t = cos_t[by : by + bh, bx : bx + bw]
         x0, y0, x1, y1 = x0 + bx, y0 + by, x0 + bx + bw, y0 + by + bh
+        if bw < 2 or bh < 2:
+            # OpenCV takes a 1x1 array for a scalar (cv2.multiply(a, 2.0) of a 1x1 a is
+            # 4x1): grow the box to 2x2; its extra pixels are outside the band, coverage 0
+            H, W = self.px_per_rad.shape[:2]
+            x0, x1 = _at_least_two(x0, x1, W)
+            y0, y1 = _at_least_two(y0, y1, H)
+            cos_t = self._dot(ch, y0, y1, x0, x1)
         # coverage: 0.5 + (alpha - theta)·k, with alpha - theta from the cosine linearised
         # at the edge, (cos θ - cos α) / sin α (exact at the edge, where coverage is 0.5;
         # a function of θ only, so symmetric about the centre direction)
@@ -568,6 +575,10 @@ class Renderer:
     def _dot(self, vec: np.ndarray, y0: int, y1: int, x0: int, x1: int) -> np.ndarray:
         """(h, w) float32: pixel rays in the box dotted with ``vec`` (3,) (F_C)."""
         px, py, pz = self._planes
+        if (y1 - y0) * (x1 - x0) == 1:  # OpenCV would take the 1x1 array for a scalar
+            v = np.asarray(vec, np.float32)
+            p = (px[y0:y1, x0:x1], py[y0:y1, x0:x1], pz[y0:y1, x0:x1])
+            return (p[0] * v[0] + p[1] * v[1] + p[2] * v[2]).astype(np.float32)
         a = cv2.multiply(px[y0:y1, x0:x1], float(vec[0]))
         a = cv2.scaleAdd(py[y0:y1, x0:x1], float(vec[1]), a)
         return cv2.scaleAdd(pz[y0:y1, x0:x1], float(vec[2]), a)
@@ -766,3 +777,10 @@ __all__ = [
     "project_camera_points",
     "undistort_pixels",
 ]
+
+
+def _at_least_two(lo: int, hi: int, size: int) -> tuple[int, int]:
+    """A pixel range [lo, hi) grown to at least two pixels within [0, size)."""
+    if hi - lo >= 2 or size < 2:
+        return lo, hi
+    return (lo, hi + 1) if hi < size else (lo - 1, hi)

@@ -408,3 +408,19 @@ def test_flown_poses_follow_the_recorded_truth(tmp_path):
     (tmp_path / "empty.csv").write_text(rows[0] + "\n")
     with pytest.raises(ValueError, match="no flight"):
         flown_poses(tmp_path / "empty.csv", 5)
+
+
+def test_a_sphere_smaller_than_a_pixel_renders_and_is_drawn(renderer):
+    """A sphere far enough to cover part of one pixel: its silhouette box is 1x1, which
+    OpenCV took for a scalar (cv2.multiply of a 1x1 array by 2.0 is 4x1) and the
+    simulator died mid-flight (a turned random layout). 1 in 12 of these draws crashed."""
+    rng = np.random.default_rng(0)
+    drawn = 0
+    for _ in range(300):
+        d, rad = rng.uniform(200.0, 3000.0), rng.uniform(0.005, 0.05)
+        az, el = rng.uniform(-0.4, 0.4), rng.uniform(-0.3, 0.3)
+        c = d * np.array([math.cos(az) * math.cos(el), math.sin(az) * math.cos(el), math.sin(el)])
+        img, (tr,) = renderer.render(np.eye(3), np.zeros(3), [Sphere("s", c, rad, RED)])
+        assert img.shape == (renderer.cal.height_px, renderer.cal.width_px, 3)
+        drawn += bool(tr.drawn)
+    assert drawn > 0, "none of the sub-pixel spheres was drawn"
