@@ -26,6 +26,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 from mavlink_bridge import px4
 from mavlink_bridge.framestream import DROP_REASONS, HEADER_LEN, Encoding, pack_frame
 from mavlink_bridge.link import heartbeat_msg
+from visavoid.companion import FRAME_REFUSALS
 
 ROOT = Path(__file__).resolve().parents[1]
 STARTUP_S = 60.0
@@ -156,7 +157,7 @@ def test_one_far_future_frame_is_dropped_counted_and_the_flight_passes(tmp_path)
     rc, out, m = f.finish()
     _assert_passed_unchanged(rc, out, m, tmp_path)
     assert m["camera_frames_dropped"]["outliers"] == 1, m["camera_frames_dropped"]
-    assert set(m["camera_frames_dropped"]) == set(DROP_REASONS)
+    assert set(m["camera_frames_dropped"]) == set(DROP_REASONS) | set(FRAME_REFUSALS)
 
 
 # ---- 2. the datagram flood -------------------------------------------------------------

@@ -110,6 +110,9 @@ TIMESYNC_HZ = 1.0
 LINK_TIMEOUT_S = 3.0
 #: a frame older than this (s) behind the vehicle clock when it arrives is not flown on
 FRAME_MAX_AGE_S = 0.25
+#: the reasons the companion refuses a frame it received, beside the stream's own
+#: (mavlink_bridge.framestream.DROP_REASONS), as camera_drops() counts them
+FRAME_REFUSALS = ("frames_out_of_order", "frames_too_late", "frames_unsynced")
 #: longest wait (wall s) for the own-ship stream to reach a frame's capture time. It
 #: ends as soon as the sample is in (well under a millisecond when the stream flows); on
 #: a machine starved of CPU the vehicle's telemetry can trail its camera frame by tens of
@@ -382,10 +385,12 @@ class Companion:
 
     def camera_drops(self) -> dict[str, int]:
         """The camera drops by reason: the stream's (fragments, decode) and the frames the
-        companion refused (``frames_out_of_order``, ``frames_too_late``)."""
+        companion refused (FRAME_REFUSALS: out of order, too late, stamped before the
+        clock sync)."""
         cam = dict(self.source.drops()) if hasattr(self.source, "drops") else {}
         cam["frames_out_of_order"] = self.frames_out_of_order
         cam["frames_too_late"] = self.frames_too_late
+        cam["frames_unsynced"] = self.frames_unsynced
         return cam
 
     def accept_frame(self, fr: Frame) -> bool:
