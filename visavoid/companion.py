@@ -500,7 +500,7 @@ class Companion:
             runner.avoider_reset = False
         if runner.runs_avoider and own is not None and frame is not None:
             t0 = time.perf_counter()
-            meas = self._measurements(fr.image)
+            meas = self._measurements(fr.image, t)
             t1 = time.perf_counter()
             try:
                 step = self.avoider.step(frame.own_to_leg(own), meas, frame.waypoint_leg_m)
@@ -530,7 +530,8 @@ class Companion:
         if self.log is not None:
             self._log_frame(row, own, step, meas, cmd, frame)
 
-    def _measurements(self, image) -> list:
+    def _measurements(self, image, t_s: float = math.inf) -> list:
+        """The detections of ``image`` (captured at t_s, vehicle clock) as measurements."""
         from visavoid.types import PixelMeasurement
 
         out = []
@@ -544,7 +545,7 @@ class Companion:
         # guesses (r0, in creation order) nearest-looking first, as when obstacles come
         # into view one after another (the paper's 300 ft, then 800 ft)
         dets = sorted(dets, key=lambda d: -float(getattr(d, "area_px", 0.0) or 0.0))
-        extra = self.extra_sigma_px()
+        extra = self.extra_sigma_px(t_s)
         for d in dets:
             u, v = float(d.u_px), float(d.v_px)
             # a centre fitted to a sphere cut by the border may fall outside the image:
@@ -558,12 +559,15 @@ class Companion:
             out.append(PixelMeasurement(u, v, s))
         return out
 
-    def extra_sigma_px(self) -> float:
-        """Pixel noise (1 sigma) a measurement carries beyond the detector's: the camera
-        mount's stated uncertainty (the mission's camera_mount_sigma_deg) and the attitude
-        error left in the own-ship state (a noisy attitude stream, OwnShipHistory), both
-        angles seen at the focal length. 0 for a calibrated mount and a clean stream."""
-        ang = math.hypot(self.m.camera_mount_sigma_rad, self.history.attitude_error_rad)
+    def extra_sigma_px(self, t_s: float = math.inf) -> float:
+        """Pixel noise (1 sigma) a measurement of a frame captured at ``t_s`` carries
+        beyond the detector's: the camera mount's stated uncertainty (the mission's
+        camera_mount_sigma_deg) and the attitude error left in the own-ship state at t_s
+        (a noisy attitude stream, OwnShipHistory.attitude_error_at: of the samples up to
+        the frame only, so a lockstep flight does not depend on the telemetry's timing),
+        both angles seen at the focal length (t_s = inf: after every sample held). 0 for a
+        calibrated mount and a clean stream."""
+        ang = math.hypot(self.m.camera_mount_sigma_rad, self.history.attitude_error_at(t_s))
         return float(self.camera.fx) * ang if ang > 0.0 else 0.0
 
     def _lifecycle_commands(self, fr: Frame) -> None:

@@ -113,6 +113,8 @@ class OwnShipHistory:
         self._q_raw: Quat | None = None
         self._att_res2 = 0.0
         self._att_n = 0
+        #: attitude_error_rad after each attitude sample (parallel to _qt)
+        self._att_err: list[float] = []
 
     @property
     def attitude_noise_rad(self) -> float:
@@ -127,6 +129,14 @@ class OwnShipHistory:
         if sig <= ATT_NOISE_MIN_RAD:
             return 0.0
         return sig * math.sqrt(ATT_FILTER_GAIN / (2.0 - ATT_FILTER_GAIN))
+
+    def attitude_error_at(self, t_s: float) -> float:
+        """attitude_error_rad as it stood after the last attitude sample at or before
+        ``t_s`` (vehicle clock): a function of the samples up to a frame's capture time
+        only, not of how many later ones have arrived by the time it is processed
+        (lockstep determinism). 0 before any sample."""
+        k = bisect.bisect_right(self._qt, t_s + 1e-9)
+        return self._att_err[k - 1] if k > 0 else 0.0
 
     @property
     def latest_time_s(self) -> float:
@@ -196,7 +206,8 @@ class OwnShipHistory:
         self._qt.append(float(time_s))
         self._q.append(q_store)  # type: ignore[arg-type]
         self._w.append(w)  # type: ignore[arg-type]
-        self._trim(self._qt, self._q, self._w)
+        self._att_err.append(self.attitude_error_rad)
+        self._trim(self._qt, self._q, self._w, self._att_err)
 
     def _trim(self, times: list[float], *series: list) -> None:
         cut = bisect.bisect_left(times, times[-1] - self.horizon_s)
