@@ -698,7 +698,7 @@ def _describe(specs: list[FlightSpec]) -> str:
     for s in specs:
         for f, v in s.factors:
             values.setdefault(f, set()).add(v)
-    axes = " x ".join(f"{len(v)} {f}s" for f, v in values.items())
+    axes = " x ".join(f"{len(v)} {f if f.endswith('s') else f + 's'}" for f, v in values.items())
     return f"{len(specs)} flights ({axes})"
 
 
