@@ -166,3 +166,29 @@ def test_aim_search_is_on_by_default_and_can_be_switched_off(tmp_path):
     bad = BASE.replace("[avoidance]", '[avoidance]\naim_search = "yes"')
     with pytest.raises(MissionError, match=r"aim_search"):
         load_mission(_write(tmp_path, bad))
+
+
+def test_obstacle_motion_reaches_the_avoider_and_bad_values_are_named(tmp_path):
+    from visavoid.camera import CameraModel
+    from visavoid.companion import make_avoider
+
+    cam = CameraModel.from_hfov(640, 480, 60.0)
+    m = load_mission(_write(tmp_path, BASE))
+    assert m.avoidance.obstacle_motion == "static"
+    assert make_avoider(m, cam).config.motion_model == "static"
+    cv = BASE.replace(
+        "[avoidance]",
+        '[avoidance]\nobstacle_motion = "constant_velocity"\nobstacle_speed_sigma_ft_s = 30.0',
+    )
+    av = make_avoider(load_mission(_write(tmp_path, cv)), cam)
+    assert av.config.motion_model == "constant_velocity" and av.tracker.moving
+    assert av.config.sigma_v_m_s == pytest.approx(30.0 * FT_TO_M)
+    for text, key in (
+        ('obstacle_motion = "ballistic"', "avoidance.obstacle_motion"),
+        ('obstacle_motion = "constant_velocity"\naim_search = false', "avoidance.obstacle_motion"),
+        ("obstacle_speed_sigma_m_s = -1.0", "avoidance.obstacle_speed_sigma"),
+        ("obstacle_speed_sigma_m_s = 1.0\nobstacle_speed_sigma_ft_s = 3.0", "obstacle_speed_sigma"),
+    ):
+        bad = BASE.replace("[avoidance]", "[avoidance]\n" + text)
+        with pytest.raises(MissionError, match=key):
+            load_mission(_write(tmp_path, bad))

@@ -25,6 +25,17 @@ the path that minimum-effort guidance would fly through each:
 
 Everything is relative to the vehicle, in the leg frame F_L (x along the leg, y right,
 z down on a level leg), SI units. The vehicle holds its along-leg speed U (a_x = 0).
+
+Moving obstacles (constant velocity W, not in the paper). An obstacle at X moving at W
+is at X + W·τ after τ; the vehicle, at U·τ along the leg, draws level with it at
+τ* = X_x / (U - W_x) (its *encounter*; τ* = X_x / U for a static one). The critical
+obstacle's candidates stand beside its predicted position X + W·t1 at t1 = τ*, and
+every plan is checked against each track's predicted position around its own encounter.
+The plan through such a moving aiming point is still :func:`~visavoid.guidance.meg_accel`
+through the point where it will be at t1: the constraint is on the vehicle's y, z at
+the fixed time t1, whose value the obstacle's motion sets, so the static law is the
+exact minimiser (tests check it against a discretised least-effort solution). With
+W = 0 everything reduces to the static search exactly.
 """
 
 from __future__ import annotations
@@ -175,6 +186,8 @@ def search_aim(
     climb_rate_max_m_s: float | None,
     descent_rate_max_m_s: float | None,
     previous_direction_yz: np.ndarray | None = None,
+    W_crit_m_s: np.ndarray | None = None,
+    W_others_m_s: np.ndarray | None = None,
 ) -> AimPlan | None:
     """The aiming point for the critical obstacle, weighed against every track.
 
@@ -183,20 +196,28 @@ def search_aim(
     waypoint_rel_m (3,): the waypoint relative to the vehicle; t_f_rel_s: seconds to it;
     D_m: safety radius d + margin; accel_limit_m_s2: lateral limit; climb/descent rate
     limits (m/s, along -z / +z; None = unlimited); previous_direction_yz (2,): the side
-    chosen at the previous frame for this obstacle, or None. Returns None when no plan
-    is defined (no along-leg speed, the obstacle abeam or behind, or beyond the waypoint).
+    chosen at the previous frame for this obstacle, or None. W_crit_m_s (3,), W_others_m_s
+    (K, 3): the obstacles' velocities (m/s, F_L; None = static). Returns None when no plan
+    is defined (no along-leg speed or closing speed, the obstacle abeam or behind, or its
+    encounter beyond the waypoint).
     """
     U = float(velocity_m_s[0])
     if U <= 1e-6:
         return None
-    t1 = float(X_crit_m[0]) / U
+    X_crit = np.asarray(X_crit_m, dtype=float)
+    W_crit = np.zeros(3) if W_crit_m_s is None else np.asarray(W_crit_m_s, dtype=float)
+    closing = U - float(W_crit[0])
+    if closing <= 1e-6:
+        return None
+    t1 = float(X_crit[0]) / closing
     t2 = float(t_f_rel_s) - t1
     if not (t1 > 1e-3 and t2 > 1e-3):
         return None
+    X_enc = X_crit + W_crit * t1  # where the critical obstacle will be at t1
     v0 = np.asarray(velocity_m_s[1:], dtype=float)
     B = np.asarray(waypoint_rel_m[1:], dtype=float)
     # the ring points, and on each ring the two at the vehicle's own height (level)
-    Xz = float(X_crit_m[2])
+    Xz = float(X_enc[2])
     half = np.sqrt(np.maximum(_RING_ARRAY**2 - (Xz / D_m) ** 2, 0.0))
     level = np.concatenate([np.column_stack([half, np.full_like(half, -Xz / D_m)]),
                             np.column_stack([-half, np.full_like(half, -Xz / D_m)])])  # fmt: skip
@@ -204,7 +225,7 @@ def search_aim(
     offsets = np.vstack([_OFFSETS, level[ok]])  # (N, 2), units of D
     rho = D_m * np.sqrt((offsets * offsets).sum(axis=1))
     dir_c = offsets / np.sqrt((offsets * offsets).sum(axis=1))[:, None]
-    A = np.asarray(X_crit_m[1:], dtype=float)[None, :] + D_m * offsets  # (N, 2)
+    A = X_enc[1:][None, :] + D_m * offsets  # (N, 2)
     # A plan is affine in its aiming point A, with one scalar gain for both axes (the
     # matrix of plan_coefficients depends on t1, t2 only): x = x0 + g·A for α, β, κ and
     # for the position and velocity at any time. So every candidate costs a few array
@@ -235,20 +256,29 @@ def search_aim(
         return P, G
 
     # ---- clearance from every track near the critical one (the critical one included),
-    # and from those further on (soft)
+    # and from those further on (soft); "near" and "far" by where along the leg the
+    # vehicle will meet them (their current x for a static one)
     x_lo = -D_m
-    x_near, x_far = float(X_crit_m[0]) + WINDOW_D * D_m, float(X_crit_m[0]) + FAR_WINDOW_D * D_m
+    x_near, x_far = float(U * t1) + WINDOW_D * D_m, float(U * t1) + FAR_WINDOW_D * D_m
     others = np.asarray(X_others_m, dtype=float).reshape(-1, 3)
-    ox = others[:, 0]
-    near = others[(ox > x_lo) & (ox < x_near)]
+    W_oth = (
+        np.zeros_like(others)
+        if W_others_m_s is None
+        else np.asarray(W_others_m_s, dtype=float).reshape(-1, 3)
+    )
+    ox = _encounter_x(others, W_oth, U)
     wp_x = float(waypoint_rel_m[0])
-    far = others[(ox >= x_near) & (ox < x_far) & (ox > wp_x - WAYPOINT_ROOM_D * D_m)]
-    T = np.vstack([np.asarray(X_crit_m, dtype=float)[None, :], near, far])  # (K, 3)
-    tau = np.clip((T[:, 0] / U)[:, None] + (_SPAN * (D_m / U))[None, :], 0.0, t1 + t2).ravel()
+    sel_near = (ox > x_lo) & (ox < x_near)
+    sel_far = (ox >= x_near) & (ox < x_far) & (ox > wp_x - WAYPOINT_ROOM_D * D_m)
+    near, far = others[sel_near], others[sel_far]
+    T = np.vstack([X_crit[None, :], near, far])  # (K, 3)
+    W = np.vstack([W_crit[None, :], W_oth[sel_near], W_oth[sel_far]])
+    tau = _sample_times(T, W, U, D_m, t1 + t2).ravel()
     T_m = np.repeat(T, N_SAMPLES, axis=0)  # the track each sample is for, (M, 3)
+    W_m = np.repeat(W, N_SAMPLES, axis=0)
     P, G = position(tau)
-    E = P - T_m[:, 1:]
-    dx = U * tau - T_m[:, 0]
+    E = P - T_m[:, 1:] - W_m[:, 1:] * tau[:, None]
+    dx = U * tau - T_m[:, 0] - W_m[:, 0] * tau
     # |P + G·A - T|² + dx² = |E|² + dx² + 2·G·(E·A) + G²·|A|²
     dist2 = (
         ((E * E).sum(axis=1) + dx * dx)[None, :]
@@ -305,7 +335,7 @@ def search_aim(
         k = int(np.argmin(np.where(clear, demand * factor, np.inf)))
     else:  # none clear: the one furthest from every sphere (the side kept if nearly so)
         k = int(np.argmax(clearance - np.where(switch, SWITCH_CLEARANCE_D * D_m, 0.0)))
-    aim = np.array([float(X_crit_m[0]), float(A[k, 0]), float(A[k, 1])])
+    aim = np.array([float(X_enc[0]), float(A[k, 0]), float(A[k, 1])])
     return AimPlan(
         aim_rel_m=aim,
         t1_s=t1,
@@ -322,31 +352,58 @@ def search_aim(
     )
 
 
+def _encounter_x(X: np.ndarray, W: np.ndarray, U: float) -> np.ndarray:
+    """Where along the leg (m, relative) the vehicle at U draws level with obstacles at
+    X (K, 3) moving at W (K, 3): U·X_x / (U - W_x); X_x itself (as static) for one not
+    closing along the leg."""
+    closing = U - W[:, 0]
+    ok = (closing > 1e-6) & (W[:, 0] != 0.0)  # W_x = 0: X_x exactly, as static
+    return np.where(ok, U * X[:, 0] / np.where(ok, closing, 1.0), X[:, 0])
+
+
+def _sample_times(X: np.ndarray, W: np.ndarray, U: float, D_m: float, t_end: float) -> np.ndarray:
+    """(K, N_SAMPLES) times (s) around each obstacle's encounter (X (K, 3) moving at W
+    (K, 3)), over the time it takes the relative motion to cover ±SAMPLE_SPAN_D·D along
+    the leg, stretched by its speed across the leg; clipped to [0, t_end]. For a static
+    obstacle: X_x/U ± SAMPLE_SPAN_D·D/U."""
+    closing = U - W[:, 0]
+    ok = closing > 1e-6
+    c = np.where(ok, closing, U)
+    t_enc = np.where(ok, X[:, 0] / c, 0.0)
+    stretch = np.sqrt(1.0 + (W[:, 1] ** 2 + W[:, 2] ** 2) / (c * c))
+    span = (D_m / c) * stretch
+    return np.clip(t_enc[:, None] + _SPAN[None, :] * span[:, None], 0.0, t_end)
+
+
 def direct_clearance_m(
     X_tracks_m: np.ndarray,
     velocity_m_s: np.ndarray,
     waypoint_rel_m: np.ndarray,
     t_f_rel_s: float,
     D_m: float,
+    W_tracks_m_s: np.ndarray | None = None,
 ) -> float:
     """Smallest sampled distance (m) minus D of the direct plan to the waypoint (PN (25):
-    a = κ·(t_f - t), free final velocity) from the tracks X_tracks_m (K, 3) that lie
-    ahead of the vehicle before the waypoint; +inf if there are none."""
+    a = κ·(t_f - t), free final velocity) from the tracks X_tracks_m (K, 3) (moving at
+    W_tracks_m_s (K, 3) m/s; None = static) that the vehicle meets ahead of it before the
+    waypoint; +inf if there are none."""
     U = float(velocity_m_s[0])
     T = np.asarray(X_tracks_m, dtype=float).reshape(-1, 3)
     if U <= 1e-6 or t_f_rel_s <= 1e-3 or len(T) == 0:
         return math.inf
-    T = T[(T[:, 0] > -D_m) & (T[:, 0] < float(waypoint_rel_m[0]) + D_m)]
+    W = np.zeros_like(T) if W_tracks_m_s is None else np.asarray(W_tracks_m_s, float).reshape(-1, 3)
+    ex = _encounter_x(T, W, U)
+    sel = (ex > -D_m) & (ex < float(waypoint_rel_m[0]) + D_m)
+    T, W = T[sel], W[sel]
     if len(T) == 0:
         return math.inf
     tf = float(t_f_rel_s)
     v0 = np.asarray(velocity_m_s[1:], dtype=float)
     B = np.asarray(waypoint_rel_m[1:], dtype=float)
     kappa = 3.0 * (B - v0 * tf) / tf**3  # a(t) = κ (tf - t): reaches B at tf
-    offs = _SPAN * (D_m / U)
-    t = np.clip((T[:, 0] / U)[:, None] + offs[None, :], 0.0, tf)  # (K, S)
+    t = _sample_times(T, W, U, D_m, tf)  # (K, S)
     p = v0 * t[..., None] + kappa * (tf * t[..., None] ** 2 / 2.0 - t[..., None] ** 3 / 6.0)
-    dx = U * t - T[:, 0, None]
-    dyz = p - T[:, None, 1:]
+    dx = U * t - T[:, 0, None] - W[:, 0, None] * t
+    dyz = p - T[:, None, 1:] - W[:, None, 1:] * t[..., None]
     dist = np.sqrt(dx * dx + (dyz * dyz).sum(axis=2))
     return float(dist.min()) - D_m

@@ -29,7 +29,7 @@ from visavoid.aim_search import AimPlan, direct_clearance_m, search_aim
 from visavoid.camera import CameraModel
 from visavoid.criteria import MIN_SPEED_M_S, Criticality, assess, collision_cone
 from visavoid.guidance import escape_accel, limit_lateral, meg_accel, pn_accel
-from visavoid.tracker import ASSIGNMENTS, Tracker
+from visavoid.tracker import ASSIGNMENTS, MOTION_MODELS, Tracker
 from visavoid.types import (
     DEFAULT_SIGMA_PX,
     InputError,
@@ -162,6 +162,14 @@ class AvoiderConfig:
       (point mass with the vehicle's lag, in process): see docs/measurements.md. False =
       the paper's (20) and the choices above.
     urgency_accel_fraction: see aim_search.
+    motion_model: "static" (the paper's stationary obstacles) or "constant_velocity"
+      (moving obstacles: each track also estimates the obstacle's velocity, see
+      :mod:`visavoid.tracker`; the cone, the time-to-go, the critical choice and the
+      aiming-point search then use the motion relative to the vehicle, and the aiming
+      point is the point beside the obstacle's predicted position at the time the
+      vehicle reaches it). Needs aim_search. sigma_v_m_s: the prior σ of an obstacle's
+      velocity per axis (m/s); sigma_accel_m_s: its change, a white acceleration of
+      this density (m/s per √s).
     """
 
     d_m: float = 100.0 * FT_TO_M
@@ -193,6 +201,9 @@ class AvoiderConfig:
     level_exit: bool = True
     aim_search: bool = True
     urgency_accel_fraction: float = 0.5
+    motion_model: str = "static"
+    sigma_v_m_s: float = 6.0
+    sigma_accel_m_s: float = 0.1
 
     def __post_init__(self) -> None:
         def pos(name: str, allow_zero: bool = False) -> None:
@@ -225,8 +236,20 @@ class AvoiderConfig:
             "hysteresis",
             "escape_band_m",
             "dead_ahead_deg",
+            "sigma_v_m_s",
+            "sigma_accel_m_s",
         ):
             pos(name, allow_zero=True)
+        if self.motion_model not in MOTION_MODELS:
+            raise InputError(
+                f"AvoiderConfig.motion_model: must be one of {MOTION_MODELS}, "
+                f"got {self.motion_model!r}"
+            )
+        if self.motion_model != "static" and not self.aim_search:
+            raise InputError(
+                "AvoiderConfig.motion_model: moving obstacles need aim_search = True "
+                "(the paper's aiming point (20) assumes a stationary obstacle)"
+            )
         try:
             zb = float(self.ztest_birth)
         except (TypeError, ValueError):
@@ -288,7 +311,8 @@ class TrackInfo:
     n_updates; updated (took a measurement this step); born (started this step);
     critical: (19) and (22) hold; in_cone: (19) alone; cone_kind: "regular" | "parallel"
     | "inside" | "no_speed"; t_go_s: seconds to its aiming point (eq. 21 minus t_k;
-    inf when undefined); aiming_point_ned_m (3,) absolute in F_L.
+    inf when undefined); aiming_point_ned_m (3,) absolute in F_L; velocity_ned_m_s (3,):
+    the obstacle's estimated velocity in F_L (m/s; zero for the static model).
     """
 
     track_id: int
@@ -303,6 +327,7 @@ class TrackInfo:
     cone_kind: str
     t_go_s: float
     aiming_point_ned_m: np.ndarray
+    velocity_ned_m_s: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
 
 def _pulled_in(x: np.ndarray, P: np.ndarray, k: float, r_floor: float) -> np.ndarray:
@@ -424,6 +449,9 @@ class Avoider:
             tentative_timeout_s=config.tentative_timeout_s,
             shadow_range_m=2.0 * config.d_eff_m if config.birth_shadow else 0.0,
             shadow_radius_m=config.d_eff_m,
+            motion_model=config.motion_model,
+            sigma_v_m_s=config.sigma_v_m_s,
+            sigma_accel=config.sigma_accel_m_s,
         )
         self._prev: OwnShipState | None = None
         self._last_critical_id: int | None = None
@@ -542,7 +570,7 @@ class Avoider:
             c = assess(
                 x_eval,
                 pos,
-                vel,
+                vel - tr.v,  # the motion relative to the obstacle (tr.v = 0 if static)
                 d_eff,
                 cfg.T_s,
                 t_f_rel,
@@ -655,6 +683,7 @@ class Avoider:
                     cone_kind=c.cone.kind,
                     t_go_s=c.t_go_rel_s,
                     aiming_point_ned_m=c.aiming_point_ned_m,
+                    velocity_ned_m_s=tr.v,
                 )
             )
         crit_id = None if best is None else self.tracker.tracks[best].track_id
@@ -707,28 +736,35 @@ class Avoider:
             return None
         prev_id = self._last_critical_id
         eligible = []
+        t_gos = {}
         for k in confirmed:
             c = crits[k]
             if c.cone.kind not in ("regular", "parallel"):
                 continue
-            t_go = float(x_evals[k][0]) / U
+            closing = U - float(tracks[k].v[0])  # along the leg; U for a static obstacle
+            if closing <= MIN_SPEED_M_S:
+                continue  # moving away along the leg as fast as the vehicle, or faster
+            t_go = float(x_evals[k][0]) / closing
             was = tracks[k].track_id == prev_id
             if cfg.t_handover_s < t_go < t_f_rel and (c.cone.in_cone or was):
                 eligible.append(k)
+                t_gos[k] = t_go
         if not eligible:
             self._plan_side = None
             return None
-        best = min(eligible, key=lambda k: float(x_evals[k][0]))
+        best = min(eligible, key=lambda k: t_gos[k])
         tid = tracks[best].track_id
         was = tid == prev_id
         side = self._plan_side
         prev_dir = side[1] if side is not None and side[0] == tid else None
         if prev_dir is None:  # nearly dead ahead, the side is noise: the defined right
-            X = x_evals[best]
-            cos_a = float(X @ vel) / math.sqrt(float(X @ X) * float(vel @ vel))
+            X, V_rel = x_evals[best], vel - tracks[best].v
+            cos_a = float(X @ V_rel) / math.sqrt(float(X @ X) * float(V_rel @ V_rel))
             if cos_a > math.cos(math.radians(cfg.dead_ahead_deg)):
                 prev_dir = _RIGHT_YZ
         others = np.array([x_evals[j] for j in confirmed if j != best]).reshape(-1, 3)
+        moving = self.tracker.moving
+        v_others = np.array([tracks[j].v for j in confirmed if j != best]).reshape(-1, 3)
         plan = search_aim(
             x_evals[best],
             others,
@@ -740,13 +776,20 @@ class Avoider:
             cfg.climb_rate_max_m_s,
             cfg.descent_rate_max_m_s,
             prev_dir,
+            tracks[best].v if moving else None,
+            v_others if moving else None,
         )
         if plan is None:
             self._plan_side = None
             return None
         if was:  # stays critical until the direct plan to the waypoint is clear
             direct = direct_clearance_m(
-                np.array([x_evals[j] for j in confirmed]), vel, wp - pos, t_f_rel, D
+                np.array([x_evals[j] for j in confirmed]),
+                vel,
+                wp - pos,
+                t_f_rel,
+                D,
+                np.array([tracks[j].v for j in confirmed]) if moving else None,
             )
             critical = direct < cfg.hysteresis * D
         else:
@@ -866,8 +909,7 @@ class Avoider:
         the old origin)."""
         R = as_rotation(R_new_old, "R_new_old")
         for tr in self.tracker.tracks:
-            tr.x = R @ tr.x
-            tr.P = R @ tr.P @ R.T
+            tr.rotate(R)
         if self._side is not None:
             self._side = (self._side[0], R @ self._side[1])
         self._plan_side = None  # a side across the old leg

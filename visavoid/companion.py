@@ -165,6 +165,9 @@ def make_avoider(mission: Mission, camera):
         accel_limit_m_s2=p.accel_limit_m_s2,
         assignment=p.assignment,
         aim_search=p.aim_search,
+        motion_model=p.obstacle_motion,
+        sigma_v_m_s=p.obstacle_speed_sigma_m_s,
+        sigma_accel_m_s=p.obstacle_accel_sigma_m_s,
         climb_rate_max_m_s=mission.climb_rate_max_m_s,
         descent_rate_max_m_s=mission.descent_rate_max_m_s,
     )
@@ -829,8 +832,12 @@ def log_step(log: CompanionLog, row: dict, step, meas, frame: LegFrame) -> None:
         sig = _sigmas(np.diagonal(R_NL @ P_L @ R_NL.T))
         sig_L = _sigmas(np.diagonal(P_L))
         obs = frame.point_to_ned(tr.obstacle_position_ned_m).tolist()
+        w = frame.to_ned(tr.velocity_ned_m_s).tolist()
         log.tracks.row(
             {
+                "obs_vel_n_m_s": w[0],
+                "obs_vel_e_m_s": w[1],
+                "obs_vel_d_m_s": w[2],
                 "seq": seq,
                 "t_s": t,
                 "track": int(tr.track_id),

@@ -27,8 +27,8 @@ where the avoider computed it in a leg frame F_L (:mod:`visavoid.legs`).
 - ``tracks.csv``: one row per track per frame: estimated relative position
   (obstacle − vehicle, m), estimated obstacle position (m), the
   estimate's standard deviations (m; along NED, and ``sigma_x/y/z_m`` along the leg
-  frame's axes, in which the filter works), whether it was updated this frame and its
-  critical flag.
+  frame's axes, in which the filter works), whether it was updated this frame, its
+  critical flag and the obstacle's estimated velocity (m/s; 0 for the static model).
 - ``ztest.csv``: one row per measurement × track pair: the z-test value (13).
 - ``events.csv``: vehicle time, wall time, kind, text (mode changes, phases,
   link loss, errors).
@@ -111,6 +111,9 @@ TRACK_COLUMNS = (
     "sigma_z_m",
     "updated",
     "critical",
+    "obs_vel_n_m_s",
+    "obs_vel_e_m_s",
+    "obs_vel_d_m_s",
 )
 ZTEST_COLUMNS = ("seq", "t_s", "meas", "track", "ztest")
 EVENT_COLUMNS = ("t_s", "wall_s", "kind", "text")

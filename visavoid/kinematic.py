@@ -60,7 +60,7 @@ class FlightLog:
     accel_cmd_m_s2: list[np.ndarray] = field(default_factory=list)
     mode: list[str] = field(default_factory=list)
     critical_id: list[int | None] = field(default_factory=list)
-    # per track id: (t, estimated obstacle position (3,), σ diag (3,))
+    # per track id: (t, estimated obstacle position (3,), σ diag (3,), velocity (3,))
     estimates: dict[int, list[tuple[float, np.ndarray, np.ndarray]]] = field(default_factory=dict)
     # per obstacle index: the track ids its measurements went to, in order
     assoc: dict[int, list[int | None]] = field(default_factory=dict)
@@ -99,6 +99,8 @@ def fly_paper(
     R_LB: np.ndarray | None = None,
     obstacles_ft: tuple[tuple[float, float, float], ...] = OBSTACLES_FT,
     latency_s: float = 0.0,
+    obstacle_velocities_ft_s: tuple[tuple[float, float, float], ...] | None = None,
+    obstacle_truth: list[list[float]] | None = None,
 ) -> FlightResult:
     """Fly the paper's scenario once. seed seeds the pixel noise (numpy Generator);
     margin_m overrides the config's safety margin (None: the config's default);
@@ -108,7 +110,10 @@ def fly_paper(
     body attitude, body FRD -> F_L (default identity: level, facing north);
     obstacles_ft: obstacle centres (ft, F_L) — other scenarios than the paper's;
     latency_s: the command computed at a frame takes effect this much later (a whole
-    number of frames, e.g. the paper's 0.12 s image processing)."""
+    number of frames, e.g. the paper's 0.12 s image processing);
+    obstacle_velocities_ft_s: per obstacle its constant velocity (ft/s, F_L; None:
+    all static), its centre at t = 0 being obstacles_ft; obstacle_truth: if given, a
+    list that receives one row per frame: t and every obstacle's true centre (m)."""
     rng = np.random.default_rng(seed)
     cfg = config if config is not None else AvoiderConfig.paper()
     if margin_m is not None:
@@ -117,7 +122,18 @@ def fly_paper(
     avoider = Avoider(cfg, camera)
     R_LB = np.eye(3) if R_LB is None else np.asarray(R_LB, dtype=float)  # holds heading
     R_CL = (R_LB @ camera.R_BC).T
-    obstacles = [ft(o) for o in obstacles_ft]
+    obstacles0 = [ft(o) for o in obstacles_ft]
+    if obstacle_velocities_ft_s is None:
+        velocities = [np.zeros(3) for _ in obstacles0]
+    else:
+        velocities = [ft(w) for w in obstacle_velocities_ft_s]
+        if len(velocities) != len(obstacles0):
+            raise ValueError("obstacle_velocities_ft_s: one velocity per obstacle")
+
+    def centres(t_s: float) -> list[np.ndarray]:
+        return [o + w * t_s for o, w in zip(obstacles0, velocities, strict=True)]
+
+    obstacles = obstacles0
     wp, terminal = ft(WAYPOINT_FT), ft(TERMINAL_FT)
     delay_frames = round(latency_s * frame_rate_hz)
     pending: list[np.ndarray] = []
@@ -134,6 +150,9 @@ def fly_paper(
         # ---- camera frame at t
         meas: list[PixelMeasurement] = []
         meas_obs: list[int] = []
+        obstacles = centres(t)
+        if obstacle_truth is not None:
+            obstacle_truth.append([t, *np.concatenate(obstacles).tolist()])
         if phase == "avoid":
             X_C = np.array([R_CL @ (o - pos) for o in obstacles])
             vis = camera.in_view(X_C)
@@ -150,7 +169,12 @@ def fly_paper(
                 log.assoc[k].append(tid)
             for tr in out.tracks:
                 log.estimates.setdefault(tr.track_id, []).append(
-                    (t, tr.obstacle_position_ned_m.copy(), np.sqrt(np.diag(tr.covariance_ned_m2)))
+                    (
+                        t,
+                        tr.obstacle_position_ned_m.copy(),
+                        np.sqrt(np.diag(tr.covariance_ned_m2)),
+                        tr.velocity_ned_m_s.copy(),
+                    )
                 )
             if keep_steps:
                 log.steps.append(out)
@@ -190,7 +214,7 @@ def fly_paper(
             vel = vel + accel * h
             pos = p_next
             t += h
-            log.dist.append((t, *[float(np.linalg.norm(o - pos)) for o in obstacles]))
+            log.dist.append((t, *[float(np.linalg.norm(o - pos)) for o in centres(t)]))
         t = round(t * frame_rate_hz) / frame_rate_hz
         if phase == "avoid" and wp_miss_m is not None:
             phase = "stop"
@@ -202,10 +226,12 @@ def fly_paper(
                 break
         if t > 200.0:  # never reached the waypoint: stop the run, it fails
             break
-    return FlightResult(*_metrics(log, obstacles, cfg, wp_miss_m, wp_time_s, terminal, pos, seed))
+    return FlightResult(
+        *_metrics(log, obstacles0, velocities, cfg, wp_miss_m, wp_time_s, terminal, pos, seed)
+    )
 
 
-def _metrics(log, obstacles, cfg, wp_miss_m, wp_time_s, terminal, pos, seed):
+def _metrics(log, obstacles, velocities, cfg, wp_miss_m, wp_time_s, terminal, pos, seed):
     dist = np.array(log.dist)
     per_obs = []
     ok = wp_miss_m is not None and wp_miss_m < WAYPOINT_MISS_FT * FT_TO_M
@@ -213,12 +239,13 @@ def _metrics(log, obstacles, cfg, wp_miss_m, wp_time_s, terminal, pos, seed):
         i = int(np.argmin(dist[:, 1 + k]))
         t_ca, d_min = float(dist[i, 0]), float(dist[i, 1 + k])
         tid = _obstacle_main_track(log.assoc[k])
-        est_err = None
+        est_err = vel_err = None
         if tid is not None:
             hist = log.estimates[tid]
             times = np.array([h[0] for h in hist])
             j = int(np.argmin(np.abs(times - t_ca)))
-            est_err = float(np.linalg.norm(hist[j][1] - o))
+            est_err = float(np.linalg.norm(hist[j][1] - (o + velocities[k] * times[j])))
+            vel_err = float(np.linalg.norm(hist[j][3] - velocities[k]))
         n_meas = len(log.assoc[k])
         wrong = sum(1 for x in log.assoc[k] if x is not None and x != tid)
         dropped = sum(1 for x in log.assoc[k] if x is None)
@@ -233,6 +260,8 @@ def _metrics(log, obstacles, cfg, wp_miss_m, wp_time_s, terminal, pos, seed):
                 "track_id": tid,
                 "estimation_error_at_closest_m": est_err,
                 "estimation_error_at_closest_ft": None if est_err is None else est_err / FT_TO_M,
+                "velocity_m_s": velocities[k].tolist(),
+                "velocity_error_at_closest_m_s": vel_err,
                 "n_measurements": n_meas,
                 "measurements_not_on_its_track": wrong,
                 "measurements_dropped": dropped,

@@ -50,6 +50,10 @@ there the next leg begins. A transit leg last in the list ends the mission there
     assignment = "one_to_one"         # or "greedy" (the paper's rule 14)
     aim_search = true                 # aiming points weighed against every track
                                       # (false: the paper's eq. 20 and earlier choices)
+    obstacle_motion = "static"        # or "constant_velocity": tracks also estimate
+                                      # each obstacle's velocity (moving obstacles)
+    obstacle_speed_sigma_ft_s = 20.0  # constant_velocity: prior sigma per axis
+    obstacle_accel_sigma_m_s = 0.1    # constant_velocity: velocity change, m/s per sqrt(s)
 
 ``camera_latency_s`` is how long a real camera's frame takes from exposure to reaching
 the companion (USB cameras: tens of ms); a VideoCapture frame is stamped that much before
@@ -87,6 +91,8 @@ LENGTH_UNITS = {"m": 1.0, "ft": FT_TO_M}
 SPEED_UNITS = {"m_s": 1.0, "ft_s": FT_TO_M}
 ACCEL_UNITS = {"m_s2": 1.0, "ft_s2": FT_TO_M}
 ASSIGNMENTS = ("one_to_one", "greedy")
+#: the tracks' motion models (visavoid.tracker.MOTION_MODELS)
+OBSTACLE_MOTIONS = ("static", "constant_velocity")
 
 
 class MissionError(ValueError):
@@ -119,6 +125,12 @@ class AvoidanceParams:
     accel_limit_m_s2: float
     assignment: str
     aim_search: bool = True
+    #: "static" | "constant_velocity" (visavoid.avoider.AvoiderConfig.motion_model)
+    obstacle_motion: str = "static"
+    #: constant_velocity: prior σ of an obstacle's velocity per axis (m/s) and its change
+    #: (white acceleration density, m/s per √s)
+    obstacle_speed_sigma_m_s: float = 20.0 * FT_TO_M
+    obstacle_accel_sigma_m_s: float = 0.1
 
     def r0_for_track(self, index: int) -> float:
         """Range guess (m) for the ``index``-th track created (0-based)."""
@@ -344,7 +356,23 @@ def load_mission(path: str | Path) -> Mission:
         accel_limit_m_s2=a.quantity("accel_limit", ACCEL_UNITS, 4.0, positive=True),
         assignment=assignment,
         aim_search=a.boolean("aim_search", True),
+        obstacle_motion=a.string("obstacle_motion", "static"),
+        obstacle_speed_sigma_m_s=a.quantity("obstacle_speed_sigma", SPEED_UNITS, 20.0 * FT_TO_M),
+        obstacle_accel_sigma_m_s=a.number("obstacle_accel_sigma_m_s", 0.1),
     )
+    if avoid.obstacle_motion not in OBSTACLE_MOTIONS:
+        raise a.err(
+            "obstacle_motion",
+            f"must be one of {list(OBSTACLE_MOTIONS)}, got {avoid.obstacle_motion!r}",
+        )
+    if avoid.obstacle_motion != "static" and not avoid.aim_search:
+        raise a.err("obstacle_motion", "moving obstacles need aim_search = true")
+    for key, val in (
+        ("obstacle_speed_sigma", avoid.obstacle_speed_sigma_m_s),
+        ("obstacle_accel_sigma_m_s", avoid.obstacle_accel_sigma_m_s),
+    ):
+        if not (math.isfinite(val) and val >= 0.0):
+            raise a.err(key, f"must be finite and >= 0, got {val}")
     a.finish()
 
     m = Mission(

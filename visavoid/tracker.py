@@ -1,8 +1,22 @@
-"""EKF tracks of stationary obstacles from one camera (paper Sec. III) + z-test association.
+"""EKF tracks of obstacles from one camera (paper Sec. III) + z-test association.
 
 State of a track: the obstacle's position relative to the vehicle, X = X_obs - X_v, in
-F_L (NED, m), with covariance P (m²). Measurements are undistorted ideal pixels
-(see :mod:`visavoid.camera`), noise R = σ_px²·I.
+F_L (NED, m), with covariance P (m²) — the paper's stationary model (``"static"``). The
+``"constant_velocity"`` model (moving obstacles, not in the paper) adds the obstacle's
+own velocity V_o (F_L, m/s): state s = [X, V_o] (6,), full covariance C (6,6), of
+which P is the position block. Measurements are undistorted ideal pixels
+(see :mod:`visavoid.camera`), noise R = σ_px²·I; they see the position only, so the
+z-test (13) is the same for both models.
+
+Observability of a moving obstacle. From bearings alone, with the vehicle flying
+straight at constant velocity, a constant-velocity obstacle's range is not observable:
+X(t) = k·X_true(t), V_o = V + k·(V_o,true - V) fits the same bearings for every k > 0.
+Only the velocity prior (σ_v, the mission's) picks k until the vehicle accelerates
+across the line of sight, which the avoidance manoeuvre itself does. The avoider handles
+the time before that conservatively: its criteria use the position pulled towards the
+vehicle by its range σ (:attr:`visavoid.avoider.AvoiderConfig.range_sigma_k`), and the
+C of an unobservable track keeps that σ large, so the manoeuvre starts early and the
+range then converges.
 
 Why not filterpy's ``ExtendedKalmanFilter``: the z-test (13) needs the innovation
 covariance of every measurement x track pair *before* any update, a track update
@@ -16,7 +30,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
@@ -25,6 +39,8 @@ from visavoid.camera import MIN_DEPTH_M, CameraModel
 from visavoid.types import InputError
 
 ASSIGNMENTS = ("one_to_one", "greedy")
+#: a track's motion model: the paper's stationary obstacle, or constant velocity
+MOTION_MODELS = ("static", "constant_velocity")
 _GATED_COST = 1.0e9  # cost of a pair that fails the gate (one_to_one assignment)
 _I3 = np.eye(3)
 
@@ -146,14 +162,105 @@ def ekf_update(
     return xn, Pn
 
 
+# ----------------------------------------------------- constant-velocity model (6 states)
+_I6 = np.eye(6)
+
+
+def cv_predict(
+    x: np.ndarray,
+    v: np.ndarray,
+    C: np.ndarray,
+    dt_s: float,
+    V_ned_m_s: np.ndarray,
+    a_ned_m_s2: np.ndarray,
+    sigma_X: float,
+    sigma_v: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Constant-velocity prediction over dt_s: relative position x (3,) m, obstacle
+    velocity v (3,) m/s, covariance C (6,6) of [x, v] -> predicted (x, v, C).
+
+    x' = x + (v - V)·dt - ½·a·dt² with the own-ship V, a (3,) in F_L; v' = v;
+    Φ = [[I, dt·I], [0, I]]; Q = σ_X²·dt on the position (as the static model) plus a
+    white acceleration of the obstacle of density σ_v² (m²/s³):
+    σ_v²·[[dt³/3, dt²/2], [dt²/2, dt]] ⊗ I."""
+    xp = x + (v - V_ned_m_s) * dt_s - (0.5 * dt_s * dt_s) * a_ned_m_s2
+    Phi = _I6.copy()
+    Phi[:3, 3:] = dt_s * _I3
+    Cp = Phi @ C @ Phi.T
+    q = sigma_v * sigma_v
+    Cp[:3, :3] += (sigma_X * sigma_X * dt_s + q * dt_s**3 / 3.0) * _I3
+    Cp[:3, 3:] += (q * dt_s * dt_s / 2.0) * _I3
+    Cp[3:, :3] += (q * dt_s * dt_s / 2.0) * _I3
+    Cp[3:, 3:] += (q * dt_s) * _I3
+    return xp, v, Cp
+
+
+def cv_init(x: np.ndarray, P: np.ndarray, sigma_v_m_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """A new constant-velocity track from the static initialisation (x, P) of
+    :func:`ekf_init`: obstacle velocity 0 with σ_v (m/s) per axis, uncorrelated.
+    Returns (v (3,), C (6,6))."""
+    C = np.zeros((6, 6))
+    C[:3, :3] = P
+    C[3:, 3:] = (sigma_v_m_s * sigma_v_m_s) * _I3
+    return np.zeros(3), C
+
+
+def cv_update(
+    x: np.ndarray,
+    v: np.ndarray,
+    C: np.ndarray,
+    z_px: np.ndarray,
+    sigma_px: float,
+    camera: CameraModel,
+    R_CL: np.ndarray,
+    pre: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """Eqs. (6)-(8) for the state [x, v]: H = [H_x, 0], C in Joseph form. Returns the
+    updated (x, v, C) or None (unusable, as :func:`ekf_update`). ``pre``: the
+    :func:`innovation` of (x, C[:3, :3]) if already computed."""
+    if pre is None:
+        pre = innovation(x, C[:3, :3], camera, R_CL)
+        if pre is None:
+            return None
+    z_hat, H, HPHt = pre
+    s2 = sigma_px * sigma_px
+    a = HPHt[0, 0] + s2
+    b = HPHt[0, 1]
+    c = HPHt[1, 0]
+    d = HPHt[1, 1] + s2
+    det = a * d - b * c
+    if not det > 0.0:
+        return None
+    S_inv = np.array([[d, -b], [-c, a]]) / det
+    H6 = np.zeros((2, 6))
+    H6[:, :3] = H
+    K = (C @ H6.T) @ S_inv
+    s = np.concatenate([x, v]) + K @ (z_px - z_hat)
+    IKH = _I6 - K @ H6
+    Cn = IKH @ C @ IKH.T + s2 * (K @ K.T)
+    Cn = 0.5 * (Cn + Cn.T)
+    if not math.isfinite(float(s.sum()) + float(Cn.sum())):
+        return None
+    dg = np.diag(Cn)
+    if not ((dg[:3] > 0.0).all() and (dg[3:] >= 0.0).all()):  # σ_v = 0 is allowed
+        return None
+    xn, vn = s[:3], s[3:]
+    if not R_CL[0] @ xn > MIN_DEPTH_M:
+        return None
+    return xn, vn, Cn
+
+
 # --------------------------------------------------------------------------- tracks
 @dataclass
 class Track:
     """One obstacle track (mutable, owned by :class:`Tracker`).
 
     track_id: unique int, in creation order. x: (3,) relative position in F_L (m);
-    P: (3,3) covariance (m²). created_s / last_update_s: vehicle clock (s).
-    n_updates: measurement updates so far (the initialising one counts). r0_m: its range guess.
+    P: (3,3) its covariance (m²). created_s / last_update_s: vehicle clock (s).
+    n_updates: measurement updates so far (the initialising one counts). r0_m: its range
+    guess. v: (3,) the obstacle's velocity in F_L (m/s; zero for the static model);
+    C: (6,6) covariance of [x, v] for the constant-velocity model (None for static), of
+    which P is the position block.
     """
 
     track_id: int
@@ -163,6 +270,21 @@ class Track:
     last_update_s: float
     n_updates: int
     r0_m: float
+    v: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    C: np.ndarray | None = None
+
+    def rotate(self, R_new_old: np.ndarray) -> None:
+        """Re-express the track in a new frame: R_new_old (3,3) maps old-frame vectors to
+        new-frame ones (x, v rotate; P and C rotate as covariances)."""
+        R = R_new_old
+        self.x = R @ self.x
+        self.P = R @ self.P @ R.T
+        self.v = R @ self.v
+        if self.C is not None:
+            R6 = np.zeros((6, 6))
+            R6[:3, :3] = R
+            R6[3:, 3:] = R
+            self.C = R6 @ self.C @ R6.T
 
 
 @dataclass(frozen=True)
@@ -228,6 +350,11 @@ class Tracker:
     is deleted (a false detection). The avoider does not let a tentative track be
     critical. Confirmed tracks are never deleted (only evicted at max_tracks): the paper
     keeps predicting obstacles that left the view, which is how obstacle 1 is passed.
+
+    Motion model (``motion_model``): "static" (the paper's, 3 states) or
+    "constant_velocity" (6 states, the module docstring): a new track's velocity is 0
+    with σ ``sigma_v_m_s`` (m/s) per axis, and it may change as a white acceleration of
+    density ``sigma_accel`` (m/s per √s).
     """
 
     def __init__(
@@ -245,9 +372,21 @@ class Tracker:
         tentative_timeout_s: float = 1.0,
         shadow_range_m: float = 0.0,
         shadow_radius_m: float = 0.0,
+        motion_model: str = "static",
+        sigma_v_m_s: float = 0.0,
+        sigma_accel: float = 0.0,
     ) -> None:
         if assignment not in ASSIGNMENTS:
             raise InputError(f"assignment: must be one of {ASSIGNMENTS}, got {assignment!r}")
+        if motion_model not in MOTION_MODELS:
+            raise InputError(f"motion_model: must be one of {MOTION_MODELS}, got {motion_model!r}")
+        for name, val in (("sigma_v_m_s", sigma_v_m_s), ("sigma_accel", sigma_accel)):
+            if not (math.isfinite(float(val)) and float(val) >= 0.0):
+                raise InputError(f"{name}: must be finite and >= 0, got {val}")
+        self.motion_model = motion_model
+        self.moving = motion_model == "constant_velocity"
+        self.sigma_v_m_s = float(sigma_v_m_s)
+        self.sigma_accel = float(sigma_accel)
         self.camera = camera
         self.ztest_threshold = float(ztest_threshold)
         self.sigma_X = float(sigma_X)
@@ -292,8 +431,21 @@ class Tracker:
         col_ids = tuple(tr.track_id for tr in self.tracks)
         # ---- prediction (10-11)
         pred: list[tuple[np.ndarray, np.ndarray]] = []
+        #: constant-velocity model: the predicted (v, C) of each track
+        pred_cv: list[tuple[np.ndarray, np.ndarray]] = []
         for tr in self.tracks:
-            if dt_s > 0.0:
+            if self.moving:
+                assert tr.C is not None
+                if dt_s > 0.0:
+                    x, v, C = cv_predict(
+                        tr.x, tr.v, tr.C, dt_s, V_ned_m_s, a_ned_m_s2, self.sigma_X,
+                        self.sigma_accel,
+                    )  # fmt: skip
+                else:
+                    x, v, C = tr.x, tr.v, tr.C
+                pred.append((x, C[:3, :3]))
+                pred_cv.append((v, C))
+            elif dt_s > 0.0:
                 pred.append(ekf_predict(tr.x, tr.P, dt_s, V_ned_m_s, a_ned_m_s2, self.sigma_X))
             else:
                 pred.append((tr.x, tr.P))
@@ -328,6 +480,7 @@ class Tracker:
                         pairs.append((i, j))
         # ---- updates (6-8); greedy may update one track several times, sequentially
         new_state = list(pred)
+        new_cv = list(pred_cv)
         meas_track: list[int | None] = [None] * n_meas
         matched = [False] * n_meas
         updated: list[int] = []
@@ -336,11 +489,19 @@ class Tracker:
             matched[i] = True
             x, P = new_state[j]
             pre = innovations[j] if fresh[j] else None
-            res = ekf_update(x, P, z_px[i], float(sigma_px[i]), self.camera, R_CL, pre)
             fresh[j] = False
-            if res is None:
-                continue
-            new_state[j] = res
+            if self.moving:
+                v, C = new_cv[j]
+                res_cv = cv_update(x, v, C, z_px[i], float(sigma_px[i]), self.camera, R_CL, pre)
+                if res_cv is None:
+                    continue
+                new_state[j] = (res_cv[0], res_cv[2][:3, :3])
+                new_cv[j] = (res_cv[1], res_cv[2])
+            else:
+                res = ekf_update(x, P, z_px[i], float(sigma_px[i]), self.camera, R_CL, pre)
+                if res is None:
+                    continue
+                new_state[j] = res
             meas_track[i] = self.tracks[j].track_id
             if self.tracks[j].track_id not in updated:
                 updated.append(self.tracks[j].track_id)
@@ -379,11 +540,13 @@ class Tracker:
             tid = meas_track[i]
             if tid is not None:
                 counts[tid] += 1
-        for tr, (x, P) in zip(self.tracks, new_state, strict=True):
+        for k, (tr, (x, P)) in enumerate(zip(self.tracks, new_state, strict=True)):
             if x is not tr.x:  # committed state is read-only: diagnostics hand it out as is
                 x.flags.writeable = False
                 P.flags.writeable = False
             tr.x, tr.P = x, P
+            if self.moving:
+                tr.v, tr.C = new_cv[k]
             if tr.track_id in counts:
                 tr.n_updates += counts[tr.track_id]
                 tr.last_update_s = time_s
@@ -406,7 +569,10 @@ class Tracker:
                 del self.tracks[oldest]
             x.flags.writeable = False
             P.flags.writeable = False
-            self.tracks.append(Track(tid, x, P, time_s, time_s, 1, r0))
+            track = Track(tid, x, P, time_s, time_s, 1, r0)
+            if self.moving:
+                track.v, track.C = cv_init(x, P, self.sigma_v_m_s)
+            self.tracks.append(track)
             meas_track[i] = tid
             born_ids.append(tid)
         return AssociationResult(
