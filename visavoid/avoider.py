@@ -170,6 +170,15 @@ class AvoiderConfig:
       vehicle reaches it). Needs aim_search. sigma_v_m_s: the prior σ of an obstacle's
       velocity per axis (m/s); sigma_accel_m_s: its change, a white acceleration of
       this density (m/s per √s).
+    closing_sigma_k: constant_velocity only: the criteria use the obstacle's velocity
+      moved towards the vehicle along the line of sight by this many σ of the velocity
+      estimate along it (with the position pulled in by range_sigma_k). Until the
+      vehicle has manoeuvred, an intruder's range and velocity are set by the priors
+      (:mod:`visavoid.tracker`): seen head-on, its closing speed was estimated at 50 ft/s
+      for a true 108 ft/s, its time-to-go twice the truth, and the avoidance started too
+      late (58 ft). Assumed closing faster by its uncertainty, the obstacle becomes
+      critical early; the manoeuvre then makes range and velocity observable and the
+      assumption relaxes as σ shrinks. 0 = the mean estimate.
     """
 
     d_m: float = 100.0 * FT_TO_M
@@ -204,6 +213,7 @@ class AvoiderConfig:
     motion_model: str = "static"
     sigma_v_m_s: float = 6.0
     sigma_accel_m_s: float = 0.1
+    closing_sigma_k: float = 1.0
 
     def __post_init__(self) -> None:
         def pos(name: str, allow_zero: bool = False) -> None:
@@ -238,6 +248,7 @@ class AvoiderConfig:
             "dead_ahead_deg",
             "sigma_v_m_s",
             "sigma_accel_m_s",
+            "closing_sigma_k",
         ):
             pos(name, allow_zero=True)
         if self.motion_model not in MOTION_MODELS:
@@ -340,6 +351,16 @@ def _pulled_in(x: np.ndarray, P: np.ndarray, k: float, r_floor: float) -> np.nda
     s = math.sqrt(max(0.0, float(xh @ P @ xh)))
     r_new = max(r - k * s, min(r, r_floor))
     return x * (r_new / r)
+
+
+def _closing_faster(x: np.ndarray, v: np.ndarray, C_vv: np.ndarray, k: float) -> np.ndarray:
+    """The obstacle velocity v (3,) m/s moved towards the vehicle along the line of sight
+    x (3,) m (obstacle relative to the vehicle) by k·σ (σ² = x̂ᵀ C_vv x̂, C_vv (3,3) m²/s²)."""
+    r = math.sqrt(float(x @ x))
+    if r <= 0.0:
+        return v
+    xh = x / r
+    return v - (k * math.sqrt(max(0.0, float(xh @ C_vv @ xh)))) * xh
 
 
 def _cluster(best: int, centres: list[np.ndarray], d_eff: float) -> set[int]:
@@ -556,6 +577,8 @@ class Avoider:
         d_stay = d_eff * (1.0 + cfg.hysteresis)
         dead_ahead = math.radians(cfg.dead_ahead_deg)
         x_evals: list[np.ndarray] = []
+        #: the obstacles' velocities the criteria use (see closing_sigma_k)
+        v_evals: list[np.ndarray] = []
         urgencies: list[float] = []
         for k, tr in enumerate(self.tracker.tracks):
             was = tr.track_id == self._last_critical_id
@@ -567,10 +590,14 @@ class Avoider:
             if cfg.range_sigma_k > 0.0:
                 x_eval = _pulled_in(tr.x, tr.P, cfg.range_sigma_k, 1.1 * d_eff)
             x_evals.append(x_eval)
+            v_eval = tr.v
+            if tr.C is not None and cfg.closing_sigma_k > 0.0:
+                v_eval = _closing_faster(x_eval, tr.v, tr.C[3:, 3:], cfg.closing_sigma_k)
+            v_evals.append(v_eval)
             c = assess(
                 x_eval,
                 pos,
-                vel - tr.v,  # the motion relative to the obstacle (tr.v = 0 if static)
+                vel - v_eval,  # the motion relative to the obstacle (0 if static)
                 d_eff,
                 cfg.T_s,
                 t_f_rel,
@@ -591,7 +618,7 @@ class Avoider:
                     best, best_key = k, key
         self.last_plan = None
         if cfg.aim_search:
-            best = self._search_critical(crits, x_evals, pos, vel, wp, t_f_rel)
+            best = self._search_critical(crits, x_evals, v_evals, pos, vel, wp, t_f_rel)
 
         # ---- safety spheres with no way between them: one obstacle, their enclosing sphere
         d_crit = d_eff
@@ -716,6 +743,7 @@ class Avoider:
         self,
         crits: list[Criticality],
         x_evals: list[np.ndarray],
+        v_evals: list[np.ndarray],
         pos: np.ndarray,
         vel: np.ndarray,
         wp: np.ndarray,
@@ -741,7 +769,7 @@ class Avoider:
             c = crits[k]
             if c.cone.kind not in ("regular", "parallel"):
                 continue
-            closing = U - float(tracks[k].v[0])  # along the leg; U for a static obstacle
+            closing = U - float(v_evals[k][0])  # along the leg; U for a static obstacle
             if closing <= MIN_SPEED_M_S:
                 continue  # moving away along the leg as fast as the vehicle, or faster
             t_go = float(x_evals[k][0]) / closing
@@ -758,13 +786,13 @@ class Avoider:
         side = self._plan_side
         prev_dir = side[1] if side is not None and side[0] == tid else None
         if prev_dir is None:  # nearly dead ahead, the side is noise: the defined right
-            X, V_rel = x_evals[best], vel - tracks[best].v
+            X, V_rel = x_evals[best], vel - v_evals[best]
             cos_a = float(X @ V_rel) / math.sqrt(float(X @ X) * float(V_rel @ V_rel))
             if cos_a > math.cos(math.radians(cfg.dead_ahead_deg)):
                 prev_dir = _RIGHT_YZ
         others = np.array([x_evals[j] for j in confirmed if j != best]).reshape(-1, 3)
         moving = self.tracker.moving
-        v_others = np.array([tracks[j].v for j in confirmed if j != best]).reshape(-1, 3)
+        v_others = np.array([v_evals[j] for j in confirmed if j != best]).reshape(-1, 3)
         plan = search_aim(
             x_evals[best],
             others,
@@ -776,7 +804,7 @@ class Avoider:
             cfg.climb_rate_max_m_s,
             cfg.descent_rate_max_m_s,
             prev_dir,
-            tracks[best].v if moving else None,
+            v_evals[best] if moving else None,
             v_others if moving else None,
         )
         if plan is None:
@@ -789,7 +817,7 @@ class Avoider:
                 wp - pos,
                 t_f_rel,
                 D,
-                np.array([tracks[j].v for j in confirmed]) if moving else None,
+                np.array([v_evals[j] for j in confirmed]) if moving else None,
             )
             critical = direct < cfg.hysteresis * D
         else:
