@@ -11,6 +11,14 @@ Weather and faults: the optional ``[wind]`` and ``[faults]`` tables (:mod:`sim.f
 documents their keys); fault presets (``sim/scenarios/faults/*.toml``) can be laid over
 them (``load_scenario(..., faults=("gusty",))``).
 
+Obstacles (``[[obstacles]]``): ``name``, ``position_ft`` / ``position_m`` (NED), ``radius_ft``
+/ ``radius_m``, ``color``, and optionally ``velocity_ft_s`` / ``velocity_m_s`` = [vn, ve, vd]:
+a constant velocity in NED. The position is then the centre at t = 0 of the vehicle clock
+(``time_boot``, the simulated time): a flight starts at sim time 0, so it is where the sphere
+is when the scenario starts, and at time t it is at position + t * velocity. Without a
+velocity a sphere is static. Distractors (``[[distractors]]``) take the same keys except the
+velocity: they are static.
+
 Names: ``paper`` (or any stem in ``sim/scenarios``) or a path to a ``.toml``.
 """
 
@@ -38,12 +46,30 @@ class ScenarioError(ValueError):
 
 @dataclass(frozen=True)
 class Obstacle:
-    """A sphere in F_L. position_ned_m: (3,), radius_m > 0, color_bgr: 0-255."""
+    """A sphere in F_L (NED, SI). position_ned_m: (3,) its centre at t = 0 of the vehicle
+    clock (the scenario's start: the flight begins at sim time 0), m; velocity_ned_m_s: (3,)
+    its constant velocity, m/s (zeros: static, the centre is exactly position_ned_m at every
+    time); radius_m > 0; color_bgr: 0-255."""
 
     name: str
     position_ned_m: np.ndarray
     radius_m: float
     color_bgr: tuple[int, int, int] = (30, 30, 220)
+    velocity_ned_m_s: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+    @property
+    def moving(self) -> bool:
+        """True if the sphere has a non-zero velocity."""
+        return bool(np.any(np.asarray(self.velocity_ned_m_s) != 0.0))
+
+    def position_at(self, t_s: float | np.ndarray) -> np.ndarray:
+        """Centre (NED, m) at vehicle-clock time t_s (s): (3,) for a scalar time, (N, 3) for
+        an (N,) array of times. A static sphere gives position_ned_m itself, bit for bit."""
+        p0 = np.asarray(self.position_ned_m, dtype=float)
+        t = np.asarray(t_s, dtype=float)
+        if not self.moving:
+            return p0.copy() if t.ndim == 0 else np.broadcast_to(p0, (*t.shape, 3)).copy()
+        return p0 + t[..., None] * np.asarray(self.velocity_ned_m_s, dtype=float)
 
 
 @dataclass(frozen=True)
@@ -316,7 +342,7 @@ def _relpath(t: _Table, key: str, base: Path, default: Any = ...) -> Path | None
     return p.resolve()
 
 
-def _obstacle(t: _Table, i: int, default_name: str) -> Obstacle:
+def _obstacle(t: _Table, i: int, default_name: str, may_move: bool = True) -> Obstacle:
     color = t.raw("color", "red")
     if isinstance(color, str):
         if color not in COLORS_BGR:
@@ -331,11 +357,16 @@ def _obstacle(t: _Table, i: int, default_name: str) -> Obstacle:
         if not ok:
             raise t.err("color", f"must be a colour name or [b, g, r] in 0..255, got {color!r}")
         bgr = tuple(color)
+    if not may_move:
+        for k in ("velocity_m_s", "velocity_ft_s"):
+            if k in t.data:
+                raise t.err(k, "distractors are static: only [[obstacles]] take a velocity")
     ob = Obstacle(
         name=t.string("name", f"{default_name}{i + 1}"),
         position_ned_m=t.length_vec("position"),
         radius_m=t.length("radius", positive=True),
         color_bgr=bgr,  # type: ignore[arg-type]
+        velocity_ned_m_s=t.speed_vec("velocity", (0.0, 0.0, 0.0)) if may_move else np.zeros(3),
     )
     t.finish()
     return ob
@@ -407,7 +438,7 @@ def load_scenario(name_or_path: str | Path, faults: tuple[str, ...] = ()) -> Sce
     if not isinstance(dis_raw, list):
         raise top.err("distractors", "must be an array of tables [[distractors]]")
     distractors = tuple(
-        _obstacle(_Table(o, f"distractors[{i}]", path), i, "distractor")
+        _obstacle(_Table(o, f"distractors[{i}]", path), i, "distractor", may_move=False)
         for i, o in enumerate(dis_raw)
     )
 
