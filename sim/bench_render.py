@@ -220,7 +220,7 @@ def main(argv: list[str] | None = None) -> int:
         if flight is not None:
             sc, cam = flight
             tr = flown[i] if flown else straight_line_truth(sc, 25.0 * i / a.frames)
-            R_CL, spheres, p_cam = cam.R_CL(tr), cam.spheres, tr.position_ned_m
+            R_CL, spheres, p_cam = cam.R_CL(tr), cam.spheres_at(tr.time_s), tr.position_ned_m
         else:
             R_CL, spheres = random_layout(
                 rng, r, int(rng.integers(1, 6)), n_distractors=a.distractors, **kw

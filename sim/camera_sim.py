@@ -10,10 +10,12 @@ API (small on purpose)::
     sender.send(seq, frame.time_usec, frame.image_bgr, scenario.camera.jpeg_quality)
     sender.close()
 
-The camera sits at the vehicle's centre of mass (no lever arm), mounted with
-``R_BC = euler(mount_rpy_deg)`` (F_C -> body FRD), so ``R_CL = (R_LB @ R_BC).T``. The capture
-time is the truth's ``time_s`` on the vehicle clock, in whole microseconds. The schedule
-(``scenario.camera.rate_hz``) belongs to the caller.
+Moving obstacles (``Obstacle.velocity_ned_m_s``) are drawn where they are at each frame's
+capture time; the camera truth follows. The camera sits at the vehicle's centre of mass
+(no lever arm), mounted with ``R_BC = euler(mount_rpy_deg)`` (F_C -> body FRD), so
+``R_CL = (R_LB @ R_BC).T``. The capture time is the truth's ``time_s`` on the vehicle
+clock, in whole microseconds. The schedule (``scenario.camera.rate_hz``) belongs to the
+caller.
 """
 
 from __future__ import annotations
@@ -94,8 +96,17 @@ class SimCamera:
         self.renderer = Renderer(
             self.calibration, noise_px=cam.noise_px, blur_px=cam.blur_px, rng=rng
         )
+        # obstacles may move (constant velocity, position at t = 0 of the vehicle clock);
+        # distractors are static
         self.spheres = tuple(
-            Sphere(o.name, np.asarray(o.position_ned_m, float), o.radius_m, o.color_bgr, "obstacle")
+            Sphere(
+                o.name,
+                np.asarray(o.position_ned_m, float),
+                o.radius_m,
+                o.color_bgr,
+                "obstacle",
+                np.asarray(o.velocity_ned_m_s, float) if o.moving else None,
+            )
             for o in scenario.obstacles
         ) + tuple(
             Sphere(
@@ -103,6 +114,14 @@ class SimCamera:
             )
             for o in scenario.distractors
         )
+        self._moving = any(s.moving for s in self.spheres)
+
+    def spheres_at(self, t_s: float) -> tuple[Sphere, ...]:
+        """The spheres where they are at vehicle-clock time t_s (s): moving obstacles at
+        position + t_s * velocity, the static ones as they are."""
+        if not self._moving:
+            return self.spheres
+        return tuple(s.at(t_s) for s in self.spheres)
 
     def R_CL(self, truth: VehicleTruth) -> np.ndarray:
         """(3, 3) rotation F_L -> F_C at this truth."""
@@ -120,7 +139,9 @@ class SimCamera:
         if changed:  # pixels change after the render: no band may be reused
             reused = None
         R_CL = self.R_CL(truth)
-        img, spheres = r.render(R_CL, truth.position_ned_m, self.spheres, reused, BAND_PX)
+        # each sphere where it is at this frame's capture time (the truth's time_s)
+        at = self.spheres_at(truth.time_s)
+        img, spheres = r.render(R_CL, truth.position_ned_m, at, reused, BAND_PX)
         if changed:
             img = img.copy()
             if self.boxes is not None:

@@ -32,6 +32,7 @@ How a frame is made (all per-pixel work is on precomputed rays):
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 from collections.abc import Container, Hashable
@@ -217,13 +218,33 @@ class SphereTruth:
 
 @dataclass(frozen=True)
 class Sphere:
-    """A sphere to draw: centre in F_L (NED) m, radius m, colour BGR 0..255, kind label."""
+    """A sphere to draw: centre in F_L (NED) m, radius m, colour BGR 0..255, kind label.
+    velocity_ned_m_s: (3,) constant velocity in F_L, m/s, with position_ned_m the centre at
+    t = 0 of the vehicle clock (None: static); :meth:`at` places it at a capture time. The
+    renderer itself draws ``position_ned_m`` as given."""
 
     name: str
     position_ned_m: np.ndarray
     radius_m: float
     color_bgr: tuple[int, int, int]
     kind: str = "obstacle"
+    velocity_ned_m_s: np.ndarray | None = None
+
+    @property
+    def moving(self) -> bool:
+        """True if it has a non-zero velocity."""
+        v = self.velocity_ned_m_s
+        return v is not None and bool(np.any(np.asarray(v) != 0.0))
+
+    def at(self, t_s: float) -> Sphere:
+        """This sphere at vehicle-clock time t_s (s): itself if static, else a copy whose
+        centre is position_ned_m + t_s * velocity_ned_m_s (NED, m)."""
+        if not self.moving:
+            return self
+        p = np.asarray(self.position_ned_m, float) + float(t_s) * np.asarray(
+            self.velocity_ned_m_s, float
+        )
+        return dataclasses.replace(self, position_ned_m=p)
 
 
 def _disjoint_boxes(boxes: list[tuple[int, int, int, int]]) -> list[tuple[int, int, int, int]]:
