@@ -12,6 +12,11 @@ and lockstep as ``visavoid-sim serve``) and records, into DIR:
 - ``camera_truth.csv``: per camera frame and obstacle (scenario order), what the
   renderer drew: the true distorted pixel projection of the centre, its image
   radius (px), whether it was drawn, occluded or cut by the border;
+- ``obstacles.csv``: one row per sphere (obstacles in scenario order, ``index`` as in
+  ``camera_truth.csv``'s ``obstacle``, then distractors): kind, name, radius (m), its
+  centre at t = 0 of the vehicle clock and its constant velocity (F_L NED, m and m/s;
+  zeros for a static one), so a moving obstacle's true trajectory, position + t *
+  velocity, is known from the run directory alone (:func:`sim.metrics.read_obstacles`);
 - ``flight.tlog``: every MAVLink packet of the offboard link in both directions,
   each prefixed by its wall-clock time in µs (big-endian uint64), the format
   MAVProxy and pymavlink's ``mavlogdump.py`` read;
@@ -63,6 +68,10 @@ CAMERA_COLUMNS = (
     "occluded", "edge_cut", "in_front",
 )  # fmt: skip
 
+OBSTACLE_COLUMNS = (
+    "index", "kind", "name", "radius_m", "pos_n_m", "pos_e_m", "pos_d_m",
+    "vel_n_m_s", "vel_e_m_s", "vel_d_m_s",
+)  # fmt: skip
 
 FAULT_COLUMNS = ("t_s", "fault", "detail")
 
@@ -137,6 +146,20 @@ def record_link(link, tlog: Tlog) -> None:
     link.parse_datagram = parse_rec
 
 
+def write_obstacles(path: Path, scenario) -> None:
+    """``obstacles.csv`` (module doc): each sphere's kind, name, radius (m), centre at t = 0
+    of the vehicle clock (NED, m) and constant velocity (NED, m/s)."""
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(OBSTACLE_COLUMNS)
+        rows = [("obstacle", j, o) for j, o in enumerate(scenario.obstacles)]
+        rows += [("distractor", j, o) for j, o in enumerate(scenario.distractors)]
+        for kind, j, o in rows:
+            p = [repr(float(x)) for x in o.position_ned_m]
+            v = [repr(float(x)) for x in o.velocity_ned_m_s]
+            w.writerow((j, kind, o.name, repr(float(o.radius_m)), *p, *v))
+
+
 class RecordingCameraSink(CameraFrameSink):
     """The serve camera, also writing what each frame shows to ``camera_truth.csv``."""
 
@@ -185,6 +208,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     out = Path(args.record)
     out.mkdir(parents=True, exist_ok=True)
+    write_obstacles(out / "obstacles.csv", scenario)
     truth_t = _Csv(out / "truth.csv", TRUTH_COLUMNS)
     cam_t = _Csv(out / "camera_truth.csv", CAMERA_COLUMNS)
     faults_t = _Csv(out / "faults.csv", FAULT_COLUMNS)
