@@ -96,6 +96,7 @@ SUMMARY_KEYS = (
     "waypoint_miss_m",
     "final_position_error_m",
     "estimation_error_at_closest_m",
+    "velocity_error_at_closest_m_s",  # moving obstacles: NaN for logs without obs_vel_*
     "association_errors",
     "realtime_factor",
     "lockstep_stalls",

@@ -223,7 +223,13 @@ def diagnose(run_dir: str | Path, scenario: Scenario | str | Path) -> dict[str, 
     truth = read_csv(run / "truth.csv") if (run / "truth.csv").is_file() else {}
     obstacles = sc.obstacles
     names = [o.name for o in obstacles]
-    centres = np.array([o.position_ned_m for o in obstacles], float).reshape(-1, 3)
+
+    def centres(t_s: float) -> np.ndarray:
+        """(N, 3) every obstacle's centre at t_s (NED, m; moving ones move; t = 0 if t_s
+        is unknown)."""
+        t_s = t_s if math.isfinite(t_s) else 0.0
+        return np.array([o.position_at(t_s) for o in obstacles], float).reshape(-1, 3)
+
     seps = [_num(x) for x in m.get("min_separation_m", [])]
     est = [_num(x) for x in m.get("estimation_error_at_closest_m", [])]
     t_close = [_num(x) for x in m.get("closest_approach_time_s", [])]
@@ -243,7 +249,8 @@ def diagnose(run_dir: str | Path, scenario: Scenario | str | Path) -> dict[str, 
             if not tids:
                 add("no_detection", f"{name} passed at {s_ft:.1f} ft had no track")
             elif math.isfinite(e) and e <= p.est_limit_m:
-                gaps = np.linalg.norm(centres - centres[j], axis=1)
+                at_tc = centres(tc)  # the neighbours where they were at the closest approach
+                gaps = np.linalg.norm(at_tc - at_tc[j], axis=1)
                 gaps[j] = math.inf
                 k = int(np.argmin(gaps)) if len(gaps) > 1 else -1
                 if k >= 0 and gaps[k] <= CLUSTER_SPACING_D * (p.d_m + p.margin_m):

@@ -7,14 +7,18 @@ Inputs (a run directory, see ``sim/fly.py``):
   true pixel projection of its centre and whether it was drawn);
 - the companion log tables (``companion/frames.csv``, ``measurements.csv``,
   ``tracks.csv``): which measurement went to which track and each track's
-  estimate. The simulator never imports ``visavoid``: the CSV columns are the
-  contract (``visavoid/complog.py`` documents them).
+  estimate (relative position ``rel_*_m`` and, from companions that estimate it, the
+  obstacle's velocity ``obs_vel_*_m_s``, both NED SI). The simulator never imports
+  ``visavoid``: the CSV columns are the contract (``visavoid/complog.py`` documents them);
+- the obstacles' truth (``obstacles.csv``, :func:`read_obstacles`: centre at t = 0 and
+  constant velocity), the same as the scenario's, which the metrics take.
 
 The metrics (``METRIC_UNITS`` names each key's unit; lengths are SI with the
 paper's feet beside them under ``*_ft``):
 
 - ``min_separation_m``: per obstacle (scenario order), the least distance from
-  the vehicle to the obstacle's centre over the flight (the paper's ‖X‖ ≥ d).
+  the vehicle to the obstacle's centre over the flight (the paper's ‖X‖ ≥ d); a moving
+  obstacle's centre where it is at each truth sample (``Obstacle.position_at``).
 - ``waypoint_miss_m``: distance from each avoiding waypoint where the vehicle
   crosses the plane through it perpendicular to its leg (the paper's (3) at t_f; the
   leg from the previous waypoint, or from the start for the first; each searched
@@ -24,7 +28,8 @@ paper's feet beside them under ``*_ft``):
   position‖ of the track that belongs to it, at the last companion frame at or
   before the closest approach; NaN if no track ever belonged to it. Its pass criterion
   judges the obstacles the avoidance acted on (``avoided``: a track of theirs was
-  critical at some frame) and any passed within d: a sphere passed far away without a
+  critical at some frame) and any passed within d. The truth is the obstacle's relative
+  position at that frame's time, moving with a moving obstacle: a sphere passed far away without a
   manoeuvre was never a threat, and a range estimate from bearings is poor for it by
   nature (seen: 570-810 ft errors for spheres passed at 180 ft and more). Each is
   judged by its error less the clearance it was passed with beyond d, max(0, sep − d):
@@ -33,6 +38,11 @@ paper's feet beside them under ``*_ft``):
   vehicle within d of it, and bearings give a range that far off no better (seen: 66 ft
   for a sphere acted on and passed at 175 ft). The criterion's value is the largest
   such excess.
+- ``velocity_error_at_closest_m_s``: per obstacle, ‖estimated − true obstacle velocity‖
+  (NED, m/s) of the same track at the same frame, from ``tracks.csv``'s ``obs_vel_n_m_s,
+  obs_vel_e_m_s, obs_vel_d_m_s`` (a static-model track writes 0, 0, 0: its error is the
+  obstacle's speed); NaN if no track belonged to it or the log has no such columns (an
+  older companion). Reported, not a pass criterion.
 - ``avoided``: per obstacle, whether a track of it was ever critical.
 - ``association_errors``: measurements given to a track that belongs to a
   different obstacle. Each measurement is matched to the obstacle whose true
@@ -59,7 +69,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sim.scenario import FT_TO_M, Scenario
+from sim.scenario import FT_TO_M, Obstacle, Scenario
 
 GATE_PX = 4.0
 #: a leg that stops at its waypoint counts as arrived this close to the waypoint's plane (m)
@@ -72,6 +82,10 @@ METRIC_UNITS = {
     "waypoint_miss_m": "m, where the vehicle crosses the waypoint's plane across its leg",
     "final_position_error_m": "m, distance from the final waypoint at the end of the flight",
     "estimation_error_at_closest_m": "m, per obstacle, |estimate - truth| of its track",
+    "velocity_error_at_closest_m_s": (
+        "m/s, per obstacle, |estimated - true obstacle velocity| (NED) of its track at "
+        "closest approach; null if untracked or the companion log has no obs_vel_* columns"
+    ),
     "association_errors": "count of measurements assigned to another obstacle's track",
     "false_measurements": "count of measurements near no obstacle's true projection",
     "duplicate_tracks": "count of tracks beyond one per obstacle",
@@ -89,6 +103,7 @@ METRIC_UNITS = {
     "seed": "int, the scenario's random seed used",
     "versions": "package versions",
     "*_ft": "the same length in feet (the paper's units)",
+    "*_ft_s": "the same speed in ft/s (the paper's units)",
 }
 
 
@@ -146,6 +161,29 @@ def mission_waypoints(path: Path) -> list[tuple[np.ndarray, bool]]:
             p = np.array(w["position_ft"], float) * FT_TO_M
         out.append((p, bool(w.get("avoid", True))))
     return out
+
+
+def read_obstacles(run_dir: str | Path) -> tuple[Obstacle, ...]:
+    """The obstacles of a flight from its run directory's ``obstacles.csv`` (written by the
+    simulator, ``sim/fly_serve.py``), in scenario order: each one's centre at t = 0 of the
+    vehicle clock (NED, m), constant velocity (NED, m/s) and radius (m); distractors are
+    left out. So ``read_obstacles(run)[j].position_at(t)`` is obstacle j's true centre at
+    time t without the scenario file. () if the file is absent (an older run)."""
+    path = Path(run_dir) / "obstacles.csv"
+    if not path.is_file():
+        return ()
+    with open(path, newline="") as f:
+        rows = [r for r in csv.DictReader(f) if r.get("kind") == "obstacle"]
+    rows.sort(key=lambda r: int(r["index"]))
+    return tuple(
+        Obstacle(
+            name=r["name"],
+            position_ned_m=np.array([float(r[f"pos_{a}_m"]) for a in "ned"]),
+            radius_m=float(r["radius_m"]),
+            velocity_ned_m_s=np.array([float(r[f"vel_{a}_m_s"]) for a in "ned"]),
+        )
+        for r in rows
+    )
 
 
 def _vec(t: dict[str, np.ndarray], prefix: str, suffix: str) -> np.ndarray:
@@ -252,7 +290,7 @@ def compute_metrics(
 
     min_sep, t_closest = [], []
     for ob in obstacles:
-        d = np.linalg.norm(P - ob.position_ned_m, axis=1)
+        d = np.linalg.norm(P - ob.position_at(t), axis=1)
         k = int(np.argmin(d))
         min_sep.append(float(d[k]))
         t_closest.append(float(t[k]))
@@ -280,10 +318,11 @@ def compute_metrics(
             "duplicate_tracks": 0,
         }
     )
-    est_err, acted = [], []
+    est_err, vel_err, acted = [], [], []
+    has_vel = bool(tracks) and all(f"obs_vel_{a}_m_s" in tracks for a in "ned")
     for j, ob in enumerate(obstacles):
         tids = [tid for tid, o in assoc["track_obstacle"].items() if o == j]
-        best = math.nan
+        best = verr = math.nan
         if tids and tracks:
             sel = np.isin(tracks["track"].astype(int), tids) & (tracks["t_s"] <= t_closest[j])
             if np.any(sel):
@@ -291,8 +330,12 @@ def compute_metrics(
                 tk = tracks["t_s"][k]
                 rel_est = np.array([tracks[f"rel_{a}_m"][k] for a in "ned"])
                 p_true = _interp_rows(t, P, np.array([tk]))[0]
-                best = float(np.linalg.norm(rel_est - (ob.position_ned_m - p_true)))
+                best = float(np.linalg.norm(rel_est - (ob.position_at(tk) - p_true)))
+                if has_vel:
+                    v_est = np.array([tracks[f"obs_vel_{a}_m_s"][k] for a in "ned"])
+                    verr = float(np.linalg.norm(v_est - ob.velocity_ned_m_s))
         est_err.append(best)
+        vel_err.append(verr)
         # did the avoidance act on this obstacle (one of its tracks critical at some frame)?
         acted.append(
             bool(tids and tracks)
@@ -309,6 +352,7 @@ def compute_metrics(
         "waypoint_time_s": wp_times,
         "final_position_error_m": final_err,
         "estimation_error_at_closest_m": est_err,
+        "velocity_error_at_closest_m_s": vel_err,
         "avoided": acted,
         "association_errors": assoc["association_errors"],
         "false_measurements": assoc["false_measurements"],
@@ -383,11 +427,16 @@ def judge(scenario: Scenario, m: dict) -> dict:
 
 
 def add_feet(m: dict) -> None:
-    """Add ``*_ft`` twins of every ``*_m`` length (lists and scalars) in place."""
+    """Add ``*_ft`` twins of every ``*_m`` length and ``*_ft_s`` twins of every ``*_m_s``
+    speed (lists and scalars) in place."""
     for k in list(m):
-        if k.endswith("_m") and k != "criteria":
-            v = m[k]
+        if k == "criteria":
+            continue
+        for si, ft in (("_m", "_ft"), ("_m_s", "_ft_s")):
+            if not k.endswith(si):
+                continue
+            v, twin = m[k], k[: -len(si)] + ft
             if isinstance(v, list):
-                m[k[:-2] + "_ft"] = [x / FT_TO_M for x in v]
+                m[twin] = [x / FT_TO_M for x in v]
             elif isinstance(v, float | int):
-                m[k[:-2] + "_ft"] = v / FT_TO_M
+                m[twin] = v / FT_TO_M
