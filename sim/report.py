@@ -11,10 +11,13 @@ Figures (paper numbering):
  6 image measurements u, v per track, with the true projections of the obstacles;
  7 z-test values of each measurement against each track, the threshold, and the
    track each measurement was assigned to;
- 8 position estimation errors (estimate − truth) per axis and obstacle;
+ 8 position estimation errors (estimate − truth, the truth moving with a moving obstacle)
+   per axis and obstacle; 8b (when the companion logs obs_vel_*) the obstacle velocity
+   estimates over the true velocities;
  9 the estimates' standard deviations per axis;
 10 trajectory (top and side view) with the obstacles, their d circles, start and waypoints,
-   one row per avoiding leg in that leg's frame;
+   one row per avoiding leg in that leg's frame; a moving obstacle as its path over the leg
+   and the sphere where it was at the closest approach;
 11 distance from each obstacle with d marked;
 12–14 position, velocity and acceleration with the commands.
 
@@ -300,7 +303,7 @@ def write_report(
             if name is None:
                 continue
             ob = next(o for o in obs if o.name == name)
-            err = est - view.rotate(tt, ob.position_ned_m - p_at[sel])
+            err = est - view.rotate(tt, ob.position_at(tt) - p_at[sel])
             for k in range(3):
                 axs8[k].plot(tt, err[:, k] * M2FT, color=_c(tid), label=_track_label(tid, tob))
                 axs8[k].fill_between(
@@ -328,9 +331,37 @@ def write_report(
     )
     add(fig9, "fig09_est_sigma.png", "Fig. 9", "the estimates' standard deviations")
 
+    # ---- Fig 8b: the obstacle velocity estimates (companions that log obs_vel_*)
+    if tracks and all(f"obs_vel_{a}_m_s" in tracks for a in "ned"):
+        fig, axs = plt.subplots(3, 1, figsize=(8, 7.5), sharex=True)
+        for ob in obs:
+            vt = view.rotate(t, np.broadcast_to(ob.velocity_ned_m_s, (len(t), 3)))
+            for k in range(3):
+                axs[k].plot(t, vt[:, k] * M2FT, "-", color="0.6", lw=2.5,
+                            label=f"true {ob.name}" if k == 0 else None, zorder=1)  # fmt: skip
+        for tid in sorted(set(tracks["track"].astype(int).tolist())):
+            sel = tracks["track"] == tid
+            tt = tracks["t_s"][sel]
+            ve = view.rotate(tt, np.stack([tracks[f"obs_vel_{a}_m_s"][sel] for a in "ned"], 1))
+            for k in range(3):
+                axs[k].plot(tt, ve[:, k] * M2FT, color=_c(tid),
+                            label=_track_label(tid, tob) if k == 0 else None)  # fmt: skip
+        for k in range(3):
+            axs[k].set_ylabel(f"v {view.axes[k]} (ft/s)", fontsize=8)
+        axs[0].legend(fontsize=7)
+        axs[2].set_xlabel("t (s)")
+        axs[0].set_title("Obstacle velocity: each track's estimate and the truth")
+        add(
+            fig,
+            "fig08b_obs_velocity.png",
+            "Fig. 8b",
+            "each track's estimate of its obstacle's velocity (NED, in the leg's axes) "
+            "over the true velocities (grey); a static-model track reads 0",
+        )
+
     # ---- Fig 10: trajectory, one row per avoiding leg in its own frame
     wps = mission_waypoints(mission_path) if mission_path else []
-    t_closest = [float(t[np.argmin(np.linalg.norm(P - ob.position_ned_m, axis=1))]) for ob in obs]
+    t_closest = [float(t[np.argmin(np.linalg.norm(P - ob.position_at(t), axis=1))]) for ob in obs]
     windows = view.windows(float(t[-1]))
     fig, axs = plt.subplots(len(windows), 2, figsize=(13, 3.8 * len(windows)), squeeze=False)
     for row, (leg, t_from, t_to, frame_row) in enumerate(windows):
@@ -347,8 +378,15 @@ def write_report(
             for i, ob in enumerate(obs):
                 if not t_from <= t_closest[i] <= t_to:
                     continue
-                c = at(ob.position_ned_m)[0]
+                # a moving obstacle: its centre's path over this leg (a line, dots each
+                # 2 s) and the sphere where it was at the closest approach
+                c = at(ob.position_at(t_closest[i]))[0]
                 xy = (c[0] * M2FT, c[j] * M2FT)
+                if ob.moving:
+                    tw = np.arange(t_from, t_to + 1e-9, 0.1)
+                    path = at(ob.position_at(tw)) * M2FT
+                    ax.plot(path[:, 0], path[:, j], "r-", lw=1, label="obstacle path")
+                    ax.plot(path[::20, 0], path[::20, j], "r.", ms=3)
                 ax.add_patch(plt.Circle(xy, ob.radius_m * M2FT, color="r", alpha=0.8))
                 ax.add_patch(
                     plt.Circle(xy, d_m * M2FT, color="r", fill=False, ls="--", label="d boundary")
@@ -388,7 +426,8 @@ def write_report(
         fig,
         "fig10_trajectory.png",
         "Fig. 10",
-        "trajectory with obstacles (filled), "
+        "trajectory with obstacles (filled; a moving one where it was at the closest "
+        "approach, its path a red line with a dot every 2 s), "
         "their d circles (dashed), start, waypoints and the aiming points used; one row "
         "per avoiding leg, in that leg's along-track / cross-track / height coordinates",
     )
@@ -396,7 +435,7 @@ def write_report(
     # ---- Fig 11: distances
     fig, ax = plt.subplots(figsize=(8, 4))
     for j, ob in enumerate(obs):
-        dist = np.linalg.norm(P - ob.position_ned_m, axis=1) * M2FT
+        dist = np.linalg.norm(P - ob.position_at(t), axis=1) * M2FT
         ax.plot(t, dist, label=f"{ob.name}: min {dist.min():.1f} ft", color=_c(j))
     ax.axhline(d_m * M2FT, color="r", ls="--", label=f"d = {d_m * M2FT:.0f} ft")
     ax.set_ylim(0, max(600, d_m * M2FT * 2))
@@ -526,6 +565,8 @@ def _html(scenario: Scenario, metrics: dict, figs) -> str:
         "final_position_error_ft",
         "estimation_error_at_closest_m",
         "estimation_error_at_closest_ft",
+        "velocity_error_at_closest_m_s",
+        "velocity_error_at_closest_ft_s",
         "association_errors",
         "false_measurements",
         "duplicate_tracks",
