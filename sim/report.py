@@ -383,7 +383,7 @@ def write_report(
                 c = at(ob.position_at(t_closest[i]))[0]
                 xy = (c[0] * M2FT, c[j] * M2FT)
                 if ob.moving:
-                    tw = np.arange(t_from, t_to + 1e-9, 0.1)
+                    tw = np.arange(max(t_from, t[0]), min(t_to, t[-1]) + 1e-9, 0.1)
                     path = at(ob.position_at(tw)) * M2FT
                     ax.plot(path[:, 0], path[:, j], "r-", lw=1, label="obstacle path")
                     ax.plot(path[::20, 0], path[::20, j], "r.", ms=3)
