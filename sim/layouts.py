@@ -43,8 +43,8 @@ are ``DIR/intruder_NNNN.toml``. The visibility rule shapes the kept family: a fa
 intruder crossing at a right angle is outside a 60 deg camera's view on a collision course
 (its bearing atan(v / 50 ft/s) exceeds 30 deg above 29 ft/s), and one overtaking from
 behind is never seen, so the kept intruders come mostly from ahead and are slower than the
-draws (200 kept, seed 11: median speed 18 ft/s, 44 above 40 ft/s; 125 of 200 with headings
-135-270 deg, towards the vehicle).
+draws (200 kept, seed 11: median speed 18 ft/s, 44 above 40 ft/s; 152 of 200 with headings
+90-270 deg, against the vehicle's direction).
 
 Each layout is ``DIR/layout_NNNN.toml`` (its mission is the base's, referenced by an
 absolute path, or a turned copy beside it) with the layout's seed, the base scenario's
