@@ -69,6 +69,9 @@ from sim.metrics import mission_waypoints
 from sim.scenario import FT_TO_M, ScenarioError, load_scenario, resolve_scenario_path
 from sim.turn import turn_scenario
 
+#: the mission the intruder scenarios fly by default (velocity-estimating tracks, wide camera)
+INTRUDER_MISSION = Path(__file__).resolve().parent / "scenarios" / "missions" / "moving.toml"
+
 #: the witness path's S-curves stay within this fraction of the mission's acceleration limit
 WITNESS_ACCEL_FRACTION = 0.5
 #: directions across the route the witness tries
@@ -479,14 +482,15 @@ def write_intruders(
     out_dir: str | Path,
     family: IntruderFamily = IntruderFamily(),
     progress=None,
-    mission: str | Path | None = None,
+    mission: str | Path | None = INTRUDER_MISSION,
 ) -> list[Path]:
     """Write n scenarios of the random-intruder family (module doc, :class:`IntruderFamily`)
     on the base scenario's route into out_dir as ``intruder_NNNN.toml``; the draws come from
     ``numpy.random.default_rng(seed)``. The base's first avoiding leg must start at its
     start (an airborne start: the leg is flown from t = 0, so the intruder's timing is
     known). Kept only if (1) the intruder's whole disc is in view on the unavoided path
-    from ``see_before_s`` to ``late_s`` before its CPA, (2) a clean path exists through
+    from ``see_before_s`` to ``late_s`` before its CPA (seen with the mission's camera, which
+    the scenario is then rendered with), (2) a clean path exists through
     every sphere, moving or not (:func:`clean_path_witness_moving`), and (3) the intruder
     keeps d + margin from the vehicle flying on, unavoided, after the leg
     (:func:`_after_leg_clear`). Returns their paths."""
@@ -507,7 +511,12 @@ def write_intruders(
     wps = mission_waypoints(mission)
     k_leg = next(i for i, (_, avoid) in enumerate(wps) if avoid)
     later = [p for p, _ in wps[k_leg + 1 :]]
-    cal = Calibration.from_file(sc.camera.calibration)
+    # rendered with the mission's camera, so that what the companion believes is true
+    cal_path = Path(sc.camera.calibration)
+    mission_cal = tomllib.loads(mission.read_text()).get("calibration")
+    if isinstance(mission_cal, str):
+        cal_path = (mission.parent / mission_cal).resolve()
+    cal = Calibration.from_file(cal_path)
     R_BC = mount_R_BC(sc.camera)
     data0 = tomllib.loads(src.read_text())
     out = Path(out_dir)
@@ -550,10 +559,7 @@ def write_intruders(
         data["seed"] = int(rng.integers(1, 2**31 - 1))
         data["pass"] = {k: v for k, v in data.get("pass", {}).items() if k != "min_realtime_factor"}
         data["mission"] = str(mission.resolve())
-        cam = dict(data.get("camera", {}))
-        if "calibration" in cam and not Path(cam["calibration"]).is_absolute():
-            cam["calibration"] = str((src.parent / cam["calibration"]).resolve())
-        data["camera"] = cam
+        data["camera"] = {**data.get("camera", {}), "calibration": str(cal_path)}
         data["obstacles"] = [
             {
                 "name": "intruder",
@@ -610,7 +616,12 @@ def main(argv: list[str] | None = None) -> int:
     i.add_argument("--seed", type=int, required=True, help="seed of the draws")
     i.add_argument("--out", required=True, help="directory for the scenario files")
     i.add_argument("--base", default="paper", help="scenario whose route and mission to use")
-    i.add_argument("--mission", help="the mission they fly (default: the base's)")
+    i.add_argument(
+        "--mission",
+        default=str(INTRUDER_MISSION),
+        help="the mission they fly, whose camera they are rendered with "
+        "(default: missions/moving.toml: velocity-estimating tracks, 90 deg camera)",
+    )
     args = ap.parse_args(argv)
     if args.n < 1 or args.seed < 0:
         print("visavoid-sim layouts: --n must be >= 1 and --seed >= 0", file=sys.stderr)

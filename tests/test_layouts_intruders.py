@@ -20,7 +20,9 @@ from sim.layouts import (
     write_intruders,
 )
 from sim.render import Calibration
-from sim.scenario import FT_TO_M, load_scenario
+from sim.scenario import FT_TO_M, SCENARIO_DIR, load_scenario
+
+WIDE = (SCENARIO_DIR.parent / "data" / "cameras" / "wide_640x480.yaml").resolve()
 
 
 def test_intruders_are_deterministic_of_the_family_and_load(tmp_path):
@@ -34,7 +36,7 @@ def test_intruders_are_deterministic_of_the_family_and_load(tmp_path):
     U, T_leg = route.cruise_m_s, route.length_m / route.cruise_m_s
     x = (route.waypoint_m - route.start_m) / route.length_m
     sc0 = load_scenario("paper")
-    cal, R_BC = Calibration.from_file(sc0.camera.calibration), mount_R_BC(sc0.camera)
+    cal, R_BC = Calibration.from_file(WIDE), mount_R_BC(sc0.camera)
     n_static, headings = set(), []
     for path in a:
         sc = load_scenario(path)
@@ -62,6 +64,9 @@ def test_intruders_are_deterministic_of_the_family_and_load(tmp_path):
         radii = np.array([o.radius_m for o in sc.obstacles])
         assert clean_path_witness_moving(route, centres, radii, vels) is not None
         assert "min_realtime_factor" not in sc.pass_criteria
+        # rendered with the camera the mission (missions/moving.toml) believes in
+        assert sc.camera.calibration.resolve() == WIDE
+        assert sc.mission is not None and sc.mission.name == "moving.toml"
     assert len(n_static) >= 2, "the static sphere counts do not vary"
     assert np.ptp(headings) > 90.0, "the headings do not vary"
     assert sorted((tmp_path / "a").glob("*.toml")) == sorted(a)

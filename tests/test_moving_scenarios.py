@@ -14,7 +14,7 @@ from sim.scenario import FT_TO_M, SCENARIO_DIR, load_scenario
 
 #: scenario -> the unavoided closest approach of its moving obstacle (ft), computed here
 MOVING = {
-    "crossing_right": 34.3,
+    "crossing_right": 0.0,
     "head_on": 20.0,
     "overtaking": 10.0,
     "descending_intruder": 0.0,
@@ -22,12 +22,13 @@ MOVING = {
 }
 
 
-def test_the_moving_mission_placeholder_is_the_unknown_range_mission():
-    """Until the companion side writes missions/moving.toml: a copy of
-    paper_unknown_range.toml under a first comment line (it may be overwritten)."""
-    m = (SCENARIO_DIR / "missions" / "moving.toml").read_text()
-    ref = (SCENARIO_DIR / "missions" / "paper_unknown_range.toml").read_text()
-    assert m == ref or (m.startswith("#") and m.split("\n", 1)[1] == ref) or "[avoidance]" in m
+def test_the_moving_mission_estimates_velocities_on_the_scenarios_camera():
+    from visavoid.mission import load_mission
+
+    m = load_mission(SCENARIO_DIR / "missions" / "moving.toml")
+    assert m.avoidance.obstacle_motion == "constant_velocity"
+    for name in MOVING:
+        assert load_scenario(name).camera.calibration.resolve() == m.calibration, name
 
 
 @pytest.mark.parametrize("name", sorted(MOVING))
@@ -63,12 +64,17 @@ def test_moving_scenario_geometry(name):
         assert sum(not o.moving for o in sc.obstacles) == 2
 
 
-def test_an_exact_90_degree_collision_course_at_30_ft_s_would_be_out_of_view():
-    """Why crossing_right is 34 ft off a collision course: on one, the bearing is
-    atan(30/50) = 31 deg, beyond the camera's 30 deg half-width."""
+def test_an_exact_90_degree_collision_course_at_30_ft_s_is_out_of_the_default_view():
+    """Why the moving scenarios fly the wide camera: on crossing_right's collision course
+    the bearing is atan(30/50) = 31 deg, beyond the default camera's 30 deg half-width."""
     sc = load_scenario("crossing_right")
     route, _ = route_of("crossing_right")
-    cal, R_BC = Calibration.from_file(sc.camera.calibration), mount_R_BC(sc.camera)
-    v = np.array([0.0, -30.0, 0.0]) * FT_TO_M
-    exact = Intruder(np.array([1000.0, 480.0, -400.0]) * FT_TO_M, v, 20 * FT_TO_M, 0.0, 16.0)
-    assert not intruder_in_view(route, cal, R_BC, exact, 0.0, 10.0)
+    R_BC = mount_R_BC(sc.camera)
+    narrow = Calibration.from_file(
+        SCENARIO_DIR.parent / "data" / "cameras" / "default_640x480.yaml"
+    )
+    wide = Calibration.from_file(sc.camera.calibration)
+    ob = sc.obstacles[0]
+    exact = Intruder(ob.position_ned_m, ob.velocity_ned_m_s, ob.radius_m, 0.0, 16.0)
+    assert not intruder_in_view(route, narrow, R_BC, exact, 0.0, 10.0)
+    assert intruder_in_view(route, wide, R_BC, exact, 0.0, 10.0)
