@@ -24,11 +24,25 @@ from sim.scenario import load_scenario
 ROOT = Path(__file__).resolve().parents[1]
 FPS = 30.0
 VIDEO_S = 6.0
+#: frames the companion must have processed (1 s of video) for the checks below
+MIN_PROCESSED = 30
 
 
 def _rows(path: Path) -> list[dict]:
     with open(path, newline="") as f:
         return list(csv.DictReader(f))
+
+
+def _last_seq(path: Path) -> int:
+    """The sequence number of the last complete row of a companion frames.csv (-1: none)."""
+    if not path.exists():
+        return -1
+    lines = path.read_text().splitlines()
+    for line in reversed(lines[1:]):
+        head = line.split(",", 1)[0]
+        if head.isdigit() and line.count(",") == lines[0].count(","):
+            return int(head)
+    return -1
 
 
 def _write_video(path: Path) -> list[list[tuple[float, float]]]:
@@ -74,12 +88,11 @@ def test_companion_flies_on_a_video_file_as_its_camera(tmp_path):
         # frames stamped by media position would miss the own-ship history
         time.sleep(4.0)
         comp = subprocess.Popen(comp_cmd, **pipe)
-        deadline = time.monotonic() + 60
-        # the file plays once; the companion then has no frames and stops commanding
+        deadline = time.monotonic() + 90
+        # the file plays once, at its frame rate: wait until the companion has processed
+        # its last frames (a busy companion skips frames for newer ones, never the last)
         while time.monotonic() < deadline and comp.poll() is None:
-            frames = log / "frames.csv"
-            if frames.exists() and len(_rows(frames)) >= 0.6 * len(truth):
-                time.sleep(1.5)  # the rest of the file
+            if _last_seq(log / "frames.csv") >= len(truth) - 3:
                 break
             time.sleep(0.2)
     finally:
@@ -93,7 +106,11 @@ def test_companion_flies_on_a_video_file_as_its_camera(tmp_path):
                 except subprocess.TimeoutExpired:
                     p.kill()
     rows = _rows(log / "frames.csv")
-    assert len(rows) >= 0.6 * len(truth), f"{len(rows)} of {len(truth)} video frames processed"
+    assert int(rows[-1]["seq"]) >= len(truth) - 3, "the file did not play to its end"
+    # how many frames a companion keeps up with depends on the machine's load (seen: 104 of
+    # 180 with the machine's two cores three times over-committed); enough must be
+    # processed to check detection, and every frame not processed must be accounted for
+    assert len(rows) >= MIN_PROCESSED, f"{len(rows)} of {len(truth)} video frames processed"
     # played back as a live camera: the frames in order, stamped on the vehicle clock at
     # their arrival, 1/FPS apart. A live camera's reader keeps only the newest frame, so a
     # companion descheduled for a frame period (a busy machine) skips one: allowed, but
