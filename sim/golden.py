@@ -42,6 +42,11 @@ TOLERANCES: dict[str, float] = {
     "measurements": 0.0,
     "lockstep_stalls": 0.0,
 }
+#: compared only where the reference has them (references recorded before they existed
+#: lack them): metric -> absolute tolerance
+OPTIONAL_TOLERANCES: dict[str, float] = {
+    "velocity_error_at_closest_m_s": 0.05,
+}
 
 
 class GoldenError(ValueError):
@@ -85,11 +90,12 @@ def compare(metrics: dict, reference: dict) -> list[MetricDrift]:
     """Compare a run's metrics.json dict with a reference dict, key by key.
 
     Returns one MetricDrift per compared number (per obstacle for list metrics), in
-    TOLERANCES order. A key missing from either side, or a list of another length,
-    raises GoldenError naming it.
+    TOLERANCES order, then OPTIONAL_TOLERANCES where the reference has them. A key
+    missing from either side, or a list of another length, raises GoldenError naming it.
     """
     out: list[MetricDrift] = []
-    for key, tol in TOLERANCES.items():
+    optional = {k: t for k, t in OPTIONAL_TOLERANCES.items() if k in reference}
+    for key, tol in (TOLERANCES | optional).items():
         if key not in reference:
             raise GoldenError(f"reference has no '{key}'")
         if key not in metrics:
@@ -109,6 +115,7 @@ def _figures(metrics: dict, where: str) -> dict:
     missing = sorted(set(TOLERANCES) - set(keep))
     if missing:
         raise GoldenError(f"{where} has no {missing}")
+    keep |= {k: metrics[k] for k in OPTIONAL_TOLERANCES if k in metrics}
     return keep | {k: metrics.get(k) for k in ("scenario", "seed", "passed")}
 
 
