@@ -262,14 +262,7 @@ def write_layouts(
         if "calibration" in cam and not Path(cam["calibration"]).is_absolute():
             cam["calibration"] = str((src.parent / cam["calibration"]).resolve())
         data["camera"] = cam
-        data["obstacles"] = [
-            {
-                "name": f"sphere{i + 1}",
-                "position_m": [round(float(x), 4) for x in c],
-                "radius_m": round(float(r), 4),
-            }
-            for i, (c, r) in enumerate(zip(centres, radii, strict=True))
-        ]
+        data["obstacles"] = _sphere_entries(centres, radii)
         path = out / f"{name}.toml"
         path.write_text(tomli_w.dumps(data))
         if any_heading:
@@ -475,6 +468,19 @@ def _after_leg_clear(
     return bool(d.min() >= route.clearance_m)
 
 
+def _sphere_entries(centres: np.ndarray, radii: np.ndarray) -> list[dict[str, Any]]:
+    """Static spheres (centres (K, 3) m NED, radii (K,) m) as [[obstacles]] entries named
+    sphere1, sphere2, ...; metres rounded to 0.1 mm."""
+    return [
+        {
+            "name": f"sphere{i + 1}",
+            "position_m": [round(float(x), 4) for x in c],
+            "radius_m": round(float(r), 4),
+        }
+        for i, (c, r) in enumerate(zip(centres, radii, strict=True))
+    ]
+
+
 def write_intruders(
     base: str | Path,
     n: int,
@@ -560,21 +566,13 @@ def write_intruders(
         data["pass"] = {k: v for k, v in data.get("pass", {}).items() if k != "min_realtime_factor"}
         data["mission"] = str(mission.resolve())
         data["camera"] = {**data.get("camera", {}), "calibration": str(cal_path)}
-        data["obstacles"] = [
-            {
-                "name": "intruder",
-                "position_m": [round(float(x), 4) for x in it.position_ned_m],
-                "velocity_m_s": [round(float(x), 4) for x in it.velocity_ned_m_s],
-                "radius_m": round(float(it.radius_m), 4),
-            }
-        ] + [
-            {
-                "name": f"sphere{i + 1}",
-                "position_m": [round(float(x), 4) for x in c],
-                "radius_m": round(float(r), 4),
-            }
-            for i, (c, r) in enumerate(zip(statics, radii, strict=True))
-        ]
+        intruder = {
+            "name": "intruder",
+            "position_m": [round(float(x), 4) for x in it.position_ned_m],
+            "velocity_m_s": [round(float(x), 4) for x in it.velocity_ned_m_s],
+            "radius_m": round(float(it.radius_m), 4),
+        }
+        data["obstacles"] = [intruder, *_sphere_entries(statics, radii)]
         path = out / f"{name}.toml"
         path.write_text(tomli_w.dumps(data))
         paths.append(path)

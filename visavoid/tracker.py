@@ -121,6 +121,18 @@ def ztest_value(r: np.ndarray, HPHt: np.ndarray, sigma_px: float) -> float:
     return (d * r0 * r0 - (b + c) * r0 * r1 + a * r1 * r1) / det
 
 
+def _innovation_inverse(HPHt: np.ndarray, s2: float) -> np.ndarray | None:
+    """(H P Hᵀ + s2·I)⁻¹ (2,2) by the explicit 2x2 inverse, or None if not positive."""
+    a = HPHt[0, 0] + s2
+    b = HPHt[0, 1]
+    c = HPHt[1, 0]
+    d = HPHt[1, 1] + s2
+    det = a * d - b * c
+    if not det > 0.0:
+        return None
+    return np.array([[d, -b], [-c, a]]) / det
+
+
 def ekf_update(
     x: np.ndarray,
     P: np.ndarray,
@@ -140,14 +152,9 @@ def ekf_update(
             return None
     z_hat, H, HPHt = pre
     s2 = sigma_px * sigma_px
-    a = HPHt[0, 0] + s2
-    b = HPHt[0, 1]
-    c = HPHt[1, 0]
-    d = HPHt[1, 1] + s2
-    det = a * d - b * c
-    if not det > 0.0:
+    S_inv = _innovation_inverse(HPHt, s2)
+    if S_inv is None:
         return None
-    S_inv = np.array([[d, -b], [-c, a]]) / det
     K = (P @ H.T) @ S_inv  # eq. (8)
     xn = x + K @ (z_px - z_hat)  # eq. (6)
     IKH = _I3 - K @ H
@@ -224,14 +231,9 @@ def cv_update(
             return None
     z_hat, H, HPHt = pre
     s2 = sigma_px * sigma_px
-    a = HPHt[0, 0] + s2
-    b = HPHt[0, 1]
-    c = HPHt[1, 0]
-    d = HPHt[1, 1] + s2
-    det = a * d - b * c
-    if not det > 0.0:
+    S_inv = _innovation_inverse(HPHt, s2)
+    if S_inv is None:
         return None
-    S_inv = np.array([[d, -b], [-c, a]]) / det
     H6 = np.zeros((2, 6))
     H6[:, :3] = H
     K = (C @ H6.T) @ S_inv
