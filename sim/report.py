@@ -12,7 +12,8 @@ Figures (paper numbering):
  7 z-test values of each measurement against each track, the threshold, and the
    track each measurement was assigned to;
  8 position estimation errors (estimate − truth, the truth moving with a moving obstacle)
-   per axis and obstacle; 8b (when the companion logs obs_vel_*) the obstacle velocity
+   per axis and obstacle; 8b (when the companion logs obs_vel_* and something moves or a
+   track estimates a velocity) the obstacle velocity
    estimates over the true velocities;
  9 the estimates' standard deviations per axis;
 10 trajectory (top and side view) with the obstacles, their d circles, start and waypoints,
@@ -331,8 +332,13 @@ def write_report(
     )
     add(fig9, "fig09_est_sigma.png", "Fig. 9", "the estimates' standard deviations")
 
-    # ---- Fig 8b: the obstacle velocity estimates (companions that log obs_vel_*)
-    if tracks and all(f"obs_vel_{a}_m_s" in tracks for a in "ned"):
+    # ---- Fig 8b: the obstacle velocity estimates (companions that log obs_vel_*), where
+    # an obstacle moves or a track estimates a velocity (a static-model track logs zeros)
+    has_vel = bool(tracks) and all(f"obs_vel_{a}_m_s" in tracks for a in "ned")
+    if has_vel and (
+        any(ob.moving for ob in obs)
+        or any(np.any(tracks[f"obs_vel_{a}_m_s"] != 0.0) for a in "ned")
+    ):
         fig, axs = plt.subplots(3, 1, figsize=(8, 7.5), sharex=True)
         for ob in obs:
             vt = view.rotate(t, np.broadcast_to(ob.velocity_ned_m_s, (len(t), 3)))
