@@ -59,7 +59,17 @@ def unturned(tmp_path_factory) -> dict:
     return _fly("paper", tmp_path_factory.mktemp("paper"))
 
 
-@pytest.mark.parametrize("psi_deg", [45.0, 90.0, 180.0, 270.0, 333.0])
+@pytest.mark.parametrize(
+    "psi_deg",
+    [
+        90.0,
+        333.0,
+        # the other quadrants under -m slow (the default suite keeps under ten minutes)
+        pytest.param(45.0, marks=pytest.mark.slow),
+        pytest.param(180.0, marks=pytest.mark.slow),
+        pytest.param(270.0, marks=pytest.mark.slow),
+    ],
+)
 def test_the_paper_flight_turned_about_the_vertical_is_the_same_flight(tmp_path, unturned, psi_deg):
     path = turn_scenario("paper", psi_deg, tmp_path / "scenario")
     m = _fly(path, tmp_path / "run")

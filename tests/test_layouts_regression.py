@@ -50,7 +50,7 @@ def test_the_regression_layouts_fly_as_recorded(tmp_path):
     layouts = write_layouts(
         "paper", REGRESSION_N, REGRESSION_SEED, tmp_path / "layouts", mission=MISSION
     )
-    _campaign(layouts, tmp_path / "campaign")
+    _campaign(layouts, tmp_path / "campaign", extra=("--warm",))  # as cold, ~3 CPU-s less
     lines = compare_campaign(
         campaign_flights(tmp_path / "campaign"), json.loads(REFERENCE.read_text())
     )

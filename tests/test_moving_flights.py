@@ -35,7 +35,13 @@ ACCEPT_RATE = 0.99
 
 def test_the_moving_scenarios_and_ten_intruders_pass_and_fly_as_recorded(tmp_path):
     intruders = write_intruders("paper", REGRESSION_N, REGRESSION_SEED, tmp_path / "intruders")
-    doc = _campaign([*SCENARIOS, *intruders], tmp_path / "campaign")  # type: ignore[list-item]
+    # warm flight workers (sim/warm.py: the same figures as cold flights, tested in
+    # test_campaign.py) save the interpreters' start-up, ~3 CPU-s a flight
+    doc = _campaign(
+        [*SCENARIOS, *intruders],  # type: ignore[list-item]
+        tmp_path / "campaign",
+        extra=("--warm",),
+    )
     failed = {r["scenario"]: r["failed"] for r in doc["results"] if not r["passed"]}
     assert not failed, f"flights that failed their criteria: {failed}"
     lines = compare_campaign(
