@@ -270,3 +270,22 @@ def test_avoider_reports_the_velocity_estimate():
     out = av.step(own, [PixelMeasurement(400.0, 250.0, None)], np.array([500.0, 0, 0]))
     assert out.tracks[0].velocity_ned_m_s.shape == (3,)
     assert av.tracker.tracks[0].C is not None and av.tracker.tracks[0].C.shape == (6, 6)
+
+
+@pytest.mark.parametrize("W_e", [-9.0, 9.0], ids=["moving_left", "moving_right"])
+def test_a_crossing_intruder_is_passed_behind_even_against_the_side_chosen_before(W_e):
+    """Ahead of a crossing obstacle the plan must outrun it and an error in its velocity
+    carries it into the plan: the aiming point is on the side it comes from, also when the
+    previous frame chose the other side (before its velocity was known)."""
+    U, W = SPEED, np.array([0.0, W_e, 0.0])
+    t_meet = 10.0
+    X = np.array([U * t_meet, -W_e * t_meet, 0.0])  # on a collision course
+    vel, wp = np.array([U, 0.0, 0.0]), np.array([600.0, 0.0, 0.0])
+    ahead = np.array([math.copysign(1.0, W_e), 0.0])  # the side it moves towards
+    for prev in (None, ahead):
+        plan = search_aim(X, np.zeros((0, 3)), vel, wp, 600.0 / U, D, 4.0, 4.0, 3.0, prev, W, None)
+        assert plan is not None and plan.clear and plan.flyable
+        assert float(plan.direction_yz @ W[1:]) < 0.0, (
+            f"previous side {prev}: aiming point on the side the intruder moves to "
+            f"({plan.direction_yz})"
+        )

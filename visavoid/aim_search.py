@@ -78,6 +78,11 @@ SIDE_SWITCH_COS = 0.5
 SWITCH_CLEARANCE_D = 0.1
 #: a tiny preference for the right, then level, so that symmetric cases are decided
 RIGHT_BIAS = 1e-3
+#: moving critical obstacle: cost factor for a candidate on the side it moves towards,
+#: across the leg (pass behind a crossing intruder, not ahead of it), where it crosses
+#: at more than BEHIND_MIN_SPEED_M_S
+AHEAD_PENALTY = 3.0
+BEHIND_MIN_SPEED_M_S = 1.0
 
 
 _ANG = np.arange(N_DIRECTIONS) * (2.0 * math.pi / N_DIRECTIONS)
@@ -325,8 +330,19 @@ def search_aim(
     switch = np.zeros(len(A), dtype=bool)
     if previous_direction_yz is not None:
         switch = dir_c @ np.asarray(previous_direction_yz, dtype=float) < SIDE_SWITCH_COS
+    W_yz = W_crit[1:]
+    if float(W_yz @ W_yz) > BEHIND_MIN_SPEED_M_S**2:
+        # ahead of a crossing obstacle the plan must outrun it, and an error in its
+        # velocity (the least observable part of the estimate) carries it into the plan;
+        # behind it, the obstacle moves away from the aiming point. A side chosen before
+        # the velocity was known does not hold a plan ahead: changing to behind is free.
+        ahead = dir_c @ W_yz > 0.0
+        switch = switch & ahead
+        side_factor = np.where(ahead, AHEAD_PENALTY, 1.0)
+    else:
+        side_factor = np.ones(len(A))
     factor = np.where(switch, SIDE_SWITCH_PENALTY, 1.0) * np.where(far_clear, 1.0, FAR_PENALTY)
-    factor = factor * bias
+    factor = factor * bias * side_factor
 
     good = clear & flyable
     if good.any():
