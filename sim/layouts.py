@@ -183,9 +183,20 @@ def clean_path_witness(
     near = np.zeros_like(s, dtype=bool)
     for x in rel[:, 0]:
         near |= np.abs(s - x) <= c
-    s = s[near]
+    return _witness_search(s[near], rel[None, :, :], L, c, route.cruise_m_s, a)
+
+
+def _witness_search(
+    s: np.ndarray, rel: np.ndarray, L: float, c: float, U: float, a: float
+) -> tuple[float, float] | None:
+    """The first witness path (offsets WITNESS_OFFSETS_M in turn, WITNESS_DIRECTIONS each)
+    that keeps c (m) from every centre: s (S,) along-route samples (m), rel (S, N, 3) or
+    (1, N, 3) the centres there in the route's axes (along, right, below; m); L the leg
+    length (m), U the cruise speed (m/s), a the S-curves' lateral acceleration (m/s²).
+    With no samples (nothing near the route) the first offset that fits is a witness.
+    Returns (direction, offset) or None."""
     for A in WITNESS_OFFSETS_M:
-        Ls = _s_curve_length_m(float(A), route.cruise_m_s, a)
+        Ls = _s_curve_length_m(float(A), U, a)
         if 2.0 * Ls > L:
             break  # out and back no longer fit in the leg
         w = np.ones_like(s)
@@ -195,8 +206,7 @@ def clean_path_witness(
         for k in range(WITNESS_DIRECTIONS):
             th = 2.0 * math.pi * k / WITNESS_DIRECTIONS
             path = np.stack([s, A * w * math.cos(th), A * w * math.sin(th)], axis=1)
-            d = np.linalg.norm(path[:, None, :] - rel[None, :, :], axis=2)
-            if len(s) == 0 or float(d.min()) >= c:
+            if len(s) == 0 or float(np.linalg.norm(path[:, None, :] - rel, axis=2).min()) >= c:
                 return th, float(A)
     return None
 
@@ -306,23 +316,9 @@ def clean_path_witness_moving(
     # (S, N, 3): each sphere's centre at the time the witness is at s, along/right/below
     rel_all = (c0[None, :, :] + t[:, None, None] * vel[None, :, :] - route.start_m) @ R.T
     near = np.any(np.abs(s_all[:, None] - rel_all[:, :, 0]) <= c, axis=1)
-    s, rel = s_all[near], rel_all[near]
-    if len(s) == 0:
+    if not near.any():
         return 0.0, 0.0
-    for A in WITNESS_OFFSETS_M:
-        Ls = _s_curve_length_m(float(A), U, a)
-        if 2.0 * Ls > L:
-            break
-        w = np.ones_like(s)
-        rise, fall = s < Ls, s > L - Ls
-        w[rise] = 0.5 * (1.0 - np.cos(np.pi * s[rise] / Ls)) if Ls > 0 else 1.0
-        w[fall] = 0.5 * (1.0 - np.cos(np.pi * (L - s[fall]) / Ls)) if Ls > 0 else 1.0
-        for k in range(WITNESS_DIRECTIONS):
-            th = 2.0 * math.pi * k / WITNESS_DIRECTIONS
-            path = np.stack([s, A * w * math.cos(th), A * w * math.sin(th)], axis=1)
-            if float(np.linalg.norm(path[:, None, :] - rel, axis=2).min()) >= c:
-                return th, float(A)
-    return None
+    return _witness_search(s_all[near], rel_all[near], L, c, U, a)
 
 
 @dataclass(frozen=True)

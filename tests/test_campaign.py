@@ -45,6 +45,23 @@ def _flights(tmp: Path) -> list[str]:
             "--vehicle-model", "point_mass"]  # fmt: skip
 
 
+def _wait_one_done_one_flying(
+    camp: subprocess.Popen, runs: list[Path], timeout_s: float = 300.0
+) -> tuple[list[Path], list[Path]]:
+    """Wait (bounded) until one of the campaign's run directories has its result and
+    another is flying (its lease taken), or the campaign ended: (done, flying)."""
+    deadline = time.monotonic() + timeout_s
+    done: list[Path] = []
+    flying: list[Path] = []
+    while time.monotonic() < deadline and camp.poll() is None:
+        done = [r for r in runs if (r / "result.json").is_file()]
+        flying = [r for r in runs if (r / "lease.json").is_file() and r not in done]
+        if done and flying:
+            break
+        time.sleep(0.1)
+    return done, flying
+
+
 @pytest.fixture(scope="module")
 def local_campaign(tmp_path_factory):
     """The four flights through --executor local, two at a time: (out, completed)."""
@@ -169,14 +186,7 @@ def test_a_killed_worker_and_resume_fly_every_flight_once(tmp_path):
                "--executor", "dask", "--scheduler", cluster.address]  # fmt: skip
         camp = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
         runs = [out / "dead_ahead" / f"seed_{s}" for s in (1, 2, 3)]
-        deadline = time.monotonic() + 300
-        # wait for one flight done and another flying (its lease taken)
-        while time.monotonic() < deadline and camp.poll() is None:
-            done = [r for r in runs if (r / "result.json").is_file()]
-            flying = [r for r in runs if (r / "lease.json").is_file() and r not in done]
-            if done and flying:
-                break
-            time.sleep(0.1)
+        done, flying = _wait_one_done_one_flying(camp, runs)
         assert done and flying, camp.stdout.read().decode()
         cluster.kill_worker()
         camp.terminate()
@@ -250,14 +260,7 @@ def test_ctrl_c_then_resume_loses_no_flight_and_flies_none_twice(tmp_path):
            "--vehicle-model", "point_mass", "--out", str(out)]  # fmt: skip
     camp = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     runs = [out / "dead_ahead" / f"seed_{s}" for s in (1, 2, 3)]
-    deadline = time.monotonic() + 300
-    flying = []
-    while time.monotonic() < deadline and camp.poll() is None:
-        done = [r for r in runs if (r / "result.json").is_file()]
-        flying = [r for r in runs if (r / "lease.json").is_file() and r not in done]
-        if done and flying:
-            break
-        time.sleep(0.1)
+    _, flying = _wait_one_done_one_flying(camp, runs)
     assert flying, camp.stdout.read().decode()
     fly_pid = json.loads((flying[0] / "lease.json").read_text())["pid"]
     camp.send_signal(signal.SIGINT)

@@ -791,7 +791,6 @@ class Avoider:
             if cos_a > math.cos(math.radians(cfg.dead_ahead_deg)):
                 prev_dir = _RIGHT_YZ
         others = np.array([x_evals[j] for j in confirmed if j != best]).reshape(-1, 3)
-        moving = self.tracker.moving
         v_others = np.array([v_evals[j] for j in confirmed if j != best]).reshape(-1, 3)
         plan = search_aim(
             x_evals[best],
@@ -804,8 +803,8 @@ class Avoider:
             cfg.climb_rate_max_m_s,
             cfg.descent_rate_max_m_s,
             prev_dir,
-            v_evals[best] if moving else None,
-            v_others if moving else None,
+            v_evals[best],
+            v_others,
         )
         if plan is None:
             self._plan_side = None
@@ -817,7 +816,7 @@ class Avoider:
                 wp - pos,
                 t_f_rel,
                 D,
-                np.array([v_evals[j] for j in confirmed]) if moving else None,
+                np.array([v_evals[j] for j in confirmed]),
             )
             critical = direct < cfg.hysteresis * D
         else:

@@ -146,27 +146,47 @@ def ekf_update(
     is unusable (estimate behind the camera before or after, non-finite, or P not SPD),
     in which case the caller keeps the prediction. ``pre``: :func:`innovation` of (x, P)
     if already computed (the z-test did)."""
+    return _joseph_update(x, P, z_px, sigma_px, camera, R_CL, pre)
+
+
+def _joseph_update(
+    s: np.ndarray,
+    C: np.ndarray,
+    z_px: np.ndarray,
+    sigma_px: float,
+    camera: CameraModel,
+    R_CL: np.ndarray,
+    pre: tuple[np.ndarray, np.ndarray, np.ndarray] | None,
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """Eqs. (6)-(8) for a state s (n,) whose first three entries are the relative position
+    (m) and the rest unmeasured (the constant-velocity model's obstacle velocity), with
+    covariance C (n,n) in Joseph form: H = [H_x, 0]. None if unusable: non-finite, a
+    position variance not > 0 (an unmeasured one may be 0), or the estimate behind the
+    camera before or after. ``pre``: :func:`innovation` of (s[:3], C[:3, :3])."""
+    n = len(s)
     if pre is None:
-        pre = innovation(x, P, camera, R_CL)
+        pre = innovation(s[:3], C[:3, :3], camera, R_CL)
         if pre is None:
             return None
-    z_hat, H, HPHt = pre
+    z_hat, H_x, HPHt = pre
     s2 = sigma_px * sigma_px
     S_inv = _innovation_inverse(HPHt, s2)
     if S_inv is None:
         return None
-    K = (P @ H.T) @ S_inv  # eq. (8)
-    xn = x + K @ (z_px - z_hat)  # eq. (6)
-    IKH = _I3 - K @ H
-    Pn = IKH @ P @ IKH.T + s2 * (K @ K.T)  # Joseph form of eq. (7)
-    Pn = 0.5 * (Pn + Pn.T)
-    if not math.isfinite(float(xn.sum()) + float(Pn.sum())):
+    H = H_x if n == 3 else np.hstack([H_x, np.zeros((2, n - 3))])
+    K = (C @ H.T) @ S_inv  # eq. (8)
+    sn = s + K @ (z_px - z_hat)  # eq. (6)
+    IKH = (_I3 if n == 3 else _I6) - K @ H
+    Cn = IKH @ C @ IKH.T + s2 * (K @ K.T)  # Joseph form of eq. (7)
+    Cn = 0.5 * (Cn + Cn.T)
+    if not math.isfinite(float(sn.sum()) + float(Cn.sum())):
         return None
-    if not (Pn[0, 0] > 0.0 and Pn[1, 1] > 0.0 and Pn[2, 2] > 0.0):
+    dg = np.diag(Cn)
+    if not ((dg[:3] > 0.0).all() and (dg[3:] >= 0.0).all()):  # σ_v = 0 is allowed
         return None
-    if not R_CL[0] @ xn > MIN_DEPTH_M:  # the update put the obstacle behind the camera
+    if not R_CL[0] @ sn[:3] > MIN_DEPTH_M:  # the update put the obstacle behind the camera
         return None
-    return xn, Pn
+    return sn, Cn
 
 
 # ----------------------------------------------------- constant-velocity model (6 states)
@@ -225,31 +245,11 @@ def cv_update(
     """Eqs. (6)-(8) for the state [x, v]: H = [H_x, 0], C in Joseph form. Returns the
     updated (x, v, C) or None (unusable, as :func:`ekf_update`). ``pre``: the
     :func:`innovation` of (x, C[:3, :3]) if already computed."""
-    if pre is None:
-        pre = innovation(x, C[:3, :3], camera, R_CL)
-        if pre is None:
-            return None
-    z_hat, H, HPHt = pre
-    s2 = sigma_px * sigma_px
-    S_inv = _innovation_inverse(HPHt, s2)
-    if S_inv is None:
+    res = _joseph_update(np.concatenate([x, v]), C, z_px, sigma_px, camera, R_CL, pre)
+    if res is None:
         return None
-    H6 = np.zeros((2, 6))
-    H6[:, :3] = H
-    K = (C @ H6.T) @ S_inv
-    s = np.concatenate([x, v]) + K @ (z_px - z_hat)
-    IKH = _I6 - K @ H6
-    Cn = IKH @ C @ IKH.T + s2 * (K @ K.T)
-    Cn = 0.5 * (Cn + Cn.T)
-    if not math.isfinite(float(s.sum()) + float(Cn.sum())):
-        return None
-    dg = np.diag(Cn)
-    if not ((dg[:3] > 0.0).all() and (dg[3:] >= 0.0).all()):  # σ_v = 0 is allowed
-        return None
-    xn, vn = s[:3], s[3:]
-    if not R_CL[0] @ xn > MIN_DEPTH_M:
-        return None
-    return xn, vn, Cn
+    sn, Cn = res
+    return sn[:3], sn[3:], Cn
 
 
 # --------------------------------------------------------------------------- tracks
@@ -280,13 +280,15 @@ class Track:
         new-frame ones (x, v rotate; P and C rotate as covariances)."""
         R = R_new_old
         self.x = R @ self.x
-        self.P = R @ self.P @ R.T
         self.v = R @ self.v
-        if self.C is not None:
+        if self.C is None:
+            self.P = R @ self.P @ R.T
+        else:
             R6 = np.zeros((6, 6))
             R6[:3, :3] = R
             R6[3:, 3:] = R
             self.C = R6 @ self.C @ R6.T
+            self.P = self.C[:3, :3]
 
 
 @dataclass(frozen=True)
