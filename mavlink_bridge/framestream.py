@@ -1,6 +1,6 @@
 """Camera-frame stream wire format: one encoded image per UDP datagram, fragmented if it must be.
 
-Shared by the sender (``sim.camera_sim``) and the receiver (``visavoid.frames``); imports
+Shared by the sender (``sim.camera.in_loop``) and the receiver (``visavoid.vision.frames``); imports
 neither. Every datagram is a fixed 44-byte little-endian header followed by a payload slice::
 
     offset size field

@@ -10,14 +10,14 @@ import importlib
 import sys
 
 COMMANDS = {
-    "serve": ("sim.serve", "run JSBSim and the PX4-style autopilot shim for a scenario"),
-    "render": ("sim.render_cli", "write camera frames of a scenario at given times"),
-    "fly": ("sim.fly", "fly a scenario end to end with the companion; write logs + report"),
-    "campaign": ("sim.campaign", "fly scenarios x seeds; one verdict, a summary page"),
-    "layouts": ("sim.layouts", "write random obstacle layouts on a scenario's route"),
-    "turn": ("sim.turn", "write a scenario and its mission turned about the vertical"),
-    "golden": ("sim.golden", "compare a flight's figures with its checked-in reference"),
-    "bench": ("sim.bench", "benchmarks of the simulator's parts"),
+    "serve": ("sim.flights.serve", "run JSBSim and the PX4-style autopilot shim for a scenario"),
+    "render": ("sim.camera.render_cli", "write camera frames of a scenario at given times"),
+    "fly": ("sim.flights.fly", "fly a scenario end to end with the companion; write logs + report"),
+    "campaign": ("sim.campaign.run", "fly scenarios x seeds; one verdict, a summary page"),
+    "layouts": ("sim.scenarios.layouts", "write random obstacle layouts on a scenario's route"),
+    "turn": ("sim.scenarios.turn", "write a scenario and its mission turned about the vertical"),
+    "golden": ("sim.flights.golden", "compare a flight's figures with its checked-in reference"),
+    "bench": ("sim.bench.cli", "benchmarks of the simulator's parts"),
 }
 
 

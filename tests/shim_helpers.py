@@ -11,8 +11,8 @@ from pathlib import Path
 
 from mavlink_bridge.link import CommandClient, MavUdp, SigningConfig
 from mavlink_bridge.messages import decode_state
-from sim.scenario import load_scenario
-from sim.serve import ServeOptions, Server
+from sim.flights.serve import ServeOptions, Server
+from sim.scenarios.scenario import load_scenario
 
 
 def write_scenario(

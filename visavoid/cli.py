@@ -10,10 +10,16 @@ import importlib
 import sys
 
 COMMANDS = {
-    "run": ("visavoid.companion", "the companion process: camera + MAVLink -> avoidance setpoints"),
-    "detect": ("visavoid.detect_cli", "detect red spheres in images; one JSON line per image"),
+    "run": (
+        "visavoid.companion.run",
+        "the companion process: camera + MAVLink -> avoidance setpoints",
+    ),
+    "detect": (
+        "visavoid.vision.detect_cli",
+        "detect red spheres in images; one JSON line per image",
+    ),
     "paper-kinematic": ("visavoid.kinematic", "the paper's flight in one process (point mass)"),
-    "bench": ("visavoid.bench", "benchmarks of the avoidance core"),
+    "bench": ("visavoid.bench.cli", "benchmarks of the avoidance core"),
 }
 
 

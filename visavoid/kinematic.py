@@ -24,9 +24,9 @@ from pathlib import Path
 
 import numpy as np
 
-from visavoid.avoider import FT_TO_M, Avoider, AvoiderConfig, AvoiderStep
-from visavoid.camera import CameraModel
-from visavoid.types import OwnShipState, PixelMeasurement
+from visavoid.core.avoider import FT_TO_M, Avoider, AvoiderConfig, AvoiderStep
+from visavoid.core.camera import CameraModel
+from visavoid.core.types import OwnShipState, PixelMeasurement
 
 START_FT = (200.0, 0.0, -400.0)
 START_VEL_FT_S = (50.0, 0.0, 0.0)

@@ -1,0 +1,1 @@
+"""``visavoid-sim bench PART``: benchmarks of the simulator and of whole flights."""

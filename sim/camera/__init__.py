@@ -1,0 +1,1 @@
+"""The camera: optics and sphere renderer, banded JPEG, the camera in the serve loop."""

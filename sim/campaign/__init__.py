@@ -1,0 +1,1 @@
+"""Campaigns: many flights, one verdict; plan, executors, progress and statistics."""

@@ -1,0 +1,818 @@
+"""``visavoid-sim campaign``: many regression flights, one verdict.
+
+    visavoid-sim campaign [SCENARIO ...] --out DIR [--seeds N | --seed-list 1,5,9]
+                          [--layouts N [--layout-seed S]] [--jobs J] [--report]
+                          [--executor local | --executor dask [--scheduler tcp://HOST:PORT]]
+                          [--vehicle-model M] [--faults P[,P]] [--resume]
+
+With ``--faults`` every scenario and seed is flown once under each fault preset
+(``sim/scenarios/faults``; ``a+b`` flies two together, ``all`` each built-in one), in
+``DIR/SCENARIO/faults_PRESET/seed_S``, and ``statistics.by_factor.faults`` in
+campaign.json gives the pass rate per preset with its 95 % Wilson interval.
+
+Flies the product of its factors (``sim/campaign/plan.py``): every scenario (default:
+all built-in ones; ``--layouts N``: also N random layouts of the generator) with every
+seed (and every value of any further factor), each flight exactly as ``visavoid-sim fly
+SCENARIO --seed S`` does (its own run directory ``DIR/SCENARIO/seed_S``, lockstep over
+loopback UDP). Where the flights run is the executor (``sim/campaign/executors.py``): ``local``,
+``J`` at a time on this machine (default 1: a flight already keeps two cores busy), or
+``dask``, one task per flight on a dask.distributed cluster whose workers write the
+run directories under DIR. The seed drives the sensor noise, so the seeds are a Monte
+Carlo over what the camera sees. A progress bar (plain lines when stdout is not a
+terminal) shows the flights done, the running pass rate and an ETA. ``DIR/plan.json``
+records the flights; ``--resume`` continues an interrupted campaign without losing
+or repeating a flight. Afterwards DIR holds:
+
+- ``campaign.json``: per flight the scenario, seed, verdict, the criteria that
+  failed, the causes of a failure (``sim/campaign/stats.py`` CAUSES, decided from
+  its logs), its run directory and its key figures (units in the key names); the
+  totals; under ``statistics`` the pass rate with its 95 % Wilson interval, the
+  distribution of the smallest separation and of the waypoint miss, the failed
+  flights grouped by cause, the pass rate by each factor's value (``by_factor``)
+  and the infrastructure failures (apart: no verdict); per flight also its host,
+  attempt, wall and CPU seconds; the command line;
+- ``summary.csv``: the same figures, one row per flight;
+- ``campaign.png``: every flight's smallest separation, flights sorted by it (no
+  per-flight labels, so it reads at 1,000 flights), histograms of the separation
+  against the required ``d`` and of the waypoint miss against its limit, and
+  the failures per cause;
+- ``campaign.html``: the statistics, the figure, the failures by cause (each
+  failed flight links to its own ``report.html``: a campaign without
+  ``--report`` still draws the report of every flight that failed) and the table.
+
+Exit 0 iff every flight passed (1 otherwise; 2 for bad arguments; 3 incomplete).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import html
+import json
+import math
+import signal
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+
+from sim.campaign.executors import (
+    FlightSpec,
+    OutNotWritableError,
+    SchedulerLostError,
+    fly_flight,
+    make_executor,
+    strict_json,
+)
+from sim.campaign.plan import (
+    PLAN_FILE,
+    Factor,
+    PlanError,
+    plan_flights,
+    read_plan,
+    split_done,
+    write_plan,
+)
+from sim.campaign.progress import Progress
+from sim.campaign.stats import (
+    CAUSES,
+    campaign_statistics,
+    classify_failure,
+    pass_rates_by_factor,
+)
+from sim.scenarios.scenario import SCENARIO_DIR, ScenarioError, load_scenario
+
+M_PER_FT = 0.3048
+#: the figures of each flight carried into the summary (metrics.json keys)
+SUMMARY_KEYS = (
+    "min_separation_m",
+    "waypoint_miss_m",
+    "final_position_error_m",
+    "estimation_error_at_closest_m",
+    "velocity_error_at_closest_m_s",  # moving obstacles: NaN for logs without obs_vel_*
+    "association_errors",
+    "realtime_factor",
+    "lockstep_stalls",
+)
+
+
+@dataclass(frozen=True)
+class FlightResult:
+    """One flight of the campaign. passed: the flight's own verdict (False if it did not
+    run); failed: names of the criteria that failed (or why it did not run);
+    metrics: its metrics.json ({} if none); run_dir: where its logs are; wall_s, cpu_s:
+    the flight's wall and CPU seconds (fly and both its processes); source: the scenario
+    as given (name or path; "" if unknown), for the classifier; key: its key in the plan;
+    factors: the sweep's (factor, value) pairs; host, attempt: where it flew and which
+    attempt it was (sim/campaign/executors.py); infrastructure_failure: it could not be flown
+    (its worker died on every attempt), no verdict of its own."""
+
+    scenario: str
+    seed: int
+    passed: bool
+    failed: tuple[str, ...]
+    metrics: dict
+    run_dir: Path
+    wall_s: float
+    source: str = ""
+    key: str = ""
+    factors: tuple[tuple[str, str], ...] = ()
+    host: str = ""
+    attempt: int = 1
+    infrastructure_failure: bool = False
+    cpu_s: float = math.nan
+
+    @classmethod
+    def from_outcome(cls, d: dict) -> FlightResult:
+        """A flight's outcome (``sim.campaign.executors.fly_flight``; its result.json) -> result."""
+
+        def num(x) -> float:
+            return float(x) if isinstance(x, int | float) else math.nan
+
+        return cls(
+            scenario=d["scenario"],
+            seed=int(d["seed"]),
+            passed=bool(d["passed"]),
+            failed=tuple(d.get("failed", ())),
+            metrics=d.get("metrics") or {},
+            run_dir=Path(d["run_dir"]),
+            wall_s=num(d.get("wall_s")),
+            source=d.get("source", ""),
+            key=d.get("key", ""),
+            factors=tuple((str(k), str(v)) for k, v in (d.get("factors") or {}).items()),
+            host=str(d.get("host", "")),
+            attempt=int(d.get("attempt") or 0),
+            infrastructure_failure=bool(d.get("infrastructure_failure")),
+            cpu_s=num(d.get("cpu_s")),
+        )
+
+    def row(self) -> dict:
+        """The summary row: scenario, any further sweep factor, seed, verdict and the
+        SUMMARY_KEYS figures (lists of per-obstacle values reduced to the worst: min
+        separation, max otherwise), the failed criteria, host and attempt."""
+        out = {"scenario": self.scenario}
+        out.update((k, v) for k, v in self.factors if k not in ("scenario", "seed"))
+        out.update(seed=self.seed, passed=self.passed)
+        for k in SUMMARY_KEYS:
+            v = self.metrics.get(k, math.nan)
+            if isinstance(v, list):
+                vals = [x for x in v if isinstance(x, int | float)]
+                v = (min(vals) if k == "min_separation_m" else max(vals)) if vals else math.nan
+            out[k] = v
+        out["failed"] = ";".join(self.failed)
+        out.update(
+            host=self.host, attempt=self.attempt, infrastructure_failure=self.infrastructure_failure
+        )
+        return out
+
+    def limit(self, criterion: str) -> float:
+        """The limit of one of the flight's criteria (m for lengths; nan if none)."""
+        v = self.metrics.get("criteria", {}).get(criterion, {}).get("limit")
+        return float(v) if isinstance(v, int | float) and not isinstance(v, bool) else math.nan
+
+    def causes(self) -> tuple[str, ...]:
+        """Why the flight failed (sim.campaign.stats CAUSES; () if it passed, and for an
+        infrastructure failure, which is not a failure of the flight)."""
+        if self.passed or self.infrastructure_failure:
+            return ()
+        if not self.metrics:
+            return ("not_flown",)
+        if not self.source:
+            return ("other",)
+        try:
+            return classify_failure(self.run_dir, self.source) or ("other",)
+        except (OSError, ValueError, KeyError) as e:  # a log too broken to read
+            print(f"visavoid-sim campaign: {self.run_dir}: not classified: {e}", file=sys.stderr)
+            return ("other",)
+
+
+def fly_one(
+    scenario: str, seed: int, run_dir: Path, extra: list[str], name: str | None = None
+) -> FlightResult:
+    """Fly one scenario (built-in name or path) with one seed through ``visavoid-sim fly``
+    here, exactly as a campaign flight (``sim.campaign.executors.fly_flight``: a subprocess, so
+    flights share nothing) -> its result; ``name``: the scenario's name for the result
+    (default: ``scenario``)."""
+    name = name or scenario
+    spec = FlightSpec(
+        key=f"{name} seed {seed}",
+        source=scenario,
+        name=name,
+        seed=int(seed),
+        factors=(("scenario", name), ("seed", str(seed))),
+        run_dir=str(Path(run_dir).resolve()),
+        fly_args=tuple(extra),
+    )
+    return FlightResult.from_outcome(fly_flight(spec))
+
+
+def throughput(flown: list[FlightResult], wall_s: float, where: str) -> dict:
+    """This session's throughput: the flights flown (not taken from an earlier session),
+    the wall s from the first submission to the last result, flights per minute, and per
+    flight the mean CPU s (fly and the two processes it waited for) and wall s."""
+    cpu = [r.cpu_s for r in flown if math.isfinite(r.cpu_s)]
+    wall = [r.wall_s for r in flown if math.isfinite(r.wall_s)]
+    return {
+        "executor": where,
+        "flights": len(flown),
+        "wall_s": wall_s,
+        "flights_per_min": 60.0 * len(flown) / wall_s if flown and wall_s > 0 else math.nan,
+        "cpu_s_per_flight": float(np.mean(cpu)) if cpu else math.nan,
+        "wall_s_per_flight": float(np.mean(wall)) if wall else math.nan,
+    }
+
+
+def summarize(
+    results: list[FlightResult],
+    out: Path,
+    argv: list[str],
+    complete: bool = True,
+    throughput: dict | None = None,
+) -> dict:
+    """Write campaign.json, summary.csv, campaign.png and campaign.html into ``out``;
+    returns the campaign.json content. The statistics are over the flights that flew to
+    a verdict; infrastructure failures are listed apart. ``complete``: every planned
+    flight is in ``results`` (False: an interrupted campaign, to be resumed)."""
+    rows = [r.row() for r in results]
+    entries = [
+        {
+            **row,
+            "key": r.key,
+            "factors": dict(r.factors),
+            "failed": list(r.failed),
+            "causes": list(r.causes()),
+            "separation_limit_m": r.limit("min_separation_m"),
+            "waypoint_limit_m": r.limit("waypoint_miss_m"),
+            "run_dir": str(r.run_dir),
+            "wall_s": r.wall_s,
+            "cpu_s": r.cpu_s,
+        }
+        for row, r in zip(rows, results, strict=True)
+    ]
+    for row, e in zip(rows, entries, strict=True):
+        row["causes"] = ";".join(e["causes"])
+    judged = [e for e in entries if not e["infrastructure_failure"]]
+    infra = [e for e in entries if e["infrastructure_failure"]]
+    stats = campaign_statistics(judged)
+    stats["by_factor"] = pass_rates_by_factor(entries)
+    stats["infrastructure_failures"] = {
+        "count": len(infra),
+        "definition": "the flight's worker died on every attempt (sim/campaign/executors.py): "
+        "no verdict of the flight, not counted in the pass rate",
+        "flights": [{"key": e["key"], "host": e["host"], "attempts": e["attempt"]} for e in infra],
+    }
+    doc = {
+        "passed": complete and bool(results) and all(r.passed for r in results),
+        "complete": complete,
+        "flights": len(results),
+        "flights_passed": sum(r.passed for r in results),
+        "flights_infrastructure_failed": len(infra),
+        "command": ["visavoid-sim", "campaign", *argv],
+        "throughput": throughput or {},
+        "units": "lengths in m (the _m keys), real-time factor in simulated s per wall s, "
+        "wall_s and cpu_s in s",
+        "statistics": stats,
+        "results": entries,
+    }
+    (out / "campaign.json").write_text(json.dumps(strict_json(doc), indent=1))
+    with open(out / "summary.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]) if rows else ["scenario"])
+        w.writeheader()
+        w.writerows(rows)
+    plot_campaign(doc, out / "campaign.png")
+    _page(doc, rows, out / "campaign.html")
+    return doc
+
+
+#: histogram bins per panel (enough for 1,000 flights, few enough for 10)
+HIST_BINS = 40
+#: marker size of the sorted per-flight plot: large for a few flights, small for many
+POINT_SIZE_PT2 = (30.0, 4.0)
+
+
+def _ft(rows: list[dict], key: str) -> np.ndarray:
+    return np.array(
+        [r[key] / M_PER_FT if isinstance(r.get(key), int | float) else np.nan for r in rows]
+    )
+
+
+def _histogram(ax, values: np.ndarray, passed: np.ndarray, limits, name: str) -> None:
+    """A histogram of one figure per flight (ft), passed and failed stacked, its limits
+    marked (``name = value ft``)."""
+    fin = np.isfinite(values)
+    if fin.any():
+        bins = np.histogram_bin_edges(values[fin], bins=HIST_BINS)
+        ax.hist(
+            [values[fin & passed], values[fin & ~passed]],
+            bins=bins, stacked=True, color=["tab:green", "tab:red"], label=["passed", "failed"],
+        )  # fmt: skip
+    for v in limits:
+        ax.axvline(v, color="k", ls="--", lw=1, label=f"{name} = {v:g} ft")
+    ax.set_ylabel("flights")
+    if ax.get_legend_handles_labels()[0]:  # nothing to label in a campaign without figures
+        ax.legend(fontsize=8)
+
+
+def plot_campaign(doc: dict, path: Path) -> None:
+    """The campaign figure from campaign.json content ``doc`` (results need passed,
+    min_separation_m, waypoint_miss_m, separation_limit_m, waypoint_limit_m, causes):
+    every flight's smallest separation (ft) with flights sorted by it, histograms of the
+    separation against the required d and of the waypoint miss against its limit, and
+    the failed flights per cause. No per-flight labels: it reads alike at 10 and 1,000."""
+    rows = doc["results"]
+    st = doc.get("statistics") or {}
+    passed = np.array([bool(r.get("passed")) for r in rows], bool)
+    sep, miss = _ft(rows, "min_separation_m"), _ft(rows, "waypoint_miss_m")
+    d_ft = np.unique(_ft(rows, "separation_limit_m")[np.isfinite(_ft(rows, "separation_limit_m"))])
+    w_ft = np.unique(_ft(rows, "waypoint_limit_m")[np.isfinite(_ft(rows, "waypoint_limit_m"))])
+    fig, axs = plt.subplots(2, 2, figsize=(12, 8))
+    (ax_sorted, ax_sep), (ax_miss, ax_cause) = axs
+    # 1. per flight, sorted by separation: x is the flight's rank, not its name
+    order = np.argsort(np.where(np.isfinite(sep), sep, np.inf), kind="stable")
+    rank = np.arange(1, len(rows) + 1)
+    size = POINT_SIZE_PT2[0] if len(rows) <= 100 else POINT_SIZE_PT2[1]
+    for ok, colour, label in ((True, "tab:green", "passed"), (False, "tab:red", "failed")):
+        sel = passed[order] == ok
+        ax_sorted.scatter(rank[sel], sep[order][sel], s=size, c=colour, label=label, zorder=3)
+    for d in d_ft:
+        ax_sorted.axhline(d, color="k", ls="--", lw=1, label=f"required d = {d:g} ft")
+    ax_sorted.set_xlabel("flights, sorted by their smallest separation")
+    ax_sorted.set_ylabel("smallest separation from any obstacle (ft)")
+    ax_sorted.legend(fontsize=8, loc="lower right")
+    # 2. histogram of the smallest separation against d
+    below = st.get("flights_below_d", 0)
+    _histogram(ax_sep, sep, passed, d_ft, "d")
+    ax_sep.set_title(f"smallest separation: {below} of {len(rows)} flights below d", fontsize=9)
+    ax_sep.set_xlabel("smallest separation from any obstacle (ft)")
+    # 3. histogram of the waypoint miss against its limit
+    over = st.get("flights_over_waypoint_limit", 0)
+    _histogram(ax_miss, miss, passed, w_ft, "limit")
+    ax_miss.set_title(f"waypoint miss: {over} of {len(rows)} flights over the limit", fontsize=9)
+    ax_miss.set_xlabel("waypoint miss (ft)")
+    # 4. failures per cause (a flight may have several)
+    by = st.get("failures_by_cause", {})
+    names = [c for c in by if by[c]["count"]]
+    counts = [by[c]["count"] for c in names]
+    ax_cause.barh(range(len(names)), counts, color="tab:red")
+    ax_cause.set_yticks(range(len(names)), [c.replace("_", " ") for c in names], fontsize=8)
+    ax_cause.invert_yaxis()
+    for i, n in enumerate(counts):
+        ax_cause.text(n, i, f" {n}", va="center", fontsize=8)
+    ax_cause.set_xlabel("failed flights with this cause (a flight may have several)")
+    ax_cause.set_title(f"{int(np.sum(~passed))} failed flights by cause", fontsize=9)
+    if not names:
+        ax_cause.text(0.5, 0.5, "no failures", ha="center", transform=ax_cause.transAxes)
+    for ax in axs.flat:
+        ax.grid(alpha=0.3)
+    lo, hi = st.get("pass_rate_interval", [math.nan, math.nan])
+    lo, hi = (math.nan if v is None else v for v in (lo, hi))
+    fig.suptitle(
+        f"campaign: {int(passed.sum())}/{len(rows)} flights passed "
+        f"({100 * passed.mean() if len(rows) else math.nan:.1f} %, "
+        f"95 % Wilson interval {100 * lo:.1f}-{100 * hi:.1f} %)",
+        fontsize=11,
+    )
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def _href(run_dir: str, base: Path) -> tuple[str, str]:
+    """(link, label) of a flight's page: its report.html if drawn, else its metrics.json;
+    relative to the campaign directory where it can be."""
+    run = Path(run_dir)
+    page = "report.html" if (run / "report.html").is_file() else "metrics.json"
+    try:
+        href = (run / page).relative_to(base)
+    except ValueError:
+        href = (run / page).resolve()
+    return html.escape(str(href)), page
+
+
+def _page(doc: dict, rows: list[dict], path: Path) -> None:
+    cols = list(rows[0]) if rows else []
+    st = doc.get("statistics") or {}
+
+    def cell(v) -> str:
+        if isinstance(v, float):
+            return "nan" if math.isnan(v) else f"{v:.3f}"
+        return html.escape(str(v))
+
+    def link(res: dict) -> str:  # the flight's report if drawn, else its metrics
+        href, page = _href(res["run_dir"], path.parent)
+        return f"<td><a href='{href}'>{page}</a></td>"
+
+    body = "".join(
+        "<tr>" + "".join(f"<td>{cell(row[c])}</td>" for c in cols) + link(res) + "</tr>"
+        for row, res in zip(rows, doc["results"], strict=True)
+    )
+    lo, hi = (math.nan if v is None else v for v in st.get("pass_rate_interval", [None, None]))
+    sep = st.get("min_separation_m") or {}
+    miss = st.get("waypoint_miss_m") or {}
+    stats = (
+        f"<p><b>Pass rate {doc['flights_passed']}/{doc['flights']}"
+        f" = {100 * (st.get('pass_rate') or 0):.1f} %</b>, 95 % Wilson score interval "
+        f"<b>{100 * lo:.1f} % – {100 * hi:.1f} %</b>. "
+        f"Smallest separation: worst {sep.get('min', math.nan) / M_PER_FT:.1f} ft, "
+        f"median {sep.get('median', math.nan) / M_PER_FT:.1f} ft; "
+        f"{st.get('flights_below_d', 0)} flights below d. Waypoint miss: median "
+        f"{miss.get('median', math.nan) / M_PER_FT:.1f} ft, worst "
+        f"{miss.get('max', math.nan) / M_PER_FT:.1f} ft; "
+        f"{st.get('flights_over_waypoint_limit', 0)} flights over the limit.</p>"
+    )
+    by_flight = {f"{r['scenario']} seed {r['seed']}": r for r in doc["results"]}
+    causes = []
+    for c, g in st.get("failures_by_cause", {}).items():
+        links = ", ".join(
+            f"<a href='{_href(by_flight[f]['run_dir'], path.parent)[0]}'>{html.escape(f)}</a>"
+            if f in by_flight
+            else html.escape(f)
+            for f in g["flights"]
+        )
+        causes.append(
+            f"<tr><th id='cause-{html.escape(c)}'>{html.escape(c)}</th><td>{g['count']}</td>"
+            f"<td>{html.escape(g['definition'] or CAUSES.get(c, ''))}</td><td>{links}</td></tr>"
+        )
+    failures = (
+        "<h2>Failures by cause</h2><p>Decided from each failed flight's logs by "
+        "<code>sim/campaign/stats.py</code>; a flight may have several causes. Each flight "
+        "links to its own report.</p><table><tr><th>cause</th><th>flights</th>"
+        "<th>definition</th><th>failed flights</th></tr>" + "".join(causes) + "</table>"
+        if causes
+        else "<h2>Failures by cause</h2><p>No flight failed.</p>"
+    )
+    factors = _factor_tables(st.get("by_factor") or {})
+    infra = st.get("infrastructure_failures") or {}
+    if infra.get("count"):
+        failures += (
+            f"<h2>Infrastructure failures: {infra['count']}</h2><p>"
+            f"{html.escape(infra.get('definition', ''))}</p><ul>"
+            + "".join(
+                f"<li>{html.escape(x['key'])} (host {html.escape(str(x['host']))}, "
+                f"{x['attempts']} attempts)</li>"
+                for x in infra["flights"]
+            )
+            + "</ul>"
+        )
+    verdict = "PASSED" if doc["passed"] else "FAILED"
+    if not doc.get("complete", True):
+        verdict = "INCOMPLETE (continue with --resume)"
+    path.write_text(
+        "<!doctype html><meta charset='utf-8'><title>visavoid campaign</title>"
+        "<style>body{font-family:sans-serif}td,th{padding:2px 8px;border-bottom:1px solid #ddd;"
+        "vertical-align:top;text-align:left}</style>"
+        f"<h1>Campaign {verdict}: {doc['flights_passed']}/{doc['flights']} flights</h1>"
+        f"<p><code>{html.escape(' '.join(doc['command']))}</code></p>{stats}"
+        "<img src='campaign.png' alt='separation, waypoint miss and failure causes'>"
+        f"{factors}{failures}<h2>Flights</h2>"
+        "<table><tr>" + "".join(f"<th>{html.escape(c)}</th>" for c in cols) + "<th>run</th></tr>"
+        f"{body}</table>"
+    )
+
+
+#: a factor with more values than this is summarised in campaign.json only
+FACTOR_TABLE_MAX_VALUES = 50
+
+
+def _factor_tables(by_factor: dict) -> str:
+    """The pass rate per value of each factor that has more than one value (HTML)."""
+    parts = []
+    for f, groups in by_factor.items():
+        if len(groups) < 2:
+            continue
+        if len(groups) > FACTOR_TABLE_MAX_VALUES:
+            parts.append(
+                f"<p>{html.escape(f)}: {len(groups)} values, pass rate of each under "
+                "statistics.by_factor in campaign.json</p>"
+            )
+            continue
+        rows = "".join(
+            f"<tr><td>{html.escape(v)}</td><td>{g['flights_passed']}/{g['flights']}</td>"
+            f"<td>{100 * (g['pass_rate'] or 0):.1f} %</td><td>"
+            + (
+                f"{100 * g['pass_rate_interval'][0]:.1f}–{100 * g['pass_rate_interval'][1]:.1f} %"
+                if math.isfinite(g["pass_rate_interval"][0] or math.nan)
+                else "–"
+            )
+            + f"</td><td>{g['infrastructure_failures']}</td></tr>"
+            for v, g in groups.items()
+        )
+        parts.append(
+            f"<h3>by {html.escape(f)}</h3><table><tr><th>{html.escape(f)}</th><th>passed</th>"
+            "<th>pass rate</th><th>95 % Wilson</th><th>infrastructure failures</th></tr>"
+            f"{rows}</table>"
+        )
+    return "<h2>Pass rate by factor</h2>" + "".join(parts) if parts else ""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``campaign`` command line."""
+    ap = argparse.ArgumentParser(
+        prog="visavoid-sim campaign",
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=EPILOG,
+    )
+    ap.add_argument("scenarios", nargs="*", help="built-in names or .toml paths (default: all)")
+    ap.add_argument(
+        "--out",
+        required=True,
+        help="campaign directory (created); each flight's run directory goes under it, "
+        "written by the worker that flies it: with --executor dask it must be on storage "
+        "every worker reaches at the same path (checked before anything flies)",
+    )
+    seeds = ap.add_mutually_exclusive_group()
+    seeds.add_argument("--seeds", type=int, help="seeds 1..N (default 3)")
+    seeds.add_argument("--seed-list", help="comma-separated seeds, e.g. 1,5,9")
+    ap.add_argument(
+        "--layouts",
+        type=int,
+        metavar="N",
+        help="also fly N random layouts of the generator (visavoid-sim layouts random; "
+        "written to OUT/layouts), each with every seed",
+    )
+    ap.add_argument("--layout-seed", type=int, default=1, help="seed of the layouts' draws")
+    ap.add_argument("--layout-base", default="paper", help="scenario the layouts are drawn on")
+    ap.add_argument("--layout-mission", help="mission the layouts fly (default: the base's)")
+    ap.add_argument(
+        "--executor",
+        choices=("local", "dask"),
+        default="local",
+        help="local (default): flights on this machine, --jobs at a time; dask: each "
+        "flight a task on a dask.distributed cluster (--scheduler, or a LocalCluster of "
+        "--jobs one-thread workers)",
+    )
+    ap.add_argument(
+        "--scheduler",
+        metavar="tcp://HOST:PORT",
+        help="with --executor dask: the running scheduler to submit to",
+    )
+    ap.add_argument(
+        "--jobs",
+        type=int,
+        default=1,
+        help="local: flights at a time (default 1: a flight already keeps two cores "
+        "busy); dask without --scheduler: LocalCluster workers",
+    )
+    ap.add_argument(
+        "--warm",
+        action="store_true",
+        help="warm flight workers (sim/flights/warm.py): each worker keeps its interpreters and "
+        "loaded modules across flights, starting every flight afresh inside them",
+    )
+    ap.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue the campaign in --out (its plan.json): fly only the flights "
+        "without a result; takes no scenarios, seeds or flight options",
+    )
+    ap.add_argument("--vehicle-model", choices=("jsbsim", "point_mass"))
+    ap.add_argument("--report", action="store_true", help="also draw each flight's report")
+    ap.add_argument(
+        "--faults",
+        metavar="P[,P]",
+        help="fly every scenario and seed under each fault preset (sim/scenarios/faults; "
+        "a+b: two together; all: each built-in one); the pass rate per preset is in "
+        "statistics.by_factor.faults",
+    )
+    return ap
+
+
+EPILOG = """\
+executors:
+  --executor local            flights here, --jobs at a time (the default)
+  --executor dask             a dask LocalCluster of --jobs workers on this machine
+  --executor dask --scheduler tcp://HOST:PORT
+                              a running dask.distributed cluster: every flight is one
+                              task; the simulator and the companion run on the worker,
+                              over its loopback. Workers need this project installed
+                              and must reach --out at the same path.
+
+resume: visavoid-sim campaign --out DIR --resume [--executor ...] continues an
+interrupted campaign (Ctrl-C, a killed worker, a lost scheduler): a flight with a
+result is never flown again; one whose worker died is retried once, then reported as
+an infrastructure failure (no verdict, apart from the criteria failures).
+
+exit: 0 every flight passed; 1 a flight failed (or an infrastructure failure);
+2 bad arguments; 3 incomplete (interrupted, scheduler lost): --resume continues it.
+"""
+
+#: exit codes
+EXIT_PASS, EXIT_FAIL, EXIT_USAGE, EXIT_INCOMPLETE = 0, 1, 2, 3
+
+
+def sweep_factors(args: argparse.Namespace) -> list[Factor]:
+    """The sweep's factors besides scenario and seed (sim/campaign/plan.py), from the
+    command line: a new factor is one more entry here (and its option)."""
+    factors: list[Factor] = []
+    faults = getattr(args, "faults", None)  # --faults PRESET[,PRESET] (fault injection)
+    if faults:
+        factors.append(Factor("faults", tuple(parse_fault_arms(faults)), "--faults"))
+    return factors
+
+
+def parse_fault_arms(text: str) -> list[str]:
+    """``--faults`` -> the campaign's arms: comma-separated, each a preset or several
+    joined by '+' (flown together); ``all`` = every built-in preset, one arm each.
+    ValueError naming an unknown preset."""
+    from sim.flights.faults import parse_preset_list, preset_names
+
+    arms = []
+    for arm in (a.strip() for a in text.split(",") if a.strip()):
+        if arm == "all":
+            arms += preset_names()
+            continue
+        parse_preset_list(arm.replace("+", ","))
+        arms.append(arm)
+    if not arms:
+        raise ValueError("--faults: give one or more preset names")
+    return list(dict.fromkeys(arms))
+
+
+def _err(text: str) -> int:
+    print(f"visavoid-sim campaign: {text}", file=sys.stderr)
+    return EXIT_USAGE
+
+
+def _new_plan(args: argparse.Namespace, argv: list[str], out: Path) -> list[FlightSpec] | int:
+    """The flights of a new campaign (every scenario loaded first), or an exit code."""
+    try:
+        seeds = (
+            [int(s) for s in args.seed_list.split(",")]
+            if args.seed_list
+            else list(range(1, (3 if args.seeds is None else args.seeds) + 1))
+        )
+    except ValueError:
+        return _err(f"--seed-list: not integers: {args.seed_list!r}")
+    if not seeds:
+        return _err("need at least one seed")
+    given = list(args.scenarios)
+    if args.layouts is not None and args.layouts < 1:
+        return _err("--layouts must be >= 1")
+    if not given and not args.layouts:
+        given = sorted(p.stem for p in SCENARIO_DIR.glob("*.toml"))
+    names: dict[str, str] = {}  # as given -> scenario name; every one loads before a flight
+    for g in dict.fromkeys(given):
+        try:
+            names[g] = load_scenario(g).name
+        except ScenarioError as e:
+            return _err(str(e))
+    if (out / PLAN_FILE).exists():
+        return _err(
+            f"{out} holds a campaign already ({PLAN_FILE}): --resume continues it; "
+            "or choose a new --out"
+        )
+    if args.layouts:
+        from sim.scenarios.layouts import write_layouts
+
+        try:
+            paths = write_layouts(
+                args.layout_base, args.layouts, args.layout_seed, out / "layouts",
+                mission=args.layout_mission,
+            )  # fmt: skip
+        except ScenarioError as e:
+            return _err(f"--layouts: {e}")
+        for p in paths:
+            names[str(p)] = load_scenario(p).name
+    if len(set(names.values())) < len(names):
+        return _err("two scenarios share a name")
+    extra = [] if args.report else ["--report-if-failed"]
+    if args.vehicle_model:
+        extra += ["--vehicle-model", args.vehicle_model]
+    try:
+        factors = sweep_factors(args)
+    except ValueError as e:  # an unknown fault preset, named
+        return _err(str(e))
+    return plan_flights(names, seeds, out, factors, tuple(extra))
+
+
+def _describe(specs: list[FlightSpec]) -> str:
+    """'N flights (3 scenarios x 2 seeds)' from the factors of the plan."""
+    values: dict[str, set] = {}
+    for s in specs:
+        for f, v in s.factors:
+            values.setdefault(f, set()).add(v)
+    axes = " x ".join(f"{len(v)} {f if f.endswith('s') else f + 's'}" for f, v in values.items())
+    return f"{len(specs)} flights ({axes})"
+
+
+def _line(r: FlightResult) -> str:
+    """One flight's progress line."""
+    row = r.row()
+    where = f" on {r.host}" + (f", attempt {r.attempt}" if r.attempt > 1 else "")
+    if r.infrastructure_failure:
+        return f"{r.key}: INFRASTRUCTURE FAILURE {'; '.join(r.failed)}{where}"
+    return (
+        f"{r.key}: {'PASSED' if r.passed else 'FAILED ' + ','.join(r.failed)}  "
+        f"min sep {row['min_separation_m'] / M_PER_FT:.1f} ft, "
+        f"est. error {row['estimation_error_at_closest_m'] / M_PER_FT:.2f} ft "
+        f"({r.wall_s:.1f} s{where})"
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``visavoid-sim campaign``; returns 0 iff every flight passed (EPILOG)."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = build_parser().parse_args(argv)
+    if args.jobs < 1:
+        return _err("--jobs must be >= 1")
+    if args.scheduler and args.executor != "dask":
+        return _err("--scheduler needs --executor dask")
+    out = Path(args.out)
+    if args.resume:
+        given = [
+            f"--{k.replace('_', '-')}" if k != "scenarios" else "SCENARIO"
+            for k in ("scenarios", "seeds", "seed_list", "layouts", "vehicle_model", "report")
+            if getattr(args, k)
+        ]
+        if given:
+            return _err(f"--resume takes the plan from {out / PLAN_FILE}; drop {', '.join(given)}")
+        try:
+            specs, _ = read_plan(out)
+        except PlanError as e:
+            return _err(str(e))
+    else:
+        plan = _new_plan(args, argv, out)
+        if isinstance(plan, int):
+            return plan
+        specs = plan
+        out.mkdir(parents=True, exist_ok=True)
+        write_plan(out, specs, ["visavoid-sim", "campaign", *argv])
+    done, todo = split_done(specs)
+    if args.warm:
+        todo = [dataclasses.replace(s, warm=True) for s in todo]
+    try:
+        executor = make_executor(args.executor, args.jobs, args.scheduler, out.resolve())
+    except OutNotWritableError as e:
+        return _err(str(e))
+    except (OSError, TimeoutError, ValueError) as e:
+        return _err(f"--executor {args.executor}: {type(e).__name__}: {e}")
+    print(
+        f"visavoid-sim campaign: {_describe(specs)} -> {out}; {executor.describe()}"
+        + (f"; {len(done)} flown before, {len(todo)} to fly" if done else ""),
+        flush=True,
+    )
+    results = {k: FlightResult.from_outcome(d) for k, d in done.items()}
+    flown: list[FlightResult] = []  # in this session
+    t_start = time.monotonic()
+    judged = [r for r in results.values() if not r.infrastructure_failure]
+    progress = Progress(len(specs), len(results), sum(r.passed for r in judged), len(judged))
+    stopped = ""
+
+    def on_term(signum, _frame):  # a batch system's SIGTERM stops like Ctrl-C
+        raise KeyboardInterrupt
+
+    old_term = signal.signal(signal.SIGTERM, on_term)
+    try:
+        for outcome in executor.run(todo):
+            r = FlightResult.from_outcome(outcome)
+            results[r.key] = r
+            flown.append(r)
+            progress.flight(r.passed, not r.infrastructure_failure, _line(r))
+    except KeyboardInterrupt:
+        stopped = "interrupted"
+    except SchedulerLostError as e:
+        stopped = str(e)
+    except OutNotWritableError as e:
+        stopped = str(e)
+    finally:
+        signal.signal(signal.SIGTERM, old_term)
+        progress.close()
+        try:
+            executor.close()
+        except Exception as e:  # a cluster already gone: nothing left to release
+            print(f"visavoid-sim campaign: closing the executor: {e}", file=sys.stderr)
+    ordered = [results[s.key] for s in specs if s.key in results]
+    rate = throughput(flown, time.monotonic() - t_start, executor.describe_text)
+    doc = summarize(ordered, out, argv, complete=len(ordered) == len(specs), throughput=rate)
+    if stopped:
+        print(
+            f"visavoid-sim campaign: {stopped}: {len(ordered)} of {len(specs)} flights "
+            f"done; continue with: visavoid-sim campaign --out {out} --resume",
+            file=sys.stderr,
+        )
+        return EXIT_INCOMPLETE
+    infra = doc["flights_infrastructure_failed"]
+    print(
+        f"visavoid-sim campaign: {doc['flights_passed']}/{doc['flights']} passed"
+        + (f", {infra} infrastructure failures" if infra else "")
+        + f"; summary {out / 'campaign.html'}"
+    )
+    if rate["flights"]:
+        print(
+            f"  throughput: {rate['flights']} flights in {rate['wall_s']:.1f} s = "
+            f"{rate['flights_per_min']:.1f} flights/min; CPU {rate['cpu_s_per_flight']:.2f} s "
+            f"a flight (fly + simulator + companion), wall {rate['wall_s_per_flight']:.2f} s"
+        )
+    return EXIT_PASS if doc["passed"] else EXIT_FAIL
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Scenarios: the TOML schema, the checked-in scenario files, layout generators, turning."""

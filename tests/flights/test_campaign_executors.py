@@ -1,0 +1,175 @@
+"""The campaign's machinery without flying: the flight ledger (attempts, infrastructure
+failures, no flight flown twice), the sweep plan, the pass rate by factor, --resume's
+refusals and the progress lines."""
+
+import io
+import os
+import socket
+import subprocess
+import sys
+
+import pytest
+
+from sim.campaign.executors import (
+    MAX_ATTEMPTS,
+    FlightLedger,
+    FlightSpec,
+    OutNotWritableError,
+    check_writable,
+    fly_flight,
+)
+from sim.campaign.plan import Factor, plan_flights, read_plan, split_done, write_plan
+from sim.campaign.progress import Progress
+from sim.campaign.run import run as campaign
+from sim.campaign.stats import pass_rates_by_factor
+
+
+def _spec(tmp_path, seed: int = 1) -> FlightSpec:
+    return FlightSpec(
+        key=f"dead_ahead seed {seed}",
+        source="dead_ahead",
+        name="dead_ahead",
+        seed=seed,
+        factors=(("scenario", "dead_ahead"), ("seed", str(seed))),
+        run_dir=str(tmp_path / "dead_ahead" / f"seed_{seed}"),
+        fly_args=("--vehicle-model", "point_mass"),
+    )
+
+
+def _dead_pid() -> int:
+    """The pid of a process that has exited (and been reaped)."""
+    p = subprocess.Popen([sys.executable, "-c", "pass"])
+    p.wait()
+    return p.pid
+
+
+def _died_attempts(spec: FlightSpec, n: int) -> FlightLedger:
+    """A run directory whose flight started ``n`` attempts on workers that died: start
+    events only, and a lease of a fly process that no longer runs on this host."""
+    os.makedirs(spec.run_dir)
+    ledger = FlightLedger(spec.run_dir)
+    for k in range(1, n + 1):
+        ledger.event("start", k)
+    ledger.lease(n, _dead_pid())
+    return ledger
+
+
+def test_a_flight_whose_worker_died_twice_is_an_infrastructure_failure(tmp_path):
+    spec = _spec(tmp_path)
+    ledger = _died_attempts(spec, MAX_ATTEMPTS)
+    out = fly_flight(spec)  # does not fly: the dead lease is stale, two attempts died
+    assert out["infrastructure_failure"] and not out["passed"] and out["metrics"] == {}
+    assert out["attempt"] == MAX_ATTEMPTS and out["host"] == socket.gethostname()
+    assert "infrastructure: the worker died during 2 attempts" in out["failed"][0]
+    rec = ledger.result()
+    assert rec["key"] == spec.key and rec["infrastructure_failure"] and rec["wall_s"] is None
+    assert not (tmp_path / "dead_ahead" / "seed_1" / "fly.out").exists()  # nothing flew
+    # in the summary it is counted apart from the flights that failed their criteria
+    r = campaign.FlightResult.from_outcome(out)
+    assert r.causes() == () and r.row()["infrastructure_failure"]
+    by = pass_rates_by_factor([{**r.row(), "factors": dict(r.factors)}])
+    assert by["seed"]["1"]["infrastructure_failures"] == 1 and by["seed"]["1"]["flights"] == 0
+
+
+def test_a_flight_with_a_result_is_never_flown_again(tmp_path):
+    spec = _spec(tmp_path)
+    os.makedirs(spec.run_dir)
+    ledger = FlightLedger(spec.run_dir)
+    recorded = {"key": spec.key, "passed": True, "attempt": 1, "marker": 17}
+    ledger.write_result(recorded)
+    assert fly_flight(spec) == recorded
+    assert ledger.events() == []  # no attempt started
+    # a result of another flight (a reused directory) does not count
+    other = _spec(tmp_path, seed=1)
+    ledger.write_result({**recorded, "key": "something else"})
+    done, todo = split_done([other])
+    assert done == {} and todo == [other]
+    ledger.write_result(recorded)
+    assert split_done([other]) == ({spec.key: recorded}, [])
+
+
+def test_dead_attempts_are_the_started_ones_neither_finished_nor_interrupted(tmp_path):
+    ledger = FlightLedger(tmp_path)
+    ledger.event("start", 1)
+    ledger.event("interrupted", 1)  # Ctrl-C: not the worker's death
+    ledger.event("start", 2)
+    ledger.event("died", 2, signal=9)
+    ledger.event("start", 3)
+    ledger.event("finish", 3)
+    with open(ledger.attempts_path, "a") as f:
+        f.write('{"event": "sta')  # a line torn by a kill
+    assert [e["attempt"] for e in ledger.dead_attempts()] == [2]
+    assert ledger.started() == 3
+
+
+def test_a_run_directory_that_cannot_be_written_is_a_clear_error(tmp_path):
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")
+    spec = FlightSpec("k", "dead_ahead", "dead_ahead", 1, (), str(blocker / "run"))
+    with pytest.raises(OutNotWritableError, match=r"cannot write the run directory .*a_file"):
+        fly_flight(spec)
+    assert "NotADirectoryError" in check_writable(str(blocker / "x"))
+    assert check_writable(str(tmp_path / "new")) is None
+
+
+def test_the_sweep_is_the_product_and_a_new_factor_plugs_in(tmp_path):
+    faults = Factor("faults", ("none", "gps drift"), "--faults")
+    specs = plan_flights({"paper": "paper", "dead_ahead": "dead_ahead"}, [1, 2], tmp_path,
+                         [faults], ("--report-if-failed",))  # fmt: skip
+    assert len(specs) == 2 * 2 * 2 and len({s.key for s in specs}) == 8
+    s = specs[3]  # paper, faults "gps drift", seed 2
+    assert s.key == "paper faults=gps drift seed 2"
+    assert s.fly_args == ("--report-if-failed", "--faults", "gps drift")
+    assert s.run_dir == str(tmp_path.resolve() / "paper" / "faults_gps-drift" / "seed_2")
+    assert dict(s.factors) == {"scenario": "paper", "faults": "gps drift", "seed": "2"}
+    # without further factors the directories and keys are the campaign's of old
+    plain = plan_flights({"paper": "paper"}, [3], tmp_path)
+    assert plain[0].key == "paper seed 3" and plain[0].run_dir.endswith("paper/seed_3")
+    # the plan round-trips through plan.json
+    write_plan(tmp_path, specs, ["visavoid-sim", "campaign"])
+    assert read_plan(tmp_path) == (specs, ["visavoid-sim", "campaign"])
+    # and the pass rate is broken down by each factor
+    rows = [
+        {"factors": dict(x.factors), "passed": x.seed == 1 or "gps" not in x.key} for x in specs
+    ]
+    by = pass_rates_by_factor(rows)
+    assert list(by) == ["scenario", "faults", "seed"]
+    assert by["faults"]["none"]["pass_rate"] == 1.0
+    assert by["faults"]["gps drift"]["flights_passed"] == 2
+    assert by["faults"]["gps drift"]["pass_rate"] == 0.5
+    lo, hi = by["faults"]["gps drift"]["pass_rate_interval"]
+    assert lo < 0.5 < hi
+
+
+def test_resume_takes_its_plan_and_a_new_campaign_does_not_overwrite_one(tmp_path, capsys):
+    out = tmp_path / "c"
+    assert campaign.main(["--out", str(out), "--resume"]) == 2
+    assert "no campaign to resume" in capsys.readouterr().err
+    out.mkdir()
+    write_plan(out, plan_flights({"paper": "paper"}, [1], out), [])
+    assert campaign.main(["paper", "--out", str(out), "--resume"]) == 2
+    assert "drop SCENARIO" in capsys.readouterr().err
+    assert campaign.main(["--out", str(out), "--seeds", "2", "--resume"]) == 2
+    assert "drop --seeds" in capsys.readouterr().err
+    assert campaign.main(["paper", "--out", str(out)]) == 2
+    assert "holds a campaign already" in capsys.readouterr().err
+    assert campaign.main(["paper", "--out", str(tmp_path / "d"), "--scheduler", "tcp://x:1"]) == 2
+    assert "--scheduler needs --executor dask" in capsys.readouterr().err
+
+
+def test_progress_plain_lines_and_the_bar():
+    plain = io.StringIO()
+    p = Progress(4, done=1, passed=1, judged=1, stream=plain, tty=False)
+    p.flight(True, True, "a seed 2: PASSED")
+    p.flight(False, False, "a seed 3: INFRASTRUCTURE FAILURE")
+    lines = plain.getvalue().splitlines()
+    assert lines[0].startswith("  [2/4] a seed 2: PASSED  (pass 2/2 (100.0 %), ETA ")
+    assert lines[1].startswith("  [3/4] a seed 3: INFRASTRUCTURE FAILURE  (pass 2/2 (100.0 %)")
+    term = io.StringIO()
+    p = Progress(3, stream=term, tty=True)
+    p.flight(True, True, "x seed 1: PASSED")
+    p.flight(False, True, "x seed 2: FAILED min_separation_m")
+    p.close()
+    text = term.getvalue()
+    assert "x seed 2: FAILED" in text and "x seed 1: PASSED" not in text  # failures only
+    assert "2/3" in text and "pass 1/2 (50.0 %)" in text and "<" in text  # tqdm's ETA

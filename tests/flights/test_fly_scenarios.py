@@ -1,0 +1,57 @@
+"""The other scenarios, flown end to end like `paper` (about 5 s each, so in the default suite)."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+@pytest.mark.parametrize("scenario", ["dead_ahead", "three_obstacles", "two_in_view", "above_path"])
+def test_scenario_passes_its_criteria(tmp_path, scenario):
+    r = subprocess.run(
+        [sys.executable, "-m", "sim.cli", "fly", scenario, "--out", str(tmp_path), "--no-report"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    m = json.loads((tmp_path / "metrics.json").read_text())
+    failed = [k for k, c in m["criteria"].items() if not c["ok"]]
+    assert not failed, (failed, r.stdout)
+    assert r.returncode == 0
+    assert min(m["min_separation_m"]) >= m["criteria"]["min_separation_m"]["limit"]
+
+
+def test_ground_start_arms_takes_off_and_flies_the_mission(tmp_path):
+    """A PX4 SITL vehicle starts landed and disarmed: the companion arms it, climbs on a
+    transit leg to the avoiding leg's height, ramps up to the cruise speed from the hover
+    and then flies the mission like the airborne scenarios."""
+    import csv
+
+    r = subprocess.run(
+        [sys.executable, "-m", "sim.cli", "fly", "ground_start", "--out", str(tmp_path),
+         "--no-report"],
+        cwd=ROOT, capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    m = json.loads((tmp_path / "metrics.json").read_text())
+    failed = [k for k, c in m["criteria"].items() if not c["ok"]]
+    assert not failed and r.returncode == 0, (failed, r.stdout)
+    with open(tmp_path / "truth.csv", newline="") as f:
+        truth = list(csv.DictReader(f))
+    assert float(truth[0]["pos_d_m"]) > -1.0, "did not start on the ground"
+    assert abs(float(truth[0]["vel_n_m_s"])) < 0.01
+    with open(tmp_path / "companion" / "events.csv", newline="") as f:
+        events = [(float(e["t_s"]), e["kind"], e["text"]) for e in csv.DictReader(f)]
+    kinds = [k for _, k, _ in events]
+    assert kinds.index("command") < kinds.index("arrived")  # armed before it flew
+    assert any(k == "command" and t == "arm" for _, k, t in events)
+    t_up = next(t for t, k, _ in events if k == "arrived")  # the transit leg settled
+    at_top = min(truth, key=lambda row: abs(float(row["t_s"]) - t_up))
+    assert float(at_top["pos_d_m"]) == pytest.approx(-100 * 0.3048, abs=0.5)
+    assert abs(float(at_top["vel_n_m_s"])) < 0.3  # the avoiding leg began from the hover
+    stats = json.loads((tmp_path / "serve_stats.json").read_text())
+    assert stats["lockstep_stalls"] == 0

@@ -1,0 +1,81 @@
+"""Random layouts in the full SITL (JSBSim, rendered camera, MAVLink lockstep).
+
+* Default suite: a fixed regression set of ten generated layouts (``REGRESSION_SEED``)
+  flown as a campaign and compared flight by flight with the checked-in reference
+  (``sim/data/golden/layouts_regression.json``): a verdict that changes or a figure that
+  moves names the flight and the metric. Record new figures after an intended change:
+
+      visavoid-sim layouts random --n 10 --seed 2026 --out L \\
+          --mission sim/scenarios/missions/paper_unknown_range.toml
+      visavoid-sim campaign L/*.toml --out C --seeds 1 --jobs 2
+      visavoid-sim golden update-campaign C --reference sim/data/golden/layouts_regression.json
+
+* ``-m slow``: the acceptance campaigns, 1,000 layouts on the paper's route and 200 on
+  turned routes, each asked to pass >= 99.5 % of its layouts and never to come closer
+  than 95 ft. They are marked xfail (strict) while the pass rate is below that: the
+  README gives the figures measured, and a campaign that reaches the target fails the
+  marker, so that it is then removed.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from sim.flights.golden import campaign_flights, compare_campaign
+from sim.scenarios.layouts import write_layouts
+
+ROOT = Path(__file__).resolve().parents[2]
+REFERENCE = ROOT / "sim" / "data" / "golden" / "layouts_regression.json"
+#: the paper's mission without its range guesses, which encode where its spheres are
+MISSION = ROOT / "sim" / "scenarios" / "missions" / "paper_unknown_range.toml"
+REGRESSION_SEED, REGRESSION_N = 2026, 10
+ACCEPT_RATE, ACCEPT_MIN_SEP_FT = 0.995, 95.0
+FT = 0.3048
+
+
+def _campaign(layouts: list[Path], out: Path, jobs: int = 2, extra: tuple = ()) -> dict:
+    cmd = [sys.executable, "-m", "sim.cli", "campaign", *map(str, layouts), "--out", str(out)]
+    cmd += ["--seeds", "1", "--jobs", str(jobs), *extra]
+    r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=5400)
+    assert (out / "campaign.json").is_file(), r.stdout[-2000:] + r.stderr[-2000:]
+    return json.loads((out / "campaign.json").read_text())
+
+
+def test_the_regression_layouts_fly_as_recorded(tmp_path):
+    layouts = write_layouts(
+        "paper", REGRESSION_N, REGRESSION_SEED, tmp_path / "layouts", mission=MISSION
+    )
+    _campaign(layouts, tmp_path / "campaign", extra=("--warm",))  # as cold, ~3 CPU-s less
+    lines = compare_campaign(
+        campaign_flights(tmp_path / "campaign"), json.loads(REFERENCE.read_text())
+    )
+    assert not lines, "\n".join(lines)
+
+
+def _accept(doc: dict) -> None:
+    n = doc["flights"]
+    rate = doc["flights_passed"] / n
+    seps = [r["min_separation_m"] for r in doc["results"]]
+    assert rate >= ACCEPT_RATE, f"{doc['flights_passed']}/{n} passed ({rate:.1%})"
+    assert min(seps) >= ACCEPT_MIN_SEP_FT * FT, f"closest {min(seps) / FT:.1f} ft"
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="issue 16 open: the pass rate is below 99.5 % (README)")
+def test_1000_layouts_on_the_papers_route(tmp_path):
+    layouts = write_layouts("paper", 1000, 16, tmp_path / "layouts", mission=MISSION)
+    _accept(_campaign(layouts, tmp_path / "campaign"))
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="issue 16 open: the pass rate is below 99.5 % (README)")
+def test_200_layouts_on_turned_routes(tmp_path):
+    layouts = write_layouts(
+        "paper", 200, 17, tmp_path / "layouts", any_heading=True, mission=MISSION
+    )
+    _accept(_campaign(layouts, tmp_path / "campaign"))

@@ -1,0 +1,111 @@
+"""Guidance: PN (25), exact minimum-effort law (DESIGN errata 1), the printed (27), limits."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from visavoid.core.guidance import (
+    escape_accel,
+    limit_lateral,
+    meg_accel,
+    meg_accel_printed_eq27,
+    pn_accel,
+)
+
+N_FIRST = 2000  # segments before the first constraint time
+
+
+def least_effort_first_accel(v0: float, constraints: list[tuple[float, float]]) -> float:
+    """Direct numerical solution of min ½∫a² dt for ÿ = a, y(0) = 0, ẏ(0) = v0, with
+    position constraints y(t_i) = y_i: a piecewise-constant on a fine grid, minimum-norm
+    solution of the linear constraints. Returns the first segment's acceleration."""
+    t_first = constraints[0][0]
+    h = t_first / N_FIRST
+    n = round(constraints[-1][0] / h)
+    tk = np.arange(n) * h
+    A, b = [], []
+    for t_i, y_i in constraints:
+        m = round(t_i / h)
+        row = np.zeros(n)
+        row[:m] = h * (m * h - tk[:m] - h / 2)  # effect of a_k on y(t_m)
+        A.append(row)
+        b.append(y_i - v0 * m * h)
+    A = np.array(A)
+    a = A.T @ np.linalg.solve(A @ A.T, np.array(b))
+    # a(t) is piecewise linear; the first segment's value is a(h/2): extrapolate to t=0
+    return float(a[0] - 0.5 * (a[1] - a[0]))
+
+
+def random_geometry(rng):
+    pos = rng.normal(size=3) * 20
+    vel = np.r_[15.0, rng.normal(size=2) * 3]
+    aim = pos + np.r_[0.0, rng.normal(size=2) * 30]
+    wp = pos + np.r_[0.0, rng.normal(size=2) * 30]
+    # t1 and t2 on the grid of the discretised solver
+    t1 = rng.uniform(0.5, 5.0)
+    h = t1 / N_FIRST
+    t2 = round(rng.uniform(0.5, 10.0) / h) * h
+    return pos, vel, aim, wp, t1, t2
+
+
+def test_meg_equals_discretised_least_effort_solution():
+    rng = np.random.default_rng(7)
+    for _ in range(25):
+        pos, vel, aim, wp, t1, t2 = random_geometry(rng)
+        a = meg_accel(pos, vel, aim, wp, t1, t2)
+        assert a[0] == 0.0  # a_x = 0
+        for ax in (1, 2):
+            ref = least_effort_first_accel(
+                vel[ax], [(t1, aim[ax] - pos[ax]), (t1 + t2, wp[ax] - pos[ax])]
+            )
+            assert a[ax] == pytest.approx(ref, rel=0.01, abs=1e-3 * (abs(ref) + 1e-3)), (ax, t1, t2)
+
+
+def test_printed_eq27_is_not_the_minimiser():
+    rng = np.random.default_rng(8)
+    rel_err = []
+    for _ in range(25):
+        pos, vel, aim, wp, t1, t2 = random_geometry(rng)
+        printed = meg_accel_printed_eq27(pos, vel, aim, wp, t1, t2)
+        exact = meg_accel(pos, vel, aim, wp, t1, t2)
+        rel_err.append(np.linalg.norm(printed - exact) / np.linalg.norm(exact))
+    # typically off by tens of percent or more, never within the 1% that the exact law meets
+    assert np.median(rel_err) > 0.2 and min(rel_err) > 0.01
+
+
+def test_meg_tends_to_pn_towards_the_aiming_point_as_t2_grows():
+    rng = np.random.default_rng(9)
+    pos, vel, aim, wp, t1, _ = random_geometry(rng)
+    pn = pn_accel(pos, vel, aim, t1)
+    errs = [np.linalg.norm(meg_accel(pos, vel, aim, wp, t1, t2) - pn) for t2 in (1e2, 1e4, 1e6)]
+    assert errs[0] > errs[1] > errs[2] and errs[2] < 1e-4 * np.linalg.norm(pn)
+
+
+def test_pn_equals_its_closed_form_and_the_least_effort_solution():
+    rng = np.random.default_rng(10)
+    for _ in range(10):
+        pos, vel, _, wp, t_f, _ = random_geometry(rng)
+        a = pn_accel(pos, vel, wp, t_f)
+        closed = 3.0 * ((wp - pos) / t_f**2 - vel / t_f)
+        np.testing.assert_allclose(a[1:], closed[1:], rtol=1e-12)
+        assert a[0] == 0.0
+        for ax in (1, 2):
+            ref = least_effort_first_accel(vel[ax], [(t_f, wp[ax] - pos[ax])])
+            assert a[ax] == pytest.approx(ref, rel=0.01, abs=1e-6)
+
+
+def test_lateral_limit_keeps_direction_and_bounds_norm():
+    a, sat = limit_lateral(np.array([0.0, 30.0, -40.0]), 5.0)
+    assert sat and np.hypot(a[1], a[2]) == pytest.approx(5.0)
+    np.testing.assert_allclose(a[1:] / 5.0, [0.6, -0.8])
+    b, sat = limit_lateral(np.array([0.0, 1.0, 1.0]), 5.0)
+    assert not sat and np.allclose(b, [0.0, 1.0, 1.0])
+
+
+def test_escape_points_away_from_the_obstacle_scaled_by_depth():
+    a = escape_accel(np.array([5.0, 3.0, -4.0]), 4.0, depth_m=5.0, band_m=3.0)  # east, above
+    np.testing.assert_allclose(a, [0.0, -4.0 * 0.6, 4.0 * 0.8])  # full limit: west and down
+    half = escape_accel(np.array([5.0, 3.0, -4.0]), 4.0, depth_m=1.5, band_m=3.0)
+    np.testing.assert_allclose(half, 0.5 * a)  # grazing the boundary: gentle
+    np.testing.assert_allclose(escape_accel(np.array([5.0, 0, 0]), 4.0, 3.0, 3.0), [0, 4.0, 0])

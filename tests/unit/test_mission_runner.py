@@ -1,0 +1,178 @@
+"""The mission runner's state machine, in-process (no UDP): phases, legs, yaw.
+
+A small kinematic vehicle stands in for the autopilot: it tracks the commanded velocity
+(or position) with a first-order lag and turns to the commanded yaw at PX4's
+MPC_YAWRAUTO_MAX (45 deg/s). The runner is driven at the camera's 30 Hz with no
+obstacles (no avoider steps)."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from visavoid.companion.mission import load_mission
+from visavoid.companion.mission_runner import ALIGN_TOL_DEG, MissionRunner, Phase, yaw_of
+from visavoid.companion.setpoints import GuidanceCommand
+from visavoid.core.legs import LegFrame, wrap_pi
+from visavoid.core.types import OwnShipState
+
+ROOT = Path(__file__).resolve().parents[2]
+FT = 0.3048
+DT = 1.0 / 30.0
+TAU_S = 0.3  # the stand-in vehicle's velocity lag
+YAW_RATE_MAX = math.radians(45.0)
+POS_GAIN = 1.0
+
+
+class KinematicVehicle:
+    """Velocity with a first-order lag towards the command; yaw at <= 45 deg/s."""
+
+    def __init__(self, p, v, yaw):
+        self.p, self.v, self.yaw, self.t = np.array(p, float), np.array(v, float), yaw, 0.0
+
+    def own(self) -> OwnShipState:
+        c, s = math.cos(self.yaw), math.sin(self.yaw)
+        R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        return OwnShipState(self.t, self.p, self.v, np.zeros(3), R)
+
+    def fly(self, cmd: GuidanceCommand, dt: float) -> None:
+        v_cmd = np.zeros(3) if cmd.velocity_ned_m_s is None else np.array(cmd.velocity_ned_m_s)
+        if cmd.position_ned_m is not None:
+            v_cmd = v_cmd + POS_GAIN * (np.array(cmd.position_ned_m) - self.p)
+        self.v += (v_cmd - self.v) * (dt / TAU_S)
+        self.p += self.v * dt
+        if cmd.yaw_rad is not None:
+            err = wrap_pi(cmd.yaw_rad - self.yaw)
+            self.yaw = wrap_pi(self.yaw + max(-YAW_RATE_MAX * dt, min(YAW_RATE_MAX * dt, err)))
+        self.t += dt
+
+
+def _run(mission, veh, t_end_s, events=None, frames=None):
+    """Drive the runner; returns (phase per frame, yaw setpoints, runner)."""
+    r = MissionRunner(
+        mission,
+        emit=(lambda k, s: events.append((veh.t, k, s))) if events is not None else None,
+        on_new_frame=(lambda old, new: frames.append((old, new))) if frames is not None else None,
+    )
+    phases, yaw_sp, rows = [], [], []
+    r.begin(veh.own())
+    r.on_offboard()
+    while veh.t < t_end_s and r.phase != Phase.DONE:
+        own = veh.own()
+        cmd = r.update(veh.t, own, None)
+        phases.append(r.phase)
+        yaw_sp.append(cmd.yaw_rad if cmd is not None else None)
+        rows.append((veh.t, r.phase, r.leg, yaw_of(own), veh.p.copy()))
+        if r.phase == Phase.HOLD:
+            r.on_hold()
+        if cmd is not None:
+            veh.fly(cmd, DT)
+        else:
+            veh.t += DT
+    return phases, yaw_sp, r, rows
+
+
+def _collapse(seq):
+    out = []
+    for x in seq:
+        if not out or out[-1] != x:
+            out.append(x)
+    return out
+
+
+def test_square_flies_every_leg_facing_it_and_stops_at_each_corner():
+    m = load_mission(ROOT / "sim/scenarios/missions/square.toml")
+    veh = KinematicVehicle(np.array([200.0, 0.0, -400.0]) * FT, [50 * FT, 0.0, 0.0], 0.0)
+    events, frames = [], []
+    phases, yaw_sp, r, rows = _run(m, veh, 400.0, events, frames)
+    A, B, L = Phase.AVOID, Phase.BRAKE, Phase.ALIGN
+    assert _collapse(phases) == [A, B, L, A, B, L, A, B, L, A, Phase.STOP, Phase.HOLD]
+    assert r.phase == Phase.DONE and r.finished
+    headings = [0.0, 90.0, 180.0, -90.0]
+    # every avoiding leg is flown facing it: from its first AVOID frame on, within the
+    # alignment tolerance of the leg's heading
+    for leg, hdg in enumerate(headings):
+        yaws = [y for _, ph, lg, y, _ in rows if ph == A and lg == leg]
+        assert yaws, f"leg {leg} never flown"
+        err = max(abs(math.degrees(wrap_pi(y - math.radians(hdg)))) for y in yaws)
+        assert err <= ALIGN_TOL_DEG + 0.5, f"leg {leg}: yaw off the heading by {err:.2f} deg"
+    # the yaw setpoint turns at the mission's rate, never a step beyond it
+    ys = np.unwrap([y for y in yaw_sp if y is not None])
+    assert np.max(np.abs(np.diff(ys))) <= m.yaw_rate_rad_s * DT + 1e-9
+    # each corner stopped at its waypoint (BRAKE) before the turn
+    for leg in range(3):
+        wp = m.waypoints[leg].position_ned_m
+        at_align = next(p for _, ph, lg, _, p in rows if ph == L and lg == leg + 1)
+        assert np.linalg.norm(at_align - wp) < 1.0, f"corner {leg}: stopped {at_align - wp} off"
+    # a new frame per leg (ALIGN defines it, AVOID re-anchors it where the turn ended)
+    legs_framed = [new for _, new in frames]
+    assert [round(math.degrees(f.heading_rad)) % 360 for f in legs_framed] == [
+        0, 90, 90, 180, 180, 270, 270,
+    ]  # fmt: skip
+    assert frames[0][0] is None and all(old is not None for old, _ in frames[1:])
+    kinds = [k for _, k, _ in events]
+    assert kinds.count("waypoint") == 4 and kinds.count("arrived") == 1
+
+
+def test_nearly_straight_legs_are_flown_through_at_the_cruise_speed(tmp_path):
+    text = (ROOT / "sim/scenarios/missions/square.toml").read_text()
+    text = text.replace("[1400.0, 1200.0, -400.0]", "[2600.0, 60.0, -400.0]")  # a 2.9 deg bend
+    text = text.replace(
+        "[[waypoints]]\nposition_ft = [200.0, 1200.0, -400.0]\navoid = true\n\n"
+        "[[waypoints]]\nposition_ft = [200.0, 0.0, -400.0]\navoid = true\n\n",
+        "",
+    )
+    text = text.replace("[200.0, -200.0, -400.0]", "[2800.0, 70.0, -400.0]")
+    text = text.replace('"../../data', f'"{ROOT}/sim/data')
+    p = tmp_path / "bend.toml"
+    p.write_text(text)
+    m = load_mission(p)
+    assert len(m.waypoints) == 3
+    veh = KinematicVehicle(np.array([200.0, 0.0, -400.0]) * FT, [50 * FT, 0.0, 0.0], 0.0)
+    phases, _, _, rows = _run(m, veh, 200.0)
+    assert Phase.BRAKE not in phases and Phase.ALIGN not in phases
+    speeds = [np.linalg.norm(v) for v in np.diff([p for *_, p in rows], axis=0) / DT]
+    on_legs = [s for s, (_, ph, *_r) in zip(speeds, rows[1:], strict=True) if ph == Phase.AVOID]
+    assert min(on_legs) > 0.95 * 50 * FT, "slowed down at a bend within TURN_CONTINUE_DEG"
+
+
+def test_a_misaligned_airborne_start_turns_before_it_flies_the_leg():
+    m = load_mission(ROOT / "sim/scenarios/missions/paper.toml")
+    veh = KinematicVehicle(np.array([200.0, 0.0, -400.0]) * FT, [0.0, 0.0, 0.0], math.radians(70))
+    phases, _, _, rows = _run(m, veh, 15.0)
+    assert _collapse(phases)[:2] == [Phase.ALIGN, Phase.AVOID]
+    first_avoid = next(y for _, ph, _, y, _ in rows if ph == Phase.AVOID)
+    assert abs(math.degrees(first_avoid)) <= ALIGN_TOL_DEG
+
+
+def test_link_loss_waits_and_offboard_resumes_on_the_next_frame():
+    m = load_mission(ROOT / "sim/scenarios/missions/paper.toml")
+    veh = KinematicVehicle(np.array([200.0, 0.0, -400.0]) * FT, [50 * FT, 0.0, 0.0], 0.0)
+    r = MissionRunner(m)
+    r.begin(veh.own())
+    assert r.phase == Phase.WAIT and r.frame is not None and r.runs_avoider
+    r.on_offboard()
+    assert r.phase == Phase.WAIT  # the switch takes effect with the next frame
+    r.update(0.0, veh.own(), None)
+    assert r.phase == Phase.AVOID
+    r.on_link_lost()
+    assert r.phase == Phase.WAIT and r.v_ref_L is None
+    cmd = r.update(DT, veh.own(), None)
+    assert r.phase == Phase.WAIT and cmd is not None and cmd.yaw_rad == pytest.approx(0.0)
+    r.on_offboard()
+    r.update(2 * DT, veh.own(), None)
+    assert r.phase == Phase.AVOID
+
+
+def test_leg_frame_of_a_turned_route_is_the_turned_frame():
+    """What makes a turned flight the same flight: the frame of the leg turned by psi is
+    the original frame turned by psi."""
+    psi = math.radians(117.0)
+    c, s = math.cos(psi), math.sin(psi)
+    Rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    a, b = np.array([10.0, 5.0, -100.0]), np.array([400.0, 30.0, -130.0])
+    f0, f1 = LegFrame.between(a, b), LegFrame.between(Rz @ a, Rz @ b)
+    np.testing.assert_allclose(f1.R_NL, Rz @ f0.R_NL, atol=1e-12)

@@ -1,0 +1,218 @@
+"""Metrics joins (measurements vs the renderer's truth) and the report page."""
+
+import math
+
+import numpy as np
+import pytest
+
+from sim.flights.metrics import associate, compute_metrics, judge
+from sim.flights.report import write_report
+from sim.scenarios.scenario import load_scenario
+
+
+def _truth_frames(n_frames):
+    # two obstacles seen in every frame at fixed pixels, radius 10 px
+    seq = np.repeat(np.arange(n_frames), 2).astype(float)
+    return {
+        "seq": seq,
+        "t_s": seq / 30.0,
+        "obstacle": np.tile([0.0, 1.0], n_frames),
+        "u_px": np.tile([100.0, 400.0], n_frames),
+        "v_px": np.tile([200.0, 240.0], n_frames),
+        "radius_px": np.full(2 * n_frames, 10.0),
+        "drawn": np.ones(2 * n_frames),
+    }
+
+
+def _meas(rows):
+    a = np.array(rows, dtype=float)
+    return {"seq": a[:, 0], "u_px": a[:, 1], "v_px": a[:, 2], "track": a[:, 3]}
+
+
+def test_association_counts_swaps_false_and_duplicate_tracks():
+    cam = _truth_frames(5)
+    good = [(k, 101.0, 199.0, 0) for k in range(5)] + [(k, 399.0, 241.0, 1) for k in range(5)]
+    a = associate(_meas(good), cam, 2)
+    assert a["association_errors"] == 0 and a["track_obstacle"] == {0: 0, 1: 1}
+    swapped = [*good, (5, 400.0, 240.0, 0)]  # obstacle 2 given to obstacle 1's track
+    cam6 = _truth_frames(6)
+    a = associate(_meas(swapped), cam6, 2)
+    assert a["association_errors"] == 1
+    false = [*good, (3, 250.0, 50.0, -1)]  # near no obstacle
+    assert associate(_meas(false), cam, 2)["false_measurements"] == 1
+    dup = [*good, (4, 100.0, 200.0, 7)]  # a second track for obstacle 1
+    a = associate(_meas(dup), cam, 2)
+    assert a["duplicate_tracks"] == 1 and a["association_errors"] == 0
+
+
+def _flight(tmp_path):
+    sc = load_scenario("paper")
+    t = np.arange(0.0, 40.0, 1 / 30)
+    n = len(t)
+    pos = np.stack([61.0 + 15.24 * t, np.zeros(n), np.full(n, -121.92)], axis=1)
+    truth = {"t_s": t, "mode": np.array(["OFFBOARD"] * n)}
+    for k, a in enumerate("ned"):
+        truth[f"pos_{a}_m"] = pos[:, k]
+        truth[f"vel_{a}_m_s"] = np.full(n, 15.24 if a == "n" else 0.0)
+        truth[f"acc_{a}_m_s2"] = np.zeros(n)
+    comp = tmp_path / "companion"
+    comp.mkdir()
+    (comp / "frames.csv").write_text(
+        "seq,t_s,latency_ms,n_meas,aim_n_m,aim_e_m,aim_d_m,vref_n_m_s,vref_e_m_s,vref_d_m_s,"
+        "acmd_n_m_s2,acmd_e_m_s2,acmd_d_m_s2\n"
+        + "".join(f"{i},{t[i]},{1 + i % 3},1,nan,nan,nan,15.24,0,0,0,0,0\n" for i in range(n))
+    )
+    ob = sc.obstacles[1].position_ned_m
+    lines = ["seq,t_s,track,rel_n_m,rel_e_m,rel_d_m,sigma_n_m,sigma_e_m,sigma_d_m,critical\n"]
+    lines += [
+        f"{i},{t[i]},0,{ob[0] - pos[i, 0] + 1.0},{ob[1]},{ob[2] - pos[i, 2]},3,1,1,0\n"
+        for i in range(n)
+    ]
+    (comp / "tracks.csv").write_text("".join(lines))
+    (comp / "measurements.csv").write_text(
+        "seq,t_s,meas,u_px,v_px,sigma_px,track,new_track\n"
+        + "".join(f"{i},{t[i]},0,319.5,239.5,2,0,{int(i == 0)}\n" for i in range(n))
+    )
+    (comp / "ztest.csv").write_text("seq,t_s,meas,track,ztest\n")
+    cam = {
+        "seq": np.arange(n, dtype=float),
+        "t_s": t,
+        "obstacle": np.ones(n),
+        "u_px": np.full(n, 319.5),
+        "v_px": np.full(n, 239.5),
+        "radius_px": np.full(n, 5.0),
+        "drawn": np.ones(n),
+    }
+    return sc, truth, cam, comp
+
+
+def test_metrics_and_report_from_logs(tmp_path):
+    sc, truth, cam, comp = _flight(tmp_path)
+    m = compute_metrics(sc, truth, cam, comp, sc.mission, wall_time_s=4.0)
+    # straight through obstacle 2's centre: separation 0, obstacle 1 at 50 ft east / 20 ft up
+    assert m["min_separation_m"][1] == pytest.approx(0.0, abs=0.3)
+    assert m["min_separation_m"][0] == pytest.approx(np.hypot(50, 20) * 0.3048, abs=0.3)
+    assert m["estimation_error_at_closest_m"][1] == pytest.approx(1.0, abs=1e-6)
+    assert np.isnan(m["estimation_error_at_closest_m"][0])  # never tracked
+    assert m["waypoint_miss_m"] == pytest.approx(0.0, abs=1e-6)
+    assert m["realtime_factor"] == pytest.approx(t_last(truth) / 4.0)
+    assert m["companion_latency_ms"]["median"] == pytest.approx(2.0)
+    assert not m["passed"]
+    assert not m["criteria"]["min_separation_m"]["ok"]
+    assert not m["criteria"]["estimation_error_at_closest_m"]["ok"]
+    assert m["min_separation_ft"][0] == pytest.approx(m["min_separation_m"][0] / 0.3048)
+    page = write_report(tmp_path, sc, truth, cam, m, sc.mission)
+    html = page.read_text()
+    assert "FAILED" in html
+    figs = sorted((tmp_path / "figures").glob("*.png"))
+    assert len(figs) == 10
+    for f in figs:
+        assert f.stat().st_size > 5000
+        assert f"figures/{f.name}" in html
+
+
+def t_last(truth):
+    return float(truth["t_s"][-1] - truth["t_s"][0])
+
+
+def test_judge_only_the_named_criteria():
+    sc = load_scenario("paper")
+    m = {
+        "min_separation_m": [31.0, 40.0],
+        "waypoint_miss_m": 0.1,
+        "final_position_error_m": 2.0,
+        "estimation_error_at_closest_m": [1.0, 2.0],
+        "association_errors": 0,
+        "realtime_factor": 9.0,
+    }
+    c = judge(sc, m)
+    assert set(c) == {
+        "min_separation_m",
+        "waypoint_miss_m",
+        "final_position_error_m",
+        "estimation_error_at_closest_m",
+        "max_association_errors",
+        "min_realtime_factor",
+    }
+    assert [k for k, v in c.items() if not v["ok"]] == ["final_position_error_m"]
+
+
+def _legs_table(heading_deg: float, origin_ned_m, length_m: float) -> dict:
+    psi = np.radians(heading_deg)
+    x = np.array([np.cos(psi), np.sin(psi), 0.0])
+    y = np.array([-np.sin(psi), np.cos(psi), 0.0])
+    row = {"leg": 0, "t_s": 0.0, "length_m": length_m, "heading_deg": heading_deg}
+    row |= {f"origin_{a}_m": origin_ned_m[i] for i, a in enumerate("ned")}
+    row |= {f"x_{a}": x[i] for i, a in enumerate("ned")}
+    row |= {f"y_{a}": y[i] for i, a in enumerate("ned")}
+    return {k: np.array([v], dtype=float) for k, v in row.items()}
+
+
+def test_leg_view_shows_a_turned_flight_as_the_unturned_one():
+    """Fig. 10 and 12-14's axes: a flight to the east in its leg frame is the same flight
+    to the north in its own (the paper's north, east, down)."""
+    from sim.flights.report import LegView
+    from sim.scenarios.turn import R_turn
+
+    rng = np.random.default_rng(3)
+    t = np.linspace(0.0, 30.0, 50)
+    P = np.stack([61.0 + 15.0 * t, 5.0 * np.sin(t / 5), -122.0 + rng.normal(0, 1, 50)], axis=1)
+    V = rng.normal(0.0, 3.0, (50, 3))
+    north = LegView(_legs_table(0.0, [61.0, 0.0, -122.0], 488.0))
+    for psi in (90.0, 217.0):
+        R = R_turn(psi)
+        turned = LegView(_legs_table(psi, R @ [61.0, 0.0, -122.0], 488.0))
+        np.testing.assert_allclose(turned.position(t, P @ R.T), north.position(t, P), atol=1e-9)
+        np.testing.assert_allclose(turned.rotate(t, V @ R.T), north.rotate(t, V), atol=1e-9)
+    # a level leg north from home: along the route = north, right = east, height = up
+    np.testing.assert_allclose(north.position(t, P), P * [1.0, 1.0, -1.0], atol=1e-9)
+    np.testing.assert_allclose(north.rotate(t, V), V, atol=1e-12)
+    # no leg frames (no avoiding leg): plain NED
+    assert LegView({}).axes == ("north", "east", "down")
+
+
+def test_estimation_error_is_judged_for_the_obstacles_that_mattered():
+    """A sphere passed without a manoeuvre needs no good estimate (a bearings-only range
+    of a sphere never approached is poor by nature); one the avoidance acted on does, and
+    one passed within d that was never tracked fails."""
+    sc = load_scenario("paper")  # d = 100 ft, limit 10 ft
+    d = sc.pass_criteria["min_separation_m"]
+    base = {
+        "waypoint_miss_m": 0.1,
+        "final_position_error_m": 0.1,
+        "association_errors": 0,
+        "realtime_factor": 9.0,
+        "min_separation_m": [1.1 * d, 1.8 * d],
+        "estimation_error_at_closest_m": [0.5, 200.0],
+    }
+    passed_by = judge(sc, base | {"avoided": [True, False]})
+    assert passed_by["estimation_error_at_closest_m"]["ok"]
+    acted_on = judge(sc, base | {"avoided": [True, True]})
+    assert not acted_on["estimation_error_at_closest_m"]["ok"]
+    breach = base | {"min_separation_m": [1.1 * d, 0.9 * d], "avoided": [True, False]}
+    untracked = judge(sc, breach | {"estimation_error_at_closest_m": [0.5, math.nan]})
+    assert not untracked["estimation_error_at_closest_m"]["ok"]
+    assert judge(sc, base)["estimation_error_at_closest_m"]["ok"] is False  # no flags: all
+
+
+def test_an_estimate_is_judged_less_the_clearance_it_was_passed_with_beyond_d():
+    """A sphere acted on and passed at 1.75 d: an error below 0.75 d + the limit could not
+    have brought the vehicle within d, and passes; more fails; at d it is the paper's."""
+    sc = load_scenario("paper")  # d = 100 ft, limit 10 ft
+    d = sc.pass_criteria["min_separation_m"]
+    lim = sc.pass_criteria["estimation_error_at_closest_m"]
+    base = {
+        "waypoint_miss_m": 0.1,
+        "final_position_error_m": 0.1,
+        "association_errors": 0,
+        "realtime_factor": 9.0,
+        "min_separation_m": [1.1 * d, 1.75 * d],
+        "avoided": [True, True],
+    }
+    ok = judge(sc, base | {"estimation_error_at_closest_m": [0.5, 0.75 * d + 0.9 * lim]})
+    assert ok["estimation_error_at_closest_m"]["ok"], ok["estimation_error_at_closest_m"]
+    bad = judge(sc, base | {"estimation_error_at_closest_m": [0.5, 0.75 * d + 1.1 * lim]})
+    assert not bad["estimation_error_at_closest_m"]["ok"]
+    near = base | {"min_separation_m": [1.0 * d, 1.75 * d]}
+    paper = judge(sc, near | {"estimation_error_at_closest_m": [1.1 * lim, 0.5]})
+    assert not paper["estimation_error_at_closest_m"]["ok"], "at d: the paper's limit"

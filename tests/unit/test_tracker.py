@@ -1,0 +1,289 @@
+"""EKF tracks: init (28) with errata 2, prediction, Joseph update, NEES consistency,
+z-test association (one-to-one vs the paper's greedy rule)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.stats import chi2
+
+from visavoid.core.camera import CameraModel
+from visavoid.core.tracker import (
+    Track,
+    Tracker,
+    ekf_init,
+    ekf_predict,
+    ekf_update,
+    innovation,
+    ztest_value,
+)
+
+CAM = CameraModel.from_hfov(640, 480, 60.0)
+I3 = np.eye(3)
+DT = 1.0 / 30.0
+SPEED = 15.0
+
+
+def noisy_px(rng, X_L, R_CL, sigma):
+    return CAM.h(X_L, R_CL) + rng.normal(0.0, sigma, 2)
+
+
+def make_tracker(**kw):
+    args = dict(ztest_threshold=3.0, sigma_X=0.1, sigma_r_m=15.0, r0_guess_m=100.0)
+    args.update(kw)
+    return Tracker(CAM, **args)
+
+
+def test_init_is_the_covariance_of_the_initialisation_map():
+    rng = np.random.default_rng(0)
+    R_CL = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])  # camera facing east
+    z = np.array([500.0, 100.0])
+    r0, sr, sp = 90.0, 15.0, 2.0
+    x, P = ekf_init(z, sp, r0, sr, CAM, R_CL)
+    n = (z - (CAM.cx, CAM.cy)) / (CAM.fx, CAM.fy)
+    np.testing.assert_allclose(R_CL @ x, r0 * np.r_[1.0, n])  # (28)
+    # Monte Carlo of X = r·[1, n] with r ~ N(r0, σ_r²), n ~ N(n, (σ/f)²): its covariance is P0
+    N = 200_000
+    r = r0 + sr * rng.normal(size=N)
+    nn = n + rng.normal(size=(N, 2)) * (sp / CAM.fx)
+    X = R_CL.T @ (r[:, None] * np.c_[np.ones(N), nn]).T
+    np.testing.assert_allclose(np.cov(X), P, rtol=0.02, atol=0.02 * np.abs(P).max())
+    # the paper's block-diagonal form misses the depth/lateral correlation off axis
+    P_paper = R_CL.T @ np.diag([sr**2, (r0 * sp / CAM.fx) ** 2, (r0 * sp / CAM.fy) ** 2]) @ R_CL
+    assert np.abs(P - P_paper).max() > 0.2 * np.abs(P).max()
+
+
+def test_prediction_is_eq_10_11():
+    x, P = np.array([100.0, 5.0, -3.0]), np.diag([4.0, 1.0, 1.0])
+    V, a = np.array([15.0, 1.0, -0.5]), np.array([0.0, 2.0, 1.0])
+    xp, Pp = ekf_predict(x, P, 0.1, V, a, 0.3)
+    np.testing.assert_allclose(xp, x - V * 0.1 - 0.5 * a * 0.01)
+    np.testing.assert_allclose(Pp, P + 0.09 * 0.1 * I3)
+
+
+def test_unseen_tracks_are_only_predicted():
+    tr = make_tracker()
+    R_CL = I3
+    tr.step(0.0, 0.0, np.zeros(3), np.zeros(3), np.array([[330.0, 250.0]]), np.array([1.0]), R_CL)
+    x0, P0 = tr.tracks[0].x.copy(), tr.tracks[0].P.copy()
+    V, a = np.array([15.0, 0.5, 0.0]), np.array([0.0, 1.0, 0.0])
+    res = tr.step(DT, DT, V, a, np.zeros((0, 2)), np.zeros(0), R_CL)
+    assert res.updated_ids == () and res.born_ids == ()
+    np.testing.assert_allclose(tr.tracks[0].x, x0 - V * DT - 0.5 * a * DT**2)
+    np.testing.assert_allclose(tr.tracks[0].P, P0 + 0.01 * DT * I3)
+    assert tr.tracks[0].n_updates == 1
+
+
+def test_joseph_update_keeps_P_symmetric_positive_definite():
+    rng = np.random.default_rng(5)
+    X_true = np.array([150.0, 20.0, -8.0])
+    x, P = ekf_init(CAM.h(X_true, I3), 0.01, 100.0, 50.0, CAM, I3)
+    pos = np.zeros(3)
+    for _ in range(3000):  # very precise pixels: the classic P = (I-KH)P form loses SPD here
+        pos = pos + np.array([SPEED * DT, 0.3 * DT, 0.0])
+        x, P = ekf_predict(x, P, DT, np.array([SPEED, 0.3, 0.0]), np.zeros(3), 0.0)
+        if not CAM.in_view((X_true - pos)[None])[0]:
+            break
+        z = noisy_px(rng, X_true - pos, I3, 0.01)
+        res = ekf_update(x, P, z, 0.01, CAM, I3)
+        assert res is not None
+        x, P = res
+        assert np.array_equal(P, P.T)
+        assert np.linalg.eigvalsh(P).min() > 0.0
+    assert np.linalg.norm(x - (X_true - pos)) < 0.5
+
+
+def nees_passes(n_pass: int, *, paper_P0: bool) -> np.ndarray:
+    """Mean NEES at three checkpoints over seeded bearing-only passes (1 px noise, matched).
+
+    Each pass: the vehicle flies straight at 15 m/s; the obstacle is 7° right / 2° down of
+    the axis at a true depth drawn from the initialisation prior N(r0, σ_r²)."""
+    rng = np.random.default_rng(2026)
+    r0, sr, sp = 120.0, 15.0, 1.0
+    az, el = np.radians(7.0), np.radians(2.0)
+    checkpoints = (30, 90, 150)
+    nees = np.zeros((n_pass, len(checkpoints)))
+    V = np.array([SPEED, 0.0, 0.0])
+    for p in range(n_pass):
+        depth = r0 + sr * rng.normal()
+        X = depth * np.array([1.0, np.tan(az), np.tan(el)])
+        z0 = noisy_px(rng, X, I3, sp)
+        x, P = ekf_init(z0, sp, r0, sr, CAM, I3)
+        if paper_P0:  # eq. (28) block-diagonal, with the units corrected to r0²R
+            P = np.diag([sr**2, (r0 * sp / CAM.fx) ** 2, (r0 * sp / CAM.fy) ** 2])
+        c = 0
+        for k in range(1, checkpoints[-1] + 1):
+            X = X - V * DT
+            x, P = ekf_predict(x, P, DT, V, np.zeros(3), 0.0)
+            res = ekf_update(x, P, noisy_px(rng, X, I3, sp), sp, CAM, I3)
+            assert res is not None
+            x, P = res
+            if k == checkpoints[c]:
+                e = x - X
+                nees[p, c] = e @ np.linalg.solve(P, e)
+                c += 1
+    return nees.mean(axis=0)
+
+
+def test_ekf_is_consistent_over_200_bearing_only_passes():
+    n = 200
+    lo, hi = chi2.ppf([0.025, 0.975], 3 * n) / n
+    mean = nees_passes(n, paper_P0=False)
+    assert ((mean > lo) & (mean < hi)).all(), (mean, lo, hi)
+
+
+def test_paper_block_diagonal_P0_is_inconsistent():
+    """DESIGN errata 2: without the depth/lateral correlation the filter is overconfident."""
+    n = 100
+    hi = chi2.ppf(0.975, 3 * n) / n
+    mean = nees_passes(n, paper_P0=True)
+    assert mean[0] > 3 * hi, mean
+
+
+def pass_two_obstacles(tracker, rng, X1, X2, n_frames, noise_px):
+    """Straight pass at 15 m/s; both obstacles measured every frame (order shuffled)."""
+    V = np.array([SPEED, 0.0, 0.0])
+    ids = {0: [], 1: []}
+    for k in range(n_frames):
+        t = k * DT
+        rel = [X1 - V * t, X2 - V * t]
+        assert CAM.in_view(np.array(rel)).all()
+        order = rng.permutation(2)
+        z = np.array([noisy_px(rng, rel[i], I3, noise_px) for i in order])
+        res = tracker.step(t, DT if k else 0.0, V, np.zeros(3), z, np.full(2, 3.0), I3)
+        for slot, i in enumerate(order):
+            ids[int(i)].append(res.measurement_track_ids[slot])
+    return ids
+
+
+@pytest.mark.parametrize("axis", [1, 2])
+def test_two_obstacles_5deg_apart_make_exactly_two_tracks_without_swap(axis):
+    rng = np.random.default_rng(42 + axis)
+    half = np.tan(np.radians(2.5))
+    X1, X2 = np.array([220.0, 0.0, 0.0]), np.array([200.0, 0.0, 0.0])
+    X1[axis], X2[axis] = -half * 220.0, half * 200.0
+    tracker = make_tracker(r0_guess_m=150.0, sigma_r_m=40.0)
+    ids = pass_two_obstacles(tracker, rng, X1, X2, n_frames=300, noise_px=1.0)
+    assert tracker.n_created == 2 and len(tracker.tracks) == 2
+    assert set(ids[0]) == {ids[0][0]} and set(ids[1]) == {ids[1][0]}  # never swapped
+    assert ids[0][0] != ids[1][0]
+    for tid, X in ((ids[0][0], X1), (ids[1][0], X2)):  # and each converged on its obstacle
+        tr = next(t for t in tracker.tracks if t.track_id == tid)
+        assert np.linalg.norm(tr.x - (X - np.array([SPEED, 0, 0]) * 299 * DT)) < 3.0
+
+
+def two_track_trap(assignment):
+    """Track A young and uncertain, track B converged 10 px to its right but biased 1.5 px.
+
+    Measurement 0 is A's obstacle, measurement 1 is B's. Measurement 1 has the smaller
+    z-test with A (A's wide innovation covariance) than with B."""
+    tr = make_tracker(assignment=assignment, ztest_threshold=3.0)
+    xa = 100.0 * np.array([1.0, 0.0, 0.0])
+    xb = 100.0 * np.array([1.0, 10.0 / CAM.fx, 0.0])
+    tr.tracks = [
+        Track(0, xa, np.diag([225.0, 4.0, 4.0]), 0.0, 0.0, 1, 100.0),
+        Track(1, xb, np.diag([1e-4, 1e-4, 1e-4]), 0.0, 0.0, 50, 100.0),
+    ]
+    tr.n_created = 2
+    z = np.array([[CAM.cx, CAM.cy], [CAM.cx + 11.5, CAM.cy]])
+    return tr, tr.step(0.0, 0.0, np.zeros(3), np.zeros(3), z, np.ones(2), I3)
+
+
+def test_greedy_rule_14_gives_two_measurements_to_one_track():
+    """The paper's per-measurement rule (14) failure mode, documented: each measurement
+    picks its own least-z-test track, so both go to the uncertain track A (sequentially
+    updating it with two different obstacles) and B, whose obstacle was seen, is only
+    predicted. Gated one-to-one assignment gives each track its own measurement."""
+    tr, res = two_track_trap("greedy")
+    zt = res.ztest
+    assert zt[1, 0] < zt[1, 1] <= 3.0  # measurement 1 passes B's gate but prefers A
+    assert res.measurement_track_ids == (0, 0)
+    assert res.updated_ids == (0,) and tr.tracks[0].n_updates == 3 and tr.tracks[1].n_updates == 50
+    tr, res = two_track_trap("one_to_one")
+    assert res.measurement_track_ids == (0, 1)
+    assert set(res.updated_ids) == {0, 1}
+
+
+def test_gate_at_3_with_matched_noise_rejects_a_fifth_of_true_pairs():
+    """Documents why the default σ_px (3 px) is above the kinematic flight's 1 px: eq. (13)
+    is χ²(2) for a correct pair, and P(χ²₂ > 3) = e^-1.5 ≈ 22%. With σ matched to the noise
+    every rejected correct measurement starts a spurious track."""
+    rng = np.random.default_rng(3)
+    X = np.array([200.0, 10.0, -5.0])
+    V = np.array([SPEED, 0.0, 0.0])
+    x, P = ekf_init(noisy_px(rng, X, I3, 1.0), 1.0, 200.0, 15.0, CAM, I3)
+    zt = []
+    for _ in range(300):  # the correct pair every frame, updates forced
+        X = X - V * DT
+        x, P = ekf_predict(x, P, DT, V, np.zeros(3), 0.0)
+        z = noisy_px(rng, X, I3, 1.0)
+        z_hat, _, HPHt = innovation(x, P, CAM, I3)
+        zt.append(ztest_value(z - z_hat, HPHt, 1.0))
+        x, P = ekf_update(x, P, z, 1.0, CAM, I3)
+    assert 0.15 < np.mean(np.array(zt) > 3.0) < 0.30  # 22% ± 2.4% (1σ binomial)
+    # through the tracker: the paper's birth rule (every gated-out measurement starts a
+    # track) makes spurious tracks with σ_px = 1; the birth gate (25) drops those
+    # outliers instead; σ_px = 3 avoids them in the first place
+    births = {}
+    for sigma, zb in ((1.0, 0.0), (1.0, 25.0), (3.0, 0.0)):
+        rng = np.random.default_rng(4)
+        tracker = make_tracker(r0_guess_m=210.0, sigma_r_m=15.0, ztest_birth=zb)
+        X = np.array([200.0, 10.0, -5.0])
+        for k in range(300):
+            z = noisy_px(rng, X - V * k * DT, I3, 1.0)[None]
+            tracker.step(k * DT, DT if k else 0.0, V, np.zeros(3), z, np.full(1, sigma), I3)
+        births[sigma, zb] = tracker.n_created
+    assert births[1.0, 0.0] > 3
+    assert births[1.0, 25.0] == 1 and births[3.0, 0.0] == 1
+
+
+def test_birth_gate_drops_outliers_of_an_idle_track_but_not_a_new_neighbour():
+    tr = make_tracker()
+    x = np.array([100.0, 0.0, 0.0])
+    tr.tracks = [Track(0, x, np.eye(3) * 1e-4, 0.0, 0.0, 50, 100.0)]
+    tr.n_created = 1
+    c = np.array([CAM.cx, CAM.cy])
+    # alone, 2.5 px off (z-test 6.25 with σ 1): an outlier of track 0, no new track
+    res = tr.step(
+        0.0, 0.0, np.zeros(3), np.zeros(3), (c + np.array([2.5, 0.0]))[None], np.ones(1), I3
+    )
+    assert res.outliers == (0,) and res.born_ids == () and res.measurement_track_ids == (None,)
+    # with track 0's own measurement present, the same detection is a second obstacle
+    z = np.array([c, c + np.array([2.5, 0.0])])
+    res = tr.step(0.0, 0.0, np.zeros(3), np.zeros(3), z, np.ones(2), I3)
+    assert res.measurement_track_ids == (0, 1) and res.born_ids == (1,) and res.outliers == ()
+    # far off (z-test 900 > 25): a new obstacle even while track 0 is idle
+    res = tr.step(
+        0.0, 0.0, np.zeros(3), np.zeros(3), (c + np.array([0.0, 30.0]))[None], np.ones(1), I3
+    )
+    assert res.born_ids == (2,)
+
+
+def test_track_behind_the_camera_is_not_measured_and_no_nan():
+    tr = make_tracker()
+    tr.tracks = [Track(0, np.array([-20.0, 1.0, 0.0]), np.eye(3), 0.0, 0.0, 5, 100.0)]
+    tr.n_created = 1
+    assert innovation(tr.tracks[0].x, tr.tracks[0].P, CAM, I3) is None
+    res = tr.step(
+        0.1, 0.1, np.array([SPEED, 0, 0]), np.zeros(3), np.array([[320.0, 240.0]]), np.ones(1), I3
+    )
+    assert np.isinf(res.ztest[0, 0]) and res.born_ids == (1,)
+    for t in tr.tracks:
+        assert np.isfinite(t.x).all() and np.isfinite(t.P).all()
+
+
+def test_update_that_would_put_the_obstacle_behind_the_camera_is_refused():
+    """Off axis with a huge depth variance, a large residual linearises to a depth step
+    past zero; the update is refused and the track keeps its prediction (no NaN)."""
+    x, P = np.array([10.0, 2.0, 0.0]), np.diag([1e4, 1e-4, 1e-4])
+    z = CAM.h(x, I3) + np.array([200.0, 0.0])
+    assert CAM.pixel_in_image(*z)
+    assert ekf_update(x, P, z, 1.0, CAM, I3) is None
+    tr = make_tracker()
+    tr.tracks = [Track(0, x, P, 0.0, 0.0, 3, 100.0)]
+    tr.n_created = 1
+    res = tr.step(0.0, 0.0, np.zeros(3), np.zeros(3), z[None], np.ones(1), I3)
+    assert res.ztest[0, 0] < 3.0  # it was associated ...
+    assert res.measurement_track_ids == (None,) and res.updated_ids == ()  # ... not applied
+    np.testing.assert_array_equal(tr.tracks[0].x, x)
+    assert tr.tracks[0].n_updates == 3 and tr.n_created == 1

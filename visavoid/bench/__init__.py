@@ -1,0 +1,1 @@
+"""``visavoid bench PART``: benchmarks of the avoidance stack's parts."""

@@ -1,0 +1,1 @@
+"""The companion-computer process: link, loop, mission runner, setpoints, log."""

@@ -1,0 +1,574 @@
+"""The mission runner: the mission's phases as a state machine, and what to fly in each.
+
+Pure logic, no I/O: the companion feeds it own-ship states (NED) and the avoider's steps
+once per camera frame (:meth:`MissionRunner.update`) and tells it of mode changes
+(:meth:`~MissionRunner.on_offboard`, :meth:`~MissionRunner.on_link_lost`); it returns
+the :class:`~visavoid.companion.setpoints.GuidanceCommand` to send, and reports what happened
+through ``emit(kind, text)``. Tests drive it in-process, without UDP.
+
+Phases (:class:`Phase`) and their transitions::
+
+    WAIT --offboard, next frame--> AVOID (avoiding leg, vehicle facing it)
+                     | ALIGN (avoiding leg, not facing it) | TRANSIT | STOP
+    ALIGN --facing the leg (within ALIGN_TOL_DEG) and at rest--> AVOID
+    AVOID --waypoint plane crossed--> AVOID (next avoiding leg within TURN_CONTINUE_DEG)
+                                    | ALIGN (next leg turns more: not braked in time)
+                                    | TRANSIT | STOP (next leg) | STOP (last leg: at rest)
+    AVOID --next leg turns, within braking distance of the waypoint--> BRAKE
+    BRAKE --at rest at the waypoint--> ALIGN (the next leg)
+    TRANSIT --settled at its end--> ALIGN | TRANSIT | STOP (next leg) | HOLD | DONE
+    STOP --settled--> HOLD (hand back to the autopilot's Hold) | DONE
+    HOLD --autopilot in Hold--> DONE
+    AVOID, ALIGN, BRAKE, STOP --link lost--> WAIT
+
+Avoiding legs (ALIGN, AVOID, BRAKE) work in the leg's frame F_L (:mod:`visavoid.core.legs`;
+the frame is defined by :meth:`MissionRunner._set_frame`): the avoider's lateral
+acceleration (y, z of F_L) is integrated into a velocity reference, the along-track
+velocity is the cruise speed (the paper's a_x = 0; ramped up at RAMP_ACCEL_M_S2 from
+rest), and both go to NED in :meth:`LegFrame.to_ned`. The vehicle faces along the
+leg: every setpoint carries the leg's heading as its yaw, and a leg is not flown before
+the vehicle faces it (ALIGN turns it at the mission's ``yaw_rate``, holding position).
+A leg that ends in a turn of more than TURN_CONTINUE_DEG brakes to rest at its waypoint
+(BRAKE: the along-track reference decelerates as a :class:`StopProfile`, the avoider's
+lateral guidance still flies), so that the next leg starts facing its own direction.
+Transit and stop legs fly NED profiles (:mod:`visavoid.companion.profiles`) holding their yaw.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from enum import Enum
+
+import numpy as np
+
+from visavoid.companion.mission import Mission, check_avoid_legs
+from visavoid.companion.profiles import StopProfile, TransitProfile, stop_distance_m
+from visavoid.companion.setpoints import GuidanceCommand
+from visavoid.core.legs import LegFrame, wrap_pi
+from visavoid.core.rotations import R_to_euler
+from visavoid.core.types import OwnShipState
+
+#: the velocity reference is kept within this of the measured velocity (per F_L axis, m/s),
+#: so that it cannot wind up while the vehicle lags it
+VREF_MAX_DEV_M_S = 3.0
+#: end of mission: at the final point within this distance and speed, or after
+#: STOP_SETTLE_MAX_S past the end of the deceleration profile
+ARRIVE_TOL_M = 0.5
+ARRIVE_SPEED_M_S = 0.3
+STOP_SETTLE_MAX_S = 15.0
+#: gain (1/s) of the profiles' position feedback into the velocity reference
+STOP_POS_GAIN_1_S = 0.5
+#: consecutive avoiding legs whose directions differ by at most this are flown through at
+#: the cruise speed; a larger turn is flown rest to rest (BRAKE, ALIGN)
+TURN_CONTINUE_DEG = 5.0
+#: an avoiding leg begins only with the vehicle's yaw this close to the leg's heading
+ALIGN_TOL_DEG = 1.0
+#: BRAKE's peak deceleration, as a fraction of the mission's acceleration limit
+BRAKE_DECEL_FRACTION = 0.5
+#: along-track acceleration (m/s², at most the mission's limit) of a leg that begins
+#: below the cruise speed. It keeps the nose within about 9 deg of level, so that a
+#: forward camera keeps the leg in view while the vehicle speeds up: at the 4 m/s² limit
+#: the rotorcraft pitched 22 deg down, and a camera mounted 10 deg down lost a sphere
+#: 180 m ahead until the cruise speed was reached (square scenario)
+RAMP_ACCEL_M_S2 = 1.5
+
+
+class Phase(Enum):
+    """Mission phases (module doc). The value is the name logged (complog.PHASES)."""
+
+    WAIT = "wait"  # before OFFBOARD (and after a link loss): stream what we would fly
+    ALIGN = "align"  # at an avoiding leg's start: hold position, turn to face the leg
+    AVOID = "avoid"  # an avoiding leg: the avoider's guidance at the cruise speed
+    BRAKE = "brake"  # an avoiding leg's end before a turn: decelerate to its waypoint
+    STOP = "stop"  # a non-avoiding leg (or the mission's end): decelerate and stop
+    TRANSIT = "transit"  # a transit leg: rest to rest on a straight line
+    HOLD = "hold"  # mission over: handing back to the autopilot's Hold
+    DONE = "done"  # finished
+
+
+#: phases in which the avoider runs (its tracks are predicted every frame)
+AVOIDER_PHASES = frozenset({Phase.ALIGN, Phase.AVOID, Phase.BRAKE})
+#: phases the vehicle flies under our command; a mode change away from OFFBOARD in one of
+#: them is the pilot's or a failsafe's
+COMMANDED_PHASES = frozenset({Phase.ALIGN, Phase.AVOID, Phase.BRAKE, Phase.STOP, Phase.TRANSIT})
+
+
+def rejoin_leg(mission: Mission, position_ned_m: np.ndarray) -> int:
+    """The leg a mission already under way resumes at, from the vehicle's position (NED m):
+    the leg i >= 1 whose line from waypoint i-1 to waypoint i passes nearest, if that is
+    nearer than the first waypoint; else 0. (A restarted companion knows only where the
+    vehicle is: the leg it was flying is the one it is on.)"""
+    p = np.asarray(position_ned_m, dtype=float)
+    wps = [np.asarray(w.position_ned_m, dtype=float) for w in mission.waypoints]
+    best, best_d = 0, float(np.linalg.norm(p - wps[0]))
+    for i in range(1, len(wps)):
+        a, b = wps[i - 1], wps[i]
+        ab = b - a
+        L2 = float(ab @ ab)
+        s = 0.0 if L2 == 0.0 else min(1.0, max(0.0, float((p - a) @ ab) / L2))
+        d = float(np.linalg.norm(p - (a + s * ab)))
+        if d < best_d - 1e-6:
+            best, best_d = i, d
+    return best
+
+
+def yaw_of(own: OwnShipState) -> float:
+    """The vehicle's yaw (rad, clockwise from north) from an own-ship state in NED."""
+    return R_to_euler(own.R_LB)[2]
+
+
+class MissionRunner:
+    """The mission's state machine (module doc).
+
+    mission: the :class:`Mission`. emit(kind, text): events for the log.
+    on_new_frame(old, new): called when the leg frame changes (old None at the first), so
+    that the caller can re-express what it holds in F_L (the avoider's tracks).
+    """
+
+    def __init__(
+        self,
+        mission: Mission,
+        emit: Callable[[str, str], None] | None = None,
+        on_new_frame: Callable[[LegFrame | None, LegFrame], None] | None = None,
+    ) -> None:
+        self.m = mission
+        self.emit = emit or (lambda kind, text: None)
+        self.on_new_frame = on_new_frame or (lambda old, new: None)
+        self.leg = 0
+        self.phase = Phase.WAIT
+        #: the current avoiding leg's frame, or None
+        self.frame: LegFrame | None = None
+        #: the NED profile flown in ALIGN, STOP, TRANSIT, HOLD (or None)
+        self.profile: StopProfile | TransitProfile | None = None
+        #: BRAKE's along-track profile, in F_L
+        self.brake: StopProfile | None = None
+        #: velocity reference on an avoiding leg (F_L, m/s)
+        self.v_ref_L: np.ndarray | None = None
+        #: along-track speed reference while a leg ramps up from rest (m/s); None at cruise
+        self.v_along_ramp: float | None = None
+        #: the yaw sent (rad); None: the autopilot holds its heading
+        self.yaw_sp: float | None = None
+        self.prev_t: float | None = None
+        #: where the mission began (NED, m): the first avoiding leg's start
+        self.start_ned_m: np.ndarray | None = None
+        #: (leg index, vehicle time s, NED position m) per waypoint reached
+        self.waypoint_events: list[tuple[int, float, np.ndarray]] = []
+        #: the mission ended as planned
+        self.finished = False
+        #: the caller must forget the avoider's tracks before its next step (it did not run
+        #: for a while: its tracks were not predicted)
+        self.avoider_reset = False
+        self._engage = False
+
+    # ----------------------------------------------------------------- queries
+    @property
+    def waypoint(self):
+        """The current leg's :class:`~visavoid.companion.mission.Waypoint`."""
+        return self.m.waypoints[self.leg]
+
+    @property
+    def runs_avoider(self) -> bool:
+        """The avoider should step on this frame: an avoiding leg's phase, or the wait
+        before OFFBOARD on one (an airborne start avoids from the first frame)."""
+        if self.frame is None:
+            return False
+        return self.phase in AVOIDER_PHASES or (self.phase == Phase.WAIT and self.waypoint.avoid)
+
+    def aligned(self, own: OwnShipState) -> bool:
+        """The vehicle faces the current leg frame's heading within ALIGN_TOL_DEG."""
+        assert self.frame is not None
+        return abs(self.frame.heading_error_rad(yaw_of(own))) <= math.radians(ALIGN_TOL_DEG)
+
+    # ------------------------------------------------------------------ events
+    def begin(self, own: OwnShipState, rejoin: bool = False) -> None:
+        """The first own-ship state: the mission starts here. Checks every avoiding leg
+        (raises :class:`~visavoid.companion.mission.MissionError`) and defines the first leg's frame
+        if it is an avoiding one.
+
+        rejoin: the vehicle is already flying this mission (a restarted companion finds it
+        armed, in the air, holding): the mission resumes at :func:`rejoin_leg`'s leg, from
+        where the vehicle is, instead of its first (no take-off leg flown again)."""
+        start = np.array(own.position_ned_m, dtype=float)
+        check_avoid_legs(self.m, start)
+        self.start_ned_m = start
+        self.yaw_sp = yaw_of(own)
+        if rejoin:
+            self.leg = rejoin_leg(self.m, start)
+            self.emit("rejoin", f"resuming at leg {self.leg} from {start.round(2).tolist()}")
+        if self.waypoint.avoid:
+            self._set_frame(LegFrame.between(start, self.waypoint.position_ned_m))
+
+    def on_offboard(self) -> None:
+        """The vehicle entered OFFBOARD: from WAIT, the current leg's phase begins at the
+        next frame (with that frame's own-ship state, so that it does not depend on when
+        the heartbeat arrived)."""
+        if self.phase == Phase.WAIT:
+            self._engage = True
+
+    def _engage_leg(self, t: float, own: OwnShipState | None) -> None:
+        """WAIT -> the current leg's phase (on the first frame in OFFBOARD)."""
+        self._engage = False
+        wp = self.waypoint
+        if wp.avoid and self.frame is not None:
+            if own is not None and not self.aligned(own):
+                self._enter_align(t, own)
+            else:
+                self.phase = Phase.AVOID
+        elif wp.transit:
+            self.phase = Phase.TRANSIT
+            self.profile = None  # the line starts now, where the vehicle is
+        else:
+            self.phase = Phase.STOP
+
+    def on_link_lost(self) -> None:
+        """The link to the vehicle was lost: stop commanding, wait for it again."""
+        self.v_ref_L = None
+        self._engage = False
+        if self.phase in (Phase.AVOID, Phase.STOP, Phase.ALIGN, Phase.BRAKE):
+            self.phase = Phase.WAIT
+
+    # ------------------------------------------------------------------ frames
+    def update(self, t_s: float, own: OwnShipState | None, step=None) -> GuidanceCommand | None:
+        """One camera frame at vehicle time t_s (s): own-ship state (NED) at that time or
+        None, the avoider's step (:class:`~visavoid.core.avoider.AvoiderStep`, in the current
+        leg frame) or None -> the command to send, or None to send nothing."""
+        dt = 0.0 if self.prev_t is None else max(0.0, t_s - self.prev_t)
+        self.prev_t = t_s
+        if self.phase == Phase.WAIT and self._engage:
+            self._engage_leg(t_s, own)
+        ph = self.phase
+        if ph == Phase.DONE:
+            return None
+        if ph == Phase.ALIGN:
+            return self._align(t_s, own, dt)
+        if ph in (Phase.AVOID, Phase.BRAKE) or (ph == Phase.WAIT and self.waypoint.avoid):
+            if self.frame is None:
+                # no own-ship state yet (the first frame): a zero velocity, which does
+                # nothing before OFFBOARD, so a lockstep sim is not kept waiting
+                return GuidanceCommand(velocity_ned_m_s=np.zeros(3), accel_ned_m_s2=np.zeros(3))
+            return self._avoid(t_s, own, step, dt)
+        return self._profile(t_s, own)
+
+    # ------------------------------------------------------------ avoiding legs
+    def _set_frame(self, new: LegFrame) -> None:
+        old, self.frame = self.frame, new
+        if old is not None and self.v_ref_L is not None:
+            self.v_ref_L = new.to_leg(old.to_ned(self.v_ref_L))
+        self.on_new_frame(old, new)
+        self.emit(
+            "leg",
+            f"leg {self.leg}: frame from {new.origin_ned_m.round(2).tolist()} to "
+            f"{new.waypoint_ned_m.round(2).tolist()} m, {new.length_m:.1f} m, heading "
+            f"{math.degrees(new.heading_rad):.1f} deg, climb {math.degrees(new.climb_rad):.1f} deg",
+        )
+
+    def _along_reference(self, dt: float) -> tuple[float, float]:
+        """(along-track velocity reference m/s, along-track acceleration m/s²): the cruise
+        speed, or a ramp up to it at RAMP_ACCEL_M_S2 from a lower speed."""
+        cruise = self.m.cruise_speed_m_s
+        if self.v_along_ramp is None:
+            return cruise, 0.0
+        a = min(RAMP_ACCEL_M_S2, self.m.avoidance.accel_limit_m_s2)
+        self.v_along_ramp = min(cruise, self.v_along_ramp + a * dt)
+        if self.v_along_ramp >= cruise:
+            self.v_along_ramp = None
+            return cruise, 0.0
+        return self.v_along_ramp, a
+
+    def _avoid(self, t: float, own: OwnShipState | None, step, dt: float) -> GuidanceCommand:
+        frame = self.frame
+        assert frame is not None
+        if self.v_ref_L is None:
+            self.v_ref_L = np.array([self.m.cruise_speed_m_s, 0.0, 0.0])
+        own_L = frame.own_to_leg(own) if own is not None else None
+        if self.phase == Phase.BRAKE and own_L is not None:
+            v_al, a_al = self._brake_reference(t, own_L)
+        else:
+            v_al, a_al = self._along_reference(dt)
+        a_L = np.zeros(3)
+        if step is not None and own_L is not None:
+            a_L = np.asarray(step.accel_cmd_ned_m_s2, dtype=float).copy()
+            a_L[0] = 0.0  # the paper's a_x = 0: along the leg the speed is ours to set
+            v = self.v_ref_L + a_L * dt
+            v[0] = v_al
+            dev = v - own_L.velocity_ned_m_s
+            dev = np.clip(dev, -VREF_MAX_DEV_M_S, VREF_MAX_DEV_M_S)
+            self.v_ref_L = own_L.velocity_ned_m_s + dev
+        self.v_ref_L[0] = v_al
+        a_L[0] = a_al
+        v_ned = frame.to_ned(self.v_ref_L)
+        # the autopilot flies no faster vertically than its limits: a reference beyond them
+        # only winds up (and the feed-forward with it)
+        vz = min(max(float(v_ned[2]), -self.m.climb_rate_max_m_s), self.m.descent_rate_max_m_s)
+        if vz != float(v_ned[2]):
+            v_ned[2] = vz
+            self.v_ref_L = frame.to_leg(v_ned)
+            self.v_ref_L[0] = v_al
+        cmd = GuidanceCommand(
+            velocity_ned_m_s=v_ned,
+            accel_ned_m_s2=frame.to_ned(a_L),
+            yaw_rad=frame.heading_rad,
+        )
+        self.yaw_sp = frame.heading_rad
+        if own is None or own_L is None:
+            return cmd
+        if self.phase == Phase.BRAKE:
+            assert self.brake is not None
+            if t >= self.brake.t0_s + self.brake.duration_s:
+                self._waypoint_reached(t, own)
+        elif float(own_L.position_ned_m[0]) >= frame.length_m:
+            self._waypoint_reached(t, own)
+        elif self.phase == Phase.AVOID and self._brake_due(own_L, v_al):
+            self._begin_brake(t, own_L)
+        return cmd
+
+    def _next_turn_rad(self) -> float | None:
+        """Angle (rad) between this avoiding leg and the next one, or None if the next leg
+        is not an avoiding leg (or there is none)."""
+        if self.leg + 1 >= len(self.m.waypoints) or not self.m.waypoints[self.leg + 1].avoid:
+            return None
+        assert self.frame is not None
+        nxt = self.m.waypoints[self.leg + 1].position_ned_m - self.waypoint.position_ned_m
+        cos = float(self.frame.R_NL[:, 0] @ nxt) / max(float(np.linalg.norm(nxt)), 1e-9)
+        return math.acos(max(-1.0, min(1.0, cos)))
+
+    def _brake_due(self, own_L: OwnShipState, v_al: float) -> bool:
+        turn = self._next_turn_rad()
+        if turn is None or turn <= math.radians(TURN_CONTINUE_DEG):
+            return False
+        assert self.frame is not None
+        left = self.frame.length_m - float(own_L.position_ned_m[0])
+        decel = BRAKE_DECEL_FRACTION * self.m.avoidance.accel_limit_m_s2
+        return left <= stop_distance_m(v_al, decel)
+
+    def _begin_brake(self, t: float, own_L: OwnShipState) -> None:
+        assert self.frame is not None
+        x0 = float(own_L.position_ned_m[0])
+        self.brake = StopProfile(
+            np.array([x0, 0.0, 0.0]),
+            self.frame.waypoint_leg_m,
+            t,
+            max(float(own_L.velocity_ned_m_s[0]), 0.0),
+        )
+        self.v_along_ramp = None
+        self.phase = Phase.BRAKE
+        self.emit(
+            "phase",
+            f"brake: stop at waypoint {self.leg} in {self.frame.length_m - x0:.1f} m, "
+            "the next leg turns",
+        )
+
+    def _brake_reference(self, t: float, own_L: OwnShipState) -> tuple[float, float]:
+        """BRAKE's (along-track velocity m/s, acceleration m/s²): the stop profile with a
+        soft feedback on its along-track position."""
+        assert self.brake is not None
+        pos, vel, acc = self.brake.at(t)
+        x = float(own_L.position_ned_m[0])
+        return float(vel[0]) + STOP_POS_GAIN_1_S * (float(pos[0]) - x), float(acc[0])
+
+    def _waypoint_reached(self, t: float, own: OwnShipState) -> None:
+        frame = self.frame
+        assert frame is not None
+        own_L = frame.point_to_leg(own.position_ned_m)
+        self.waypoint_events.append((self.leg, t, own.position_ned_m.copy()))
+        self.emit(
+            "waypoint",
+            f"leg {self.leg} reached at along-track {float(own_L[0]):.2f} m of "
+            f"{frame.length_m:.2f} m, cross-track miss {float(np.hypot(own_L[1], own_L[2])):.2f} m",
+        )
+        turn = self._next_turn_rad()
+        reached = self.waypoint.position_ned_m
+        self.leg += 1
+        self.brake = None
+        if self.leg >= len(self.m.waypoints):
+            self.leg = len(self.m.waypoints) - 1
+            self._begin_stop(own, t, at_current=True)
+        elif self.waypoint.transit:
+            self._begin_transit(own, t)
+        elif not self.waypoint.avoid:
+            self._begin_stop(own, t)
+        elif turn is not None and turn <= math.radians(TURN_CONTINUE_DEG):
+            # on along the route at the cruise speed: the next leg from this waypoint
+            self._set_frame(LegFrame.between(reached, self.waypoint.position_ned_m))
+            self.phase = Phase.AVOID
+        else:
+            self._enter_align(t, own)
+
+    def _enter_align(self, t: float, own: OwnShipState) -> None:
+        """Begin the current avoiding leg: hold where the vehicle is (its velocity faded
+        out), turning to face the leg; the leg's frame starts here."""
+        p = np.array(own.position_ned_m, dtype=float)
+        self.profile = TransitProfile(
+            p,
+            p.copy(),
+            t,
+            self.m.transit_speed_m_s,
+            self.m.transit_climb_rate_m_s,
+            self.m.transit_descent_rate_m_s,
+            v0_m_s=np.array(own.velocity_ned_m_s, dtype=float),
+        )
+        self.phase = Phase.ALIGN
+        self.v_ref_L = None
+        self._set_frame(LegFrame.between(p, self.waypoint.position_ned_m))
+        self.yaw_sp = yaw_of(own)
+        if self._align_done(own):
+            self._begin_avoid(own)
+        else:
+            self.emit(
+                "phase",
+                f"align: turn to heading {math.degrees(self.frame.heading_rad):.1f} deg "  # type: ignore[union-attr]
+                f"from {math.degrees(self.yaw_sp):.1f} deg",
+            )
+
+    def _align_done(self, own: OwnShipState) -> bool:
+        """At rest, facing the leg, and the yaw setpoint's turn finished."""
+        assert self.frame is not None and self.yaw_sp is not None
+        at_rest = float(np.linalg.norm(own.velocity_ned_m_s)) < ARRIVE_SPEED_M_S
+        tol = math.radians(ALIGN_TOL_DEG)
+        turned = abs(wrap_pi(self.frame.heading_rad - self.yaw_sp)) <= tol
+        return at_rest and turned and self.aligned(own)
+
+    def _align(self, t: float, own: OwnShipState | None, dt: float) -> GuidanceCommand | None:
+        frame, prof = self.frame, self.profile
+        assert frame is not None and prof is not None and self.yaw_sp is not None
+        # the yaw setpoint turns towards the heading at the mission's rate, so the
+        # autopilot never needs more than its own limit (PX4's MPC_YAWRAUTO_MAX)
+        err = wrap_pi(frame.heading_rad - self.yaw_sp)
+        step = max(-self.m.yaw_rate_rad_s * dt, min(self.m.yaw_rate_rad_s * dt, err))
+        self.yaw_sp = wrap_pi(self.yaw_sp + step)
+        if abs(wrap_pi(frame.heading_rad - self.yaw_sp)) < 1e-9:
+            self.yaw_sp = frame.heading_rad
+        pos, vel, acc = prof.at(t)
+        if own is not None and isinstance(prof, TransitProfile) and t < prof.t0_s + prof.fade_s:
+            # while the velocity the vehicle came with fades out: velocity + feed-forward
+            # with a soft position feedback; then a position hold
+            vel = vel + STOP_POS_GAIN_1_S * (pos - own.position_ned_m)
+            pos = None
+        cmd = GuidanceCommand(pos, vel, acc, self.yaw_sp)
+        if own is not None and self._align_done(own):
+            self._begin_avoid(own)
+        return cmd
+
+    def _begin_avoid(self, own: OwnShipState) -> None:
+        """ALIGN is done: the leg starts here, from where the vehicle is, ramping up to the
+        cruise speed from its along-track speed."""
+        self._set_frame(LegFrame.between(own.position_ned_m, self.waypoint.position_ned_m))
+        assert self.frame is not None
+        self.profile = None
+        self.phase = Phase.AVOID
+        self.v_ref_L = None
+        u = float(self.frame.to_leg(own.velocity_ned_m_s)[0])
+        self.v_along_ramp = max(0.0, u) if u < self.m.cruise_speed_m_s else None
+        self.yaw_sp = self.frame.heading_rad
+        self.emit("phase", f"avoid: leg {self.leg}, facing {math.degrees(self.yaw_sp):.1f} deg")
+
+    # ------------------------------------------------------ transit and stop legs
+    def _profile(self, t: float, own: OwnShipState | None) -> GuidanceCommand | None:
+        """WAIT (on a non-avoiding leg), STOP, TRANSIT, HOLD: fly the NED profile."""
+        wp = self.waypoint
+        if self.profile is None and own is None and self.phase == Phase.WAIT:
+            return GuidanceCommand(velocity_ned_m_s=np.zeros(3), accel_ned_m_s2=np.zeros(3))
+        if self.profile is None and own is None:
+            return None
+        if self.profile is None and wp.transit:
+            # before OFFBOARD: hold where the vehicle is; the line starts with it
+            self._begin_transit(own, t, hold=self.phase == Phase.WAIT)
+        elif self.profile is None:
+            self._begin_stop(own, t)
+        prof = self.profile
+        assert prof is not None
+        pos, vel, acc = prof.at(t)
+        if own is not None and t < prof.t0_s + prof.duration_s:
+            # along the profile: velocity + feed-forward with a soft position feedback of
+            # our own; a position setpoint now would meet the vehicle the processing
+            # latency further on and brake it with a jolt
+            vel = vel + STOP_POS_GAIN_1_S * (pos - own.position_ned_m)
+            pos = None
+        cmd = GuidanceCommand(pos, vel, acc, self.yaw_sp)
+        if own is not None and self.phase in (Phase.STOP, Phase.TRANSIT):
+            self._check_arrival(own, t)
+        return cmd
+
+    def _begin_transit(self, own: OwnShipState, t: float, hold: bool = False) -> None:
+        """Start the current (transit) leg's straight line from the vehicle's position,
+        fading out the velocity it has; ``hold``: a zero-length line (hold here)."""
+        end = own.position_ned_m.copy() if hold else self.waypoint.position_ned_m
+        self.profile = TransitProfile(
+            own.position_ned_m.copy(),
+            np.array(end, dtype=float),
+            t,
+            self.m.transit_speed_m_s,
+            self.m.transit_climb_rate_m_s,
+            self.m.transit_descent_rate_m_s,
+            v0_m_s=np.zeros(3) if hold else own.velocity_ned_m_s.copy(),
+        )
+        if self.yaw_sp is None:
+            self.yaw_sp = yaw_of(own)
+        if not hold:
+            self.phase = Phase.TRANSIT
+            self.emit(
+                "phase",
+                f"transit to {end.round(2).tolist()} in {self.profile.duration_s:.1f} s",
+            )
+
+    def _begin_stop(self, own: OwnShipState, t: float, at_current: bool = False) -> None:
+        end = own.position_ned_m.copy() if at_current else self.waypoint.position_ned_m
+        d = end - own.position_ned_m
+        L = float(np.linalg.norm(d))
+        speed = float(own.velocity_ned_m_s @ d / L) if L > 1e-3 else 0.0
+        v_perp = own.velocity_ned_m_s - (speed * d / L if L > 1e-3 else 0.0)
+        self.profile = StopProfile(
+            own.position_ned_m.copy(), end.copy(), t, max(speed, 0.0), np.array(v_perp)
+        )
+        if self.yaw_sp is None:
+            self.yaw_sp = yaw_of(own)
+        self.phase = Phase.STOP
+        self.emit("phase", f"stop at {end.round(2).tolist()} in {L:.1f} m")
+
+    def _check_arrival(self, own: OwnShipState, t: float) -> None:
+        prof = self.profile
+        assert prof is not None
+        err = float(np.linalg.norm(own.position_ned_m - prof.end_ned_m))
+        speed = float(np.linalg.norm(own.velocity_ned_m_s))
+        settled = err < ARRIVE_TOL_M and speed < ARRIVE_SPEED_M_S
+        timeout = t > prof.t0_s + prof.duration_s + STOP_SETTLE_MAX_S
+        if t >= prof.t0_s + prof.duration_s and (settled or timeout):
+            self.emit("arrived", f"final error {err:.2f} m, speed {speed:.2f} m/s")
+            if self.phase == Phase.TRANSIT and self.leg + 1 < len(self.m.waypoints):
+                self._next_leg_after_transit(own, t)
+                return
+            if self.m.hold_at_end:
+                self.phase = Phase.HOLD
+            else:
+                self.phase = Phase.DONE
+                self.finished = True
+
+    def _next_leg_after_transit(self, own: OwnShipState, t: float) -> None:
+        """A transit leg settled at its waypoint: begin the next leg from rest."""
+        self.waypoint_events.append((self.leg, t, own.position_ned_m.copy()))
+        self.leg += 1
+        self.profile = None
+        wp = self.waypoint
+        if wp.avoid:
+            self.avoider_reset = True  # it did not run during the transit
+            self._enter_align(t, own)
+        elif wp.transit:
+            self._begin_transit(own, t)
+        else:
+            self._begin_stop(own, t)
+
+    def on_hold(self) -> None:
+        """The autopilot is in Hold: in HOLD, the mission is done."""
+        if self.phase == Phase.HOLD:
+            self.phase = Phase.DONE
+            self.finished = True
+
+
+__all__ = [
+    "AVOIDER_PHASES",
+    "COMMANDED_PHASES",
+    "MissionRunner",
+    "Phase",
+    "yaw_of",
+]

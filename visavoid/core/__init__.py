@@ -1,0 +1,1 @@
+"""The avoidance core: types, camera model, tracker, criteria, guidance, avoider. No I/O."""

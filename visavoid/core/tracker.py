@@ -1,0 +1,610 @@
+"""EKF tracks of obstacles from one camera (paper Sec. III) + z-test association.
+
+State of a track: the obstacle's position relative to the vehicle, X = X_obs - X_v, in
+F_L (NED, m), with covariance P (m²) — the paper's stationary model (``"static"``). The
+``"constant_velocity"`` model (moving obstacles, not in the paper) adds the obstacle's
+own velocity V_o (F_L, m/s): state s = [X, V_o] (6,), full covariance C (6,6), of
+which P is the position block. Measurements are undistorted ideal pixels
+(see :mod:`visavoid.core.camera`), noise R = σ_px²·I; they see the position only, so the
+z-test (13) is the same for both models.
+
+Observability of a moving obstacle. From bearings alone, with the vehicle flying
+straight at constant velocity, a constant-velocity obstacle's range is not observable:
+X(t) = k·X_true(t), V_o = V + k·(V_o,true - V) fits the same bearings for every k > 0.
+Only the velocity prior (σ_v, the mission's) picks k until the vehicle accelerates
+across the line of sight, which the avoidance manoeuvre itself does. The avoider handles
+the time before that conservatively: its criteria use the position pulled towards the
+vehicle by its range σ (:attr:`visavoid.core.avoider.AvoiderConfig.range_sigma_k`), and the
+C of an unobservable track keeps that σ large, so the manoeuvre starts early and the
+range then converges.
+
+Why not filterpy's ``ExtendedKalmanFilter``: the z-test (13) needs the innovation
+covariance of every measurement x track pair *before* any update, a track update
+must be all-or-nothing (bad input or an estimate pushed behind the camera leaves the
+track unchanged), and the per-frame budget (≤ 200 µs for the whole avoider with two
+tracks) does not leave room for filterpy's per-call overhead. The equations are the
+same; they are written out below with 3x3 numpy math, the update in Joseph form.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from visavoid.core.camera import MIN_DEPTH_M, CameraModel
+from visavoid.core.types import InputError
+
+ASSIGNMENTS = ("one_to_one", "greedy")
+#: a track's motion model: the paper's stationary obstacle, or constant velocity
+MOTION_MODELS = ("static", "constant_velocity")
+_GATED_COST = 1.0e9  # cost of a pair that fails the gate (one_to_one assignment)
+_I3 = np.eye(3)
+
+
+# --------------------------------------------------------------------------- EKF steps
+def ekf_predict(
+    x: np.ndarray,
+    P: np.ndarray,
+    dt_s: float,
+    V_ned_m_s: np.ndarray,
+    a_ned_m_s2: np.ndarray,
+    sigma_X: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Eqs. (10)-(11): x (3,) m, P (3,3) m² -> predicted (x, P) after dt_s with the own-ship
+    velocity V (3,) m/s and acceleration a (3,) m/s² in F_L; Φ = I, Q = σ_X²·dt·I."""
+    xp = x - V_ned_m_s * dt_s - (0.5 * dt_s * dt_s) * a_ned_m_s2
+    Pp = P + (sigma_X * sigma_X * dt_s) * _I3
+    return xp, Pp
+
+
+def ekf_init(
+    z_px: np.ndarray,
+    sigma_px: float,
+    r0_m: float,
+    sigma_r_m: float,
+    camera: CameraModel,
+    R_CL: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Eq. (28) with DESIGN errata 2: first ideal-pixel measurement z (2,) -> (x (3,), P (3,3)).
+
+    r0 is the guessed depth along the optical axis (m), X0_C = r0·[1, n1, n2] with n the
+    normalised coordinates. P0 is the covariance of that map,
+    P0_C = J·diag(σ_r², σ_n1², σ_n2²)·Jᵀ, J = [[1,0,0],[n1,r0,0],[n2,0,r0]], σ_n = σ_px/f,
+    rotated to F_L: P0 = R_LC P0_C R_LCᵀ.
+    """
+    n1 = (z_px[0] - camera.cx) / camera.fx
+    n2 = (z_px[1] - camera.cy) / camera.fy
+    R_LC = R_CL.T
+    x = R_LC @ np.array([r0_m, r0_m * n1, r0_m * n2])
+    J = np.array([[1.0, 0.0, 0.0], [n1, r0_m, 0.0], [n2, 0.0, r0_m]])
+    s = np.array([sigma_r_m**2, (sigma_px / camera.fx) ** 2, (sigma_px / camera.fy) ** 2])
+    P_C = (J * s) @ J.T
+    P = R_LC @ P_C @ R_LC.T
+    return x, 0.5 * (P + P.T)
+
+
+#: cos(75°): estimates further off the optical axis are not measurable (see innovation)
+MIN_COS_OFF_AXIS = 0.2588
+
+
+def innovation(
+    x: np.ndarray, P: np.ndarray, camera: CameraModel, R_CL: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """Predicted measurement z_hat (2,) px, H (2,3) and H P Hᵀ (2,2) px², or None if the
+    estimate is not in front of the camera (then it cannot be measured)."""
+    Xc0 = R_CL[0] @ x
+    # Not measurable far off the optical axis either: as x_c -> 0, h and H blow up and
+    # H P Hᵀ grows without bound, so the z-test would accept any measurement for an
+    # obstacle that is passing abeam (seen in the paper flight: obstacle 1 at 89° took
+    # obstacle 2's measurement). No camera here sees beyond 75° off axis.
+    if not Xc0 > max(MIN_DEPTH_M, MIN_COS_OFF_AXIS * float(np.sqrt(x @ x))):
+        return None
+    z, H, _ = camera.h_and_H(x, R_CL)
+    return z, H, H @ P @ H.T
+
+
+def ztest_value(r: np.ndarray, HPHt: np.ndarray, sigma_px: float) -> float:
+    """Eq. (13): rᵀ (H P Hᵀ + σ²I)⁻¹ r for a residual r (2,) px; explicit 2x2 inverse."""
+    s2 = sigma_px * sigma_px
+    a = HPHt[0, 0] + s2
+    b = HPHt[0, 1]
+    c = HPHt[1, 0]
+    d = HPHt[1, 1] + s2
+    det = a * d - b * c
+    if not det > 0.0:
+        return math.inf
+    r0, r1 = float(r[0]), float(r[1])
+    return (d * r0 * r0 - (b + c) * r0 * r1 + a * r1 * r1) / det
+
+
+def _innovation_inverse(HPHt: np.ndarray, s2: float) -> np.ndarray | None:
+    """(H P Hᵀ + s2·I)⁻¹ (2,2) by the explicit 2x2 inverse, or None if not positive."""
+    a = HPHt[0, 0] + s2
+    b = HPHt[0, 1]
+    c = HPHt[1, 0]
+    d = HPHt[1, 1] + s2
+    det = a * d - b * c
+    if not det > 0.0:
+        return None
+    return np.array([[d, -b], [-c, a]]) / det
+
+
+def ekf_update(
+    x: np.ndarray,
+    P: np.ndarray,
+    z_px: np.ndarray,
+    sigma_px: float,
+    camera: CameraModel,
+    R_CL: np.ndarray,
+    pre: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """Eqs. (6)-(8) with P in Joseph form. Returns the updated (x, P), or None if the update
+    is unusable (estimate behind the camera before or after, non-finite, or P not SPD),
+    in which case the caller keeps the prediction. ``pre``: :func:`innovation` of (x, P)
+    if already computed (the z-test did)."""
+    return _joseph_update(x, P, z_px, sigma_px, camera, R_CL, pre)
+
+
+def _joseph_update(
+    s: np.ndarray,
+    C: np.ndarray,
+    z_px: np.ndarray,
+    sigma_px: float,
+    camera: CameraModel,
+    R_CL: np.ndarray,
+    pre: tuple[np.ndarray, np.ndarray, np.ndarray] | None,
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """Eqs. (6)-(8) for a state s (n,) whose first three entries are the relative position
+    (m) and the rest unmeasured (the constant-velocity model's obstacle velocity), with
+    covariance C (n,n) in Joseph form: H = [H_x, 0]. None if unusable: non-finite, a
+    position variance not > 0 (an unmeasured one may be 0), or the estimate behind the
+    camera before or after. ``pre``: :func:`innovation` of (s[:3], C[:3, :3])."""
+    n = len(s)
+    if pre is None:
+        pre = innovation(s[:3], C[:3, :3], camera, R_CL)
+        if pre is None:
+            return None
+    z_hat, H_x, HPHt = pre
+    s2 = sigma_px * sigma_px
+    S_inv = _innovation_inverse(HPHt, s2)
+    if S_inv is None:
+        return None
+    H = H_x if n == 3 else np.hstack([H_x, np.zeros((2, n - 3))])
+    K = (C @ H.T) @ S_inv  # eq. (8)
+    sn = s + K @ (z_px - z_hat)  # eq. (6)
+    IKH = (_I3 if n == 3 else _I6) - K @ H
+    Cn = IKH @ C @ IKH.T + s2 * (K @ K.T)  # Joseph form of eq. (7)
+    Cn = 0.5 * (Cn + Cn.T)
+    if not math.isfinite(float(sn.sum()) + float(Cn.sum())):
+        return None
+    dg = np.diag(Cn)
+    if not ((dg[:3] > 0.0).all() and (dg[3:] >= 0.0).all()):  # σ_v = 0 is allowed
+        return None
+    if not R_CL[0] @ sn[:3] > MIN_DEPTH_M:  # the update put the obstacle behind the camera
+        return None
+    return sn, Cn
+
+
+# ----------------------------------------------------- constant-velocity model (6 states)
+_I6 = np.eye(6)
+
+
+def cv_predict(
+    x: np.ndarray,
+    v: np.ndarray,
+    C: np.ndarray,
+    dt_s: float,
+    V_ned_m_s: np.ndarray,
+    a_ned_m_s2: np.ndarray,
+    sigma_X: float,
+    sigma_v: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Constant-velocity prediction over dt_s: relative position x (3,) m, obstacle
+    velocity v (3,) m/s, covariance C (6,6) of [x, v] -> predicted (x, v, C).
+
+    x' = x + (v - V)·dt - ½·a·dt² with the own-ship V, a (3,) in F_L; v' = v;
+    Φ = [[I, dt·I], [0, I]]; Q = σ_X²·dt on the position (as the static model) plus a
+    white acceleration of the obstacle of density σ_v² (m²/s³):
+    σ_v²·[[dt³/3, dt²/2], [dt²/2, dt]] ⊗ I."""
+    xp = x + (v - V_ned_m_s) * dt_s - (0.5 * dt_s * dt_s) * a_ned_m_s2
+    Phi = _I6.copy()
+    Phi[:3, 3:] = dt_s * _I3
+    Cp = Phi @ C @ Phi.T
+    q = sigma_v * sigma_v
+    Cp[:3, :3] += (sigma_X * sigma_X * dt_s + q * dt_s**3 / 3.0) * _I3
+    Cp[:3, 3:] += (q * dt_s * dt_s / 2.0) * _I3
+    Cp[3:, :3] += (q * dt_s * dt_s / 2.0) * _I3
+    Cp[3:, 3:] += (q * dt_s) * _I3
+    return xp, v, Cp
+
+
+def cv_init(x: np.ndarray, P: np.ndarray, sigma_v_m_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """A new constant-velocity track from the static initialisation (x, P) of
+    :func:`ekf_init`: obstacle velocity 0 with σ_v (m/s) per axis, uncorrelated.
+    Returns (v (3,), C (6,6))."""
+    C = np.zeros((6, 6))
+    C[:3, :3] = P
+    C[3:, 3:] = (sigma_v_m_s * sigma_v_m_s) * _I3
+    return np.zeros(3), C
+
+
+def cv_update(
+    x: np.ndarray,
+    v: np.ndarray,
+    C: np.ndarray,
+    z_px: np.ndarray,
+    sigma_px: float,
+    camera: CameraModel,
+    R_CL: np.ndarray,
+    pre: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """Eqs. (6)-(8) for the state [x, v]: H = [H_x, 0], C in Joseph form. Returns the
+    updated (x, v, C) or None (unusable, as :func:`ekf_update`). ``pre``: the
+    :func:`innovation` of (x, C[:3, :3]) if already computed."""
+    res = _joseph_update(np.concatenate([x, v]), C, z_px, sigma_px, camera, R_CL, pre)
+    if res is None:
+        return None
+    sn, Cn = res
+    return sn[:3], sn[3:], Cn
+
+
+# --------------------------------------------------------------------------- tracks
+@dataclass
+class Track:
+    """One obstacle track (mutable, owned by :class:`Tracker`).
+
+    track_id: unique int, in creation order. x: (3,) relative position in F_L (m);
+    P: (3,3) its covariance (m²). created_s / last_update_s: vehicle clock (s).
+    n_updates: measurement updates so far (the initialising one counts). r0_m: its range
+    guess. v: (3,) the obstacle's velocity in F_L (m/s; zero for the static model);
+    C: (6,6) covariance of [x, v] for the constant-velocity model (None for static), of
+    which P is the position block.
+    """
+
+    track_id: int
+    x: np.ndarray
+    P: np.ndarray
+    created_s: float
+    last_update_s: float
+    n_updates: int
+    r0_m: float
+    v: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    C: np.ndarray | None = None
+
+    def rotate(self, R_new_old: np.ndarray) -> None:
+        """Re-express the track in a new frame: R_new_old (3,3) maps old-frame vectors to
+        new-frame ones (x, v rotate; P and C rotate as covariances)."""
+        R = R_new_old
+        self.x = R @ self.x
+        self.v = R @ self.v
+        if self.C is None:
+            self.P = R @ self.P @ R.T
+        else:
+            R6 = np.zeros((6, 6))
+            R6[:3, :3] = R
+            R6[3:, 3:] = R
+            self.C = R6 @ self.C @ R6.T
+            self.P = self.C[:3, :3]
+
+
+@dataclass(frozen=True)
+class AssociationResult:
+    """What one frame did. ztest: (n_meas, n_tracks) z-test values against the predicted
+    tracks (inf where a track cannot be measured); ztest_track_ids: the columns' ids;
+    measurement_track_ids: per measurement, the track it updated or started (None if
+    none: an outlier, a refused birth or an unusable update); born_ids: tracks started
+    this frame; updated_ids: tracks that took a measurement update this frame;
+    outliers: measurements dropped as outliers of an idle track (see Tracker);
+    dropped_ids: tentative tracks deleted this frame (see Tracker); shadowed: measurements
+    neither used nor born because a near confirmed track stands on their line of sight."""
+
+    ztest: np.ndarray
+    ztest_track_ids: tuple[int, ...]
+    measurement_track_ids: tuple[int | None, ...]
+    born_ids: tuple[int, ...]
+    updated_ids: tuple[int, ...]
+    outliers: tuple[int, ...] = ()
+    dropped_ids: tuple[int, ...] = ()
+    #: measurements in the shadow of a near confirmed track (see Tracker): no birth
+    shadowed: tuple[int, ...] = ()
+
+
+#: the shadow of a near track is at most this wide (tangent of its half angle, ~27 deg)
+SHADOW_HALF_ANGLE_TAN = 0.5
+
+
+class Tracker:
+    """The set of EKF tracks plus z-test association (paper Sec. III.C).
+
+    Parameters (SI): ztest_threshold (gate on eq. 13), sigma_X (process noise, m/√s),
+    sigma_r_m (range σ at initialisation), r0_guess_m (one value, or a sequence used in
+    track-creation order; beyond its end the last value is reused), assignment
+    "one_to_one" (gated linear_sum_assignment on the z-test matrix) or "greedy" (the
+    paper's rule (14): each measurement to its least-z-test track, even if another
+    measurement already went there), max_tracks (a birth beyond it evicts the track
+    updated longest ago), ztest_birth (birth gate, below).
+
+    Births. A measurement that no track takes starts a track (28) — unless its z-test
+    with some track that took no measurement this frame is above the gate but at most
+    ``ztest_birth`` (default 25; 0, or anything <= the gate, gives the paper's rule).
+    Such a measurement is an outlier of that track (a correct pair exceeds the gate of
+    3 with probability e^-1.5 ≈ 22% when σ matches the noise, e^-6 ≈ 0.25% at 2x) and
+    is dropped: neither update nor birth. Without this, every noise outlier started a
+    duplicate track, and the duplicate — with its large covariance — then competed with
+    the original for its measurements (seen in the generic scenarios: 5 tracks for 3
+    obstacles). A second obstacle seen next to a tracked one still starts its track:
+    the tracked one took its own measurement, so it does not shield the other.
+
+    Shadow of a near track (``shadow_range_m`` > 0). A measurement no track takes does not
+    start a track either if its line of sight passes within ``shadow_radius_m`` of a
+    confirmed track that took no measurement this frame and is nearer than
+    ``shadow_range_m``. Close up, a sphere sweeps across the image faster than a converged
+    track's prediction follows, and its measurements failed the z-test frame after frame:
+    each started a track at r0, far away, and such a duplicate then guided the vehicle
+    (seen: 19 tracks of one sphere in one flight, passed at 20 ft). The near track is kept
+    and predicted (exact for a static obstacle). Off by default (0); the avoider sets it
+    to twice and once its d + margin.
+
+    Tentative tracks. A track with fewer than ``confirm_updates`` measurement updates
+    (its birth counts as one) is tentative; one not updated for ``tentative_timeout_s``
+    is deleted (a false detection). The avoider does not let a tentative track be
+    critical. Confirmed tracks are never deleted (only evicted at max_tracks): the paper
+    keeps predicting obstacles that left the view, which is how obstacle 1 is passed.
+
+    Motion model (``motion_model``): "static" (the paper's, 3 states) or
+    "constant_velocity" (6 states, the module docstring): a new track's velocity is 0
+    with σ ``sigma_v_m_s`` (m/s) per axis, and it may change as a white acceleration of
+    density ``sigma_accel`` (m/s per √s).
+    """
+
+    def __init__(
+        self,
+        camera: CameraModel,
+        *,
+        ztest_threshold: float,
+        sigma_X: float,
+        sigma_r_m: float,
+        r0_guess_m: float | Sequence[float],
+        assignment: str = "one_to_one",
+        max_tracks: int = 32,
+        ztest_birth: float = 25.0,
+        confirm_updates: int = 3,
+        tentative_timeout_s: float = 1.0,
+        shadow_range_m: float = 0.0,
+        shadow_radius_m: float = 0.0,
+        motion_model: str = "static",
+        sigma_v_m_s: float = 0.0,
+        sigma_accel: float = 0.0,
+    ) -> None:
+        if assignment not in ASSIGNMENTS:
+            raise InputError(f"assignment: must be one of {ASSIGNMENTS}, got {assignment!r}")
+        if motion_model not in MOTION_MODELS:
+            raise InputError(f"motion_model: must be one of {MOTION_MODELS}, got {motion_model!r}")
+        for name, val in (("sigma_v_m_s", sigma_v_m_s), ("sigma_accel", sigma_accel)):
+            if not (math.isfinite(float(val)) and float(val) >= 0.0):
+                raise InputError(f"{name}: must be finite and >= 0, got {val}")
+        self.motion_model = motion_model
+        self.moving = motion_model == "constant_velocity"
+        self.sigma_v_m_s = float(sigma_v_m_s)
+        self.sigma_accel = float(sigma_accel)
+        self.camera = camera
+        self.ztest_threshold = float(ztest_threshold)
+        self.sigma_X = float(sigma_X)
+        self.sigma_r_m = float(sigma_r_m)
+        r0 = np.atleast_1d(np.asarray(r0_guess_m, dtype=float)).ravel()
+        if r0.size == 0 or not (np.isfinite(r0).all() and (r0 > 0).all()):
+            raise InputError(f"r0_guess_m: range guesses must be finite and > 0, got {r0_guess_m}")
+        self.r0_guess_m = tuple(float(v) for v in r0)
+        self.assignment = assignment
+        self.max_tracks = int(max_tracks)
+        self.ztest_birth = float(ztest_birth)
+        self.confirm_updates = int(confirm_updates)
+        self.tentative_timeout_s = float(tentative_timeout_s)
+        self.shadow_range_m = float(shadow_range_m)
+        self.shadow_radius_m = float(shadow_radius_m)
+        self.tracks: list[Track] = []
+        self.n_created = 0
+
+    def r0_for_next(self) -> float:
+        """The range guess the next new track will get (m)."""
+        return self.r0_guess_m[min(self.n_created, len(self.r0_guess_m) - 1)]
+
+    def step(
+        self,
+        time_s: float,
+        dt_s: float,
+        V_ned_m_s: np.ndarray,
+        a_ned_m_s2: np.ndarray,
+        z_px: np.ndarray,
+        sigma_px: np.ndarray,
+        R_CL: np.ndarray,
+    ) -> AssociationResult:
+        """Predict every track by dt_s (eqs. 10-11) with the previous own-ship V, a; then
+        associate the (N,2) ideal-pixel measurements (σ (N,) px) taken with camera attitude
+        R_CL, update matched tracks (6-8), start tracks from unmatched ones (28).
+
+        Inputs must already be validated (the avoider does it). All new states are
+        computed on copies and committed at the end, so an exception leaves the tracker
+        unchanged.
+        """
+        n_meas = z_px.shape[0]
+        col_ids = tuple(tr.track_id for tr in self.tracks)
+        # ---- prediction (10-11)
+        pred: list[tuple[np.ndarray, np.ndarray]] = []
+        #: constant-velocity model: the predicted (v, C) of each track
+        pred_cv: list[tuple[np.ndarray, np.ndarray]] = []
+        for tr in self.tracks:
+            if self.moving:
+                assert tr.C is not None
+                if dt_s > 0.0:
+                    x, v, C = cv_predict(
+                        tr.x, tr.v, tr.C, dt_s, V_ned_m_s, a_ned_m_s2, self.sigma_X,
+                        self.sigma_accel,
+                    )  # fmt: skip
+                else:
+                    x, v, C = tr.x, tr.v, tr.C
+                pred.append((x, C[:3, :3]))
+                pred_cv.append((v, C))
+            elif dt_s > 0.0:
+                pred.append(ekf_predict(tr.x, tr.P, dt_s, V_ned_m_s, a_ned_m_s2, self.sigma_X))
+            else:
+                pred.append((tr.x, tr.P))
+        n_tr = len(pred)
+        # ---- z-test matrix (12-13)
+        zt = np.full((n_meas, n_tr), math.inf)
+        innovations: list[tuple[np.ndarray, np.ndarray, np.ndarray] | None] = [None] * n_tr
+        if n_meas and n_tr:
+            for j, (x, P) in enumerate(pred):
+                inn = innovation(x, P, self.camera, R_CL)
+                innovations[j] = inn
+                if inn is None:
+                    continue
+                z_hat, _, HPHt = inn
+                for i in range(n_meas):
+                    zt[i, j] = ztest_value(z_px[i] - z_hat, HPHt, float(sigma_px[i]))
+        # ---- assignment
+        thr = self.ztest_threshold
+        pairs: list[tuple[int, int]] = []  # (measurement, track column), in update order
+        if n_meas and n_tr:
+            if self.assignment == "one_to_one":
+                cost = np.where(zt <= thr, zt, _GATED_COST)
+                rows, cols = linear_sum_assignment(cost)
+                pairs = [
+                    (int(i), int(j)) for i, j in zip(rows, cols, strict=True) if zt[i, j] <= thr
+                ]
+                pairs.sort()
+            else:  # greedy, eq. (14)
+                for i in range(n_meas):
+                    j = int(np.argmin(zt[i]))
+                    if zt[i, j] <= thr:
+                        pairs.append((i, j))
+        # ---- updates (6-8); greedy may update one track several times, sequentially
+        new_state = list(pred)
+        new_cv = list(pred_cv)
+        meas_track: list[int | None] = [None] * n_meas
+        matched = [False] * n_meas
+        updated: list[int] = []
+        fresh = [True] * n_tr  # the stored innovation is still that of new_state[j]
+        for i, j in pairs:
+            matched[i] = True
+            x, P = new_state[j]
+            pre = innovations[j] if fresh[j] else None
+            fresh[j] = False
+            if self.moving:
+                v, C = new_cv[j]
+                res_cv = cv_update(x, v, C, z_px[i], float(sigma_px[i]), self.camera, R_CL, pre)
+                if res_cv is None:
+                    continue
+                new_state[j] = (res_cv[0], res_cv[2][:3, :3])
+                new_cv[j] = (res_cv[1], res_cv[2])
+            else:
+                res = ekf_update(x, P, z_px[i], float(sigma_px[i]), self.camera, R_CL, pre)
+                if res is None:
+                    continue
+                new_state[j] = res
+            meas_track[i] = self.tracks[j].track_id
+            if self.tracks[j].track_id not in updated:
+                updated.append(self.tracks[j].track_id)
+        # ---- births (28) from unmatched measurements, outliers of idle tracks excepted
+        births: list[tuple[int, np.ndarray, np.ndarray, float]] = []
+        n_created = self.n_created
+        busy = {j for _, j in pairs}
+        idle = [j for j in range(n_tr) if j not in busy]
+        outliers: list[int] = []
+        shadowed: list[int] = []
+        near = [
+            pred[j][0]
+            for j in idle
+            if self.tracks[j].n_updates >= self.confirm_updates
+            and float(pred[j][0] @ pred[j][0]) < self.shadow_range_m**2
+        ]
+        for i in range(n_meas):
+            if matched[i]:
+                continue
+            zmin = min((zt[i, j] for j in idle), default=math.inf)
+            if thr < zmin <= self.ztest_birth and zmin < math.inf:
+                outliers.append(i)
+                continue
+            if near and self._in_shadow(z_px[i], R_CL, near):
+                shadowed.append(i)
+                continue
+            r0 = self.r0_guess_m[min(n_created, len(self.r0_guess_m) - 1)]
+            x, P = ekf_init(z_px[i], float(sigma_px[i]), r0, self.sigma_r_m, self.camera, R_CL)
+            if not (np.isfinite(x).all() and np.isfinite(P).all()):
+                continue
+            births.append((i, x, P, r0))
+            n_created += 1
+        # ---- commit
+        counts = {tid: 0 for tid in updated}
+        for i, _ in pairs:
+            tid = meas_track[i]
+            if tid is not None:
+                counts[tid] += 1
+        for k, (tr, (x, P)) in enumerate(zip(self.tracks, new_state, strict=True)):
+            if x is not tr.x:  # committed state is read-only: diagnostics hand it out as is
+                x.flags.writeable = False
+                P.flags.writeable = False
+            tr.x, tr.P = x, P
+            if self.moving:
+                tr.v, tr.C = new_cv[k]
+            if tr.track_id in counts:
+                tr.n_updates += counts[tr.track_id]
+                tr.last_update_s = time_s
+        # tentative tracks (fewer than confirm_updates updates) not seen for a while are
+        # dropped: a false detection or a one-frame glint must not linger as an obstacle
+        dropped = [
+            tr.track_id
+            for tr in self.tracks
+            if tr.n_updates < self.confirm_updates
+            and time_s - tr.last_update_s > self.tentative_timeout_s
+        ]
+        if dropped:
+            self.tracks = [tr for tr in self.tracks if tr.track_id not in dropped]
+        born_ids = []
+        for i, x, P, r0 in births:
+            tid = self.n_created
+            self.n_created += 1
+            if len(self.tracks) >= self.max_tracks:
+                oldest = min(range(len(self.tracks)), key=lambda k: self.tracks[k].last_update_s)
+                del self.tracks[oldest]
+            x.flags.writeable = False
+            P.flags.writeable = False
+            track = Track(tid, x, P, time_s, time_s, 1, r0)
+            if self.moving:
+                track.v, track.C = cv_init(x, P, self.sigma_v_m_s)
+            self.tracks.append(track)
+            meas_track[i] = tid
+            born_ids.append(tid)
+        return AssociationResult(
+            ztest=zt,
+            ztest_track_ids=col_ids,
+            measurement_track_ids=tuple(meas_track),
+            born_ids=tuple(born_ids),
+            updated_ids=tuple(updated),
+            outliers=tuple(outliers),
+            dropped_ids=tuple(dropped),
+            shadowed=tuple(shadowed),
+        )
+
+    def _in_shadow(self, z_px: np.ndarray, R_CL: np.ndarray, near: list[np.ndarray]) -> bool:
+        """Does the line of sight of ideal pixel z_px (camera attitude R_CL) pass within
+        shadow_radius_m of one of the ``near`` relative positions (F_L, m), ahead, and within
+        about 27 deg of its bearing (SHADOW_HALF_ANGLE_TAN: a track within d of the
+        vehicle would otherwise shadow the whole view)?"""
+        cam = self.camera
+        ray_C = np.array([1.0, (z_px[0] - cam.cx) / cam.fx, (z_px[1] - cam.cy) / cam.fy])
+        ray = R_CL.T @ ray_C
+        ray /= math.sqrt(float(ray @ ray))
+        for x in near:
+            along = float(x @ ray)
+            if along <= 0.0:
+                continue
+            off = x - along * ray
+            radius = min(self.shadow_radius_m, SHADOW_HALF_ANGLE_TAN * math.sqrt(float(x @ x)))
+            if float(off @ off) < radius * radius:
+                return True
+        return False

@@ -1,0 +1,1 @@
+"""Vision: frame sources, JPEG decoding and the red-sphere detector."""
