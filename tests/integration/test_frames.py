@@ -360,7 +360,7 @@ def test_capture_thread_read_times_out_and_close_stops_it(tmp_path):
 
 
 def test_bench_capture_runs_both_ways(capsys):
-    from visavoid.bench.cli import capture as bench_capture
+    from visavoid.bench import capture as bench_capture
 
     assert bench_capture.main(["--frames", "8", "--repeats", "1"]) == 0
     out = capsys.readouterr().out
