@@ -10,6 +10,7 @@ import sys
 
 import pytest
 
+from sim.campaign import run as campaign
 from sim.campaign.executors import (
     MAX_ATTEMPTS,
     FlightLedger,
@@ -20,7 +21,6 @@ from sim.campaign.executors import (
 )
 from sim.campaign.plan import Factor, plan_flights, read_plan, split_done, write_plan
 from sim.campaign.progress import Progress
-from sim.campaign import run as campaign
 from sim.campaign.stats import pass_rates_by_factor
 
 
