@@ -34,6 +34,7 @@ from dataclasses import dataclass
 from pymavlink.dialects.v20 import common as mavlink2
 
 from mavlink_bridge import px4
+from mavlink_bridge.units import G_M_S2
 
 # ---- type_mask bits ----------------------------------------------------------
 IGNORE_PX, IGNORE_PY, IGNORE_PZ = 1, 2, 4
@@ -55,11 +56,10 @@ MAX_YAW_RAD = 4 * math.pi
 MAX_YAW_RATE_RAD_S = 20.0
 
 MS_PER_S = 1000.0
-US_PER_S = 1_000_000.0
 MM_PER_M = 1000.0
 CM_PER_M = 100.0
 DEGE7 = 1e7
-MILLI_G_TO_M_S2 = 9.80665 / 1000.0
+MILLI_G_TO_M_S2 = G_M_S2 / 1000.0
 
 
 class SetpointRejected(ValueError):

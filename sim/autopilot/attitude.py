@@ -32,9 +32,10 @@ import math
 from dataclasses import dataclass
 
 from mavlink_bridge import px4
-from sim.vehicle.base import Setpoint, quat_to_R
+from mavlink_bridge.rotations import quat_to_R
+from mavlink_bridge.units import G_M_S2
+from sim.vehicle.base import Setpoint
 
-G_M_S2 = 9.80665
 #: PX4's MPC_THR_HOVER: the normalised thrust that hovers
 THR_HOVER = 0.5
 QUAT_NORM_TOL = 0.01

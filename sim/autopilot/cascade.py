@@ -27,9 +27,8 @@ import math
 from dataclasses import dataclass
 
 from mavlink_bridge.messages import SetpointRejected, axis_combinations
+from mavlink_bridge.units import G_M_S2
 from sim.vehicle.base import Setpoint, SetpointError
-
-G_M_S2 = 9.80665  # standard gravity, m/s^2
 
 Vec3 = tuple[float, float, float]
 NAN = math.nan
@@ -393,7 +392,7 @@ class Cascade:
 # Nominal model of aircraft/gtmax/gtmax.xml as the controller knows it, SI and
 # dimensionless (the controller's feed-forward; the velocity loop's integrator
 # removes what it gets wrong).
-G0_M_S2 = 9.80665  # thrust law reference: hover thrust = weight at sea level
+G0_M_S2 = G_M_S2  # thrust law reference: hover thrust = weight at sea level
 THRUST_PER_COLLECTIVE = 0.6  # d(T/W0)/d(collective)
 HEAVE_DAMPING_1_S = 0.7  # -Zw
 DRAG_X_1_M = 1.518e-3  # 0.5 * rho_SL * f_x / m, 1/m (f_x = 1.9 ft^2, m = 157 lb)

@@ -91,6 +91,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 from mavlink_bridge import px4
 from mavlink_bridge.link import timesync_reply
 from mavlink_bridge.messages import PositionTarget, SetpointRejected, decode_setpoint
+from mavlink_bridge.units import G_M_S2, NS_PER_S, US_PER_S
 from sim.autopilot import fence
 from sim.autopilot.attitude import (
     AttitudeRejected,
@@ -119,10 +120,7 @@ from sim.autopilot.orbit import (
 from sim.scenarios.scenario import HomePoint
 from sim.vehicle.base import NAN3, Setpoint, SetpointError, Vehicle, VehicleTruth
 
-G_M_S2 = 9.80665
 EARTH_RADIUS_M = 6_378_137.0
-NS_PER_S = 1_000_000_000
-US_PER_S = 1_000_000
 MS_PER_S = 1000
 SEA_LEVEL_PA = 101_325.0
 HPA_PER_PA = 0.01

@@ -30,10 +30,10 @@ from pymavlink.dialects.v20 import common as mavlink2
 from mavlink_bridge import px4
 from mavlink_bridge.link import CommandClient, MavUdp
 from mavlink_bridge.messages import PositionTarget, encode_setpoint
+from mavlink_bridge.units import US_PER_S
 from sim.flights.serve import ServeOptions, Server
 from sim.scenarios.scenario import load_scenario
 
-US_PER_S = 1e6
 REPO = Path(__file__).resolve().parents[2]
 
 

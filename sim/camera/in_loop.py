@@ -28,14 +28,15 @@ from dataclasses import dataclass
 import numpy as np
 
 from mavlink_bridge.framestream import DEFAULT_MAX_DATAGRAM, Encoding, pack_frame
+from mavlink_bridge.rotations import euler_to_quat, quat_to_R
+from mavlink_bridge.units import US_PER_S
 from sim.camera.jpeg_bands import BAND_PX, BandJpegEncoder
 from sim.camera.render import Calibration, Renderer, Sphere, SphereTruth
 from sim.flights.fault_inject import CameraFaults, DistractorBoxes, FaultEvents
 from sim.scenarios.scenario import CameraSpec, Scenario
-from sim.vehicle.base import VehicleTruth, euler_to_quat, quat_to_R
+from sim.vehicle.base import VehicleTruth
 
 DEFAULT_FRAME_ADDR = ("127.0.0.1", 5600)
-USEC_PER_S = 1_000_000
 
 
 def mount_R_BC(cam: CameraSpec) -> np.ndarray:
@@ -150,10 +151,10 @@ class SimCamera:
                 img = cf.apply(
                     img, truth.time_s, truth.rates_frd_rad_s, self.R_BC, self.calibration
                 )
-            return RenderedFrame(img, round(truth.time_s * USEC_PER_S), tuple(spheres))
+            return RenderedFrame(img, round(truth.time_s * US_PER_S), tuple(spheres))
         return RenderedFrame(
             img,
-            round(truth.time_s * USEC_PER_S),
+            round(truth.time_s * US_PER_S),
             tuple(spheres),
             r.band_keys(BAND_PX),
             r.unpainted_bands,

@@ -26,10 +26,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from mavlink_bridge.rotations import euler_to_quat
 from sim.camera.in_loop import SimCamera
 from sim.camera.render import SphereTruth
 from sim.scenarios.scenario import ScenarioError, load_scenario
-from sim.vehicle.base import VehicleTruth, euler_to_quat
+from sim.vehicle.base import VehicleTruth
 
 
 def sphere_json(t: SphereTruth) -> dict:

@@ -63,6 +63,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
+from mavlink_bridge.units import FT_TO_M
 from sim.campaign.executors import (
     FlightSpec,
     OutNotWritableError,
@@ -89,7 +90,6 @@ from sim.campaign.stats import (
 )
 from sim.scenarios.scenario import SCENARIO_DIR, ScenarioError, load_scenario
 
-M_PER_FT = 0.3048
 #: the figures of each flight carried into the summary (metrics.json keys)
 SUMMARY_KEYS = (
     "min_separation_m",
@@ -299,7 +299,7 @@ POINT_SIZE_PT2 = (30.0, 4.0)
 
 def _ft(rows: list[dict], key: str) -> np.ndarray:
     return np.array(
-        [r[key] / M_PER_FT if isinstance(r.get(key), int | float) else np.nan for r in rows]
+        [r[key] / FT_TO_M if isinstance(r.get(key), int | float) else np.nan for r in rows]
     )
 
 
@@ -420,11 +420,11 @@ def _page(doc: dict, rows: list[dict], path: Path) -> None:
         f"<p><b>Pass rate {doc['flights_passed']}/{doc['flights']}"
         f" = {100 * (st.get('pass_rate') or 0):.1f} %</b>, 95 % Wilson score interval "
         f"<b>{100 * lo:.1f} % – {100 * hi:.1f} %</b>. "
-        f"Smallest separation: worst {sep.get('min', math.nan) / M_PER_FT:.1f} ft, "
-        f"median {sep.get('median', math.nan) / M_PER_FT:.1f} ft; "
+        f"Smallest separation: worst {sep.get('min', math.nan) / FT_TO_M:.1f} ft, "
+        f"median {sep.get('median', math.nan) / FT_TO_M:.1f} ft; "
         f"{st.get('flights_below_d', 0)} flights below d. Waypoint miss: median "
-        f"{miss.get('median', math.nan) / M_PER_FT:.1f} ft, worst "
-        f"{miss.get('max', math.nan) / M_PER_FT:.1f} ft; "
+        f"{miss.get('median', math.nan) / FT_TO_M:.1f} ft, worst "
+        f"{miss.get('max', math.nan) / FT_TO_M:.1f} ft; "
         f"{st.get('flights_over_waypoint_limit', 0)} flights over the limit.</p>"
     )
     by_flight = {f"{r['scenario']} seed {r['seed']}": r for r in doc["results"]}
@@ -711,8 +711,8 @@ def _line(r: FlightResult) -> str:
         return f"{r.key}: INFRASTRUCTURE FAILURE {'; '.join(r.failed)}{where}"
     return (
         f"{r.key}: {'PASSED' if r.passed else 'FAILED ' + ','.join(r.failed)}  "
-        f"min sep {row['min_separation_m'] / M_PER_FT:.1f} ft, "
-        f"est. error {row['estimation_error_at_closest_m'] / M_PER_FT:.2f} ft "
+        f"min sep {row['min_separation_m'] / FT_TO_M:.1f} ft, "
+        f"est. error {row['estimation_error_at_closest_m'] / FT_TO_M:.2f} ft "
         f"({r.wall_s:.1f} s{where})"
     )
 

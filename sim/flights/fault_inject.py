@@ -24,9 +24,9 @@ import cv2
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
+from mavlink_bridge.rotations import R_to_quat, quat_to_R
 from sim.camera.render import Calibration, project_camera_points
 from sim.flights.faults import FaultSpec, fault_rng
-from sim.vehicle.base import R_to_quat, quat_to_R
 
 #: streams of the offboard link a telemetry fault may drop or perturb
 TELEMETRY_MESSAGES = (

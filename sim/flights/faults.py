@@ -43,7 +43,8 @@ from typing import Any
 
 import numpy as np
 
-KT_TO_M_S = 0.514444  # international knot, m/s
+from mavlink_bridge.units import FT_TO_M, KT_TO_M_S
+
 FAULT_PRESET_DIR = Path(__file__).parents[1] / "scenarios" / "faults"
 #: the restarted companion comes back this long (sim s) after it was killed
 COMPANION_RESTART_S = 2.0
@@ -137,7 +138,7 @@ def _prob(t, key: str) -> float:
 
 def parse_wind(t) -> WindSpec:
     """A scenario's ``[wind]`` table (a ``sim.scenarios.scenario._Table``) -> WindSpec."""
-    key, f = t._unit("speed", {"m_s": 1.0, "ft_s": 0.3048}, None, "speed")
+    key, f = t._unit("speed", {"m_s": 1.0, "ft_s": FT_TO_M}, None, "speed")
     speed = 0.0 if key is None else t.number(key, nonneg=True) * f
     w = WindSpec(
         speed_m_s=speed,

@@ -44,6 +44,7 @@ import sys
 import time
 from pathlib import Path
 
+from mavlink_bridge.units import M_TO_FT
 from sim.flights.faults import RESTART_REQUEST, PresetError, parse_preset_list
 from sim.flights.procs import die_with_parent
 from sim.scenarios.scenario import ScenarioError, load_scenario
@@ -406,7 +407,7 @@ def _run_on(sim: subprocess.Popen, truth_path: Path, until_s: float, deadline_s:
 
 
 def _summary(m: dict, out: Path) -> None:
-    ft = 1 / 0.3048
+    ft = M_TO_FT
     seps = ", ".join(f"{x:.1f} m ({x * ft:.0f} ft)" for x in m["min_separation_m"])
     est = ", ".join(
         "—" if x is None or not math.isfinite(x) else f"{x:.2f} m ({x * ft:.1f} ft)"

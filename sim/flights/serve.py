@@ -76,13 +76,13 @@ import numpy as np
 
 from mavlink_bridge import px4
 from mavlink_bridge.link import MavUdp, SigningConfig, load_signing_key, parse_host_port
+from mavlink_bridge.units import US_PER_S
 from sim.autopilot.shim import LOSS_ACTIONS, AutopilotShim, ShimConfig
 from sim.flights.fault_inject import FaultEvents, TelemetryFaults
 from sim.flights.faults import COMPANION_RESTART_S
 from sim.scenarios.scenario import HomePoint, Scenario, ScenarioError, check_home, load_scenario
 from sim.vehicle.base import Vehicle, VehicleTruth
 
-US_PER_S = 1_000_000
 US_PER_MS = 1000
 MS_PER_S = 1000
 START_HEARTBEAT_PERIOD_S = 1.0

@@ -27,10 +27,10 @@ from pathlib import Path
 from typing import BinaryIO
 
 from mavlink_bridge import px4
+from mavlink_bridge.units import US_PER_S
 
 ULOG_MAGIC = b"ULog\x01\x12\x35"
 ULOG_VERSION = 1
-US_PER_S = 1_000_000
 BUFFER_BYTES = 1 << 20
 
 #: ULog type -> struct code

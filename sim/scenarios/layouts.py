@@ -419,8 +419,8 @@ def intruder_in_view(
     t_to_s] (vehicle clock, s) seen from the unavoided path: the route at the cruise speed
     from t = 0, the vehicle level and facing along the leg's heading, the camera mounted
     with R_BC (F_C -> body), projected with the calibration (``sim.camera.render``'s optics)."""
+    from mavlink_bridge.rotations import euler_to_quat, quat_to_R
     from sim.camera.render import project_camera_points
-    from sim.vehicle.base import euler_to_quat, quat_to_R
 
     x = (route.waypoint_m - route.start_m) / route.length_m
     R_LB = quat_to_R(euler_to_quat(0.0, 0.0, math.atan2(x[1], x[0])))

@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from mavlink_bridge.units import FT_TO_M
 from sim.flights.faults import (
     FaultSpec,
     PresetError,
@@ -42,7 +43,6 @@ from sim.flights.faults import (
     parse_wind,
 )
 
-FT_TO_M = 0.3048
 SCENARIO_DIR = Path(__file__).parent
 DATA_DIR = Path(__file__).parents[1] / "data"
 

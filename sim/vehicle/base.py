@@ -17,6 +17,8 @@ from typing import Protocol
 
 import numpy as np
 
+from mavlink_bridge.rotations import quat_to_euler, quat_to_R
+
 
 def _vec3(x: object, name: str) -> np.ndarray:
     a = np.asarray(x, dtype=float).reshape(-1)
@@ -119,74 +121,10 @@ class Vehicle(Protocol):
         """Descend vertically at the current north/east position until on the ground."""
 
 
-# ---- small rotation helpers (quaternions [w, x, y, z]) ---------------------
-
-
-def quat_to_R(q: np.ndarray) -> np.ndarray:
-    """(4,) unit quaternion [w,x,y,z] -> (3,3) rotation matrix (same sense)."""
-    w, x, y, z = (float(v) for v in q)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-
-
-def euler_to_quat(roll_rad: float, pitch_rad: float, yaw_rad: float) -> np.ndarray:
-    """ZYX Euler angles (rad) -> (4,) quaternion [w,x,y,z], body -> NED."""
-    cr, sr = math.cos(roll_rad / 2), math.sin(roll_rad / 2)
-    cp, sp = math.cos(pitch_rad / 2), math.sin(pitch_rad / 2)
-    cy, sy = math.cos(yaw_rad / 2), math.sin(yaw_rad / 2)
-    return np.array(
-        [
-            cr * cp * cy + sr * sp * sy,
-            sr * cp * cy - cr * sp * sy,
-            cr * sp * cy + sr * cp * sy,
-            cr * cp * sy - sr * sp * cy,
-        ]
-    )
-
-
-def quat_to_euler(q: np.ndarray) -> tuple[float, float, float]:
-    """(4,) quaternion [w,x,y,z] body -> NED -> (roll, pitch, yaw) rad, ZYX."""
-    w, x, y, z = (float(v) for v in q)
-    roll = math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
-    pitch = math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x))))
-    yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-    return roll, pitch, yaw
-
-
-def R_to_quat(R: np.ndarray) -> np.ndarray:
-    """(3,3) rotation matrix -> (4,) quaternion [w,x,y,z] with w >= 0."""
-    R = np.asarray(R, dtype=float)
-    tr = R[0, 0] + R[1, 1] + R[2, 2]
-    if tr > 0:
-        s = math.sqrt(tr + 1.0) * 2
-        q = [0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s]
-    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
-        s = math.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2]) * 2
-        q = [(R[2, 1] - R[1, 2]) / s, 0.25 * s, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s]
-    elif R[1, 1] > R[2, 2]:
-        s = math.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2]) * 2
-        q = [(R[0, 2] - R[2, 0]) / s, (R[0, 1] + R[1, 0]) / s, 0.25 * s, (R[1, 2] + R[2, 1]) / s]
-    else:
-        s = math.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1]) * 2
-        q = [(R[1, 0] - R[0, 1]) / s, (R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s]
-    qa = np.array(q)
-    qa /= np.linalg.norm(qa)
-    return qa if qa[0] >= 0 else -qa
-
-
 __all__ = [
     "NAN3",
-    "R_to_quat",
     "Setpoint",
     "SetpointError",
     "Vehicle",
     "VehicleTruth",
-    "euler_to_quat",
-    "quat_to_R",
-    "quat_to_euler",
 ]

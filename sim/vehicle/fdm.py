@@ -32,11 +32,11 @@ import jsbsim
 import numpy as np
 
 from aircraft import AIRCRAFT_ROOT
+from mavlink_bridge.rotations import euler_to_quat_f, euler_to_R_f
+from mavlink_bridge.units import FT_TO_M, M_TO_FT
 from sim.scenarios.scenario import HomePoint
 from sim.vehicle.base import VehicleTruth
 
-FT_TO_M = 0.3048  # international foot, m
-M_TO_FT = 1.0 / FT_TO_M
 LBF_TO_N = 4.4482216152605  # pound-force, N
 SLUG_TO_KG = 14.593902937206364  # slug, kg
 RHO_SL_SLUG_FT3 = 0.0023769  # ISA sea-level density as in gtmax.xml's thrust law
@@ -161,37 +161,6 @@ class FdmState:
     gravity_m_s2: float
     on_ground: bool
     contacts: int
-
-
-def euler_to_quat_f(roll: float, pitch: float, yaw: float) -> tuple[float, float, float, float]:
-    """ZYX Euler (rad) -> quaternion [w, x, y, z] body->NED, plain floats."""
-    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
-    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
-    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
-    return (
-        cr * cp * cy + sr * sp * sy,
-        sr * cp * cy - cr * sp * sy,
-        cr * sp * cy + sr * cp * sy,
-        cr * cp * sy - sr * sp * cy,
-    )
-
-
-def euler_to_R_f(roll: float, pitch: float, yaw: float) -> tuple[float, ...]:
-    """ZYX Euler (rad) -> R_LB (body->NED) as 9 floats, row-major."""
-    cr, sr = math.cos(roll), math.sin(roll)
-    cp, sp = math.cos(pitch), math.sin(pitch)
-    cy, sy = math.cos(yaw), math.sin(yaw)
-    return (
-        cp * cy,
-        sr * sp * cy - cr * sy,
-        cr * sp * cy + sr * sy,
-        cp * sy,
-        sr * sp * sy + cr * cy,
-        cr * sp * sy - sr * cy,
-        -sp,
-        sr * cp,
-        cr * cp,
-    )
 
 
 class GTMaxFdm:

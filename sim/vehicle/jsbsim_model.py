@@ -28,6 +28,7 @@ from __future__ import annotations
 import logging
 import math
 
+from mavlink_bridge.rotations import euler_to_R_f
 from sim.autopilot.cascade import (
     AttitudeController,
     AttitudeGains,
@@ -39,7 +40,7 @@ from sim.autopilot.cascade import (
 from sim.flights.faults import TURBULENCE_POE_INDEX, TURBULENCE_W20_M_S, WindSpec
 from sim.scenarios.scenario import HomePoint
 from sim.vehicle.base import Setpoint, VehicleTruth
-from sim.vehicle.fdm import SKID_HEIGHT_M, FdmState, GTMaxFdm, euler_to_R_f
+from sim.vehicle.fdm import SKID_HEIGHT_M, FdmState, GTMaxFdm
 from sim.vehicle.trim import TrimResult, trim_flight
 
 Vec3 = tuple[float, float, float]

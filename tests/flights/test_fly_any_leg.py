@@ -20,10 +20,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from mavlink_bridge.units import FT_TO_M
 from sim.scenarios.turn import turn_scenario
 
 ROOT = Path(__file__).resolve().parents[2]
-FT_TO_M = 0.3048
+
 SEPARATION_TOL_M = 2.0 * FT_TO_M
 HEADING_TOL_DEG = 3.0
 PHASE_AVOID = 2  # visavoid.companion.complog.PHASES["avoid"]

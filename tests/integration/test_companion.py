@@ -11,8 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from mavlink_bridge.rotations import R_to_euler, euler_to_R
 from visavoid.companion.profiles import StopProfile, TransitProfile
-from visavoid.core.rotations import R_to_euler, euler_to_R
 
 ROOT = Path(__file__).resolve().parents[2]
 

@@ -183,9 +183,10 @@ def test_exposure_step_and_motion_blur_change_the_image_as_specified():
 
 
 def test_distractor_boxes_are_drawn_red_on_the_ground(tmp_path):
+    from mavlink_bridge.rotations import euler_to_quat
     from sim.camera.in_loop import SimCamera
     from sim.scenarios.scenario import load_scenario
-    from sim.vehicle.base import VehicleTruth, euler_to_quat
+    from sim.vehicle.base import VehicleTruth
 
     path = _with_faults(write_scenario(tmp_path, position_m=(0.0, 0.0, -60.0)), "distractors = 8\n")
     sc = load_scenario(path)

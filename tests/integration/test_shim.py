@@ -443,7 +443,7 @@ def test_state_messages_carry_the_truth_in_px4_frames(tmp_path, client):
     import numpy as np
 
     from mavlink_bridge.messages import decode_state
-    from sim.vehicle.base import quat_to_R
+    from mavlink_bridge.rotations import quat_to_R
 
     path = write_scenario(tmp_path, model="jsbsim", velocity_m_s=(5.0, 0.0, 0.0))
     with ServedVehicle(path, client, speed=2.0) as sv:

@@ -32,12 +32,13 @@ def test_model_loads_from_any_cwd_without_jsbsim_output(tmp_path):
 
 def test_model_loads_from_package_data_only_layout(tmp_path):
     """What an installed wheel ships (the .py files plus pyproject's package data:
-    aircraft/**/*.xml, sim/scenarios/*.toml, sim/data/**) is enough to fly."""
+    aircraft/**/*.xml, sim/scenarios/**/*.toml, sim/data/**) is enough to fly."""
     import shutil
 
     repo = AIRCRAFT_ROOT.parent
     site = tmp_path / "site"
-    patterns = ["sim/*.py", "aircraft/*.py", "aircraft/**/*.xml", "sim/scenarios/**/*.toml"]
+    patterns = ["sim/**/*.py", "mavlink_bridge/*.py", "aircraft/*.py", "aircraft/**/*.xml"]
+    patterns += ["sim/scenarios/**/*.toml"]
     patterns += ["sim/data/**/*"]
     for pat in patterns:
         for src in repo.glob(pat):

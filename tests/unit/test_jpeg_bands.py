@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import simplejpeg
 
+from mavlink_bridge.rotations import euler_to_quat, quat_to_R
 from sim.camera.in_loop import SimCamera
 from sim.camera.jpeg_bands import BAND_PX, BandJpegEncoder, split_scan
 from sim.camera.render import (
@@ -23,7 +24,6 @@ from sim.camera.render import (
 )
 from sim.camera.render_cli import straight_line_truth
 from sim.scenarios.scenario import load_scenario
-from sim.vehicle.base import euler_to_quat, quat_to_R
 
 DEFAULT_CAL = Path(__file__).parents[2] / "sim" / "data" / "cameras" / "default_640x480.yaml"
 RED = (30, 30, 220)

@@ -5,7 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from visavoid.companion.ownship import OwnShipHistory, StaleOwnShipError, quat_to_R
+from mavlink_bridge.rotations import quat_to_R
+from visavoid.companion.ownship import OwnShipHistory, StaleOwnShipError
 
 
 def yaw_quat(psi):

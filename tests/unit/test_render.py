@@ -10,6 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
+from mavlink_bridge.rotations import euler_to_quat, quat_to_R
 from sim.camera.in_loop import SimCamera, mount_R_BC
 from sim.camera.render import (
     GROUND_BGR,
@@ -26,7 +27,7 @@ from sim.camera.render import (
     undistort_pixels,
 )
 from sim.scenarios.scenario import load_scenario
-from sim.vehicle.base import VehicleTruth, euler_to_quat, quat_to_R
+from sim.vehicle.base import VehicleTruth
 
 DEFAULT_CAL = Path(__file__).parents[2] / "sim" / "data" / "cameras" / "default_640x480.yaml"
 RED = (30, 30, 220)
@@ -387,8 +388,8 @@ def test_render_cli_writes_frames_and_truth(tmp_path):
 def test_flown_poses_follow_the_recorded_truth(tmp_path):
     """``bench render --ranges flown`` poses the camera at recorded truth rows, spread evenly
     in time; attitude comes back as the quaternion of the logged Euler angles."""
+    from mavlink_bridge.rotations import euler_to_quat
     from sim.bench.render import flown_poses
-    from sim.vehicle.base import euler_to_quat
 
     rows = [
         "t_s,pos_n_m,pos_e_m,pos_d_m,vel_n_m_s,vel_e_m_s,vel_d_m_s,roll_rad,pitch_rad,yaw_rad,mode"

@@ -10,10 +10,10 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
 from mavlink_bridge import px4
+from mavlink_bridge.rotations import euler_to_quat, quat_to_euler
 from sim.autopilot.fence import GEOFENCE_CHECK_INTERVAL_S, FenceCircle, FencePolygon, Geofence
 from sim.autopilot.shim import AutopilotShim, ShimConfig
 from sim.scenarios.scenario import PX4_SITL_HOME
-from sim.vehicle.base import euler_to_quat, quat_to_euler
 from sim.vehicle.point_mass import PointMassVehicle
 
 

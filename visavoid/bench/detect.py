@@ -46,11 +46,11 @@ import cv2
 import numpy as np
 
 from mavlink_bridge.framestream import Encoding
+from mavlink_bridge.units import FT_TO_M
 from visavoid.core.camera import CameraModel
 from visavoid.vision.detector import MultiScaleDetector, RedSphereDetector
 from visavoid.vision.frames import JpegImage, decode_image
 
-M_PER_FT = 0.3048
 RANGE_BINS_FT = (20, 50, 100, 200, 500, 1000, 2000, 10000)
 OFFAXIS_BINS_DEG = (0, 10, 20, 30, 45)
 
@@ -338,11 +338,11 @@ def main(argv: list[str] | None = None) -> int:
             print(
                 f"    edge-cut spheres reported: error median {np.median(ce):.3f} px, p95"
                 f" {np.percentile(ce, 95):.3f} px, within 3 sigma {np.mean(ce < 3 * cs) * 100:.1f}%"
-                f", ranges {min(r[0]['range_m'] for r in cr) / M_PER_FT:.0f}-"
-                f"{max(r[0]['range_m'] for r in cr) / M_PER_FT:.0f} ft"
+                f", ranges {min(r[0]['range_m'] for r in cr) / FT_TO_M:.0f}-"
+                f"{max(r[0]['range_m'] for r in cr) / FT_TO_M:.0f} ft"
             )
         _table(
-            "by range (ft)", rows, lambda r: r[0]["range_m"] / M_PER_FT, RANGE_BINS_FT, "range ft"
+            "by range (ft)", rows, lambda r: r[0]["range_m"] / FT_TO_M, RANGE_BINS_FT, "range ft"
         )
         _table("by off-axis angle", rows, lambda r: r[0]["off_axis_deg"], OFFAXIS_BINS_DEG, "deg")
     return 0

@@ -81,7 +81,8 @@ from typing import Any
 
 import numpy as np
 
-FT_TO_M = 0.3048
+from mavlink_bridge.units import FT_TO_M
+
 #: PX4's default MPC_YAWRAUTO_MAX (deg/s): the fastest an autopilot turns to a yaw setpoint
 PX4_YAW_RATE_MAX_DEG_S = 45.0
 DEFAULT_YAW_RATE_DEG_S = 30.0

@@ -42,11 +42,11 @@ from enum import Enum
 
 import numpy as np
 
+from mavlink_bridge.rotations import R_to_euler
 from visavoid.companion.mission import Mission, check_avoid_legs
 from visavoid.companion.profiles import StopProfile, TransitProfile, stop_distance_m
 from visavoid.companion.setpoints import GuidanceCommand
 from visavoid.core.legs import LegFrame, wrap_pi
-from visavoid.core.rotations import R_to_euler
 from visavoid.core.types import OwnShipState
 
 #: the velocity reference is kept within this of the measured velocity (per F_L axis, m/s),

@@ -32,8 +32,7 @@ from __future__ import annotations
 import bisect
 import math
 
-import numpy as np
-
+from mavlink_bridge.rotations import quat_to_R
 from visavoid.core.types import OwnShipState
 
 #: strict mode ignores samples stamped this close before the requested time (s)
@@ -52,18 +51,6 @@ ATT_FILTER_MAX_GAP_S = 0.2
 
 class StaleOwnShipError(RuntimeError):
     """No own-ship state can be given for the requested time."""
-
-
-def quat_to_R(q: np.ndarray) -> np.ndarray:
-    """(4,) unit quaternion [w, x, y, z] (body FRD -> F_L) -> (3, 3) R_LB."""
-    w, x, y, z = (float(v) for v in q)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
 
 
 def _bracket(times: list[float], t: float, n: int | None = None) -> int:

@@ -91,13 +91,13 @@ from mavlink_bridge.messages import (
     decode_state,
     encode_setpoint,
 )
+from mavlink_bridge.rotations import R_to_euler, euler_to_R
 from visavoid.companion.complog import GUIDANCE_MODES, PHASES, CompanionLog
 from visavoid.companion.mission import Mission, MissionError, load_mission
 from visavoid.companion.mission_runner import COMMANDED_PHASES, MissionRunner, Phase
 from visavoid.companion.ownship import STRICT_GUARD_S, OwnShipHistory, StaleOwnShipError
 from visavoid.companion.setpoints import GuidanceCommand, position_target
 from visavoid.core.legs import LegFrame
-from visavoid.core.rotations import R_to_euler, euler_to_R
 from visavoid.core.types import InputError
 from visavoid.vision.sources import Frame, StreamAdapter, open_source
 
@@ -135,7 +135,6 @@ DROPS_LOG_S = 1.0
 #: error naming the cause
 SIGNING_ERROR_S = 2.0
 MS_PER_S = 1000.0
-US_PER_S = 1e6
 NS_PER_S = 1e9
 EXIT_OK, EXIT_USAGE, EXIT_ERROR, EXIT_PILOT = 0, 2, 1, 3
 

@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from mavlink_bridge.units import FT_TO_M, G_M_S2
 from visavoid.core.aim_search import AimPlan, direct_clearance_m, search_aim
 from visavoid.core.camera import CameraModel
 from visavoid.core.criteria import MIN_SPEED_M_S, Criticality, assess, collision_cone
@@ -39,8 +40,6 @@ from visavoid.core.types import (
     as_vec3,
 )
 
-FT_TO_M = 0.3048
-G_M_S2 = 9.80665
 #: The paper's range guesses, in track-creation order: 300 ft and 800 ft.
 PAPER_R0_GUESS_M = (300.0 * FT_TO_M, 800.0 * FT_TO_M)
 #: PX4's default vertical speed limits (MPC_Z_VEL_MAX_UP, MPC_Z_VEL_MAX_DN), m/s

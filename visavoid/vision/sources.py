@@ -10,10 +10,10 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from mavlink_bridge.units import US_PER_S
+
 if TYPE_CHECKING:  # frames (OpenCV, simplejpeg) is imported lazily at run time
     from visavoid.vision.frames import JpegImage
-
-US_PER_S = 1e6
 
 
 @dataclass
