@@ -24,7 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
-from visavoid.core.avoider import FT_TO_M, Avoider, AvoiderConfig, AvoiderStep
+from mavlink_bridge.units import FT_TO_M
+from visavoid.core.avoider import Avoider, AvoiderConfig, AvoiderStep
 from visavoid.core.camera import CameraModel
 from visavoid.core.types import OwnShipState, PixelMeasurement
 

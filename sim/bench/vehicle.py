@@ -17,7 +17,8 @@ import argparse
 import math
 import time
 
-from sim.scenarios.scenario import FT_TO_M, HomePoint
+from mavlink_bridge.units import FT_TO_M
+from sim.scenarios.scenario import HomePoint
 from sim.vehicle.base import Setpoint
 from sim.vehicle.fdm import GTMaxFdm
 from sim.vehicle.jsbsim_model import JSBSimVehicle

@@ -25,8 +25,9 @@ from pathlib import Path
 
 import numpy as np
 
+from mavlink_bridge.units import FT_TO_M
 from sim.flights.metrics import read_csv
-from sim.scenarios.scenario import FT_TO_M, Scenario, load_scenario
+from sim.scenarios.scenario import Scenario, load_scenario
 
 #: the normal quantile of a two-sided 95 % interval
 Z_95 = 1.959963984540054

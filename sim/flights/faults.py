@@ -43,7 +43,8 @@ from typing import Any
 
 import numpy as np
 
-from mavlink_bridge.units import FT_TO_M, KT_TO_M_S
+from mavlink_bridge.toml_table import SPEED_UNITS
+from mavlink_bridge.units import KT_TO_M_S
 
 FAULT_PRESET_DIR = Path(__file__).parents[1] / "scenarios" / "faults"
 #: the restarted companion comes back this long (sim s) after it was killed
@@ -137,8 +138,8 @@ def _prob(t, key: str) -> float:
 
 
 def parse_wind(t) -> WindSpec:
-    """A scenario's ``[wind]`` table (a ``sim.scenarios.scenario._Table``) -> WindSpec."""
-    key, f = t._unit("speed", {"m_s": 1.0, "ft_s": FT_TO_M}, None, "speed")
+    """A scenario's ``[wind]`` table (a ``mavlink_bridge.toml_table.TomlTable``) -> WindSpec."""
+    key, f = t.unit_key("speed", SPEED_UNITS, required=False)
     speed = 0.0 if key is None else t.number(key, nonneg=True) * f
     w = WindSpec(
         speed_m_s=speed,
@@ -150,7 +151,7 @@ def parse_wind(t) -> WindSpec:
 
 
 def parse_faults(t) -> FaultSpec:
-    """A scenario's ``[faults]`` table (a ``sim.scenarios.scenario._Table``) -> FaultSpec."""
+    """A scenario's ``[faults]`` table (a ``mavlink_bridge.toml_table.TomlTable``) -> FaultSpec."""
     burst = t.number("frame_drop_burst", 1, positive=True)
     if burst != int(burst):
         raise t.err("frame_drop_burst", f"must be a whole number of frames, got {burst!r}")

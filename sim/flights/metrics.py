@@ -69,7 +69,8 @@ from pathlib import Path
 
 import numpy as np
 
-from sim.scenarios.scenario import FT_TO_M, Obstacle, Scenario
+from mavlink_bridge.units import FT_TO_M
+from sim.scenarios.scenario import Obstacle, Scenario
 
 GATE_PX = 4.0
 #: a leg that stops at its waypoint counts as arrived this close to the waypoint's plane (m)

@@ -42,8 +42,9 @@ import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.ticker import MaxNLocator
 
+from mavlink_bridge.units import FT_TO_M
 from sim.flights.metrics import mission_waypoints, read_csv
-from sim.scenarios.scenario import FT_TO_M, Scenario
+from sim.scenarios.scenario import Scenario
 
 M2FT = 1.0 / FT_TO_M
 AX = ("north", "east", "down")

@@ -65,8 +65,9 @@ from typing import Any
 import numpy as np
 import tomli_w
 
+from mavlink_bridge.units import FT_TO_M
 from sim.flights.metrics import mission_waypoints
-from sim.scenarios.scenario import FT_TO_M, ScenarioError, load_scenario, resolve_scenario_path
+from sim.scenarios.scenario import ScenarioError, load_scenario, resolve_scenario_path
 from sim.scenarios.turn import turn_scenario
 
 #: the mission the intruder scenarios fly by default (velocity-estimating tracks, wide camera)

@@ -24,7 +24,6 @@ Names: ``paper`` (or any stem in ``sim/scenarios``) or a path to a ``.toml``.
 
 from __future__ import annotations
 
-import difflib
 import math
 import tomllib
 from dataclasses import dataclass, field
@@ -33,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from mavlink_bridge.units import FT_TO_M
+from mavlink_bridge.toml_table import TomlTable
 from sim.flights.faults import (
     FaultSpec,
     PresetError,
@@ -193,132 +192,10 @@ PASS_KEYS = {
 }
 
 
-class _Table:
-    """A TOML table that remembers where it is and which keys were read."""
+class _Table(TomlTable):
+    """A scenario file's table: the shared unit-suffix reader, raising ScenarioError."""
 
-    def __init__(self, data: dict[str, Any], where: str, source: Path):
-        if not isinstance(data, dict):
-            raise ScenarioError(f"{source}: [{where}] must be a table")
-        self.data, self.where, self.source = data, where, source
-        self.used: set[str] = set()
-        #: every key asked for, present or not (the valid names, for suggestions)
-        self.asked: set[str] = set()
-
-    def err(self, key: str, msg: str) -> ScenarioError:
-        path = f"{self.where}.{key}" if self.where else key
-        return ScenarioError(f"{self.source}: key '{path}': {msg}")
-
-    def has(self, key: str) -> bool:
-        self.asked.add(key)
-        return key in self.data
-
-    def _misspelt(self, wanted: list[str]) -> ScenarioError | None:
-        """A missing key that an unknown key in the table is a misspelling of: the error
-        naming the unknown key and the one meant, or None."""
-        unknown = [k for k in self.data if k not in self.used and k not in self.asked]
-        ratio = difflib.SequenceMatcher
-        pairs = [(ratio(None, w, k).ratio(), k, w) for w in wanted for k in unknown]
-        score, key, meant = max(pairs, default=(0.0, "", ""))
-        return self.err(key, f"unknown key (did you mean '{meant}'?)") if score >= 0.6 else None
-
-    def raw(self, key: str, default: Any = ...) -> Any:
-        self.asked.add(key)
-        if key not in self.data:
-            if default is ...:
-                raise self._misspelt([key]) or self.err(key, "missing")
-            return default
-        self.used.add(key)
-        return self.data[key]
-
-    def number(
-        self, key: str, default: Any = ..., *, positive: bool = False, nonneg: bool = False
-    ) -> float:
-        v = self.raw(key, default)
-        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
-            raise self.err(key, f"must be a finite number, got {v!r}")
-        if positive and v <= 0:
-            raise self.err(key, f"must be > 0, got {v!r}")
-        if nonneg and v < 0:
-            raise self.err(key, f"must be >= 0, got {v!r}")
-        return float(v)
-
-    def boolean(self, key: str, default: Any = ...) -> bool:
-        v = self.raw(key, default)
-        if not isinstance(v, bool):
-            raise self.err(key, f"must be true or false, got {v!r}")
-        return v
-
-    def string(self, key: str, default: Any = ..., choices: tuple[str, ...] = ()) -> str:
-        v = self.raw(key, default)
-        if not isinstance(v, str):
-            raise self.err(key, f"must be a string, got {v!r}")
-        if choices and v not in choices:
-            raise self.err(key, f"must be one of {list(choices)}, got {v!r}")
-        return v
-
-    def vector(self, key: str, default: Any = ..., n: int = 3) -> np.ndarray:
-        v = self.raw(key, default)
-        ok = (
-            isinstance(v, list)
-            and len(v) == n
-            and all(
-                isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
-                for x in v
-            )
-        )
-        if not ok:
-            raise self.err(key, f"must be a list of {n} finite numbers, got {v!r}")
-        return np.array(v, dtype=float)
-
-    def _unit(self, base: str, units: dict[str, float], default: Any, kind: str):
-        self.asked.update(f"{base}_{s}" for s in units)
-        present = [s for s in units if f"{base}_{s}" in self.data]
-        if len(present) > 1:
-            raise self.err(base, f"give one of {[f'{base}_{s}' for s in units]}, not both")
-        if not present:
-            if default is ...:
-                raise self._misspelt([f"{base}_{s}" for s in units]) or self.err(
-                    f"{base}_{next(iter(units))}",
-                    f"missing (or {' / '.join(f'{base}_{s}' for s in units)})",
-                )
-            return None, default
-        s = present[0]
-        return f"{base}_{s}", units[s]
-
-    def length(self, base: str, default: Any = ..., *, positive: bool = False) -> float:
-        key, f = self._unit(base, {"m": 1.0, "ft": FT_TO_M}, default, "length")
-        if key is None:
-            return f
-        return self.number(key, positive=positive) * f
-
-    def length_vec(self, base: str, default: Any = ...) -> np.ndarray:
-        key, f = self._unit(base, {"m": 1.0, "ft": FT_TO_M}, default, "length")
-        if key is None:
-            return np.array(f, dtype=float)
-        return self.vector(key) * f
-
-    def speed_vec(self, base: str, default: Any = ...) -> np.ndarray:
-        key, f = self._unit(base, {"m_s": 1.0, "ft_s": FT_TO_M}, default, "speed")
-        if key is None:
-            return np.array(f, dtype=float)
-        return self.vector(key) * f
-
-    def sub(self, key: str, required: bool = True) -> _Table:
-        if key not in self.data and not required:
-            return _Table({}, key if not self.where else f"{self.where}.{key}", self.source)
-        v = self.raw(key)
-        return _Table(v, key if not self.where else f"{self.where}.{key}", self.source)
-
-    def finish(self) -> None:
-        extra = sorted(set(self.data) - self.used)
-        if extra:
-            close = difflib.get_close_matches(extra[0], sorted(self.asked), n=1)
-            raise self.err(
-                extra[0],
-                "unknown key"
-                + (f" (did you mean '{close[0]}'?)" if close else "")
-                + (f" (also unknown: {', '.join(extra[1:])})" if len(extra) > 1 else ""),
-            )
+    error = ScenarioError
 
 
 def resolve_scenario_path(name_or_path: str | Path) -> Path:

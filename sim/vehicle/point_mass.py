@@ -25,7 +25,8 @@ import math
 
 import numpy as np
 
-from sim.autopilot.cascade import G_M_S2, Cascade, ControlLimits, SetpointRanges, Vec3, wrap_pi
+from mavlink_bridge.units import G_M_S2
+from sim.autopilot.cascade import Cascade, ControlLimits, SetpointRanges, Vec3, wrap_pi
 from sim.vehicle.base import Setpoint, VehicleTruth
 
 DEFAULT_TAU_S = 0.25  # acceleration lag, s (engineering estimate: the JSBSim model's

@@ -9,7 +9,8 @@ import math
 import numpy as np
 import pytest
 
-from sim.scenarios.scenario import FT_TO_M, HomePoint, load_scenario
+from mavlink_bridge.units import FT_TO_M
+from sim.scenarios.scenario import HomePoint, load_scenario
 from sim.vehicle.base import Setpoint, SetpointError
 from sim.vehicle.factory import make_vehicle
 from sim.vehicle.jsbsim_model import JSBSimVehicle
@@ -273,7 +274,8 @@ def test_validate_setpoint_accepts_exactly_the_px4_combinations():
 
 
 def test_limit_tilt_keeps_vertical_and_caps_the_angle():
-    from sim.autopilot.cascade import G_M_S2, limit_tilt
+    from mavlink_bridge.units import G_M_S2
+    from sim.autopilot.cascade import limit_tilt
 
     ax, ay, az = limit_tilt((30.0, 40.0, -2.0), math.radians(45.0))
     up = G_M_S2 + 2.0

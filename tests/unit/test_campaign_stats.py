@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from mavlink_bridge.units import FT_TO_M
 from sim.campaign.run import _page, plot_campaign
 from sim.campaign.stats import (
     CAUSES,
@@ -17,7 +18,6 @@ from sim.campaign.stats import (
     diagnose,
     wilson_interval,
 )
-from sim.scenarios.scenario import FT_TO_M
 
 D_M = 100 * FT_TO_M  # the required separation of the synthetic scenarios
 FPS = 30.0

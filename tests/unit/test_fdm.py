@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 
 from aircraft import AIRCRAFT_ROOT
+from mavlink_bridge.units import FT_TO_M
 from sim.scenarios.scenario import HomePoint
-from sim.vehicle.fdm import FT_TO_M, SKID_HEIGHT_M, FdmError, GTMaxFdm
+from sim.vehicle.fdm import SKID_HEIGHT_M, FdmError, GTMaxFdm
 
 HOME = HomePoint(32.3589, -84.9485, 100.0)
 

@@ -8,8 +8,9 @@ import tomllib
 import numpy as np
 import pytest
 
+from mavlink_bridge.units import FT_TO_M
 from sim.scenarios.layouts import LayoutFamily, Route, clean_path_witness, route_of, write_layouts
-from sim.scenarios.scenario import FT_TO_M, load_scenario
+from sim.scenarios.scenario import load_scenario
 
 
 def _route() -> Route:

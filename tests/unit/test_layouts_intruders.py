@@ -8,6 +8,7 @@ import math
 import numpy as np
 import pytest
 
+from mavlink_bridge.units import FT_TO_M
 from sim.camera.in_loop import mount_R_BC
 from sim.camera.render import Calibration
 from sim.scenarios.layouts import (
@@ -20,7 +21,7 @@ from sim.scenarios.layouts import (
     route_of,
     write_intruders,
 )
-from sim.scenarios.scenario import FT_TO_M, SCENARIO_DIR, load_scenario
+from sim.scenarios.scenario import SCENARIO_DIR, load_scenario
 
 WIDE = (SCENARIO_DIR.parent / "data" / "cameras" / "wide_640x480.yaml").resolve()
 

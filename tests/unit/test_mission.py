@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from visavoid.companion.mission import FT_TO_M, MissionError, check_avoid_legs, load_mission
+from mavlink_bridge.units import FT_TO_M
+from visavoid.companion.mission import MissionError, check_avoid_legs, load_mission
 
 PAPER = "sim/scenarios/missions/paper.toml"
 

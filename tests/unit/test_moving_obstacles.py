@@ -9,10 +9,11 @@ import numpy as np
 import pytest
 
 from mavlink_bridge.rotations import euler_to_quat
+from mavlink_bridge.units import FT_TO_M
 from sim.camera.in_loop import SimCamera
 from sim.flights.fly_serve import write_obstacles
 from sim.flights.metrics import compute_metrics, read_obstacles
-from sim.scenarios.scenario import FT_TO_M, SCENARIO_DIR, ScenarioError, load_scenario
+from sim.scenarios.scenario import SCENARIO_DIR, ScenarioError, load_scenario
 from sim.vehicle.base import VehicleTruth
 
 CAL = SCENARIO_DIR.parent / "data" / "cameras" / "default_640x480.yaml"

@@ -7,10 +7,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from mavlink_bridge.units import FT_TO_M
 from sim.camera.in_loop import mount_R_BC
 from sim.camera.render import Calibration
 from sim.scenarios.layouts import Intruder, clean_path_witness_moving, intruder_in_view, route_of
-from sim.scenarios.scenario import FT_TO_M, SCENARIO_DIR, load_scenario
+from sim.scenarios.scenario import SCENARIO_DIR, load_scenario
 
 #: scenario -> the unavoided closest approach of its moving obstacle (ft), computed here
 MOVING = {

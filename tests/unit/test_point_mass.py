@@ -5,7 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from sim.scenarios.scenario import FT_TO_M, load_scenario
+from mavlink_bridge.units import FT_TO_M
+from sim.scenarios.scenario import load_scenario
 from sim.vehicle.base import Setpoint, SetpointError
 from sim.vehicle.factory import make_vehicle
 from sim.vehicle.point_mass import PointMassVehicle

@@ -5,7 +5,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sim.scenarios.scenario import FT_TO_M, ScenarioError, load_scenario
+from mavlink_bridge.units import FT_TO_M
+from sim.scenarios.scenario import ScenarioError, load_scenario
 
 
 def test_paper_scenario_loads_in_si():

@@ -5,8 +5,9 @@ import math
 import numpy as np
 import pytest
 
+from mavlink_bridge.units import FT_TO_M
 from sim.scenarios.scenario import HomePoint
-from sim.vehicle.fdm import FT_TO_M, GTMaxFdm
+from sim.vehicle.fdm import GTMaxFdm
 from sim.vehicle.trim import trim_flight
 
 HOME = HomePoint(32.3589, -84.9485, 100.0)

@@ -2,7 +2,8 @@
 
 import numpy as np
 
-from sim.scenarios.scenario import FT_TO_M, HomePoint
+from mavlink_bridge.units import FT_TO_M
+from sim.scenarios.scenario import HomePoint
 from sim.vehicle.base import Setpoint
 from sim.vehicle.jsbsim_model import JSBSimVehicle
 from sim.vehicle.point_mass import PointMassVehicle

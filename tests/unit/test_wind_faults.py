@@ -10,7 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sim.flights.faults import KT_TO_M_S, WindSpec, parse_preset_list, preset_names
+from mavlink_bridge.units import KT_TO_M_S
+from sim.flights.faults import WindSpec, parse_preset_list, preset_names
 from sim.scenarios.scenario import ScenarioError, load_scenario
 
 PAPER = Path(__file__).resolve().parents[2] / "sim" / "scenarios" / "paper.toml"

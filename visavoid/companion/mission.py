@@ -72,15 +72,14 @@ else the yaw cannot be reached as asked and the mission is refused).
 
 from __future__ import annotations
 
-import difflib
 import math
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
+from mavlink_bridge.toml_table import ACCEL_UNITS, LENGTH_UNITS, SPEED_UNITS, TomlTable
 from mavlink_bridge.units import FT_TO_M
 
 #: PX4's default MPC_YAWRAUTO_MAX (deg/s): the fastest an autopilot turns to a yaw setpoint
@@ -88,9 +87,6 @@ PX4_YAW_RATE_MAX_DEG_S = 45.0
 DEFAULT_YAW_RATE_DEG_S = 30.0
 #: what the companion does after the autopilot's offboard-loss failsafe (Mission.on_offboard_loss)
 OFFBOARD_LOSS_ANSWERS = ("hold", "reengage")
-LENGTH_UNITS = {"m": 1.0, "ft": FT_TO_M}
-SPEED_UNITS = {"m_s": 1.0, "ft_s": FT_TO_M}
-ACCEL_UNITS = {"m_s2": 1.0, "ft_s2": FT_TO_M}
 ASSIGNMENTS = ("one_to_one", "greedy")
 #: the tracks' motion models (visavoid.core.tracker.MOTION_MODELS)
 OBSTACLE_MOTIONS = ("static", "constant_velocity")
@@ -171,117 +167,12 @@ class Mission:
     on_offboard_loss: str = "hold"
 
 
-class _T:
-    """A TOML table that knows its place, reads typed values and rejects unknown keys."""
+class _T(TomlTable):
+    """A mission file's table: the shared unit-suffix reader, raising MissionError and
+    rejecting unknown units (``d_yd``)."""
 
-    def __init__(self, data: Any, where: str, source: Path):
-        if not isinstance(data, dict):
-            raise MissionError(f"{source}: [{where}] must be a table")
-        self.data, self.where, self.source, self.used = data, where, source, set()
-        #: every key asked for, present or not (the valid names, for suggestions)
-        self.asked: set[str] = set()
-
-    def err(self, key: str, msg: str) -> MissionError:
-        return MissionError(
-            f"{self.source}: key '{f'{self.where}.{key}' if self.where else key}': {msg}"
-        )
-
-    def raw(self, key: str, default: Any = ...) -> Any:
-        self.asked.add(key)
-        if key not in self.data:
-            if default is ...:
-                raise self._misspelt([key]) or self.err(key, "missing")
-            return default
-        self.used.add(key)
-        return self.data[key]
-
-    def number(self, key: str, default: Any = ..., positive: bool = False) -> float:
-        v = self.raw(key, default)
-        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
-            raise self.err(key, f"must be a finite number, got {v!r}")
-        if positive and v <= 0:
-            raise self.err(key, f"must be > 0, got {v!r}")
-        if not positive and v < 0:
-            raise self.err(key, f"must be >= 0, got {v!r}")
-        return float(v)
-
-    def boolean(self, key: str, default: Any = ...) -> bool:
-        v = self.raw(key, default)
-        if not isinstance(v, bool):
-            raise self.err(key, f"must be true or false, got {v!r}")
-        return v
-
-    def string(self, key: str, default: Any = ...) -> str:
-        v = self.raw(key, default)
-        if not isinstance(v, str):
-            raise self.err(key, f"must be a string, got {v!r}")
-        return v
-
-    def numbers(self, key: str, n: int | None, default: Any = ...) -> list[float]:
-        v = self.raw(key, default)
-        ok = (
-            isinstance(v, list)
-            and (len(v) == n if n else len(v) > 0)
-            and all(
-                isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
-                for x in v
-            )
-        )
-        if not ok:
-            what = f"a list of {n}" if n else "a non-empty list of"
-            raise self.err(key, f"must be {what} finite numbers, got {v!r}")
-        return [float(x) for x in v]
-
-    def _misspelt(self, wanted: list[str]) -> MissionError | None:
-        """A missing key that an unknown key in the table is a misspelling of: the error
-        naming the unknown key and the one meant, or None."""
-        unknown = [k for k in self.data if k not in self.used and k not in self.asked]
-        ratio = difflib.SequenceMatcher
-        pairs = [(ratio(None, w, k).ratio(), k, w) for w in wanted for k in unknown]
-        score, key, meant = max(pairs, default=(0.0, "", ""))
-        return self.err(key, f"unknown key (did you mean '{meant}'?)") if score >= 0.6 else None
-
-    def unit_key(self, base: str, units: dict[str, float], required: bool) -> tuple[str, float]:
-        self.asked.update(f"{base}_{s}" for s in units)
-        present = [f"{base}_{s}" for s in units if f"{base}_{s}" in self.data]
-        bad = [
-            k
-            for k in self.data
-            if k.startswith(base + "_") and k not in {f"{base}_{s}" for s in units}
-        ]
-        if bad and not present:
-            raise self.err(bad[0], f"bad unit; use one of {[f'{base}_{s}' for s in units]}")
-        if len(present) > 1:
-            raise self.err(base, f"give one of {present}, not both")
-        if not present:
-            if required:
-                raise self._misspelt([f"{base}_{s}" for s in units]) or self.err(
-                    f"{base}_{next(iter(units))}",
-                    "missing (or " + " / ".join(f"{base}_{s}" for s in units) + ")",
-                )
-            return "", 0.0
-        key = present[0]
-        return key, units[key[len(base) + 1 :]]
-
-    def quantity(
-        self, base: str, units: dict[str, float], default: float | None = None, positive=False
-    ) -> float:
-        key, f = self.unit_key(base, units, default is None)
-        if not key:
-            return float(default)  # type: ignore[arg-type]
-        return self.number(key, positive=positive) * f
-
-    def quantity_list(self, base: str, units: dict[str, float], n: int | None) -> np.ndarray:
-        key, f = self.unit_key(base, units, True)
-        return np.array(self.numbers(key, n), dtype=float) * f
-
-    def finish(self) -> None:
-        extra = sorted(set(self.data) - self.used)
-        if extra:
-            close = difflib.get_close_matches(extra[0], sorted(self.asked), n=1)
-            hint = f" (did you mean '{close[0]}'?)" if close else ""
-            also = f" (also unknown: {', '.join(extra[1:])})" if len(extra) > 1 else ""
-            raise self.err(extra[0], "unknown key" + hint + also)
+    error = MissionError
+    reject_unknown_units = True
 
 
 def load_mission(path: str | Path) -> Mission:
@@ -302,8 +193,8 @@ def load_mission(path: str | Path) -> Mission:
     if not cal.is_file():
         raise top.err("calibration", f"file not found: {cal}")
     mount = top.numbers("camera_mount_rpy_deg", 3, [0.0, 0.0, 0.0])
-    latency = top.number("camera_latency_s", 0.0)
-    mount_sigma = top.number("camera_mount_sigma_deg", 0.0)
+    latency = top.number("camera_latency_s", 0.0, nonneg=True)
+    mount_sigma = top.number("camera_mount_sigma_deg", 0.0, nonneg=True)
     if not 0.0 <= mount_sigma <= 10.0:
         raise top.err("camera_mount_sigma_deg", f"must be within [0, 10] deg, got {mount_sigma!r}")
     on_loss = top.raw("on_offboard_loss", "hold")
@@ -328,7 +219,7 @@ def load_mission(path: str | Path) -> Mission:
     for i, w in enumerate(wps_raw):
         t = _T(w, f"waypoints[{i}]", path)
         wp = Waypoint(
-            position_ned_m=t.quantity_list("position", LENGTH_UNITS, 3),
+            position_ned_m=t.quantity_vec("position", LENGTH_UNITS, n=3),
             avoid=t.boolean("avoid", True),
             transit=t.boolean("transit", False),
         )
@@ -342,24 +233,26 @@ def load_mission(path: str | Path) -> Mission:
     assignment = a.string("assignment", "one_to_one")
     if assignment not in ASSIGNMENTS:
         raise a.err("assignment", f"must be one of {list(ASSIGNMENTS)}, got {assignment!r}")
-    r0 = a.quantity_list("r0", LENGTH_UNITS, None)
+    r0 = a.quantity_vec("r0", LENGTH_UNITS, n=None)
     if np.any(r0 <= 0):
         raise a.err("r0", f"range guesses must be > 0, got {r0.tolist()}")
     avoid = AvoidanceParams(
         d_m=a.quantity("d", LENGTH_UNITS, positive=True),
-        margin_m=a.quantity("margin", LENGTH_UNITS, 0.0),
+        margin_m=a.quantity("margin", LENGTH_UNITS, 0.0, nonneg=True),
         time_to_go_threshold_s=a.number("time_to_go_threshold_s", 4.0, positive=True),
         ztest_threshold=a.number("ztest_threshold", 3.0, positive=True),
         r0_m=tuple(float(x) for x in r0),
         sigma_r_m=a.quantity("sigma_r", LENGTH_UNITS, positive=True),
         sigma_px=a.number("sigma_px", 2.0, positive=True),
-        sigma_process_m=a.quantity("sigma_process", LENGTH_UNITS, 0.03),
+        sigma_process_m=a.quantity("sigma_process", LENGTH_UNITS, 0.03, nonneg=True),
         accel_limit_m_s2=a.quantity("accel_limit", ACCEL_UNITS, 4.0, positive=True),
         assignment=assignment,
         aim_search=a.boolean("aim_search", True),
         obstacle_motion=a.string("obstacle_motion", "static"),
-        obstacle_speed_sigma_m_s=a.quantity("obstacle_speed_sigma", SPEED_UNITS, 20.0 * FT_TO_M),
-        obstacle_accel_sigma_m_s=a.number("obstacle_accel_sigma_m_s", 0.1),
+        obstacle_speed_sigma_m_s=a.quantity(
+            "obstacle_speed_sigma", SPEED_UNITS, 20.0 * FT_TO_M, nonneg=True
+        ),
+        obstacle_accel_sigma_m_s=a.number("obstacle_accel_sigma_m_s", 0.1, nonneg=True),
     )
     if avoid.obstacle_motion not in OBSTACLE_MOTIONS:
         raise a.err(
