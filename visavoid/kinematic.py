@@ -1,12 +1,16 @@
 """``visavoid paper-kinematic``: the paper's flight as a closed loop in one process.
 
 Point mass (eqs. 1-2, integrated exactly for a command held over each frame), an ideal
-pinhole camera (640x480, 60° horizontal FOV, looking along body x, body level and facing
-north), detections = true projections of the obstacle centres + seeded Gaussian pixel
-noise (1 px), the paper's scenario (DESIGN.md): start (200, 0, -400) ft at (50, 0, 0) ft/s,
-obstacles at (600, 50, -420) and (1200, 0, -400) ft, d = 100 ft, T = 4 s, z-test 3,
-r0 = 300/800 ft, σ_r = 50 ft; fly to the waypoint (1800, 0, -400) ft with the avoider,
-then on to (2000, 0, -400) ft with a simple stop-at-point law and stop.
+pinhole camera (640x480, 60° horizontal FOV, looking along body x, body level, facing
+the start heading), detections = true projections of the obstacle centres + seeded
+Gaussian pixel noise, the avoider with :meth:`AvoiderConfig.paper` (d = 100 ft, T = 4 s,
+z-test 3, r0 = 300/800 ft, σ_r = 50 ft). The geometry comes from a scenario file, the
+simulator's own (``--scenario``, default ``sim/scenarios/paper.toml``: start (200, 0,
+-400) ft at (50, 0, 0) ft/s, obstacles at (600, 50, -420) and (1200, 0, -400) ft): its
+``[start]``, ``[[obstacles]]``, ``[camera] noise_px``, ``[pass] min_separation`` and its
+mission's waypoints (fly to the first avoiding waypoint with the avoider, then on to the
+next with a simple stop-at-point law, and stop). Only those keys are read here; the
+simulator's reader checks the rest.
 
 Writes DIR/metrics.json and PNG plots; exit code 0 iff the paper's criteria hold:
 min separation >= 100 ft from both obstacles, waypoint miss < 1 ft, estimation error
@@ -19,24 +23,25 @@ import argparse
 import json
 import math
 import sys
+import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from mavlink_bridge.rotations import euler_to_R
+from mavlink_bridge.toml_table import LENGTH_UNITS, TomlTable
 from mavlink_bridge.units import FT_TO_M
+from visavoid.companion.mission import MissionError, load_mission
 from visavoid.core.avoider import Avoider, AvoiderConfig, AvoiderStep
 from visavoid.core.camera import CameraModel
+from visavoid.core.legs import LegFrame
 from visavoid.core.types import OwnShipState, PixelMeasurement
 
-START_FT = (200.0, 0.0, -400.0)
-START_VEL_FT_S = (50.0, 0.0, 0.0)
-WAYPOINT_FT = (1800.0, 0.0, -400.0)
-TERMINAL_FT = (2000.0, 0.0, -400.0)
-OBSTACLES_FT = ((600.0, 50.0, -420.0), (1200.0, 0.0, -400.0))
-OBSTACLE_RADIUS_FT = 20.0
-# pass criteria (paper / issue 2)
-MIN_SEPARATION_FT = 100.0
+#: the paper's scenario file, installed beside this package (the simulator's data)
+PAPER_SCENARIO = Path(__file__).resolve().parents[1] / "sim" / "scenarios" / "paper.toml"
+# pass criteria beyond the scenario's min separation (tighter than the SITL's: no
+# vehicle dynamics, an ideal camera)
 WAYPOINT_MISS_FT = 1.0
 ESTIMATION_ERROR_FT = 10.0
 
@@ -47,8 +52,75 @@ STOP_TIMEOUT_S = 60.0
 
 
 def ft(v: object) -> np.ndarray:
-    """Feet -> metres, as a float array (the one place this module converts units in)."""
+    """Feet -> metres, as a float array."""
     return np.asarray(v, dtype=float) * FT_TO_M
+
+
+class KinematicScenarioError(ValueError):
+    """A scenario file the kinematic flight cannot read; names the file and the key."""
+
+
+class _Table(TomlTable):
+    error = KinematicScenarioError
+
+
+@dataclass(frozen=True)
+class KinematicScenario:
+    """The geometry of one kinematic flight (SI, F_L NED). Arrays are (3,)."""
+
+    name: str
+    start_position_ned_m: np.ndarray
+    start_velocity_ned_m_s: np.ndarray
+    R_LB: np.ndarray  # (3, 3) the body attitude held through the flight
+    waypoint_ned_m: np.ndarray  # end of the avoiding leg
+    terminal_ned_m: np.ndarray  # where the flight stops
+    obstacle_centres_ned_m: tuple[np.ndarray, ...]  # at t = 0
+    obstacle_velocities_ned_m_s: tuple[np.ndarray, ...]
+    obstacle_radii_m: tuple[float, ...]
+    noise_px: float
+    min_separation_m: float
+
+
+def load_kinematic_scenario(path: str | Path = PAPER_SCENARIO) -> KinematicScenario:
+    """Read the geometry of a simulator scenario file (and its mission's waypoints) ->
+    KinematicScenario. The mission's first avoiding waypoint ends the avoiding leg; the
+    waypoint after it is the terminal point (the same point if it is the last)."""
+    path = Path(path)
+    if not path.is_file():
+        raise KinematicScenarioError(f"scenario file not found: {path}")
+    try:
+        top = _Table(tomllib.loads(path.read_text()), "", path)
+    except tomllib.TOMLDecodeError as e:
+        raise KinematicScenarioError(f"{path}: not valid TOML: {e}") from None
+    st = top.sub("start")
+    roll, pitch, yaw = np.radians(st.vector("attitude_deg", [0.0, 0.0, 0.0]))
+    obstacles = top.raw("obstacles", [])
+    if not isinstance(obstacles, list):
+        raise top.err("obstacles", "must be an array of tables [[obstacles]]")
+    obs = [_Table(o, f"obstacles[{i}]", path) for i, o in enumerate(obstacles)]
+    try:
+        mission = load_mission(path.parent / top.string("mission"))
+    except MissionError as e:
+        raise KinematicScenarioError(f"{path}: mission: {e}") from None
+    wps = [w.position_ned_m for w in mission.waypoints]
+    k = next((i for i, w in enumerate(mission.waypoints) if w.avoid), None)
+    if k is None:
+        raise top.err("mission", "its mission has no avoiding leg (avoid = true)")
+    return KinematicScenario(
+        name=top.string("name", path.stem),
+        start_position_ned_m=st.length_vec("position"),
+        start_velocity_ned_m_s=st.speed_vec("velocity", [0.0, 0.0, 0.0]),
+        R_LB=euler_to_R(float(roll), float(pitch), float(yaw)),
+        waypoint_ned_m=np.asarray(wps[k], dtype=float),
+        terminal_ned_m=np.asarray(wps[min(k + 1, len(wps) - 1)], dtype=float),
+        obstacle_centres_ned_m=tuple(t.length_vec("position") for t in obs),
+        obstacle_velocities_ned_m_s=tuple(t.speed_vec("velocity", [0.0] * 3) for t in obs),
+        obstacle_radii_m=tuple(t.length("radius", positive=True) for t in obs),
+        noise_px=top.sub("camera", required=False).number("noise_px", 1.0, nonneg=True),
+        min_separation_m=top.sub("pass", required=False).quantity(
+            "min_separation", LENGTH_UNITS, 100.0 * FT_TO_M, positive=True
+        ),
+    )
 
 
 @dataclass
@@ -78,6 +150,7 @@ class FlightResult:
     metrics: dict
     passed: bool
     log: FlightLog
+    scenario: KinematicScenario
 
 
 def _obstacle_main_track(ids: list[int | None]) -> int | None:
@@ -90,42 +163,53 @@ def _obstacle_main_track(ids: list[int | None]) -> int | None:
 
 def fly_paper(
     *,
+    scenario: KinematicScenario | None = None,
     seed: int = 1,
     margin_m: float | None = None,
-    noise_px: float = 1.0,
+    noise_px: float | None = None,
     config: AvoiderConfig | None = None,
     frame_rate_hz: float = FRAME_RATE_HZ,
     keep_steps: bool = False,
     camera: CameraModel | None = None,
     R_LB: np.ndarray | None = None,
-    obstacles_ft: tuple[tuple[float, float, float], ...] = OBSTACLES_FT,
+    obstacles_ft: tuple[tuple[float, float, float], ...] | None = None,
     latency_s: float = 0.0,
     obstacle_velocities_ft_s: tuple[tuple[float, float, float], ...] | None = None,
     obstacle_truth: list[list[float]] | None = None,
 ) -> FlightResult:
-    """Fly the paper's scenario once. seed seeds the pixel noise (numpy Generator);
+    """Fly a scenario once (default: the paper's, :data:`PAPER_SCENARIO`). seed seeds
+    the pixel noise (numpy Generator); noise_px: its sigma (default the scenario's);
     margin_m overrides the config's safety margin (None: the config's default);
     config: avoider parameters (default :meth:`AvoiderConfig.paper`); camera: the
     camera both renders the detections (OpenCV projection, with its distortion) and
     is given to the avoider (default: ideal 640x480 pinhole, 60° HFOV); R_LB: fixed
-    body attitude, body FRD -> F_L (default identity: level, facing north);
-    obstacles_ft: obstacle centres (ft, F_L) — other scenarios than the paper's;
+    body attitude, body FRD -> F_L (default the scenario's start attitude);
+    obstacles_ft: obstacle centres (ft, F_L) instead of the scenario's;
     latency_s: the command computed at a frame takes effect this much later (a whole
     number of frames, e.g. the paper's 0.12 s image processing);
-    obstacle_velocities_ft_s: per obstacle its constant velocity (ft/s, F_L; None:
-    all static), its centre at t = 0 being obstacles_ft; obstacle_truth: if given, a
-    list that receives one row per frame: t and every obstacle's true centre (m)."""
+    obstacle_velocities_ft_s: per obstacle its constant velocity (ft/s, F_L; None: the
+    scenario's, or static with obstacles_ft), its centre at t = 0 being obstacles_ft;
+    obstacle_truth: if given, a list that receives one row per frame: t and every
+    obstacle's true centre (m)."""
+    sc = load_kinematic_scenario() if scenario is None else scenario
+    noise_px = sc.noise_px if noise_px is None else noise_px
     rng = np.random.default_rng(seed)
     cfg = config if config is not None else AvoiderConfig.paper()
     if margin_m is not None:
         cfg = AvoiderConfig(**{**cfg.__dict__, "margin_m": float(margin_m)})
     camera = CameraModel.from_hfov(640, 480, 60.0) if camera is None else camera
     avoider = Avoider(cfg, camera)
-    R_LB = np.eye(3) if R_LB is None else np.asarray(R_LB, dtype=float)  # holds heading
+    R_LB = sc.R_LB if R_LB is None else np.asarray(R_LB, dtype=float)  # holds heading
     R_CL = (R_LB @ camera.R_BC).T
-    obstacles0 = [ft(o) for o in obstacles_ft]
+    if obstacles_ft is None:
+        obstacles0 = list(sc.obstacle_centres_ned_m)
+    else:
+        obstacles0 = [ft(o) for o in obstacles_ft]
     if obstacle_velocities_ft_s is None:
-        velocities = [np.zeros(3) for _ in obstacles0]
+        if obstacles_ft is None:
+            velocities = list(sc.obstacle_velocities_ned_m_s)
+        else:
+            velocities = [np.zeros(3) for _ in obstacles0]
     else:
         velocities = [ft(w) for w in obstacle_velocities_ft_s]
         if len(velocities) != len(obstacles0):
@@ -135,10 +219,15 @@ def fly_paper(
         return [o + w * t_s for o, w in zip(obstacles0, velocities, strict=True)]
 
     obstacles = obstacles0
-    wp, terminal = ft(WAYPOINT_FT), ft(TERMINAL_FT)
+    wp, terminal = sc.waypoint_ned_m, sc.terminal_ned_m
     delay_frames = round(latency_s * frame_rate_hz)
     pending: list[np.ndarray] = []
-    pos, vel = ft(START_FT), ft(START_VEL_FT_S)
+    pos, vel = sc.start_position_ned_m.copy(), sc.start_velocity_ned_m_s.copy()
+    # the avoiding leg's frame, as the companion flies it (visavoid.core.legs): the core
+    # works in it, the waypoint is reached where the along-leg coordinate (p - wp)·u
+    # crosses zero (eq. 3's X = X_wp)
+    leg = LegFrame.between(pos, wp)
+    u_leg = leg.R_NL[:, 0]
     accel = np.zeros(3)
     dt = 1.0 / frame_rate_hz
     log = FlightLog(assoc={k: [] for k in range(len(obstacles))})
@@ -164,7 +253,7 @@ def fly_paper(
                         meas.append(PixelMeasurement(float(u), float(v), None))
                         meas_obs.append(int(k))
             own = OwnShipState(t, pos, vel, accel, R_LB)
-            out = avoider.step(own, meas, wp)
+            out = avoider.step(leg.own_to_leg(own), meas, leg.waypoint_leg_m)
             log.n_measurements += len(meas)
             for k, tid in zip(meas_obs, out.measurement_track_ids, strict=True):
                 log.assoc[k].append(tid)
@@ -172,14 +261,14 @@ def fly_paper(
                 log.estimates.setdefault(tr.track_id, []).append(
                     (
                         t,
-                        tr.obstacle_position_ned_m.copy(),
-                        np.sqrt(np.diag(tr.covariance_ned_m2)),
-                        tr.velocity_ned_m_s.copy(),
+                        leg.point_to_ned(tr.obstacle_position_ned_m),
+                        np.sqrt(np.diag(leg.R_NL @ tr.covariance_ned_m2 @ leg.R_NL.T)),
+                        leg.to_ned(tr.velocity_ned_m_s),
                     )
                 )
             if keep_steps:
                 log.steps.append(out)
-            a_new = out.accel_cmd_ned_m_s2.copy()
+            a_new = leg.to_ned(out.accel_cmd_ned_m_s2)
             log.mode.append(out.mode)
             log.critical_id.append(out.critical_track_id)
         else:
@@ -200,17 +289,17 @@ def fly_paper(
         h = dt / SUBSTEPS
         for _ in range(SUBSTEPS):
             p_next = pos + vel * h + 0.5 * accel * h * h
-            if phase == "avoid" and pos[0] < wp[0] <= p_next[0]:
+            if phase == "avoid" and (pos - wp) @ u_leg < 0.0 <= (p_next - wp) @ u_leg:
                 # interpolate the crossing of X_wp (eq. 3) within the substep
                 lo, hi = 0.0, h
                 for _ in range(50):
                     mid = 0.5 * (lo + hi)
-                    if (pos + vel * mid + 0.5 * accel * mid * mid)[0] < wp[0]:
+                    if (pos + vel * mid + 0.5 * accel * mid * mid - wp) @ u_leg < 0.0:
                         lo = mid
                     else:
                         hi = mid
                 pc = pos + vel * hi + 0.5 * accel * hi * hi
-                wp_miss_m = float(np.hypot(pc[1] - wp[1], pc[2] - wp[2]))
+                wp_miss_m = float(np.linalg.norm(np.cross(u_leg, pc - wp)))
                 wp_time_s = t + hi
             vel = vel + accel * h
             pos = p_next
@@ -228,11 +317,12 @@ def fly_paper(
         if t > 200.0:  # never reached the waypoint: stop the run, it fails
             break
     return FlightResult(
-        *_metrics(log, obstacles0, velocities, cfg, wp_miss_m, wp_time_s, terminal, pos, seed)
+        *_metrics(log, obstacles0, velocities, cfg, wp_miss_m, wp_time_s, terminal, pos, seed, sc),
+        scenario=sc,
     )
 
 
-def _metrics(log, obstacles, velocities, cfg, wp_miss_m, wp_time_s, terminal, pos, seed):
+def _metrics(log, obstacles, velocities, cfg, wp_miss_m, wp_time_s, terminal, pos, seed, sc):
     dist = np.array(log.dist)
     per_obs = []
     ok = wp_miss_m is not None and wp_miss_m < WAYPOINT_MISS_FT * FT_TO_M
@@ -268,11 +358,11 @@ def _metrics(log, obstacles, velocities, cfg, wp_miss_m, wp_time_s, terminal, po
                 "measurements_dropped": dropped,
             }
         )
-        ok = ok and d_min >= MIN_SEPARATION_FT * FT_TO_M
+        ok = ok and d_min >= sc.min_separation_m
         ok = ok and est_err is not None and est_err < ESTIMATION_ERROR_FT * FT_TO_M
     final_err = float(np.linalg.norm(terminal - pos))
     metrics = {
-        "scenario": "paper (kinematic point mass, ideal pinhole 640x480, 60 deg HFOV)",
+        "scenario": f"{sc.name} (kinematic point mass, ideal pinhole 640x480, 60 deg HFOV)",
         "seed": seed,
         "margin_m": cfg.margin_m,
         "margin_ft": cfg.margin_m / FT_TO_M,
@@ -289,7 +379,7 @@ def _metrics(log, obstacles, velocities, cfg, wp_miss_m, wp_time_s, terminal, po
         "n_measurements": log.n_measurements,
         "max_accel_cmd_m_s2": float(np.max(np.linalg.norm(np.array(log.accel_cmd_m_s2), axis=1))),
         "criteria": {
-            "min_separation_ft": MIN_SEPARATION_FT,
+            "min_separation_ft": sc.min_separation_m / FT_TO_M,
             "waypoint_miss_ft": WAYPOINT_MISS_FT,
             "estimation_error_at_closest_ft": ESTIMATION_ERROR_FT,
         },
@@ -318,7 +408,8 @@ def plot(result: FlightResult, out_dir: Path, d_ft: float) -> list[Path]:
         of = o / FT_TO_M
         for ax, c in ((ax1, of[1]), (ax2, -of[2])):
             ax.add_patch(plt.Circle((of[0], c), d_ft, color="r", fill=False, ls="--"))
-            ax.add_patch(plt.Circle((of[0], c), OBSTACLE_RADIUS_FT, color="r", alpha=0.5))
+            r_ft = result.scenario.obstacle_radii_m[k] / FT_TO_M
+            ax.add_patch(plt.Circle((of[0], c), r_ft, color="r", alpha=0.5))
         for tid, hist in log.estimates.items():
             if tid == result.metrics["obstacles"][k]["track_id"]:
                 E = np.array([h[1] for h in hist]) / FT_TO_M
@@ -327,7 +418,8 @@ def plot(result: FlightResult, out_dir: Path, d_ft: float) -> list[Path]:
     for ax in (ax1, ax2):
         ax.set_aspect("equal", adjustable="datalim")
         ax.grid(True)
-    ax1.plot([WAYPOINT_FT[0], TERMINAL_FT[0]], [WAYPOINT_FT[1], TERMINAL_FT[1]], "gs")
+    W = np.array([result.scenario.waypoint_ned_m, result.scenario.terminal_ned_m]) / FT_TO_M
+    ax1.plot(W[:, 0], W[:, 1], "gs")
     ax1.set_ylabel("east (ft)")
     ax2.set_ylabel("altitude (ft)")
     ax2.set_xlabel("north (ft)")
@@ -392,11 +484,18 @@ def plot(result: FlightResult, out_dir: Path, d_ft: float) -> list[Path]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``visavoid paper-kinematic --out DIR [--seed N] [--margin-ft X]``; 0 iff criteria hold."""
+    """``visavoid paper-kinematic --out DIR [--scenario FILE] [--seed N] [--margin-ft X]``;
+    0 iff criteria hold."""
     ap = argparse.ArgumentParser(
         prog="visavoid paper-kinematic", description=__doc__.split("\n")[0]
     )
     ap.add_argument("--out", required=True, type=Path, help="run directory to write")
+    ap.add_argument(
+        "--scenario",
+        type=Path,
+        default=PAPER_SCENARIO,
+        help="scenario file to read the geometry from (default: the paper's)",
+    )
     ap.add_argument("--seed", type=int, default=1, help="pixel-noise seed (default 1)")
     ap.add_argument(
         "--margin-ft", type=float, default=None, help="safety margin added to d (default: 10 ft)"
@@ -405,7 +504,12 @@ def main(argv: list[str] | None = None) -> int:
     if args.margin_ft is not None and not (math.isfinite(args.margin_ft) and args.margin_ft >= 0):
         ap.error(f"--margin-ft must be >= 0, got {args.margin_ft}")
     margin_m = None if args.margin_ft is None else args.margin_ft * FT_TO_M
-    res = fly_paper(seed=args.seed, margin_m=margin_m)
+    try:
+        scenario = load_kinematic_scenario(args.scenario)
+    except KinematicScenarioError as e:
+        print(f"visavoid paper-kinematic: {e}", file=sys.stderr)
+        return 2
+    res = fly_paper(scenario=scenario, seed=args.seed, margin_m=margin_m)
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
     (out / "metrics.json").write_text(json.dumps(res.metrics, indent=2) + "\n")
@@ -427,7 +531,8 @@ def main(argv: list[str] | None = None) -> int:
         f"final position error {m['final_position_error_ft']:.2f} ft"
     )
     print(
-        f"  {'PASS' if res.passed else 'FAIL'} (>= {MIN_SEPARATION_FT:.0f} ft, miss < "
+        f"  {'PASS' if res.passed else 'FAIL'} (>= {m['criteria']['min_separation_ft']:.0f} ft, "
+        f"miss < "
         f"{WAYPOINT_MISS_FT:.0f} ft, estimation < {ESTIMATION_ERROR_FT:.0f} ft)"
     )
     print(f"  wrote {out / 'metrics.json'}")

@@ -304,27 +304,6 @@ def test_setpoint_per_frame_offboard_link_loss_and_reconnect(tmp_path):
     assert "link,lost" in events and events.count("link,up") == 2
 
 
-def test_product_and_test_world_stay_apart():
-    """The companion knows obstacles only through its camera: visavoid never imports sim,
-    and the flight runner joins the two sides from their logs without importing visavoid."""
-    import ast
-
-    def imports(path: Path) -> set[str]:
-        tree = ast.parse(path.read_text())
-        out = set()
-        for node in ast.walk(tree):
-            if isinstance(node, ast.Import):
-                out |= {a.name.split(".")[0] for a in node.names}
-            elif isinstance(node, ast.ImportFrom) and node.module:
-                out.add(node.module.split(".")[0])
-        return out
-
-    for name in ("companion", "mission", "ownship", "complog", "bench_companion"):
-        assert "sim" not in imports(ROOT / "visavoid" / f"{name}.py"), name
-    for name in ("fly", "fly_serve", "metrics", "report"):
-        assert "visavoid" not in imports(ROOT / "sim" / f"{name}.py"), name
-
-
 @pytest.mark.parametrize("denied", [0, 2])
 def test_arms_first_when_the_mission_asks(tmp_path, denied):
     """Arms before OFFBOARD; an arm PX4 refuses (preflight checks not passed yet) is

@@ -171,3 +171,43 @@ def test_paper_flight_passes_on_30_seeds():
         assert res.passed and res.metrics["n_tracks"] == 2, (seed, res.metrics)
         worst.append(min(o["min_separation_ft"] for o in res.metrics["obstacles"]))
     print(f"30 seeds: worst min separation {min(worst):.1f} ft")
+
+
+def test_the_kinematic_flight_reads_its_geometry_from_the_scenario_file():
+    """No second copy of the paper's scenario: start, obstacles, waypoints, noise and the
+    separation criterion come from sim/scenarios/paper.toml and its mission."""
+    from visavoid.kinematic import PAPER_SCENARIO, load_kinematic_scenario
+
+    sc = load_kinematic_scenario(PAPER_SCENARIO)
+    assert sc.start_position_ned_m / FT == pytest.approx([200.0, 0.0, -400.0])
+    assert sc.start_velocity_ned_m_s / FT == pytest.approx([50.0, 0.0, 0.0])
+    assert [list(o / FT) for o in sc.obstacle_centres_ned_m] == [
+        pytest.approx([600.0, 50.0, -420.0]),
+        pytest.approx([1200.0, 0.0, -400.0]),
+    ]
+    assert sc.waypoint_ned_m / FT == pytest.approx([1800.0, 0.0, -400.0])
+    assert sc.terminal_ned_m / FT == pytest.approx([2000.0, 0.0, -400.0])
+    assert sc.noise_px == 1.0 and sc.min_separation_m / FT == pytest.approx(100.0)
+    assert np.array_equal(sc.R_LB, np.eye(3))
+
+
+@pytest.mark.parametrize("psi_deg", [90.0, -135.0])
+def test_paper_kinematic_flies_the_paper_turned_to_any_heading(tmp_path, capsys, psi_deg):
+    """``--scenario`` takes any scenario file: the paper's turned about down flies the
+    same way (same separations to within the noise's different draws), and the run
+    directory says which scenario it flew."""
+    from sim.scenarios.turn import turn_scenario
+
+    path = turn_scenario("paper", psi_deg, tmp_path / "scn")
+    assert main(["--scenario", str(path), "--out", str(tmp_path / "run")]) == 0
+    m = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    base = fly_paper(seed=1).metrics
+    assert m["scenario"].startswith(path.stem)
+    for o, b in zip(m["obstacles"], base["obstacles"], strict=True):
+        assert o["min_separation_ft"] == pytest.approx(b["min_separation_ft"], abs=3.0), o
+    assert m["waypoint_miss_ft"] < 1.0
+
+
+def test_paper_kinematic_names_a_missing_scenario_file(tmp_path, capsys):
+    assert main(["--scenario", str(tmp_path / "nope.toml"), "--out", str(tmp_path)]) == 2
+    assert "scenario file not found" in capsys.readouterr().err
