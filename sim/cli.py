@@ -1,13 +1,15 @@
 """``visavoid-sim``: one console script, one subcommand per job.
 
-Each subcommand lives in its own module with a ``main(argv) -> int``; this file
-only dispatches, so the import cost of one job is not paid by another.
+Each subcommand lives in its own module with a ``main(argv) -> int``; this file only
+dispatches (:func:`mavlink_bridge.cli.dispatch`), so the import cost of one job is not
+paid by another.
 """
 
 from __future__ import annotations
 
-import importlib
 import sys
+
+from mavlink_bridge.cli import dispatch
 
 COMMANDS = {
     "serve": ("sim.flights.serve", "run JSBSim and the PX4-style autopilot shim for a scenario"),
@@ -19,19 +21,6 @@ COMMANDS = {
     "golden": ("sim.flights.golden", "compare a flight's figures with its checked-in reference"),
     "bench": ("sim.bench.cli", "benchmarks of the simulator's parts"),
 }
-
-
-def dispatch(prog: str, table: dict[str, tuple[str, str]], argv: list[str]) -> int:
-    """Run ``table[argv[0]]``'s module ``main(argv[1:])``; print the table on no/unknown name.
-
-    table: name -> (module path, one-line help). Returns the exit code (2 for a bad name).
-    """
-    if not argv or argv[0] in ("-h", "--help") or argv[0] not in table:
-        print(f"usage: {prog} NAME [args]\n")
-        for name, (_, helptext) in table.items():
-            print(f"  {name:16s} {helptext}")
-        return 0 if argv and argv[0] in ("-h", "--help") else 2
-    return int(importlib.import_module(table[argv[0]][0]).main(argv[1:]) or 0)
 
 
 def main(argv: list[str] | None = None) -> int:

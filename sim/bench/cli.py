@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import sys
 
-from sim.cli import dispatch
+from mavlink_bridge.cli import dispatch
 
 PARTS = {
     "vehicle": ("sim.bench.vehicle", "closed-loop physics + controller steps per second"),

@@ -8,6 +8,7 @@ import sim.bench.cli
 import sim.cli
 import visavoid.bench.cli
 import visavoid.cli
+from mavlink_bridge.cli import dispatch
 
 TABLES = [
     ("visavoid-sim", sim.cli.COMMANDS),
@@ -27,8 +28,6 @@ def test_every_entry_has_a_main(prog, table):
 
 @pytest.mark.parametrize(("prog", "table"), TABLES, ids=[t[0] for t in TABLES])
 def test_unknown_name_lists_the_table_and_exits_2(prog, table, capsys):
-    # each package has its own dispatcher (sim and visavoid never import each other)
-    dispatch = sim.cli.dispatch if prog.startswith("visavoid-sim") else visavoid.cli.dispatch
     assert dispatch(prog, table, ["no-such-thing"]) == 2
     out = capsys.readouterr().out
     assert f"usage: {prog}" in out and all(name in out for name in table)

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import sys
 
-from visavoid.cli import dispatch
+from mavlink_bridge.cli import dispatch
 
 PARTS = {
     "avoider": ("visavoid.bench.avoider", "Avoider.step with 0, 2, 10 tracks: us per call"),
