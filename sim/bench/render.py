@@ -32,9 +32,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from mavlink_bridge.jpeg_layout import BAND_PX
 from mavlink_bridge.rotations import euler_to_quat, quat_to_R
 from mavlink_bridge.units import FT_TO_M
-from sim.camera.jpeg_bands import BAND_PX, BandJpegEncoder
+from sim.camera.jpeg_bands import BandJpegEncoder
 from sim.camera.render import Calibration, Renderer, Sphere, undistort_pixels
 from sim.camera.render_cli import sphere_json
 from sim.scenarios.scenario import DATA_DIR

@@ -28,9 +28,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from mavlink_bridge.framestream import DEFAULT_MAX_DATAGRAM, Encoding, pack_frame
+from mavlink_bridge.jpeg_layout import BAND_PX
 from mavlink_bridge.rotations import euler_to_quat, quat_to_R
 from mavlink_bridge.units import US_PER_S
-from sim.camera.jpeg_bands import BAND_PX, BandJpegEncoder
+from sim.camera.jpeg_bands import BandJpegEncoder
 from sim.camera.render import Calibration, Renderer, Sphere, SphereTruth
 from sim.flights.fault_inject import CameraFaults, DistractorBoxes, FaultEvents
 from sim.scenarios.scenario import CameraSpec, Scenario

@@ -11,7 +11,9 @@ of the rest of the frame: with a restart interval of exactly one band, a frame i
 and band i's data is the scan data of the band encoded as an image of its own (the DC
 predictors restart at zero in both). :class:`BandJpegEncoder` encodes only the bands the
 renderer did not name as plain background seen before (:meth:`sim.camera.render.Renderer.band_keys`)
-and splices the rest from a cache. The result is, byte for byte, what libjpeg writes for the
+and splices the rest from a cache. The layout is the stream's contract with the
+companion's decoder, written once in :mod:`mavlink_bridge.jpeg_layout`. The result is,
+byte for byte, what libjpeg writes for the
 whole frame with that restart interval (a test pins this); decoders give the same pixels as
 for the frame without restart markers.
 
@@ -21,38 +23,24 @@ restart markers.
 
 from __future__ import annotations
 
-import re
 from collections.abc import Container, Hashable, Sequence
 
 import cv2
 import numpy as np
 
-#: rows per band: one MCU row at 4:2:0 chroma (two at 4:4:4)
-BAND_PX = 16
+from mavlink_bridge.jpeg_layout import (
+    BAND_PX,
+    EOI,
+    RST_RE,
+    SOS_SEGMENT_BYTES,
+    mcu_px,
+    restart_interval_mcus,
+    restart_marker,
+    split_scan,
+)
+
 #: cached band encodings kept per encoder before the cache is started afresh
 MAX_CACHED_BANDS = 8192
-
-_SOS, _EOI, _RST0 = 0xDA, b"\xff\xd9", 0xD0
-_SOS_SEG = 2 + 12  # bytes of the SOS marker and its segment for three components
-#: a restart marker: in entropy-coded data 0xFF is always followed by 0x00 or a marker
-_RST = re.compile(rb"\xff[\xd0-\xd7]")
-
-
-def split_scan(jpeg: bytes) -> tuple[bytes, bytes]:
-    """A baseline JPEG -> (everything up to and including the SOS segment, the entropy-coded
-    scan data up to but not including EOI). Raises ValueError if it is not such a JPEG."""
-    if jpeg[:2] != b"\xff\xd8" or jpeg[-2:] != _EOI:
-        raise ValueError("not a complete JPEG (SOI ... EOI)")
-    i = 2
-    while i + 4 <= len(jpeg):
-        if jpeg[i] != 0xFF:
-            raise ValueError(f"JPEG marker expected at byte {i}")
-        seg_len = int.from_bytes(jpeg[i + 2 : i + 4], "big")
-        if jpeg[i + 1] == _SOS:
-            end = i + 2 + seg_len
-            return jpeg[:end], jpeg[end:-2]
-        i += 2 + seg_len
-    raise ValueError("JPEG without a scan (no SOS)")
 
 
 class BandJpegEncoder:
@@ -71,22 +59,22 @@ class BandJpegEncoder:
         self._params = [cv2.IMWRITE_JPEG_QUALITY, self.quality]
         if self.chroma_444:
             self._params += [cv2.IMWRITE_JPEG_SAMPLING_FACTOR, cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444]
-        mcu_px = 8 if self.chroma_444 else 16
+        mcu = mcu_px(self.chroma_444)
         self.n_bands = self.height_px // BAND_PX
         self.banded = (
-            self.width_px % mcu_px == 0 and self.height_px % BAND_PX == 0 and self.n_bands > 1
+            self.width_px % mcu == 0 and self.height_px % BAND_PX == 0 and self.n_bands > 1
         )
         self._cache: dict[Hashable, bytes] = {}
         self._run_header_len: dict[int, int] = {}  # header bytes of a run of n bands
         self.bands_encoded = 0
         self.bands_reused = 0
         if self.banded:
-            interval = (self.width_px // mcu_px) * (BAND_PX // mcu_px)  # MCUs per band
+            interval = restart_interval_mcus(self.width_px, self.chroma_444)
             self._params_rst = [*self._params, cv2.IMWRITE_JPEG_RST_INTERVAL, interval]
             blank = np.zeros((self.height_px, self.width_px, 3), np.uint8)
             self._header = split_scan(self._imencode(blank, self._params_rst))[0]
-            self._markers = [bytes((0xFF, _RST0 + i % 8)) for i in range(self.n_bands - 1)]
-            self._markers.append(_EOI)
+            self._markers = [restart_marker(i) for i in range(self.n_bands - 1)]
+            self._markers.append(EOI)
 
     @property
     def cached_bands(self) -> Container[Hashable]:
@@ -108,13 +96,16 @@ class BandJpegEncoder:
         # one band needs no marker; in a longer run the interval is one band, as in the frame
         jpeg = self._imencode(rows, self._params if n == 1 else self._params_rst)
         hlen = self._run_header_len.get(n)  # the header depends on the run's size only
-        if hlen is None or jpeg[hlen - _SOS_SEG : hlen - _SOS_SEG + 2] != b"\xff\xda":
+        if (
+            hlen is None
+            or jpeg[hlen - SOS_SEGMENT_BYTES : hlen - SOS_SEGMENT_BYTES + 2] != b"\xff\xda"
+        ):
             hlen = len(split_scan(jpeg)[0])  # first run of this height, or a surprise
             self._run_header_len[n] = hlen
         scan = jpeg[hlen:-2]
         if n == 1:
             return [scan]
-        parts = _RST.split(scan)
+        parts = RST_RE.split(scan)
         if len(parts) != n:
             raise ValueError(f"{len(parts)} restart intervals in a run of {n} bands")
         return parts

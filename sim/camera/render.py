@@ -42,6 +42,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from mavlink_bridge.jpeg_layout import BAND_PX
+
 SKY_BGR = (228, 190, 150)
 GROUND_BGR = (70, 110, 100)
 #: Direction of the light in F_L (NED): from above, a little from the south-west.
@@ -50,9 +52,9 @@ AMBIENT = 0.6
 COARSE_STEP_PX = 8
 NOISE_BANK = 4
 NOISE_MARGIN_PX = 64
-#: a frame's noise window starts on this grid (one JPEG MCU row, sim.camera.jpeg_bands.BAND_PX), so
-#: that background bands repeat exactly and their encoding can be reused
-NOISE_ALIGN_PX = 16
+#: a frame's noise window starts on this grid (the stream's JPEG band), so that background
+#: bands repeat exactly and their encoding can be reused
+NOISE_ALIGN_PX = BAND_PX
 #: row codes of Renderer.background(row_sources=...): not plain background, plain sky, plain ground
 ROW_MIXED, ROW_SKY, ROW_GROUND = 0, 1, 2
 _LIGHT_UNIT_NED = LIGHT_DIR_NED / np.linalg.norm(LIGHT_DIR_NED)

@@ -10,9 +10,10 @@ import numpy as np
 import pytest
 import simplejpeg
 
+from mavlink_bridge.jpeg_layout import BAND_PX, split_scan
 from mavlink_bridge.rotations import euler_to_quat, quat_to_R
 from sim.camera.in_loop import SimCamera
-from sim.camera.jpeg_bands import BAND_PX, BandJpegEncoder, split_scan
+from sim.camera.jpeg_bands import BandJpegEncoder
 from sim.camera.render import (
     GROUND_BGR,
     ROW_GROUND,

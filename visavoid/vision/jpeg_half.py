@@ -1,8 +1,9 @@
 """Half-scale JPEG decoding that decodes each repeated restart interval of a stream once.
 
-The simulator's camera stream (``sim.camera.jpeg_bands``) puts a restart marker after every 16-row
-band of a frame, and its plain sky and ground bands come back byte for byte, frame after
-frame. Such an interval's data decodes to the same pixels wherever it stands, because
+The simulator's camera stream puts a restart marker after every 16-row band of a frame
+(the layout both sides share: :mod:`mavlink_bridge.jpeg_layout`), and its plain sky and
+ground bands come back byte for byte, frame after frame. Such an interval's data decodes
+to the same pixels wherever it stands, because
 
 * the DC predictors restart at each marker (the JPEG standard), and
 * at libjpeg's 1/2 DCT scaling no output pixel depends on a neighbouring interval's data:
@@ -27,24 +28,24 @@ gains nothing from the cache.
 
 from __future__ import annotations
 
-import re
 from collections.abc import Hashable, Mapping, Sequence
-from dataclasses import dataclass
 
 import numpy as np
 import simplejpeg
+
+from mavlink_bridge.jpeg_layout import (
+    EOI,
+    RST_KEEP_RE,
+    RestartLayout,
+    restart_layout,
+    restart_marker,
+)
 
 #: decoded intervals kept before the cache is started afresh (the paper's 640x480 frames:
 #: 7.5 KiB an interval)
 MAX_CACHE_BYTES = 32 << 20
 #: frames that reuse intervals and are also decoded whole, to check the two agree
 VERIFY_FRAMES = 2
-
-_SOI, _EOI = b"\xff\xd8", b"\xff\xd9"
-_SOF0, _DHT, _DAC, _SOS, _DRI = 0xC0, 0xC4, 0xCC, 0xDA, 0xDD
-#: a restart marker (kept by split): in entropy-coded data 0xFF is followed by 0x00 or a marker
-_RST = re.compile(rb"(\xff[\xd0-\xd7])")
-_MARKERS = tuple(bytes((0xFF, 0xD0 + i % 8)) for i in range(8))
 
 
 def decode_half(jpeg: bytes, width_px: int, height_px: int) -> np.ndarray | None:
@@ -84,64 +85,6 @@ def fill_cached_bands(
     return runs
 
 
-@dataclass(frozen=True)
-class _Layout:
-    """What a header says about a frame's restart intervals (all in px)."""
-
-    header: bytes  # SOI .. the end of the SOS segment
-    sof_at: int  # offset of the SOF0 marker in header
-    width_px: int
-    height_px: int
-    band_px: int  # rows of one restart interval
-    n_bands: int
-    markers: list[bytes]  # the restart markers between the intervals, in order
-
-
-def _layout(jpeg: bytes) -> _Layout | None:
-    """The frame's restart-interval layout, or None when it is not a baseline 3-component
-    4:2:0 / 4:4:4 JPEG whose restart intervals are whole MCU rows tiling the frame."""
-    if not jpeg.startswith(_SOI):
-        return None
-    i, n = 2, len(jpeg)
-    sof_at, sampling, size, interval = -1, (), (0, 0), 0
-    while i + 4 <= n:
-        if jpeg[i] != 0xFF:
-            return None
-        marker = jpeg[i + 1]
-        seg = int.from_bytes(jpeg[i + 2 : i + 4], "big")
-        if marker == _SOF0:
-            if seg != 17 or jpeg[i + 4] != 8 or jpeg[i + 9] != 3:
-                return None
-            sof_at = i
-            height = int.from_bytes(jpeg[i + 5 : i + 7], "big")
-            size = (int.from_bytes(jpeg[i + 7 : i + 9], "big"), height)
-            sampling = tuple(jpeg[i + 11 + 3 * c] for c in range(3))
-        elif 0xC1 <= marker <= 0xCF and marker not in (_DHT, _DAC):
-            return None  # progressive, lossless, arithmetic-coded: not for us
-        elif marker == _DRI:
-            interval = int.from_bytes(jpeg[i + 4 : i + 6], "big")
-        elif marker == _SOS:
-            if jpeg[i + 4] != 3 or sof_at < 0 or interval <= 0:
-                return None
-            if sampling == (0x22, 0x11, 0x11):
-                mcu = 16
-            elif sampling == (0x11, 0x11, 0x11):
-                mcu = 8
-            else:
-                return None
-            W, H = size
-            if W <= 0 or H <= 0 or W % mcu or interval % (W // mcu):
-                return None
-            band = mcu * (interval // (W // mcu))
-            if H % band or H // band < 2:
-                return None
-            n_bands = H // band
-            markers = [_MARKERS[k % 8] for k in range(n_bands - 1)]
-            return _Layout(jpeg[: i + 2 + seg], sof_at, W, H, band, n_bands, markers)
-        i += 2 + seg
-    return None
-
-
 class HalfScaleJpegDecoder:
     """Half-scale decoder for one stream of JPEG frames, reusing repeated restart intervals
     (module doc). Counters: ``intervals_decoded``, ``intervals_reused``, ``frames_whole``
@@ -154,7 +97,7 @@ class HalfScaleJpegDecoder:
         self.intervals_decoded = 0
         self.intervals_reused = 0
         self.frames_whole = 0
-        self._lay: _Layout | None = None  # the layout the cache belongs to
+        self._lay: RestartLayout | None = None  # the layout the cache belongs to
         self._cache: dict[bytes, np.ndarray] = {}
         self._cache_bytes = 0
         self._run_headers: dict[int, bytes] = {}  # header of a run of n intervals
@@ -182,16 +125,16 @@ class HalfScaleJpegDecoder:
     ) -> tuple[np.ndarray | None, list[bytes]]:
         lay = self._lay
         if lay is None or not jpeg.startswith(lay.header):
-            lay = _layout(jpeg)
+            lay = restart_layout(jpeg)
             if lay is None or (lay.width_px, lay.height_px) != (width_px, height_px):
                 return None, []
             self._lay = lay
             self._cache.clear()
             self._cache_bytes = 0
             self._run_headers.clear()
-        if not jpeg.endswith(_EOI):
+        if not jpeg.endswith(EOI):
             return None, []
-        split = _RST.split(jpeg[len(lay.header) : -2])
+        split = RST_KEEP_RE.split(jpeg[len(lay.header) : -2])
         parts = split[0::2]
         n = lay.n_bands
         # exactly one marker between intervals, numbered 0..7 in turn (else: decoded whole,
@@ -226,7 +169,9 @@ class HalfScaleJpegDecoder:
                 return None, []
         return out, parts
 
-    def _decode_run(self, lay: _Layout, parts: list[bytes], i: int, j: int) -> np.ndarray | None:
+    def _decode_run(
+        self, lay: RestartLayout, parts: list[bytes], i: int, j: int
+    ) -> np.ndarray | None:
         """Half-scale pixels of intervals i..j-1, decoded as one image of their rows."""
         m = j - i
         head = self._run_headers.get(m)
@@ -237,12 +182,12 @@ class HalfScaleJpegDecoder:
         body = []
         for k in range(i, j):
             if k > i:
-                body.append(_MARKERS[(k - i - 1) % 8])
+                body.append(restart_marker(k - i - 1))
             body.append(parts[k])
         rows = m * lay.band_px
         try:
             img = simplejpeg.decode_jpeg(
-                head + b"".join(body) + _EOI,
+                head + b"".join(body) + EOI,
                 colorspace="BGR",
                 strict=True,
                 min_height=rows // 2,
