@@ -108,7 +108,7 @@ def random_layout(
 def flown_poses(truth_csv: Path, n: int) -> list[VehicleTruth]:
     """n vehicle poses evenly spread in time over a flight's truth.csv (F_L NED, SI; the
     recorded rows, not interpolated)."""
-    from sim.flights.metrics import read_csv
+    from mavlink_bridge.complog_schema import read_csv_columns as read_csv
 
     t = read_csv(truth_csv)
     if len(t.get("t_s", ())) < 2:

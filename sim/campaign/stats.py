@@ -25,8 +25,9 @@ from pathlib import Path
 
 import numpy as np
 
+from mavlink_bridge.complog_schema import MANOEUVRE_MODES, read_log_table
+from mavlink_bridge.complog_schema import read_csv_columns as read_csv
 from mavlink_bridge.units import FT_TO_M
-from sim.flights.metrics import read_csv
 from sim.scenarios.scenario import Scenario, load_scenario
 
 #: the normal quantile of a two-sided 95 % interval
@@ -103,8 +104,6 @@ ACC_SATURATED_FRACTION = 0.8
 CLUSTER_SPACING_D = 2.0
 #: waypoint miss with nothing in view: no measurement for at least this long before it, s
 NOTHING_IN_VIEW_S = 5.0
-#: guidance modes (visavoid/companion/complog.py GUIDANCE_MODES) that are avoidance manoeuvres
-MANOEUVRE_MODES = (1, 2, 3)  # meg, pn_aim, escape
 #: defaults when the mission gives no avoidance parameters (the paper's)
 DEFAULT_TGO_THRESHOLD_S = 4.0
 DEFAULT_MARGIN_M = 0.0
@@ -220,7 +219,7 @@ def diagnose(run_dir: str | Path, scenario: Scenario | str | Path) -> dict[str, 
         return {}
     p = avoidance_params(sc)
     comp = run / "companion"
-    frames = read_csv(comp / "frames.csv") if (comp / "frames.csv").is_file() else {}
+    frames = read_log_table(comp, "frames")
     truth = read_csv(run / "truth.csv") if (run / "truth.csv").is_file() else {}
     obstacles = sc.obstacles
     names = [o.name for o in obstacles]

@@ -259,7 +259,8 @@ def main(argv: list[str] | None = None, *, spawn=spawn_process, check=run_check)
     if restarted is not None:  # one companion log for the metrics: the restart's appended
         merge_restart_log(comp_dir, out / RESTART_LOG)
 
-    from sim.flights.metrics import METRIC_UNITS, compute_metrics, read_csv
+    from mavlink_bridge.complog_schema import read_csv_columns as read_csv
+    from sim.flights.metrics import METRIC_UNITS, compute_metrics
 
     truth = read_csv(out / "truth.csv")
     cam_truth = read_csv(out / "camera_truth.csv") if (out / "camera_truth.csv").exists() else {}

@@ -69,6 +69,7 @@ from pathlib import Path
 
 import numpy as np
 
+from mavlink_bridge.complog_schema import read_csv_columns, read_log_table
 from mavlink_bridge.units import FT_TO_M
 from sim.scenarios.scenario import Obstacle, Scenario
 
@@ -108,24 +109,8 @@ METRIC_UNITS = {
 }
 
 
-def read_csv(path: Path) -> dict[str, np.ndarray]:
-    """A CSV with a header row -> {column: array}; numeric columns as float, the rest
-    as str. A last row cut short by a killed writer is dropped."""
-    with open(path, newline="") as f:
-        r = csv.reader(f)
-        try:
-            header = next(r)
-        except StopIteration:
-            return {}
-        rows = [row for row in r if len(row) == len(header)]
-    out: dict[str, np.ndarray] = {}
-    for j, c in enumerate(header):
-        col = [row[j] for row in rows]
-        try:
-            out[c] = np.array([float(x) for x in col], dtype=float)
-        except ValueError:
-            out[c] = np.array(col, dtype=str)
-    return out
+#: the flight's CSVs (truth.csv, camera_truth.csv) are read as the companion's are
+read_csv = read_csv_columns
 
 
 def companion_drops(events_csv: Path) -> dict[str, dict[str, int]]:
@@ -283,11 +268,9 @@ def compute_metrics(
     P = _vec(truth, "pos", "m")
     obstacles = scenario.obstacles
     n_obs = len(obstacles)
-    frames = read_csv(comp_dir / "frames.csv") if (comp_dir / "frames.csv").exists() else {}
-    meas = (
-        read_csv(comp_dir / "measurements.csv") if (comp_dir / "measurements.csv").exists() else {}
-    )
-    tracks = read_csv(comp_dir / "tracks.csv") if (comp_dir / "tracks.csv").exists() else {}
+    frames = read_log_table(comp_dir, "frames")
+    meas = read_log_table(comp_dir, "measurements")
+    tracks = read_log_table(comp_dir, "tracks")
 
     min_sep, t_closest = [], []
     for ob in obstacles:
