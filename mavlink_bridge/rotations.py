@@ -90,6 +90,23 @@ def quat_to_euler(q: np.ndarray) -> tuple[float, float, float]:
     return roll, pitch, yaw
 
 
+def quat_mul_unit(
+    a: tuple[float, float, float, float], b: tuple[float, float, float, float]
+) -> tuple[float, float, float, float]:
+    """The Hamilton product a ⊗ b of quaternions [w, x, y, z], normalised to unit length
+    (plain floats: for integrating attitude step by step)."""
+    w0, x0, y0, z0 = a
+    w1, x1, y1, z1 = b
+    out = (
+        w0 * w1 - x0 * x1 - y0 * y1 - z0 * z1,
+        w0 * x1 + x0 * w1 + y0 * z1 - z0 * y1,
+        w0 * y1 - x0 * z1 + y0 * w1 + z0 * x1,
+        w0 * z1 + x0 * y1 - y0 * x1 + z0 * w1,
+    )
+    n = math.sqrt(sum(c * c for c in out))
+    return (out[0] / n, out[1] / n, out[2] / n, out[3] / n)
+
+
 def R_to_quat(R: np.ndarray) -> np.ndarray:
     """(3,3) R_LB -> (4,) unit quaternion q_LB [w, x, y, z] with w >= 0 (Shepperd)."""
     R = np.asarray(R, dtype=float)
@@ -118,6 +135,7 @@ __all__ = [
     "euler_to_R_f",
     "euler_to_quat",
     "euler_to_quat_f",
+    "quat_mul_unit",
     "quat_to_R",
     "quat_to_euler",
 ]

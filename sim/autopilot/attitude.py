@@ -32,7 +32,7 @@ import math
 from dataclasses import dataclass
 
 from mavlink_bridge import px4
-from mavlink_bridge.rotations import quat_to_R
+from mavlink_bridge.rotations import quat_mul_unit, quat_to_R
 from mavlink_bridge.units import G_M_S2
 from sim.vehicle.base import Setpoint
 
@@ -112,15 +112,7 @@ def integrate_rates(q_LB, rates_frd_rad_s, dt_s: float) -> tuple[float, float, f
     if ang < 1e-12:
         return (w, x, y, z)
     s = math.sin(ang / 2) / (ang / dt_s)
-    dw, dx, dy, dz = math.cos(ang / 2), p * s, q * s, r * s
-    out = (
-        w * dw - x * dx - y * dy - z * dz,
-        w * dx + x * dw + y * dz - z * dy,
-        w * dy - x * dz + y * dw + z * dx,
-        w * dz + x * dy - y * dx + z * dw,
-    )
-    n = math.sqrt(sum(c * c for c in out))
-    return (out[0] / n, out[1] / n, out[2] / n, out[3] / n)
+    return quat_mul_unit((w, x, y, z), (math.cos(ang / 2), p * s, q * s, r * s))
 
 
 __all__ = [

@@ -32,7 +32,7 @@ from __future__ import annotations
 import bisect
 import math
 
-from mavlink_bridge.rotations import quat_to_R
+from mavlink_bridge.rotations import quat_mul_unit, quat_to_R
 from visavoid.core.types import OwnShipState
 
 #: strict mode ignores samples stamped this close before the requested time (s)
@@ -309,13 +309,4 @@ def _integrate_rates(q: Quat, w_frd: Vec3, dt: float) -> Quat:
     if ang < 1e-12:
         return q
     c, sn = math.cos(ang / 2), math.sin(ang / 2) / wn
-    w1, x1, y1, z1 = c, sn * w_frd[0], sn * w_frd[1], sn * w_frd[2]
-    w0, x0, y0, z0 = q
-    out = (
-        w0 * w1 - x0 * x1 - y0 * y1 - z0 * z1,
-        w0 * x1 + x0 * w1 + y0 * z1 - z0 * y1,
-        w0 * y1 - x0 * z1 + y0 * w1 + z0 * x1,
-        w0 * z1 + x0 * y1 - y0 * x1 + z0 * w1,
-    )
-    n = math.sqrt(sum(v * v for v in out))
-    return tuple(v / n for v in out)  # type: ignore[return-value]
+    return quat_mul_unit(q, (c, sn * w_frd[0], sn * w_frd[1], sn * w_frd[2]))
