@@ -58,193 +58,55 @@ pixels (``scale=2``). A smaller candidate (a distant sphere) sends the frame thr
 full decode and the full-resolution pipeline. On the paper scenario's frames the
 half-scale path errs by 0.04 px median, 0.16 px p95 (full resolution: 0.03 / 0.09) and
 takes about 60% of the time of the full one.
+
+Stages, one module each: :mod:`visavoid.vision.segment` (step 1),
+:mod:`visavoid.vision.components` (steps 2, 3 and the shape tests of 6),
+:mod:`visavoid.vision.coverage` (steps 4, 5 and the noise estimate),
+:mod:`visavoid.vision.fit` (the fits and splits of 6 and 7); the types live in
+:mod:`visavoid.vision.detection`. This module composes them and re-exports the public names.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from collections.abc import Hashable, Sequence
-from dataclasses import dataclass
 from typing import Protocol
 
 import cv2
 import numpy as np
 
-from visavoid.vision.jpeg_half import fill_cached_bands
+from visavoid.vision.components import (
+    blob_contours,
+    blob_masks,
+    blob_roi,
+    closed_blob,
+    is_alone,
+    one_sphere_shape,
+    solidity,
+    touches_border,
+)
+from visavoid.vision.coverage import (
+    Centroid,
+    blob_coverage,
+    interior_moments,
+    mean_ray,
+    weighted_centroid,
+)
+from visavoid.vision.detection import (
+    CameraLike,
+    Detection,
+    DetectorConfig,
+    DetectorStats,
+    RayTables,
+    ray_tables,
+)
+from visavoid.vision.fit import Fit, fit_boundary, fit_points, split_blob
+from visavoid.vision.segment import LooseMaskCache, RedMask, loose_candidates, red_mask
+from visavoid.vision.segment import candidate_boxes as _candidate_boxes
 
-
-class CameraLike(Protocol):
-    """What the detector needs from ``visavoid.core.camera.CameraModel``."""
-
-    width_px: int
-    height_px: int
-
-    def undistort(self, uv_px: np.ndarray) -> np.ndarray:
-        """Raw pixels (N, 2) -> normalised (N, 2) = (y_c/x_c, z_c/x_c)."""
-        ...
-
-    def project(self, X_C: np.ndarray) -> np.ndarray:
-        """Points (N, 3) in F_C -> raw distorted pixels (N, 2)."""
-        ...
-
-    def project_point(self, x_c: float, y_c: float, z_c: float) -> tuple[float, float]:
-        """One point in F_C -> raw distorted pixel (u, v)."""
-        ...
-
-
-@dataclass(frozen=True)
-class Detection:
-    """One detected sphere in one image (pixel coordinates: centre of pixel (row i, col j) is
-    (u, v) = (j, i)).
-
-    u_px, v_px: estimated raw (distorted) pixel position of the projection of the sphere's
-    centre. sigma_px: 1-sigma noise of u_px and v_px each, px. area_px: the blob's
-    coverage-weighted (sub-pixel) area, px² (a split part: its pixel count). bbox:
-    (x, y, w, h) of the blob, px. centroid_u_px, centroid_v_px: the plain coverage-weighted
-    silhouette centroid (for comparison; biased outwards off axis).
-    diameter_px: equivalent diameter 2·sqrt(area/pi). angular_radius_rad: the sphere's
-    angular radius from its solid angle (NaN without a camera model or if fitted).
-    edge_cut: cut by the image border. merged: came from a blob of touching spheres.
-    method: "ray_centroid", "cap_fit", "pixel_centroid" or "circle_fit".
-    """
-
-    u_px: float
-    v_px: float
-    sigma_px: float
-    area_px: float
-    bbox: tuple[int, int, int, int]
-    centroid_u_px: float
-    centroid_v_px: float
-    diameter_px: float
-    angular_radius_rad: float
-    edge_cut: bool
-    merged: bool
-    method: str
-    #: 1: measured at full resolution; 2: on the half-resolution decode
-    #: (:class:`MultiScaleDetector`), then mapped to full-resolution pixels
-    scale: int = 1
-
-    def from_half_resolution(self) -> Detection:
-        """This detection, made on a half-resolution image (half pixel u' covers full
-        pixels 2u'..2u'+1), in full-resolution pixels: u = 2u' + 0.5, lengths x2."""
-        x, y, w, h = self.bbox
-        return dataclasses.replace(
-            self,
-            u_px=2.0 * self.u_px + 0.5,
-            v_px=2.0 * self.v_px + 0.5,
-            sigma_px=2.0 * self.sigma_px,
-            area_px=4.0 * self.area_px,
-            bbox=(2 * x, 2 * y, 2 * w, 2 * h),
-            centroid_u_px=2.0 * self.centroid_u_px + 0.5,
-            centroid_v_px=2.0 * self.centroid_v_px + 0.5,
-            diameter_px=2.0 * self.diameter_px,
-            scale=2 * self.scale,
-        )
-
-    def to_json(self) -> dict:
-        """A JSON-ready dict (floats rounded to 1e-4 px)."""
-
-        def r(x: float):
-            return None if not math.isfinite(x) else round(float(x), 4)
-
-        return {
-            "u_px": r(self.u_px),
-            "v_px": r(self.v_px),
-            "sigma_px": r(self.sigma_px),
-            "area_px": r(self.area_px),
-            "bbox": [int(b) for b in self.bbox],
-            "centroid_u_px": r(self.centroid_u_px),
-            "centroid_v_px": r(self.centroid_v_px),
-            "diameter_px": r(self.diameter_px),
-            "angular_radius_rad": r(self.angular_radius_rad),
-            "edge_cut": self.edge_cut,
-            "merged": self.merged,
-            "method": self.method,
-            "scale": self.scale,
-        }
-
-
-@dataclass(frozen=True)
-class DetectorConfig:
-    """Thresholds. Hue in OpenCV units (0..180); saturation/value 0..255."""
-
-    hue_lo: int = 10
-    hue_hi: int = 165
-    sat_min: int = 90
-    val_min: int = 50
-    min_area_px: int = 4
-    max_area_frac: float = 0.5
-    #: ray-space (or pixel-moment) elongation above which a blob is not one sphere
-    max_elongation: float = 1.25
-    max_elongation_small: float = 1.8
-    #: without a camera model: pixel elongation allowed (an off-axis sphere is an ellipse)
-    max_elongation_pix: float = 1.35
-    small_area_px: int = 80
-    min_solidity: float = 0.88
-    min_fit_points: int = 8
-    #: smallest arc (deg) of free boundary around a fitted centre (edge-cut and split parts)
-    min_arc_deg: float = 120.0
-    #: largest 1-sigma (px) of a fitted centre worth reporting
-    max_fit_sigma_px: float = 3.0
-    #: largest rms distance (px) of a free boundary from its fitted outline
-    max_fit_rms_px: float = 0.8
-    #: ring colour spread (DN, any channel) up to which the background is taken as uniform
-    uniform_ring_std: float = 12.0
-    #: floor of sigma_px, px: discretisation, shading and background-model error
-    sigma_floor_px: float = 0.12
-    sigma_floor_frac: float = 0.001  # times diameter_px
-
-
-@dataclass
-class DetectorStats:
-    """Counts over the detector's life."""
-
-    images: int = 0
-    detections: int = 0
-    rejected_small: int = 0
-    rejected_large: int = 0
-    rejected_shape: int = 0
-    rejected_edge: int = 0
-    merged_split: int = 0
-
-
-_K3 = cv2.getStructuringElement(cv2.MORPH_RECT, (3, 3))
-_K3X = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
-_C3 = np.arange(3)
 #: half-scale px around a large candidate's box within which a small one is its rim
 #: (MultiScaleDetector): the paper flight's specks sit 1-3 px off the sphere's box
 RIM_PX = 3
-#: loose-test masks of bands kept for reuse before the cache is started afresh
-_LOOSE_CACHE_BANDS = 8192
-_BLOB_PAD = 3  # px around a blob's box: its background ring lies within
-_SECTOR_R = 160  # px: half-size of the precomputed sector-index tables
-
-
-def _sectors(du: np.ndarray, dv: np.ndarray) -> np.ndarray:
-    """Index 0..15 of the 22.5 deg sector of each offset (du, dv) px from a blob centre."""
-    return (np.arctan2(dv, du) * (8 / math.pi) + 8.0).astype(np.intp) & 15
-
-
-_SECTOR_TABLES: dict[tuple[int, int], np.ndarray] = {}
-
-
-def _sector_image(cu: float, cv: float, hh: int, ww: int) -> np.ndarray | None:
-    """(hh, ww) uint8 view: :func:`_sectors` of every ROI pixel about the centre (cu, cv),
-    whole or half pixels; None if the ROI reaches beyond the table (then compute directly).
-    Same values as the direct formula (the offsets are the same exact floats)."""
-    iu, iv = math.floor(cu), math.floor(cv)
-    fu, fv = cu - iu, cv - iv
-    R = _SECTOR_R
-    if iu > R or iv > R or ww - iu > R or hh - iv > R:
-        return None
-    key = (int(fu * 2), int(fv * 2))
-    t = _SECTOR_TABLES.get(key)
-    if t is None:
-        off = np.arange(-R, R + 1, dtype=np.float64)
-        t = _sectors((off - fu)[None, :], (off - fv)[:, None]).astype(np.uint8)
-        t = _SECTOR_TABLES[key] = t
-    return t[R - iv : R - iv + hh, R - iu : R - iu + ww]
 
 
 class RedSphereDetector:
@@ -255,33 +117,12 @@ class RedSphereDetector:
         self.camera = camera
         self.cfg = config or DetectorConfig()
         self.stats = DetectorStats()
-        self._rays: np.ndarray | None = None  # (H, W, 3) unit rays, F_C
-        self._omega: np.ndarray | None = None  # (H, W) solid angle per pixel, sr
-        self._fpx = 1.0
-        self._mask_buf: np.ndarray | None = None  # (H, W) uint8, see _mask_boxes
-        self._mask_boxes_prev: list = []
+        #: per-pixel rays and solid angles of the camera (None without one)
+        self._geo: RayTables | None = None if camera is None else ray_tables(camera)
+        self._mask = RedMask()  # one mask buffer for the detector's life
         # loose_candidates' mask of a band by its key (band_keys), for one image size
-        self._loose_cache: dict[Hashable, np.ndarray] = {}
-        self._loose_shape: tuple[int, int] | None = None
-        if camera is not None:
-            self._prepare(camera)
-
-    def _prepare(self, cam: CameraLike) -> None:
-        W, H = int(cam.width_px), int(cam.height_px)
-        uu, vv = np.meshgrid(np.arange(W, dtype=float), np.arange(H, dtype=float))
-        xy = cam.undistort(np.stack([uu.ravel(), vv.ravel()], axis=1)).reshape(H, W, 2)
-        rays = np.concatenate([np.ones((H, W, 1)), xy], axis=-1)
-        rays /= np.linalg.norm(rays, axis=-1, keepdims=True)
-        du = np.gradient(rays, axis=1)
-        dv = np.gradient(rays, axis=0)
-        omega = np.linalg.norm(np.cross(du, dv), axis=-1)
-        self._omega = omega
-        self._rays = rays
-        # (H, W, 4) float32 [Ω·ray, Ω]: summed over a mask with one cv2.mean call
-        self._omray = np.concatenate([rays * omega[..., None], omega[..., None]], axis=-1).astype(
-            np.float32
-        )
-        self._fpx = 1.0 / math.sqrt(float(np.median(omega)))
+        self._loose = LooseMaskCache()
+        self._loose_cache = self._loose.bands  # the masks by key (read by tests)
 
     # ------------------------------------------------------------------------------------
 
@@ -301,34 +142,7 @@ class RedSphereDetector:
         naming its exact pixels (``JpegImage.half_intervals``: equal restart-interval bytes
         decode to equal pixels). A band seen before takes its test result from a cache
         (the test is per pixel, so it is the same mask); the rest are tested as usual."""
-        c = self.cfg
-        lo = (120 - c.hue_lo - 8, c.sat_min // 3, c.val_min // 2)
-        hi = (300 - c.hue_hi + 8, 255, 255)
-        H = small_bgr.shape[0]
-        if band_keys is None or not band_keys or H % len(band_keys):
-            cand = cv2.inRange(cv2.cvtColor(small_bgr, cv2.COLOR_RGB2HSV), lo, hi)
-        else:
-            cand = self._loose_mask_banded(small_bgr, band_keys, lo, hi)
-        cnts, _ = cv2.findContours(cand, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
-        return [cv2.boundingRect(cb) for cb in cnts]
-
-    def _loose_mask_banded(self, small_bgr, band_keys, lo, hi) -> np.ndarray:
-        """The loose test's mask, band by band, with the masks of bands seen before reused."""
-        H, W = small_bgr.shape[:2]
-        bh = H // len(band_keys)
-        cache = self._loose_cache
-        if self._loose_shape != (H, W):
-            cache.clear()
-            self._loose_shape = (H, W)
-        cand = np.empty((H, W), np.uint8)
-        for i, j in fill_cached_bands(cand, band_keys, cache, bh):
-            run = cand[i * bh : j * bh]
-            cv2.inRange(cv2.cvtColor(small_bgr[i * bh : j * bh], cv2.COLOR_RGB2HSV), lo, hi, run)
-            if len(cache) + (j - i) > _LOOSE_CACHE_BANDS:
-                cache.clear()
-            for k in range(i, j):
-                cache[band_keys[k]] = run[(k - i) * bh : (k - i + 1) * bh].copy()
-        return cand
+        return loose_candidates(small_bgr, self.cfg, band_keys, self._loose)
 
     @staticmethod
     def candidate_boxes(
@@ -337,67 +151,12 @@ class RedSphereDetector:
         """Boxes [x0, y0, x1, y1] in the pixels of a (W, H) image ``size``: each rect scaled
         by ``factor``, padded by ``pad`` px, clipped, and overlapping boxes merged, so that
         every blob lies inside exactly one box."""
-        W, H = size
-        boxes = [
-            [
-                max(0, factor * x - pad),
-                max(0, factor * y - pad),
-                min(W, factor * (x + w) + pad),
-                min(H, factor * (y + h) + pad),
-            ]
-            for x, y, w, h in rects
-        ]
-        merged = True
-        while merged and len(boxes) > 1:
-            merged = False
-            for i in range(len(boxes)):
-                for j in range(i + 1, len(boxes)):
-                    a, b = boxes[i], boxes[j]
-                    if a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]:
-                        boxes[i] = [
-                            min(a[0], b[0]),
-                            min(a[1], b[1]),
-                            max(a[2], b[2]),
-                            max(a[3], b[3]),
-                        ]
-                        del boxes[j]
-                        merged = True
-                        break
-                if merged:
-                    break
-        return boxes
+        return _candidate_boxes(rects, factor, pad, size)
 
     def _mask_boxes(self, image_bgr: np.ndarray, boxes: list[list[int]] | None = None):
-        """(mask, candidate boxes [(x0, y0, x1, y1)]): see :meth:`mask`.
-
-        Red is ``hue <= hue_lo or hue >= hue_hi`` (both ends of OpenCV's 0..180 hue circle)
-        with saturation >= sat_min and value >= val_min. Computed in one ``inRange`` by
-        converting with R and B swapped (``COLOR_RGB2HSV`` on a BGR image), which maps hue
-        H to 120 - H (mod 180): the two ends of red become the one interval
-        [120 - hue_lo, 300 - hue_hi]. Same pixels, half the work.
-
-        To save work the test runs first on a half-size (area-averaged) copy with looser
-        thresholds (:meth:`loose_candidates`), and at full size only in boxes around what
-        that finds (or in the given ``boxes``); elsewhere the mask is zero."""
-        c = self.cfg
-        H, W = image_bgr.shape[:2]
-        if boxes is None:
-            small = cv2.resize(image_bgr, (W // 2, H // 2), interpolation=cv2.INTER_AREA)
-            boxes = self.candidate_boxes(self.loose_candidates(small), 2, 4, (W, H))
-        # one mask buffer for the detector's life: only the last frame's boxes are cleared
-        # (not the whole 300 KB each frame); outside the boxes it stays zero
-        out = self._mask_buf
-        if out is None or out.shape != (H, W):
-            out = self._mask_buf = np.zeros((H, W), np.uint8)
-        else:
-            for x0, y0, x1, y1 in self._mask_boxes_prev:
-                out[y0:y1, x0:x1] = 0
-        self._mask_boxes_prev = boxes
-        lo, hi = (120 - c.hue_lo, c.sat_min, c.val_min), (300 - c.hue_hi, 255, 255)
-        for x0, y0, x1, y1 in boxes:
-            roi = image_bgr[y0:y1, x0:x1]
-            cv2.inRange(cv2.cvtColor(roi, cv2.COLOR_RGB2HSV), lo, hi, dst=out[y0:y1, x0:x1])
-        return out, boxes
+        """(mask, candidate boxes [(x0, y0, x1, y1)]): see :meth:`mask` and
+        :func:`visavoid.vision.segment.red_mask`."""
+        return red_mask(image_bgr, self.cfg, self._mask, boxes)
 
     def detect(
         self, image_bgr: np.ndarray, boxes: list[list[int]] | None = None
@@ -420,14 +179,7 @@ class RedSphereDetector:
             )
         self.stats.images += 1
         m, boxes = self._mask_boxes(img, boxes)
-        # one external contour per 8-connected blob (much cheaper than labelling with
-        # stats), searched only inside the mask's candidate boxes
-        contours = []
-        for x0, y0, x1, y1 in boxes:
-            cs, _ = cv2.findContours(
-                m[y0:y1, x0:x1], cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE, offset=(x0, y0)
-            )
-            contours.extend(cs)
+        contours = blob_contours(m, boxes)
         out: list[Detection] = []
         rects = [cv2.boundingRect(cnt) for cnt in contours]
         for k, cnt in enumerate(contours):
@@ -440,14 +192,7 @@ class RedSphereDetector:
             if w * h < self.cfg.min_area_px:
                 self.stats.rejected_small += 1
                 continue
-            # alone: no other blob's box reaches this blob's padded box (_BLOB_PAD), so the
-            # mask there is this blob's alone and its per-blob copy needs no masking
-            x0, y0, x1, y1 = x - _BLOB_PAD, y - _BLOB_PAD, x + w + _BLOB_PAD, y + h + _BLOB_PAD
-            alone = not any(
-                j != k and rx < x1 and x0 < rx + rw and ry < y1 and y0 < ry + rh
-                for j, (rx, ry, rw, rh) in enumerate(rects)
-            )
-            out.extend(self._blob(img, m, cnt, (x, y, w, h), alone))
+            out.extend(self._blob(img, m, cnt, (x, y, w, h), is_alone(k, rects)))
         self.stats.detections += len(out)
         return out
 
@@ -455,204 +200,103 @@ class RedSphereDetector:
 
     def _blob(self, img, m, cnt, bbox, alone=False) -> list[Detection]:
         """Detections from one blob (outer contour ``cnt``, bounding box ``bbox``). ``alone``:
-        no other blob lies within ``_BLOB_PAD`` px of its box, so the mask there is its own."""
+        no other blob lies within ``BLOB_PAD`` px of its box, so the mask there is its own."""
+        cfg = self.cfg
         H, W = img.shape[:2]
         x, y, w, h = bbox
-        pad = _BLOB_PAD
-        x0, y0 = max(0, x - pad), max(0, y - pad)
-        x1, y1 = min(W, x + w + pad), min(H, y + h + pad)
-        hh, ww = y1 - y0, x1 - x0
-        # the blob's own pixels, closed (3x3) to fill pinholes and notches that sensor noise
-        # leaves; closing per blob never bridges the gap to a neighbouring blob
-        if alone:
-            blob = cv2.morphologyEx(m[y0:y1, x0:x1], cv2.MORPH_CLOSE, _K3)
-            other = None
-        else:
-            blob = np.zeros((hh, ww), np.uint8)
-            cv2.drawContours(blob, [cnt], -1, 255, -1, offset=(-x0, -y0))
-            blob = cv2.bitwise_and(blob, m[y0:y1, x0:x1])
-            blob = cv2.morphologyEx(blob, cv2.MORPH_CLOSE, _K3)
+        roi = x0, y0, x1, y1 = blob_roi(bbox, (W, H))
+        blob = closed_blob(m, cnt, roi, alone)
         area = cv2.countNonZero(blob)
-        if area < self.cfg.min_area_px:
+        if area < cfg.min_area_px:
             self.stats.rejected_small += 1
             return []
-        roi = img[y0:y1, x0:x1]
-        d1 = cv2.dilate(blob, _K3)
-        inner = cv2.erode(blob, _K3X)
-        ring = cv2.subtract(cv2.dilate(d1, _K3, iterations=2), d1)
-        band = cv2.subtract(d1, inner)
-        if not alone:
-            other = cv2.subtract(m[y0:y1, x0:x1], blob)  # other blobs near this one
-            ring = cv2.subtract(ring, other)
-            band = cv2.subtract(band, other)
-        n_inner = cv2.countNonZero(inner)
-        n_ring = cv2.countNonZero(ring)
-        # Per-pixel coverage c from p - B = a·S - c·B (a = c·shade): shading scales the
-        # sphere colour S but not its direction, so c is unaffected by it. B: local mean of
-        # the ring around the blob in the pixel's direction from the blob centre;
-        # S: interior mean (the reddest blob pixel for tiny blobs). Interior pixels count 1,
-        # so c is only needed in the band between interior and one pixel outside the blob.
-        if n_ring:
-            mean, std = cv2.meanStdDev(roi, mask=ring)
-            bg_all, sig_ch = mean.ravel(), std.ravel()
-        else:
-            bg_all, sig_ch = np.asarray(cv2.mean(roi)[:3]), np.zeros(3)
-        if n_inner >= 3:
-            sc = np.asarray(cv2.mean(roi, inner)[:3])
-        else:
-            pv, pu = np.nonzero(blob)
-            pts = roi[pv, pu].astype(float)
-            sc = pts[int(np.argmax(pts[:, 2] - 0.5 * (pts[:, 0] + pts[:, 1])))]
-        nz = cv2.findNonZero(band)
-        if nz is None:
-            bu = bv = np.zeros(0, np.intp)
-        else:
-            nz = nz.reshape(-1, 2).astype(np.intp)
-            bu, bv = nz[:, 0], nz[:, 1]
-        p = roi[bv, bu].astype(np.float64)
-        ss = float(sc @ sc)
-        if n_ring and float(sig_ch.max()) > self.cfg.uniform_ring_std:
-            # a varied ring (say the horizon behind the sphere): local background as the mean
-            # ring colour in 16 angular sectors around the blob centre (cost ~ perimeter)
-            rz = cv2.findNonZero(ring).reshape(-1, 2)
-            ru, rv = rz[:, 0], rz[:, 1]
-            rc = roi[rv, ru]  # (integer colours: the sector sums below are exact)
-            cu0, cv0 = x + w / 2 - x0, y + h / 2 - y0
-            S = _sector_image(cu0, cv0, hh, ww)
-            if S is not None:  # uint8 sector indices
-                sec_r, sec_b = S[rv, ru], S[bv, bu]
-            else:
-                sec_r, sec_b = _sectors(ru - cu0, rv - cv0), _sectors(bu - cu0, bv - cv0)
-            sums = np.bincount((sec_r[:, None] * 4 + _C3).ravel(), rc.ravel(), 64).reshape(16, 4)
-            cnt_s = np.bincount(sec_r, minlength=16)[:, None]
-            sec_mean = np.where(cnt_s > 0, sums[:, :3] / np.maximum(cnt_s, 1), bg_all)
-            # per sector k the unmixing is affine in p: c = p·V_k + g_k with
-            # V_k = (sb·S - ss·B_k) / det_k, g_k = (ss·bb - sb²) / det_k (sb = B_k·S, bb = B_k·B_k)
-            sb_k = sec_mean @ sc
-            bb_k = (sec_mean * sec_mean).sum(axis=1)
-            det_k = np.maximum(ss * bb_k - sb_k * sb_k, 1e-6)
-            V = (sb_k[:, None] * sc - ss * sec_mean) / det_k[:, None]
-            g_k = (ss * bb_k - sb_k * sb_k) / det_k
-            wb = np.clip((p @ V.T)[np.arange(len(sec_b)), sec_b] + g_k[sec_b], 0.0, 1.0)
-        else:  # one background colour: the same unmixing with scalars
-            sb = float(bg_all @ sc)
-            bb = float(bg_all @ bg_all)
-            det = max(ss * bb - sb * sb, 1e-6)
-            wb = np.clip((sb * (p @ sc - sb) - ss * (p @ bg_all - bb)) / det, 0.0, 1.0)
-        # noise of c: d c / d p = (sb·S - ss·B) / det at the ring-mean background
-        # (three-vectors: plain floats are cheaper than numpy here)
-        b0, b1, b2 = bg_all.tolist()
-        s0, s1, s2 = sc.tolist()
-        sbb = b0 * s0 + b1 * s1 + b2 * s2
-        den = max(ss * (b0 * b0 + b1 * b1 + b2 * b2) - sbb * sbb, 1e-6)
-        sig_w = math.sqrt(
-            sum(
-                ((sbb * si - ss * bi) / den * ni) ** 2
-                for si, bi, ni in zip((s0, s1, s2), (b0, b1, b2), sig_ch.tolist(), strict=True)
-            )
+        masks = blob_masks(blob, None if alone else m[y0:y1, x0:x1])
+        cov = blob_coverage(img[y0:y1, x0:x1], masks, (x + w / 2 - x0, y + h / 2 - y0), cfg)
+        small = area < cfg.small_area_px
+        edge_cut = touches_border(bbox, (W, H))
+        # the roundness pre-test needs the blob's moments; then the interior's follow
+        m00, m10, m01, mo_b = interior_moments(
+            masks, cov, not edge_cut and (not small or self._geo is None)
         )
-        # coverage-weighted pixel centroid: interior from moments, band explicitly
-        small = area < self.cfg.small_area_px
-        edge_cut = x == 0 or y == 0 or x + w == W or y + h == H
-        # the roundness pre-test needs the blob's moments; then the interior's follow from
-        # them minus the blob's edge pixels (all in the band), exactly, in integers
-        mo_b = None
-        if not edge_cut and (not small or self._rays is None):
-            mo_b = cv2.moments(blob, binaryImage=True)
-            e = blob[bv, bu] > 0
-            m00 = mo_b["m00"] - float(np.count_nonzero(e))
-            m10 = mo_b["m10"] - float(bu[e].sum())
-            m01 = mo_b["m01"] - float(bv[e].sum())
-        else:
-            mo = cv2.moments(inner, binaryImage=True)
-            m00, m10, m01 = mo["m00"], mo["m10"], mo["m01"]
-        wsum = m00 + float(wb.sum())
-        if wsum <= 0:
+        cen = weighted_centroid((m00, m10, m01), cov, (x0, y0), cfg)
+        if cen is None:
             self.stats.rejected_small += 1
             return []
-        cu = (m10 + float(wb @ bu)) / wsum + x0
-        cv_ = (m01 + float(wb @ bv)) / wsum + y0
-        du, dv = bu + x0 - cu, bv + y0 - cv_
-        var_n = float(((du * du + dv * dv) * (wb > 0)).sum()) * 0.5 * sig_w**2 / wsum**2
-        diam = 2.0 * math.sqrt(wsum / math.pi)
-        floor = self.cfg.sigma_floor_px + self.cfg.sigma_floor_frac * diam
-        sigma = math.sqrt(var_n + floor**2)
-        common = dict(area_px=wsum, bbox=bbox, diameter_px=diam)
-
+        common = dict(area_px=cen.wsum, bbox=bbox, diameter_px=cen.diameter_px)
         if edge_cut:
-            if not small and self._solidity(cnt, area) < self.cfg.min_solidity:
-                return self._merged((blob > 0).astype(np.uint8), (x0, y0), (W, H), sigma)
-            # the free boundary: the blob's outer contour without the image border
-            cp = cnt.reshape(-1, 2)
-            free = (cp[:, 0] > 0) & (cp[:, 1] > 0) & (cp[:, 0] < W - 1) & (cp[:, 1] < H - 1)
-            d = self._fit_boundary(None, (x0, y0), (W, H), None, cp[free].astype(float))
-            if d is None:
-                self.stats.rejected_edge += 1
-                return []
-            u, v, s_fit, method, _, _ = d
-            return [
-                Detection(
-                    u,
-                    v,
-                    math.hypot(sigma, s_fit),
-                    centroid_u_px=cu,
-                    centroid_v_px=cv_,
-                    angular_radius_rad=math.nan,
-                    edge_cut=True,
-                    merged=False,
-                    method=method,
-                    **common,
-                )
-            ]
+            if not small and solidity(cnt, area) < cfg.min_solidity:
+                return self._merged((blob > 0).astype(np.uint8), (x0, y0), (W, H), cen.sigma_px)
+            return self._edge_cut(cnt, (W, H), cen, common)
+        c_hat = omega = None
+        if self._geo is not None:
+            c_hat, omega = mean_ray(self._geo.omray, roi, masks, cov)
+        rays = None if self._geo is None else self._geo.rays
+        if mo_b is not None and not one_sphere_shape(mo_b, cnt, area, c_hat, rays, small, cfg):
+            return self._merged((blob > 0).astype(np.uint8), (x0, y0), (W, H), cen.sigma_px)
+        return [self._centre(cen, c_hat, omega, common)]
 
-        c_hat = None
-        if self._rays is not None:
-            s4 = np.asarray(cv2.mean(self._omray[y0:y1, x0:x1], inner)) * n_inner
-            s4 = s4 + wb @ self._omray[bv + y0, bu + x0].astype(np.float64)
-            c_hat = s4[:3] / math.sqrt(float(s4[:3] @ s4[:3]))
-            omega = float(s4[3])
-        if mo_b is not None and not self._round(mo_b, cnt, area):
-            elong, solid = self._shape(cnt, c_hat, area)
-            lim = self.cfg.max_elongation if c_hat is not None else self.cfg.max_elongation_pix
-            if small:
-                lim = max(lim, self.cfg.max_elongation_small)
-            if elong > lim or (not small and solid < self.cfg.min_solidity):
-                return self._merged((blob > 0).astype(np.uint8), (x0, y0), (W, H), sigma)
-        if c_hat is None:
-            return [
-                Detection(
-                    cu,
-                    cv_,
-                    sigma,
-                    centroid_u_px=cu,
-                    centroid_v_px=cv_,
-                    angular_radius_rad=math.nan,
-                    edge_cut=False,
-                    merged=False,
-                    method="pixel_centroid",
-                    **common,
-                )
-            ]
-        uv = self.camera.project_point(*c_hat.tolist())  # type: ignore[union-attr]
-        alpha = math.acos(max(-1.0, 1.0 - omega / (2.0 * math.pi)))
+    def _edge_cut(self, cnt, size, cen: Centroid, common: dict) -> list[Detection]:
+        """The detection of a convex blob cut by the image border: its centre fitted to the
+        outer contour without the image border, or [] (counted) if the fit fails."""
+        W, H = size
+        cp = cnt.reshape(-1, 2)
+        free = (cp[:, 0] > 0) & (cp[:, 1] > 0) & (cp[:, 0] < W - 1) & (cp[:, 1] < H - 1)
+        d = fit_boundary(cp[free].astype(float), self.cfg, self._geo)
+        if d is None:
+            self.stats.rejected_edge += 1
+            return []
+        u, v, s_fit, method, _, _ = d
         return [
             Detection(
-                float(uv[0]),
-                float(uv[1]),
-                sigma,
-                centroid_u_px=cu,
-                centroid_v_px=cv_,
-                angular_radius_rad=alpha,
-                edge_cut=False,
+                u,
+                v,
+                math.hypot(cen.sigma_px, s_fit),
+                centroid_u_px=cen.cu,
+                centroid_v_px=cen.cv,
+                angular_radius_rad=math.nan,
+                edge_cut=True,
                 merged=False,
-                method="ray_centroid",
+                method=method,
                 **common,
             )
         ]
 
+    def _centre(
+        self, cen: Centroid, c_hat: np.ndarray | None, omega: float | None, common: dict
+    ) -> Detection:
+        """The detection of one unclipped sphere: the mean ray ``c_hat`` (solid angle
+        ``omega``) projected back, or the pixel centroid without a camera."""
+        if c_hat is None:
+            return Detection(
+                cen.cu,
+                cen.cv,
+                cen.sigma_px,
+                centroid_u_px=cen.cu,
+                centroid_v_px=cen.cv,
+                angular_radius_rad=math.nan,
+                edge_cut=False,
+                merged=False,
+                method="pixel_centroid",
+                **common,
+            )
+        uv = self.camera.project_point(*c_hat.tolist())  # type: ignore[union-attr]
+        alpha = math.acos(max(-1.0, 1.0 - omega / (2.0 * math.pi)))  # type: ignore[operator]
+        return Detection(
+            float(uv[0]),
+            float(uv[1]),
+            cen.sigma_px,
+            centroid_u_px=cen.cu,
+            centroid_v_px=cen.cv,
+            angular_radius_rad=alpha,
+            edge_cut=False,
+            merged=False,
+            method="ray_centroid",
+            **common,
+        )
+
     def _merged(self, blob01, org, size, sigma) -> list[Detection]:
         """Detections for a blob of touching spheres, or [] (counted) if it cannot be split."""
-        parts = self._split(blob01, org, size)
+        parts = split_blob(blob01, org, size, self.cfg, self._geo)
         if not parts:
             self.stats.rejected_shape += 1
             return []
@@ -676,215 +320,9 @@ class RedSphereDetector:
             for (u, v, s_fit, method, a, bb, dm, cu_p, cv_p) in parts
         ]
 
-    def _round(self, mo: dict, cnt: np.ndarray, area_px: int) -> bool:
-        """Cheap pre-test: nearly round in pixels and solid -> certainly one sphere (the
-        exact test in ray space is only needed for blobs that fail this). ``mo``: the blob
-        mask's ``cv2.moments``."""
-        a, b, c = mo["mu20"], mo["mu02"], mo["mu11"]
-        d = math.sqrt(max((a - b) ** 2 + 4 * c * c, 0.0))
-        if a + b - d <= 0 or (a + b + d) / (a + b - d) > 1.08**2:
-            return False
-        hull = cv2.convexHull(cnt)
-        hull_px = cv2.contourArea(hull) + 0.5 * cv2.arcLength(hull, True) + 1.0
-        return area_px / hull_px >= max(self.cfg.min_solidity, 0.93)
-
-    def _shape(
-        self, cnt: np.ndarray, c_hat: np.ndarray | None, area_px: int
-    ) -> tuple[float, float]:
-        """(elongation, solidity) of a blob from its outer contour. With a camera the contour
-        is mapped to rays and measured in the tangent plane at the centre direction, where a
-        sphere's outline is a circle whatever its off-axis angle; without one, in pixels."""
-        pts = cnt.reshape(-1, 2)
-        if c_hat is not None:
-            r = self._rays[pts[:, 1], pts[:, 0]]  # type: ignore[index]
-            cx_, cy_, cz_ = (float(v) for v in c_hat)
-            n = math.hypot(cx_, cy_)  # c_hat is near the optical axis (x), so n > 0
-            a = np.array([-cy_ / n, cx_ / n, 0.0])  # horizontal, perpendicular to c_hat
-            b = np.array([-cz_ * a[1], cz_ * a[0], cx_ * a[1] - cy_ * a[0]])  # c_hat x a
-            q = r @ np.stack([a, b], axis=1)
-        else:
-            q = pts.astype(float)
-        q = q - q.mean(axis=0)
-        # eigenvalues of the 2x2 scatter matrix [[a, c], [c, b]] in closed form
-        a_, b_, c_ = (
-            float(v) for v in ((q[:, 0] @ q[:, 0]), (q[:, 1] @ q[:, 1]), (q[:, 0] @ q[:, 1]))
-        )
-        d = math.sqrt(max((a_ - b_) ** 2 + 4.0 * c_ * c_, 0.0))
-        n_q = len(q)
-        ev0, ev1 = 0.5 * (a_ + b_ - d) / n_q, 0.5 * (a_ + b_ + d) / n_q
-        elong = math.sqrt(ev1 / max(ev0, 1e-18))
-        return elong, self._solidity(cnt, area_px)
-
-    @staticmethod
-    def _solidity(cnt: np.ndarray, area_px: int) -> float:
-        """Blob pixel count over its convex hull's, in pixel counts: a digitised convex shape
-        covers about its hull polygon's area plus half its perimeter plus one pixel (the
-        polygon runs through pixel centres)."""
-        hull = cv2.convexHull(cnt)
-        return area_px / (cv2.contourArea(hull) + 0.5 * cv2.arcLength(hull, True) + 1.0)
-
-    def _boundary_points(self, part: np.ndarray, exclude: np.ndarray, org, size) -> np.ndarray:
-        """Pixel coords (N, 2) of part's boundary pixels that touch the background, not the
-        image border and not ``exclude`` (another part of the same blob)."""
-        W, H = size
-        x0, y0 = org
-        padded = cv2.copyMakeBorder(part, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)
-        er = cv2.erode(padded, _K3X)[1:-1, 1:-1]
-        bnd = (part > 0) & (er == 0)
-        if exclude is not None:
-            near = cv2.dilate(exclude.astype(np.uint8), _K3, iterations=2) > 0
-            bnd &= ~near
-        ys, xs = np.nonzero(bnd)
-        xs = xs + x0
-        ys = ys + y0
-        keep = (xs > 0) & (ys > 0) & (xs < W - 1) & (ys < H - 1)
-        return np.stack([xs[keep], ys[keep]], axis=1).astype(float)
-
-    def _fit_boundary(self, part, org, size, exclude, pts=None):
-        """Fit the sphere's outline to the free boundary -> (u, v, sigma_fit_px, method,
-        rms_px, radius_px) or None; rms_px: geometric residual of the boundary points.
-
-        None also when the free boundary spans less than ``min_arc_deg`` of the fitted
-        outline as seen from its centre, when the fit's sigma exceeds ``max_fit_sigma_px`` or
-        its rms residual ``max_fit_rms_px``: a short or ragged arc pins the centre down too
-        poorly to be worth reporting."""
-        if pts is None:
-            pts = self._boundary_points(part, exclude, org, size)
-        fit = self._fit_points(pts)
-        if fit is None:
-            return None
-        if fit[2] > self.cfg.max_fit_sigma_px or fit[4] > self.cfg.max_fit_rms_px:
-            return None
-        ang = np.sort(np.arctan2(pts[:, 1] - fit[1], pts[:, 0] - fit[0]))
-        gap = max(float(np.diff(ang).max()), float(ang[0]) + 2 * math.pi - float(ang[-1]))
-        if math.degrees(2 * math.pi - gap) < self.cfg.min_arc_deg:
-            return None
-        return fit
-
-    def _fit_points(self, pts: np.ndarray):
-        """Cap fit (with a camera) or circle fit to boundary pixels (N, 2); see _fit_boundary."""
-        if len(pts) < self.cfg.min_fit_points:
-            return None
-        if max(float(np.ptp(pts[:, 0])), float(np.ptp(pts[:, 1]))) < 3:
-            return None
-        if self._rays is not None:
-            ip = pts.astype(np.intp)
-            P = self._rays[ip[:, 1], ip[:, 0]]
-            PtP = P.T @ P
-            # Rays in one plane through the camera centre (boundary pixels on one straight
-            # image line, without distortion) fix no cap: PtP is singular, exactly (inv
-            # raises) or to rounding (a huge condition number; a real arc of >= 120 deg of
-            # even a 3 px sphere stays below ~1e7). No fit then: the blob is dropped.
-            try:
-                PtP_inv = np.linalg.inv(PtP)
-            except np.linalg.LinAlgError:
-                return None
-            if not float(np.sqrt((PtP * PtP).sum() * (PtP_inv * PtP_inv).sum())) < 1e12:
-                return None
-            n = PtP_inv @ P.sum(axis=0)  # least squares of P n = 1 (normal equations)
-            nn = float(np.linalg.norm(n))
-            if not (np.isfinite(nn) and nn > 1.0):
-                return None
-            # p·n - 1 = cos(alpha + d)/cos(alpha) - 1 ≈ -tan(alpha)·d for a boundary point
-            # displaced by the angle d: residuals are in units of tan(alpha)·angle.
-            tan_a = math.sqrt(nn * nn - 1.0)
-            res = P @ n - 1.0
-            dof = max(len(P) - 3, 1)
-            s2 = max(float(res @ res) / dof, (tan_a * 0.3 / self._fpx) ** 2)
-            cov = s2 * PtP_inv
-            c_hat = n / nn
-            # centre-direction covariance: components of cov perpendicular to c_hat / |n|
-            # (trace of Pp·cov·Pp with Pp = I - c c^T, a projector: trace(cov) - c^T cov c)
-            tr_perp = (float(np.trace(cov)) - float(c_hat @ cov @ c_hat)) / nn**2
-            sig = self._fpx * math.sqrt(max(tr_perp / 2.0, 0.0))
-            if c_hat[0] <= 1e-3:
-                return None
-            uv = self.camera.project_point(*c_hat.tolist())  # type: ignore[union-attr]
-            rms_px = self._fpx * math.sqrt(float(res @ res) / len(P)) / tan_a
-            r_px = self._fpx * math.atan(tan_a)
-            return float(uv[0]), float(uv[1]), sig, "cap_fit", rms_px, r_px
-        # Kasa circle fit in pixels: u^2 + v^2 + D u + E v + F = 0; a radial error dr of a
-        # point gives a residual of about 2·r·dr.
-        # Degenerate input: boundary points on one straight line (say the free boundary of a
-        # blob spanning the whole image width is a single row) fix no circle: A has rank < 3
-        # and A^T A is singular. Such a blob is dropped (None -> stats.rejected_edge, or
-        # rejected_shape for a split part) instead of raising numpy's LinAlgError.
-        A = np.column_stack([pts, np.ones(len(pts))])
-        b = -(pts**2).sum(axis=1)
-        sol, _, rank, _ = np.linalg.lstsq(A, b, rcond=None)
-        if rank < 3:
-            return None
-        uc, vc = -sol[0] / 2, -sol[1] / 2
-        r2 = uc * uc + vc * vc - sol[2]
-        if not r2 > 0:
-            return None
-        res = A @ sol - b
-        s2 = max(float(res @ res) / max(len(pts) - 3, 1), (2.0 * math.sqrt(r2) * 0.3) ** 2)
-        try:
-            cov = s2 * np.linalg.inv(A.T @ A)
-        except np.linalg.LinAlgError:  # rank 3 by lstsq's tolerance but singular here
-            return None
-        sig = math.sqrt(max((cov[0, 0] + cov[1, 1]) / 8.0, 0.0))  # var(uc) = var(D)/4
-        r = math.sqrt(r2)
-        rms_px = math.sqrt(float(np.mean((np.hypot(pts[:, 0] - uc, pts[:, 1] - vc) - r) ** 2)))
-        return float(uc), float(vc), sig, "circle_fit", rms_px, r
-
-    def _split(self, blob, org, size):
-        """Split a blob of touching spheres at its distance-transform peaks; fit each part to
-        its own free boundary. Returns a list of per-part tuples, or [] if not splittable."""
-        dt = cv2.distanceTransform(blob, cv2.DIST_L2, 5)
-        dmax = float(dt.max())
-        if dmax < 2.0:
-            return []
-        mx = cv2.dilate(dt, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5)))
-        pk = ((dt >= mx - 1e-4) & (dt >= 2.0)).astype(np.uint8)
-        n, lab = cv2.connectedComponents(pk, connectivity=8)
-        peaks = []
-        for i in range(1, n):
-            ys, xs = np.nonzero(lab == i)
-            j = int(np.argmax(dt[ys, xs]))
-            peaks.append((float(xs[j]), float(ys[j]), float(dt[ys[j], xs[j]])))
-        # merge peaks lying inside another peak's inscribed circle
-        peaks.sort(key=lambda p: -p[2])
-        kept: list[tuple[float, float, float]] = []
-        for p in peaks:
-            if all(math.hypot(p[0] - q[0], p[1] - q[1]) > max(q[2], 2.0) for q in kept):
-                kept.append(p)
-        if len(kept) < 2:
-            return []
-        ys, xs = np.nonzero(blob)
-        score = np.stack([np.hypot(xs - p[0], ys - p[1]) - p[2] for p in kept], axis=1)
-        owner = np.argmin(score, axis=1)
-        out = []
-        x0, y0 = org
-        for i in range(len(kept)):
-            part = np.zeros_like(blob)
-            part[ys[owner == i], xs[owner == i]] = 1
-            rest = (blob > 0) & (part == 0)
-            d = self._fit_boundary(part, org, size, rest)
-            if d is None:  # a part we cannot explain as a sphere: drop the whole blob
-                return []
-            py, px = np.nonzero(part)
-            # accept a part only if it looks like (part of) one disk: boundary on the fitted
-            # outline, and the part inside it (an ellipse or a bar cut in pieces fails this)
-            u, v, _, _, rms_px, r_px = d
-            inside = np.hypot(px + x0 - u, py + y0 - v) <= 1.15 * r_px + 1.5
-            if rms_px > self.cfg.max_fit_rms_px or inside.mean() < 0.97:
-                return []
-            d = d[:4]
-            a = float(part.sum())
-            bb = (int(px.min() + x0), int(py.min() + y0), int(np.ptp(px) + 1), int(np.ptp(py) + 1))
-            out.append(
-                (
-                    *d,
-                    a,
-                    bb,
-                    2.0 * math.sqrt(a / math.pi),
-                    float(px.mean() + x0),
-                    float(py.mean() + y0),
-                )
-            )
-        return out
+    def _fit_points(self, pts: np.ndarray) -> Fit | None:
+        """Cap or circle fit to boundary pixels (N, 2): :func:`visavoid.vision.fit.fit_points`."""
+        return fit_points(pts, self.cfg, self._geo)
 
 
 class EncodedImage(Protocol):

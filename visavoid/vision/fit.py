@@ -1,0 +1,236 @@
+"""Outline fits: a sphere's centre from the free part of its boundary.
+
+Used where the silhouette centroid would be wrong: spheres cut by the image border
+(``edge_cut``) and the parts of a blob of touching spheres (``merged``). With a camera the
+boundary pixels are mapped to unit rays and fitted with a cap (rays p with p·n = 1: a
+circle on the unit sphere about n/|n|, ``"cap_fit"``); without one a Kasa circle fit in
+pixels (``"circle_fit"``). A fit is reported only if it rests on at least
+``min_fit_points`` points spanning ``min_arc_deg`` of the outline with sigma <=
+``max_fit_sigma_px`` and rms residual <= ``max_fit_rms_px``. Degenerate boundaries (points
+on one line, or rays in one plane through the camera centre) give no fit, never numpy's
+``LinAlgError``. Pixels: (u, v) = (column, row), image px; org: a mask's top-left (x0, y0);
+size: the image (W, H).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import cv2
+import numpy as np
+
+from visavoid.vision.components import K3, K3X
+from visavoid.vision.detection import DetectorConfig, RayTables
+
+
+class Fit(NamedTuple):
+    """A fitted outline: centre (u, v) raw px, its 1-sigma per axis ``sigma_px``, the
+    ``method`` ("cap_fit" or "circle_fit"), the boundary's rms residual px and the outline
+    radius px."""
+
+    u: float
+    v: float
+    sigma_px: float
+    method: str
+    rms_px: float
+    radius_px: float
+
+
+#: one part of a split blob: (u, v, sigma_fit_px, method, area_px, bbox (x, y, w, h),
+#: diameter_px, centroid_u_px, centroid_v_px)
+SplitPart = tuple[float, float, float, str, float, tuple[int, int, int, int], float, float, float]
+
+
+def boundary_points(
+    part: np.ndarray, exclude: np.ndarray | None, org: tuple[int, int], size: tuple[int, int]
+) -> np.ndarray:
+    """Pixel coords (N, 2) of part's boundary pixels that touch the background, not the
+    image border and not ``exclude`` (another part of the same blob)."""
+    W, H = size
+    x0, y0 = org
+    padded = cv2.copyMakeBorder(part, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)
+    er = cv2.erode(padded, K3X)[1:-1, 1:-1]
+    bnd = (part > 0) & (er == 0)
+    if exclude is not None:
+        near = cv2.dilate(exclude.astype(np.uint8), K3, iterations=2) > 0
+        bnd &= ~near
+    ys, xs = np.nonzero(bnd)
+    xs = xs + x0
+    ys = ys + y0
+    keep = (xs > 0) & (ys > 0) & (xs < W - 1) & (ys < H - 1)
+    return np.stack([xs[keep], ys[keep]], axis=1).astype(float)
+
+
+def cap_fit(pts: np.ndarray, geo: RayTables) -> Fit | None:
+    """Cap fit in ray space to boundary pixels ``pts`` (N, 2): least squares of P n = 1."""
+    ip = pts.astype(np.intp)
+    P = geo.rays[ip[:, 1], ip[:, 0]]
+    PtP = P.T @ P
+    # Rays in one plane through the camera centre (boundary pixels on one straight
+    # image line, without distortion) fix no cap: PtP is singular, exactly (inv
+    # raises) or to rounding (a huge condition number; a real arc of >= 120 deg of
+    # even a 3 px sphere stays below ~1e7). No fit then: the blob is dropped.
+    try:
+        PtP_inv = np.linalg.inv(PtP)
+    except np.linalg.LinAlgError:
+        return None
+    if not float(np.sqrt((PtP * PtP).sum() * (PtP_inv * PtP_inv).sum())) < 1e12:
+        return None
+    n = PtP_inv @ P.sum(axis=0)  # least squares of P n = 1 (normal equations)
+    nn = float(np.linalg.norm(n))
+    if not (np.isfinite(nn) and nn > 1.0):
+        return None
+    # p·n - 1 = cos(alpha + d)/cos(alpha) - 1 ≈ -tan(alpha)·d for a boundary point
+    # displaced by the angle d: residuals are in units of tan(alpha)·angle.
+    fpx = geo.fpx
+    tan_a = math.sqrt(nn * nn - 1.0)
+    res = P @ n - 1.0
+    dof = max(len(P) - 3, 1)
+    s2 = max(float(res @ res) / dof, (tan_a * 0.3 / fpx) ** 2)
+    cov = s2 * PtP_inv
+    c_hat = n / nn
+    # centre-direction covariance: components of cov perpendicular to c_hat / |n|
+    # (trace of Pp·cov·Pp with Pp = I - c c^T, a projector: trace(cov) - c^T cov c)
+    tr_perp = (float(np.trace(cov)) - float(c_hat @ cov @ c_hat)) / nn**2
+    sig = fpx * math.sqrt(max(tr_perp / 2.0, 0.0))
+    if c_hat[0] <= 1e-3:
+        return None
+    uv = geo.camera.project_point(*c_hat.tolist())
+    rms_px = fpx * math.sqrt(float(res @ res) / len(P)) / tan_a
+    r_px = fpx * math.atan(tan_a)
+    return Fit(float(uv[0]), float(uv[1]), sig, "cap_fit", rms_px, r_px)
+
+
+def circle_fit(pts: np.ndarray) -> Fit | None:
+    """Kasa circle fit in pixels to boundary pixels ``pts`` (N, 2)."""
+    # u^2 + v^2 + D u + E v + F = 0; a radial error dr of a point gives a residual of about
+    # 2·r·dr.
+    # Degenerate input: boundary points on one straight line (say the free boundary of a
+    # blob spanning the whole image width is a single row) fix no circle: A has rank < 3
+    # and A^T A is singular. Such a blob is dropped (None -> stats.rejected_edge, or
+    # rejected_shape for a split part) instead of raising numpy's LinAlgError.
+    A = np.column_stack([pts, np.ones(len(pts))])
+    b = -(pts**2).sum(axis=1)
+    sol, _, rank, _ = np.linalg.lstsq(A, b, rcond=None)
+    if rank < 3:
+        return None
+    uc, vc = -sol[0] / 2, -sol[1] / 2
+    r2 = uc * uc + vc * vc - sol[2]
+    if not r2 > 0:
+        return None
+    res = A @ sol - b
+    s2 = max(float(res @ res) / max(len(pts) - 3, 1), (2.0 * math.sqrt(r2) * 0.3) ** 2)
+    try:
+        cov = s2 * np.linalg.inv(A.T @ A)
+    except np.linalg.LinAlgError:  # rank 3 by lstsq's tolerance but singular here
+        return None
+    sig = math.sqrt(max((cov[0, 0] + cov[1, 1]) / 8.0, 0.0))  # var(uc) = var(D)/4
+    r = math.sqrt(r2)
+    rms_px = math.sqrt(float(np.mean((np.hypot(pts[:, 0] - uc, pts[:, 1] - vc) - r) ** 2)))
+    return Fit(float(uc), float(vc), sig, "circle_fit", rms_px, r)
+
+
+def fit_points(pts: np.ndarray, cfg: DetectorConfig, geo: RayTables | None) -> Fit | None:
+    """Cap fit (with a camera's ``geo``) or circle fit to boundary pixels ``pts`` (N, 2);
+    None for too few points (``min_fit_points``), under 3 px of extent, or a degenerate fit."""
+    if len(pts) < cfg.min_fit_points:
+        return None
+    if max(float(np.ptp(pts[:, 0])), float(np.ptp(pts[:, 1]))) < 3:
+        return None
+    if geo is not None:
+        return cap_fit(pts, geo)
+    return circle_fit(pts)
+
+
+def fit_boundary(pts: np.ndarray, cfg: DetectorConfig, geo: RayTables | None) -> Fit | None:
+    """Fit the sphere's outline to the free boundary ``pts`` (N, 2) px, or None.
+
+    None also when the free boundary spans less than ``min_arc_deg`` of the fitted
+    outline as seen from its centre, when the fit's sigma exceeds ``max_fit_sigma_px`` or
+    its rms residual ``max_fit_rms_px``: a short or ragged arc pins the centre down too
+    poorly to be worth reporting."""
+    fit = fit_points(pts, cfg, geo)
+    if fit is None:
+        return None
+    if fit[2] > cfg.max_fit_sigma_px or fit[4] > cfg.max_fit_rms_px:
+        return None
+    ang = np.sort(np.arctan2(pts[:, 1] - fit[1], pts[:, 0] - fit[0]))
+    gap = max(float(np.diff(ang).max()), float(ang[0]) + 2 * math.pi - float(ang[-1]))
+    if math.degrees(2 * math.pi - gap) < cfg.min_arc_deg:
+        return None
+    return fit
+
+
+def split_peaks(blob: np.ndarray) -> list[tuple[float, float, float]]:
+    """Distance-transform peaks (u, v, radius) ROI px of ``blob`` (hh, ww) uint8, largest
+    first, with peaks inside another's inscribed circle merged into it."""
+    dt = cv2.distanceTransform(blob, cv2.DIST_L2, 5)
+    dmax = float(dt.max())
+    if dmax < 2.0:
+        return []
+    mx = cv2.dilate(dt, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5)))
+    pk = ((dt >= mx - 1e-4) & (dt >= 2.0)).astype(np.uint8)
+    n, lab = cv2.connectedComponents(pk, connectivity=8)
+    peaks = []
+    for i in range(1, n):
+        ys, xs = np.nonzero(lab == i)
+        j = int(np.argmax(dt[ys, xs]))
+        peaks.append((float(xs[j]), float(ys[j]), float(dt[ys[j], xs[j]])))
+    # merge peaks lying inside another peak's inscribed circle
+    peaks.sort(key=lambda p: -p[2])
+    kept: list[tuple[float, float, float]] = []
+    for p in peaks:
+        if all(math.hypot(p[0] - q[0], p[1] - q[1]) > max(q[2], 2.0) for q in kept):
+            kept.append(p)
+    return kept
+
+
+def split_blob(
+    blob: np.ndarray,
+    org: tuple[int, int],
+    size: tuple[int, int],
+    cfg: DetectorConfig,
+    geo: RayTables | None,
+) -> list[SplitPart]:
+    """Split a blob (hh, ww) uint8 0/1 of touching spheres at its distance-transform peaks;
+    fit each part to its own free boundary. Returns a list of per-part tuples, or [] if
+    not splittable (fewer than two peaks, or any part not explained as one sphere)."""
+    kept = split_peaks(blob)
+    if len(kept) < 2:
+        return []
+    ys, xs = np.nonzero(blob)
+    score = np.stack([np.hypot(xs - p[0], ys - p[1]) - p[2] for p in kept], axis=1)
+    owner = np.argmin(score, axis=1)
+    out: list[SplitPart] = []
+    x0, y0 = org
+    for i in range(len(kept)):
+        part = np.zeros_like(blob)
+        part[ys[owner == i], xs[owner == i]] = 1
+        rest = (blob > 0) & (part == 0)
+        d = fit_boundary(boundary_points(part, rest, org, size), cfg, geo)
+        if d is None:  # a part we cannot explain as a sphere: drop the whole blob
+            return []
+        py, px = np.nonzero(part)
+        # accept a part only if it looks like (part of) one disk: boundary on the fitted
+        # outline, and the part inside it (an ellipse or a bar cut in pieces fails this)
+        u, v, _, _, rms_px, r_px = d
+        inside = np.hypot(px + x0 - u, py + y0 - v) <= 1.15 * r_px + 1.5
+        if rms_px > cfg.max_fit_rms_px or inside.mean() < 0.97:
+            return []
+        a = float(part.sum())
+        bb = (int(px.min() + x0), int(py.min() + y0), int(np.ptp(px) + 1), int(np.ptp(py) + 1))
+        out.append(
+            (
+                d.u,
+                d.v,
+                d.sigma_px,
+                d.method,
+                a,
+                bb,
+                2.0 * math.sqrt(a / math.pi),
+                float(px.mean() + x0),
+                float(py.mean() + y0),
+            )
+        )
+    return out
