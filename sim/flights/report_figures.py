@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import matplotlib
 
@@ -22,6 +23,9 @@ from matplotlib.ticker import MaxNLocator
 from sim.flights.legview import LegView
 from sim.flights.metrics import mission_waypoints
 from sim.scenarios.scenario import FT_TO_M, Obstacle
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 M2FT = 1.0 / FT_TO_M
 TRACK_COLORS = plt.rcParams["axes.prop_cycle"].by_key()["color"]
@@ -73,7 +77,7 @@ class ReportInputs:
     mission_path: Path | None = None
     figs: list[tuple[str, str, str]] = field(default_factory=list)
 
-    def add(self, fig, fname: str, label: str, caption: str) -> None:
+    def add(self, fig: Figure, fname: str, label: str, caption: str) -> None:
         """Save one figure and list it (file, "Fig. N", caption) for the page."""
         _save(fig, self.figdir / fname)
         self.figs.append((fname, label, caption))

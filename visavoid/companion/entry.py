@@ -14,8 +14,10 @@ import math
 import signal
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -36,6 +38,10 @@ from visavoid.companion.mission import Mission, MissionError, load_mission
 from visavoid.companion.params import EXIT_OK, EXIT_USAGE, LINK_TIMEOUT_S
 from visavoid.vision.sources import StreamAdapter, open_source
 
+if TYPE_CHECKING:
+    from visavoid.core.avoider import Avoider
+    from visavoid.core.camera import CameraModel
+
 #: the first paragraph of :mod:`visavoid.companion.run`'s docstring: the --help text
 RUN_DESCRIPTION = "``visavoid run``: the companion-computer process."
 
@@ -48,7 +54,7 @@ class _Det:
     area_px: float = math.nan
 
 
-def make_avoider(mission: Mission, camera):
+def make_avoider(mission: Mission, camera: CameraModel) -> Avoider:
     """The mission's avoidance parameters -> an :class:`~visavoid.core.avoider.Avoider`."""
     from visavoid.core.avoider import Avoider, AvoiderConfig
 
@@ -74,7 +80,7 @@ def make_avoider(mission: Mission, camera):
     return Avoider(cfg, camera)
 
 
-def warm_up(mission: Mission, camera, detect) -> None:
+def warm_up(mission: Mission, camera: CameraModel, detect: Callable[[object], list]) -> None:
     """Run decode, detection and a throwaway avoider once before the vehicle is heard,
     so the first frames are not slowed by first-call imports and caches (in lockstep a
     first frame that took longer than the simulator's timeout would be a stall)."""

@@ -9,6 +9,7 @@ the own-ship position in the leg frame F_L) and ``log_step`` the step's diagnost
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -16,6 +17,10 @@ from mavlink_bridge.rotations import R_to_euler
 from visavoid.companion.complog import GUIDANCE_MODES, CompanionLog
 from visavoid.companion.setpoints import GuidanceCommand
 from visavoid.core.legs import LegFrame
+
+if TYPE_CHECKING:
+    from visavoid.core.avoider import AvoiderStep
+    from visavoid.core.types import OwnShipState, PixelMeasurement
 
 # frames.csv keys of the 3-vectors (complog.FRAME_COLUMNS), F_L north, east, down
 _POS_KEYS = ("pos_n_m", "pos_e_m", "pos_d_m")
@@ -32,7 +37,15 @@ def _put3(row: dict, keys: tuple[str, str, str], v) -> None:
     row.update(zip(keys, np.asarray(v, dtype=float).tolist(), strict=True))
 
 
-def log_frame(log: CompanionLog, row: dict, own, step, meas, cmd: GuidanceCommand, frame) -> None:
+def log_frame(
+    log: CompanionLog,
+    row: dict,
+    own: OwnShipState | None,
+    step: AvoiderStep | None,
+    meas: list[PixelMeasurement],
+    cmd: GuidanceCommand,
+    frame: LegFrame | None,
+) -> None:
     """frames.csv (NED, and the leg frame's coordinates on avoiding legs) and the step's
     tables; ``own``: the own-ship state (NED m, m/s, m/s²) or None; ``frame``: the leg
     frame the step was computed in (or None)."""
@@ -60,7 +73,9 @@ def _sigmas(var: np.ndarray) -> list[float]:
     return [math.sqrt(v) if v >= 0 else (math.nan if math.isnan(v) else 0.0) for v in var]
 
 
-def log_step(log: CompanionLog, row: dict, step, meas, frame: LegFrame) -> None:
+def log_step(
+    log: CompanionLog, row: dict, step: AvoiderStep, meas: list[PixelMeasurement], frame: LegFrame
+) -> None:
     """Write an AvoiderStep's diagnostics (tracks, z-tests, assignments) to the log,
     unflushed: :meth:`CompanionLog.frame` writes the frame's row and flushes them all.
     The step is in the leg frame ``frame``; the log is in NED."""

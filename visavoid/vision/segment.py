@@ -48,7 +48,13 @@ class LooseMaskCache:
         self.bands: dict[Hashable, np.ndarray] = {}
         self.shape: tuple[int, int] | None = None
 
-    def mask(self, small_bgr: np.ndarray, band_keys: Sequence[Hashable], lo, hi) -> np.ndarray:
+    def mask(
+        self,
+        small_bgr: np.ndarray,
+        band_keys: Sequence[Hashable],
+        lo: tuple[int, int, int],
+        hi: tuple[int, int, int],
+    ) -> np.ndarray:
         """(H, W) uint8 0/255 loose mask of ``small_bgr`` (H, W, 3), band by band, with the
         masks of bands seen before reused (the test is per pixel: same pixels, same mask)."""
         H, W = small_bgr.shape[:2]
