@@ -69,7 +69,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mavlink_bridge.complog_schema import read_csv_columns, read_log_table
+from mavlink_bridge.complog_schema import read_log_table
 from mavlink_bridge.units import FT_TO_M
 from sim.scenarios.scenario import Obstacle, Scenario
 
@@ -107,10 +107,6 @@ METRIC_UNITS = {
     "*_ft": "the same length in feet (the paper's units)",
     "*_ft_s": "the same speed in ft/s (the paper's units)",
 }
-
-
-#: the flight's CSVs (truth.csv, camera_truth.csv) are read as the companion's are
-read_csv = read_csv_columns
 
 
 def companion_drops(events_csv: Path) -> dict[str, dict[str, int]]:

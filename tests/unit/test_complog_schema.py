@@ -14,7 +14,12 @@ from visavoid.companion.complog import CompanionLog
 
 ROOT = Path(__file__).resolve().parents[2]
 #: the modules of the simulator that read companion logs, and the names they give the tables
-READERS = ["sim/flights/metrics.py", "sim/flights/report.py", "sim/campaign/stats.py"]
+READERS = [
+    "sim/flights/metrics.py",
+    "sim/flights/report_figures.py",
+    "sim/flights/legview.py",
+    "sim/campaign/stats.py",
+]
 TABLE_OF_NAME = {
     "frames": "frames",
     "meas": "measurements",
