@@ -1,8 +1,6 @@
 """The other scenarios, flown end to end like `paper` (about 5 s each, so in the default suite)."""
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -11,14 +9,8 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.mark.parametrize("scenario", ["dead_ahead", "three_obstacles", "two_in_view", "above_path"])
-def test_scenario_passes_its_criteria(tmp_path, scenario):
-    r = subprocess.run(
-        [sys.executable, "-m", "sim.cli", "fly", scenario, "--out", str(tmp_path), "--no-report"],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
+def test_scenario_passes_its_criteria(tmp_path, scenario, run_cli):
+    r = run_cli("visavoid-sim", "fly", scenario, "--out", tmp_path, "--no-report")
     m = json.loads((tmp_path / "metrics.json").read_text())
     failed = [k for k, c in m["criteria"].items() if not c["ok"]]
     assert not failed, (failed, r.stdout)
@@ -26,17 +18,13 @@ def test_scenario_passes_its_criteria(tmp_path, scenario):
     assert min(m["min_separation_m"]) >= m["criteria"]["min_separation_m"]["limit"]
 
 
-def test_ground_start_arms_takes_off_and_flies_the_mission(tmp_path):
+def test_ground_start_arms_takes_off_and_flies_the_mission(tmp_path, run_cli):
     """A PX4 SITL vehicle starts landed and disarmed: the companion arms it, climbs on a
     transit leg to the avoiding leg's height, ramps up to the cruise speed from the hover
     and then flies the mission like the airborne scenarios."""
     import csv
 
-    r = subprocess.run(
-        [sys.executable, "-m", "sim.cli", "fly", "ground_start", "--out", str(tmp_path),
-         "--no-report"],
-        cwd=ROOT, capture_output=True, text=True, timeout=600,
-    )  # fmt: skip
+    r = run_cli("visavoid-sim", "fly", "ground_start", "--out", tmp_path, "--no-report")
     m = json.loads((tmp_path / "metrics.json").read_text())
     failed = [k for k, c in m["criteria"].items() if not c["ok"]]
     assert not failed and r.returncode == 0, (failed, r.stdout)
