@@ -13,7 +13,7 @@
       visavoid-sim golden update-campaign C --reference sim/data/golden/moving_regression.json
 
 * ``-m slow``: the acceptance campaign, 1,000 random intruders asked to pass >= 99 %.
-  Marked xfail (strict) while below that: the README gives the figure measured, and a
+  Marked xfail (strict) while below that: docs/performance.md gives the figure measured, and a
   campaign that reaches the target fails the marker, so that it is then removed.
 """
 
@@ -51,7 +51,7 @@ def test_the_moving_scenarios_and_ten_intruders_pass_and_fly_as_recorded(tmp_pat
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="issue 21 open: the pass rate is below 99 % (README)")
+@pytest.mark.xfail(strict=True, reason="issue 21 open: the pass rate is below 99 % (docs/performance.md)")
 def test_1000_random_intruders(tmp_path):
     intruders = write_intruders("paper", 1000, 21, tmp_path / "intruders")
     doc = _campaign(intruders, tmp_path / "campaign")

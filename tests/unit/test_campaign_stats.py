@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from mavlink_bridge.units import FT_TO_M
-from sim.campaign.run import _page, plot_campaign
+from sim.campaign.page import plot_campaign, write_page
 from sim.campaign.stats import (
     CAUSES,
     campaign_statistics,
@@ -236,10 +236,10 @@ def test_a_flight_that_did_not_run(tmp_path):
     assert classify_failure(tmp_path / "empty", sc) == ("not_flown",)
 
 
-def test_every_cause_is_defined_in_the_readme():
-    readme = (Path(__file__).resolve().parents[2] / "README.md").read_text()
+def test_every_cause_is_defined_in_the_campaign_docs():
+    doc = (Path(__file__).resolve().parents[2] / "docs" / "campaigns.md").read_text()
     for c in CAUSES:
-        assert f"`{c}`" in readme, c
+        assert f"`{c}`" in doc, c
 
 
 # --- 1,000 flights ---------------------------------------------------------------------
@@ -306,7 +306,7 @@ def test_the_campaign_figure_and_page_read_at_1000_flights(tmp_path):
     for ax in made[0].axes:  # no per-flight tick labels anywhere: a handful each
         assert len([t for t in ax.get_xticklabels() if t.get_text()]) <= 12
     rows = [{"scenario": r["scenario"], "passed": r["passed"]} for r in results]
-    _page(doc, rows, tmp_path / "campaign.html")
+    write_page(doc, rows, tmp_path / "campaign.html")
     page = (tmp_path / "campaign.html").read_text()
     lo, hi = doc["statistics"]["pass_rate_interval"]
     assert f"{100 * lo:.1f} % – {100 * hi:.1f} %" in page and "Wilson" in page

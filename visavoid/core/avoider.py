@@ -158,7 +158,7 @@ class AvoiderConfig:
       until it is abeam or the direct plan to the waypoint clears every track by
       hysteresis·(d + margin). This replaces cluster_merge, side_check, level_exit,
       keep_side and manoeuvre_urgency (which then do nothing). Measured on random layouts
-      (point mass with the vehicle's lag, in process): see docs/measurements.md. False =
+      (point mass with the vehicle's lag, in process): see docs/performance.md. False =
       the paper's (20) and the choices above.
     urgency_accel_fraction: see aim_search.
     motion_model: "static" (the paper's stationary obstacles) or "constant_velocity"
