@@ -13,8 +13,8 @@
 * ``-m slow``: the acceptance campaigns, 1,000 layouts on the paper's route and 200 on
   turned routes, each asked to pass >= 99.5 % of its layouts and never to come closer
   than 95 ft. They are marked xfail (strict) while the pass rate is below that: the
-  README and docs/performance.md give the figures measured, and a campaign that reaches the target fails the
-  marker, so that it is then removed.
+  README and docs/performance.md give the figures measured, and a campaign that reaches
+  the target fails the marker, so that it is then removed.
 """
 
 from __future__ import annotations
@@ -66,14 +66,18 @@ def _accept(doc: dict) -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="issue 16 open: the pass rate is below 99.5 % (docs/performance.md)")
+@pytest.mark.xfail(
+    strict=True, reason="issue 16 open: the pass rate is below 99.5 % (docs/performance.md)"
+)
 def test_1000_layouts_on_the_papers_route(tmp_path):
     layouts = write_layouts("paper", 1000, 16, tmp_path / "layouts", mission=MISSION)
     _accept(_campaign(layouts, tmp_path / "campaign"))
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="issue 16 open: the pass rate is below 99.5 % (docs/performance.md)")
+@pytest.mark.xfail(
+    strict=True, reason="issue 16 open: the pass rate is below 99.5 % (docs/performance.md)"
+)
 def test_200_layouts_on_turned_routes(tmp_path):
     layouts = write_layouts(
         "paper", 200, 17, tmp_path / "layouts", any_heading=True, mission=MISSION

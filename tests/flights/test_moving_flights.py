@@ -51,7 +51,9 @@ def test_the_moving_scenarios_and_ten_intruders_pass_and_fly_as_recorded(tmp_pat
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="issue 21 open: the pass rate is below 99 % (docs/performance.md)")
+@pytest.mark.xfail(
+    strict=True, reason="issue 21 open: the pass rate is below 99 % (docs/performance.md)"
+)
 def test_1000_random_intruders(tmp_path):
     intruders = write_intruders("paper", 1000, 21, tmp_path / "intruders")
     doc = _campaign(intruders, tmp_path / "campaign")
