@@ -130,3 +130,9 @@ __all__ = [
     "integrate_rates",
     "thrust_setpoint",
 ]
+
+
+def heading_rad(q_LB) -> float:
+    """The yaw (rad) of an attitude quaternion [w, x, y, z] (body FRD -> NED)."""
+    w, x, y, z = (float(v) for v in q_LB)
+    return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
