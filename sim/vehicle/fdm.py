@@ -6,7 +6,9 @@ project's own folder (:data:`aircraft.AIRCRAFT_ROOT`, so it works from any
 working directory and from an installed package), banner and reports silenced.
 Everything it hands out is SI in F_L (NED, origin at the scenario's home point).
 
-Position mapping (F_L <-> geodetic): a fixed local-level map about home,
+Position mapping (F_L <-> geodetic): the fixed local-level map about home of
+:class:`sim.vehicle.geodesy.LocalLevelMap` (the shim reports positions through the
+same one),
     north = (lat - lat0) * (M0 + h0),   east = (lon - lon0) * (N0 + h0) * cos(lat0),
     down = -(h - h0),
 with M0, N0 the WGS-84 meridian and prime-vertical radii at the home latitude and
@@ -36,13 +38,11 @@ from mavlink_bridge.rotations import euler_to_quat_f, euler_to_R_f
 from mavlink_bridge.units import FT_TO_M, M_TO_FT
 from sim.scenarios.scenario import HomePoint
 from sim.vehicle.base import VehicleTruth
+from sim.vehicle.geodesy import WGS84_A_M, LocalLevelMap
 
 LBF_TO_N = 4.4482216152605  # pound-force, N
 SLUG_TO_KG = 14.593902937206364  # slug, kg
 RHO_SL_SLUG_FT3 = 0.0023769  # ISA sea-level density as in gtmax.xml's thrust law
-WGS84_A_M = 6378137.0
-WGS84_F = 1.0 / 298.257223563
-WGS84_E2 = WGS84_F * (2.0 - WGS84_F)
 EARTH_RATE_RAD_S = 7.292115e-5  # WGS-84 earth rotation rate
 
 MODEL = "gtmax"
@@ -216,14 +216,10 @@ class GTMaxFdm:
         self._ic_wind = [node(n) for n in _IC_WIND]
         self._total_wind = [node(n) for n in _TOTAL_WIND]
         self._turb = [node(n) for n in _TURB]
-        lat0 = math.radians(home.lat_deg)
-        s2 = math.sin(lat0) ** 2
-        w = math.sqrt(1.0 - WGS84_E2 * s2)
-        self._lat0 = lat0
-        self._lon0 = math.radians(home.lon_deg)
-        self._h0_m = float(home.alt_m)
-        self._rn = WGS84_A_M * (1.0 - WGS84_E2) / w**3 + self._h0_m  # north radius
-        self._re = (WGS84_A_M / w + self._h0_m) * math.cos(lat0)  # east radius
+        #: F_L <-> geodetic (JSBSim's lat/lon in rad, height in m)
+        self.map = LocalLevelMap.about(home)
+        lat0 = self.map.lat0_rad
+        self._h0_m = self.map.h0_m
         self._centrifugal_down_m_s2 = (
             EARTH_RATE_RAD_S**2 * (WGS84_A_M + self._h0_m) * math.cos(lat0) ** 2
         )
@@ -246,9 +242,10 @@ class GTMaxFdm:
         n, e, d = (float(x) for x in position_ned_m)
         ic = self._ic
         ic["ic/terrain-elevation-ft"].set_double_value(self._h0_m * M_TO_FT)
-        ic["ic/lat-geod-rad"].set_double_value(self._lat0 + n / self._rn)
-        ic["ic/long-gc-rad"].set_double_value(self._lon0 + e / self._re)
-        ic["ic/h-sl-ft"].set_double_value((self._h0_m - d) * M_TO_FT)
+        lat, lon, h_m = self.map.rad_from_ned(n, e, d)
+        ic["ic/lat-geod-rad"].set_double_value(lat)
+        ic["ic/long-gc-rad"].set_double_value(lon)
+        ic["ic/h-sl-ft"].set_double_value(h_m * M_TO_FT)
         vn, ve, vd = (float(x) * M_TO_FT for x in velocity_ned_m_s)
         ic["ic/vn-fps"].set_double_value(vn)
         ic["ic/ve-fps"].set_double_value(ve)
@@ -394,11 +391,7 @@ class GTMaxFdm:
         contacts = sum(wow[:N_SKIDS])
         self._state = FdmState(
             time_s=self._sim_time_node.get_double_value() - self._t0,
-            position_ned_m=(
-                (lat - self._lat0) * self._rn,
-                (lon - self._lon0) * self._re,
-                self._h0_m - h_ft * FT_TO_M,
-            ),
+            position_ned_m=self.map.ned_from_rad(lat, lon, h_ft * FT_TO_M),
             velocity_ned_m_s=(vn * FT_TO_M, ve * FT_TO_M, vd * FT_TO_M),
             accel_ned_m_s2=acc,
             euler_rad=(phi, theta, psi),
