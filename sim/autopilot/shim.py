@@ -19,7 +19,10 @@ and composes one server per MAVLink service, as MAVSDK-Python splits its servers
 
 Here: STATUSTEXT (every service's; throttled for bad input), the dispatch of received
 messages (ones for another system are ignored), and the map between F_L (NED about
-home) and geodetic coordinates.
+home) and geodetic coordinates: the JSBSim adapter's WGS-84 local-level map
+(:class:`sim.vehicle.geodesy.LocalLevelMap`), so that GLOBAL_POSITION_INT is JSBSim's
+own latitude/longitude and a DO_REPOSITION, DO_ORBIT, mission, fence or rally
+coordinate is the point JSBSim flies to.
 
 The shim does no I/O scheduling of its own: the serve loop calls
 :meth:`AutopilotShim.handle` for each received message, :meth:`before_step` and
@@ -56,6 +59,7 @@ from sim.autopilot.telemetry import (
 )
 from sim.scenarios.scenario import HomePoint
 from sim.vehicle.base import Setpoint, Vehicle, VehicleTruth
+from sim.vehicle.geodesy import LocalLevelMap
 
 __all__ = [
     "GCS_RATES_HZ",
@@ -69,7 +73,6 @@ __all__ = [
     "ShimCounters",
 ]
 
-EARTH_RADIUS_M = 6_378_137.0
 STATUSTEXT_MIN_INTERVAL_S = 0.1  # wall clock; a UI throttle, not estimation
 
 
@@ -163,6 +166,9 @@ class AutopilotShim:
             for name, sink in links.items()
         }
         self.counters = ShimCounters()
+        #: F_L <-> geodetic: the JSBSim adapter's own map (sim.vehicle.geodesy), so the
+        #: latitude/longitude reported and flown to are JSBSim's
+        self.map = LocalLevelMap.about(config.home)
         self._truth: VehicleTruth = vehicle.truth()
         self.now_s = self._truth.time_s
         self._last_text_wall: dict[str, float] = {}
@@ -400,24 +406,22 @@ class AutopilotShim:
     def geodetic_to_ned(
         self, lat_deg: float, lon_deg: float, alt_rel_m: float, keep: list[float]
     ) -> list[float]:
-        """(lat, lon) deg and height above home (m) -> local NED (m), flat earth about
-        home (the inverse of :meth:`ned_to_geodetic`); a NaN input keeps ``keep``'s."""
-        h = self.cfg.home
+        """(lat, lon) deg and height above home (m) -> local NED (m) through
+        :attr:`map` (the inverse of :meth:`ned_to_geodetic`); a NaN input keeps
+        ``keep``'s."""
         out = list(keep)
-        if math.isfinite(lat_deg):
-            out[0] = math.radians(lat_deg - h.lat_deg) * EARTH_RADIUS_M
-        if math.isfinite(lon_deg):
-            east_m_per_rad = EARTH_RADIUS_M * math.cos(math.radians(h.lat_deg))
-            out[1] = math.radians(lon_deg - h.lon_deg) * east_m_per_rad
+        if math.isfinite(lat_deg) or math.isfinite(lon_deg):
+            m = self.map
+            n, e, _ = m.geodetic_to_ned(lat_deg, lon_deg, m.h0_m)
+            if math.isfinite(lat_deg):
+                out[0] = n
+            if math.isfinite(lon_deg):
+                out[1] = e
         if math.isfinite(alt_rel_m):
             out[2] = -alt_rel_m
         return out
 
     def ned_to_geodetic(self, p_ned_m) -> tuple[float, float]:
-        """Local NED position (m) -> (lat, lon) deg, flat earth about home."""
-        h = self.cfg.home
-        lat = h.lat_deg + math.degrees(float(p_ned_m[0]) / EARTH_RADIUS_M)
-        lon = h.lon_deg + math.degrees(
-            float(p_ned_m[1]) / (EARTH_RADIUS_M * math.cos(math.radians(h.lat_deg)))
-        )
+        """Local NED position (m) -> (lat, lon) deg through :attr:`map`."""
+        lat, lon, _ = self.map.ned_to_geodetic(float(p_ned_m[0]), float(p_ned_m[1]), 0.0)
         return lat, lon

@@ -8,7 +8,6 @@ offboard link, arms, starts offboard with ``set_velocity_ned`` and then
 from __future__ import annotations
 
 import asyncio
-import math
 import signal
 import socket
 import warnings
@@ -114,9 +113,12 @@ def test_mavsdk_arms_flies_offboard_velocity_and_acceleration(tmp_path):
 async def _mission(udp_port: int, grpc_port: int, lat0: float, lon0: float) -> dict:
     from mavsdk.mission import MissionItem, MissionPlan
 
+    from sim.vehicle.geodesy import LocalLevelMap
+
+    geo = LocalLevelMap(lat0, lon0, 100.0)  # the vehicle's map (home alt_m in shim_helpers)
+
     def item(north_m: float, east_m: float, speed_m_s: float) -> MissionItem:
-        lat = lat0 + north_m / 6_378_137.0 * 57.29577951308232
-        lon = lon0 + east_m / (6_378_137.0 * math.cos(math.radians(lat0))) * 57.29577951308232
+        lat, lon, _ = geo.ned_to_geodetic(north_m, east_m, 0.0)
         nan = float("nan")
         return MissionItem(
             lat, lon, 20.0, speed_m_s, True, nan, nan, MissionItem.CameraAction.NONE,

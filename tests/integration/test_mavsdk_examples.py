@@ -40,6 +40,7 @@ with warnings.catch_warnings():
     )
     from mavsdk.telemetry import FlightMode
 
+from sim.vehicle.geodesy import LocalLevelMap
 from tests.integration.test_serve import Serve
 from tests.shim_helpers import first_async, free_port
 
@@ -49,13 +50,12 @@ pytestmark = [
 ]
 
 HOME = (47.397742, 8.545594, 488.0)  # PX4 SITL's default home
-EARTH_RADIUS_M = 6_378_137.0
+GEO = LocalLevelMap(*HOME)  # the vehicle's map (sim.vehicle.geodesy)
 
 
 def _ne(lat: float, lon: float) -> tuple[float, float]:
-    """(lat, lon) deg -> (north, east) m from PX4's home (flat earth, as the shim)."""
-    n = math.radians(lat - HOME[0]) * EARTH_RADIUS_M
-    e = math.radians(lon - HOME[1]) * EARTH_RADIUS_M * math.cos(math.radians(HOME[0]))
+    """(lat, lon) deg -> (north, east) m from PX4's home, through the vehicle's map."""
+    n, e, _ = GEO.geodetic_to_ned(lat, lon, HOME[2])
     return n, e
 
 

@@ -477,8 +477,10 @@ def test_state_messages_carry_the_truth_in_px4_frames(tmp_path, client):
         tr = sv.truth_at(gp.time_boot_ms / 1000.0)
         assert gp.relative_alt_m == pytest.approx(-tr.position_ned_m[2], abs=0.01)
         assert gp.alt_msl_m == pytest.approx(100.0 - tr.position_ned_m[2], abs=0.01)
-        north_m = (gp.lat_deg - 32.3589) * math.pi / 180 * 6_378_137.0
+        # latitude/longitude through the FDM's own map (sim.vehicle.geodesy)
+        north_m, east_m, _ = sv.shim.map.geodetic_to_ned(gp.lat_deg, gp.lon_deg, gp.alt_msl_m)
         assert north_m == pytest.approx(tr.position_ned_m[0], abs=0.05)
+        assert east_m == pytest.approx(tr.position_ned_m[1], abs=0.05)
         home = client.cmd.command_long(px4.MAV_CMD_GET_HOME_POSITION)
         assert home.result == px4.MAV_RESULT_ACCEPTED
 
