@@ -168,7 +168,8 @@ def read_obstacles(run_dir: str | Path) -> tuple[Obstacle, ...]:
     )
 
 
-def _vec(t: dict[str, np.ndarray], prefix: str, suffix: str) -> np.ndarray:
+def ned_columns(t: dict[str, np.ndarray], prefix: str, suffix: str) -> np.ndarray:
+    """The columns ``{prefix}_n_{suffix}``, ``_e_``, ``_d_`` of a table -> (N, 3) NED."""
     return np.stack([t[f"{prefix}_{a}_{suffix}"] for a in ("n", "e", "d")], axis=1)
 
 
@@ -261,7 +262,7 @@ def compute_metrics(
 ) -> dict:
     """All metrics of one flight (see the module docstring) -> a JSON-ready dict."""
     t = truth["t_s"]
-    P = _vec(truth, "pos", "m")
+    P = ned_columns(truth, "pos", "m")
     obstacles = scenario.obstacles
     n_obs = len(obstacles)
     frames = read_log_table(comp_dir, "frames")

@@ -41,15 +41,12 @@ import numpy as np
 from mavlink_bridge.complog_schema import read_log_table
 from mavlink_bridge.units import FT_TO_M
 from sim.flights.legview import AX, LegView
+from sim.flights.metrics import ned_columns
 from sim.flights.report_figures import FIGURES, M2FT, TRACK_COLORS, ReportInputs
 from sim.flights.report_html import page_html
 from sim.scenarios.scenario import Scenario
 
 __all__ = ["AX", "M2FT", "TRACK_COLORS", "LegView", "read_inputs", "write_report"]
-
-
-def _vec(t: dict, prefix: str, suffix: str) -> np.ndarray:
-    return np.stack([t[f"{prefix}_{a}_{suffix}"] for a in ("n", "e", "d")], axis=1)
 
 
 def read_inputs(
@@ -83,9 +80,9 @@ def read_inputs(
         view=LegView(read_log_table(comp, "legs")),
         tob=metrics.get("track_obstacle", {}),
         t=truth["t_s"],
-        P=_vec(truth, "pos", "m"),
-        V=_vec(truth, "vel", "m_s"),
-        A=_vec(truth, "acc", "m_s2"),
+        P=ned_columns(truth, "pos", "m"),
+        V=ned_columns(truth, "vel", "m_s"),
+        A=ned_columns(truth, "acc", "m_s2"),
         obs=scenario.obstacles,
         d_m=scenario.pass_criteria.get("min_separation_m", 100 * FT_TO_M),
         cam_truth=cam_truth,
