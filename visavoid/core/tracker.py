@@ -31,6 +31,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
@@ -252,6 +253,81 @@ def cv_update(
     return sn[:3], sn[3:], Cn
 
 
+# ------------------------------------------------------------- the estimator seam
+#: the per-track estimators: this module's EKF (default) or filterpy's UKF
+#: (:mod:`visavoid.core.ukf_track`)
+ESTIMATORS = ("ekf", "ukf")
+
+#: what :meth:`TrackEstimator.innovation` returns: the predicted measurement z_hat (2,) px,
+#: an estimator-private term (the EKF's H (2,3); the UKF's sigma points) and the
+#: innovation covariance without the measurement noise (2,2) px² (the EKF's H P Hᵀ), to
+#: which the z-test (13) adds σ²·I
+Innovation = tuple[np.ndarray, np.ndarray, np.ndarray]
+
+
+class TrackEstimator(Protocol):
+    """The steps :class:`Tracker` asks of a per-track estimator. Stateless: each takes a
+    track's state and covariance and returns new ones (the tracker commits them at the
+    end of a frame, and a track re-expressed in a new frame just rotates its arrays).
+
+    Static model: x (3,) relative position (m) in F_L, P (3,3). Constant velocity: x, the
+    obstacle's velocity v (3,) m/s and C (6,6) of [x, v]; its innovation is asked of the
+    position block (x, C[:3, :3]). ``pre``: the innovation already computed for the z-test
+    (the tracker passes it for the first update of a track in a frame). None from an
+    update = unusable (the caller keeps the prediction); from innovation = not measurable.
+    """
+
+    name: str
+
+    def predict(
+        self, x: np.ndarray, P: np.ndarray, dt_s: float, V_ned_m_s: np.ndarray,
+        a_ned_m_s2: np.ndarray, sigma_X: float,
+    ) -> tuple[np.ndarray, np.ndarray]: ...  # fmt: skip
+
+    def innovation(
+        self, x: np.ndarray, P: np.ndarray, camera: CameraModel, R_CL: np.ndarray
+    ) -> Innovation | None: ...
+
+    def update(
+        self, x: np.ndarray, P: np.ndarray, z_px: np.ndarray, sigma_px: float,
+        camera: CameraModel, R_CL: np.ndarray, pre: Innovation | None = None,
+    ) -> tuple[np.ndarray, np.ndarray] | None: ...  # fmt: skip
+
+    def cv_predict(
+        self, x: np.ndarray, v: np.ndarray, C: np.ndarray, dt_s: float,
+        V_ned_m_s: np.ndarray, a_ned_m_s2: np.ndarray, sigma_X: float, sigma_v: float,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]: ...  # fmt: skip
+
+    def cv_update(
+        self, x: np.ndarray, v: np.ndarray, C: np.ndarray, z_px: np.ndarray,
+        sigma_px: float, camera: CameraModel, R_CL: np.ndarray,
+        pre: Innovation | None = None,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None: ...  # fmt: skip
+
+
+class EkfEstimator:
+    """This module's EKF as a :class:`TrackEstimator`: the functions above, unchanged."""
+
+    name = "ekf"
+    predict = staticmethod(ekf_predict)
+    innovation = staticmethod(innovation)
+    update = staticmethod(ekf_update)
+    cv_predict = staticmethod(cv_predict)
+    cv_update = staticmethod(cv_update)
+
+
+def make_estimator(name: str, camera: CameraModel) -> TrackEstimator:
+    """The estimator called ``name`` (one of :data:`ESTIMATORS`). The UKF's module (and
+    filterpy, about a second to import) is loaded only when asked for."""
+    if name == "ekf":
+        return EkfEstimator()
+    if name == "ukf":
+        from visavoid.core.ukf_track import UkfEstimator
+
+        return UkfEstimator(camera)
+    raise InputError(f"estimator: must be one of {ESTIMATORS}, got {name!r}")
+
+
 # --------------------------------------------------------------------------- tracks
 @dataclass
 class Track:
@@ -359,6 +435,10 @@ class Tracker:
     "constant_velocity" (6 states, the module docstring): a new track's velocity is 0
     with σ ``sigma_v_m_s`` (m/s) per axis, and it may change as a white acceleration of
     density ``sigma_accel`` (m/s per √s).
+
+    Estimator (``estimator``): "ekf" (this module's, the default) or "ukf" (filterpy's
+    UnscentedKalmanFilter, :mod:`visavoid.core.ukf_track`): same state, models and noise;
+    the z-test uses the estimator's own innovation covariance.
     """
 
     def __init__(
@@ -379,6 +459,7 @@ class Tracker:
         motion_model: str = "static",
         sigma_v_m_s: float = 0.0,
         sigma_accel: float = 0.0,
+        estimator: str = "ekf",
     ) -> None:
         if assignment not in ASSIGNMENTS:
             raise InputError(f"assignment: must be one of {ASSIGNMENTS}, got {assignment!r}")
@@ -387,6 +468,10 @@ class Tracker:
         for name, val in (("sigma_v_m_s", sigma_v_m_s), ("sigma_accel", sigma_accel)):
             if not (math.isfinite(float(val)) and float(val) >= 0.0):
                 raise InputError(f"{name}: must be finite and >= 0, got {val}")
+        if estimator not in ESTIMATORS:
+            raise InputError(f"estimator: must be one of {ESTIMATORS}, got {estimator!r}")
+        #: the per-track steps (:class:`TrackEstimator`): the EKF, or filterpy's UKF
+        self.estimator: TrackEstimator = make_estimator(estimator, camera)
         self.motion_model = motion_model
         self.moving = motion_model == "constant_velocity"
         self.sigma_v_m_s = float(sigma_v_m_s)
@@ -437,11 +522,12 @@ class Tracker:
         pred: list[tuple[np.ndarray, np.ndarray]] = []
         #: constant-velocity model: the predicted (v, C) of each track
         pred_cv: list[tuple[np.ndarray, np.ndarray]] = []
+        est = self.estimator
         for tr in self.tracks:
             if self.moving:
                 assert tr.C is not None
                 if dt_s > 0.0:
-                    x, v, C = cv_predict(
+                    x, v, C = est.cv_predict(
                         tr.x, tr.v, tr.C, dt_s, V_ned_m_s, a_ned_m_s2, self.sigma_X,
                         self.sigma_accel,
                     )  # fmt: skip
@@ -450,16 +536,16 @@ class Tracker:
                 pred.append((x, C[:3, :3]))
                 pred_cv.append((v, C))
             elif dt_s > 0.0:
-                pred.append(ekf_predict(tr.x, tr.P, dt_s, V_ned_m_s, a_ned_m_s2, self.sigma_X))
+                pred.append(est.predict(tr.x, tr.P, dt_s, V_ned_m_s, a_ned_m_s2, self.sigma_X))
             else:
                 pred.append((tr.x, tr.P))
         n_tr = len(pred)
         # ---- z-test matrix (12-13)
         zt = np.full((n_meas, n_tr), math.inf)
-        innovations: list[tuple[np.ndarray, np.ndarray, np.ndarray] | None] = [None] * n_tr
+        innovations: list[Innovation | None] = [None] * n_tr
         if n_meas and n_tr:
             for j, (x, P) in enumerate(pred):
-                inn = innovation(x, P, self.camera, R_CL)
+                inn = est.innovation(x, P, self.camera, R_CL)
                 innovations[j] = inn
                 if inn is None:
                     continue
@@ -496,13 +582,13 @@ class Tracker:
             fresh[j] = False
             if self.moving:
                 v, C = new_cv[j]
-                res_cv = cv_update(x, v, C, z_px[i], float(sigma_px[i]), self.camera, R_CL, pre)
+                res_cv = est.cv_update(x, v, C, z_px[i], float(sigma_px[i]), self.camera, R_CL, pre)
                 if res_cv is None:
                     continue
                 new_state[j] = (res_cv[0], res_cv[2][:3, :3])
                 new_cv[j] = (res_cv[1], res_cv[2])
             else:
-                res = ekf_update(x, P, z_px[i], float(sigma_px[i]), self.camera, R_CL, pre)
+                res = est.update(x, P, z_px[i], float(sigma_px[i]), self.camera, R_CL, pre)
                 if res is None:
                     continue
                 new_state[j] = res
