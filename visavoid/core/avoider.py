@@ -30,7 +30,7 @@ from visavoid.core.aim_search import AimPlan, direct_clearance_m, search_aim
 from visavoid.core.camera import CameraModel
 from visavoid.core.criteria import MIN_SPEED_M_S, Criticality, assess, collision_cone
 from visavoid.core.guidance import escape_accel, limit_lateral, meg_accel, pn_accel
-from visavoid.core.tracker import ASSIGNMENTS, MOTION_MODELS, Tracker
+from visavoid.core.tracker import ASSIGNMENTS, ESTIMATORS, MOTION_MODELS, Tracker
 from visavoid.core.types import (
     DEFAULT_SIGMA_PX,
     InputError,
@@ -178,6 +178,10 @@ class AvoiderConfig:
       late (58 ft). Assumed closing faster by its uncertainty, the obstacle becomes
       critical early; the manoeuvre then makes range and velocity observable and the
       assumption relaxes as σ shrinks. 0 = the mean estimate.
+    estimator: the per-track filter, "ekf" (the hand-written EKF of
+      :mod:`visavoid.core.tracker`) or "ukf" (filterpy's UnscentedKalmanFilter,
+      :mod:`visavoid.core.ukf_track`): same state, models and noise. The EKF stays the
+      default (compared on the same flights: docs/estimators.md).
     """
 
     d_m: float = 100.0 * FT_TO_M
@@ -213,6 +217,7 @@ class AvoiderConfig:
     sigma_v_m_s: float = 6.0
     sigma_accel_m_s: float = 0.1
     closing_sigma_k: float = 1.0
+    estimator: str = "ekf"
 
     def __post_init__(self) -> None:
         def pos(name: str, allow_zero: bool = False) -> None:
@@ -254,6 +259,10 @@ class AvoiderConfig:
             raise InputError(
                 f"AvoiderConfig.motion_model: must be one of {MOTION_MODELS}, "
                 f"got {self.motion_model!r}"
+            )
+        if self.estimator not in ESTIMATORS:
+            raise InputError(
+                f"AvoiderConfig.estimator: must be one of {ESTIMATORS}, got {self.estimator!r}"
             )
         if self.motion_model != "static" and not self.aim_search:
             raise InputError(
@@ -472,6 +481,7 @@ class Avoider:
             motion_model=config.motion_model,
             sigma_v_m_s=config.sigma_v_m_s,
             sigma_accel=config.sigma_accel_m_s,
+            estimator=config.estimator,
         )
         self._prev: OwnShipState | None = None
         self._last_critical_id: int | None = None
