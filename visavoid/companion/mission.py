@@ -54,6 +54,7 @@ there the next leg begins. A transit leg last in the list ends the mission there
                                       # each obstacle's velocity (moving obstacles)
     obstacle_speed_sigma_ft_s = 20.0  # constant_velocity: prior sigma per axis
     obstacle_accel_sigma_m_s = 0.1    # constant_velocity: velocity change, m/s per sqrt(s)
+    estimator = "ekf"                 # or "ukf": filterpy's UnscentedKalmanFilter per track
 
 ``camera_latency_s`` is how long a real camera's frame takes from exposure to reaching
 the companion (USB cameras: tens of ms); a VideoCapture frame is stamped that much before
@@ -94,6 +95,8 @@ ACCEL_UNITS = {"m_s2": 1.0, "ft_s2": FT_TO_M}
 ASSIGNMENTS = ("one_to_one", "greedy")
 #: the tracks' motion models (visavoid.core.tracker.MOTION_MODELS)
 OBSTACLE_MOTIONS = ("static", "constant_velocity")
+#: the per-track estimators (visavoid.core.tracker.ESTIMATORS)
+ESTIMATORS = ("ekf", "ukf")
 
 
 class MissionError(ValueError):
@@ -132,6 +135,8 @@ class AvoidanceParams:
     #: (white acceleration density, m/s per √s)
     obstacle_speed_sigma_m_s: float = 20.0 * FT_TO_M
     obstacle_accel_sigma_m_s: float = 0.1
+    #: "ekf" | "ukf" (visavoid.core.avoider.AvoiderConfig.estimator)
+    estimator: str = "ekf"
 
     def r0_for_track(self, index: int) -> float:
         """Range guess (m) for the ``index``-th track created (0-based)."""
@@ -360,7 +365,10 @@ def load_mission(path: str | Path) -> Mission:
         obstacle_motion=a.string("obstacle_motion", "static"),
         obstacle_speed_sigma_m_s=a.quantity("obstacle_speed_sigma", SPEED_UNITS, 20.0 * FT_TO_M),
         obstacle_accel_sigma_m_s=a.number("obstacle_accel_sigma_m_s", 0.1),
+        estimator=a.string("estimator", "ekf"),
     )
+    if avoid.estimator not in ESTIMATORS:
+        raise a.err("estimator", f"must be one of {list(ESTIMATORS)}, got {avoid.estimator!r}")
     if avoid.obstacle_motion not in OBSTACLE_MOTIONS:
         raise a.err(
             "obstacle_motion",
