@@ -19,6 +19,7 @@ import argparse
 import json
 import math
 import sys
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -101,6 +102,7 @@ def fly_paper(
     latency_s: float = 0.0,
     obstacle_velocities_ft_s: tuple[tuple[float, float, float], ...] | None = None,
     obstacle_truth: list[list[float]] | None = None,
+    on_avoider: Callable[[Avoider], None] | None = None,
 ) -> FlightResult:
     """Fly the paper's scenario once. seed seeds the pixel noise (numpy Generator);
     margin_m overrides the config's safety margin (None: the config's default);
@@ -113,13 +115,17 @@ def fly_paper(
     number of frames, e.g. the paper's 0.12 s image processing);
     obstacle_velocities_ft_s: per obstacle its constant velocity (ft/s, F_L; None:
     all static), its centre at t = 0 being obstacles_ft; obstacle_truth: if given, a
-    list that receives one row per frame: t and every obstacle's true centre (m)."""
+    list that receives one row per frame: t and every obstacle's true centre (m);
+    on_avoider: called with the avoider before the first frame (the estimator bench
+    times its steps)."""
     rng = np.random.default_rng(seed)
     cfg = config if config is not None else AvoiderConfig.paper()
     if margin_m is not None:
         cfg = AvoiderConfig(**{**cfg.__dict__, "margin_m": float(margin_m)})
     camera = CameraModel.from_hfov(640, 480, 60.0) if camera is None else camera
     avoider = Avoider(cfg, camera)
+    if on_avoider is not None:
+        on_avoider(avoider)
     R_LB = np.eye(3) if R_LB is None else np.asarray(R_LB, dtype=float)  # holds heading
     R_CL = (R_LB @ camera.R_BC).T
     obstacles0 = [ft(o) for o in obstacles_ft]
