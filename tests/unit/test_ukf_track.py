@@ -204,3 +204,26 @@ def test_mission_estimator_round_trips_and_a_bad_value_names_the_key(tmp_path):
     for bad in ('estimator = "UKF"', "estimator = 1"):
         with pytest.raises(MissionError, match=r"avoidance\.estimator"):
             load(bad)
+
+
+def test_bench_reads_layouts_as_plain_toml_and_does_not_import_sim(tmp_path):
+    import subprocess
+    import sys
+
+    from visavoid.bench.estimators import CLUTTER_FT, read_layout
+
+    p = tmp_path / "l.toml"
+    p.write_text(
+        'name = "two"\n[[obstacles]]\nposition_ft = [900.0, 10.0, -400.0]\nradius_ft = 20.0\n'
+        "[[obstacles]]\nposition_m = [304.8, 0.0, -121.92]\nradius_m = 5.0\n"
+    )
+    name, obs = read_layout(p)
+    assert name == "two"
+    np.testing.assert_allclose(obs, [(900.0, 10.0, -400.0), (1000.0, 0.0, -400.0)])
+    assert len(CLUTTER_FT) >= 5
+    code = (
+        "import sys, visavoid.bench.estimators\n"
+        "print(any(m.split('.')[0] == 'sim' for m in sys.modules))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"

@@ -13,6 +13,10 @@ PARTS = {
     "avoider": ("visavoid.bench.avoider", "Avoider.step with 0, 2, 10 tracks: us per call"),
     "detect": ("visavoid.bench.detect", "decode and detect ms per frame"),
     "capture": ("visavoid.bench.capture", "how late a live camera's frame reaches the loop"),
+    "estimators": (
+        "visavoid.bench.estimators",
+        "EKF vs filterpy's UKF per track: NEES, separation, us per frame",
+    ),
 }
 
 
