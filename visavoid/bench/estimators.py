@@ -9,6 +9,10 @@ seed so that a busy spell of the machine hits both. Per scenario and estimator i
   truth, eᵀP⁻¹e, averaged over the seeds frame by frame (ANEES); the time average of
   that, and the fraction of frames inside the two-sided 95 % χ² bounds for an average
   of M runs, χ²(3M)/M (only frames where the track exists in all M runs);
+* flights with a lost track: an obstacle whose track's median NEES over the flight is
+  above χ²₃'s 99 % point (11.3), i.e. wrong for most of the flight, not for a few frames
+  (in these flights: a track born at the range guess r0 far from the truth, whose
+  measurements the birth gate then drops as its outliers; ANEES is dominated by them);
 * the smallest separation from any obstacle (worst and mean over seeds; d = 100 ft) and
   the waypoint miss (worst);
 * latency: median µs per frame of ``Tracker.step`` (predict, z-test, assignment,
@@ -62,6 +66,10 @@ CLUTTER_FT: dict[str, tuple[tuple[float, float, float], ...]] = {
     "layout_0004": ((1287.5, 38.4, -459.3),),
     "layout_0005": ((1084.3, 2.1, -385.1),),
 }
+
+
+#: a track whose median NEES over the flight is above this (χ²₃ 99 %) counts as lost
+LOST_NEES = float(chi2.ppf(0.99, 3))
 
 
 def read_layout(path: str | Path) -> tuple[str, tuple[tuple[float, float, float], ...]]:
@@ -121,6 +129,7 @@ def fly(estimator: str, obstacles_ft, seed: int, sigma_px: float, noise_px: floa
                 continue
             e = tr.obstacle_position_ned_m - truth[k]
             nees[f, k] = float(e @ np.linalg.solve(tr.covariance_ned_m2, e))
+    med = [np.nanmedian(nees[:, k]) for k in range(len(truth)) if np.isfinite(nees[:, k]).any()]
     seps = [o["min_separation_ft"] for o in res.metrics["obstacles"]]
     miss = res.metrics["waypoint_miss_ft"]
     return {
@@ -128,6 +137,7 @@ def fly(estimator: str, obstacles_ft, seed: int, sigma_px: float, noise_px: floa
         "min_sep_ft": min(seps),
         "wp_miss_ft": math.inf if miss is None else miss,
         "n_tracks": res.metrics["n_tracks"],
+        "lost": any(m > LOST_NEES for m in med),
         "tracker_us": tracker_us,
         "avoider_us": avoider_us,
     }
@@ -151,6 +161,7 @@ def summarise(runs: list[dict]) -> dict:
         "bounds": (float(lo), float(hi)),
         "min_sep_ft": min(r["min_sep_ft"] for r in runs),
         "mean_sep_ft": float(np.mean([r["min_sep_ft"] for r in runs])),
+        "n_lost": sum(1 for r in runs if r["lost"]),
         "n_below_d": sum(1 for r in runs if r["min_sep_ft"] < 100.0),
         "wp_miss_ft": max(r["wp_miss_ft"] for r in runs),
         "n_tracks": float(np.mean([r["n_tracks"] for r in runs])),
@@ -191,7 +202,7 @@ def main(argv: list[str] | None = None) -> int:
         results[name] = {e: summarise(r) for e, r in runs.items()}
         lo, hi = results[name]["ekf"]["bounds"]
     hdr = (
-        f"{'scenario':12s} {'est':3s} {'ANEES':>6s} {'median':>6s} {'in 95%':>6s}"
+        f"{'scenario':12s} {'est':3s} {'ANEES':>8s} {'median':>6s} {'in 95%':>6s} {'lost':>4s}"
         f" {'minsep ft':>9s} {'mean':>6s} {'<d':>3s} {'wp miss':>7s} {'tracks':>6s}"
         f" {'tracker us':>10s} {'avoider us':>10s}"
     )
@@ -202,10 +213,10 @@ def main(argv: list[str] | None = None) -> int:
         for est, s in per.items():
             tr, av = float(np.median(s["tracker_us"])), float(np.median(s["avoider_us"]))
             print(
-                f"{name:12s} {est:3s} {s['anees']:6.2f} {s['anees_median']:6.2f}"
-                f" {s['in_bounds']:6.0%} {s['min_sep_ft']:9.1f} {s['mean_sep_ft']:6.1f}"
-                f" {s['n_below_d']:3d} {s['wp_miss_ft']:7.2f} {s['n_tracks']:6.1f}"
-                f" {tr:10.1f} {av:10.1f}"
+                f"{name:12s} {est:3s} {s['anees']:8.2f} {s['anees_median']:6.2f}"
+                f" {s['in_bounds']:6.0%} {s['n_lost']:4d} {s['min_sep_ft']:9.1f}"
+                f" {s['mean_sep_ft']:6.1f} {s['n_below_d']:3d} {s['wp_miss_ft']:7.2f}"
+                f" {s['n_tracks']:6.1f} {tr:10.1f} {av:10.1f}"
             )
             agg[est]["tr"].append(s["tracker_us"])
             agg[est]["av"].append(s["avoider_us"])
