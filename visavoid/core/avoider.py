@@ -181,7 +181,8 @@ class AvoiderConfig:
     estimator: the per-track filter, "ekf" (the hand-written EKF of
       :mod:`visavoid.core.tracker`) or "ukf" (filterpy's UnscentedKalmanFilter,
       :mod:`visavoid.core.ukf_track`): same state, models and noise. The EKF stays the
-      default (compared on the same flights: docs/estimators.md).
+      default: on the same flights (docs/estimators.md) it matched the UKF on the paper
+      flight, lost fewer tracks in clutter and cost 4.6x less per tracker step.
     """
 
     d_m: float = 100.0 * FT_TO_M

@@ -24,6 +24,15 @@ must be all-or-nothing (bad input or an estimate pushed behind the camera leaves
 track unchanged), and the per-frame budget (≤ 200 µs for the whole avoider with two
 tracks) does not leave room for filterpy's per-call overhead. The equations are the
 same; they are written out below with 3x3 numpy math, the update in Joseph form.
+
+Why this EKF, not filterpy's UnscentedKalmanFilter, is the default (``estimator``; the UKF
+is :mod:`visavoid.core.ukf_track`, compared in docs/estimators.md with ``visavoid bench
+estimators``): on the same seeded kinematic flights the two give the same NEES and the
+same separations on the paper flight (h is nearly linear over a track's uncertainty at
+those ranges), the UKF lost more tracks over the clutter set (15 vs 6 of 120 flights: its
+slightly larger innovation covariance keeps a track born at a far-off r0 under the birth
+gate longer), and it costs 4.6x the tracker time per frame (filterpy's per-sigma-point
+Python loops), which the budget above does not allow.
 """
 
 from __future__ import annotations
