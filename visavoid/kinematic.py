@@ -24,6 +24,7 @@ import json
 import math
 import sys
 import tomllib
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -140,7 +141,9 @@ class FlightLog:
     # fine-sampled true distance to each obstacle centre: (t, d0, d1, ...)
     dist: list[tuple[float, ...]] = field(default_factory=list)
     n_measurements: int = 0
+    # the avoider's own steps (keep_steps), in the leg frame ``leg`` it works in
     steps: list[AvoiderStep] = field(default_factory=list)
+    leg: LegFrame | None = None
 
 
 @dataclass(frozen=True)
@@ -176,6 +179,7 @@ def fly_paper(
     latency_s: float = 0.0,
     obstacle_velocities_ft_s: tuple[tuple[float, float, float], ...] | None = None,
     obstacle_truth: list[list[float]] | None = None,
+    on_avoider: Callable[[Avoider], None] | None = None,
 ) -> FlightResult:
     """Fly a scenario once (default: the paper's, :data:`PAPER_SCENARIO`). seed seeds
     the pixel noise (numpy Generator); noise_px: its sigma (default the scenario's);
@@ -190,7 +194,8 @@ def fly_paper(
     obstacle_velocities_ft_s: per obstacle its constant velocity (ft/s, F_L; None: the
     scenario's, or static with obstacles_ft), its centre at t = 0 being obstacles_ft;
     obstacle_truth: if given, a list that receives one row per frame: t and every
-    obstacle's true centre (m)."""
+    obstacle's true centre (m); on_avoider: called with the avoider before the first
+    frame (the estimator bench times its steps)."""
     sc = load_kinematic_scenario() if scenario is None else scenario
     noise_px = sc.noise_px if noise_px is None else noise_px
     rng = np.random.default_rng(seed)
@@ -199,6 +204,8 @@ def fly_paper(
         cfg = AvoiderConfig(**{**cfg.__dict__, "margin_m": float(margin_m)})
     camera = CameraModel.from_hfov(640, 480, 60.0) if camera is None else camera
     avoider = Avoider(cfg, camera)
+    if on_avoider is not None:
+        on_avoider(avoider)
     R_LB = sc.R_LB if R_LB is None else np.asarray(R_LB, dtype=float)  # holds heading
     R_CL = (R_LB @ camera.R_BC).T
     if obstacles_ft is None:
@@ -230,7 +237,7 @@ def fly_paper(
     u_leg = leg.R_NL[:, 0]
     accel = np.zeros(3)
     dt = 1.0 / frame_rate_hz
-    log = FlightLog(assoc={k: [] for k in range(len(obstacles))})
+    log = FlightLog(assoc={k: [] for k in range(len(obstacles))}, leg=leg)
     t = 0.0
     wp_miss_m: float | None = None
     wp_time_s: float | None = None

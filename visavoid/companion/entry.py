@@ -74,6 +74,7 @@ def make_avoider(mission: Mission, camera: CameraModel) -> Avoider:
         motion_model=p.obstacle_motion,
         sigma_v_m_s=p.obstacle_speed_sigma_m_s,
         sigma_accel_m_s=p.obstacle_accel_sigma_m_s,
+        estimator=p.estimator,
         climb_rate_max_m_s=mission.climb_rate_max_m_s,
         descent_rate_max_m_s=mission.descent_rate_max_m_s,
     )
