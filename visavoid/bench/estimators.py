@@ -43,7 +43,8 @@ from pathlib import Path
 import numpy as np
 from scipy.stats import chi2
 
-from visavoid.core.avoider import FT_TO_M, Avoider, AvoiderConfig
+from mavlink_bridge.units import FT_TO_M
+from visavoid.core.avoider import Avoider, AvoiderConfig
 from visavoid.core.tracker import ESTIMATORS
 from visavoid.kinematic import PAPER_SCENARIO, fly_paper, load_kinematic_scenario
 
