@@ -82,23 +82,46 @@ class KinematicScenario:
     min_separation_m: float
 
 
+def _read(path: Path) -> _Table:
+    if not path.is_file():
+        raise KinematicScenarioError(f"scenario file not found: {path}")
+    try:
+        return _Table(tomllib.loads(path.read_text()), "", path)
+    except tomllib.TOMLDecodeError as e:
+        raise KinematicScenarioError(f"{path}: not valid TOML: {e}") from None
+
+
+def _obstacles(top: _Table, path: Path) -> tuple[tuple, tuple, tuple]:
+    """A scenario table's ``[[obstacles]]`` -> (centres (3,) m, velocities (3,) m/s,
+    radii m), NED, each a tuple in file order."""
+    obstacles = top.raw("obstacles", [])
+    if not isinstance(obstacles, list):
+        raise top.err("obstacles", "must be an array of tables [[obstacles]]")
+    obs = [_Table(o, f"obstacles[{i}]", path) for i, o in enumerate(obstacles)]
+    return (
+        tuple(t.length_vec("position") for t in obs),
+        tuple(t.speed_vec("velocity", [0.0] * 3) for t in obs),
+        tuple(t.length("radius", positive=True) for t in obs),
+    )
+
+
+def read_obstacles(path: str | Path) -> tuple[str, tuple, tuple, tuple]:
+    """A scenario file's name and its obstacles only (no start or mission needed): (name,
+    centres (3,) m, velocities (3,) m/s, radii m), NED."""
+    path = Path(path)
+    top = _read(path)
+    return (top.string("name", path.stem), *_obstacles(top, path))
+
+
 def load_kinematic_scenario(path: str | Path = PAPER_SCENARIO) -> KinematicScenario:
     """Read the geometry of a simulator scenario file (and its mission's waypoints) ->
     KinematicScenario. The mission's first avoiding waypoint ends the avoiding leg; the
     waypoint after it is the terminal point (the same point if it is the last)."""
     path = Path(path)
-    if not path.is_file():
-        raise KinematicScenarioError(f"scenario file not found: {path}")
-    try:
-        top = _Table(tomllib.loads(path.read_text()), "", path)
-    except tomllib.TOMLDecodeError as e:
-        raise KinematicScenarioError(f"{path}: not valid TOML: {e}") from None
+    top = _read(path)
     st = top.sub("start")
     roll, pitch, yaw = np.radians(st.vector("attitude_deg", [0.0, 0.0, 0.0]))
-    obstacles = top.raw("obstacles", [])
-    if not isinstance(obstacles, list):
-        raise top.err("obstacles", "must be an array of tables [[obstacles]]")
-    obs = [_Table(o, f"obstacles[{i}]", path) for i, o in enumerate(obstacles)]
+    centres, velocities, radii = _obstacles(top, path)
     try:
         mission = load_mission(path.parent / top.string("mission"))
     except MissionError as e:
@@ -114,9 +137,9 @@ def load_kinematic_scenario(path: str | Path = PAPER_SCENARIO) -> KinematicScena
         R_LB=euler_to_R(float(roll), float(pitch), float(yaw)),
         waypoint_ned_m=np.asarray(wps[k], dtype=float),
         terminal_ned_m=np.asarray(wps[min(k + 1, len(wps) - 1)], dtype=float),
-        obstacle_centres_ned_m=tuple(t.length_vec("position") for t in obs),
-        obstacle_velocities_ned_m_s=tuple(t.speed_vec("velocity", [0.0] * 3) for t in obs),
-        obstacle_radii_m=tuple(t.length("radius", positive=True) for t in obs),
+        obstacle_centres_ned_m=centres,
+        obstacle_velocities_ned_m_s=velocities,
+        obstacle_radii_m=radii,
         noise_px=top.sub("camera", required=False).number("noise_px", 1.0, nonneg=True),
         min_separation_m=top.sub("pass", required=False).quantity(
             "min_separation", LENGTH_UNITS, 100.0 * FT_TO_M, positive=True

@@ -37,7 +37,6 @@ import argparse
 import math
 import sys
 import time
-import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -46,7 +45,7 @@ from scipy.stats import chi2
 from mavlink_bridge.units import FT_TO_M
 from visavoid.core.avoider import Avoider, AvoiderConfig
 from visavoid.core.tracker import ESTIMATORS
-from visavoid.kinematic import PAPER_SCENARIO, fly_paper, load_kinematic_scenario
+from visavoid.kinematic import PAPER_SCENARIO, fly_paper, load_kinematic_scenario, read_obstacles
 
 #: ``visavoid-sim layouts random --n 6 --seed 17`` (paper route): sphere centres, ft, NED
 CLUTTER_FT: dict[str, tuple[tuple[float, float, float], ...]] = {
@@ -74,21 +73,13 @@ LOST_NEES = float(chi2.ppf(0.99, 3))
 
 
 def read_layout(path: str | Path) -> tuple[str, tuple[tuple[float, float, float], ...]]:
-    """A scenario file's name and its obstacles' centres (ft, NED), read as plain TOML."""
-    data = tomllib.loads(Path(path).read_text())
-    out = []
-    for o in data.get("obstacles", []):
-        if "velocity_ft_s" in o or "velocity_m_s" in o:
-            raise SystemExit(f"{path}: moving obstacles: this bench flies static ones")
-        p = (
-            np.asarray(o["position_ft"], float)
-            if "position_ft" in o
-            else np.asarray(o["position_m"], float) / FT_TO_M
-        )
-        out.append(tuple(float(v) for v in p))
-    if not out:
+    """A scenario file's name and its obstacles' centres (ft, NED): static ones only."""
+    name, centres, velocities, _ = read_obstacles(path)
+    if any(np.any(w != 0.0) for w in velocities):
+        raise SystemExit(f"{path}: moving obstacles: this bench flies static ones")
+    if not centres:
         raise SystemExit(f"{path}: no [[obstacles]]")
-    return str(data.get("name", Path(path).stem)), tuple(out)
+    return name, tuple(tuple(float(v) for v in c / FT_TO_M) for c in centres)
 
 
 def fly(estimator: str, obstacles_ft, seed: int, sigma_px: float, noise_px: float) -> dict:
