@@ -77,10 +77,22 @@ def _caught_up(sv: ServedVehicle, client: Client) -> None:
     wait_received(sv, client, client.link.stats.messages_out)
 
 
-def _enter_offboard(client: Client, sp: PositionTarget = VEL_SP) -> None:
-    _stream(client, sp, 0.3)
-    ack = client.cmd.start_offboard()
-    assert ack.result == px4.MAV_RESULT_ACCEPTED
+def _enter_offboard(client: Client, sp: PositionTarget = VEL_SP, deadline_s: float = 20.0) -> None:
+    """Stream ``sp`` and ask for OFFBOARD until it is accepted (deadline: wall s).
+
+    PX4 (and the shim) take OFFBOARD only while the newest setpoint is younger than
+    COM_OF_LOSS_T of sim time: on a busy machine a sped-up vehicle can step past that
+    between a stream and the command, and the answer is TEMPORARILY_REJECTED, so the
+    client streams on and asks again, as a real client would."""
+    deadline = time.monotonic() + deadline_s
+    while True:
+        _stream(client, sp, 0.3)
+        client.link.send(encode_setpoint(sp))  # the newest setpoint just before the ask
+        ack = client.cmd.start_offboard()  # CommandTimeout if it is never answered
+        if ack.result == px4.MAV_RESULT_ACCEPTED:
+            return
+        assert ack.result == px4.MAV_RESULT_TEMPORARILY_REJECTED, ack
+        assert time.monotonic() < deadline, f"OFFBOARD not accepted in {deadline_s} s"
 
 
 def test_heartbeat_identity_arming_and_ground_start(tmp_path, client):
