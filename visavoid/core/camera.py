@@ -363,10 +363,15 @@ class CameraModel:
         """Eq. (5) in ideal pixels: relative position X_L (3,) in F_L (m), camera attitude
         R_CL (3,3) -> z (2,) = [cx + fx·y_c/x_c, cy + fy·z_c/x_c] (px), X_C = R_CL X_L.
 
-        Raises :class:`InputError` if the point is not in front of the camera.
+        Raises :class:`InputError` if the point is not in front of the camera. The z of
+        :meth:`h_and_H` without H (the UKF asks it of every sigma point).
         """
-        z, _, _ = self.h_and_H(X_L, R_CL)
-        return z
+        xc, yc, zc = (R_CL @ X_L).tolist()
+        if not xc > MIN_DEPTH_M:
+            raise InputError(
+                f"h: relative position is not in front of the camera (x_c = {xc:.3g} m)"
+            )
+        return np.array([self.cx + self.fx * (yc / xc), self.cy + self.fy * (zc / xc)])
 
     def H(self, X_L: np.ndarray, R_CL: np.ndarray) -> np.ndarray:
         """Eq. (9) in ideal pixels: ∂h/∂X_L (2,3) (px/m) at X_L (3,) for attitude R_CL (3,3)."""

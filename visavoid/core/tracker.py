@@ -101,17 +101,23 @@ def ekf_init(
 MIN_COS_OFF_AXIS = 0.2588
 
 
+def measurable(x: np.ndarray, R_CL: np.ndarray) -> bool:
+    """Whether an estimated relative position x (3,) m in F_L can be measured: in front of
+    the camera and within 75° of its optical axis (R_CL (3,3): F_L -> F_C).
+
+    Not far off the axis: as x_c -> 0, h and H blow up and H P Hᵀ grows without bound, so
+    the z-test would accept any measurement for an obstacle that is passing abeam (seen
+    in the paper flight: obstacle 1 at 89° took obstacle 2's measurement). No camera here
+    sees beyond 75° off axis."""
+    return bool(R_CL[0] @ x > max(MIN_DEPTH_M, MIN_COS_OFF_AXIS * float(np.sqrt(x @ x))))
+
+
 def innovation(
     x: np.ndarray, P: np.ndarray, camera: CameraModel, R_CL: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
     """Predicted measurement z_hat (2,) px, H (2,3) and H P Hᵀ (2,2) px², or None if the
     estimate is not in front of the camera (then it cannot be measured)."""
-    Xc0 = R_CL[0] @ x
-    # Not measurable far off the optical axis either: as x_c -> 0, h and H blow up and
-    # H P Hᵀ grows without bound, so the z-test would accept any measurement for an
-    # obstacle that is passing abeam (seen in the paper flight: obstacle 1 at 89° took
-    # obstacle 2's measurement). No camera here sees beyond 75° off axis.
-    if not Xc0 > max(MIN_DEPTH_M, MIN_COS_OFF_AXIS * float(np.sqrt(x @ x))):
+    if not measurable(x, R_CL):
         return None
     z, H, _ = camera.h_and_H(x, R_CL)
     return z, H, H @ P @ H.T
@@ -203,6 +209,18 @@ def _joseph_update(
 _I6 = np.eye(6)
 
 
+def cv_process_noise(dt_s: float, sigma_X: float, sigma_v: float) -> np.ndarray:
+    """The constant-velocity model's Q (6,6) over dt_s (s) for [x, v]: σ_X²·dt on the
+    position (as the static model) plus a white acceleration of the obstacle of density
+    σ_v² (m²/s³): σ_v²·[[dt³/3, dt²/2], [dt²/2, dt]] ⊗ I."""
+    q = sigma_v * sigma_v
+    Q = np.zeros((6, 6))
+    Q[:3, :3] = (sigma_X * sigma_X * dt_s + q * dt_s**3 / 3.0) * _I3
+    Q[:3, 3:] = Q[3:, :3] = (q * dt_s * dt_s / 2.0) * _I3
+    Q[3:, 3:] = (q * dt_s) * _I3
+    return Q
+
+
 def cv_predict(
     x: np.ndarray,
     v: np.ndarray,
@@ -223,13 +241,7 @@ def cv_predict(
     xp = x + (v - V_ned_m_s) * dt_s - (0.5 * dt_s * dt_s) * a_ned_m_s2
     Phi = _I6.copy()
     Phi[:3, 3:] = dt_s * _I3
-    Cp = Phi @ C @ Phi.T
-    q = sigma_v * sigma_v
-    Cp[:3, :3] += (sigma_X * sigma_X * dt_s + q * dt_s**3 / 3.0) * _I3
-    Cp[:3, 3:] += (q * dt_s * dt_s / 2.0) * _I3
-    Cp[3:, :3] += (q * dt_s * dt_s / 2.0) * _I3
-    Cp[3:, 3:] += (q * dt_s) * _I3
-    return xp, v, Cp
+    return xp, v, Phi @ C @ Phi.T + cv_process_noise(dt_s, sigma_X, sigma_v)
 
 
 def cv_init(x: np.ndarray, P: np.ndarray, sigma_v_m_s: float) -> tuple[np.ndarray, np.ndarray]:
@@ -477,8 +489,6 @@ class Tracker:
         for name, val in (("sigma_v_m_s", sigma_v_m_s), ("sigma_accel", sigma_accel)):
             if not (math.isfinite(float(val)) and float(val) >= 0.0):
                 raise InputError(f"{name}: must be finite and >= 0, got {val}")
-        if estimator not in ESTIMATORS:
-            raise InputError(f"estimator: must be one of {ESTIMATORS}, got {estimator!r}")
         #: the per-track steps (:class:`TrackEstimator`): the EKF, or filterpy's UKF
         self.estimator: TrackEstimator = make_estimator(estimator, camera)
         self.motion_model = motion_model

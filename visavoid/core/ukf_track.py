@@ -32,7 +32,7 @@ import numpy as np
 from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter, unscented_transform
 
 from visavoid.core.camera import MIN_DEPTH_M, CameraModel
-from visavoid.core.tracker import MIN_COS_OFF_AXIS, Innovation
+from visavoid.core.tracker import Innovation, cv_process_noise, measurable
 
 #: MerweScaledSigmaPoints parameters (module docstring); κ = 3 - n
 ALPHA = 1.0
@@ -66,19 +66,7 @@ def _fx_cv(s: np.ndarray, dt: float, V: np.ndarray, a: np.ndarray) -> np.ndarray
 
 def _h(s: np.ndarray, camera: CameraModel, R_CL: np.ndarray) -> np.ndarray:
     """Eq. (5) for one state (its first three entries the relative position): ideal px."""
-    Xc = R_CL @ s[:3]
-    return np.array([camera.cx + camera.fx * Xc[1] / Xc[0], camera.cy + camera.fy * Xc[2] / Xc[0]])
-
-
-def _q_cv(dt: float, sigma_X: float, sigma_v: float) -> np.ndarray:
-    """The constant-velocity model's Q (as :func:`~visavoid.core.tracker.cv_predict`)."""
-    q = sigma_v * sigma_v
-    Q = np.zeros((6, 6))
-    i3 = np.eye(3)
-    Q[:3, :3] = (sigma_X * sigma_X * dt + q * dt**3 / 3.0) * i3
-    Q[:3, 3:] = Q[3:, :3] = (q * dt * dt / 2.0) * i3
-    Q[3:, 3:] = (q * dt) * i3
-    return Q
+    return camera.h(s[:3], R_CL)
 
 
 class UkfEstimator:
@@ -137,7 +125,7 @@ class UkfEstimator:
         sigma_v: float,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The constant-velocity prediction through the unscented transform."""
-        Q = _q_cv(dt_s, sigma_X, sigma_v)
+        Q = cv_process_noise(dt_s, sigma_X, sigma_v)
         s, Cp = self._predict(6, np.concatenate([x, v]), C, dt_s, Q, V_ned_m_s, a_ned_m_s2)
         return s[:3], s[3:], Cp
 
@@ -145,8 +133,7 @@ class UkfEstimator:
     def _sigmas(self, n: int, s: np.ndarray, C: np.ndarray, R_CL: np.ndarray):
         """Sigma points of (s, C), or None if the mean is not measurable (as the EKF's) or
         a point is behind the camera, or C has no square root."""
-        x = s[:3]
-        if not R_CL[0] @ x > max(MIN_DEPTH_M, MIN_COS_OFF_AXIS * math.sqrt(float(x @ x))):
+        if not measurable(s[:3], R_CL):
             return None
         try:
             sig = self._points[n].sigma_points(s, C)
