@@ -47,7 +47,7 @@ from sim.autopilot.mission import MissionProtocol
 from sim.autopilot.modes import LOSS_ACTIONS, ModeServer
 from sim.autopilot.navigator import MISSION_MESSAGES, Navigator
 from sim.autopilot.offboard import OffboardServer
-from sim.autopilot.orbit import OrbitCircle, OrbitServer
+from sim.autopilot.orbit import OrbitServer
 from sim.autopilot.params import PARAM_MESSAGES, ParamServer
 from sim.autopilot.telemetry import (
     GCS_RATES_HZ,
@@ -248,22 +248,6 @@ class AutopilotShim:
     def fence_breach_s(self) -> float | None:
         """The sim time of the last geofence breach action, s."""
         return self.navigator.fence_breach_s
-
-    @property
-    def _orbit(self) -> OrbitCircle | None:
-        return self.orbit.circle
-
-    @property
-    def _orbit_phase(self) -> str:
-        return self.orbit.phase
-
-    @property
-    def _orbit_theta(self) -> float:
-        return self.orbit.theta
-
-    @property
-    def _att_q(self):
-        return self.offboard.att_q
 
     # ---- time -----------------------------------------------------------------
     @property

@@ -95,8 +95,8 @@ def test_orbit_flies_the_circle_at_speed_facing_the_centre_reported_as_posctl_or
     hb = sink.of("HEARTBEAT")[-1]
     assert px4.decode_custom_mode(hb.custom_mode) == (px4.MAIN_POSCTL, px4.SUB_POSCTL_ORBIT)
     assert shim.mode == px4.POSCTL_ORBIT
-    _run(shim, veh, 60.0, until=lambda: shim._orbit_phase == "circle")
-    assert shim._orbit_phase == "circle"
+    _run(shim, veh, 60.0, until=lambda: shim.orbit.phase == "circle")
+    assert shim.orbit.phase == "circle"
     t0 = _run(shim, veh, 8.0)  # settle on the circle
     samples = []
     for _ in range(20):
@@ -113,9 +113,9 @@ def test_orbit_flies_the_circle_at_speed_facing_the_centre_reported_as_posctl_or
     assert all(abs(math.degrees(s[2])) < 5.0 for s in samples), samples
     assert all(abs(s[3] - 25.0) < 0.5 for s in samples), samples
     # clockwise seen from above (radius > 0): the bearing from the centre increases
-    th = shim._orbit_theta
+    th = shim.orbit.theta
     _run(shim, veh, 1.0)
-    assert math.remainder(shim._orbit_theta - th, 2 * math.pi) == pytest.approx(0.2, abs=0.01)
+    assert math.remainder(shim.orbit.theta - th, 2 * math.pi) == pytest.approx(0.2, abs=0.01)
 
 
 def test_orbit_counter_clockwise_turns_then_holds_and_bad_orbits_are_refused():
@@ -123,15 +123,15 @@ def test_orbit_counter_clockwise_turns_then_holds_and_bad_orbits_are_refused():
     n0, e0 = float(veh.truth().position_ned_m[0]), float(veh.truth().position_ned_m[1])
     # centre NaN: the vehicle's position; negative radius: counter-clockwise; 1 turn
     assert _cmd(shim, px4.MAV_CMD_DO_ORBIT, -5.0, 3.0, 1, 1.0) == px4.MAV_RESULT_ACCEPTED
-    assert shim._orbit.center_ne_m == pytest.approx((n0, e0))
-    assert not shim._orbit.clockwise and shim._orbit.speed_m_s == pytest.approx(3.0)
+    assert shim.orbit.circle.center_ne_m == pytest.approx((n0, e0))
+    assert not shim.orbit.circle.clockwise and shim.orbit.circle.speed_m_s == pytest.approx(3.0)
     _run(shim, veh, 60.0, until=lambda: shim.mode == px4.AUTO_LOITER)
     assert shim.mode == px4.AUTO_LOITER
     assert _cmd(shim, px4.MAV_CMD_DO_ORBIT, 0.2, 1.0) == px4.MAV_RESULT_DENIED  # radius < 1 m
     assert _cmd(shim, px4.MAV_CMD_DO_ORBIT, 10.0, 1.0, 9) == px4.MAV_RESULT_DENIED  # yaw mode
     # the centripetal limit: 10 m/s asked on a 5 m circle flies sqrt(3 * 5) m/s
     assert _cmd(shim, px4.MAV_CMD_DO_ORBIT, 5.0, 10.0) == px4.MAV_RESULT_ACCEPTED
-    assert shim._orbit.speed_m_s == pytest.approx(math.sqrt(15.0))
+    assert shim.orbit.circle.speed_m_s == pytest.approx(math.sqrt(15.0))
     # DO_SET_MODE cannot enter orbit without its parameters
     assert shim.request_mode(px4.POSCTL_ORBIT) == px4.MAV_RESULT_TEMPORARILY_REJECTED
 
@@ -260,7 +260,7 @@ def test_body_rate_offboard_integrates_the_rates_and_bad_ones_are_rejected():
     shim.handle("offboard", msg)
     assert shim.request_mode(px4.OFFBOARD) == px4.MAV_RESULT_ACCEPTED
     _run(shim, veh, 1.5, stream=msg)
-    roll = math.degrees(quat_to_euler(shim._att_q)[0])
+    roll = math.degrees(quat_to_euler(shim.offboard.att_q)[0])
     assert roll == pytest.approx(15.0, abs=0.5)
     assert math.degrees(quat_to_euler(veh.truth().q_LB)[0]) == pytest.approx(roll, abs=3.0)
     before = shim.counters.setpoints_rejected
