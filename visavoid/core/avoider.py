@@ -60,7 +60,9 @@ class TrackInfo:
     critical: (19) and (22) hold; in_cone: (19) alone; cone_kind: "regular" | "parallel"
     | "inside" | "no_speed"; t_go_s: seconds to its aiming point (eq. 21 minus t_k;
     inf when undefined); aiming_point_ned_m (3,) absolute in F_L; velocity_ned_m_s (3,):
-    the obstacle's estimated velocity in F_L (m/s; zero for the static model).
+    the obstacle's estimated velocity in F_L (m/s; zero for the static model);
+    mount_rad (3,): the camera-mount error this track estimates (rad about F_C's roll,
+    pitch, yaw axes; zero without mount states, AvoiderConfig.mount_states).
     """
 
     track_id: int
@@ -76,6 +78,7 @@ class TrackInfo:
     t_go_s: float
     aiming_point_ned_m: np.ndarray
     velocity_ned_m_s: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    mount_rad: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
 
 def _pulled_in(x: np.ndarray, P: np.ndarray, k: float, r_floor: float) -> np.ndarray:
@@ -211,6 +214,7 @@ class Avoider:
             sigma_v_m_s=config.sigma_v_m_s,
             sigma_accel=config.sigma_accel_m_s,
             estimator=config.estimator,
+            mount_sigma_rad=config.mount_sigma_rad if config.mount_states else 0.0,
         )
         self._prev: OwnShipState | None = None
         self._last_critical_id: int | None = None
@@ -329,8 +333,9 @@ class Avoider:
                 x_eval = _pulled_in(tr.x, tr.P, cfg.range_sigma_k, 1.1 * d_eff)
             x_evals.append(x_eval)
             v_eval = tr.v
-            if tr.C is not None and cfg.closing_sigma_k > 0.0:
-                v_eval = _closing_faster(x_eval, tr.v, tr.C[3:, 3:], cfg.closing_sigma_k)
+            Pv = tr.velocity_cov
+            if Pv is not None and cfg.closing_sigma_k > 0.0:
+                v_eval = _closing_faster(x_eval, tr.v, Pv, cfg.closing_sigma_k)
             v_evals.append(v_eval)
             c = assess(
                 x_eval,
@@ -449,6 +454,7 @@ class Avoider:
                     t_go_s=c.t_go_rel_s,
                     aiming_point_ned_m=c.aiming_point_ned_m,
                     velocity_ned_m_s=tr.v,
+                    mount_rad=tr.mount_rad,
                 )
             )
         crit_id = None if best is None else self.tracker.tracks[best].track_id

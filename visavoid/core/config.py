@@ -147,6 +147,15 @@ class AvoiderConfig:
       :mod:`visavoid.core.ukf_track`): same state, models and noise. The EKF stays the
       default: on the same flights (docs/estimators.md) it matched the UKF on the paper
       flight, lost fewer tracks in clutter and cost 4.6x less per tracker step.
+    mount_sigma_rad: the camera mount's calibration uncertainty, 1σ per axis (rad; the
+      mission's camera_mount_sigma_deg). 0 = a perfect mount (the paper's).
+    mount_states: how that uncertainty is carried. True: each track estimates the mount's
+      error as three states of an inverse-depth track (:mod:`visavoid.core.tracker`; static
+      model and EKF only). False: as white pixel
+      noise of fx·σ added to every measurement (the companion's frame step does it), which
+      averages a fixed error away as if it were noise: the paper flight with its mount 1
+      deg off in pitch and yaw, stated as 1 deg, passed a sphere at 118 ft with an estimate
+      36 m off at closest, its track having lost its measurements to the z-test.
     """
 
     d_m: float = 100.0 * FT_TO_M
@@ -183,6 +192,8 @@ class AvoiderConfig:
     sigma_accel_m_s: float = 0.1
     closing_sigma_k: float = 1.0
     estimator: str = "ekf"
+    mount_sigma_rad: float = 0.0
+    mount_states: bool = True
 
     def __post_init__(self) -> None:
         def pos(name: str, allow_zero: bool = False) -> None:
@@ -218,8 +229,19 @@ class AvoiderConfig:
             "sigma_v_m_s",
             "sigma_accel_m_s",
             "closing_sigma_k",
+            "mount_sigma_rad",
         ):
             pos(name, allow_zero=True)
+        if (
+            self.mount_states
+            and self.mount_sigma_rad > 0.0
+            and (self.estimator != "ekf" or self.motion_model != "static")
+        ):
+            raise InputError(
+                "AvoiderConfig.mount_states: the mount states are the static model's, with "
+                f"the ekf; with {self.motion_model!r} and {self.estimator!r} set "
+                "mount_states = False (white pixel noise)"
+            )
         if self.motion_model not in MOTION_MODELS:
             raise InputError(
                 f"AvoiderConfig.motion_model: must be one of {MOTION_MODELS}, "

@@ -18,6 +18,32 @@ vehicle by its range σ (:attr:`visavoid.core.avoider.AvoiderConfig.range_sigma_
 C of an unobservable track keeps that σ large, so the manoeuvre starts early and the
 range then converges.
 
+Camera-mount error (``mount_sigma_rad`` > 0, static model). A mount calibrated to about a
+degree is off by a fixed rotation δ (3,) rad of F_C about its own axes, the same in every
+frame: the camera's true attitude is E(δ)·R_CL, E(δ) = exp(-[δ]×). Carried as white pixel
+noise it is averaged away as if it were noise, and a track converges on a position that
+explains the bias (seen on the paper flight with the mount 1 deg off in pitch and yaw,
+stated as 1 deg: a track failed its z-test once the manoeuvre's parallax disagreed with
+that position, was never updated again, and was 36 m off at closest). So each track
+carries δ as three more states, prior σ = mount_sigma_rad per axis, no process noise (a
+mount does not move), and the first measurement's direction is correlated with δ from the
+start. δ becomes observable through the parallax of the vehicle's motion, as the range
+does.
+
+With δ free, the Cartesian EKF above is not consistent: the bearing bias and the range
+trade off along a weakly observable direction, re-linearised at each new estimate (the
+EKF-SLAM inconsistency), and over 100 seeded weaving passes its mean position NEES grew to
+~4e4 with one pass in ten more than 20 m off. These tracks are therefore in inverse-depth
+form (Civera, Davison & Montiel, 2008), in which a bearing and its bias are nearly
+linear: y = [θ, φ, ρ, δ] (6,), azimuth and elevation of the obstacle from an anchor point
+(where the vehicle was at the track's first measurement, in the anchor frame F_A, the
+camera's attitude then), ρ the inverse of its distance from there; X = A + R_LA·m(θ, φ)/ρ,
+with A the anchor relative to the vehicle (moved by the own-ship motion, exactly as X of
+a static obstacle is). A static obstacle's y is constant. Over the same passes the mean
+NEES is within its 95 % bounds and the worst error 2 m (tests/unit/test_mount_states.py).
+Each track estimates its own δ (not shared across tracks, which keeps each track's filter
+consistent by itself). The avoider sees x, P = X and its covariance J·C·Jᵀ as always.
+
 Why not filterpy's ``ExtendedKalmanFilter``: the z-test (13) needs the innovation
 covariance of every measurement x track pair *before* any update, a track update
 must be all-or-nothing (bad input or an estimate pushed behind the camera leaves the
@@ -274,6 +300,179 @@ def cv_update(
     return sn[:3], sn[3:], Cn
 
 
+# --------------------------------- inverse-depth tracks with camera-mount error states
+def skew(p: np.ndarray) -> np.ndarray:
+    """[p]× (3,3): skew(p) @ q = p × q."""
+    return np.array([[0.0, -p[2], p[1]], [p[2], 0.0, -p[0]], [-p[1], p[0], 0.0]])
+
+
+def mount_rotation(delta_rad: np.ndarray) -> np.ndarray:
+    """E(δ) = exp(-[δ]×) (3,3): the camera's true attitude is E(δ)·R_CL for a mount error
+    δ (3,) rad about F_C's own axes (Rodrigues' formula)."""
+    th = math.sqrt(float(delta_rad @ delta_rad))
+    if th < 1e-12:
+        return _I3.copy()
+    K = skew(delta_rad / th)
+    return _I3 - math.sin(th) * K + (1.0 - math.cos(th)) * (K @ K)
+
+
+def _direction(th: float, ph: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """m(θ, φ) (3,) in F_A (x along θ = φ = 0, y at θ = 90°, z at φ = 90°) and its
+    derivatives in θ and φ."""
+    ct, st, cp, sp = math.cos(th), math.sin(th), math.cos(ph), math.sin(ph)
+    return (
+        np.array([cp * ct, cp * st, sp]),
+        np.array([-cp * st, cp * ct, 0.0]),
+        np.array([-sp * ct, -sp * st, cp]),
+    )
+
+
+def idp_cartesian(
+    y: np.ndarray, A_m: np.ndarray, R_LA: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """An inverse-depth state y (6,) = [θ, φ, ρ (1/m), δ (3,)] with anchor A_m (3,) m (F_L,
+    relative to the vehicle) and anchor frame R_LA (3,3): X = A + R_LA·m(θ, φ)/ρ (3,) m in
+    F_L, and J = ∂X/∂(θ, φ, ρ) (3,3)."""
+    m, m_t, m_p = _direction(float(y[0]), float(y[1]))
+    rho = float(y[2])
+    X = A_m + R_LA @ (m / rho)
+    J = R_LA @ np.column_stack([m_t / rho, m_p / rho, -m / (rho * rho)])
+    return X, J
+
+
+def idp_init(
+    z_px: np.ndarray,
+    sigma_px: float,
+    r0_m: float,
+    sigma_r_m: float,
+    camera: CameraModel,
+    R_CL: np.ndarray,
+    sigma_mount_rad: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """A new inverse-depth track from its first ideal-pixel measurement z (2,), anchored at
+    the vehicle with F_A = the camera's F_C then (R_LA = R_CLᵀ). Returns (y (6,), C (6,6)).
+
+    The ray n = [1, n1, n2] (the same depth guess r0 along the optical axis as (28),
+    ρ0 = 1/(r0·|n|), σ_ρ = σ_r/(r0²·|n|)) seen through the true camera is E(δ)ᵀ·n ≈
+    n - [n]×·δ in F_A, so (θ, φ) = g(n) takes σ_px from z and, through G = -∂g/∂n·[n]×, the
+    mount's σ, correlated with δ: C_aa = J_z Σ_z J_zᵀ + G Σ_δ Gᵀ, C_aδ = G Σ_δ."""
+    n = np.array([1.0, (z_px[0] - camera.cx) / camera.fx, (z_px[1] - camera.cy) / camera.fy])
+    nn = math.sqrt(float(n @ n))
+    h2 = float(n[0] * n[0] + n[1] * n[1])
+    th = math.atan2(float(n[1]), float(n[0]))
+    ph = math.asin(float(n[2]) / nn)
+    # ∂(θ, φ)/∂n
+    d_th = np.array([-n[1], n[0], 0.0]) / h2
+    u = n / nn
+    d_ph = (np.array([0.0, 0.0, 1.0]) - u[2] * u) / (nn * math.cos(ph))
+    g = np.vstack([d_th, d_ph])
+    J_z = g[:, 1:] @ np.diag([1.0 / camera.fx, 1.0 / camera.fy])
+    G = -g @ skew(n)
+    q = sigma_mount_rad * sigma_mount_rad
+    C = np.zeros((6, 6))
+    C[:2, :2] = (sigma_px * sigma_px) * (J_z @ J_z.T) + q * (G @ G.T)
+    C[:2, 3:] = q * G
+    C[3:, :2] = q * G.T
+    C[2, 2] = (sigma_r_m / (r0_m * r0_m * nn)) ** 2
+    C[3:, 3:] = q * _I3
+    y = np.array([th, ph, 1.0 / (r0_m * nn), 0.0, 0.0, 0.0])
+    return y, 0.5 * (C + C.T)
+
+
+def idp_predict(
+    y: np.ndarray,
+    C: np.ndarray,
+    A_m: np.ndarray,
+    R_LA: np.ndarray,
+    dt_s: float,
+    V_ned_m_s: np.ndarray,
+    a_ned_m_s2: np.ndarray,
+    sigma_X: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Prediction over dt_s: the anchor moves as a static X does (eq. 10), A' = A - V·dt -
+    ½·a·dt²; y is constant; the position process noise σ_X²·dt·I (eq. 11) is mapped into
+    (θ, φ, ρ) through J⁻¹. Returns (A' (3,), C' (6,6))."""
+    A = A_m - V_ned_m_s * dt_s - (0.5 * dt_s * dt_s) * a_ned_m_s2
+    if sigma_X <= 0.0:
+        return A, C
+    _, J = idp_cartesian(y, A, R_LA)
+    Ji = np.linalg.inv(J)
+    Cn = C.copy()
+    Cn[:3, :3] += (sigma_X * sigma_X * dt_s) * (Ji @ Ji.T)
+    return A, Cn
+
+
+def idp_innovation(
+    y: np.ndarray,
+    C: np.ndarray,
+    A_m: np.ndarray,
+    R_LA: np.ndarray,
+    camera: CameraModel,
+    R_CL: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """The predicted measurement z_hat (2,) px, H (2,6) and H C Hᵀ (2,2) px² of an
+    inverse-depth track, or None if its X is not measurable through the corrected camera
+    attitude R = E(δ̂)·R_CL. H = [J_p·R·J, J_p·[p_C]×], J_p the projection's Jacobian in
+    F_C, p_C = R·X (E(δ̂+ε) ≈ (I - [ε]×)·E(δ̂): p_C moves by p_C × ε)."""
+    X, J = idp_cartesian(y, A_m, R_LA)
+    R = mount_rotation(y[3:]) @ R_CL
+    if not (y[2] > 0.0 and measurable(X, R)):
+        return None
+    z, H_x, _ = camera.h_and_H(X, R)
+    H = np.empty((2, 6))
+    H[:, :3] = H_x @ J
+    H[:, 3:] = (H_x @ R.T) @ skew(R @ X)  # J_p = H_x·Rᵀ
+    return z, H, H @ C @ H.T
+
+
+def idp_update(
+    y: np.ndarray,
+    C: np.ndarray,
+    A_m: np.ndarray,
+    R_LA: np.ndarray,
+    z_px: np.ndarray,
+    sigma_px: float,
+    camera: CameraModel,
+    R_CL: np.ndarray,
+    pre: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """Eqs. (6)-(8) in Joseph form for an inverse-depth track -> (y, C), or None if
+    unusable (not measurable, non-finite, a variance not > 0, ρ not > 0 or the obstacle
+    behind the camera after). ``pre``: :func:`idp_innovation` if already computed."""
+    if pre is None:
+        pre = idp_innovation(y, C, A_m, R_LA, camera, R_CL)
+        if pre is None:
+            return None
+    z_hat, H, HCHt = pre
+    s2 = sigma_px * sigma_px
+    S_inv = _innovation_inverse(HCHt, s2)
+    if S_inv is None:
+        return None
+    K = (C @ H.T) @ S_inv
+    yn = y + K @ (z_px - z_hat)
+    IKH = _I6 - K @ H
+    Cn = IKH @ C @ IKH.T + s2 * (K @ K.T)
+    Cn = 0.5 * (Cn + Cn.T)
+    if not (math.isfinite(float(yn.sum()) + float(Cn.sum())) and (np.diag(Cn) > 0.0).all()):
+        return None
+    if not yn[2] > 0.0:
+        return None
+    X, _ = idp_cartesian(yn, A_m, R_LA)
+    if not R_CL[0] @ X > MIN_DEPTH_M:
+        return None
+    return yn, Cn
+
+
+def idp_position(
+    y: np.ndarray, C: np.ndarray, A_m: np.ndarray, R_LA: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """The relative position x (3,) m and its covariance P = J·C_θφρ·Jᵀ (3,3) m² of an
+    inverse-depth track (what the avoider reads)."""
+    X, J = idp_cartesian(y, A_m, R_LA)
+    P = J @ C[:3, :3] @ J.T
+    return X, 0.5 * (P + P.T)
+
+
 # ------------------------------------------------------------- the estimator seam
 #: the per-track estimators: this module's EKF (default) or filterpy's UKF
 #: (:mod:`visavoid.core.ukf_track`)
@@ -359,7 +558,11 @@ class Track:
     n_updates: measurement updates so far (the initialising one counts). r0_m: its range
     guess. v: (3,) the obstacle's velocity in F_L (m/s; zero for the static model);
     C: (6,6) covariance of [x, v] for the constant-velocity model (None for static), of
-    which P is the position block.
+    which P is the position block; or, for an inverse-depth track with mount states, of
+    its state y. moving: whether the state has the velocity (``C[3:6, 3:6]``).
+    Inverse-depth tracks (mount states, module docstring): y (6,) = [θ, φ, ρ, δ], anchor_m
+    (3,) the anchor relative to the vehicle in F_L (m), R_LA (3,3) its frame; x and P are
+    derived from them each frame. mount_rad: δ (3,) rad (zero without mount states).
     """
 
     track_id: int
@@ -371,14 +574,35 @@ class Track:
     r0_m: float
     v: np.ndarray = field(default_factory=lambda: np.zeros(3))
     C: np.ndarray | None = None
+    moving: bool = False
+    y: np.ndarray | None = None
+    anchor_m: np.ndarray | None = None
+    R_LA: np.ndarray | None = None
+
+    @property
+    def mount_rad(self) -> np.ndarray:
+        """The estimated camera-mount error δ (3,) rad (zeros without mount states)."""
+        return self.y[3:] if self.y is not None else np.zeros(3)
+
+    @property
+    def velocity_cov(self) -> np.ndarray | None:
+        """The covariance (3,3) of the obstacle-velocity estimate, or None if the track
+        has no velocity states (static model)."""
+        return self.C[3:6, 3:6] if self.moving and self.C is not None else None
 
     def rotate(self, R_new_old: np.ndarray) -> None:
         """Re-express the track in a new frame: R_new_old (3,3) maps old-frame vectors to
-        new-frame ones (x, v rotate; P and C rotate as covariances)."""
+        new-frame ones (x, v rotate; P and C rotate as covariances; an inverse-depth
+        track's anchor and anchor frame rotate, its y and C do not)."""
         R = R_new_old
         self.x = R @ self.x
         self.v = R @ self.v
-        if self.C is None:
+        if self.y is not None:
+            assert self.anchor_m is not None and self.R_LA is not None
+            self.anchor_m = R @ self.anchor_m
+            self.R_LA = R @ self.R_LA
+            self.P = R @ self.P @ R.T
+        elif self.C is None:
             self.P = R @ self.P @ R.T
         else:
             R6 = np.zeros((6, 6))
@@ -460,6 +684,10 @@ class Tracker:
     Estimator (``estimator``): "ekf" (this module's, the default) or "ukf" (filterpy's
     UnscentedKalmanFilter, :mod:`visavoid.core.ukf_track`): same state, models and noise;
     the z-test uses the estimator's own innovation covariance.
+
+    Mount states (``mount_sigma_rad`` > 0; static model, EKF): every track is an
+    inverse-depth track that also carries the camera mount's error δ (module docstring),
+    prior σ mount_sigma_rad per axis.
     """
 
     def __init__(
@@ -481,6 +709,7 @@ class Tracker:
         sigma_v_m_s: float = 0.0,
         sigma_accel: float = 0.0,
         estimator: str = "ekf",
+        mount_sigma_rad: float = 0.0,
     ) -> None:
         if assignment not in ASSIGNMENTS:
             raise InputError(f"assignment: must be one of {ASSIGNMENTS}, got {assignment!r}")
@@ -489,8 +718,18 @@ class Tracker:
         for name, val in (("sigma_v_m_s", sigma_v_m_s), ("sigma_accel", sigma_accel)):
             if not (math.isfinite(float(val)) and float(val) >= 0.0):
                 raise InputError(f"{name}: must be finite and >= 0, got {val}")
+        if not (math.isfinite(float(mount_sigma_rad)) and 0.0 <= mount_sigma_rad < 0.2):
+            raise InputError(f"mount_sigma_rad: must be within [0, 0.2) rad, got {mount_sigma_rad}")
+        if mount_sigma_rad > 0.0 and (estimator != "ekf" or motion_model != "static"):
+            raise InputError(
+                "mount_sigma_rad: mount states are the static model's, with the ekf "
+                f"(got {motion_model!r}, {estimator!r})"
+            )
         #: the per-track steps (:class:`TrackEstimator`): the EKF, or filterpy's UKF
         self.estimator: TrackEstimator = make_estimator(estimator, camera)
+        #: σ (rad) of the camera-mount error each track carries as states (0: none; the
+        #: tracks are then inverse-depth tracks, module docstring)
+        self.mount_sigma_rad = float(mount_sigma_rad)
         self.motion_model = motion_model
         self.moving = motion_model == "constant_velocity"
         self.sigma_v_m_s = float(sigma_v_m_s)
@@ -542,8 +781,22 @@ class Tracker:
         #: constant-velocity model: the predicted (v, C) of each track
         pred_cv: list[tuple[np.ndarray, np.ndarray]] = []
         est = self.estimator
+        mount = self.mount_sigma_rad > 0.0
+        #: inverse-depth tracks (mount states): the predicted anchor and C of each track
+        pred_idp: list[tuple[np.ndarray, np.ndarray]] = []
         for tr in self.tracks:
-            if self.moving:
+            if mount:
+                assert tr.y is not None and tr.C is not None and tr.anchor_m is not None
+                assert tr.R_LA is not None
+                A, C = tr.anchor_m, tr.C
+                if dt_s > 0.0:
+                    A, C = idp_predict(
+                        tr.y, tr.C, tr.anchor_m, tr.R_LA, dt_s, V_ned_m_s, a_ned_m_s2,
+                        self.sigma_X,
+                    )  # fmt: skip
+                pred_idp.append((A, C))
+                pred.append(idp_position(tr.y, C, A, tr.R_LA))
+            elif self.moving:
                 assert tr.C is not None
                 if dt_s > 0.0:
                     x, v, C = est.cv_predict(
@@ -564,7 +817,12 @@ class Tracker:
         innovations: list[Innovation | None] = [None] * n_tr
         if n_meas and n_tr:
             for j, (x, P) in enumerate(pred):
-                inn = est.innovation(x, P, self.camera, R_CL)
+                if mount:
+                    tr = self.tracks[j]
+                    inn = idp_innovation(tr.y, pred_idp[j][1], pred_idp[j][0], tr.R_LA,
+                                         self.camera, R_CL)  # fmt: skip
+                else:
+                    inn = est.innovation(x, P, self.camera, R_CL)
                 innovations[j] = inn
                 if inn is None:
                     continue
@@ -590,6 +848,10 @@ class Tracker:
         # ---- updates (6-8); greedy may update one track several times, sequentially
         new_state = list(pred)
         new_cv = list(pred_cv)
+        #: inverse-depth tracks: the new (y, C)
+        new_idp = (
+            [(tr.y, C) for tr, (_, C) in zip(self.tracks, pred_idp, strict=True)] if mount else []
+        )
         meas_track: list[int | None] = [None] * n_meas
         matched = [False] * n_meas
         updated: list[int] = []
@@ -599,7 +861,16 @@ class Tracker:
             x, P = new_state[j]
             pre = innovations[j] if fresh[j] else None
             fresh[j] = False
-            if self.moving:
+            if mount:
+                tr = self.tracks[j]
+                A = pred_idp[j][0]
+                res_i = idp_update(*new_idp[j], A, tr.R_LA, z_px[i], float(sigma_px[i]),
+                                   self.camera, R_CL, pre)  # fmt: skip
+                if res_i is None:
+                    continue
+                new_idp[j] = res_i
+                new_state[j] = idp_position(res_i[0], res_i[1], A, tr.R_LA)
+            elif self.moving:
                 v, C = new_cv[j]
                 res_cv = est.cv_update(x, v, C, z_px[i], float(sigma_px[i]), self.camera, R_CL, pre)
                 if res_cv is None:
@@ -654,7 +925,10 @@ class Tracker:
                 x.flags.writeable = False
                 P.flags.writeable = False
             tr.x, tr.P = x, P
-            if self.moving:
+            if mount:
+                tr.y, tr.C = new_idp[k]
+                tr.anchor_m = pred_idp[k][0]
+            elif self.moving:
                 tr.v, tr.C = new_cv[k]
             if tr.track_id in counts:
                 tr.n_updates += counts[tr.track_id]
@@ -678,9 +952,15 @@ class Tracker:
                 del self.tracks[oldest]
             x.flags.writeable = False
             P.flags.writeable = False
-            track = Track(tid, x, P, time_s, time_s, 1, r0)
+            track = Track(tid, x, P, time_s, time_s, 1, r0, moving=self.moving)
             if self.moving:
                 track.v, track.C = cv_init(x, P, self.sigma_v_m_s)
+            if mount:  # an inverse-depth track anchored here (module docstring)
+                zi, si = z_px[i], float(sigma_px[i])
+                track.y, track.C = idp_init(zi, si, r0, self.sigma_r_m, self.camera, R_CL,
+                                            self.mount_sigma_rad)  # fmt: skip
+                track.anchor_m, track.R_LA = np.zeros(3), R_CL.T.copy()
+                track.x, track.P = idp_position(track.y, track.C, track.anchor_m, track.R_LA)
             self.tracks.append(track)
             meas_track[i] = tid
             born_ids.append(tid)
