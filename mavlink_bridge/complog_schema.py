@@ -115,6 +115,9 @@ TRACK_COLUMNS = (
     "obs_vel_n_m_s",
     "obs_vel_e_m_s",
     "obs_vel_d_m_s",
+    "mount_roll_rad",
+    "mount_pitch_rad",
+    "mount_yaw_rad",
 )
 ZTEST_COLUMNS = ("seq", "t_s", "meas", "track", "ztest")
 EVENT_COLUMNS = ("t_s", "wall_s", "kind", "text")

@@ -104,6 +104,7 @@ def test_noisy_attitude_is_fused_with_rates_and_a_clean_one_kept():
 
 
 def test_attitude_error_and_mount_uncertainty_become_pixel_noise(companion):
+    """The attitude error always; the mount's stated σ only when not carried as states."""
     c = companion
     assert c.extra_sigma_px() == 0.0
     _rotating(c.history, math.radians(0.5), np.random.default_rng(1))
@@ -117,6 +118,11 @@ def test_attitude_error_and_mount_uncertainty_become_pixel_noise(companion):
     import dataclasses
 
     c.m = dataclasses.replace(c.m, camera_mount_sigma_rad=math.radians(1.0))
+    # the avoider carries the mount as track states (AvoiderConfig.mount_states): no noise
+    assert c.avoider.config.mount_states
+    assert c.extra_sigma_px() == pytest.approx(c.camera.fx * c.history.attitude_error_rad)
+    # carried as white noise instead
+    c.avoider.config = dataclasses.replace(c.avoider.config, mount_states=False)
     assert c.extra_sigma_px() == pytest.approx(
         c.camera.fx * math.hypot(math.radians(1.0), c.history.attitude_error_rad)
     )

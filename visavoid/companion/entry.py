@@ -75,6 +75,8 @@ def make_avoider(mission: Mission, camera: CameraModel) -> Avoider:
         sigma_v_m_s=p.obstacle_speed_sigma_m_s,
         sigma_accel_m_s=p.obstacle_accel_sigma_m_s,
         estimator=p.estimator,
+        mount_sigma_rad=mission.camera_mount_sigma_rad,
+        mount_states=p.mount_states,
         climb_rate_max_m_s=mission.climb_rate_max_m_s,
         descent_rate_max_m_s=mission.descent_rate_max_m_s,
     )

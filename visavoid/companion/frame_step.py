@@ -167,6 +167,8 @@ class FrameStep:
         (a noisy attitude stream, OwnShipHistory.attitude_error_at: of the samples up to
         the frame only, so a lockstep flight does not depend on the telemetry's timing),
         both angles seen at the focal length (t_s = inf: after every sample held). 0 for a
-        calibrated mount and a clean stream."""
-        ang = math.hypot(self.m.camera_mount_sigma_rad, self.history.attitude_error_at(t_s))
+        calibrated mount and a clean stream. A mount the avoider's tracks carry as states
+        (AvoiderConfig.mount_states) adds no noise here."""
+        mount = 0.0 if self.avoider.config.mount_states else self.m.camera_mount_sigma_rad
+        ang = math.hypot(mount, self.history.attitude_error_at(t_s))
         return float(self.camera.fx) * ang if ang > 0.0 else 0.0

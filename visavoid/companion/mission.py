@@ -55,6 +55,9 @@ there the next leg begins. A transit leg last in the list ends the mission there
     obstacle_speed_sigma_ft_s = 20.0  # constant_velocity: prior sigma per axis
     obstacle_accel_sigma_m_s = 0.1    # constant_velocity: velocity change, m/s per sqrt(s)
     estimator = "ekf"                 # or "ukf": filterpy's UnscentedKalmanFilter per track
+    mount_states = true               # camera_mount_sigma_deg carried as 3 states a track
+                                      # (false: as white pixel noise; the ukf and
+                                      # constant_velocity need false)
 
 ``camera_latency_s`` is how long a real camera's frame takes from exposure to reaching
 the companion (USB cameras: tens of ms); a VideoCapture frame is stamped that much before
@@ -133,6 +136,8 @@ class AvoidanceParams:
     obstacle_accel_sigma_m_s: float = 0.1
     #: "ekf" | "ukf" (visavoid.core.avoider.AvoiderConfig.estimator)
     estimator: str = "ekf"
+    #: the mount's uncertainty as track states (AvoiderConfig.mount_states)
+    mount_states: bool = True
 
     def r0_for_track(self, index: int) -> float:
         """Range guess (m) for the ``index``-th track created (0-based)."""
@@ -164,7 +169,8 @@ class Mission:
     climb_rate_max_m_s: float = 3.0
     descent_rate_max_m_s: float = 1.5
     #: 1-sigma uncertainty (rad) of the camera mount per axis, as calibrated: carried as
-    #: measurement noise (f x sigma px, in quadrature with the detector's)
+    #: three states a track ([avoidance] mount_states, the default), or as measurement
+    #: noise (f x sigma px, in quadrature with the detector's)
     camera_mount_sigma_rad: float = 0.0
     #: when the autopilot's offboard-loss failsafe took the vehicle: "hold" hands it over
     #: (the companion stops, exit 3, as for a pilot), "reengage" asks for OFFBOARD again
@@ -259,6 +265,7 @@ def load_mission(path: str | Path) -> Mission:
         ),
         obstacle_accel_sigma_m_s=a.number("obstacle_accel_sigma_m_s", 0.1, nonneg=True),
         estimator=a.string("estimator", "ekf"),
+        mount_states=a.boolean("mount_states", True),
     )
     if avoid.estimator not in ESTIMATORS:
         raise a.err("estimator", f"must be one of {list(ESTIMATORS)}, got {avoid.estimator!r}")
@@ -275,6 +282,17 @@ def load_mission(path: str | Path) -> Mission:
     ):
         if not (math.isfinite(val) and val >= 0.0):
             raise a.err(key, f"must be finite and >= 0, got {val}")
+    if (
+        mount_sigma > 0.0
+        and avoid.mount_states
+        and (avoid.estimator != "ekf" or avoid.obstacle_motion != "static")
+    ):
+        raise a.err(
+            "mount_states",
+            "the mount states are the static model's, with the ekf: with obstacle_motion "
+            f"{avoid.obstacle_motion!r}, estimator {avoid.estimator!r} and "
+            "camera_mount_sigma_deg > 0 set mount_states = false (white pixel noise)",
+        )
     a.finish()
 
     m = Mission(
