@@ -193,3 +193,26 @@ def test_obstacle_motion_reaches_the_avoider_and_bad_values_are_named(tmp_path):
         bad = BASE.replace("[avoidance]", "[avoidance]\n" + text)
         with pytest.raises(MissionError, match=key):
             load_mission(_write(tmp_path, bad))
+
+
+def test_mount_uncertainty_reaches_the_tracks_as_states_or_as_noise(tmp_path):
+    from visavoid.companion.run import make_avoider
+    from visavoid.core.camera import CameraModel
+
+    cam = CameraModel.from_hfov(640, 480, 60.0)
+    one = BASE.replace(
+        "cruise_speed_m_s = 10.0", "cruise_speed_m_s = 10.0\ncamera_mount_sigma_deg = 1.0"
+    )
+    av = make_avoider(load_mission(_write(tmp_path, one)), cam)
+    assert av.config.mount_states and av.tracker.mount_sigma_rad == pytest.approx(np.radians(1.0))
+    noise = one.replace("[avoidance]", "[avoidance]\nmount_states = false")
+    assert make_avoider(load_mission(_write(tmp_path, noise)), cam).tracker.mount_sigma_rad == 0.0
+    # the paper missions state a real mount's calibration, about a degree
+    assert load_mission(PAPER).camera_mount_sigma_rad == pytest.approx(np.radians(1.0))
+    for text in ('estimator = "ukf"', 'obstacle_motion = "constant_velocity"'):
+        bad = one.replace("[avoidance]", "[avoidance]\n" + text)
+        with pytest.raises(MissionError, match="avoidance.mount_states"):
+            load_mission(_write(tmp_path, bad))
+        load_mission(
+            _write(tmp_path, bad.replace("[avoidance]", "[avoidance]\nmount_states = false"))
+        )
