@@ -6,6 +6,7 @@ metrics.json; a second flight with the same seed must give identical figures.
 
 import csv
 import json
+import math
 import subprocess
 import sys
 from pathlib import Path
@@ -171,3 +172,28 @@ def test_bad_mission_unit_is_named_before_flying(tmp_path):
     assert not (tmp_path / "out" / "truth.csv").exists()
     r = fly(tmp_path / "out", "paper", "--mission", str(tmp_path / "absent.toml"), timeout=60)
     assert r.returncode == 2 and "not found" in r.stderr
+
+
+def test_paper_flight_passes_with_its_camera_mount_1_deg_off(tmp_path):
+    """The `miscalibrated` preset (the true mount 1 deg off in pitch and yaw); the paper
+    mission states its 1 deg calibration uncertainty, which the tracks carry as states
+    (visavoid.core.tracker). Carried as pixel noise, or not at all, the first sphere's
+    estimate was 36 m off at closest and the flight failed (docs/performance.md)."""
+    r = fly(tmp_path, "paper", "--faults", "miscalibrated", "--no-report")
+    m = json.loads((tmp_path / "metrics.json").read_text())
+    failed = [k for k, c in m["criteria"].items() if not c["ok"] and k != "min_realtime_factor"]
+    assert not failed, (failed, r.stdout[-2000:], r.stderr[-2000:])
+    # the estimates good to the paper's bound at both spheres, not only within its slack
+    assert max(m["estimation_error_at_closest_m"]) < 10 * FT, m["estimation_error_at_closest_m"]
+    faults = (tmp_path / "faults.csv").read_text()
+    assert "mount_error" in faults
+    with (tmp_path / "companion" / "tracks.csv").open() as f:
+        tracks = list(csv.DictReader(f))
+    # each sphere's track estimated the mount's error, (0, 1, 1) deg, to 0.2 deg per axis
+    # (seen: within 0.03 deg)
+    last = {row["track"]: row for row in tracks}
+    assert len(last) == 2, sorted(last)
+    for tid, row in last.items():
+        for axis, truth in (("roll", 0.0), ("pitch", 1.0), ("yaw", 1.0)):
+            est = math.degrees(float(row[f"mount_{axis}_rad"]))
+            assert est == pytest.approx(truth, abs=0.2), f"track {tid} mount {axis}: {est:.3f} deg"
