@@ -88,9 +88,15 @@ def _serve(reply_fd: int, handle) -> None:
         cpu0 = time.process_time()
         with _output_to(req["out"]):
             rc = handle(req)
-        rep = {"rc": rc, "cpu_s": time.process_time() - cpu0}
+        # cpu_total_s: this process's CPU so far, from which a run killed before it could
+        # reply is charged (Resident.cpu_since_reply_s)
+        rep = {"rc": rc, "cpu_s": time.process_time() - cpu0, "cpu_total_s": time.process_time()}
         if isinstance(rc, dict):  # a worker's flight: its own CPU and its programs'
-            rep = {**rc, "cpu_s": rep["cpu_s"] + rc.get("cpu_s", 0.0)}
+            rep = {
+                **rc,
+                "cpu_s": rep["cpu_s"] + rc.get("cpu_s", 0.0),
+                "cpu_total_s": rep["cpu_total_s"],
+            }
         os.write(reply_fd, (json.dumps(rep) + "\n").encode())
 
 
@@ -104,10 +110,40 @@ class Resident:
         self.proc: subprocess.Popen | None = None
         self.reply_r = -1
         self._buf = b""
+        #: the process's CPU s at its last reply, and in all once it died (reaped here)
+        self.cpu_at_reply_s = 0.0
+        self.cpu_at_death_s: float | None = None
 
     def alive(self) -> bool:
-        """Whether the process runs."""
-        return self.proc is not None and self.proc.poll() is None
+        """Whether the process runs (a dead one is reaped here, for its CPU)."""
+        if self.proc is None:
+            return False
+        if self.proc.returncode is None:
+            pid, status, usage = os.wait4(self.proc.pid, os.WNOHANG)
+            if not pid:
+                return True
+            self._reaped(status, usage)
+        return False
+
+    def _reaped(self, status: int, usage) -> None:
+        assert self.proc is not None
+        self.proc.returncode = os.waitstatus_to_exitcode(status)  # Popen must not reap it
+        self.cpu_at_death_s = usage.ru_utime + usage.ru_stime
+
+    def kill(self) -> None:
+        """SIGKILL the process and reap it (for its CPU)."""
+        if self.alive():
+            assert self.proc is not None
+            self.proc.kill()
+            _, status, usage = os.wait4(self.proc.pid, 0)  # SIGKILL: it ends at once
+            self._reaped(status, usage)
+
+    def cpu_since_reply_s(self) -> float:
+        """CPU s the dead process used after its last reply: that of the run it was
+        killed in (with its imports, if it had not answered any request yet)."""
+        if self.cpu_at_death_s is None:
+            return 0.0
+        return max(0.0, self.cpu_at_death_s - self.cpu_at_reply_s)
 
     def _start(self, env: dict) -> None:
         r, w = os.pipe()
@@ -119,6 +155,7 @@ class Resident:
         os.close(w)
         self.reply_r = r
         self._buf = b""
+        self.cpu_at_reply_s, self.cpu_at_death_s = 0.0, None
 
     def submit(self, argv: list[str], out_path: str, env: dict) -> ResidentRun:
         """Run ``module.main(argv)`` in the resident, output appended to ``out_path``."""
@@ -134,6 +171,8 @@ class Resident:
     def read_reply(self, timeout_s: float | None) -> dict | None:
         """The next reply, waiting up to ``timeout_s`` (None: forever); None if none came
         in time or the process died (then ``{"rc": -signal}``-like: see ResidentRun)."""
+        if self.reply_r < 0:
+            return None
         deadline = None if timeout_s is None else time.monotonic() + timeout_s
         while b"\n" not in self._buf:
             left = None if deadline is None else max(0.0, deadline - time.monotonic())
@@ -150,7 +189,9 @@ class Resident:
             if deadline is not None and time.monotonic() >= deadline:
                 return None
         line, self._buf = self._buf.split(b"\n", 1)
-        return json.loads(line)
+        rep = json.loads(line)
+        self.cpu_at_reply_s = float(rep.get("cpu_total_s", self.cpu_at_reply_s))
+        return rep
 
     def close(self) -> None:
         """Stop the process (closing its stdin ends its loop; killed if it lingers)."""
@@ -170,8 +211,9 @@ class Resident:
 
 
 class ResidentRun:
-    """A program's run inside a :class:`Resident`, as ``fly`` sees a Popen: poll, wait,
-    send_signal, kill, returncode; ``cpu_s`` once it ended."""
+    """A program's run inside a :class:`Resident`, as ``fly`` sees a Popen: pid, poll,
+    wait, send_signal, kill, returncode; ``cpu_s`` once it ended (a run whose resident
+    was killed: the CPU the resident used after its last reply)."""
 
     def __init__(self, resident: Resident):
         self.resident = resident
@@ -190,6 +232,13 @@ class ResidentRun:
         elif not self.resident.alive():
             rc = self.resident.proc.returncode if self.resident.proc is not None else -9
             self.returncode = rc if rc is not None and rc < 0 else -signal.SIGKILL
+            self.cpu_s = self.resident.cpu_since_reply_s()
+
+    @property
+    def pid(self) -> int:
+        """The resident's pid: a signal to it reaches the run (SIGKILL ends the resident,
+        as it would a cold program; :meth:`Resident.submit` starts it again); -1 if none."""
+        return self.resident.proc.pid if self.resident.proc is not None else -1
 
     def poll(self) -> int | None:
         """The exit code if the run ended, else None (does not wait)."""
@@ -210,10 +259,10 @@ class ResidentRun:
 
     def kill(self) -> None:
         """Kill the resident (it is started again for the next flight)."""
-        if self.resident.proc is not None and self.resident.alive():
-            self.resident.proc.kill()
-            self.resident.proc.wait(5)
         if self.returncode is None:
+            self.resident.kill()
+            self._take(0.0)  # a reply that came before the kill, else the kill's end
+        if self.returncode is None:  # no resident at all
             self.returncode = -signal.SIGKILL
 
 
