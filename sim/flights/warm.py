@@ -46,6 +46,8 @@ from sim.flights.procs import die_with_parent
 
 #: how long a resident may take to start (import its program) before a request fails
 START_TIMEOUT_S = 60.0
+#: how long a resident whose reply pipe closed may take to end (wall s)
+EXIT_TIMEOUT_S = 5.0
 
 
 @contextlib.contextmanager
@@ -180,7 +182,10 @@ class Resident:
             ready, _, _ = select.select([self.reply_r], [], [], wait_s)
             if ready:
                 chunk = os.read(self.reply_r, 65536)
-                if not chunk:  # the resident died
+                if not chunk:  # the resident died: it is gone (reaped) within moments
+                    end = time.monotonic() + EXIT_TIMEOUT_S
+                    while self.alive() and time.monotonic() < end:
+                        time.sleep(0.005)
                     return None
                 self._buf += chunk
                 continue

@@ -111,3 +111,34 @@ def _cpu_span(frames_csv: Path, until_s: float = math.inf) -> float:
     with open(frames_csv) as f:
         cpu = [float(r["cpu_s"]) for r in csv.DictReader(f) if float(r["t_s"]) <= until_s]
     return cpu[-1] - cpu[0]
+
+
+def test_a_killed_resident_run_is_charged_the_cpu_it_used(tmp_path):
+    import os
+    import signal
+    import time
+
+    from sim.flights.warm import Resident
+
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[2]))
+    res = Resident("tests.warm_helpers")
+    try:
+        quick = res.submit(["quick"], str(tmp_path / "quick.out"), env)
+        assert quick.wait(60) == 0
+        out = tmp_path / "burn.out"
+        out.write_text("")
+        run = res.submit(["burn", "0.5"], str(out), env)
+        deadline = time.monotonic() + 60
+        while "burnt" not in out.read_text() and time.monotonic() < deadline:
+            assert run.poll() is None
+            time.sleep(0.02)
+        assert "burnt" in out.read_text()
+        pid = run.pid
+        os.kill(pid, signal.SIGKILL)  # as the simulator kills a companion ([faults])
+        assert run.wait(30) == -signal.SIGKILL
+        # its CPU after the quick run's reply: the burn, not the interpreter's start-up
+        assert 0.5 <= run.cpu_s < 0.5 + quick.cpu_s + 5.0
+        again = res.submit(["quick"], str(tmp_path / "again.out"), env)  # started again
+        assert again.wait(60) == 0 and again.pid != pid
+    finally:
+        res.close()
