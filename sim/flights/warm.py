@@ -20,7 +20,10 @@ links on new ports, camera and its noise generator from the seed; the companion'
 mission, detector, avoider, log); only imported modules and their pure caches stay.
 The signal handlers a ``main`` installs stay behind it; a stray SIGTERM between flights
 lands on a finished flight's stop flag. A resident that dies (or is killed to stop a
-flight) is started again for the next flight.
+flight) is started again for the next flight. ``[faults] companion_kill_at_s`` kills the
+companion's resident (the pid ``fly`` hands the simulator is the resident's), and
+``fly``'s restart starts it again within the flight, as a cold flight starts a new
+companion; the killed run is charged the CPU its resident used after its last reply.
 
 Resident processes die with their worker, the worker with its executor (sim.flights.procs).
 The resident runs any program by module name, as ``python -m`` would; sim imports no
