@@ -124,7 +124,10 @@ class Resident:
         if self.proc is None:
             return False
         if self.proc.returncode is None:
-            pid, status, usage = os.wait4(self.proc.pid, os.WNOHANG)
+            try:
+                pid, status, usage = os.wait4(self.proc.pid, os.WNOHANG)
+            except ChildProcessError:  # reaped elsewhere: no CPU figure
+                return self.proc.poll() is None
             if not pid:
                 return True
             self._reaped(status, usage)
