@@ -232,6 +232,38 @@ def weighted_centroid(
     return Centroid(cu, cv_, wsum, diam, sigma)
 
 
+def coverage_elongation(
+    rays: np.ndarray,
+    roi: tuple[int, int, int, int],
+    masks: BlobMasks,
+    cov: Coverage,
+    c_hat: np.ndarray,
+) -> float:
+    """Elongation (sqrt of the eigenvalue ratio of the second moments, >= 1) of the blob's
+    coverage: interior pixels weight 1, band pixels their coverage, each mapped to its
+    unit ray (``rays`` (H, W, 3), F_C) and measured in the tangent plane at the centre
+    direction ``c_hat`` (3,), where a sphere's outline is a circle at any off-axis angle.
+    The sub-pixel weights keep it near 1 for spheres only a few pixels across, where the
+    binary mask's outline is all steps. ``roi``: (x0, y0, x1, y1) px."""
+    x0, y0 = roi[0], roi[1]
+    iv, iu = np.nonzero(masks.inner)
+    u = np.concatenate([iu, cov.bu]) + x0
+    v = np.concatenate([iv, cov.bv]) + y0
+    w = np.concatenate([np.ones(len(iu)), cov.wb])
+    r = rays[v, u]
+    cx, cy, cz = (float(t) for t in c_hat)
+    n = math.hypot(cx, cy)  # c_hat is near the optical axis (x), so n > 0
+    a = np.array([-cy / n, cx / n, 0.0])  # horizontal, perpendicular to c_hat
+    b = np.array([-cz * a[1], cz * a[0], cx * a[1] - cy * a[0]])  # c_hat x a
+    q = r @ np.stack([a, b], axis=1)
+    ws = float(w.sum())
+    q = q - (w @ q) / ws
+    qw = q * w[:, None]
+    sa, sb, sc = float(qw[:, 0] @ q[:, 0]), float(qw[:, 1] @ q[:, 1]), float(qw[:, 0] @ q[:, 1])
+    d = math.sqrt(max((sa - sb) ** 2 + 4.0 * sc * sc, 0.0))
+    return math.sqrt((sa + sb + d) / max(sa + sb - d, 1e-30))
+
+
 def mean_ray(
     omray: np.ndarray, roi: tuple[int, int, int, int], masks: BlobMasks, cov: Coverage
 ) -> tuple[np.ndarray, float]:

@@ -33,6 +33,13 @@ Pipeline per image (BGR uint8):
    of its boundary that is not shared with the other part (``merged=True``); a blob that
    cannot be split, or any part of which fails its fit, is dropped and counted in
    ``stats.rejected_shape`` (no measurement is better than a wrong one for the tracker).
+   A small blob (under ``small_area_px``) has a mask outline of a few steps, so with a
+   camera its elongation is measured on its sub-pixel coverage in ray space instead
+   (:func:`visavoid.vision.coverage.coverage_elongation`), against a limit that loosens
+   as 1/sqrt(area) (:meth:`DetectorConfig.small_elongation_limit`); above it the blob is
+   dropped (too small to split) and counted the same way. This rejects most of the
+   ``distractors`` preset's red boxes on the ground, seen obliquely; the smallest, a few
+   px across, are as round as a sphere that size and pass.
 7. Spheres cut by the image border (``edge_cut=True``): the centroid would be pulled inwards,
    so the centre is fitted (cap fit in ray space, circle fit without a camera) to the blob's
    boundary pixels that are not on the image border. A fit is only reported if it rests on
@@ -88,6 +95,7 @@ from visavoid.vision.components import (
 from visavoid.vision.coverage import (
     Centroid,
     blob_coverage,
+    coverage_elongation,
     interior_moments,
     mean_ray,
     weighted_centroid,
@@ -233,6 +241,12 @@ class RedSphereDetector:
         rays = None if self._geo is None else self._geo.rays
         if mo_b is not None and not one_sphere_shape(mo_b, cnt, area, c_hat, rays, small, cfg):
             return self._merged((blob > 0).astype(np.uint8), (x0, y0), (W, H), cen.sigma_px)
+        if mo_b is None and c_hat is not None and rays is not None:
+            # a small blob (a few px across): its mask outline is all steps, its coverage is not
+            elong = coverage_elongation(rays, roi, masks, cov, c_hat)
+            if elong > cfg.small_elongation_limit(area):  # too small to split: dropped
+                self.stats.rejected_shape += 1
+                return []
         return [self._centre(cen, c_hat, omega, common)]
 
     def _edge_cut(self, cnt, size, cen: Centroid, common: dict) -> list[Detection]:
