@@ -137,21 +137,21 @@ class SimCamera:
         bands are not painted (``RenderedFrame.unpainted_bands``)."""
         r = self.renderer
         cf = self.camera_faults
-        changed = self.boxes is not None or (cf is not None and cf.changes_image)
-        if changed:  # pixels change after the render: no band may be reused
+        if cf is not None and cf.changes_image:  # pixels change after the render: no reuse
             reused = None
         R_CL = self.R_CL(truth)
         # each sphere where it is at this frame's capture time (the truth's time_s)
         at = self.spheres_at(truth.time_s)
-        img, spheres = r.render(R_CL, truth.position_ned_m, at, reused, BAND_PX)
-        if changed:
-            img = img.copy()
-            if self.boxes is not None:
-                self.boxes.draw(img, R_CL, truth.position_ned_m, self.calibration)
-            if cf is not None:
-                img = cf.apply(
-                    img, truth.time_s, truth.rates_frd_rad_s, self.R_BC, self.calibration
-                )
+        # the distractor boxes are drawn over the render: their rows are not plain
+        # background, so those bands are painted and keyless; the others are reused as usual
+        hulls = []
+        if self.boxes is not None:
+            hulls = self.boxes.hulls(R_CL, truth.position_ned_m, self.calibration)
+        spans = DistractorBoxes.row_spans(hulls, self.calibration.height_px)
+        img, spheres = r.render(R_CL, truth.position_ned_m, at, reused, BAND_PX, spans)
+        DistractorBoxes.fill(img, hulls)
+        if cf is not None and cf.changes_image:
+            img = cf.apply(img, truth.time_s, truth.rates_frd_rad_s, self.R_BC, self.calibration)
             return RenderedFrame(img, round(truth.time_s * US_PER_S), tuple(spheres))
         return RenderedFrame(
             img,

@@ -35,7 +35,7 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import math
-from collections.abc import Container, Hashable
+from collections.abc import Container, Hashable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -645,6 +645,7 @@ class Renderer:
         spheres: list[Sphere] | tuple,
         reused: Container[Hashable] | None = None,
         band_px: int = NOISE_ALIGN_PX,
+        overlay_rows: Sequence[tuple[int, int]] = (),
     ) -> tuple[np.ndarray, list[SphereTruth]]:
         """Render one frame.
 
@@ -656,6 +657,10 @@ class Renderer:
         already holds encoded (a :class:`sim.camera.jpeg_bands.BandJpegEncoder`'s cache). Those
         plain background bands are left unpainted, their pixels undefined, and listed in
         :attr:`unpainted_bands`: the image is then only for that encoder.
+
+        overlay_rows: rows [y0, y1) the caller will draw over after this render (say the
+        ``distractors`` boxes): like a sphere's rows, their bands get no key, so they are
+        painted and never reused.
         """
         R_CL = np.asarray(R_CL, float)
         p_cam = np.asarray(p_cam_ned_m, float).reshape(3)
@@ -713,6 +718,8 @@ class Renderer:
             if rows is not None:  # rows a sphere box (or, folded, a noised box) touches
                 for _, y0, _, y1 in rects if folded else [b for _, b in plan]:
                     rows[y0:y1] = ROW_MIXED
+                for y0, y1 in overlay_rows:
+                    rows[max(0, y0) : max(0, y1)] = ROW_MIXED
                 self._rows = rows
             paint = None
             keys = self.band_keys(band_px) if reused is not None else None

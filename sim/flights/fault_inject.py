@@ -130,7 +130,9 @@ def motion_blur(image: np.ndarray, du_px: float, dv_px: float) -> np.ndarray:
 class DistractorBoxes:
     """``n`` red boxes on the ground (down = 0 m, the home plane) near the route: seeded
     positions 60-700 m ahead along the start heading, up to 60 m either side; sides
-    1.5-6 m, heights 1-4 m, random yaw. ``corners_ned_m``: (n, 8, 3)."""
+    1.5-6 m, heights 1-4 m, random yaw. ``corners_ned_m``: (n, 8, 3). Drawn over the
+    render (:meth:`hulls`, then :meth:`fill`); :meth:`row_spans` tells the renderer which
+    rows they touch, so the other bands keep their JPEG reuse."""
 
     def __init__(self, n: int, start_ned_m, yaw_rad: float, seed: int):
         rng = fault_rng(seed, 3)
@@ -153,10 +155,10 @@ class DistractorBoxes:
             boxes.append(pts)
         self.corners_ned_m = np.array(boxes, float).reshape(n, 8, 3)
 
-    def draw(self, image: np.ndarray, R_CL: np.ndarray, p_cam_ned_m, cal: Calibration) -> int:
-        """Draw the boxes in view into ``image`` (in place) -> how many were drawn."""
-        drawn = 0
-        H, W = image.shape[:2]
+    def hulls(self, R_CL: np.ndarray, p_cam_ned_m, cal: Calibration) -> list[np.ndarray]:
+        """The outlines (convex hulls, (k, 1, 2) int32 px) of the boxes in view."""
+        out = []
+        W, H = cal.width_px, cal.height_px
         for box in self.corners_ned_m:
             p_C = (R_CL @ (box - np.asarray(p_cam_ned_m, float)).T).T
             if np.any(p_C[:, 0] <= 1.0):
@@ -168,10 +170,31 @@ class DistractorBoxes:
                 continue
             if px[:, 1].min() >= H:
                 continue
-            hull = cv2.convexHull(np.round(px).astype(np.int32))
-            cv2.fillConvexPoly(image, hull, DISTRACTOR_COLOR_BGR, lineType=cv2.LINE_AA)
-            drawn += 1
-        return drawn
+            out.append(cv2.convexHull(np.round(px).astype(np.int32)))
+        return out
+
+    @staticmethod
+    def row_spans(hulls: list[np.ndarray], height_px: int) -> list[tuple[int, int]]:
+        """Rows [y0, y1) each hull's drawing may touch (its anti-aliased edge included)."""
+        spans = []
+        for h in hulls:
+            y = h[:, 0, 1]
+            y0, y1 = max(0, int(y.min()) - 2), min(height_px, int(y.max()) + 3)
+            if y0 < y1:
+                spans.append((y0, y1))
+        return spans
+
+    @staticmethod
+    def fill(image: np.ndarray, hulls: list[np.ndarray]) -> None:
+        """Draw the box outlines ``hulls`` (:meth:`hulls`) red into ``image`` (in place)."""
+        for h in hulls:
+            cv2.fillConvexPoly(image, h, DISTRACTOR_COLOR_BGR, lineType=cv2.LINE_AA)
+
+    def draw(self, image: np.ndarray, R_CL: np.ndarray, p_cam_ned_m, cal: Calibration) -> int:
+        """Draw the boxes in view into ``image`` (in place) -> how many were drawn."""
+        hulls = self.hulls(R_CL, p_cam_ned_m, cal)
+        self.fill(image, hulls)
+        return len(hulls)
 
 
 def _small_rotation(rng: np.random.Generator, sigma_rad: float) -> np.ndarray:

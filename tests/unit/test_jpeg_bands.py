@@ -199,3 +199,28 @@ def test_bands_the_encoder_holds_need_not_be_painted(max_cached, monkeypatch):
         assert share > 0.5, f"only {share:.0%} of bands unpainted"
     else:  # the small cache was cleared time and again, and bands were still left out
         assert enc_lazy.bands_encoded > 10 * max_cached and unpainted > 0
+
+
+def test_distractor_frames_reuse_bands_and_keep_their_pixels():
+    """With the ``distractors`` preset's boxes drawn over the render, the bands the boxes
+    do not touch are still named and reused (rendered with the encoder's cache, as the
+    simulator does), and the JPEG is, byte for byte, the whole-frame encoding of the frame
+    drawn the plain way: the full render, then the boxes over it."""
+    sc = load_scenario("paper", ("distractors",))
+    lazy, ref = SimCamera(sc, np.random.default_rng(5)), SimCamera(sc, np.random.default_rng(5))
+    W, H = lazy.calibration.width_px, lazy.calibration.height_px
+    enc, enc_ref = BandJpegEncoder(W, H, 90), BandJpegEncoder(W, H, 90)
+    box_frames = 0
+    for i in range(200):
+        tr = straight_line_truth(sc, 25.0 * i / 200)
+        fl = lazy.render(tr, enc.cached_bands)
+        R_CL = ref.R_CL(tr)
+        img, _ = ref.renderer.render(R_CL, tr.position_ned_m, ref.spheres_at(tr.time_s))
+        box_frames += ref.boxes.draw(img, R_CL, tr.position_ned_m, ref.calibration) > 0
+        got = enc.encode(fl.image_bgr, fl.band_keys)
+        assert got == enc_ref.encode_whole(img), f"frame {i}: bytes differ"
+    assert box_frames > 100, box_frames
+    assert enc.bands_reused > 0.3 * (enc.bands_reused + enc.bands_encoded), (
+        enc.bands_reused,
+        enc.bands_encoded,
+    )
