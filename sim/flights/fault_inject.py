@@ -156,22 +156,24 @@ class DistractorBoxes:
         self.corners_ned_m = np.array(boxes, float).reshape(n, 8, 3)
 
     def hulls(self, R_CL: np.ndarray, p_cam_ned_m, cal: Calibration) -> list[np.ndarray]:
-        """The outlines (convex hulls, (k, 1, 2) int32 px) of the boxes in view."""
-        out = []
+        """The outlines (convex hulls, (k, 1, 2) int32 px) of the boxes in view, in box order.
+        A box with a corner less than 1 m in front of the camera is left out."""
+        n = len(self.corners_ned_m)
+        if n == 0:
+            return []
         W, H = cal.width_px, cal.height_px
-        for box in self.corners_ned_m:
-            p_C = (R_CL @ (box - np.asarray(p_cam_ned_m, float)).T).T
-            if np.any(p_C[:, 0] <= 1.0):
-                continue
-            px = project_camera_points(p_C, cal)
-            if not np.all(np.isfinite(px)):
-                continue
-            if px[:, 0].max() < 0 or px[:, 0].min() >= W or px[:, 1].max() < 0:
-                continue
-            if px[:, 1].min() >= H:
-                continue
-            out.append(cv2.convexHull(np.round(px).astype(np.int32)))
-        return out
+        rel = self.corners_ned_m.reshape(-1, 3) - np.asarray(p_cam_ned_m, float)
+        p_C = rel @ np.asarray(R_CL, float).T  # all corners at once, (8n, 3)
+        ahead = (p_C[:, 0] > 1.0).reshape(n, 8).all(axis=1)
+        px = project_camera_points(p_C, cal).reshape(n, 8, 2)
+        with np.errstate(invalid="ignore"):
+            lo, hi = px.min(axis=1), px.max(axis=1)  # (n, 2) each
+            show = (
+                ahead
+                & np.isfinite(px).all(axis=(1, 2))
+                & (hi[:, 0] >= 0) & (lo[:, 0] < W) & (hi[:, 1] >= 0) & (lo[:, 1] < H)
+            )  # fmt: skip
+        return [cv2.convexHull(np.round(px[i]).astype(np.int32)) for i in np.flatnonzero(show)]
 
     @staticmethod
     def row_spans(hulls: list[np.ndarray], height_px: int) -> list[tuple[int, int]]:

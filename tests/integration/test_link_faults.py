@@ -206,3 +206,31 @@ def test_distractor_boxes_are_drawn_red_on_the_ground(tmp_path):
     )
     img0 = plain.render(tr).image_bgr
     assert ((img0[:, :, 2] > 150) & (img0[:, :, 0] < 90) & (img0[:, :, 1] < 90)).sum() == 0
+
+
+def test_distractor_row_spans_hold_every_pixel_the_boxes_draw():
+    """The rows DistractorBoxes.row_spans names (the bands the renderer then paints and
+    does not reuse) hold every pixel the boxes change, over random poses around the route,
+    near, above and among the boxes."""
+    from mavlink_bridge.rotations import euler_to_quat, quat_to_R
+    from sim.camera.in_loop import SimCamera
+    from sim.flights.fault_inject import DistractorBoxes
+    from sim.scenarios.scenario import load_scenario
+
+    cam = SimCamera(load_scenario("paper", ("distractors",)), np.random.default_rng(0))
+    rng = np.random.default_rng(3)
+    drawn = 0
+    for i in range(600):
+        p = np.array([rng.uniform(0, 800), rng.uniform(-80, 80), -rng.uniform(0.5, 150)])
+        R_LB = quat_to_R(euler_to_quat(*rng.uniform([-0.6, -1.2, -3.1], [0.6, 0.4, 3.1])))
+        R_CL = (R_LB @ cam.R_BC).T
+        img = np.full((480, 640, 3), 90, np.uint8)
+        hulls = cam.boxes.hulls(R_CL, p, cam.calibration)
+        DistractorBoxes.fill(img, hulls)
+        rows = np.zeros(480, bool)
+        for y0, y1 in DistractorBoxes.row_spans(hulls, 480):
+            rows[y0:y1] = True
+        changed = (img != 90).any(axis=(1, 2))
+        assert not (changed & ~rows).any(), f"pose {i}: a box drew outside its rows"
+        drawn += len(hulls)
+    assert drawn > 200, drawn
