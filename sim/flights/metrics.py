@@ -47,7 +47,9 @@ paper's feet beside them under ``*_ft``):
 - ``association_errors``: measurements given to a track that belongs to a
   different obstacle. Each measurement is matched to the obstacle whose true
   projection is nearest (within the sphere's image radius + ``GATE_PX``); a
-  track belongs to the obstacle most of its measurements came from.
+  track belongs to the obstacle most of its measurements came from, unless more of
+  them were near no obstacle (a track of a false detection, say a ``distractors``
+  box, that once took a measurement near a sphere belongs to none).
   ``false_measurements`` counts measurements near no obstacle,
   ``duplicate_tracks`` extra tracks for one obstacle (reported, not a pass rule).
 - ``realtime_factor``: simulated seconds flown over the wall-clock seconds that
@@ -234,9 +236,11 @@ def associate(
     tracks = meas["track"].astype(int) if n else np.zeros(0, int)
     track_obs: dict[int, int] = {}
     for tid in sorted(set(tracks.tolist()) - {-1}):
-        obs = meas_obs[(tracks == tid) & (meas_obs >= 0)]
-        if len(obs):
-            track_obs[tid] = int(np.bincount(obs, minlength=n_obstacles).argmax())
+        # votes per obstacle, with "near no obstacle" (-1) in slot 0
+        votes = np.bincount(meas_obs[tracks == tid] + 1, minlength=n_obstacles + 1)
+        best = int(votes[1:].argmax())
+        if votes[1 + best] > 0 and votes[1 + best] >= votes[0]:
+            track_obs[tid] = best
     errors = 0
     for i in range(n):
         tid = int(tracks[i])

@@ -45,6 +45,21 @@ def test_association_counts_swaps_false_and_duplicate_tracks():
     assert a["duplicate_tracks"] == 1 and a["association_errors"] == 0
 
 
+def test_a_track_of_false_detections_belongs_to_no_obstacle():
+    """A track fed mostly by measurements near no obstacle (a red box's) that once took
+    one near a sphere is not that sphere's track, so its estimate is not the sphere's
+    (regression layout 0 under distractors: 1558 ft of estimation error); a track with
+    as many of the sphere's measurements as false ones still is."""
+    cam = _truth_frames(12)
+    good = [(k, 101.0, 199.0, 0) for k in range(12)] + [(k, 399.0, 241.0, 1) for k in range(12)]
+    box = [(k, 250.0, 50.0 + k, 5) for k in range(10)] + [(11, 100.5, 200.5, 5)]
+    a = associate(_meas(good + box), cam, 2)
+    assert a["track_obstacle"] == {0: 0, 1: 1}
+    assert a["false_measurements"] == 10 and a["duplicate_tracks"] == 0
+    even = [(k, 250.0, 50.0, 6) for k in range(2)] + [(k, 100.0, 200.0, 6) for k in (2, 3)]
+    assert associate(_meas(good + even), cam, 2)["track_obstacle"][6] == 0
+
+
 def _flight(tmp_path):
     sc = load_scenario("paper")
     t = np.arange(0.0, 40.0, 1 / 30)
