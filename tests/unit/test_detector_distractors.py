@@ -48,7 +48,7 @@ def _key(d) -> tuple:
 def test_red_boxes_on_the_ground_are_rejected_and_the_spheres_kept():
     """Paper start line, 0-25 s, with the distractors preset's 6 boxes: without the
     small-blob test most boxes in view are reported as spheres (measured: 890 of 1080
-    sightings); with it under 40% of those are left (312: the smallest boxes, a few px
+    sightings); with it under 40% of those are left (268: the smallest boxes, a few px
     across, are as round as a sphere that size), and every sphere detection is unchanged."""
     sc = load_scenario("paper", ("distractors",))
     cam = SimCamera(sc, np.random.default_rng(3))

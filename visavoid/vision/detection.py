@@ -126,7 +126,7 @@ class DetectorConfig:
     #: small blobs with a camera (below ``small_area_px``): largest elongation of their
     #: coverage in ray space, ``max(floor, 1 + k / sqrt(area_px))`` (its scatter for a
     #: sphere falls as 1/sqrt(area)); see :meth:`small_elongation_limit`
-    small_elongation_k: float = 1.5
+    small_elongation_k: float = 1.3
     small_elongation_floor: float = 1.2
     min_solidity: float = 0.88
     min_fit_points: int = 8
@@ -146,8 +146,11 @@ class DetectorConfig:
         """Largest coverage elongation (ray space) of a small blob of ``area_px`` pixels
         still taken as one sphere. Measured on rendered spheres 3-14 px across (noise 2 and
         4 DN, lossless and JPEG q90): at most 1.32 at 8 px, 1.25 at 20-35 px, 1.18 at
-        35-55 px, all at least 0.037 under this limit (with k = 1.3 one sphere in 1,200
-        was lost); red boxes on the ground (``distractors``) measure 1.3-1.5 median."""
+        35-55 px, under this limit (but one 5 px sphere in 1,211 at noise 4 with JPEG goes
+        over it: one frame's miss of a far sphere); red boxes on the ground
+        (``distractors``) measure 1.3-1.5 median. k = 1.5 keeps that sphere but lets more
+        boxes through, and their tracks steered a regression layout 17 m off its
+        waypoint."""
         return max(self.small_elongation_floor, 1.0 + self.small_elongation_k / math.sqrt(area_px))
 
 
