@@ -211,7 +211,7 @@ def test_mount_uncertainty_reaches_the_tracks_as_states_or_as_noise(tmp_path):
     assert load_mission(PAPER).camera_mount_sigma_rad == pytest.approx(np.radians(1.0))
     for text in ('estimator = "ukf"', 'obstacle_motion = "constant_velocity"'):
         bad = one.replace("[avoidance]", "[avoidance]\n" + text)
-        with pytest.raises(MissionError, match="avoidance.mount_states"):
+        with pytest.raises(MissionError, match=r"avoidance\.mount_states"):
             load_mission(_write(tmp_path, bad))
         load_mission(
             _write(tmp_path, bad.replace("[avoidance]", "[avoidance]\nmount_states = false"))
