@@ -191,6 +191,26 @@ def ekf_update(
     return _joseph_update(x, P, z_px, sigma_px, camera, R_CL, pre)
 
 
+def _joseph(
+    s: np.ndarray, C: np.ndarray, H: np.ndarray, r: np.ndarray, HCHt: np.ndarray, s2: float
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """The Kalman update of a state s (n,) with covariance C (n,n), n = 3 or 6, by a
+    residual r (2,) px of a measurement with Jacobian H (2,n), H C Hᵀ (2,2) and noise
+    variance s2 (px²): eqs. (6)-(8), C in Joseph form (symmetrised). None if the
+    innovation covariance is not positive or the result not finite."""
+    S_inv = _innovation_inverse(HCHt, s2)
+    if S_inv is None:
+        return None
+    K = (C @ H.T) @ S_inv  # eq. (8)
+    sn = s + K @ r  # eq. (6)
+    IKH = (_I3 if len(s) == 3 else _I6) - K @ H
+    Cn = IKH @ C @ IKH.T + s2 * (K @ K.T)  # Joseph form of eq. (7)
+    Cn = 0.5 * (Cn + Cn.T)
+    if not math.isfinite(float(sn.sum()) + float(Cn.sum())):
+        return None
+    return sn, Cn
+
+
 def _joseph_update(
     s: np.ndarray,
     C: np.ndarray,
@@ -211,18 +231,11 @@ def _joseph_update(
         if pre is None:
             return None
     z_hat, H_x, HPHt = pre
-    s2 = sigma_px * sigma_px
-    S_inv = _innovation_inverse(HPHt, s2)
-    if S_inv is None:
-        return None
     H = H_x if n == 3 else np.hstack([H_x, np.zeros((2, n - 3))])
-    K = (C @ H.T) @ S_inv  # eq. (8)
-    sn = s + K @ (z_px - z_hat)  # eq. (6)
-    IKH = (_I3 if n == 3 else _I6) - K @ H
-    Cn = IKH @ C @ IKH.T + s2 * (K @ K.T)  # Joseph form of eq. (7)
-    Cn = 0.5 * (Cn + Cn.T)
-    if not math.isfinite(float(sn.sum()) + float(Cn.sum())):
+    res = _joseph(s, C, H, z_px - z_hat, HPHt, sigma_px * sigma_px)
+    if res is None:
         return None
+    sn, Cn = res
     dg = np.diag(Cn)
     if not ((dg[:3] > 0.0).all() and (dg[3:] >= 0.0).all()):  # σ_v = 0 is allowed
         return None
@@ -444,16 +457,11 @@ def idp_update(
         if pre is None:
             return None
     z_hat, H, HCHt = pre
-    s2 = sigma_px * sigma_px
-    S_inv = _innovation_inverse(HCHt, s2)
-    if S_inv is None:
+    res = _joseph(y, C, H, z_px - z_hat, HCHt, sigma_px * sigma_px)
+    if res is None:
         return None
-    K = (C @ H.T) @ S_inv
-    yn = y + K @ (z_px - z_hat)
-    IKH = _I6 - K @ H
-    Cn = IKH @ C @ IKH.T + s2 * (K @ K.T)
-    Cn = 0.5 * (Cn + Cn.T)
-    if not (math.isfinite(float(yn.sum()) + float(Cn.sum())) and (np.diag(Cn) > 0.0).all()):
+    yn, Cn = res
+    if not (np.diag(Cn) > 0.0).all():
         return None
     if not yn[2] > 0.0:
         return None
