@@ -38,9 +38,7 @@ or repeating a flight. Afterwards DIR holds:
   the failures per cause;
 - ``campaign.html``: the statistics, the figure, the failures by cause (each
   failed flight links to its own ``report.html``: a campaign without
-  ``--report`` still draws the report of every flight that failed a criterion of the
-  flight; one failed only by the machine's ``min_realtime_factor`` links to its
-  ``metrics.json``) and the table.
+  ``--report`` still draws the report of every flight that failed) and the table.
 
 Exit 0 iff every flight passed (1 otherwise; 2 for bad arguments; 3 incomplete).
 """

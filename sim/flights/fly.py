@@ -51,11 +51,6 @@ from sim.scenarios.scenario import ScenarioError, load_scenario
 
 EXIT_PASS, EXIT_FAIL, EXIT_USAGE = 0, 1, 2
 STARTUP_TIMEOUT_S = 30.0
-#: pass criteria that are figures of the machine (wall clock), not of the flight. A flight
-#: failed by these alone draws no report under --report-if-failed: its figures are those
-#: of a passed flight, and drawing them (~3 CPU-s, a third of a warm campaign flight) loads
-#: a machine that is already too slow
-MACHINE_CRITERIA = ("min_realtime_factor",)
 
 
 def free_udp_port() -> int:
@@ -121,8 +116,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument(
         "--report-if-failed",
         action="store_true",
-        help="draw the report only if the flight failed a criterion of the flight, not only "
-        "the machine's min_realtime_factor (campaigns: a failed flight's page)",
+        help="draw the report only if the flight failed (campaigns: a failed flight's page)",
     )
     ap.add_argument(
         "--kill-companion-at-s",
@@ -318,19 +312,13 @@ def main(argv: list[str] | None = None, *, spawn=spawn_process, check=run_check)
     )
     m["ztest_threshold"] = _mission_ztest(mission)
     (out / "metrics.json").write_text(json.dumps(_clean(m), indent=1))
-    if not args.no_report and (not args.report_if_failed or flight_failed(m)):
+    if not args.no_report and (not args.report_if_failed or not m["passed"]):
         from sim.flights.report import write_report
 
         page = write_report(out, scenario, truth, cam_truth, m, mission)
         print(f"visavoid-sim fly: report {page}", flush=True)
     _summary(m, out)
     return EXIT_PASS if m["passed"] else EXIT_FAIL
-
-
-def flight_failed(m: dict) -> bool:
-    """Whether the flight of metrics ``m`` failed a criterion other than the machine's
-    (MACHINE_CRITERIA)."""
-    return any(not c["ok"] for k, c in m["criteria"].items() if k not in MACHINE_CRITERIA)
 
 
 def _start_companion(

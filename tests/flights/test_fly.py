@@ -197,23 +197,3 @@ def test_paper_flight_passes_with_its_camera_mount_1_deg_off(tmp_path):
         for axis, truth in (("roll", 0.0), ("pitch", 1.0), ("yaw", 1.0)):
             est = math.degrees(float(row[f"mount_{axis}_rad"]))
             assert est == pytest.approx(truth, abs=0.2), f"track {tid} mount {axis}: {est:.3f} deg"
-
-
-def test_report_if_failed_draws_no_report_for_a_flight_failed_only_by_the_machine(tmp_path):
-    # dead_ahead asked for a real-time factor no machine reaches: the flight's own
-    # criteria hold, only the machine's fails -> no report (its figures are a passed
-    # flight's); the campaign's failed flights keep theirs (test_campaign)
-    scen = ROOT / "sim" / "scenarios"
-    text = (scen / "dead_ahead.toml").read_text()
-    slow = tmp_path / "too_slow.toml"
-    slow.write_text(
-        text.replace('"missions/', f'"{scen}/missions/')
-        .replace('"../data/', f'"{scen.parent}/data/')
-        .replace("[pass]\n", "[pass]\nmin_realtime_factor = 1e9\n")
-    )
-    out = tmp_path / "run"
-    r = fly(out, str(slow), "--vehicle-model", "point_mass", "--report-if-failed")
-    m = json.loads((out / "metrics.json").read_text())
-    assert r.returncode == 1 and m["passed"] is False, r.stderr
-    assert [k for k, c in m["criteria"].items() if not c["ok"]] == ["min_realtime_factor"]
-    assert not (out / "report.html").exists() and not (out / "figures").exists()
