@@ -69,7 +69,8 @@ def test_frames_out_of_order_or_too_late_are_refused_and_counted(companion):
 
 def _rotating(history: OwnShipHistory, sigma_rad: float, rng, n: int = 300):
     """Feed n attitude samples at 50 Hz of a body turning smoothly, each with Gaussian
-    noise of sigma_rad per axis; returns the last true quaternion."""
+    noise of sigma_rad per axis; returns the rms raw and fused errors after the first 100
+    samples (NaN for fewer)."""
     q = (1.0, 0.0, 0.0, 0.0)
     w_prev = None
     errs_raw, errs = [], []
@@ -88,6 +89,8 @@ def _rotating(history: OwnShipHistory, sigma_rad: float, rng, n: int = 300):
         if k > 100:
             errs_raw.append(_angle_between(qn, q))
             errs.append(_angle_between(history._q[-1], q))
+    if not errs:  # too few samples for the statistics
+        return math.nan, math.nan
     return np.sqrt(np.mean(np.square(errs_raw))), np.sqrt(np.mean(np.square(errs)))
 
 
@@ -126,6 +129,32 @@ def test_attitude_error_and_mount_uncertainty_become_pixel_noise(companion):
     assert c.extra_sigma_px() == pytest.approx(
         c.camera.fx * math.hypot(math.radians(1.0), c.history.attitude_error_rad)
     )
+
+
+def test_detections_wait_until_the_attitude_streams_noise_is_known(companion):
+    """Until ATT_NOISE_MIN_SAMPLES rate-predicted residuals, a noisy attitude stream is
+    neither measured nor fused: a frame taken then carries its whole error (the paper
+    flight under noisy_nav: a track born on such a frame failed every later z-test and the
+    vehicle passed its sphere at 88 ft). Its detections are not used, and counted."""
+    from visavoid.companion.ownship import ATT_NOISE_MIN_SAMPLES
+
+    c = companion
+    dets = [type("D", (), {"u_px": c.camera.cx, "v_px": c.camera.cy, "sigma_px": 2.0})()]
+    c.detect = lambda img: dets
+    img = np.zeros((4, 4, 3), np.uint8)
+    _rotating(c.history, math.radians(0.5), np.random.default_rng(2), n=ATT_NOISE_MIN_SAMPLES)
+    t_early = (ATT_NOISE_MIN_SAMPLES - 1) * 0.02
+    assert math.isnan(c.history.attitude_error_at(t_early))
+    assert c._measurements(img, t_early) == [] and c.frames_attitude_unsettled == 1
+    c.history.clear()
+    _rotating(c.history, math.radians(0.5), np.random.default_rng(2), n=ATT_NOISE_MIN_SAMPLES + 1)
+    t_known = ATT_NOISE_MIN_SAMPLES * 0.02
+    assert math.isfinite(c.history.attitude_error_at(t_known))
+    assert len(c._measurements(img, t_known)) == 1 and c.frames_attitude_unsettled == 1
+    # a clean stream is known as soon (its error then 0)
+    c.history.clear()
+    _rotating(c.history, 0.0, np.random.default_rng(2), n=ATT_NOISE_MIN_SAMPLES + 1)
+    assert c.history.attitude_error_at(t_known) == 0.0
 
 
 def _heartbeat(mode: px4.Px4Mode, status: int):

@@ -147,6 +147,9 @@ class FrameStep:
         # into view one after another (the paper's 300 ft, then 800 ft)
         dets = sorted(dets, key=lambda d: -float(getattr(d, "area_px", 0.0) or 0.0))
         extra = self.extra_sigma_px(t_s)
+        if math.isnan(extra):  # the attitude's error not known yet (OwnShipHistory)
+            self.frames_attitude_unsettled += 1
+            return out
         for d in dets:
             u, v = float(d.u_px), float(d.v_px)
             # a centre fitted to a sphere cut by the border may fall outside the image:
@@ -170,5 +173,8 @@ class FrameStep:
         calibrated mount and a clean stream. A mount the avoider's tracks carry as states
         (AvoiderConfig.mount_states) adds no noise here."""
         mount = 0.0 if self.avoider.config.mount_states else self.m.camera_mount_sigma_rad
-        ang = math.hypot(mount, self.history.attitude_error_at(t_s))
+        att = self.history.attitude_error_at(t_s)
+        if math.isnan(att):
+            return math.nan
+        ang = math.hypot(mount, att)
         return float(self.camera.fx) * ang if ang > 0.0 else 0.0

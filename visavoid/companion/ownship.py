@@ -45,6 +45,8 @@ STRICT_GUARD_S = 0.0015
 ATT_NOISE_EMA = 0.05
 ATT_NOISE_MIN_RAD = math.radians(0.05)
 ATT_FILTER_GAIN = 0.1
+#: attitude samples (rate-predicted residuals) before the stream's noise is known
+ATT_NOISE_MIN_SAMPLES = 10
 #: longest gap between attitude samples (s) across which the filter predicts with rates
 ATT_FILTER_MAX_GAP_S = 0.2
 
@@ -106,7 +108,7 @@ class OwnShipHistory:
     @property
     def attitude_noise_rad(self) -> float:
         """Estimated per-axis noise (1 sigma, rad) of the attitude samples as received."""
-        return math.sqrt(self._att_res2 / 6.0) if self._att_n >= 10 else 0.0
+        return math.sqrt(self._att_res2 / 6.0) if self._att_n >= ATT_NOISE_MIN_SAMPLES else 0.0
 
     @property
     def attitude_error_rad(self) -> float:
@@ -121,7 +123,11 @@ class OwnShipHistory:
         """attitude_error_rad as it stood after the last attitude sample at or before
         ``t_s`` (vehicle clock): a function of the samples up to a frame's capture time
         only, not of how many later ones have arrived by the time it is processed
-        (lockstep determinism). 0 before any sample."""
+        (lockstep determinism). 0 before any sample; NaN while the stream's noise is not
+        yet known (fewer than ATT_NOISE_MIN_SAMPLES residuals): a noisy stream's first
+        samples are neither measured nor fused, and a frame taken with one carried its
+        whole error (seen: 0.5 deg, 5 px, at a track's birth, which then failed every
+        z-test)."""
         k = bisect.bisect_right(self._qt, t_s + 1e-9)
         return self._att_err[k - 1] if k > 0 else 0.0
 
@@ -193,7 +199,8 @@ class OwnShipHistory:
         self._qt.append(float(time_s))
         self._q.append(q_store)  # type: ignore[arg-type]
         self._w.append(w)  # type: ignore[arg-type]
-        self._att_err.append(self.attitude_error_rad)
+        known = self._att_n >= ATT_NOISE_MIN_SAMPLES
+        self._att_err.append(self.attitude_error_rad if known else math.nan)
         self._trim(self._qt, self._q, self._w, self._att_err)
 
     def _trim(self, times: list[float], *series: list) -> None:

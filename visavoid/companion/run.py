@@ -182,6 +182,8 @@ class Companion(LinkIntake, FrameStep, Commanding):
         #: such frames dropped because TIMESYNC had no clock offset yet
         self.frames_unsynced = 0
         self.dropped_measurements = 0
+        #: frames whose detections were not used: the attitude stream's noise not yet known
+        self.frames_attitude_unsettled = 0
         #: times the offboard-loss failsafe was answered by re-engaging (mission says so)
         self.reengagements = 0
         #: frames refused: captured before the newest one processed, or older than
@@ -298,6 +300,12 @@ class Companion(LinkIntake, FrameStep, Commanding):
             f"camera frames dropped: {_counts_text(cam, nonzero=True)}; "
             f"MAVLink datagrams dropped: {_counts_text(self.link.stats.drops(), nonzero=True)}; "
             f"own-ship state late for {self.ownship_late} frames"
-            + (f"; {self.frames_unsynced} before the clock sync" if self.frames_unsynced else ""),
+            + (f"; {self.frames_unsynced} before the clock sync" if self.frames_unsynced else "")
+            + (
+                f"; detections of {self.frames_attitude_unsettled} not used before the attitude "
+                "noise was known"
+                if self.frames_attitude_unsettled
+                else ""
+            ),
         )
         return self.exit_code if self.exit_code is not None else EXIT_OK
