@@ -212,3 +212,16 @@ def test_mount_states_need_the_static_ekf():
         AvoiderConfig(mount_sigma_rad=SIGMA_MOUNT, estimator="ukf")
     cfg = AvoiderConfig(mount_sigma_rad=SIGMA_MOUNT, estimator="ukf", mount_states=False)
     assert Avoider(cfg, CAM).tracker.mount_sigma_rad == 0.0
+
+
+def test_idp_process_noise_is_the_position_noise_mapped_through_j():
+    """σ_X²·dt·I on X, mapped into (θ, φ, ρ): J⁻¹·Q·J⁻ᵀ, here in closed form."""
+    from visavoid.core.tracker import idp_predict
+
+    y = np.array([0.3, -0.2, 1.0 / 80.0, 0.0, 0.0, 0.0])
+    R_LA = _rot_z(0.4).T
+    C = np.zeros((6, 6))
+    _, Cn, (_, J) = idp_predict(y, C, np.zeros(3), R_LA, 0.1, np.zeros(3), np.zeros(3), 0.5)
+    Ji = np.linalg.inv(J)
+    np.testing.assert_allclose(Cn[:3, :3], 0.25 * 0.1 * Ji @ Ji.T, rtol=1e-9, atol=1e-15)
+    np.testing.assert_array_equal(Cn[3:], np.zeros((3, 6)))

@@ -349,8 +349,15 @@ def idp_cartesian(
     m, m_t, m_p = _direction(float(y[0]), float(y[1]))
     rho = float(y[2])
     X = A_m + R_LA @ (m / rho)
-    J = R_LA @ np.column_stack([m_t / rho, m_p / rho, -m / (rho * rho)])
-    return X, J
+    D = np.empty((3, 3))
+    D[:, 0] = m_t / rho
+    D[:, 1] = m_p / rho
+    D[:, 2] = -m / (rho * rho)
+    return X, R_LA @ D
+
+
+#: X and J of :func:`idp_cartesian` for a track's current (y, A), computed once a frame
+XJ = tuple[np.ndarray, np.ndarray]
 
 
 def idp_init(
@@ -401,18 +408,24 @@ def idp_predict(
     V_ned_m_s: np.ndarray,
     a_ned_m_s2: np.ndarray,
     sigma_X: float,
-) -> tuple[np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, np.ndarray, XJ]:
     """Prediction over dt_s: the anchor moves as a static X does (eq. 10), A' = A - V·dt -
     ½·a·dt²; y is constant; the position process noise σ_X²·dt·I (eq. 11) is mapped into
-    (θ, φ, ρ) through J⁻¹. Returns (A' (3,), C' (6,6))."""
+    (θ, φ, ρ) through J⁻¹: J's columns are orthogonal (∂m/∂θ, ∂m/∂φ, m), so
+    J⁻¹J⁻ᵀ = (JᵀJ)⁻¹ = diag(ρ²/cos²φ, ρ², ρ⁴). Returns (A' (3,), C' (6,6),
+    :func:`idp_cartesian` at A')."""
     A = A_m - V_ned_m_s * dt_s - (0.5 * dt_s * dt_s) * a_ned_m_s2
+    xj = idp_cartesian(y, A, R_LA)
     if sigma_X <= 0.0:
-        return A, C
-    _, J = idp_cartesian(y, A, R_LA)
-    Ji = np.linalg.inv(J)
+        return A, C, xj
+    q = sigma_X * sigma_X * dt_s
+    rho2 = float(y[2]) * float(y[2])
+    cp = math.cos(float(y[1]))
     Cn = C.copy()
-    Cn[:3, :3] += (sigma_X * sigma_X * dt_s) * (Ji @ Ji.T)
-    return A, Cn
+    Cn[0, 0] += q * rho2 / (cp * cp)
+    Cn[1, 1] += q * rho2
+    Cn[2, 2] += q * rho2 * rho2
+    return A, Cn, xj
 
 
 def idp_innovation(
@@ -422,12 +435,14 @@ def idp_innovation(
     R_LA: np.ndarray,
     camera: CameraModel,
     R_CL: np.ndarray,
+    xj: XJ | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
     """The predicted measurement z_hat (2,) px, H (2,6) and H C Hᵀ (2,2) px² of an
     inverse-depth track, or None if its X is not measurable through the corrected camera
     attitude R = E(δ̂)·R_CL. H = [J_p·R·J, J_p·[p_C]×], J_p the projection's Jacobian in
-    F_C, p_C = R·X (E(δ̂+ε) ≈ (I - [ε]×)·E(δ̂): p_C moves by p_C × ε)."""
-    X, J = idp_cartesian(y, A_m, R_LA)
+    F_C, p_C = R·X (E(δ̂+ε) ≈ (I - [ε]×)·E(δ̂): p_C moves by p_C × ε). ``xj``:
+    :func:`idp_cartesian` of (y, A_m, R_LA) if already computed."""
+    X, J = xj if xj is not None else idp_cartesian(y, A_m, R_LA)
     R = mount_rotation(y[3:]) @ R_CL
     if not (y[2] > 0.0 and measurable(X, R)):
         return None
@@ -448,10 +463,11 @@ def idp_update(
     camera: CameraModel,
     R_CL: np.ndarray,
     pre: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
-) -> tuple[np.ndarray, np.ndarray] | None:
-    """Eqs. (6)-(8) in Joseph form for an inverse-depth track -> (y, C), or None if
-    unusable (not measurable, non-finite, a variance not > 0, ρ not > 0 or the obstacle
-    behind the camera after). ``pre``: :func:`idp_innovation` if already computed."""
+) -> tuple[np.ndarray, np.ndarray, XJ] | None:
+    """Eqs. (6)-(8) in Joseph form for an inverse-depth track -> (y, C, :func:`idp_cartesian`
+    of the new y), or None if unusable (not measurable, non-finite, a variance not > 0, ρ
+    not > 0 or the obstacle behind the camera after). ``pre``: :func:`idp_innovation` if
+    already computed."""
     if pre is None:
         pre = idp_innovation(y, C, A_m, R_LA, camera, R_CL)
         if pre is None:
@@ -465,18 +481,19 @@ def idp_update(
         return None
     if not yn[2] > 0.0:
         return None
-    X, _ = idp_cartesian(yn, A_m, R_LA)
-    if not R_CL[0] @ X > MIN_DEPTH_M:
+    xj = idp_cartesian(yn, A_m, R_LA)
+    if not R_CL[0] @ xj[0] > MIN_DEPTH_M:
         return None
-    return yn, Cn
+    return yn, Cn, xj
 
 
 def idp_position(
-    y: np.ndarray, C: np.ndarray, A_m: np.ndarray, R_LA: np.ndarray
+    y: np.ndarray, C: np.ndarray, A_m: np.ndarray, R_LA: np.ndarray, xj: XJ | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
     """The relative position x (3,) m and its covariance P = J·C_θφρ·Jᵀ (3,3) m² of an
-    inverse-depth track (what the avoider reads)."""
-    X, J = idp_cartesian(y, A_m, R_LA)
+    inverse-depth track (what the avoider reads). ``xj``: :func:`idp_cartesian` of (y,
+    A_m, R_LA) if already computed."""
+    X, J = xj if xj is not None else idp_cartesian(y, A_m, R_LA)
     P = J @ C[:3, :3] @ J.T
     return X, 0.5 * (P + P.T)
 
@@ -790,20 +807,22 @@ class Tracker:
         pred_cv: list[tuple[np.ndarray, np.ndarray]] = []
         est = self.estimator
         mount = self.mount_sigma_rad > 0.0
-        #: inverse-depth tracks (mount states): the predicted anchor and C of each track
-        pred_idp: list[tuple[np.ndarray, np.ndarray]] = []
+        #: inverse-depth tracks (mount states): the predicted anchor, C and X, J of each track
+        pred_idp: list[tuple[np.ndarray, np.ndarray, XJ]] = []
         for tr in self.tracks:
             if mount:
                 assert tr.y is not None and tr.C is not None and tr.anchor_m is not None
                 assert tr.R_LA is not None
-                A, C = tr.anchor_m, tr.C
                 if dt_s > 0.0:
-                    A, C = idp_predict(
+                    A, C, xj = idp_predict(
                         tr.y, tr.C, tr.anchor_m, tr.R_LA, dt_s, V_ned_m_s, a_ned_m_s2,
                         self.sigma_X,
                     )  # fmt: skip
-                pred_idp.append((A, C))
-                pred.append(idp_position(tr.y, C, A, tr.R_LA))
+                else:
+                    A, C = tr.anchor_m, tr.C
+                    xj = idp_cartesian(tr.y, A, tr.R_LA)
+                pred_idp.append((A, C, xj))
+                pred.append(idp_position(tr.y, C, A, tr.R_LA, xj))
             elif self.moving:
                 assert tr.C is not None
                 if dt_s > 0.0:
@@ -827,8 +846,8 @@ class Tracker:
             for j, (x, P) in enumerate(pred):
                 if mount:
                     tr = self.tracks[j]
-                    inn = idp_innovation(tr.y, pred_idp[j][1], pred_idp[j][0], tr.R_LA,
-                                         self.camera, R_CL)  # fmt: skip
+                    A, C, xj = pred_idp[j]
+                    inn = idp_innovation(tr.y, C, A, tr.R_LA, self.camera, R_CL, xj)
                 else:
                     inn = est.innovation(x, P, self.camera, R_CL)
                 innovations[j] = inn
@@ -858,7 +877,9 @@ class Tracker:
         new_cv = list(pred_cv)
         #: inverse-depth tracks: the new (y, C)
         new_idp = (
-            [(tr.y, C) for tr, (_, C) in zip(self.tracks, pred_idp, strict=True)] if mount else []
+            [(tr.y, C) for tr, (_, C, _) in zip(self.tracks, pred_idp, strict=True)]
+            if mount
+            else []
         )
         meas_track: list[int | None] = [None] * n_meas
         matched = [False] * n_meas
@@ -876,8 +897,8 @@ class Tracker:
                                    self.camera, R_CL, pre)  # fmt: skip
                 if res_i is None:
                     continue
-                new_idp[j] = res_i
-                new_state[j] = idp_position(res_i[0], res_i[1], A, tr.R_LA)
+                new_idp[j] = res_i[:2]
+                new_state[j] = idp_position(res_i[0], res_i[1], A, tr.R_LA, res_i[2])
             elif self.moving:
                 v, C = new_cv[j]
                 res_cv = est.cv_update(x, v, C, z_px[i], float(sigma_px[i]), self.camera, R_CL, pre)
