@@ -57,6 +57,21 @@ lockstep_timeout_s = {lockstep_timeout_s}
     return p
 
 
+class MessageSink:
+    """Collects what an in-process shim sends (its ``send`` target, standing in for a link)."""
+
+    def __init__(self) -> None:
+        self.msgs: list = []
+
+    def send(self, msg) -> bool:
+        self.msgs.append(msg)
+        return True
+
+    def of(self, kind: str, since: int = 0) -> list:
+        """The messages of type ``kind`` sent from index ``since`` on."""
+        return [m for m in self.msgs[since:] if m.get_type() == kind]
+
+
 class Client:
     """A companion-side pymavlink client (udpin on an OS-assigned loopback port) that
     records everything it receives: ``log`` of (wall time, message), ``last`` by type."""

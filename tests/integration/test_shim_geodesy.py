@@ -19,26 +19,18 @@ from sim.autopilot.shim import AutopilotShim, ShimConfig
 from sim.scenarios.scenario import PX4_SITL_HOME
 from sim.vehicle.geodesy import LocalLevelMap
 from sim.vehicle.jsbsim_model import JSBSimVehicle
+from tests.shim_helpers import MessageSink
 
 #: the reposition target: 0.015 deg north and east of PX4 SITL's home, ~2.0 km away
 D_DEG = 0.015
 HEIGHT_M = 30.0
 
 
-class Sink:
-    def __init__(self) -> None:
-        self.msgs: list = []
-
-    def send(self, msg) -> bool:
-        self.msgs.append(msg)
-        return True
-
-
 @pytest.fixture(scope="module")
 def flight():
     home = PX4_SITL_HOME
     veh = JSBSimVehicle(home=home, position_ned_m=(0.0, 0.0, -HEIGHT_M), airborne=True)
-    sink = Sink()
+    sink = MessageSink()
     shim = AutopilotShim(veh, ShimConfig(home=home), {"offboard": sink}, airborne_start=True)
     jsb = veh.fdm.fdm
     lat_t, lon_t = home.lat_deg + D_DEG, home.lon_deg + D_DEG

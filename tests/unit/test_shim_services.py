@@ -15,25 +15,12 @@ from sim.autopilot.fence import GEOFENCE_CHECK_INTERVAL_S, FenceCircle, FencePol
 from sim.autopilot.shim import AutopilotShim, ShimConfig
 from sim.scenarios.scenario import PX4_SITL_HOME
 from sim.vehicle.point_mass import PointMassVehicle
-
-
-class Sink:
-    """Collects what the shim sends."""
-
-    def __init__(self) -> None:
-        self.msgs: list = []
-
-    def send(self, msg) -> bool:
-        self.msgs.append(msg)
-        return True
-
-    def of(self, kind: str) -> list:
-        return [m for m in self.msgs if m.get_type() == kind]
+from tests.shim_helpers import MessageSink
 
 
 def _shim(position_m=(0.0, 0.0, -20.0)):
     veh = PointMassVehicle(position_m, airborne=True)
-    sink = Sink()
+    sink = MessageSink()
     shim = AutopilotShim(
         veh, ShimConfig(home=PX4_SITL_HOME), {"offboard": sink}, airborne_start=True
     )

@@ -16,24 +16,11 @@ from mavlink_bridge import px4
 from sim.autopilot.shim import AutopilotShim, ShimConfig
 from sim.scenarios.scenario import PX4_SITL_HOME
 from sim.vehicle.point_mass import PointMassVehicle
+from tests.shim_helpers import MessageSink
 
 HZ = 120.0
 VEL_MASK = 0b110111000111  # velocity only
 ARMED_FLAG = mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
-
-
-class Sink:
-    """Collects what the shim sends."""
-
-    def __init__(self) -> None:
-        self.msgs: list = []
-
-    def send(self, msg) -> bool:
-        self.msgs.append(msg)
-        return True
-
-    def of(self, kind: str, since: int = 0) -> list:
-        return [m for m in self.msgs[since:] if m.get_type() == kind]
 
 
 def _make(airborne: bool, position_m=(0.0, 0.0, -20.0), **cfg):
@@ -41,7 +28,7 @@ def _make(airborne: bool, position_m=(0.0, 0.0, -20.0), **cfg):
         veh = PointMassVehicle(position_m, airborne=True, physics_hz=HZ)
     else:
         veh = PointMassVehicle((position_m[0], position_m[1], 0.0), airborne=False, physics_hz=HZ)
-    sink = Sink()
+    sink = MessageSink()
     shim = AutopilotShim(
         veh, ShimConfig(home=PX4_SITL_HOME, **cfg), {"offboard": sink}, airborne_start=airborne
     )
