@@ -10,7 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mavlink_bridge.units import FT_TO_M, G_M_S2
-from visavoid.core.tracker import ASSIGNMENTS, ESTIMATORS, MOTION_MODELS
+from visavoid.core.tracker import ASSIGNMENTS, ESTIMATORS, MOTION_MODELS, mount_states_supported
 from visavoid.core.types import DEFAULT_SIGMA_PX, InputError
 
 #: The paper's range guesses, in track-creation order: 300 ft and 800 ft.
@@ -151,11 +151,11 @@ class AvoiderConfig:
       mission's camera_mount_sigma_deg). 0 = a perfect mount (the paper's).
     mount_states: how that uncertainty is carried. True: each track estimates the mount's
       error as three states of an inverse-depth track (:mod:`visavoid.core.tracker`; static
-      model and EKF only). False: as white pixel
-      noise of fx·σ added to every measurement (the companion's frame step does it), which
-      averages a fixed error away as if it were noise: the paper flight with its mount 1
-      deg off in pitch and yaw, stated as 1 deg, passed a sphere at 118 ft with an estimate
-      36 m off at closest, its track having lost its measurements to the z-test.
+      model and EKF only). False: as white pixel noise of fx·σ added to every measurement
+      (the companion's frame step does it), which averages a fixed error away as if it
+      were noise: the paper flight with its mount 1 deg off in pitch and yaw, stated as
+      1 deg, passed a sphere at 118 ft with an estimate 36 m off at closest, its track
+      having lost its measurements to the z-test.
     """
 
     d_m: float = 100.0 * FT_TO_M
@@ -235,7 +235,7 @@ class AvoiderConfig:
         if (
             self.mount_states
             and self.mount_sigma_rad > 0.0
-            and (self.estimator != "ekf" or self.motion_model != "static")
+            and not mount_states_supported(self.motion_model, self.estimator)
         ):
             raise InputError(
                 "AvoiderConfig.mount_states: the mount states are the static model's, with "

@@ -39,8 +39,8 @@ linear: y = [θ, φ, ρ, δ] (6,), azimuth and elevation of the obstacle from an
 (where the vehicle was at the track's first measurement, in the anchor frame F_A, the
 camera's attitude then), ρ the inverse of its distance from there; X = A + R_LA·m(θ, φ)/ρ,
 with A the anchor relative to the vehicle (moved by the own-ship motion, exactly as X of
-a static obstacle is). A static obstacle's y is constant. Over the same passes the mean
-NEES is within its 95 % bounds and the worst error 2 m (tests/unit/test_mount_states.py).
+a static obstacle is). A static obstacle's y is constant. Over 200 such passes the mean
+NEES is within its 95 % bounds and the worst error about 2 m (tests/unit/test_mount_states.py).
 Each track estimates its own δ (not shared across tracks, which keeps each track's filter
 consistent by itself). The avoider sees x, P = X and its covariance J·C·Jᵀ as always.
 
@@ -314,6 +314,12 @@ def cv_update(
 
 
 # --------------------------------- inverse-depth tracks with camera-mount error states
+def mount_states_supported(motion_model: str, estimator: str) -> bool:
+    """Whether tracks of this motion model and estimator can carry mount states: the
+    static model's inverse-depth tracks, with this module's EKF."""
+    return motion_model == "static" and estimator == "ekf"
+
+
 def skew(p: np.ndarray) -> np.ndarray:
     """[p]× (3,3): skew(p) @ q = p × q."""
     return np.array([[0.0, -p[2], p[1]], [p[2], 0.0, -p[0]], [-p[1], p[0], 0.0]])
@@ -745,15 +751,15 @@ class Tracker:
                 raise InputError(f"{name}: must be finite and >= 0, got {val}")
         if not (math.isfinite(float(mount_sigma_rad)) and 0.0 <= mount_sigma_rad < 0.2):
             raise InputError(f"mount_sigma_rad: must be within [0, 0.2) rad, got {mount_sigma_rad}")
-        if mount_sigma_rad > 0.0 and (estimator != "ekf" or motion_model != "static"):
+        if mount_sigma_rad > 0.0 and not mount_states_supported(motion_model, estimator):
             raise InputError(
                 "mount_sigma_rad: mount states are the static model's, with the ekf "
                 f"(got {motion_model!r}, {estimator!r})"
             )
         #: the per-track steps (:class:`TrackEstimator`): the EKF, or filterpy's UKF
         self.estimator: TrackEstimator = make_estimator(estimator, camera)
-        #: σ (rad) of the camera-mount error each track carries as states (0: none; the
-        #: tracks are then inverse-depth tracks, module docstring)
+        #: σ (rad) of the camera-mount error each track carries as states; > 0 makes every
+        #: track an inverse-depth track (module docstring), 0 carries none
         self.mount_sigma_rad = float(mount_sigma_rad)
         self.motion_model = motion_model
         self.moving = motion_model == "constant_velocity"
