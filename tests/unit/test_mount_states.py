@@ -166,12 +166,22 @@ def test_mount_states_are_consistent_over_weaving_passes_and_white_noise_is_not(
     assert err.max() < 5.0, f"mount states: worst final position error {err.max():.1f} m"
 
 
+def _tracker(**kw) -> Tracker:
+    """A tracker with mount states (the other parameters of test_tracker's)."""
+    args = dict(ztest_threshold=3.0, sigma_X=0.1, sigma_r_m=15.0, r0_guess_m=100.0)
+    return Tracker(CAM, **{**args, "mount_sigma_rad": SIGMA_MOUNT, **kw})
+
+
+def _born(tr: Tracker):
+    """The track born from one measurement at (400, 250) px, flying north at SPEED."""
+    tr.step(0.0, 0.0, np.array([SPEED, 0, 0]), np.zeros(3), np.array([[400.0, 250.0]]),
+            np.array([1.0]), I3)  # fmt: skip
+    return tr.tracks[0]
+
+
 def test_mount_states_track_carries_x_p_and_delta():
-    trm = Tracker(CAM, ztest_threshold=3.0, sigma_X=0.1, sigma_r_m=15.0, r0_guess_m=100.0,
-                  mount_sigma_rad=SIGMA_MOUNT)  # fmt: skip
-    trm.step(0.0, 0.0, np.array([SPEED, 0, 0]), np.zeros(3), np.array([[400.0, 250.0]]),
-             np.array([1.0]), I3)  # fmt: skip
-    t = trm.tracks[0]
+    trm = _tracker()
+    t = _born(trm)
     assert t.C.shape == (6, 6) and not t.moving and t.velocity_cov is None
     np.testing.assert_array_equal(t.mount_rad, np.zeros(3))
     np.testing.assert_allclose(t.C[3:, 3:], SIGMA_MOUNT**2 * I3)
@@ -186,11 +196,7 @@ def test_mount_states_track_carries_x_p_and_delta():
 
 
 def test_leg_frame_rotation_moves_the_anchor_not_the_state():
-    trm = Tracker(CAM, ztest_threshold=3.0, sigma_X=0.1, sigma_r_m=15.0, r0_guess_m=100.0,
-                  mount_sigma_rad=SIGMA_MOUNT)  # fmt: skip
-    trm.step(0.0, 0.0, np.array([SPEED, 0, 0]), np.zeros(3), np.array([[400.0, 250.0]]),
-             np.array([1.0]), I3)  # fmt: skip
-    t = trm.tracks[0]
+    t = _born(_tracker())
     x, P, y, C = t.x.copy(), t.P.copy(), t.y.copy(), t.C.copy()
     R = _rot_z(0.7).T
     t.rotate(R)
@@ -206,8 +212,7 @@ def test_leg_frame_rotation_moves_the_anchor_not_the_state():
 def test_mount_states_need_the_static_ekf():
     for kw in ({"estimator": "ukf"}, {"motion_model": "constant_velocity"}):
         with pytest.raises(InputError, match="mount states are the static model's"):
-            Tracker(CAM, ztest_threshold=3.0, sigma_X=0.1, sigma_r_m=15.0, r0_guess_m=100.0,
-                    mount_sigma_rad=SIGMA_MOUNT, **kw)  # fmt: skip
+            _tracker(**kw)
     with pytest.raises(InputError, match="mount_states"):
         AvoiderConfig(mount_sigma_rad=SIGMA_MOUNT, estimator="ukf")
     cfg = AvoiderConfig(mount_sigma_rad=SIGMA_MOUNT, estimator="ukf", mount_states=False)

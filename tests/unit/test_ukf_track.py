@@ -173,31 +173,15 @@ def test_bad_estimator_is_named():
     assert isinstance(av.tracker.estimator, UkfEstimator)
 
 
-MISSION = """
-calibration = "{cal}"
-cruise_speed_m_s = 10.0
-[[waypoints]]
-position_m = [100.0, 0.0, -50.0]
-[avoidance]
-d_m = 20.0
-r0_m = [100.0]
-sigma_r_m = 10.0
-"""
-
-
 def test_mission_estimator_round_trips_and_a_bad_value_names_the_key(tmp_path):
+    from tests.unit.test_mission import BASE, _write
     from visavoid.companion import mission as mission_mod
     from visavoid.companion.mission import MissionError, load_mission
 
     assert mission_mod.ESTIMATORS == ESTIMATORS
-    cal = tmp_path / "cal.yaml"
-    cal.write_text("%YAML 1.2\n---\n")
-    path = tmp_path / "m.toml"
 
     def load(extra: str):
-        path.write_text(MISSION.replace("{cal}", str(cal)).replace(
-            "[avoidance]", "[avoidance]\n" + extra))  # fmt: skip
-        return load_mission(path)
+        return load_mission(_write(tmp_path, BASE.replace("[avoidance]", "[avoidance]\n" + extra)))
 
     assert load("").avoidance.estimator == "ekf"
     m = load('estimator = "ukf"')
