@@ -47,7 +47,9 @@ paper's feet beside them under ``*_ft``):
 - ``association_errors``: measurements given to a track that belongs to a
   different obstacle. Each measurement is matched to the obstacle whose true
   projection is nearest (within the sphere's image radius + ``GATE_PX``); a
-  track belongs to the obstacle most of its measurements came from, unless more of
+  track belongs to the obstacle most of its measurements came from (a sphere wholly
+  hidden behind a nearer one, its image disc inside the nearer one's, shows no pixel
+  and is no measurement's source), unless more of
   them were near no obstacle (a track of a false detection, say a ``distractors``
   box, that once took a measurement near a sphere belongs to none).
   ``false_measurements`` counts measurements near no obstacle,
@@ -204,6 +206,24 @@ def _crossing(
     return float(t[k]), P[k] - ahead[k] * axis
 
 
+def _wholly_hidden(cam_truth: dict[str, np.ndarray], by_seq: dict[int, list[int]]) -> np.ndarray:
+    """Per camera-truth row, whether that sphere's image disc lies inside the disc of a
+    nearer sphere of the same frame (centre distance + its radius <= the other's radius,
+    px): it shows no pixel. False for every row if the log has no ``range_m``."""
+    hidden = np.zeros(len(cam_truth["seq"]), dtype=bool)
+    if "range_m" not in cam_truth:
+        return hidden
+    u, v, r_px, rng = (cam_truth[c] for c in ("u_px", "v_px", "radius_px", "range_m"))
+    for rows in by_seq.values():
+        for k in rows:
+            for j in rows:
+                if j != k and cam_truth["drawn"][j] and rng[j] < rng[k]:
+                    if math.hypot(u[k] - u[j], v[k] - v[j]) + r_px[k] <= r_px[j]:
+                        hidden[k] = True
+                        break
+    return hidden
+
+
 def associate(
     meas: dict[str, np.ndarray],
     cam_truth: dict[str, np.ndarray],
@@ -222,10 +242,11 @@ def associate(
     if n and len(cam_truth.get("seq", ())):
         for k, s in enumerate(cam_truth["seq"].astype(int)):
             by_seq.setdefault(int(s), []).append(k)
+        hidden = _wholly_hidden(cam_truth, by_seq)
         for i in range(n):
             best, best_d = -1, math.inf
             for k in by_seq.get(int(meas["seq"][i]), []):
-                if not cam_truth["drawn"][k]:
+                if not cam_truth["drawn"][k] or hidden[k]:
                     continue
                 du = meas["u_px"][i] - cam_truth["u_px"][k]
                 dv = meas["v_px"][i] - cam_truth["v_px"][k]

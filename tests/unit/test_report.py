@@ -60,6 +60,28 @@ def test_a_track_of_false_detections_belongs_to_no_obstacle():
     assert associate(_meas(good + even), cam, 2)["track_obstacle"][6] == 0
 
 
+def test_a_sphere_wholly_hidden_behind_a_nearer_one_is_no_measurements_source():
+    """Regression layout 68 of seed 16: a far sphere (7 px) exactly behind a near one
+    (19 px); the blob there is the near one's, though the far centre is a hair nearer it."""
+    cam = _truth_frames(5)
+    cam["range_m"] = np.tile([100.0, 200.0], 5)
+    near, far = dict(u=300.0, v=240.0, r=19.0), dict(u=300.1, v=240.0, r=7.0)
+    for key, col in (("u", "u_px"), ("v", "v_px"), ("r", "radius_px")):
+        cam[col] = np.tile([near[key], far[key]], 5)
+    rows = [(k, 300.2, 240.0, 0) for k in range(5)]  # track 0: the near sphere's blob
+    a = associate(_meas(rows), cam, 2)
+    assert a["association_errors"] == 0 and a["track_obstacle"] == {0: 0}, a
+    # a far sphere only partly behind (its disc sticks out) is still a source
+    cam["u_px"] = np.tile([near["u"], near["u"] + 15.0], 5)
+    rows = [(k, 315.0, 240.0, 1) for k in range(5)]
+    assert associate(_meas(rows), cam, 2)["track_obstacle"] == {1: 1}
+    # without range_m (an older log) the rule cannot apply: nearest centre, as before
+    del cam["range_m"]
+    cam["u_px"] = np.tile([near["u"], far["u"]], 5)
+    rows = [(k, 300.2, 240.0, 0) for k in range(5)]
+    assert associate(_meas(rows), cam, 2)["track_obstacle"] == {0: 1}
+
+
 def _flight(tmp_path):
     sc = load_scenario("paper")
     t = np.arange(0.0, 40.0, 1 / 30)

@@ -287,3 +287,35 @@ def test_update_that_would_put_the_obstacle_behind_the_camera_is_refused():
     assert res.measurement_track_ids == (None,) and res.updated_ids == ()  # ... not applied
     np.testing.assert_array_equal(tr.tracks[0].x, x)
     assert tr.tracks[0].n_updates == 3 and tr.n_created == 1
+
+
+@pytest.mark.parametrize("depth_order", [True, False])
+def test_a_blob_two_tracks_gate_goes_to_the_nearer_one(depth_order):
+    # two confirmed tracks nearly on one line of sight, 100 m and 250 m away (σ_r 15 m);
+    # then one blob, nearer the far track's prediction but within the near one's gate:
+    # the far sphere is behind the near one, the blob is the near one's
+    tr = make_tracker(r0_guess_m=(100.0, 250.0), sigma_r_m=15.0, depth_order=depth_order)
+    R_CL, zero = I3, np.zeros(3)
+    two = np.array([[CAM.cx, CAM.cy], [CAM.cx + 2.0, CAM.cy]])
+    for k in range(3):  # birth + 2 updates: both confirmed
+        tr.step(k * DT, DT if k else 0.0, zero, zero, two, np.ones(2), R_CL)
+    near, far = tr.tracks
+    assert near.r0_m == 100.0 and far.r0_m == 250.0 and near.n_updates == far.n_updates == 3
+    res = tr.step(3 * DT, DT, zero, zero, np.array([[CAM.cx + 1.6, CAM.cy]]), np.ones(1), R_CL)
+    assert res.ztest[0, 0] <= 3.0 and res.ztest[0, 1] < res.ztest[0, 0], res.ztest
+    expected = near.track_id if depth_order else far.track_id
+    assert res.measurement_track_ids == (expected,), (
+        f"depth_order={depth_order}: the blob went to track {res.measurement_track_ids}, "
+        f"expected {expected} (near {near.track_id}, far {far.track_id})"
+    )
+
+
+def test_the_front_rule_leaves_a_blob_whose_tracks_ranges_overlap():
+    # the same, but both tracks at 100 m +- 15 m: which is in front is not known
+    tr = make_tracker(r0_guess_m=(100.0, 110.0), sigma_r_m=15.0, depth_order=True)
+    R_CL, zero = I3, np.zeros(3)
+    two = np.array([[CAM.cx, CAM.cy], [CAM.cx + 2.0, CAM.cy]])
+    for k in range(3):
+        tr.step(k * DT, DT if k else 0.0, zero, zero, two, np.ones(2), R_CL)
+    res = tr.step(3 * DT, DT, zero, zero, np.array([[CAM.cx + 1.6, CAM.cy]]), np.ones(1), R_CL)
+    assert res.measurement_track_ids == (tr.tracks[1].track_id,)

@@ -215,6 +215,7 @@ class Avoider:
             sigma_accel=config.sigma_accel_m_s,
             estimator=config.estimator,
             mount_sigma_rad=config.mount_sigma_rad if config.mount_states else 0.0,
+            depth_order=config.depth_order,
         )
         self._prev: OwnShipState | None = None
         self._last_critical_id: int | None = None

@@ -92,6 +92,12 @@ class AvoiderConfig:
       sphere sweeping across the image fails its track's z-test, and each measurement
       had started a duplicate at r0 (19 tracks of one sphere in a flight that passed it
       at 20 ft). False = the paper's rule (every unmatched measurement starts a track).
+    depth_order: a measurement the assignment gives to one track goes instead to a
+      confirmed track that took none this frame, also gates it and is surely nearer
+      (the tracker's front-first rule, :class:`~visavoid.core.tracker.Tracker`): a sphere
+      hidden behind a nearer one has no blob of its own, and its track had taken the near
+      sphere's measurements (random layouts: 4-54 association errors a flight). False =
+      the assignment's choice (the paper's rule for one_to_one / greedy).
     manoeuvre_urgency: an obstacle is critical from the time-to-go its manoeuvre needs, if
       that exceeds T: sqrt(3Δ/a) + MANOEUVRE_LAG_S for an aiming point Δ off the line of
       flight at the acceleration limit a (see :func:`visavoid.core.criteria.assess`). With the
@@ -180,6 +186,7 @@ class AvoiderConfig:
     max_tracks: int = 32
     manoeuvre_urgency: bool = True
     birth_shadow: bool = True
+    depth_order: bool = True
     cluster_merge: bool = True
     keep_side: bool = True
     climb_rate_max_m_s: float | None = PX4_Z_VEL_MAX_UP_M_S

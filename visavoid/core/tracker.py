@@ -701,6 +701,15 @@ class Tracker:
     and predicted (exact for a static obstacle). Off by default (0); the avoider sets it
     to twice and once its d + margin.
 
+    Front first (``depth_order``). A sphere behind a nearer one shows no blob of its own
+    while it is hidden: the one blob there is the near sphere's. When the assignment gives
+    a measurement to a track and a confirmed track that took no measurement this frame
+    also gates it and is surely nearer (its range plus one σ below the other's range less
+    one σ, σ² = x̂ᵀPx̂), the nearer track takes it and the far one coasts. Without this the
+    far track, its prediction a hair closer or its covariance larger, took the near
+    sphere's measurements (random layouts: 4-54 association errors a flight, a track
+    dragged from one sphere to another). Off by default; the avoider turns it on.
+
     Tentative tracks. A track with fewer than ``confirm_updates`` measurement updates
     (its birth counts as one) is tentative; one not updated for ``tentative_timeout_s``
     is deleted (a false detection). The avoider does not let a tentative track be
@@ -741,6 +750,7 @@ class Tracker:
         sigma_accel: float = 0.0,
         estimator: str = "ekf",
         mount_sigma_rad: float = 0.0,
+        depth_order: bool = False,
     ) -> None:
         if assignment not in ASSIGNMENTS:
             raise InputError(f"assignment: must be one of {ASSIGNMENTS}, got {assignment!r}")
@@ -780,6 +790,8 @@ class Tracker:
         self.tentative_timeout_s = float(tentative_timeout_s)
         self.shadow_range_m = float(shadow_range_m)
         self.shadow_radius_m = float(shadow_radius_m)
+        #: a measurement two tracks gate goes to the surely nearer idle one (class doc)
+        self.depth_order = bool(depth_order)
         self.tracks: list[Track] = []
         self.n_created = 0
 
@@ -878,6 +890,8 @@ class Tracker:
                     j = int(np.argmin(zt[i]))
                     if zt[i, j] <= thr:
                         pairs.append((i, j))
+        if self.depth_order and pairs:
+            pairs = self._front_first(pairs, zt, pred)
         # ---- updates (6-8); greedy may update one track several times, sequentially
         new_state = list(pred)
         new_cv = list(pred_cv)
@@ -1009,6 +1023,40 @@ class Tracker:
             dropped_ids=tuple(dropped),
             shadowed=tuple(shadowed),
         )
+
+    def _front_first(
+        self,
+        pairs: list[tuple[int, int]],
+        zt: np.ndarray,
+        pred: list[tuple[np.ndarray, np.ndarray]],
+    ) -> list[tuple[int, int]]:
+        """depth_order (class doc): ``pairs`` (measurement, track column) with each
+        measurement moved to the nearest confirmed idle track that gates it and is surely
+        nearer than the track it was given to. zt (n_meas, n_tracks) z-tests; pred: each
+        track's predicted (x (3,) m, P (3,3) m²) in F_L."""
+
+        def range_sigma(j: int) -> tuple[float, float]:
+            x, P = pred[j]
+            r = math.sqrt(float(x @ x))
+            xh = x / r if r > 0.0 else x
+            return r, math.sqrt(max(0.0, float(xh @ P @ xh)))
+
+        out = list(pairs)
+        for n, (i, j) in enumerate(out):
+            busy = {jj for _, jj in out}
+            r_j, s_j = range_sigma(j)
+            candidates = []
+            for k in range(len(pred)):
+                if k in busy or zt[i, k] > self.ztest_threshold:
+                    continue
+                if self.tracks[k].n_updates < self.confirm_updates:
+                    continue
+                r_k, s_k = range_sigma(k)
+                if r_k + s_k < r_j - s_j:
+                    candidates.append((r_k, k))
+            if candidates:
+                out[n] = (i, min(candidates)[1])
+        return out
 
     def _in_shadow(self, z_px: np.ndarray, R_CL: np.ndarray, near: list[np.ndarray]) -> bool:
         """Does the line of sight of ideal pixel z_px (camera attitude R_CL) pass within

@@ -128,6 +128,24 @@ def is_round(mo: dict, cnt: np.ndarray, area_px: int, min_solidity: float) -> bo
     return area_px / hull_px >= max(min_solidity, 0.93)
 
 
+def outline_spread_px(
+    cnt: np.ndarray, c_hat: np.ndarray | None, rays: np.ndarray | None, fpx: float
+) -> float:
+    """How far (px) the blob's outer contour strays from a circle about its centre: the
+    largest |ρ - median ρ| of its points' radial coordinate ρ. With a camera (``rays``
+    (H, W, 3) unit rays, ``c_hat`` (3,) the centre direction, F_C, ``fpx`` px per rad) ρ is
+    the angle from c_hat times fpx, where a sphere's outline is a circle whatever its
+    off-axis angle; without one, the pixel distance from the contour's mean."""
+    pts = cnt.reshape(-1, 2)
+    if c_hat is not None and rays is not None:
+        cosang = rays[pts[:, 1], pts[:, 0]] @ np.asarray(c_hat, dtype=float)
+        rho = fpx * np.arccos(np.clip(cosang, -1.0, 1.0))
+    else:
+        q = pts.astype(float)
+        rho = np.hypot(*(q - q.mean(axis=0)).T)
+    return float(np.abs(rho - np.median(rho)).max())
+
+
 def elongation_solidity(
     cnt: np.ndarray, c_hat: np.ndarray | None, area_px: int, rays: np.ndarray | None
 ) -> tuple[float, float]:

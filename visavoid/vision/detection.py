@@ -136,6 +136,19 @@ class DetectorConfig:
     max_fit_sigma_px: float = 3.0
     #: largest rms distance (px) of a free boundary from its fitted outline
     max_fit_rms_px: float = 0.8
+    #: a blob that is not one sphere and does not split at its distance-transform peaks is
+    #: tried as a near sphere in front of farther ones (:func:`visavoid.vision.fit.split_occluded`)
+    occlusion_split: bool = True
+    #: with occlusion_split: a blob (not small) whose outer contour strays from a circle
+    #: about its centre by more than max(px, frac x diameter) is not one sphere
+    #: (:func:`visavoid.vision.components.outline_spread_px`)
+    outline_spread_px: float = 2.5
+    outline_spread_frac: float = 0.04
+
+    def outline_spread_limit(self, diameter_px: float) -> float:
+        """Largest outline spread (px) of one sphere ``diameter_px`` across."""
+        return max(self.outline_spread_px, self.outline_spread_frac * diameter_px)
+
     #: ring colour spread (DN, any channel) up to which the background is taken as uniform
     uniform_ring_std: float = 12.0
     #: floor of sigma_px, px: discretisation, shading and background-model error

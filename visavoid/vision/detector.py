@@ -31,7 +31,10 @@ Pipeline per image (BGR uint8):
    off-axis ellipse). Elongated or non-convex blobs are treated as touching spheres: the
    blob is split at its distance-transform peaks, and each part's centre is fitted to the part
    of its boundary that is not shared with the other part (``merged=True``); a blob that
-   cannot be split, or any part of which fails its fit, is dropped and counted in
+   cannot be split, or any part of which fails its fit, is tried as a near sphere in
+   front of farther ones, their centres inside its disc (:func:`visavoid.vision.fit.split_occluded`:
+   the whole front disc from its outline's arc, and each crescent beside it that fits an
+   outline of its own); failing that it is dropped and counted in
    ``stats.rejected_shape`` (no measurement is better than a wrong one for the tracker).
    A small blob (under ``small_area_px``) has a mask outline of a few steps, so with a
    camera its elongation is measured on its sub-pixel coverage in ray space instead
@@ -89,6 +92,7 @@ from visavoid.vision.components import (
     closed_blob,
     is_alone,
     one_sphere_shape,
+    outline_spread_px,
     solidity,
     touches_border,
 )
@@ -108,7 +112,7 @@ from visavoid.vision.detection import (
     RayTables,
     ray_tables,
 )
-from visavoid.vision.fit import Fit, fit_boundary, fit_points, split_blob
+from visavoid.vision.fit import Fit, fit_boundary, fit_points, split_blob, split_occluded
 from visavoid.vision.segment import LooseMaskCache, RedMask, loose_candidates, red_mask
 from visavoid.vision.segment import candidate_boxes as _candidate_boxes
 
@@ -241,6 +245,13 @@ class RedSphereDetector:
         rays = None if self._geo is None else self._geo.rays
         if mo_b is not None and not one_sphere_shape(mo_b, cnt, area, c_hat, rays, small, cfg):
             return self._merged((blob > 0).astype(np.uint8), (x0, y0), (W, H), cen.sigma_px)
+        if not small and cfg.occlusion_split:
+            # round and solid enough, but a crescent beside a disc (a sphere partly behind
+            # a nearer one) bulges its outline: its centroid would be neither sphere's
+            fpx = self._geo.fpx if self._geo is not None else 1.0
+            spread = outline_spread_px(cnt, c_hat, rays, fpx)
+            if spread > cfg.outline_spread_limit(cen.diameter_px):
+                return self._merged((blob > 0).astype(np.uint8), (x0, y0), (W, H), cen.sigma_px)
         if mo_b is None and c_hat is not None and rays is not None:
             # a small blob (a few px across): its mask outline is all steps, its coverage is not
             elong = coverage_elongation(rays, roi, masks, cov, c_hat)
@@ -311,6 +322,8 @@ class RedSphereDetector:
     def _merged(self, blob01, org, size, sigma) -> list[Detection]:
         """Detections for a blob of touching spheres, or [] (counted) if it cannot be split."""
         parts = split_blob(blob01, org, size, self.cfg, self._geo)
+        if not parts and self.cfg.occlusion_split:  # a near sphere in front of farther ones?
+            parts = split_occluded(blob01, org, size, self.cfg, self._geo)
         if not parts:
             self.stats.rejected_shape += 1
             return []

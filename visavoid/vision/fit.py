@@ -234,3 +234,121 @@ def split_blob(
             )
         )
     return out
+
+
+#: split_occluded: a boundary pixel lies on the front sphere's outline within this many px
+#: or this fraction of its radius, if more: first of the inscribed circle's, then of the fit's
+OCCLUDED_BAND_PX, OCCLUDED_BAND_FRAC = 1.5, (0.05, 0.02)
+#: the front sphere's visible outline is one arc of at least this many degrees, its other
+#: gaps (pixel steps) at most OCCLUDED_STEP_DEG
+OCCLUDED_ARC_DEG, OCCLUDED_STEP_DEG = 180.0, 25.0
+#: the front sphere is at least this big (px radius): below it the pixel steps of a box's
+#: short end read as one arc
+OCCLUDED_MIN_RADIUS_PX = 10.0
+
+
+def _arc_gaps_deg(pts: np.ndarray, u: float, v: float) -> tuple[float, float]:
+    """The largest and second-largest angular gaps (deg) between the points (N, 2) px seen
+    from (u, v), around the full circle."""
+    ang = np.sort(np.arctan2(pts[:, 1] - v, pts[:, 0] - u))
+    gaps = np.sort(np.r_[np.diff(ang), ang[0] + 2.0 * math.pi - ang[-1]])
+    return math.degrees(float(gaps[-1])), math.degrees(float(gaps[-2])) if len(gaps) > 1 else 0.0
+
+
+def _part(part: np.ndarray, fit: Fit, org: tuple[int, int]) -> SplitPart:
+    """The SplitPart of a fitted part (hh, ww) 0/1 of a blob whose ROI starts at org."""
+    x0, y0 = org
+    py, px = np.nonzero(part)
+    a = float(part.sum())
+    bb = (int(px.min() + x0), int(py.min() + y0), int(np.ptp(px) + 1), int(np.ptp(py) + 1))
+    cu, cv = float(px.mean() + x0), float(py.mean() + y0)
+    return (fit.u, fit.v, fit.sigma_px, fit.method, a, bb, 2.0 * math.sqrt(a / math.pi), cu, cv)
+
+
+def _radial_px(xs: np.ndarray, ys: np.ndarray, u: float, v: float, geo: RayTables | None):
+    """Radial coordinate (px) of image pixels (xs, ys) (N,) about a centre (u, v): with a
+    camera the angle between their rays and the centre's ray times ``fpx`` (an off-axis
+    sphere's outline is a circle of rays, not of pixels), else the pixel distance."""
+    if geo is None:
+        return np.hypot(xs - u, ys - v)
+    xy = geo.camera.undistort(np.array([[u, v]], dtype=float))[0]
+    c = np.array([1.0, float(xy[0]), float(xy[1])])
+    c /= float(np.linalg.norm(c))
+    p = geo.rays[np.asarray(ys).astype(np.intp), np.asarray(xs).astype(np.intp)]
+    return geo.fpx * np.arccos(np.clip(p @ c, -1.0, 1.0))
+
+
+def split_occluded(
+    blob: np.ndarray,
+    org: tuple[int, int],
+    size: tuple[int, int],
+    cfg: DetectorConfig,
+    geo: RayTables | None,
+) -> list[SplitPart]:
+    """A near sphere in front of farther ones, as one blob (hh, ww) uint8 0/1: the near
+    one's disc is whole, the others show crescents beside it, and the far centres may lie
+    inside the near disc, so :func:`split_blob`'s distance-transform peaks find one sphere.
+
+    The front sphere: the blob's largest inscribed circle, refined by a fit to the
+    boundary pixels on its outline (twice, the band narrowing, the second time in ray
+    space). It is accepted if those pixels form one arc of at least OCCLUDED_ARC_DEG (its
+    other gaps pixel steps; a box's inscribed circle touches its sides in several short
+    arcs), the fit passes :func:`fit_boundary`, and its disc is all blob. Each remaining
+    piece (the blob less the front disc) is a sphere behind it if its own free outline
+    (away from the front disc) passes :func:`fit_boundary` and the piece lies inside that
+    outline; other pieces (slivers, or the crescents of two spheres behind) are passed
+    over. The front sphere is at least OCCLUDED_MIN_RADIUS_PX: the pixel steps of a small
+    box's short end, where its inscribed circle touches three sides, read as one arc.
+    Returns the front part first, or [] if the blob is not explained so (pixels: module
+    doc)."""
+    x0, y0 = org
+    dt = cv2.distanceTransform(blob, cv2.DIST_L2, 5)
+    r = float(dt.max())
+    if r < OCCLUDED_MIN_RADIUS_PX:
+        return []
+    iy, ix = np.unravel_index(int(np.argmax(dt)), dt.shape)
+    pts = boundary_points(blob, None, org, size)
+    if len(pts) < cfg.min_fit_points:
+        return []
+    u, v = float(ix + x0), float(iy + y0)
+    rho = np.hypot(pts[:, 0] - u, pts[:, 1] - v)  # the inscribed circle's, in pixels
+    front = None
+    band = 0.0
+    for frac in OCCLUDED_BAND_FRAC:
+        band = max(OCCLUDED_BAND_PX, frac * r)
+        on = np.abs(rho - r) <= band
+        if on.sum() < cfg.min_fit_points:
+            return []
+        front = fit_boundary(pts[on], cfg, geo)
+        if front is None:
+            return []
+        u, v = front.u, front.v
+        rho = _radial_px(pts[:, 0], pts[:, 1], u, v, geo)
+        r = float(np.median(rho[on]))
+    assert front is not None
+    gap, step = _arc_gaps_deg(pts[on], u, v)
+    if 360.0 - gap < OCCLUDED_ARC_DEG or step > OCCLUDED_STEP_DEG:
+        return []
+    ys, xs = np.nonzero(np.ones_like(blob))
+    dist = _radial_px(xs + x0, ys + y0, u, v, geo).reshape(blob.shape)
+    disc_in = dist <= r - 1.0
+    if not disc_in.any() or blob[disc_in].mean() < 0.97:
+        return []  # the front disc is not whole: not a sphere in front
+    front_part = (blob > 0) & (dist <= r + 0.5)
+    out = [_part(front_part.astype(np.uint8), front, org)]
+    rest = ((blob > 0) & (dist > r + band)).astype(np.uint8)
+    n, lab = cv2.connectedComponents(rest, connectivity=8)
+    for k in range(1, n):
+        piece = (lab == k).astype(np.uint8)
+        if piece.sum() < cfg.min_area_px:
+            continue
+        free = boundary_points(piece, front_part, org, size)
+        d = fit_boundary(free, cfg, geo)
+        if d is None:
+            continue  # a sliver, or several spheres' crescents: no centre to report
+        py, px = np.nonzero(piece)
+        r_d = float(np.median(_radial_px(free[:, 0], free[:, 1], d.u, d.v, geo)))
+        inside = _radial_px(px + x0, py + y0, d.u, d.v, geo) <= 1.15 * r_d + 1.5
+        if inside.mean() >= 0.97:
+            out.append(_part(piece, d, org))
+    return out

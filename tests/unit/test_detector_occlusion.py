@@ -1,0 +1,118 @@
+"""The detector on a near sphere partly hiding a farther one (issue 16's occlusion case).
+
+Frames are the simulator's renderer (default camera, noise 2 DN, JPEG q90 as the stream
+sends them, measured by :class:`MultiScaleDetector` as the companion does). The far
+sphere's centre lies inside or near the near one's disc, 30-80 % of its disc hidden, so
+the union blob is not round and does not split at its distance-transform peaks: before
+``occlusion_split`` such blobs were dropped whole (random layout 122 of seed 16 saw
+nothing of a sphere 118 m ahead for 6.5 s and passed it at 73 ft).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import cv2
+import numpy as np
+
+from sim.camera.render import Calibration, Renderer, Sphere
+from sim.scenarios.scenario import DATA_DIR
+from visavoid.core.camera import CameraModel
+from visavoid.vision.detector import DetectorConfig, MultiScaleDetector
+from visavoid.vision.frames import JpegImage
+
+CAL_FILE = DATA_DIR / "cameras" / "default_640x480.yaml"
+RED = (30, 30, 200)
+#: a detection this far (px) from both true centres is a wrong measurement (the missions'
+#: measurement sigma is 2 px)
+WRONG_PX = 1.5
+NO_OCCLUSION_SPLIT = dataclasses.replace(DetectorConfig(), occlusion_split=False)
+
+
+def _jpeg(img: np.ndarray) -> JpegImage:
+    ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 90])
+    assert ok
+    return JpegImage(buf.tobytes(), img.shape[1], img.shape[0])
+
+
+def _hidden_fraction(d: float, r_near: float, r_far: float) -> float:
+    """Fraction of a disc of radius r_far hidden by one of r_near, centres d apart (px)."""
+    if d >= r_near + r_far:
+        return 0.0
+    if d <= r_near - r_far:
+        return 1.0
+    a = r_far**2 * math.acos((d * d + r_far**2 - r_near**2) / (2 * d * r_far))
+    b = r_near**2 * math.acos((d * d + r_near**2 - r_far**2) / (2 * d * r_near))
+    c = 0.5 * math.sqrt((-d + r_far + r_near) * (d + r_far - r_near) * (d - r_far + r_near)
+                        * (d + r_far + r_near))  # fmt: skip
+    return (a + b - c) / (math.pi * r_far**2)
+
+
+def _pairs(n: int, rng: np.random.Generator):
+    """n scenes (camera at the origin looking north)
+    of a near and a far sphere, 30-80 % of the far disc hidden: (spheres, hidden)."""
+    f = 554.0  # px per rad near the axis (60 deg across 640 px)
+    out = []
+    while len(out) < n:
+        r_near, r_far = rng.uniform(4.0, 9.0), rng.uniform(4.0, 9.0)
+        rng_near = rng.uniform(60.0, 150.0)
+        rng_far = rng_near * rng.uniform(1.3, 2.5)
+        az, el = rng.uniform(-0.25, 0.25), rng.uniform(-0.2, 0.2)
+        a_near, a_far = r_near / rng_near, r_far / rng_far
+        off = rng.uniform(0.0, a_near + a_far)  # angle between the centres (rad)
+        hid = _hidden_fraction(f * off, f * a_near, f * a_far)
+        if not 0.3 <= hid <= 0.8:
+            continue
+        th = rng.uniform(0.0, 2.0 * math.pi)
+
+        def ned(rng_m: float, az_: float, el_: float) -> np.ndarray:
+            return rng_m * np.array([math.cos(el_) * math.cos(az_),
+                                     math.cos(el_) * math.sin(az_), -math.sin(el_)])  # fmt: skip
+
+        near = Sphere("near", ned(rng_near, az, el), r_near, RED)
+        far = Sphere("far", ned(rng_far, az + off * math.cos(th), el + off * math.sin(th)),
+                     r_far, RED)  # fmt: skip
+        out.append(([near, far], hid))
+    return out
+
+
+def _wrong_and_near(dets, t_near, t_far) -> tuple[int, bool]:
+    """(detections more than WRONG_PX from both true centres, whether one is within 1 px
+    of the near sphere's)."""
+    near = [math.hypot(d.u_px - t_near.u_px, d.v_px - t_near.v_px) for d in dets]
+    far = [math.hypot(d.u_px - t_far.u_px, d.v_px - t_far.v_px) for d in dets]
+    wrong = sum(min(a, b) > WRONG_PX for a, b in zip(near, far, strict=True))
+    return wrong, any(a <= 1.0 for a in near)
+
+
+def test_a_near_sphere_hiding_a_far_one_is_measured_and_nothing_wrong_is():
+    """Measured (seed 16, 30 pairs): without the split the near sphere was measured in 8
+    pairs, and 17 detections lay 1.5-8 px from both centres (one at the union's centroid:
+    a wrong measurement, worse than none); with it the near sphere is measured in 28
+    (median error under 0.2 px), the far one in 21, and one detection is wrong (two
+    spheres the same size, 14 px apart: 1.75 px from the far centre)."""
+    cal = Calibration.from_file(CAL_FILE)
+    model = CameraModel.from_file(CAL_FILE)
+    renderer = Renderer(cal, noise_px=2.0, rng=np.random.default_rng(5))
+    R_CL = np.eye(3)  # F_C (forward, right, down) = F_L (north, east, down)
+    new, old = MultiScaleDetector(model), MultiScaleDetector(model, NO_OCCLUSION_SPLIT)
+    near_new = near_old = wrong_new = wrong_old = far_new = 0
+    errors_px = []
+    for spheres, _hid in _pairs(30, np.random.default_rng(16)):
+        img, (t_near, t_far) = renderer.render(R_CL, np.zeros(3), spheres)
+        got = new.detect(_jpeg(img))
+        w, n = _wrong_and_near(got, t_near, t_far)
+        wrong_new, near_new = wrong_new + w, near_new + n
+        errors_px += [e for d in got if (e := math.hypot(d.u_px - t_near.u_px,
+                                                         d.v_px - t_near.v_px)) <= 1.0]  # fmt: skip
+        far_new += any(math.hypot(d.u_px - t_far.u_px, d.v_px - t_far.v_px) <= 1.0 for d in got)
+        w, n = _wrong_and_near(old.detect(_jpeg(img)), t_near, t_far)
+        wrong_old, near_old = wrong_old + w, near_old + n
+    summary = (f"near sphere measured in {near_new}/30 pairs (without the split {near_old}), "
+               f"far in {far_new}; wrong detections {wrong_new} (without {wrong_old})")  # fmt: skip
+    assert near_new >= 27, summary
+    assert wrong_new <= 1, summary
+    med = float(np.median(errors_px))
+    assert med < 0.3, f"near centre error median {med:.2f} px"
+    assert wrong_old >= 10 and near_old <= 12, summary  # what the split is for
