@@ -319,3 +319,29 @@ def test_the_front_rule_leaves_a_blob_whose_tracks_ranges_overlap():
         tr.step(k * DT, DT if k else 0.0, zero, zero, two, np.ones(2), R_CL)
     res = tr.step(3 * DT, DT, zero, zero, np.array([[CAM.cx + 1.6, CAM.cy]]), np.ones(1), R_CL)
     assert res.measurement_track_ids == (tr.tracks[1].track_id,)
+
+
+@pytest.mark.parametrize("reopen", [5, 0])
+def test_a_confidently_wrong_track_is_reopened_by_its_outliers(reopen):
+    # a track born at 100 m with σ_r 1 m for a sphere 150 m ahead, the vehicle sliding
+    # sideways at 1 m/s: its measurements drift out of its gate, frame after frame just
+    # outside it. Re-opened, it takes them again and converges on the sphere; without,
+    # each is dropped as an outlier and the wrong estimate stays
+    tr = make_tracker(r0_guess_m=100.0, sigma_r_m=1.0, sigma_X=0.0, reopen_frames=reopen)
+    X0, V = np.array([150.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0])
+    zero = np.zeros(3)
+    rng = np.random.default_rng(4)
+    reopened = 0
+    for k in range(360):  # 12 s at 30 Hz
+        X = X0 - V * k * DT  # the sphere relative to the vehicle
+        z = noisy_px(rng, X, I3, 0.5)[None]
+        res = tr.step(k * DT, DT if k else 0.0, V, zero, z, np.ones(1), I3)
+        reopened += len(res.reopened_ids)
+    first = tr.tracks[0]
+    err = float(np.linalg.norm(first.x - X))
+    if reopen:
+        assert reopened >= 1 and err < 5.0, f"re-opened {reopened} times, error {err:.1f} m"
+        assert len(tr.tracks) == 1, [t.x for t in tr.tracks]
+    else:  # the wrong track stays wrong; the drifting measurements start duplicates at r0
+        assert reopened == 0 and err > 20.0, f"error {err:.1f} m without re-opening"
+        assert len(tr.tracks) > 1

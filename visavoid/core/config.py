@@ -98,6 +98,12 @@ class AvoiderConfig:
       hidden behind a nearer one has no blob of its own, and its track had taken the near
       sphere's measurements (random layouts: 4-54 association errors a flight). False =
       the assignment's choice (the paper's rule for one_to_one / greedy).
+    reopen_frames: a confirmed track whose sphere's measurements fall just outside its
+      gate (outliers, 3 < z <= ztest_birth) this many frames in a row has its covariance
+      scaled up so that they gate again (the tracker's re-opening,
+      :class:`~visavoid.core.tracker.Tracker`): a confidently wrong estimate otherwise
+      never recovers (random layouts: a sphere estimated 39 m short, σ 8 m, its
+      measurements dropped as outliers for 25 s). 0 = never (the tracks as before).
     manoeuvre_urgency: an obstacle is critical from the time-to-go its manoeuvre needs, if
       that exceeds T: sqrt(3Δ/a) + MANOEUVRE_LAG_S for an aiming point Δ off the line of
       flight at the acceleration limit a (see :func:`visavoid.core.criteria.assess`). With the
@@ -187,6 +193,7 @@ class AvoiderConfig:
     manoeuvre_urgency: bool = True
     birth_shadow: bool = True
     depth_order: bool = True
+    reopen_frames: int = 5
     cluster_merge: bool = True
     keep_side: bool = True
     climb_rate_max_m_s: float | None = PX4_Z_VEL_MAX_UP_M_S
@@ -299,6 +306,8 @@ class AvoiderConfig:
             raise InputError(
                 f"AvoiderConfig.confirm_updates: must be >= 1, got {self.confirm_updates}"
             )
+        if int(self.reopen_frames) < 0:
+            raise InputError(f"AvoiderConfig.reopen_frames: must be >= 0, got {self.reopen_frames}")
         if int(self.max_tracks) < 1:
             raise InputError(f"AvoiderConfig.max_tracks: must be >= 1, got {self.max_tracks}")
 

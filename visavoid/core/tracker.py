@@ -609,6 +609,9 @@ class Track:
     y: np.ndarray | None = None
     anchor_m: np.ndarray | None = None
     R_LA: np.ndarray | None = None
+    #: frames in a row in which a measurement fell just outside this idle track's gate
+    #: (an outlier, see Tracker's re-opening)
+    outlier_frames: int = 0
 
     @property
     def mount_rad(self) -> np.ndarray:
@@ -663,10 +666,31 @@ class AssociationResult:
     dropped_ids: tuple[int, ...] = ()
     #: measurements in the shadow of a near confirmed track (see Tracker): no birth
     shadowed: tuple[int, ...] = ()
+    #: tracks whose covariance was scaled up this frame (see Tracker's re-opening)
+    reopened_ids: tuple[int, ...] = ()
 
 
 #: the shadow of a near track is at most this wide (tangent of its half angle, ~27 deg)
 SHADOW_HALF_ANGLE_TAN = 0.5
+#: re-opening a track scales its covariance by at most this
+REOPEN_MAX_SCALE = 100.0
+
+
+def _reopen(tr: Track, scale: float) -> None:
+    """Scale a track's covariance by ``scale`` (its position P and, where it has one, the
+    full C of its velocity or inverse-depth states); x, y and v stay."""
+    if tr.y is not None and tr.C is not None:  # inverse depth: P follows from C
+        assert tr.anchor_m is not None and tr.R_LA is not None
+        tr.C = tr.C * scale
+        tr.x, tr.P = idp_position(tr.y, tr.C, tr.anchor_m, tr.R_LA)
+    elif tr.C is not None:  # constant velocity: P is C's position block
+        tr.C = tr.C * scale
+        tr.P = tr.C[:3, :3]
+    else:
+        tr.P = tr.P * scale
+    tr.x.flags.writeable = False
+    tr.P.flags.writeable = False
+    tr.outlier_frames = 0
 
 
 class Tracker:
@@ -710,6 +734,15 @@ class Tracker:
     sphere's measurements (random layouts: 4-54 association errors a flight, a track
     dragged from one sphere to another). Off by default; the avoider turns it on.
 
+    Re-opening (``reopen_frames`` > 0). A confirmed track whose prediction is confidently
+    wrong (a range estimate from a short baseline, frozen while the sphere was hidden)
+    sees its sphere's measurements land just outside its gate frame after frame: each is
+    an outlier, neither update nor birth, so the track never recovers (seen: a sphere 408 m
+    ahead estimated at 370 m with σ 8 m, its measurements at z 3-16 for 25 s). After
+    ``reopen_frames`` such frames in a row the track's covariance is scaled by
+    λ = min(REOPEN_MAX_SCALE, 2 z / gate) for the smallest such z, so that the next
+    measurement gates and the estimate moves. 0 = never.
+
     Tentative tracks. A track with fewer than ``confirm_updates`` measurement updates
     (its birth counts as one) is tentative; one not updated for ``tentative_timeout_s``
     is deleted (a false detection). The avoider does not let a tentative track be
@@ -751,6 +784,7 @@ class Tracker:
         estimator: str = "ekf",
         mount_sigma_rad: float = 0.0,
         depth_order: bool = False,
+        reopen_frames: int = 0,
     ) -> None:
         if assignment not in ASSIGNMENTS:
             raise InputError(f"assignment: must be one of {ASSIGNMENTS}, got {assignment!r}")
@@ -792,6 +826,8 @@ class Tracker:
         self.shadow_radius_m = float(shadow_radius_m)
         #: a measurement two tracks gate goes to the surely nearer idle one (class doc)
         self.depth_order = bool(depth_order)
+        #: outlier frames in a row after which a confirmed track is re-opened (class doc)
+        self.reopen_frames = int(reopen_frames)
         self.tracks: list[Track] = []
         self.n_created = 0
 
@@ -947,12 +983,15 @@ class Tracker:
             if self.tracks[j].n_updates >= self.confirm_updates
             and float(pred[j][0] @ pred[j][0]) < self.shadow_range_m**2
         ]
+        #: per idle track column, the smallest z of a measurement dropped as its outlier
+        outlier_z: dict[int, float] = {}
         for i in range(n_meas):
             if matched[i]:
                 continue
-            zmin = min((zt[i, j] for j in idle), default=math.inf)
+            zmin, jmin = min(((zt[i, j], j) for j in idle), default=(math.inf, -1))
             if thr < zmin <= self.ztest_birth and zmin < math.inf:
                 outliers.append(i)
+                outlier_z[jmin] = min(outlier_z.get(jmin, math.inf), float(zmin))
                 continue
             if near and self._in_shadow(z_px[i], R_CL, near):
                 shadowed.append(i)
@@ -964,6 +1003,7 @@ class Tracker:
             births.append((i, x, P, r0))
             n_created += 1
         # ---- commit
+        reopened: list[int] = []
         counts = {tid: 0 for tid in updated}
         for i, _ in pairs:
             tid = meas_track[i]
@@ -982,6 +1022,14 @@ class Tracker:
             if tr.track_id in counts:
                 tr.n_updates += counts[tr.track_id]
                 tr.last_update_s = time_s
+            tr.outlier_frames = tr.outlier_frames + 1 if k in outlier_z else 0
+            if (
+                self.reopen_frames > 0
+                and tr.outlier_frames >= self.reopen_frames
+                and tr.n_updates >= self.confirm_updates
+            ):
+                _reopen(tr, min(REOPEN_MAX_SCALE, 2.0 * outlier_z[k] / thr))
+                reopened.append(tr.track_id)
         # tentative tracks (fewer than confirm_updates updates) not seen for a while are
         # dropped: a false detection or a one-frame glint must not linger as an obstacle
         dropped = [
@@ -1022,6 +1070,7 @@ class Tracker:
             outliers=tuple(outliers),
             dropped_ids=tuple(dropped),
             shadowed=tuple(shadowed),
+            reopened_ids=tuple(reopened),
         )
 
     def _front_first(
