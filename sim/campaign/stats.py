@@ -69,6 +69,11 @@ CAUSES: dict[str, str] = {
         "nothing in view for at least 5 s before the crossing: the return to the waypoint, "
         "not an obstacle, missed it"
     ),
+    "association": (
+        "more measurements given to another obstacle's track than the scenario allows "
+        "(metrics.json association_errors against max_association_errors, judged on the "
+        "renderer's truth): spheres near one line of sight"
+    ),
     "not_flown": "the flight left no metrics.json (it did not run to its end)",
     "other": "a failed criterion that none of the causes above explains",
 }
@@ -332,6 +337,10 @@ def diagnose(run_dir: str | Path, scenario: Scenario | str | Path) -> dict[str, 
                     add("estimation_error", line)
         if "estimation_error" in out:
             explained.add("estimation_error_at_closest_m")
+    if "max_association_errors" in failed:
+        n = int(_num(m.get("association_errors", math.nan)))
+        add("association", f"{n} measurements given to another obstacle's track")
+        explained.add("max_association_errors")
     for c in failed:
         if c not in explained:
             add("other", f"{c} failed ({_criterion_text(m, c)})")

@@ -230,6 +230,19 @@ def test_waypoint_miss_with_nothing_in_view(tmp_path):
     assert classify_failure(busy, sc) == ("other",)
 
 
+def test_association_errors_are_their_own_cause(tmp_path):
+    # layout_0015 of seed 16: passed at 126 ft, estimates good, 65 association errors
+    sc = _scenario(tmp_path, LONE)
+    run = _run(tmp_path, seps_ft=[126.0], est_ft=[0.3])
+    doc = json.loads((run / "metrics.json").read_text())
+    doc["association_errors"] = 65
+    doc["criteria"]["max_association_errors"] = {"limit": 0, "value": 65, "ok": False}
+    doc["passed"] = False
+    (run / "metrics.json").write_text(json.dumps(doc))
+    d = diagnose(run, sc)
+    assert list(d) == ["association"] and "65 measurements" in d["association"][0], d
+
+
 def test_a_flight_that_did_not_run(tmp_path):
     sc = _scenario(tmp_path, LONE)
     (tmp_path / "empty").mkdir()
