@@ -186,6 +186,16 @@ def split_peaks(blob: np.ndarray) -> list[tuple[float, float, float]]:
     return kept
 
 
+def _part(part: np.ndarray, fit: Fit, org: tuple[int, int]) -> SplitPart:
+    """The SplitPart of a fitted part (hh, ww) 0/1 of a blob whose ROI starts at org."""
+    x0, y0 = org
+    py, px = np.nonzero(part)
+    a = float(part.sum())
+    bb = (int(px.min() + x0), int(py.min() + y0), int(np.ptp(px) + 1), int(np.ptp(py) + 1))
+    cu, cv = float(px.mean() + x0), float(py.mean() + y0)
+    return (fit.u, fit.v, fit.sigma_px, fit.method, a, bb, 2.0 * math.sqrt(a / math.pi), cu, cv)
+
+
 def split_blob(
     blob: np.ndarray,
     org: tuple[int, int],
@@ -218,21 +228,7 @@ def split_blob(
         inside = np.hypot(px + x0 - u, py + y0 - v) <= 1.15 * r_px + 1.5
         if rms_px > cfg.max_fit_rms_px or inside.mean() < 0.97:
             return []
-        a = float(part.sum())
-        bb = (int(px.min() + x0), int(py.min() + y0), int(np.ptp(px) + 1), int(np.ptp(py) + 1))
-        out.append(
-            (
-                d.u,
-                d.v,
-                d.sigma_px,
-                d.method,
-                a,
-                bb,
-                2.0 * math.sqrt(a / math.pi),
-                float(px.mean() + x0),
-                float(py.mean() + y0),
-            )
-        )
+        out.append(_part(part, d, org))
     return out
 
 
@@ -253,16 +249,6 @@ def _arc_gaps_deg(pts: np.ndarray, u: float, v: float) -> tuple[float, float]:
     ang = np.sort(np.arctan2(pts[:, 1] - v, pts[:, 0] - u))
     gaps = np.sort(np.r_[np.diff(ang), ang[0] + 2.0 * math.pi - ang[-1]])
     return math.degrees(float(gaps[-1])), math.degrees(float(gaps[-2])) if len(gaps) > 1 else 0.0
-
-
-def _part(part: np.ndarray, fit: Fit, org: tuple[int, int]) -> SplitPart:
-    """The SplitPart of a fitted part (hh, ww) 0/1 of a blob whose ROI starts at org."""
-    x0, y0 = org
-    py, px = np.nonzero(part)
-    a = float(part.sum())
-    bb = (int(px.min() + x0), int(py.min() + y0), int(np.ptp(px) + 1), int(np.ptp(py) + 1))
-    cu, cv = float(px.mean() + x0), float(py.mean() + y0)
-    return (fit.u, fit.v, fit.sigma_px, fit.method, a, bb, 2.0 * math.sqrt(a / math.pi), cu, cv)
 
 
 def _radial_px(xs: np.ndarray, ys: np.ndarray, u: float, v: float, geo: RayTables | None):
