@@ -301,13 +301,26 @@ def test_a_blob_two_tracks_gate_goes_to_the_nearer_one(depth_order):
         tr.step(k * DT, DT if k else 0.0, zero, zero, two, np.ones(2), R_CL)
     near, far = tr.tracks
     assert near.r0_m == 100.0 and far.r0_m == 250.0 and near.n_updates == far.n_updates == 3
-    res = tr.step(3 * DT, DT, zero, zero, np.array([[CAM.cx + 1.6, CAM.cy]]), np.ones(1), R_CL)
+    res = tr.step(3 * DT, DT, zero, zero, np.array([[CAM.cx + 1.2, CAM.cy]]), np.ones(1), R_CL)
     assert res.ztest[0, 0] <= 3.0 and res.ztest[0, 1] < res.ztest[0, 0], res.ztest
     expected = near.track_id if depth_order else far.track_id
     assert res.measurement_track_ids == (expected,), (
         f"depth_order={depth_order}: the blob went to track {res.measurement_track_ids}, "
         f"expected {expected} (near {near.track_id}, far {far.track_id})"
     )
+
+
+def test_the_front_rule_leaves_a_blob_the_far_track_explains_much_better():
+    # layout_0218 of seed 16: a far sphere larger in the image than the near one nearly
+    # in front of it; the blob is the far one's disc (z 0.17 against 2.88 for the near)
+    tr = make_tracker(r0_guess_m=(100.0, 250.0), sigma_r_m=15.0, depth_order=True)
+    R_CL, zero = I3, np.zeros(3)
+    two = np.array([[CAM.cx, CAM.cy], [CAM.cx + 2.0, CAM.cy]])
+    for k in range(3):
+        tr.step(k * DT, DT if k else 0.0, zero, zero, two, np.ones(2), R_CL)
+    res = tr.step(3 * DT, DT, zero, zero, np.array([[CAM.cx + 1.8, CAM.cy]]), np.ones(1), R_CL)
+    assert res.ztest[0, 0] > res.ztest[0, 1] + 2.0, res.ztest
+    assert res.measurement_track_ids == (tr.tracks[1].track_id,)
 
 
 def test_the_front_rule_leaves_a_blob_whose_tracks_ranges_overlap():
@@ -317,7 +330,7 @@ def test_the_front_rule_leaves_a_blob_whose_tracks_ranges_overlap():
     two = np.array([[CAM.cx, CAM.cy], [CAM.cx + 2.0, CAM.cy]])
     for k in range(3):
         tr.step(k * DT, DT if k else 0.0, zero, zero, two, np.ones(2), R_CL)
-    res = tr.step(3 * DT, DT, zero, zero, np.array([[CAM.cx + 1.6, CAM.cy]]), np.ones(1), R_CL)
+    res = tr.step(3 * DT, DT, zero, zero, np.array([[CAM.cx + 1.2, CAM.cy]]), np.ones(1), R_CL)
     assert res.measurement_track_ids == (tr.tracks[1].track_id,)
 
 

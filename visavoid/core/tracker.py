@@ -672,6 +672,10 @@ class AssociationResult:
 
 #: the shadow of a near track is at most this wide (tangent of its half angle, ~27 deg)
 SHADOW_HALF_ANGLE_TAN = 0.5
+#: depth_order: the nearer track takes a blob unless the far one's z-test is lower by
+#: more than this (a likelihood ratio of e): a far sphere larger in the image than a near
+#: one nearly in front of it shows as its own disc, and its track explains the blob better
+DEPTH_ORDER_MAX_DZ = 2.0
 #: re-opening a track scales its covariance by at most this
 REOPEN_MAX_SCALE = 100.0
 
@@ -729,7 +733,9 @@ class Tracker:
     while it is hidden: the one blob there is the near sphere's. When the assignment gives
     a measurement to a track and a confirmed track that took no measurement this frame
     also gates it and is surely nearer (its range plus one σ below the other's range less
-    one σ, σ² = x̂ᵀPx̂), the nearer track takes it and the far one coasts. Without this the
+    one σ, σ² = x̂ᵀPx̂), the nearer track takes it and the far one coasts — unless the far
+    track's z-test is lower by more than DEPTH_ORDER_MAX_DZ (a far sphere larger in the
+    image than the near one, nearly concentric, shows as its own disc). Without this the
     far track, its prediction a hair closer or its covariance larger, took the near
     sphere's measurements (random layouts: 4-54 association errors a flight, a track
     dragged from one sphere to another). Off by default; the avoider turns it on.
@@ -1101,7 +1107,7 @@ class Tracker:
                 if self.tracks[k].n_updates < self.confirm_updates:
                     continue
                 r_k, s_k = range_sigma(k)
-                if r_k + s_k < r_j - s_j:
+                if r_k + s_k < r_j - s_j and zt[i, k] <= zt[i, j] + DEPTH_ORDER_MAX_DZ:
                     candidates.append((r_k, k))
             if candidates:
                 out[n] = (i, min(candidates)[1])
