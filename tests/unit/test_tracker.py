@@ -289,19 +289,30 @@ def test_update_that_would_put_the_obstacle_behind_the_camera_is_refused():
     assert tr.tracks[0].n_updates == 3 and tr.n_created == 1
 
 
+def _confirm_two(tr: Tracker) -> None:
+    """Three frames of two blobs 2 px apart on the axis, the vehicle still: two tracks,
+    born in that order (r0 in creation order), confirmed."""
+    two = np.array([[CAM.cx, CAM.cy], [CAM.cx + 2.0, CAM.cy]])
+    for k in range(3):  # birth + 2 updates
+        tr.step(k * DT, DT if k else 0.0, np.zeros(3), np.zeros(3), two, np.ones(2), I3)
+
+
+def _one_blob(tr: Tracker, du_px: float):
+    """The fourth frame: one blob du_px right of the axis."""
+    z = np.array([[CAM.cx + du_px, CAM.cy]])
+    return tr.step(3 * DT, DT, np.zeros(3), np.zeros(3), z, np.ones(1), I3)
+
+
 @pytest.mark.parametrize("depth_order", [True, False])
 def test_a_blob_two_tracks_gate_goes_to_the_nearer_one(depth_order):
     # two confirmed tracks nearly on one line of sight, 100 m and 250 m away (σ_r 15 m);
     # then one blob, nearer the far track's prediction but within the near one's gate:
     # the far sphere is behind the near one, the blob is the near one's
     tr = make_tracker(r0_guess_m=(100.0, 250.0), sigma_r_m=15.0, depth_order=depth_order)
-    R_CL, zero = I3, np.zeros(3)
-    two = np.array([[CAM.cx, CAM.cy], [CAM.cx + 2.0, CAM.cy]])
-    for k in range(3):  # birth + 2 updates: both confirmed
-        tr.step(k * DT, DT if k else 0.0, zero, zero, two, np.ones(2), R_CL)
+    _confirm_two(tr)
     near, far = tr.tracks
     assert near.r0_m == 100.0 and far.r0_m == 250.0 and near.n_updates == far.n_updates == 3
-    res = tr.step(3 * DT, DT, zero, zero, np.array([[CAM.cx + 1.2, CAM.cy]]), np.ones(1), R_CL)
+    res = _one_blob(tr, 1.2)
     assert res.ztest[0, 0] <= 3.0 and res.ztest[0, 1] < res.ztest[0, 0], res.ztest
     expected = near.track_id if depth_order else far.track_id
     assert res.measurement_track_ids == (expected,), (
@@ -314,11 +325,8 @@ def test_the_front_rule_leaves_a_blob_the_far_track_explains_much_better():
     # layout_0218 of seed 16: a far sphere larger in the image than the near one nearly
     # in front of it; the blob is the far one's disc (z 0.17 against 2.88 for the near)
     tr = make_tracker(r0_guess_m=(100.0, 250.0), sigma_r_m=15.0, depth_order=True)
-    R_CL, zero = I3, np.zeros(3)
-    two = np.array([[CAM.cx, CAM.cy], [CAM.cx + 2.0, CAM.cy]])
-    for k in range(3):
-        tr.step(k * DT, DT if k else 0.0, zero, zero, two, np.ones(2), R_CL)
-    res = tr.step(3 * DT, DT, zero, zero, np.array([[CAM.cx + 1.8, CAM.cy]]), np.ones(1), R_CL)
+    _confirm_two(tr)
+    res = _one_blob(tr, 1.8)
     assert res.ztest[0, 0] > res.ztest[0, 1] + 2.0, res.ztest
     assert res.measurement_track_ids == (tr.tracks[1].track_id,)
 
@@ -326,11 +334,8 @@ def test_the_front_rule_leaves_a_blob_the_far_track_explains_much_better():
 def test_the_front_rule_leaves_a_blob_whose_tracks_ranges_overlap():
     # the same, but both tracks at 100 m +- 15 m: which is in front is not known
     tr = make_tracker(r0_guess_m=(100.0, 110.0), sigma_r_m=15.0, depth_order=True)
-    R_CL, zero = I3, np.zeros(3)
-    two = np.array([[CAM.cx, CAM.cy], [CAM.cx + 2.0, CAM.cy]])
-    for k in range(3):
-        tr.step(k * DT, DT if k else 0.0, zero, zero, two, np.ones(2), R_CL)
-    res = tr.step(3 * DT, DT, zero, zero, np.array([[CAM.cx + 1.2, CAM.cy]]), np.ones(1), R_CL)
+    _confirm_two(tr)
+    res = _one_blob(tr, 1.2)
     assert res.measurement_track_ids == (tr.tracks[1].track_id,)
 
 
