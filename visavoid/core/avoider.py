@@ -30,7 +30,7 @@ from visavoid.core.camera import CameraModel
 from visavoid.core.config import PAPER_R0_GUESS_M, AvoiderConfig
 from visavoid.core.criteria import MIN_SPEED_M_S, Criticality, assess, collision_cone
 from visavoid.core.guidance import escape_accel, limit_lateral, meg_accel, pn_accel
-from visavoid.core.tracker import Tracker
+from visavoid.core.tracker import Tracker, range_and_sigma
 from visavoid.core.types import (
     InputError,
     OwnShipState,
@@ -84,11 +84,9 @@ class TrackInfo:
 def _pulled_in(x: np.ndarray, P: np.ndarray, k: float, r_floor: float) -> np.ndarray:
     """x (3,) moved towards the vehicle along its line of sight by k·σ_range (σ_range² =
     x̂ᵀ P x̂), not below r_floor (nor below |x| if |x| is already smaller)."""
-    r = math.sqrt(float(x @ x))
+    r, s = range_and_sigma(x, P)
     if r <= 0.0:
         return x
-    xh = x / r
-    s = math.sqrt(max(0.0, float(xh @ P @ xh)))
     r_new = max(r - k * s, min(r, r_floor))
     return x * (r_new / r)
 

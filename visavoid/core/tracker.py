@@ -680,6 +680,14 @@ DEPTH_ORDER_MAX_DZ = 2.0
 REOPEN_MAX_SCALE = 100.0
 
 
+def range_and_sigma(x: np.ndarray, P: np.ndarray) -> tuple[float, float]:
+    """The range |x| (m) of a relative position x (3,) and its σ along the line of sight,
+    sqrt(x̂ᵀ P x̂) (m), P (3,3) m²; σ is 0 at the origin."""
+    r = math.sqrt(float(x @ x))
+    xh = x / r if r > 0.0 else x
+    return r, math.sqrt(max(0.0, float(xh @ P @ xh)))
+
+
 def _reopen(tr: Track, scale: float) -> None:
     """Scale a track's covariance by ``scale`` (its position P and, where it has one, the
     full C of its velocity or inverse-depth states); x, y and v stay."""
@@ -1089,24 +1097,18 @@ class Tracker:
         measurement moved to the nearest confirmed idle track that gates it and is surely
         nearer than the track it was given to. zt (n_meas, n_tracks) z-tests; pred: each
         track's predicted (x (3,) m, P (3,3) m²) in F_L."""
-
-        def range_sigma(j: int) -> tuple[float, float]:
-            x, P = pred[j]
-            r = math.sqrt(float(x @ x))
-            xh = x / r if r > 0.0 else x
-            return r, math.sqrt(max(0.0, float(xh @ P @ xh)))
-
+        rs = [range_and_sigma(x, P) for x, P in pred]
         out = list(pairs)
         for n, (i, j) in enumerate(out):
             busy = {jj for _, jj in out}
-            r_j, s_j = range_sigma(j)
+            r_j, s_j = rs[j]
             candidates = []
             for k in range(len(pred)):
                 if k in busy or zt[i, k] > self.ztest_threshold:
                     continue
                 if self.tracks[k].n_updates < self.confirm_updates:
                     continue
-                r_k, s_k = range_sigma(k)
+                r_k, s_k = rs[k]
                 if r_k + s_k < r_j - s_j and zt[i, k] <= zt[i, j] + DEPTH_ORDER_MAX_DZ:
                     candidates.append((r_k, k))
             if candidates:
