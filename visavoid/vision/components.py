@@ -128,6 +128,16 @@ def is_round(mo: dict, cnt: np.ndarray, area_px: int, min_solidity: float) -> bo
     return area_px / hull_px >= max(min_solidity, 0.93)
 
 
+def ray_radial_px(
+    rays: np.ndarray, xs: np.ndarray, ys: np.ndarray, c_hat: np.ndarray, fpx: float
+) -> np.ndarray:
+    """Radial coordinate (px) of image pixels (xs, ys) (N,) about the unit direction c_hat
+    (3,) F_C: the angle between their rays (``rays`` (H, W, 3)) and c_hat times ``fpx`` (px
+    per rad). A sphere's outline is a circle in it whatever its off-axis angle."""
+    cosang = rays[np.asarray(ys).astype(np.intp), np.asarray(xs).astype(np.intp)] @ c_hat
+    return fpx * np.arccos(np.clip(cosang, -1.0, 1.0))
+
+
 def outline_spread_px(
     cnt: np.ndarray, c_hat: np.ndarray | None, rays: np.ndarray | None, fpx: float
 ) -> float:
@@ -138,8 +148,7 @@ def outline_spread_px(
     off-axis angle; without one, the pixel distance from the contour's mean."""
     pts = cnt.reshape(-1, 2)
     if c_hat is not None and rays is not None:
-        cosang = rays[pts[:, 1], pts[:, 0]] @ np.asarray(c_hat, dtype=float)
-        rho = fpx * np.arccos(np.clip(cosang, -1.0, 1.0))
+        rho = ray_radial_px(rays, pts[:, 0], pts[:, 1], np.asarray(c_hat, dtype=float), fpx)
     else:
         q = pts.astype(float)
         rho = np.hypot(*(q - q.mean(axis=0)).T)

@@ -20,7 +20,7 @@ from typing import NamedTuple
 import cv2
 import numpy as np
 
-from visavoid.vision.components import K3, K3X
+from visavoid.vision.components import K3, K3X, ray_radial_px
 from visavoid.vision.detection import DetectorConfig, RayTables
 
 
@@ -259,9 +259,7 @@ def _radial_px(xs: np.ndarray, ys: np.ndarray, u: float, v: float, geo: RayTable
         return np.hypot(xs - u, ys - v)
     xy = geo.camera.undistort(np.array([[u, v]], dtype=float))[0]
     c = np.array([1.0, float(xy[0]), float(xy[1])])
-    c /= float(np.linalg.norm(c))
-    p = geo.rays[np.asarray(ys).astype(np.intp), np.asarray(xs).astype(np.intp)]
-    return geo.fpx * np.arccos(np.clip(p @ c, -1.0, 1.0))
+    return ray_radial_px(geo.rays, xs, ys, c / float(np.linalg.norm(c)), geo.fpx)
 
 
 def split_occluded(
@@ -315,7 +313,7 @@ def split_occluded(
     gap, step = _arc_gaps_deg(pts[on], u, v)
     if 360.0 - gap < OCCLUDED_ARC_DEG or step > OCCLUDED_STEP_DEG:
         return []
-    ys, xs = np.nonzero(np.ones_like(blob))
+    ys, xs = np.indices(blob.shape).reshape(2, -1)
     dist = _radial_px(xs + x0, ys + y0, u, v, geo).reshape(blob.shape)
     disc_in = dist <= r - 1.0
     if not disc_in.any() or blob[disc_in].mean() < 0.97:
