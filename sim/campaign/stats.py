@@ -338,7 +338,7 @@ def diagnose(run_dir: str | Path, scenario: Scenario | str | Path) -> dict[str, 
         if "estimation_error" in out:
             explained.add("estimation_error_at_closest_m")
     if "max_association_errors" in failed:
-        n = int(_num(m.get("association_errors", math.nan)))
+        n = m.get("association_errors", "?")
         add("association", f"{n} measurements given to another obstacle's track")
         explained.add("max_association_errors")
     for c in failed:
