@@ -116,3 +116,150 @@ def test_a_near_sphere_hiding_a_far_one_is_measured_and_nothing_wrong_is():
     med = float(np.median(errors_px))
     assert med < 0.3, f"near centre error median {med:.2f} px"
     assert wrong_old >= 10 and near_old <= 12, summary  # what the split is for
+
+
+def _pairs_px(
+    n: int, rng: np.random.Generator, r_px: tuple[float, float], hid_lim: tuple[float, float]
+):
+    """n scenes of a near and a far sphere (camera at the origin looking north) with image
+    radii uniform in ``r_px`` (px) and hidden fraction of the far disc in ``hid_lim``:
+    (spheres, hidden)."""
+    f = 554.0
+    out = []
+    while len(out) < n:
+        rn, rf = rng.uniform(*r_px), rng.uniform(*r_px)
+        rng_near = rng.uniform(120.0, 200.0)
+        rng_far = rng_near * rng.uniform(1.1, 1.6)
+        off_px = rng.uniform(abs(rn - rf), rn + rf)  # neither disc inside the other
+        hid = _hidden_fraction(off_px, rn, rf)
+        if not hid_lim[0] <= hid <= hid_lim[1]:
+            continue
+        az, el, th = rng.uniform(-0.25, 0.25), rng.uniform(-0.2, 0.2), rng.uniform(0, 2 * math.pi)
+
+        def ned(rng_m: float, az_: float, el_: float) -> np.ndarray:
+            return rng_m * np.array([math.cos(el_) * math.cos(az_),
+                                     math.cos(el_) * math.sin(az_), -math.sin(el_)])  # fmt: skip
+
+        off = off_px / f
+        near = Sphere("near", ned(rng_near, az, el), rng_near * rn / f, RED)
+        far = Sphere("far", ned(rng_far, az + off * math.cos(th), el + off * math.sin(th)),
+                     rng_far * rf / f, RED)  # fmt: skip
+        out.append(([near, far], hid))
+    return out
+
+
+def test_overlapping_spheres_of_the_half_scale_path_are_measured_at_full_resolution():
+    """Two spheres 9-16 px in radius, 20-60 % of the far disc hidden: the union is over
+    16 px across, so the frame takes the half-scale path, where the near disc is under the
+    occlusion split's 10 px minimum and a crescent's bulge under the spread limit. Before
+    ``defer_overlaps`` most such blobs were dropped or measured at the union's centroid
+    (random layout 15 of seed 16); with it they are measured at full resolution.
+    Measured (seed 8, 30 pairs): both centres within 1 px in 27 pairs, against 16 without
+    (8 without circle_split either); wrong detections 1 against 6."""
+    cal = Calibration.from_file(CAL_FILE)
+    model = CameraModel.from_file(CAL_FILE)
+    renderer = Renderer(cal, noise_px=2.0, rng=np.random.default_rng(7))
+    new = MultiScaleDetector(model)
+    old = MultiScaleDetector(model, dataclasses.replace(DetectorConfig(), defer_overlaps=False))
+    both = {"new": 0, "old": 0}
+    wrong = {"new": 0, "old": 0}
+    for spheres, _hid in _pairs_px(30, np.random.default_rng(8), (9.0, 16.0), (0.2, 0.6)):
+        img, (t_near, t_far) = renderer.render(np.eye(3), np.zeros(3), spheres)
+        for name, det in (("new", new), ("old", old)):
+            got = det.detect(_jpeg(img))
+            w, _ = _wrong_and_near(got, t_near, t_far)
+            wrong[name] += w
+            both[name] += all(
+                any(math.hypot(d.u_px - t.u_px, d.v_px - t.v_px) <= 1.0 for d in got)
+                for t in (t_near, t_far)
+            )
+    summary = f"both centres measured in {both} of 30 pairs; wrong detections {wrong}"
+    assert new.frames_deferred > 0, summary
+    assert both["new"] >= 24 and wrong["new"] <= 2, summary
+    assert both["new"] - both["old"] >= 6, summary  # what defer_overlaps is for
+
+
+def _triples(n: int, rng: np.random.Generator):
+    """n scenes of a near sphere with two farther ones partly behind it on roughly opposite
+    sides (random layout 153 of seed 17, turned: its outline in two arcs, so no 180 deg arc
+    for split_occluded): (spheres,)."""
+    f = 554.0
+    out = []
+    while len(out) < n:
+        r0 = rng.uniform(14.0, 26.0)
+        rng0 = rng.uniform(150.0, 220.0)
+        az, el = rng.uniform(-0.2, 0.2), rng.uniform(-0.15, 0.15)
+        th = rng.uniform(0, 2 * math.pi)
+
+        def ned(rng_m: float, az_: float, el_: float) -> np.ndarray:
+            return rng_m * np.array([math.cos(el_) * math.cos(az_),
+                                     math.cos(el_) * math.sin(az_), -math.sin(el_)])  # fmt: skip
+
+        spheres = [Sphere("near", ned(rng0, az, el), rng0 * r0 / f, RED)]
+        for k in range(2):
+            rk = rng.uniform(0.6, 0.9) * r0
+            d = rng.uniform(0.35, 0.6) * (r0 + rk)  # mostly hidden
+            a = th + k * math.pi + rng.uniform(-0.5, 0.5)
+            rng_k = rng0 * rng.uniform(1.1, 1.5)
+            p_k = ned(rng_k, az + d / f * math.cos(a), el + d / f * math.sin(a))
+            spheres.append(Sphere(f"far{k}", p_k, rng_k * rk / f, RED))
+        out.append(spheres)
+    return out
+
+
+def test_a_near_sphere_with_crescents_on_two_sides_is_split_into_three():
+    """Three spheres as one blob, the near one's outline cut in two arcs by crescents on
+    opposite sides. Before ``circle_split`` the blob was dropped (random layout 153 of seed
+    17, turned: two spheres never tracked, passed at 62 and 84 ft). Measured (seed 9, 20
+    scenes): all three centres within 1 px in 16, against 0 without; no wrong detection."""
+    cal = Calibration.from_file(CAL_FILE)
+    model = CameraModel.from_file(CAL_FILE)
+    renderer = Renderer(cal, noise_px=2.0, rng=np.random.default_rng(11))
+    new = MultiScaleDetector(model)
+    old = MultiScaleDetector(model, dataclasses.replace(DetectorConfig(), circle_split=False))
+    allthree = {"new": 0, "old": 0}
+    wrong = {"new": 0, "old": 0}
+    for spheres in _triples(20, np.random.default_rng(9)):
+        img, truth = renderer.render(np.eye(3), np.zeros(3), spheres)
+        for name, det in (("new", new), ("old", old)):
+            got = det.detect(_jpeg(img))
+            err = [min(math.hypot(d.u_px - t.u_px, d.v_px - t.v_px) for t in truth) for d in got]
+            wrong[name] += sum(e > WRONG_PX for e in err)
+            allthree[name] += all(
+                any(math.hypot(d.u_px - t.u_px, d.v_px - t.v_px) <= 1.0 for d in got) for t in truth
+            )
+    summary = f"all three centres measured in {allthree} of 20 scenes; wrong detections {wrong}"
+    assert allthree["new"] >= 14 and wrong["new"] <= 1, summary
+    assert allthree["old"] <= 4, summary  # what circle_split is for
+
+
+def test_two_nearly_concentric_spheres_are_measured_apart():
+    """Two spheres of about the same image size, 75-95 % of the far disc hidden: the union
+    is nearly round and passed as one sphere, measured between the two centres (random
+    layouts 15 and 327 of seed 16: a track given the other sphere's measurements for 38-50
+    frames). ``circle_split_doubt``: a round blob whose outline spread is over 0.6 of the
+    limit is tried with split_circles. Measured (seed 12, 30 pairs, 60-85 % of the far
+    disc hidden): detections more than 1.5 px from both centres 1, against 6 without (1.0:
+    the band off); both centres within 1 px in 10 either way (the rest: the far sphere's
+    outline too short to fit, the near one measured). No lone-sphere blob comes near the
+    band (spread at most 0.48 of the limit on rendered spheres 6-45 px in radius)."""
+    cal = Calibration.from_file(CAL_FILE)
+    model = CameraModel.from_file(CAL_FILE)
+    renderer = Renderer(cal, noise_px=2.0, rng=np.random.default_rng(13))
+    new = MultiScaleDetector(model)
+    old = MultiScaleDetector(model, dataclasses.replace(DetectorConfig(), circle_split_doubt=1.0))
+    both = {"new": 0, "old": 0}
+    wrong = {"new": 0, "old": 0}
+    for spheres, _hid in _pairs_px(30, np.random.default_rng(12), (11.0, 20.0), (0.6, 0.85)):
+        img, (t_near, t_far) = renderer.render(np.eye(3), np.zeros(3), spheres)
+        for name, det in (("new", new), ("old", old)):
+            got = det.detect(_jpeg(img))
+            w, _ = _wrong_and_near(got, t_near, t_far)
+            wrong[name] += w
+            both[name] += all(
+                any(math.hypot(d.u_px - t.u_px, d.v_px - t.v_px) <= 1.0 for d in got)
+                for t in (t_near, t_far)
+            )
+    summary = f"both centres measured in {both} of 30 pairs; wrong detections {wrong}"
+    assert wrong["new"] <= 2 and both["new"] >= both["old"], summary
+    assert wrong["old"] >= 4, summary  # what circle_split_doubt is for

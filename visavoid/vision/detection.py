@@ -144,6 +144,17 @@ class DetectorConfig:
     #: (:func:`visavoid.vision.components.outline_spread_px`)
     outline_spread_px: float = 2.5
     outline_spread_frac: float = 0.04
+    #: :class:`visavoid.vision.detector.MultiScaleDetector`: a frame whose half-scale pass
+    #: finds a blob that may be overlapping spheres is measured at full resolution instead
+    defer_overlaps: bool = True
+    #: a blob the other splits do not explain is tried as overlapping spheres in any
+    #: arrangement, circles found one at a time on its outline
+    #: (:func:`visavoid.vision.fit.split_circles`)
+    circle_split: bool = True
+    #: with circle_split: a blob that passes as round but whose outline spread is above this
+    #: fraction of the limit is tried with split_circles too, and measured as one sphere if
+    #: it finds fewer than two (rendered lone spheres, 6-45 px in radius: at most 0.48)
+    circle_split_doubt: float = 0.6
 
     def outline_spread_limit(self, diameter_px: float) -> float:
         """Largest outline spread (px) of one sphere ``diameter_px`` across."""

@@ -112,7 +112,14 @@ from visavoid.vision.detection import (
     RayTables,
     ray_tables,
 )
-from visavoid.vision.fit import Fit, fit_boundary, fit_points, split_blob, split_occluded
+from visavoid.vision.fit import (
+    Fit,
+    fit_boundary,
+    fit_points,
+    split_blob,
+    split_circles,
+    split_occluded,
+)
 from visavoid.vision.segment import LooseMaskCache, RedMask, loose_candidates, red_mask
 from visavoid.vision.segment import candidate_boxes as _candidate_boxes
 
@@ -125,10 +132,21 @@ class RedSphereDetector:
     """Detects red spheres. ``camera``: optional CameraModel (same image size as the frames)
     for the projection-centre estimate; without it centroids are reported."""
 
-    def __init__(self, camera: CameraLike | None = None, config: DetectorConfig | None = None):
+    def __init__(
+        self,
+        camera: CameraLike | None = None,
+        config: DetectorConfig | None = None,
+        defer_scale: int = 0,
+    ):
         self.camera = camera
         self.cfg = config or DetectorConfig()
         self.stats = DetectorStats()
+        #: > 0: this detector measures a 1/defer_scale image for :class:`MultiScaleDetector`,
+        #: and a blob that may be overlapping spheres is not measured here but sets
+        #: :attr:`deferred`, for the frame to be measured at full resolution (class doc there)
+        self.defer_scale = int(defer_scale)
+        #: the last :meth:`detect` left a blob to the full-resolution pass (defer_scale > 0)
+        self.deferred = False
         #: per-pixel rays and solid angles of the camera (None without one)
         self._geo: RayTables | None = None if camera is None else ray_tables(camera)
         self._mask = RedMask()  # one mask buffer for the detector's life
@@ -190,6 +208,7 @@ class RedSphereDetector:
                 f"{self.camera.width_px}x{self.camera.height_px}"
             )
         self.stats.images += 1
+        self.deferred = False
         m, boxes = self._mask_boxes(img, boxes)
         contours = blob_contours(m, boxes)
         out: list[Detection] = []
@@ -237,25 +256,37 @@ class RedSphereDetector:
         common = dict(area_px=cen.wsum, bbox=bbox, diameter_px=cen.diameter_px)
         if edge_cut:
             if not small and solidity(cnt, area) < cfg.min_solidity:
-                return self._merged((blob > 0).astype(np.uint8), (x0, y0), (W, H), cen.sigma_px)
+                return self._overlapping(blob, (x0, y0), (W, H), cen.sigma_px)
             return self._edge_cut(cnt, (W, H), cen, common)
         c_hat = omega = None
         if self._geo is not None:
             c_hat, omega = mean_ray(self._geo.omray, roi, masks, cov)
         rays = None if self._geo is None else self._geo.rays
         if mo_b is not None and not one_sphere_shape(mo_b, cnt, area, c_hat, rays, small, cfg):
-            return self._merged((blob > 0).astype(np.uint8), (x0, y0), (W, H), cen.sigma_px)
+            return self._overlapping(blob, (x0, y0), (W, H), cen.sigma_px)
         if not small and cfg.occlusion_split:
             # round and solid enough, but a crescent beside a disc (a sphere partly behind
             # a nearer one) bulges its outline: its centroid would be neither sphere's
             fpx = self._geo.fpx if self._geo is not None else 1.0
             spread = outline_spread_px(cnt, c_hat, rays, fpx)
-            if spread > cfg.outline_spread_limit(cen.diameter_px):
-                return self._merged((blob > 0).astype(np.uint8), (x0, y0), (W, H), cen.sigma_px)
+            limit = self._spread_limit(cen.diameter_px)
+            if spread > limit:
+                return self._overlapping(blob, (x0, y0), (W, H), cen.sigma_px)
+            if cfg.circle_split and spread > cfg.circle_split_doubt * limit:
+                # round enough, but not as round as one sphere: two nearly concentric?
+                if self.defer_scale:
+                    self.deferred = True
+                    return []
+                parts = split_circles((blob > 0).astype(np.uint8), (x0, y0), (W, H), cfg, self._geo)
+                if parts:
+                    return self._parts(parts, (W, H), cen.sigma_px)
         if mo_b is None and c_hat is not None and rays is not None:
             # a small blob (a few px across): its mask outline is all steps, its coverage is not
             elong = coverage_elongation(rays, roi, masks, cov, c_hat)
             if elong > cfg.small_elongation_limit(area):  # too small to split: dropped
+                if self.defer_scale:
+                    self.deferred = True
+                    return []
                 self.stats.rejected_shape += 1
                 return []
         return [self._centre(cen, c_hat, omega, common)]
@@ -319,14 +350,38 @@ class RedSphereDetector:
             **common,
         )
 
+    def _spread_limit(self, diameter_px: float) -> float:
+        """The outline-spread limit (px of this detector's image) for a blob of that
+        diameter: the config's, or with ``defer_scale`` the full-resolution one in these
+        pixels (a crescent's bulge of 2.5 px is 1.25 px here)."""
+        if not self.defer_scale:
+            return self.cfg.outline_spread_limit(diameter_px)
+        k = self.defer_scale
+        return self.cfg.outline_spread_limit(k * diameter_px) / k
+
+    def _overlapping(self, blob, org, size, sigma) -> list[Detection]:
+        """A blob that is not one sphere's disc: deferred to the full-resolution pass
+        (``defer_scale``), else split (:meth:`_merged`)."""
+        if self.defer_scale:
+            self.deferred = True
+            return []
+        return self._merged((blob > 0).astype(np.uint8), org, size, sigma)
+
     def _merged(self, blob01, org, size, sigma) -> list[Detection]:
         """Detections for a blob of touching spheres, or [] (counted) if it cannot be split."""
         parts = split_blob(blob01, org, size, self.cfg, self._geo)
         if not parts and self.cfg.occlusion_split:  # a near sphere in front of farther ones?
             parts = split_occluded(blob01, org, size, self.cfg, self._geo)
+        if not parts and self.cfg.circle_split:  # overlapping spheres, any arrangement?
+            parts = split_circles(blob01, org, size, self.cfg, self._geo)
         if not parts:
             self.stats.rejected_shape += 1
             return []
+        return self._parts(parts, size, sigma)
+
+    def _parts(self, parts: list, size: tuple[int, int], sigma: float) -> list[Detection]:
+        """The detections (``merged=True``) of a split blob's parts (fit.SplitPart); sigma:
+        the blob's image-noise sigma px, combined with each part's fit sigma."""
         self.stats.merged_split += 1
         W, H = size
         return [
@@ -382,11 +437,19 @@ class MultiScaleDetector:
     A smaller candidate within ``RIM_PX`` of a large one's box counts as its rim (a speck
     of JPEG chroma or noise at the sphere's edge, which the full path finds too small to
     measure). Otherwise (a small or distant sphere, a sliver at the border) the frame is
-    decoded in full and measured as :class:`RedSphereDetector` does. Plain BGR images (VideoCapture)
+    decoded in full and measured as :class:`RedSphereDetector` does. So is a frame in which
+    the half-scale pass finds a blob that may be overlapping spheres (not one sphere's
+    shape, or an outline spread over the full-resolution limit in half-scale px): at half
+    scale a near sphere's disc is under the occlusion split's minimum radius and a
+    crescent's bulge under the spread limit, so such blobs were dropped or measured at the
+    union's centroid (random layout 15 of seed 16: two spheres 12 and 13 px in radius,
+    9 px apart, measured 5.8 and 3.6 px off their centres or not at all; at full
+    resolution both within 0.5 px). Plain BGR images (VideoCapture)
     always take the full-resolution path.
 
     Counters: ``frames_half`` / ``frames_full`` (which path each encoded frame took;
-    frames with no candidate count as half), ``frames_plain``.
+    frames with no candidate count as half), ``frames_deferred`` (of frames_full, those
+    the half-scale pass deferred), ``frames_plain``.
     """
 
     def __init__(
@@ -396,17 +459,21 @@ class MultiScaleDetector:
         min_half_side_px: int = 8,
     ):
         self.full = RedSphereDetector(camera, config)
+        defer = 2 if self.full.cfg.defer_overlaps else 0
         #: None for an odd-sized camera: every frame takes the full-resolution path
-        self.half: RedSphereDetector | None = RedSphereDetector(None, config)
+        self.half: RedSphereDetector | None = RedSphereDetector(None, config, defer_scale=defer)
         if camera is not None:
             if camera.width_px % 2 or camera.height_px % 2:
                 self.half = None
             else:
-                self.half = RedSphereDetector(camera.half_resolution(), config)
+                self.half = RedSphereDetector(camera.half_resolution(), config, defer)
         self.min_half_side_px = int(min_half_side_px)
         self.frames_half = 0
         self.frames_full = 0
         self.frames_plain = 0
+        #: frames that took the full-resolution path because the half-scale pass deferred
+        #: a blob of overlapping spheres (counted in frames_full too)
+        self.frames_deferred = 0
 
     def detect(self, image: np.ndarray | EncodedImage) -> list[Detection]:
         """Detections in full-resolution pixels for a BGR image or an encoded frame;
@@ -427,9 +494,12 @@ class MultiScaleDetector:
             self.frames_half += 1
             return []
         if self._half_scale_will_do(rects):
-            self.frames_half += 1
             boxes = RedSphereDetector.candidate_boxes(rects, 1, 2, (W // 2, H // 2))
-            return [d.from_half_resolution() for d in self.half.detect(half, boxes)]
+            found = self.half.detect(half, boxes)
+            if not self.half.deferred:
+                self.frames_half += 1
+                return [d.from_half_resolution() for d in found]
+            self.frames_deferred += 1
         self.frames_full += 1
         boxes = RedSphereDetector.candidate_boxes(rects, 2, 4, (W, H))
         return self.full.detect(self._full_image(image), boxes)

@@ -336,3 +336,126 @@ def split_occluded(
         if inside.mean() >= 0.97:
             out.append(_part(piece, d, org))
     return out
+
+
+#: split_circles: a hypothesis is the circle through three outline points this fraction of
+#: the outline apart in turn (about 15 deg of a lone circle), one from every
+#: 1/SPLIT_HYPOTHESES of it; an outline point supports a circle within SPLIT_BAND_PX px or
+#: SPLIT_BAND_FRAC of its radius, if more (tight: two spheres 4 px apart, 16 px in radius,
+#: have a blend circle within 1 px of most of both outlines); at most SPLIT_MAX_CIRCLES
+#: circles a blob
+SPLIT_STEP_FRAC, SPLIT_HYPOTHESES = 1.0 / 24.0, 120
+SPLIT_BAND_PX, SPLIT_BAND_FRAC = 0.7, 0.02
+SPLIT_MAX_CIRCLES = 6
+#: the found discs cover at least this fraction of the blob, or it is not explained
+SPLIT_COVER = 0.9
+
+
+def _circumcircles(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Centres (M, 2) and radii (M,) px of the circles through point triples a, b, c (M, 2)
+    px; nan for (nearly) collinear triples."""
+    ax, ay, bx, by, cx, cy = a[:, 0], a[:, 1], b[:, 0], b[:, 1], c[:, 0], c[:, 1]
+    d = 2.0 * (ax * (by - cy) + bx * (cy - ay) + cx * (ay - by))
+    d = np.where(np.abs(d) < 1e-6, np.nan, d)
+    a2, b2, c2 = ax * ax + ay * ay, bx * bx + by * by, cx * cx + cy * cy
+    ux = (a2 * (by - cy) + b2 * (cy - ay) + c2 * (ay - by)) / d
+    uy = (a2 * (cx - bx) + b2 * (ax - cx) + c2 * (bx - ax)) / d
+    return np.stack([ux, uy], axis=1), np.hypot(ax - ux, ay - uy)
+
+
+def _arc_cover_deg(pts: np.ndarray, u: float, v: float, r_px: float) -> float:
+    """How much of a circle (centre (u, v), radius r_px) the points (N, 2) px cover, deg:
+    the occupied angular bins (about 2 px of outline each, at least 6 deg) times their
+    width. Unlike the span less the largest gap, scattered points cover little."""
+    width = max(6.0, math.degrees(2.0 / max(r_px, 1e-6)))
+    ang = np.degrees(np.arctan2(pts[:, 1] - v, pts[:, 0] - u)) % 360.0
+    n_bins = max(1, int(360.0 // width))
+    return float(len(np.unique((ang * n_bins / 360.0).astype(int)))) * 360.0 / n_bins
+
+
+def split_circles(
+    blob: np.ndarray,
+    org: tuple[int, int],
+    size: tuple[int, int],
+    cfg: DetectorConfig,
+    geo: RayTables | None,
+) -> list[SplitPart]:
+    """Spheres overlapping in any arrangement, as one blob (hh, ww) uint8 0/1: its outer
+    outline is made of arcs of their outlines, whichever is in front (all are the same
+    red). Circles are taken one at a time, the one most of the still unexplained outline
+    points lie on first: hypotheses are circles through three outline points a little
+    apart along the outline (deterministic, no random sampling); the best is refined by
+    :func:`fit_boundary` on its supporting points and kept if they cover ``min_arc_deg``
+    of it (in one piece or several, :func:`_arc_cover_deg`) and its disc is all blob. Two
+    or more circles whose discs cover SPLIT_COVER of the blob are the answer, each
+    sphere's part the blob pixels nearest its outline; otherwise [] (a lone sphere, a box,
+    a sliver). For the blobs the other splitters miss: a near sphere with crescents on
+    two sides (its outline in two arcs), two spheres nearly concentric (pixels: module
+    doc)."""
+    x0, y0 = org
+    W, H = size
+    cnts, _ = cv2.findContours(blob, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    if not cnts:
+        return []
+    cnt = max(cnts, key=cv2.contourArea).reshape(-1, 2).astype(float) + np.array([x0, y0])
+    n = len(cnt)
+    if n < 3 * cfg.min_fit_points:
+        return []
+    free = (cnt[:, 0] > 0) & (cnt[:, 1] > 0) & (cnt[:, 0] < W - 1) & (cnt[:, 1] < H - 1)
+    s = max(2, round(n * SPLIT_STEP_FRAC))
+    i0 = np.arange(0, n, max(1, n // SPLIT_HYPOTHESES))
+    i1, i2 = (i0 + s) % n, (i0 + 2 * s) % n
+    keep = free[i0] & free[i1] & free[i2]
+    centres, radii = _circumcircles(cnt[i0[keep]], cnt[i1[keep]], cnt[i2[keep]])
+    good = np.isfinite(radii) & (radii >= 3.0) & (radii <= max(blob.shape))
+    centres, radii = centres[good], radii[good]
+    if not len(radii):
+        return []
+    band = np.maximum(SPLIT_BAND_PX, SPLIT_BAND_FRAC * radii)
+    dist = np.hypot(cnt[None, :, 0] - centres[:, 0:1], cnt[None, :, 1] - centres[:, 1:2])
+    support = (np.abs(dist - radii[:, None]) <= band[:, None]) & free[None, :]
+    ys, xs = np.indices(blob.shape).reshape(2, -1)
+    inside_blob = blob.reshape(-1) > 0
+    explained = ~free
+    dead = np.zeros(len(radii), bool)
+    found: list[tuple[Fit, float, np.ndarray]] = []  # (fit, radius px, radial coord of pixels)
+    while len(found) < SPLIT_MAX_CIRCLES:
+        counts = np.where(dead, -1, (support & ~explained[None, :]).sum(axis=1))
+        k = int(np.argmax(counts))
+        if counts[k] < cfg.min_fit_points:
+            break
+        dead[k] = True
+        on = support[k] & ~explained
+        fit = fit_boundary(cnt[on], cfg, geo)
+        if fit is None:
+            continue
+        rho = _radial_px(cnt[:, 0], cnt[:, 1], fit.u, fit.v, geo)
+        r = float(np.median(rho[on]))
+        on = (np.abs(rho - r) <= max(SPLIT_BAND_PX, SPLIT_BAND_FRAC * r)) & ~explained
+        fit = fit_boundary(cnt[on], cfg, geo)
+        if fit is None:
+            continue
+        rho = _radial_px(cnt[:, 0], cnt[:, 1], fit.u, fit.v, geo)
+        r = float(np.median(rho[on]))
+        if _arc_cover_deg(cnt[on], fit.u, fit.v, r) < cfg.min_arc_deg:
+            continue  # support in scraps (of other outlines), not one sphere's arc
+        d_pix = _radial_px(xs + x0, ys + y0, fit.u, fit.v, geo)
+        disc = d_pix <= r - 1.0
+        if not disc.any() or inside_blob[disc].mean() < 0.97:
+            continue  # its disc is not all blob: not a sphere's outline
+        found.append((fit, r, d_pix))
+        explained |= np.abs(rho - r) <= 2.0 * max(SPLIT_BAND_PX, SPLIT_BAND_FRAC * r)
+    if len(found) < 2:
+        return []
+    score = np.stack([d_pix - r for _, r, d_pix in found], axis=1)  # < 0 inside a disc
+    covered = (score.min(axis=1) <= 1.5) & inside_blob
+    if covered.sum() < SPLIT_COVER * inside_blob.sum():
+        return []
+    # each blob pixel to the disc it is deepest inside (relative to the radius)
+    owner = np.argmin(score / np.array([r for _, r, _ in found]), axis=1)
+    out = []
+    for k, (fit, _, _) in enumerate(found):
+        part = ((owner == k) & inside_blob).reshape(blob.shape).astype(np.uint8)
+        if part.any():
+            out.append(_part(part, fit, org))
+    return out
