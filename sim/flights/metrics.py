@@ -69,6 +69,7 @@ from __future__ import annotations
 import csv
 import math
 import tomllib
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -206,18 +207,34 @@ def _crossing(
     return float(t[k]), P[k] - ahead[k] * axis
 
 
-def _wholly_hidden(cam_truth: dict[str, np.ndarray], by_seq: dict[int, list[int]]) -> np.ndarray:
-    """Per camera-truth row, whether that sphere's image disc lies inside the disc of a
-    nearer sphere of the same frame (centre distance + its radius <= the other's radius,
-    px): it shows no pixel. False for every row if the log has no ``range_m``."""
+def _wholly_hidden(
+    cam_truth: dict[str, np.ndarray],
+    by_seq: dict[int, list[int]],
+    colours: Sequence[tuple[int, int, int]] | None = None,
+) -> np.ndarray:
+    """Per camera-truth row, whether that sphere's image disc lies inside the disc of
+    another sphere of the same frame (centre distance + its radius <= the other's radius,
+    px) that is nearer — it shows no pixel — or, with ``colours`` (BGR per obstacle index)
+    the same for both, farther: a small sphere in front of a larger one of its colour
+    shows no outline of its own, the blob there is the larger one's disc (turned layout 26
+    of seed 17). False for every row if the log has no ``range_m``."""
     hidden = np.zeros(len(cam_truth["seq"]), dtype=bool)
     if "range_m" not in cam_truth:
         return hidden
     u, v, r_px, rng = (cam_truth[c] for c in ("u_px", "v_px", "radius_px", "range_m"))
+    ob = cam_truth["obstacle"].astype(int)
+
+    def same_colour(j: int, k: int) -> bool:
+        if colours is None or max(ob[j], ob[k]) >= len(colours):
+            return False
+        return tuple(colours[ob[j]]) == tuple(colours[ob[k]])
+
     for rows in by_seq.values():
         for k in rows:
             for j in rows:
-                if j != k and cam_truth["drawn"][j] and rng[j] < rng[k]:
+                if j == k or not cam_truth["drawn"][j]:
+                    continue
+                if rng[j] < rng[k] or same_colour(j, k):
                     if math.hypot(u[k] - u[j], v[k] - v[j]) + r_px[k] <= r_px[j]:
                         hidden[k] = True
                         break
@@ -228,11 +245,14 @@ def associate(
     meas: dict[str, np.ndarray],
     cam_truth: dict[str, np.ndarray],
     n_obstacles: int,
+    colours: Sequence[tuple[int, int, int]] | None = None,
 ) -> dict:
     """Join measurements with the renderer's truth.
 
     meas: measurements.csv columns (seq, u_px, v_px, track). cam_truth: camera truth
-    columns (seq, obstacle, u_px, v_px, radius_px, drawn). Returns {"meas_obstacle":
+    columns (seq, obstacle, u_px, v_px, radius_px, drawn). colours: BGR per obstacle index
+    (a sphere inside the disc of a larger one of its colour is no source,
+    :func:`_wholly_hidden`). Returns {"meas_obstacle":
     (n,) int (-1 none), "track_obstacle": {track: obstacle}, "association_errors",
     "false_measurements", "duplicate_tracks"}.
     """
@@ -242,7 +262,7 @@ def associate(
     if n and len(cam_truth.get("seq", ())):
         for k, s in enumerate(cam_truth["seq"].astype(int)):
             by_seq.setdefault(int(s), []).append(k)
-        hidden = _wholly_hidden(cam_truth, by_seq)
+        hidden = _wholly_hidden(cam_truth, by_seq, colours)
         for i in range(n):
             best, best_d = -1, math.inf
             for k in by_seq.get(int(meas["seq"][i]), []):
@@ -315,7 +335,7 @@ def compute_metrics(
     final_err = float(np.linalg.norm(P[-1] - wps[-1][0])) if wps else math.nan
 
     assoc = (
-        associate(meas, cam_truth, n_obs)
+        associate(meas, cam_truth, n_obs, [o.color_bgr for o in obstacles])
         if meas
         else {
             "track_obstacle": {},

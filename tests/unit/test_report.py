@@ -75,6 +75,20 @@ def test_a_sphere_wholly_hidden_behind_a_nearer_one_is_no_measurements_source():
     cam["u_px"] = np.tile([near["u"], near["u"] + 15.0], 5)
     rows = [(k, 315.0, 240.0, 1) for k in range(5)]
     assert associate(_meas(rows), cam, 2)["track_obstacle"] == {1: 1}
+    # a small sphere in front of a larger one of its colour, its disc inside the other's
+    # (turned layout 26 of seed 17): no outline of its own, the blob is the far one's
+    cam["range_m"] = np.tile([300.0, 200.0], 5)
+    cam["u_px"] = np.tile([near["u"], far["u"]], 5)
+    rows = [(k, 300.2, 240.0, 0) for k in range(5)]
+    red = [(30, 30, 220)] * 2
+    a = associate(_meas(rows), cam, 2, red)
+    assert a["association_errors"] == 0 and a["track_obstacle"] == {0: 0}, a
+    # without the colours, or with two colours, it is a source (nearest centre)
+    assert associate(_meas(rows), cam, 2)["track_obstacle"] == {0: 1}
+    assert associate(_meas(rows), cam, 2, [(30, 30, 220), (220, 30, 30)])["track_obstacle"] == {
+        0: 1
+    }
+    cam["range_m"] = np.tile([100.0, 200.0], 5)
     # without range_m (an older log) the rule cannot apply: nearest centre, as before
     del cam["range_m"]
     cam["u_px"] = np.tile([near["u"], far["u"]], 5)
