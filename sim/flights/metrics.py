@@ -49,7 +49,12 @@ paper's feet beside them under ``*_ft``):
   projection is nearest (within the sphere's image radius + ``GATE_PX``); a
   track belongs to the obstacle most of its measurements came from (a sphere wholly
   hidden behind a nearer one, its image disc inside the nearer one's, shows no pixel
-  and is no measurement's source), unless more of
+  and is no measurement's source; nor is a sphere inside the disc of a larger one of its
+  colour). A measurement of two overlapping discs whose centres it lies nearly as near —
+  the second within one ``sigma_px`` of the measurement's own of the first, the blob is
+  their union — is ``ambiguous``: it counts for neither sphere, in the votes or as an
+  error (``ambiguous_measurements`` counts them). A track that keeps one sphere's
+  measurements and then takes the other's, once they are apart, still errs. Unless more of
   them were near no obstacle (a track of a false detection, say a ``distractors``
   box, that once took a measurement near a sphere belongs to none).
   ``false_measurements`` counts measurements near no obstacle,
@@ -79,6 +84,11 @@ from mavlink_bridge.units import FT_TO_M
 from sim.scenarios.scenario import Obstacle, Scenario
 
 GATE_PX = 4.0
+#: associate(): a measurement's source is ambiguous when a second overlapping disc's
+#: centre is within this many of its sigma_px of as near as the nearest's
+AMBIGUOUS_SIGMAS = 1.0
+#: meas_obstacle of an ambiguous measurement (-1: near no obstacle)
+AMBIGUOUS = -2
 #: a leg that stops at its waypoint counts as arrived this close to the waypoint's plane (m)
 STOP_SHORT_M = 1.0
 
@@ -95,6 +105,10 @@ METRIC_UNITS = {
     ),
     "association_errors": "count of measurements assigned to another obstacle's track",
     "false_measurements": "count of measurements near no obstacle's true projection",
+    "ambiguous_measurements": (
+        "count of measurements of two overlapping discs, within one sigma_px of equally near "
+        "both centres: no association error whichever track took them"
+    ),
     "duplicate_tracks": "count of tracks beyond one per obstacle",
     "measurements": "count of pixel measurements the companion used",
     "realtime_factor": "simulated s / wall_time_s",
@@ -253,8 +267,10 @@ def associate(
     columns (seq, obstacle, u_px, v_px, radius_px, drawn). colours: BGR per obstacle index
     (a sphere inside the disc of a larger one of its colour is no source,
     :func:`_wholly_hidden`). Returns {"meas_obstacle":
-    (n,) int (-1 none), "track_obstacle": {track: obstacle}, "association_errors",
-    "false_measurements", "duplicate_tracks"}.
+    (n,) int (-1 none, AMBIGUOUS of two), "track_obstacle": {track: obstacle},
+    "association_errors", "false_measurements", "ambiguous_measurements",
+    "duplicate_tracks"}. With a ``sigma_px`` column, a measurement of two overlapping
+    discs within AMBIGUOUS_SIGMAS of its sigma of equally near both is ambiguous.
     """
     n = len(meas.get("seq", ()))
     meas_obs = np.full(n, -1, dtype=int)
@@ -263,22 +279,29 @@ def associate(
         for k, s in enumerate(cam_truth["seq"].astype(int)):
             by_seq.setdefault(int(s), []).append(k)
         hidden = _wholly_hidden(cam_truth, by_seq, colours)
+        u, v, r_px = (cam_truth[c] for c in ("u_px", "v_px", "radius_px"))
+        sig = meas.get("sigma_px")
         for i in range(n):
-            best, best_d = -1, math.inf
-            for k in by_seq.get(int(meas["seq"][i]), []):
-                if not cam_truth["drawn"][k] or hidden[k]:
-                    continue
-                du = meas["u_px"][i] - cam_truth["u_px"][k]
-                dv = meas["v_px"][i] - cam_truth["v_px"][k]
-                d = math.hypot(du, dv)
-                if d <= cam_truth["radius_px"][k] + GATE_PX and d < best_d:
-                    best, best_d = int(cam_truth["obstacle"][k]), d
-            meas_obs[i] = best
+            near = sorted(
+                (math.hypot(meas["u_px"][i] - u[k], meas["v_px"][i] - v[k]), k)
+                for k in by_seq.get(int(meas["seq"][i]), [])
+                if cam_truth["drawn"][k] and not hidden[k]
+            )
+            near = [(d, k) for d, k in near if d <= r_px[k] + GATE_PX]
+            if not near:
+                continue
+            meas_obs[i] = int(cam_truth["obstacle"][near[0][1]])
+            if len(near) > 1 and sig is not None:
+                (d1, k1), (d2, k2) = near[0], near[1]
+                apart = math.hypot(u[k1] - u[k2], v[k1] - v[k2])
+                if apart < r_px[k1] + r_px[k2] and d2 - d1 <= AMBIGUOUS_SIGMAS * sig[i]:
+                    meas_obs[i] = AMBIGUOUS
     tracks = meas["track"].astype(int) if n else np.zeros(0, int)
     track_obs: dict[int, int] = {}
     for tid in sorted(set(tracks.tolist()) - {-1}):
-        # votes per obstacle, with "near no obstacle" (-1) in slot 0
-        votes = np.bincount(meas_obs[tracks == tid] + 1, minlength=n_obstacles + 1)
+        # votes per obstacle, with "near no obstacle" (-1) in slot 0; ambiguous: no vote
+        mine = meas_obs[(tracks == tid) & (meas_obs != AMBIGUOUS)]
+        votes = np.bincount(mine + 1, minlength=n_obstacles + 1)
         best = int(votes[1:].argmax())
         if votes[1 + best] > 0 and votes[1 + best] >= votes[0]:
             track_obs[tid] = best
@@ -292,7 +315,8 @@ def associate(
         "meas_obstacle": meas_obs,
         "track_obstacle": track_obs,
         "association_errors": int(errors),
-        "false_measurements": int(np.sum(meas_obs < 0)),
+        "false_measurements": int(np.sum(meas_obs == -1)),
+        "ambiguous_measurements": int(np.sum(meas_obs == AMBIGUOUS)),
         "duplicate_tracks": int(np.sum(np.clip(per_obs - 1, 0, None))),
     }
 
@@ -341,6 +365,7 @@ def compute_metrics(
             "track_obstacle": {},
             "association_errors": 0,
             "false_measurements": 0,
+            "ambiguous_measurements": 0,
             "duplicate_tracks": 0,
         }
     )
@@ -382,6 +407,7 @@ def compute_metrics(
         "avoided": acted,
         "association_errors": assoc["association_errors"],
         "false_measurements": assoc["false_measurements"],
+        "ambiguous_measurements": assoc["ambiguous_measurements"],
         "duplicate_tracks": assoc["duplicate_tracks"],
         "track_obstacle": {str(k): obstacles[v].name for k, v in assoc["track_obstacle"].items()},
         "measurements": len(meas.get("seq", ())) if meas else 0,

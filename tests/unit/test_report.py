@@ -96,6 +96,40 @@ def test_a_sphere_wholly_hidden_behind_a_nearer_one_is_no_measurements_source():
     assert associate(_meas(rows), cam, 2)["track_obstacle"] == {0: 1}
 
 
+def test_a_measurement_of_two_overlapping_discs_as_near_both_is_ambiguous():
+    """Random layout 327 of seed 16: two spheres 16 px in radius, centres 4 px apart, seen
+    as one round blob; its measurement lies 1.5 px from one centre and 2.9 px from the
+    other (sigma 2 px). Given to the other sphere's track it is no association error (it is
+    of both); a track that swaps spheres once they are apart still errs."""
+    cam = _truth_frames(10)
+    cam["u_px"] = np.tile([300.0, 304.0], 10)
+    cam["v_px"] = np.full(20, 240.0)
+    cam["radius_px"] = np.full(20, 16.0)
+    sigma = 2.0
+    # track 0: the first sphere's blob for 6 frames, then 4 union measurements nearer the
+    # second centre (302.6: 2.6 from the first, 1.4 from the second)
+    rows = [(k, 300.0, 240.0, 0) for k in range(6)] + [(k, 302.6, 240.0, 0) for k in range(6, 10)]
+    m = _meas(rows)
+    m["sigma_px"] = np.full(len(rows), sigma)
+    a = associate(m, cam, 2)
+    assert a["association_errors"] == 0 and a["ambiguous_measurements"] == 4, a
+    assert a["track_obstacle"] == {0: 0}
+    # without sigma_px (an older log) the rule cannot apply: 4 errors, as before
+    assert associate(_meas(rows), cam, 2)["association_errors"] == 4
+    # measured nearly on the second centre (more than one sigma nearer it): an error
+    rows = [(k, 300.0, 240.0, 0) for k in range(6)] + [(k, 304.0, 240.0, 0) for k in range(6, 10)]
+    m = _meas(rows)
+    m["sigma_px"] = np.full(len(rows), sigma)
+    a = associate(m, cam, 2)
+    assert a["association_errors"] == 4 and a["ambiguous_measurements"] == 0, a
+    # two discs apart (no overlap), the measurement midway: not ambiguous, nearest centre
+    cam["u_px"] = np.tile([300.0, 334.0], 10)
+    rows = [(k, 300.0, 240.0, 0) for k in range(6)] + [(k, 317.5, 240.0, 0) for k in range(6, 10)]
+    m = _meas(rows)
+    m["sigma_px"] = np.full(len(rows), sigma)
+    assert associate(m, cam, 2)["ambiguous_measurements"] == 0
+
+
 def _flight(tmp_path):
     sc = load_scenario("paper")
     t = np.arange(0.0, 40.0, 1 / 30)
