@@ -191,6 +191,9 @@ def main(argv: list[str] | None = None, *, spawn=spawn_process, check=run_check)
         "--camera", f"sim:127.0.0.1:{p_cam}",
         "--mission", str(mission),
         "--log", str(comp_dir),
+        # the tracks' checkpoint: a restarted companion ([faults] companion_kill_at_s)
+        # takes them back (visavoid.companion.checkpoint)
+        "--state", str(out / COMPANION_STATE),
     ]  # fmt: skip
     key = ["--signing-key", str(Path(args.signing_key).resolve())] if args.signing_key else []
     comp_cmd += key
@@ -338,6 +341,8 @@ def _start_companion(
 
 #: the restarted companion's log directory ([faults] companion_kill_at_s)
 RESTART_LOG = "companion_restart"
+#: the companion's track checkpoint in a run directory (``visavoid run --state``)
+COMPANION_STATE = "companion_state.json"
 #: track ids of the restarted companion are shifted by this in the merged log
 RESTART_TRACK_OFFSET = 1000
 

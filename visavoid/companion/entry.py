@@ -139,6 +139,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="HOST:PORT of the vehicle: listen to it only (default: the first sender of a "
         "HEARTBEAT from system 1)",
     )
+    ap.add_argument(
+        "--state",
+        help="file for the tracks' checkpoint, written every 0.5 s of vehicle time; a "
+        "companion restarted while the vehicle holds in its mission takes the tracks back "
+        "(visavoid.companion.checkpoint)",
+    )
     ap.add_argument("--max-wall-s", type=float, default=None, help="give up after this long")
     ap.add_argument(
         "--check", action="store_true", help="only validate the mission and calibration, then exit"
@@ -241,6 +247,11 @@ def main(argv: list[str] | None = None) -> int:
     detector.frames_half = detector.frames_full = detector.frames_plain = 0
     log = CompanionLog(args.log) if args.log else None
     comp = Companion(mission, link, source, camera, detect, make_avoider(mission, camera), log)
+    if args.state:
+        from visavoid.companion.checkpoint import mission_digest
+
+        comp.state_path = Path(args.state)
+        comp.state_digest = mission_digest(mission.source)
     comp_ref.append(comp)
 
     if stop_early:

@@ -15,6 +15,13 @@ import sys
 import time
 
 from mavlink_bridge import px4
+from visavoid.companion.checkpoint import (
+    CHECKPOINT_PERIOD_S,
+    CheckpointError,
+    read_checkpoint,
+    restore,
+    write_checkpoint,
+)
 from visavoid.companion.complog import PHASES
 from visavoid.companion.framelog import log_frame
 from visavoid.companion.mission import MissionError
@@ -77,6 +84,8 @@ class FrameStep:
             rejoin = self.armed and self.mode == px4.AUTO_LOITER
             try:
                 runner.begin(self.history.at(t), rejoin=rejoin)
+                if rejoin:
+                    self._restore_tracks(t)
             except StaleOwnShipError:
                 pass
             except MissionError as e:  # a leg that cannot be flown: nothing flies
@@ -130,6 +139,38 @@ class FrameStep:
         )
         if self.log is not None:
             log_frame(self.log, row, own, step, meas, cmd, frame)
+        # after the setpoint went out (no latency); the runner may have moved to the next
+        # leg, whose frame the tracks are in now
+        if step is not None and self.state_path is not None and runner.frame is not None:
+            self._checkpoint(t, runner.frame, own)
+
+    def _checkpoint(self, t_s: float, frame, own) -> None:
+        """Write the tracks' checkpoint (``state_path``) if CHECKPOINT_PERIOD_S of vehicle
+        time passed since the last; a write that fails is logged, never fatal."""
+        if t_s - self._state_written_s < CHECKPOINT_PERIOD_S:
+            return
+        self._state_written_s = t_s
+        try:
+            write_checkpoint(
+                self.state_path, self.state_digest, t_s, self.runner.leg,
+                self.avoider.tracker, frame, own.position_ned_m,
+            )  # fmt: skip
+        except OSError as e:
+            self._event("checkpoint_error", f"{self.state_path}: {e}")
+
+    def _restore_tracks(self, t_s: float) -> None:
+        """A restarted companion rejoining its mission: take back the tracks of a fresh
+        checkpoint (``state_path``) into the rejoined leg's frame, or log why not."""
+        frame = self.runner.frame
+        if self.state_path is None or frame is None:
+            return
+        try:
+            ck = read_checkpoint(self.state_path, self.state_digest, t_s)
+            n = restore(ck, self.avoider.tracker, frame, self.history.at(t_s).position_ned_m, t_s)
+        except CheckpointError as e:
+            self._event("checkpoint_unused", str(e))
+            return
+        self._event("tracks_restored", f"{n} tracks of vehicle time {ck.time_s:.2f} s")
 
     def _measurements(self, image, t_s: float = math.inf) -> list:
         """The detections of ``image`` (captured at t_s, vehicle clock) as measurements."""

@@ -66,6 +66,7 @@ from __future__ import annotations
 import math
 import select
 import time
+from pathlib import Path
 
 from mavlink_bridge import px4
 from mavlink_bridge.link import MavUdp, TimesyncEstimator, heartbeat_msg
@@ -197,6 +198,11 @@ class Companion(LinkIntake, FrameStep, Commanding):
         self._drops_log_wall = -math.inf
         self._signing_bad_since: float | None = None
         self.signing_error: str | None = None
+        #: the tracks' checkpoint file (``--state``, :mod:`visavoid.companion.checkpoint`),
+        #: None: none kept; its mission digest, and the vehicle time of the last write
+        self.state_path: Path | None = None
+        self.state_digest = ""
+        self._state_written_s = -math.inf
 
     @property
     def phase(self) -> Phase:
