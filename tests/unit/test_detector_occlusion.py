@@ -154,8 +154,8 @@ def test_overlapping_spheres_of_the_half_scale_path_are_measured_at_full_resolut
     occlusion split's 10 px minimum and a crescent's bulge under the spread limit. Before
     ``defer_overlaps`` most such blobs were dropped or measured at the union's centroid
     (random layout 15 of seed 16); with it they are measured at full resolution.
-    Measured (seed 8, 30 pairs): both centres within 1 px in 27 pairs, against 16 without
-    (8 without circle_split either); wrong detections 1 against 6."""
+    Measured (seed 8, 30 pairs): both centres within 1 px in 27 pairs, against 14 without;
+    detections more than 1.5 px from both centres 0, against 9."""
     cal = Calibration.from_file(CAL_FILE)
     model = CameraModel.from_file(CAL_FILE)
     renderer = Renderer(cal, noise_px=2.0, rng=np.random.default_rng(7))
