@@ -148,6 +148,26 @@ def _pairs_px(
     return out
 
 
+def _both_and_wrong(pairs, detectors: dict, noise_seed: int) -> tuple[dict, dict]:
+    """Render each (spheres, hidden) pair (noise 2 DN, JPEG q90) and measure it with each
+    named detector -> ({name: pairs with both centres within 1 px}, {name: detections
+    more than WRONG_PX from both centres})."""
+    renderer = Renderer(Calibration.from_file(CAL_FILE), noise_px=2.0,
+                        rng=np.random.default_rng(noise_seed))  # fmt: skip
+    both = dict.fromkeys(detectors, 0)
+    wrong = dict.fromkeys(detectors, 0)
+    for spheres, _hid in pairs:
+        img, (t_near, t_far) = renderer.render(np.eye(3), np.zeros(3), spheres)
+        for name, det in detectors.items():
+            got = det.detect(_jpeg(img))
+            wrong[name] += _wrong_and_near(got, t_near, t_far)[0]
+            both[name] += all(
+                any(math.hypot(d.u_px - t.u_px, d.v_px - t.v_px) <= 1.0 for d in got)
+                for t in (t_near, t_far)
+            )
+    return both, wrong
+
+
 def test_overlapping_spheres_of_the_half_scale_path_are_measured_at_full_resolution():
     """Two spheres 9-16 px in radius, 20-60 % of the far disc hidden: the union is over
     16 px across, so the frame takes the half-scale path, where the near disc is under the
@@ -156,23 +176,11 @@ def test_overlapping_spheres_of_the_half_scale_path_are_measured_at_full_resolut
     (random layout 15 of seed 16); with it they are measured at full resolution.
     Measured (seed 8, 30 pairs): both centres within 1 px in 27 pairs, against 14 without;
     detections more than 1.5 px from both centres 0, against 9."""
-    cal = Calibration.from_file(CAL_FILE)
     model = CameraModel.from_file(CAL_FILE)
-    renderer = Renderer(cal, noise_px=2.0, rng=np.random.default_rng(7))
     new = MultiScaleDetector(model)
     old = MultiScaleDetector(model, dataclasses.replace(DetectorConfig(), defer_overlaps=False))
-    both = {"new": 0, "old": 0}
-    wrong = {"new": 0, "old": 0}
-    for spheres, _hid in _pairs_px(30, np.random.default_rng(8), (9.0, 16.0), (0.2, 0.6)):
-        img, (t_near, t_far) = renderer.render(np.eye(3), np.zeros(3), spheres)
-        for name, det in (("new", new), ("old", old)):
-            got = det.detect(_jpeg(img))
-            w, _ = _wrong_and_near(got, t_near, t_far)
-            wrong[name] += w
-            both[name] += all(
-                any(math.hypot(d.u_px - t.u_px, d.v_px - t.v_px) <= 1.0 for d in got)
-                for t in (t_near, t_far)
-            )
+    pairs = _pairs_px(30, np.random.default_rng(8), (9.0, 16.0), (0.2, 0.6))
+    both, wrong = _both_and_wrong(pairs, {"new": new, "old": old}, noise_seed=7)
     summary = f"both centres measured in {both} of 30 pairs; wrong detections {wrong}"
     assert new.frames_deferred > 0, summary
     assert both["new"] >= 24 and wrong["new"] <= 2, summary
@@ -243,23 +251,11 @@ def test_two_nearly_concentric_spheres_are_measured_apart():
     the band off); both centres within 1 px in 10 either way (the rest: the far sphere's
     outline too short to fit, the near one measured). No lone-sphere blob comes near the
     band (spread at most 0.48 of the limit on rendered spheres 6-45 px in radius)."""
-    cal = Calibration.from_file(CAL_FILE)
     model = CameraModel.from_file(CAL_FILE)
-    renderer = Renderer(cal, noise_px=2.0, rng=np.random.default_rng(13))
     new = MultiScaleDetector(model)
     old = MultiScaleDetector(model, dataclasses.replace(DetectorConfig(), circle_split_doubt=1.0))
-    both = {"new": 0, "old": 0}
-    wrong = {"new": 0, "old": 0}
-    for spheres, _hid in _pairs_px(30, np.random.default_rng(12), (11.0, 20.0), (0.6, 0.85)):
-        img, (t_near, t_far) = renderer.render(np.eye(3), np.zeros(3), spheres)
-        for name, det in (("new", new), ("old", old)):
-            got = det.detect(_jpeg(img))
-            w, _ = _wrong_and_near(got, t_near, t_far)
-            wrong[name] += w
-            both[name] += all(
-                any(math.hypot(d.u_px - t.u_px, d.v_px - t.v_px) <= 1.0 for d in got)
-                for t in (t_near, t_far)
-            )
+    pairs = _pairs_px(30, np.random.default_rng(12), (11.0, 20.0), (0.6, 0.85))
+    both, wrong = _both_and_wrong(pairs, {"new": new, "old": old}, noise_seed=13)
     summary = f"both centres measured in {both} of 30 pairs; wrong detections {wrong}"
     assert wrong["new"] <= 2 and both["new"] >= both["old"], summary
     assert wrong["old"] >= 4, summary  # what circle_split_doubt is for
