@@ -248,14 +248,45 @@ def test_two_nearly_concentric_spheres_are_measured_apart():
     frames). ``circle_split_doubt``: a round blob whose outline spread is over 0.6 of the
     limit is tried with split_circles. Measured (seed 12, 30 pairs, 60-85 % of the far
     disc hidden): detections more than 1.5 px from both centres 1, against 6 without (1.0:
-    the band off); both centres within 1 px in 10 either way (the rest: the far sphere's
-    outline too short to fit, the near one measured). No lone-sphere blob comes near the
-    band (spread at most 0.48 of the limit on rendered spheres 6-45 px in radius)."""
+    the band off, at both scales); both centres within 1 px in 10 either way (the rest:
+    the far sphere's outline too short to fit, the near one measured). No lone-sphere blob
+    comes near the band at full resolution (spread at most 0.48 of the limit on rendered
+    spheres 6-45 px in radius; at half scale 0.70, under ``defer_doubt``)."""
     model = CameraModel.from_file(CAL_FILE)
     new = MultiScaleDetector(model)
-    old = MultiScaleDetector(model, dataclasses.replace(DetectorConfig(), circle_split_doubt=1.0))
+    no_band = dataclasses.replace(DetectorConfig(), circle_split_doubt=1.0, defer_doubt=1.0)
+    old = MultiScaleDetector(model, no_band)
     pairs = _pairs_px(30, np.random.default_rng(12), (11.0, 20.0), (0.6, 0.85))
     both, wrong = _both_and_wrong(pairs, {"new": new, "old": old}, noise_seed=13)
     summary = f"both centres measured in {both} of 30 pairs; wrong detections {wrong}"
     assert wrong["new"] <= 2 and both["new"] >= both["old"], summary
     assert wrong["old"] >= 4, summary  # what circle_split_doubt is for
+
+
+def test_lone_spheres_keep_the_half_scale_path():
+    """A lone sphere's outline at half scale strays from its circle by up to 0.70 of the
+    full-resolution spread limit (coarser pixels): with the full-resolution doubt band
+    (0.6) there, some lone spheres sent their frame to a full decode and measurement for
+    nothing. ``defer_doubt`` = 0.8 at half scale: 80 lone spheres 9-45 px in radius, no
+    frame deferred; at 0.6, 5. (``visavoid bench detect --n 60``, 1-5 disks a frame: 15
+    of 60 frames at half scale, 7 with the band at 0.6 and touching pairs deferred too,
+    20 before the deferral.)"""
+    cal = Calibration.from_file(CAL_FILE)
+    model = CameraModel.from_file(CAL_FILE)
+    renderer = Renderer(cal, noise_px=2.0, rng=np.random.default_rng(3))
+    new = MultiScaleDetector(model)
+    old = MultiScaleDetector(model, dataclasses.replace(DetectorConfig(), defer_doubt=0.6))
+    rng = np.random.default_rng(4)
+    for _ in range(80):
+        r_px, rng_m = rng.uniform(9.0, 45.0), rng.uniform(60.0, 300.0)
+        az, el = rng.uniform(-0.4, 0.4), rng.uniform(-0.3, 0.3)
+        p = rng_m * np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az),
+                              -math.sin(el)])  # fmt: skip
+        img, (t,) = renderer.render(
+            np.eye(3), np.zeros(3), [Sphere("s", p, rng_m * r_px / 554.0, RED)]
+        )
+        for det in (new, old):
+            got = det.detect(_jpeg(img))
+            assert len(got) == 1 and math.hypot(got[0].u_px - t.u_px, got[0].v_px - t.v_px) < 1.0
+    assert new.frames_deferred == 0, f"{new.frames_deferred} of 80 lone-sphere frames deferred"
+    assert old.frames_deferred >= 3, old.frames_deferred  # what defer_doubt is for

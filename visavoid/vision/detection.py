@@ -155,6 +155,11 @@ class DetectorConfig:
     #: fraction of the limit is tried with split_circles too, and measured as one sphere if
     #: it finds fewer than two (rendered lone spheres, 6-45 px in radius: at most 0.48)
     circle_split_doubt: float = 0.6
+    #: the same at half scale, where a blob in that band is deferred to full resolution
+    #: (defer_overlaps): the coarser pixels spread a lone sphere's outline more (at most
+    #: 0.70 of the limit on rendered spheres 8-45 px in radius; at 0.6 one lone sphere in
+    #: seven sent its frame to full resolution); pairs 60-95 % hidden: 0.75 and up
+    defer_doubt: float = 0.8
 
     def outline_spread_limit(self, diameter_px: float) -> float:
         """Largest outline spread (px) of one sphere ``diameter_px`` across."""

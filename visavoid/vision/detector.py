@@ -272,7 +272,8 @@ class RedSphereDetector:
             limit = self._spread_limit(cen.diameter_px)
             if spread > limit:
                 return self._overlapping(blob, (x0, y0), (W, H), cen.sigma_px)
-            if cfg.circle_split and spread > cfg.circle_split_doubt * limit:
+            doubt = cfg.defer_doubt if self.defer_scale else cfg.circle_split_doubt
+            if cfg.circle_split and spread > doubt * limit:
                 # round enough, but not as round as one sphere: two nearly concentric?
                 if self.defer_scale:
                     self.deferred = True
@@ -360,12 +361,18 @@ class RedSphereDetector:
         return self.cfg.outline_spread_limit(k * diameter_px) / k
 
     def _overlapping(self, blob, org, size, sigma) -> list[Detection]:
-        """A blob that is not one sphere's disc: deferred to the full-resolution pass
-        (``defer_scale``), else split (:meth:`_merged`)."""
+        """A blob that is not one sphere's disc: split (:meth:`_merged`); with
+        ``defer_scale``, only spheres touching side by side are split here
+        (:func:`~visavoid.vision.fit.split_blob`, as before the deferral), any other blob is
+        deferred to the full-resolution pass."""
+        blob01 = (blob > 0).astype(np.uint8)
         if self.defer_scale:
+            parts = split_blob(blob01, org, size, self.cfg, self._geo)
+            if parts:
+                return self._parts(parts, size, sigma)
             self.deferred = True
             return []
-        return self._merged((blob > 0).astype(np.uint8), org, size, sigma)
+        return self._merged(blob01, org, size, sigma)
 
     def _merged(self, blob01, org, size, sigma) -> list[Detection]:
         """Detections for a blob of touching spheres, or [] (counted) if it cannot be split."""
