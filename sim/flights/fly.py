@@ -183,41 +183,59 @@ def main(argv: list[str] | None = None, *, spawn=spawn_process, check=run_check)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     comp_dir = out / "companion"
-    p_sim, p_comp, p_cam = free_udp_port(), free_udp_port(), free_udp_port()
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    comp_cmd = [
-        py, "-m", "visavoid.cli", "run",
-        "--mavlink", f"udpin:127.0.0.1:{p_comp}",
-        "--camera", f"sim:127.0.0.1:{p_cam}",
-        "--mission", str(mission),
-        "--log", str(comp_dir),
-        # the tracks' checkpoint: a restarted companion ([faults] companion_kill_at_s)
-        # takes them back (visavoid.companion.checkpoint)
-        "--state", str(out / COMPANION_STATE),
-    ]  # fmt: skip
     key = ["--signing-key", str(Path(args.signing_key).resolve())] if args.signing_key else []
-    comp_cmd += key
-    sim_cmd = [
-        py, "-m", "sim.flights.fly_serve", str(scenario.source),
-        "--realtime" if args.realtime else "--lockstep",
-        "--offboard-port", str(p_sim), "--offboard-to", f"127.0.0.1:{p_comp}",
-        "--no-gcs", "--camera-to", f"127.0.0.1:{p_cam}",
-        "--duration-s", str(scenario.sim.duration_s),
-        "--vehicle-model", scenario.vehicle_model,
-        "--seed", str(seed), "--record", str(out),
-    ]  # fmt: skip
-    sim_cmd += key
-    if presets:
-        sim_cmd += ["--faults", ",".join(presets)]
-    comp_out = open(out / "companion.out", "w")
-    sim_out = open(out / "serve.out", "w")
-    t_wall0 = time.monotonic()
-    # both die with this process (sim.flights.procs): a killed campaign worker leaves no orphans
-    comp = _start_companion(comp_cmd, comp_out, out / "companion.out", env, spawn)
     restart = scenario.faults.companion_kill_at_s is not None
-    if restart:  # the simulator kills it at that sim time, and asks for it again
-        sim_cmd += ["--companion-pid", str(comp.pid)]
-    sim = spawn(sim_cmd, sim_out, env)
+    t_wall0 = time.monotonic()
+    # the ports are free when picked, but another flight may take one before our processes
+    # bind it: then both are stopped and started again on new ports (START_ATTEMPTS)
+    for attempt in range(1, START_ATTEMPTS + 1):
+        p_sim, p_comp, p_cam = free_udp_port(), free_udp_port(), free_udp_port()
+        comp_cmd = [
+            py, "-m", "visavoid.cli", "run",
+            "--mavlink", f"udpin:127.0.0.1:{p_comp}",
+            "--camera", f"sim:127.0.0.1:{p_cam}",
+            "--mission", str(mission),
+            "--log", str(comp_dir),
+            # the tracks' checkpoint: a restarted companion ([faults] companion_kill_at_s)
+            # takes them back (visavoid.companion.checkpoint)
+            "--state", str(out / COMPANION_STATE),
+        ]  # fmt: skip
+        comp_cmd += key
+        sim_cmd = [
+            py, "-m", "sim.flights.fly_serve", str(scenario.source),
+            "--realtime" if args.realtime else "--lockstep",
+            "--offboard-port", str(p_sim), "--offboard-to", f"127.0.0.1:{p_comp}",
+            "--no-gcs", "--camera-to", f"127.0.0.1:{p_cam}",
+            "--duration-s", str(scenario.sim.duration_s),
+            "--vehicle-model", scenario.vehicle_model,
+            "--seed", str(seed), "--record", str(out),
+        ]  # fmt: skip
+        sim_cmd += key
+        if presets:
+            sim_cmd += ["--faults", ",".join(presets)]
+        comp_out = open(out / "companion.out", "w")
+        sim_out = open(out / "serve.out", "w")
+        # both die with this process (sim.flights.procs): a killed campaign worker leaves
+        # no orphans
+        comp = _start_companion(comp_cmd, comp_out, out / "companion.out", env, spawn)
+        sim = None
+        if not _port_was_taken(comp, out / "companion.out", None):
+            if restart:  # the simulator kills it at that sim time, and asks for it again
+                sim_cmd += ["--companion-pid", str(comp.pid)]
+            sim = spawn(sim_cmd, sim_out, env)
+            if not _port_was_taken(sim, out / "serve.out", SIM_BOUND):
+                break
+        for proc in (sim, comp):
+            if proc is not None:
+                _stop(proc)
+        comp_out.close()
+        sim_out.close()
+        if attempt == START_ATTEMPTS:
+            print(f"visavoid-sim fly: no free ports in {attempt} attempts", file=sys.stderr)
+            return EXIT_FAIL
+        print(f"visavoid-sim fly: a port was taken; starting again ({attempt + 1})", flush=True)
+    assert sim is not None
     print(f"visavoid-sim fly: {scenario.name} (seed {seed}) -> {out}", flush=True)
     killed = False
     restarted: subprocess.Popen | None = None
@@ -337,6 +355,26 @@ def _start_companion(
             break
         time.sleep(0.05)
     return proc
+
+
+#: tries at starting the two processes, each on newly picked ports (fly's main)
+START_ATTEMPTS = 3
+#: the simulator's line once its offboard port is bound (Server.describe)
+SIM_BOUND = "offboard link: bound"
+#: what a process that could not bind its port says (errno EADDRINUSE)
+PORT_TAKEN = "Address already in use"
+
+
+def _port_was_taken(proc, out_path: Path, ready: str | None) -> bool:
+    """Whether ``proc`` ended at start-up because a port it was given was taken (its
+    output ``out_path`` says PORT_TAKEN). With ``ready``, first wait (STARTUP_TIMEOUT_S at
+    most) until the output says it or the process ends."""
+    deadline = time.monotonic() + STARTUP_TIMEOUT_S
+    while ready is not None and time.monotonic() < deadline and proc.poll() is None:
+        if ready in out_path.read_text():
+            return False
+        time.sleep(0.05)
+    return proc.poll() is not None and PORT_TAKEN in out_path.read_text()
 
 
 #: the restarted companion's log directory ([faults] companion_kill_at_s)
