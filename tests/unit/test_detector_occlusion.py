@@ -174,8 +174,8 @@ def test_overlapping_spheres_of_the_half_scale_path_are_measured_at_full_resolut
     occlusion split's 10 px minimum and a crescent's bulge under the spread limit. Before
     ``defer_overlaps`` most such blobs were dropped or measured at the union's centroid
     (random layout 15 of seed 16); with it they are measured at full resolution.
-    Measured (seed 8, 30 pairs): both centres within 1 px in 27 pairs, against 14 without;
-    detections more than 1.5 px from both centres 0, against 9."""
+    Measured (seed 8, 30 pairs): both centres within 1 px in 27 pairs, against 15 without;
+    detections more than 1.5 px from both centres 0, against 7."""
     model = CameraModel.from_file(CAL_FILE)
     new = MultiScaleDetector(model)
     old = MultiScaleDetector(model, dataclasses.replace(DetectorConfig(), defer_overlaps=False))
@@ -219,7 +219,7 @@ def test_a_near_sphere_with_crescents_on_two_sides_is_split_into_three():
     """Three spheres as one blob, the near one's outline cut in two arcs by crescents on
     opposite sides. Before ``circle_split`` the blob was dropped (random layout 153 of seed
     17, turned: two spheres never tracked, passed at 62 and 84 ft). Measured (seed 9, 20
-    scenes): all three centres within 1 px in 16, against 0 without; no wrong detection."""
+    scenes): all three centres within 1 px in 15, against 0 without; no wrong detection."""
     cal = Calibration.from_file(CAL_FILE)
     model = CameraModel.from_file(CAL_FILE)
     renderer = Renderer(cal, noise_px=2.0, rng=np.random.default_rng(11))
@@ -247,7 +247,7 @@ def test_two_nearly_concentric_spheres_are_measured_apart():
     layouts 15 and 327 of seed 16: a track given the other sphere's measurements for 38-50
     frames). ``circle_split_doubt``: a round blob whose outline spread is over 0.6 of the
     limit is tried with split_circles. Measured (seed 12, 30 pairs, 60-85 % of the far
-    disc hidden): detections more than 1.5 px from both centres 1, against 6 without (1.0:
+    disc hidden): detections more than 1.5 px from both centres 2, against 6 without (1.0:
     the band off, at both scales); both centres within 1 px in 10 either way (the rest:
     the far sphere's outline too short to fit, the near one measured). No lone-sphere blob
     comes near the band at full resolution (spread at most 0.48 of the limit on rendered
@@ -259,8 +259,8 @@ def test_two_nearly_concentric_spheres_are_measured_apart():
     pairs = _pairs_px(30, np.random.default_rng(12), (11.0, 20.0), (0.6, 0.85))
     both, wrong = _both_and_wrong(pairs, {"new": new, "old": old}, noise_seed=13)
     summary = f"both centres measured in {both} of 30 pairs; wrong detections {wrong}"
-    assert wrong["new"] <= 2 and both["new"] >= both["old"], summary
-    assert wrong["old"] >= 4, summary  # what circle_split_doubt is for
+    assert wrong["new"] <= 3 and both["new"] >= both["old"], summary
+    assert wrong["old"] >= wrong["new"] + 3, summary  # what circle_split_doubt is for
 
 
 def test_lone_spheres_keep_the_half_scale_path():

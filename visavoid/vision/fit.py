@@ -347,6 +347,11 @@ def split_occluded(
 SPLIT_STEP_FRAC, SPLIT_HYPOTHESES = 1.0 / 24.0, 120
 SPLIT_BAND_PX, SPLIT_BAND_FRAC = 0.7, 0.02
 SPLIT_MAX_CIRCLES = 6
+#: at most this many hypotheses are tried a blob; one tried takes with it those whose
+#: unexplained support is more than SPLIT_SAME_FRAC its own points
+SPLIT_MAX_TRIES, SPLIT_SAME_FRAC = 24, 0.85
+#: a hypothesis's disc is tested shrunk by this fraction of its radius (SPLIT_DISC_SHRINK)
+SPLIT_DISC_SHRINK = 0.05
 #: the found discs cover at least this fraction of the blob, or it is not explained
 SPLIT_COVER = 0.9
 
@@ -416,16 +421,30 @@ def split_circles(
     support = (np.abs(dist - radii[:, None]) <= band[:, None]) & free[None, :]
     ys, xs = np.indices(blob.shape).reshape(2, -1)
     inside_blob = blob.reshape(-1) > 0
+    # the disc test of a hypothesis on every other pixel each way, in pixels (a quarter of
+    # the work, and no ray lookups: the disc is shrunk by SPLIT_DISC_SHRINK for the
+    # off-axis difference between a circle of rays and one of pixels)
+    grid = (ys % 2 == 0) & (xs % 2 == 0)
+    gx, gy, g_in = xs[grid] + x0, ys[grid] + y0, inside_blob[grid]
     explained = ~free
     dead = np.zeros(len(radii), bool)
     found: list[tuple[Fit, float, np.ndarray]] = []  # (fit, radius px, radial coord of pixels)
-    while len(found) < SPLIT_MAX_CIRCLES:
-        counts = np.where(dead, -1, (support & ~explained[None, :]).sum(axis=1))
+    n_support = (support & ~explained[None, :]).sum(axis=1)  # changes when a circle is kept
+    for _ in range(SPLIT_MAX_TRIES):
+        if len(found) >= SPLIT_MAX_CIRCLES:
+            break
+        counts = np.where(dead, -1, n_support)
         k = int(np.argmax(counts))
         if counts[k] < cfg.min_fit_points:
             break
-        dead[k] = True
         on = support[k] & ~explained
+        # a failure takes with it the hypotheses resting mostly on the same outline points
+        # (a box's side or a crescent offers many alike)
+        dead |= (support & on[None, :]).sum(axis=1) > SPLIT_SAME_FRAC * n_support
+        # a raw hypothesis (three points' circle) misses part of its arc in the tight
+        # band: half of min_arc_deg there is enough to be worth a fit
+        if _arc_cover_deg(cnt[on], *centres[k], radii[k]) < 0.5 * cfg.min_arc_deg:
+            continue
         fit = fit_boundary(cnt[on], cfg, geo)
         if fit is None:
             continue
@@ -439,12 +458,12 @@ def split_circles(
         r = float(np.median(rho[on]))
         if _arc_cover_deg(cnt[on], fit.u, fit.v, r) < cfg.min_arc_deg:
             continue  # support in scraps (of other outlines), not one sphere's arc
-        d_pix = _radial_px(xs + x0, ys + y0, fit.u, fit.v, geo)
-        disc = d_pix <= r - 1.0
-        if not disc.any() or inside_blob[disc].mean() < 0.97:
+        disc = np.hypot(gx - fit.u, gy - fit.v) <= (1.0 - SPLIT_DISC_SHRINK) * r - 1.0
+        if not disc.any() or g_in[disc].mean() < 0.97:
             continue  # its disc is not all blob: not a sphere's outline
-        found.append((fit, r, d_pix))
+        found.append((fit, r, _radial_px(xs + x0, ys + y0, fit.u, fit.v, geo)))
         explained |= np.abs(rho - r) <= 2.0 * max(SPLIT_BAND_PX, SPLIT_BAND_FRAC * r)
+        n_support = (support & ~explained[None, :]).sum(axis=1)
     if len(found) < 2:
         return []
     score = np.stack([d_pix - r for _, r, d_pix in found], axis=1)  # < 0 inside a disc
