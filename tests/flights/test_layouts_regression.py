@@ -12,9 +12,9 @@
 
 * ``-m slow``: the acceptance campaigns, 1,000 layouts on the paper's route and 200 on
   turned routes, each asked to pass >= 99.5 % of its layouts and never to come closer
-  than 95 ft. They are marked xfail (strict) while the pass rate is below that: the
-  README and docs/performance.md give the figures measured, and a campaign that reaches
-  the target fails the marker, so that it is then removed.
+  than 95 ft. One is marked xfail (strict) while its pass rate is below that (the 1,000:
+  the README and docs/performance.md give the figures measured); a campaign that
+  reaches the target fails the marker, so that it is then removed.
 """
 
 from __future__ import annotations
@@ -75,10 +75,8 @@ def test_1000_layouts_on_the_papers_route(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    strict=True, reason="issue 16 open: the pass rate is below 99.5 % (docs/performance.md)"
-)
 def test_200_layouts_on_turned_routes(tmp_path):
+    """200/200 at c8f0b5c, closest 106.9 ft (docs/performance.md, session 8)."""
     layouts = write_layouts(
         "paper", 200, 17, tmp_path / "layouts", any_heading=True, mission=MISSION
     )
