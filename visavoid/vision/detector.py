@@ -142,8 +142,9 @@ class RedSphereDetector:
         self.cfg = config or DetectorConfig()
         self.stats = DetectorStats()
         #: > 0: this detector measures a 1/defer_scale image for :class:`MultiScaleDetector`,
-        #: and a blob that may be overlapping spheres is not measured here but sets
-        #: :attr:`deferred`, for the frame to be measured at full resolution (class doc there)
+        #: and a blob that may be overlapping spheres (other than two touching side by
+        #: side) is not measured here but sets :attr:`deferred`, for the frame to be
+        #: measured at full resolution (class doc there)
         self.defer_scale = int(defer_scale)
         #: the last :meth:`detect` left a blob to the full-resolution pass (defer_scale > 0)
         self.deferred = False
@@ -446,7 +447,9 @@ class MultiScaleDetector:
     measure). Otherwise (a small or distant sphere, a sliver at the border) the frame is
     decoded in full and measured as :class:`RedSphereDetector` does. So is a frame in which
     the half-scale pass finds a blob that may be overlapping spheres (not one sphere's
-    shape, or an outline spread over the full-resolution limit in half-scale px): at half
+    shape and not two touching side by side, which :func:`~visavoid.vision.fit.split_blob`
+    splits there; or an outline spread over the full-resolution limit in half-scale px, or
+    over ``defer_doubt`` of it, where two nearly concentric spheres lie): at half
     scale a near sphere's disc is under the occlusion split's minimum radius and a
     crescent's bulge under the spread limit, so such blobs were dropped or measured at the
     union's centroid (random layout 15 of seed 16: two spheres 12 and 13 px in radius,
