@@ -23,6 +23,7 @@ starts with no tracks, as before.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import math
@@ -70,34 +71,29 @@ def _arr(a) -> list:
 
 def snapshot(tracker: Tracker, frame: LegFrame, p_own_ned_m: np.ndarray) -> list[dict]:
     """Every track of ``tracker`` (states in the leg frame ``frame``) as NED dicts, the
-    vehicle at ``p_own_ned_m`` (3,) NED m."""
-    R = frame.R_NL
+    vehicle at ``p_own_ned_m`` (3,) NED m. The states turn to NED by :meth:`Track.rotate`
+    (on a copy); positions become absolute."""
     p = np.asarray(p_own_ned_m, dtype=float)
     out = []
     for tr in tracker.tracks:
+        t = dataclasses.replace(tr)
+        t.rotate(frame.R_NL)
         d: dict = {
-            "track_id": tr.track_id,
-            "created_s": tr.created_s,
-            "last_update_s": tr.last_update_s,
-            "n_updates": tr.n_updates,
-            "r0_m": tr.r0_m,
-            "moving": tr.moving,
-            "position_ned_m": _arr(p + R @ tr.x),
-            "P_ned_m2": _arr(R @ tr.P @ R.T),
-            "velocity_ned_m_s": _arr(R @ tr.v),
+            "track_id": t.track_id,
+            "created_s": t.created_s,
+            "last_update_s": t.last_update_s,
+            "n_updates": t.n_updates,
+            "r0_m": t.r0_m,
+            "moving": t.moving,
+            "position_ned_m": _arr(p + t.x),
+            "P_ned_m2": _arr(t.P),
+            "velocity_ned_m_s": _arr(t.v),
         }
-        if tr.y is not None:  # inverse-depth track: anchor and its frame in NED
-            assert tr.anchor_m is not None and tr.R_LA is not None and tr.C is not None
-            d.update(
-                y=_arr(tr.y),
-                C=_arr(tr.C),
-                anchor_ned_m=_arr(p + R @ tr.anchor_m),
-                R_NA=_arr(R @ tr.R_LA),
-            )
-        elif tr.C is not None:  # constant velocity: [x, v] covariance rotated to NED
-            R6 = np.zeros((6, 6))
-            R6[:3, :3] = R6[3:, 3:] = R
-            d["C_ned"] = _arr(R6 @ tr.C @ R6.T)
+        if t.y is not None:  # inverse-depth track: anchor and its frame in NED
+            assert t.anchor_m is not None and t.R_LA is not None and t.C is not None
+            d.update(y=_arr(t.y), C=_arr(t.C), anchor_ned_m=_arr(p + t.anchor_m), R_NA=_arr(t.R_LA))
+        elif t.C is not None:  # constant velocity: the [x, v] covariance
+            d["C_ned"] = _arr(t.C)
         out.append(d)
     return out
 
@@ -163,46 +159,47 @@ def restore(
     returns how many. :class:`CheckpointError` for a track that does not parse or whose
     kind (mount states, motion model) this tracker does not carry; the tracker is then
     left unchanged."""
-    R_LN = frame.R_NL.T
     p = np.asarray(p_own_ned_m, dtype=float)
     gap = max(0.0, now_s - ck.time_s)
     mount = tracker.mount_sigma_rad > 0.0
     tracks = []
     try:
         for d in ck.tracks:
-            v_ned = np.asarray(d["velocity_ned_m_s"], float).reshape(3)
-            X = np.asarray(d["position_ned_m"], float).reshape(3) + v_ned * gap
             if bool(d["moving"]) != tracker.moving or ("y" in d) != mount:
                 raise CheckpointError("a track of another kind than this tracker's")
+            v_ned = np.asarray(d["velocity_ned_m_s"], float).reshape(3)
+            X = np.asarray(d["position_ned_m"], float).reshape(3) + v_ned * gap
+            # relative to the vehicle now, in NED; then turned into the leg frame
             tr = Track(
                 int(d["track_id"]),
-                R_LN @ (X - p),
-                R_LN @ np.asarray(d["P_ned_m2"], float).reshape(3, 3) @ R_LN.T,
+                X - p,
+                np.asarray(d["P_ned_m2"], float).reshape(3, 3),
                 float(d["created_s"]),
                 float(d["last_update_s"]),
                 int(d["n_updates"]),
                 float(d["r0_m"]),
-                v=R_LN @ v_ned,
+                v=v_ned,
                 moving=bool(d["moving"]),
             )
             if "y" in d:
                 tr.y = np.asarray(d["y"], float)
                 tr.C = np.asarray(d["C"], float)
-                tr.anchor_m = R_LN @ (np.asarray(d["anchor_ned_m"], float).reshape(3) - p)
-                tr.R_LA = R_LN @ np.asarray(d["R_NA"], float).reshape(3, 3)
-                tr.x, tr.P = idp_position(tr.y, tr.C, tr.anchor_m, tr.R_LA)
+                tr.anchor_m = np.asarray(d["anchor_ned_m"], float).reshape(3) - p
+                tr.R_LA = np.asarray(d["R_NA"], float).reshape(3, 3)
             elif "C_ned" in d:
-                R6 = np.zeros((6, 6))
-                R6[:3, :3] = R6[3:, 3:] = R_LN
-                tr.C = R6 @ np.asarray(d["C_ned"], float).reshape(6, 6) @ R6.T
+                tr.C = np.asarray(d["C_ned"], float).reshape(6, 6)
                 tr.P = tr.C[:3, :3]
+            tr.rotate(frame.R_NL.T)
+            if tr.y is not None:
+                assert tr.C is not None and tr.anchor_m is not None and tr.R_LA is not None
+                tr.x, tr.P = idp_position(tr.y, tr.C, tr.anchor_m, tr.R_LA)
             states = [tr.x, tr.P] + ([tr.C] if tr.C is not None else [])
             if not all(np.isfinite(s).all() for s in states):
                 raise CheckpointError(f"track {tr.track_id}: a state is not finite")
             tracks.append(tr)
+    except CheckpointError:
+        raise
     except (KeyError, TypeError, ValueError) as e:
-        if isinstance(e, CheckpointError):
-            raise
         raise CheckpointError(f"a track does not parse: {e}") from None
     tracker.tracks = tracks
     tracker.n_created = max([ck.n_created] + [t.track_id + 1 for t in tracks])
