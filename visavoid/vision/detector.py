@@ -116,6 +116,7 @@ from visavoid.vision.fit import (
     Fit,
     fit_boundary,
     fit_points,
+    off_border,
     split_blob,
     split_circles,
     split_occluded,
@@ -225,6 +226,8 @@ class RedSphereDetector:
                 self.stats.rejected_small += 1
                 continue
             out.extend(self._blob(img, m, cnt, (x, y, w, h), is_alone(k, rects)))
+            if self.deferred:  # the whole frame goes to the full-resolution pass
+                break
         self.stats.detections += len(out)
         return out
 
@@ -277,8 +280,7 @@ class RedSphereDetector:
             if cfg.circle_split and spread > doubt * limit:
                 # round enough, but not as round as one sphere: two nearly concentric?
                 if self.defer_scale:
-                    self.deferred = True
-                    return []
+                    return self._defer()
                 parts = split_circles((blob > 0).astype(np.uint8), (x0, y0), (W, H), cfg, self._geo)
                 if parts:
                     return self._parts(parts, (W, H), cen.sigma_px)
@@ -287,8 +289,7 @@ class RedSphereDetector:
             elong = coverage_elongation(rays, roi, masks, cov, c_hat)
             if elong > cfg.small_elongation_limit(area):  # too small to split: dropped
                 if self.defer_scale:
-                    self.deferred = True
-                    return []
+                    return self._defer()
                 self.stats.rejected_shape += 1
                 return []
         return [self._centre(cen, c_hat, omega, common)]
@@ -296,9 +297,8 @@ class RedSphereDetector:
     def _edge_cut(self, cnt, size, cen: Centroid, common: dict) -> list[Detection]:
         """The detection of a convex blob cut by the image border: its centre fitted to the
         outer contour without the image border, or [] (counted) if the fit fails."""
-        W, H = size
         cp = cnt.reshape(-1, 2)
-        free = (cp[:, 0] > 0) & (cp[:, 1] > 0) & (cp[:, 0] < W - 1) & (cp[:, 1] < H - 1)
+        free = off_border(cp[:, 0], cp[:, 1], size)
         d = fit_boundary(cp[free].astype(float), self.cfg, self._geo)
         if d is None:
             self.stats.rejected_edge += 1
@@ -371,9 +371,13 @@ class RedSphereDetector:
             parts = split_blob(blob01, org, size, self.cfg, self._geo)
             if parts:
                 return self._parts(parts, size, sigma)
-            self.deferred = True
-            return []
+            return self._defer()
         return self._merged(blob01, org, size, sigma)
+
+    def _defer(self) -> list[Detection]:
+        """Leave this frame to the full-resolution pass (``defer_scale``): no detections."""
+        self.deferred = True
+        return []
 
     def _merged(self, blob01, org, size, sigma) -> list[Detection]:
         """Detections for a blob of touching spheres, or [] (counted) if it cannot be split."""

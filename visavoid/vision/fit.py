@@ -42,12 +42,18 @@ class Fit(NamedTuple):
 SplitPart = tuple[float, float, float, str, float, tuple[int, int, int, int], float, float, float]
 
 
+def off_border(xs: np.ndarray, ys: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """(N,) bool: whether each pixel (xs, ys) (N,) is off the border of a (W, H) image (a
+    boundary pixel on the border is the image's edge, not the sphere's outline)."""
+    W, H = size
+    return (xs > 0) & (ys > 0) & (xs < W - 1) & (ys < H - 1)
+
+
 def boundary_points(
     part: np.ndarray, exclude: np.ndarray | None, org: tuple[int, int], size: tuple[int, int]
 ) -> np.ndarray:
     """Pixel coords (N, 2) of part's boundary pixels that touch the background, not the
     image border and not ``exclude`` (another part of the same blob)."""
-    W, H = size
     x0, y0 = org
     padded = cv2.copyMakeBorder(part, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)
     er = cv2.erode(padded, K3X)[1:-1, 1:-1]
@@ -58,7 +64,7 @@ def boundary_points(
     ys, xs = np.nonzero(bnd)
     xs = xs + x0
     ys = ys + y0
-    keep = (xs > 0) & (ys > 0) & (xs < W - 1) & (ys < H - 1)
+    keep = off_border(xs, ys, size)
     return np.stack([xs[keep], ys[keep]], axis=1).astype(float)
 
 
@@ -378,6 +384,40 @@ def _arc_cover_deg(pts: np.ndarray, u: float, v: float, r_px: float) -> float:
     return float(len(np.unique((ang * n_bins / 360.0).astype(int)))) * 360.0 / n_bins
 
 
+def _split_band(r_px):
+    """The support band (px) of a circle of radius r_px (a float or an array of them):
+    SPLIT_BAND_PX, or SPLIT_BAND_FRAC of the radius if more."""
+    return np.maximum(SPLIT_BAND_PX, SPLIT_BAND_FRAC * np.asarray(r_px, dtype=float))
+
+
+def _refit_circle(
+    cnt: np.ndarray,
+    on: np.ndarray,
+    explained: np.ndarray,
+    cfg: DetectorConfig,
+    geo: RayTables | None,
+) -> tuple[Fit, np.ndarray, float, np.ndarray] | None:
+    """split_circles: a circle fitted (:func:`fit_boundary`) to the outline points ``on``
+    (N,) bool of ``cnt`` (N, 2) px, then again to the points within its band that no kept
+    circle explains -> (fit, radial coordinate of every outline point px, radius px, the
+    points used), or None if either fit fails."""
+
+    def fitted(use: np.ndarray) -> tuple[Fit, np.ndarray, float] | None:
+        fit = fit_boundary(cnt[use], cfg, geo)
+        if fit is None:
+            return None
+        rho = _radial_px(cnt[:, 0], cnt[:, 1], fit.u, fit.v, geo)
+        return fit, rho, float(np.median(rho[use]))
+
+    first = fitted(on)
+    if first is None:
+        return None
+    _, rho, r = first
+    on = (np.abs(rho - r) <= _split_band(r)) & ~explained
+    second = fitted(on)
+    return None if second is None else (*second, on)
+
+
 def split_circles(
     blob: np.ndarray,
     org: tuple[int, int],
@@ -398,7 +438,6 @@ def split_circles(
     two sides (its outline in two arcs), two spheres nearly concentric (pixels: module
     doc)."""
     x0, y0 = org
-    W, H = size
     cnts, _ = cv2.findContours(blob, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     if not cnts:
         return []
@@ -406,7 +445,7 @@ def split_circles(
     n = len(cnt)
     if n < 3 * cfg.min_fit_points:
         return []
-    free = (cnt[:, 0] > 0) & (cnt[:, 1] > 0) & (cnt[:, 0] < W - 1) & (cnt[:, 1] < H - 1)
+    free = off_border(cnt[:, 0], cnt[:, 1], size)
     s = max(2, round(n * SPLIT_STEP_FRAC))
     i0 = np.arange(0, n, max(1, n // SPLIT_HYPOTHESES))
     i1, i2 = (i0 + s) % n, (i0 + 2 * s) % n
@@ -416,9 +455,8 @@ def split_circles(
     centres, radii = centres[good], radii[good]
     if not len(radii):
         return []
-    band = np.maximum(SPLIT_BAND_PX, SPLIT_BAND_FRAC * radii)
     dist = np.hypot(cnt[None, :, 0] - centres[:, 0:1], cnt[None, :, 1] - centres[:, 1:2])
-    support = (np.abs(dist - radii[:, None]) <= band[:, None]) & free[None, :]
+    support = (np.abs(dist - radii[:, None]) <= _split_band(radii)[:, None]) & free[None, :]
     ys, xs = np.indices(blob.shape).reshape(2, -1)
     inside_blob = blob.reshape(-1) > 0
     # the disc test of a hypothesis on every other pixel each way, in pixels (a quarter of
@@ -445,24 +483,17 @@ def split_circles(
         # band: half of min_arc_deg there is enough to be worth a fit
         if _arc_cover_deg(cnt[on], *centres[k], radii[k]) < 0.5 * cfg.min_arc_deg:
             continue
-        fit = fit_boundary(cnt[on], cfg, geo)
-        if fit is None:
+        refined = _refit_circle(cnt, on, explained, cfg, geo)
+        if refined is None:
             continue
-        rho = _radial_px(cnt[:, 0], cnt[:, 1], fit.u, fit.v, geo)
-        r = float(np.median(rho[on]))
-        on = (np.abs(rho - r) <= max(SPLIT_BAND_PX, SPLIT_BAND_FRAC * r)) & ~explained
-        fit = fit_boundary(cnt[on], cfg, geo)
-        if fit is None:
-            continue
-        rho = _radial_px(cnt[:, 0], cnt[:, 1], fit.u, fit.v, geo)
-        r = float(np.median(rho[on]))
+        fit, rho, r, on = refined
         if _arc_cover_deg(cnt[on], fit.u, fit.v, r) < cfg.min_arc_deg:
             continue  # support in scraps (of other outlines), not one sphere's arc
         disc = np.hypot(gx - fit.u, gy - fit.v) <= (1.0 - SPLIT_DISC_SHRINK) * r - 1.0
         if not disc.any() or g_in[disc].mean() < 0.97:
             continue  # its disc is not all blob: not a sphere's outline
         found.append((fit, r, _radial_px(xs + x0, ys + y0, fit.u, fit.v, geo)))
-        explained |= np.abs(rho - r) <= 2.0 * max(SPLIT_BAND_PX, SPLIT_BAND_FRAC * r)
+        explained |= np.abs(rho - r) <= 2.0 * _split_band(r)
         n_support = (support & ~explained[None, :]).sum(axis=1)
     if len(found) < 2:
         return []
