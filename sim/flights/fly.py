@@ -220,11 +220,12 @@ def main(argv: list[str] | None = None, *, spawn=spawn_process, check=run_check)
         # no orphans
         comp = _start_companion(comp_cmd, comp_out, out / "companion.out", env, spawn)
         sim = None
-        if not _port_was_taken(comp, out / "companion.out", None):
+        if not _port_was_taken(comp, out / "companion.out"):
             if restart:  # the simulator kills it at that sim time, and asks for it again
                 sim_cmd += ["--companion-pid", str(comp.pid)]
             sim = spawn(sim_cmd, sim_out, env)
-            if not _port_was_taken(sim, out / "serve.out", SIM_BOUND):
+            _wait_for_line(sim, out / "serve.out", SIM_BOUND)
+            if not _port_was_taken(sim, out / "serve.out"):
                 break
         for proc in (sim, comp):
             if proc is not None:
@@ -349,12 +350,18 @@ def _start_companion(
     has bound its ports (its 'mission' line)."""
     proc = (spawn or spawn_process)(cmd, out_f, env)
     # the companion binds its MAVLink and camera ports before the simulator sends
+    _wait_for_line(proc, out_path, "visavoid run: mission")
+    return proc
+
+
+def _wait_for_line(proc, out_path: Path, line: str) -> None:
+    """Return once ``proc``'s output ``out_path`` says ``line`` or ``proc`` has ended,
+    STARTUP_TIMEOUT_S at most."""
     deadline = time.monotonic() + STARTUP_TIMEOUT_S
     while time.monotonic() < deadline and proc.poll() is None:
-        if "visavoid run: mission" in out_path.read_text():
-            break
+        if line in out_path.read_text():
+            return
         time.sleep(0.05)
-    return proc
 
 
 #: tries at starting the two processes, each on newly picked ports (fly's main)
@@ -365,15 +372,9 @@ SIM_BOUND = "offboard link: bound"
 PORT_TAKEN = "Address already in use"
 
 
-def _port_was_taken(proc, out_path: Path, ready: str | None) -> bool:
+def _port_was_taken(proc, out_path: Path) -> bool:
     """Whether ``proc`` ended at start-up because a port it was given was taken (its
-    output ``out_path`` says PORT_TAKEN). With ``ready``, first wait (STARTUP_TIMEOUT_S at
-    most) until the output says it or the process ends."""
-    deadline = time.monotonic() + STARTUP_TIMEOUT_S
-    while ready is not None and time.monotonic() < deadline and proc.poll() is None:
-        if ready in out_path.read_text():
-            return False
-        time.sleep(0.05)
+    output ``out_path`` says PORT_TAKEN)."""
     return proc.poll() is not None and PORT_TAKEN in out_path.read_text()
 
 
