@@ -166,7 +166,8 @@ class FrameStep:
             return
         try:
             ck = read_checkpoint(self.state_path, self.state_digest, t_s)
-            n = restore(ck, self.avoider.tracker, frame, self.history.at(t_s).position_ned_m, t_s)
+            # the vehicle where the rejoined mission starts (runner.begin's own-ship state)
+            n = restore(ck, self.avoider.tracker, frame, self.runner.start_ned_m, t_s)
         except CheckpointError as e:
             self._event("checkpoint_unused", str(e))
             return
