@@ -36,6 +36,13 @@ def _jpeg(img: np.ndarray) -> JpegImage:
     return JpegImage(buf.tobytes(), img.shape[1], img.shape[0])
 
 
+def _ned(rng_m: float, az: float, el: float) -> np.ndarray:
+    """The NED point (m) at range rng_m, azimuth az and elevation el (rad) from the camera at
+    the origin looking north (F_C = F_L, R_CL = I)."""
+    return rng_m * np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az),
+                             -math.sin(el)])  # fmt: skip
+
+
 def _hidden_fraction(d: float, r_near: float, r_far: float) -> float:
     """Fraction of a disc of radius r_far hidden by one of r_near, centres d apart (px)."""
     if d >= r_near + r_far:
@@ -66,12 +73,8 @@ def _pairs(n: int, rng: np.random.Generator):
             continue
         th = rng.uniform(0.0, 2.0 * math.pi)
 
-        def ned(rng_m: float, az_: float, el_: float) -> np.ndarray:
-            return rng_m * np.array([math.cos(el_) * math.cos(az_),
-                                     math.cos(el_) * math.sin(az_), -math.sin(el_)])  # fmt: skip
-
-        near = Sphere("near", ned(rng_near, az, el), r_near, RED)
-        far = Sphere("far", ned(rng_far, az + off * math.cos(th), el + off * math.sin(th)),
+        near = Sphere("near", _ned(rng_near, az, el), r_near, RED)
+        far = Sphere("far", _ned(rng_far, az + off * math.cos(th), el + off * math.sin(th)),
                      r_far, RED)  # fmt: skip
         out.append(([near, far], hid))
     return out
@@ -136,13 +139,9 @@ def _pairs_px(
             continue
         az, el, th = rng.uniform(-0.25, 0.25), rng.uniform(-0.2, 0.2), rng.uniform(0, 2 * math.pi)
 
-        def ned(rng_m: float, az_: float, el_: float) -> np.ndarray:
-            return rng_m * np.array([math.cos(el_) * math.cos(az_),
-                                     math.cos(el_) * math.sin(az_), -math.sin(el_)])  # fmt: skip
-
         off = off_px / f
-        near = Sphere("near", ned(rng_near, az, el), rng_near * rn / f, RED)
-        far = Sphere("far", ned(rng_far, az + off * math.cos(th), el + off * math.sin(th)),
+        near = Sphere("near", _ned(rng_near, az, el), rng_near * rn / f, RED)
+        far = Sphere("far", _ned(rng_far, az + off * math.cos(th), el + off * math.sin(th)),
                      rng_far * rf / f, RED)  # fmt: skip
         out.append(([near, far], hid))
     return out
@@ -199,17 +198,13 @@ def _triples(n: int, rng: np.random.Generator):
         az, el = rng.uniform(-0.2, 0.2), rng.uniform(-0.15, 0.15)
         th = rng.uniform(0, 2 * math.pi)
 
-        def ned(rng_m: float, az_: float, el_: float) -> np.ndarray:
-            return rng_m * np.array([math.cos(el_) * math.cos(az_),
-                                     math.cos(el_) * math.sin(az_), -math.sin(el_)])  # fmt: skip
-
-        spheres = [Sphere("near", ned(rng0, az, el), rng0 * r0 / f, RED)]
+        spheres = [Sphere("near", _ned(rng0, az, el), rng0 * r0 / f, RED)]
         for k in range(2):
             rk = rng.uniform(0.6, 0.9) * r0
             d = rng.uniform(0.35, 0.6) * (r0 + rk)  # mostly hidden
             a = th + k * math.pi + rng.uniform(-0.5, 0.5)
             rng_k = rng0 * rng.uniform(1.1, 1.5)
-            p_k = ned(rng_k, az + d / f * math.cos(a), el + d / f * math.sin(a))
+            p_k = _ned(rng_k, az + d / f * math.cos(a), el + d / f * math.sin(a))
             spheres.append(Sphere(f"far{k}", p_k, rng_k * rk / f, RED))
         out.append(spheres)
     return out
@@ -280,8 +275,7 @@ def test_lone_spheres_keep_the_half_scale_path():
     for _ in range(80):
         r_px, rng_m = rng.uniform(9.0, 45.0), rng.uniform(60.0, 300.0)
         az, el = rng.uniform(-0.4, 0.4), rng.uniform(-0.3, 0.3)
-        p = rng_m * np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az),
-                              -math.sin(el)])  # fmt: skip
+        p = _ned(rng_m, az, el)
         img, (t,) = renderer.render(
             np.eye(3), np.zeros(3), [Sphere("s", p, rng_m * r_px / 554.0, RED)]
         )
