@@ -173,8 +173,8 @@ def test_overlapping_spheres_of_the_half_scale_path_are_measured_at_full_resolut
     occlusion split's 10 px minimum and a crescent's bulge under the spread limit. Before
     ``defer_overlaps`` most such blobs were dropped or measured at the union's centroid
     (random layout 15 of seed 16); with it they are measured at full resolution.
-    Measured (seed 8, 30 pairs): both centres within 1 px in 27 pairs, against 15 without;
-    detections more than 1.5 px from both centres 0, against 7."""
+    Measured (seed 8, 30 pairs): both centres within 1 px in 27 pairs, against 9 without;
+    detections more than 1.5 px from both centres 0, against 6."""
     model = CameraModel.from_file(CAL_FILE)
     new = MultiScaleDetector(model)
     old = MultiScaleDetector(model, dataclasses.replace(DetectorConfig(), defer_overlaps=False))

@@ -353,6 +353,10 @@ def split_occluded(
 SPLIT_STEP_FRAC, SPLIT_HYPOTHESES = 1.0 / 24.0, 120
 SPLIT_BAND_PX, SPLIT_BAND_FRAC = 0.7, 0.02
 SPLIT_MAX_CIRCLES = 6
+#: the smallest circle (px radius) split_circles takes: a smaller one fits a bump of a lone
+#: sphere's outline (the paper camera's MJPG frame 12 of tests/flights/test_camera_file.py:
+#: a 3.7 px circle beside an 11 px sphere, its detection then 2 px off)
+SPLIT_MIN_RADIUS_PX = 5.0
 #: at most this many hypotheses are tried a blob; one tried takes with it those whose
 #: unexplained support is more than SPLIT_SAME_FRAC its own points
 SPLIT_MAX_TRIES, SPLIT_SAME_FRAC = 24, 0.85
@@ -451,7 +455,7 @@ def split_circles(
     i1, i2 = (i0 + s) % n, (i0 + 2 * s) % n
     keep = free[i0] & free[i1] & free[i2]
     centres, radii = _circumcircles(cnt[i0[keep]], cnt[i1[keep]], cnt[i2[keep]])
-    good = np.isfinite(radii) & (radii >= 3.0) & (radii <= max(blob.shape))
+    good = np.isfinite(radii) & (radii >= SPLIT_MIN_RADIUS_PX) & (radii <= max(blob.shape))
     centres, radii = centres[good], radii[good]
     if not len(radii):
         return []
