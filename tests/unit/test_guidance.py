@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -109,3 +111,25 @@ def test_escape_points_away_from_the_obstacle_scaled_by_depth():
     half = escape_accel(np.array([5.0, 3.0, -4.0]), 4.0, depth_m=1.5, band_m=3.0)
     np.testing.assert_allclose(half, 0.5 * a)  # grazing the boundary: gentle
     np.testing.assert_allclose(escape_accel(np.array([5.0, 0, 0]), 4.0, 3.0, 3.0), [0, 4.0, 0])
+
+
+def test_return_speed_is_the_fastest_at_which_pn_needs_at_most_the_acceleration():
+    # oracle: with no lateral velocity PN starts at 3·|Δ|/t², so the time needed is
+    # sqrt(3·|Δ|/a) and the speed x_left / that; the search is on a 2 % grid of t
+    from visavoid.core.guidance import return_speed_m_s
+
+    pos, wp = np.zeros(3), np.array([100.0, 60.0, -20.0])
+    a = 2.4
+    u = return_speed_m_s(pos, np.array([15.0, 0.0, 0.0]), wp, a, 15.24, 3.81)
+    u_exact = 100.0 / math.sqrt(3.0 * math.hypot(60.0, 20.0) / a)
+    assert u_exact / 1.02 <= u <= u_exact, f"speed {u:.3f} m/s, exact {u_exact:.3f} m/s"
+    t = 100.0 / u
+    assert 3.0 * math.hypot(60.0, 20.0) / t**2 <= a + 1e-12, "PN at that speed exceeds a"
+    # near the route, or with the lateral velocity already carrying it home: the cruise
+    assert return_speed_m_s(pos, np.array([15.0, 0.0, 0.0]), np.array([500.0, 1.0, 0.0]),
+                            a, 15.24, 3.81) == 15.24  # fmt: skip
+    home = np.array([15.0, 60.0 / (100.0 / 15.24), -20.0 / (100.0 / 15.24)])
+    assert return_speed_m_s(pos, home, wp, a, 15.24, 3.81) == 15.24
+    # nothing in range suffices: the floor; the waypoint behind: the cruise
+    assert return_speed_m_s(pos, np.zeros(3), np.array([5.0, 200.0, 0.0]), a, 15.24, 3.81) == 3.81
+    assert return_speed_m_s(pos, np.zeros(3), np.array([-5.0, 50.0, 0.0]), a, 15.24, 3.81) == 15.24

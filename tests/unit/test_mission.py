@@ -72,6 +72,9 @@ def test_minimal_mission_defaults(tmp_path):
             ("cruise_speed_m_s = 10.0", "cruise_speed_m_s = 10.0\ncamera_latency_s = 2.0"),
             "camera_latency_s",
         ),
+        (("[avoidance]", "[avoidance]\nreturn_accel_fraction = 1.5"), "return_accel_fraction"),
+        (("[avoidance]", "[avoidance]\nreturn_accel_fraction = -0.1"), "return_accel_fraction"),
+        (("[avoidance]", "[avoidance]\nreturn_accel_fraction = nan"), "return_accel_fraction"),
     ],
 )
 def test_bad_keys_are_named(tmp_path, edit, names):

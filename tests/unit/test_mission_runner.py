@@ -176,3 +176,56 @@ def test_leg_frame_of_a_turned_route_is_the_turned_frame():
     a, b = np.array([10.0, 5.0, -100.0]), np.array([400.0, 30.0, -130.0])
     f0, f1 = LegFrame.between(a, b), LegFrame.between(Rz @ a, Rz @ b)
     np.testing.assert_allclose(f1.R_NL, Rz @ f0.R_NL, atol=1e-12)
+
+
+def _return_after_a_late_jump(tmp_path, fraction: float, offset_m: float = 110.0):
+    """The moving mission's first leg, flown by the runner with the real avoider (no
+    obstacles: its PN to the waypoint); at 80 % of the leg the vehicle is put offset_m
+    aside, as after passing an intruder far out. Returns (cross-track miss at the waypoint
+    plane m, lowest along-track velocity reference m/s, events)."""
+    from visavoid.companion.entry import make_avoider
+    from visavoid.core.camera import CameraModel
+
+    src = (ROOT / "sim/scenarios/missions/moving.toml").read_text()
+    text = src.replace("return_accel_fraction = 0.6", f"return_accel_fraction = {fraction}")
+    assert text != src or fraction == 0.6
+    path = tmp_path / "moving.toml"
+    path.write_text(text.replace("../../data/", str(ROOT / "sim/data") + "/"))
+    m = load_mission(path)
+    avoider = make_avoider(m, CameraModel.from_hfov(640, 480, 90.0))
+    veh = KinematicVehicle(np.array([200.0, 0.0, -400.0]) * FT, [50 * FT, 0.0, 0.0], 0.0)
+    events: list = []
+    r = MissionRunner(m, emit=lambda k, s: events.append((veh.t, k, s)))
+    r.begin(veh.own())
+    r.on_offboard()
+    jumped, v_min, frame = False, math.inf, None
+    while veh.t < 120.0 and not r.waypoint_events:
+        own = veh.own()
+        step = None
+        if r.phase == Phase.AVOID:
+            frame = r.frame
+            own_L = frame.own_to_leg(own)
+            if not jumped and float(own_L.position_ned_m[0]) >= 0.8 * frame.length_m:
+                veh.p = veh.p + frame.R_NL @ np.array([0.0, offset_m, 0.0])
+                jumped = True
+                continue
+            step = avoider.step(own_L, [], frame.waypoint_leg_m)
+        cmd = r.update(veh.t, own, step)
+        if r.v_ref_L is not None and r.phase == Phase.AVOID:
+            v_min = min(v_min, float(r.v_ref_L[0]))
+        veh.fly(cmd, DT)
+    assert jumped and r.waypoint_events, "the leg was not flown to its waypoint"
+    at = frame.point_to_leg(r.waypoint_events[0][2])
+    return float(np.hypot(at[1], at[2])), v_min, events
+
+
+def test_the_return_slows_along_the_leg_to_reach_the_waypoint_from_far_aside(tmp_path):
+    # 110 m aside with 20 % of the 1600 ft leg (6.4 s at the cruise speed) left: PN would
+    # need 3 x 110 / 6.4² = 8 m/s², twice the 4 m/s² limit, and misses at the cruise speed
+    miss0, v0, _ = _return_after_a_late_jump(tmp_path, 0.0)
+    assert miss0 > 5.0 * FT, f"without the slow-down the return should miss: {miss0:.2f} m"
+    assert v0 == pytest.approx(50 * FT), f"without it the speed stays the cruise: {v0}"
+    miss, v, events = _return_after_a_late_jump(tmp_path, 0.6)
+    assert miss < 5.0 * FT, f"with return_accel_fraction 0.6 the waypoint missed by {miss:.2f} m"
+    assert 0.25 * 50 * FT <= v < 0.8 * 50 * FT, f"along-track reference went down to {v:.2f} m/s"
+    assert any(k == "phase" and s.startswith("return: slowing") for _, k, s in events), events

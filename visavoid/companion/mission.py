@@ -58,6 +58,10 @@ there the next leg begins. A transit leg last in the list ends the mission there
     mount_states = true               # camera_mount_sigma_deg carried as 3 states a track
                                       # (false: as white pixel noise; the ukf and
                                       # constant_velocity need false)
+    return_accel_fraction = 0.0       # > 0: with nothing critical, slow down along the
+                                      # leg while the return to the waypoint would need
+                                      # more than this fraction of accel_limit (0: the
+                                      # paper's a_x = 0, the cruise speed throughout)
 
 ``camera_latency_s`` is how long a real camera's frame takes from exposure to reaching
 the companion (USB cameras: tens of ms); a VideoCapture frame is stamped that much before
@@ -138,6 +142,9 @@ class AvoidanceParams:
     estimator: str = "ekf"
     #: the mount's uncertainty as track states (AvoiderConfig.mount_states)
     mount_states: bool = True
+    #: > 0: the return to the waypoint may slow the vehicle along the leg so that it needs
+    #: at most this fraction of accel_limit_m_s2 (MissionRunner; 0: the paper's a_x = 0)
+    return_accel_fraction: float = 0.0
 
     def r0_for_track(self, index: int) -> float:
         """Range guess (m) for the ``index``-th track created (0-based)."""
@@ -266,7 +273,13 @@ def load_mission(path: str | Path) -> Mission:
         obstacle_accel_sigma_m_s=a.number("obstacle_accel_sigma_m_s", 0.1, nonneg=True),
         estimator=a.string("estimator", "ekf"),
         mount_states=a.boolean("mount_states", True),
+        return_accel_fraction=a.number("return_accel_fraction", 0.0, nonneg=True),
     )
+    if avoid.return_accel_fraction > 1.0:
+        raise a.err(
+            "return_accel_fraction",
+            f"must be within [0, 1] (of accel_limit), got {avoid.return_accel_fraction}",
+        )
     if avoid.estimator not in ESTIMATORS:
         raise a.err("estimator", f"must be one of {list(ESTIMATORS)}, got {avoid.estimator!r}")
     if avoid.obstacle_motion not in OBSTACLE_MOTIONS:

@@ -25,12 +25,18 @@ Avoiding legs (ALIGN, AVOID, BRAKE) work in the leg's frame F_L (:mod:`visavoid.
 the frame is defined by :meth:`MissionRunner._set_frame`): the avoider's lateral
 acceleration (y, z of F_L) is integrated into a velocity reference, the along-track
 velocity is the cruise speed (the paper's a_x = 0; ramped up at RAMP_ACCEL_M_S2 from
-rest), and both go to NED in :meth:`LegFrame.to_ned`. The vehicle faces along the
-leg: every setpoint carries the leg's heading as its yaw, and a leg is not flown before
-the vehicle faces it (ALIGN turns it at the mission's ``yaw_rate``, holding position).
-A leg that ends in a turn of more than TURN_CONTINUE_DEG brakes to rest at its waypoint
-(BRAKE: the along-track reference decelerates as a :class:`StopProfile`, the avoider's
-lateral guidance still flies), so that the next leg starts facing its own direction.
+rest), and both go to NED in :meth:`LegFrame.to_ned`. With the mission's
+``return_accel_fraction`` > 0 the along-track speed may also drop, at RAMP_ACCEL_M_S2 and
+only while no obstacle is critical, to the speed at which PN's return to the waypoint
+needs no more than that fraction of the acceleration limit
+(:func:`visavoid.core.guidance.return_speed_m_s`), and rise again once it is within it:
+a vehicle that passed an intruder far aside late in the leg has the time to come back.
+The vehicle faces along the leg: every setpoint carries the leg's heading as its yaw, and
+a leg is not flown before the vehicle faces it (ALIGN turns it at the mission's
+``yaw_rate``, holding position). A leg that ends in a turn of more than
+TURN_CONTINUE_DEG brakes to rest at its waypoint (BRAKE: the along-track reference
+decelerates as a :class:`StopProfile`, the avoider's lateral guidance still flies), so
+that the next leg starts facing its own direction.
 Transit and stop legs fly NED profiles (:mod:`visavoid.companion.profiles`) holding their yaw.
 """
 
@@ -46,6 +52,7 @@ from mavlink_bridge.rotations import R_to_euler
 from visavoid.companion.mission import Mission, check_avoid_legs
 from visavoid.companion.profiles import StopProfile, TransitProfile, stop_distance_m
 from visavoid.companion.setpoints import GuidanceCommand
+from visavoid.core.guidance import return_speed_m_s
 from visavoid.core.legs import LegFrame, wrap_pi
 from visavoid.core.types import OwnShipState
 
@@ -72,6 +79,11 @@ BRAKE_DECEL_FRACTION = 0.5
 #: the rotorcraft pitched 22 deg down, and a camera mounted 10 deg down lost a sphere
 #: 180 m ahead until the cruise speed was reached (square scenario)
 RAMP_ACCEL_M_S2 = 1.5
+#: the return's slow-down (return_accel_fraction) goes no lower than this fraction of the
+#: cruise speed
+RETURN_MIN_SPEED_FRACTION = 0.25
+#: avoider modes in which nothing is critical: the return to the waypoint
+RETURN_MODES = ("pn", "coast")
 
 
 class Phase(Enum):
@@ -147,6 +159,9 @@ class MissionRunner:
         self.v_ref_L: np.ndarray | None = None
         #: along-track speed reference while a leg ramps up from rest (m/s); None at cruise
         self.v_along_ramp: float | None = None
+        #: along-track speed the return to the waypoint allows (m/s; return_accel_fraction);
+        #: None: the cruise speed
+        self.v_along_return: float | None = None
         #: the yaw sent (rad); None: the autopilot holds its heading
         self.yaw_sp: float | None = None
         self.prev_t: float | None = None
@@ -253,6 +268,7 @@ class MissionRunner:
     # ------------------------------------------------------------ avoiding legs
     def _set_frame(self, new: LegFrame) -> None:
         old, self.frame = self.frame, new
+        self.v_along_return = None
         if old is not None and self.v_ref_L is not None:
             self.v_ref_L = new.to_leg(old.to_ned(self.v_ref_L))
         self.on_new_frame(old, new)
@@ -276,6 +292,41 @@ class MissionRunner:
             return cruise, 0.0
         return self.v_along_ramp, a
 
+    def _return_reference(
+        self, v_al: float, a_al: float, own_L: OwnShipState | None, step, dt: float
+    ) -> tuple[float, float]:
+        """The along-track (velocity m/s, acceleration m/s²) reference v_al, a_al capped by
+        the return's slow-down (module doc): the cap follows
+        :func:`~visavoid.core.guidance.return_speed_m_s` at RAMP_ACCEL_M_S2 while the
+        avoider's step has nothing critical, and holds while something is."""
+        frac = self.m.avoidance.return_accel_fraction
+        if frac <= 0.0 or own_L is None:
+            return v_al, a_al
+        assert self.frame is not None
+        cruise = self.m.cruise_speed_m_s
+        was = cruise if self.v_along_return is None else self.v_along_return
+        cap = was
+        if step is not None and step.mode in RETURN_MODES and dt > 0.0:
+            want = return_speed_m_s(
+                own_L.position_ned_m,
+                own_L.velocity_ned_m_s,
+                self.frame.waypoint_leg_m,
+                frac * self.m.avoidance.accel_limit_m_s2,
+                cruise,
+                RETURN_MIN_SPEED_FRACTION * cruise,
+            )
+            rate = min(RAMP_ACCEL_M_S2, self.m.avoidance.accel_limit_m_s2)
+            cap = min(max(want, was - rate * dt), was + rate * dt)
+        if cap >= cruise:
+            self.v_along_return = None
+            return v_al, a_al
+        if self.v_along_return is None:
+            self.emit("phase", f"return: slowing along the leg to {cap:.2f} m/s for the waypoint")
+        self.v_along_return = cap
+        if cap >= v_al:
+            return v_al, a_al
+        return cap, (cap - was) / dt if dt > 0.0 else 0.0
+
     def _avoid(self, t: float, own: OwnShipState | None, step, dt: float) -> GuidanceCommand:
         frame = self.frame
         assert frame is not None
@@ -286,6 +337,8 @@ class MissionRunner:
             v_al, a_al = self._brake_reference(t, own_L)
         else:
             v_al, a_al = self._along_reference(dt)
+            if self.phase == Phase.AVOID:
+                v_al, a_al = self._return_reference(v_al, a_al, own_L, step, dt)
         a_L = np.zeros(3)
         if step is not None and own_L is not None:
             a_L = np.asarray(step.accel_cmd_ned_m_s2, dtype=float).copy()

@@ -114,3 +114,33 @@ def escape_accel(
         out[1] = mag * ly / n
         out[2] = mag * lz / n
     return out
+
+
+def return_speed_m_s(
+    position_ned_m: np.ndarray,
+    velocity_ned_m_s: np.ndarray,
+    waypoint_ned_m: np.ndarray,
+    accel_m_s2: float,
+    speed_max_m_s: float,
+    speed_min_m_s: float,
+) -> float:
+    """The fastest along-leg speed U (m/s) in [speed_min, speed_max] at which PN to the
+    waypoint (25), flown over t = (waypoint x - x)/U, starts at no more than accel_m_s2 of
+    lateral acceleration: the smallest t >= (waypoint x - x)/speed_max with
+    |3·(Δ - v·t)|/t² <= accel_m_s2 (Δ, v the y, z of waypoint - position and of the
+    velocity, F_L), searched on a 2 % grid of t. PN's command falls linearly to zero
+    from that start, so it is the return's peak. speed_max if the waypoint is not ahead;
+    speed_min if no speed in the range suffices. Not in the paper (a_x = 0 there): a
+    return from far aside late in a leg cannot be flown in the time the cruise speed
+    leaves (moving obstacles, issue 21)."""
+    x_left = float(waypoint_ned_m[0]) - float(position_ned_m[0])
+    if x_left <= 0.0 or speed_max_m_s <= 0.0:
+        return float(speed_max_m_s)
+    d = np.asarray(waypoint_ned_m[1:], dtype=float) - np.asarray(position_ned_m[1:], dtype=float)
+    v = np.asarray(velocity_ned_m_s[1:], dtype=float)
+    t, t_max = x_left / speed_max_m_s, x_left / max(speed_min_m_s, 1e-3)
+    while t < t_max:
+        if 3.0 * float(np.linalg.norm(d - v * t)) <= accel_m_s2 * t * t:
+            return x_left / t
+        t *= 1.02
+    return float(speed_min_m_s)
