@@ -15,6 +15,10 @@
   than 95 ft. One is marked xfail (strict) while its pass rate is below that (the 1,000:
   the README and docs/performance.md give the figures measured); a campaign that
   reaches the target fails the marker, so that it is then removed.
+* ``-m slow``: issue 20's fault campaigns, the same 1,000 layouts under each fault preset
+  of ``sim/scenarios/faults`` by itself, asked to pass >= 99 % under each. Not flown in
+  full yet (7,000 flights, about ten hours on a 2-core machine); docs/performance.md
+  gives the figures of the ten regression layouts under every preset.
 """
 
 from __future__ import annotations
@@ -35,13 +39,16 @@ REFERENCE = ROOT / "sim" / "data" / "golden" / "layouts_regression.json"
 MISSION = ROOT / "sim" / "scenarios" / "missions" / "paper_unknown_range.toml"
 REGRESSION_SEED, REGRESSION_N = 2026, 10
 ACCEPT_RATE, ACCEPT_MIN_SEP_FT = 0.995, 95.0
+FAULTS_ACCEPT_RATE = 0.99
+FAULT_PRESETS = sorted(p.stem for p in (ROOT / "sim" / "scenarios" / "faults").glob("*.toml"))
 FT = 0.3048
 
 
 def _campaign(layouts: list[Path], out: Path, jobs: int = 2, extra: tuple = ()) -> dict:
     cmd = [sys.executable, "-m", "sim.cli", "campaign", *map(str, layouts), "--out", str(out)]
     cmd += ["--seeds", "1", "--jobs", str(jobs), *extra]
-    r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=5400)
+    # 1,000 flights take 85-100 min two at a time here: 4 h leave room for a busier machine
+    r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=4 * 3600)
     assert (out / "campaign.json").is_file(), r.stdout[-2000:] + r.stderr[-2000:]
     return json.loads((out / "campaign.json").read_text())
 
@@ -81,3 +88,14 @@ def test_200_layouts_on_turned_routes(tmp_path):
         "paper", 200, 17, tmp_path / "layouts", any_heading=True, mission=MISSION
     )
     _accept(_campaign(layouts, tmp_path / "campaign"))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("preset", FAULT_PRESETS)
+def test_1000_layouts_under_each_fault_preset(tmp_path, preset):
+    layouts = write_layouts("paper", 1000, 16, tmp_path / "layouts", mission=MISSION)
+    doc = _campaign(layouts, tmp_path / "campaign", extra=("--warm", "--faults", preset))
+    n = doc["flights"]
+    assert n == 1000, f"{preset}: {n} flights"
+    rate = doc["flights_passed"] / n
+    assert rate >= FAULTS_ACCEPT_RATE, f"{preset}: {doc['flights_passed']}/{n} ({rate:.1%})"
