@@ -12,9 +12,8 @@
 
 * ``-m slow``: the acceptance campaigns, 1,000 layouts on the paper's route and 200 on
   turned routes, each asked to pass >= 99.5 % of its layouts and never to come closer
-  than 95 ft. One is marked xfail (strict) while its pass rate is below that (the 1,000:
-  the README and docs/performance.md give the figures measured); a campaign that
-  reaches the target fails the marker, so that it is then removed.
+  than 95 ft (at `78eb11b`: 997/1,000, closest 106.4 ft; 200/200, closest 106.9 ft;
+  docs/performance.md).
 * ``-m slow``: issue 20's fault campaigns, the same 1,000 layouts under each fault preset
   of ``sim/scenarios/faults`` by itself, asked to pass >= 99 % under each. Not flown in
   full yet (7,000 flights, about ten hours on a 2-core machine); docs/performance.md
@@ -73,17 +72,15 @@ def _accept(doc: dict) -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    strict=True, reason="issue 16 open: the pass rate is below 99.5 % (docs/performance.md)"
-)
 def test_1000_layouts_on_the_papers_route(tmp_path):
+    """997/1,000 at 78eb11b, closest 106.4 ft (docs/performance.md, session 9)."""
     layouts = write_layouts("paper", 1000, 16, tmp_path / "layouts", mission=MISSION)
     _accept(_campaign(layouts, tmp_path / "campaign"))
 
 
 @pytest.mark.slow
 def test_200_layouts_on_turned_routes(tmp_path):
-    """200/200 at c8f0b5c, closest 106.9 ft (docs/performance.md, session 8)."""
+    """200/200 at c8f0b5c and at 78eb11b, closest 106.9 ft (docs/performance.md)."""
     layouts = write_layouts(
         "paper", 200, 17, tmp_path / "layouts", any_heading=True, mission=MISSION
     )
