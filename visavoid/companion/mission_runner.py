@@ -82,8 +82,6 @@ RAMP_ACCEL_M_S2 = 1.5
 #: the return's slow-down (return_accel_fraction) goes no lower than this fraction of the
 #: cruise speed
 RETURN_MIN_SPEED_FRACTION = 0.25
-#: avoider modes in which nothing is critical: the return to the waypoint
-RETURN_MODES = ("pn", "coast")
 
 
 class Phase(Enum):
@@ -306,7 +304,7 @@ class MissionRunner:
         cruise = self.m.cruise_speed_m_s
         was = cruise if self.v_along_return is None else self.v_along_return
         cap = was
-        if step is not None and step.mode in RETURN_MODES and dt > 0.0:
+        if step is not None and step.critical_track_id is None and dt > 0.0:
             want = return_speed_m_s(
                 own_L.position_ned_m,
                 own_L.velocity_ned_m_s,
