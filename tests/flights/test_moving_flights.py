@@ -12,9 +12,8 @@
           I/*.toml --out C --seeds 1 --jobs 2
       visavoid-sim golden update-campaign C --reference sim/data/golden/moving_regression.json
 
-* ``-m slow``: the acceptance campaign, 1,000 random intruders asked to pass >= 99 %.
-  Marked xfail (strict) while below that: docs/performance.md gives the figure measured, and a
-  campaign that reaches the target fails the marker, so that it is then removed.
+* ``-m slow``: the acceptance campaign, 1,000 random intruders asked to pass >= 99 %
+  (at `6acef94`: 990/1,000, exactly the target; closest 95.3 ft; docs/performance.md).
 """
 
 from __future__ import annotations
@@ -51,10 +50,10 @@ def test_the_moving_scenarios_and_ten_intruders_pass_and_fly_as_recorded(tmp_pat
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    strict=True, reason="issue 21 open: the pass rate is below 99 % (docs/performance.md)"
-)
 def test_1000_random_intruders(tmp_path):
+    """990/1,000 at 6acef94 (Wilson 95 % 98.2-99.5 %): nine estimates off at closest
+    approach after a long coast, three of them with a waypoint miss, one association error
+    (docs/performance.md, session 10)."""
     intruders = write_intruders("paper", 1000, 21, tmp_path / "intruders")
     doc = _campaign(intruders, tmp_path / "campaign")
     rate = doc["flights_passed"] / doc["flights"]
