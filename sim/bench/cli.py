@@ -17,6 +17,7 @@ PARTS = {
         "sim.bench.companion",
         "a lockstep flight: frame received -> setpoint sent latency, real-time factor",
     ),
+    "campaign": ("sim.bench.campaign", "campaign throughput: flights/min, CPU-s a flight"),
 }
 
 

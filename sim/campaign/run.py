@@ -348,6 +348,13 @@ def build_parser() -> argparse.ArgumentParser:
         "without a result; takes no scenarios, seeds or flight options",
     )
     ap.add_argument("--vehicle-model", choices=("jsbsim", "point_mass"))
+    ap.add_argument(
+        "--lockstep-spin-ms",
+        type=float,
+        metavar="MS",
+        help="each flight's simulator polls this long for a setpoint before it blocks "
+        "(fly --lockstep-spin-ms; default serve's)",
+    )
     ap.add_argument("--report", action="store_true", help="also draw each flight's report")
     ap.add_argument(
         "--faults",
@@ -460,6 +467,11 @@ def _new_plan(args: argparse.Namespace, argv: list[str], out: Path) -> list[Flig
     extra = [] if args.report else ["--report-if-failed"]
     if args.vehicle_model:
         extra += ["--vehicle-model", args.vehicle_model]
+    if args.lockstep_spin_ms is not None:
+        spin = args.lockstep_spin_ms
+        if not (math.isfinite(spin) and spin >= 0):
+            return _err(f"--lockstep-spin-ms {spin!r}: not a number >= 0")
+        extra += ["--lockstep-spin-ms", repr(spin)]
     try:
         factors = sweep_factors(args)
     except ValueError as e:  # an unknown fault preset, named

@@ -129,6 +129,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ap.add_argument("--timeout-s", type=float, default=900.0, help="wall-clock limit")
     ap.add_argument(
+        "--lockstep-spin-ms",
+        type=float,
+        help="the simulator's poll before it blocks for a setpoint (serve --lockstep-spin-ms; "
+        "default serve's): 0 leaves the core to other flights of a campaign",
+    )
+    ap.add_argument(
         "--faults",
         help="fault presets (sim/scenarios/faults/*.toml) laid over the scenario's [wind] "
         "and [faults]: PRESET[,PRESET]",
@@ -156,6 +162,10 @@ def main(argv: list[str] | None = None, *, spawn=spawn_process, check=run_check)
     ``check``: how the two processes and the mission check run (default: fresh
     subprocesses; ``sim.flights.warm`` keeps resident interpreters across flights)."""
     args = build_parser().parse_args(argv)
+    spin = args.lockstep_spin_ms
+    if spin is not None and not (math.isfinite(spin) and spin >= 0):
+        print(f"visavoid-sim fly: --lockstep-spin-ms {spin!r}: not a number >= 0", file=sys.stderr)
+        return EXIT_USAGE
     try:
         # a campaign's arm "a+b" flies a and b together, as "a,b" does
         presets = parse_preset_list(args.faults.replace("+", ",")) if args.faults else ()
@@ -212,6 +222,8 @@ def main(argv: list[str] | None = None, *, spawn=spawn_process, check=run_check)
             "--seed", str(seed), "--record", str(out),
         ]  # fmt: skip
         sim_cmd += key
+        if args.lockstep_spin_ms is not None:
+            sim_cmd += ["--lockstep-spin-ms", repr(args.lockstep_spin_ms)]
         if presets:
             sim_cmd += ["--faults", ",".join(presets)]
         comp_out = open(out / "companion.out", "w")

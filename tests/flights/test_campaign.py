@@ -118,6 +118,9 @@ def test_campaign_refuses_a_bad_scenario_before_flying(tmp_path):
     assert not (tmp_path / "c").exists()
     r = _campaign("dead_ahead", "--seed-list", "1,x", "--out", str(tmp_path / "c"))
     assert r.returncode == 2 and "seed-list" in r.stderr
+    r = _campaign("dead_ahead", "--lockstep-spin-ms", "-3", "--out", str(tmp_path / "c"))
+    assert r.returncode == 2 and "--lockstep-spin-ms" in r.stderr
+    assert not (tmp_path / "c").exists()
 
 
 #: figures of the machine, not of the flight: they differ between any two runs

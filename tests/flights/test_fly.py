@@ -174,6 +174,13 @@ def test_bad_mission_unit_is_named_before_flying(tmp_path):
     assert r.returncode == 2 and "not found" in r.stderr
 
 
+def test_bad_lockstep_spin_is_named_before_flying(tmp_path):
+    for bad in ("-1", "nan"):
+        r = fly(tmp_path / "out", "paper", "--lockstep-spin-ms", bad, timeout=60)
+        assert r.returncode == 2 and "--lockstep-spin-ms" in r.stderr, r.stderr
+    assert not (tmp_path / "out").exists()
+
+
 def test_paper_flight_passes_with_its_camera_mount_1_deg_off(tmp_path):
     """The `miscalibrated` preset (the true mount 1 deg off in pitch and yaw); the paper
     mission states its 1 deg calibration uncertainty, which the tracks carry as states
