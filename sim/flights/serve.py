@@ -51,7 +51,8 @@ outage the companion's messages are read and dropped, their setpoint stamps stil
 the lockstep (so the flight stays deterministic). ``companion_kill_at_s`` (lockstep
 only): the companion (``companion_pid``) is SIGKILLed at the first frame answered at or
 after that time, frames are not waited for while it is dead, and at the restart time
-``restart_hook`` is called and the sim holds until the new companion speaks.
+``restart_hook`` is called and the sim holds until the new companion speaks, before the
+frame of that time is sent (the new companion answers it: no lockstep stall).
 
 A setpoint takes effect ``latency_s`` of sim time after its stamp (scenario
 ``sim.latency_s``, ``--latency-s`` overrides). Ctrl-C / SIGTERM stop cleanly (exit
@@ -520,9 +521,16 @@ class Server:
         if kill is not None and self._kill_state == "before" and self.shim.now_s + 1e-9 >= kill[0]:
             self._kill_companion()
 
-    def _step(self) -> VehicleTruth:
+    def _restart_if_due(self) -> None:
+        """Restart the killed companion once its restart time is reached. The loops call
+        this before they capture the frame of the current sim time: a frame sent to the
+        dead companion is never answered, so the frame at the restart time must go to the
+        new one (else the sim would wait out lockstep_timeout_s for it, a stall)."""
         if self._kill_state == "dead" and self.shim.now_s + 1e-9 >= self._kill[1]:  # type: ignore[index]
             self._restart_companion()
+
+    def _step(self) -> VehicleTruth:
+        self._restart_if_due()  # a step between frames may reach it first
         self.shim.before_step()
         truth = self.vehicle.step()
         self.shim.after_step(truth)
@@ -561,6 +569,7 @@ class Server:
                 self.service()
                 if self.frame_sink is not None or self.opt.lockstep:
                     if truth.time_s + eps >= next_frame_s:
+                        self._restart_if_due()
                         usec = round(truth.time_s * US_PER_S)
                         fate = self._fate(seq, usec)  # strict loop: a delay is not modelled
                         if self.frame_sink is not None and fate is not None:
@@ -652,6 +661,7 @@ class Server:
 
         while not self._stop.is_set():
             if truth.time_s + eps >= next_frame_s:
+                self._restart_if_due()
                 usec = round(truth.time_s * US_PER_S)
                 delay = self._fate(seq, usec)
                 if delay is not None:

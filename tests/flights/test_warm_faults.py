@@ -71,6 +71,9 @@ def test_a_warm_flight_with_a_companion_restart_flies_as_a_cold_one(tmp_path):
         m = out["metrics"]
         assert m["companion_restarted"] is True and m["first_companion_exit_code"] == -9
         assert m["companion_exit_code"] == 0 and m["mission_completed"] is True
+        # the frame at the restart time goes to the new companion, which answers it: no
+        # wait of lockstep_timeout_s for a frame the killed one never saw
+        assert m["lockstep_stalls"] == 0, f"{out['run_dir']}: {m['lockstep_stalls']} stalls"
         run = Path(out["run_dir"])
         faults = [r[1] for r in csv.reader((run / "faults.csv").read_text().splitlines())]
         assert faults[1:] == ["companion_kill", "companion_restart"]
