@@ -565,7 +565,10 @@ class Server:
         speed = self.opt.speed
         eps = 1e-6
         try:
-            while not self._stop.is_set():
+            # lockstep: a stop (SIGTERM, Ctrl-C) takes effect at the next frame time, after
+            # that frame is sent (see _run_pipelined): where the flight ends is then the
+            # frame schedule's, not the moment the signal came
+            while not (self._stop.is_set() and not self.opt.lockstep):
                 self.service()
                 if self.frame_sink is not None or self.opt.lockstep:
                     if truth.time_s + eps >= next_frame_s:
@@ -578,9 +581,9 @@ class Server:
                         seq += 1
                         next_frame_s = t_start + seq * self.frame_period_s
                         if self.opt.lockstep and fate is not None:
-                            self._lockstep_wait(usec)
-                            if self._stop.is_set():
-                                break
+                            self._lockstep_wait(usec)  # at once if stopped
+                        if self._stop.is_set():
+                            break
                 truth = self._step()
                 self.stats.sim_time_s = truth.time_s - t_start
                 if self.opt.duration_s is not None and self.stats.sim_time_s >= (
@@ -629,7 +632,13 @@ class Server:
         takes effect at min(stamp, t_k) + L >= floor_ms(t_k) + L); the links are read only
         while blocked, so every message is handled at a sim time the frame schedule fixes.
         A frame delivered after a newer one (out of order, by its delay) is sent but not
-        waited for: the companion drops it. A dropped frame is neither rendered nor sent."""
+        waited for: the companion drops it. A dropped frame is neither rendered nor sent.
+
+        A stop (SIGTERM from ``fly`` when the companion has ended, Ctrl-C) takes effect at
+        the next blocking point, or at a frame time with nothing sent and unanswered: the
+        sim cannot pass the blocking point of a frame nobody answers, so a flight whose
+        companion has ended stops at the same step however late the signal comes (its
+        truth.csv and camera_truth.csv end on the same row, warm or cold, loaded or not)."""
         sink = self.frame_sink
         latency = self.shim.cfg.latency_s
         eps = 1e-6
@@ -659,8 +668,10 @@ class Server:
                     newest_sent_usec = usec
                     pending = (usec, t_cap)
 
-        while not self._stop.is_set():
+        while True:
             if truth.time_s + eps >= next_frame_s:
+                if self._stop.is_set() and pending is None and not queue:
+                    return  # nothing outstanding to stop at (frames dropped): stop here
                 self._restart_if_due()
                 usec = round(truth.time_s * US_PER_S)
                 delay = self._fate(seq, usec)

@@ -314,3 +314,59 @@ def test_pipelined_setpoints_arrive_late_but_act_exactly_as_in_strict_lockstep(t
         vx = 1.0 + 0.01 * seq
         first = next(t - PHYS_DT for t, _, v in piped if math.isclose(v, vx, abs_tol=1e-5))
         assert t_frame + latency - 1e-6 <= first < t_frame + latency + PHYS_DT - 1e-6, (seq, first)
+
+
+def _fly_until_stopped(tmp_path, early: bool) -> tuple[float, int, int]:
+    """A pipelined lockstep run whose 'companion' (this test) answers frames 0..10 and then
+    stops answering, as one that has ended; the stop comes either while the sim still
+    steps towards its next blocking point (``early``, from the step hook) or once it is
+    blocked there -> (the last step's sim time, steps, frames sent)."""
+    tmp_path.mkdir()
+    path = write_scenario(tmp_path, lockstep=True, latency_s=0.1, lockstep_timeout_s=5.0)
+    client = Client()
+    sink = RecordingSink()
+    last_answered = 10
+    t_stop = (last_answered + 1) / 30.0 + 2 * PHYS_DT  # between frames 11 and 12
+    try:
+        with ServedVehicle(path, client, lockstep=True, frame_sink=sink) as sv:
+
+            def hook(truth):
+                sv.truths.append(truth)
+                if early and truth.time_s >= t_stop - 1e-9:
+                    sv.server.stop()
+
+            sv.server.step_hook = hook
+            assert client.wait_for(lambda m: m.get_type() == "HEARTBEAT", 10.0)
+            client.link.send(_sp(0, 1.0))
+            assert client.cmd.start_offboard().result == px4.MAV_RESULT_ACCEPTED
+            answered, t_end = 1, time.monotonic() + 30.0
+            while answered <= last_answered and time.monotonic() < t_end:
+                if len(sink.frames) > answered:
+                    client.link.send(_sp(sink.frames[answered][1] // 1000, 1.0))
+                    answered += 1
+                client.pump(0.002)
+            assert answered == last_answered + 1, f"answered {answered - 1} frames"
+            if not early:  # wait until the sim is held at frame 12 (frame 11 unanswered)
+                t12 = (last_answered + 2) / 30.0
+                while sv.sim_time_s < t12 - 1e-9 and time.monotonic() < t_end:
+                    client.pump(0.01)
+                assert sv.sim_time_s >= t12 - 1e-9, f"sim at {sv.sim_time_s:.4f} s"
+                client.pump(0.2)  # held there: it cannot step on without frame 11's answer
+                sv.server.stop()
+            sv.thread.join(10.0)
+            assert not sv.thread.is_alive() and sv.error is None, sv.error
+            return sv.truths[-1].time_s, sv.server.stats.steps, len(sink.frames)
+    finally:
+        client.close()
+
+
+def test_a_stop_ends_the_lockstep_run_where_the_frame_schedule_says(tmp_path):
+    """fly stops the simulator (SIGTERM) when the companion has ended; the last steps
+    must not depend on how late that comes (warm and cold flights, or a loaded machine,
+    gave truth.csv files a few rows apart): the run ends at the blocking point of the
+    first frame nobody answered."""
+    early = _fly_until_stopped(tmp_path / "early", early=True)
+    late = _fly_until_stopped(tmp_path / "late", early=False)
+    t12 = 12 / 30.0
+    assert math.isclose(early[0], t12, abs_tol=1e-9), f"early stop: ends at {early[0]:.4f} s"
+    assert early == late, f"(end s, steps, frames): early {early}, late {late}"
