@@ -363,3 +363,53 @@ def test_a_confidently_wrong_track_is_reopened_by_its_outliers(reopen):
     else:  # the wrong track stays wrong; the drifting measurements start duplicates at r0
         assert reopened == 0 and err > 20.0, f"error {err:.1f} m without re-opening"
         assert len(tr.tracks) > 1
+
+
+def _confirmed_then_unseen(tr, n_seen: int, R_unseen=I3, frames: int = 40) -> list[int]:
+    """A sphere seen n_seen times at the image centre by a hovering vehicle, then frames
+    with no measurement at all (camera attitude R_unseen) -> the frame (1-based) at which
+    its track was deleted, for each deletion."""
+    z0, zero = np.array([[320.0, 240.0]]), np.zeros(3)
+    for k in range(n_seen):
+        tr.step(k * DT, DT if k else 0.0, zero, zero, z0, np.ones(1), I3)
+    assert len(tr.tracks) == 1 and tr.tracks[0].n_updates == n_seen
+    gone = []
+    for j in range(1, frames + 1):
+        t = (n_seen + j) * DT
+        res = tr.step(t, DT, zero, zero, np.zeros((0, 2)), np.zeros(0), R_unseen)
+        gone += [j] * len(res.dropped_ids)
+    return gone
+
+
+def test_a_few_updates_track_the_view_no_longer_shows_is_deleted():
+    """A box the detector took for a sphere in three frames is confirmed (3 updates), then
+    never measured again while predicted at the image centre: deleted after
+    miss_delete_frames frames; before, it coasted on as an obstacle (session 10: three
+    waypoint misses under the distractors preset)."""
+    assert _confirmed_then_unseen(make_tracker(confirm_updates=3, miss_delete_frames=15), 3) == [15]
+    assert _confirmed_then_unseen(make_tracker(confirm_updates=3, miss_delete_frames=0), 3) == []
+
+
+def test_an_established_or_out_of_view_track_is_kept():
+    # seen MISS_MAX_UPDATES times: an obstacle, kept as the paper keeps obstacles
+    from visavoid.core.tracker import MISS_MAX_UPDATES
+
+    tr = make_tracker(confirm_updates=3, miss_delete_frames=15)
+    assert _confirmed_then_unseen(tr, MISS_MAX_UPDATES) == []
+    # predicted out of the view (the camera turned 90 deg away): not a miss
+    R_away = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    tr = make_tracker(confirm_updates=3, miss_delete_frames=15)
+    assert _confirmed_then_unseen(tr, 3, R_unseen=R_away) == []
+
+
+def test_a_measurement_near_the_prediction_is_not_a_miss():
+    # a measurement 25 px from the track's pixel, outside its gate, every frame (a blob
+    # two spheres share, a neighbour): the track is not deleted
+    tr = make_tracker(confirm_updates=3, miss_delete_frames=15, sigma_r_m=1.0)
+    z0, zero = np.array([[320.0, 240.0]]), np.zeros(3)
+    for k in range(3):
+        tr.step(k * DT, DT if k else 0.0, zero, zero, z0, np.ones(1), I3)
+    first = tr.tracks[0].track_id
+    for j in range(1, 41):
+        tr.step((3 + j) * DT, DT, zero, zero, np.array([[345.0, 240.0]]), np.ones(1), I3)
+    assert first in [t.track_id for t in tr.tracks]

@@ -215,6 +215,7 @@ class Avoider:
             mount_sigma_rad=config.mount_sigma_rad if config.mount_states else 0.0,
             depth_order=config.depth_order,
             reopen_frames=config.reopen_frames,
+            miss_delete_frames=config.miss_delete_frames,
         )
         self._prev: OwnShipState | None = None
         self._last_critical_id: int | None = None

@@ -104,6 +104,13 @@ class AvoiderConfig:
       :class:`~visavoid.core.tracker.Tracker`): a confidently wrong estimate otherwise
       never recovers (random layouts: a sphere estimated 39 m short, σ 8 m, its
       measurements dropped as outliers for 25 s). 0 = never (the tracks as before).
+    miss_delete_frames: a confirmed track with fewer than ``tracker.MISS_MAX_UPDATES``
+      updates, predicted well inside the image with no measurement and no other track
+      near its pixel, this many frames in a row, is deleted: nothing is there (a red box
+      on the ground the detector took for a sphere in three frames, confirmed, then
+      coasting with σ ~80 m into the criteria: three waypoint misses in the first 49
+      layouts under the distractors preset). Established tracks are kept, as the paper
+      keeps them. 0 = never.
     manoeuvre_urgency: an obstacle is critical from the time-to-go its manoeuvre needs, if
       that exceeds T: sqrt(3Δ/a) + MANOEUVRE_LAG_S for an aiming point Δ off the line of
       flight at the acceleration limit a (see :func:`visavoid.core.criteria.assess`). With the
@@ -194,6 +201,7 @@ class AvoiderConfig:
     birth_shadow: bool = True
     depth_order: bool = True
     reopen_frames: int = 5
+    miss_delete_frames: int = 15
     cluster_merge: bool = True
     keep_side: bool = True
     climb_rate_max_m_s: float | None = PX4_Z_VEL_MAX_UP_M_S
@@ -308,6 +316,10 @@ class AvoiderConfig:
             )
         if int(self.reopen_frames) < 0:
             raise InputError(f"AvoiderConfig.reopen_frames: must be >= 0, got {self.reopen_frames}")
+        if int(self.miss_delete_frames) < 0:
+            raise InputError(
+                f"AvoiderConfig.miss_delete_frames: must be >= 0, got {self.miss_delete_frames}"
+            )
         if int(self.max_tracks) < 1:
             raise InputError(f"AvoiderConfig.max_tracks: must be >= 1, got {self.max_tracks}")
 

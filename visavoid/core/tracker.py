@@ -580,6 +580,14 @@ def make_estimator(name: str, camera: CameraModel) -> TrackEstimator:
 
 
 # --------------------------------------------------------------------------- tracks
+#: miss deletion (Tracker): how far inside the image a prediction must be, and the
+#: radius around it within which a measurement or another track explains its absence (px)
+MISS_MARGIN_PX = 10.0
+MISS_NEAR_PX = 40.0
+#: tracks with this many updates are established: kept, as the paper keeps them
+MISS_MAX_UPDATES = 10
+
+
 @dataclass
 class Track:
     """One obstacle track (mutable, owned by :class:`Tracker`).
@@ -612,6 +620,7 @@ class Track:
     #: frames in a row in which a measurement fell just outside this idle track's gate
     #: (an outlier, see Tracker's re-opening)
     outlier_frames: int = 0
+    missed_frames: int = 0
 
     @property
     def mount_rad(self) -> np.ndarray:
@@ -654,8 +663,9 @@ class AssociationResult:
     none: an outlier, a refused birth or an unusable update); born_ids: tracks started
     this frame; updated_ids: tracks that took a measurement update this frame;
     outliers: measurements dropped as outliers of an idle track (see Tracker);
-    dropped_ids: tentative tracks deleted this frame (see Tracker); shadowed: measurements
-    neither used nor born because a near confirmed track stands on their line of sight."""
+    dropped_ids: tracks deleted this frame, tentative ones and those the view no longer
+    shows (see Tracker); shadowed: measurements neither used nor born because a near
+    confirmed track stands on their line of sight."""
 
     ztest: np.ndarray
     ztest_track_ids: tuple[int, ...]
@@ -763,6 +773,14 @@ class Tracker:
     critical. Confirmed tracks are never deleted (only evicted at max_tracks): the paper
     keeps predicting obstacles that left the view, which is how obstacle 1 is passed.
 
+    Deleting what the view no longer shows (``miss_delete_frames`` > 0). A confirmed track
+    with fewer than MISS_MAX_UPDATES updates, predicted at least MISS_MARGIN_PX inside the
+    image (ideal pixels, in front of the camera) with no measurement and no other track's
+    prediction within MISS_NEAR_PX of its pixel, that many frames in a row, is deleted (in
+    ``dropped_ids``): a false detection that reached confirmation. A track with more updates
+    is an obstacle that was there; near a measurement or another track it may share a
+    blob or hide behind a sphere; out of view it cannot be seen: those are kept.
+
     Motion model (``motion_model``): "static" (the paper's, 3 states) or
     "constant_velocity" (6 states, the module docstring): a new track's velocity is 0
     with σ ``sigma_v_m_s`` (m/s) per axis, and it may change as a white acceleration of
@@ -799,6 +817,7 @@ class Tracker:
         mount_sigma_rad: float = 0.0,
         depth_order: bool = False,
         reopen_frames: int = 0,
+        miss_delete_frames: int = 0,
     ) -> None:
         if assignment not in ASSIGNMENTS:
             raise InputError(f"assignment: must be one of {ASSIGNMENTS}, got {assignment!r}")
@@ -836,6 +855,7 @@ class Tracker:
         self.ztest_birth = float(ztest_birth)
         self.confirm_updates = int(confirm_updates)
         self.tentative_timeout_s = float(tentative_timeout_s)
+        self.miss_delete_frames = int(miss_delete_frames)
         self.shadow_range_m = float(shadow_range_m)
         self.shadow_radius_m = float(shadow_radius_m)
         #: a measurement two tracks gate goes to the surely nearer idle one (class doc)
@@ -1052,6 +1072,12 @@ class Tracker:
             if tr.n_updates < self.confirm_updates
             and time_s - tr.last_update_s > self.tentative_timeout_s
         ]
+        # confirmed tracks predicted well inside the view, with no measurement and no other
+        # track near their predicted pixel, for miss_delete_frames frames in a row: nothing
+        # is there (a false detection confirmed, say a box the detector took for a sphere
+        # in three frames) -- deleted (see the class docstring)
+        if self.miss_delete_frames > 0:
+            dropped += self._misses(counts, z_px, R_CL)
         if dropped:
             self.tracks = [tr for tr in self.tracks if tr.track_id not in dropped]
         born_ids = []
@@ -1113,6 +1139,35 @@ class Tracker:
                     candidates.append((r_k, k))
             if candidates:
                 out[n] = (i, min(candidates)[1])
+        return out
+
+    def _misses(self, updated: dict[int, int], z_px: np.ndarray, R_CL: np.ndarray) -> list[int]:
+        """Count this frame's misses (class docstring: deleting what the view no longer
+        shows) -> the ids of tracks that reached ``miss_delete_frames``. ``updated``: the
+        ids updated this frame; z_px (N, 2) ideal px: this frame's measurements."""
+        cam = self.camera
+        preds = [
+            cam.h_and_H(tr.x, R_CL)[0] if measurable(tr.x, R_CL) else None for tr in self.tracks
+        ]
+        out = []
+        for k, tr in enumerate(self.tracks):
+            z = preds[k]
+            if (
+                tr.track_id in updated
+                or not self.confirm_updates <= tr.n_updates < MISS_MAX_UPDATES
+                or z is None
+                or not (MISS_MARGIN_PX <= z[0] <= cam.width_px - MISS_MARGIN_PX)
+                or not (MISS_MARGIN_PX <= z[1] <= cam.height_px - MISS_MARGIN_PX)
+            ):
+                tr.missed_frames = 0
+                continue
+            others = [zo for j, zo in enumerate(preds) if j != k and zo is not None]
+            if any(float(np.hypot(*(zo - z))) < MISS_NEAR_PX for zo in (*z_px, *others)):
+                tr.missed_frames = 0
+                continue
+            tr.missed_frames += 1
+            if tr.missed_frames >= self.miss_delete_frames:
+                out.append(tr.track_id)
         return out
 
     def _in_shadow(self, z_px: np.ndarray, R_CL: np.ndarray, near: list[np.ndarray]) -> bool:
