@@ -83,6 +83,7 @@ from sim.campaign.stats import (
     classify_failure,
     pass_rates_by_factor,
 )
+from sim.flights.fly import spin_ms_error
 from sim.scenarios.scenario import SCENARIO_DIR, ScenarioError, load_scenario
 
 #: the figures of each flight carried into the summary (metrics.json keys)
@@ -467,11 +468,10 @@ def _new_plan(args: argparse.Namespace, argv: list[str], out: Path) -> list[Flig
     extra = [] if args.report else ["--report-if-failed"]
     if args.vehicle_model:
         extra += ["--vehicle-model", args.vehicle_model]
+    if (bad := spin_ms_error(args.lockstep_spin_ms)) is not None:
+        return _err(bad)
     if args.lockstep_spin_ms is not None:
-        spin = args.lockstep_spin_ms
-        if not (math.isfinite(spin) and spin >= 0):
-            return _err(f"--lockstep-spin-ms {spin!r}: not a number >= 0")
-        extra += ["--lockstep-spin-ms", repr(spin)]
+        extra += ["--lockstep-spin-ms", repr(args.lockstep_spin_ms)]
     try:
         factors = sweep_factors(args)
     except ValueError as e:  # an unknown fault preset, named

@@ -142,6 +142,14 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+def spin_ms_error(spin_ms: float | None) -> str | None:
+    """What is wrong with a ``--lockstep-spin-ms`` value (ms; None: not given), or None.
+    ``fly`` and ``campaign`` both refuse a bad one before anything flies."""
+    if spin_ms is None or (math.isfinite(spin_ms) and spin_ms >= 0):
+        return None
+    return f"--lockstep-spin-ms {spin_ms!r}: not a number >= 0"
+
+
 def spawn_process(cmd: list[str], out, env: dict) -> subprocess.Popen:
     """Start one of the flight's two processes (``cmd``, output to the file ``out``); it
     dies with this process (sim.flights.procs). ``sim.flights.warm`` passes resident ones
@@ -162,9 +170,8 @@ def main(argv: list[str] | None = None, *, spawn=spawn_process, check=run_check)
     ``check``: how the two processes and the mission check run (default: fresh
     subprocesses; ``sim.flights.warm`` keeps resident interpreters across flights)."""
     args = build_parser().parse_args(argv)
-    spin = args.lockstep_spin_ms
-    if spin is not None and not (math.isfinite(spin) and spin >= 0):
-        print(f"visavoid-sim fly: --lockstep-spin-ms {spin!r}: not a number >= 0", file=sys.stderr)
+    if (bad := spin_ms_error(args.lockstep_spin_ms)) is not None:
+        print(f"visavoid-sim fly: {bad}", file=sys.stderr)
         return EXIT_USAGE
     try:
         # a campaign's arm "a+b" flies a and b together, as "a,b" does

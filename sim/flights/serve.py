@@ -568,7 +568,7 @@ class Server:
             # lockstep: a stop (SIGTERM, Ctrl-C) takes effect at the next frame time, after
             # that frame is sent (see _run_pipelined): where the flight ends is then the
             # frame schedule's, not the moment the signal came
-            while not (self._stop.is_set() and not self.opt.lockstep):
+            while self.opt.lockstep or not self._stop.is_set():
                 self.service()
                 if self.frame_sink is not None or self.opt.lockstep:
                     if truth.time_s + eps >= next_frame_s:

@@ -1146,15 +1146,20 @@ class Tracker:
         shows) -> the ids of tracks that reached ``miss_delete_frames``. ``updated``: the
         ids updated this frame; z_px (N, 2) ideal px: this frame's measurements."""
         cam = self.camera
-        preds = [
-            cam.h_and_H(tr.x, R_CL)[0] if measurable(tr.x, R_CL) else None for tr in self.tracks
+        candidate = [
+            tr.track_id not in updated and self.confirm_updates <= tr.n_updates < MISS_MAX_UPDATES
+            for tr in self.tracks
         ]
+        if not any(candidate):  # the usual frame: every track established or just measured
+            for tr in self.tracks:
+                tr.missed_frames = 0
+            return []
+        preds = [cam.h(tr.x, R_CL) if measurable(tr.x, R_CL) else None for tr in self.tracks]
         out = []
         for k, tr in enumerate(self.tracks):
             z = preds[k]
             if (
-                tr.track_id in updated
-                or not self.confirm_updates <= tr.n_updates < MISS_MAX_UPDATES
+                not candidate[k]
                 or z is None
                 or not (MISS_MARGIN_PX <= z[0] <= cam.width_px - MISS_MARGIN_PX)
                 or not (MISS_MARGIN_PX <= z[1] <= cam.height_px - MISS_MARGIN_PX)
