@@ -80,7 +80,9 @@ def test_tracks_come_back_in_another_leg_frame_at_another_place(tmp_path, kind):
     p_b = p_a + np.array([3.0, 11.0, -4.0])
     leg_b = LegFrame.between(p_b, p_b + 300.0 * np.array([math.cos(0.7), math.sin(0.7), -0.1]))
     fresh = _tracker(**kind)
-    n = restore(read_checkpoint(path, DIGEST, 3.3), fresh, leg_b, p_b, 1.3)
+    ck = read_checkpoint(path, DIGEST, 3.3)
+    assert ck.leg_origin_ned_m == pytest.approx(tuple(leg_a.origin_ned_m)), "leg origin"
+    n = restore(ck, fresh, leg_b, p_b, 1.3)
     assert n == 2 and fresh.n_created == tr.n_created
     for (X0, P0), (X1, P1), t0, t1 in zip(before, _ned(fresh, leg_b, p_b), tr.tracks,
                                          fresh.tracks, strict=True):  # fmt: skip
@@ -135,6 +137,14 @@ def test_checkpoints_that_must_not_be_used_say_why(tmp_path):
     with pytest.raises(CheckpointError, match="not finite"):
         restore(read_checkpoint(path, DIGEST, 11.0), fresh, leg, p, 11.0)
     assert fresh.tracks == []  # unchanged
+    doc = json.loads(good)
+    doc["leg_origin_ned_m"] = [0.0, math.inf, 0.0]
+    path.write_text(json.dumps(doc))
+    with pytest.raises(CheckpointError, match="leg_origin_ned_m"):
+        read_checkpoint(path, DIGEST, 11.0)
+    del doc["leg_origin_ned_m"]  # a file of before the field: its tracks still come back
+    path.write_text(json.dumps(doc))
+    assert read_checkpoint(path, DIGEST, 11.0).leg_origin_ned_m is None
     path.write_text(good)
     with pytest.raises(CheckpointError, match="another kind"):
         restore(read_checkpoint(path, DIGEST, 11.0), _tracker(mount_sigma_rad=0.01), leg, p, 11)

@@ -229,3 +229,57 @@ def test_the_return_slows_along_the_leg_to_reach_the_waypoint_from_far_aside(tmp
     assert miss < 5.0 * FT, f"with return_accel_fraction 0.6 the waypoint missed by {miss:.2f} m"
     assert 0.25 * 50 * FT <= v < 0.8 * 50 * FT, f"along-track reference went down to {v:.2f} m/s"
     assert any(k == "phase" and s.startswith("return: slowing") for _, k, s in events), events
+
+
+def _mid_leg_runner(mission):
+    """A runner flying the paper mission's first (avoiding) leg at the cruise speed, from
+    a start facing it: (runner, the leg frame's origin NED m)."""
+    start = KinematicVehicle([60.96, 0.0, -121.92], [mission.cruise_speed_m_s, 0.0, 0.0], 0.0)
+    r = MissionRunner(mission)
+    r.begin(start.own())
+    r.on_offboard()
+    r.update(0.0, start.own(), None)
+    assert r.phase == Phase.AVOID
+    return r, r.frame.origin_ned_m.copy()
+
+
+@pytest.mark.parametrize("yaw_off_deg, resumed", [(3.0, True), (20.0, False)])
+def test_a_leg_resumed_after_a_failsafe_goes_on_from_the_vehicles_speed(yaw_off_deg, resumed):
+    """After the offboard-loss failsafe the vehicle holds (decelerating, its yaw drifting a
+    few degrees) and the companion asks for OFFBOARD again. Facing the leg within
+    TURN_CONTINUE_DEG, the leg goes on in its frame from the speed the vehicle kept (the
+    along-track reference starts there and ramps up); it used to stop to ALIGN at 1 deg
+    and start again from rest, which cost a 2 s outage some 15 s of flight. Turned
+    further, it still aligns at rest first."""
+    m = load_mission(ROOT / "sim" / "scenarios" / "missions" / "paper_unknown_range.toml")
+    r, origin = _mid_leg_runner(m)
+    # the failsafe: 86 m off the leg (avoiding), slowed to 8 m/s, yaw off by yaw_off_deg
+    yaw = math.radians(-yaw_off_deg)
+    v_ned = [8.0 * math.cos(yaw), 8.0 * math.sin(yaw), 0.0]
+    veh = KinematicVehicle([275.0, 85.0, -121.0], v_ned, yaw)
+    r.on_link_lost()
+    assert r.phase == Phase.WAIT
+    r.update(14.0, veh.own(), None)
+    r.on_offboard()
+    cmd = r.update(14.0 + DT, veh.own(), None)
+    if not resumed:
+        assert r.phase == Phase.ALIGN
+        return
+    assert r.phase == Phase.AVOID, r.phase
+    np.testing.assert_allclose(r.frame.origin_ned_m, origin, err_msg="leg frame origin")
+    v_along = float(r.frame.to_leg(cmd.velocity_ned_m_s)[0])
+    u = 8.0 * math.cos(yaw)
+    assert u < v_along <= u + 1.5 * DT + 1e-9, f"along-track reference {v_along:.3f} m/s"
+    assert cmd.yaw_rad == pytest.approx(r.frame.heading_rad), "yaw setpoint: the leg's heading"
+
+
+def test_a_first_engagement_still_aligns_within_one_degree():
+    """The 5 deg tolerance is only a resumed leg's: a mission's first engagement with the
+    vehicle 3 deg off the leg turns it first (ALIGN_TOL_DEG)."""
+    m = load_mission(ROOT / "sim" / "scenarios" / "missions" / "paper_unknown_range.toml")
+    veh = KinematicVehicle([60.96, 0.0, -121.92], [15.0, 0.0, 0.0], math.radians(3.0))
+    r = MissionRunner(m)
+    r.begin(veh.own())
+    r.on_offboard()
+    r.update(0.0, veh.own(), None)
+    assert r.phase == Phase.ALIGN

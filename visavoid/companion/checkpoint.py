@@ -57,12 +57,15 @@ def mission_digest(path: Path) -> str:
 class Checkpoint:
     """The tracks at one vehicle time: ``time_s`` (vehicle clock, s), ``leg`` (index of
     the leg flown then), ``n_created`` (the tracker's count of tracks made), ``tracks``
-    (one dict per track, NED, module doc)."""
+    (one dict per track, NED, module doc), ``leg_origin_ned_m`` (the origin of the leg's
+    frame, NED m, so that a rejoined leg goes on in the same frame; None in a file
+    written without it)."""
 
     time_s: float
     leg: int
     n_created: int
     tracks: tuple[dict, ...]
+    leg_origin_ned_m: tuple[float, float, float] | None = None
 
 
 def _arr(a) -> list:
@@ -115,6 +118,7 @@ def write_checkpoint(
         "time_s": float(time_s),
         "leg": int(leg),
         "n_created": int(tracker.n_created),
+        "leg_origin_ned_m": _arr(frame.origin_ned_m),
         "tracks": snapshot(tracker, frame, p_own_ned_m),
     }
     path = Path(path)
@@ -139,7 +143,12 @@ def read_checkpoint(path: Path, digest: str, now_s: float) -> Checkpoint:
         raise CheckpointError(f"{path}: written for another mission file")
     try:
         t = float(doc["time_s"])
-        ck = Checkpoint(t, int(doc["leg"]), int(doc["n_created"]), tuple(doc["tracks"]))
+        origin = doc.get("leg_origin_ned_m")
+        if origin is not None:
+            origin = tuple(float(c) for c in origin)
+            if len(origin) != 3 or not all(math.isfinite(c) for c in origin):
+                raise ValueError(f"leg_origin_ned_m {doc['leg_origin_ned_m']!r}")
+        ck = Checkpoint(t, int(doc["leg"]), int(doc["n_created"]), tuple(doc["tracks"]), origin)
     except (KeyError, TypeError, ValueError) as e:
         raise CheckpointError(f"{path}: malformed: {e}") from None
     age = now_s - t

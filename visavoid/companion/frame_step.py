@@ -14,6 +14,8 @@ import math
 import sys
 import time
 
+import numpy as np
+
 from mavlink_bridge import px4
 from visavoid.companion.checkpoint import (
     CHECKPOINT_PERIOD_S,
@@ -166,6 +168,10 @@ class FrameStep:
             return
         try:
             ck = read_checkpoint(self.state_path, self.state_digest, t_s)
+            if ck.leg == self.runner.leg and ck.leg_origin_ned_m is not None:
+                # the leg goes on in the frame it was flown in
+                self.runner.resume_frame(np.array(ck.leg_origin_ned_m))
+                frame = self.runner.frame
             # the vehicle where the rejoined mission starts (runner.begin's own-ship state)
             n = restore(ck, self.avoider.tracker, frame, self.runner.start_ned_m, t_s)
         except CheckpointError as e:

@@ -8,7 +8,9 @@ through ``emit(kind, text)``. Tests drive it in-process, without UDP.
 
 Phases (:class:`Phase`) and their transitions::
 
-    WAIT --offboard, next frame--> AVOID (avoiding leg, vehicle facing it)
+    WAIT --offboard, next frame--> AVOID (avoiding leg, vehicle facing it; or a leg
+                                          resumed after a failsafe or a restart, facing
+                                          it within TURN_CONTINUE_DEG: from its speed)
                      | ALIGN (avoiding leg, not facing it) | TRANSIT | STOP
     ALIGN --facing the leg (within ALIGN_TOL_DEG) and at rest--> AVOID
     AVOID --waypoint plane crossed--> AVOID (next avoiding leg within TURN_CONTINUE_DEG)
@@ -173,6 +175,9 @@ class MissionRunner:
         #: for a while: its tracks were not predicted)
         self.avoider_reset = False
         self._engage = False
+        #: the next engagement resumes a leg already under way (after an offboard-loss
+        #: failsafe, or a restarted companion's rejoin): see :meth:`_engage_leg`
+        self._resuming = False
 
     # ----------------------------------------------------------------- queries
     @property
@@ -190,8 +195,11 @@ class MissionRunner:
 
     def aligned(self, own: OwnShipState) -> bool:
         """The vehicle faces the current leg frame's heading within ALIGN_TOL_DEG."""
+        return self._faces(own, ALIGN_TOL_DEG)
+
+    def _faces(self, own: OwnShipState, tol_deg: float) -> bool:
         assert self.frame is not None
-        return abs(self.frame.heading_error_rad(yaw_of(own))) <= math.radians(ALIGN_TOL_DEG)
+        return abs(self.frame.heading_error_rad(yaw_of(own))) <= math.radians(tol_deg)
 
     # ------------------------------------------------------------------ events
     def begin(self, own: OwnShipState, rejoin: bool = False) -> None:
@@ -208,9 +216,17 @@ class MissionRunner:
         self.yaw_sp = yaw_of(own)
         if rejoin:
             self.leg = rejoin_leg(self.m, start)
+            self._resuming = True
             self.emit("rejoin", f"resuming at leg {self.leg} from {start.round(2).tolist()}")
         if self.waypoint.avoid:
             self._set_frame(LegFrame.between(start, self.waypoint.position_ned_m))
+
+    def resume_frame(self, origin_ned_m: np.ndarray) -> None:
+        """A rejoined avoiding leg goes on in the frame it was flown in before the restart:
+        from ``origin_ned_m`` (3,) NED m (the checkpoint's) to the current waypoint, instead
+        of from where the vehicle is. The avoider's guidance then returns to the same line."""
+        if self.waypoint.avoid:
+            self._set_frame(LegFrame.between(origin_ned_m, self.waypoint.position_ned_m))
 
     def on_offboard(self) -> None:
         """The vehicle entered OFFBOARD: from WAIT, the current leg's phase begins at the
@@ -222,9 +238,12 @@ class MissionRunner:
     def _engage_leg(self, t: float, own: OwnShipState | None) -> None:
         """WAIT -> the current leg's phase (on the first frame in OFFBOARD)."""
         self._engage = False
+        resuming, self._resuming = self._resuming, False
         wp = self.waypoint
         if wp.avoid and self.frame is not None:
-            if own is not None and not self.aligned(own):
+            if own is not None and resuming and self._faces(own, TURN_CONTINUE_DEG):
+                self._resume_avoid(own)
+            elif own is not None and not self.aligned(own):
                 self._enter_align(t, own)
             else:
                 self.phase = Phase.AVOID
@@ -238,6 +257,7 @@ class MissionRunner:
         """The link to the vehicle was lost: stop commanding, wait for it again."""
         self.v_ref_L = None
         self._engage = False
+        self._resuming = True
         if self.phase in (Phase.AVOID, Phase.STOP, Phase.ALIGN, Phase.BRAKE):
             self.phase = Phase.WAIT
 
@@ -513,6 +533,20 @@ class MissionRunner:
         self.v_along_ramp = max(0.0, u) if u < self.m.cruise_speed_m_s else None
         self.yaw_sp = self.frame.heading_rad
         self.emit("phase", f"avoid: leg {self.leg}, facing {math.degrees(self.yaw_sp):.1f} deg")
+
+    def _resume_avoid(self, own: OwnShipState) -> None:
+        """Re-engaged on an avoiding leg under way, the vehicle still facing it within
+        TURN_CONTINUE_DEG: the leg goes on in its frame from the along-track speed the
+        vehicle kept through the autopilot's Hold (ramping back up to the cruise speed), as
+        a leg is flown on through a turn that small. Stopping to ALIGN and starting again
+        from rest cost a 2 s offboard outage some 15 s of flight."""
+        assert self.frame is not None
+        self.phase = Phase.AVOID
+        self.v_ref_L = None
+        u = float(self.frame.to_leg(own.velocity_ned_m_s)[0])
+        self.v_along_ramp = max(0.0, u) if u < self.m.cruise_speed_m_s else None
+        self.yaw_sp = self.frame.heading_rad
+        self.emit("phase", f"avoid: leg {self.leg} resumed at {u:.1f} m/s along it")
 
     # ------------------------------------------------------ transit and stop legs
     def _profile(self, t: float, own: OwnShipState | None) -> GuidanceCommand | None:
