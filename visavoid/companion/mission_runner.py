@@ -525,14 +525,9 @@ class MissionRunner:
         """ALIGN is done: the leg starts here, from where the vehicle is, ramping up to the
         cruise speed from its along-track speed."""
         self._set_frame(LegFrame.between(own.position_ned_m, self.waypoint.position_ned_m))
-        assert self.frame is not None
-        self.profile = None
-        self.phase = Phase.AVOID
-        self.v_ref_L = None
-        u = float(self.frame.to_leg(own.velocity_ned_m_s)[0])
-        self.v_along_ramp = max(0.0, u) if u < self.m.cruise_speed_m_s else None
-        self.yaw_sp = self.frame.heading_rad
-        self.emit("phase", f"avoid: leg {self.leg}, facing {math.degrees(self.yaw_sp):.1f} deg")
+        self._fly_leg_from(own)
+        heading_deg = math.degrees(self.frame.heading_rad)  # type: ignore[union-attr]
+        self.emit("phase", f"avoid: leg {self.leg}, facing {heading_deg:.1f} deg")
 
     def _resume_avoid(self, own: OwnShipState) -> None:
         """Re-engaged on an avoiding leg under way, the vehicle still facing it within
@@ -540,13 +535,20 @@ class MissionRunner:
         vehicle kept through the autopilot's Hold (ramping back up to the cruise speed), as
         a leg is flown on through a turn that small. Stopping to ALIGN and starting again
         from rest cost a 2 s offboard outage some 15 s of flight."""
+        u = self._fly_leg_from(own)
+        self.emit("phase", f"avoid: leg {self.leg} resumed at {u:.1f} m/s along it")
+
+    def _fly_leg_from(self, own: OwnShipState) -> float:
+        """AVOID in the current frame from the vehicle's along-track speed (returned, m/s),
+        ramping up to the cruise speed; the yaw setpoint is the leg's heading."""
         assert self.frame is not None
+        self.profile = None
         self.phase = Phase.AVOID
         self.v_ref_L = None
         u = float(self.frame.to_leg(own.velocity_ned_m_s)[0])
         self.v_along_ramp = max(0.0, u) if u < self.m.cruise_speed_m_s else None
         self.yaw_sp = self.frame.heading_rad
-        self.emit("phase", f"avoid: leg {self.leg} resumed at {u:.1f} m/s along it")
+        return u
 
     # ------------------------------------------------------ transit and stop legs
     def _profile(self, t: float, own: OwnShipState | None) -> GuidanceCommand | None:
