@@ -3,6 +3,8 @@ z-test association (one-to-one vs the paper's greedy rule)."""
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 from scipy.stats import chi2
@@ -390,16 +392,30 @@ def test_a_few_updates_track_the_view_no_longer_shows_is_deleted():
     assert _confirmed_then_unseen(make_tracker(confirm_updates=3, miss_delete_frames=0), 3) == []
 
 
-def test_an_established_or_out_of_view_track_is_kept():
+def test_an_established_track_is_kept_and_a_glimpse_that_left_the_view_is_not():
     # seen MISS_MAX_UPDATES times: an obstacle, kept as the paper keeps obstacles
-    from visavoid.core.tracker import MISS_MAX_UPDATES
+    from visavoid.core.tracker import MISS_MARGIN_PX, MISS_MAX_UPDATES
 
     tr = make_tracker(confirm_updates=3, miss_delete_frames=15)
     assert _confirmed_then_unseen(tr, MISS_MAX_UPDATES) == []
-    # predicted out of the view (the camera turned 90 deg away): not a miss
+    # a glimpse (3 updates) then predicted out of the view (the camera turned 90 deg away,
+    # or a ground box's track coasting below the image): deleted after 15 frames; with the
+    # deletion off it coasts on (session 11: the distractors' waypoint misses of 6-67 ft)
     R_away = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
     tr = make_tracker(confirm_updates=3, miss_delete_frames=15)
+    assert _confirmed_then_unseen(tr, 3, R_unseen=R_away) == [15]
+    tr = make_tracker(confirm_updates=3, miss_delete_frames=0)
     assert _confirmed_then_unseen(tr, 3, R_unseen=R_away) == []
+    # predicted within MISS_MARGIN_PX of the border (a sphere half out of the image is not
+    # measured at its centre): kept
+    tr = make_tracker(confirm_updates=3, miss_delete_frames=15)
+    cam = tr.camera
+    a = math.atan((MISS_MARGIN_PX / 2 - cam.cx) / cam.fx)
+    R_edge = np.array([[math.cos(a), -math.sin(a), 0.0], [math.sin(a), math.cos(a), 0.0],
+                       [0.0, 0.0, 1.0]])  # fmt: skip
+    u = cam.h(np.array([100.0, 0.0, 0.0]), R_edge)[0]
+    assert 0.0 < u < MISS_MARGIN_PX, u
+    assert _confirmed_then_unseen(tr, 3, R_unseen=R_edge) == []
 
 
 def test_a_measurement_near_the_prediction_is_not_a_miss():

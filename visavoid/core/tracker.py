@@ -588,6 +588,12 @@ MISS_NEAR_PX = 40.0
 MISS_MAX_UPDATES = 10
 
 
+def _within(z: np.ndarray, camera: CameraModel, margin_px: float) -> bool:
+    """Is ideal pixel z (2,) at least margin_px inside the image?"""
+    m = margin_px
+    return m <= z[0] <= camera.width_px - m and m <= z[1] <= camera.height_px - m
+
+
 @dataclass
 class Track:
     """One obstacle track (mutable, owned by :class:`Tracker`).
@@ -777,9 +783,16 @@ class Tracker:
     with fewer than MISS_MAX_UPDATES updates, predicted at least MISS_MARGIN_PX inside the
     image (ideal pixels, in front of the camera) with no measurement and no other track's
     prediction within MISS_NEAR_PX of its pixel, that many frames in a row, is deleted (in
-    ``dropped_ids``): a false detection that reached confirmation. A track with more updates
-    is an obstacle that was there; near a measurement or another track it may share a
-    blob or hide behind a sphere; out of view it cannot be seen: those are kept.
+    ``dropped_ids``): a false detection that reached confirmation. So is such a track
+    predicted outside the image (or behind the camera) that many frames in a row: a glimpse
+    at the border, too short to say where along its line of sight it is, that the view
+    will not tell more of (the distractors preset: a ground box's track, 3 updates in 0.1 s
+    at the bottom border, σ 76-90 m along its line of sight, coasted below the view and
+    became critical 4-6 s later; waypoint misses of 6-67 ft). A track with more updates is
+    an obstacle that was there, kept out of view as the paper keeps obstacle 1; near a
+    measurement or another track it may share a blob or hide behind a sphere, and within
+    MISS_MARGIN_PX of the border a sphere half out of the image is not measured at its
+    predicted centre: those are kept.
 
     Motion model (``motion_model``): "static" (the paper's, 3 states) or
     "constant_velocity" (6 states, the module docstring): a new track's velocity is 0
@@ -1158,18 +1171,16 @@ class Tracker:
         out = []
         for k, tr in enumerate(self.tracks):
             z = preds[k]
-            if (
-                not candidate[k]
-                or z is None
-                or not (MISS_MARGIN_PX <= z[0] <= cam.width_px - MISS_MARGIN_PX)
-                or not (MISS_MARGIN_PX <= z[1] <= cam.height_px - MISS_MARGIN_PX)
-            ):
+            if not candidate[k]:
                 tr.missed_frames = 0
                 continue
-            others = [zo for j, zo in enumerate(preds) if j != k and zo is not None]
-            if any(float(np.hypot(*(zo - z))) < MISS_NEAR_PX for zo in (*z_px, *others)):
-                tr.missed_frames = 0
-                continue
+            if z is not None and _within(z, cam, 0.0):
+                inside = _within(z, cam, MISS_MARGIN_PX)
+                others = [zo for j, zo in enumerate(preds) if j != k and zo is not None]
+                near = any(float(np.hypot(*(zo - z))) < MISS_NEAR_PX for zo in (*z_px, *others))
+                if not inside or near:  # at the border (half a sphere) or sharing a blob
+                    tr.missed_frames = 0
+                    continue
             tr.missed_frames += 1
             if tr.missed_frames >= self.miss_delete_frames:
                 out.append(tr.track_id)
