@@ -64,6 +64,8 @@ def running_avoider():
         ("v_inf", "measurements[0].v_px"),
         ("sigma_nan", "measurements[0].sigma_px"),
         ("sigma_neg", "measurements[0].sigma_px"),
+        ("radius_neg", "measurements[0].radius_px"),
+        ("radius_inf", "measurements[0].radius_px"),
         ("outside", "outside the 640x480 image"),
         ("not_a_measurement", "measurements[1]"),
         ("waypoint_nan", "waypoint_ned_m"),
@@ -88,6 +90,10 @@ def test_bad_input_names_the_field_and_leaves_state_unchanged(kind, field):
         meas = [PixelMeasurement(good.u_px, good.v_px, math.nan)]
     elif kind == "sigma_neg":
         meas = [PixelMeasurement(good.u_px, good.v_px, -1.0)]
+    elif kind == "radius_neg":
+        meas = [PixelMeasurement(good.u_px, good.v_px, None, -3.0)]
+    elif kind == "radius_inf":
+        meas = [PixelMeasurement(good.u_px, good.v_px, None, math.inf)]
     elif kind == "outside":
         meas = [good, PixelMeasurement(700.0, 10.0)]
     elif kind == "not_a_measurement":

@@ -299,10 +299,11 @@ def _confirm_two(tr: Tracker) -> None:
         tr.step(k * DT, DT if k else 0.0, np.zeros(3), np.zeros(3), two, np.ones(2), I3)
 
 
-def _one_blob(tr: Tracker, du_px: float):
-    """The fourth frame: one blob du_px right of the axis."""
+def _one_blob(tr: Tracker, du_px: float, radius_px: float | None = None):
+    """The fourth frame: one blob du_px right of the axis (its radius: radius_px)."""
     z = np.array([[CAM.cx + du_px, CAM.cy]])
-    return tr.step(3 * DT, DT, np.zeros(3), np.zeros(3), z, np.ones(1), I3)
+    rad = None if radius_px is None else np.array([radius_px])
+    return tr.step(3 * DT, DT, np.zeros(3), np.zeros(3), z, np.ones(1), I3, radius_px=rad)
 
 
 @pytest.mark.parametrize("depth_order", [True, False])
@@ -339,6 +340,29 @@ def test_the_front_rule_leaves_a_blob_whose_tracks_ranges_overlap():
     _confirm_two(tr)
     res = _one_blob(tr, 1.2)
     assert res.measurement_track_ids == (tr.tracks[1].track_id,)
+
+
+@pytest.mark.parametrize("du_px", [1.2, 1.8, 3.0])
+def test_a_blob_both_tracks_are_predicted_inside_goes_to_neither(du_px):
+    # the same two tracks, 2 px apart; one blob 10 px in radius holding both predictions:
+    # the two spheres' discs together, its centre where the larger one is, the measurement
+    # of neither: no update, no birth (at du 3 px the near track's own gate misses it and
+    # only the far one gates it; it is still both spheres' blob). Without its radius the
+    # front rule decides, as above.
+    tr = make_tracker(r0_guess_m=(100.0, 250.0), sigma_r_m=15.0, depth_order=True)
+    _confirm_two(tr)
+    before = [t.n_updates for t in tr.tracks]
+    res = _one_blob(tr, du_px, radius_px=10.0)
+    if du_px == 3.0:
+        assert res.ztest[0, 0] > 3.0 and res.ztest[0, 1] <= 3.0, res.ztest
+    assert res.measurement_track_ids == (None,), res
+    assert res.shared == (0,) and res.born_ids == () and not res.updated_ids, res
+    assert [t.n_updates for t in tr.tracks] == before
+    # a blob too small to hold the far track's prediction (2 px off): the front rule
+    tr = make_tracker(r0_guess_m=(100.0, 250.0), sigma_r_m=15.0, depth_order=True)
+    _confirm_two(tr)
+    res = _one_blob(tr, 1.2, radius_px=1.0)
+    assert res.measurement_track_ids == (tr.tracks[0].track_id,) and res.shared == ()
 
 
 @pytest.mark.parametrize("reopen", [5, 0])

@@ -48,10 +48,15 @@ RUN_DESCRIPTION = "``visavoid run``: the companion-computer process."
 
 @dataclass(frozen=True)
 class _Det:
+    """What the companion takes of a detection: the centre (raw px), its σ (px) floored by
+    the mission's, the blob's area (px²) and radius (px, from its equivalent diameter; NaN
+    for a disc cut by the border)."""
+
     u_px: float
     v_px: float
     sigma_px: float
     area_px: float = math.nan
+    radius_px: float = math.nan
 
 
 def make_avoider(mission: Mission, camera: CameraModel) -> Avoider:
@@ -240,7 +245,8 @@ def main(argv: list[str] | None = None) -> int:
         # models shading/JPEG/motion errors the detector cannot see in one image
         out = []
         for d in detector.detect(image):
-            out.append(_Det(d.u_px, d.v_px, max(float(d.sigma_px), floor), float(d.area_px)))
+            r = math.nan if d.edge_cut else 0.5 * float(d.diameter_px)
+            out.append(_Det(d.u_px, d.v_px, max(float(d.sigma_px), floor), float(d.area_px), r))
         return out
 
     warm_up(mission, camera, detect)

@@ -208,7 +208,9 @@ class FrameStep:
             s = getattr(d, "sigma_px", None)
             if extra > 0.0:
                 s = math.hypot(self.avoider.config.sigma_px if s is None else float(s), extra)
-            out.append(PixelMeasurement(u, v, s))
+            # the blob's radius (NaN: cut by the border), for the tracker's depth order
+            r = float(getattr(d, "radius_px", math.nan))
+            out.append(PixelMeasurement(u, v, s, r if math.isfinite(r) and r > 0.0 else None))
         return out
 
     def extra_sigma_px(self, t_s: float = math.inf) -> float:

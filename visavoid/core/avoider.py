@@ -234,15 +234,18 @@ class Avoider:
     # ---------------------------------------------------------------- validation
     def _check_measurements(
         self, measurements: Sequence[PixelMeasurement]
-    ) -> tuple[np.ndarray, np.ndarray]:
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         cam = self.camera
         n = len(measurements)
         uv = np.empty((n, 2))
         sig = np.empty(n)
+        rad = np.full(n, math.nan)
         for i, m in enumerate(measurements):
             try:
                 u, v = float(m.u_px), float(m.v_px)
                 s = self.config.sigma_px if m.sigma_px is None else float(m.sigma_px)
+                r = getattr(m, "radius_px", None)
+                r = math.nan if r is None else float(r)
             except (AttributeError, TypeError, ValueError):
                 raise InputError(
                     f"measurements[{i}]: expected PixelMeasurement with numeric "
@@ -254,6 +257,10 @@ class Avoider:
                 raise InputError(f"measurements[{i}].v_px: non-finite value {v}")
             if not (math.isfinite(s) and s > 0.0):
                 raise InputError(f"measurements[{i}].sigma_px: must be finite and > 0, got {s}")
+            if not (math.isnan(r) or (math.isfinite(r) and r > 0.0)):
+                raise InputError(
+                    f"measurements[{i}].radius_px: must be None or finite and > 0, got {r}"
+                )
             if not cam.pixel_in_image(u, v):
                 raise InputError(
                     f"measurements[{i}]: pixel ({u:.2f}, {v:.2f}) outside the "
@@ -261,7 +268,8 @@ class Avoider:
                 )
             uv[i] = u, v
             sig[i] = s
-        return uv, sig
+            rad[i] = r
+        return uv, sig, rad
 
     # ---------------------------------------------------------------------- step
     def step(
@@ -292,7 +300,7 @@ class Avoider:
             t_f_s = float(t_f_s)
             if not math.isfinite(t_f_s):
                 raise InputError(f"t_f_s: non-finite value {t_f_s}")
-        uv, sig = self._check_measurements(measurements)
+        uv, sig, rad = self._check_measurements(measurements)
         R_CL = (own.R_LB @ self.camera.R_BC).T
         z = self.camera.undistort_px(uv) if len(uv) else uv
         if not np.isfinite(z).all():
@@ -303,7 +311,7 @@ class Avoider:
             dt, V_prev, a_prev = 0.0, own.velocity_ned_m_s, own.accel_ned_m_s2
         else:
             dt, V_prev, a_prev = t_k - prev.time_s, prev.velocity_ned_m_s, prev.accel_ned_m_s2
-        assoc = self.tracker.step(t_k, dt, V_prev, a_prev, z, sig, R_CL)
+        assoc = self.tracker.step(t_k, dt, V_prev, a_prev, z, sig, R_CL, radius_px=rad)
         self._prev = own
 
         # ---- collision criteria

@@ -96,8 +96,9 @@ class AvoiderConfig:
       confirmed track that took none this frame, also gates it and is surely nearer
       (the tracker's front-first rule, :class:`~visavoid.core.tracker.Tracker`): a sphere
       hidden behind a nearer one has no blob of its own, and its track had taken the near
-      sphere's measurements (random layouts: 4-54 association errors a flight). False =
-      the assignment's choice (the paper's rule for one_to_one / greedy).
+      sphere's measurements (random layouts: 4-54 association errors a flight); a blob
+      both tracks are predicted inside (its radius known) goes to neither. False = the
+      assignment's choice (the paper's rule for one_to_one / greedy).
     reopen_frames: a confirmed track whose sphere's measurements fall just outside its
       gate (outliers, 3 < z <= ztest_birth) this many frames in a row has its covariance
       scaled up so that they gate again (the tracker's re-opening,

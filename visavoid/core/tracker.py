@@ -684,6 +684,9 @@ class AssociationResult:
     shadowed: tuple[int, ...] = ()
     #: tracks whose covariance was scaled up this frame (see Tracker's re-opening)
     reopened_ids: tuple[int, ...] = ()
+    #: measurements of a blob two tracks are predicted inside: used by neither, no birth
+    #: (see Tracker's depth order)
+    shared: tuple[int, ...] = ()
 
 
 #: the shadow of a near track is at most this wide (tangent of its half angle, ~27 deg)
@@ -762,7 +765,14 @@ class Tracker:
     image than the near one, nearly concentric, shows as its own disc). Without this the
     far track, its prediction a hair closer or its covariance larger, took the near
     sphere's measurements (random layouts: 4-54 association errors a flight, a track
-    dragged from one sphere to another). Off by default; the avoider turns it on.
+    dragged from one sphere to another). But when the blob's radius is known and both
+    tracks are predicted inside it (the other track's z-test within the birth gate: its
+    own narrow gate may just miss), the blob is the two spheres' together and neither takes
+    it, nor does it start a track (``shared``); both coast. Its centre is then where the
+    larger disc is, not the near sphere: under noisy_nav a near sphere in front of a far one
+    larger in the image (6 px apart) took 13 of the far one's blobs, and a far sphere wholly
+    behind a near one took the near one's blob whenever the near track's gate just missed
+    it. Off by default; the avoider turns it on.
 
     Re-opening (``reopen_frames`` > 0). A confirmed track whose prediction is confidently
     wrong (a range estimate from a short baseline, frozen while the sphere was hidden)
@@ -891,16 +901,19 @@ class Tracker:
         z_px: np.ndarray,
         sigma_px: np.ndarray,
         R_CL: np.ndarray,
+        radius_px: np.ndarray | None = None,
     ) -> AssociationResult:
         """Predict every track by dt_s (eqs. 10-11) with the previous own-ship V, a; then
         associate the (N,2) ideal-pixel measurements (σ (N,) px) taken with camera attitude
         R_CL, update matched tracks (6-8), start tracks from unmatched ones (28).
+        radius_px (N,): each measurement's blob radius (px; NaN: unknown), or None.
 
         Inputs must already be validated (the avoider does it). All new states are
         computed on copies and committed at the end, so an exception leaves the tracker
         unchanged.
         """
         n_meas = z_px.shape[0]
+        rad = np.full(n_meas, math.nan) if radius_px is None else np.asarray(radius_px, float)
         col_ids = tuple(tr.track_id for tr in self.tracks)
         # ---- prediction (10-11)
         pred: list[tuple[np.ndarray, np.ndarray]] = []
@@ -973,8 +986,9 @@ class Tracker:
                     j = int(np.argmin(zt[i]))
                     if zt[i, j] <= thr:
                         pairs.append((i, j))
+        shared: list[int] = []
         if self.depth_order and pairs:
-            pairs = self._front_first(pairs, zt, pred)
+            pairs, shared = self._front_first(pairs, zt, pred, innovations, z_px, rad)
         # ---- updates (6-8); greedy may update one track several times, sequentially
         new_state = list(pred)
         new_cv = list(pred_cv)
@@ -1033,7 +1047,7 @@ class Tracker:
         #: per idle track column, the smallest z of a measurement dropped as its outlier
         outlier_z: dict[int, float] = {}
         for i in range(n_meas):
-            if matched[i]:
+            if matched[i] or i in shared:
                 continue
             zmin, jmin = min(((zt[i, j], j) for j in idle), default=(math.inf, -1))
             if thr < zmin <= self.ztest_birth and zmin < math.inf:
@@ -1124,6 +1138,7 @@ class Tracker:
             dropped_ids=tuple(dropped),
             shadowed=tuple(shadowed),
             reopened_ids=tuple(reopened),
+            shared=tuple(shared),
         )
 
     def _front_first(
@@ -1131,28 +1146,62 @@ class Tracker:
         pairs: list[tuple[int, int]],
         zt: np.ndarray,
         pred: list[tuple[np.ndarray, np.ndarray]],
-    ) -> list[tuple[int, int]]:
-        """depth_order (class doc): ``pairs`` (measurement, track column) with each
-        measurement moved to the nearest confirmed idle track that gates it and is surely
-        nearer than the track it was given to. zt (n_meas, n_tracks) z-tests; pred: each
-        track's predicted (x (3,) m, P (3,3) m²) in F_L."""
+        innovations: list,
+        z_px: np.ndarray,
+        rad: np.ndarray,
+    ) -> tuple[list[tuple[int, int]], list[int]]:
+        """depth_order (class doc) -> (pairs, the measurements used by neither). ``pairs``
+        (measurement, track column); zt (n_meas, n_tracks) z-tests; pred: each track's
+        predicted (x (3,) m, P (3,3) m²) in F_L; innovations: each track's (ẑ, H, HPHᵀ) or
+        None; z_px (n_meas, 2) ideal px and rad (n_meas,) px (NaN: unknown): the
+        measurements and their blobs' radii."""
         rs = [range_and_sigma(x, P) for x, P in pred]
-        out = list(pairs)
-        for n, (i, j) in enumerate(out):
-            busy = {jj for _, jj in out}
+        out: list[tuple[int, int] | None] = list(pairs)
+        shared: list[int] = []
+        # confirmed tracks whose z-test may still be their own measurement's (an outlier:
+        # at most the birth gate)
+        reach = max(self.ztest_threshold, self.ztest_birth)
+        for n, pair in enumerate(out):
+            assert pair is not None
+            i, j = pair
+            busy = {p[1] for p in out if p is not None}
+            others = [
+                k
+                for k in range(len(pred))
+                if k not in busy
+                and zt[i, k] <= reach
+                and self.tracks[k].n_updates >= self.confirm_updates
+            ]
+            if not others:
+                continue
+            if self._inside(j, i, z_px, rad, innovations) and any(
+                self._inside(k, i, z_px, rad, innovations) for k in others
+            ):  # one blob, two spheres: it is the measurement of neither
+                out[n] = None
+                shared.append(i)
+                continue
             r_j, s_j = rs[j]
-            candidates = []
-            for k in range(len(pred)):
-                if k in busy or zt[i, k] > self.ztest_threshold:
-                    continue
-                if self.tracks[k].n_updates < self.confirm_updates:
-                    continue
+            nearer = []
+            for k in others:
                 r_k, s_k = rs[k]
-                if r_k + s_k < r_j - s_j and zt[i, k] <= zt[i, j] + DEPTH_ORDER_MAX_DZ:
-                    candidates.append((r_k, k))
-            if candidates:
-                out[n] = (i, min(candidates)[1])
-        return out
+                if (
+                    zt[i, k] <= self.ztest_threshold
+                    and r_k + s_k < r_j - s_j
+                    and zt[i, k] <= zt[i, j] + DEPTH_ORDER_MAX_DZ
+                ):
+                    nearer.append((r_k, k))
+            if nearer:
+                out[n] = (i, min(nearer)[1])
+        return [p for p in out if p is not None], shared
+
+    @staticmethod
+    def _inside(j: int, i: int, z_px: np.ndarray, rad: np.ndarray, innovations: list) -> bool:
+        """Is track column j predicted inside measurement i's blob (within rad[i] px of
+        z_px[i])? False if the blob's radius is not known."""
+        inn = innovations[j]
+        if inn is None or not math.isfinite(rad[i]):
+            return False
+        return float(np.linalg.norm(np.asarray(inn[0]) - z_px[i])) < float(rad[i])
 
     def _misses(self, updated: dict[int, int], z_px: np.ndarray, R_CL: np.ndarray) -> list[int]:
         """Count this frame's misses (class docstring: deleting what the view no longer

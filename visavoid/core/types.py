@@ -121,8 +121,12 @@ class PixelMeasurement:
     (u to the right, v down, origin at the centre of the top-left pixel).
     sigma_px: 1σ detection noise per axis (px) for this measurement, or None to use
     the avoider's configured ``AvoiderConfig.sigma_px``. The tracker's R = σ²·I (px²).
+    radius_px: the blob's radius (px; the detector's equivalent diameter / 2), or None
+    (unknown, or a blob cut by the border). The tracker uses it to see two tracks
+    predicted inside one blob (``Tracker``'s depth order).
     """
 
     u_px: float
     v_px: float
     sigma_px: float | None = None
+    radius_px: float | None = None
