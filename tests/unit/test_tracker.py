@@ -365,6 +365,15 @@ def test_a_blob_both_tracks_are_predicted_inside_goes_to_neither(du_px):
     assert res.measurement_track_ids == (tr.tracks[0].track_id,) and res.shared == ()
 
 
+def test_a_blob_two_tracks_at_one_range_are_inside_goes_to_one_of_them():
+    # both tracks at 100 m +- 15 m (perhaps two tracks of one sphere): a blob holding both
+    # predictions is not withheld -- that would starve both for as long as they coincide
+    tr = make_tracker(r0_guess_m=(100.0, 110.0), sigma_r_m=15.0, depth_order=True)
+    _confirm_two(tr)
+    res = _one_blob(tr, 1.2, radius_px=10.0)
+    assert res.shared == () and res.measurement_track_ids == (tr.tracks[1].track_id,), res
+
+
 @pytest.mark.parametrize("reopen", [5, 0])
 def test_a_confidently_wrong_track_is_reopened_by_its_outliers(reopen):
     # a track born at 100 m with σ_r 1 m for a sphere 150 m ahead, the vehicle sliding

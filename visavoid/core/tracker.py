@@ -767,8 +767,9 @@ class Tracker:
     sphere's measurements (random layouts: 4-54 association errors a flight, a track
     dragged from one sphere to another). But when the blob's radius is known and both
     tracks are predicted inside it (the other track's z-test within the birth gate: its
-    own narrow gate may just miss), the blob is the two spheres' together and neither takes
-    it, nor does it start a track (``shared``); both coast. Its centre is then where the
+    own narrow gate may just miss) at ranges surely apart (by more than their σ summed:
+    two spheres, not two tracks of one), the blob is the two spheres' together and neither
+    takes it, nor does it start a track (``shared``); both coast. Its centre is then where the
     larger disc is, not the near sphere: under noisy_nav a near sphere in front of a far one
     larger in the image (6 px apart) took 13 of the far one's blobs, and a far sphere wholly
     behind a near one took the near one's blob whenever the near track's gate just missed
@@ -1174,13 +1175,15 @@ class Tracker:
             ]
             if not others:
                 continue
+            r_j, s_j = rs[j]
             if self._inside(j, i, z_px, rad, innovations) and any(
-                self._inside(k, i, z_px, rad, innovations) for k in others
+                self._inside(k, i, z_px, rad, innovations)
+                and abs(rs[k][0] - r_j) > rs[k][1] + s_j  # two spheres, one before the other
+                for k in others
             ):  # one blob, two spheres: it is the measurement of neither
                 out[n] = None
                 shared.append(i)
                 continue
-            r_j, s_j = rs[j]
             nearer = []
             for k in others:
                 r_k, s_k = rs[k]
