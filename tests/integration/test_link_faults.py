@@ -99,11 +99,12 @@ def test_telemetry_faults_on_the_companions_link(tmp_path, client):
         "telemetry_drop_prob = 0.2\n",
     )
     with ServedVehicle(path, client, speed=4.0) as sv:
-        client.pump(1.5)
+        # 6 s of sim time (a deadline, not a duration: a busy machine serves it slower)
+        assert client.pump_until(lambda: bool(sv.truths) and sv.truths[-1].time_s >= 6.0, 60.0)
         truths = {round(tr.time_s * 1000): tr for tr in sv.truths}
     pos = [m for _, m in client.log if m.get_type() == "LOCAL_POSITION_NED"]
     att = [m for _, m in client.log if m.get_type() == "ATTITUDE_QUATERNION"]
-    # 30 Hz stream over ~1.5 sim s x4: about 180 sent, 20 % dropped
+    # a 30 Hz stream over ~6 sim s: about 180 sent, 20 % dropped
     sim_s = sv.truths[-1].time_s
     assert 0.65 * 30 * sim_s < len(pos) < 0.92 * 30 * sim_s
     err = np.array([
