@@ -14,7 +14,13 @@ import numpy as np
 import pytest
 
 from visavoid.companion.mission import load_mission
-from visavoid.companion.mission_runner import ALIGN_TOL_DEG, MissionRunner, Phase, yaw_of
+from visavoid.companion.mission_runner import (
+    ALIGN_TOL_DEG,
+    RAMP_ACCEL_M_S2,
+    MissionRunner,
+    Phase,
+    yaw_of,
+)
 from visavoid.companion.setpoints import GuidanceCommand
 from visavoid.core.legs import LegFrame, wrap_pi
 from visavoid.core.types import OwnShipState
@@ -269,7 +275,9 @@ def test_a_leg_resumed_after_a_failsafe_goes_on_from_the_vehicles_speed(yaw_off_
     np.testing.assert_allclose(r.frame.origin_ned_m, origin, err_msg="leg frame origin")
     v_along = float(r.frame.to_leg(cmd.velocity_ned_m_s)[0])
     u = 8.0 * math.cos(yaw)
-    assert u < v_along <= u + 1.5 * DT + 1e-9, f"along-track reference {v_along:.3f} m/s"
+    assert u < v_along <= u + RAMP_ACCEL_M_S2 * DT + 1e-9, (
+        f"along-track reference {v_along:.3f} m/s"
+    )
     assert cmd.yaw_rad == pytest.approx(r.frame.heading_rad), "yaw setpoint: the leg's heading"
 
 

@@ -707,6 +707,11 @@ def range_and_sigma(x: np.ndarray, P: np.ndarray) -> tuple[float, float]:
     return r, math.sqrt(max(0.0, float(xh @ P @ xh)))
 
 
+def _surely_nearer(a: tuple[float, float], b: tuple[float, float]) -> bool:
+    """Is a (range m, σ m) surely nearer than b: its range plus σ below b's less σ?"""
+    return a[0] + a[1] < b[0] - b[1]
+
+
 def _reopen(tr: Track, scale: float) -> None:
     """Scale a track's covariance by ``scale`` (its position P and, where it has one, the
     full C of its velocity or inverse-depth states); x, y and v stay."""
@@ -1100,10 +1105,11 @@ class Tracker:
             if tr.n_updates < self.confirm_updates
             and time_s - tr.last_update_s > self.tentative_timeout_s
         ]
-        # confirmed tracks predicted well inside the view, with no measurement and no other
-        # track near their predicted pixel, for miss_delete_frames frames in a row: nothing
-        # is there (a false detection confirmed, say a box the detector took for a sphere
-        # in three frames) -- deleted (see the class docstring)
+        # confirmed tracks of few updates predicted well inside the view with no measurement
+        # and no other track near their predicted pixel, or outside the view, for
+        # miss_delete_frames frames in a row: a false detection confirmed (say a box the
+        # detector took for a sphere in three frames), or a glimpse that left the view --
+        # deleted (see the class docstring)
         if self.miss_delete_frames > 0:
             dropped += self._misses(counts, z_px, R_CL)
         if dropped:
@@ -1175,24 +1181,22 @@ class Tracker:
             ]
             if not others:
                 continue
-            r_j, s_j = rs[j]
             if self._inside(j, i, z_px, rad, innovations) and any(
                 self._inside(k, i, z_px, rad, innovations)
-                and abs(rs[k][0] - r_j) > rs[k][1] + s_j  # two spheres, one before the other
+                and (_surely_nearer(rs[k], rs[j]) or _surely_nearer(rs[j], rs[k]))
                 for k in others
-            ):  # one blob, two spheres: it is the measurement of neither
+            ):  # one blob, two spheres (one surely before the other): the measurement of neither
                 out[n] = None
                 shared.append(i)
                 continue
             nearer = []
             for k in others:
-                r_k, s_k = rs[k]
                 if (
                     zt[i, k] <= self.ztest_threshold
-                    and r_k + s_k < r_j - s_j
+                    and _surely_nearer(rs[k], rs[j])
                     and zt[i, k] <= zt[i, j] + DEPTH_ORDER_MAX_DZ
                 ):
-                    nearer.append((r_k, k))
+                    nearer.append((rs[k][0], k))
             if nearer:
                 out[n] = (i, min(nearer)[1])
         return [p for p in out if p is not None], shared
