@@ -32,6 +32,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -144,6 +145,19 @@ class FlightLedger:
         self.attempts_path = self.dir / "attempts.jsonl"
         self.lease_path = self.dir / "lease.json"
         self.result_path = self.dir / "result.json"
+
+    def clear_outputs(self) -> None:
+        """Remove everything in the run directory but the ledger (attempts.jsonl,
+        lease.json): a killed attempt's files (its metrics, its restart request, its
+        track checkpoint, ...) must neither count for nor act on the next one."""
+        keep = {self.attempts_path.name, self.lease_path.name}
+        for p in self.dir.iterdir():
+            if p.name in keep:
+                continue
+            if p.is_dir() and not p.is_symlink():
+                shutil.rmtree(p, ignore_errors=True)
+            else:
+                p.unlink(missing_ok=True)
 
     def events(self) -> list[dict]:
         """Every event recorded, oldest first (a torn last line is skipped)."""
@@ -276,7 +290,7 @@ def _fly_attempt(
     """One attempt: ``fly`` as a subprocess (its own session, dying with this process)
     -> the outcome, "died" if it was killed by a signal, None if cancelled."""
     run = Path(spec.run_dir)
-    (run / "metrics.json").unlink(missing_ok=True)  # nothing of an earlier attempt counts
+    ledger.clear_outputs()  # nothing of an earlier attempt counts or acts on this one
     ledger.event("start", attempt)
     cmd = [sys.executable, "-m", "sim.flights.procs", str(os.getpid()), "fly", spec.source]
     cmd += ["--out", str(run), "--seed", str(spec.seed), *spec.fly_args]

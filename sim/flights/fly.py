@@ -37,6 +37,7 @@ import dataclasses
 import json
 import math
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -199,6 +200,7 @@ def main(argv: list[str] | None = None, *, spawn=spawn_process, check=run_check)
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    clear_controls(out)
     comp_dir = out / "companion"
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     key = ["--signing-key", str(Path(args.signing_key).resolve())] if args.signing_key else []
@@ -403,6 +405,16 @@ RESTART_LOG = "companion_restart"
 COMPANION_STATE = "companion_state.json"
 #: track ids of the restarted companion are shifted by this in the merged log
 RESTART_TRACK_OFFSET = 1000
+
+
+def clear_controls(out: Path) -> None:
+    """Remove what an earlier flight into the run directory ``out`` left for the
+    processes to act on: its restart request (RESTART_REQUEST, which would restart this
+    flight's companion at once), its track checkpoint (COMPANION_STATE) and its restarted
+    companion's log (RESTART_LOG)."""
+    (out / RESTART_REQUEST).unlink(missing_ok=True)
+    (out / COMPANION_STATE).unlink(missing_ok=True)
+    shutil.rmtree(out / RESTART_LOG, ignore_errors=True)
 
 
 def merge_restart_log(comp_dir: Path, restart_dir: Path) -> None:

@@ -3,10 +3,14 @@ simulator SIGKILLs the companion (a resident interpreter, warm) at companion_kil
 ``fly`` starts it again; the flight must come out as the cold one does."""
 
 import csv
+import json
 import math
+import shutil
 from pathlib import Path
 
 from sim.campaign.executors import FlightSpec, fly_flight
+from sim.flights.faults import RESTART_REQUEST
+from sim.flights.fly import COMPANION_STATE
 from sim.flights.warm import thread_worker
 
 #: metrics.json keys that are figures of the machine (wall clock), not of the flight
@@ -62,7 +66,11 @@ def test_a_warm_flight_with_a_companion_restart_flies_as_a_cold_one(tmp_path):
     try:
         warm = fly_flight(_spec(tmp_path, warm=True))
         worker_pid = thread_worker().pid
-        again = fly_flight(_spec(tmp_path / "again", warm=True))  # the resident came back
+        # the resident came back; and the flight is a retry after a killed attempt that
+        # left its restart request and track checkpoint behind: they must not act on it
+        _killed_attempt_left(Path(cold["run_dir"]), tmp_path / "again" / "warm")
+        again = fly_flight(_spec(tmp_path / "again", warm=True))
+        assert again["attempt"] == 2, again["attempt"]
         assert thread_worker().pid == worker_pid
     finally:
         thread_worker().close()
@@ -75,8 +83,10 @@ def test_a_warm_flight_with_a_companion_restart_flies_as_a_cold_one(tmp_path):
         # wait of lockstep_timeout_s for a frame the killed one never saw
         assert m["lockstep_stalls"] == 0, f"{out['run_dir']}: {m['lockstep_stalls']} stalls"
         run = Path(out["run_dir"])
-        faults = [r[1] for r in csv.reader((run / "faults.csv").read_text().splitlines())]
-        assert faults[1:] == ["companion_kill", "companion_restart"]
+        faults = list(csv.reader((run / "faults.csv").read_text().splitlines()))[1:]
+        assert [f[1] for f in faults] == ["companion_kill", "companion_restart"], faults
+        assert abs(float(faults[0][0]) - KILL_AT_S) < 0.01, f"{run}: killed at {faults[0][0]}"
+        assert not (run / "stale.txt").exists(), f"{run}: a killed attempt's file is left"
         assert (run / "companion_restart" / "frames.csv").is_file()
     m_cold, m_warm = cold["metrics"], warm["metrics"]
     assert _verdict(m_warm) == _verdict(m_cold)
@@ -101,6 +111,19 @@ def test_a_warm_flight_with_a_companion_restart_flies_as_a_cold_one(tmp_path):
     parts = warm["cpu_parts_s"]
     assert killed > 0.1 and parts["visavoid.cli"] >= killed + restarted
     assert warm["cpu_s"] >= sum(parts.values()) - 1e-6
+
+
+def _killed_attempt_left(flown: Path, run: Path) -> None:
+    """Leave in ``run`` what an attempt killed after the companion's restart leaves: its
+    start in the ledger (no finish: a dead attempt, retried), the simulator's restart
+    request, the track checkpoint (of the flight ``flown``) and some other output."""
+    run.mkdir(parents=True)
+    (run / "attempts.jsonl").write_text(
+        json.dumps({"event": "start", "attempt": 1, "host": "gone", "pid": -1}) + "\n"
+    )
+    for name in (RESTART_REQUEST, COMPANION_STATE):
+        shutil.copy(flown / name, run / name)
+    (run / "stale.txt").write_text("of the killed attempt")
 
 
 def _verdict(m: dict) -> dict[str, bool]:
