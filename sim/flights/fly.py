@@ -239,20 +239,20 @@ def main(argv: list[str] | None = None, *, spawn=spawn_process, check=run_check)
         sim_out = open(out / "serve.out", "w")
         # both die with this process (sim.flights.procs): a killed campaign worker leaves
         # no orphans
-        comp = _start_companion(comp_cmd, comp_out, out / "companion.out", env, spawn)
-        sim = None
-        if not _port_was_taken(comp, out / "companion.out"):
-            if restart:  # the simulator kills it at that sim time, and asks for it again
-                sim_cmd += ["--companion-pid", str(comp.pid)]
-            sim = spawn(sim_cmd, sim_out, env)
-            _wait_for_line(sim, out / "serve.out", SIM_BOUND)
-            if not _port_was_taken(sim, out / "serve.out"):
-                break
-        for proc in (sim, comp):
-            if proc is not None:
-                _stop(proc)
-        comp_out.close()
-        sim_out.close()
+        comp = sim = None
+        try:
+            comp = _start_companion(comp_cmd, comp_out, out / "companion.out", env, spawn)
+            if not _port_was_taken(comp, out / "companion.out"):
+                if restart:  # the simulator kills it at that sim time, and asks for it again
+                    sim_cmd += ["--companion-pid", str(comp.pid)]
+                sim = spawn(sim_cmd, sim_out, env)
+                _wait_for_line(sim, out / "serve.out", SIM_BOUND)
+                if not _port_was_taken(sim, out / "serve.out"):
+                    break
+        except BaseException:  # the simulator could not start: no companion left running
+            _stop_and_close((sim, comp), (comp_out, sim_out))
+            raise
+        _stop_and_close((sim, comp), (comp_out, sim_out))
         if attempt == START_ATTEMPTS:
             print(f"visavoid-sim fly: no free ports in {attempt} attempts", file=sys.stderr)
             return EXIT_FAIL
@@ -362,6 +362,15 @@ def main(argv: list[str] | None = None, *, spawn=spawn_process, check=run_check)
         print(f"visavoid-sim fly: report {page}", flush=True)
     _summary(m, out)
     return EXIT_PASS if m["passed"] else EXIT_FAIL
+
+
+def _stop_and_close(procs, files) -> None:
+    """Stop each process of ``procs`` that was started (None: not), close ``files``."""
+    for proc in procs:
+        if proc is not None:
+            _stop(proc)
+    for f in files:
+        f.close()
 
 
 def _start_companion(

@@ -204,3 +204,52 @@ def test_paper_flight_passes_with_its_camera_mount_1_deg_off(tmp_path):
         for axis, truth in (("roll", 0.0), ("pitch", 1.0), ("yaw", 1.0)):
             est = math.degrees(float(row[f"mount_{axis}_rad"]))
             assert est == pytest.approx(truth, abs=0.2), f"track {tid} mount {axis}: {est:.3f} deg"
+
+
+class _Stopped(Exception):
+    """Raised by the test's spawn: the flight goes no further than its first process."""
+
+
+def test_an_earlier_flights_restart_request_and_checkpoint_do_not_act_on_this_one(tmp_path):
+    """A flight into a run directory an earlier flight used (a campaign's retry, a user
+    flying again into one --out) must not find that flight's restart request (the
+    simulator's, which makes fly restart the companion at once), its track checkpoint
+    (a restarted companion would take its tracks back) or its restarted companion's log:
+    they are gone before the first process starts."""
+    from sim.flights import fly as fly_mod
+    from sim.flights.faults import RESTART_REQUEST
+
+    out = tmp_path / "run"
+    (out / fly_mod.RESTART_LOG).mkdir(parents=True)
+    (out / fly_mod.RESTART_LOG / "frames.csv").write_text("of the earlier flight")
+    for name in (RESTART_REQUEST, fly_mod.COMPANION_STATE):
+        (out / name).write_text("of the earlier flight")
+    left: list[str] = []
+
+    def spawn(cmd, out_f, env):
+        left.extend(p.name for p in out.iterdir())
+        raise _Stopped
+
+    argv = ["paper", "--out", str(out), "--faults", "companion_restart", "--no-report"]
+    with pytest.raises(_Stopped):
+        fly_mod.main(argv, spawn=spawn)
+    stale = {RESTART_REQUEST, fly_mod.COMPANION_STATE, fly_mod.RESTART_LOG} & set(left)
+    assert left and not stale, f"left for the new flight: {sorted(stale)}"
+
+
+def test_a_simulator_that_cannot_start_leaves_no_companion_running(tmp_path):
+    """Starting the simulator fails (here: its spawn raises, as Popen does for a missing
+    interpreter): the companion started before it is stopped and the error goes on."""
+    from sim.flights import fly as fly_mod
+
+    started = []
+
+    def spawn(cmd, out_f, env):
+        if started:
+            raise _Stopped
+        started.append(fly_mod.spawn_process(cmd, out_f, env))
+        return started[0]
+
+    with pytest.raises(_Stopped):
+        fly_mod.main(["paper", "--out", str(tmp_path / "run"), "--no-report"], spawn=spawn)
+    assert started and started[0].poll() is not None, "the companion is still running"
