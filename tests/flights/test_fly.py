@@ -13,6 +13,9 @@ from pathlib import Path
 
 import pytest
 
+from sim.flights import fly as fly_mod
+from sim.flights.faults import RESTART_REQUEST
+
 FT = 0.3048
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -216,9 +219,6 @@ def test_an_earlier_flights_restart_request_and_checkpoint_do_not_act_on_this_on
     simulator's, which makes fly restart the companion at once), its track checkpoint
     (a restarted companion would take its tracks back) or its restarted companion's log:
     they are gone before the first process starts."""
-    from sim.flights import fly as fly_mod
-    from sim.flights.faults import RESTART_REQUEST
-
     out = tmp_path / "run"
     (out / fly_mod.RESTART_LOG).mkdir(parents=True)
     (out / fly_mod.RESTART_LOG / "frames.csv").write_text("of the earlier flight")
@@ -240,8 +240,6 @@ def test_an_earlier_flights_restart_request_and_checkpoint_do_not_act_on_this_on
 def test_a_simulator_that_cannot_start_leaves_no_companion_running(tmp_path):
     """Starting the simulator fails (here: its spawn raises, as Popen does for a missing
     interpreter): the companion started before it is stopped and the error goes on."""
-    from sim.flights import fly as fly_mod
-
     started = []
 
     def spawn(cmd, out_f, env):
