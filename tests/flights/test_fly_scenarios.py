@@ -43,3 +43,27 @@ def test_ground_start_arms_takes_off_and_flies_the_mission(tmp_path, run_cli):
     assert abs(float(at_top["vel_n_m_s"])) < 0.3  # the avoiding leg began from the hover
     stats = json.loads((tmp_path / "serve_stats.json").read_text())
     assert stats["lockstep_stalls"] == 0
+
+
+@pytest.mark.parametrize("preset", ["link_outage", "companion_restart"])
+def test_a_leg_resumed_next_to_a_sphere_slows_for_its_aiming_point(tmp_path, run_cli, preset):
+    """Layout 128 of the 1,000-layout acceptance set (sim/scenarios/regressions): the
+    offboard outage (or the companion's restart) comes 3 s before sphere4, and the leg
+    resumes from 10 m/s with its aiming point out of the acceleration limit's reach. It
+    ramped up to the cruise speed and passed at 95.0 ft (95.3 ft), 100 ft asked; now the
+    resumed leg holds its speed while a track is critical and slows while the command is
+    at the limit."""
+    import csv
+
+    scenario = ROOT / "sim" / "scenarios" / "regressions" / "resume_near_sphere.toml"
+    r = run_cli(
+        "visavoid-sim", "fly", scenario, "--seed", "1", "--faults", preset,
+        "--out", tmp_path, "--no-report",
+    )  # fmt: skip
+    m = json.loads((tmp_path / "metrics.json").read_text())
+    failed = [k for k, c in m["criteria"].items() if not c["ok"]]
+    assert not failed and r.returncode == 0, (failed, m["min_separation_ft"], r.stdout[-1500:])
+    with open(tmp_path / "companion" / "events.csv", newline="") as f:
+        texts = [e["text"] for e in csv.DictReader(f) if e["kind"] in ("phase", "rejoin")]
+    assert any("resumed at" in t for t in texts), f"the leg was not resumed: {texts}"
+    assert any(t.startswith("ramp: slowing") for t in texts), f"it did not slow: {texts}"

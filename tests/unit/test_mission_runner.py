@@ -17,11 +17,13 @@ from visavoid.companion.mission import load_mission
 from visavoid.companion.mission_runner import (
     ALIGN_TOL_DEG,
     RAMP_ACCEL_M_S2,
+    RAMP_MIN_SPEED_FRACTION,
     MissionRunner,
     Phase,
     yaw_of,
 )
 from visavoid.companion.setpoints import GuidanceCommand
+from visavoid.core.avoider import AvoiderStep
 from visavoid.core.legs import LegFrame, wrap_pi
 from visavoid.core.types import OwnShipState
 
@@ -291,3 +293,94 @@ def test_a_first_engagement_still_aligns_within_one_degree():
     r.on_offboard()
     r.update(0.0, veh.own(), None)
     assert r.phase == Phase.ALIGN
+
+
+def _step(t_s: float, critical: bool, demand: float) -> AvoiderStep:
+    """An avoider step with (or without) a critical track whose command asks for
+    ``demand`` times the paper mission's 4 m/s² limit (saturated above 1): all the
+    along-track reference reads of it."""
+    a_unlimited = np.array([0.0, -4.0 * demand, 0.0])
+    return AvoiderStep(
+        time_s=t_s,
+        accel_cmd_ned_m_s2=a_unlimited / max(1.0, demand),
+        mode="meg" if critical else "pn",
+        critical_track_id=2 if critical else None,
+        aiming_point_ned_m=np.array([30.0, -18.0, 0.0]) if critical else None,
+        t_go_s=3.0 if critical else None,
+        t_f_s=t_s + 3.0,
+        saturated=demand > 1.0,
+        accel_unlimited_ned_m_s2=a_unlimited,
+        tracks=(),
+        ztest=np.zeros((0, 0)),
+        ztest_track_ids=(),
+        measurement_track_ids=(),
+    )
+
+
+def _along_refs(r: MissionRunner, veh: KinematicVehicle, steps: list) -> list[float]:
+    """Fly the runner through ``steps`` (one per frame); the along-track velocity
+    reference of each frame's command (m/s)."""
+    out = []
+    for step in steps:
+        cmd = r.update(veh.t, veh.own(), step)
+        out.append(float(r.frame.to_leg(cmd.velocity_ned_m_s)[0]))
+        veh.fly(cmd, DT)
+    return out
+
+
+@pytest.mark.parametrize("resumed", [True, False])
+def test_a_resumed_leg_does_not_speed_up_into_an_aiming_point_out_of_reach(resumed):
+    """Layout 0128 of the 1,000-layout set under link_outage: the leg resumed at 10 m/s
+    with a sphere 3 s ahead, the Hold having taken out the avoidance's lateral velocity;
+    ramping up to the cruise speed shortened the time-to-go the limited lateral
+    acceleration needed, and it passed at 95 ft. On a resumed leg the ramp now holds while
+    the critical track's command asks for RAMP_HOLD_DEMAND of the limit or more, and slows
+    at RAMP_ACCEL_M_S2 while it is at the limit, to no lower than RAMP_MIN_SPEED_FRACTION
+    of the cruise; it ramps up again below that demand. A leg begun from rest after ALIGN
+    ramps up as before."""
+    m = load_mission(ROOT / "sim" / "scenarios" / "missions" / "paper_unknown_range.toml")
+    cruise = m.cruise_speed_m_s
+    if resumed:
+        r, _ = _mid_leg_runner(m)
+        veh = KinematicVehicle([275.0, -40.0, -121.0], [10.0, 0.0, 0.0], 0.0)
+        r.on_link_lost()
+        r.update(14.0, veh.own(), None)
+        veh.t = 14.0 + DT
+        r.on_offboard()
+    else:
+        # a start at rest turned 20 deg off the leg: ALIGN, then the leg from rest
+        veh = KinematicVehicle([60.96, 0.0, -121.92], [0.0, 0.0, 0.0], math.radians(20.0))
+        r = MissionRunner(m)
+        r.begin(veh.own())
+        r.on_offboard()
+        while r.phase != Phase.AVOID and veh.t < 10.0:
+            veh.fly(r.update(veh.t, veh.own(), None), DT)
+        assert r.phase == Phase.AVOID and r.v_along_ramp is not None, (r.phase, veh.t)
+    assert m.avoidance.accel_limit_m_s2 == 4.0
+    t0 = veh.t
+    held = _along_refs(r, veh, [_step(veh.t + i * DT, True, 0.6) for i in range(15)])
+    assert r.phase == Phase.AVOID, r.phase
+    slowed = _along_refs(r, veh, [_step(veh.t + i * DT, True, 2.0) for i in range(30)])
+    low = _along_refs(r, veh, [_step(veh.t + i * DT, True, 0.3) for i in range(15)])
+    free = _along_refs(r, veh, [_step(veh.t + i * DT, False, 0.3) for i in range(15)])
+    if not resumed:
+        ramp = np.diff(held[1:] + slowed + low + free)
+        np.testing.assert_allclose(
+            ramp, RAMP_ACCEL_M_S2 * DT, rtol=1e-9, err_msg=f"from rest (t0 {t0:.2f} s)"
+        )
+        return
+    assert held[0] == pytest.approx(10.0, abs=RAMP_ACCEL_M_S2 * DT + 1e-9), held[0]
+    assert max(held) - min(held) < 1e-9, f"0.6 of the limit: the ramp should hold, went {held}"
+    np.testing.assert_allclose(
+        np.diff([held[-1], *slowed]),
+        -RAMP_ACCEL_M_S2 * DT,
+        rtol=1e-9,
+        err_msg="at the limit: the reference should slow at RAMP_ACCEL_M_S2",
+    )
+    assert slowed[-1] >= RAMP_MIN_SPEED_FRACTION * cruise - 1e-9, slowed[-1]
+    np.testing.assert_allclose(
+        np.diff([slowed[-1], *low, *free]),
+        RAMP_ACCEL_M_S2 * DT,
+        rtol=1e-9,
+        err_msg="asked for less than RAMP_HOLD_DEMAND, or nothing critical: the ramp goes up",
+    )

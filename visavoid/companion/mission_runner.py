@@ -33,6 +33,10 @@ only while no obstacle is critical, to the speed at which PN's return to the way
 needs no more than that fraction of the acceleration limit
 (:func:`visavoid.core.guidance.return_speed_m_s`), and rise again once it is within it:
 a vehicle that passed an intruder far aside late in the leg has the time to come back.
+A leg resumed below the cruise speed after the autopilot's Hold (or a restart) does not
+speed up into an obstacle close ahead: its ramp holds while the critical track's command
+asks for RAMP_HOLD_DEMAND of the limit or more, and slows while it is at the limit
+(:meth:`MissionRunner._along_reference`).
 The vehicle faces along the leg: every setpoint carries the leg's heading as its yaw, and
 a leg is not flown before the vehicle faces it (ALIGN turns it at the mission's
 ``yaw_rate``, holding position). A leg that ends in a turn of more than
@@ -84,6 +88,12 @@ RAMP_ACCEL_M_S2 = 1.5
 #: the return's slow-down (return_accel_fraction) goes no lower than this fraction of the
 #: cruise speed
 RETURN_MIN_SPEED_FRACTION = 0.25
+#: a ramp that slows for an aiming point out of reach (MissionRunner._along_reference)
+#: goes no lower than this fraction of the cruise speed
+RAMP_MIN_SPEED_FRACTION = 0.5
+#: a resumed leg's ramp holds its speed while the critical track's command asks for this
+#: fraction of the acceleration limit or more (MissionRunner._along_reference)
+RAMP_HOLD_DEMAND = 0.5
 
 
 class Phase(Enum):
@@ -159,6 +169,13 @@ class MissionRunner:
         self.v_ref_L: np.ndarray | None = None
         #: along-track speed reference while a leg ramps up from rest (m/s); None at cruise
         self.v_along_ramp: float | None = None
+        #: the ramp is slowing for an aiming point out of reach (logged once per slow-down)
+        self.v_along_ramp_slowing = False
+        #: the ramp is held or slowing for a critical track (an episode: it began at no more
+        #: than the vehicle's along-track speed)
+        self.v_along_ramp_checked = False
+        #: the ramp is a resumed leg's (MissionRunner._resume_avoid), not one from rest
+        self.v_along_resumed = False
         #: along-track speed the return to the waypoint allows (m/s; return_accel_fraction);
         #: None: the cruise speed
         self.v_along_return: float | None = None
@@ -297,18 +314,60 @@ class MissionRunner:
             f"{math.degrees(new.heading_rad):.1f} deg, climb {math.degrees(new.climb_rad):.1f} deg",
         )
 
-    def _along_reference(self, dt: float) -> tuple[float, float]:
+    def _along_reference(
+        self, dt: float, step=None, u_m_s: float | None = None
+    ) -> tuple[float, float]:
         """(along-track velocity reference m/s, along-track acceleration m/s²): the cruise
-        speed, or a ramp up to it at RAMP_ACCEL_M_S2 from a lower speed."""
+        speed, or a ramp up to it at RAMP_ACCEL_M_S2 from a lower speed.
+
+        On a resumed leg (:meth:`_resume_avoid`: the autopilot's Hold took out the
+        avoidance's lateral velocity, and the leg goes on below the cruise speed with an
+        obstacle close ahead) speeding up would shorten the time-to-go that the limited
+        lateral acceleration needs. So while the avoider's ``step``
+        (:class:`~visavoid.core.avoider.AvoiderStep` or None) has a critical track whose
+        command asks for RAMP_HOLD_DEMAND of the acceleration limit or more, the ramp holds,
+        and while the command is at the limit it slows at RAMP_ACCEL_M_S2, to no lower than
+        RAMP_MIN_SPEED_FRACTION of the cruise speed. Such an episode starts from no more
+        than the vehicle's along-track speed ``u_m_s`` (m/s; None: unknown), which still
+        lags the reference after the Hold's braking."""
         cruise = self.m.cruise_speed_m_s
         if self.v_along_ramp is None:
             return cruise, 0.0
         a = min(RAMP_ACCEL_M_S2, self.m.avoidance.accel_limit_m_s2)
+        demand = self._resumed_demand(step)
+        if demand >= RAMP_HOLD_DEMAND:
+            floor = RAMP_MIN_SPEED_FRACTION * cruise
+            base = self.v_along_ramp
+            if not self.v_along_ramp_checked and u_m_s is not None:
+                # the episode starts from the vehicle's speed if it lags below the ramp
+                base = max(min(base, u_m_s), min(base, floor))
+            if step.saturated:
+                self.v_along_ramp = max(floor, base - a * dt)
+                if not self.v_along_ramp_slowing:
+                    self.emit(
+                        "phase",
+                        f"ramp: slowing along the leg from {base:.2f} m/s, the aiming point "
+                        "out of the acceleration limit's reach",
+                    )
+            else:
+                self.v_along_ramp = base
+            self.v_along_ramp_checked = True
+            self.v_along_ramp_slowing = bool(step.saturated)
+            return self.v_along_ramp, (self.v_along_ramp - base) / dt if dt > 0.0 else 0.0
+        self.v_along_ramp_checked = self.v_along_ramp_slowing = False
         self.v_along_ramp = min(cruise, self.v_along_ramp + a * dt)
         if self.v_along_ramp >= cruise:
             self.v_along_ramp = None
             return cruise, 0.0
         return self.v_along_ramp, a
+
+    def _resumed_demand(self, step) -> float:
+        """On a resumed leg's ramp, the lateral acceleration the avoider's step asks for
+        its critical track (before the limit), as a fraction of the limit; else 0."""
+        if not self.v_along_resumed or step is None or step.critical_track_id is None:
+            return 0.0
+        a_lat = np.asarray(step.accel_unlimited_ned_m_s2, dtype=float)[1:]
+        return float(np.hypot(a_lat[0], a_lat[1])) / self.m.avoidance.accel_limit_m_s2
 
     def _return_reference(
         self, v_al: float, a_al: float, own_L: OwnShipState | None, step, dt: float
@@ -354,7 +413,8 @@ class MissionRunner:
         if self.phase == Phase.BRAKE and own_L is not None:
             v_al, a_al = self._brake_reference(t, own_L)
         else:
-            v_al, a_al = self._along_reference(dt)
+            u = None if own_L is None else float(own_L.velocity_ned_m_s[0])
+            v_al, a_al = self._along_reference(dt, step, u)
             if self.phase == Phase.AVOID:
                 v_al, a_al = self._return_reference(v_al, a_al, own_L, step, dt)
         a_L = np.zeros(3)
@@ -536,6 +596,7 @@ class MissionRunner:
         a leg is flown on through a turn that small. Stopping to ALIGN and starting again
         from rest cost a 2 s offboard outage some 15 s of flight."""
         u = self._fly_leg_from(own)
+        self.v_along_resumed = self.v_along_ramp is not None
         self.emit("phase", f"avoid: leg {self.leg} resumed at {u:.1f} m/s along it")
 
     def _fly_leg_from(self, own: OwnShipState) -> float:
@@ -547,6 +608,7 @@ class MissionRunner:
         self.v_ref_L = None
         u = float(self.frame.to_leg(own.velocity_ned_m_s)[0])
         self.v_along_ramp = max(0.0, u) if u < self.m.cruise_speed_m_s else None
+        self.v_along_resumed = self.v_along_ramp_checked = self.v_along_ramp_slowing = False
         self.yaw_sp = self.frame.heading_rad
         return u
 
