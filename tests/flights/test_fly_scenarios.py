@@ -67,3 +67,25 @@ def test_a_leg_resumed_next_to_a_sphere_slows_for_its_aiming_point(tmp_path, run
         texts = [e["text"] for e in csv.DictReader(f) if e["kind"] in ("phase", "rejoin")]
     assert any("resumed at" in t for t in texts), f"the leg was not resumed: {texts}"
     assert any(t.startswith("ramp: slowing") for t in texts), f"it did not slow: {texts}"
+
+
+def test_a_leg_resumed_with_the_holds_yaw_swing_goes_on_without_stopping(tmp_path, run_cli):
+    """Layout 9 of the acceptance set under link_outage (sim/scenarios/regressions): the
+    Hold leaves the vehicle's yaw 6.4 deg off the leg. Resumed only within 5 deg, it
+    stopped to align and its flight ended at the scenario's 50 s limit with the final stop
+    unfinished; now it resumes (RESUME_FACING_DEG) and the ramp keeps it clear of sphere3."""
+    import csv
+
+    scenario = ROOT / "sim" / "scenarios" / "regressions" / "resume_yawed.toml"
+    r = run_cli(
+        "visavoid-sim", "fly", scenario, "--seed", "1", "--faults", "link_outage",
+        "--out", tmp_path, "--no-report",
+    )  # fmt: skip
+    m = json.loads((tmp_path / "metrics.json").read_text())
+    failed = [k for k, c in m["criteria"].items() if not c["ok"]]
+    assert not failed and r.returncode == 0, (failed, m["min_separation_ft"], r.stdout[-1500:])
+    with open(tmp_path / "companion" / "events.csv", newline="") as f:
+        texts = [e["text"] for e in csv.DictReader(f) if e["kind"] == "phase"]
+    assert not any(t.startswith("align") for t in texts), f"it stopped to align: {texts}"
+    assert any("resumed at" in t for t in texts), texts
+    assert m["sim_duration_s"] < 48.0, f"the flight took {m['sim_duration_s']:.1f} s of 50"

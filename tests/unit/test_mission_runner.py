@@ -251,11 +251,11 @@ def _mid_leg_runner(mission):
     return r, r.frame.origin_ned_m.copy()
 
 
-@pytest.mark.parametrize("yaw_off_deg, resumed", [(3.0, True), (20.0, False)])
+@pytest.mark.parametrize("yaw_off_deg, resumed", [(3.0, True), (10.0, True), (20.0, False)])
 def test_a_leg_resumed_after_a_failsafe_goes_on_from_the_vehicles_speed(yaw_off_deg, resumed):
     """After the offboard-loss failsafe the vehicle holds (decelerating, its yaw drifting a
     few degrees) and the companion asks for OFFBOARD again. Facing the leg within
-    TURN_CONTINUE_DEG, the leg goes on in its frame from the speed the vehicle kept (the
+    RESUME_FACING_DEG (15), the leg goes on in its frame from the speed the vehicle kept (the
     along-track reference starts there and ramps up); it used to stop to ALIGN at 1 deg
     and start again from rest, which cost a 2 s outage some 15 s of flight. Turned
     further, it still aligns at rest first."""

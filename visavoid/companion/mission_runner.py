@@ -10,7 +10,7 @@ Phases (:class:`Phase`) and their transitions::
 
     WAIT --offboard, next frame--> AVOID (avoiding leg, vehicle facing it; or a leg
                                           resumed after a failsafe or a restart, facing
-                                          it within TURN_CONTINUE_DEG: from its speed)
+                                          it within RESUME_FACING_DEG: from its speed)
                      | ALIGN (avoiding leg, not facing it) | TRANSIT | STOP
     ALIGN --facing the leg (within ALIGN_TOL_DEG) and at rest--> AVOID
     AVOID --waypoint plane crossed--> AVOID (next avoiding leg within TURN_CONTINUE_DEG)
@@ -75,6 +75,9 @@ STOP_POS_GAIN_1_S = 0.5
 #: consecutive avoiding legs whose directions differ by at most this are flown through at
 #: the cruise speed; a larger turn is flown rest to rest (BRAKE, ALIGN)
 TURN_CONTINUE_DEG = 5.0
+#: a leg resumed after the autopilot's Hold (or a restart) goes on from the vehicle's speed
+#: with its yaw this close to the leg's heading; further off it stops to ALIGN first
+RESUME_FACING_DEG = 15.0
 #: an avoiding leg begins only with the vehicle's yaw this close to the leg's heading
 ALIGN_TOL_DEG = 1.0
 #: BRAKE's peak deceleration, as a fraction of the mission's acceleration limit
@@ -258,7 +261,7 @@ class MissionRunner:
         resuming, self._resuming = self._resuming, False
         wp = self.waypoint
         if wp.avoid and self.frame is not None:
-            if own is not None and resuming and self._faces(own, TURN_CONTINUE_DEG):
+            if own is not None and resuming and self._faces(own, RESUME_FACING_DEG):
                 self._resume_avoid(own)
             elif own is not None and not self.aligned(own):
                 self._enter_align(t, own)
@@ -591,10 +594,14 @@ class MissionRunner:
 
     def _resume_avoid(self, own: OwnShipState) -> None:
         """Re-engaged on an avoiding leg under way, the vehicle still facing it within
-        TURN_CONTINUE_DEG: the leg goes on in its frame from the along-track speed the
-        vehicle kept through the autopilot's Hold (ramping back up to the cruise speed), as
-        a leg is flown on through a turn that small. Stopping to ALIGN and starting again
-        from rest cost a 2 s offboard outage some 15 s of flight."""
+        RESUME_FACING_DEG: the leg goes on in its frame from the along-track speed the
+        vehicle kept through the autopilot's Hold (ramping back up to the cruise speed, but
+        not into an aiming point out of reach: :meth:`_along_reference`). Stopping to ALIGN
+        and starting again from rest cost a 2 s offboard outage some 15 s of flight; within
+        5 deg only (TURN_CONTINUE_DEG), the Hold's yaw swing (up to 6.4 deg in the
+        acceptance set) stopped two flights in 180 to align, and they ended at the
+        scenario's 50 s limit.
+        """
         u = self._fly_leg_from(own)
         self.v_along_resumed = self.v_along_ramp is not None
         self.emit("phase", f"avoid: leg {self.leg} resumed at {u:.1f} m/s along it")
