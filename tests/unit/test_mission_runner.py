@@ -23,7 +23,7 @@ from visavoid.companion.mission_runner import (
     yaw_of,
 )
 from visavoid.companion.setpoints import GuidanceCommand
-from visavoid.core.avoider import AvoiderStep
+from visavoid.core.avoider import AvoiderStep, TrackInfo
 from visavoid.core.legs import LegFrame, wrap_pi
 from visavoid.core.types import OwnShipState
 
@@ -295,11 +295,26 @@ def test_a_first_engagement_still_aligns_within_one_degree():
     assert r.phase == Phase.ALIGN
 
 
-def _step(t_s: float, critical: bool, demand: float) -> AvoiderStep:
-    """An avoider step with (or without) a critical track whose command asks for
-    ``demand`` times the paper mission's 4 m/s² limit (saturated above 1): all the
-    along-track reference reads of it."""
+def _step(t_s: float, critical: bool, demand: float, speed_m_s: float = 0.0) -> AvoiderStep:
+    """An avoider step with (or without) a critical track (id 2, moving east at
+    ``speed_m_s``) whose command asks for ``demand`` times the paper mission's 4 m/s²
+    limit (saturated above 1): all the along-track reference reads of it."""
     a_unlimited = np.array([0.0, -4.0 * demand, 0.0])
+    track = TrackInfo(
+        track_id=2,
+        position_rel_ned_m=np.array([30.0, -10.0, 0.0]),
+        covariance_ned_m2=np.eye(3),
+        obstacle_position_ned_m=np.array([305.0, -30.0, -121.0]),
+        n_updates=100,
+        updated=True,
+        born=False,
+        critical=critical,
+        in_cone=critical,
+        cone_kind="regular",
+        t_go_s=3.0,
+        aiming_point_ned_m=np.array([30.0, -18.0, 0.0]),
+        velocity_ned_m_s=np.array([0.0, speed_m_s, 0.0]),
+    )
     return AvoiderStep(
         time_s=t_s,
         accel_cmd_ned_m_s2=a_unlimited / max(1.0, demand),
@@ -310,7 +325,7 @@ def _step(t_s: float, critical: bool, demand: float) -> AvoiderStep:
         t_f_s=t_s + 3.0,
         saturated=demand > 1.0,
         accel_unlimited_ned_m_s2=a_unlimited,
-        tracks=(),
+        tracks=(track,),
         ztest=np.zeros((0, 0)),
         ztest_track_ids=(),
         measurement_track_ids=(),
@@ -336,8 +351,8 @@ def test_a_resumed_leg_does_not_speed_up_into_an_aiming_point_out_of_reach(resum
     acceleration needed, and it passed at 95 ft. On a resumed leg the ramp now holds while
     the critical track's command asks for RAMP_HOLD_DEMAND of the limit or more, and slows
     at RAMP_ACCEL_M_S2 while it is at the limit, to no lower than RAMP_MIN_SPEED_FRACTION
-    of the cruise; it ramps up again below that demand. A leg begun from rest after ALIGN
-    ramps up as before."""
+    of the cruise; it ramps up again below that demand, or for a critical track that moves
+    (RAMP_STATIC_SPEED_M_S). A leg begun from rest after ALIGN ramps up as before."""
     m = load_mission(ROOT / "sim" / "scenarios" / "missions" / "paper_unknown_range.toml")
     cruise = m.cruise_speed_m_s
     if resumed:
@@ -363,8 +378,9 @@ def test_a_resumed_leg_does_not_speed_up_into_an_aiming_point_out_of_reach(resum
     slowed = _along_refs(r, veh, [_step(veh.t + i * DT, True, 2.0) for i in range(30)])
     low = _along_refs(r, veh, [_step(veh.t + i * DT, True, 0.3) for i in range(15)])
     free = _along_refs(r, veh, [_step(veh.t + i * DT, False, 0.3) for i in range(15)])
+    moving = _along_refs(r, veh, [_step(veh.t + i * DT, True, 2.0, 9.0) for i in range(15)])
     if not resumed:
-        ramp = np.diff(held[1:] + slowed + low + free)
+        ramp = np.diff(held[1:] + slowed + low + free + moving)
         np.testing.assert_allclose(
             ramp, RAMP_ACCEL_M_S2 * DT, rtol=1e-9, err_msg=f"from rest (t0 {t0:.2f} s)"
         )
@@ -383,4 +399,10 @@ def test_a_resumed_leg_does_not_speed_up_into_an_aiming_point_out_of_reach(resum
         RAMP_ACCEL_M_S2 * DT,
         rtol=1e-9,
         err_msg="asked for less than RAMP_HOLD_DEMAND, or nothing critical: the ramp goes up",
+    )
+    np.testing.assert_allclose(
+        np.diff([free[-1], *moving]),
+        RAMP_ACCEL_M_S2 * DT,
+        rtol=1e-9,
+        err_msg="a critical track moving at 9 m/s (a crossing intruder): the ramp goes up",
     )

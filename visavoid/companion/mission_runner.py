@@ -97,6 +97,9 @@ RAMP_MIN_SPEED_FRACTION = 0.5
 #: a resumed leg's ramp holds its speed while the critical track's command asks for this
 #: fraction of the acceleration limit or more (MissionRunner._along_reference)
 RAMP_HOLD_DEMAND = 0.5
+#: ... for a critical track estimated to move no faster than this (m/s); the static
+#: obstacle model's tracks do not move at all
+RAMP_STATIC_SPEED_M_S = 1.0
 
 
 class Phase(Enum):
@@ -366,9 +369,18 @@ class MissionRunner:
 
     def _resumed_demand(self, step) -> float:
         """On a resumed leg's ramp, the lateral acceleration the avoider's step asks for
-        its critical track (before the limit), as a fraction of the limit; else 0."""
+        its critical track (before the limit), as a fraction of the limit; else 0. Also 0
+        for a critical track estimated to move faster than RAMP_STATIC_SPEED_M_S: slowing
+        buys lateral reach against a static obstacle, but against a crossing intruder it
+        only changes where the two meet (the crossing_right scenario under link_outage
+        passed its intruder at 50 ft slowed, 71 ft not)."""
         if not self.v_along_resumed or step is None or step.critical_track_id is None:
             return 0.0
+        for info in step.tracks:
+            if info.track_id == step.critical_track_id:
+                if float(np.linalg.norm(info.velocity_ned_m_s)) > RAMP_STATIC_SPEED_M_S:
+                    return 0.0
+                break
         a_lat = np.asarray(step.accel_unlimited_ned_m_s2, dtype=float)[1:]
         return float(np.hypot(a_lat[0], a_lat[1])) / self.m.avoidance.accel_limit_m_s2
 
