@@ -45,17 +45,13 @@ def test_ground_start_arms_takes_off_and_flies_the_mission(tmp_path, run_cli):
     assert stats["lockstep_stalls"] == 0
 
 
-@pytest.mark.parametrize("preset", ["link_outage", "companion_restart"])
-def test_a_leg_resumed_next_to_a_sphere_slows_for_its_aiming_point(tmp_path, run_cli, preset):
-    """Layout 128 of the 1,000-layout acceptance set (sim/scenarios/regressions): the
-    offboard outage (or the companion's restart) comes 3 s before sphere4, and the leg
-    resumes from 10 m/s with its aiming point out of the acceleration limit's reach. It
-    ramped up to the cruise speed and passed at 95.0 ft (95.3 ft), 100 ft asked; now the
-    resumed leg holds its speed while a track is critical and slows while the command is
-    at the limit."""
+def _fly_regression(run_cli, tmp_path, name: str, preset: str) -> tuple[dict, list[str]]:
+    """Fly sim/scenarios/regressions/<name>.toml at seed 1 under the fault ``preset``;
+    asserts every criterion passed and returns (metrics, the companion's phase and rejoin
+    event texts)."""
     import csv
 
-    scenario = ROOT / "sim" / "scenarios" / "regressions" / "resume_near_sphere.toml"
+    scenario = ROOT / "sim" / "scenarios" / "regressions" / f"{name}.toml"
     r = run_cli(
         "visavoid-sim", "fly", scenario, "--seed", "1", "--faults", preset,
         "--out", tmp_path, "--no-report",
@@ -65,6 +61,18 @@ def test_a_leg_resumed_next_to_a_sphere_slows_for_its_aiming_point(tmp_path, run
     assert not failed and r.returncode == 0, (failed, m["min_separation_ft"], r.stdout[-1500:])
     with open(tmp_path / "companion" / "events.csv", newline="") as f:
         texts = [e["text"] for e in csv.DictReader(f) if e["kind"] in ("phase", "rejoin")]
+    return m, texts
+
+
+@pytest.mark.parametrize("preset", ["link_outage", "companion_restart"])
+def test_a_leg_resumed_next_to_a_sphere_slows_for_its_aiming_point(tmp_path, run_cli, preset):
+    """Layout 128 of the 1,000-layout acceptance set (sim/scenarios/regressions): the
+    offboard outage (or the companion's restart) comes 3 s before sphere4, and the leg
+    resumes from 10 m/s with its aiming point out of the acceleration limit's reach. It
+    ramped up to the cruise speed and passed at 95.0 ft (95.3 ft), 100 ft asked; now the
+    resumed leg holds its speed while the command asks for half the limit and slows while
+    it is at the limit."""
+    _, texts = _fly_regression(run_cli, tmp_path, "resume_near_sphere", preset)
     assert any("resumed at" in t for t in texts), f"the leg was not resumed: {texts}"
     assert any(t.startswith("ramp: slowing") for t in texts), f"it did not slow: {texts}"
 
@@ -74,18 +82,7 @@ def test_a_leg_resumed_with_the_holds_yaw_swing_goes_on_without_stopping(tmp_pat
     Hold leaves the vehicle's yaw 6.4 deg off the leg. Resumed only within 5 deg, it
     stopped to align and its flight ended at the scenario's 50 s limit with the final stop
     unfinished; now it resumes (RESUME_FACING_DEG) and the ramp keeps it clear of sphere3."""
-    import csv
-
-    scenario = ROOT / "sim" / "scenarios" / "regressions" / "resume_yawed.toml"
-    r = run_cli(
-        "visavoid-sim", "fly", scenario, "--seed", "1", "--faults", "link_outage",
-        "--out", tmp_path, "--no-report",
-    )  # fmt: skip
-    m = json.loads((tmp_path / "metrics.json").read_text())
-    failed = [k for k, c in m["criteria"].items() if not c["ok"]]
-    assert not failed and r.returncode == 0, (failed, m["min_separation_ft"], r.stdout[-1500:])
-    with open(tmp_path / "companion" / "events.csv", newline="") as f:
-        texts = [e["text"] for e in csv.DictReader(f) if e["kind"] == "phase"]
+    m, texts = _fly_regression(run_cli, tmp_path, "resume_yawed", "link_outage")
     assert not any(t.startswith("align") for t in texts), f"it stopped to align: {texts}"
     assert any("resumed at" in t for t in texts), texts
     assert m["sim_duration_s"] < 48.0, f"the flight took {m['sim_duration_s']:.1f} s of 50"
