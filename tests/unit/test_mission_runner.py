@@ -236,7 +236,10 @@ def test_the_return_slows_along_the_leg_to_reach_the_waypoint_from_far_aside(tmp
     miss, v, events = _return_after_a_late_jump(tmp_path, 0.6)
     assert miss < 5.0 * FT, f"with return_accel_fraction 0.6 the waypoint missed by {miss:.2f} m"
     assert 0.25 * 50 * FT <= v < 0.8 * 50 * FT, f"along-track reference went down to {v:.2f} m/s"
-    assert any(k == "phase" and s.startswith("return: slowing") for _, k, s in events), events
+    logged = [s for _, k, s in events if k == "phase" and s.startswith("return: slowing")]
+    # once, and only for a real slow-down: the cap hovers within a rate step of the cruise
+    # speed on most legs, and every dip below it was logged (71 lines here, "to 15.24 m/s")
+    assert len(logged) == 1, logged
 
 
 def _mid_leg_runner(mission):

@@ -91,6 +91,9 @@ RAMP_ACCEL_M_S2 = 1.5
 #: the return's slow-down (return_accel_fraction) goes no lower than this fraction of the
 #: cruise speed
 RETURN_MIN_SPEED_FRACTION = 0.25
+#: the return's slow-down is logged once a leg, when its cap first falls this far (m/s)
+#: below the cruise speed (it hovers within a rate step of it on most legs)
+RETURN_LOG_M_S = 0.1
 #: a ramp that slows for an aiming point out of reach (MissionRunner._along_reference)
 #: goes no lower than this fraction of the cruise speed
 RAMP_MIN_SPEED_FRACTION = 0.5
@@ -185,6 +188,8 @@ class MissionRunner:
         #: along-track speed the return to the waypoint allows (m/s; return_accel_fraction);
         #: None: the cruise speed
         self.v_along_return: float | None = None
+        #: the return's slow-down was logged on this leg
+        self._return_logged = False
         #: the yaw sent (rad); None: the autopilot holds its heading
         self.yaw_sp: float | None = None
         self.prev_t: float | None = None
@@ -310,6 +315,7 @@ class MissionRunner:
     def _set_frame(self, new: LegFrame) -> None:
         old, self.frame = self.frame, new
         self.v_along_return = None
+        self._return_logged = False
         if old is not None and self.v_ref_L is not None:
             self.v_ref_L = new.to_leg(old.to_ned(self.v_ref_L))
         self.on_new_frame(old, new)
@@ -412,7 +418,8 @@ class MissionRunner:
         if cap >= cruise:
             self.v_along_return = None
             return v_al, a_al
-        if self.v_along_return is None:
+        if not self._return_logged and cap < cruise - RETURN_LOG_M_S:
+            self._return_logged = True
             self.emit("phase", f"return: slowing along the leg to {cap:.2f} m/s for the waypoint")
         self.v_along_return = cap
         if cap >= v_al:
