@@ -178,11 +178,9 @@ class MissionRunner:
         self.v_ref_L: np.ndarray | None = None
         #: along-track speed reference while a leg ramps up from rest (m/s); None at cruise
         self.v_along_ramp: float | None = None
-        #: the ramp is slowing for an aiming point out of reach (logged once per slow-down)
-        self.v_along_ramp_slowing = False
-        #: the ramp is held or slowing for a critical track (an episode: it began at no more
-        #: than the vehicle's along-track speed)
-        self.v_along_ramp_checked = False
+        #: a resumed ramp's episode for a critical track: "hold", "slow" (logged as it
+        #: begins) or None; an episode begins at no more than the vehicle's speed
+        self.v_along_ramp_episode: str | None = None
         #: the ramp is a resumed leg's (MissionRunner._resume_avoid), not one from rest
         self.v_along_resumed = False
         #: along-track speed the return to the waypoint allows (m/s; return_accel_fraction);
@@ -350,12 +348,12 @@ class MissionRunner:
         if demand >= RAMP_HOLD_DEMAND:
             floor = RAMP_MIN_SPEED_FRACTION * cruise
             base = self.v_along_ramp
-            if not self.v_along_ramp_checked and u_m_s is not None:
+            if self.v_along_ramp_episode is None and u_m_s is not None:
                 # the episode starts from the vehicle's speed if it lags below the ramp
-                base = max(min(base, u_m_s), min(base, floor))
+                base = min(base, max(u_m_s, floor))
             if step.saturated:
                 self.v_along_ramp = max(floor, base - a * dt)
-                if not self.v_along_ramp_slowing:
+                if self.v_along_ramp_episode != "slow":
                     self.emit(
                         "phase",
                         f"ramp: slowing along the leg from {base:.2f} m/s, the aiming point "
@@ -363,10 +361,9 @@ class MissionRunner:
                     )
             else:
                 self.v_along_ramp = base
-            self.v_along_ramp_checked = True
-            self.v_along_ramp_slowing = bool(step.saturated)
+            self.v_along_ramp_episode = "slow" if step.saturated else "hold"
             return self.v_along_ramp, (self.v_along_ramp - base) / dt if dt > 0.0 else 0.0
-        self.v_along_ramp_checked = self.v_along_ramp_slowing = False
+        self.v_along_ramp_episode = None
         self.v_along_ramp = min(cruise, self.v_along_ramp + a * dt)
         if self.v_along_ramp >= cruise:
             self.v_along_ramp = None
@@ -382,11 +379,9 @@ class MissionRunner:
         passed its intruder at 50 ft slowed, 71 ft not)."""
         if not self.v_along_resumed or step is None or step.critical_track_id is None:
             return 0.0
-        for info in step.tracks:
-            if info.track_id == step.critical_track_id:
-                if float(np.linalg.norm(info.velocity_ned_m_s)) > RAMP_STATIC_SPEED_M_S:
-                    return 0.0
-                break
+        critical = step.track(step.critical_track_id)
+        if float(np.linalg.norm(critical.velocity_ned_m_s)) > RAMP_STATIC_SPEED_M_S:
+            return 0.0
         a_lat = np.asarray(step.accel_unlimited_ned_m_s2, dtype=float)[1:]
         return float(np.hypot(a_lat[0], a_lat[1])) / self.m.avoidance.accel_limit_m_s2
 
@@ -634,7 +629,8 @@ class MissionRunner:
         self.v_ref_L = None
         u = float(self.frame.to_leg(own.velocity_ned_m_s)[0])
         self.v_along_ramp = max(0.0, u) if u < self.m.cruise_speed_m_s else None
-        self.v_along_resumed = self.v_along_ramp_checked = self.v_along_ramp_slowing = False
+        self.v_along_resumed = False
+        self.v_along_ramp_episode = None
         self.yaw_sp = self.frame.heading_rad
         return u
 
