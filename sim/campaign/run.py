@@ -87,6 +87,11 @@ from sim.flights.fly import spin_ms_error
 from sim.scenarios.scenario import SCENARIO_DIR, ScenarioError, load_scenario
 
 #: the figures of each flight carried into the summary (metrics.json keys)
+#: a campaign flight's simulator blocks at once for its setpoint (serve's default polls for
+#: 3 ms first): with a flight per core, the poll burns CPU another flight's processes
+#: want. Same figures; 0.3-0.6 CPU-s less a paper flight (docs/performance.md, session 14)
+CAMPAIGN_LOCKSTEP_SPIN_MS = 0.0
+
 SUMMARY_KEYS = (
     "min_separation_m",
     "waypoint_miss_m",
@@ -353,8 +358,10 @@ def build_parser() -> argparse.ArgumentParser:
         "--lockstep-spin-ms",
         type=float,
         metavar="MS",
+        default=CAMPAIGN_LOCKSTEP_SPIN_MS,
         help="each flight's simulator polls this long for a setpoint before it blocks "
-        "(fly --lockstep-spin-ms; default serve's)",
+        f"(fly --lockstep-spin-ms; default {CAMPAIGN_LOCKSTEP_SPIN_MS:g}: flights share the "
+        "cores, and a poll takes CPU from the others)",
     )
     ap.add_argument("--report", action="store_true", help="also draw each flight's report")
     ap.add_argument(
@@ -470,8 +477,7 @@ def _new_plan(args: argparse.Namespace, argv: list[str], out: Path) -> list[Flig
         extra += ["--vehicle-model", args.vehicle_model]
     if (bad := spin_ms_error(args.lockstep_spin_ms)) is not None:
         return _err(bad)
-    if args.lockstep_spin_ms is not None:
-        extra += ["--lockstep-spin-ms", repr(args.lockstep_spin_ms)]
+    extra += ["--lockstep-spin-ms", repr(args.lockstep_spin_ms)]
     try:
         factors = sweep_factors(args)
     except ValueError as e:  # an unknown fault preset, named

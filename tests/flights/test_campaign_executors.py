@@ -141,6 +141,20 @@ def test_the_sweep_is_the_product_and_a_new_factor_plugs_in(tmp_path):
     assert lo < 0.5 < hi
 
 
+def test_campaign_flights_block_for_their_setpoint_unless_told_to_poll(tmp_path):
+    """A campaign's flights share the cores: each simulator blocks at once for its
+    setpoint (serve's default polls for 3 ms first); --lockstep-spin-ms still sets it."""
+
+    def fly_args(*opts):
+        args = campaign.build_parser().parse_args(["paper", "--out", str(tmp_path), *opts])
+        specs = campaign._new_plan(args, [], tmp_path)
+        assert not isinstance(specs, int), specs
+        return specs[0].fly_args
+
+    assert fly_args()[-2:] == ("--lockstep-spin-ms", "0.0")
+    assert fly_args("--lockstep-spin-ms", "3")[-2:] == ("--lockstep-spin-ms", "3.0")
+
+
 def test_resume_takes_its_plan_and_a_new_campaign_does_not_overwrite_one(tmp_path, capsys):
     out = tmp_path / "c"
     assert campaign.main(["--out", str(out), "--resume"]) == 2
