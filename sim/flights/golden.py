@@ -11,8 +11,9 @@ or an intended change whose new figures are then recorded with ``golden update``
     visavoid-sim golden check-campaign CAMPAIGN_DIR --reference FILE   # every flight
     visavoid-sim golden update-campaign CAMPAIGN_DIR --reference FILE
 
-A campaign reference holds, per flight (its scenario name), the verdict and the same
-figures: a regression set of generated layouts (``tests/flights/test_layouts_regression.py``)
+A campaign reference holds, per flight (its campaign key: the scenario, the sweep's other
+factors such as ``faults=P``, and the seed), the verdict and the same figures, a flight a
+line: a regression set of generated layouts (``tests/flights/test_layouts_regression.py``)
 then names the flight, and the metric, that moved, and a flight whose verdict changed.
 
 Tolerances are sized to each quantity: lengths in m well below anything a change of
@@ -116,17 +117,47 @@ def _figures(metrics: dict, where: str) -> dict:
     if missing:
         raise GoldenError(f"{where} has no {missing}")
     keep |= {k: metrics[k] for k in OPTIONAL_TOLERANCES if k in metrics}
-    return keep | {k: metrics.get(k) for k in ("scenario", "seed", "passed")}
+    return keep | {k: metrics.get(k) for k in ("scenario", "seed", "passed", "fault_presets")}
 
 
 def campaign_flights(campaign_dir: Path) -> dict[str, dict]:
-    """A campaign directory's flights: 'scenario seed S' -> that flight's metrics.json."""
+    """A campaign directory's flights: its flight key ('scenario seed S', or with the
+    sweep's other factors, 'scenario faults=P seed S') -> that flight's metrics.json."""
     doc = _load_json(Path(campaign_dir) / "campaign.json", "campaign")
     out = {}
     for r in doc.get("results", []):
-        name = f"{r['scenario']} seed {r['seed']}"
+        name = r.get("key") or f"{r['scenario']} seed {r['seed']}"
+        if name in out:
+            raise GoldenError(f"{campaign_dir}: two flights are both {name!r}")
         out[name] = _load_json(Path(r["run_dir"]) / "metrics.json", f"{name}'s metrics")
     return out
+
+
+#: decimals a campaign reference keeps of a figure: 0.1 mm and 0.1 ms, far inside the
+#: tolerances (TOLERANCES: 5 cm, 50 ms)
+REFERENCE_DECIMALS = 4
+
+
+def _rounded(x):
+    """x with every float rounded to REFERENCE_DECIMALS (in lists and dicts too)."""
+    if isinstance(x, float):
+        return round(x, REFERENCE_DECIMALS)
+    if isinstance(x, list):
+        return [_rounded(v) for v in x]
+    if isinstance(x, dict):
+        return {k: _rounded(v) for k, v in x.items()}
+    return x
+
+
+def write_campaign_reference(path: Path, figures: dict[str, dict]) -> None:
+    """Write a campaign reference: a JSON object, one flight a line (sorted), so that a
+    1,000-flight reference stays small and its diff names the flights that changed."""
+    lines = [
+        f"{json.dumps(k)}: {json.dumps(_rounded(v), sort_keys=True)}"
+        for k, v in sorted(figures.items())
+    ]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("{\n" + ",\n".join(lines) + "\n}\n")
 
 
 def compare_campaign(flights: dict[str, dict], reference: dict) -> list[str]:
@@ -209,8 +240,7 @@ def _campaign_main(args) -> int:
         flights = campaign_flights(args.run_dir)
         if args.action == "update-campaign":
             ref = {n: _figures(m, n) for n, m in flights.items()}
-            args.reference.parent.mkdir(parents=True, exist_ok=True)
-            args.reference.write_text(json.dumps(ref, indent=1, sort_keys=True) + "\n")
+            write_campaign_reference(args.reference, ref)
             print(f"golden: recorded {len(ref)} flights of {args.run_dir} as {args.reference}")
             return 0
         lines = compare_campaign(flights, _load_json(args.reference, "reference"))

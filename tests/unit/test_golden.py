@@ -72,3 +72,41 @@ def test_cli_check_exit_codes(tmp_path, capsys):
 def test_paper_reference_is_checked_in():
     ref = json.loads(reference_path("paper").read_text())
     assert ref["scenario"] == "paper" and set(TOLERANCES) <= set(ref)
+
+
+def _campaign(tmp_path, flights: dict[str, dict]):
+    """A campaign directory: campaign.json's results and each flight's metrics.json."""
+    tmp_path.mkdir()
+    results = []
+    for key, m in flights.items():
+        run = tmp_path / key.replace(" ", "_").replace("=", "-")
+        run.mkdir()
+        (run / "metrics.json").write_text(json.dumps(m))
+        results.append({"key": key, "scenario": m["scenario"], "seed": m["seed"],
+                        "run_dir": str(run)})  # fmt: skip
+    (tmp_path / "campaign.json").write_text(json.dumps({"results": results}))
+    return tmp_path
+
+
+def test_a_fault_campaign_reference_keeps_every_preset_and_names_the_one_that_moved(
+    tmp_path, capsys
+):
+    # one layout and seed under two presets: two flights, not one under the scenario's name
+    flights = {
+        "paper faults=gusty seed 1": _metrics(passed=True),
+        "paper faults=noisy_nav seed 1": _metrics(passed=True, waypoint_miss_m=0.11),
+    }
+    c = _campaign(tmp_path / "c", flights)
+    ref = tmp_path / "ref.json"
+    assert main(["update-campaign", str(c), "--reference", str(ref)]) == 0
+    assert sorted(json.loads(ref.read_text())) == sorted(flights)
+    assert len(ref.read_text().splitlines()) == 2 + 2  # braces, and a line a flight
+    assert main(["check-campaign", str(c), "--reference", str(ref)]) == 0
+    (c / "paper_faults-noisy_nav_seed_1" / "metrics.json").write_text(
+        json.dumps(_metrics(passed=False, waypoint_miss_m=2.0))
+    )
+    assert main(["check-campaign", str(c), "--reference", str(ref)]) == 1
+    out = capsys.readouterr().out
+    assert "MOVED paper faults=noisy_nav seed 1: verdict True -> False" in out
+    assert "MOVED paper faults=noisy_nav seed 1: waypoint_miss_m" in out
+    assert not [line for line in out.splitlines() if line.startswith("MOVED") and "gusty" in line]
