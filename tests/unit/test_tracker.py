@@ -469,6 +469,21 @@ def test_an_established_track_is_kept_and_a_glimpse_that_left_the_view_is_not():
     assert _confirmed_then_unseen(tr, 3, R_unseen=R_edge) == []
 
 
+def test_a_glimpse_that_placed_its_obstacle_is_kept_out_of_view():
+    # the glimpse of the test above, but its position known to within miss_keep_sigma_m
+    # (layout 0189 under companion_restart: a restored track of 8 updates, σ 6.4 m, left
+    # the view during the Hold and was deleted; its sphere was passed at 94 ft)
+    R_away = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    probe = make_tracker(confirm_updates=3)
+    _confirmed_then_unseen(probe, 3, frames=0)
+    sigma_m = math.sqrt(float(np.linalg.eigvalsh(probe.tracks[0].P)[-1]))
+    assert 10.0 < sigma_m < 20.0, sigma_m  # the range σ at birth (15 m), hardly shrunk
+    for keep_m, gone in ((1.1 * sigma_m, []), (0.9 * sigma_m, [15])):
+        tr = make_tracker(confirm_updates=3, miss_delete_frames=15, miss_keep_sigma_m=keep_m)
+        got = _confirmed_then_unseen(tr, 3, R_unseen=R_away)
+        assert got == gone, f"σ {sigma_m:.1f} m, keep within {keep_m:.1f} m: deleted at {got}"
+
+
 def test_a_measurement_near_the_prediction_is_not_a_miss():
     # a measurement 25 px from the track's pixel, outside its gate, every frame (a blob
     # two spheres share, a neighbour): the track is not deleted

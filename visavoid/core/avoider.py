@@ -216,6 +216,8 @@ class Avoider:
             depth_order=config.depth_order,
             reopen_frames=config.reopen_frames,
             miss_delete_frames=config.miss_delete_frames,
+            # a glimpse that placed its obstacle within d is kept out of view
+            miss_keep_sigma_m=config.d_m,
         )
         self._prev: OwnShipState | None = None
         self._last_critical_id: int | None = None

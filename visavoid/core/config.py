@@ -111,8 +111,9 @@ class AvoiderConfig:
       on the ground the detector took for a sphere in three frames, confirmed, then
       coasting with σ ~80 m into the criteria: three waypoint misses in the first 49
       layouts under the distractors preset); so is one predicted outside the image that
-      many frames in a row (a glimpse at the border that left the view). Established
-      tracks are kept, in view or out of it, as the paper keeps them. 0 = never.
+      many frames in a row (a glimpse at the border that left the view), unless its
+      position σ is within ``d_m`` (the glimpse placed it). Established tracks are kept,
+      in view or out of it, as the paper keeps them. 0 = never.
     manoeuvre_urgency: an obstacle is critical from the time-to-go its manoeuvre needs, if
       that exceeds T: sqrt(3Δ/a) + MANOEUVRE_LAG_S for an aiming point Δ off the line of
       flight at the acceleration limit a (see :func:`visavoid.core.criteria.assess`). With the

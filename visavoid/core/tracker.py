@@ -815,7 +815,11 @@ class Tracker:
     at the border, too short to say where along its line of sight it is, that the view
     will not tell more of (the distractors preset: a ground box's track, 3 updates in 0.1 s
     at the bottom border, σ 76-90 m along its line of sight, coasted below the view and
-    became critical 4-6 s later; waypoint misses of 6-67 ft). A track with more updates is
+    became critical 4-6 s later; waypoint misses of 6-67 ft) -- unless the glimpse did
+    place it: a track out of view whose position σ (the largest of P's axes) is at most
+    ``miss_keep_sigma_m`` is an obstacle there, and is kept (layout 0189 of seed 16: a
+    sphere seen for 1.3 s, σ 6.4 m, left the view during an outage's Hold and was
+    deleted; passed at 94 ft). A track with more updates is
     an obstacle that was there, kept out of view as the paper keeps obstacle 1; near a
     measurement or another track it may share a blob or hide behind a sphere, and within
     MISS_MARGIN_PX of the border a sphere half out of the image is not measured at its
@@ -858,6 +862,7 @@ class Tracker:
         depth_order: bool = False,
         reopen_frames: int = 0,
         miss_delete_frames: int = 0,
+        miss_keep_sigma_m: float = 0.0,
     ) -> None:
         if assignment not in ASSIGNMENTS:
             raise InputError(f"assignment: must be one of {ASSIGNMENTS}, got {assignment!r}")
@@ -896,6 +901,7 @@ class Tracker:
         self.confirm_updates = int(confirm_updates)
         self.tentative_timeout_s = float(tentative_timeout_s)
         self.miss_delete_frames = int(miss_delete_frames)
+        self.miss_keep_sigma_m = float(miss_keep_sigma_m)
         self.shadow_range_m = float(shadow_range_m)
         self.shadow_radius_m = float(shadow_radius_m)
         #: a measurement two tracks gate goes to the surely nearer idle one (class doc)
@@ -1253,10 +1259,20 @@ class Tracker:
                 if not inside or near:  # at the border (half a sphere) or sharing a blob
                     tr.missed_frames = 0
                     continue
+            elif self._placed(tr):  # out of view, but placed: an obstacle, kept
+                tr.missed_frames = 0
+                continue
             tr.missed_frames += 1
             if tr.missed_frames >= self.miss_delete_frames:
                 out.append(tr.track_id)
         return out
+
+    def _placed(self, tr: Track) -> bool:
+        """Is the track's position σ (the square root of P's largest eigenvalue, m) at most
+        ``miss_keep_sigma_m``? (False when that is 0: every glimpse out of view is deleted.)"""
+        if self.miss_keep_sigma_m <= 0.0:
+            return False
+        return float(np.linalg.eigvalsh(tr.P)[-1]) <= self.miss_keep_sigma_m**2
 
     def _in_shadow(self, z_px: np.ndarray, R_CL: np.ndarray, near: list[np.ndarray]) -> bool:
         """Does the line of sight of ideal pixel z_px (camera attitude R_CL) pass within
