@@ -16,8 +16,9 @@
   docs/performance.md).
 * ``-m slow``: issue 20's fault campaigns, the same 1,000 layouts under each fault preset
   of ``sim/scenarios/faults`` by itself, asked to pass >= 99 % under each. Not flown in
-  full yet (7,000 flights, about ten hours on a 2-core machine); docs/performance.md
-  gives the figures of the ten regression layouts under every preset.
+  full yet (7,000 flights, about seven hours on a 2-core machine); the ten regression
+  layouts under every preset are a golden set of their own
+  (``sim/data/golden/faults_regression.json``, also ``-m slow``).
 """
 
 from __future__ import annotations
@@ -34,6 +35,8 @@ from sim.scenarios.layouts import write_layouts
 
 ROOT = Path(__file__).resolve().parents[2]
 REFERENCE = ROOT / "sim" / "data" / "golden" / "layouts_regression.json"
+#: the ten regression layouts under every fault preset, at 6c7f0de (70/70)
+FAULTS_REFERENCE = ROOT / "sim" / "data" / "golden" / "faults_regression.json"
 #: the paper's mission without its range guesses, which encode where its spheres are
 MISSION = ROOT / "sim" / "scenarios" / "missions" / "paper_unknown_range.toml"
 REGRESSION_SEED, REGRESSION_N = 2026, 10
@@ -60,6 +63,21 @@ def test_the_regression_layouts_fly_as_recorded(tmp_path):
     lines = compare_campaign(
         campaign_flights(tmp_path / "campaign"), json.loads(REFERENCE.read_text())
     )
+    assert not lines, "\n".join(lines)
+
+
+@pytest.mark.slow
+def test_the_regression_layouts_under_every_fault_preset_fly_as_recorded(tmp_path):
+    """70 flights, about 8 minutes two at a time: the faults' golden set. Record anew with
+    ``campaign L/*.toml --faults all --seeds 1 --jobs 2 --warm --out C`` and ``golden
+    update-campaign C --reference sim/data/golden/faults_regression.json``."""
+    layouts = write_layouts(
+        "paper", REGRESSION_N, REGRESSION_SEED, tmp_path / "layouts", mission=MISSION
+    )
+    out = tmp_path / "campaign"
+    doc = _campaign(layouts, out, extra=("--warm", "--faults", "all"))
+    assert doc["flights"] == REGRESSION_N * len(FAULT_PRESETS), doc["flights"]
+    lines = compare_campaign(campaign_flights(out), json.loads(FAULTS_REFERENCE.read_text()))
     assert not lines, "\n".join(lines)
 
 
