@@ -156,6 +156,16 @@ class TelemetryServer:
                 due = min(due, s.next_s)
         self._streams_due_s = due
 
+    def send_snapshot(self, link: str) -> None:
+        """Send each of ``link``'s streams once now, their schedules unchanged: what a new
+        client on the link (a restarted companion) would have had from a vehicle that
+        streams on while the lockstep sim holds for it."""
+        st = self.ap.links.get(link)
+        if st is None:
+            return
+        for msg_name in list(st.streams):
+            self.ap._send(link, self.build(msg_name))
+
     def set_interval(self, link: str, msg_id_f: float, interval_us: float) -> int:
         """MAV_CMD_SET_MESSAGE_INTERVAL on ``link`` -> MAV_RESULT (-1 stops the stream,
         0 restores the link's default rate)."""

@@ -81,6 +81,7 @@ import numpy as np
 
 from mavlink_bridge.complog_schema import read_log_table
 from mavlink_bridge.units import FT_TO_M
+from sim.flights.faults import COMPANION_RESTART_S
 from sim.scenarios.scenario import Obstacle, Scenario
 
 GATE_PX = 4.0
@@ -321,6 +322,30 @@ def associate(
     }
 
 
+def _kill_window(scenario: Scenario) -> tuple[float, float] | None:
+    """The companion log's rows the metrics leave out of a flight whose companion is
+    killed and restarted ([faults] companion_kill_at_s): (from, to) s of vehicle time, or
+    None. The sim kills it on the answer to a frame, while the companion writes that
+    frame's rows (after its setpoint, off the latency path): they are in the log or not as
+    the wall clock has it. That frame was captured no earlier than the kill time less
+    the latency or a frame period, whichever is longer, and a physics step; from there to
+    the restart the log is left out, so that the figures are the same every run."""
+    kill_at = scenario.faults.companion_kill_at_s
+    if kill_at is None:
+        return None
+    frame_s = 1.0 / scenario.camera.rate_hz
+    back_s = max(scenario.sim.latency_s, frame_s) + 1.0 / scenario.sim.physics_hz + 1e-6
+    return kill_at - back_s, kill_at + COMPANION_RESTART_S
+
+
+def _without_rows(table: dict[str, np.ndarray], t0_s: float, t1_s: float) -> dict:
+    """A log table ({column: array}) without its rows stamped t0_s <= t_s < t1_s."""
+    if not table or "t_s" not in table:
+        return table
+    keep = ~((table["t_s"] >= t0_s) & (table["t_s"] < t1_s))
+    return {k: v[keep] for k, v in table.items()}
+
+
 def compute_metrics(
     scenario: Scenario,
     truth: dict[str, np.ndarray],
@@ -337,6 +362,8 @@ def compute_metrics(
     frames = read_log_table(comp_dir, "frames")
     meas = read_log_table(comp_dir, "measurements")
     tracks = read_log_table(comp_dir, "tracks")
+    if (window := _kill_window(scenario)) is not None:
+        frames, meas, tracks = (_without_rows(tab, *window) for tab in (frames, meas, tracks))
 
     min_sep, t_closest = [], []
     for ob in obstacles:

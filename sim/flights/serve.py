@@ -312,6 +312,12 @@ class Server:
         #: clock): a cheap moment to flush logs
         self.wait_hook: Callable[[], None] | None = None
         self.pipelined = bool(options.lockstep and options.pipeline and latency > 0)
+        #: pipelined lockstep: the next frame sent is answered before any physics step.
+        #: Set at the start and after a companion restart: the sim starts on the
+        #: companion's first packet, and what it sends until its first setpoint (its
+        #: link-up commands: SET_MESSAGE_INTERVAL, a heartbeat or TIMESYNC first, as the
+        #: wall clock has it) is then all read at that frame's time, not at a later one
+        self._answer_first = True
         # ---- injected faults ([faults], sim.flights.faults; sim.flights.fault_inject)
         self.fault_events = fault_events or FaultEvents()
         self.faults = scenario.faults
@@ -442,6 +448,11 @@ class Server:
             self.restart_hook()
             self._wait_restart(before)
             self.stats.restart_wait_s += time.monotonic() - t0
+            # the held sim's telemetry went to the dead companion: the new one gets the
+            # vehicle's state now, so that its first frame does not wait out
+            # OWNSHIP_WAIT_S for it and the frame after does not race the telemetry
+            self.shim.telemetry.send_snapshot("offboard")
+        self._answer_first = True  # the new companion's link-up lands before any step
 
     def _wait_restart(self, messages_before: int) -> None:
         """Hold the sim (heartbeats at 1 Hz of wall time) until the restarted companion
@@ -487,10 +498,16 @@ class Server:
             self._wait_io(min(0.05, max(0.0, next_hb - time.monotonic())))
         self.stats.start_wait_s = time.monotonic() - t0
 
+    def _sent_to_dead(self, frame_usec: int) -> bool:
+        """Was the frame captured at ``frame_usec`` (µs) sent to a killed companion, before
+        its restart time (so nobody answers it)?"""
+        kill = self._kill
+        return kill is not None and self._kill_state != "before" and frame_usec / US_PER_S < kill[1]
+
     def _lockstep_wait(self, frame_usec: int) -> None:
         need_ms = frame_usec // US_PER_MS
         kill = self._kill
-        if kill is not None and self._kill_state != "before" and frame_usec / US_PER_S < kill[1]:
+        if self._sent_to_dead(frame_usec):
             self.service()  # a frame sent to a dead companion: nobody answers it
             return
         if self.wait_hook is not None:
@@ -686,7 +703,8 @@ class Server:
             # block: before a second frame would be outstanding, or before a step that
             # could need the unanswered frame's setpoint
             while pending is not None and (
-                (queue and queue[0][0] <= truth.time_s + eps)
+                self._answer_first
+                or (queue and queue[0][0] <= truth.time_s + eps)
                 or truth.time_s + eps >= (pending[0] // US_PER_MS) / MS_PER_S + latency
             ):
                 # the clamp strict lockstep applies (it reads the answer at the frame's
@@ -696,6 +714,8 @@ class Server:
                     self._lockstep_wait(pending[0])
                 finally:
                     self.shim.stamp_ceiling_s = None
+                if not self._sent_to_dead(pending[0]):
+                    self._answer_first = False
                 pending = None
                 if self._stop.is_set():
                     return

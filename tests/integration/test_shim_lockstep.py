@@ -191,10 +191,11 @@ def test_pipelined_runs_ahead_at_most_to_the_latency_bound(tmp_path):
             assert sv.server.pipelined
             assert client.wait_for(lambda m: m.get_type() == "HEARTBEAT", 10.0)
             client.link.send(client.link.mav.heartbeat_encode(18, 8, 0, 0, 0))
-            _settle(client, lambda: len(sink.frames) >= 1 and sv.server.stats.steps >= 3, 0.3)
-            # frame 0 out at t = 0; steps began at 0, 8.3, 16.7 ms (< 20 ms); not at 25 ms
+            _settle(client, lambda: len(sink.frames) >= 1, 0.3)
+            # frame 0 out at t = 0, and no step before its answer (the first frame's rule,
+            # the next test)
             assert [f[:2] for f in sink.frames] == [(0, 0)]
-            assert sv.server.stats.steps == 3 and math.isclose(sv.shim.now_s, 3 * PHYS_DT)
+            assert sv.server.stats.steps == 0
             client.link.send(_sp(0))
             _settle(client, lambda: len(sink.frames) >= 2 and sv.server.stats.steps >= 7, 0.3)
             # frame 1 (33.3 ms) sent on the way; now blocked before 58.3 ms >= 33 + 20 ms
@@ -218,6 +219,41 @@ def test_pipelined_runs_ahead_at_most_to_the_latency_bound(tmp_path):
         client.close()
 
 
+def test_what_the_companion_sends_before_its_first_setpoint_acts_at_t0(tmp_path):
+    # the sim starts on the companion's first packet (a heartbeat or TIMESYNC, as its wall
+    # clock has it); its link-up commands may come before or after. Pipelined, the sim
+    # would run ahead of frame 0 to the latency bound and read them there: a 10 ms later
+    # start for the streams they change, and other figures (session 14: 7 of 70 flights of
+    # the faults' golden set moved between two runs on a busy machine). The first frame is
+    # answered before any step: what comes before the first setpoint acts at t = 0.
+    path = write_scenario(tmp_path, lockstep=True, latency_s=0.02, lockstep_timeout_s=2.0)
+    client = Client()
+    sink = RecordingSink()
+    try:
+        with ServedVehicle(path, client, lockstep=True, frame_sink=sink) as sv:
+            assert client.wait_for(lambda m: m.get_type() == "HEARTBEAT", 10.0)
+            client.link.send(client.link.mav.heartbeat_encode(18, 8, 0, 0, 0))
+            _settle(client, lambda: len(sink.frames) >= 1, 0.3)
+            assert [f[:2] for f in sink.frames] == [(0, 0)] and sv.server.stats.steps == 0
+            # after the start: stop ATTITUDE (100 Hz) on this link, then answer frame 0
+            stop = client.link.mav.command_long_encode(
+                1, 1, px4.MAV_CMD_SET_MESSAGE_INTERVAL, 0, 30, -1, 0, 0, 0, 0, 0
+            )
+            client.link.send(stop)
+            client.link.send(_sp(0))
+            _settle(client, lambda: sv.server.stats.steps >= 7, 0.3)
+            assert sv.server.stats.steps == 7
+
+            def stamps(kind: str) -> list[int]:
+                return [m.time_boot_ms for _, m in client.log if m.get_type() == kind]
+
+            assert max(stamps("LOCAL_POSITION_NED")) >= 33  # the streams went on ...
+            late = [t for t in stamps("ATTITUDE") if t > 0]
+            assert not late, f"ATTITUDE after the stop at t = 0, at {late} ms"  # ... but not it
+    finally:
+        client.close()
+
+
 def test_pipelined_holds_the_next_frame_until_the_previous_is_answered(tmp_path):
     # L = 0.12 s > one frame: the sim renders frame k+1 and waits there (never two
     # frames unanswered), so a companion that reads the newest frame never skips one
@@ -228,9 +264,9 @@ def test_pipelined_holds_the_next_frame_until_the_previous_is_answered(tmp_path)
         with ServedVehicle(path, client, lockstep=True, frame_sink=sink) as sv:
             assert client.wait_for(lambda m: m.get_type() == "HEARTBEAT", 10.0)
             client.link.send(client.link.mav.heartbeat_encode(18, 8, 0, 0, 0))
-            _settle(client, lambda: len(sink.frames) >= 1 and sv.server.stats.steps >= 4, 0.3)
+            _settle(client, lambda: len(sink.frames) >= 1, 0.3)
             assert [f[:2] for f in sink.frames] == [(0, 0)]
-            assert sv.server.stats.steps == 4  # at frame 1's time, frame 1 held back
+            assert sv.server.stats.steps == 0  # the first frame is answered before any step
             client.link.send(_sp(0))
             _settle(client, lambda: len(sink.frames) >= 2 and sv.server.stats.steps >= 8, 0.3)
             assert [f[:2] for f in sink.frames] == [(0, 0), (1, 33333)]

@@ -171,6 +171,34 @@ def _flight(tmp_path):
     return sc, truth, cam, comp
 
 
+def test_a_restarted_companions_log_is_read_without_the_rows_of_its_kill(tmp_path):
+    # killed at 12 s on the answer to a frame that it was still logging: that frame's rows
+    # are in the log or not as the wall clock has it. Read without the last frames before
+    # the kill (one latency back, and a physics step) and the 2 s dead time
+    import dataclasses
+
+    from sim.flights.faults import COMPANION_RESTART_S
+
+    sc, truth, cam, comp = _flight(tmp_path)
+    base = compute_metrics(sc, truth, cam, comp, sc.mission, wall_time_s=4.0)
+    kill = dataclasses.replace(sc.faults, companion_kill_at_s=12.0)
+    killed = dataclasses.replace(sc, faults=kill)
+    m = compute_metrics(killed, truth, cam, comp, sc.mission, wall_time_s=4.0)
+    t = np.arange(0.0, 40.0, 1 / 30)
+    back = max(sc.sim.latency_s, 1 / 30) + 1 / sc.sim.physics_hz
+    left_out = np.sum((t >= 12.0 - back) & (t < 12.0 + COMPANION_RESTART_S))
+    assert 60 < left_out < 70  # 2 s at 30 Hz, and 4 frames before the kill
+    assert m["measurements"] == base["measurements"] - left_out, (m["measurements"], left_out)
+    # the same figures whether the killed frame's rows made it into the log or not
+    meas = comp / "measurements.csv"
+    rows = meas.read_text().splitlines()
+    cut = [r for r in rows[1:] if abs(float(r.split(",")[1]) - 11.9667) < 1e-3]
+    assert len(cut) == 1
+    meas.write_text("\n".join(r for r in rows if r not in cut) + "\n")
+    again = compute_metrics(killed, truth, cam, comp, sc.mission, wall_time_s=4.0)
+    assert again["measurements"] == m["measurements"]
+
+
 def test_metrics_and_report_from_logs(tmp_path):
     sc, truth, cam, comp = _flight(tmp_path)
     m = compute_metrics(sc, truth, cam, comp, sc.mission, wall_time_s=4.0)

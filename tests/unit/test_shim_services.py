@@ -256,3 +256,20 @@ def test_body_rate_offboard_integrates_the_rates_and_bad_ones_are_rejected():
     shim.handle("offboard", _att((1, 0, 0, 0), 0.5, mask=0b10000111))  # nothing to fly
     assert shim.counters.setpoints_rejected == before + 3
     assert any("Offboard setpoint ignored" in m.text for m in sink.of("STATUSTEXT"))
+
+
+def test_a_snapshot_sends_each_stream_of_the_link_once_and_keeps_their_schedule():
+    # a restarted companion on a held lockstep sim gets the vehicle's state at once
+    shim, veh, sink = _shim()
+    _run(shim, veh, 0.5)
+    streams = shim.links["offboard"].streams
+    due = {name: s.next_s for name, s in streams.items()}
+    n = len(sink.msgs)
+    shim.telemetry.send_snapshot("offboard")
+    sent = [m.get_type() for m in sink.msgs[n:]]
+    assert sorted(sent) == sorted(streams), (sent, list(streams))
+    assert {name: s.next_s for name, s in streams.items()} == due
+    lpn = sink.msgs[n + sent.index("LOCAL_POSITION_NED")]
+    assert lpn.time_boot_ms == round(shim.now_s * 1000)  # the state of now
+    shim.telemetry.send_snapshot("no such link")  # nothing, no error
+    assert len(sink.msgs) == n + len(sent)
