@@ -291,24 +291,6 @@ def test_update_that_would_put_the_obstacle_behind_the_camera_is_refused():
     assert tr.tracks[0].n_updates == 3 and tr.n_created == 1
 
 
-def test_a_blob_goes_to_the_track_that_explains_it_more_likely_not_by_the_lower_z():
-    # a converged track 100 m ahead and a young one 300 m behind it, nearly on one line
-    # of sight (layouts 0166, 0179, 0192 of seed 16: a sphere hidden behind a nearer
-    # one); the blob is the near sphere's. The young track's wide S gives it the lower z,
-    # but its pair is far less likely: z + ln det S decides
-    tr = make_tracker()
-    near = Track(0, np.array([100.0, 0.0, 0.0]), np.diag([1.0, 0.01, 0.01]), 0.0, 0.0, 10, 100.0)
-    young = Track(1, np.array([300.0, 0.9, 0.0]), np.diag([1e4, 25.0, 25.0]), 0.0, 0.0, 2, 300.0)
-    tr.tracks, tr.n_created = [near, young], 2
-    z = np.array([[CAM.cx + 1.2, CAM.cy]])
-    res = tr.step(0.0, 0.0, np.zeros(3), np.zeros(3), z, np.ones(1), I3)
-    z_near, z_young = res.ztest[0]
-    assert z_young < z_near <= 3.0, res.ztest  # the young track has the lower z ...
-    assert res.measurement_track_ids == (0,), (
-        f"the blob went to track {res.measurement_track_ids}, not the converged near one"
-    )  # ... and the near one the blob
-
-
 def _confirm_two(tr: Tracker) -> None:
     """Three frames of two blobs 2 px apart on the axis, the vehicle still: two tracks,
     born in that order (r0 in creation order), confirmed."""

@@ -163,16 +163,6 @@ def ztest_value(r: np.ndarray, HPHt: np.ndarray, sigma_px: float) -> float:
     return (d * r0 * r0 - (b + c) * r0 * r1 + a * r1 * r1) / det
 
 
-def innovation_log_det(HPHt: np.ndarray, sigma_px: float) -> float:
-    """ln det(H P Hᵀ + σ²I) of a (2, 2) predicted covariance HPHt (px²) and the
-    measurement's σ (px); -inf if not positive. With the z-test (13) it makes the negative
-    log-likelihood of a pair, z + ln det S (up to a constant), the one-to-one assignment's
-    cost."""
-    s2 = sigma_px * sigma_px
-    det = (HPHt[0, 0] + s2) * (HPHt[1, 1] + s2) - HPHt[0, 1] * HPHt[1, 0]
-    return math.log(det) if det > 0.0 else -math.inf
-
-
 def _innovation_inverse(HPHt: np.ndarray, s2: float) -> np.ndarray | None:
     """(H P Hᵀ + s2·I)⁻¹ (2,2) by the explicit 2x2 inverse, or None if not positive."""
     a = HPHt[0, 0] + s2
@@ -745,8 +735,7 @@ class Tracker:
     Parameters (SI): ztest_threshold (gate on eq. 13), sigma_X (process noise, m/√s),
     sigma_r_m (range σ at initialisation), r0_guess_m (one value, or a sequence used in
     track-creation order; beyond its end the last value is reused), assignment
-    "one_to_one" (linear_sum_assignment gated on the z-test, its cost the pair's negative
-    log-likelihood z + ln det S) or "greedy" (the
+    "one_to_one" (gated linear_sum_assignment on the z-test matrix) or "greedy" (the
     paper's rule (14): each measurement to its least-z-test track, even if another
     measurement already went there), max_tracks (a birth beyond it evicts the track
     updated longest ago), ztest_birth (birth gate, below).
@@ -978,7 +967,6 @@ class Tracker:
         n_tr = len(pred)
         # ---- z-test matrix (12-13)
         zt = np.full((n_meas, n_tr), math.inf)
-        log_det = np.zeros((n_meas, n_tr))  # ln det S of each pair, for the assignment
         innovations: list[Innovation | None] = [None] * n_tr
         if n_meas and n_tr:
             for j, (x, P) in enumerate(pred):
@@ -994,16 +982,12 @@ class Tracker:
                 z_hat, _, HPHt = inn
                 for i in range(n_meas):
                     zt[i, j] = ztest_value(z_px[i] - z_hat, HPHt, float(sigma_px[i]))
-                    log_det[i, j] = innovation_log_det(HPHt, float(sigma_px[i]))
         # ---- assignment
         thr = self.ztest_threshold
         pairs: list[tuple[int, int]] = []  # (measurement, track column), in update order
         if n_meas and n_tr:
             if self.assignment == "one_to_one":
-                # the gate is on z; among the gated pairs the most likely assignment wins:
-                # a young track's wide S does not take a converged track's blob by a
-                # lower z (a sphere hidden behind a nearer one, docs/performance.md)
-                cost = np.where(zt <= thr, zt + log_det, _GATED_COST)
+                cost = np.where(zt <= thr, zt, _GATED_COST)
                 rows, cols = linear_sum_assignment(cost)
                 pairs = [
                     (int(i), int(j)) for i, j in zip(rows, cols, strict=True) if zt[i, j] <= thr
