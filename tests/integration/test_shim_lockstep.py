@@ -43,6 +43,15 @@ def _all_read(sv: ServedVehicle, client: Client):
     return lambda: sv.server.offboard.stats.datagrams_in >= client.link.stats.messages_out
 
 
+def _start_pipelined(sv: ServedVehicle, client: Client, sink: RecordingSink) -> None:
+    """The companion's first packet, then frame 0 out at t = 0 and no step before its
+    answer (pipelined lockstep answers the first frame first)."""
+    assert client.wait_for(lambda m: m.get_type() == "HEARTBEAT", 10.0)
+    client.link.send(client.link.mav.heartbeat_encode(18, 8, 0, 0, 0))
+    _settle(client, lambda: len(sink.frames) >= 1, 0.3)
+    assert [f[:2] for f in sink.frames] == [(0, 0)] and sv.server.stats.steps == 0
+
+
 def _sp(ms: int, vx: float = 1.0) -> bytes:
     return encode_setpoint(PositionTarget(ms, velocity_m_s=(vx, 0.0, 0.0)))
 
@@ -189,13 +198,7 @@ def test_pipelined_runs_ahead_at_most_to_the_latency_bound(tmp_path):
     try:
         with ServedVehicle(path, client, lockstep=True, frame_sink=sink) as sv:
             assert sv.server.pipelined
-            assert client.wait_for(lambda m: m.get_type() == "HEARTBEAT", 10.0)
-            client.link.send(client.link.mav.heartbeat_encode(18, 8, 0, 0, 0))
-            _settle(client, lambda: len(sink.frames) >= 1, 0.3)
-            # frame 0 out at t = 0, and no step before its answer (the first frame's rule,
-            # the next test)
-            assert [f[:2] for f in sink.frames] == [(0, 0)]
-            assert sv.server.stats.steps == 0
+            _start_pipelined(sv, client, sink)  # the first frame's rule: the next test
             client.link.send(_sp(0))
             _settle(client, lambda: len(sink.frames) >= 2 and sv.server.stats.steps >= 7, 0.3)
             # frame 1 (33.3 ms) sent on the way; now blocked before 58.3 ms >= 33 + 20 ms
@@ -231,10 +234,7 @@ def test_what_the_companion_sends_before_its_first_setpoint_acts_at_t0(tmp_path)
     sink = RecordingSink()
     try:
         with ServedVehicle(path, client, lockstep=True, frame_sink=sink) as sv:
-            assert client.wait_for(lambda m: m.get_type() == "HEARTBEAT", 10.0)
-            client.link.send(client.link.mav.heartbeat_encode(18, 8, 0, 0, 0))
-            _settle(client, lambda: len(sink.frames) >= 1, 0.3)
-            assert [f[:2] for f in sink.frames] == [(0, 0)] and sv.server.stats.steps == 0
+            _start_pipelined(sv, client, sink)
             # after the start: stop ATTITUDE (100 Hz) on this link, then answer frame 0
             stop = client.link.mav.command_long_encode(
                 1, 1, px4.MAV_CMD_SET_MESSAGE_INTERVAL, 0, 30, -1, 0, 0, 0, 0, 0
@@ -262,11 +262,7 @@ def test_pipelined_holds_the_next_frame_until_the_previous_is_answered(tmp_path)
     sink = RecordingSink()
     try:
         with ServedVehicle(path, client, lockstep=True, frame_sink=sink) as sv:
-            assert client.wait_for(lambda m: m.get_type() == "HEARTBEAT", 10.0)
-            client.link.send(client.link.mav.heartbeat_encode(18, 8, 0, 0, 0))
-            _settle(client, lambda: len(sink.frames) >= 1, 0.3)
-            assert [f[:2] for f in sink.frames] == [(0, 0)]
-            assert sv.server.stats.steps == 0  # the first frame is answered before any step
+            _start_pipelined(sv, client, sink)
             client.link.send(_sp(0))
             _settle(client, lambda: len(sink.frames) >= 2 and sv.server.stats.steps >= 8, 0.3)
             assert [f[:2] for f in sink.frames] == [(0, 0), (1, 33333)]
