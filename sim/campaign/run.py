@@ -86,12 +86,12 @@ from sim.campaign.stats import (
 from sim.flights.fly import spin_ms_error
 from sim.scenarios.scenario import SCENARIO_DIR, ScenarioError, load_scenario
 
-#: the figures of each flight carried into the summary (metrics.json keys)
 #: a campaign flight's simulator blocks at once for its setpoint (serve's default polls for
 #: 3 ms first): with a flight per core, the poll burns CPU another flight's processes
 #: want. Same figures; 0.3-0.6 CPU-s less a paper flight (docs/performance.md, session 14)
 CAMPAIGN_LOCKSTEP_SPIN_MS = 0.0
 
+#: the figures of each flight carried into the summary (metrics.json keys)
 SUMMARY_KEYS = (
     "min_separation_m",
     "waypoint_miss_m",

@@ -807,7 +807,7 @@ class Tracker:
     became critical 4-6 s later; waypoint misses of 6-67 ft) -- unless the glimpse did
     place it: a track out of view whose position σ (the largest of P's axes) is at most
     ``miss_keep_sigma_m`` is an obstacle there, and is kept (layout 0189 of seed 16: a
-    sphere seen for 1.3 s, σ 6.4 m, left the view during an outage's Hold and was
+    sphere seen for 1.3 s, σ 6.4 m, left the view during a companion restart's Hold and was
     deleted; passed at 94 ft). A track with more updates is
     an obstacle that was there, kept out of view as the paper keeps obstacle 1; near a
     measurement or another track it may share a blob or hide behind a sphere, and within
