@@ -9,10 +9,12 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
+from mavlink_bridge.rotations import euler_to_R
 from visavoid.core.camera import CameraModel
 from visavoid.core.tracker import (
     Track,
     Tracker,
+    bearing_ztest,
     ekf_init,
     ekf_predict,
     ekf_update,
@@ -477,3 +479,68 @@ def test_a_measurement_near_the_prediction_is_not_a_miss():
     for j in range(1, 41):
         tr.step((3 + j) * DT, DT, zero, zero, np.array([[345.0, 240.0]]), np.ones(1), I3)
     assert first in [t.track_id for t in tr.tracks]
+
+
+def _seated(tr, x, P, n_updates=20):
+    """Put one track of state (x, P) (F_L, m) with n_updates into tracker tr -> the track."""
+    track = Track(0, np.asarray(x, float), np.asarray(P, float), 0.0, 0.0, n_updates, 100.0)
+    tr.tracks.append(track)
+    tr.n_created = 1
+    return track
+
+
+def _ray(z_px, R_CL):
+    ray_C = np.array([1.0, (z_px[0] - CAM.cx) / CAM.fx, (z_px[1] - CAM.cy) / CAM.fy])
+    return R_CL.T @ (ray_C / np.linalg.norm(ray_C))
+
+
+def test_the_bearing_ztest_is_the_pixel_ztest_on_the_axis():
+    # to first order the two linearisations are one: on the optical axis, where a pixel is
+    # an angle of 1/f, their z-values agree to the square of the residual's angle
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        A = rng.normal(size=(3, 3))
+        P = A @ A.T + np.eye(3)
+        x = np.array([rng.uniform(30.0, 300.0), 0.0, 0.0])
+        z_hat, _, HPHt = innovation(x, P, CAM, I3)
+        z_px = z_hat + rng.normal(0.0, 3.0, 2)
+        pixel = ztest_value(z_px - z_hat, HPHt, 2.0)
+        bearing = bearing_ztest(x, P, _ray(z_px, I3), 2.0 / CAM.fx)
+        assert bearing == pytest.approx(pixel, rel=1e-3, abs=1e-6), (x, pixel, bearing)
+
+
+# layout 0189 under companion_restart, t = 19.13 s (the vehicle rolled 21°): a track of
+# sphere3 73° off the camera's axis, σ (6.4, 3.2, 1.5) m, and sphere1's blob in the
+# lower-left corner of the image
+R_0189 = euler_to_R(0.3630, 0.2231, -0.0320).T
+X_0189 = np.array([10.59, -36.59, 1.02])
+P_0189 = np.diag([6.45, 3.19, 1.49]) ** 2
+Z_0189 = np.array([47.46, 455.29])
+
+
+def test_a_track_far_outside_the_image_does_not_gate_a_blob_far_from_its_bearing():
+    z_hat, _, HPHt = innovation(X_0189, P_0189, CAM, R_0189)
+    assert not CAM.pixel_in_image(*z_hat), z_hat  # predicted ~1,600 px outside
+    assert ztest_value(Z_0189 - z_hat, HPHt, 2.0) < 3.0  # the pixel gate took the blob
+    bearing = bearing_ztest(X_0189, P_0189, _ray(Z_0189, R_0189), 2.0 / CAM.fx)
+    assert bearing > 25.0, bearing  # 42° from its line of sight: not even an outlier
+    tr = make_tracker()
+    track = _seated(tr, X_0189, P_0189)
+    res = tr.step(0.0, 0.0, np.zeros(3), np.zeros(3), Z_0189[None], np.array([2.0]), R_0189)
+    assert res.ztest[0, 0] == pytest.approx(bearing)
+    assert track.n_updates == 20 and res.measurement_track_ids[0] != 0, res
+    np.testing.assert_array_equal(track.x, X_0189)
+
+
+def test_a_track_just_outside_the_image_still_takes_its_sphere_at_the_border():
+    # a sphere re-entering the view: the track predicted 12 px left of the image, its
+    # sphere's blob 3 px inside the left border, consistent with the track's σ
+    x = np.array([100.0, -59.8, 0.0])
+    z_hat, _, _ = innovation(x, np.eye(3), CAM, I3)
+    assert -20.0 < z_hat[0] < -5.0, z_hat
+    z_px = np.array([[3.0, z_hat[1]]])
+    tr = make_tracker()
+    track = _seated(tr, x, np.diag([4.0, 4.0, 1.0]))
+    res = tr.step(0.0, 0.0, np.zeros(3), np.zeros(3), z_px, np.array([2.0]), I3)
+    assert res.measurement_track_ids == (0,), res
+    assert track.n_updates == 21

@@ -163,6 +163,35 @@ def ztest_value(r: np.ndarray, HPHt: np.ndarray, sigma_px: float) -> float:
     return (d * r0 * r0 - (b + c) * r0 * r1 + a * r1 * r1) / det
 
 
+def bearing_ztest(x: np.ndarray, P: np.ndarray, ray: np.ndarray, sigma_rad: float) -> float:
+    """The z-test of eq. (13) in the plane through the predicted relative position x (3,) m
+    (F_L, covariance P (3,3) m²) normal to its line of sight, for a measurement whose unit
+    ray (3,) in F_L has angular noise σ sigma_rad: e = where the ray crosses that plane,
+    less x; S = T P Tᵀ + (|x| σ)² I with T (2,3) the plane's axes. inf if the ray points
+    away from x.
+
+    The pixel z-test linearises h at the prediction: fine where the prediction is in the
+    image (there the two agree to first order), but for a track predicted far outside it
+    H P Hᵀ is huge and its gate takes blobs 40° from its line of sight (Tracker, "Out of
+    the image")."""
+    r = math.sqrt(float(x @ x))
+    c = float(x @ ray) / r if r > 0.0 else 0.0
+    if not c > 0.0:
+        return math.inf
+    u = x / r
+    a = _E_Z if abs(float(u[2])) < 0.9 else _E_X
+    e1 = np.cross(u, a)
+    e1 /= math.sqrt(float(e1 @ e1))
+    T = np.array([e1, np.cross(u, e1)])
+    e = (T @ ray) * (r / c)
+    s = r * sigma_rad
+    return ztest_value(e, T @ P @ T.T, s)
+
+
+_E_X = np.array([1.0, 0.0, 0.0])
+_E_Z = np.array([0.0, 0.0, 1.0])
+
+
 def _innovation_inverse(HPHt: np.ndarray, s2: float) -> np.ndarray | None:
     """(H P Hᵀ + s2·I)⁻¹ (2,2) by the explicit 2x2 inverse, or None if not positive."""
     a = HPHt[0, 0] + s2
@@ -814,6 +843,15 @@ class Tracker:
     MISS_MARGIN_PX of the border a sphere half out of the image is not measured at its
     predicted centre: those are kept.
 
+    Out of the image. A track predicted outside the image has its z-test with a
+    measurement taken also in the plane normal to its line of sight (:func:`bearing_ztest`),
+    and the larger of the two counts. The pixel z-test linearises h at the prediction; far
+    off the axis H P Hᵀ grows without bound and the gate opened on blobs nowhere near the
+    track's bearing (layout 0189 under companion_restart: a track 73° off axis, σ 6.4 m,
+    gated a blob 42° from its line of sight at z 2.7 -- 32 in its own plane -- and, the
+    nearer track, took another sphere's measurement). In the image the two tests agree
+    to first order, and the pixel one is kept alone.
+
     Motion model (``motion_model``): "static" (the paper's, 3 states) or
     "constant_velocity" (6 states, the module docstring): a new track's velocity is 0
     with σ ``sigma_v_m_s`` (m/s) per axis, and it may change as a white acceleration of
@@ -895,6 +933,8 @@ class Tracker:
         self.shadow_radius_m = float(shadow_radius_m)
         #: a measurement two tracks gate goes to the surely nearer idle one (class doc)
         self.depth_order = bool(depth_order)
+        #: px per rad on the axis (the bearing z-test's measurement noise: σ_px / f)
+        self._f = float(min(camera.fx, camera.fy))
         #: outlier frames in a row after which a confirmed track is re-opened (class doc)
         self.reopen_frames = int(reopen_frames)
         self.tracks: list[Track] = []
@@ -968,6 +1008,7 @@ class Tracker:
         # ---- z-test matrix (12-13)
         zt = np.full((n_meas, n_tr), math.inf)
         innovations: list[Innovation | None] = [None] * n_tr
+        rays: np.ndarray | None = None  # the measurements' unit rays in F_L, when needed
         if n_meas and n_tr:
             for j, (x, P) in enumerate(pred):
                 if mount:
@@ -980,8 +1021,14 @@ class Tracker:
                 if inn is None:
                     continue
                 z_hat, _, HPHt = inn
+                outside = not _within(z_hat, self.camera, 0.0)
                 for i in range(n_meas):
-                    zt[i, j] = ztest_value(z_px[i] - z_hat, HPHt, float(sigma_px[i]))
+                    z = ztest_value(z_px[i] - z_hat, HPHt, float(sigma_px[i]))
+                    if outside and z <= self.ztest_birth:  # "Out of the image" (class doc)
+                        if rays is None:
+                            rays = self._rays(z_px, R_CL)
+                        z = max(z, bearing_ztest(x, P, rays[i], float(sigma_px[i]) / self._f))
+                    zt[i, j] = z
         # ---- assignment
         thr = self.ztest_threshold
         pairs: list[tuple[int, int]] = []  # (measurement, track column), in update order
@@ -1206,6 +1253,14 @@ class Tracker:
             if nearer:
                 out[n] = (i, min(nearer)[1])
         return [p for p in out if p is not None], shared
+
+    def _rays(self, z_px: np.ndarray, R_CL: np.ndarray) -> np.ndarray:
+        """Ideal pixels z_px (N,2) -> their unit rays (N,3) in F_L (R_CL (3,3): F_L -> F_C)."""
+        cam = self.camera
+        n = (np.asarray(z_px, float) - (cam.cx, cam.cy)) / (cam.fx, cam.fy)
+        rays_C = np.column_stack([np.ones(len(n)), n])
+        rays_C /= np.linalg.norm(rays_C, axis=1, keepdims=True)
+        return rays_C @ R_CL
 
     @staticmethod
     def _inside(j: int, i: int, z_px: np.ndarray, rad: np.ndarray, innovations: list) -> bool:
