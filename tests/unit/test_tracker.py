@@ -544,3 +544,27 @@ def test_a_track_just_outside_the_image_still_takes_its_sphere_at_the_border():
     res = tr.step(0.0, 0.0, np.zeros(3), np.zeros(3), z_px, np.array([2.0]), I3)
     assert res.measurement_track_ids == (0,), res
     assert track.n_updates == 21
+
+
+def test_the_front_rule_wants_the_nearer_range_measured_not_its_prior():
+    # layout 0221 under lossy_camera, t = 3.07 s: sphere2's track, seen 1.3 s without
+    # parallax, still at its prior range (163 +- 101 m), and sphere1's at 310 +- 16 m,
+    # both gate sphere1's blob (z 1.96 and 0.002). One σ apart, the prior "was nearer"
+    # and took the blob; the range σ summed twice over, it is not
+    def two_tracks(near_range_m, near_sigma_m, near_east_m):
+        tr = make_tracker(depth_order=True)
+        far = np.diag([16.0, 1.4, 1.2]) ** 2
+        near = np.diag([near_sigma_m, 0.5, 0.5]) ** 2
+        tr.tracks = [
+            Track(0, np.array([310.0, 0.0, 0.0]), far, 0.0, 0.0, 100, 183.0),
+            Track(1, np.array([near_range_m, near_east_m, 0.0]), near, 0.0, 0.0, 18, 183.0),
+        ]
+        tr.n_created = 2
+        z = np.array([[CAM.cx, CAM.cy]])
+        return tr.step(0.0, 0.0, np.zeros(3), np.zeros(3), z, np.array([2.0]), I3)
+
+    res = two_tracks(163.0, 101.0, 1.3)
+    assert res.ztest[0, 0] < 0.01 and 1.0 < res.ztest[0, 1] < 3.0, res.ztest
+    assert res.measurement_track_ids == (0,), "a prior range took the blob as the nearer"
+    res = two_tracks(163.0, 20.0, 1.1)  # the same track with its range measured: in front
+    assert 1.0 < res.ztest[0, 1] < 2.0 and res.measurement_track_ids == (1,), res

@@ -736,9 +736,18 @@ def range_and_sigma(x: np.ndarray, P: np.ndarray) -> tuple[float, float]:
     return r, math.sqrt(max(0.0, float(xh @ P @ xh)))
 
 
-def _surely_nearer(a: tuple[float, float], b: tuple[float, float]) -> bool:
-    """Is a (range m, σ m) surely nearer than b: its range plus σ below b's less σ?"""
-    return a[0] + a[1] < b[0] - b[1]
+#: depth_order's front rule: a track takes the blob as the nearer only if its range is
+#: below the other's by more than this many of their range σ summed. At one σ a track
+#: whose range was still its prior (163 +- 101 m: it had seen no parallax) was nearer than
+#: a measured one at 310 +- 16 m, took the blob of the sphere that one tracked and was
+#: dragged 440 m (layout 0221 of seed 16 under lossy_camera, miscalibrated, noisy_nav)
+FRONT_SIGMAS = 2.0
+
+
+def _surely_nearer(a: tuple[float, float], b: tuple[float, float], sigmas: float = 1.0) -> bool:
+    """Is a (range m, σ m) surely nearer than b: its range below b's by more than
+    ``sigmas`` times their σ summed?"""
+    return a[0] + sigmas * a[1] < b[0] - sigmas * b[1]
 
 
 def _reopen(tr: Track, scale: float) -> None:
@@ -793,8 +802,9 @@ class Tracker:
     Front first (``depth_order``). A sphere behind a nearer one shows no blob of its own
     while it is hidden: the one blob there is the near sphere's. When the assignment gives
     a measurement to a track and a confirmed track that took no measurement this frame
-    also gates it and is surely nearer (its range plus one σ below the other's range less
-    one σ, σ² = x̂ᵀPx̂), the nearer track takes it and the far one coasts — unless the far
+    also gates it and is surely nearer (its range below the other's by more than
+    FRONT_SIGMAS times their range σ summed, σ² = x̂ᵀPx̂), the nearer track takes it and
+    the far one coasts — unless the far
     track's z-test is lower by more than DEPTH_ORDER_MAX_DZ (a far sphere larger in the
     image than the near one, nearly concentric, shows as its own disc). Without this the
     far track, its prediction a hair closer or its covariance larger, took the near
@@ -1246,7 +1256,7 @@ class Tracker:
             for k in others:
                 if (
                     zt[i, k] <= self.ztest_threshold
-                    and _surely_nearer(rs[k], rs[j])
+                    and _surely_nearer(rs[k], rs[j], FRONT_SIGMAS)
                     and zt[i, k] <= zt[i, j] + DEPTH_ORDER_MAX_DZ
                 ):
                     nearer.append((rs[k][0], k))
