@@ -546,11 +546,11 @@ def test_a_track_just_outside_the_image_still_takes_its_sphere_at_the_border():
     assert track.n_updates == 21
 
 
-def test_the_front_rule_wants_the_nearer_range_measured_not_its_prior():
+def test_the_front_rule_wants_the_nearer_range_known_not_its_prior():
     # layout 0221 under lossy_camera, t = 3.07 s: sphere2's track, seen 1.3 s without
-    # parallax, still at its prior range (163 +- 101 m), and sphere1's at 310 +- 16 m,
-    # both gate sphere1's blob (z 1.96 and 0.002). One σ apart, the prior "was nearer"
-    # and took the blob; the range σ summed twice over, it is not
+    # parallax, still at about its prior range (163 +- 101 m; the sphere is at 400), and
+    # sphere1's at 310 +- 16 m both gate sphere1's blob (z 1.96 and 0.002). The prior was
+    # "surely nearer" and took the blob; a range known to a quarter of itself is needed
     def two_tracks(near_range_m, near_sigma_m, near_east_m):
         tr = make_tracker(depth_order=True)
         far = np.diag([16.0, 1.4, 1.2]) ** 2

@@ -736,18 +736,19 @@ def range_and_sigma(x: np.ndarray, P: np.ndarray) -> tuple[float, float]:
     return r, math.sqrt(max(0.0, float(xh @ P @ xh)))
 
 
-#: depth_order's front rule: a track takes the blob as the nearer only if its range is
-#: below the other's by more than this many of their range σ summed. At one σ a track
-#: whose range was still its prior (163 +- 101 m: it had seen no parallax) was nearer than
-#: a measured one at 310 +- 16 m, took the blob of the sphere that one tracked and was
-#: dragged 440 m (layout 0221 of seed 16 under lossy_camera, miscalibrated, noisy_nav)
-FRONT_SIGMAS = 2.0
+#: depth_order's front rule: only a track whose range is known to this fraction of itself
+#: (σ_r / r, the relative depth σ, as of an inverse depth) counts as the nearer. A track of
+#: a far sphere seen 1.3 s without parallax, its range still about the prior (163 +- 101 m
+#: against the truth's 400; 126 +- 61 m against 310 in another flight), was otherwise
+#: "surely nearer" than a measured one at 310 +- 16 m (263 +- 6), took the blob of the
+#: sphere that one tracked and was dragged hundreds of metres (layout 0221 of seed 16
+#: under lossy_camera and noisy_nav)
+FRONT_MAX_RELATIVE_SIGMA = 0.25
 
 
-def _surely_nearer(a: tuple[float, float], b: tuple[float, float], sigmas: float = 1.0) -> bool:
-    """Is a (range m, σ m) surely nearer than b: its range below b's by more than
-    ``sigmas`` times their σ summed?"""
-    return a[0] + sigmas * a[1] < b[0] - sigmas * b[1]
+def _surely_nearer(a: tuple[float, float], b: tuple[float, float]) -> bool:
+    """Is a (range m, σ m) surely nearer than b: its range plus σ below b's less σ?"""
+    return a[0] + a[1] < b[0] - b[1]
 
 
 def _reopen(tr: Track, scale: float) -> None:
@@ -802,9 +803,9 @@ class Tracker:
     Front first (``depth_order``). A sphere behind a nearer one shows no blob of its own
     while it is hidden: the one blob there is the near sphere's. When the assignment gives
     a measurement to a track and a confirmed track that took no measurement this frame
-    also gates it and is surely nearer (its range below the other's by more than
-    FRONT_SIGMAS times their range σ summed, σ² = x̂ᵀPx̂), the nearer track takes it and
-    the far one coasts — unless the far
+    also gates it and is surely nearer (its range plus one σ below the other's range less
+    one σ, σ² = x̂ᵀPx̂) and its range known (σ at most FRONT_MAX_RELATIVE_SIGMA of it),
+    the nearer track takes it and the far one coasts — unless the far
     track's z-test is lower by more than DEPTH_ORDER_MAX_DZ (a far sphere larger in the
     image than the near one, nearly concentric, shows as its own disc). Without this the
     far track, its prediction a hair closer or its covariance larger, took the near
@@ -1256,7 +1257,8 @@ class Tracker:
             for k in others:
                 if (
                     zt[i, k] <= self.ztest_threshold
-                    and _surely_nearer(rs[k], rs[j], FRONT_SIGMAS)
+                    and _surely_nearer(rs[k], rs[j])
+                    and rs[k][1] <= FRONT_MAX_RELATIVE_SIGMA * rs[k][0]
                     and zt[i, k] <= zt[i, j] + DEPTH_ORDER_MAX_DZ
                 ):
                     nearer.append((rs[k][0], k))
