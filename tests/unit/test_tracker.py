@@ -568,3 +568,36 @@ def test_the_front_rule_wants_the_nearer_range_known_not_its_prior():
     assert res.measurement_track_ids == (0,), "a prior range took the blob as the nearer"
     res = two_tracks(163.0, 20.0, 1.1)  # the same track with its range measured: in front
     assert 1.0 < res.ztest[0, 1] < 2.0 and res.measurement_track_ids == (1,), res
+
+
+def _known_and_young(known_sigma_m, young_sigma_m, du_px):
+    """A tracked sphere on the axis at 228 m (100 updates, range σ known_sigma_m) and a young
+    track at 370 m (18 updates, range σ young_sigma_m) predicted du_px right of it; one blob
+    there -> the frame's AssociationResult (the tracked one is column 0)."""
+    tr = make_tracker(depth_order=True)
+    known = np.diag([known_sigma_m, 1.0, 1.0]) ** 2
+    young = np.diag([young_sigma_m, 1.0, 1.0]) ** 2
+    east_m = 370.0 * du_px / CAM.fx
+    tr.tracks = [
+        Track(0, np.array([228.0, 0.0, 0.0]), known, 0.0, 0.0, 100, 183.0),
+        Track(1, np.array([370.0, east_m, 0.0]), young, 0.0, 0.0, 18, 183.0),
+    ]
+    tr.n_created = 2
+    z = np.array([[CAM.cx + du_px, CAM.cy]])
+    return tr.step(0.0, 0.0, np.zeros(3), np.zeros(3), z, np.array([2.0]), I3)
+
+
+def test_a_track_of_known_range_takes_the_blob_a_young_one_gates_a_hair_better():
+    # layout 0166 under noisy_nav: the blob of a tracked sphere (228 +- 22 m, z 0.36) went
+    # to a young track still at its prior (370 +- 303 m, z 0.18): an association error
+    res = _known_and_young(21.6, 303.0, 1.9)
+    assert res.ztest[0, 1] < 0.05 and 0.2 < res.ztest[0, 0] < 0.5, res.ztest
+    assert res.measurement_track_ids == (0,), res
+    # neither range known (the tracked one's σ 150 m): the assignment's choice stands
+    res = _known_and_young(150.0, 303.0, 1.9)
+    assert res.ztest[0, 1] < res.ztest[0, 0] <= 3.0, res.ztest
+    assert res.measurement_track_ids == (1,), res
+    # the young track explains the blob much better (by more than DEPTH_ORDER_MAX_DZ)
+    res = _known_and_young(21.6, 303.0, 5.0)
+    assert res.ztest[0, 0] > res.ztest[0, 1] + 2.0, res.ztest
+    assert res.measurement_track_ids == (1,), res

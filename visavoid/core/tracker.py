@@ -736,14 +736,17 @@ def range_and_sigma(x: np.ndarray, P: np.ndarray) -> tuple[float, float]:
     return r, math.sqrt(max(0.0, float(xh @ P @ xh)))
 
 
-#: depth_order's front rule: only a track whose range is known to this fraction of itself
-#: (σ_r / r, the relative depth σ, as of an inverse depth) counts as the nearer. A track of
-#: a far sphere seen 1.3 s without parallax, its range still about the prior (163 +- 101 m
-#: against the truth's 400; 126 +- 61 m against 310 in another flight), was otherwise
-#: "surely nearer" than a measured one at 310 +- 16 m (263 +- 6), took the blob of the
-#: sphere that one tracked and was dragged hundreds of metres (layout 0221 of seed 16
-#: under lossy_camera and noisy_nav)
-FRONT_MAX_RELATIVE_SIGMA = 0.25
+#: depth_order: a track's range is known when its σ is at most this fraction of it (σ_r / r,
+#: the relative depth σ, as of an inverse depth); a track of a sphere seen without
+#: parallax keeps about its prior (163 +- 101 m against the truth's 400). Only a track whose
+#: range is known counts as the nearer (the front rule), and such a track takes a blob from
+#: one whose range is not (known range first; the class docstring)
+KNOWN_RANGE_MAX_RELATIVE_SIGMA = 0.25
+
+
+def _range_known(rs: tuple[float, float]) -> bool:
+    """Is a track's (range m, σ m) known (KNOWN_RANGE_MAX_RELATIVE_SIGMA)?"""
+    return rs[1] <= KNOWN_RANGE_MAX_RELATIVE_SIGMA * rs[0]
 
 
 def _surely_nearer(a: tuple[float, float], b: tuple[float, float]) -> bool:
@@ -804,8 +807,8 @@ class Tracker:
     while it is hidden: the one blob there is the near sphere's. When the assignment gives
     a measurement to a track and a confirmed track that took no measurement this frame
     also gates it and is surely nearer (its range plus one σ below the other's range less
-    one σ, σ² = x̂ᵀPx̂) and its range known (σ at most FRONT_MAX_RELATIVE_SIGMA of it),
-    the nearer track takes it and the far one coasts — unless the far
+    one σ, σ² = x̂ᵀPx̂) and its range known (σ at most KNOWN_RANGE_MAX_RELATIVE_SIGMA of
+    it), the nearer track takes it and the far one coasts — unless the far
     track's z-test is lower by more than DEPTH_ORDER_MAX_DZ (a far sphere larger in the
     image than the near one, nearly concentric, shows as its own disc). Without this the
     far track, its prediction a hair closer or its covariance larger, took the near
@@ -818,7 +821,15 @@ class Tracker:
     larger disc is, not the near sphere: under noisy_nav a near sphere in front of a far one
     larger in the image (6 px apart) took 13 of the far one's blobs, and a far sphere wholly
     behind a near one took the near one's blob whenever the near track's gate just missed
-    it. Off by default; the avoider turns it on.
+    it. Known range first: a blob the assignment gives to a track whose range is not known
+    goes to a confirmed idle track whose range is, if that one gates it too (within
+    DEPTH_ORDER_MAX_DZ of the first's z-test), the nearer of several first. A young track of
+    a sphere hidden behind a tracked one, or merged into its blob, still at its prior
+    range with σ 60-300 m, gated the tracked sphere's blob at a z a hair lower than the
+    tracked one's and took it (seed 16's layouts 0166 under noisy_nav, 0179 under
+    distractors, 0192 miscalibrated, 0221 noisy_nav: one association error each; z
+    0.18 against 0.36, 0.20 against 0.33). Two young tracks, neither range known, are
+    left to the assignment. Off by default; the avoider turns it on.
 
     Re-opening (``reopen_frames`` > 0). A confirmed track whose prediction is confidently
     wrong (a range estimate from a short baseline, frozen while the sphere was hidden)
@@ -1253,12 +1264,12 @@ class Tracker:
                 out[n] = None
                 shared.append(i)
                 continue
-            nearer = []
+            nearer = []  # the front rule, and known range first (class doc)
             for k in others:
                 if (
                     zt[i, k] <= self.ztest_threshold
-                    and _surely_nearer(rs[k], rs[j])
-                    and rs[k][1] <= FRONT_MAX_RELATIVE_SIGMA * rs[k][0]
+                    and _range_known(rs[k])
+                    and (_surely_nearer(rs[k], rs[j]) or not _range_known(rs[j]))
                     and zt[i, k] <= zt[i, j] + DEPTH_ORDER_MAX_DZ
                 ):
                     nearer.append((rs[k][0], k))
