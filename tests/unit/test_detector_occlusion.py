@@ -19,6 +19,7 @@ import numpy as np
 from sim.camera.render import Calibration, Renderer, Sphere
 from sim.scenarios.scenario import DATA_DIR
 from visavoid.core.camera import CameraModel
+from visavoid.vision import fit
 from visavoid.vision.detector import DetectorConfig, MultiScaleDetector
 from visavoid.vision.frames import JpegImage
 
@@ -284,3 +285,56 @@ def test_lone_spheres_keep_the_half_scale_path():
             assert len(got) == 1 and math.hypot(got[0].u_px - t.u_px, got[0].v_px - t.v_px) < 1.0
     assert new.frames_deferred == 0, f"{new.frames_deferred} of 80 lone-sphere frames deferred"
     assert old.frames_deferred >= 3, old.frames_deferred  # what defer_doubt is for
+
+
+#: three flights' frames (camera rotation F_L -> F_C, camera position NED m, red spheres
+#: (centre NED m, radius m)) where a near sphere with a farther one's crescent at its edge
+#: (in 0189 a far sphere with a near one's cap at its edge) was measured twice
+CRESCENT_FRAMES = {
+    # random layout 221, miscalibrated, t = 15.733 s: spheres 36 and 15 px in radius
+    "0221": (((0.999854, 0.011261, 0.012842), (-0.006347, 0.942995, -0.332746),
+              (-0.015857, 0.332616, 0.942929)), (300.7325, -38.3720, -121.7359),
+             (((417.6712, 9.5875, -124.0246), 8.1847), ((461.6578, 19.5972, -124.363), 4.6152))),
+    # random layout 537, t = 9.4 s: spheres 38 and 30 px in radius, 13 px apart
+    "0537": (((0.999381, -0.000002, 0.035175), (0.001508, 0.999083, -0.042798),
+              (-0.035143, 0.042825, 0.998464)), (204.2134, -25.2675, -121.8707),
+             (((325.4136, -1.9089, -147.8066), 8.5414), ((339.3312, -2.3066, -150.4829), 7.6593))),
+    # random layout 189, distractors, t = 1.4 s: spheres 8 (near) and 15 px in radius
+    "0189": (((0.99942, -0.002445, 0.033961), (-0.009215, 0.940775, 0.338908),
+              (-0.032778, -0.339024, 0.940207)), (82.2984, 1.1281, -121.9389),
+             (((334.5346, 10.3651, -120.836), 3.8018), ((373.4342, 7.5024, -118.8572), 7.8942))),
+}  # fmt: skip
+
+
+def test_a_sphere_with_a_crescent_at_its_edge_is_measured_once(monkeypatch):
+    """split_circles fitted one sphere's outline twice: the first circle, fitted to part of
+    it or to a blend of it and the crescent's (or cap's) outline, lay 1.7-2.9 px off, more
+    than its band, so the rest of the outline stayed unexplained and made a second circle.
+    Two detections 1.7-3 px apart of one sphere, the second given to the other sphere's
+    track: an association error (layouts 221, 537, 189). Now a circle left with under
+    ``min_arc_deg`` of outline of its own, off the other circles' bands, is dropped
+    (``fit._own_arcs``: 8-60 deg here, against 132-168 for the circle kept). Measured (the
+    three frames re-rendered, 3 noise draws each): a sphere measured twice in 0 of 9
+    frames, against 7 without; every detection within 1.7 px of a true centre."""
+    model = CameraModel.from_file(CAL_FILE)
+    renderer = Renderer(Calibration.from_file(CAL_FILE), noise_px=1.0,
+                        rng=np.random.default_rng(1))  # fmt: skip
+    twice = {"new": 0, "old": 0}
+    worst = 0.0
+    for R_CL, p_m, balls in CRESCENT_FRAMES.values():
+        spheres = [Sphere(f"s{i}", np.array(c), r, (30, 30, 220)) for i, (c, r) in enumerate(balls)]
+        for _ in range(3):
+            img, truth = renderer.render(np.array(R_CL), np.array(p_m), spheres)
+            for name in ("new", "old"):
+                if name == "old":  # every circle kept, as before
+                    monkeypatch.setattr(fit, "_own_arcs", lambda cnt, found, cfg: found)
+                got = MultiScaleDetector(model).detect(_jpeg(img))
+                err = [[math.hypot(d.u_px - t.u_px, d.v_px - t.v_px) for t in truth] for d in got]
+                nearest = [int(np.argmin(e)) for e in err]
+                twice[name] += len(set(nearest)) < len(nearest)
+                if name == "new":
+                    worst = max([worst] + [min(e) for e in err])
+            monkeypatch.undo()
+    summary = f"frames with a sphere measured twice {twice} of 9; worst error {worst:.2f} px"
+    assert twice["new"] == 0 and worst < 2.0, summary
+    assert twice["old"] >= 5, summary  # what _own_arcs is for

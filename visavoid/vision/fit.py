@@ -422,6 +422,45 @@ def _refit_circle(
     return None if second is None else (*second, on)
 
 
+class _Circle(NamedTuple):
+    """split_circles: a kept circle: its fit, radius px, the radial coordinate (px) about
+    its centre of every outline point and of every blob pixel, and its supporting outline
+    points (N,) bool."""
+
+    fit: Fit
+    r: float
+    rho: np.ndarray
+    d_pix: np.ndarray
+    on: np.ndarray
+
+
+def _own_arcs(cnt: np.ndarray, found: list[_Circle], cfg: DetectorConfig) -> list[_Circle]:
+    """split_circles: the kept circles less those that do not rest on ``min_arc_deg`` of
+    outline of their own, off every other kept circle's band doubled (as ``explained``
+    in split_circles; the circle with the smallest such arc first, then the rest again).
+    Each circle was kept with that much support not yet explained, but an earlier
+    circle's support may have been another circle's outline, found later: a circle fitted
+    to part of a sphere's outline, or to a blend of it and a crescent's or a cap's, lies
+    more than its band off the rest of that outline, which is left unexplained and fitted
+    again. Both were reported, 1.7-3 px apart at the one sphere's centre, the second
+    detection given to the track of the sphere behind or in front (random layouts 221,
+    537, 189)."""
+    found = list(found)
+    while len(found) > 1:
+        own = []
+        for k, c in enumerate(found):
+            on = c.on.copy()
+            for j, o in enumerate(found):
+                if j != k:
+                    on &= np.abs(o.rho - o.r) > 2.0 * _split_band(o.r)
+            own.append(_arc_cover_deg(cnt[on], c.fit.u, c.fit.v, c.r))
+        k = int(np.argmin(own))
+        if own[k] >= cfg.min_arc_deg:
+            break
+        del found[k]
+    return found
+
+
 def split_circles(
     blob: np.ndarray,
     org: tuple[int, int],
@@ -438,9 +477,10 @@ def split_circles(
     of it (in one piece or several, :func:`_arc_cover_deg`) and its disc is all blob. Two
     or more circles whose discs cover SPLIT_COVER of the blob are the answer, each
     sphere's part the blob pixels nearest its outline; otherwise [] (a lone sphere, a box,
-    a sliver). For the blobs the other splitters miss: a near sphere with crescents on
-    two sides (its outline in two arcs), two spheres nearly concentric (pixels: module
-    doc)."""
+    a sliver). A circle whose support is left under ``min_arc_deg`` of outline once the
+    others' bands are taken out is dropped (:func:`_own_arcs`). For the blobs
+    the other splitters miss: a near sphere with crescents on two sides (its outline in
+    two arcs), two spheres nearly concentric (pixels: module doc)."""
     x0, y0 = org
     cnts, _ = cv2.findContours(blob, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     if not cnts:
@@ -470,7 +510,7 @@ def split_circles(
     gx, gy, g_in = xs[grid] + x0, ys[grid] + y0, inside_blob[grid]
     explained = ~free
     dead = np.zeros(len(radii), bool)
-    found: list[tuple[Fit, float, np.ndarray]] = []  # (fit, radius px, radial coord of pixels)
+    found: list[_Circle] = []
     n_support = (support & ~explained[None, :]).sum(axis=1)  # changes when a circle is kept
     for _ in range(SPLIT_MAX_TRIES):
         if len(found) >= SPLIT_MAX_CIRCLES:
@@ -496,20 +536,21 @@ def split_circles(
         disc = np.hypot(gx - fit.u, gy - fit.v) <= (1.0 - SPLIT_DISC_SHRINK) * r - 1.0
         if not disc.any() or g_in[disc].mean() < 0.97:
             continue  # its disc is not all blob: not a sphere's outline
-        found.append((fit, r, _radial_px(xs + x0, ys + y0, fit.u, fit.v, geo)))
+        found.append(_Circle(fit, r, rho, _radial_px(xs + x0, ys + y0, fit.u, fit.v, geo), on))
         explained |= np.abs(rho - r) <= 2.0 * _split_band(r)
         n_support = (support & ~explained[None, :]).sum(axis=1)
+    found = _own_arcs(cnt, found, cfg)
     if len(found) < 2:
         return []
-    score = np.stack([d_pix - r for _, r, d_pix in found], axis=1)  # < 0 inside a disc
+    score = np.stack([c.d_pix - c.r for c in found], axis=1)  # < 0 inside a disc
     covered = (score.min(axis=1) <= 1.5) & inside_blob
     if covered.sum() < SPLIT_COVER * inside_blob.sum():
         return []
     # each blob pixel to the disc it is deepest inside (relative to the radius)
-    owner = np.argmin(score / np.array([r for _, r, _ in found]), axis=1)
+    owner = np.argmin(score / np.array([c.r for c in found]), axis=1)
     out = []
-    for k, (fit, _, _) in enumerate(found):
+    for k, c in enumerate(found):
         part = ((owner == k) & inside_blob).reshape(blob.shape).astype(np.uint8)
         if part.any():
-            out.append(_part(part, fit, org))
+            out.append(_part(part, c.fit, org))
     return out
