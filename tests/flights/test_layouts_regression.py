@@ -12,8 +12,8 @@
 
 * ``-m slow``: the acceptance campaigns, 1,000 layouts on the paper's route and 200 on
   turned routes, each asked to pass >= 99.5 % of its layouts and never to come closer
-  than 95 ft (at `78eb11b`: 997/1,000, closest 106.4 ft; 200/200, closest 106.9 ft;
-  docs/performance.md).
+  than 95 ft (at `45e647a`: 999/1,000, closest 106.4 ft; at `78eb11b`: 997/1,000 and
+  200/200, closest 106.9 ft; docs/performance.md).
 * ``-m slow``: issue 20's fault campaigns, the same 1,000 layouts under each fault preset
   of ``sim/scenarios/faults`` by itself, asked to pass >= 99 % under each. Not flown in
   full yet (7,000 flights, about seven hours on a 2-core machine); the ten regression
