@@ -15,6 +15,7 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from mavlink_bridge.framestream import unpack_datagram
@@ -133,21 +134,35 @@ def test_serve_rates_pacing_camera_and_sigterm(tmp_path):
                 h, _ = unpack_datagram(data)
                 if h.frag_index == 0:
                     frames.append((time.monotonic(), h.time_usec))
+        # each stream's rate on the vehicle's clock (PX4's rates are its own): a message is
+        # stamped with its time_boot_ms, or that of the last message before it (ATTITUDE's
+        # come at 100 Hz); receive times on a busy machine bunch after a stall (seen: a
+        # 0.5 Hz stream measured at 0.55 Hz over its four messages)
         times: dict[str, list[float]] = {}
+        wall_sim: list[tuple[float, float]] = []
+        sim_s = None
         for t, m in client.log:
-            times.setdefault(m.get_type(), []).append(t)
+            if hasattr(m, "time_boot_ms"):
+                sim_s = m.time_boot_ms / 1000.0
+                wall_sim.append((t, sim_s))
+            if sim_s is not None:
+                times.setdefault(m.get_type(), []).append(sim_s)
         for name, hz in ONBOARD_RATES_HZ.items():
             ts = times.get(name, [])
             assert len(ts) >= 3, (name, len(ts))
             rate = (len(ts) - 1) / (ts[-1] - ts[0])
             assert abs(rate / hz - 1.0) <= 0.10, f"{name}: {rate:.2f} Hz, PX4 {hz} Hz"
-        # the sim clock runs with the wall clock (within 5 %)
-        lp = [(t, m.time_boot_ms) for t, m in client.log if m.get_type() == "LOCAL_POSITION_NED"]
-        sim_rate = (lp[-1][1] - lp[0][1]) / 1000.0 / (lp[-1][0] - lp[0][0])
+        # the sim clock runs with the wall clock (within 5 %): the median over the stamps one
+        # second of sim time apart, which one stall of the host (the sim's, which it gives
+        # up past REALTIME_MAX_LAG_S, or this client's) does not move
+        wall, sim = np.array(wall_sim).T
+        k = int(np.searchsorted(sim, sim[0] + 1.0))
+        ratios = (sim[k:] - sim[:-k]) / np.maximum(wall[k:] - wall[:-k], 1e-3)
+        sim_rate = float(np.median(ratios))
         assert abs(sim_rate - 1.0) <= 0.05, sim_rate
-        # camera frames at the scenario's 30 Hz, stamped on the sim clock
+        # camera frames at the scenario's 30 Hz of sim time (stamped on the sim clock)
         assert len(frames) > 100
-        f_rate = (len(frames) - 1) / (frames[-1][0] - frames[0][0])
+        f_rate = (len(frames) - 1) / ((frames[-1][1] - frames[0][1]) / 1e6)
         assert abs(f_rate / 30.0 - 1.0) <= 0.10, f_rate
         # capture times are whole frame periods of sim time apart (UDP may drop a frame)
         dt_us = [b[1] - a[1] for a, b in itertools.pairwise(frames)]
