@@ -163,6 +163,11 @@ def ztest_value(r: np.ndarray, HPHt: np.ndarray, sigma_px: float) -> float:
     return (d * r0 * r0 - (b + c) * r0 * r1 + a * r1 * r1) / det
 
 
+#: bearing_ztest: axes to build its plane from (one of them is never along the line of sight)
+_E_X = np.array([1.0, 0.0, 0.0])
+_E_Z = np.array([0.0, 0.0, 1.0])
+
+
 def bearing_ztest(x: np.ndarray, P: np.ndarray, ray: np.ndarray, sigma_rad: float) -> float:
     """The z-test of eq. (13) in the plane through the predicted relative position x (3,) m
     (F_L, covariance P (3,3) m²) normal to its line of sight, for a measurement whose unit
@@ -186,10 +191,6 @@ def bearing_ztest(x: np.ndarray, P: np.ndarray, ray: np.ndarray, sigma_rad: floa
     e = (T @ ray) * (r / c)
     s = r * sigma_rad
     return ztest_value(e, T @ P @ T.T, s)
-
-
-_E_X = np.array([1.0, 0.0, 0.0])
-_E_Z = np.array([0.0, 0.0, 1.0])
 
 
 def _innovation_inverse(HPHt: np.ndarray, s2: float) -> np.ndarray | None:
@@ -1279,8 +1280,7 @@ class Tracker:
 
     def _rays(self, z_px: np.ndarray, R_CL: np.ndarray) -> np.ndarray:
         """Ideal pixels z_px (N,2) -> their unit rays (N,3) in F_L (R_CL (3,3): F_L -> F_C)."""
-        cam = self.camera
-        n = (np.asarray(z_px, float) - (cam.cx, cam.cy)) / (cam.fx, cam.fy)
+        n = self.camera.ideal_px_to_normalised(z_px)
         rays_C = np.column_stack([np.ones(len(n)), n])
         rays_C /= np.linalg.norm(rays_C, axis=1, keepdims=True)
         return rays_C @ R_CL

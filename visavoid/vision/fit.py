@@ -424,20 +424,21 @@ def _refit_circle(
 
 class _Circle(NamedTuple):
     """split_circles: a kept circle: its fit, radius px, the radial coordinate (px) about
-    its centre of every outline point and of every blob pixel, and its supporting outline
-    points (N,) bool."""
+    its centre of every blob pixel, its supporting outline points (N,) bool, and the
+    outline points it explains (N,) bool: those within its band doubled."""
 
     fit: Fit
     r: float
-    rho: np.ndarray
     d_pix: np.ndarray
     on: np.ndarray
+    band: np.ndarray
 
 
 def _own_arcs(cnt: np.ndarray, found: list[_Circle], cfg: DetectorConfig) -> list[_Circle]:
     """split_circles: the kept circles less those that do not rest on ``min_arc_deg`` of
-    outline of their own, off every other kept circle's band doubled (as ``explained``
-    in split_circles; the circle with the smallest such arc first, then the rest again).
+    outline of their own, off every other kept circle's ``band`` (what it adds to
+    ``explained`` in split_circles; the circle with the smallest such arc first, then the
+    rest again).
     Each circle was kept with that much support not yet explained, but an earlier
     circle's support may have been another circle's outline, found later: a circle fitted
     to part of a sphere's outline, or to a blend of it and a crescent's or a cap's, lies
@@ -452,7 +453,7 @@ def _own_arcs(cnt: np.ndarray, found: list[_Circle], cfg: DetectorConfig) -> lis
             on = c.on.copy()
             for j, o in enumerate(found):
                 if j != k:
-                    on &= np.abs(o.rho - o.r) > 2.0 * _split_band(o.r)
+                    on &= ~o.band
             own.append(_arc_cover_deg(cnt[on], c.fit.u, c.fit.v, c.r))
         k = int(np.argmin(own))
         if own[k] >= cfg.min_arc_deg:
@@ -536,8 +537,9 @@ def split_circles(
         disc = np.hypot(gx - fit.u, gy - fit.v) <= (1.0 - SPLIT_DISC_SHRINK) * r - 1.0
         if not disc.any() or g_in[disc].mean() < 0.97:
             continue  # its disc is not all blob: not a sphere's outline
-        found.append(_Circle(fit, r, rho, _radial_px(xs + x0, ys + y0, fit.u, fit.v, geo), on))
-        explained |= np.abs(rho - r) <= 2.0 * _split_band(r)
+        band = np.abs(rho - r) <= 2.0 * _split_band(r)
+        found.append(_Circle(fit, r, _radial_px(xs + x0, ys + y0, fit.u, fit.v, geo), on, band))
+        explained |= band
         n_support = (support & ~explained[None, :]).sum(axis=1)
     found = _own_arcs(cnt, found, cfg)
     if len(found) < 2:
