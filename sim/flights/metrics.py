@@ -26,7 +26,12 @@ paper's feet beside them under ``*_ft``):
 - ``final_position_error_m``: distance from the final waypoint at the end.
 - ``estimation_error_at_closest_m``: per obstacle, ‖estimated − true relative
   position‖ of the track that belongs to it, at the last companion frame at or
-  before the closest approach; NaN if no track ever belonged to it. Its pass criterion
+  before the closest approach; NaN if no track ever belonged to it. Of two or more
+  of its tracks alive at that frame (a duplicate), the one with the most measurements
+  of it by then (a track born of a few measurements near its disc and coasted since is
+  not its estimate; seen: layout 0297 under distractors, a 300 m-off duplicate of 7
+  measurements judged in place of the track that had measured the sphere all along,
+  because the log lists it after). Its pass criterion
   judges the obstacles the avoidance acted on (``avoided``: a track of theirs was
   critical at some frame) and any passed within d. The truth is the obstacle's relative
   position at that frame's time, moving with a moving obstacle: a sphere passed far away without a
@@ -346,6 +351,27 @@ def _without_rows(table: dict[str, np.ndarray], t0_s: float, t1_s: float) -> dic
     return {k: v[keep] for k, v in table.items()}
 
 
+def _following_track(
+    alive: Sequence[int],
+    obstacle: int,
+    meas: dict[str, np.ndarray],
+    meas_obstacle: np.ndarray,
+    t_max_s: float,
+) -> int:
+    """Of an obstacle's tracks alive at one frame (two or more when it has a duplicate),
+    the one that has followed it: the most measurements of it at or before t_max_s (s,
+    vehicle clock); of two with as many, the later in ``alive`` (the log's order). meas:
+    measurements.csv columns; meas_obstacle: (n,) the obstacle each measurement is of
+    (``associate``'s meas_obstacle)."""
+    if len(alive) == 1 or not meas or not len(meas_obstacle):
+        return alive[-1]
+    tr = meas["track"].astype(int)
+    of_it = (meas_obstacle == obstacle) & (meas["t_s"] <= t_max_s)
+    counts = [int(np.sum(of_it & (tr == tid))) for tid in alive]
+    best = max(counts)
+    return [tid for tid, c in zip(alive, counts, strict=True) if c == best][-1]
+
+
 def compute_metrics(
     scenario: Scenario,
     truth: dict[str, np.ndarray],
@@ -402,8 +428,14 @@ def compute_metrics(
         tids = [tid for tid, o in assoc["track_obstacle"].items() if o == j]
         best = verr = math.nan
         if tids and tracks:
-            sel = np.isin(tracks["track"].astype(int), tids) & (tracks["t_s"] <= t_closest[j])
+            ids = tracks["track"].astype(int)
+            sel = np.isin(ids, tids) & (tracks["t_s"] <= t_closest[j])
             if np.any(sel):
+                # of its tracks alive at that frame (a duplicate), the one following it
+                at = sel & (tracks["t_s"] == tracks["t_s"][sel].max())
+                alive = list(dict.fromkeys(ids[at].tolist()))
+                mine = _following_track(alive, j, meas, assoc["meas_obstacle"], t_closest[j])
+                sel &= ids == mine
                 k = np.nonzero(sel)[0][-1]
                 tk = tracks["t_s"][k]
                 rel_est = np.array([tracks[f"rel_{a}_m"][k] for a in "ned"])
