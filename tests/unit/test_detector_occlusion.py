@@ -17,10 +17,11 @@ import cv2
 import numpy as np
 
 from sim.camera.render import Calibration, Renderer, Sphere
+from sim.flights.fault_inject import DistractorBoxes
 from sim.scenarios.scenario import DATA_DIR
 from visavoid.core.camera import CameraModel
-from visavoid.vision import fit
-from visavoid.vision.detector import DetectorConfig, MultiScaleDetector
+from visavoid.vision import detector, fit
+from visavoid.vision.detector import DetectorConfig, MultiScaleDetector, RedSphereDetector
 from visavoid.vision.frames import JpegImage
 
 CAL_FILE = DATA_DIR / "cameras" / "default_640x480.yaml"
@@ -338,3 +339,79 @@ def test_a_sphere_with_a_crescent_at_its_edge_is_measured_once(monkeypatch):
     summary = f"frames with a sphere measured twice {twice} of 9; worst error {worst:.2f} px"
     assert twice["new"] == 0 and worst < 2.0, summary
     assert twice["old"] >= 5, summary  # what _own_arcs is for
+
+
+#: random layout 297 with the distractors preset (seed 1): camera rotation F_L -> F_C and
+#: position NED m at t = 1.9, 2.0, 2.067 and 2.167 s, with the outlines (px) of the red
+#: boxes on the ground that touch the two spheres' lower edge there (the preset draws them
+#: over the render, :meth:`sim.flights.fault_inject.DistractorBoxes.fill`)
+SPECK_SPHERES = (((246.5698, 9.3925, -97.3292), 6.7547), ((265.1546, -1.4513, -93.5643), 7.0744))
+SPECK_FRAMES = {
+    1.9: (((0.999378, 0.002106, 0.0352), (0.000442, 0.997389, -0.072217),
+           (-0.03526, 0.072188, 0.996768)), (89.9165, -0.7675, -122.6677),
+          (((327, 333), (325, 332), (324, 331), (324, 330), (326, 330), (327, 331)),
+           ((294, 325), (291, 325), (290, 324), (290, 323), (292, 323), (294, 324)),
+           ((344, 341), (339, 341), (338, 340), (338, 338), (344, 338)))),
+    2.0: (((0.999362, 0.000698, 0.035703), (0.001805, 0.997544, -0.070023),
+           (-0.035664, 0.070042, 0.996906)), (91.4398, -0.8187, -122.7501),
+          (((328, 333), (326, 333), (325, 332), (325, 330), (327, 330), (328, 331)),
+           ((295, 325), (292, 325), (290, 324), (291, 323), (293, 323), (295, 324)),
+           ((345, 342), (340, 341), (339, 340), (340, 338), (345, 338)))),
+    2.067: (((0.999354, -0.000132, 0.035939), (0.002598, 0.997644, -0.068553),
+             (-0.035845, 0.068602, 0.997)), (92.5823, -0.8573, -122.8128),
+            (((328, 333), (326, 333), (326, 330), (328, 330)),
+             ((296, 324), (295, 326), (293, 326), (291, 325), (291, 323), (294, 323)),
+             ((346, 342), (340, 341), (340, 338), (346, 338)))),
+    2.167: (((0.999349, -0.00084, 0.036061), (0.003266, 0.997731, -0.067254),
+             (-0.035923, 0.067328, 0.997084)), (94.1058, -0.909, -122.8976),
+            (((329, 333), (327, 333), (326, 332), (326, 331), (328, 331), (329, 332)),
+             ((296, 326), (293, 326), (292, 325), (292, 323), (294, 323), (296, 324)),
+             ((347, 342), (341, 342), (341, 338), (346, 338), (347, 339)))),
+}  # fmt: skip
+
+
+def test_red_specks_touching_two_spheres_are_not_measured_as_spheres(monkeypatch):
+    """Two overlapping spheres 24 and 22 px in radius with three red boxes of the
+    distractors preset, 4-7 px across, touching their lower edge (random layout 297,
+    t = 1.9-2.17 s).
+    split_occluded took the nearer sphere as the front disc; the other's crescent, its
+    outline spoilt by a speck, failed its fit and was passed over, and a speck's piece,
+    fitted with a 3-5 px circle, was reported as a sphere behind (split_blob likewise gave
+    a speck its own part): a detection 26-28 px off the nearer centre, the second sphere not
+    measured, and a track 300 m off. Now a circle under 5 px beside one twice its size is a
+    bump (:func:`fit.is_bump`), and a split_occluded answer covering under SPLIT_COVER of
+    the blob gives way to split_circles'. Measured at full resolution, as in the flight
+    (other boxes in view, small, sent its frames there), the four frames re-rendered with
+    3 noise draws each: both centres within 1 px in 12 of 12 (worst 0.25 px), no wrong
+    detection; without, both in 3, a wrong detection in 9."""
+    cal = Calibration.from_file(CAL_FILE)
+    model = CameraModel.from_file(CAL_FILE)
+    renderer = Renderer(cal, noise_px=1.0, rng=np.random.default_rng(2))
+    spheres = [
+        Sphere(f"s{i}", np.array(c), r, (30, 30, 220)) for i, (c, r) in enumerate(SPECK_SPHERES)
+    ]
+    both = {"new": 0, "old": 0}
+    wrong = {"new": 0, "old": 0}
+    worst = 0.0
+    for R_CL, p_m, hulls in SPECK_FRAMES.values():
+        for _ in range(3):
+            img, truth = renderer.render(np.array(R_CL), np.array(p_m), spheres)
+            DistractorBoxes.fill(img, [np.array(h, np.int32).reshape(-1, 1, 2) for h in hulls])
+            frame = _jpeg(img).bgr()
+            for name in ("new", "old"):
+                if name == "old":  # no bump test, split_occluded's partial answer kept
+                    monkeypatch.setattr(fit, "is_bump", lambda r_px, r_max_px: False)
+                    monkeypatch.setattr(detector, "SPLIT_COVER", 0.0)
+                got = RedSphereDetector(model).detect(frame)
+                err = [[math.hypot(d.u_px - t.u_px, d.v_px - t.v_px) for t in truth] for d in got]
+                wrong[name] += any(min(e) > WRONG_PX for e in err)
+                found = [min((e[j] for e in err), default=math.inf) for j in range(len(truth))]
+                both[name] += max(found) <= 1.0
+                if name == "new":
+                    worst = max([worst, *found])
+            monkeypatch.undo()
+    summary = (
+        f"both centres within 1 px in {both} of 12 frames; frames with a wrong detection {wrong}"
+    )
+    assert both["new"] == 12 and wrong["new"] == 0 and worst < 1.0, summary
+    assert wrong["old"] >= 6, summary  # what is_bump and the fallback are for

@@ -34,8 +34,11 @@ Pipeline per image (BGR uint8):
    cannot be split, or any part of which fails its fit, is tried as a near sphere in
    front of farther ones, their centres inside its disc (:func:`visavoid.vision.fit.split_occluded`:
    the whole front disc from its outline's arc, and each crescent beside it that fits an
-   outline of its own); failing that it is dropped and counted in
-   ``stats.rejected_shape`` (no measurement is better than a wrong one for the tracker).
+   outline of its own; if those leave a tenth of the blob unexplained, the circles of
+   :func:`~visavoid.vision.fit.split_circles` are taken instead, if any); failing that it
+   is dropped and counted in ``stats.rejected_shape`` (no measurement is better than a
+   wrong one for the tracker). No splitter reports a circle under 5 px beside one twice
+   its size: that is a red speck touching the sphere (:func:`~visavoid.vision.fit.is_bump`).
    A small blob (under ``small_area_px``) has a mask outline of a few steps, so with a
    camera its elongation is measured on its sub-pixel coverage in ray space instead
    (:func:`visavoid.vision.coverage.coverage_elongation`), against a limit that loosens
@@ -113,6 +116,7 @@ from visavoid.vision.detection import (
     ray_tables,
 )
 from visavoid.vision.fit import (
+    SPLIT_COVER,
     Fit,
     fit_boundary,
     fit_points,
@@ -384,12 +388,23 @@ class RedSphereDetector:
         parts = split_blob(blob01, org, size, self.cfg, self._geo)
         if not parts and self.cfg.occlusion_split:  # a near sphere in front of farther ones?
             parts = split_occluded(blob01, org, size, self.cfg, self._geo)
-        if not parts and self.cfg.circle_split:  # overlapping spheres, any arrangement?
-            parts = split_circles(blob01, org, size, self.cfg, self._geo)
+            if parts and sum(p[4] for p in parts) < SPLIT_COVER * int(blob01.sum()):
+                # a piece beside the front disc was passed over (its outline spoilt, say by
+                # a red speck touching it): circles on the outline may explain the blob
+                parts = self._circles(blob01, org, size) or parts
+        if not parts:  # overlapping spheres, any arrangement?
+            parts = self._circles(blob01, org, size)
         if not parts:
             self.stats.rejected_shape += 1
             return []
         return self._parts(parts, size, sigma)
+
+    def _circles(self, blob01, org, size) -> list:
+        """:func:`~visavoid.vision.fit.split_circles` of a blob (hh, ww) 0/1 whose ROI starts
+        at org, or [] with ``circle_split`` off."""
+        if not self.cfg.circle_split:
+            return []
+        return split_circles(blob01, org, size, self.cfg, self._geo)
 
     def _parts(self, parts: list, size: tuple[int, int], sigma: float) -> list[Detection]:
         """The detections (``merged=True``) of a split blob's parts (fit.SplitPart); sigma:

@@ -202,6 +202,26 @@ def _part(part: np.ndarray, fit: Fit, org: tuple[int, int]) -> SplitPart:
     return (fit.u, fit.v, fit.sigma_px, fit.method, a, bb, 2.0 * math.sqrt(a / math.pi), cu, cv)
 
 
+#: a splitter's circle under BUMP_RADIUS_PX in radius beside one at least BUMP_RATIO times
+#: its radius is a bump of that one's outline, not a sphere behind or beside it: a red
+#: speck touching it (the distractors preset's boxes on the ground are drawn over the
+#: spheres), round enough at that size to fit a circle (random layout 0297, distractors,
+#: t = 2.0-2.2 s: a 3.4-4.7 px circle on a box fragment below two spheres 22-24 px in
+#: radius, 26-28 px off the nearer centre, started a track 300 m off). The same size as
+#: split_circles' smallest circle (SPLIT_MIN_RADIUS_PX). Larger specks' circles (5-7 px on
+#: random pairs with specks 3-9 px across) still pass: a far sphere peeking out beside a
+#: near one is that size too (8 px and 1/3 of the larger radius dropped 5 of 200 such far
+#: spheres on random pairs without specks, for 5 fewer wrong detections on 400 with them).
+BUMP_RADIUS_PX, BUMP_RATIO = 5.0, 2.0
+
+
+def is_bump(r_px: float, r_max_px: float) -> bool:
+    """Whether a fitted circle of radius r_px (px) beside one of r_max_px (the split's
+    largest) is a bump of that one's outline (BUMP_RADIUS_PX, BUMP_RATIO), not a sphere.
+    (Two small spheres touching, the same size, are not bumps.)"""
+    return r_px < BUMP_RADIUS_PX and BUMP_RATIO * r_px <= r_max_px
+
+
 def split_blob(
     blob: np.ndarray,
     org: tuple[int, int],
@@ -211,7 +231,8 @@ def split_blob(
 ) -> list[SplitPart]:
     """Split a blob (hh, ww) uint8 0/1 of touching spheres at its distance-transform peaks;
     fit each part to its own free boundary. Returns a list of per-part tuples, or [] if
-    not splittable (fewer than two peaks, or any part not explained as one sphere)."""
+    not splittable (fewer than two peaks, or any part not explained as one sphere: its fit
+    fails, or it is a bump of a larger part's outline, :func:`is_bump`)."""
     kept = split_peaks(blob)
     if len(kept) < 2:
         return []
@@ -219,6 +240,7 @@ def split_blob(
     score = np.stack([np.hypot(xs - p[0], ys - p[1]) - p[2] for p in kept], axis=1)
     owner = np.argmin(score, axis=1)
     out: list[SplitPart] = []
+    radii: list[float] = []  # each part's fitted outline radius, px
     x0, y0 = org
     for i in range(len(kept)):
         part = np.zeros_like(blob)
@@ -235,6 +257,9 @@ def split_blob(
         if rms_px > cfg.max_fit_rms_px or inside.mean() < 0.97:
             return []
         out.append(_part(part, d, org))
+        radii.append(r_px)
+    if any(is_bump(r, max(radii)) for r in radii):
+        return []  # a speck on a sphere's outline took a peak: not touching spheres alone
     return out
 
 
@@ -287,7 +312,8 @@ def split_occluded(
     piece (the blob less the front disc) is a sphere behind it if its own free outline
     (away from the front disc) passes :func:`fit_boundary` and the piece lies inside that
     outline; other pieces (slivers, or the crescents of two spheres behind) are passed
-    over. The front sphere is at least OCCLUDED_MIN_RADIUS_PX: the pixel steps of a small
+    over, and so are pieces whose circle is a bump of the front one (:func:`is_bump`). The
+    front sphere is at least OCCLUDED_MIN_RADIUS_PX: the pixel steps of a small
     box's short end, where its inscribed circle touches three sides, read as one arc.
     Returns the front part first, or [] if the blob is not explained so (pixels: module
     doc)."""
@@ -338,6 +364,8 @@ def split_occluded(
             continue  # a sliver, or several spheres' crescents: no centre to report
         py, px = np.nonzero(piece)
         r_d = float(np.median(_radial_px(free[:, 0], free[:, 1], d.u, d.v, geo)))
+        if is_bump(r_d, r):
+            continue  # a speck on the front sphere's outline, not a sphere behind it
         inside = _radial_px(px + x0, py + y0, d.u, d.v, geo) <= 1.15 * r_d + 1.5
         if inside.mean() >= 0.97:
             out.append(_part(piece, d, org))
@@ -353,10 +381,12 @@ def split_occluded(
 SPLIT_STEP_FRAC, SPLIT_HYPOTHESES = 1.0 / 24.0, 120
 SPLIT_BAND_PX, SPLIT_BAND_FRAC = 0.7, 0.02
 SPLIT_MAX_CIRCLES = 6
-#: the smallest circle (px radius) split_circles takes: a smaller one fits a bump of a lone
-#: sphere's outline (the paper camera's MJPG frame 12 of tests/flights/test_camera_file.py:
-#: a 3.7 px circle beside an 11 px sphere, its detection then 2 px off)
-SPLIT_MIN_RADIUS_PX = 5.0
+#: the smallest circle (px radius) split_circles takes, as a hypothesis and refitted: a
+#: smaller one fits a bump of a lone sphere's outline (the paper camera's MJPG frame 12 of
+#: tests/flights/test_camera_file.py: a 3.7 px circle beside an 11 px sphere, its detection
+#: then 2 px off), or a red speck touching it (:data:`BUMP_RADIUS_PX`); a refit shrunk
+#: under it is not taken either
+SPLIT_MIN_RADIUS_PX = BUMP_RADIUS_PX
 #: at most this many hypotheses are tried a blob; one tried takes with it those whose
 #: unexplained support is more than SPLIT_SAME_FRAC its own points
 SPLIT_MAX_TRIES, SPLIT_SAME_FRAC = 24, 0.85
@@ -532,6 +562,8 @@ def split_circles(
         if refined is None:
             continue
         fit, rho, r, on = refined
+        if r < SPLIT_MIN_RADIUS_PX:
+            continue  # the refit shrank it to a bump's size (a speck's outline)
         if _arc_cover_deg(cnt[on], fit.u, fit.v, r) < cfg.min_arc_deg:
             continue  # support in scraps (of other outlines), not one sphere's arc
         disc = np.hypot(gx - fit.u, gy - fit.v) <= (1.0 - SPLIT_DISC_SHRINK) * r - 1.0
