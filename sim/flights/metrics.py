@@ -27,11 +27,13 @@ paper's feet beside them under ``*_ft``):
 - ``estimation_error_at_closest_m``: per obstacle, ‖estimated − true relative
   position‖ of the track that belongs to it, at the last companion frame at or
   before the closest approach; NaN if no track ever belonged to it. Of two or more
-  of its tracks alive at that frame (a duplicate), the one with the most measurements
-  of it by then (a track born of a few measurements near its disc and coasted since is
-  not its estimate; seen: layout 0297 under distractors, a 300 m-off duplicate of 7
-  measurements judged in place of the track that had measured the sphere all along,
-  because the log lists it after). Its pass criterion
+  of its tracks alive at that frame (a duplicate), the one a measurement updated last: a
+  track born of a few measurements near its disc and coasted since is not its estimate
+  (seen: layout 0297 under distractors, a duplicate last updated at 6.4 s, 300 m off,
+  judged in place of the track that measured the sphere until 8 s, 0.11 m off, because
+  the log lists it after). The choice uses only what the companion knows, not the
+  truth; the most measurements or the smallest sigma chose worse (a far sphere's
+  early track, measured without parallax, over its later one: 0221, 37-150 m). Its pass criterion
   judges the obstacles the avoidance acted on (``avoided``: a track of theirs was
   critical at some frame) and any passed within d. The truth is the obstacle's relative
   position at that frame's time, moving with a moving obstacle: a sphere passed far away without a
@@ -351,25 +353,17 @@ def _without_rows(table: dict[str, np.ndarray], t0_s: float, t1_s: float) -> dic
     return {k: v[keep] for k, v in table.items()}
 
 
-def _following_track(
-    alive: Sequence[int],
-    obstacle: int,
-    meas: dict[str, np.ndarray],
-    meas_obstacle: np.ndarray,
-    t_max_s: float,
-) -> int:
-    """Of an obstacle's tracks alive at one frame (two or more when it has a duplicate),
-    the one that has followed it: the most measurements of it at or before t_max_s (s,
-    vehicle clock); of two with as many, the later in ``alive`` (the log's order). meas:
-    measurements.csv columns; meas_obstacle: (n,) the obstacle each measurement is of
-    (``associate``'s meas_obstacle)."""
-    if len(alive) == 1 or not meas or not len(meas_obstacle):
-        return alive[-1]
-    tr = meas["track"].astype(int)
-    of_it = (meas_obstacle == obstacle) & (meas["t_s"] <= t_max_s)
-    counts = [int(np.sum(of_it & (tr == tid))) for tid in alive]
-    best = max(counts)
-    return [tid for tid, c in zip(alive, counts, strict=True) if c == best][-1]
+def _latest_updated_row(tracks: dict[str, np.ndarray], rows: np.ndarray) -> int:
+    """Of an obstacle's track rows at one frame (indices into tracks.csv's columns; two or
+    more when it has a duplicate), the one of the track a measurement updated last, up to
+    that frame (its ``updated`` rows); of two updated as late, the later in the log.
+    Without an ``updated`` column, the last."""
+    if len(rows) == 1 or "updated" not in tracks:
+        return int(rows[-1])
+    ids, t_s = tracks["track"].astype(int), tracks["t_s"]
+    upd = (tracks["updated"] > 0) & (t_s <= t_s[rows[0]])
+    last = [float(t_s[upd & (ids == ids[k])].max(initial=-math.inf)) for k in rows]
+    return int(rows[np.flatnonzero(np.array(last) == max(last))[-1]])
 
 
 def compute_metrics(
@@ -428,15 +422,12 @@ def compute_metrics(
         tids = [tid for tid, o in assoc["track_obstacle"].items() if o == j]
         best = verr = math.nan
         if tids and tracks:
-            ids = tracks["track"].astype(int)
-            sel = np.isin(ids, tids) & (tracks["t_s"] <= t_closest[j])
+            sel = np.isin(tracks["track"].astype(int), tids) & (tracks["t_s"] <= t_closest[j])
             if np.any(sel):
-                # of its tracks alive at that frame (a duplicate), the one following it
-                at = sel & (tracks["t_s"] == tracks["t_s"][sel].max())
-                alive = list(dict.fromkeys(ids[at].tolist()))
-                mine = _following_track(alive, j, meas, assoc["meas_obstacle"], t_closest[j])
-                sel &= ids == mine
-                k = np.nonzero(sel)[0][-1]
+                # of its tracks alive at that frame (a duplicate), the one updated last
+                k = _latest_updated_row(
+                    tracks, np.flatnonzero(sel & (tracks["t_s"] == tracks["t_s"][sel].max()))
+                )
                 tk = tracks["t_s"][k]
                 rel_est = np.array([tracks[f"rel_{a}_m"][k] for a in "ned"])
                 p_true = _interp_rows(t, P, np.array([tk]))[0]

@@ -224,18 +224,20 @@ def test_metrics_and_report_from_logs(tmp_path):
         assert f"figures/{f.name}" in html
 
 
-def test_of_two_tracks_of_a_sphere_the_one_following_it_is_its_estimate(tmp_path):
+def test_of_two_tracks_of_a_sphere_the_one_updated_last_is_its_estimate(tmp_path):
     """A duplicate track born of three measurements at the sphere's disc and coasted far
-    off since (layout 0297 under distractors: 300 m) is not the sphere's estimate: the
-    track that measured it last before the closest approach is, whichever the log lists
-    last at that frame."""
+    off since (layout 0297 under distractors: 300 m) is not the sphere's estimate: of its
+    tracks at the closest approach, the one a measurement updated last is, whichever the
+    log lists last at that frame."""
     sc, truth, cam, comp = _flight(tmp_path)
     t = np.arange(0.0, 40.0, 1 / 30)
     tracks = comp / "tracks.csv"
-    rows = tracks.read_text().splitlines(keepends=True)
-    dup = [f"{i},{t[i]},7,{250.0 + i},0,-60,90,6,20,0\n" for i in range(len(t))]
+    rows = tracks.read_text().splitlines()
+    mine = [f"{r},1" for r in rows[1:]]  # the sphere's own track, updated every frame
+    dup = [f"{i},{t[i]},7,{250.0 + i},0,-60,9,6,2,0,{int(i in (3, 4, 5))}" for i in range(len(t))]
     # each frame's track-0 row, then the duplicate's
-    tracks.write_text(rows[0] + "".join(a + b for a, b in zip(rows[1:], dup, strict=True)))
+    body = "".join(f"{a}\n{b}\n" for a, b in zip(mine, dup, strict=True))
+    tracks.write_text(f"{rows[0]},updated\n{body}")
     meas = comp / "measurements.csv"
     mrows = meas.read_text().splitlines(keepends=True)
     born = [f"{i},{t[i]},1,321.0,241.0,2,7,{int(i == 3)}\n" for i in (3, 4, 5)]
