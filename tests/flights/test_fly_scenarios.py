@@ -66,12 +66,12 @@ def _fly_regression(run_cli, tmp_path, name: str, preset: str) -> tuple[dict, li
 
 @pytest.mark.parametrize("preset", ["link_outage", "companion_restart"])
 def test_a_leg_resumed_next_to_a_sphere_slows_for_its_aiming_point(tmp_path, run_cli, preset):
-    """Layout 128 of the 1,000-layout acceptance set (sim/scenarios/regressions): the
-    offboard outage (or the companion's restart) comes 3 s before sphere4, and the leg
-    resumes from 10 m/s with its aiming point out of the acceleration limit's reach. It
-    ramped up to the cruise speed and passed at 95.0 ft (95.3 ft), 100 ft asked; now the
-    resumed leg holds its speed while the command asks for half the limit and slows while
-    it is at the limit."""
+    """Layout 279 of the 1,000-layout acceptance set (sim/scenarios/regressions): the leg
+    resumes after the offboard outage (or the companion's restart) from 10 m/s 2 s before
+    it passes two spheres, with their aiming point out of the acceleration limit's reach.
+    A leg resumed so once ramped up to the cruise speed and passed at 95.0 ft (layout 128,
+    100 ft asked); the resumed leg holds its speed while the command asks for half the
+    limit and slows while it is at the limit."""
     _, texts = _fly_regression(run_cli, tmp_path, "resume_near_sphere", preset)
     assert any("resumed at" in t for t in texts), f"the leg was not resumed: {texts}"
     assert any(t.startswith("ramp: slowing") for t in texts), f"it did not slow: {texts}"
