@@ -56,6 +56,11 @@ MAX_DATAGRAMS_PER_POLL = 256
 MAX_MESSAGES_PER_POLL = 512
 _SIGNING_EPOCH_UNIX_S = 1420070400  # 2015-01-01, MAVLink 2 signing timestamp origin
 _SIGNING_TICKS_PER_S = 100_000  # 10 µs units
+#: the latest signing timestamp a closed link of this process reached. pymavlink adds one
+#: tick a signed packet, so a burst faster than one a tick runs the counter ahead of the
+#: wall clock; a link opened again in the same process (a warm flight worker's next
+#: flight) starts past it, or its first packets would repeat stamps the peer has seen
+_closed_signing_timestamp = 0
 
 
 class ConnectionStringError(ValueError):
@@ -285,7 +290,10 @@ class MavUdp:
         return self.sock.fileno()
 
     def close(self) -> None:
-        """Close the socket."""
+        """Close the socket (a signing link's timestamp is kept for the next link)."""
+        global _closed_signing_timestamp
+        if self.mav.signing.sign_outgoing:
+            _closed_signing_timestamp = max(_closed_signing_timestamp, self.mav.signing.timestamp)
         self.sock.close()
 
     def _setup_signing(self, cfg: SigningConfig) -> None:
@@ -295,7 +303,7 @@ class MavUdp:
         s.secret_key = cfg.key
         s.sign_outgoing = True
         s.link_id = cfg.link_id
-        s.timestamp = signing_timestamp_now()
+        s.timestamp = max(signing_timestamp_now(), _closed_signing_timestamp)
 
         def allow(_mav, msg_id: int) -> bool:
             return msg_id in cfg.allow_unsigned

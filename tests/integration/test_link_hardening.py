@@ -167,6 +167,10 @@ def test_fixed_vehicle_address_never_moves():
 
 
 def test_signing_timestamp_increases_across_restarts():
+    """A link opened again in the same process goes on past the stamps the last one
+    sent, however far a burst of packets ran its counter ahead of the wall clock (one
+    tick a packet: 100 packets in under 1 ms, as a fast machine packs them, put it up to
+    1 ms ahead; here a lead of 1 s is made by hand)."""
     key = bytes(range(32))
     stamps = []
     for _ in range(2):
@@ -175,5 +179,7 @@ def test_signing_timestamp_increases_across_restarts():
         for _ in range(100):
             pkt = link.pack(heartbeat_msg(px4.MAV_TYPE_ONBOARD_CONTROLLER, 8))
             stamps.append(int.from_bytes(pkt[-12:-6], "little"))
+        link.mav.signing.timestamp += 100_000  # a 1 s lead over the wall clock
+        stamps.append(link.mav.signing.timestamp - 1)  # as if the burst's last packet
         link.close()
-    assert all(b > a for a, b in itertools.pairwise(stamps))
+    assert all(b > a for a, b in itertools.pairwise(stamps)), "a signing stamp repeated"
