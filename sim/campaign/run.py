@@ -351,7 +351,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--resume",
         action="store_true",
         help="continue the campaign in --out (its plan.json): fly only the flights "
-        "without a result; takes no scenarios, seeds or flight options",
+        "without a result; takes no scenarios, seeds or flight options, and runs with the "
+        "campaign's own --executor, --scheduler, --jobs and --warm unless given again",
     )
     ap.add_argument("--vehicle-model", choices=("jsbsim", "point_mass"))
     ap.add_argument(
@@ -387,7 +388,8 @@ executors:
 resume: visavoid-sim campaign --out DIR --resume [--executor ...] continues an
 interrupted campaign (Ctrl-C, a killed worker, a lost scheduler): a flight with a
 result is never flown again; one whose worker died is retried once, then reported as
-an infrastructure failure (no verdict, apart from the criteria failures).
+an infrastructure failure (no verdict, apart from the criteria failures). It runs
+with the --executor, --scheduler, --jobs and --warm it was started with, unless given.
 
 exit: 0 every flight passed; 1 a flight failed (or an infrastructure failure);
 2 bad arguments; 3 incomplete (interrupted, scheduler lost): --resume continues it.
@@ -509,6 +511,37 @@ def _line(r: FlightResult) -> str:
     )
 
 
+#: how a campaign runs (not what it flies): --resume takes them from the plan's command
+#: unless given again, so that a resumed campaign goes on as it was started
+RESUMED_OPTIONS = ("executor", "scheduler", "jobs", "warm")
+
+
+def _given(argv: list[str], option: str) -> bool:
+    """Whether the command line ``argv`` names ``option`` ("--jobs", as "--jobs N" or
+    "--jobs=N")."""
+    return any(a == option or a.startswith(option + "=") for a in argv)
+
+
+def resumed_options(args: argparse.Namespace, argv: list[str], command: list[str]) -> list[str]:
+    """Lay the executor options (RESUMED_OPTIONS) of the campaign's recorded ``command``
+    (plan.json's: "visavoid-sim campaign ...") over ``args`` where ``argv`` does not give
+    them again; returns the options so taken, as "--jobs 2" etc. Options the command does
+    not know (an older plan's) are passed over."""
+    try:
+        recorded, _ = build_parser().parse_known_args(command[2:])
+    except SystemExit:  # a value that does not parse (argparse has said so on stderr)
+        return []
+    taken = []
+    for name in RESUMED_OPTIONS:
+        opt = "--" + name.replace("_", "-")
+        value = getattr(recorded, name)
+        if _given(argv, opt) or value == getattr(args, name):
+            continue
+        setattr(args, name, value)
+        taken.append(opt if value is True else f"{opt} {value}")
+    return taken
+
+
 def main(argv: list[str] | None = None) -> int:
     """``visavoid-sim campaign``; returns 0 iff every flight passed (EPILOG)."""
     argv = sys.argv[1:] if argv is None else list(argv)
@@ -527,9 +560,13 @@ def main(argv: list[str] | None = None) -> int:
         if given:
             return _err(f"--resume takes the plan from {out / PLAN_FILE}; drop {', '.join(given)}")
         try:
-            specs, _ = read_plan(out)
+            specs, command = read_plan(out)
         except PlanError as e:
             return _err(str(e))
+        if taken := resumed_options(args, argv, command):
+            print(f"visavoid-sim campaign: resumed as started: {' '.join(taken)}", flush=True)
+        if args.scheduler and args.executor != "dask":
+            return _err("--scheduler needs --executor dask")
     else:
         plan = _new_plan(args, argv, out)
         if isinstance(plan, int):

@@ -171,6 +171,36 @@ def test_resume_takes_its_plan_and_a_new_campaign_does_not_overwrite_one(tmp_pat
     assert "--scheduler needs --executor dask" in capsys.readouterr().err
 
 
+def test_resume_runs_as_the_campaign_was_started_unless_told_otherwise():
+    """A campaign started with --jobs 2 --warm and resumed with --resume alone goes on two
+    at a time, warm (it went on one at a time, cold: twice as long); what is given again
+    is kept; an executor option the campaign did not set stays the default."""
+    started = ["visavoid-sim", "campaign", "a.toml", "--faults", "all", "--seeds", "1",
+               "--jobs", "2", "--warm", "--out", "C"]  # fmt: skip
+
+    def resumed(*given):
+        argv = ["--out", "C", "--resume", *given]
+        args = campaign.build_parser().parse_args(argv)
+        taken = campaign.resumed_options(args, argv, started)
+        return (args.executor, args.scheduler, args.jobs, args.warm), taken
+
+    assert resumed() == (("local", None, 2, True), ["--jobs 2", "--warm"])
+    assert resumed("--jobs", "1") == (("local", None, 1, True), ["--warm"])
+    assert resumed("--jobs=3", "--warm") == (("local", None, 3, True), [])
+    dask = ["visavoid-sim", "campaign", "a.toml", "--executor", "dask",
+            "--scheduler", "tcp://127.0.0.1:8786", "--out", "C"]  # fmt: skip
+    argv = ["--out", "C", "--resume"]
+    args = campaign.build_parser().parse_args(argv)
+    assert campaign.resumed_options(args, argv, dask) == [
+        "--executor dask",
+        "--scheduler tcp://127.0.0.1:8786",
+    ]
+    assert (args.executor, args.jobs, args.warm) == ("dask", 1, False)
+    args = campaign.build_parser().parse_args(argv)
+    older = ["visavoid-sim", "campaign", "a.toml", "--gone-option", "--jobs", "2", "--out", "C"]
+    assert campaign.resumed_options(args, argv, older) == ["--jobs 2"]
+
+
 def test_progress_plain_lines_and_the_bar():
     plain = io.StringIO()
     p = Progress(4, done=1, passed=1, judged=1, stream=plain, tty=False)
