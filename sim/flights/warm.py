@@ -25,7 +25,9 @@ companion's resident (the pid ``fly`` hands the simulator is the resident's), an
 ``fly``'s restart starts it again within the flight, as a cold flight starts a new
 companion; the killed run is charged the CPU its resident used after its last reply.
 
-Resident processes die with their worker, the worker with its executor (sim.flights.procs).
+Resident processes die with their worker, the worker with its executor (sim.flights.procs);
+each is a session of its own, so a signal to the campaign's process group (a terminal's
+Ctrl-C) does not reach them.
 The resident runs any program by module name, as ``python -m`` would; sim imports no
 visavoid module itself.
 """
@@ -156,9 +158,12 @@ class Resident:
     def _start(self, env: dict) -> None:
         r, w = os.pipe()
         cmd = [sys.executable, "-m", "sim.flights.warm", *self.mode, str(w), str(os.getpid())]
+        # a session of its own, as a cold flight's fly has: a terminal's Ctrl-C (sent to
+        # its foreground process group) reaches the campaign only, which stops the flight
+        # as interrupted; here it would end the flight's main as a failed flight
         self.proc = subprocess.Popen(
             cmd, stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-            pass_fds=(w,), env=env, preexec_fn=die_with_parent,
+            pass_fds=(w,), env=env, preexec_fn=die_with_parent, start_new_session=True,
         )  # fmt: skip
         os.close(w)
         self.reply_r = r

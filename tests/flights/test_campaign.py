@@ -256,6 +256,34 @@ def test_warm_flights_give_the_figures_of_a_cold_fly_to_the_last_digit(local_cam
 
 
 @pytest.mark.slow
+def test_a_terminals_ctrl_c_stops_warm_flights_as_interrupted_not_failed(tmp_path):
+    """A terminal's Ctrl-C signals its whole foreground process group. The warm workers
+    (and their residents) are in sessions of their own, as a cold flight's fly is, so the
+    signal stops the campaign only, which stops its flights as interrupted: none is
+    recorded as failed (it was: "no metrics: KeyboardInterrupt", which --resume then
+    took as a verdict), and --resume flies each once."""
+    out = tmp_path / "camp"
+    cmd = [sys.executable, "-m", "sim.cli", "campaign", "dead_ahead", "--seed-list", "1,2,3",
+           "--vehicle-model", "point_mass", "--warm", "--out", str(out)]  # fmt: skip
+    camp = subprocess.Popen(
+        cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True
+    )
+    runs = [out / "dead_ahead" / f"seed_{s}" for s in (1, 2, 3)]
+    _, flying = _wait_one_done_one_flying(camp, runs)
+    assert flying, camp.stdout.read().decode()
+    os.killpg(camp.pid, signal.SIGINT)  # as the terminal does
+    text = camp.communicate(timeout=120)[0].decode()
+    assert camp.returncode == 3 and "--resume" in text, text
+    events = [json.loads(x) for x in (flying[0] / "attempts.jsonl").read_text().splitlines()]
+    assert [e["event"] for e in events] == ["start", "interrupted"], events
+    assert not (flying[0] / "result.json").exists()
+    r = _campaign("--out", str(out), "--resume")
+    assert r.returncode == 0, r.stdout + r.stderr
+    doc = json.loads((out / "campaign.json").read_text())
+    assert doc["complete"] and doc["flights_passed"] == 3, doc["results"]
+
+
+@pytest.mark.slow
 def test_ctrl_c_then_resume_loses_no_flight_and_flies_none_twice(tmp_path):
     # local executor: Ctrl-C (SIGINT) during the second of three flights
     out = tmp_path / "camp"
