@@ -546,12 +546,8 @@ def main(argv: list[str] | None = None) -> int:
     """``visavoid-sim campaign``; returns 0 iff every flight passed (EPILOG)."""
     argv = sys.argv[1:] if argv is None else list(argv)
     args = build_parser().parse_args(argv)
-    if args.jobs < 1:
-        return _err("--jobs must be >= 1")
-    if args.scheduler and args.executor != "dask":
-        return _err("--scheduler needs --executor dask")
     out = Path(args.out)
-    if args.resume:
+    if args.resume:  # the plan first: it gives the executor options not given again
         given = [
             f"--{k.replace('_', '-')}" if k != "scenarios" else "SCENARIO"
             for k in ("scenarios", "seeds", "seed_list", "layouts", "vehicle_model", "report")
@@ -565,9 +561,11 @@ def main(argv: list[str] | None = None) -> int:
             return _err(str(e))
         if taken := resumed_options(args, argv, command):
             print(f"visavoid-sim campaign: resumed as started: {' '.join(taken)}", flush=True)
-        if args.scheduler and args.executor != "dask":
-            return _err("--scheduler needs --executor dask")
-    else:
+    if args.jobs < 1:
+        return _err("--jobs must be >= 1")
+    if args.scheduler and args.executor != "dask":
+        return _err("--scheduler needs --executor dask")
+    if not args.resume:
         plan = _new_plan(args, argv, out)
         if isinstance(plan, int):
             return plan
