@@ -388,6 +388,7 @@ class RedSphereDetector:
         parts = split_blob(blob01, org, size, self.cfg, self._geo)
         if not parts and self.cfg.occlusion_split:  # a near sphere in front of farther ones?
             parts = split_occluded(blob01, org, size, self.cfg, self._geo)
+            # (a SplitPart's [4] is its area_px)
             if parts and sum(p[4] for p in parts) < SPLIT_COVER * int(blob01.sum()):
                 # a piece beside the front disc was passed over (its outline spoilt, say by
                 # a red speck touching it): circles on the outline may explain the blob
