@@ -257,11 +257,17 @@ def test_videocapture_reads_a_written_video(tmp_path):
 
 def test_videocapture_plays_a_file_back_as_a_live_camera(tmp_path):
     """playback=True: frames are released at their media spacing in wall time and stamped
-    by the given clock on release (the vehicle clock, in the companion)."""
+    by the given clock when they fell due (the vehicle clock, in the companion).
+
+    The bounds hold however long the host stalls the test: a stall can only make a
+    release later than its due time, never earlier, and a frame released late still
+    carries its due time. (Comparing consecutive release times does not: a frame held up
+    by a stall is followed at once by the next, which is already due.)"""
     path = str(tmp_path / "clip.avi")
     fps = 20.0
+    n = 10
     vw = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"MJPG"), fps, (160, 120))
-    for s in range(5):
+    for s in range(n):
         vw.write(_image(s))
     vw.release()
     offset_us = 7_000_000_000  # a vehicle clock far from our monotonic one
@@ -270,20 +276,35 @@ def test_videocapture_plays_a_file_back_as_a_live_camera(tmp_path):
         return time.monotonic_ns() // 1000 + offset_us
 
     with VideoCaptureSource(path, clock_usec=clock, playback=True) as src:
+        start_us = time.monotonic_ns() // 1000  # before the first frame's release
         first = src.read(1.0)
         assert first is not None
         assert src.read(0.0) is None, "the second frame was released before it was due"
-        frames, walls = [first], [time.monotonic()]
+        frames, returned_us = [first], [time.monotonic_ns() // 1000]
         while (f := src.read(1.0)) is not None:
             frames.append(f)
-            walls.append(time.monotonic())
+            returned_us.append(time.monotonic_ns() // 1000)
         assert src.ended
-    assert [f.seq for f in frames] == list(range(5))
-    gaps = np.diff(walls)
-    assert gaps.min() > 0.8 / fps, f"frames released faster than {fps} fps: {gaps}"
-    stamps = np.array([f.time_usec for f in frames], dtype=float)
-    now = clock()
-    assert np.all(np.abs(stamps - (now - 1e6 * (walls[-1] - np.array(walls)))) < 20_000)
+    assert [f.seq for f in frames] == list(range(n))
+    period_us = 1e6 / fps
+    media_tol_us = 1000  # media positions come in whole milliseconds
+    for i, (f, back_us) in enumerate(zip(frames, returned_us, strict=True)):
+        due_earliest_us = start_us + i * period_us
+        assert back_us >= due_earliest_us - media_tol_us, (
+            f"frame {i} released {(due_earliest_us - back_us) / 1e3:.1f} ms before it was due"
+        )
+        stamp_us = f.time_usec - offset_us
+        assert due_earliest_us - media_tol_us <= stamp_us <= back_us, (
+            f"frame {i} time_usec is {(stamp_us - due_earliest_us) / 1e3:.1f} ms after "
+            f"the earliest it could fall due, {(back_us - stamp_us) / 1e3:.1f} ms before it "
+            "was returned: not stamped on the given clock when due"
+        )
+    # stamped when due, not when read: the stamps keep the media spacing (the median, as
+    # a stall between the two clock reads of one release moves that one stamp)
+    spacing_us = float(np.median(np.diff([f.time_usec for f in frames])))
+    assert abs(spacing_us - period_us) < media_tol_us, (
+        f"stamps {spacing_us / 1e3:.1f} ms apart, the media {period_us / 1e3:.1f} ms"
+    )
 
 
 def test_camera_latency_is_taken_off_video_stamps(tmp_path):
