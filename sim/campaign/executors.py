@@ -29,6 +29,7 @@ their outcomes as they complete.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -463,10 +464,61 @@ class LocalExecutor:
         self.pool.shutdown(wait=True, cancel_futures=True)
 
 
+#: on a worker of a campaign's own LocalCluster: set when the campaign is interrupted,
+#: so the flights flying there stop as interrupted (:func:`interrupt_worker_flights`)
+_WORKER_CANCEL = threading.Event()
+_worker_flying = 0
+_worker_flying_lock = threading.Lock()
+
+
+def fly_flight_task(spec: FlightSpec) -> dict | None:
+    """:func:`fly_flight` as a dask task: cancelled by :func:`interrupt_worker_flights`
+    on its worker, and counted while it flies (:func:`worker_flights_flying`)."""
+    global _worker_flying
+    with _worker_flying_lock:
+        _worker_flying += 1
+    try:
+        return fly_flight(spec, _WORKER_CANCEL)
+    finally:
+        with _worker_flying_lock:
+            _worker_flying -= 1
+
+
+def interrupt_worker_flights() -> None:
+    """On a worker (``client.run``): stop the flights flying here, as a Ctrl-C stops a
+    local campaign's (SIGTERM, recorded as interrupted); later tasks return at once."""
+    _WORKER_CANCEL.set()
+
+
+def worker_flights_flying() -> int:
+    """On a worker (``client.run``): how many :func:`fly_flight_task` run here now."""
+    return _worker_flying
+
+
+@contextlib.contextmanager
+def _sigint_ignored() -> Iterator[None]:
+    """Ignore SIGINT while processes are started, so they inherit the ignoring (Python
+    keeps an inherited SIG_IGN): a terminal's Ctrl-C, sent to its whole foreground
+    process group, then reaches the campaign alone, which stops the flights itself."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, old)
+
+
 class DaskExecutor:
     """Flights as tasks on a dask.distributed cluster: the scheduler at ``scheduler``
     (``tcp://HOST:PORT``), or a LocalCluster of ``jobs`` one-thread workers when None.
-    Every worker must reach and write ``out``: checked on connect."""
+    Every worker must reach and write ``out``: checked on connect.
+
+    The LocalCluster is the campaign's own: its workers ignore the terminal's Ctrl-C,
+    and :meth:`close` stops the flights still flying there as interrupted (a Ctrl-C
+    does not use up a flight's retry, as a dead worker does). A cluster given by
+    ``--scheduler`` is not the campaign's: its flights fly on and record their results."""
 
     name = "dask"
 
@@ -479,7 +531,7 @@ class DaskExecutor:
             self.client = Client(scheduler, timeout=CONNECT_TIMEOUT_S)
         else:
             # a worker's death is ours to retry (module doc): the scheduler gives up at once
-            with dask.config.set({"distributed.scheduler.allowed-failures": 0}):
+            with dask.config.set({"distributed.scheduler.allowed-failures": 0}), _sigint_ignored():
                 self.cluster = LocalCluster(
                     n_workers=jobs,
                     threads_per_worker=1,
@@ -519,7 +571,7 @@ class DaskExecutor:
 
         def submit(spec: FlightSpec, n: int):
             key = f"flight-{spec.key.replace(' ', '_')}-{n}-{uuid.uuid4().hex[:8]}"
-            return self.client.submit(fly_flight, spec, key=key, pure=False)
+            return self.client.submit(fly_flight_task, spec, key=key, pure=False)
 
         pending = {}
         for s in specs:
@@ -555,13 +607,26 @@ class DaskExecutor:
                 f.release()
 
     def close(self) -> None:
-        """Disconnect (flights already running on workers finish and record results,
-        which --resume takes); stop the LocalCluster if this executor started one."""
+        """Disconnect; flights already running on a ``--scheduler``'s workers finish and
+        record results, which --resume takes. On the campaign's own LocalCluster the
+        flights still flying are stopped as interrupted first, then it is stopped."""
         try:
+            if self.cluster is not None:
+                self._interrupt_flights()
             self.client.close()
         finally:
             if self.cluster is not None:
                 self.cluster.close()
+
+    def _interrupt_flights(self) -> None:
+        """Stop the flights flying on our LocalCluster's workers and wait (bounded) until
+        each has recorded its attempt as interrupted."""
+        self.client.run(interrupt_worker_flights)
+        deadline = time.monotonic() + TERMINATE_GRACE_S + LEASE_REFRESH_S
+        while time.monotonic() < deadline:
+            if not any(self.client.run(worker_flights_flying).values()):
+                return
+            time.sleep(POLL_S)
 
 
 def make_executor(kind: str, jobs: int, scheduler: str | None, out: Path) -> Executor:

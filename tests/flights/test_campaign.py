@@ -284,6 +284,44 @@ def test_a_terminals_ctrl_c_stops_warm_flights_as_interrupted_not_failed(tmp_pat
 
 
 @pytest.mark.slow
+def test_a_terminals_ctrl_c_stops_a_local_clusters_flights_as_interrupted(tmp_path):
+    """--executor dask without --scheduler: the LocalCluster is the campaign's own. Its
+    workers ignore the terminal's Ctrl-C (it raised KeyboardInterrupt in each, whose
+    flight was then killed with it and counted as a dead worker's, using up its retry:
+    a second Ctrl-C in one flight made it an infrastructure failure); the campaign stops
+    their flights as interrupted, and --resume flies each to its end once."""
+    out = tmp_path / "camp"
+    cmd = [sys.executable, "-m", "sim.cli", "campaign", "dead_ahead", "--seed-list", "1,2,3",
+           "--vehicle-model", "point_mass", "--executor", "dask", "--jobs", "2", "--warm",
+           "--out", str(out)]  # fmt: skip
+    camp = subprocess.Popen(
+        cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True
+    )
+    runs = [out / "dead_ahead" / f"seed_{s}" for s in (1, 2, 3)]
+    _, flying = _wait_one_done_one_flying(camp, runs)
+    assert flying, camp.stdout.read().decode()
+    os.killpg(camp.pid, signal.SIGINT)  # as the terminal does
+    text = camp.communicate(timeout=120)[0].decode()
+    assert camp.returncode == 3 and "--resume" in text, text
+    assert "KeyboardInterrupt" not in text, text
+    for run in (r for r in runs if (r / "attempts.jsonl").exists()):
+        events = [json.loads(x) for x in (run / "attempts.jsonl").read_text().splitlines()]
+        ended = [e["event"] for e in events if e["event"] != "start"]
+        assert len(ended) == sum(e["event"] == "start" for e in events), (run.name, events)
+    events = [json.loads(x) for x in (flying[0] / "attempts.jsonl").read_text().splitlines()]
+    if not (flying[0] / "result.json").exists():  # not finished in the instant before
+        assert [e["event"] for e in events] == ["start", "interrupted"], events
+    r = _campaign("--out", str(out), "--resume")
+    assert r.returncode == 0, r.stdout + r.stderr
+    doc = json.loads((out / "campaign.json").read_text())
+    assert doc["complete"] and doc["flights_passed"] == 3, doc["results"]
+    for run in runs:
+        events = [json.loads(x) for x in (run / "attempts.jsonl").read_text().splitlines()]
+        assert [e["event"] for e in events].count("finish") == 1, (run.name, events)
+        assert not any(e["event"] == "died" for e in events), (run.name, events)
+
+
+@pytest.mark.slow
 def test_ctrl_c_then_resume_loses_no_flight_and_flies_none_twice(tmp_path):
     # local executor: Ctrl-C (SIGINT) during the second of three flights
     out = tmp_path / "camp"
