@@ -255,6 +255,28 @@ def test_warm_flights_give_the_figures_of_a_cold_fly_to_the_last_digit(local_cam
         thread_worker().close()
 
 
+def _events(run: Path) -> list[dict]:
+    return [json.loads(x) for x in (run / "attempts.jsonl").read_text().splitlines()]
+
+
+def _ctrl_c_mid_campaign(out: Path, *args: str) -> tuple[str, list[Path], list[Path]]:
+    """Three point-mass flights (``args``: executor options) started as from a terminal,
+    which, once one is done and another flying, is sent a Ctrl-C as a terminal sends it
+    (SIGINT to its whole foreground process group): (output, run dirs, flying ones)."""
+    cmd = [sys.executable, "-m", "sim.cli", "campaign", "dead_ahead", "--seed-list", "1,2,3",
+           "--vehicle-model", "point_mass", *args, "--out", str(out)]  # fmt: skip
+    camp = subprocess.Popen(
+        cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True
+    )
+    runs = [out / "dead_ahead" / f"seed_{s}" for s in (1, 2, 3)]
+    _, flying = _wait_one_done_one_flying(camp, runs)
+    assert flying, camp.stdout.read().decode()
+    os.killpg(camp.pid, signal.SIGINT)
+    text = camp.communicate(timeout=120)[0].decode()
+    assert camp.returncode == 3 and "--resume" in text, text
+    return text, runs, flying
+
+
 @pytest.mark.slow
 def test_a_terminals_ctrl_c_stops_warm_flights_as_interrupted_not_failed(tmp_path):
     """A terminal's Ctrl-C signals its whole foreground process group. The warm workers
@@ -263,18 +285,8 @@ def test_a_terminals_ctrl_c_stops_warm_flights_as_interrupted_not_failed(tmp_pat
     recorded as failed (it was: "no metrics: KeyboardInterrupt", which --resume then
     took as a verdict), and --resume flies each once."""
     out = tmp_path / "camp"
-    cmd = [sys.executable, "-m", "sim.cli", "campaign", "dead_ahead", "--seed-list", "1,2,3",
-           "--vehicle-model", "point_mass", "--warm", "--out", str(out)]  # fmt: skip
-    camp = subprocess.Popen(
-        cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True
-    )
-    runs = [out / "dead_ahead" / f"seed_{s}" for s in (1, 2, 3)]
-    _, flying = _wait_one_done_one_flying(camp, runs)
-    assert flying, camp.stdout.read().decode()
-    os.killpg(camp.pid, signal.SIGINT)  # as the terminal does
-    text = camp.communicate(timeout=120)[0].decode()
-    assert camp.returncode == 3 and "--resume" in text, text
-    events = [json.loads(x) for x in (flying[0] / "attempts.jsonl").read_text().splitlines()]
+    _, _, flying = _ctrl_c_mid_campaign(out, "--warm")
+    events = _events(flying[0])
     assert [e["event"] for e in events] == ["start", "interrupted"], events
     assert not (flying[0] / "result.json").exists()
     r = _campaign("--out", str(out), "--resume")
@@ -291,32 +303,20 @@ def test_a_terminals_ctrl_c_stops_a_local_clusters_flights_as_interrupted(tmp_pa
     a second Ctrl-C in one flight made it an infrastructure failure); the campaign stops
     their flights as interrupted, and --resume flies each to its end once."""
     out = tmp_path / "camp"
-    cmd = [sys.executable, "-m", "sim.cli", "campaign", "dead_ahead", "--seed-list", "1,2,3",
-           "--vehicle-model", "point_mass", "--executor", "dask", "--jobs", "2", "--warm",
-           "--out", str(out)]  # fmt: skip
-    camp = subprocess.Popen(
-        cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True
-    )
-    runs = [out / "dead_ahead" / f"seed_{s}" for s in (1, 2, 3)]
-    _, flying = _wait_one_done_one_flying(camp, runs)
-    assert flying, camp.stdout.read().decode()
-    os.killpg(camp.pid, signal.SIGINT)  # as the terminal does
-    text = camp.communicate(timeout=120)[0].decode()
-    assert camp.returncode == 3 and "--resume" in text, text
+    text, runs, flying = _ctrl_c_mid_campaign(out, "--executor", "dask", "--jobs", "2", "--warm")
     assert "KeyboardInterrupt" not in text, text
     for run in (r for r in runs if (r / "attempts.jsonl").exists()):
-        events = [json.loads(x) for x in (run / "attempts.jsonl").read_text().splitlines()]
+        events = _events(run)
         ended = [e["event"] for e in events if e["event"] != "start"]
         assert len(ended) == sum(e["event"] == "start" for e in events), (run.name, events)
-    events = [json.loads(x) for x in (flying[0] / "attempts.jsonl").read_text().splitlines()]
     if not (flying[0] / "result.json").exists():  # not finished in the instant before
-        assert [e["event"] for e in events] == ["start", "interrupted"], events
+        assert [e["event"] for e in _events(flying[0])] == ["start", "interrupted"]
     r = _campaign("--out", str(out), "--resume")
     assert r.returncode == 0, r.stdout + r.stderr
     doc = json.loads((out / "campaign.json").read_text())
     assert doc["complete"] and doc["flights_passed"] == 3, doc["results"]
     for run in runs:
-        events = [json.loads(x) for x in (run / "attempts.jsonl").read_text().splitlines()]
+        events = _events(run)
         assert [e["event"] for e in events].count("finish") == 1, (run.name, events)
         assert not any(e["event"] == "died" for e in events), (run.name, events)
 
