@@ -495,19 +495,26 @@ def worker_flights_flying() -> int:
     return _worker_flying
 
 
+#: what a terminal's Ctrl-C, or a batch system stopping a job, sends the whole process
+#: group: the campaign stops its flights itself on either (``on_term`` in run.py)
+GROUP_STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
 @contextlib.contextmanager
-def _sigint_ignored() -> Iterator[None]:
-    """Ignore SIGINT while processes are started, so they inherit the ignoring (Python
-    keeps an inherited SIG_IGN): a terminal's Ctrl-C, sent to its whole foreground
-    process group, then reaches the campaign alone, which stops the flights itself."""
+def _group_stop_signals_ignored() -> Iterator[None]:
+    """Ignore GROUP_STOP_SIGNALS while processes are started, so that they inherit the
+    ignoring (Python keeps an inherited SIG_IGN): a signal sent to the campaign's whole
+    process group then reaches the campaign alone, which stops the flights itself. (A
+    dask nanny stops its worker through a queue, then SIGKILL, never SIGTERM.)"""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-    old = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    old = {s: signal.signal(s, signal.SIG_IGN) for s in GROUP_STOP_SIGNALS}
     try:
         yield
     finally:
-        signal.signal(signal.SIGINT, old)
+        for s, h in old.items():
+            signal.signal(s, h)
 
 
 class DaskExecutor:
@@ -515,9 +522,10 @@ class DaskExecutor:
     (``tcp://HOST:PORT``), or a LocalCluster of ``jobs`` one-thread workers when None.
     Every worker must reach and write ``out``: checked on connect.
 
-    The LocalCluster is the campaign's own: its workers ignore the terminal's Ctrl-C,
-    and :meth:`close` stops the flights still flying there as interrupted (a Ctrl-C
-    does not use up a flight's retry, as a dead worker does). A cluster given by
+    The LocalCluster is the campaign's own: its workers ignore a Ctrl-C or SIGTERM sent
+    to the campaign's process group, and :meth:`close` stops the flights still flying
+    there as interrupted (a stopped campaign does not use up a flight's retry, as a dead
+    worker does). A cluster given by
     ``--scheduler`` is not the campaign's: its flights fly on and record their results."""
 
     name = "dask"
@@ -531,7 +539,10 @@ class DaskExecutor:
             self.client = Client(scheduler, timeout=CONNECT_TIMEOUT_S)
         else:
             # a worker's death is ours to retry (module doc): the scheduler gives up at once
-            with dask.config.set({"distributed.scheduler.allowed-failures": 0}), _sigint_ignored():
+            with (
+                dask.config.set({"distributed.scheduler.allowed-failures": 0}),
+                _group_stop_signals_ignored(),
+            ):
                 self.cluster = LocalCluster(
                     n_workers=jobs,
                     threads_per_worker=1,

@@ -259,10 +259,13 @@ def _events(run: Path) -> list[dict]:
     return [json.loads(x) for x in (run / "attempts.jsonl").read_text().splitlines()]
 
 
-def _ctrl_c_mid_campaign(out: Path, *args: str) -> tuple[str, list[Path], list[Path]]:
+def _ctrl_c_mid_campaign(
+    out: Path, *args: str, sig: int = signal.SIGINT
+) -> tuple[str, list[Path], list[Path]]:
     """Three point-mass flights (``args``: executor options) started as from a terminal,
     which, once one is done and another flying, is sent a Ctrl-C as a terminal sends it
-    (SIGINT to its whole foreground process group): (output, run dirs, flying ones)."""
+    (``sig`` to its whole foreground process group; SIGTERM: as a batch system stops a
+    job): (output, run dirs, flying ones)."""
     cmd = [sys.executable, "-m", "sim.cli", "campaign", "dead_ahead", "--seed-list", "1,2,3",
            "--vehicle-model", "point_mass", *args, "--out", str(out)]  # fmt: skip
     camp = subprocess.Popen(
@@ -271,7 +274,7 @@ def _ctrl_c_mid_campaign(out: Path, *args: str) -> tuple[str, list[Path], list[P
     runs = [out / "dead_ahead" / f"seed_{s}" for s in (1, 2, 3)]
     _, flying = _wait_one_done_one_flying(camp, runs)
     assert flying, camp.stdout.read().decode()
-    os.killpg(camp.pid, signal.SIGINT)
+    os.killpg(camp.pid, sig)
     text = camp.communicate(timeout=120)[0].decode()
     assert camp.returncode == 3 and "--resume" in text, text
     return text, runs, flying
@@ -296,14 +299,17 @@ def test_a_terminals_ctrl_c_stops_warm_flights_as_interrupted_not_failed(tmp_pat
 
 
 @pytest.mark.slow
-def test_a_terminals_ctrl_c_stops_a_local_clusters_flights_as_interrupted(tmp_path):
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_a_terminals_ctrl_c_stops_a_local_clusters_flights_as_interrupted(tmp_path, sig):
     """--executor dask without --scheduler: the LocalCluster is the campaign's own. Its
-    workers ignore the terminal's Ctrl-C (it raised KeyboardInterrupt in each, whose
-    flight was then killed with it and counted as a dead worker's, using up its retry:
-    a second Ctrl-C in one flight made it an infrastructure failure); the campaign stops
-    their flights as interrupted, and --resume flies each to its end once."""
+    workers ignore a signal to the campaign's process group (a Ctrl-C raised
+    KeyboardInterrupt in each, a SIGTERM killed each, and the flight with it was counted
+    as a dead worker's, using up its retry: a second one in a flight made it an
+    infrastructure failure); the campaign stops their flights as interrupted, and
+    --resume flies each to its end once."""
     out = tmp_path / "camp"
-    text, runs, flying = _ctrl_c_mid_campaign(out, "--executor", "dask", "--jobs", "2", "--warm")
+    dask_args = ("--executor", "dask", "--jobs", "2", "--warm")
+    text, runs, flying = _ctrl_c_mid_campaign(out, *dask_args, sig=sig)
     assert "KeyboardInterrupt" not in text, text
     for run in (r for r in runs if (r / "attempts.jsonl").exists()):
         events = _events(run)
