@@ -389,10 +389,10 @@ resume: visavoid-sim campaign --out DIR --resume [--executor ...] continues an
 interrupted campaign (Ctrl-C, a killed worker, a lost scheduler): a flight with a
 result is never flown again; one whose worker died is retried once, then reported as
 an infrastructure failure (no verdict, apart from the criteria failures); one stopped
-by Ctrl-C or SIGTERM (here, or on the campaign's own LocalCluster) is interrupted and flown again
-without using up that retry; a --scheduler's workers fly on and record their results.
-It runs with the --executor, --scheduler, --jobs and --warm it was started with, unless
-given.
+by Ctrl-C or SIGTERM (here, or on the campaign's own LocalCluster) is interrupted and
+flown again without using up that retry; a --scheduler's workers fly on and record
+their results. It runs with the --executor, --scheduler, --jobs and --warm it was
+started with, unless given.
 
 exit: 0 every flight passed; 1 a flight failed (or an infrastructure failure);
 2 bad arguments; 3 incomplete (interrupted, scheduler lost): --resume continues it.
