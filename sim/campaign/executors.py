@@ -29,7 +29,6 @@ their outcomes as they complete.
 
 from __future__ import annotations
 
-import contextlib
 import json
 import math
 import os
@@ -464,59 +463,6 @@ class LocalExecutor:
         self.pool.shutdown(wait=True, cancel_futures=True)
 
 
-#: on a worker of a campaign's own LocalCluster: set when the campaign is interrupted,
-#: so the flights flying there stop as interrupted (:func:`interrupt_worker_flights`)
-_WORKER_CANCEL = threading.Event()
-_worker_flying = 0
-_worker_flying_lock = threading.Lock()
-
-
-def fly_flight_task(spec: FlightSpec) -> dict | None:
-    """:func:`fly_flight` as a dask task: cancelled by :func:`interrupt_worker_flights`
-    on its worker, and counted while it flies (:func:`worker_flights_flying`)."""
-    global _worker_flying
-    with _worker_flying_lock:
-        _worker_flying += 1
-    try:
-        return fly_flight(spec, _WORKER_CANCEL)
-    finally:
-        with _worker_flying_lock:
-            _worker_flying -= 1
-
-
-def interrupt_worker_flights() -> None:
-    """On a worker (``client.run``): stop the flights flying here, as a Ctrl-C stops a
-    local campaign's (SIGTERM, recorded as interrupted); later tasks return at once."""
-    _WORKER_CANCEL.set()
-
-
-def worker_flights_flying() -> int:
-    """On a worker (``client.run``): how many :func:`fly_flight_task` run here now."""
-    return _worker_flying
-
-
-#: what a terminal's Ctrl-C, or a batch system stopping a job, sends the whole process
-#: group: the campaign stops its flights itself on either (``on_term`` in run.py)
-GROUP_STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
-
-
-@contextlib.contextmanager
-def _group_stop_signals_ignored() -> Iterator[None]:
-    """Ignore GROUP_STOP_SIGNALS while processes are started, so that they inherit the
-    ignoring (Python keeps an inherited SIG_IGN): a signal sent to the campaign's whole
-    process group then reaches the campaign alone, which stops the flights itself. (A
-    dask nanny stops its worker through a queue, then SIGKILL, never SIGTERM.)"""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    old = {s: signal.signal(s, signal.SIG_IGN) for s in GROUP_STOP_SIGNALS}
-    try:
-        yield
-    finally:
-        for s, h in old.items():
-            signal.signal(s, h)
-
-
 class DaskExecutor:
     """Flights as tasks on a dask.distributed cluster: the scheduler at ``scheduler``
     (``tcp://HOST:PORT``), or a LocalCluster of ``jobs`` one-thread workers when None.
@@ -525,7 +471,7 @@ class DaskExecutor:
     The LocalCluster is the campaign's own: its workers ignore a Ctrl-C or SIGTERM sent
     to the campaign's process group, and :meth:`close` stops the flights still flying
     there as interrupted (a stopped campaign does not use up a flight's retry, as a dead
-    worker does). A cluster given by
+    worker does); sim/campaign/dask_worker.py. A cluster given by
     ``--scheduler`` is not the campaign's: its flights fly on and record their results."""
 
     name = "dask"
@@ -534,15 +480,14 @@ class DaskExecutor:
         import dask
         from distributed import Client, LocalCluster
 
+        from sim.campaign.dask_worker import CampaignStopsItsFlights
+
         self.cluster = None
         if scheduler:
             self.client = Client(scheduler, timeout=CONNECT_TIMEOUT_S)
         else:
             # a worker's death is ours to retry (module doc): the scheduler gives up at once
-            with (
-                dask.config.set({"distributed.scheduler.allowed-failures": 0}),
-                _group_stop_signals_ignored(),
-            ):
+            with dask.config.set({"distributed.scheduler.allowed-failures": 0}):
                 self.cluster = LocalCluster(
                     n_workers=jobs,
                     threads_per_worker=1,
@@ -551,6 +496,7 @@ class DaskExecutor:
                     dashboard_address=None,
                 )
             self.client = Client(self.cluster)
+            self.client.register_plugin(CampaignStopsItsFlights())
         self.scheduler = self.client.scheduler.address
         self.describe_text = f"dask {self.scheduler}"
         bad = {w: e for w, e in self.client.run(check_writable, str(out)).items() if e}
@@ -579,6 +525,8 @@ class DaskExecutor:
         infrastructure failure. Raises SchedulerLostError if the scheduler is lost."""
         from distributed import CancelledError, KilledWorker, as_completed
         from distributed.comm.core import CommClosedError
+
+        from sim.campaign.dask_worker import fly_flight_task
 
         def submit(spec: FlightSpec, n: int):
             key = f"flight-{spec.key.replace(' ', '_')}-{n}-{uuid.uuid4().hex[:8]}"
@@ -632,6 +580,8 @@ class DaskExecutor:
     def _interrupt_flights(self) -> None:
         """Stop the flights flying on our LocalCluster's workers and wait (bounded) until
         each has recorded its attempt as interrupted."""
+        from sim.campaign.dask_worker import interrupt_worker_flights, worker_flights_flying
+
         self.client.run(interrupt_worker_flights)
         deadline = time.monotonic() + TERMINATE_GRACE_S + LEASE_REFRESH_S
         while time.monotonic() < deadline:

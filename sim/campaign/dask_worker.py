@@ -1,0 +1,71 @@
+"""What a campaign runs on a dask.distributed worker (sim/campaign/executors.py).
+
+- :func:`fly_flight_task`: one flight, the task the campaign submits;
+- :func:`interrupt_worker_flights`, :func:`worker_flights_flying`: run on every worker by
+  ``client.run`` when a campaign with its own LocalCluster is stopped, to stop the
+  flights flying there as interrupted (as a local campaign's are) and to wait for them;
+- :class:`CampaignStopsItsFlights`: a worker plugin for that LocalCluster, whose workers
+  are the campaign's processes: they ignore the signals a terminal's Ctrl-C or a batch
+  system sends the campaign's whole process group, which the campaign answers itself.
+  Without it such a signal killed each worker with its flight, counted as a dead
+  worker's attempt (using up the flight's retry).
+
+A ``--scheduler``'s workers are not the campaign's: neither the plugin nor the
+interruption is used on them.
+"""
+
+from __future__ import annotations
+
+import signal
+import threading
+
+from distributed.diagnostics.plugin import WorkerPlugin
+
+from sim.campaign.executors import FlightSpec, fly_flight
+
+#: what a terminal's Ctrl-C, or a batch system stopping a job, sends a process group
+GROUP_STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+#: set on this worker to stop its flights (:func:`interrupt_worker_flights`)
+_cancel = threading.Event()
+_flying = 0
+_flying_lock = threading.Lock()
+
+
+def fly_flight_task(spec: FlightSpec) -> dict | None:
+    """:func:`~sim.campaign.executors.fly_flight` as a dask task: stopped (None, the
+    attempt recorded as interrupted) by :func:`interrupt_worker_flights` on its worker,
+    and counted while it flies (:func:`worker_flights_flying`)."""
+    global _flying
+    with _flying_lock:
+        _flying += 1
+    try:
+        return fly_flight(spec, _cancel)
+    finally:
+        with _flying_lock:
+            _flying -= 1
+
+
+def interrupt_worker_flights() -> None:
+    """On a worker (``client.run``): stop the flights flying here, as a Ctrl-C stops a
+    local campaign's; tasks that start later return None at once."""
+    _cancel.set()
+
+
+def worker_flights_flying() -> int:
+    """On a worker (``client.run``): how many :func:`fly_flight_task` run here now."""
+    return _flying
+
+
+class CampaignStopsItsFlights(WorkerPlugin):
+    """On each worker of the campaign's own LocalCluster, restarted ones too: ignore
+    GROUP_STOP_SIGNALS (module doc). A nanny stops its worker through a queue and then
+    SIGKILL, never SIGTERM, so closing the cluster is unchanged."""
+
+    name = "visavoid-campaign-stops-its-flights"
+
+    def setup(self, worker) -> None:
+        """Runs on the worker's event loop, its main thread (where signals are set)."""
+        if threading.current_thread() is threading.main_thread():
+            for s in GROUP_STOP_SIGNALS:
+                signal.signal(s, signal.SIG_IGN)
