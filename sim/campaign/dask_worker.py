@@ -5,10 +5,14 @@
   ``client.run`` when a campaign with its own LocalCluster is stopped, to stop the
   flights flying there as interrupted (as a local campaign's are) and to wait for them;
 - :class:`CampaignStopsItsFlights`: a worker plugin for that LocalCluster, whose workers
-  are the campaign's processes: they ignore the signals a terminal's Ctrl-C or a batch
-  system sends the campaign's whole process group, which the campaign answers itself.
-  Without it such a signal killed each worker with its flight, counted as a dead
-  worker's attempt (using up the flight's retry).
+  are the campaign's processes. A terminal's Ctrl-C or a batch system's SIGTERM reaches
+  the campaign's whole process group; without the plugin it killed each worker with its
+  flight, counted as a dead worker's attempt (using up the flight's retry). With it, a
+  worker that gets one stops its flights as interrupted and lives on for the campaign
+  to ask it when they have stopped. The worker catches the signals, it does not ignore
+  them: an ignored signal would stay ignored in the ``fly``, simulator and companion
+  processes it starts (an exec keeps SIG_IGN, it resets a handler), and a cancelled
+  ``fly`` would then shrug off its SIGTERM until the SIGKILL 10 s later.
 
 A ``--scheduler``'s workers are not the campaign's: neither the plugin nor the
 interruption is used on them.
@@ -57,10 +61,20 @@ def worker_flights_flying() -> int:
     return _flying
 
 
+def worker_flights_stopped() -> bool:
+    """On a worker (``client.run``): whether its flights were told to stop."""
+    return _cancel.is_set()
+
+
+def _stop_flights_here(signum: int, _frame) -> None:
+    _cancel.set()
+
+
 class CampaignStopsItsFlights(WorkerPlugin):
-    """On each worker of the campaign's own LocalCluster, restarted ones too: ignore
-    GROUP_STOP_SIGNALS (module doc). A nanny stops its worker through a queue and then
-    SIGKILL, never SIGTERM, so closing the cluster is unchanged."""
+    """On each worker of the campaign's own LocalCluster, restarted ones too: a
+    GROUP_STOP_SIGNALS signal stops the flights flying here (module doc), not the
+    worker. A nanny stops its worker through a queue and then SIGKILL, never SIGTERM,
+    so closing the cluster is unchanged."""
 
     name = "visavoid-campaign-stops-its-flights"
 
@@ -68,4 +82,4 @@ class CampaignStopsItsFlights(WorkerPlugin):
         """Runs on the worker's event loop, its main thread (where signals are set)."""
         if threading.current_thread() is threading.main_thread():
             for s in GROUP_STOP_SIGNALS:
-                signal.signal(s, signal.SIG_IGN)
+                signal.signal(s, _stop_flights_here)

@@ -4,9 +4,11 @@ refusals and the progress lines."""
 
 import io
 import os
+import signal
 import socket
 import subprocess
 import sys
+import time
 
 import pytest
 
@@ -217,3 +219,30 @@ def test_progress_plain_lines_and_the_bar():
     text = term.getvalue()
     assert "x seed 2: FAILED" in text and "x seed 1: PASSED" not in text  # failures only
     assert "2/3" in text and "pass 1/2 (50.0 %)" in text and "<" in text  # tqdm's ETA
+
+
+def test_a_local_clusters_worker_takes_a_group_signal_as_a_stop_its_children_do_not(tmp_path):
+    """The campaign's own LocalCluster: a SIGINT or SIGTERM to a worker (sent with the
+    campaign's process group) stops the flights flying there and leaves the worker alive
+    for the campaign's questions. The worker catches them rather than ignoring them, so
+    the fly, simulator and companion it starts keep the default: an ignored SIGTERM
+    would be inherited, and a cancelled fly would shrug off its SIGTERM."""
+    from sim.campaign.dask_worker import worker_flights_stopped
+    from sim.campaign.executors import DaskExecutor
+
+    probe = "import signal as s; print(*(int(s.getsignal(g) == s.SIG_IGN) for g in (2, 15)))"
+    ex = DaskExecutor(None, 1, tmp_path)
+    try:
+        (pid,) = ex.client.run(os.getpid).values()
+        # a child of the worker, as fly is: neither SIGINT (2) nor SIGTERM (15) ignored
+        (child,) = ex.client.run(subprocess.check_output, [sys.executable, "-c", probe]).values()
+        assert child.split() == [b"0", b"0"], f"a worker's child ignores SIGINT, SIGTERM: {child!r}"
+        assert not any(ex.client.run(worker_flights_stopped).values())
+        os.kill(pid, signal.SIGTERM)
+        deadline = time.monotonic() + 30.0
+        while not all(ex.client.run(worker_flights_stopped).values()):
+            assert time.monotonic() < deadline, "the worker's flights were not told to stop"
+            time.sleep(0.05)
+        assert list(ex.client.run(os.getpid).values()) == [pid], "the worker did not live on"
+    finally:
+        ex.close()
