@@ -468,11 +468,12 @@ class DaskExecutor:
     (``tcp://HOST:PORT``), or a LocalCluster of ``jobs`` one-thread workers when None.
     Every worker must reach and write ``out``: checked on connect.
 
-    The LocalCluster is the campaign's own: its workers ignore a Ctrl-C or SIGTERM sent
-    to the campaign's process group, and :meth:`close` stops the flights still flying
-    there as interrupted (a stopped campaign does not use up a flight's retry, as a dead
-    worker does); sim/campaign/dask_worker.py. A cluster given by
-    ``--scheduler`` is not the campaign's: its flights fly on and record their results."""
+    The LocalCluster is the campaign's own: a Ctrl-C or SIGTERM sent to the campaign's
+    process group stops its workers' flights, not the workers, and :meth:`close` stops
+    the flights still flying there as interrupted (a stopped campaign does not use up a
+    flight's retry, as a dead worker does); sim/campaign/dask_worker.py. A cluster given
+    by ``--scheduler`` is not the campaign's: its flights fly on and record their
+    results."""
 
     name = "dask"
 
