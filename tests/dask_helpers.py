@@ -83,6 +83,11 @@ class LoopbackCluster:
         self.worker.send_signal(signal.SIGKILL)
         self.worker.wait(30)
 
+    def kill_scheduler(self) -> None:
+        """SIGKILL the scheduler (as its machine lost) and reap it; workers live on."""
+        self.procs[0].send_signal(signal.SIGKILL)
+        self.procs[0].wait(30)
+
     def __exit__(self, *exc) -> None:
         for p in reversed(self.procs):
             if p.poll() is None:

@@ -212,6 +212,37 @@ def test_a_killed_worker_and_resume_fly_every_flight_once(tmp_path):
     assert by[int(done[0].name.split("_")[1])]["attempt"] == 1
 
 
+@pytest.mark.slow
+def test_a_lost_scheduler_and_resume_fly_every_flight_once(tmp_path):
+    """The scheduler dies during the second of three flights: the campaign stops at once
+    (exit 3, naming the scheduler), the worker flies its flight on to its result, and
+    --resume through a new scheduler and worker takes that result and flies the third:
+    each flight finished once."""
+    out = tmp_path / "camp"
+    args = ["dead_ahead", "--seed-list", "1,2,3", "--vehicle-model", "point_mass"]
+    (tmp_path / "first").mkdir()
+    (tmp_path / "second").mkdir()
+    runs = [out / "dead_ahead" / f"seed_{s}" for s in (1, 2, 3)]
+    with LoopbackCluster(tmp_path / "first") as lost:
+        cmd = [sys.executable, "-m", "sim.cli", "campaign", *args, "--out", str(out),
+               "--executor", "dask", "--scheduler", lost.address]  # fmt: skip
+        camp = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+        done, flying = _wait_one_done_one_flying(camp, runs)
+        assert done and flying, camp.stdout.read().decode()
+        lost.kill_scheduler()
+        text = camp.communicate(timeout=120)[0].decode()
+        assert camp.returncode == 3, text
+        assert f"lost the Dask scheduler {lost.address}" in text and "--resume" in text, text
+        with LoopbackCluster(tmp_path / "second") as cluster:
+            r = _campaign("--out", str(out), "--resume", "--scheduler", cluster.address)
+    assert r.returncode == 0, r.stdout + r.stderr
+    doc = json.loads((out / "campaign.json").read_text())
+    assert doc["complete"] and doc["flights"] == 3 and doc["flights_passed"] == 3
+    for run in runs:
+        events = [e["event"] for e in _events(run)]
+        assert events == ["start", "finish"], (run.name, events)  # flown once, to its end
+
+
 #: metrics.json keys that are figures of the machine (wall clock), not of the flight
 MACHINE_METRICS = ("companion_latency_ms", "lockstep_wait_s", "realtime_factor",
                    "vehicle_link_stats", "wall_time_s")  # fmt: skip
