@@ -74,6 +74,13 @@ CAUSES: dict[str, str] = {
         "(metrics.json association_errors against max_association_errors, judged on the "
         "renderer's truth): spheres near one line of sight"
     ),
+    "handed_over": (
+        "the vehicle left OFFBOARD without the companion (the autopilot's offboard-loss "
+        'failsafe, on a mission without on_offboard_loss = "reengage", or a pilot\'s mode '
+        "change) and the companion handed it over, as its mission says, before the end "
+        "was reached: the waypoint and final-position criteria, and mission_completed, "
+        "fail by design (companion/events.csv handover)"
+    ),
     "not_flown": "the flight left no metrics.json (it did not run to its end)",
     "other": "a failed criterion that none of the causes above explains",
 }
@@ -325,6 +332,17 @@ def diagnose(run_dir: str | Path, scenario: Scenario | str | Path) -> dict[str, 
                 if sat >= VZ_SATURATED_MIN_S:
                     add("vertical_rate_limited", f"{sat:.1f} s at the vertical limit on the leg")
                     explained.add("waypoint_miss_m")
+
+    mission_end = {"waypoint_miss_m", "final_position_error_m", "mission_completed"}
+    if mission_end & set(failed):
+        events = read_log_table(comp, "events")
+        for kind, t_s, text in zip(
+            events.get("kind", ()), events.get("t_s", ()), events.get("text", ()), strict=True
+        ):
+            if kind == "handover":
+                add("handed_over", f"at t = {float(t_s):.1f} s: {text}; the companion handed over")
+                explained |= mission_end
+                break
 
     if "estimation_error_at_closest_m" in failed:
         for j, e in enumerate(est[: len(obstacles)]):

@@ -243,6 +243,29 @@ def test_association_errors_are_their_own_cause(tmp_path):
     assert list(d) == ["association"] and "65 measurements" in d["association"][0], d
 
 
+def test_a_handover_at_the_offboard_loss_failsafe_is_its_own_cause(tmp_path):
+    # dead_ahead under link_outage, its generic mission without on_offboard_loss =
+    # "reengage": the companion handed over at the failsafe, the vehicle held 352 m short
+    sc = _scenario(tmp_path, LONE)
+    run = _run(tmp_path, seps_ft=[110.0], est_ft=[0.3], waypoint_miss_ft=math.inf)
+    doc = json.loads((run / "metrics.json").read_text())
+    doc["criteria"]["waypoint_miss_m"]["ok"] = False
+    doc["criteria"]["mission_completed"] = {"limit": True, "value": False, "ok": False}
+    doc["passed"] = False
+    (run / "metrics.json").write_text(json.dumps(doc))
+    assert classify_failure(run, sc) == ("other",)  # no handover logged: unexplained
+    _write_csv(run / "companion/events.csv", {
+        "t_s": np.array([math.nan, 0.1, 12.966]),
+        "wall_s": np.array([1.0, 1.1, 3.2]),
+        "kind": np.array(["start", "command", "handover"]),
+        "text": np.array(["mission generic", "set mode OFFBOARD",
+                          "vehicle left OFFBOARD for AUTO.LOITER"]),
+    })  # fmt: skip
+    d = diagnose(run, sc)
+    assert list(d) == ["handed_over"], d
+    assert "t = 13.0 s" in d["handed_over"][0] and "AUTO.LOITER" in d["handed_over"][0], d
+
+
 def test_a_flight_that_did_not_run(tmp_path):
     sc = _scenario(tmp_path, LONE)
     (tmp_path / "empty").mkdir()
