@@ -60,9 +60,11 @@ CAUSES: dict[str, str] = {
     ),
     "vertical_rate_limited": (
         "before the failure (a broken separation's closest approach, or the waypoint) the "
-        "vertical velocity reference sent exceeded the autopilot's limit (4 m/s up, 3 m/s "
-        "down) while the vehicle climbed or sank at 70 % of that limit or more, for at "
-        "least 1 s: the shim clipped the manoeuvre"
+        "vertical velocity reference sent reached or exceeded the vertical limit (the "
+        "autopilot's 4 m/s up, 3 m/s down, or the mission's climb_rate_max / "
+        "descent_rate_max where lower, to which the companion clamps it) while the "
+        "vehicle climbed or sank at 70 % of that limit or more, for at least 1 s: the "
+        "manoeuvre, or the return from it, was held to the vertical limit"
     ),
     "waypoint_miss_nothing_in_view": (
         "the waypoint was missed by more than its limit after an avoidance manoeuvre, with "
@@ -101,6 +103,9 @@ VZ_DOWN_LIMIT_M_S = 3.0
 #: the vehicle's vertical speed counts as at its limit from this fraction of it (the
 #: point-mass and JSBSim vehicles settle at 75-80 % of the limit when it clips)
 VZ_AT_LIMIT_FRACTION = 0.7
+#: a vertical velocity reference this close to the limit counts as at it (m/s): the
+#: companion clamps its reference to the mission's limits, exactly
+VZ_REF_AT_LIMIT_TOL_M_S = 1e-3
 #: time at the vertical limit that makes a flight vertical_rate_limited, s
 VZ_SATURATED_MIN_S = 1.0
 #: the window before a broken separation's closest approach searched for the vertical
@@ -145,7 +150,9 @@ class AvoidanceParams:
     separation), margin_m (the avoider's margin beyond d), tgo_threshold_s (the time to
     go at which a track becomes critical), est_limit_m (estimation error at closest
     allowed), est_is_criterion: the scenario judges it; waypoint_limit_m (or inf);
-    accel_limit_m_s2: the guidance command bound."""
+    accel_limit_m_s2: the guidance command bound; vz_up_limit_m_s, vz_down_limit_m_s:
+    the vertical speed limits the reference meets (the shim's, or the mission's
+    ``climb_rate_max`` / ``descent_rate_max`` where lower)."""
 
     d_m: float
     margin_m: float
@@ -154,25 +161,30 @@ class AvoidanceParams:
     est_is_criterion: bool
     waypoint_limit_m: float
     accel_limit_m_s2: float
+    vz_up_limit_m_s: float = VZ_UP_LIMIT_M_S
+    vz_down_limit_m_s: float = VZ_DOWN_LIMIT_M_S
 
 
 def avoidance_params(scenario: Scenario) -> AvoidanceParams:
     """The classifier's parameters from a scenario and its mission file (the mission's
-    ``[avoidance]`` ``margin_ft``/``margin_m`` and ``time_to_go_threshold_s``; sim reads
-    only these keys)."""
+    ``[avoidance]`` ``margin_ft``/``margin_m``, ``time_to_go_threshold_s`` and
+    ``accel_limit``, and its ``climb_rate_max`` / ``descent_rate_max``; sim reads only
+    these keys)."""
     pc = scenario.pass_criteria
     d = float(pc.get("min_separation_m", math.nan))
-    av: dict = {}
+    doc: dict = {}
     if scenario.mission is not None and Path(scenario.mission).is_file():
         try:
-            av = tomllib.loads(Path(scenario.mission).read_text()).get("avoidance", {})
+            doc = tomllib.loads(Path(scenario.mission).read_text())
         except (OSError, ValueError):
-            av = {}
+            doc = {}
+    av = doc.get("avoidance", {})
 
-    def quantity(base: str, tail: str, default: float) -> float:  # key_ft<tail> or key_m<tail>
-        if f"{base}_ft{tail}" in av:
-            return float(av[f"{base}_ft{tail}"]) * FT_TO_M
-        return float(av.get(f"{base}_m{tail}", default))
+    def quantity(base: str, tail: str, default: float, table: dict = av) -> float:
+        """key_ft<tail> or key_m<tail> of ``table``, in m (per s ...)."""
+        if f"{base}_ft{tail}" in table:
+            return float(table[f"{base}_ft{tail}"]) * FT_TO_M
+        return float(table.get(f"{base}_m{tail}", default))
 
     return AvoidanceParams(
         d_m=d,
@@ -182,6 +194,8 @@ def avoidance_params(scenario: Scenario) -> AvoidanceParams:
         est_is_criterion="estimation_error_at_closest_m" in pc,
         waypoint_limit_m=float(pc.get("waypoint_miss_m", math.inf)),
         accel_limit_m_s2=quantity("accel_limit", "_s2", DEFAULT_ACCEL_LIMIT_M_S2),
+        vz_up_limit_m_s=min(VZ_UP_LIMIT_M_S, quantity("climb_rate_max", "_s", math.inf, doc)),
+        vz_down_limit_m_s=min(VZ_DOWN_LIMIT_M_S, quantity("descent_rate_max", "_s", math.inf, doc)),
     )
 
 
@@ -193,19 +207,22 @@ def _failed_criteria(m: dict) -> list[str]:
     return [k for k, c in m.get("criteria", {}).items() if not c.get("ok")]
 
 
-def _vertical_saturated_s(frames: dict, truth: dict, t0: float, t1: float) -> float:
-    """Time (s) in [t0, t1] during which the companion's vertical velocity reference went
-    beyond the shim's limit while the true vertical velocity was near it (frames at
-    the camera rate; each counts for its frame interval)."""
+def _vertical_saturated_s(
+    frames: dict, truth: dict, t0: float, t1: float, p: AvoidanceParams
+) -> float:
+    """Time (s) in [t0, t1] during which the companion's vertical velocity reference was
+    at or beyond the vertical limit (``p``'s) while the true vertical velocity was near
+    it (frames at the camera rate; each counts for its frame interval)."""
     t = frames.get("t_s")
     if t is None or len(t) < 2 or "vel_d_m_s" not in truth or "vref_d_m_s" not in frames:
         return 0.0
     vd = np.interp(t, truth["t_s"], truth["vel_d_m_s"])
     vref = frames["vref_d_m_s"]
-    f = VZ_AT_LIMIT_FRACTION
+    f, tol = VZ_AT_LIMIT_FRACTION, VZ_REF_AT_LIMIT_TOL_M_S
+    up_lim, down_lim = p.vz_up_limit_m_s, p.vz_down_limit_m_s
     with np.errstate(invalid="ignore"):
-        up = (vd <= -f * VZ_UP_LIMIT_M_S) & (vref < -VZ_UP_LIMIT_M_S)
-        down = (vd >= f * VZ_DOWN_LIMIT_M_S) & (vref > VZ_DOWN_LIMIT_M_S)
+        up = (vd <= -f * up_lim) & (vref <= -(up_lim - tol))
+        down = (vd >= f * down_lim) & (vref >= down_lim - tol)
     dt = np.diff(t, append=t[-1])
     sel = (up | down) & (t >= t0) & (t <= t1)
     return float(np.sum(dt[sel]))
@@ -298,7 +315,7 @@ def diagnose(run_dir: str | Path, scenario: Scenario | str | Path) -> dict[str, 
                         )
             if frames and truth and math.isfinite(tc):
                 sat = _vertical_saturated_s(
-                    frames, truth, tc - VZ_WINDOW_TGO * p.tgo_threshold_s, tc
+                    frames, truth, tc - VZ_WINDOW_TGO * p.tgo_threshold_s, tc, p
                 )
                 if sat >= VZ_SATURATED_MIN_S:
                     add(
@@ -328,7 +345,7 @@ def diagnose(run_dir: str | Path, scenario: Scenario | str | Path) -> dict[str, 
                 )
                 explained.add("waypoint_miss_m")
             if truth:
-                sat = _vertical_saturated_s(frames, truth, float(t[0]), t_wp)
+                sat = _vertical_saturated_s(frames, truth, float(t[0]), t_wp, p)
                 if sat >= VZ_SATURATED_MIN_S:
                     add("vertical_rate_limited", f"{sat:.1f} s at the vertical limit on the leg")
                     explained.add("waypoint_miss_m")

@@ -48,12 +48,14 @@ def test_wilson_interval_narrows_with_n_and_rejects_bad_counts():
 # --- synthetic run directories -------------------------------------------------------
 
 
-def _scenario(tmp: Path, obstacles: list[tuple[float, float, float]]) -> Path:
+def _scenario(tmp: Path, obstacles: list[tuple[float, float, float]], top: str = "") -> Path:
     """A scenario (flying north along y = 0 at 15.24 m/s, 400 ft up) with spheres at the
-    given NED centres (m) and its mission (margin 10 ft, T = 4 s, 4 m/s² limit)."""
+    given NED centres (m) and its mission (margin 10 ft, T = 4 s, 4 m/s² limit; ``top``:
+    more of its top-level keys)."""
     mission = tmp / "mission.toml"
     mission.write_text(
-        'name = "syn"\ncalibration = "cal.yaml"\n[[waypoints]]\nposition_ft = [1800.0, 0.0, -400.0]'
+        f'name = "syn"\ncalibration = "cal.yaml"\n{top}\n'
+        "[[waypoints]]\nposition_ft = [1800.0, 0.0, -400.0]"
         "\n[avoidance]\nd_ft = 100.0\nmargin_ft = 10.0\ntime_to_go_threshold_s = 4.0\n"
         "accel_limit_m_s2 = 4.0\n"
     )
@@ -205,13 +207,22 @@ def test_acceleration_limited(tmp_path):
 
 
 @pytest.mark.parametrize(
-    ("vref_d", "vel_d", "limited"),
-    [(5.0, 2.9, True), (-6.0, -3.9, True), (5.0, 1.0, False), (2.9, 2.9, False)],
+    ("vref_d", "vel_d", "mission_top", "limited"),
+    [
+        (5.0, 2.9, "", True),
+        (-6.0, -3.9, "", True),
+        (3.0, 2.9, "", True),  # held at the limit: the companion clamps to it (layout 0191)
+        (5.0, 1.0, "", False),
+        (2.9, 2.9, "", False),
+        (1.5, 1.2, "descent_rate_max_m_s = 1.5", True),  # the mission's lower limit
+        (1.4, 1.2, "descent_rate_max_m_s = 1.5", False),
+        (1.5, 1.2, "", False),  # the shim's 3 m/s: nowhere near it
+    ],
 )
-def test_vertical_rate_limited_needs_reference_beyond_the_shim_limit(
-    tmp_path, vref_d, vel_d, limited
+def test_vertical_rate_limited_needs_the_reference_at_the_vertical_limit(
+    tmp_path, vref_d, vel_d, mission_top, limited
 ):
-    sc = _scenario(tmp_path, LONE)
+    sc = _scenario(tmp_path, LONE, top=mission_top)
     run = _run(tmp_path, seps_ft=[50.0], est_ft=[0.3], vref_d=vref_d, vel_d=vel_d)
     assert ("vertical_rate_limited" in classify_failure(run, sc)) is limited
 
