@@ -133,3 +133,37 @@ def test_return_speed_is_the_fastest_at_which_pn_needs_at_most_the_acceleration(
     # nothing in range suffices: the floor; the waypoint behind: the cruise
     assert return_speed_m_s(pos, np.zeros(3), np.array([5.0, 200.0, 0.0]), a, 15.24, 3.81) == 3.81
     assert return_speed_m_s(pos, np.zeros(3), np.array([-5.0, 50.0, 0.0]), a, 15.24, 3.81) == 15.24
+
+
+def test_return_speed_keeps_pn_within_the_vertical_limits_when_asked():
+    # oracle: PN (25) flown from the start over t, integrated numerically, ends at its
+    # fastest vertical speed; the speed returned lets it end within the limit, 2 % more
+    # would not. Layout 0191 under noisy_nav: 25 m above the waypoint, still climbing
+    # at 3 m/s, 198 m to go: at the cruise speed PN ends sinking at 4.4 m/s
+    from visavoid.core.guidance import pn_accel, return_speed_m_s
+
+    pos, wp = np.zeros(3), np.array([198.0, 0.0, 25.0])  # NED: the waypoint is below
+    vel = np.array([15.24, 0.0, -3.0])
+    limits = (4.0, 3.0)  # up, down (m/s)
+
+    def vz_end(speed: float) -> float:
+        t_go, dt = (wp[0] - pos[0]) / speed, 1e-3
+        p, v = pos.copy(), vel.copy()
+        v[0] = speed
+        for k in range(round(t_go / dt) - 1):
+            v = v + pn_accel(p, v, wp, t_go - k * dt) * dt
+            p = p + v * dt
+        return float(v[2])
+
+    assert return_speed_m_s(pos, vel, wp, math.inf, 15.24, 3.81) == 15.24  # not asked
+    assert vz_end(15.24) > 4.0, vz_end(15.24)
+    u = return_speed_m_s(pos, vel, wp, math.inf, 15.24, 3.81, vz_limits_m_s=limits)
+    assert u < 15.24
+    assert vz_end(u) <= limits[1] + 0.02, f"at {u:.2f} m/s PN ends sinking at {vz_end(u):.2f}"
+    assert vz_end(u * 1.02) > limits[1] - 0.05, (
+        "not the fastest: 2 % faster ends well within the limit too"
+    )
+    # climbing back up to a waypoint above: the up limit
+    up = return_speed_m_s(pos, np.array([15.24, 0.0, 0.0]), np.array([100.0, 0.0, -40.0]),
+                          math.inf, 15.24, 3.81, vz_limits_m_s=limits)  # fmt: skip
+    assert 1.5 * 40.0 / (100.0 / up) <= limits[0] + 1e-9

@@ -186,17 +186,23 @@ def test_leg_frame_of_a_turned_route_is_the_turned_frame():
     np.testing.assert_allclose(f1.R_NL, Rz @ f0.R_NL, atol=1e-12)
 
 
-def _return_after_a_late_jump(tmp_path, fraction: float, offset_m: float = 110.0):
+def _return_after_a_late_jump(
+    tmp_path, fraction: float, offset_m: float = 110.0, *, up: bool = False,
+    vertical_limits: bool = False,
+):  # fmt: skip
     """The moving mission's first leg, flown by the runner with the real avoider (no
     obstacles: its PN to the waypoint); at 80 % of the leg the vehicle is put offset_m
-    aside, as after passing an intruder far out. Returns (cross-track miss at the waypoint
-    plane m, lowest along-track velocity reference m/s, events)."""
+    aside (``up``: above), as after passing an intruder far out. ``vertical_limits``:
+    the mission's return_within_vertical_limits. Returns (cross-track miss at the
+    waypoint plane m, lowest along-track velocity reference m/s, events)."""
     from visavoid.companion.entry import make_avoider
     from visavoid.core.camera import CameraModel
 
     src = (ROOT / "sim/scenarios/missions/moving.toml").read_text()
     text = src.replace("return_accel_fraction = 0.6", f"return_accel_fraction = {fraction}")
     assert text != src or fraction == 0.6
+    if vertical_limits:
+        text = text.replace("[avoidance]", "[avoidance]\nreturn_within_vertical_limits = true")
     path = tmp_path / "moving.toml"
     path.write_text(text.replace("../../data/", str(ROOT / "sim/data") + "/"))
     m = load_mission(path)
@@ -214,7 +220,8 @@ def _return_after_a_late_jump(tmp_path, fraction: float, offset_m: float = 110.0
             frame = r.frame
             own_L = frame.own_to_leg(own)
             if not jumped and float(own_L.position_ned_m[0]) >= 0.8 * frame.length_m:
-                veh.p = veh.p + frame.R_NL @ np.array([0.0, offset_m, 0.0])
+                jump_L = [0.0, 0.0, -offset_m] if up else [0.0, offset_m, 0.0]
+                veh.p = veh.p + frame.R_NL @ np.array(jump_L)
                 jumped = True
                 continue
             step = avoider.step(own_L, [], frame.waypoint_leg_m)
@@ -240,6 +247,19 @@ def test_the_return_slows_along_the_leg_to_reach_the_waypoint_from_far_aside(tmp
     # once, and only for a real slow-down: the cap hovers within a rate step of the cruise
     # speed on most legs, and every dip below it was logged (71 lines here, "to 15.24 m/s")
     assert len(logged) == 1, logged
+
+
+def test_the_return_slows_along_the_leg_to_come_down_within_the_descent_limit(tmp_path):
+    # 20 m above with 20 % of the leg (6.4 s at the cruise speed) left: PN would end
+    # sinking at 1.5 x 20 / 6.4 = 4.7 m/s, over the mission's 3 m/s descent limit (the
+    # runner clamps its reference to it): at the cruise speed the waypoint is crossed
+    # high, as in layout 0191 under noisy_nav
+    miss0, v0, _ = _return_after_a_late_jump(tmp_path, 0.0, 20.0, up=True)
+    assert miss0 > 5.0 * FT, f"without the slow-down the return should miss: {miss0:.2f} m"
+    assert v0 == pytest.approx(50 * FT), f"without it the speed stays the cruise: {v0}"
+    miss, v, _ = _return_after_a_late_jump(tmp_path, 0.0, 20.0, up=True, vertical_limits=True)
+    assert miss < 5.0 * FT, f"within the vertical limits the waypoint missed by {miss:.2f} m"
+    assert 0.25 * 50 * FT <= v < 0.8 * 50 * FT, f"along-track reference went down to {v:.2f} m/s"
 
 
 def _mid_leg_runner(mission):

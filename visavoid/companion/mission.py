@@ -62,6 +62,8 @@ there the next leg begins. A transit leg last in the list ends the mission there
                                       # leg while the return to the waypoint would need
                                       # more than this fraction of accel_limit (0: the
                                       # paper's a_x = 0, the cruise speed throughout)
+    return_within_vertical_limits = false  # true: slow down so, too, while the return
+                                      # would end faster vertically than the limits
 
 ``camera_latency_s`` is how long a real camera's frame takes from exposure to reaching
 the companion (USB cameras: tens of ms); a VideoCapture frame is stamped that much before
@@ -145,6 +147,9 @@ class AvoidanceParams:
     #: > 0: the return to the waypoint may slow the vehicle along the leg so that it needs
     #: at most this fraction of accel_limit_m_s2 (MissionRunner; 0: the paper's a_x = 0)
     return_accel_fraction: float = 0.0
+    #: the return may slow the vehicle along the leg so that PN ends within the vertical
+    #: speed limits (Mission.climb_rate_max_m_s / descent_rate_max_m_s)
+    return_within_vertical_limits: bool = False
 
     def r0_for_track(self, index: int) -> float:
         """Range guess (m) for the ``index``-th track created (0-based)."""
@@ -274,6 +279,7 @@ def load_mission(path: str | Path) -> Mission:
         estimator=a.string("estimator", "ekf"),
         mount_states=a.boolean("mount_states", True),
         return_accel_fraction=a.number("return_accel_fraction", 0.0, nonneg=True),
+        return_within_vertical_limits=a.boolean("return_within_vertical_limits", False),
     )
     if avoid.return_accel_fraction > 1.0:
         raise a.err(

@@ -393,7 +393,8 @@ class MissionRunner:
         :func:`~visavoid.core.guidance.return_speed_m_s` at RAMP_ACCEL_M_S2 while the
         avoider's step has nothing critical, and holds while something is."""
         frac = self.m.avoidance.return_accel_fraction
-        if frac <= 0.0 or own_L is None:
+        vertical = self.m.avoidance.return_within_vertical_limits
+        if (frac <= 0.0 and not vertical) or own_L is None:
             return v_al, a_al
         assert self.frame is not None
         cruise = self.m.cruise_speed_m_s
@@ -404,9 +405,10 @@ class MissionRunner:
                 own_L.position_ned_m,
                 own_L.velocity_ned_m_s,
                 self.frame.waypoint_leg_m,
-                frac * self.m.avoidance.accel_limit_m_s2,
+                frac * self.m.avoidance.accel_limit_m_s2 if frac > 0.0 else math.inf,
                 cruise,
                 RETURN_MIN_SPEED_FRACTION * cruise,
+                (self.m.climb_rate_max_m_s, self.m.descent_rate_max_m_s) if vertical else None,
             )
             rate = min(RAMP_ACCEL_M_S2, self.m.avoidance.accel_limit_m_s2)
             cap = min(max(want, was - rate * dt), was + rate * dt)

@@ -123,6 +123,7 @@ def return_speed_m_s(
     accel_m_s2: float,
     speed_max_m_s: float,
     speed_min_m_s: float,
+    vz_limits_m_s: tuple[float, float] | None = None,
 ) -> float:
     """The fastest along-leg speed U (m/s) in [speed_min, speed_max] at which PN to the
     waypoint (25), flown over t = (waypoint x - x)/U, starts at no more than accel_m_s2 of
@@ -132,15 +133,22 @@ def return_speed_m_s(
     from that start, so it is the return's peak. speed_max if the waypoint is not ahead;
     speed_min if no speed in the range suffices. Not in the paper (a_x = 0 there): a
     return from far aside late in a leg cannot be flown in the time the cruise speed
-    leaves (moving obstacles, issue 21)."""
+    leaves (moving obstacles, issue 21).
+
+    vz_limits_m_s: (up, down) vertical speed limits (m/s, both > 0): PN's return must
+    also end within them. Flown over t it ends at v_z = 1.5·Δz/t − 0.5·v_z0, its
+    fastest, so a return from far above or below late in a leg would otherwise be held
+    to the autopilot's vertical limit and cross the waypoint off it."""
     x_left = float(waypoint_ned_m[0]) - float(position_ned_m[0])
     if x_left <= 0.0 or speed_max_m_s <= 0.0:
         return float(speed_max_m_s)
     d = np.asarray(waypoint_ned_m[1:], dtype=float) - np.asarray(position_ned_m[1:], dtype=float)
     v = np.asarray(velocity_ned_m_s[1:], dtype=float)
     t, t_max = x_left / speed_max_m_s, x_left / max(speed_min_m_s, 1e-3)
+    up, down = vz_limits_m_s if vz_limits_m_s is not None else (math.inf, math.inf)
     while t < t_max:
-        if 3.0 * float(np.linalg.norm(d - v * t)) <= accel_m_s2 * t * t:
+        vz_end = 1.5 * float(d[1]) / t - 0.5 * float(v[1])
+        if 3.0 * float(np.linalg.norm(d - v * t)) <= accel_m_s2 * t * t and -up <= vz_end <= down:
             return x_left / t
         t *= 1.02
     return float(speed_min_m_s)
