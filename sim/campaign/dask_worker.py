@@ -67,7 +67,7 @@ def worker_flights_stopped() -> bool:
 
 
 def _stop_flights_here(signum: int, _frame) -> None:
-    _cancel.set()
+    interrupt_worker_flights()
 
 
 class CampaignStopsItsFlights(WorkerPlugin):

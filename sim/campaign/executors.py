@@ -56,6 +56,9 @@ LEASE_STALE_S = 30.0
 POLL_S = 0.1
 #: SIGTERM to a cancelled fly, then SIGKILL after this long (wall s)
 TERMINATE_GRACE_S = 10.0
+#: how long a stopped campaign waits for its LocalCluster's flights to record their
+#: interruption: a cancelled fly's SIGTERM grace, its SIGKILL and the record (wall s)
+INTERRUPT_WAIT_S = TERMINATE_GRACE_S + 2.0
 #: connecting to a --scheduler (wall s)
 CONNECT_TIMEOUT_S = 30.0
 
@@ -584,7 +587,7 @@ class DaskExecutor:
         from sim.campaign.dask_worker import interrupt_worker_flights, worker_flights_flying
 
         self.client.run(interrupt_worker_flights)
-        deadline = time.monotonic() + TERMINATE_GRACE_S + LEASE_REFRESH_S
+        deadline = time.monotonic() + INTERRUPT_WAIT_S
         while time.monotonic() < deadline:
             if not any(self.client.run(worker_flights_flying).values()):
                 return

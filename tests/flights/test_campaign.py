@@ -333,11 +333,11 @@ def test_a_terminals_ctrl_c_stops_warm_flights_as_interrupted_not_failed(tmp_pat
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
 def test_a_terminals_ctrl_c_stops_a_local_clusters_flights_as_interrupted(tmp_path, sig):
     """--executor dask without --scheduler: the LocalCluster is the campaign's own. Its
-    workers ignore a signal to the campaign's process group (a Ctrl-C raised
-    KeyboardInterrupt in each, a SIGTERM killed each, and the flight with it was counted
-    as a dead worker's, using up its retry: a second one in a flight made it an
-    infrastructure failure); the campaign stops their flights as interrupted, and
-    --resume flies each to its end once."""
+    workers take a signal to the campaign's process group as a stop of their flights,
+    not of themselves (a Ctrl-C raised KeyboardInterrupt in each, a SIGTERM killed each,
+    and the flight with it was counted as a dead worker's, using up its retry: a second
+    one in a flight made it an infrastructure failure); the flights stop as interrupted,
+    and --resume flies each to its end once."""
     out = tmp_path / "camp"
     dask_args = ("--executor", "dask", "--jobs", "2", "--warm")
     text, runs, flying = _ctrl_c_mid_campaign(out, *dask_args, sig=sig)
