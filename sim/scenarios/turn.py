@@ -3,7 +3,8 @@
 Writes ``DIR/NAME_turnPSI.toml`` and its mission beside it: the scenario and mission
 rotated by PSI degrees (clockwise seen from above, so 90 turns north into east) about the
 vertical through home. Every position and velocity (the start, obstacles, distractors,
-waypoints) is rotated and the start's yaw increased by PSI; everything else is copied.
+waypoints) is rotated, and the start's yaw and the wind's ``from_deg`` are increased by
+PSI (the wind is the world's, and turns with it); everything else is copied.
 Relative paths (the mission, calibrations) become absolute, so the copy flies from
 anywhere. The avoidance must not care which way a route points: a turned flight keeps
 the original's separations (``tests/flights/test_fly_any_leg.py``).
@@ -80,6 +81,9 @@ def turn_scenario(scenario: str | Path, psi_deg: float, out_dir: str | Path) -> 
     for key in ("obstacles", "distractors"):
         for ob in data.get(key, []):
             _turn_vectors(ob, R)
+    wind = data.get("wind", {})
+    if "from_deg" in wind:
+        wind["from_deg"] = (float(wind["from_deg"]) + psi_deg) % 360.0
     _absolute(data.get("camera", {}), "calibration", src.parent)
     if isinstance(data.get("mission"), str):
         mission_src = (src.parent / data["mission"]).resolve()

@@ -140,3 +140,22 @@ def test_campaign_fault_arms_and_breakdown(tmp_path):
     assert br["noisy_nav"]["pass_rate"] == 1.0
     lo, hi = br["gusty"]["pass_rate_interval"]
     assert 0.0 < lo < 0.5 < hi < 1.0
+
+
+@pytest.mark.parametrize("psi_deg", [90.0, -135.0, 333.0])
+def test_a_turned_scenarios_wind_turns_with_its_route(tmp_path, psi_deg):
+    """``turn`` rotates the world about the vertical: the steady wind, a velocity of that
+    world, turns as the start velocity does, so a turned paper_wind meets the same
+    crosswind relative to its route (the turbulence and its speed unchanged)."""
+    from sim.scenarios.turn import R_turn, turn_scenario
+
+    base = load_scenario("paper_wind")
+    turned = load_scenario(turn_scenario("paper_wind", psi_deg, tmp_path))
+    want = R_turn(psi_deg) @ base.wind.velocity_ned_m_s()
+    got = turned.wind.velocity_ned_m_s()
+    assert np.allclose(got, want, atol=1e-9), f"wind {got} m/s turned {psi_deg} deg, want {want}"
+    assert 0.0 <= turned.wind.from_deg < 360.0, turned.wind.from_deg
+    assert (turned.wind.speed_m_s, turned.wind.turbulence) == (
+        base.wind.speed_m_s,
+        base.wind.turbulence,
+    )
