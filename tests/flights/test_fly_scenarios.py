@@ -86,3 +86,26 @@ def test_a_leg_resumed_with_the_holds_yaw_swing_goes_on_without_stopping(tmp_pat
     assert not any(t.startswith("align") for t in texts), f"it stopped to align: {texts}"
     assert any("resumed at" in t for t in texts), texts
     assert m["sim_duration_s"] < 48.0, f"the flight took {m['sim_duration_s']:.1f} s of 50"
+
+
+@pytest.mark.parametrize(
+    "preset", ["link_outage", pytest.param("companion_restart", marks=pytest.mark.slow)]
+)
+def test_a_leg_resumed_mid_manoeuvre_keeps_its_sideways_speed(tmp_path, run_cli, preset):
+    """Layout 349 of the acceptance set (sim/scenarios/regressions): the Hold comes in the
+    middle of the manoeuvre round sphere1, and the leg resumes 1.6 s before it while the
+    vehicle still moves 2.2 m/s away from the sphere. The resumed reference started at
+    zero across the leg, braked that, and the flight passed at 99.4 ft (100 ft asked);
+    from the vehicle's velocity it passes at 105 ft. _fly_regression asserts every
+    criterion; here also that the first resumed setpoint kept the sideways speed."""
+    import csv
+
+    _, texts = _fly_regression(run_cli, tmp_path, "resume_mid_manoeuvre", preset)
+    assert any("resumed at" in t for t in texts), f"the leg was not resumed: {texts}"
+    with open(tmp_path / "companion" / "events.csv", newline="") as f:
+        t_resumed = next(float(e["t_s"]) for e in csv.DictReader(f) if "resumed at" in e["text"])
+    with open(tmp_path / "companion" / "frames.csv", newline="") as f:
+        first = next(r for r in csv.DictReader(f) if float(r["t_s"]) >= t_resumed - 1e-9)
+    v_e, vref_e = float(first["vel_e_m_s"]), float(first["vref_e_m_s"])
+    assert v_e > 1.0, f"the vehicle moved {v_e:.2f} m/s east at the resume: not the case kept"
+    assert abs(vref_e - v_e) < 0.5, f"east reference {vref_e:.2f} m/s, vehicle {v_e:.2f} m/s"

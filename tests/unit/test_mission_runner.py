@@ -306,6 +306,33 @@ def test_a_leg_resumed_after_a_failsafe_goes_on_from_the_vehicles_speed(yaw_off_
     assert cmd.yaw_rad == pytest.approx(r.frame.heading_rad), "yaw setpoint: the leg's heading"
 
 
+@pytest.mark.parametrize("with_step", [False, True])
+def test_a_resumed_legs_velocity_reference_starts_from_the_vehicles_velocity(with_step):
+    """Re-engaged in the middle of a manoeuvre, the vehicle still moves sideways (and
+    here up) from it: the velocity reference of the first command goes on from that
+    velocity across the leg, plus the avoider's command over the frame. Started at zero
+    across the leg, it braked the sideways speed the avoidance had built up, and layout
+    349 of the acceptance set passed its sphere at 99.4 ft under link_outage (108 ft
+    without the outage)."""
+    m = load_mission(ROOT / "sim" / "scenarios" / "missions" / "paper_unknown_range.toml")
+    r, _ = _mid_leg_runner(m)
+    v_lat, v_up = 2.5, -0.5  # m/s east (away from the leg) and down (NED: up)
+    veh = KinematicVehicle([275.0, 30.0, -122.0], [10.0, v_lat, v_up], 0.0)
+    r.on_link_lost()
+    r.update(14.0, veh.own(), None)
+    veh.t = 14.0 + DT
+    r.on_offboard()
+    step = _step(veh.t, True, 0.3) if with_step else None
+    cmd = r.update(veh.t, veh.own(), step)
+    assert r.phase == Phase.AVOID and r.v_along_resumed, r.phase
+    v_ref_L = r.frame.to_leg(cmd.velocity_ned_m_s)
+    a_lat = float(step.accel_cmd_ned_m_s2[1]) if with_step else 0.0
+    assert v_ref_L[1] == pytest.approx(v_lat + a_lat * DT, abs=1e-9), (
+        f"across the leg: reference {v_ref_L[1]:.3f} m/s, the vehicle {v_lat} m/s"
+    )
+    assert v_ref_L[2] == pytest.approx(v_up, abs=1e-9), f"vertical: reference {v_ref_L[2]:.3f}"
+
+
 def test_a_first_engagement_still_aligns_within_one_degree():
     """The 5 deg tolerance is only a resumed leg's: a mission's first engagement with the
     vehicle 3 deg off the leg turns it first (ALIGN_TOL_DEG)."""

@@ -617,8 +617,17 @@ class MissionRunner:
         5 deg only (TURN_CONTINUE_DEG), the Hold's yaw swing (up to 6.4 deg in the
         acceptance set) stopped two flights in 180 to align, and they ended at the
         scenario's 50 s limit.
+
+        The velocity reference starts from the vehicle's velocity, across the leg too: a
+        re-engagement in the middle of a manoeuvre keeps the sideways speed the vehicle
+        still has from it. Started at zero across the leg (as a leg begun from ALIGN is),
+        the reference braked that speed, and the avoider's acceleration had to build it up
+        again: layout 349 of the acceptance set, re-engaged 1.6 s before its sphere, passed
+        it at 99.4 ft against 108 ft without the outage.
         """
         u = self._fly_leg_from(own)
+        assert self.frame is not None
+        self.v_ref_L = np.array(self.frame.to_leg(own.velocity_ned_m_s), dtype=float)
         self.v_along_resumed = self.v_along_ramp is not None
         self.emit("phase", f"avoid: leg {self.leg} resumed at {u:.1f} m/s along it")
 
