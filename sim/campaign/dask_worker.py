@@ -14,21 +14,34 @@
   processes it starts (an exec keeps SIG_IGN, it resets a handler), and a cancelled
   ``fly`` would then shrug off its SIGTERM until the SIGKILL 10 s later.
 
-A ``--scheduler``'s workers are not the campaign's: neither the plugin nor the
-interruption is used on them.
+A ``--scheduler``'s workers are not the campaign's: neither that plugin nor the
+interruption on close is used on them. Every cluster's workers get
+:class:`FlightsStopWithTheirWorker`: a worker closes itself when it loses its scheduler
+(distributed then waits 30 s for its running tasks, and its process exits with any
+flight still flying, a dead worker's attempt that used up the flight's retry on
+``--resume``). With the plugin the closing worker gives its flights CLOSE_GRACE_S to
+finish and record their results, then stops the rest as interrupted.
 """
 
 from __future__ import annotations
 
+import asyncio
 import signal
 import threading
+import time
 
+from distributed.core import Status
 from distributed.diagnostics.plugin import WorkerPlugin
 
-from sim.campaign.executors import FlightSpec, fly_flight
+from sim.campaign.executors import POLL_S, TERMINATE_GRACE_S, FlightSpec, fly_flight
 
 #: what a terminal's Ctrl-C, or a batch system stopping a job, sends a process group
 GROUP_STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+#: a closing worker's flights have this long to finish before they are stopped (wall s):
+#: with a stopped fly's TERMINATE_GRACE_S that is within the 30 s distributed waits for
+#: a closing worker's tasks
+CLOSE_GRACE_S = 30.0 - TERMINATE_GRACE_S - 5.0
 
 #: set on this worker to stop its flights (:func:`interrupt_worker_flights`)
 _cancel = threading.Event()
@@ -83,3 +96,23 @@ class CampaignStopsItsFlights(WorkerPlugin):
         if threading.current_thread() is threading.main_thread():
             for s in GROUP_STOP_SIGNALS:
                 signal.signal(s, _stop_flights_here)
+
+
+class FlightsStopWithTheirWorker(WorkerPlugin):
+    """On every worker of a campaign's cluster (module doc): a worker that closes (its
+    scheduler lost, or stopped by its owner) lets its flights finish within
+    CLOSE_GRACE_S, then stops the rest as interrupted, so that ``--resume`` flies them
+    again without counting a dead worker's attempt. A plugin of the same name registered
+    again (another campaign on the same cluster) removes this one from a running worker:
+    that is not a close, and its flights fly on."""
+
+    name = "visavoid-flights-stop-with-their-worker"
+
+    async def teardown(self, worker) -> None:
+        """Runs on the worker's event loop as it closes, before its tasks are waited for."""
+        if getattr(worker, "status", None) != Status.closing:
+            return
+        deadline = time.monotonic() + CLOSE_GRACE_S
+        while worker_flights_flying() and time.monotonic() < deadline:
+            await asyncio.sleep(POLL_S)
+        interrupt_worker_flights()

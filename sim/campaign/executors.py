@@ -476,7 +476,8 @@ class DaskExecutor:
     the flights still flying there as interrupted (a stopped campaign does not use up a
     flight's retry, as a dead worker does); sim/campaign/dask_worker.py. A cluster given
     by ``--scheduler`` is not the campaign's: its flights fly on and record their
-    results."""
+    results. On any cluster a worker that closes (one that lost its scheduler does)
+    gives its flights a grace to finish, then stops them as interrupted."""
 
     name = "dask"
 
@@ -484,7 +485,7 @@ class DaskExecutor:
         import dask
         from distributed import Client, LocalCluster
 
-        from sim.campaign.dask_worker import CampaignStopsItsFlights
+        from sim.campaign.dask_worker import CampaignStopsItsFlights, FlightsStopWithTheirWorker
 
         self.cluster = None
         if scheduler:
@@ -501,6 +502,7 @@ class DaskExecutor:
                 )
             self.client = Client(self.cluster)
             self.client.register_plugin(CampaignStopsItsFlights())
+        self.client.register_plugin(FlightsStopWithTheirWorker())
         self.scheduler = self.client.scheduler.address
         self.describe_text = f"dask {self.scheduler}"
         bad = {w: e for w, e in self.client.run(check_writable, str(out)).items() if e}

@@ -215,9 +215,12 @@ def test_a_killed_worker_and_resume_fly_every_flight_once(tmp_path):
 @pytest.mark.slow
 def test_a_lost_scheduler_and_resume_fly_every_flight_once(tmp_path):
     """The scheduler dies during the second of three flights: the campaign stops at once
-    (exit 3, naming the scheduler), the worker flies its flight on to its result, and
-    --resume through a new scheduler and worker takes that result and flies the third:
-    each flight finished once."""
+    (exit 3, naming the scheduler); the worker, which closes itself without a scheduler,
+    lets its flight finish within its grace (CLOSE_GRACE_S) or stops it as interrupted;
+    and --resume through a new scheduler and worker takes that result or flies it again,
+    and flies the third: each flight finished once, and no attempt died. (On a loaded
+    machine the second flight outlasted distributed's 30 s wait for a closing worker's
+    tasks and died with the worker, an attempt that used up its retry.)"""
     out = tmp_path / "camp"
     args = ["dead_ahead", "--seed-list", "1,2,3", "--vehicle-model", "point_mass"]
     (tmp_path / "first").mkdir()
@@ -239,8 +242,12 @@ def test_a_lost_scheduler_and_resume_fly_every_flight_once(tmp_path):
     doc = json.loads((out / "campaign.json").read_text())
     assert doc["complete"] and doc["flights"] == 3 and doc["flights_passed"] == 3
     for run in runs:
-        events = [e["event"] for e in _events(run)]
-        assert events == ["start", "finish"], (run.name, events)  # flown once, to its end
+        ev = _events(run)
+        events = [e["event"] for e in ev]
+        assert events.count("finish") == 1, (run.name, events)  # flown to its end once
+        ended = {e["attempt"] for e in ev if e["event"] in ("finish", "interrupted")}
+        dead = [e["attempt"] for e in ev if e["event"] == "start" and e["attempt"] not in ended]
+        assert not dead, f"{run.name}: attempts {dead} died ({events})"
 
 
 #: metrics.json keys that are figures of the machine (wall clock), not of the flight
