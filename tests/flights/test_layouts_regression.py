@@ -35,7 +35,8 @@ from sim.scenarios.layouts import write_layouts
 
 ROOT = Path(__file__).resolve().parents[2]
 REFERENCE = ROOT / "sim" / "data" / "golden" / "layouts_regression.json"
-#: the ten regression layouts under every fault preset, recorded at 45e647a (70/70)
+#: the ten regression layouts under every fault preset (70/70), recorded at 76b14a3; its
+#: link_outage and companion_restart flights at 31ccc62 (a resumed leg keeps its velocity)
 FAULTS_REFERENCE = ROOT / "sim" / "data" / "golden" / "faults_regression.json"
 #: the paper's mission without its range guesses, which encode where its spheres are
 MISSION = ROOT / "sim" / "scenarios" / "missions" / "paper_unknown_range.toml"
