@@ -64,17 +64,23 @@ def _fly_regression(run_cli, tmp_path, name: str, preset: str) -> tuple[dict, li
     return m, texts
 
 
-@pytest.mark.parametrize("preset", ["link_outage", "companion_restart"])
-def test_a_leg_resumed_next_to_a_sphere_slows_for_its_aiming_point(tmp_path, run_cli, preset):
+@pytest.mark.parametrize("preset, slows", [("link_outage", True), ("companion_restart", False)])
+def test_a_leg_resumed_next_to_a_sphere_slows_for_its_aiming_point(
+    tmp_path, run_cli, preset, slows
+):
     """Layout 279 of the 1,000-layout acceptance set (sim/scenarios/regressions): the leg
     resumes after the offboard outage (or the companion's restart) from 10 m/s 2 s before
-    it passes two spheres, with their aiming point out of the acceleration limit's reach.
-    A leg resumed so once ramped up to the cruise speed and passed at 95.0 ft (layout 128,
-    100 ft asked); the resumed leg holds its speed while the command asks for half the
-    limit and slows while it is at the limit."""
+    it passes two spheres. A leg resumed so once ramped up to the cruise speed and passed
+    at 95.0 ft (layout 128, 100 ft asked); the resumed leg holds its speed while the
+    command asks for half the limit and slows while it is at the limit. Under link_outage
+    the aiming point is out of the limit's reach and the leg slows (107.4 ft). Under
+    companion_restart, since the resumed reference keeps the vehicle's sideways speed
+    (31ccc62), the point is within reach and the leg need not slow (106.4 ft; 103.6 ft
+    at 76b14a3, when it slowed); _fly_regression asserts every criterion either way."""
     _, texts = _fly_regression(run_cli, tmp_path, "resume_near_sphere", preset)
     assert any("resumed at" in t for t in texts), f"the leg was not resumed: {texts}"
-    assert any(t.startswith("ramp: slowing") for t in texts), f"it did not slow: {texts}"
+    slowed = any(t.startswith("ramp: slowing") for t in texts)
+    assert slowed == slows, f"slowed: {slowed}, expected {slows}: {texts}"
 
 
 def test_a_leg_resumed_with_the_holds_yaw_swing_goes_on_without_stopping(tmp_path, run_cli):
