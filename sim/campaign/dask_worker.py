@@ -38,10 +38,13 @@ from sim.campaign.executors import POLL_S, TERMINATE_GRACE_S, FlightSpec, fly_fl
 #: what a terminal's Ctrl-C, or a batch system stopping a job, sends a process group
 GROUP_STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
+#: how long distributed's Worker.close waits for the tasks still running (its default
+#: ``timeout``, wall s); then the process exits and a flight still flying dies with it
+WORKER_CLOSE_WAIT_S = 30.0
 #: a closing worker's flights have this long to finish before they are stopped (wall s):
-#: with a stopped fly's TERMINATE_GRACE_S that is within the 30 s distributed waits for
-#: a closing worker's tasks
-CLOSE_GRACE_S = 30.0 - TERMINATE_GRACE_S - 5.0
+#: a stopped fly then takes up to TERMINATE_GRACE_S, and a few seconds are left for its
+#: SIGKILL and the interrupted record, within WORKER_CLOSE_WAIT_S
+CLOSE_GRACE_S = WORKER_CLOSE_WAIT_S - TERMINATE_GRACE_S - 5.0
 
 #: set on this worker to stop its flights (:func:`interrupt_worker_flights`)
 _cancel = threading.Event()

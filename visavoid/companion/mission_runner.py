@@ -625,25 +625,26 @@ class MissionRunner:
         again: layout 349 of the acceptance set, re-engaged 1.6 s before its sphere, passed
         it at 99.4 ft against 108 ft without the outage.
         """
-        u = self._fly_leg_from(own)
-        assert self.frame is not None
-        self.v_ref_L = np.array(self.frame.to_leg(own.velocity_ned_m_s), dtype=float)
+        v_L = self._fly_leg_from(own)
+        self.v_ref_L = v_L
         self.v_along_resumed = self.v_along_ramp is not None
-        self.emit("phase", f"avoid: leg {self.leg} resumed at {u:.1f} m/s along it")
+        self.emit("phase", f"avoid: leg {self.leg} resumed at {v_L[0]:.1f} m/s along it")
 
-    def _fly_leg_from(self, own: OwnShipState) -> float:
-        """AVOID in the current frame from the vehicle's along-track speed (returned, m/s),
-        ramping up to the cruise speed; the yaw setpoint is the leg's heading."""
+    def _fly_leg_from(self, own: OwnShipState) -> np.ndarray:
+        """AVOID in the current frame from the vehicle's along-track speed, ramping up to
+        the cruise speed; the yaw setpoint is the leg's heading. Returns the vehicle's
+        velocity in F_L, (3,) m/s (its x the along-track speed)."""
         assert self.frame is not None
         self.profile = None
         self.phase = Phase.AVOID
         self.v_ref_L = None
-        u = float(self.frame.to_leg(own.velocity_ned_m_s)[0])
+        v_L = self.frame.to_leg(own.velocity_ned_m_s)
+        u = float(v_L[0])
         self.v_along_ramp = max(0.0, u) if u < self.m.cruise_speed_m_s else None
         self.v_along_resumed = False
         self.v_along_ramp_episode = None
         self.yaw_sp = self.frame.heading_rad
-        return u
+        return v_L
 
     # ------------------------------------------------------ transit and stop legs
     def _profile(self, t: float, own: OwnShipState | None) -> GuidanceCommand | None:
